@@ -1,0 +1,162 @@
+"""Profiles: what a user writes to describe a data source (YAML, validated by pydantic).
+
+One profile per real setup (a ROS 2 teleop rig, LIBERO HDF5, a LeRobot layout). Per-setup
+differences live here as data, never as code branches. `schemas/profile.schema.json` is
+generated from `Profile` (see `wp_data.schemas`).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from wp_data.errors import UserError
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class TaskSpec(_Model):
+    """Where the language instruction comes from (first that applies wins)."""
+    text: str | None = None
+    topic: str | None = None            # a std_msgs/String topic in a recording
+    from_filename: str | None = None    # regex with one group over the file's stem
+    from_attrs: bool = True             # HDF5 problem_info / LeRobot tasks
+
+
+class EpisodeSplit(_Model):
+    split: Literal["per_file", "marker"] = "per_file"
+    topic: str | None = None            # marker topic (std_msgs/String "start"/"stop")
+    start: str = "start"
+    stop: str = "stop"
+
+
+class CameraSpec(_Model):
+    name: str
+    topic: str
+    clock: Literal["header", "log"] = "header"
+    resize: tuple[int, int] | None = None   # (height, width)
+    flip: bool = False                      # rotate 180 degrees to make the image upright
+
+
+class VectorSpec(_Model):
+    topic: str
+    field: str = "position"             # field path into the message, e.g. "twist.linear"
+    names: list[str] | None = None      # select JointState entries by name
+    index: list[int] | int | None = None
+    clock: Literal["header", "log"] = "header"
+
+
+class GripperSpec(VectorSpec):
+    open: float = 0.04
+    closed: float = 0.0
+    normalize: Literal["unit", "signed", "none"] = "unit"   # unit: 0 open .. 1 closed
+
+
+class ActionSpec(_Model):
+    source: Literal["command", "state_delta", "next_state"] = Field("command", alias="from")
+    topic: str | None = None
+    type: Literal["twist", "array", "joy", "pose"] = "twist"
+    field: str | None = None
+    gripper_topic: str | None = None
+    gripper_field: str = "data"
+    clock: Literal["header", "log"] = "log"
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class StreamAlign(_Model):
+    policy: Literal["hold", "nearest", "drop"] | None = None
+    tolerance_ms: float | None = None
+
+
+class AlignSpec(_Model):
+    reference: str | None = None        # a camera name; default the first camera
+    policy: Literal["hold", "nearest", "drop"] = "nearest"
+    tolerance_ms: float = 50.0
+    overrides: dict[str, StreamAlign] = {}
+
+
+class FeatureSource(_Model):
+    """One output feature taken from a source key (HDF5 path under a demo, LeRobot key)."""
+    key: str | list[str]                # several keys are concatenated along the last axis
+    kind: Literal["image", "vector"] = "vector"
+    flip: bool = False                  # rotate images 180 degrees (LIBERO renders upside down)
+    names: list[str] | None = None
+
+
+class NoopFilter(_Model):
+    """LIBERO "no_noops": drop steps whose arm action is ~0 and whose gripper did not change."""
+    enabled: bool = False
+    threshold: float = 1e-4
+    arm_dims: int = 6                   # the first arm_dims of the action are the arm
+    gripper_dim: int = -1
+
+
+class IdleTrim(_Model):
+    """Trim head/tail frames where the state barely moves (operator not yet started)."""
+    enabled: bool = False
+    threshold: float = 1e-3             # per-step max |delta state|
+    keep: int = 1                       # frames kept at each idle end
+
+
+class Selection(_Model):
+    episodes: list[int] | None = None   # source-order episode indices to keep
+    tasks: list[str] | None = None      # keep episodes whose task matches one (substring)
+
+
+class Filters(_Model):
+    noops: NoopFilter = NoopFilter()
+    idle_trim: IdleTrim = IdleTrim()
+    select: Selection = Selection()
+
+
+class Conventions(_Model):
+    action: Literal["delta", "absolute"] = "delta"
+    gripper_action: Literal["signed", "unit"] = "signed"   # signed: -1 open, +1 close
+    image_orientation: Literal["upright", "rotated_180"] = "upright"
+
+
+class Profile(_Model):
+    """A source description. Sections that do not apply to a format are ignored by it."""
+    format: Literal["auto", "hdf5", "lerobot", "mcap", "rosbag1", "rosbag2"] = "auto"
+    fps: float | None = None            # None: the source's own rate (HDF5 needs one)
+    robot_type: str | None = None
+    task: TaskSpec = TaskSpec()
+    episodes: EpisodeSplit = EpisodeSplit()
+    cameras: list[CameraSpec] = []
+    state: list[VectorSpec] = []
+    gripper: GripperSpec | None = None
+    action: ActionSpec | None = None
+    align: AlignSpec = AlignSpec()
+    features: dict[str, FeatureSource] = {}   # HDF5 / LeRobot: output key -> source
+    filters: Filters = Filters()
+    video: bool = True                  # image features as video (lerobot's codec defaults)
+    conventions: Conventions = Conventions()
+    messages: dict[str, str] = {}       # custom ROS message definitions: type -> .msg text
+    validate_: dict[str, dict[str, float | int | str | bool]] = Field({}, alias="validate")
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class ProfileError(UserError):
+    pass
+
+
+def load_profile(path: str | Path | None) -> Profile:
+    """Read and validate a profile YAML; None gives the defaults (pass-through)."""
+    if path is None:
+        return Profile()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ProfileError(f"profile {path}: cannot read: {e}") from None
+    if not isinstance(data, dict):
+        raise ProfileError(f"profile {path}: expected a mapping at the top, got {type(data).__name__}")
+    try:
+        return Profile.model_validate(data)
+    except ValidationError as e:
+        lines = [f"  {'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors()]
+        raise ProfileError(f"profile {path}: invalid:\n" + "\n".join(lines)) from None
