@@ -1,0 +1,164 @@
+"""The Cosmos / World Pilot serving protocol: websockets + msgpack with numpy arrays.
+
+Arrays travel as openpi-style msgpack_numpy maps whose keys are msgpack BYTES:
+{b"__ndarray__": True, b"data": bytes, b"dtype": str, b"shape": list}; numpy scalars as
+{b"__npgeneric__": True, b"data": value, b"dtype": str}. Object, void and complex dtypes
+are refused in both directions. On connect the server sends a metadata map; then each
+request map gets one response map. Both `serve wam` and `serve policy` use this module.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+
+from wp_data.errors import UserError
+
+log = logging.getLogger(__name__)
+
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024   # a 2-view 224 px batch of 64 frames fits easily
+_REFUSED_KINDS = "OVc"                 # object, void, complex
+
+
+class ProtocolError(UserError):
+    pass
+
+
+def _check_dtype(dtype: np.dtype) -> None:
+    if dtype.kind in _REFUSED_KINDS:
+        raise ProtocolError(f"refused numpy dtype {dtype.str!r} (object, void and complex are not allowed)")
+
+
+def _encode(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        _check_dtype(obj.dtype)
+        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(),
+                b"dtype": obj.dtype.str, b"shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        _check_dtype(obj.dtype)
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    return obj
+
+
+def _decode(obj: dict) -> Any:
+    if b"__ndarray__" in obj:
+        try:
+            dtype = np.dtype(obj[b"dtype"])
+            _check_dtype(dtype)
+            shape = tuple(int(s) for s in obj[b"shape"])
+            data = obj[b"data"]
+            if any(s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
+                raise ProtocolError(f"array payload of {len(data)} bytes does not match shape {shape} {dtype.str}")
+            return np.frombuffer(data, dtype=dtype).reshape(shape)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ProtocolError(f"malformed array: {e}") from None
+    if b"__npgeneric__" in obj:
+        try:
+            dtype = np.dtype(obj[b"dtype"])
+            _check_dtype(dtype)
+            return dtype.type(obj[b"data"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ProtocolError(f"malformed numpy scalar: {e}") from None
+    return obj
+
+
+def packb(obj: Any) -> bytes:
+    return msgpack.packb(obj, default=_encode, use_bin_type=True)
+
+
+def unpackb(data: bytes) -> Any:
+    try:
+        return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=False)
+    except ProtocolError:
+        raise
+    except Exception as e:  # msgpack raises several unrelated types on garbage
+        raise ProtocolError(f"malformed msgpack message: {type(e).__name__}: {e}") from None
+
+
+def error_response(message: str, request_id: Any = None) -> dict:
+    return {"status": "error", "ok": False, "type": "error", "request_id": request_id, "error": message}
+
+
+async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "127.0.0.1",
+                port: int = 8000, max_size: int = MAX_MESSAGE_BYTES, idle_timeout_s: float = 300.0,
+                ready: Callable[[int], None] | None = None) -> None:
+    """Serve `handler(request) -> response` until cancelled.
+
+    A malformed or oversized request gets an error response and the connection is closed;
+    a handler exception gets an error response and the connection stays open. Never crashes
+    the server. `ready(port)` is called once listening (port 0 picks a free one).
+    """
+    import websockets
+
+    async def connection(ws) -> None:
+        await ws.send(packb(metadata))
+        while True:
+            try:
+                raw = await asyncio.wait_for(ws.recv(), timeout=idle_timeout_s)
+            except (asyncio.TimeoutError, websockets.ConnectionClosed):
+                return
+            try:
+                if isinstance(raw, str):
+                    raise ProtocolError("text frames are not part of the protocol; send msgpack bytes")
+                request = unpackb(raw)
+                if not isinstance(request, dict):
+                    raise ProtocolError(f"a request must be a map, got {type(request).__name__}")
+            except ProtocolError as e:
+                await ws.send(packb(error_response(str(e))))
+                await ws.close(code=1003, reason="malformed request")
+                return
+            try:
+                response = await asyncio.get_running_loop().run_in_executor(None, handler, request)
+            except Exception as e:  # the server answers, it does not die
+                log.exception("handler failed")
+                response = error_response(f"{type(e).__name__}: {e}", request.get("request_id"))
+            try:
+                await ws.send(packb(response))
+            except websockets.ConnectionClosed:
+                return
+
+    async with websockets.serve(connection, host, port, max_size=max_size, compression=None) as server:
+        bound = server.sockets[0].getsockname()[1]
+        log.info("serving on ws://%s:%d", host, bound)
+        if ready:
+            ready(bound)
+        await asyncio.Future()
+
+
+class Client:
+    """A blocking client: metadata on connect, then `call(request) -> response`."""
+
+    def __init__(self, url: str, timeout_s: float = 60.0, max_size: int = MAX_MESSAGE_BYTES):
+        from websockets.sync.client import connect
+        self.url = url
+        try:
+            self._ws = connect(url, max_size=max_size, compression=None, open_timeout=timeout_s)
+        except Exception as e:
+            raise UserError(f"cannot connect to {url}: {e}") from None
+        self.timeout_s = timeout_s
+        self.metadata = unpackb(self._ws.recv(timeout=timeout_s))
+
+    def send(self, request: dict) -> None:
+        self._ws.send(packb(request))
+
+    def receive(self) -> dict:
+        response = unpackb(self._ws.recv(timeout=self.timeout_s))
+        if not isinstance(response, dict):
+            raise ProtocolError(f"{self.url}: response is not a map")
+        return response
+
+    def call(self, request: dict) -> dict:
+        self.send(request)
+        return self.receive()
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
