@@ -1,0 +1,219 @@
+"""The embedded MuJoCo task suite: robosuite Lift, Stack, PickPlaceCan and Door with a Panda.
+
+Built to mirror LIBERO: the BASIC composite controller (OSC pose, delta input) takes 7-D
+actions (dx dy dz, droll dpitch dyaw, gripper -1 open / +1 close), control at 20 Hz, two
+cameras (agentview, robot0_eye_in_hand as "wrist"), an 8-D state (eef xyz, eef axis-angle,
+gripper finger qpos 2) and one LIBERO-style instruction per task.
+
+Image convention: MuJoCo renders OpenGL-style (first row = bottom of the image), which is
+why robosuite/LIBERO frames look upside down. `SimTask.render` flips the rows, so every
+image leaving this module is UPRIGHT (first row = top), i.e. robosuite's "opencv"
+convention. `IMAGE_CONVENTION` records that for datasets and servers.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from wp_data.errors import UserError
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+CONTROL_HZ = 20
+CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
+IMAGE_CONVENTION = "upright"   # rows flipped from MuJoCo's OpenGL order (robosuite "opencv")
+STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    env_name: str
+    horizon: int                 # control steps before the episode counts as failed
+    instruction: str             # LIBERO style: lower case imperative
+    env_kwargs: tuple = ()
+    # where distractors may sit: (x range, y range) in world coordinates, and their z
+    distractor_region: tuple = ((-0.15, 0.15), (-0.25, 0.25))
+
+
+TASKS: dict[str, TaskSpec] = {
+    "lift": TaskSpec("lift", "Lift", 80, "pick up the red cube"),
+    "stack": TaskSpec("stack", "Stack", 160, "put the red cube on top of the green cube"),
+    "pickplacecan": TaskSpec("pickplacecan", "PickPlaceCan", 250,
+                             "pick up the can and place it in the bottom right bin",
+                             distractor_region=((-0.1, 0.1), (-0.38, -0.12))),
+    "door": TaskSpec("door", "Door", 200, "open the door", (("use_latch", False),),
+                     distractor_region=((-0.25, -0.05), (0.1, 0.3))),
+}
+ALIASES = {"can": "pickplacecan", "pick_place_can": "pickplacecan"}
+
+
+def task_spec(name: str) -> TaskSpec:
+    key = ALIASES.get(name.lower(), name.lower())
+    if key not in TASKS:
+        raise UserError(f"unknown sim task {name!r}; known: {', '.join(TASKS)}")
+    return TASKS[key]
+
+
+def _with_distractors(base: type, count: int, region: tuple) -> type:
+    """A subclass of a robosuite env that adds `count` free boxes placed on the table at reset."""
+    from robosuite.models.objects import BoxObject, CylinderObject
+
+    class WithDistractors(base):
+        def _load_model(self):
+            super()._load_model()
+            palette = [(0.9, 0.8, 0.1, 1), (0.2, 0.4, 0.9, 1), (0.8, 0.3, 0.8, 1), (0.1, 0.8, 0.8, 1)]
+            self.distractors = []
+            for i in range(count):
+                kind = BoxObject if i % 2 == 0 else CylinderObject
+                size = [0.022, 0.022, 0.022] if kind is BoxObject else [0.018, 0.025]
+                self.distractors.append(kind(name=f"distractor{i}", size=size, rgba=palette[i % 4]))
+            self.model.merge_objects(self.distractors)
+
+        def _reset_internal(self):
+            super()._reset_internal()
+            self.sim.forward()
+            taken = [self.sim.data.body_xpos[b][:2].copy() for b in range(1, self.sim.model.nbody)
+                     if self.sim.model.body_jntnum[b] and self.sim.model.jnt_type[
+                         self.sim.model.body_jntadr[b]] == 0]   # free bodies: the task objects
+            (x0, x1), (y0, y1) = region
+            z = self._distractor_table_z()
+            for obj in self.distractors:
+                for _ in range(50):   # rejection sampling away from everything placed so far
+                    xy = np.array([self.rng.uniform(x0, x1), self.rng.uniform(y0, y1)])
+                    if all(np.linalg.norm(xy - t) > 0.09 for t in taken):
+                        break
+                taken.append(xy)
+                self.sim.data.set_joint_qpos(obj.joints[0], np.array([*xy, z + 0.03, 1, 0, 0, 0]))
+
+        def _distractor_table_z(self) -> float:
+            if hasattr(self, "bin1_pos"):
+                return float(self.bin1_pos[2])
+            return float(self.table_offset[2])
+
+    WithDistractors.__name__ = f"{base.__name__}WithDistractors"
+    return WithDistractors
+
+
+class SimTask:
+    """One robosuite task, reset from a seed (and optionally a perturbation), stepped at 20 Hz.
+
+    `reset(seed, perturbation)` restores the nominal scene, lets the perturbation change it,
+    and returns the observation dict: `agentview`, `wrist` (uint8 HxWx3, upright),
+    `state` (8-D float32), `instruction`. Images are rendered only for `cameras`.
+    """
+
+    def __init__(self, task: str, image_size: int = 64, cameras: tuple[str, ...] = ("agentview", "wrist"),
+                 distractors: int = 0):
+        import robosuite
+        from robosuite.controllers import load_composite_controller_config
+        from robosuite.environments.base import REGISTERED_ENVS
+
+        self.spec = task_spec(task)
+        self.image_size = int(image_size)
+        self.cameras = tuple(cameras)
+        for cam in self.cameras:
+            if cam not in CAMERAS:
+                raise UserError(f"unknown camera {cam!r}; known: {', '.join(CAMERAS)}")
+        cls = REGISTERED_ENVS[self.spec.env_name]
+        if distractors:
+            cls = _with_distractors(cls, distractors, self.spec.distractor_region)
+        self.env = cls(
+            robots="Panda", controller_configs=load_composite_controller_config(controller="BASIC"),
+            has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
+            use_object_obs=True, control_freq=CONTROL_HZ, horizon=self.spec.horizon,
+            ignore_done=True, hard_reset=False, reward_shaping=False, seed=0,
+            **dict(self.spec.env_kwargs))
+        del robosuite
+        self.robot = self.env.robots[0]
+        self.perturbation = None
+        self.instruction = self.spec.instruction
+        self.image_hooks: list[Callable[[str, np.ndarray], np.ndarray]] = []
+        self._nominal = self._snapshot()
+        self._raw: dict[str, Any] = {}
+
+    # -- nominal scene, restored before every reset -------------------------------------
+    def _snapshot(self) -> dict:
+        m = self.env.sim.model
+        samplers = self.samplers()
+        return {
+            "cam_pos": m.cam_pos.copy(), "cam_quat": m.cam_quat.copy(), "cam_fovy": m.cam_fovy.copy(),
+            "light_dir": m.light_dir.copy(), "light_pos": m.light_pos.copy(),
+            "light_diffuse": m.light_diffuse.copy(), "light_ambient": m.light_ambient.copy(),
+            "light_specular": m.light_specular.copy(), "geom_rgba": m.geom_rgba.copy(),
+            "geom_matid": m.geom_matid.copy(), "mat_rgba": m.mat_rgba.copy(),
+            "headlight": (m.vis.headlight.ambient.copy(), m.vis.headlight.diffuse.copy()),
+            "init_qpos": np.array(self.robot.init_qpos, dtype=float).copy(),
+            "ranges": [(list(s.x_range), list(s.y_range)) for s in samplers],
+        }
+
+    def _restore(self) -> None:
+        m, n = self.env.sim.model, self._nominal
+        for key in ("cam_pos", "cam_quat", "cam_fovy", "light_dir", "light_pos", "light_diffuse",
+                    "light_ambient", "light_specular", "geom_rgba", "geom_matid", "mat_rgba"):
+            getattr(m, key)[:] = n[key]
+        m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = n["headlight"]
+        self.robot.init_qpos = n["init_qpos"].copy()
+        for s, (xr, yr) in zip(self.samplers(), n["ranges"]):
+            s.x_range, s.y_range = list(xr), list(yr)
+        self.instruction = self.spec.instruction
+        self.image_hooks = []
+
+    def samplers(self) -> list:
+        """The env's object placement samplers (a composite sampler is opened up)."""
+        p = self.env.placement_initializer
+        return list(p.samplers.values()) if hasattr(p, "samplers") else [p]
+
+    # -- episode ------------------------------------------------------------------------
+    def reset(self, seed: int, perturbation=None) -> dict:
+        self._restore()
+        # re-seed robosuite's generator in place: the samplers hold the same object
+        self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        self.perturbation = perturbation
+        if perturbation is not None:
+            perturbation.before_reset(self)
+        self._raw = self.env.reset()
+        if perturbation is not None:
+            perturbation.after_reset(self)
+            self.env.sim.forward()
+            self._raw = self.env._get_observations(force_update=True)
+        return self.observation()
+
+    def step(self, action: np.ndarray) -> dict:
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
+        self._raw, _, _, _ = self.env.step(action)
+        return self.observation()
+
+    def success(self) -> bool:
+        return bool(self.env._check_success())
+
+    @property
+    def raw(self) -> dict:
+        """robosuite's own observation dict (object poses: privileged, for the experts)."""
+        return self._raw
+
+    def state(self) -> np.ndarray:
+        from robosuite.utils.transform_utils import quat2axisangle
+        r = self._raw
+        return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
+                               r["robot0_gripper_qpos"]]).astype(np.float32)
+
+    def render(self, camera: str) -> np.ndarray:
+        img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
+        img = np.ascontiguousarray(img[::-1])   # OpenGL rows -> upright
+        for hook in self.image_hooks:
+            img = hook(camera, img)
+        return img
+
+    def observation(self) -> dict:
+        obs = {cam: self.render(cam) for cam in self.cameras}
+        obs["state"] = self.state()
+        obs["instruction"] = self.instruction
+        return obs
+
+    def close(self) -> None:
+        self.env.close()
