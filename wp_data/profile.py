@@ -83,7 +83,7 @@ class FeatureSource(_Model):
     """One output feature taken from a source key (HDF5 path under a demo, LeRobot key)."""
     key: str | list[str]                # several keys are concatenated along the last axis
     kind: Literal["image", "vector"] = "vector"
-    flip: bool = False                  # rotate images 180 degrees (LIBERO renders upside down)
+    flip: bool | Literal["auto"] = "auto"   # rotate 180 deg; auto: by the file's image convention
     names: list[str] | None = None
 
 

@@ -1,0 +1,141 @@
+"""Write aligned episodes as a LeRobot v3.0 dataset, through lerobot's own API.
+
+Each episode is first written as a one-episode LeRobot dataset in a staging folder
+(LeRobotDataset.create -> add_frame -> save_episode -> finalize, with lerobot's streaming
+video encoder, so frames never round-trip through PNG files), then renamed into place:
+staged episodes are the unit of parallelism and of resume. `finalize` aggregates the
+staged episodes in order with lerobot's `aggregate_datasets` (videos are concatenated
+without re-encoding, stats incl. quantiles are aggregated by lerobot) into a temp folder
+that is renamed onto the output last, so the output never holds a half-written episode.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from collections.abc import Iterable
+from contextlib import contextmanager, redirect_stderr
+from pathlib import Path
+
+import numpy as np
+
+from wp_data.errors import UserError
+from wp_data.model import AlignedEpisode
+
+log = logging.getLogger(__name__)
+
+STAGED_REPO = "wp_data/staged"
+
+
+def lerobot_features(ep: AlignedEpisode, use_videos: bool = True) -> dict:
+    """LeRobot feature specs from an episode's arrays (images -> video/image, vectors -> float32)."""
+    features = {}
+    for key, arr in ep.features.items():
+        if arr.ndim == 4 and arr.dtype == np.uint8:
+            features[key] = {"dtype": "video" if use_videos else "image", "shape": tuple(arr.shape[1:]),
+                             "names": ["height", "width", "channels"]}
+        elif arr.ndim in (1, 2):
+            dim = 1 if arr.ndim == 1 else arr.shape[1]
+            names = ep.names.get(key) or [f"{key.rsplit('.', 1)[-1]}_{i}" for i in range(dim)]
+            if len(names) != dim:
+                raise UserError(f"{ep.label}: feature {key} has {dim} dims but {len(names)} names")
+            features[key] = {"dtype": "float32", "shape": (dim,), "names": list(names)}
+        else:
+            raise UserError(f"{ep.label}: feature {key} has unsupported shape {arr.shape} dtype {arr.dtype}")
+    return features
+
+
+def lerobot_fps(fps: float) -> int:
+    if abs(fps - round(fps)) > 1e-6 or fps <= 0:
+        raise UserError(f"LeRobot datasets need an integer fps > 0, got {fps}")
+    return int(round(fps))
+
+
+@contextmanager
+def _quiet_lerobot():
+    # lerobot logs each aggregation step and draws its own tqdm bars, and libav chats about
+    # moov atoms; the progress a user sees is ours.
+    import av
+    logger = logging.getLogger("lerobot")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    av.logging.set_level(av.logging.ERROR)
+    try:
+        with open(os.devnull, "w") as devnull, redirect_stderr(devnull):
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def write_episode(ep: AlignedEpisode, dest: Path, use_videos: bool = True,
+                  robot_type: str | None = None) -> Path:
+    """Write one episode as a one-episode LeRobot dataset at `dest` (atomically)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if ep.length == 0:
+        raise UserError(f"{ep.label}: empty episode, nothing to write")
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    features = lerobot_features(ep, use_videos)
+    has_video = any(f["dtype"] == "video" for f in features.values())
+    with _quiet_lerobot():
+        ds = LeRobotDataset.create(STAGED_REPO, fps=lerobot_fps(ep.fps), features=features, root=tmp,
+                                   robot_type=robot_type, use_videos=use_videos,
+                                   streaming_encoding=has_video)
+        try:
+            arrays = {k: (v if v.dtype == np.uint8 else v.astype(np.float32, copy=False).reshape(len(v), -1))
+                      for k, v in ep.features.items()}
+            for t in range(ep.length):
+                frame = {k: v[t] for k, v in arrays.items()}
+                frame["task"] = ep.task
+                ds.add_frame(frame)
+            ds.save_episode()
+        finally:
+            ds.finalize()
+    os.replace(tmp, dest) if not dest.exists() else (shutil.rmtree(dest), os.replace(tmp, dest))
+    return dest
+
+
+def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str, str] | None = None) -> Path:
+    """Merge staged one-episode datasets (in this order) into `out`, atomically replacing it."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    if not staged:
+        raise UserError(f"{out}: no episodes to write (all quarantined or filtered out)")
+    tmp = out.with_name(f".{out.name}.wp_tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    with _quiet_lerobot():
+        aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
+    for name, text in (extra_files or {}).items():
+        (tmp / name).write_text(text)
+    old = out.with_name(f".{out.name}.wp_old")
+    if out.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+    return out
+
+
+def staging_dir(out: Path) -> Path:
+    """Where staged episodes live: beside the output, so the final rename never crosses it."""
+    return out.with_name(f".{out.name}.wp_staging")
+
+
+def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, repo_id: str = "local/dataset",
+                  use_videos: bool = True, robot_type: str | None = None) -> Path:
+    """Write episodes (in order) as a LeRobot v3.0 dataset at `out`; returns `out`.
+
+    The simple library entry point (no filters, no resume); `wp-data ingest` adds those.
+    """
+    out = Path(out)
+    staging = staging_dir(out)
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        staged = [write_episode(ep, staging / f"episode_{i:06d}", use_videos, robot_type)
+                  for i, ep in enumerate(episodes)]
+        aggregate(staged, out, repo_id)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return out

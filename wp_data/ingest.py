@@ -1,0 +1,227 @@
+"""Ingest: sources -> filters -> LeRobot v3.0 dataset, per-episode parallel and resumable.
+
+Each (source, episode) is a job. A job reads its episode, runs the filters and writes a
+one-episode staged dataset (see `dataset_writer`) plus a small JSON record; a rerun with
+the same arguments skips jobs whose record exists, so an interrupted ingest finishes where
+it stopped and gives the same dataset. Bad input quarantines that episode (or that whole
+source) with a message naming file, key/topic, episode and time; `--strict` turns any
+quarantine into exit 2 without touching the output. The output appears only at the end,
+by rename, with `ingest_report.json` inside.
+"""
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import shutil
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from wp_data import dataset_writer
+from wp_data.errors import UserError
+from wp_data.filters import apply_filters, task_selected
+from wp_data.profile import Profile, load_profile
+from wp_data.sources import source_for
+
+REPORT_VERSION = 1
+RECORDING_SUFFIXES = (".hdf5", ".h5", ".mcap", ".bag")
+
+
+@dataclass(frozen=True)
+class Job:
+    index: int
+    source: str
+    episode: str
+
+    @property
+    def key(self) -> str:
+        return f"job_{self.index:06d}"
+
+
+def expand_sources(specs: list[str]) -> list[Path]:
+    """Files, folders (a dataset / ROS 2 bag folder, or a folder to search) and globs."""
+    found: list[Path] = []
+    for spec in specs:
+        matches = [Path(p) for p in sorted(glob.glob(spec))] if glob.has_magic(spec) else [Path(spec)]
+        if not matches or not all(m.exists() for m in matches):
+            raise UserError(f"source {spec}: no such file or folder")
+        for m in matches:
+            found += _walk(m)
+    if not found:
+        raise UserError(f"no recordings, demo files or datasets found in {' '.join(specs)}")
+    return list(dict.fromkeys(p.resolve() for p in found))
+
+
+def _walk(path: Path) -> list[Path]:
+    if path.is_file() or (path / "meta" / "info.json").is_file() or (path / "metadata.yaml").is_file():
+        return [path]
+    out: list[Path] = []
+    for child in sorted(path.iterdir()):
+        if child.name.startswith("."):
+            continue
+        if child.is_dir() or child.suffix.lower() in RECORDING_SUFFIXES:
+            out += _walk(child)
+    return out
+
+
+def _fingerprint(sources: list[Path], profile: Profile, options: dict) -> str:
+    h = hashlib.sha256()
+    for s in sources:
+        st = s.stat()
+        h.update(f"{s}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    h.update(profile.model_dump_json(by_alias=True).encode())
+    h.update(json.dumps(options, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def run_job(job: Job, profile: Profile, staging: Path, use_videos: bool) -> dict:
+    """Read, filter and stage one episode; returns its report record (also saved beside it)."""
+    from wp_data.errors import UserError as _UserError
+    record = {"source": job.source, "source_episode": job.episode}
+    try:
+        module = source_for(Path(job.source), profile.format)
+        ep = module.read_episode(Path(job.source), job.episode, profile)
+        record.update(task=ep.task, frames_in=ep.length)
+        if not task_selected(ep.task, profile.filters):
+            record.update(status="filtered", reason=f"task {ep.task!r} not selected")
+        else:
+            ep, dropped = apply_filters(ep, profile.filters)
+            record.update(frames_kept=ep.length, dropped=dropped,
+                          features={k: [str(v.dtype), list(v.shape[1:])] for k, v in ep.features.items()})
+            if ep.length == 0:
+                raise _UserError(f"{ep.label}: no frames left after filters {dropped}")
+            dataset_writer.write_episode(ep, staging / job.key, use_videos, profile.robot_type)
+            record["status"] = "written"
+    except _UserError as e:
+        record.update(status="quarantined", reason=str(e))
+    _write_json(staging / f"{job.key}.json", record)
+    return record
+
+
+def _list_jobs(sources: list[Path], profile: Profile) -> tuple[list[Job], list[dict]]:
+    jobs, broken = [], []
+    for src in sources:
+        try:
+            episodes = source_for(src, profile.format).list_episodes(src, profile)
+        except UserError as e:
+            broken.append({"source": str(src), "source_episode": "*", "status": "quarantined", "reason": str(e)})
+            continue
+        start = len(jobs)
+        jobs += [Job(start + i, str(src), ep) for i, ep in enumerate(episodes)]
+    return jobs, broken
+
+
+def _check_schema(records: list[dict]) -> None:
+    """Every written episode must share the first one's features (names, dtypes, shapes)."""
+    written = [r for r in records if r["status"] == "written"]
+    if not written:
+        return
+    reference = written[0]["features"]
+    for r in written[1:]:
+        if r["features"] != reference:
+            diff = {k: (reference.get(k), r["features"].get(k)) for k in set(reference) | set(r["features"])
+                    if reference.get(k) != r["features"].get(k)}
+            r.update(status="quarantined",
+                     reason=f"{r['source']}#{r['source_episode']}: features differ from the first episode's "
+                            f"(expected, got): {diff}")
+
+
+def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
+           repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
+           use_videos: bool | None = None, progress: bool = True) -> dict:
+    """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report."""
+    from tqdm import tqdm
+
+    profile = load_profile(profile_path)
+    use_videos = profile.video if use_videos is None else use_videos
+    out = Path(out).resolve()
+    paths = expand_sources(sources)
+    staging = dataset_writer.staging_dir(out)
+    fingerprint = _fingerprint(paths, profile, {"use_videos": use_videos, "repo_id": repo_id})
+    stamp = staging / "fingerprint.txt"
+    if staging.exists() and (not stamp.exists() or stamp.read_text() != fingerprint):
+        shutil.rmtree(staging)  # inputs or settings changed: an old partial run is not ours
+    staging.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(fingerprint)
+
+    jobs, broken = _list_jobs(paths, profile)
+    selected = profile.filters.select.episodes
+    skipped = [{"source": j.source, "source_episode": j.episode, "status": "filtered",
+                "reason": "episode index not selected"} for j in jobs if selected is not None and j.index not in selected]
+    jobs = [j for j in jobs if selected is None or j.index in selected]
+    records: dict[int, dict] = {}
+    todo = []
+    for j in jobs:
+        done = staging / f"{j.key}.json"
+        rec = json.loads(done.read_text()) if done.exists() else None
+        if rec and (rec["status"] != "written" or (staging / j.key / "meta" / "info.json").exists()):
+            records[j.index] = rec
+        else:
+            todo.append(j)
+    bar = tqdm(total=len(jobs), initial=len(records), desc="ingest", unit="ep", disable=not progress,
+               file=sys.stderr)
+    if workers > 1 and len(todo) > 1:
+        import lerobot.datasets.lerobot_dataset  # noqa: F401  (workers fork with it loaded)
+        with ProcessPoolExecutor(workers) as pool:
+            futures = {pool.submit(run_job, j, profile, staging, use_videos): j for j in todo}
+            for fut, j in futures.items():
+                records[j.index] = fut.result()
+                bar.update()
+    else:
+        for j in todo:
+            records[j.index] = run_job(j, profile, staging, use_videos)
+            bar.update()
+    bar.close()
+
+    ordered = [records[j.index] for j in jobs]
+    _check_schema(ordered)
+    written = [(j, r) for j, r in zip(jobs, ordered) if r["status"] == "written"]
+    quarantined = broken + [r for r in ordered if r["status"] == "quarantined"]
+    report = {
+        "report_version": REPORT_VERSION, "out": str(out), "repo_id": repo_id,
+        "sources": [str(p) for p in paths],
+        "profile": str(profile_path) if profile_path else None,
+        "episodes": [dict(episode_index=i, **{k: v for k, v in r.items() if k != "features"})
+                     for i, (_, r) in enumerate(written)],
+        "quarantined": quarantined,
+        "filtered": skipped + [r for r in ordered if r["status"] == "filtered"],
+        "totals": {"episodes_written": len(written), "episodes_quarantined": len(quarantined),
+                   "frames_written": sum(r["frames_kept"] for _, r in written)},
+    }
+    if strict and quarantined:
+        raise UserError("--strict: quarantined " + "; ".join(q["reason"] for q in quarantined), exit_code=2)
+    dataset_writer.aggregate([staging / j.key for j, _ in written], out, repo_id,
+                             extra_files={"ingest_report.json": json.dumps(report, indent=2, default=str)})
+    shutil.rmtree(staging, ignore_errors=True)
+    return report
+
+
+def _cmd_ingest(args) -> int:
+    report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
+                    strict=args.strict, use_videos=False if args.images else None)
+    t = report["totals"]
+    print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
+          f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
+    for q in report["quarantined"]:
+        print(f"  quarantined: {q['reason']}", file=sys.stderr)
+    return 0
+
+
+def register(cli) -> None:
+    p = cli.add("ingest", _cmd_ingest, "ingest recordings, LIBERO HDF5 or LeRobot datasets into LeRobot v3.0")
+    p.add_argument("sources", nargs="+", metavar="SRC", help="files, folders or globs")
+    p.add_argument("--profile", help="profile YAML (optional for LeRobot sources: pass-through)")
+    p.add_argument("--out", required=True, help="output dataset folder")
+    p.add_argument("--repo-id", default="local/dataset")
+    p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
+    p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
+    p.add_argument("--images", action="store_true", help="store image features as images, not video")

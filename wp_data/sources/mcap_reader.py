@@ -1,0 +1,162 @@
+"""MCAP files: ROS 2 (`cdr` + `ros2msg`) and JSON (`json` + `jsonschema`) channels.
+
+Reads through the `mcap` library's seeking reader: by topic and log-time range through
+the summary's chunk indexes, and a linear scan when a file has no summary or no chunk
+indexes. Chunk CRCs are checked. Every failure of the container (truncation, bad CRC,
+missing records) becomes a SourceError naming the file and, where known, topic and time.
+"""
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Schema
+from mcap.stream_reader import StreamReader
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+from wp_data.model import SourceError
+from wp_data.sources.messages import TopicInfo
+
+MAGIC = b"\x89MCAP0\r\n"
+SUPPORTED = "cdr with ros2msg schemas, json with jsonschema (or no) schemas"
+# What a corrupt file can raise from inside the mcap library and its decompressors.
+CONTAINER_ERRORS = (McapError, struct.error, zlib.error, ValueError, KeyError, EOFError,
+                    IndexError, RuntimeError, OSError)
+try:  # zstd / lz4 chunk errors are their own classes
+    import zstandard
+    CONTAINER_ERRORS += (zstandard.ZstdError,)
+except ImportError:  # pragma: no cover
+    pass
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """JSON channels decode to plain dicts (messages.py reads fields from dicts too)."""
+
+    def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], Any] | None:
+        if message_encoding != "json" or (schema is not None and schema.encoding not in ("jsonschema", "")):
+            return None
+        return json.loads
+
+
+def is_mcap(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
+def _unsupported(channel: Channel, schema: Schema | None) -> str | None:
+    enc, senc = channel.message_encoding, (schema.encoding if schema else "")
+    if enc == "cdr" and senc == "ros2msg":
+        return None
+    if enc == "json" and senc in ("jsonschema", ""):
+        return None
+    return (f"message encoding {enc!r} with schema encoding {senc or 'none'!r} "
+            f"(schema {schema.name if schema else 'none'!r}) is not supported; supported: {SUPPORTED}")
+
+
+class McapRecording:
+    """An open MCAP file. Use as a context manager."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._file = open(self.path, "rb")
+        try:
+            self._reader = SeekingReader(self._file, validate_crcs=True,
+                                         decoder_factories=[Ros2DecoderFactory(), JsonDecoderFactory()])
+            self._summary = self._reader.get_summary()
+        except CONTAINER_ERRORS as e:
+            self._file.close()
+            raise SourceError(f"not a complete MCAP file (truncated or corrupt): {e}", file=str(path)) from None
+        self._channels, self._schemas = self._channel_records()
+        self._decoders: dict[int, Callable[[bytes], Any]] = {}
+
+    def __enter__(self) -> McapRecording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._file.close()
+
+    def _channel_records(self) -> tuple[dict[int, Channel], dict[int, Schema]]:
+        if self._summary is not None:
+            return dict(self._summary.channels), dict(self._summary.schemas)
+        channels, schemas = {}, {}
+        self._file.seek(0)
+        try:  # no summary: the channel and schema records are found by a linear scan
+            for record in StreamReader(self._file, validate_crcs=True).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
+        except CONTAINER_ERRORS as e:
+            raise SourceError(f"corrupt or truncated MCAP data: {e}", file=str(self.path)) from None
+        return channels, schemas
+
+    def _schema(self, channel: Channel) -> Schema | None:
+        return self._schemas.get(channel.schema_id) if channel.schema_id else None
+
+    def topics(self) -> list[TopicInfo]:
+        """Topics with their type and encodings (counts and times are filled by `scan`)."""
+        out: dict[str, TopicInfo] = {}
+        for ch in sorted(self._channels.values(), key=lambda c: c.id):
+            schema = self._schema(ch)
+            msgtype = schema.name if schema else ""
+            info = out.get(ch.topic)
+            if info is None:
+                out[ch.topic] = TopicInfo(ch.topic, msgtype, ch.message_encoding,
+                                          schema.encoding if schema else "", unsupported=_unsupported(ch, schema))
+            elif info.msgtype != msgtype:
+                info.msgtype = f"{info.msgtype} | {msgtype}"   # a type change; reading it refuses
+        return list(out.values())
+
+    def decoder(self, channel: Channel) -> Callable[[bytes], Any]:
+        dec = self._decoders.get(channel.id)
+        if dec is None:
+            schema = self._schema(channel)
+            why = _unsupported(channel, schema)
+            if why:
+                raise SourceError(f"cannot decode: {why}", file=str(self.path), topic=channel.topic)
+            for factory in self._reader._decoder_factories:
+                try:
+                    dec = factory.decoder_for(channel.message_encoding, schema)
+                except CONTAINER_ERRORS as e:
+                    raise SourceError(f"schema {schema.name if schema else ''!r} cannot be parsed: {e}",
+                                      file=str(self.path), topic=channel.topic) from None
+                if dec is not None:
+                    break
+            self._decoders[channel.id] = dec
+        return dec
+
+    def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
+                 end_ns: int | None = None, decode: bool = True
+                 ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any] | None]]:
+        """(topic, msgtype, log_time_ns, payload, decode) in log-time order, each topic read once.
+
+        A topic whose message type changes raises SourceError at the first message of the
+        second type.
+        """
+        topics = None if topics is None else list(topics)
+        types: dict[str, str] = {}
+        log_ns = None
+        try:
+            for schema, channel, message in self._reader.iter_messages(
+                    topics=topics, start_time=start_ns, end_time=end_ns, log_time_order=True):
+                log_ns = message.log_time
+                msgtype = schema.name if schema else ""
+                first = types.setdefault(channel.topic, msgtype)
+                if first != msgtype:
+                    raise SourceError(f"message type changes from {first} to {msgtype}",
+                                      file=str(self.path), topic=channel.topic, time_ns=log_ns)
+                yield channel.topic, msgtype, log_ns, message.data, self.decoder(channel) if decode else None
+        except CONTAINER_ERRORS as e:
+            raise SourceError(f"corrupt MCAP data after this time: {e}", file=str(self.path),
+                              time_ns=log_ns) from None
+

@@ -1,0 +1,259 @@
+"""ROS messages -> numpy: images, vectors, text and header stamps, without ROS.
+
+Works on decoded messages from any of our readers: mcap_ros2 dynamic classes, rosbags
+dataclasses (ROS 1 and ROS 2) and JSON messages (attribute views over dicts). Type names
+are compared in their ROS 1 spelling (`sensor_msgs/Image`), so `sensor_msgs/msg/Image`
+and `sensor_msgs/Image` are the same type.
+
+Images are kept as `ImagePayload` (still encoded) until alignment has chosen which frames
+it needs, then decoded once by `decode_image`.
+"""
+from __future__ import annotations
+
+import base64
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from wp_data.model import SourceError
+
+IMAGE_TYPES = {"sensor_msgs/Image", "sensor_msgs/CompressedImage"}
+RAW_ENCODINGS = {"rgb8", "bgr8", "rgba8", "bgra8", "mono8", "16UC1"}
+TEXT_TYPES = {"std_msgs/String"}
+# Where the numbers live in each known vector type (field paths are tried under it too).
+DEFAULT_FIELD = {
+    "sensor_msgs/JointState": "position",
+    "geometry_msgs/PoseStamped": "pose",
+    "geometry_msgs/TwistStamped": "twist",
+    "geometry_msgs/Twist": "",
+    "geometry_msgs/Pose": "",
+    "std_msgs/Float32MultiArray": "data",
+    "std_msgs/Float64MultiArray": "data",
+    "std_msgs/Float32": "data",
+    "std_msgs/Float64": "data",
+    "sensor_msgs/Joy": "axes",
+}
+VECTOR_TYPES = set(DEFAULT_FIELD)
+
+
+def canonical_type(msgtype: str) -> str:
+    """`pkg/msg/Name` and `pkg/Name` -> `pkg/Name`."""
+    parts = msgtype.split("/")
+    return f"{parts[0]}/{parts[-1]}" if len(parts) == 3 and parts[1] == "msg" else msgtype
+
+
+def kind_of(msgtype: str) -> str | None:
+    """"image", "vector", "text", or None for a type we only read by field path."""
+    t = canonical_type(msgtype)
+    if t in IMAGE_TYPES:
+        return "image"
+    if t in VECTOR_TYPES:
+        return "vector"
+    if t in TEXT_TYPES:
+        return "text"
+    return None
+
+
+@dataclass
+class TopicInfo:
+    """One topic of a recording as its container describes it (no payload decoded)."""
+    topic: str
+    msgtype: str
+    message_encoding: str
+    schema_encoding: str
+    count: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+    unsupported: str | None = None   # why its payloads cannot be decoded, if so
+
+
+def _get(obj: Any, name: str) -> Any:
+    return obj[name] if isinstance(obj, dict) else getattr(obj, name)
+
+
+def has_header(msg: Any) -> bool:
+    try:
+        _get(_get(msg, "header"), "stamp")
+        return True
+    except (AttributeError, KeyError, TypeError):
+        return False
+
+
+def header_stamp_ns(msg: Any) -> int:
+    """header.stamp as int ns (ROS 1 and ROS 2 spellings of nanoseconds)."""
+    stamp = _get(_get(msg, "header"), "stamp")
+    for ns_name in ("nanosec", "nsec"):
+        try:
+            return int(_get(stamp, "sec")) * 1_000_000_000 + int(_get(stamp, ns_name))
+        except (AttributeError, KeyError):
+            continue
+    raise AttributeError("header.stamp has neither nanosec nor nsec")
+
+
+@dataclass(frozen=True)
+class ImagePayload:
+    """An image as recorded: compressed bytes (`encoding` jpeg/png) or raw pixel rows."""
+    data: Any            # bytes / memoryview / uint8 ndarray
+    encoding: str
+    height: int = 0
+    width: int = 0
+    step: int = 0
+    bigendian: bool = False
+
+
+def image_payload(msg: Any, msgtype: str, topic: str) -> ImagePayload:
+    """The undecoded image of an Image / CompressedImage message (checks the encoding)."""
+    t = canonical_type(msgtype)
+    data = _get(msg, "data")
+    if isinstance(data, str):        # JSON carries bytes as base64
+        data = base64.b64decode(data)
+    if t == "sensor_msgs/CompressedImage":
+        fmt = str(_get(msg, "format")).lower()
+        # ROS image_transport writes e.g. "rgb8; jpeg compressed bgr8"; plain "jpeg" elsewhere.
+        if "compresseddepth" in fmt.replace(" ", ""):
+            raise SourceError(f"compressedDepth images ({fmt!r}) are not supported", topic=topic)
+        for codec in ("jpeg", "jpg", "png"):
+            if codec in fmt:
+                return ImagePayload(data, "png" if codec == "png" else "jpeg")
+        raise SourceError(f"CompressedImage format {fmt!r} is not supported (jpeg, png)", topic=topic)
+    if t == "sensor_msgs/Image":
+        enc = str(_get(msg, "encoding"))
+        if enc not in RAW_ENCODINGS:
+            raise SourceError(f"Image encoding {enc!r} is not supported ({', '.join(sorted(RAW_ENCODINGS))})",
+                              topic=topic)
+        return ImagePayload(data, enc, int(_get(msg, "height")), int(_get(msg, "width")),
+                            int(_get(msg, "step")), bool(_get(msg, "is_bigendian")))
+    raise SourceError(f"type {msgtype} is not an image type (sensor_msgs/Image, CompressedImage)",
+                      topic=topic)
+
+
+def decode_image(p: ImagePayload) -> np.ndarray:
+    """HxWx3 uint8 RGB (HxW uint16 for 16UC1 depth). Raises ValueError on a corrupt image."""
+    if p.encoding in ("jpeg", "png"):
+        img = cv2.imdecode(np.frombuffer(p.data, np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"cannot decode {p.encoding} image ({len(p.data)} bytes)")
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    buf = np.frombuffer(p.data, np.uint8)
+    if p.encoding == "16UC1":
+        rows = buf[: p.height * p.step].reshape(p.height, p.step)[:, : p.width * 2]
+        return rows.copy().view(">u2" if p.bigendian else "<u2").astype(np.uint16).reshape(p.height, p.width)
+    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}[p.encoding]
+    if p.height * p.step > buf.size or p.step < p.width * channels:
+        raise ValueError(f"{p.encoding} image {p.width}x{p.height} step {p.step} "
+                         f"needs {p.height * p.step} bytes, has {buf.size}")
+    px = buf[: p.height * p.step].reshape(p.height, p.step)[:, : p.width * channels]
+    px = px.reshape(p.height, p.width, channels)
+    if p.encoding == "mono8":
+        return np.repeat(px, 3, axis=2)
+    if p.encoding.startswith("bgr"):
+        return np.ascontiguousarray(px[:, :, 2::-1])
+    return np.ascontiguousarray(px[:, :, :3])
+
+
+def _numbers(value: Any, where: str) -> np.ndarray:
+    """A field value as a flat float64 vector (geometry types in their usual order)."""
+    if isinstance(value, (int, float, np.number, bool)):
+        return np.array([float(value)])
+    if isinstance(value, (np.ndarray, list, tuple, bytes)):
+        arr = np.asarray(list(value) if isinstance(value, bytes) else value)
+        if arr.dtype.kind in "biuf":
+            return arr.astype(np.float64).ravel()
+        return np.concatenate([_numbers(v, where) for v in value]) if len(arr) else np.zeros(0)
+    for group in (("position", "orientation"), ("linear", "angular"), ("translation", "rotation"),
+                  ("force", "torque"), ("x", "y", "z", "w"), ("x", "y", "z")):
+        try:
+            parts = [_get(value, g) for g in group]
+        except (AttributeError, KeyError, TypeError):
+            continue
+        return np.concatenate([_numbers(p, where) for p in parts])
+    raise ValueError(f"field {where} holds {type(value).__name__}, not numbers")
+
+
+def resolve_field(msg: Any, path: str) -> Any:
+    value = msg
+    for name in [p for p in path.split(".") if p]:
+        value = _get(value, name)
+    return value
+
+
+def vector_from(msg: Any, msgtype: str, field: str | None, names: list[str] | None = None,
+                index: list[int] | int | None = None) -> np.ndarray:
+    """Numbers at `field` (JointState entries picked by `names`, then by `index`).
+
+    A path that is not found at the top is tried under the type's usual root, so
+    `position` works on PoseStamped (pose.position) and `linear` on TwistStamped.
+    Raises KeyError/AttributeError/ValueError; callers add topic and time.
+    """
+    t = canonical_type(msgtype)
+    field = DEFAULT_FIELD.get(t, "") if field is None else field
+    try:
+        value = resolve_field(msg, field)
+    except (AttributeError, KeyError):
+        root = DEFAULT_FIELD.get(t)
+        if not root:
+            raise
+        value = resolve_field(msg, f"{root}.{field}")
+    vec = _numbers(value, field)
+    if names:
+        have = list(_get(msg, "name"))
+        missing = [n for n in names if n not in have]
+        if missing:
+            raise KeyError(f"joint names {missing} not in message (has {have})")
+        vec = vec[[have.index(n) for n in names]]
+    if index is not None:
+        vec = vec[[index] if isinstance(index, int) else list(index)]
+    return vec
+
+
+def text_from(msg: Any) -> str:
+    return str(_get(msg, "data"))
+
+
+class FrameDecodeError(ValueError):
+    def __init__(self, index: int, message: str):
+        super().__init__(message)
+        self.index = index
+
+
+class ImageFrames(Sequence):
+    """A camera's frames, still encoded; indexing decodes one, `decode_many` decodes a batch.
+
+    Decoding waits until alignment knows which frames it keeps, so each needed frame is
+    decoded once and the rest never are. cv2 releases the GIL, so a thread pool uses
+    every core.
+    """
+
+    def __init__(self, payloads: list[ImagePayload]):
+        self.payloads = payloads
+
+    def __len__(self) -> int:
+        return len(self.payloads)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return ImageFrames(self.payloads[i])
+        return decode_image(self.payloads[i])
+
+    def decode_many(self, indices: Sequence[int], resize: tuple[int, int] | None = None,
+                    flip: bool = False) -> list[np.ndarray]:
+        """Decoded (then resized to (height, width), then rotated 180 deg) frames at `indices`."""
+        def one(i: int) -> np.ndarray:
+            try:
+                img = decode_image(self.payloads[i])
+            except ValueError as e:
+                raise FrameDecodeError(i, str(e)) from None
+            if resize is not None and img.shape[:2] != tuple(resize):
+                h, w = resize
+                shrink = h * w < img.shape[0] * img.shape[1]
+                img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+            return np.ascontiguousarray(img[::-1, ::-1]) if flip else img
+        if len(indices) < 8:
+            return [one(i) for i in indices]
+        with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+            return list(pool.map(one, indices, chunksize=16))

@@ -1,0 +1,311 @@
+"""Recordings as a source: MCAP files, ROS 1 bags, ROS 2 bag folders.
+
+`read_streams` reads the profile's topics in one pass (each topic once, every message
+decoded once) into RawStreams on each stream's chosen clock, refusing bad input with a
+SourceError that names file, topic and time: a missing required topic, a type change,
+zero/negative or non-monotonic header stamps, NaN vectors, raw images changing size, no
+messages. `read_episode` cuts one episode out (per file, or between start/stop markers)
+and aligns it (wp_data.align).
+"""
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wp_data.align import StreamRole, align_episode, stream_roles
+from wp_data.model import AlignedEpisode, RawStream, SourceError
+from wp_data.profile import Profile
+from wp_data.sources import messages as m
+from wp_data.sources.mcap_reader import McapRecording, is_mcap
+from wp_data.sources.rosbag_reader import RosbagRecording, is_rosbag1, is_rosbag2
+
+MARGIN_NS = 2 * 10**9   # read this much around an episode's markers: header clocks lag log time
+
+
+def detect(path: str | Path) -> bool:
+    path = Path(path)
+    return (path.is_file() and is_mcap(path)) or is_rosbag1(path) or is_rosbag2(path)
+
+
+@contextmanager
+def open_recording(path: str | Path, profile: Profile | None = None) -> Iterator[McapRecording | RosbagRecording]:
+    path = Path(path)
+    if not path.exists():
+        raise SourceError("no such file or folder", file=str(path))
+    if path.is_file() and is_mcap(path):
+        rec = McapRecording(path)
+    elif is_rosbag1(path) or is_rosbag2(path):
+        rec = RosbagRecording(path, profile.messages if profile else None)
+    else:
+        raise SourceError("not an MCAP file, ROS 1 .bag or ROS 2 bag folder", file=str(path))
+    with rec:
+        yield rec
+
+
+@dataclass
+class _Collector:
+    """Accumulates one stream while the messages go by."""
+    role: StreamRole
+    kind: str
+    stamps: list[int] = field(default_factory=list)
+    logs: list[int] = field(default_factory=list)
+    values: list[Any] = field(default_factory=list)
+    msgtype: str = ""
+    names: list[str] | None = None
+    header_ok: bool | None = None
+
+    def add(self, msg: Any, msgtype: str, log_ns: int, file: str) -> None:
+        r = self.role
+        if self.header_ok is None:
+            self.msgtype, self.header_ok = msgtype, m.has_header(msg)
+        stamp = m.header_stamp_ns(msg) if r.clock == "header" and self.header_ok else log_ns
+        try:
+            if self.kind == "image":
+                value = m.image_payload(msg, msgtype, r.topic)
+            elif self.kind == "text":
+                value = m.text_from(msg)
+            else:
+                spec = r.spec
+                fld = _field_of(r)
+                value = m.vector_from(msg, msgtype, fld, getattr(spec, "names", None), getattr(spec, "index", None))
+                if self.names is None and m.canonical_type(msgtype) == "sensor_msgs/JointState":
+                    self.names = list(getattr(spec, "names", None) or msg.name)
+        except SourceError as e:
+            raise SourceError(str(e).split(": ", 1)[-1], file=file, topic=r.topic, time_ns=log_ns) from None
+        except (AttributeError, KeyError, ValueError, IndexError, TypeError) as e:
+            raise SourceError(f"cannot read {r.role} from {msgtype}: {e}", file=file, topic=r.topic,
+                              time_ns=log_ns) from None
+        self.stamps.append(stamp)
+        self.logs.append(log_ns)
+        self.values.append(value)
+
+    def stream(self, file: str) -> RawStream:
+        r = self.role
+        clock = r.clock if self.header_ok else "log"
+        ts = np.asarray(self.stamps, np.int64)
+        if len(ts) == 0:
+            raise SourceError(f"no messages for {r.role} {r.name}", file=file, topic=r.topic)
+        _check_times(ts, clock, file, r.topic)
+        if self.kind == "image":
+            _check_raw_sizes(self.values, ts, file, r.topic)
+            values: Any = m.ImageFrames(self.values)
+        elif self.kind == "text":
+            values = self.values
+        else:
+            values = _stack(self.values, ts, file, r.topic)
+        return RawStream(name=r.name, kind=self.kind, timestamps=ts, values=values, clock=clock,
+                         log_times=np.asarray(self.logs, np.int64), msgtype=self.msgtype,
+                         source=f"{file}:{r.topic}", names=self.names)
+
+
+def _field_of(r: StreamRole) -> str | None:
+    spec = r.spec
+    if r.role == "action":
+        return spec.field if spec.field is not None else None
+    if r.role == "action_gripper":
+        return spec.gripper_field
+    return spec.field
+
+
+def _check_times(ts: np.ndarray, clock: str, file: str, topic: str) -> None:
+    if clock == "header" and (bad := np.flatnonzero(ts <= 0)).size:
+        raise SourceError(f"header stamp {ts[bad[0]] / 1e9:.6f}s is zero or negative (unset stamps? "
+                          f"use clock: log)", file=file, topic=topic, time_ns=int(ts[bad[0]]))
+    if (back := np.flatnonzero(np.diff(ts) < 0)).size:
+        k = back[0] + 1
+        raise SourceError(f"{clock} timestamps go backwards by {(ts[k - 1] - ts[k]) / 1e6:.3f} ms "
+                          f"(message {k})", file=file, topic=topic, time_ns=int(ts[k]))
+
+
+def _check_raw_sizes(payloads: list[m.ImagePayload], ts: np.ndarray, file: str, topic: str) -> None:
+    sizes = [(p.height, p.width) for p in payloads]
+    if sizes and sizes[0] != (0, 0):
+        for k, s in enumerate(sizes):
+            if s != sizes[0]:
+                raise SourceError(f"image size changes from {sizes[0][1]}x{sizes[0][0]} to {s[1]}x{s[0]}",
+                                  file=file, topic=topic, time_ns=int(ts[k]))
+
+
+def _stack(values: list[np.ndarray], ts: np.ndarray, file: str, topic: str) -> np.ndarray:
+    n = len(values[0])
+    for k, v in enumerate(values):
+        if len(v) != n:
+            raise SourceError(f"vector length changes from {n} to {len(v)}", file=file, topic=topic,
+                              time_ns=int(ts[k]))
+    arr = np.stack(values)
+    if (bad := np.flatnonzero(~np.isfinite(arr).all(axis=1))).size:
+        raise SourceError("NaN or infinite value", file=file, topic=topic, time_ns=int(ts[bad[0]]))
+    return arr
+
+
+def _discover_roles(rec: McapRecording | RosbagRecording) -> list[tuple[StreamRole, str]]:
+    """With no profile: every decodable image, vector and text topic, by message type."""
+    roles, refused = [], []
+    for t in rec.topics():
+        kind = m.kind_of(t.msgtype)
+        if t.unsupported:
+            refused.append(f"{t.topic}: {t.unsupported}")
+        elif kind is None:
+            refused.append(f"{t.topic}: type {t.msgtype!r} has no default reading (name a field in a profile)")
+        else:
+            roles.append((StreamRole(t.topic, kind, t.topic, None, "header"), kind))
+    if not roles:
+        raise SourceError("no topic can be read: " + ("; ".join(refused) or "the recording has no topics"),
+                          file=str(rec.path))
+    return roles
+
+
+def _profile_roles(profile: Profile, topics: list[m.TopicInfo], file: str) -> list[tuple[StreamRole, str]]:
+    have = {t.topic: t for t in topics}
+    out = []
+    for r in stream_roles(profile):
+        t = have.get(r.topic)
+        if t is None:
+            raise SourceError(f"required topic for {r.role} {r.name} is not in the recording "
+                              f"(has {sorted(have)})", file=file, topic=r.topic)
+        if t.unsupported:
+            raise SourceError(f"cannot decode: {t.unsupported}", file=file, topic=r.topic)
+        kind = "image" if r.role == "camera" else "vector"
+        if kind == "image" and m.kind_of(t.msgtype) != "image":
+            raise SourceError(f"camera {r.name}: type {t.msgtype} is not an image type "
+                              f"(sensor_msgs/Image, sensor_msgs/CompressedImage)", file=file, topic=r.topic)
+        out.append((r, kind))
+    return out
+
+
+def _read(rec, roles: list[tuple[StreamRole, str]], start_ns: int | None = None,
+          end_ns: int | None = None) -> dict[str, RawStream]:
+    """One pass over the needed topics; each message decoded once, fed to its streams."""
+    file = str(rec.path)
+    by_topic: dict[str, list[_Collector]] = {}
+    for r, kind in roles:
+        if r.spec is None:   # discovered stream: default field, and log clock for text
+            r.spec = _DefaultSpec()
+        by_topic.setdefault(r.topic, []).append(_Collector(r, kind))
+    for topic, msgtype, log_ns, data, decode in rec.messages(by_topic, start_ns, end_ns):
+        try:
+            msg = decode(data)
+        except SourceError:
+            raise
+        except Exception as e:  # a corrupt payload can fail anywhere inside a decoder
+            raise SourceError(f"cannot decode {msgtype} message: {type(e).__name__}: {e}", file=file,
+                              topic=topic, time_ns=log_ns) from None
+        for c in by_topic[topic]:
+            c.add(msg, msgtype, log_ns, file)
+    return {c.role.name: c.stream(file) for cs in by_topic.values() for c in cs}
+
+
+@dataclass
+class _DefaultSpec:
+    field: str | None = None
+    names: list[str] | None = None
+    index: int | None = None
+    resize: tuple[int, int] | None = None
+    flip: bool = False
+
+
+def read_streams(path: str | Path, profile: Profile | None) -> list[RawStream]:
+    """The recording's raw streams: the profile's (all required), or with None every
+    topic we can decode (images found by message type)."""
+    with open_recording(path, profile) as rec:
+        if profile is None:
+            roles = _discover_roles(rec)
+        else:
+            roles = _profile_roles(profile, rec.topics(), str(rec.path))
+            roles += _task_roles(profile)
+        return list(_read(rec, roles).values())
+
+
+def _task_roles(profile: Profile) -> list[tuple[StreamRole, str]]:
+    out = []
+    if profile.task.topic:
+        out.append((StreamRole("task", "text", profile.task.topic, _DefaultSpec(), "log"), "text"))
+    return out
+
+
+def _texts(rec, topic: str) -> list[tuple[int, str]]:
+    if topic not in {t.topic for t in rec.topics()}:
+        raise SourceError("topic is not in the recording", file=str(rec.path), topic=topic)
+    out = []
+    for _, msgtype, log_ns, data, decode in rec.messages([topic]):
+        try:
+            out.append((log_ns, m.text_from(decode(data))))
+        except Exception as e:
+            raise SourceError(f"cannot read text from {msgtype}: {e}", file=str(rec.path), topic=topic,
+                              time_ns=log_ns) from None
+    return out
+
+
+def _spans(rec, profile: Profile) -> list[tuple[int | None, int | None]]:
+    ep = profile.episodes
+    if ep.split == "per_file":
+        return [(None, None)]
+    if not ep.topic:
+        raise SourceError("episodes: split 'marker' needs a topic")
+    spans, start = [], None
+    for log_ns, text in _texts(rec, ep.topic):
+        word = text.strip().lower()
+        if word == ep.start.lower():
+            start = log_ns
+        elif word == ep.stop.lower() and start is not None:
+            spans.append((start, log_ns))
+            start = None
+    if start is not None:            # recording ended during an episode: keep it up to the end
+        spans.append((start, None))
+    return spans
+
+
+def list_episodes(path: str | Path, profile: Profile) -> list[str]:
+    """["0"] per file, or one id per start/stop span of the marker topic."""
+    with open_recording(path, profile) as rec:
+        return [str(i) for i in range(len(_spans(rec, profile)))]
+
+
+def _task(rec, profile: Profile, end_ns: int | None) -> str:
+    t = profile.task
+    if t.text:
+        return t.text
+    if t.topic:
+        texts = [(ts, s) for ts, s in _texts(rec, t.topic) if end_ns is None or ts <= end_ns]
+        if texts:
+            return texts[-1][1]
+    if t.from_filename:
+        match = re.search(t.from_filename, Path(rec.path).stem)
+        if match:
+            return (match.group(1) if match.groups() else match.group(0)).replace("_", " ")
+    return ""
+
+
+def read_episode(path: str | Path, episode_id: str, profile: Profile) -> AlignedEpisode:
+    """One episode, aligned onto the profile's fps grid (see wp_data.align)."""
+    with open_recording(path, profile) as rec:
+        spans = _spans(rec, profile)
+        try:
+            start, end = spans[int(episode_id)]
+        except (ValueError, IndexError):
+            raise SourceError(f"no episode {episode_id!r} (has {len(spans)})", file=str(path)) from None
+        roles = _profile_roles(profile, rec.topics(), str(rec.path))
+        streams = _read(rec, roles, None if start is None else start - MARGIN_NS,
+                        None if end is None else end + MARGIN_NS)
+        if start is not None:
+            streams = {k: _window(s, start, end, str(path)) for k, s in streams.items()}
+        task = _task(rec, profile, end)
+    return align_episode(streams, profile, task=task, source=str(path), episode=episode_id)
+
+
+def _window(s: RawStream, start: int, end: int | None, file: str) -> RawStream:
+    ts = s.timestamps
+    keep = np.flatnonzero((ts >= start) & (ts <= (end if end is not None else ts[-1])))
+    if not keep.size:
+        raise SourceError("no messages inside the episode's start/stop markers", file=file,
+                          topic=s.source.rsplit(":", 1)[-1], time_ns=start)
+    lo, hi = int(keep[0]), int(keep[-1]) + 1
+    values = s.values[lo:hi]
+    return RawStream(name=s.name, kind=s.kind, timestamps=ts[lo:hi], values=values, clock=s.clock,
+                     log_times=s.log_times[lo:hi], msgtype=s.msgtype, source=s.source, names=s.names)

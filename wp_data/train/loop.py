@@ -1,0 +1,397 @@
+"""The training loop, readable top to bottom: shards -> policy -> AdamW -> steps -> checkpoints.
+
+Everything random in a step (which rows, the flow noise, tau, the condition-dropout draws)
+is a pure function of (seed, step), drawn for the GLOBAL batch and sliced per rank. So a
+resumed run repeats an uninterrupted one exactly, and DDP on N ranks sees the same global
+batch as one process. Run folder:
+
+    RUN/recipe.yaml  policy_config.json  shards_manifest.json  normalization.json
+    RUN/checkpoints/step_0000100/{model,ema}.safetensors optimizer.pt trainer.pt
+    RUN/checkpoints/latest.json   RUN/metrics.jsonl   RUN/tb/   RUN/eval.json
+
+Launch: `wp-data train --recipe R --out RUN` (one process) or
+`torchrun --nproc_per_node N -m wp_data.train.loop --recipe R --out RUN` (DDP: gloo on
+CPU, nccl on GPU).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from wp_data.errors import UserError
+from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
+from wp_data.train.recipe import Recipe, dump_recipe
+from wp_data.train.shards import ShardDataset, build_shards
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @classmethod
+    def from_env(cls) -> Dist:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+        device = torch.device(f"cuda:{local}") if torch.cuda.is_available() else torch.device("cpu")
+        if world > 1 and not torch.distributed.is_initialized():
+            if device.type == "cuda":
+                torch.cuda.set_device(device)
+            torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        return cls(rank, world, device)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            torch.distributed.barrier()
+
+
+class StepSampler:
+    """Batches as a pure function of the step: a seeded permutation per epoch of the
+    training rows, cut into global batches; each rank takes its slice. Resume = start step."""
+
+    def __init__(self, rows: np.ndarray, batch: int, dist: Dist, seed: int, start: int, stop: int):
+        self.rows, self.batch, self.dist, self.seed = np.asarray(rows), batch, dist, seed
+        self.start, self.stop = start, stop
+        self.global_batch = batch * dist.world
+        self.per_epoch = len(self.rows) // self.global_batch
+        if self.per_epoch == 0:
+            raise UserError(f"{len(self.rows)} training rows cannot fill one global batch of {self.global_batch}")
+        self._epoch, self._perm = -1, None
+
+    def batch_at(self, step: int) -> list[int]:
+        epoch, b = divmod(step, self.per_epoch)
+        if epoch != self._epoch:
+            g = torch.Generator().manual_seed(self.seed * 7919 + epoch)
+            self._epoch, self._perm = epoch, self.rows[torch.randperm(len(self.rows), generator=g).numpy()]
+        rows = self._perm[b * self.global_batch:(b + 1) * self.global_batch]
+        return rows[self.dist.rank * self.batch:(self.dist.rank + 1) * self.batch].tolist()
+
+    def __iter__(self):
+        return (self.batch_at(s) for s in range(self.start, self.stop))
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
+def step_draws(recipe: Recipe, step: int, dist: Dist, shape: tuple[int, int]) -> dict:
+    """Noise, tau uniforms and dropout draws for one step's global batch, this rank's slice."""
+    t, m = recipe.train, recipe.model
+    g = torch.Generator().manual_seed(t.seed * 1_000_003 + step)
+    G, R, B = t.batch_size * dist.world, t.noise_draws, t.batch_size
+    noise = torch.randn(G * R, *shape, generator=g)
+    u = torch.rand(G * R, generator=g)
+    sample_drop = torch.rand(G, generator=g) < m.condition_dropout
+    batch_drop = bool(torch.rand((), generator=g) < m.condition_dropout)     # one coin, all ranks
+    lo = dist.rank * B
+    return {"noise": noise[lo * R:(lo + B) * R], "u": u[lo * R:(lo + B) * R],
+            "sample_drop": sample_drop[lo:lo + B], "batch_drop": batch_drop}
+
+
+def lr_factor(step: int, recipe: Recipe) -> float:
+    """Linear warmup, then cosine from lr to min_lr at the last step."""
+    t = recipe.train
+    if step < t.warmup_steps:
+        return (step + 1) / t.warmup_steps
+    progress = (step - t.warmup_steps) / max(1, t.steps - t.warmup_steps)
+    floor = t.min_lr / t.lr
+    return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def policy_config(recipe: Recipe, ds: ShardDataset) -> PolicyConfig:
+    m = ds.manifest
+    if recipe.model.priors != "none" and m.latent_shape is None:
+        raise UserError(f"shards {ds.path}: built without a prior cache, but model.priors={recipe.model.priors}; "
+                        "pass data.cache (wp-data precompute) or model.priors=none")
+    return PolicyConfig(spec=recipe.model, image_size=m.image_size, n_views=len(m.views), state_dim=m.state_dim,
+                        action_dim=m.action_dim, horizon=m.horizon, instruction_dim=m.instruction_dim,
+                        latent_shape=m.latent_shape, trajectory_shape=m.trajectory_shape)
+
+
+def open_shards(recipe: Recipe, dist: Dist) -> ShardDataset:
+    """The recipe's shards, built first (by rank 0) when missing."""
+    d = recipe.data
+    path = d.shards_path()
+    if not (path / "manifest.json").exists() and dist.main:
+        build_shards(d.dataset, path, cache=d.cache, image_size=d.image_size, horizon=d.horizon,
+                     views=d.views, norm=d.normalization, rows_per_shard=d.rows_per_shard)
+    dist.barrier()
+    ds = ShardDataset(path)
+    if ds.manifest.horizon != d.horizon or ds.manifest.image_size != d.image_size:
+        raise UserError(f"shards {path}: built for K={ds.manifest.horizon}, {ds.manifest.image_size}px; the recipe "
+                        f"wants K={d.horizon}, {d.image_size}px (point data.shards elsewhere)")
+    return ds
+
+
+def split_rows(ds: ShardDataset, val_episodes: int) -> tuple[np.ndarray, np.ndarray]:
+    eps = [e.episode_index for e in ds.manifest.episodes]
+    held = eps[len(eps) - val_episodes:] if val_episodes else []
+    return ds.episode_rows([e for e in eps if e not in held]), ds.episode_rows(held)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+# ---------------------------------------------------------------- checkpoints
+
+def save_checkpoint(out: Path, step: int, model, ema, opt, sched, counters: dict) -> Path:
+    final = out / "checkpoints" / f"step_{step:07d}"
+    tmp = final.with_name(final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
+    if ema is not None:
+        save_file({k: v.contiguous() for k, v in ema.state_dict().items()}, tmp / "ema.safetensors")
+    torch.save(opt.state_dict(), tmp / "optimizer.pt")
+    rng = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        rng["cuda"] = torch.cuda.get_rng_state_all()
+    torch.save({"step": step, "scheduler": sched.state_dict(), "sampler": {"step": step},
+                "counters": counters, "rng": rng}, tmp / "trainer.pt")
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    latest = out / "checkpoints" / "latest.json"
+    (out / "checkpoints" / ".latest.tmp").write_text(json.dumps({"step": step, "path": final.name}))
+    os.replace(out / "checkpoints" / ".latest.tmp", latest)
+    return final
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    latest = out / "checkpoints" / "latest.json"
+    return out / "checkpoints" / json.loads(latest.read_text())["path"] if latest.exists() else None
+
+
+def load_checkpoint(path: Path, model, ema, opt, sched) -> tuple[int, dict]:
+    model.load_state_dict(load_file(path / "model.safetensors"))
+    if ema is not None and (path / "ema.safetensors").exists():
+        ema.load_state_dict(load_file(path / "ema.safetensors"))
+    opt.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True))
+    state = torch.load(path / "trainer.pt", weights_only=True)
+    sched.load_state_dict(state["scheduler"])
+    torch.set_rng_state(state["rng"]["torch"])
+    if "cuda" in state["rng"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+    return int(state["sampler"]["step"]), dict(state["counters"])
+
+
+# ---------------------------------------------------------------- evaluation
+
+@torch.no_grad()
+def heldout_mse(model: WorldPilotPolicy, ds: ShardDataset, rows: np.ndarray, mean_chunk: torch.Tensor,
+                device: torch.device, batch: int = 64, seed: int = 0) -> dict:
+    """Action MSE (normalised space, unpadded steps) of the policy vs predicting the mean chunk."""
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    se = base = n = 0.0
+    for i in range(0, len(rows), batch):
+        b = to_device(torch.utils.data.default_collate([ds[int(r)] for r in rows[i:i + batch]]), device)
+        noise = torch.randn(len(b["actions"]), *b["actions"].shape[1:], generator=g).to(device)
+        pred = model.sample(b, noise=noise)
+        mask = (~b["action_pad"])[..., None].expand_as(pred).float()
+        se += float((((pred - b["actions"]) ** 2) * mask).sum())
+        base += float((((mean_chunk.to(device) - b["actions"]) ** 2) * mask).sum())
+        n += float(mask.sum())
+    model.train()
+    return {"heldout_mse": se / max(n, 1), "mean_action_mse": base / max(n, 1), "heldout_rows": int(len(rows))}
+
+
+def mean_chunk(ds: ShardDataset, rows: np.ndarray) -> torch.Tensor:
+    """Per-step, per-dim mean of the training action chunks (the mean-action baseline)."""
+    total, count = None, 0
+    for shard_i, shard in enumerate(ds.manifest.shards):
+        start = shard_i * ds.manifest.rows_per_shard
+        local = rows[(rows >= start) & (rows < start + shard.rows)] - start
+        if len(local):
+            a = np.asarray(ds._shard(shard_i)["actions"][np.sort(local)], np.float64)
+            total = a.sum(0) if total is None else total + a.sum(0)
+            count += len(local)
+    return torch.tensor(total / max(count, 1), dtype=torch.float32)
+
+
+# ---------------------------------------------------------------- the loop
+
+def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, resume: bool) -> None:
+    if out.exists() and latest_checkpoint(out) and not resume:
+        raise UserError(f"run {out}: already has checkpoints; pass --resume or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    dump_recipe(recipe, out / "recipe.yaml")
+    (out / "policy_config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
+    shutil.copyfile(ds.path / "manifest.json", out / "shards_manifest.json")
+    (out / "normalization.json").write_text(ds.manifest.normalization.model_dump_json(indent=1))
+
+
+def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True) -> dict:
+    """Train the policy; returns the last logged metrics plus the held-out evaluation."""
+    t, out = recipe.train, Path(out)
+    dist = Dist.from_env()
+    if dist.device.type == "cpu" and t.threads:
+        torch.set_num_threads(t.threads)
+    torch.manual_seed(t.seed)
+    ds = open_shards(recipe, dist)
+    train_rows, val_rows = split_rows(ds, recipe.data.val_episodes)
+    cfg = policy_config(recipe, ds)
+    model = WorldPilotPolicy(cfg).to(dist.device)
+    ema = WorldPilotPolicy(cfg).to(dist.device).requires_grad_(False) if t.ema_decay else None
+    if ema is not None:
+        ema.load_state_dict(model.state_dict())
+    decay = [p for p in model.parameters() if p.ndim >= 2]
+    no_decay = [p for p in model.parameters() if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": t.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=t.lr, betas=t.betas)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, recipe))
+    if dist.main:
+        prepare_run(out, recipe, cfg, ds, resume)
+    dist.barrier()
+    start, counters = 0, {"dropped": 0.0, "seen": 0.0}
+    ckpt = latest_checkpoint(out) if resume else None
+    if ckpt is not None:
+        start, counters = load_checkpoint(ckpt, model, ema, opt, sched)
+    net = model
+    if dist.world > 1:
+        unused = recipe.model.dropout_mode == "batch" and recipe.model.condition_dropout > 0
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
+            find_unused_parameters=unused)
+    sampler = StepSampler(train_rows, t.batch_size, dist, t.seed, start, t.steps)
+    loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, num_workers=t.num_workers,
+                                         pin_memory=dist.device.type == "cuda",
+                                         persistent_workers=t.num_workers > 0)
+    amp = torch.autocast("cuda", dtype=torch.bfloat16) if (t.amp and dist.device.type == "cuda") else nullcontext()
+    logs = MetricsLog(out, start, dist.main)
+    shape = (cfg.horizon, cfg.action_dim)
+    bar = tqdm(total=t.steps, initial=start, desc="train", unit="step", disable=not (progress and dist.main),
+               file=sys.stderr)
+    last, wait_s, busy_s, tick = {}, 0.0, 0.0, time.perf_counter()
+    it = iter(loader)
+    for step in range(start, t.steps):
+        batch = to_device(next(it), dist.device)
+        now = time.perf_counter()
+        wait_s += now - tick
+        draws = step_draws(recipe, step, dist, shape)
+        drop, rate = dropout_for(recipe, draws, dist.device)
+        counters["dropped"] += rate
+        counters["seen"] += 1
+        with amp:
+            loss = net(batch, draws["noise"].to(dist.device), draws["u"].to(dist.device), drop)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+        opt.step()
+        sched.step()
+        if ema is not None:
+            with torch.no_grad():
+                for pe, pm in zip(ema.parameters(), model.parameters()):
+                    pe.lerp_(pm, 1 - t.ema_decay)
+        tick = time.perf_counter()
+        busy_s += tick - now
+        bar.update(1)
+        done = step + 1
+        if done % t.log_every == 0 or done == t.steps:
+            last = {"step": done, "loss": reduce_mean(loss.detach(), dist), "lr": sched.get_last_lr()[0],
+                    "grad_norm": float(grad_norm), "drop_rate": rate,
+                    "drop_rate_realised": counters["dropped"] / counters["seen"],
+                    "data_wait_frac": wait_s / max(wait_s + busy_s, 1e-9)}
+            wait_s = busy_s = 0.0
+            logs.write(last)
+            bar.set_postfix(loss=f"{last['loss']:.4f}")
+        if t.eval_every and done % t.eval_every == 0 and dist.main and len(val_rows):
+            logs.write({"step": done, **heldout_mse(ema or model, ds, val_rows, mean_chunk(ds, train_rows),
+                                                     dist.device, seed=t.seed)})
+        if dist.main and (done % t.ckpt_every == 0 or done == t.steps):
+            save_checkpoint(out, done, model, ema, opt, sched, counters)
+    bar.close()
+    dist.barrier()
+    result = dict(last)
+    if dist.main and len(val_rows):
+        result.update(heldout_mse(ema or model, ds, val_rows, mean_chunk(ds, train_rows), dist.device, seed=t.seed))
+        (out / "eval.json").write_text(json.dumps(result, indent=1))
+    logs.close()
+    return result
+
+
+def dropout_for(recipe: Recipe, draws: dict, device: torch.device) -> tuple[torch.Tensor | str | None, float]:
+    """This step's WAM-condition dropout and its realised rate (fraction of samples dropped)."""
+    m = recipe.model
+    if m.priors == "none" or m.condition_dropout == 0:
+        return None, 0.0
+    if m.dropout_mode == "batch":
+        return ("skip", 1.0) if draws["batch_drop"] else (None, 0.0)
+    mask = draws["sample_drop"]
+    return mask.to(device), float(mask.float().mean())
+
+
+def reduce_mean(x: torch.Tensor, dist: Dist) -> float:
+    if dist.world > 1:
+        x = x.clone()
+        torch.distributed.all_reduce(x)
+        x /= dist.world
+    return float(x)
+
+
+class MetricsLog:
+    """metrics.jsonl + TensorBoard, rank 0 only; a resumed run drops rows past its checkpoint."""
+
+    def __init__(self, out: Path, start: int, enabled: bool):
+        self.enabled, self.path = enabled, out / "metrics.jsonl"
+        if not enabled:
+            return
+        if self.path.exists():
+            keep = [l for l in self.path.read_text().splitlines() if l and json.loads(l)["step"] <= start]
+            self.path.write_text("".join(l + "\n" for l in keep))
+        from torch.utils.tensorboard import SummaryWriter
+        self.tb = SummaryWriter(str(out / "tb"), purge_step=start + 1 if start else None)
+
+    def write(self, row: dict) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        for k, v in row.items():
+            if k != "step" and isinstance(v, (int, float)):
+                self.tb.add_scalar(k, v, row["step"])
+
+    def close(self) -> None:
+        if self.enabled:
+            self.tb.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point for torchrun: `python -m wp_data.train.loop --recipe R --out RUN [k=v ...]`."""
+    import argparse
+    from wp_data.train.recipe import load_recipe
+    p = argparse.ArgumentParser(prog="wp_data.train.loop")
+    p.add_argument("--recipe", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("overrides", nargs="*")
+    a = p.parse_args(argv)
+    try:
+        train(load_recipe(a.recipe, a.overrides), Path(a.out), resume=a.resume)
+    except UserError as e:
+        print(f"train: error: {e}", file=sys.stderr)
+        return e.exit_code
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""Training recipes: what a user writes to train a policy (YAML, validated by pydantic).
+
+A recipe is data, not code: `train/tiny_cpu.yaml` (the demo) and
+`train/libero_worldpilot.yaml` (the reference's settings) differ only in values.
+Command-line overrides use dotted keys, e.g. `train.steps=200 model.priors=none`.
+`schemas/recipe.schema.json` is generated from `Recipe` (see `write_schemas`).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from wp_data.errors import UserError
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class NormSpec(_Model):
+    """How actions and state are scaled; the reference: min-max to [-1, 1] except the gripper."""
+    mode: Literal["minmax", "meanstd", "none"] = "minmax"
+    action_skip: list[int] = Field(default_factory=lambda: [6])   # gripper already in {-1, +1}
+    state_skip: list[int] = Field(default_factory=list)
+
+
+class DataSpec(_Model):
+    dataset: Path                      # LeRobot v3.0 folder
+    cache: Path | None = None          # WAM prior cache (wp-data precompute); None: no priors
+    shards: Path | None = None         # default: <dataset>.shards-<size>px-k<horizon>
+    image_size: int = 64
+    horizon: int = 10                  # K, the policy's action chunk
+    views: list[str] | None = None     # camera names (observation.images.<name>); None: all
+    rows_per_shard: int = 1024
+    val_episodes: int = 0              # the last N episodes are held out for action MSE
+    normalization: NormSpec = Field(default_factory=NormSpec)
+
+    def shards_path(self) -> Path:
+        if self.shards is not None:
+            return self.shards
+        return self.dataset.with_name(f"{self.dataset.name}.shards-{self.image_size}px-k{self.horizon}")
+
+
+class ModelSpec(_Model):
+    """The policy's sizes and switches; shapes of data come from the shard manifest."""
+    d_model: int = 128
+    n_heads: int = 4
+    backbone_layers: int = 2
+    head_layers: int = 2
+    conv_channels: list[int] = Field(default_factory=lambda: [32, 64, 128])
+    future_queries: int = 4            # learned future tokens in the action head's sequence
+    prior_hidden: int = 512            # action steering MLP: K*A -> 512 -> ReLU -> d_model
+    trajectory_align: Literal["truncate", "resample"] = "truncate"
+    priors: Literal["both", "latent", "action", "none"] = "both"
+    condition_dropout: float = Field(0.3, ge=0.0, le=1.0)
+    dropout_mode: Literal["sample", "batch"] = "sample"
+    backbone: Literal["conv"] = "conv"  # extension point: a Hugging Face VLM backbone
+    inference_steps: int = 4
+
+
+class TrainSpec(_Model):
+    steps: int = 1000
+    batch_size: int = 32               # per device
+    lr: float = 1e-4
+    min_lr: float = 1e-6
+    warmup_steps: int = 100
+    betas: tuple[float, float] = (0.9, 0.95)
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    ema_decay: float | None = None
+    amp: bool = True                   # bf16 autocast, used only on GPU
+    seed: int = 0
+    noise_draws: int = 4               # noise samples per example in the flow loss
+    log_every: int = 10
+    ckpt_every: int = 500
+    eval_every: int = 0                # held-out action MSE every N steps (0: at the end only)
+    num_workers: int = 0
+    threads: int | None = None         # torch.set_num_threads on CPU
+
+
+class Recipe(_Model):
+    version: Literal[1] = 1
+    data: DataSpec
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    train: TrainSpec = Field(default_factory=TrainSpec)
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Set dotted keys (`train.steps=200`); values are parsed as YAML scalars/lists."""
+    for item in overrides:
+        if "=" not in item:
+            raise UserError(f"override {item!r}: expected key=value, e.g. train.steps=200")
+        key, value = item.split("=", 1)
+        node = raw
+        *parents, leaf = key.strip().split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise UserError(f"override {item!r}: {p} is not a section")
+        node[leaf] = yaml.safe_load(value)
+    return raw
+
+
+def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
+    """Read a recipe YAML, apply overrides; relative data paths resolve against the CWD."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise UserError(f"recipe {path}: cannot read: {e}") from None
+    raw = apply_overrides(raw, list(overrides))
+    try:
+        return Recipe.model_validate(raw)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise UserError(f"recipe {path}: {where}: {first['msg']}") from None
+
+
+def dump_recipe(recipe: Recipe, path: Path) -> None:
+    path.write_text(yaml.safe_dump(json.loads(recipe.model_dump_json()), sort_keys=False))
+
+
+def write_schemas(out_dir: Path = Path("schemas")) -> list[Path]:
+    """(Re)generate the recipe and shard-manifest JSON Schemas; a test checks they are current."""
+    from wp_data.train.shards import ShardManifest
+    written = []
+    for name, model in (("recipe", Recipe), ("shards_manifest", ShardManifest)):
+        p = Path(out_dir) / f"{name}.schema.json"
+        p.write_text(json.dumps(model.model_json_schema(), indent=2) + "\n")
+        written.append(p)
+    return written

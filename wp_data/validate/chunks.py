@@ -1,0 +1,148 @@
+"""Chunk-format checks for a policy that predicts K-step action chunks (horizon K).
+
+The World Pilot recipe: 7-D actions (delta xyz, delta rpy, gripper), normalised to
+[-1, 1], chunks of K frames from every start frame, padded past the episode end.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from wp_data.model import AlignedEpisode
+from wp_data.validate.findings import Config, Finding, capped, frame_runs, index_list, register
+
+SHORT = register("CHUNK_SHORT_EPISODE", "error", "episode", "Episode shorter than the horizon K")
+PADDING = register("CHUNK_PADDING", "warning", "dataset", "Share of chunks that need padding",
+                   max_share=0.2)
+DIM = register("ACTION_DIM_MISMATCH", "error", "episode",
+               "Action dimension differs from the recipe's", dim=7)
+NAN = register("ACTION_NAN", "error", "episode", "NaN or infinite action/state values")
+RANGE = register("ACTION_RANGE", "warning", "episode",
+                 "Actions outside the normalisation range the recipe uses", low=-1.0, high=1.0)
+WRAP = register("ROTATION_WRAP", "error", "episode",
+                "Rotation delta jumps across +-pi", rot_dims="3,4,5", threshold=float(np.pi))
+DIVERGENCE = register("ACTION_STATE_DIVERGENCE", "warning", "episode",
+                      "Integrated delta actions disagree with the state trajectory",
+                      action_dims="0,1,2", state_dims="0,1,2", min_corr=0.3, max_lag=2)
+DELTA_ABS = register("ACTION_DELTA_ABSOLUTE", "warning", "episode",
+                     "Action looks absolute where declared delta, or the reverse",
+                     action_dims="0,1,2", state_dims="0,1,2", ratio=0.5)
+
+
+def _where(ep: AlignedEpisode, a: int, b: int) -> dict:
+    return dict(frame_start=int(a), frame_end=int(b), t_start_s=round(a / ep.fps, 6),
+                t_end_s=round(b / ep.fps, 6))
+
+
+def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
+    act = ep.features.get("action")
+    state = ep.features.get("observation.state")
+    found: list[Finding] = []
+    K, T = cfg.horizon, ep.length
+    if cfg.enabled(SHORT) and T < K:
+        found.append(cfg.finding(SHORT, f"{T} frames < horizon K={K}: no full chunk",
+                                 episode=episode, value=float(T), threshold=float(K),
+                                 **_where(ep, 0, max(T - 1, 0))))
+    if act is None or act.ndim != 2:
+        return found
+    want = cfg.params(DIM)["dim"]
+    if cfg.enabled(DIM) and act.shape[1] != want:
+        found.append(cfg.finding(DIM, f"action has {act.shape[1]} dims, the recipe expects {want}",
+                                 episode=episode, stream="action", value=float(act.shape[1]),
+                                 threshold=float(want)))
+    if cfg.enabled(NAN):
+        for key, arr in (("action", act), ("observation.state", state)):
+            if arr is not None and arr.ndim == 2:
+                bad = ~np.isfinite(arr).all(axis=1)
+                found += capped([cfg.finding(NAN, f"{b - a + 1} frame(s) with NaN/inf", episode=episode,
+                                             stream=key, value=float(b - a + 1), threshold=0.0,
+                                             **_where(ep, a, b)) for a, b in frame_runs(bad)])
+    finite = np.nan_to_num(act.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    for check, fn in [(RANGE, action_range), (WRAP, rotation_wrap)]:
+        if cfg.enabled(check):
+            found += capped(fn(finite, ep, cfg, episode))
+    if state is not None and state.ndim == 2 and T > 3:
+        s = np.nan_to_num(state.astype(np.float64))
+        for check, fn in [(DIVERGENCE, divergence), (DELTA_ABS, delta_absolute)]:
+            if cfg.enabled(check):
+                found += fn(finite, s, ep, cfg, episode)
+    return found
+
+
+def action_range(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding]:
+    p = cfg.params(RANGE)
+    out = []
+    for a, b in frame_runs(((act < p["low"]) | (act > p["high"])).any(axis=1)):
+        seg = act[a:b + 1]
+        worst = seg.flat[np.argmax(np.maximum(seg - p["high"], p["low"] - seg))]
+        dims = sorted(set(np.flatnonzero(((seg < p["low"]) | (seg > p["high"])).any(axis=0))))
+        out.append(cfg.finding(RANGE, f"action dim(s) {dims} reach {worst:.3f}, outside "
+                               f"[{p['low']}, {p['high']}]", episode=episode, stream="action",
+                               value=round(float(worst), 6),
+                               threshold=p["high"] if worst > p["high"] else p["low"],
+                               **_where(ep, a, b)))
+    return out
+
+
+def rotation_wrap(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding]:
+    p = cfg.params(WRAP)
+    dims = [d for d in index_list(p["rot_dims"]) if d < act.shape[1]]
+    if not dims:
+        return []
+    rot = act[:, dims]
+    if cfg.action_convention == "absolute":     # absolute angles: the jump is between frames
+        rot = np.vstack([np.zeros((1, len(dims))), np.diff(rot, axis=0)])
+    bad = np.abs(rot) > p["threshold"]
+    return [cfg.finding(WRAP, f"rotation step of {rot[a:b + 1][bad[a:b + 1]][0]:.3f} rad "
+                        "(a +-pi wrap, not a motion)", episode=episode, stream="action",
+                        value=round(float(np.abs(rot[a:b + 1]).max()), 6),
+                        threshold=round(p["threshold"], 6), **_where(ep, a, b))
+            for a, b in frame_runs(bad.any(axis=1))]
+
+
+def _corr(x: np.ndarray, y: np.ndarray) -> float | None:
+    if len(x) < 3 or np.std(x) < 1e-9 or np.std(y) < 1e-9:
+        return None
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def _dims(p: dict, act: np.ndarray, s: np.ndarray) -> list[tuple[int, int]]:
+    pairs = zip(index_list(p["action_dims"]), index_list(p["state_dims"]))
+    return [(a, b) for a, b in pairs if a < act.shape[1] and b < s.shape[1]]
+
+
+def divergence(act, s, ep, cfg: Config, episode: str) -> list[Finding]:
+    """Delta actions should move the state the same way (best lag up to max_lag frames)."""
+    p = cfg.params(DIVERGENCE)
+    corrs = []
+    for da, ds in _dims(p, act, s):
+        target = np.diff(s[:, ds]) if cfg.action_convention == "delta" else s[1:, ds]
+        best = [c for L in range(int(p["max_lag"]) + 1)
+                if (c := _corr(act[:len(target) - L, da], target[L:])) is not None]
+        if best:
+            corrs.append(max(best))
+    if not corrs or min(corrs) >= p["min_corr"]:
+        return []
+    return [cfg.finding(DIVERGENCE, f"action vs state motion correlation {min(corrs):.2f} "
+                        f"(per dim: {', '.join(f'{c:.2f}' for c in corrs)})", episode=episode,
+                        stream="action", value=round(min(corrs), 4), threshold=p["min_corr"],
+                        **_where(ep, 0, ep.length - 1))]
+
+
+def delta_absolute(act, s, ep, cfg: Config, episode: str) -> list[Finding]:
+    """An absolute action sits near the next state; a delta one near zero."""
+    p = cfg.params(DELTA_ABS)
+    dims = _dims(p, act, s)
+    if not dims:
+        return []
+    a = act[:-1, [d for d, _ in dims]]
+    nxt = s[1:, [d for _, d in dims]]
+    if np.abs(nxt).mean() < 1e-3 or np.abs(a).mean() < 1e-9:
+        return []                               # state at the origin: cannot tell
+    ratio = float(np.abs(a - nxt).mean() / np.abs(a).mean())
+    looks = "absolute" if ratio < p["ratio"] else "delta"
+    if looks == cfg.action_convention:
+        return []
+    return [cfg.finding(DELTA_ABS, f"action looks {looks} (|action - next state| / |action| = "
+                        f"{ratio:.3f}) but the convention is {cfg.action_convention}",
+                        episode=episode, stream="action", value=round(ratio, 4),
+                        threshold=p["ratio"], **_where(ep, 0, ep.length - 1))]

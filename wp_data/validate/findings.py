@@ -1,0 +1,148 @@
+"""Checks and findings: the vocabulary every validation module speaks.
+
+A check has a stable ID (`CAMERA_SKEW`), a default severity, a scope (raw streams, one
+aligned episode, or the whole dataset) and default thresholds. A profile's `validate:`
+section overrides them per check ID, e.g.::
+
+    validate:
+      CAMERA_SKEW: {tolerance_ms: 10}
+      GRIPPER_LAG: {severity: error, max_lag_ms: 150}
+      NOOP_STEPS: {enabled: false}
+
+A finding names where the problem is (episode, stream or feature, time or frame range),
+what was measured and the threshold it was held to.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from wp_data.errors import UserError
+
+Severity = Literal["info", "warning", "error"]
+Scope = Literal["raw", "episode", "dataset"]
+SEVERITY_RANK = {"info": 0, "warning": 1, "error": 2}
+
+
+@dataclass(frozen=True)
+class CheckSpec:
+    id: str
+    severity: Severity
+    scope: Scope
+    title: str
+    defaults: dict[str, Any] = field(default_factory=dict)
+
+
+CHECKS: dict[str, CheckSpec] = {}
+
+
+def register(id: str, severity: Severity, scope: Scope, title: str, **defaults: Any) -> str:
+    """Declare a check once, at import of the module that runs it; returns the ID."""
+    CHECKS[id] = CheckSpec(id, severity, scope, title, defaults)
+    return id
+
+
+@dataclass
+class Finding:
+    check: str
+    severity: Severity
+    message: str
+    episode: str | None = None          # episode label (dataset index or recording file)
+    stream: str | None = None           # raw topic or dataset feature key
+    t_start_s: float | None = None      # seconds from the episode / recording start
+    t_end_s: float | None = None
+    frame_start: int | None = None      # frame indices within the episode (inclusive)
+    frame_end: int | None = None
+    value: float | None = None          # what was measured
+    threshold: float | None = None      # what it was held to
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class Config:
+    """Thresholds per check: registered defaults, overridden by the profile's `validate:`.
+
+    Also carries the run-wide settings checks need (horizon, declared fps, conventions).
+    """
+
+    def __init__(self, overrides: dict[str, dict[str, Any]] | None = None, *,
+                 horizon: int = 10, fps: float | None = None,
+                 action_convention: str = "delta", gripper_convention: str = "signed",
+                 sample_age_ms: float | None = None):
+        self.overrides = dict(overrides or {})
+        unknown = sorted(set(self.overrides) - set(CHECKS))
+        if unknown:
+            raise UserError(f"profile validate: unknown check ID(s) {', '.join(unknown)}; "
+                            f"known: {', '.join(sorted(CHECKS))}")
+        self.horizon = horizon
+        self.fps = fps
+        self.action_convention = action_convention
+        self.gripper_convention = gripper_convention
+        self.sample_age_ms = sample_age_ms
+
+    @classmethod
+    def from_profile(cls, profile, horizon: int | None = None) -> "Config":
+        overrides = {k: dict(v) for k, v in profile.validate_.items()}
+        g = profile.gripper
+        if g is not None:   # the recorded gripper range, after the profile's normalisation
+            opened, closed = {"unit": (0.0, 1.0), "signed": (-1.0, 1.0)}.get(
+                g.normalize, (g.open, g.closed))
+            for spec in CHECKS.values():
+                if "open" in spec.defaults:
+                    o = overrides.setdefault(spec.id, {})
+                    o.setdefault("open", opened)
+                    o.setdefault("closed", closed)
+        tol = profile.align.tolerance_ms if profile.cameras or profile.state else None
+        return cls(overrides, horizon=horizon or 10, fps=profile.fps,
+                   action_convention=profile.conventions.action,
+                   gripper_convention=profile.conventions.gripper_action, sample_age_ms=tol)
+
+    def params(self, check: str) -> dict[str, Any]:
+        spec = CHECKS[check]
+        merged = {**spec.defaults, **self.overrides.get(check, {})}
+        bad = sorted(set(merged) - set(spec.defaults) - {"severity", "enabled"})
+        if bad:
+            raise UserError(f"profile validate.{check}: unknown setting(s) {', '.join(bad)}; "
+                            f"known: {', '.join(sorted(spec.defaults) + ['enabled', 'severity'])}")
+        return merged
+
+    def enabled(self, check: str) -> bool:
+        return bool(self.overrides.get(check, {}).get("enabled", True))
+
+    def severity(self, check: str) -> Severity:
+        sev = self.overrides.get(check, {}).get("severity", CHECKS[check].severity)
+        if sev not in SEVERITY_RANK:
+            raise UserError(f"profile validate.{check}.severity: {sev!r} is not info/warning/error")
+        return sev
+
+    def finding(self, check: str, message: str, **where: Any) -> Finding:
+        return Finding(check=check, severity=self.severity(check), message=message, **where)
+
+
+def frame_runs(mask) -> list[tuple[int, int]]:
+    """Inclusive (start, end) index ranges where a boolean mask is true."""
+    m = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def index_list(text: str) -> list[int]:
+    """Parse a profile setting like "0,1,2" (profile values are scalars) into indices."""
+    return [int(p) for p in str(text).split(",") if p.strip()]
+
+
+def capped(found: list[Finding], limit: int = 20) -> list[Finding]:
+    """Keep the first `limit` findings of one check on one stream, then one that counts the rest."""
+    if len(found) <= limit:
+        return found
+    rest = found[limit:]
+    last = rest[0]
+    more = Finding(check=last.check, severity=last.severity, episode=last.episode,
+                   stream=last.stream, t_start_s=last.t_start_s, t_end_s=rest[-1].t_end_s,
+                   frame_start=last.frame_start, frame_end=rest[-1].frame_end,
+                   value=float(len(rest)), threshold=last.threshold,
+                   message=f"{len(rest)} more like the above (from here to the end of the range)")
+    return found[:limit] + [more]

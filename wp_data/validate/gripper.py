@@ -1,0 +1,181 @@
+"""Gripper checks over one aligned episode: range, polarity, inert, chatter, lag, convention.
+
+The gripper command is one action dimension (`action_dim`, default the last), in the
+dataset's declared convention (signed: -1 open, +1 close; unit: 0 open, 1 close). The
+gripper state is one state dimension (`state_dim`, default -2: LIBERO's left finger
+qpos) between `open` and `closed`. Both are mapped to "closedness" in [0, 1] to compare.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from wp_data.model import AlignedEpisode
+from wp_data.validate.evidence import Evidence
+from wp_data.validate.findings import Config, Finding, capped, frame_runs, register
+
+_AXES = dict(action_dim=-1, state_dim=-2, open=0.04, closed=0.0)
+RANGE = register("GRIPPER_RANGE", "warning", "episode",
+                 "Gripper state outside the declared open/closed range", tol=0.1, **_AXES)
+POLARITY = register("GRIPPER_POLARITY", "error", "episode",
+                    "Gripper state moves opposite to the command (inverted convention)",
+                    min_corr=0.5, max_lag_s=0.5, **_AXES)
+INERT = register("GRIPPER_INERT", "warning", "episode",
+                 "Gripper state never changes in an episode that should grasp",
+                 min_change=0.05, expect_grasp=True, **_AXES)
+CHATTER = register("GRIPPER_CHATTER", "warning", "episode", "Rapid gripper command toggling",
+                   window_s=1.0, max_toggles=4, **_AXES)
+LAG = register("GRIPPER_LAG", "warning", "episode",
+               "Gripper state follows the command later than a threshold",
+               max_lag_ms=300.0, move=0.1, **_AXES)
+NOT_NORMALIZED = register("GRIPPER_NOT_NORMALIZED", "warning", "episode",
+                          "Gripper command not in the declared convention", tol=0.05, **_AXES)
+
+
+def _axes(cfg: Config, check: str, ep: AlignedEpisode):
+    """(command closedness, state closedness, raw command) or None when the episode lacks them."""
+    p = cfg.params(check)
+    act, state = ep.features.get("action"), ep.features.get("observation.state")
+    if act is None or state is None or act.ndim != 2 or state.ndim != 2 or not len(act):
+        return None
+    try:
+        cmd, s = act[:, p["action_dim"]].astype(float), state[:, p["state_dim"]].astype(float)
+    except IndexError:
+        return None
+    opened, closed = p["open"], p["closed"]
+    k = (cmd + 1) / 2 if cfg.gripper_convention == "signed" else cmd
+    c = (s - opened) / ((closed - opened) or 1.0)
+    return np.clip(k, 0, 1), c, cmd, s, (opened, closed)
+
+
+def check_gripper(ep: AlignedEpisode, cfg: Config, episode: str,
+                  evidence: Evidence | None = None) -> list[Finding]:
+    found: list[Finding] = []
+    for check, fn in [(RANGE, gripper_range), (NOT_NORMALIZED, not_normalized),
+                      (INERT, inert), (POLARITY, polarity), (CHATTER, chatter), (LAG, lag)]:
+        axes = _axes(cfg, check, ep)
+        if axes is not None and cfg.enabled(check):
+            found += capped(fn(axes, ep, cfg, episode))
+    axes = _axes(cfg, LAG, ep)
+    if evidence is not None and axes is not None:
+        evidence.add_gripper(episode, ep.fps, axes[0], axes[1],
+                             flagged=any(f.check.startswith("GRIPPER") for f in found))
+    return found
+
+
+def _where(ep, a: int, b: int) -> dict:
+    return dict(frame_start=int(a), frame_end=int(b), t_start_s=round(a / ep.fps, 6),
+                t_end_s=round(b / ep.fps, 6))
+
+
+def gripper_range(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+    _, c, _, s, (opened, closed) = axes
+    tol = cfg.params(RANGE)["tol"]
+    out = []
+    for a, b in frame_runs((c < -tol) | (c > 1 + tol)):
+        worst = s[a:b + 1][np.argmax(np.abs(c[a:b + 1] - 0.5))]
+        out.append(cfg.finding(
+            RANGE, f"state {worst:.4f} outside [{min(opened, closed)}, {max(opened, closed)}] "
+            f"(+-{tol:.0%})", episode=episode, stream="observation.state",
+            value=round(float(worst), 6), threshold=max(opened, closed) if worst > max(opened, closed)
+            else min(opened, closed), **_where(ep, a, b)))
+    return out
+
+
+def not_normalized(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+    cmd = axes[2]
+    tol = cfg.params(NOT_NORMALIZED)["tol"]
+    lo, hi = (-1.0, 1.0) if cfg.gripper_convention == "signed" else (0.0, 1.0)
+    where = dict(episode=episode, stream="action", **_where(ep, 0, len(cmd) - 1))
+    if cmd.min() < lo - tol or cmd.max() > hi + tol:
+        bad = cmd[(cmd < lo - tol) | (cmd > hi + tol)]
+        return [cfg.finding(NOT_NORMALIZED, f"gripper command {bad[0]:.3f} outside the "
+                            f"{cfg.gripper_convention} range [{lo}, {hi}]",
+                            value=round(float(bad[0]), 6), threshold=hi if bad[0] > hi else lo,
+                            **where)]
+    if cfg.gripper_convention == "signed" and cmd.min() >= -tol and np.any(np.abs(cmd) <= tol) \
+            and cmd.max() > 0.5:
+        return [cfg.finding(NOT_NORMALIZED, "gripper command spans [0, 1] (unit convention) "
+                            "where the dataset declares signed [-1, 1]",
+                            value=round(float(cmd.min()), 6), threshold=-1.0, **where)]
+    if cfg.gripper_convention == "unit" and cmd.min() < -tol:
+        return [cfg.finding(NOT_NORMALIZED, "gripper command goes negative (signed convention) "
+                            "where the dataset declares unit [0, 1]",
+                            value=round(float(cmd.min()), 6), threshold=0.0, **where)]
+    return []
+
+
+def inert(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+    k, c = axes[0], axes[1]
+    p = cfg.params(INERT)
+    commanded = np.ptp(k) > 0.5
+    if np.ptp(c) >= p["min_change"] or not (commanded or p["expect_grasp"]):
+        return []
+    why = "the command toggles" if commanded else "the episode should grasp"
+    return [cfg.finding(INERT, f"gripper state never changes (spread {np.ptp(c):.3f} of the "
+                        f"open-closed range) although {why}", episode=episode,
+                        stream="observation.state", value=round(float(np.ptp(c)), 6),
+                        threshold=p["min_change"], **_where(ep, 0, len(c) - 1))]
+
+
+def _corr(x: np.ndarray, y: np.ndarray) -> float:
+    if len(x) < 3 or np.std(x) < 1e-9 or np.std(y) < 1e-9:
+        return 0.0
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def polarity(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+    k, c = axes[0], axes[1]
+    p = cfg.params(POLARITY)
+    if np.ptp(k) <= 0.5 or np.ptp(c) < 0.05:
+        return []
+    lags = range(0, max(1, int(p["max_lag_s"] * ep.fps)) + 1)
+    corr = max((_corr(k[:len(k) - L], c[L:]) for L in lags), key=abs)
+    if corr >= -p["min_corr"]:
+        return []
+    return [cfg.finding(POLARITY, f"state closes when the command opens (correlation {corr:.2f}): "
+                        "inverted gripper convention", episode=episode, stream="observation.state",
+                        value=round(corr, 4), threshold=-p["min_corr"],
+                        **_where(ep, 0, len(k) - 1))]
+
+
+def _toggles(k: np.ndarray) -> np.ndarray:
+    closed = k > 0.5
+    return np.flatnonzero(closed[1:] != closed[:-1]) + 1
+
+
+def chatter(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+    p = cfg.params(CHATTER)
+    t = _toggles(axes[0])
+    win = max(1, int(round(p["window_s"] * ep.fps)))
+    dense = np.zeros(len(axes[0]), dtype=bool)
+    worst = 0
+    for i in range(len(t)):
+        j = np.searchsorted(t, t[i] + win)
+        if j - i > p["max_toggles"]:
+            dense[t[i]:t[j - 1] + 1] = True
+            worst = max(worst, j - i)
+    return [cfg.finding(CHATTER, f"{worst} command toggles within {p['window_s']} s",
+                        episode=episode, stream="action", value=float(worst),
+                        threshold=float(p["max_toggles"]), **_where(ep, a, b))
+            for a, b in frame_runs(dense)]
+
+
+def lag(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+    k, c = axes[0], axes[1]
+    p = cfg.params(LAG)
+    lags, first = [], None
+    for i in _toggles(k):
+        d = 1.0 if k[i] > k[i - 1] else -1.0
+        moved = np.flatnonzero((c[i:] - c[i - 1]) * d > p["move"])
+        if len(moved):
+            lags.append(moved[0])
+            first = i if first is None else first
+    if not lags:
+        return []
+    ms = float(np.median(lags)) / ep.fps * 1000
+    if ms <= p["max_lag_ms"]:
+        return []
+    return [cfg.finding(LAG, f"state follows the command {ms:.0f} ms late (median of "
+                        f"{len(lags)} toggles)", episode=episode, stream="observation.state",
+                        value=round(ms, 3), threshold=p["max_lag_ms"],
+                        **_where(ep, first, first + int(np.median(lags))))]
