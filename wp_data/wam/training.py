@@ -110,6 +110,8 @@ def losses(wam: TinyWam, data: Episodes, chunks: np.ndarray, rows: np.ndarray) -
         z_future = net.encode(data.images[data.future[rows]])
     pred, chunk, value = net(z, cond)
     return {"recon": F.mse_loss(net.decode(z), images),
+            # keep latents near unit scale: float16 in the cache, and no shrinking to game `dynamics`
+            "scale": (z.pow(2).mean() - 1).pow(2),
             "dynamics": F.mse_loss(pred, z_future) / (z_future.var() + 1e-6),
             "trajectory": F.mse_loss(chunk, torch.from_numpy(chunks[rows])),
             "value": F.binary_cross_entropy(value, torch.from_numpy(data.value[rows]))}
@@ -204,5 +206,5 @@ def format_figures(f: dict) -> str:
             ("value MAE", h["value_mae"], h["value_mae_constant_half"], "constant 0.5")]
     lines = [f"held-out: {f['heldout_episodes']} episodes, {h['frames']} frames; trained {f['steps']} steps "
              f"in {f['train_seconds']} s", f"{'metric':<20}{'tiny WAM':>10}{'baseline':>10}  baseline"]
-    lines += [f"{name:<20}{m:>10.4f}{b:>10.4f}  {bn}" for name, m, b, bn in rows]
+    lines += [f"{name:<20}{m:>10.4g}{b:>10.4g}  {bn} (x{b / max(m, 1e-12):.1f})" for name, m, b, bn in rows]
     return "\n".join(lines)
