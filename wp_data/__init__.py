@@ -9,5 +9,5 @@ __version__ = "0.1.0"
 _logging.getLogger("lerobot.utils.import_utils").setLevel(_logging.ERROR)
 
 # SVT-AV1 (lerobot's default video codec) prints its whole configuration per video at
-# the default log level; keep its warnings and errors only.
-_os.environ.setdefault("SVT_LOG", "2")
+# the default log level and warns about tiny test images; keep its errors only.
+_os.environ.setdefault("SVT_LOG", "1")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import glob
 import hashlib
 import json
+import multiprocessing
 import os
 import shutil
 import sys
@@ -170,8 +171,10 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     bar = tqdm(total=len(jobs), initial=len(records), desc="ingest", unit="ep", disable=not progress,
                file=sys.stderr)
     if workers > 1 and len(todo) > 1:
-        import lerobot.datasets.lerobot_dataset  # noqa: F401  (workers fork with it loaded)
-        with ProcessPoolExecutor(workers) as pool:
+        # forkserver: no fork of a threaded parent; the server preloads lerobot once for all workers
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["lerobot.datasets.lerobot_dataset", "wp_data.ingest"])
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             futures = {pool.submit(run_job, j, profile, staging, use_videos): j for j in todo}
             for fut, j in futures.items():
                 records[j.index] = fut.result()
@@ -197,6 +200,9 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
         "totals": {"episodes_written": len(written), "episodes_quarantined": len(quarantined),
                    "frames_written": sum(r["frames_kept"] for _, r in written)},
     }
+    if not written:
+        raise UserError(f"{out}: no episodes to write; quarantined: "
+                        + ("; ".join(q["reason"] for q in quarantined) or "none") + f"; filtered: {len(report['filtered'])}")
     if strict and quarantined:
         raise UserError("--strict: quarantined " + "; ".join(q["reason"] for q in quarantined), exit_code=2)
     dataset_writer.aggregate([staging / j.key for j, _ in written], out, repo_id,

@@ -45,9 +45,15 @@ def detect(path: Path) -> bool:
     return path.is_dir() and (path / "meta" / "info.json").is_file()
 
 
-@lru_cache(maxsize=8)
 def _meta(root: Path) -> tuple[dict, list[dict], dict[int, str]]:
     """(info, per-episode rows, task_index -> task), checked against the files they describe."""
+    meta = root / "meta"
+    stamp = tuple(p.stat().st_mtime_ns for p in sorted(meta.rglob("*")) if p.is_file()) if meta.is_dir() else ()
+    return _read_meta(root, stamp)
+
+
+@lru_cache(maxsize=8)
+def _read_meta(root: Path, _stamp: tuple) -> tuple[dict, list[dict], dict[int, str]]:
     info_path = root / "meta" / "info.json"
     try:
         info = json.loads(info_path.read_text())

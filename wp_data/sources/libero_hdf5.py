@@ -108,7 +108,11 @@ def _feature(demo, out_key: str, spec: FeatureSource, flip_default: bool, path: 
         if a.ndim not in (1, 2) or not np.issubdtype(a.dtype, np.number):
             raise SourceError(f"expected a numeric [T] or [T, D] array, got {a.dtype} {a.shape}",
                               file=str(path), topic=k, episode=episode)
-        cols.append(a.reshape(len(a), -1).astype(np.float32))
+        a = a.reshape(len(a), -1).astype(np.float32)
+        if not np.isfinite(a).all():
+            t = int(np.argwhere(~np.isfinite(a))[0][0])
+            raise SourceError(f"non-finite value at step {t}", file=str(path), topic=k, episode=episode)
+        cols.append(a)
     lengths = {len(c) for c in cols}
     if len(lengths) > 1:
         raise SourceError(f"keys {keys} have different lengths {sorted(lengths)}", file=str(path),
@@ -131,11 +135,6 @@ def read_episode(path: Path, episode: str, profile: Profile) -> AlignedEpisode:
         raise SourceError(f"features disagree on the number of steps: {lengths}", file=str(path), episode=episode)
     if not lengths or next(iter(lengths.values())) == 0:
         raise SourceError("empty demo (0 steps)", file=str(path), episode=episode)
-    for k, v in features.items():
-        if v.dtype != np.uint8 and not np.isfinite(v).all():
-            t = int(np.argwhere(~np.isfinite(v))[0][0])
-            raise SourceError(f"non-finite value at step {t}", file=str(path), topic=k, episode=episode,
-                              time_ns=int(t / fps * 1e9))
     names = {k: s.names for k, s in specs.items() if s.names}
     return AlignedEpisode(fps=fps, features=features, task=task, source=str(path), source_episode=episode,
                           names=names, provenance={"image_orientation": "upright"})

@@ -70,13 +70,13 @@ class McapRecording:
         self.path = Path(path)
         self._file = open(self.path, "rb")
         try:
-            self._reader = SeekingReader(self._file, validate_crcs=True,
-                                         decoder_factories=[Ros2DecoderFactory(), JsonDecoderFactory()])
+            self._reader = SeekingReader(self._file, validate_crcs=True)
             self._summary = self._reader.get_summary()
         except CONTAINER_ERRORS as e:
             self._file.close()
             raise SourceError(f"not a complete MCAP file (truncated or corrupt): {e}", file=str(path)) from None
         self._channels, self._schemas = self._channel_records()
+        self._factories = [Ros2DecoderFactory(), JsonDecoderFactory()]
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
 
     def __enter__(self) -> McapRecording:
@@ -118,30 +118,38 @@ class McapRecording:
         return list(out.values())
 
     def decoder(self, channel: Channel) -> Callable[[bytes], Any]:
+        """The channel's payload decoder; for an undecodable channel one that refuses clearly."""
         dec = self._decoders.get(channel.id)
         if dec is None:
-            schema = self._schema(channel)
-            why = _unsupported(channel, schema)
-            if why:
-                raise SourceError(f"cannot decode: {why}", file=str(self.path), topic=channel.topic)
-            for factory in self._reader._decoder_factories:
+            dec = self._decoders[channel.id] = self._make_decoder(channel)
+        return dec
+
+    def _make_decoder(self, channel: Channel) -> Callable[[bytes], Any]:
+        schema = self._schema(channel)
+        why = _unsupported(channel, schema)
+        error = None
+        if not why:
+            for factory in self._factories:
                 try:
                     dec = factory.decoder_for(channel.message_encoding, schema)
                 except CONTAINER_ERRORS as e:
-                    raise SourceError(f"schema {schema.name if schema else ''!r} cannot be parsed: {e}",
-                                      file=str(self.path), topic=channel.topic) from None
-                if dec is not None:
+                    error = f"schema {schema.name if schema else ''!r} cannot be parsed: {e}"
                     break
-            self._decoders[channel.id] = dec
-        return dec
+                if dec is not None:
+                    return dec
+        error = error or f"cannot decode: {why}"
+
+        def refuse(data: bytes) -> Any:
+            raise SourceError(error, file=str(self.path), topic=channel.topic)
+        return refuse
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
-                 end_ns: int | None = None, decode: bool = True
-                 ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any] | None]]:
+                 end_ns: int | None = None, check_types: bool = True
+                 ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any]]]:
         """(topic, msgtype, log_time_ns, payload, decode) in log-time order, each topic read once.
 
-        A topic whose message type changes raises SourceError at the first message of the
-        second type.
+        With `check_types`, a topic whose message type changes raises SourceError at the
+        first message of the second type.
         """
         topics = None if topics is None else list(topics)
         types: dict[str, str] = {}
@@ -152,10 +160,10 @@ class McapRecording:
                 log_ns = message.log_time
                 msgtype = schema.name if schema else ""
                 first = types.setdefault(channel.topic, msgtype)
-                if first != msgtype:
+                if first != msgtype and check_types:
                     raise SourceError(f"message type changes from {first} to {msgtype}",
                                       file=str(self.path), topic=channel.topic, time_ns=log_ns)
-                yield channel.topic, msgtype, log_ns, message.data, self.decoder(channel) if decode else None
+                yield channel.topic, msgtype, log_ns, message.data, self.decoder(channel)
         except CONTAINER_ERRORS as e:
             raise SourceError(f"corrupt MCAP data after this time: {e}", file=str(self.path),
                               time_ns=log_ns) from None

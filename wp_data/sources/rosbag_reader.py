@@ -96,8 +96,8 @@ class RosbagRecording:
         return self._reader.deserialize(raw, msgtype)
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
-                 end_ns: int | None = None, decode: bool = True
-                 ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any] | None]]:
+                 end_ns: int | None = None, check_types: bool = True
+                 ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any]]]:
         """(topic, msgtype, log_time_ns, payload, decode) in log-time order (see McapRecording)."""
         wanted = None if topics is None else set(topics)
         conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
@@ -109,10 +109,10 @@ class RosbagRecording:
         try:
             for conn, log_ns, raw in self._reader.messages(conns, start=start_ns, stop=end_ns):
                 first = types.setdefault(conn.topic, conn.msgtype)
-                if first != conn.msgtype:
+                if first != conn.msgtype and check_types:
                     raise SourceError(f"message type changes from {first} to {conn.msgtype}",
                                       file=str(self.path), topic=conn.topic, time_ns=log_ns)
-                yield conn.topic, conn.msgtype, log_ns, raw, decoders[conn.msgtype] if decode else None
+                yield conn.topic, conn.msgtype, log_ns, raw, decoders[conn.msgtype]
         except BAG_ERRORS as e:
             raise SourceError(f"corrupt bag data after this time: {e}", file=str(self.path),
                               time_ns=log_ns) from None

@@ -237,8 +237,10 @@ def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, 
     (out / "normalization.json").write_text(ds.manifest.normalization.model_dump_json(indent=1))
 
 
-def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True) -> dict:
-    """Train the policy; returns the last logged metrics plus the held-out evaluation."""
+def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None) -> dict:
+    """Train the policy; returns the last logged metrics plus the held-out evaluation.
+    `stop_after` ends the process early at that step (checkpointed), as an interruption would."""
     t, out = recipe.train, Path(out)
     dist = Dist.from_env()
     if dist.device.type == "cpu" and t.threads:
@@ -254,7 +256,7 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
     decay = [p for p in model.parameters() if p.ndim >= 2]
     no_decay = [p for p in model.parameters() if p.ndim < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": t.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=t.lr, betas=t.betas)
+                             {"params": no_decay, "weight_decay": 0.0}], lr=t.lr, betas=t.betas, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, recipe))
     if dist.main:
         prepare_run(out, recipe, cfg, ds, resume)
@@ -280,7 +282,8 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
                file=sys.stderr)
     last, wait_s, busy_s, tick = {}, 0.0, 0.0, time.perf_counter()
     it = iter(loader)
-    for step in range(start, t.steps):
+    stop = min(t.steps, stop_after or t.steps)
+    for step in range(start, stop):
         batch = to_device(next(it), dist.device)
         now = time.perf_counter()
         wait_s += now - tick
@@ -314,12 +317,12 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
         if t.eval_every and done % t.eval_every == 0 and dist.main and len(val_rows):
             logs.write({"step": done, **heldout_mse(ema or model, ds, val_rows, mean_chunk(ds, train_rows),
                                                      dist.device, seed=t.seed)})
-        if dist.main and (done % t.ckpt_every == 0 or done == t.steps):
+        if dist.main and (done % t.ckpt_every == 0 or done == stop):
             save_checkpoint(out, done, model, ema, opt, sched, counters)
     bar.close()
     dist.barrier()
     result = dict(last)
-    if dist.main and len(val_rows):
+    if dist.main and len(val_rows) and stop == t.steps:
         result.update(heldout_mse(ema or model, ds, val_rows, mean_chunk(ds, train_rows), dist.device, seed=t.seed))
         (out / "eval.json").write_text(json.dumps(result, indent=1))
     logs.close()

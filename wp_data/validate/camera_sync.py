@@ -252,3 +252,32 @@ def sample_age(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
                 t_start_s=round(a / ep.fps, 6), t_end_s=round(b / ep.fps, 6),
                 value=round(float(age[a:b + 1].max()), 3), threshold=tol))
     return capped(out)
+
+
+def check_timestamps(timestamps_s: np.ndarray, fps: float, cfg: Config,
+                     episode: str) -> list[Finding]:
+    """The timing checks on a dataset's per-frame `timestamp` column (seconds)."""
+    if len(timestamps_s) < 2:
+        return []
+    ns = np.round(np.asarray(timestamps_s, dtype=np.float64) * 1e9).astype(np.int64)
+    s = RawStream(name="timestamp", kind="vector", timestamps=ns, values=None)
+    t0 = int(ns[0])
+    found: list[Finding] = []
+    for check, fn in [(NON_MONOTONIC, non_monotonic), (FRAME_DROP, frame_drop)]:
+        if cfg.enabled(check):
+            found += capped(fn(s, cfg, t0, episode, _NO_EVIDENCE))
+    period = _period_ns(s)
+    p = cfg.params(FPS_MISMATCH)
+    if cfg.enabled(FPS_MISMATCH) and period and abs(1e9 / period - fps) > p["rel_tol"] * fps:
+        found.append(cfg.finding(FPS_MISMATCH, f"timestamps step at {1e9 / period:.2f} Hz vs "
+                                 f"info.json fps {fps:g}", episode=episode, stream="timestamp",
+                                 value=round(1e9 / period, 3), threshold=fps))
+    return found
+
+
+class _NoEvidence(Evidence):
+    def add_gaps(self, *a, **k) -> None:     # a dataset's timeline is its frame grid: not plotted
+        pass
+
+
+_NO_EVIDENCE = _NoEvidence()

@@ -38,7 +38,8 @@ def _axes(cfg: Config, check: str, ep: AlignedEpisode):
     if act is None or state is None or act.ndim != 2 or state.ndim != 2 or not len(act):
         return None
     try:
-        cmd, s = act[:, p["action_dim"]].astype(float), state[:, p["state_dim"]].astype(float)
+        cmd = np.nan_to_num(act[:, p["action_dim"]].astype(float))   # NaNs: ACTION_NAN says so
+        s = np.nan_to_num(state[:, p["state_dim"]].astype(float))
     except IndexError:
         return None
     opened, closed = p["open"], p["closed"]

@@ -38,7 +38,8 @@ def check_images(ep: AlignedEpisode, cfg: Config, episode: str,
         frames = ep.features[key]
         if not len(frames):
             continue
-        small = frames[:, ::2, ::2].astype(np.float32)     # sparse grid: enough for these stats
+        step = max(1, frames.shape[1] // 64)              # a ~64 px grid is enough for these stats
+        small = frames[:, ::step, ::step].astype(np.float32)
         if cfg.enabled(DEGENERATE):
             found += capped(degenerate(small, frames, ep, cfg, episode, key, evidence))
         if cfg.enabled(FROZEN_CAMERA):
@@ -173,6 +174,9 @@ def stats_mismatch(running: dict[str, RunningStats], stats: dict | None,
                 out.append(cfg.finding(STATS, f"stats.json {name} has shape "
                                        f"{None if want is None else want.shape}, data has {have.shape}",
                                        stream=key))
+                continue
+            if not np.isfinite(want).all():
+                out.append(cfg.finding(STATS, f"stats.json {name} holds NaN/inf", stream=key))
                 continue
             err = np.abs(want - have) / scale
             d = int(err.argmax())

@@ -1,0 +1,220 @@
+"""`wp-data inspect SRC`: what a recording holds, the first thing to run on a new rig.
+
+Prints every topic with its type, encoding, message count, rate, time span and
+header-minus-log offset (from the first messages of each topic), and can write a starter
+recording profile: image topics as cameras, JointState topics as state (a topic named
+like a gripper as the gripper), actions from state deltas unless a command topic is
+chosen, the task from a String topic, a marker split when an episode-event topic says
+start/stop.
+"""
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wp_data.errors import UserError
+from wp_data.model import SourceError
+from wp_data.profile import Profile
+from wp_data.sources import messages as m
+from wp_data.sources.recording import open_recording
+
+HEADER_SAMPLE = 200      # messages per topic decoded for header offsets and first values
+GRIPPER_WORDS = re.compile(r"gripper|finger|hand", re.I)
+EVENT_WORDS = re.compile(r"episode|event|marker", re.I)
+GENERIC_PARTS = {"image_raw", "compressed", "image", "image_rect", "image_color", "color", "rgb", "raw", "camera"}
+
+
+def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, progress: bool = True) -> dict:
+    """Topics with counts, log-time spans, rates and header-minus-log offsets (ms)."""
+    from tqdm import tqdm
+    path = Path(path)
+    with open_recording(path) as rec:
+        infos = {t.topic: t for t in rec.topics()}
+        samples: dict[str, list[Any]] = {t: [] for t in infos}
+        offsets: dict[str, list[float]] = {t: [] for t in infos}
+        notes: dict[str, str] = {}
+        bar = tqdm(desc="inspect", unit="msg", disable=not progress, file=sys.stderr, mininterval=0.5)
+        n = 0
+        for topic, msgtype, log_ns, data, decode in rec.messages(check_types=False):
+            t = infos[topic]
+            t.count += 1
+            t.first_ns = log_ns if t.first_ns is None else min(t.first_ns, log_ns)
+            t.last_ns = log_ns if t.last_ns is None else max(t.last_ns, log_ns)
+            if not t.unsupported and len(samples[topic]) < header_sample and topic not in notes:
+                try:
+                    msg = decode(data)
+                except Exception as e:  # a payload that does not decode is a finding, not a crash
+                    notes[topic] = f"cannot decode: {e}"
+                    continue
+                samples[topic].append(msg)
+                if m.has_header(msg):
+                    offsets[topic].append((m.header_stamp_ns(msg) - log_ns) / 1e6)
+            n += 1
+            if n % 2000 == 0:
+                bar.update(2000)
+        bar.close()
+    return _report(path, infos, samples, offsets, notes)
+
+
+def _report(path: Path, infos: dict[str, m.TopicInfo], samples, offsets, notes) -> dict:
+    topics = []
+    for name, t in infos.items():
+        span = (t.last_ns - t.first_ns) / 1e9 if t.count > 1 else 0.0
+        entry = {
+            "topic": name, "type": t.msgtype, "message_encoding": t.message_encoding,
+            "schema_encoding": t.schema_encoding, "kind": m.kind_of(t.msgtype), "count": t.count,
+            "first_ns": t.first_ns, "last_ns": t.last_ns,
+            "rate_hz": (t.count - 1) / span if span > 0 else None,
+            "header_minus_log_ms": None, "note": t.unsupported or notes.get(name),
+        }
+        if offs := offsets[name]:
+            d = np.asarray(offs)
+            entry["header_minus_log_ms"] = {"median": float(np.median(d)), "p95": float(np.percentile(d, 95)),
+                                            "max": float(d.max()), "min": float(d.min())}
+        entry.update(_first_values(t, samples[name]))
+        topics.append(entry)
+    firsts = [t.first_ns for t in infos.values() if t.first_ns is not None]
+    lasts = [t.last_ns for t in infos.values() if t.last_ns is not None]
+    return {"file": str(path), "topics": topics, "messages": sum(t.count for t in infos.values()),
+            "start_ns": min(firsts) if firsts else None, "end_ns": max(lasts) if lasts else None,
+            "duration_s": (max(lasts) - min(firsts)) / 1e9 if firsts else 0.0}
+
+
+def _first_values(t: m.TopicInfo, msgs: list[Any]) -> dict:
+    """What a starter profile needs from the first messages: image size, joint names, texts."""
+    if not msgs:
+        return {}
+    kind, ctype = m.kind_of(t.msgtype), m.canonical_type(t.msgtype)
+    try:
+        if kind == "image":
+            img = m.decode_image(m.image_payload(msgs[0], t.msgtype, t.topic))
+            return {"image": {"height": img.shape[0], "width": img.shape[1],
+                              "encoding": m.image_payload(msgs[0], t.msgtype, t.topic).encoding}}
+        if ctype == "sensor_msgs/JointState":
+            pos = np.array([m.vector_from(x, t.msgtype, "position")[:1] for x in msgs if len(x.position)])
+            return {"joint_names": list(msgs[0].name),
+                    "first_range": [float(pos.min()), float(pos.max())] if len(pos) else None}
+        if kind == "text":
+            return {"texts": sorted({m.text_from(x) for x in msgs})[:10]}
+    except (SourceError, ValueError, AttributeError, KeyError) as e:
+        return {"note": str(e)}
+    return {}
+
+
+def _camera_name(topic: str, taken: set[str]) -> str:
+    parts = [p for p in topic.strip("/").split("/") if p and p.lower() not in GENERIC_PARTS]
+    name = re.sub(r"\W", "_", parts[0] if parts else "camera")
+    base, k = name, 1
+    while name in taken:
+        k += 1
+        name = f"{base}{k}"
+    taken.add(name)
+    return name
+
+
+def starter_profile(report: dict, action_topic: str | None = None, gripper_topic: str | None = None) -> dict:
+    """A profile dict a user edits: see the module docstring for what goes where."""
+    by_topic = {t["topic"]: t for t in report["topics"]}
+    clock = lambda t: "header" if t["header_minus_log_ms"] is not None else "log"  # noqa: E731
+    usable = [t for t in report["topics"] if not t["note"] and t["count"]]
+    taken: set[str] = set()
+    cameras = [{"name": _camera_name(t["topic"], taken), "topic": t["topic"], "clock": clock(t)}
+               for t in usable if t["kind"] == "image"]
+    joints = [t for t in usable if m.canonical_type(t["type"]) == "sensor_msgs/JointState"]
+    grippers = [t for t in joints if GRIPPER_WORDS.search(t["topic"])]
+    profile: dict[str, Any] = {"format": "auto"}
+    if cameras:
+        rate = by_topic[cameras[0]["topic"]]["rate_hz"]
+        profile["fps"] = max(1, round(rate)) if rate else 20
+    state = [{"topic": t["topic"], "field": "position", "names": t.get("joint_names") or None, "clock": clock(t)}
+             for t in joints if t not in grippers]
+    texts = [t for t in usable if t["kind"] == "text"]
+    events = [t for t in texts if EVENT_WORDS.search(t["topic"]) and {"start", "stop"} <= set(t.get("texts", []))]
+    if events:
+        profile["episodes"] = {"split": "marker", "topic": events[0]["topic"]}
+    tasks = [t for t in texts if t not in events]
+    if tasks:
+        profile["task"] = {"topic": tasks[0]["topic"]}
+    profile["cameras"] = cameras
+    profile["state"] = state
+    if grippers:
+        g = grippers[0]
+        profile["gripper"] = {"topic": g["topic"], "field": "position", "index": 0, "open": 0.04,
+                              "closed": 0.0, "normalize": "unit", "clock": clock(g)}
+    profile["action"] = _action_section(by_topic, action_topic, gripper_topic)
+    profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "policy": "nearest",
+                        "tolerance_ms": 50.0}
+    Profile.model_validate(profile)   # what we write must load
+    return profile
+
+
+def _action_section(by_topic: dict, action_topic: str | None, gripper_topic: str | None) -> dict:
+    if not action_topic:
+        return {"from": "state_delta"}
+    t = by_topic.get(action_topic)
+    if t is None:
+        raise UserError(f"--action-topic {action_topic}: not a topic of the recording")
+    kinds = {"geometry_msgs/TwistStamped": "twist", "geometry_msgs/Twist": "twist", "sensor_msgs/Joy": "joy",
+             "geometry_msgs/PoseStamped": "pose"}
+    action = {"from": "command", "topic": action_topic, "type": kinds.get(m.canonical_type(t["type"]), "array"),
+              "clock": "header" if t["header_minus_log_ms"] is not None else "log"}
+    if gripper_topic:
+        if gripper_topic not in by_topic:
+            raise UserError(f"--gripper-topic {gripper_topic}: not a topic of the recording")
+        action["gripper_topic"] = gripper_topic
+    return action
+
+
+def _fmt_time(ns: int | None) -> str:
+    return "-" if ns is None else f"{ns / 1e9:.3f}"
+
+
+def print_report(report: dict, out=sys.stdout) -> None:
+    print(f"{report['file']}: {len(report['topics'])} topics, {report['messages']} messages, "
+          f"{report['duration_s']:.3f} s ({_fmt_time(report['start_ns'])} .. {_fmt_time(report['end_ns'])})",
+          file=out)
+    rows = [("topic", "type", "count", "rate Hz", "first s", "last s", "hdr-log ms (median/p95)")]
+    for t in report["topics"]:
+        d = t["header_minus_log_ms"]
+        rows.append((t["topic"], t["type"] or f"(no schema, {t['message_encoding']})", str(t["count"]),
+                     f"{t['rate_hz']:.2f}" if t["rate_hz"] else "-", _fmt_time(t["first_ns"]),
+                     _fmt_time(t["last_ns"]), f"{d['median']:+.2f} / {d['p95']:+.2f}" if d else "-"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip(), file=out)
+    for t in report["topics"]:
+        if t["note"]:
+            print(f"note: {t['topic']}: {t['note']}", file=out)
+
+
+def _cmd_inspect(args) -> int:
+    import yaml
+    report = inspect_recording(args.src, progress=not args.json)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print_report(report)
+    if args.write_profile:
+        profile = starter_profile(report, args.action_topic, args.gripper_topic)
+        out = Path(args.write_profile)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(f"# starter recording profile written by wp-data inspect {report['file']}\n"
+                       f"# check gripper open/closed, joint names, clocks and the action section\n"
+                       + yaml.safe_dump(profile, sort_keys=False))
+        tmp.replace(out)
+        print(f"wrote starter profile {out}", file=sys.stderr)
+    return 0
+
+
+def register(cli) -> None:
+    p = cli.add("inspect", _cmd_inspect, "show a recording's topics, types, rates, time span and clock offsets")
+    p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")
+    p.add_argument("--write-profile", metavar="FILE", help="also write a starter recording profile (YAML)")
+    p.add_argument("--action-topic", help="take actions from this command topic (default: state deltas)")
+    p.add_argument("--gripper-topic", help="with --action-topic: the gripper command topic")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")

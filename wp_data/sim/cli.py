@@ -1,0 +1,118 @@
+"""`wp-data sim record`, `wp-data eval`, `wp-data serve policy`: thin shells over wp_data.sim."""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from pathlib import Path
+
+from wp_data.errors import UserError
+
+
+def _quiet_robosuite() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+
+
+def _split(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _lags(text: str | None) -> dict[str, float]:
+    """'35' (every camera) or 'agentview=35,wrist=5' -> {camera: ms}."""
+    from wp_data.sim.tasks import CAMERAS
+    if not text:
+        return {}
+    try:
+        if "=" not in text:
+            return {c: float(text) for c in CAMERAS}
+        out = {k.strip(): float(v) for k, v in (p.split("=", 1) for p in _split(text))}
+    except ValueError:
+        raise UserError(f"--camera-lag-ms: expected 35 or agentview=35,wrist=5, got {text!r}") from None
+    if unknown := set(out) - set(CAMERAS):
+        raise UserError(f"--camera-lag-ms: unknown camera {sorted(unknown)}; known: {', '.join(CAMERAS)}")
+    return out
+
+
+def _record(args: argparse.Namespace) -> int:
+    _quiet_robosuite()
+    from wp_data.sim.recorder import Knobs, record
+    knobs = Knobs(camera_jitter_ms=args.camera_jitter_ms, camera_lag_ms=_lags(args.camera_lag_ms),
+                  drop_rate=args.drop_rate, clock_offset_ms=args.clock_offset_ms,
+                  invert_gripper=args.invert_gripper)
+    truth = record(args.task, args.episodes, Path(args.out), args.format, seed=args.seed,
+                   workers=args.workers, image_size=args.image_size, knobs=knobs,
+                   keep_failed=args.keep_failed)
+    kept = len(truth["episodes"])
+    print(f"recorded {kept} {args.task} episode(s) as {args.format} in {args.out} "
+          f"({len(truth['discarded'])} failed attempt(s) discarded); truth in {args.out}/truth.json")
+    return 0 if kept == args.episodes else 1
+
+
+def _eval(args: argparse.Namespace) -> int:
+    _quiet_robosuite()
+    from wp_data.sim.evaluate import EvalConfig, EvalRun
+    from wp_data.sim.perturb import AXES, parse_levels
+    axes = _split(args.axes)
+    if unknown := [a for a in axes if a not in AXES and a != "none"]:
+        raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
+    if args.episodes < 1 or args.workers < 1:
+        raise UserError("--episodes and --workers must be at least 1")
+    cfg = EvalConfig(policy=args.policy, wam=args.wam, image_size=args.image_size, replan=args.replan,
+                     render_all=args.render_all, horizon=args.horizon, seed=args.seed)
+    run = EvalRun(cfg, _split(args.tasks), axes, parse_levels(args.levels), args.episodes,
+                  Path(args.out), args.workers, args.video)
+    result = run.run()
+    t = result["total"]
+    print(Path(args.out, "results.md").read_text())
+    print(f"total {t['successes']}/{t['trials']} = {t['rate']:.2f}; "
+          f"{result['env_steps_per_s']} env steps/s with {args.workers} worker(s); results in {args.out}")
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from wp_data.sim.policy_server import serve_policy
+    serve_policy(args.checkpoint, host=args.host, port=args.port, wam=args.wam)
+    return 0
+
+
+def register(cli) -> None:
+    p = cli.add("record", _record, "record scripted sim demos like a teleop rig (MCAP, ROS bags, LeRobot)",
+                group="sim")
+    p.add_argument("--task", default="lift", help="lift, stack, pickplacecan, door")
+    p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep")
+    p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json)")
+    p.add_argument("--format", default="mcap", choices=["mcap", "rosbag1", "rosbag2", "lerobot"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--camera-jitter-ms", type=float, default=0.0, help="std of camera stamp jitter")
+    p.add_argument("--camera-lag-ms", default=None, help="constant lag: 35, or agentview=35,wrist=5")
+    p.add_argument("--drop-rate", type=float, default=0.0, help="probability a camera frame is dropped")
+    p.add_argument("--clock-offset-ms", type=float, default=0.0, help="camera header clock minus log clock")
+    p.add_argument("--invert-gripper", action="store_true", help="publish the gripper command inverted")
+    p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert failed")
+
+    p = cli.add("eval", _eval, "closed-loop evaluation in MuJoCo with LIBERO-Plus-like perturbations")
+    p.add_argument("--policy", required=True, help="run folder, ws://host:port, expert, zero or random")
+    p.add_argument("--tasks", default="lift")
+    p.add_argument("--axes", default="none", help="none,camera,robot,language,light,background,noise,layout")
+    p.add_argument("--levels", default="1-5", help="e.g. 1-5 or 1,3,5 (axis none always runs level 0)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per (task, axis, level)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--video", type=int, default=0, metavar="K", help="save K rollout videos")
+    p.add_argument("--replan", type=int, default=None, metavar="N",
+                   help="execute N actions of each chunk before re-querying (default: the whole chunk)")
+    p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--horizon", type=int, default=None, help="override the tasks' horizons")
+    p.add_argument("--render-all", action="store_true", help="render both cameras for every policy")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = cli.add("policy", _serve, "serve a trained policy over websocket+msgpack (Cosmos/World Pilot protocol)",
+                group="serve")
+    p.add_argument("checkpoint", help="a training run folder (or zero / random for protocol tests)")
+    p.add_argument("--port", type=int, default=8001)
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
+    p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")

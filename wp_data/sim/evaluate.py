@@ -1,0 +1,301 @@
+"""Closed-loop evaluation in MuJoCo: tasks x perturbation axes x levels x episodes.
+
+The loop per trial: reset (seeded, perturbed) -> observation -> policy -> action chunk ->
+execute n steps (n = --replan, default the whole chunk) -> query again, until the task's
+own success check fires or the horizon ends. Trials run in worker processes, each with its
+own environments and its own policy (a ws:// policy gets one connection per worker).
+Episode seeds are shared across axes and levels, so every cell starts from the same
+initial states (paired, as LIBERO-Plus does).
+
+Outputs in OUT: results.json (per task, axis and level: successes, trials, rate and its
+95% Wilson interval; per axis; total weighted by trials), results.md (the table),
+results.png (rate against level per axis), videos/*.mp4 (K rollouts), trials.jsonl.
+"""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from wp_data.sim.perturb import Perturbation
+
+RESULTS_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Trial:
+    task: str
+    axis: str
+    level: int
+    episode: int
+    seed: int
+    video: bool = False
+
+
+@dataclass
+class EvalConfig:
+    policy: str
+    wam: str | None = None
+    image_size: int = 64
+    replan: int | None = None        # steps executed per chunk; None = the whole chunk
+    render_all: bool = False         # render both cameras even if the policy needs none
+    horizon: int | None = None       # override every task's horizon (short smoke runs)
+    seed: int = 0
+
+
+def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: int,
+                seed: int = 0, videos: int = 0) -> list[Trial]:
+    """Every (task, axis, level, episode); axis `none` runs once at level 0."""
+    from wp_data.sim.tasks import task_spec
+    trials = []
+    for ti, task in enumerate(task_spec(t).name for t in tasks):
+        for axis in axes:
+            for level in ([0] if axis == "none" else levels):
+                trials += [Trial(task, axis, level, e, seed + 1000 * ti + e) for e in range(episodes)]
+    if videos:
+        picks = set(np.linspace(0, len(trials) - 1, min(videos, len(trials))).round().astype(int).tolist())
+        trials = [Trial(**{**asdict(t), "video": i in picks}) for i, t in enumerate(trials)]
+    return trials
+
+
+class Runner:
+    """Holds one process's policy and environments (built lazily, reused across trials)."""
+
+    def __init__(self, cfg: EvalConfig):
+        from wp_data.sim.policies import ALL_CAMERAS, make_policy
+        self.cfg = cfg
+        self.policy = make_policy(cfg.policy, cfg.wam, seed=cfg.seed)
+        needed = set(getattr(self.policy, "cameras", ALL_CAMERAS))
+        self.cameras = ALL_CAMERAS if cfg.render_all else tuple(c for c in ALL_CAMERAS if c in needed)
+        self.envs: dict = {}
+
+    def env(self, task: str, distractors: int, cameras: tuple[str, ...]):
+        from wp_data.sim.tasks import SimTask
+        key = (task, distractors, cameras)
+        if key not in self.envs:
+            self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
+        return self.envs[key]
+
+    def run(self, trial: Trial) -> dict:
+        start = time.perf_counter()
+        pert = Perturbation(trial.axis, trial.level, trial.seed)
+        cameras = ("agentview", "wrist") if trial.video else self.cameras
+        env = self.env(trial.task, pert.distractors, cameras)
+        obs = env.reset(trial.seed, pert)
+        if hasattr(self.policy, "bind"):
+            self.policy.bind(env, trial.seed)
+        self.policy.reset()
+        horizon = self.cfg.horizon or env.spec.horizon
+        frames = [_frame(obs)] if trial.video else None
+        steps = queries = 0
+        success = False
+        while steps < horizon and not success:
+            chunk = np.asarray(self.policy.act(obs), np.float64).reshape(-1, 7)
+            queries += 1
+            for action in chunk[: self.cfg.replan or len(chunk)]:
+                obs = env.step(action)
+                steps += 1
+                if frames is not None:
+                    frames.append(_frame(obs))
+                success = env.success()
+                if success or steps >= horizon:
+                    break
+        return {**asdict(trial), "success": bool(success), "steps": steps, "queries": queries,
+                "instruction": obs["instruction"], "seconds": time.perf_counter() - start,
+                "frames": np.stack(frames) if frames is not None else None}
+
+
+def _frame(obs: dict) -> np.ndarray:
+    return np.concatenate([obs["agentview"], obs["wrist"]], axis=1)
+
+
+_RUNNER: Runner | None = None
+
+
+def _worker_init(cfg: EvalConfig) -> None:
+    global _RUNNER
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import logging
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    _RUNNER = Runner(cfg)
+
+
+def _worker_run(trial: Trial) -> dict:
+    return _RUNNER.run(trial)
+
+
+def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress: bool = True) -> tuple[list[dict], float]:
+    """Run every trial (in `workers` processes); returns (records in trial order, wall seconds)."""
+    from tqdm import tqdm
+    bar = tqdm(total=len(trials), desc="eval", unit="ep", file=sys.stderr, disable=not progress)
+    start = time.perf_counter()
+    records, ok = [], 0
+    try:
+        if workers <= 1:
+            _worker_init(cfg)
+            results = map(_worker_run, trials)
+            pool = None
+        else:
+            pool = multiprocessing.get_context("spawn").Pool(workers, _worker_init, (cfg,))
+            results = pool.imap(_worker_run, trials)
+        for rec in results:
+            records.append(rec)
+            ok += rec["success"]
+            bar.update(1)
+            bar.set_postfix(success=f"{ok}/{len(records)}")
+        if pool is not None:
+            pool.close()
+            pool.join()
+    except BaseException:
+        if workers > 1 and pool is not None:
+            pool.terminate()
+        raise
+    finally:
+        bar.close()
+    return records, time.perf_counter() - start
+
+
+def wilson(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval for a success rate."""
+    if trials == 0:
+        return 0.0, 0.0
+    p, n = successes / trials, trials
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _cell(successes: int, trials: int) -> dict:
+    lo, hi = wilson(successes, trials)
+    return {"successes": successes, "trials": trials, "rate": successes / trials if trials else 0.0,
+            "ci95": [round(lo, 4), round(hi, 4)]}
+
+
+def summarize(records: list[dict]) -> dict:
+    """Per (task, axis, level) cells, per axis and per task totals, and the trial-weighted total."""
+    def group(key) -> dict:
+        out: dict = {}
+        for r in records:
+            k = key(r)
+            s, n = out.get(k, (0, 0))
+            out[k] = (s + r["success"], n + 1)
+        return out
+
+    cells = [{"task": t, "axis": a, "level": lv, **_cell(s, n)}
+             for (t, a, lv), (s, n) in group(lambda r: (r["task"], r["axis"], r["level"])).items()]
+    return {
+        "cells": cells,
+        "by_axis": {a: _cell(s, n) for a, (s, n) in group(lambda r: r["axis"]).items()},
+        "by_task": {t: _cell(s, n) for t, (s, n) in group(lambda r: r["task"]).items()},
+        "total": _cell(sum(r["success"] for r in records), len(records)),
+    }
+
+
+def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float, workers: int) -> dict:
+    """results.json (last), results.md, results.png, trials.jsonl and the videos."""
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(records)
+    steps = sum(r["steps"] for r in records)
+    videos = [_write_video(out / "videos", r) for r in records if r.get("frames") is not None]
+    _atomic_text(out / "trials.jsonl", "".join(
+        json.dumps({k: v for k, v in r.items() if k != "frames"}) + "\n" for r in records))
+    _atomic_text(out / "results.md", results_table(summary))
+    plot_results(summary, out / "results.png")
+    result = {"version": RESULTS_VERSION, "policy": cfg.policy, "config": asdict(cfg), "workers": workers,
+              "env_steps": steps, "wall_s": round(wall_s, 3), "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
+              **summary, "videos": [str(v.relative_to(out)) for v in videos]}
+    _atomic_text(out / "results.json", json.dumps(result, indent=2))
+    return result
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def results_table(summary: dict) -> str:
+    lines = ["| task | axis | level | successes / trials | rate | 95% CI |", "|---|---|---|---|---|---|"]
+    for c in sorted(summary["cells"], key=lambda c: (c["task"], c["axis"] != "none", c["axis"], c["level"])):
+        lo, hi = c["ci95"]
+        lines.append(f"| {c['task']} | {c['axis']} | {c['level']} | {c['successes']} / {c['trials']} | "
+                     f"{c['rate']:.2f} | {lo:.2f}-{hi:.2f} |")
+    lines += ["", "| axis | successes / trials | rate | 95% CI |", "|---|---|---|---|"]
+    for axis, c in summary["by_axis"].items():
+        lines.append(f"| {axis} | {c['successes']} / {c['trials']} | {c['rate']:.2f} | {c['ci95'][0]:.2f}-{c['ci95'][1]:.2f} |")
+    t = summary["total"]
+    lines.append(f"| **total** | {t['successes']} / {t['trials']} | {t['rate']:.2f} | {t['ci95'][0]:.2f}-{t['ci95'][1]:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_results(summary: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    axes = sorted({c["axis"] for c in summary["cells"]} - {"none"}) or ["none"]
+    fig, panels = plt.subplots(1, len(axes), figsize=(2.6 * len(axes), 2.6), squeeze=False, sharey=True)
+    for ax, name in zip(panels[0], axes):
+        for task in sorted({c["task"] for c in summary["cells"]}):
+            cells = sorted((c for c in summary["cells"] if c["task"] == task and c["axis"] in (name, "none")),
+                           key=lambda c: c["level"])
+            if cells:
+                lv = [c["level"] for c in cells]
+                rate = np.array([c["rate"] for c in cells])
+                err = np.array([[c["rate"] - c["ci95"][0], c["ci95"][1] - c["rate"]] for c in cells]).T
+                ax.errorbar(lv, rate, yerr=err, marker="o", capsize=2, label=task)
+        ax.set_title(name)
+        ax.set_xlabel("level")
+        ax.set_ylim(-0.05, 1.05)
+    panels[0][0].set_ylabel("success rate")
+    panels[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _write_video(folder: Path, rec: dict) -> Path:
+    import av
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{rec['task']}_{rec['axis']}_L{rec['level']}_ep{rec['episode']}_{'ok' if rec['success'] else 'fail'}.mp4"
+    tmp = path.with_name(path.stem + ".tmp.mp4")
+    frames = rec["frames"]
+    with av.open(str(tmp), "w") as container:
+        stream = container.add_stream("libx264", rate=20)
+        stream.height, stream.width = frames.shape[1], frames.shape[2]
+        stream.pix_fmt = "yuv420p"
+        for f in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    os.replace(tmp, path)
+    return path
+
+
+@dataclass
+class EvalRun:
+    """Everything `wp-data eval` needs; `run()` evaluates and writes OUT."""
+    cfg: EvalConfig
+    tasks: list[str]
+    axes: list[str]
+    levels: list[int]
+    episodes: int
+    out: Path
+    workers: int = 1
+    videos: int = 0
+    result: dict = field(default_factory=dict)
+
+    def run(self) -> dict:
+        trials = plan_trials(self.tasks, self.axes, self.levels, self.episodes, self.cfg.seed, self.videos)
+        records, wall = run_trials(self.cfg, trials, self.workers)
+        self.result = write_results(self.out, self.cfg, records, wall, self.workers)
+        return self.result

@@ -1,0 +1,122 @@
+"""What the evaluator can run: a policy is `reset()` + `act(obs) -> [n, 7]` action chunk.
+
+SPEC strings: a trained run folder (wp_data.train.runtime.load_policy), `ws://host:port`
+(a policy server speaking the protocol of wp_data.protocol), `expert` (the scripted
+expert; it reads privileged state, so it checks the harness, not vision), `zero`, `random`.
+`cameras` says which images a policy needs rendered (rendering is most of the cost).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from wp_data.errors import UserError
+
+VIEWS = ["wrist", "agentview"]     # WAM / Cosmos order: [wrist, primary]
+ALL_CAMERAS = ("agentview", "wrist")
+
+
+class ZeroPolicy:
+    cameras: tuple[str, ...] = ()
+
+    def __init__(self, chunk: int = 8):
+        self.chunk = chunk
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: dict) -> np.ndarray:
+        return np.zeros((self.chunk, 7))
+
+
+class RandomPolicy(ZeroPolicy):
+    def __init__(self, chunk: int = 8, seed: int = 0):
+        super().__init__(chunk)
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: dict) -> np.ndarray:
+        return self.rng.uniform(-1, 1, (self.chunk, 7))
+
+
+class ExpertPolicy:
+    """The scripted expert as a policy; `bind` gives it the episode's SimTask and seed."""
+
+    cameras: tuple[str, ...] = ()
+
+    def __init__(self):
+        self.expert = None
+
+    def bind(self, task, seed: int) -> None:
+        from wp_data.sim.experts import Expert
+        self.expert = Expert(task, seed)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: dict) -> np.ndarray:
+        return self.expert.act(obs)[None]
+
+
+class WebsocketPolicy:
+    """A remote policy: sends {"examples": [{"image": [wrist, agentview], "lang", "state"}]}."""
+
+    cameras = ALL_CAMERAS
+
+    def __init__(self, url: str):
+        from wp_data.protocol import Client
+        self.client = Client(url)
+        self.metadata = self.client.metadata
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: dict) -> np.ndarray:
+        request = {"type": "infer", "examples": [{
+            "image": [np.asarray(obs[v], np.uint8) for v in VIEWS],
+            "lang": obs["instruction"], "state": np.asarray(obs["state"], np.float32)}]}
+        response = self.client.call(request)
+        if not response.get("ok", response.get("status") == "ok"):
+            raise UserError(f"policy server {self.client.url}: {response.get('error', response)}")
+        try:
+            actions = np.asarray(response["data"]["normalized_actions"], np.float64)
+        except (KeyError, TypeError):
+            raise UserError(f"policy server {self.client.url}: response has no data.normalized_actions") from None
+        if actions.ndim != 3 or actions.shape[0] != 1 or actions.shape[2] < 7:
+            raise UserError(f"policy server {self.client.url}: normalized_actions shape {actions.shape}, "
+                            f"expected (1, K, >=7)")
+        return actions[0, :, :7]
+
+
+class CheckpointPolicy:
+    """A trained run folder, loaded through the trainer's runtime."""
+
+    cameras = ALL_CAMERAS
+
+    def __init__(self, run_dir: str, wam: str | None = None):
+        try:
+            from wp_data.train.runtime import load_policy
+        except ModuleNotFoundError as e:
+            raise UserError(f"policy {run_dir}: loading trained runs needs {e.name}, which is not installed") from None
+        self.policy = load_policy(run_dir, wam=wam)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, obs: dict) -> np.ndarray:
+        return np.asarray(self.policy.act(obs), np.float64).reshape(-1, 7)
+
+
+def make_policy(spec: str, wam: str | None = None, seed: int = 0):
+    """A policy object for SPEC (see the module docstring)."""
+    if spec == "zero":
+        return ZeroPolicy()
+    if spec == "random":
+        return RandomPolicy(seed=seed)
+    if spec == "expert":
+        return ExpertPolicy()
+    if spec.startswith(("ws://", "wss://")):
+        return WebsocketPolicy(spec)
+    if Path(spec).is_dir():
+        return CheckpointPolicy(spec, wam)
+    raise UserError(f"--policy {spec!r}: not a run folder, ws:// URL, expert, zero or random")

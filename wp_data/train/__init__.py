@@ -1,0 +1,1 @@
+"""Training stage: shards (decode once), the World Pilot policy, the loop, recipes, runtime."""

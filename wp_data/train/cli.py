@@ -1,0 +1,60 @@
+"""CLI for the training stage: `wp-data shards build|verify` and `wp-data train`."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(cli) -> None:
+    p = cli.add("build", _shards_build, "decode a dataset (+ prior cache) once into training shards",
+                group="shards")
+    p.add_argument("dataset", type=Path, help="LeRobot v3.0 dataset folder")
+    p.add_argument("--cache", type=Path, help="WAM prior cache (wp-data precompute); omit for priors=none")
+    p.add_argument("--out", type=Path, required=True, help="shard folder to create")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--horizon", type=int, default=10, help="action chunk length K")
+    p.add_argument("--views", help="comma-separated camera names (default: all)")
+    p.add_argument("--rows-per-shard", type=int, default=1024)
+    p.add_argument("--norm", choices=["minmax", "meanstd", "none"], default="minmax")
+
+    p = cli.add("verify", _shards_verify, "recompute the sha256 of every shard file", group="shards")
+    p.add_argument("shards", type=Path)
+
+    p = cli.add("train", _train, "train the World Pilot policy from shards (a recipe + overrides)")
+    p.add_argument("--recipe", type=Path, required=True, help="e.g. train/tiny_cpu.yaml")
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    p.add_argument("--smoke", action="store_true", help="run the pre-flight checklist instead")
+    p.add_argument("--smoke-steps", type=int, default=200)
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. train.steps=200 model.priors=none")
+
+
+def _shards_build(args: argparse.Namespace) -> int:
+    from wp_data.train.recipe import NormSpec
+    from wp_data.train.shards import build_shards
+    m = build_shards(args.dataset, args.out, cache=args.cache, image_size=args.image_size, horizon=args.horizon,
+                     views=args.views.split(",") if args.views else None, norm=NormSpec(mode=args.norm),
+                     rows_per_shard=args.rows_per_shard)
+    print(f"{args.out}: {m.rows} rows, {len(m.shards)} shards, views {m.views}, K={m.horizon}, "
+          f"{m.image_size}px, priors {'yes' if m.latent_shape else 'no'}")
+    return 0
+
+
+def _shards_verify(args: argparse.Namespace) -> int:
+    from wp_data.train.shards import verify_shards
+    bad = verify_shards(args.shards)
+    for f in bad:
+        print(f"checksum mismatch: {f}")
+    print(f"{args.shards}: {'OK' if not bad else f'{len(bad)} bad files'}")
+    return 1 if bad else 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    if args.smoke:
+        from wp_data.train.smoke import run_smoke
+        return 0 if run_smoke(args.recipe, args.overrides, args.out, steps=args.smoke_steps) else 1
+    from wp_data.train.loop import train
+    from wp_data.train.recipe import load_recipe
+    result = train(load_recipe(args.recipe, args.overrides), args.out, resume=args.resume)
+    print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
+    return 0

@@ -1,0 +1,128 @@
+"""A trained run folder as a policy that acts on live observations.
+
+`load_policy(RUN, wam=...)` needs nothing but the run folder (policy_config.json, the shard
+manifest with the normalisation and task table, the latest checkpoint; EMA weights when
+the run kept them) and, when the policy uses WAM priors, a WAM to query online from the
+live observation: a tiny-WAM directory or a `ws://host:port` Cosmos-protocol server.
+Without a WAM the priors are dropped the way training dropped them (null tokens in
+`sample` mode, skipped in `batch` mode).
+
+    obs = {"agentview": HxWx3 uint8 (upright), "wrist": HxWx3 uint8, "state": 8 floats,
+           "instruction": "put the bowl on the plate"}
+    policy.act(obs) -> np.ndarray [K, 7] un-normalised actions
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from wp_data.errors import UserError
+from wp_data.train.loop import latest_checkpoint
+from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
+from wp_data.train.shards import ShardManifest, embed_instruction, resize_image
+
+log = logging.getLogger(__name__)
+
+# our camera names -> the WAM's view names (Cosmos order is [wrist, primary])
+WAM_VIEW = {"agentview": "primary", "wrist": "wrist"}
+
+
+class Policy:
+    """reset() at an episode start; act(obs) -> [K, A] actions in the robot's units."""
+
+    def __init__(self, model: WorldPilotPolicy, manifest: ShardManifest, wam=None, seed: int = 0):
+        self.model, self.manifest, self.wam, self.seed = model.eval(), manifest, wam, seed
+        self.cfg: PolicyConfig = model.cfg
+        self.norm = manifest.normalization
+        self.device = next(model.parameters()).device
+        self.reset()
+
+    @property
+    def metadata(self) -> dict:
+        return {"horizon": self.cfg.horizon, "action_dim": self.cfg.action_dim, "views": self.manifest.views,
+                "priors": self.cfg.spec.priors, "wam": bool(self.wam)}
+
+    def reset(self) -> None:
+        self._noise = torch.Generator().manual_seed(self.seed)
+
+    def act(self, obs: dict) -> np.ndarray:
+        batch = self._batch(obs)
+        drop = None
+        if self.cfg.spec.priors != "none":
+            if self.wam is None:
+                drop = "skip" if self.cfg.spec.dropout_mode == "batch" else torch.ones(1, dtype=torch.bool)
+            else:
+                batch.update(self._priors(obs))
+        noise = torch.randn(1, self.cfg.horizon, self.cfg.action_dim, generator=self._noise)
+        with torch.no_grad():
+            out = self.model.sample({k: v.to(self.device) for k, v in batch.items()},
+                                    drop=drop if not torch.is_tensor(drop) else drop.to(self.device),
+                                    noise=noise.to(self.device))
+        return self.norm.unactions(out[0].float().cpu().numpy())
+
+    def _batch(self, obs: dict) -> dict:
+        missing = [k for k in [*self.manifest.views, "state", "instruction"] if k not in obs]
+        if missing:
+            raise UserError(f"policy observation lacks {missing} (has {sorted(obs)})")
+        size = self.manifest.image_size
+        images = np.stack([resize_image(np.asarray(obs[v], np.uint8), size) for v in self.manifest.views])
+        state = self.norm.state(np.asarray(obs["state"], np.float32).reshape(-1))
+        if state.shape != (self.cfg.state_dim,):
+            raise UserError(f"policy observation state has {state.shape[0]} dims, trained on {self.cfg.state_dim}")
+        return {"images": torch.from_numpy(images)[None], "state": torch.from_numpy(state)[None],
+                "instruction": torch.from_numpy(embed_instruction(obs["instruction"]))[None]}
+
+    def _priors(self, obs: dict) -> dict:
+        from wp_data.wam.interface import WamBatch
+        spec = self.wam.spec
+        images = {WAM_VIEW.get(v, v): np.asarray(obs[v], np.uint8)[None] for v in self.manifest.views}
+        state = np.asarray(obs["state"], np.float32).reshape(1, -1)
+        proprio = state if spec.proprio_dim == state.shape[1] else None
+        out = self.wam.predict(WamBatch(images=images, instructions=[obs["instruction"]], proprio=proprio))
+        return {"latents": torch.from_numpy(np.asarray(out.latents, np.float32)),
+                "trajectory": torch.from_numpy(np.asarray(out.trajectory, np.float32))}
+
+
+def check_wam(manifest: ShardManifest, wam) -> None:
+    """Refuse an online WAM other than the one whose cache the policy was trained on."""
+    trained = manifest.wam or {}
+    spec = wam.spec
+    if trained.get("latent_shape") and list(spec.latent_shape) != list(trained["latent_shape"]):
+        raise UserError(f"WAM {spec.name}: latent shape {spec.latent_shape}, the policy was trained on "
+                        f"{trained['latent_shape']}")
+    if trained.get("name") and trained["name"] != spec.name:
+        raise UserError(f"WAM {spec.name!r} is not the WAM the policy was trained with ({trained['name']!r})")
+    if trained.get("weights_sha256") and spec.weights_sha256 and trained["weights_sha256"] != spec.weights_sha256:
+        raise UserError(f"WAM {spec.name}: weights {spec.weights_sha256[:12]} differ from training's "
+                        f"{trained['weights_sha256'][:12]}")
+
+
+def load_policy(run_dir: str | Path, wam=None, device: str = "cpu", ema: bool = True) -> Policy:
+    """The latest checkpoint of a run folder as a Policy; `wam` is a WAM_DIR, ws:// URL or WAM object."""
+    run = Path(run_dir)
+    try:
+        cfg = PolicyConfig.from_dict(json.loads((run / "policy_config.json").read_text()))
+        manifest = ShardManifest.model_validate_json((run / "shards_manifest.json").read_text())
+    except FileNotFoundError as e:
+        raise UserError(f"run {run}: not a training run folder (missing {Path(e.filename).name})") from None
+    ckpt = latest_checkpoint(run)
+    if ckpt is None:
+        raise UserError(f"run {run}: no checkpoint yet (checkpoints/latest.json)")
+    model = WorldPilotPolicy(cfg)
+    weights = ckpt / "ema.safetensors" if ema and (ckpt / "ema.safetensors").exists() else ckpt / "model.safetensors"
+    model.load_state_dict(load_file(weights))
+    model.to(device)
+    if cfg.spec.priors != "none" and wam is not None:
+        if isinstance(wam, (str, Path)):
+            from wp_data.wam.interface import open_wam
+            wam = open_wam(str(wam))
+        check_wam(manifest, wam)
+    elif cfg.spec.priors != "none":
+        log.warning("policy %s uses WAM priors but runs without a WAM: priors dropped (%s mode)",
+                    run, cfg.spec.dropout_mode)
+    return Policy(model, manifest, wam if cfg.spec.priors != "none" else None)

@@ -1,0 +1,142 @@
+"""report.json: the versioned, machine-readable result of a validation run.
+
+`schemas/report.schema.json` is generated from `Report` (`write_schema`); a test checks
+that the committed schema is current.
+
+Score (0-100): starts at 100; each episode with an error costs 50/N points and each
+episode with only warnings 10/N (N = episodes), so a dataset where every episode has an
+error scores 50; each dataset- or recording-wide error finding costs 10 and each warning 2.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import Counter
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from wp_data.validate.findings import CHECKS, SEVERITY_RANK, Finding, Severity
+
+FORMAT = "wp_data.validate.report/1"
+SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "report.schema.json"
+
+
+class FindingModel(BaseModel):
+    check: str
+    severity: Severity
+    message: str
+    episode: str | None = None
+    stream: str | None = None
+    t_start_s: float | None = None
+    t_end_s: float | None = None
+    frame_start: int | None = None
+    frame_end: int | None = None
+    value: float | None = None
+    threshold: float | None = None
+
+
+class CheckSummary(BaseModel):
+    id: str
+    title: str
+    scope: Literal["raw", "episode", "dataset"]
+    severity: Severity
+    status: Literal["pass", "fail", "skipped"]
+    findings: int = 0
+    episodes: list[str] = Field(default_factory=list, description="episodes with findings")
+    thresholds: dict[str, float | int | str | bool] = Field(default_factory=dict)
+
+
+class Report(BaseModel):
+    format: Literal["wp_data.validate.report/1"] = FORMAT
+    target: str
+    kind: Literal["lerobot", "recording"]
+    version: str = Field("", description="LeRobot codebase version or recording format")
+    fps: float | None = None
+    episodes: int = 0
+    frames: int = 0
+    horizon: int = 10
+    score: float = Field(description="0-100, see the report module docstring")
+    counts: dict[Severity, int]
+    checks: list[CheckSummary]
+    findings: list[FindingModel]
+    notes: list[str] = Field(default_factory=list, description="checks skipped and why")
+
+
+def score(findings: list[Finding], episodes: int) -> float:
+    worst: dict[str, int] = {}
+    wide = 0.0
+    for f in findings:
+        rank = SEVERITY_RANK[f.severity]
+        if f.episode is None:
+            wide += {2: 10.0, 1: 2.0}.get(rank, 0.0)
+        else:
+            worst[f.episode] = max(worst.get(f.episode, 0), rank)
+    per = Counter(worst.values())
+    n = max(episodes, len(worst), 1)
+    return round(max(0.0, 100.0 - (50.0 * per[2] + 10.0 * per[1]) / n - wide), 2)
+
+
+def build_report(*, target: str, kind: str, version: str, fps: float | None, episodes: int,
+                 frames: int, findings: list[Finding], cfg, ran: set[str],
+                 notes: list[str]) -> Report:
+    by_check: dict[str, list[Finding]] = {}
+    for f in findings:
+        by_check.setdefault(f.check, []).append(f)
+    checks = []
+    for spec in CHECKS.values():
+        mine = by_check.get(spec.id, [])
+        status = "fail" if any(SEVERITY_RANK[f.severity] >= 1 for f in mine) else (
+            "pass" if spec.id in ran and cfg.enabled(spec.id) else "skipped")
+        checks.append(CheckSummary(
+            id=spec.id, title=spec.title, scope=spec.scope, severity=cfg.severity(spec.id),
+            status=status, findings=len(mine),
+            episodes=sorted({f.episode for f in mine if f.episode is not None}, key=_natural),
+            thresholds={k: v for k, v in cfg.params(spec.id).items() if k != "severity"}))
+    counts = Counter(f.severity for f in findings)
+    return Report(target=target, kind=kind, version=version, fps=fps, episodes=episodes,
+                  frames=frames, horizon=cfg.horizon, score=score(findings, episodes),
+                  counts={s: counts.get(s, 0) for s in ("error", "warning", "info")},
+                  checks=checks, findings=[FindingModel(**f.to_dict()) for f in findings],
+                  notes=notes)
+
+
+def _natural(label: str):
+    return (0, int(label), "") if label.isdigit() else (1, 0, label)
+
+
+def reaches(report: Report, fail_on: str) -> bool:
+    """True when a finding is at or above `fail_on` (error or warning)."""
+    return any(SEVERITY_RANK[f.severity] >= SEVERITY_RANK[fail_on] for f in report.findings)
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(report: Report, path: str | Path) -> None:
+    write_atomic(path, report.model_dump_json(indent=2) + "\n")
+
+
+def schema_text() -> str:
+    return json.dumps(Report.model_json_schema(), indent=2, sort_keys=True) + "\n"
+
+
+def write_schema(path: Path = SCHEMA_PATH) -> Path:
+    write_atomic(path, schema_text())
+    return path
+
+
+if __name__ == "__main__":      # python -m wp_data.validate.report  (regenerates the schema)
+    print(write_schema())

@@ -1,0 +1,156 @@
+"""Run every check over a target: a LeRobot dataset folder or raw recordings.
+
+A dataset streams episode by episode (memory: one episode plus per-episode summaries);
+recordings get the raw-stream checks first, then, with a profile that maps topics, the
+aligned checks on each episode the recording source produces.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from wp_data.errors import UserError
+from wp_data.model import AlignedEpisode, SourceError
+from wp_data.profile import Profile
+from wp_data.validate import camera_sync, chunks, episodes, gripper, images
+from wp_data.validate.dataset_reader import LeRobotReader, is_lerobot_dataset
+from wp_data.validate.evidence import Evidence
+from wp_data.validate.findings import CHECKS, Config, Finding
+from wp_data.validate.report import Report, build_report
+
+# Raw-stream checks that also run on a dataset's timestamp column / decoded frames.
+_ON_DATASETS = {camera_sync.NON_MONOTONIC, camera_sync.FRAME_DROP, camera_sync.FPS_MISMATCH,
+                camera_sync.FROZEN_CAMERA}
+_NUMERIC = ("observation.state", "action")
+
+
+@dataclass
+class Validation:
+    report: Report
+    evidence: Evidence
+
+
+def validate(target: str | Path, profile: Profile | None = None, horizon: int | None = None,
+             progress: bool = True) -> Validation:
+    """Validate a LeRobot dataset or a recording; raises UserError when it cannot be read."""
+    path = Path(target)
+    if not path.exists():
+        raise UserError(f"{path}: no such file or directory")
+    if is_lerobot_dataset(path):
+        return validate_dataset(path, profile, horizon, progress)
+    return validate_recording(path, profile, horizon, progress)
+
+
+def check_episode(ep: AlignedEpisode, label: str, cfg: Config, evidence: Evidence) -> list[Finding]:
+    """Every per-episode check on one aligned episode."""
+    found = episodes.check_episode_labels(ep, cfg, label)
+    found += chunks.check_chunks(ep, cfg, label)
+    found += gripper.check_gripper(ep, cfg, label, evidence)
+    found += images.check_images(ep, cfg, label, evidence)
+    if cfg.enabled(camera_sync.SAMPLE_AGE):
+        found += camera_sync.sample_age(ep, cfg, label)
+    return found
+
+
+class _Episodes:
+    """Per-episode checks plus what the dataset-wide checks and plots keep."""
+
+    def __init__(self, cfg: Config, evidence: Evidence):
+        self.cfg, self.evidence = cfg, evidence
+        self.dataset = episodes.DatasetChecks(cfg)
+        self.running = {k: images.RunningStats() for k in _NUMERIC}
+        self.count = self.frames = 0
+
+    def add(self, ep: AlignedEpisode, label: str) -> list[Finding]:
+        self.count += 1
+        self.frames += ep.length
+        self.dataset.add(ep, label)
+        for key, rs in self.running.items():
+            if key in ep.features and ep.features[key].ndim == 2:
+                rs.add(ep.features[key])
+        self.evidence.lengths.append(ep.length)
+        if "action" in ep.features and ep.features["action"].ndim == 2:
+            self.evidence.add_actions(np.nan_to_num(ep.features["action"]))
+            self.evidence.action_names = ep.names.get("action")
+        return check_episode(ep, label, self.cfg, self.evidence)
+
+    def finish(self, stats: dict | None) -> list[Finding]:
+        found = self.dataset.finish()
+        if self.cfg.enabled(images.CONSTANT):
+            found += images.constant_dims(self.running, self.cfg)
+        if self.cfg.enabled(images.STATS):
+            found += images.stats_mismatch(self.running, stats, self.cfg)
+        return found
+
+
+def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
+    return {c.id for c in CHECKS.values() if c.scope in scopes} | set(extra)
+
+
+def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
+                     progress: bool = True) -> Validation:
+    reader = LeRobotReader(path)
+    cfg = Config.from_profile(profile or Profile(), horizon)
+    cfg.fps = cfg.fps or reader.fps
+    evidence = Evidence()
+    eps = _Episodes(cfg, evidence)
+    found: list[Finding] = []
+    bar = tqdm(reader.episodes(), total=len(reader.plans), unit="ep", desc="validate",
+               file=sys.stderr, disable=not progress)
+    for item in bar:
+        label = str(item.index)
+        found += images.video_problems(label, item.length, item.video_frames,
+                                       item.decode_errors, cfg)
+        found += camera_sync.check_timestamps(item.timestamps, reader.fps, cfg, label)
+        found += eps.add(item.episode, label)
+    found += eps.finish(reader.stats)
+    notes = ["raw-stream checks (CAMERA_SKEW, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
+             "need recordings: a LeRobot dataset keeps no per-stream stamps"]
+    if reader.stats is None:
+        notes.append("STATS_MISMATCH: the dataset has no meta/stats.json")
+    ran = _ran({"episode", "dataset"}, _ON_DATASETS) - {camera_sync.SAMPLE_AGE}
+    report = build_report(target=str(path), kind="lerobot", version=reader.version,
+                          fps=reader.fps, episodes=eps.count, frames=eps.frames, findings=found,
+                          cfg=cfg, ran=ran if eps.count else set(), notes=notes)
+    return Validation(report, evidence)
+
+
+def validate_recording(path: Path, profile: Profile | None, horizon: int | None,
+                       progress: bool = True) -> Validation:
+    try:
+        from wp_data.sources import recording
+    except ModuleNotFoundError as e:
+        raise UserError(f"{path}: not a LeRobot dataset (no meta/info.json), and the "
+                        f"recording reader is not available ({e.name})") from None
+    cfg = Config.from_profile(profile or Profile(), horizon)
+    evidence = Evidence()
+    streams = recording.read_streams(path, profile)
+    if not streams:
+        raise UserError(f"{path}: no readable streams")
+    found = camera_sync.check_streams(streams, cfg, evidence)
+    notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE}
+    eps = _Episodes(cfg, evidence)
+    if profile is not None and (profile.cameras or profile.state):
+        ids = recording.list_episodes(path, profile)
+        for eid in tqdm(ids, unit="ep", desc="validate", file=sys.stderr, disable=not progress):
+            try:
+                ep = recording.read_episode(path, eid, profile)
+            except SourceError as e:
+                found.append(cfg.finding(images.DECODE, f"cannot read episode: {e}", episode=eid))
+                continue
+            found += eps.add(ep, eid)
+        found += eps.finish(None)
+        ran |= _ran({"episode", "dataset"}) - {images.STATS}
+        notes.append("STATS_MISMATCH: recordings have no stats.json")
+    else:
+        notes.append("aligned checks (gripper, chunks, episodes, images) need a profile that "
+                     "maps topics to features; only the raw-stream checks ran")
+    fps = cfg.fps
+    report = build_report(target=str(path), kind="recording", version=path.suffix or "ros2 bag",
+                          fps=fps, episodes=eps.count, frames=eps.frames, findings=found,
+                          cfg=cfg, ran=ran, notes=notes)
+    return Validation(report, evidence)
