@@ -108,3 +108,15 @@ def write_oracle_cache(dataset: Path, out: Path, horizon: int = 16, latent_shape
                       latent_shape=list(latent_shape))
     writer.finish(np.asarray(index), wam, dataset_identity(dataset))
     return out
+
+
+def cached_demo(tmp_path_factory, name: str = "demo", episodes: int = 8, size: int = 32, length: int = 30,
+                use_videos: bool = True, cache: bool = True) -> tuple[Path, Path | None]:
+    """A dataset (+ oracle prior cache) built once per test session and shared by test modules."""
+    base = tmp_path_factory.getbasetemp() / f"train-{name}"
+    ds, pc = base / "dataset", base / "cache"
+    if not (ds / "meta" / "info.json").exists():
+        write_demo_dataset(ds, episodes=episodes, size=size, length=length, use_videos=use_videos)
+    if cache and not (pc / "manifest.json").exists():
+        write_oracle_cache(ds, pc)
+    return ds, (pc if cache else None)

@@ -1,0 +1,110 @@
+"""Training shards: a user builds them from a dataset + prior cache and trains from them."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from train_synthetic import cached_demo, write_demo_dataset, write_oracle_cache
+from wp_data.cli import main
+from wp_data.train.shards import ShardDataset, load_manifest, verify_shards
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    return cached_demo(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def shards(demo, tmp_path_factory):
+    ds, cache = demo
+    out = tmp_path_factory.mktemp("shards") / "s"
+    rc = main(["shards", "build", str(ds), "--cache", str(cache), "--out", str(out),
+               "--image-size", "32", "--horizon", "8", "--rows-per-shard", "100"])
+    assert rc == 0
+    return out
+
+
+def test_build_holds_every_frame_with_chunks_and_priors(shards, demo):
+    m = load_manifest(shards)
+    assert m.rows == 8 * 30 and [s.rows for s in m.shards] == [100, 100, 40]
+    assert m.views == ["agentview", "wrist"] and m.horizon == 8 and m.latent_shape == [2, 4, 2, 2]
+    assert m.cache_manifest_sha256 and m.wam["name"] == "oracle-test-wam"
+    sample = ShardDataset(shards)[29]                # last frame of episode 0
+    assert sample["images"].shape == (2, 32, 32, 3) and sample["images"].dtype == torch.uint8
+    assert sample["latents"].shape == (2, 4, 2, 2) and sample["trajectory"].shape == (16, 7)
+    # past the episode end the chunk repeats the last action, and the pad mask says so
+    assert sample["action_pad"].tolist() == [False] + [True] * 7
+    assert torch.equal(sample["actions"][1:], sample["actions"][:1].expand(7, -1))
+
+
+def test_images_match_lerobot_decode_and_actions_round_trip(shards, demo):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    ds_root, _ = demo
+    lr = LeRobotDataset("local/synthetic", root=ds_root)
+    sd = ShardDataset(shards)
+    norm = sd.manifest.normalization
+    for i in (0, 45, 239):
+        ours, theirs = sd[i], lr[i]
+        ref = (theirs["observation.images.agentview"].permute(1, 2, 0) * 255).round().numpy()
+        assert np.abs(ours["images"][0].numpy().astype(float) - ref).mean() < 2.0
+        np.testing.assert_allclose(norm.unactions(ours["actions"][0].numpy()), theirs["action"].numpy(), atol=1e-5)
+        assert int(ours["task_index"]) == int(theirs["task_index"])
+    actions = np.concatenate([np.load(shards / s.name / "actions.npy") for s in sd.manifest.shards])
+    assert actions[..., :2].min() >= -1 - 1e-5 and actions[..., :2].max() <= 1 + 1e-5
+    assert set(np.unique(actions[..., 6])) <= {-1.0, 1.0}       # the gripper is not rescaled
+
+
+def test_dataset_reads_without_the_videos(shards, demo, tmp_path):
+    """No decode in __getitem__: with the dataset's videos gone, the shards serve every sample."""
+    videos = demo[0] / "videos"
+    shutil.move(videos, tmp_path / "videos")
+    try:
+        loader = torch.utils.data.DataLoader(ShardDataset(shards), batch_size=16, shuffle=True, num_workers=2)
+        assert sum(len(b["state"]) for b in loader) == 240
+    finally:
+        shutil.move(tmp_path / "videos", videos)
+
+
+def test_refuses_a_cache_from_another_dataset(demo, tmp_path, capsys):
+    ds, cache = demo
+    other = write_demo_dataset(tmp_path / "other", episodes=8, seed=1, use_videos=False)
+    rc = main(["shards", "build", str(other), "--cache", str(cache), "--out", str(tmp_path / "s")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "different dataset" in err and "Traceback" not in err
+    assert not (tmp_path / "s").exists() and not list(tmp_path.glob(".s.tmp-*"))
+
+
+def test_checksums_catch_a_corrupted_shard(shards, tmp_path):
+    copy = tmp_path / "s"
+    shutil.copytree(shards, copy)
+    assert verify_shards(copy) == []
+    f = copy / "shard-00001" / "state.npy"
+    raw = bytearray(f.read_bytes())
+    raw[-3] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    assert verify_shards(copy) == [str(f)]
+    assert main(["shards", "verify", str(copy)]) == 1
+
+
+def test_image_feature_dataset_and_existing_output(tmp_path):
+    ds = write_demo_dataset(tmp_path / "ds", episodes=2, length=12, use_videos=False)
+    assert main(["shards", "build", str(ds), "--out", str(tmp_path / "s"), "--image-size", "16",
+                 "--horizon", "4"]) == 0
+    m = load_manifest(tmp_path / "s")
+    assert m.latent_shape is None and m.rows == 24 and m.image_size == 16
+    assert main(["shards", "build", str(ds), "--out", str(tmp_path / "s")]) == 2   # never overwrites
+
+
+def test_schemas_are_current():
+    from pathlib import Path
+    from wp_data.train.recipe import Recipe
+    from wp_data.train.shards import ShardManifest
+    root = Path(__file__).resolve().parents[1] / "schemas"
+    for name, model in (("recipe", Recipe), ("shards_manifest", ShardManifest)):
+        on_disk = json.loads((root / f"{name}.schema.json").read_text())
+        assert on_disk == model.model_json_schema(), f"regenerate schemas/{name}.schema.json (write_schemas)"

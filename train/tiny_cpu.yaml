@@ -1,0 +1,42 @@
+# The demo recipe: a few minutes on 2 CPU cores, 64 px images, K=8.
+# Paths are relative to where you run `wp-data train`; override them, e.g.
+#   wp-data train --recipe train/tiny_cpu.yaml data.dataset=out/ds data.cache=out/cache --out runs/tiny
+version: 1
+data:
+  dataset: demo_out/dataset
+  cache: demo_out/prior_cache
+  image_size: 64
+  horizon: 8
+  views: [agentview, wrist]
+  val_episodes: 2
+  normalization: {mode: minmax, action_skip: [6]}
+model:
+  d_model: 96
+  n_heads: 4
+  backbone_layers: 2
+  head_layers: 2
+  conv_channels: [16, 32, 64]
+  future_queries: 4
+  prior_hidden: 512
+  trajectory_align: truncate
+  priors: both
+  condition_dropout: 0.3
+  dropout_mode: sample
+  inference_steps: 4
+train:
+  steps: 1500
+  batch_size: 32
+  lr: 1.0e-3
+  min_lr: 1.0e-5
+  warmup_steps: 100
+  betas: [0.9, 0.95]
+  weight_decay: 0.01
+  grad_clip: 1.0
+  ema_decay: null
+  seed: 0
+  noise_draws: 4
+  log_every: 25
+  ckpt_every: 500
+  eval_every: 0
+  num_workers: 0
+  threads: 2
