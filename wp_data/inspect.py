@@ -174,7 +174,8 @@ def _fmt_time(ns: int | None) -> str:
     return "-" if ns is None else f"{ns / 1e9:.3f}"
 
 
-def print_report(report: dict, out=sys.stdout) -> None:
+def print_report(report: dict, out=None) -> None:
+    out = out or sys.stdout
     print(f"{report['file']}: {len(report['topics'])} topics, {report['messages']} messages, "
           f"{report['duration_s']:.3f} s ({_fmt_time(report['start_ns'])} .. {_fmt_time(report['end_ns'])})",
           file=out)

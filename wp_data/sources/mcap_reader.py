@@ -86,11 +86,22 @@ class McapRecording:
         self._file.close()
 
     def _channel_records(self) -> tuple[dict[int, Channel], dict[int, Schema]]:
-        if self._summary is not None:
-            return dict(self._summary.channels), dict(self._summary.schemas)
+        """Channels and schemas: from the summary, or by a linear scan when it lacks them.
+
+        A summary need not repeat channels or schemas; the mcap library's indexed reader
+        then fails on the missing ids, so the scanned records complete its summary.
+        """
+        s = self._summary
+        if s is not None:
+            indexed = {cid for ci in s.chunk_indexes for cid in ci.message_index_offsets}
+            no_channels = s.statistics is not None and s.statistics.channel_count == 0
+            complete = no_channels or (s.channels and indexed <= set(s.channels) and all(
+                c.schema_id in s.schemas for c in s.channels.values() if c.schema_id))
+            if complete:
+                return dict(s.channels), dict(s.schemas)
         channels, schemas = {}, {}
         self._file.seek(0)
-        try:  # no summary: the channel and schema records are found by a linear scan
+        try:
             for record in StreamReader(self._file, validate_crcs=True).records:
                 if isinstance(record, Channel):
                     channels[record.id] = record
@@ -98,6 +109,9 @@ class McapRecording:
                     schemas[record.id] = record
         except CONTAINER_ERRORS as e:
             raise SourceError(f"corrupt or truncated MCAP data: {e}", file=str(self.path)) from None
+        if s is not None:
+            s.channels.update(channels)
+            s.schemas.update(schemas)
         return channels, schemas
 
     def _schema(self, channel: Channel) -> Schema | None:
