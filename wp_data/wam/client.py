@@ -1,0 +1,133 @@
+"""A Cosmos-protocol WAM client that keeps the server busy.
+
+`RemoteWam(url)` is a `WorldActionModel`: it reads the server's metadata, batches frames
+into `infer_batch` requests when the server advertises them (else one `infer` per frame,
+as a Cosmos Policy server expects), and keeps up to `in_flight` requests on the wire so
+the server never waits for a round trip. A disconnect, timeout, malformed answer or error
+reply reconnects and resends what is unanswered, at most `retries` times per call; then
+the call fails with one clear line naming the server and the episode.
+"""
+from __future__ import annotations
+
+import logging
+from collections import deque
+
+import numpy as np
+
+from wp_data.errors import UserError
+from wp_data.protocol import Client
+from wp_data.wam.interface import VIEWS, WamBatch, WamOutput, WamSpec, check_output
+
+log = logging.getLogger(__name__)
+
+# What a Cosmos Policy server does not say in its metadata (REFERENCE.md).
+COSMOS_DEFAULTS = {"latent_shape": [2, 16, 28, 28], "proprio_dim": 9,
+                   "preprocessing": {"size": 224, "crop": 0.9, "flip": False, "image_orientation": "upright"}}
+
+
+def spec_from_metadata(meta: dict, url: str) -> WamSpec:
+    try:
+        return WamSpec(name=str(meta.get("name") or meta.get("env") or url), horizon=int(meta["chunk_size"]),
+                       action_dim=int(meta["action_dim"]),
+                       latent_shape=list(meta.get("latent_shape") or COSMOS_DEFAULTS["latent_shape"]),
+                       views=list(meta.get("views") or VIEWS),
+                       proprio_dim=meta.get("proprio_dim", COSMOS_DEFAULTS["proprio_dim"]),
+                       weights_sha256=meta.get("weights_sha256"),
+                       preprocessing=dict(meta.get("preprocessing") or COSMOS_DEFAULTS["preprocessing"]),
+                       trajectory_normalisation=dict(meta.get("trajectory_normalisation") or {}),
+                       max_batch=int(meta.get("max_batch", 1)) if meta.get("batch_request") else 1)
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"{url}: server metadata is not a WAM's ({e!r}; got keys {sorted(meta)})") from None
+
+
+class RemoteWam:
+    def __init__(self, url: str, batch_size: int = 32, in_flight: int = 4, retries: int = 3,
+                 timeout_s: float = 60.0):
+        self.url, self.in_flight, self.retries, self.timeout_s = url, max(1, in_flight), retries, timeout_s
+        self._client: Client | None = None
+        self._connect()
+        self.batched = bool(self.metadata.get("batch_request"))
+        self.batch_size = max(1, min(batch_size, self.spec.max_batch)) if self.batched else 1
+        self._next_id = 0
+
+    def _connect(self) -> None:
+        if self._client is not None:
+            try:
+                self._client.close()
+            except Exception:
+                pass
+        self._client = None
+        self._client = Client(self.url, timeout_s=self.timeout_s)
+        self.metadata = self._client.metadata
+        if not isinstance(self.metadata, dict):
+            raise UserError(f"{self.url}: server metadata is not a map")
+        self.spec = spec_from_metadata(self.metadata, self.url)
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def request(self, batch: WamBatch, start: int, stop: int, flip: bool = False) -> dict:
+        """The protocol request for frames [start, stop) of `batch`."""
+        self._next_id += 1
+        if not self.batched:
+            return {"type": "infer", "primary": batch.images["primary"][start],
+                    "wrist": batch.images["wrist"][start], "lang": batch.instructions[start],
+                    "proprio": None if batch.proprio is None else [float(x) for x in batch.proprio[start]],
+                    "flip_images": flip, "request_id": self._next_id}
+        return {"type": self.metadata["batch_request"], "primary": batch.images["primary"][start:stop],
+                "wrist": batch.images["wrist"][start:stop], "lang": batch.instructions[start:stop],
+                "proprio": None if batch.proprio is None else np.ascontiguousarray(batch.proprio[start:stop]),
+                "flip_images": flip, "request_id": self._next_id}
+
+    def _parse(self, response: dict, n: int) -> WamOutput:
+        if not response.get("ok", response.get("status") == "ok"):
+            raise UserError(f"server error: {response.get('error') or response.get('status')}")
+        data = response.get("data")
+        if not isinstance(data, dict):
+            raise UserError("response has no 'data' map")
+        try:
+            arrays = [np.asarray(data[k], np.float32) for k in ("future_image_latents", "action_chunk", "value")]
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"malformed response data: {e!r}") from None
+        if not self.batched:
+            arrays = [a[None] for a in arrays[:2]] + [arrays[2].reshape(1)]
+        return check_output(self.spec, WamOutput(*arrays), n, self.url)
+
+    def predict(self, batch: WamBatch, where: str = "", flip: bool = False) -> WamOutput:
+        spans = [(s, min(s + self.batch_size, len(batch))) for s in range(0, len(batch), self.batch_size)]
+        results: dict[int, WamOutput] = {}
+        failures = 0
+        while len(results) < len(spans):
+            try:
+                self._pipeline(batch, spans, results, flip)
+            except Exception as e:  # disconnect, timeout, malformed or error reply: reconnect, resend the rest
+                failures += 1
+                msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                if failures > self.retries:
+                    raise UserError(f"{self.url}: WAM server failed {failures} times{' on ' + where if where else ''}"
+                                    f" (last: {msg}); giving up") from None
+                log.warning("%s: %s; reconnecting (%d/%d)", self.url, msg, failures, self.retries)
+                try:
+                    self._connect()
+                except UserError as ce:
+                    log.warning("%s", ce)
+        return WamOutput.concat([results[i] for i in range(len(spans))])
+
+    def _pipeline(self, batch: WamBatch, spans: list[tuple[int, int]], results: dict, flip: bool) -> None:
+        if self._client is None:
+            self._connect()
+        todo = deque(i for i in range(len(spans)) if i not in results)
+        pending: deque[tuple[int, int]] = deque()   # (span number, request id), in send order
+        while todo or pending:
+            while todo and len(pending) < self.in_flight:
+                i = todo.popleft()
+                req = self.request(batch, *spans[i], flip=flip)
+                self._client.send(req)
+                pending.append((i, req["request_id"]))
+            i, rid = pending.popleft()
+            response = self._client.receive()
+            if response.get("request_id") not in (rid, None):
+                raise UserError(f"response for request {response.get('request_id')}, expected {rid}")
+            results[i] = self._parse(response, spans[i][1] - spans[i][0])

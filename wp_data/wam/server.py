@@ -1,0 +1,95 @@
+"""`wp-data serve wam WAM_DIR --port P`: the tiny WAM behind the Cosmos / World Pilot protocol.
+
+Request and response are exactly REFERENCE.md's Cosmos protocol (`type: infer`, one frame:
+primary, wrist, lang, proprio, flip_images -> action_chunk, future_image_latents,
+future_primary, future_wrist, value), so a client written for a Cosmos Policy server works
+here and ours works there. On top, the metadata advertises `batch_request: infer_batch`
+and `max_batch`: the same fields with a leading batch axis (lang: one string or a list),
+answered with batched arrays and, unless `return_images` is set, no decoded images.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any
+
+import numpy as np
+
+from wp_data.errors import UserError
+from wp_data.protocol import error_response, serve
+from wp_data.wam.interface import WamBatch
+
+log = logging.getLogger(__name__)
+
+BATCH_REQUEST = "infer_batch"
+
+
+def wam_metadata(wam) -> dict:
+    s = wam.spec
+    return {"env": "wp_data_tiny_wam", "name": s.name, "chunk_size": s.horizon, "action_dim": s.action_dim,
+            "views": s.views, "latent_shape": s.latent_shape, "proprio_dim": s.proprio_dim,
+            "weights_sha256": s.weights_sha256, "preprocessing": s.preprocessing,
+            "trajectory_normalisation": s.trajectory_normalisation,
+            "batch_request": BATCH_REQUEST, "max_batch": s.max_batch}
+
+
+def _image(request: dict, key: str, batched: bool) -> np.ndarray:
+    img = request.get(key)
+    ndim = 4 if batched else 3
+    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != ndim or img.shape[-1] != 3:
+        got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+        raise UserError(f"{key!r} must be a uint8 {'BxHxWx3' if batched else 'HxWx3'} array, got {got}")
+    return img if batched else img[None]
+
+
+def parse_request(request: dict, wam) -> tuple[WamBatch, bool]:
+    """A protocol request -> (batch, batched?); bad fields raise UserError naming the field."""
+    kind = request.get("type", "infer")
+    if kind not in ("infer", BATCH_REQUEST):
+        raise UserError(f"unknown request type {kind!r} (use 'infer' or '{BATCH_REQUEST}')")
+    batched = kind == BATCH_REQUEST
+    images = {"primary": _image(request, "primary", batched), "wrist": _image(request, "wrist", batched)}
+    n = len(images["primary"])
+    if len(images["wrist"]) != n or n == 0 or n > wam.spec.max_batch:
+        raise UserError(f"batch of {n} primary / {len(images['wrist'])} wrist frames (1..{wam.spec.max_batch})")
+    if request.get("flip_images"):
+        images = {k: np.ascontiguousarray(v[:, ::-1, ::-1]) for k, v in images.items()}
+    lang = request.get("lang", "")
+    langs = [lang] * n if isinstance(lang, str) else list(lang)
+    if len(langs) != n or not all(isinstance(t, str) for t in langs):
+        raise UserError(f"'lang' must be a string or {n} strings")
+    proprio = request.get("proprio")
+    if proprio is not None:
+        proprio = np.asarray(proprio, np.float32).reshape(n, -1)
+    return WamBatch(images, langs, proprio), batched
+
+
+def handle(wam, request: dict) -> dict:
+    rid = request.get("request_id")
+    try:
+        batch, batched = parse_request(request, wam)
+        want_images = not batched or bool(request.get("return_images"))
+        out, future = wam.predict(batch, decode_future=True) if want_images else (wam.predict(batch), None)
+    except UserError as e:
+        return error_response(str(e), rid)
+    data: dict[str, Any] = {"action_chunk": out.trajectory.astype(np.float32),
+                            "future_image_latents": out.latents.astype(np.float32),
+                            "value": out.value.astype(np.float32)}
+    if future is not None:
+        data["future_primary"], data["future_wrist"] = future["primary"], future["wrist"]
+    if not batched:
+        data = {k: v[0] for k, v in data.items()}
+        data["value"] = float(data["value"])
+    return {"status": "ok", "ok": True, "type": "inference_result", "request_id": rid, "data": data}
+
+
+def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: int | None = None,
+              ready=None) -> None:
+    """Load the tiny WAM and serve it until interrupted."""
+    import torch
+    from wp_data.wam.tiny import TinyWam
+
+    if threads:
+        torch.set_num_threads(threads)
+    wam = TinyWam.load(wam_dir)
+    asyncio.run(serve(lambda req: handle(wam, req), wam_metadata(wam), host, port, ready=ready))
