@@ -61,11 +61,22 @@ def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]
         if cfg.enabled(check):
             found += capped(fn(finite, ep, cfg, episode))
     if state is not None and state.ndim == 2 and T > 3:
-        s = np.nan_to_num(state.astype(np.float64))
+        a, s = _hold(act), _hold(state)
         for check, fn in [(DIVERGENCE, divergence), (DELTA_ABS, delta_absolute)]:
             if cfg.enabled(check):
-                found += fn(finite, s, ep, cfg, episode)
+                found += fn(a, s, ep, cfg, episode)
     return found
+
+
+def _hold(x: np.ndarray) -> np.ndarray:
+    """Non-finite rows replaced by the last finite one (ACTION_NAN reports them)."""
+    x = x.astype(np.float64)
+    ok = np.isfinite(x).all(axis=1)
+    if ok.all() or not ok.any():
+        return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+    idx = np.maximum.accumulate(np.where(ok, np.arange(len(x)), 0))
+    idx[:np.argmax(ok)] = np.argmax(ok)          # leading bad rows take the first good one
+    return x[idx]
 
 
 def action_range(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding]:

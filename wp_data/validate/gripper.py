@@ -129,7 +129,7 @@ def polarity(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     p = cfg.params(POLARITY)
     if np.ptp(k) <= 0.5 or np.ptp(c) < 0.05:
         return []
-    lags = range(0, max(1, int(p["max_lag_s"] * ep.fps)) + 1)
+    lags = range(0, max(0, min(int(p["max_lag_s"] * ep.fps), len(k) - 3)) + 1)
     corr = max((_corr(k[:len(k) - L], c[L:]) for L in lags), key=abs)
     if corr >= -p["min_corr"]:
         return []
