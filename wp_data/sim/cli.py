@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 from pathlib import Path
 
@@ -11,7 +10,6 @@ from wp_data.errors import UserError
 
 def _quiet_robosuite() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
 
 
 def _split(text: str) -> list[str]:

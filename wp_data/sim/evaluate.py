@@ -78,16 +78,17 @@ class Runner:
 
     def env(self, task: str, distractors: int, cameras: tuple[str, ...]):
         from wp_data.sim.tasks import SimTask
-        key = (task, distractors, cameras)
+        key = (task, distractors)
         if key not in self.envs:
             self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
+        self.envs[key].cameras = cameras
         return self.envs[key]
 
     def run(self, trial: Trial) -> dict:
-        start = time.perf_counter()
         pert = Perturbation(trial.axis, trial.level, trial.seed)
         cameras = ("agentview", "wrist") if trial.video else self.cameras
         env = self.env(trial.task, pert.distractors, cameras)
+        start = time.perf_counter()   # scene building is not part of the episode
         obs = env.reset(trial.seed, pert)
         if hasattr(self.policy, "bind"):
             self.policy.bind(env, trial.seed)
@@ -122,8 +123,6 @@ _RUNNER: Runner | None = None
 def _worker_init(cfg: EvalConfig) -> None:
     global _RUNNER
     os.environ.setdefault("MUJOCO_GL", "egl")
-    import logging
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     _RUNNER = Runner(cfg)
 
 
@@ -208,8 +207,12 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
         json.dumps({k: v for k, v in r.items() if k != "frames"}) + "\n" for r in records))
     _atomic_text(out / "results.md", results_table(summary))
     plot_results(summary, out / "results.png")
+    busy = sum(r["seconds"] for r in records)
     result = {"version": RESULTS_VERSION, "policy": cfg.policy, "config": asdict(cfg), "workers": workers,
-              "env_steps": steps, "wall_s": round(wall_s, 3), "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
+              "env_steps": steps, "wall_s": round(wall_s, 3),
+              # wall: everything incl. starting workers and building scenes; per worker: inside episodes
+              "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
+              "env_steps_per_s_per_worker": round(steps / busy, 2) if busy else None,
               **summary, "videos": [str(v.relative_to(out)) for v in videos]}
     _atomic_text(out / "results.json", json.dumps(result, indent=2))
     return result

@@ -99,17 +99,28 @@ def _with_distractors(base: type, count: int, region: tuple) -> type:
     return WithDistractors
 
 
+def quiet_robosuite() -> None:
+    """Import robosuite with its console chatter (controller warnings per env) turned down."""
+    import logging
+    logger = logging.getLogger("robosuite_logs")
+    if not logger.filters:   # before the import: robosuite logs its optional-package notes then
+        logger.addFilter(lambda record: record.levelno >= logging.ERROR)
+    logger.propagate = False
+    import robosuite  # noqa: F401
+
+
 class SimTask:
     """One robosuite task, reset from a seed (and optionally a perturbation), stepped at 20 Hz.
 
     `reset(seed, perturbation)` restores the nominal scene, lets the perturbation change it,
     and returns the observation dict: `agentview`, `wrist` (uint8 HxWx3, upright),
-    `state` (8-D float32), `instruction`. Images are rendered only for `cameras`.
+    `state` (8-D float32), `instruction`. Images are rendered only for `cameras` (a
+    tuple the caller may change between episodes).
     """
 
     def __init__(self, task: str, image_size: int = 64, cameras: tuple[str, ...] = ("agentview", "wrist"),
                  distractors: int = 0):
-        import robosuite
+        quiet_robosuite()
         from robosuite.controllers import load_composite_controller_config
         from robosuite.environments.base import REGISTERED_ENVS
 
@@ -128,7 +139,6 @@ class SimTask:
             use_object_obs=True, control_freq=CONTROL_HZ, horizon=self.spec.horizon,
             ignore_done=True, hard_reset=False, reward_shaping=False, seed=0,
             **dict(self.spec.env_kwargs))
-        del robosuite
         self.robot = self.env.robots[0]
         self.perturbation = None
         self.instruction = self.spec.instruction
@@ -197,10 +207,23 @@ class SimTask:
         return self._raw
 
     def state(self) -> np.ndarray:
-        from robosuite.utils.transform_utils import quat2axisangle
-        r = self._raw
-        return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
-                               r["robot0_gripper_qpos"]]).astype(np.float32)
+        """8-D float32: eef xyz, eef axis-angle, finger qpos (2), read from the live sim data."""
+        return self.eef_state().astype(np.float32)
+
+    def eef_state(self) -> np.ndarray:
+        """float64 [eef xyz, eef axis-angle, finger q1, q2]; robosuite's (and LIBERO's) recipe:
+        position of the grip site, orientation of the eef body (xyzw -> axis-angle)."""
+        from robosuite.utils.transform_utils import convert_quat, quat2axisangle
+        d, r = self.env.sim.data, self.robot
+        pos = d.site_xpos[r.eef_site_id["right"]]
+        quat = convert_quat(d.get_body_xquat(r.robot_model.eef_name["right"]), to="xyzw")
+        fingers = d.qpos[r._ref_gripper_joint_pos_indexes["right"]]
+        return np.concatenate([pos, quat2axisangle(quat), fingers])
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Arm joint (positions, velocities), 7 each."""
+        d, r = self.env.sim.data, self.robot
+        return d.qpos[r._ref_joint_pos_indexes].copy(), d.qvel[r._ref_joint_vel_indexes].copy()
 
     def render(self, camera: str) -> np.ndarray:
         img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])

@@ -1,0 +1,418 @@
+"""Record scripted sim demos the way a real teleop rig logs them.
+
+Per episode one recording (MCAP, ROS 1 .bag or ROS 2 bag folder) with:
+
+| topic | type | rate | clock |
+|---|---|---|---|
+| /cam_agentview/image_raw/compressed, /cam_wrist/image_raw/compressed | sensor_msgs/CompressedImage (JPEG) | 20 Hz | header = capture + lag + jitter + clock offset |
+| /joint_states | sensor_msgs/JointState (7 arm joints, position + velocity) | 100 Hz (every 5th physics substep) | header |
+| /gripper/joint_states | sensor_msgs/JointState (2 finger joints, robosuite signs) | 100 Hz | header |
+| /eef_state | std_msgs/Float64MultiArray [x y z ax ay az] | 100 Hz | log only |
+| /teleop/twist | geometry_msgs/TwistStamped: the OSC delta command in controller units [-1, 1] | 20 Hz | header |
+| /teleop/gripper | std_msgs/Float32: commanded finger width, 0.04 open .. 0.0 closed | 20 Hz | log only |
+| /task | std_msgs/String: the instruction | once | log only |
+
+Realism knobs with known ground truth (`Knobs`) are written to `truth.json`: camera stamp
+jitter, a constant lag per camera, dropped frames, a camera-header vs log clock offset and
+an inverted gripper command. `truth/episode_NNNN.npz` keeps the exact per-frame state and
+action, so a round trip through `wp-data ingest` can be checked to the bit. `--format
+lerobot` skips the rig and writes the frames straight through the dataset writer.
+"""
+from __future__ import annotations
+
+import io
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from wp_data.errors import UserError
+
+FORMATS = ("mcap", "rosbag1", "rosbag2", "lerobot")
+TOPICS = {
+    "agentview": "/cam_agentview/image_raw/compressed",
+    "wrist": "/cam_wrist/image_raw/compressed",
+    "joint_states": "/joint_states",
+    "gripper_state": "/gripper/joint_states",
+    "eef_state": "/eef_state",
+    "twist": "/teleop/twist",
+    "gripper_command": "/teleop/gripper",
+    "task": "/task",
+}
+JOINT_RATE_HZ = 100
+GRIPPER_OPEN_WIDTH, GRIPPER_CLOSED_WIDTH = 0.04, 0.0
+ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
+FINGER_JOINTS = ["panda_finger_joint1", "panda_finger_joint2"]
+EPOCH_NS = 1_767_225_600 * 10**9          # 2026-01-01T00:00:00Z: header stamps look like wall time
+TRANSPORT_MS = 1.0                        # camera driver -> logger delay (log time after capture)
+
+
+@dataclass
+class Knobs:
+    """Defects a rig has, each with known ground truth (all off by default)."""
+    camera_jitter_ms: float = 0.0                          # std of per-frame stamp noise
+    camera_lag_ms: dict[str, float] = field(default_factory=dict)   # constant, per camera
+    drop_rate: float = 0.0                                 # probability a camera frame is lost
+    clock_offset_ms: float = 0.0                           # camera header clock minus log clock
+    invert_gripper: bool = False                           # gripper command published inverted
+
+    def check(self) -> None:
+        if not 0 <= self.drop_rate < 1:
+            raise UserError(f"--drop-rate must be in [0, 1), got {self.drop_rate}")
+        if self.camera_jitter_ms < 0:
+            raise UserError(f"--camera-jitter-ms must be >= 0, got {self.camera_jitter_ms}")
+
+    @property
+    def any(self) -> bool:
+        return bool(self.camera_jitter_ms or any(self.camera_lag_ms.values()) or self.drop_rate
+                    or self.clock_offset_ms or self.invert_gripper)
+
+
+@dataclass
+class EpisodeLog:
+    """What the sim produced: frames and commands at 20 Hz, joint samples at 100 Hz."""
+    seed: int
+    success: bool
+    images: dict[str, np.ndarray]      # camera -> [T, H, W, 3] (observation before action k)
+    states: np.ndarray                 # [T, 8] float32, the dataset state of frame k
+    actions: np.ndarray                # [T, 7] commanded action k
+    sample_ns: np.ndarray              # [S] times of the 100 Hz samples, from episode start
+    arm_q: np.ndarray                  # [S, 7]
+    arm_dq: np.ndarray                 # [S, 7]
+    eef: np.ndarray                    # [S, 8] eef xyz, axis-angle, finger q (float64)
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
+
+
+def simulate(task, seed: int) -> EpisodeLog:
+    """Run the seeded expert for one episode, sampling the arm every 5th physics substep."""
+    from wp_data.sim.experts import Expert
+    from wp_data.sim.tasks import CONTROL_HZ
+    env = task.env
+    substep_ns = int(round(env.model_timestep * 1e9))
+    every = int(round(1e9 / JOINT_RATE_HZ / substep_ns))
+    samples: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+    count = [0]
+
+    def sample() -> None:
+        q, dq = task.joint_state()
+        samples.append((count[0] * substep_ns, q, dq, task.eef_state()))
+
+    obs = task.reset(seed)
+    expert = Expert(task, seed)
+    sample()
+    original = {name: getattr(env.sim, name) for name in ("step", "step2")}
+
+    def hooked(name):
+        def run(*a, **k):
+            original[name](*a, **k)
+            count[0] += 1
+            if count[0] % every == 0:
+                sample()
+        return run
+
+    images = {c: [] for c in task.cameras}
+    states, actions = [], []
+    try:
+        env.sim.step, env.sim.step2 = hooked("step"), hooked("step2")
+        for _ in range(task.spec.horizon):
+            for c in task.cameras:
+                images[c].append(obs[c])
+            states.append(obs["state"])
+            action = expert.act(obs)
+            actions.append(action)
+            obs = task.step(action)
+            if task.success():
+                break
+    finally:
+        del env.sim.step, env.sim.step2   # back to the class's methods
+    assert count[0] * substep_ns == len(actions) * 10**9 // CONTROL_HZ, "substeps per control step changed"
+    t, q, dq, eef = (np.array(v) for v in zip(*samples))
+    return EpisodeLog(seed, task.success(), {c: np.stack(v) for c, v in images.items()},
+                      np.stack(states).astype(np.float32), np.stack(actions).astype(np.float32),
+                      t.astype(np.int64), q, dq, eef)
+
+
+# -- the rig: messages with stamps --------------------------------------------------------
+
+def _stamp(ns: int) -> dict:
+    sec, nsec = divmod(int(ns), 10**9)
+    return {"sec": sec, "nanosec": nsec}
+
+
+def _header(ns: int, frame: str) -> dict:
+    return {"stamp": _stamp(ns), "frame_id": frame}
+
+
+def _jpeg(img: np.ndarray) -> bytes:
+    from PIL import Image
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=95)
+    return buf.getvalue()
+
+
+def rig_messages(log: EpisodeLog, instruction: str, knobs: Knobs, t0_ns: int) -> tuple[list, dict]:
+    """(messages [(log_ns, topic, msgtype, fields)], ground truth) for one episode."""
+    from wp_data.sim.tasks import CONTROL_HZ
+    rng = np.random.default_rng([log.seed, 7])
+    period = 10**9 // CONTROL_HZ
+    ms = 10**6
+    msgs = [(t0_ns, TOPICS["task"], "std_msgs/msg/String", {"data": instruction})]
+    truth = {"t0_ns": t0_ns, "frames": log.steps, "cameras": {}}
+    for cam, frames in log.images.items():
+        lag = float(knobs.camera_lag_ms.get(cam, 0.0))
+        dropped = []
+        for k, img in enumerate(frames):
+            jitter = rng.normal(0, knobs.camera_jitter_ms) if knobs.camera_jitter_ms else 0.0
+            lost = knobs.drop_rate and rng.random() < knobs.drop_rate and 0 < k < len(frames) - 1
+            capture = t0_ns + k * period
+            if lost:
+                dropped.append(k)
+                continue
+            stamp = capture + int(round((lag + jitter) * ms))
+            header = stamp + int(round(knobs.clock_offset_ms * ms))
+            msgs.append((stamp + int(TRANSPORT_MS * ms), TOPICS[cam], "sensor_msgs/msg/CompressedImage",
+                         {"header": _header(header, cam), "format": "jpeg", "data": _jpeg(img)}))
+        truth["cameras"][cam] = {
+            "topic": TOPICS[cam], "lag_ms": lag, "jitter_ms": knobs.camera_jitter_ms,
+            "clock_offset_ms": knobs.clock_offset_ms, "transport_ms": TRANSPORT_MS,
+            "header_minus_log_ms": knobs.clock_offset_ms - TRANSPORT_MS,
+            "dropped_frames": dropped, "dropped_capture_ns": [t0_ns + k * period for k in dropped]}
+    for i, t in enumerate(log.sample_ns):
+        t = t0_ns + int(t)
+        log_ns = t   # logged on the robot PC itself: log time = stamp
+        msgs.append((log_ns, TOPICS["joint_states"], "sensor_msgs/msg/JointState",
+                     {"header": _header(t, "panda_link0"), "name": ARM_JOINTS,
+                      "position": log.arm_q[i], "velocity": log.arm_dq[i], "effort": np.zeros(0)}))
+        msgs.append((log_ns, TOPICS["gripper_state"], "sensor_msgs/msg/JointState",
+                     {"header": _header(t, "panda_hand"), "name": FINGER_JOINTS,
+                      "position": log.eef[i, 6:8], "velocity": np.zeros(0), "effort": np.zeros(0)}))
+        msgs.append((log_ns, TOPICS["eef_state"], "std_msgs/msg/Float64MultiArray",
+                     {"layout": {"dim": [], "data_offset": 0}, "data": log.eef[i, :6]}))
+    for k, a in enumerate(log.actions.astype(np.float64)):
+        t = t0_ns + k * period
+        closing = a[6] > 0
+        if knobs.invert_gripper:
+            closing = not closing
+        msgs.append((t, TOPICS["twist"], "geometry_msgs/msg/TwistStamped",
+                     {"header": _header(t, "panda_link0"),
+                      "twist": {"linear": dict(zip("xyz", a[:3])), "angular": dict(zip("xyz", a[3:6]))}}))
+        msgs.append((t, TOPICS["gripper_command"], "std_msgs/msg/Float32",
+                     {"data": GRIPPER_CLOSED_WIDTH if closing else GRIPPER_OPEN_WIDTH}))
+    truth["gripper_command_inverted"] = knobs.invert_gripper
+    truth["joint_rate_hz"] = JOINT_RATE_HZ
+    msgs.sort(key=lambda m: m[0])
+    return msgs, truth
+
+
+# -- writers ------------------------------------------------------------------------------
+
+def write_mcap(path: Path, msgs: list) -> None:
+    from mcap_ros2.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        schemas = {}
+        for log_ns, topic, msgtype, fields in msgs:
+            if msgtype not in schemas:
+                schemas[msgtype] = writer.register_msgdef(msgtype, store.generate_msgdef(msgtype, ros_version=2)[0])
+            writer.write_message(topic, schemas[msgtype], _plain(fields), log_time=log_ns, publish_time=log_ns)
+        writer.finish()
+
+
+def _plain(value):
+    """numpy arrays -> lists (mcap_ros2 encodes Python sequences); bytes stay bytes."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _build(store, msgtype: str, fields: dict):
+    """A rosbags message object of `msgtype` from nested plain fields (missing ones zeroed)."""
+    from rosbags.typesys.store import Nodetype
+    kwargs = {}
+    for name, (node, spec) in store.fielddefs[msgtype][1]:
+        value = fields.get(name)
+        if node == Nodetype.NAME:
+            kwargs[name] = _build(store, spec, value or {})
+        elif node in (Nodetype.SEQUENCE, Nodetype.ARRAY):
+            (inner_node, inner), _ = spec
+            if inner_node == Nodetype.BASE and inner[0] != "string":
+                buf = value if value is not None else []
+                kwargs[name] = (np.frombuffer(buf, np.uint8) if isinstance(buf, bytes)
+                                else np.asarray(buf, dtype=inner[0]))
+            elif inner_node == Nodetype.NAME:
+                kwargs[name] = [_build(store, inner, v) for v in (value or [])]
+            else:
+                kwargs[name] = list(value or [])
+        else:
+            kwargs[name] = value if value is not None else ("" if spec[0] == "string" else 0)
+    return store.types[msgtype](**kwargs)
+
+
+def write_rosbag(path: Path, msgs: list, version: int) -> None:
+    from rosbags.typesys import Stores, get_typestore
+    if version == 1:
+        from rosbags.rosbag1 import Writer
+        store = get_typestore(Stores.ROS1_NOETIC)
+        writer, serialize = Writer(path), store.serialize_ros1
+    else:
+        from rosbags.rosbag2 import Writer
+        store = get_typestore(Stores.ROS2_HUMBLE)
+        writer, serialize = Writer(path, version=9), store.serialize_cdr
+    with writer:
+        conns = {}
+        for log_ns, topic, msgtype, fields in msgs:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(conns[topic], log_ns, serialize(_build(store, msgtype, fields), msgtype))
+
+
+def episode_name(index: int, fmt: str) -> str:
+    return f"episode_{index:04d}" + {"mcap": ".mcap", "rosbag1": ".bag", "rosbag2": ""}[fmt]
+
+
+# -- episodes in worker processes ---------------------------------------------------------
+
+_TASK = None
+
+
+def _worker_init(task: str, image_size: int) -> None:
+    global _TASK
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from wp_data.sim.tasks import SimTask
+    _TASK = SimTask(task, image_size)
+
+
+def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
+    """Simulate one seed; write its recording under a temporary name. Returns its record."""
+    seed, fmt, knobs, staging = job
+    log = simulate(_TASK, seed)
+    rec = {"seed": seed, "success": log.success, "steps": log.steps}
+    if fmt == "lerobot":
+        rec["log"] = log
+        return rec
+    msgs, truth = rig_messages(log, _TASK.instruction, knobs, EPOCH_NS + seed * 100 * 10**9)
+    path = Path(staging) / f"attempt_{seed:06d}{'.bag' if fmt == 'rosbag1' else '.mcap' if fmt == 'mcap' else ''}"
+    if fmt == "mcap":
+        write_mcap(path, msgs)
+    else:
+        write_rosbag(path, msgs, 1 if fmt == "rosbag1" else 2)
+    np.savez(Path(staging) / f"attempt_{seed:06d}.npz", state=log.states, action=log.actions)
+    rec.update(truth, path=str(path))
+    return rec
+
+
+def _attempts(task: str, image_size: int, jobs: list, workers: int):
+    if workers <= 1:
+        _worker_init(task, image_size)
+        yield from map(_attempt, jobs)
+        return
+    with multiprocessing.get_context("spawn").Pool(workers, _worker_init, (task, image_size)) as pool:
+        yield from pool.imap(_attempt, jobs)
+
+
+def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0, workers: int = 1,
+           image_size: int = 64, knobs: Knobs | None = None, keep_failed: bool = False) -> dict:
+    """Record `episodes` (successful, unless keep_failed) expert episodes into `out`.
+
+    Tries seeds seed, seed+1, ... (at most 3x + 5 attempts). Everything is written into a
+    staging folder and renamed into place at the end; truth.json is written last.
+    """
+    from wp_data.sim.tasks import IMAGE_CONVENTION, task_spec
+    spec, knobs = task_spec(task), knobs or Knobs()
+    knobs.check()
+    if fmt not in FORMATS:
+        raise UserError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if fmt == "lerobot" and knobs.any:
+        raise UserError("rig defects (jitter, lag, drops, clock offset, gripper inversion) need a recording "
+                        "format (mcap, rosbag1, rosbag2), not lerobot")
+    if episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if out.exists() and any(out.iterdir()):
+        raise UserError(f"--out {out}: folder exists and is not empty")
+    staging = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "truth").mkdir(parents=True)
+    try:
+        kept, discarded = _run_attempts(spec.name, episodes, fmt, seed, workers, image_size, knobs,
+                                        keep_failed, staging)
+        if fmt == "lerobot":
+            from wp_data.dataset_writer import write_dataset
+            write_dataset((_aligned(r.pop("log"), spec) for r in kept), staging / "dataset",
+                          repo_id=f"local/sim_{spec.name}", robot_type="panda")
+        truth = {"version": 1, "task": spec.name, "instruction": spec.instruction, "format": fmt, "fps": 20,
+                 "image_size": image_size, "image_orientation": IMAGE_CONVENTION, "topics": TOPICS,
+                 "gripper_command": {"open": GRIPPER_OPEN_WIDTH, "closed": GRIPPER_CLOSED_WIDTH},
+                 "knobs": asdict(knobs), "episodes": [{k: v for k, v in r.items() if k not in ("log", "path")}
+                                                      for r in kept], "discarded": discarded}
+        (staging / "truth.json").write_text(json.dumps(truth, indent=2))
+        if out.exists():
+            out.rmdir()
+        os.replace(staging, out)
+        return truth
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
+        raise
+
+
+def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, image_size: int,
+                  knobs: Knobs, keep_failed: bool, staging: Path) -> tuple[list[dict], list[int]]:
+    """Try seeds in order until `episodes` are kept; returns (kept records, failed seeds)."""
+    from tqdm import tqdm
+    kept, discarded = [], []
+    next_seed, limit = seed, seed + 3 * episodes + 5
+    with tqdm(total=episodes, desc=f"record {task}", unit="ep", file=sys.stderr) as bar:
+        while len(kept) < episodes and next_seed < limit:
+            batch = list(range(next_seed, min(limit, next_seed + max(workers, episodes - len(kept)))))
+            next_seed = batch[-1] + 1
+            for rec in _attempts(task, image_size, [(s, fmt, knobs, str(staging)) for s in batch], workers):
+                if len(kept) < episodes and (rec["success"] or keep_failed):
+                    _place(rec, len(kept), fmt, staging)
+                    kept.append(rec)
+                    bar.update(1)
+                else:
+                    _discard(rec, staging)
+                    if not rec["success"]:
+                        discarded.append(rec["seed"])
+    return kept, discarded
+
+
+def _place(rec: dict, index: int, fmt: str, staging: Path) -> None:
+    if fmt == "lerobot":
+        rec["file"] = "dataset"
+        return
+    name = episode_name(index, fmt)
+    os.replace(rec["path"], staging / name)
+    os.replace(staging / f"attempt_{rec['seed']:06d}.npz", staging / "truth" / f"episode_{index:04d}.npz")
+    rec["file"] = name
+
+
+def _discard(rec: dict, staging: Path) -> None:
+    if "path" in rec:
+        p = Path(rec["path"])
+        shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+        (staging / f"attempt_{rec['seed']:06d}.npz").unlink(missing_ok=True)
+
+
+def _aligned(log: EpisodeLog, spec):
+    from wp_data.model import AlignedEpisode
+    from wp_data.sim.tasks import ACTION_NAMES, IMAGE_CONVENTION, STATE_NAMES
+    features = {f"observation.images.{c}": v for c, v in log.images.items()}
+    features.update({"observation.state": log.states, "action": log.actions})
+    return AlignedEpisode(fps=20.0, features=features, task=spec.instruction, source=f"sim:{spec.name}",
+                          source_episode=str(log.seed),
+                          names={"observation.state": STATE_NAMES, "action": ACTION_NAMES},
+                          provenance={"image_orientation": {c: IMAGE_CONVENTION for c in log.images}})
