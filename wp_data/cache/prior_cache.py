@@ -257,10 +257,14 @@ class PriorCache:
         dtype = row_dtype(manifest["shapes"]["latents"], manifest["shapes"]["trajectory"])
         shards = []
         for i, s in enumerate(manifest["shards"]):
-            arr = _load_npy(path / s["file"], path, mmap=True)
+            rows = f"rows {s['row_start']}..{s['row_start'] + s['rows'] - 1}"
+            try:
+                arr = _load_npy(path / s["file"], path, mmap=True)
+            except CacheError as e:
+                raise CacheError(f"shard {i} ({rows}): {e}") from None
             if arr.dtype != dtype or arr.shape != (s["rows"],):
-                raise CacheError(f"{path / s['file']}: shard {i} has {arr.dtype} {arr.shape}, manifest says "
-                                 f"{s['rows']} rows of {dtype}")
+                raise CacheError(f"{path / s['file']}: shard {i} ({rows}) has {arr.dtype} {arr.shape}, manifest "
+                                 f"says {s['rows']} rows of {dtype}")
             shards.append(arr)
         if int(index[:, 2].sum()) != manifest["rows"] or sum(s["rows"] for s in manifest["shards"]) != manifest["rows"]:
             raise CacheError(f"{path}: index, shards and manifest disagree on the row count ({manifest['rows']})")

@@ -1,0 +1,163 @@
+"""The World Pilot "cosmos_cache_dir" layout, and `wp-data cache verify|export|import|info`.
+
+World Pilot's trainer reads `<dir>/<split>/episode_{episode_index:06d}.npz` (np.savez_compressed,
+one row per frame): `future_image_latents` float16 [T, V, C, h, w], `action_chunk` float16
+[T, H, A], `value` float32 [T]. Export writes exactly that from a prior cache; import reads
+it into our shards (optionally bound to its dataset, checking episode lengths). Values
+round-trip exactly: float16 stays float16. Nothing is loaded with pickle.
+"""
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, MANIFEST, CacheError, CacheWriter, DatasetIdentity,
+                                       PriorCache, WamIdentity, check_lengths, dataset_identity,
+                                       episode_lengths, sha256_file)
+from wp_data.errors import UserError
+
+KEYS = {"future_image_latents": np.float16, "action_chunk": np.float16, "value": np.float32}
+EPISODE_FILE = re.compile(r"episode_(\d{6})\.npz")
+
+
+def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path]:
+    """Write one World Pilot .npz per cached episode under `<out>/<split>/`."""
+    cache = PriorCache.open(cache_path)
+    folder = Path(out) / split
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for ep in tqdm(cache.episodes, desc="export npz", unit="ep", file=sys.stderr):
+        rows = cache.rows_for_episode(ep)
+        dest = folder / f"episode_{ep:06d}.npz"
+        tmp = folder / f".{dest.name}.tmp"
+        with open(tmp, "wb") as f:   # a file object, so savez does not append another ".npz"
+            np.savez_compressed(f, future_image_latents=cache.latents[rows], action_chunk=cache.trajectory[rows],
+                                value=cache.value[rows])
+        os.replace(tmp, dest)
+        written.append(dest)
+    return written
+
+
+def _split_dir(src: Path, split: str | None) -> Path:
+    if split:
+        return src / split
+    if any(src.glob("episode_*.npz")):
+        return src
+    subs = [d for d in sorted(src.iterdir()) if d.is_dir() and any(d.glob("episode_*.npz"))] if src.is_dir() else []
+    if len(subs) != 1:
+        raise UserError(f"{src}: {'several splits ' + str([d.name for d in subs]) if subs else 'no episode_*.npz'}"
+                        f"; pass --split NAME")
+    return subs[0]
+
+
+def read_episode_npz(f: Path) -> dict[str, np.ndarray]:
+    """One episode file, checked: the three keys, their dtypes, one row per frame."""
+    try:
+        with np.load(f, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in KEYS if k in z.files}
+    except Exception as e:   # zipfile / format errors come in many types
+        raise UserError(f"{f}: unreadable .npz ({type(e).__name__}: {e})") from None
+    missing = [k for k in KEYS if k not in arrays]
+    if missing:
+        raise UserError(f"{f}: missing arrays {missing}")
+    for k, dt in KEYS.items():
+        if arrays[k].dtype != dt:
+            raise UserError(f"{f}: {k} is {arrays[k].dtype}, the World Pilot layout has {np.dtype(dt)}")
+    t = {len(a) for a in arrays.values()}
+    if len(t) != 1 or arrays["future_image_latents"].ndim != 5 or arrays["action_chunk"].ndim != 3 \
+            or arrays["value"].ndim != 1:
+        raise UserError(f"{f}: inconsistent shapes {({k: a.shape for k, a in arrays.items()})}")
+    return arrays
+
+
+def import_npz(src: str | Path, out: str | Path, split: str | None = None, dataset: str | Path | None = None,
+               shard_rows: int = DEFAULT_SHARD_ROWS, wam_name: str | None = None) -> dict:
+    """Read a World Pilot cache split into a prior cache at `out`; returns its manifest."""
+    folder = _split_dir(Path(src), split)
+    files = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := EPISODE_FILE.fullmatch(p.name)))
+    if not files:
+        raise UserError(f"{folder}: no episode_XXXXXX.npz files")
+    out = Path(out)
+    if (out / MANIFEST).exists() or (out.exists() and any(out.iterdir())):
+        raise UserError(f"{out}: exists; import into a new folder")
+    lengths = episode_lengths(dataset) if dataset else None
+    first = read_episode_npz(files[0][1])
+    latent_shape, traj_shape = first["future_image_latents"].shape[1:], first["action_chunk"].shape[1:]
+    writer = CacheWriter(out, latent_shape, traj_shape, shard_rows)
+    index, start = [], 0
+    for ep, f in tqdm(files, desc="import npz", unit="ep", file=sys.stderr):
+        arrays = read_episode_npz(f)
+        n = len(arrays["value"])
+        if arrays["future_image_latents"].shape[1:] != latent_shape or arrays["action_chunk"].shape[1:] != traj_shape:
+            raise UserError(f"{f}: shapes {arrays['future_image_latents'].shape[1:]} / {arrays['action_chunk'].shape[1:]}"
+                            f" differ from the first episode's {latent_shape} / {traj_shape}")
+        if lengths is not None and lengths.get(ep) != n:
+            raise UserError(f"{f}: episode {ep} has {n} rows but dataset {dataset} has "
+                            f"{lengths.get(ep, 'no such episode')} frames")
+        writer.append(writer.rows(arrays["future_image_latents"], arrays["action_chunk"], arrays["value"]))
+        index.append((ep, start, n))
+        start += n
+    wam = WamIdentity(name=wam_name or f"imported:{folder.name}", weights_sha256=None, horizon=int(traj_shape[0]),
+                      action_dim=int(traj_shape[1]), views=["wrist", "primary"], latent_shape=list(latent_shape))
+    ident = dataset_identity(dataset) if dataset else DatasetIdentity(repo_id=folder.name)
+    return writer.finish(np.asarray(index, np.int64), wam, ident)
+
+
+def verify(cache_path: str | Path, dataset: str | Path | None = None) -> list[str]:
+    """Findings (empty = good): checksums per shard (naming its rows), shapes, finite values,
+    index coverage, and, given the dataset, its fingerprint and every episode's length."""
+    cache = PriorCache.open(cache_path)   # manifest, index and shard shapes are checked here
+    path, m = Path(cache_path), cache.manifest
+    findings = []
+    if sha256_file(path / m["index"]["file"]) != m["index"]["sha256"]:
+        findings.append(f"{m['index']['file']}: sha256 does not match the manifest")
+    for s in tqdm(m["shards"], desc="verify shards", unit="shard", file=sys.stderr):
+        rows = f"rows {s['row_start']}..{s['row_start'] + s['rows'] - 1}"
+        if sha256_file(path / s["file"]) != s["sha256"]:
+            findings.append(f"{s['file']} ({rows}): sha256 does not match the manifest (corrupted)")
+            continue
+        data = np.load(path / s["file"], mmap_mode="r", allow_pickle=False)
+        for field in ("latents", "trajectory", "value"):
+            bad = ~np.isfinite(data[field].reshape(len(data), -1)).all(axis=1)
+            if bad.any():
+                findings.append(f"{s['file']} ({rows}): {field} not finite at rows {s['row_start'] + np.flatnonzero(bad)[:5]}")
+    starts = cache.index[:, 1]
+    if len(starts) and (starts[0] != 0 or (np.diff(starts) != cache.index[:-1, 2]).any()):
+        findings.append(f"{m['index']['file']}: episode row ranges are not contiguous")
+    if dataset is not None:
+        try:
+            cache.check_dataset(dataset)
+        except CacheError as e:
+            findings.append(str(e))
+        lengths = episode_lengths(dataset)
+        try:
+            check_lengths(cache, lengths, dataset)
+        except CacheError as e:
+            findings.append(str(e))
+        missing = sorted(set(lengths) - set(cache.episodes))
+        if missing:
+            findings.append(f"coverage: {len(missing)} of {len(lengths)} dataset episodes have no priors "
+                            f"(e.g. {missing[:5]})")
+    return findings
+
+
+def info(cache_path: str | Path) -> str:
+    cache = PriorCache.open(cache_path)
+    m = cache.manifest
+    w, d = m["wam"], m["dataset"]
+    size = sum((Path(cache_path) / s["file"]).stat().st_size for s in m["shards"])
+    return "\n".join([
+        f"prior cache {cache_path} (format {m['format_version']})",
+        f"  WAM       {w['name']} weights {str(w['weights_sha256'])[:12]} horizon {w['horizon']} "
+        f"action_dim {w['action_dim']} views {w['views']} latents {w['latent_shape']}",
+        f"  input     {w.get('preprocessing')}",
+        f"  dataset   {d.get('repo_id')} at {d.get('root')} fingerprint {str(d.get('fingerprint'))[:12]} "
+        f"({d.get('total_episodes')} episodes, {d.get('total_frames')} frames)",
+        f"  rows      {m['rows']} in {len(m['shards'])} shards of {m['shard_rows']} ({size / 1e6:.1f} MB), "
+        f"{m['index']['episodes']} episodes",
+    ])

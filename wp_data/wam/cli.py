@@ -1,0 +1,174 @@
+"""CLI for the WAM stages: `wam train`, `serve wam`, `precompute`, `cache ...`, `hub ...`."""
+from __future__ import annotations
+
+import json
+import sys
+
+
+def register(cli) -> None:
+    p = cli.add("train", _train, "train the embedded tiny WAM on LeRobot datasets", group="wam")
+    p.add_argument("datasets", nargs="+", metavar="DATASET")
+    p.add_argument("--out", required=True, metavar="WAM_DIR")
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--image-size", type=int, default=32, help="side the WAM sees (px, multiple of 8)")
+    p.add_argument("--horizon", type=int, default=16, help="steps ahead the latent and chunk cover")
+    p.add_argument("--width", type=int, default=32)
+    p.add_argument("--no-proprio", action="store_true", help="condition on the instruction only")
+    p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+
+    p = cli.add("wam", _serve, "serve a tiny WAM over the Cosmos websocket protocol", group="serve")
+    p.add_argument("wam_dir", metavar="WAM_DIR")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--threads", type=int, default=None, help="torch threads")
+
+    p = cli.add("precompute", _precompute, "run a frozen WAM over a dataset into a sharded prior cache")
+    p.add_argument("dataset", metavar="DATASET")
+    p.add_argument("--wam", required=True, metavar="WAM_DIR|ws://host:port")
+    p.add_argument("--out", required=True, metavar="CACHE")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--engine", choices=["local", "ray"], default="local")
+    p.add_argument("--episodes", metavar="LIST", help="e.g. 0-9,12 (default: all)")
+    p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
+    p.add_argument("--image-orientation", choices=["upright", "rotated_180"], default="upright",
+                   help="how the dataset stores its frames (flipped for the WAM when it expects otherwise)")
+    p.add_argument("--shard-rows", type=int, default=1024)
+    p.add_argument("--in-flight", type=int, default=4, help="requests kept on the wire to a server")
+    p.add_argument("--retries", type=int, default=3)
+
+    p = cli.add("verify", _verify, "check a prior cache: checksums, shapes, coverage of its dataset", group="cache")
+    p.add_argument("cache", metavar="CACHE")
+    p.add_argument("--dataset", metavar="DATASET")
+    p = cli.add("export", _export, "write the World Pilot <out>/<split>/episode_XXXXXX.npz layout", group="cache")
+    p.add_argument("cache", metavar="CACHE")
+    p.add_argument("--out", required=True)
+    p.add_argument("--split", required=True, help="e.g. libero_10_no_noops_1.0.0_lerobot")
+    p = cli.add("import", _import, "read a World Pilot .npz cache into prior-cache shards", group="cache")
+    p.add_argument("src", metavar="NPZ_DIR")
+    p.add_argument("--out", required=True, metavar="CACHE")
+    p.add_argument("--split")
+    p.add_argument("--dataset", metavar="DATASET", help="bind to this dataset (checks episode lengths)")
+    p.add_argument("--shard-rows", type=int, default=1024)
+    p = cli.add("info", _info, "summarise a prior cache", group="cache")
+    p.add_argument("cache", metavar="CACHE")
+    cli.add("schema", _schema, "print the JSON Schema of manifest.json", group="cache")
+
+    p = cli.add("push", _push, "upload a dataset or prior cache to the Hugging Face Hub", group="hub")
+    p.add_argument("path", metavar="PATH")
+    p.add_argument("--repo-id", required=True)
+    p.add_argument("--dry-run", action="store_true", help="show the files and card, send nothing")
+    p.add_argument("--private", action="store_true")
+    p = cli.add("pull", _pull, "download a dataset or prior cache from the Hugging Face Hub", group="hub")
+    p.add_argument("repo_id", metavar="ID")
+    p.add_argument("--out", required=True, metavar="PATH")
+    p.add_argument("--revision")
+
+
+def parse_episodes(text: str | None) -> list[int] | None:
+    from wp_data.errors import UserError
+    if not text:
+        return None
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            a, _, b = part.partition("-")
+            out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    except ValueError:
+        raise UserError(f"--episodes {text!r}: expected a list like 0-9,12") from None
+    return sorted(set(out))
+
+
+def _train(args) -> int:
+    from wp_data.cache.precompute import parse_views
+    from wp_data.wam.tiny import TinyWamConfig
+    from wp_data.wam.training import TrainOptions, format_figures, train
+
+    cfg = TinyWamConfig(image_size=args.image_size, horizon=args.horizon, width=args.width,
+                        proprio_dim=None if args.no_proprio else 8)
+    opts = TrainOptions(steps=args.steps, batch_size=args.batch_size, seed=args.seed, threads=args.threads)
+    figures = train(args.datasets, args.out, cfg, opts, parse_views(args.view))
+    print(format_figures(figures))
+    print(f"saved {args.out}/weights.safetensors, config.json, heldout.json, heldout.png")
+    return 0
+
+
+def _serve(args) -> int:
+    from wp_data.wam.server import serve_wam
+    serve_wam(args.wam_dir, args.host, args.port, args.threads,
+              ready=lambda port: print(f"serving WAM {args.wam_dir} on ws://{args.host}:{port}", flush=True))
+    return 0
+
+
+def _precompute(args) -> int:
+    from wp_data.cache.precompute import PrecomputeOptions, parse_views, precompute
+
+    opts = PrecomputeOptions(batch_size=args.batch_size, workers=args.workers, engine=args.engine,
+                             episodes=parse_episodes(args.episodes), views=parse_views(args.view),
+                             image_orientation=args.image_orientation, shard_rows=args.shard_rows,
+                             in_flight=args.in_flight, retries=args.retries)
+    m = precompute(args.dataset, args.wam, args.out, opts)
+    print(f"{args.out}: {m['rows']} rows, {m['index']['episodes']} episodes, {len(m['shards'])} shards "
+          f"(WAM {m['wam']['name']} {str(m['wam']['weights_sha256'])[:12]})")
+    return 0
+
+
+def _verify(args) -> int:
+    from wp_data.cache.prior_cache import CacheError
+    from wp_data.cache.worldpilot_npz import verify
+    try:
+        findings = verify(args.cache, args.dataset)
+    except CacheError as e:
+        findings = [str(e)]
+    for f in findings:
+        print(f"FAIL {f}")
+    if not findings:
+        print(f"{args.cache}: ok")
+    return 1 if findings else 0
+
+
+def _export(args) -> int:
+    from wp_data.cache.worldpilot_npz import export_npz
+    files = export_npz(args.cache, args.out, args.split)
+    print(f"wrote {len(files)} episode files to {args.out}/{args.split}")
+    return 0
+
+
+def _import(args) -> int:
+    from wp_data.cache.worldpilot_npz import import_npz
+    m = import_npz(args.src, args.out, args.split, args.dataset, args.shard_rows)
+    print(f"{args.out}: imported {m['rows']} rows of {m['index']['episodes']} episodes"
+          + (f", bound to {args.dataset}" if args.dataset else ""))
+    return 0
+
+
+def _info(args) -> int:
+    from wp_data.cache.worldpilot_npz import info
+    print(info(args.cache))
+    return 0
+
+
+def _schema(args) -> int:
+    from wp_data.cache.prior_cache import manifest_schema
+    json.dump(manifest_schema(), sys.stdout, indent=2)
+    print()
+    return 0
+
+
+def _push(args) -> int:
+    from wp_data.hub import push
+    plan = push(args.path, args.repo_id, args.dry_run, args.private)
+    print(plan.summary())
+    if args.dry_run:
+        print(f"--- {plan.repo_id}/README.md (not sent: --dry-run) ---")
+        print(plan.card)
+    return 0
+
+
+def _pull(args) -> int:
+    from wp_data.hub import pull
+    print(f"pulled {args.repo_id} to {pull(args.repo_id, args.out, args.revision)}")
+    return 0
