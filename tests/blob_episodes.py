@@ -55,3 +55,26 @@ def blob_dataset(out, episodes: int = 6, length: int = 40, size: int = 32, seed:
     from wp_data.dataset_writer import write_dataset
     return write_dataset((blob_episode(seed + i, length, size) for i in range(episodes)), out,
                          repo_id="test/blob", use_videos=use_videos)
+
+
+_SHARED: dict = {}
+
+
+def shared_blob_dataset(tmp_path_factory, episodes: int = 6, length: int = 40, size: int = 32):
+    """One dataset per test session and shape (writing one takes a few seconds)."""
+    key = (episodes, length, size)
+    if key not in _SHARED:
+        _SHARED[key] = blob_dataset(tmp_path_factory.mktemp("blob") / "dataset", episodes, length, size)
+    return _SHARED[key]
+
+
+def untrained_wam_dir(out, image_size: int = 32, seed: int = 0):
+    """A randomly initialised tiny WAM on disk: enough for cache mechanics (shapes, bytes)."""
+    import torch
+    from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet
+
+    torch.manual_seed(seed)
+    cfg = TinyWamConfig(image_size=image_size, trajectory_normalisation={
+        "kind": "minmax", "min": [-0.03] * 6 + [-1.0], "max": [0.03] * 6 + [1.0], "unscaled": [6]})
+    TinyWam(TinyWamNet(cfg)).save(out)
+    return out

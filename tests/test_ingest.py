@@ -46,7 +46,7 @@ def libero(tmp_path_factory):
                                seed=2, instruction=None),
     }
     out = tmp_path_factory.mktemp("out") / "libero"
-    report = ingest([str(src)], out, LIBERO_PROFILE, workers=2, progress=False)
+    report = ingest([str(src)], out, LIBERO_PROFILE, workers=2, progress=False, segment_size=2)
     return src, out, report, truth
 
 
@@ -186,21 +186,21 @@ def test_killed_ingest_resumes_to_the_same_dataset(tmp_path):
     src.mkdir()
     write_libero_hdf5(src / "a_demo.hdf5", 4, T=14)
     straight = tmp_path / "straight"
-    ingest([str(src)], straight, LIBERO_PROFILE, progress=False)
+    ingest([str(src)], straight, LIBERO_PROFILE, progress=False, segment_size=2)
     resumed = tmp_path / "resumed"
     cmd = [sys.executable, "-m", "wp_data.cli", "ingest", str(src), "--profile", str(LIBERO_PROFILE),
-           "--out", str(resumed)]
+           "--out", str(resumed), "--segment-size", "2"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     staging = tmp_path / ".resumed.wp_staging"
     import time
     deadline = time.time() + 120
-    while time.time() < deadline and not (staging / "job_000001.json").exists():
+    while time.time() < deadline and not (staging / "segment_000000.json").exists():
         time.sleep(0.05)
     proc.kill()
     proc.wait()
     assert not resumed.exists(), "a killed ingest must not leave an output folder"
-    assert (staging / "job_000000.json").exists()
-    ingest([str(src)], resumed, LIBERO_PROFILE, progress=False)
+    assert (staging / "segment_000000.json").exists()
+    ingest([str(src)], resumed, LIBERO_PROFILE, progress=False, segment_size=2)
     a, b = load(straight), load(resumed)
     assert a.meta.total_frames == b.meta.total_frames and a.meta.total_episodes == b.meta.total_episodes
     import pyarrow.parquet as pq

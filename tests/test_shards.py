@@ -101,10 +101,8 @@ def test_image_feature_dataset_and_existing_output(tmp_path):
 
 
 def test_schemas_are_current():
-    from pathlib import Path
-    from wp_data.train.recipe import Recipe
-    from wp_data.train.shards import ShardManifest
-    root = Path(__file__).resolve().parents[1] / "schemas"
-    for name, model in (("recipe", Recipe), ("shards_manifest", ShardManifest)):
-        on_disk = json.loads((root / f"{name}.schema.json").read_text())
-        assert on_disk == model.model_json_schema(), f"regenerate schemas/{name}.schema.json (write_schemas)"
+    from wp_data.schemas import SCHEMA_DIR, render
+    from wp_data.train.recipe import SCHEMAS
+    for file, target in SCHEMAS.items():
+        assert (SCHEMA_DIR / file).read_text() == render(target), \
+            f"schemas/{file} is stale: run python -c 'from wp_data.train.recipe import write_schemas; write_schemas()'"

@@ -181,13 +181,13 @@ def _camera(s: RawStream, idx: np.ndarray, r: StreamRole, source: str, episode: 
     except ValueError as e:
         i = uniq[getattr(e, "index", 0)] if hasattr(e, "index") else uniq[0]
         raise SourceError(f"camera {r.name}: corrupt image: {e}", file=source, topic=r.topic,
-                          episode=episode, time_ns=int(s.timestamps[i])) from None
+                          episode=episode, time_ns=int(s.log_times[i])) from None
     first = frames[0].shape
     for j, f in enumerate(frames):
         if f.shape != first:
             raise SourceError(f"camera {r.name}: image size changes from {first[1]}x{first[0]} to "
                               f"{f.shape[1]}x{f.shape[0]} mid-episode", file=source, topic=r.topic,
-                              episode=episode, time_ns=int(s.timestamps[uniq[j]]))
+                              episode=episode, time_ns=int(s.log_times[uniq[j]]))
     if len(first) != 3 or frames[0].dtype != np.uint8:
         raise SourceError(f"camera {r.name}: {frames[0].dtype} images of shape {first} (e.g. 16UC1 depth) "
                           f"cannot be written as a LeRobot camera feature", file=source, topic=r.topic)

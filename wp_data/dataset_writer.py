@@ -1,12 +1,12 @@
 """Write aligned episodes as a LeRobot v3.0 dataset, through lerobot's own API.
 
-Each episode is first written as a one-episode LeRobot dataset in a staging folder
-(LeRobotDataset.create -> add_frame -> save_episode -> finalize, with lerobot's streaming
-video encoder, so frames never round-trip through PNG files), then renamed into place:
-staged episodes are the unit of parallelism and of resume. `finalize` aggregates the
-staged episodes in order with lerobot's `aggregate_datasets` (videos are concatenated
-without re-encoding, stats incl. quantiles are aggregated by lerobot) into a temp folder
-that is renamed onto the output last, so the output never holds a half-written episode.
+Episodes are written in segments: runs of consecutive episodes, each a LeRobot dataset in
+a staging folder (LeRobotDataset.create -> add_frame -> save_episode -> finalize, with
+lerobot's streaming video encoder, so frames never round-trip through PNG files), renamed
+into place when complete. Segments are the unit of parallelism and of resume. `aggregate`
+merges the segments in order with lerobot's `aggregate_datasets` (videos concatenated
+without re-encoding, stats incl. quantiles aggregated by lerobot) into a temp folder that
+is renamed onto the output last, so the output never holds a half-written episode.
 """
 from __future__ import annotations
 
@@ -67,33 +67,69 @@ def _quiet_lerobot():
         logger.setLevel(level)
 
 
-def write_episode(ep: AlignedEpisode, dest: Path, use_videos: bool = True,
-                  robot_type: str | None = None) -> Path:
-    """Write one episode as a one-episode LeRobot dataset at `dest` (atomically)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+class SegmentWriter:
+    """Writes consecutive episodes into one LeRobot dataset folder, renamed into place on close.
 
-    if ep.length == 0:
-        raise UserError(f"{ep.label}: empty episode, nothing to write")
-    tmp = dest.with_name(dest.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    features = lerobot_features(ep, use_videos)
-    has_video = any(f["dtype"] == "video" for f in features.values())
-    with _quiet_lerobot():
-        ds = LeRobotDataset.create(STAGED_REPO, fps=lerobot_fps(ep.fps), features=features, root=tmp,
-                                   robot_type=robot_type, use_videos=use_videos,
-                                   streaming_encoding=has_video)
-        try:
-            arrays = {k: (v if v.dtype == np.uint8 else v.astype(np.float32, copy=False).reshape(len(v), -1))
-                      for k, v in ep.features.items()}
-            for t in range(ep.length):
-                frame = {k: v[t] for k, v in arrays.items()}
-                frame["task"] = ep.task
-                ds.add_frame(frame)
-            ds.save_episode()
-        finally:
-            ds.finalize()
-    os.replace(tmp, dest) if not dest.exists() else (shutil.rmtree(dest), os.replace(tmp, dest))
-    return dest
+    A segment is the unit of parallelism and of resume: lerobot's metadata loading costs
+    seconds per dataset, so aggregating one dataset per episode would not scale.
+    """
+
+    def __init__(self, dest: Path, use_videos: bool = True, robot_type: str | None = None):
+        self.dest, self.use_videos, self.robot_type = Path(dest), use_videos, robot_type
+        self.tmp = self.dest.with_name(self.dest.name + ".tmp")
+        self.features: dict | None = None
+        self.episodes = 0
+        self._ds = None
+
+    def _open(self, ep: AlignedEpisode) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        self.features = lerobot_features(ep, self.use_videos)
+        has_video = any(f["dtype"] == "video" for f in self.features.values())
+        self.fps = lerobot_fps(ep.fps)
+        with _quiet_lerobot():
+            self._ds = LeRobotDataset.create(STAGED_REPO, fps=self.fps, features=self.features, root=self.tmp,
+                                             robot_type=self.robot_type, use_videos=self.use_videos,
+                                             streaming_encoding=has_video)
+
+    def add(self, ep: AlignedEpisode) -> None:
+        """Append one episode; refuses one whose features or fps differ from the first's."""
+        if ep.length == 0:
+            raise UserError(f"{ep.label}: empty episode, nothing to write")
+        if self._ds is None:
+            self._open(ep)
+        else:
+            features = lerobot_features(ep, self.use_videos)
+            if features != self.features or lerobot_fps(ep.fps) != self.fps:
+                diff = {k: (self.features.get(k, {}).get("shape"), features.get(k, {}).get("shape"))
+                        for k in set(features) | set(self.features) if features.get(k) != self.features.get(k)}
+                raise UserError(f"{ep.label}: features differ from the dataset's first episode "
+                                f"(feature: (expected shape, got)): {diff}" if diff else
+                                f"{ep.label}: fps {ep.fps} differs from the dataset's {self.fps}")
+        arrays = {k: (v if v.dtype == np.uint8 else v.astype(np.float32, copy=False).reshape(len(v), -1))
+                  for k, v in ep.features.items()}
+        with _quiet_lerobot():
+            try:
+                for t in range(ep.length):
+                    frame = {k: v[t] for k, v in arrays.items()}
+                    frame["task"] = ep.task
+                    self._ds.add_frame(frame)
+                self._ds.save_episode()
+            except (ValueError, TypeError) as e:  # lerobot's frame validation
+                self._ds.clear_episode_buffer()
+                raise UserError(f"{ep.label}: lerobot refused a frame: {e}") from None
+        self.episodes += 1
+
+    def close(self) -> bool:
+        """Finalize and rename into place; False (and nothing on disk) when no episode was added."""
+        if self._ds is None:
+            return False
+        with _quiet_lerobot():
+            self._ds.finalize()
+        if self.dest.exists():
+            shutil.rmtree(self.dest)
+        os.replace(self.tmp, self.dest)
+        return True
 
 
 def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str, str] | None = None) -> Path:
@@ -104,8 +140,11 @@ def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str
         raise UserError(f"{out}: no episodes to write (all quarantined or filtered out)")
     tmp = out.with_name(f".{out.name}.wp_tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    with _quiet_lerobot():
-        aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
+    if len(staged) == 1:  # already a complete dataset
+        os.replace(staged[0], tmp)
+    else:
+        with _quiet_lerobot():
+            aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
     for name, text in (extra_files or {}).items():
         (tmp / name).write_text(text)
     old = out.with_name(f".{out.name}.wp_old")
@@ -133,9 +172,10 @@ def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, repo_id: 
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     try:
-        staged = [write_episode(ep, staging / f"episode_{i:06d}", use_videos, robot_type)
-                  for i, ep in enumerate(episodes)]
-        aggregate(staged, out, repo_id)
+        writer = SegmentWriter(staging / "segment_000000", use_videos, robot_type)
+        for ep in episodes:
+            writer.add(ep)
+        aggregate([writer.dest] if writer.close() else [], out, repo_id)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return out

@@ -131,7 +131,7 @@ def push(path: str | Path, repo_id: str, dry_run: bool = False, private: bool = 
     return plan
 
 
-def pull(repo_id: str, out: str | Path, revision: str | None = None) -> Path:
+def pull(repo_id: str, out: str | Path, revision: str | None = None, cache_dir: str | Path | None = None) -> Path:
     """Download a dataset or cache repo to `out` (checked, then renamed into place)."""
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
@@ -140,7 +140,7 @@ def pull(repo_id: str, out: str | Path, revision: str | None = None) -> Path:
     if out.exists() and any(out.iterdir()):
         raise UserError(f"{out}: exists and is not empty")
     try:
-        snap = Path(snapshot_download(repo_id, repo_type="dataset", revision=revision))
+        snap = Path(snapshot_download(repo_id, repo_type="dataset", revision=revision, cache_dir=cache_dir))
     except LocalEntryNotFoundError:
         raise UserError(f"{repo_id}: not in the local Hugging Face cache and the Hub is unreachable "
                         f"(HF_HUB_OFFLINE={os.environ.get('HF_HUB_OFFLINE', '0')})") from None

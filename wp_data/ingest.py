@@ -1,9 +1,10 @@
 """Ingest: sources -> filters -> LeRobot v3.0 dataset, per-episode parallel and resumable.
 
-Each (source, episode) is a job. A job reads its episode, runs the filters and writes a
-one-episode staged dataset (see `dataset_writer`) plus a small JSON record; a rerun with
-the same arguments skips jobs whose record exists, so an interrupted ingest finishes where
-it stopped and gives the same dataset. Bad input quarantines that episode (or that whole
+Each (source, episode) is a job; runs of consecutive jobs form segments. A worker reads
+a segment's episodes, runs the filters and writes them as one staged dataset (see
+`dataset_writer`) plus a JSON record; a rerun with the same arguments skips segments whose
+record exists, so an interrupted ingest finishes where it stopped and gives the same
+dataset. Bad input quarantines that episode (or that whole
 source) with a message naming file, key/topic, episode and time; `--strict` turns any
 quarantine into exit 2 without touching the output. The output appears only at the end,
 by rename, with `ingest_report.json` inside.
@@ -17,7 +18,7 @@ import multiprocessing
 import os
 import shutil
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,10 +37,6 @@ class Job:
     index: int
     source: str
     episode: str
-
-    @property
-    def key(self) -> str:
-        return f"job_{self.index:06d}"
 
 
 def expand_sources(specs: list[str]) -> list[Path]:
@@ -84,28 +81,41 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def run_job(job: Job, profile: Profile, staging: Path, use_videos: bool) -> dict:
-    """Read, filter and stage one episode; returns its report record (also saved beside it)."""
-    from wp_data.errors import UserError as _UserError
+def read_job(job: Job, profile: Profile):
+    """Read and filter one episode: (episode or None, its report record)."""
     record = {"source": job.source, "source_episode": job.episode}
     try:
-        module = source_for(Path(job.source), profile.format)
-        ep = module.read_episode(Path(job.source), job.episode, profile)
+        ep = source_for(Path(job.source), profile.format).read_episode(Path(job.source), job.episode, profile)
         record.update(task=ep.task, frames_in=ep.length)
         if not task_selected(ep.task, profile.filters):
             record.update(status="filtered", reason=f"task {ep.task!r} not selected")
-        else:
-            ep, dropped = apply_filters(ep, profile.filters)
-            record.update(frames_kept=ep.length, dropped=dropped,
-                          features={k: [str(v.dtype), list(v.shape[1:])] for k, v in ep.features.items()})
-            if ep.length == 0:
-                raise _UserError(f"{ep.label}: no frames left after filters {dropped}")
-            dataset_writer.write_episode(ep, staging / job.key, use_videos, profile.robot_type)
-            record["status"] = "written"
-    except _UserError as e:
+            return None, record
+        ep, dropped = apply_filters(ep, profile.filters)
+        record.update(frames_kept=ep.length, dropped=dropped)
+        if ep.length == 0:
+            raise UserError(f"{ep.label}: no frames left after filters {dropped}")
+        return ep, record
+    except UserError as e:
         record.update(status="quarantined", reason=str(e))
-    _write_json(staging / f"{job.key}.json", record)
-    return record
+        return None, record
+
+
+def run_segment(name: str, jobs: list[Job], profile: Profile, staging: Path, use_videos: bool) -> list[dict]:
+    """Read, filter and write a run of consecutive jobs as one staged segment, then record it."""
+    writer = dataset_writer.SegmentWriter(staging / name, use_videos, profile.robot_type)
+    records = []
+    for job in jobs:
+        ep, record = read_job(job, profile)
+        if ep is not None:
+            try:
+                writer.add(ep)
+                record.update(status="written", segment=name)
+            except UserError as e:
+                record.update(status="quarantined", reason=str(e))
+        records.append(record)
+    written = writer.close()
+    _write_json(staging / f"{name}.json", {"records": records, "features": writer.features if written else None})
+    return records
 
 
 def _list_jobs(sources: list[Path], profile: Profile) -> tuple[list[Job], list[dict]]:
@@ -121,24 +131,21 @@ def _list_jobs(sources: list[Path], profile: Profile) -> tuple[list[Job], list[d
     return jobs, broken
 
 
-def _check_schema(records: list[dict]) -> None:
-    """Every written episode must share the first one's features (names, dtypes, shapes)."""
-    written = [r for r in records if r["status"] == "written"]
-    if not written:
-        return
-    reference = written[0]["features"]
-    for r in written[1:]:
-        if r["features"] != reference:
-            diff = {k: (reference.get(k), r["features"].get(k)) for k in set(reference) | set(r["features"])
-                    if reference.get(k) != r["features"].get(k)}
-            r.update(status="quarantined",
-                     reason=f"{r['source']}#{r['source_episode']}: features differ from the first episode's "
-                            f"(expected, got): {diff}")
+def _check_segments(segments: list[tuple[str, dict]], records: list[dict]) -> None:
+    """Segments written in parallel must share the first segment's features."""
+    reference = next((seg["features"] for _, seg in segments if seg["features"]), None)
+    for name, seg in segments:
+        if seg["features"] and seg["features"] != reference:
+            for r in records:
+                if r.get("segment") == name and r["status"] == "written":
+                    r.update(status="quarantined",
+                             reason=f"{r['source']}#{r['source_episode']}: features differ from the first "
+                                    f"segment's: {seg['features']} vs {reference}")
 
 
 def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
            repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
-           use_videos: bool | None = None, progress: bool = True) -> dict:
+           use_videos: bool | None = None, progress: bool = True, segment_size: int = 16) -> dict:
     """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report."""
     from tqdm import tqdm
 
@@ -147,7 +154,8 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     out = Path(out).resolve()
     paths = expand_sources(sources)
     staging = dataset_writer.staging_dir(out)
-    fingerprint = _fingerprint(paths, profile, {"use_videos": use_videos, "repo_id": repo_id})
+    fingerprint = _fingerprint(paths, profile, {"use_videos": use_videos, "repo_id": repo_id,
+                                                 "segment_size": segment_size})
     stamp = staging / "fingerprint.txt"
     if staging.exists() and (not stamp.exists() or stamp.read_text() != fingerprint):
         shutil.rmtree(staging)  # inputs or settings changed: an old partial run is not ours
@@ -159,53 +167,58 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     skipped = [{"source": j.source, "source_episode": j.episode, "status": "filtered",
                 "reason": "episode index not selected"} for j in jobs if selected is not None and j.index not in selected]
     jobs = [j for j in jobs if selected is None or j.index in selected]
-    records: dict[int, dict] = {}
-    todo = []
-    for j in jobs:
-        done = staging / f"{j.key}.json"
-        rec = json.loads(done.read_text()) if done.exists() else None
-        if rec and (rec["status"] != "written" or (staging / j.key / "meta" / "info.json").exists()):
-            records[j.index] = rec
-        else:
-            todo.append(j)
-    bar = tqdm(total=len(jobs), initial=len(records), desc="ingest", unit="ep", disable=not progress,
-               file=sys.stderr)
+    # Segments are fixed by job order alone, so a resumed run stages exactly the same ones.
+    segments = {f"segment_{i // segment_size:06d}": jobs[i:i + segment_size] for i in range(0, len(jobs), segment_size)}
+    done: dict[str, dict] = {}
+    for name in segments:
+        rec = staging / f"{name}.json"
+        if rec.exists():
+            seg = json.loads(rec.read_text())
+            if seg["features"] is None or (staging / name / "meta" / "info.json").exists():
+                done[name] = seg
+    todo = [n for n in segments if n not in done]
+    bar = tqdm(total=len(jobs), initial=sum(len(segments[n]) for n in done), desc="ingest", unit="ep",
+               disable=not progress, file=sys.stderr)
     if workers > 1 and len(todo) > 1:
         # forkserver: no fork of a threaded parent; the server preloads lerobot once for all workers
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["lerobot.datasets.lerobot_dataset", "wp_data.ingest"])
         with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = {pool.submit(run_job, j, profile, staging, use_videos): j for j in todo}
-            for fut, j in futures.items():
-                records[j.index] = fut.result()
-                bar.update()
+            futures = {pool.submit(run_segment, n, segments[n], profile, staging, use_videos): n for n in todo}
+            for fut in as_completed(futures):
+                fut.result()
+                bar.update(len(segments[futures[fut]]))
     else:
-        for j in todo:
-            records[j.index] = run_job(j, profile, staging, use_videos)
-            bar.update()
+        for n in todo:
+            run_segment(n, segments[n], profile, staging, use_videos)
+            bar.update(len(segments[n]))
     bar.close()
-
-    ordered = [records[j.index] for j in jobs]
-    _check_schema(ordered)
-    written = [(j, r) for j, r in zip(jobs, ordered) if r["status"] == "written"]
+    staged = [(n, json.loads((staging / f"{n}.json").read_text())) for n in segments]
+    ordered = [r for _, seg in staged for r in seg["records"]]
+    _check_segments(staged, ordered)
+    written = [r for r in ordered if r["status"] == "written"]
     quarantined = broken + [r for r in ordered if r["status"] == "quarantined"]
     report = {
         "report_version": REPORT_VERSION, "out": str(out), "repo_id": repo_id,
         "sources": [str(p) for p in paths],
         "profile": str(profile_path) if profile_path else None,
-        "episodes": [dict(episode_index=i, **{k: v for k, v in r.items() if k != "features"})
-                     for i, (_, r) in enumerate(written)],
+        "episodes": [dict(episode_index=i, **{k: v for k, v in r.items() if k != "segment"})
+                     for i, r in enumerate(written)],
         "quarantined": quarantined,
         "filtered": skipped + [r for r in ordered if r["status"] == "filtered"],
         "totals": {"episodes_written": len(written), "episodes_quarantined": len(quarantined),
-                   "frames_written": sum(r["frames_kept"] for _, r in written)},
+                   "frames_written": sum(r["frames_kept"] for r in written)},
     }
     if not written:
         raise UserError(f"{out}: no episodes to write; quarantined: "
                         + ("; ".join(q["reason"] for q in quarantined) or "none") + f"; filtered: {len(report['filtered'])}")
     if strict and quarantined:
         raise UserError("--strict: quarantined " + "; ".join(q["reason"] for q in quarantined), exit_code=2)
-    dataset_writer.aggregate([staging / j.key for j, _ in written], out, repo_id,
+    keep = [n for n, seg in staged if any(r.get("segment") == n and r["status"] == "written" for r in seg["records"])]
+    if len(keep) != len([n for n, seg in staged if seg["features"]]):
+        raise UserError(f"{out}: segments disagree on features; see the quarantine list: "
+                        + "; ".join(q["reason"] for q in quarantined))
+    dataset_writer.aggregate([staging / n for n in keep], out, repo_id,
                              extra_files={"ingest_report.json": json.dumps(report, indent=2, default=str)})
     shutil.rmtree(staging, ignore_errors=True)
     return report
@@ -213,7 +226,8 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
 
 def _cmd_ingest(args) -> int:
     report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
-                    strict=args.strict, use_videos=False if args.images else None)
+                    strict=args.strict, use_videos=False if args.images else None,
+                    segment_size=args.segment_size)
     t = report["totals"]
     print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
@@ -231,3 +245,5 @@ def register(cli) -> None:
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
     p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
     p.add_argument("--images", action="store_true", help="store image features as images, not video")
+    p.add_argument("--segment-size", type=int, default=16,
+                   help="episodes per staged segment (the unit of parallelism and resume)")

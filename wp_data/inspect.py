@@ -37,11 +37,13 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
         infos = {t.topic: t for t in rec.topics()}
         samples: dict[str, list[Any]] = {t: [] for t in infos}
         offsets: dict[str, list[float]] = {t: [] for t in infos}
+        times: dict[str, list[int]] = {t: [] for t in infos}
         notes: dict[str, str] = {}
         bar = tqdm(desc="inspect", unit="msg", disable=not progress, file=sys.stderr, mininterval=0.5)
         n = 0
         for topic, msgtype, log_ns, data, decode in rec.messages(check_types=False):
             t = infos[topic]
+            times[topic].append(log_ns)
             t.count += 1
             t.first_ns = log_ns if t.first_ns is None else min(t.first_ns, log_ns)
             t.last_ns = log_ns if t.last_ns is None else max(t.last_ns, log_ns)
@@ -58,18 +60,21 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
             if n % 2000 == 0:
                 bar.update(2000)
         bar.close()
-    return _report(path, infos, samples, offsets, notes)
+    return _report(path, infos, samples, offsets, notes, times)
 
 
-def _report(path: Path, infos: dict[str, m.TopicInfo], samples, offsets, notes) -> dict:
+def _report(path: Path, infos: dict[str, m.TopicInfo], samples, offsets, notes, times) -> dict:
     topics = []
     for name, t in infos.items():
-        span = (t.last_ns - t.first_ns) / 1e9 if t.count > 1 else 0.0
+        dt = np.diff(np.sort(np.asarray(times[name], np.int64)))
+        dt = dt[dt > 0]
         entry = {
             "topic": name, "type": t.msgtype, "message_encoding": t.message_encoding,
             "schema_encoding": t.schema_encoding, "kind": m.kind_of(t.msgtype), "count": t.count,
             "first_ns": t.first_ns, "last_ns": t.last_ns,
-            "rate_hz": (t.count - 1) / span if span > 0 else None,
+            # the median interval: robust to dropped messages and to pauses between episodes
+            "rate_hz": float(1e9 / np.median(dt)) if len(dt) else None,
+            "max_gap_ms": float(dt.max() / 1e6) if len(dt) else None,
             "header_minus_log_ms": None, "note": t.unsupported or notes.get(name),
         }
         if offs := offsets[name]:

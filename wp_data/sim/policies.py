@@ -69,7 +69,7 @@ class WebsocketPolicy:
         self.metadata = self.client.metadata
 
     def reset(self) -> None:
-        pass
+        self.client.call({"type": "reset"})   # servers that do not know it answer an error: fine
 
     def act(self, obs: dict) -> np.ndarray:
         request = {"type": "infer", "examples": [{

@@ -170,7 +170,7 @@ class McapRecording:
         log_ns = None
         try:
             for schema, channel, message in self._reader.iter_messages(
-                    topics=topics, start_time=start_ns, end_time=end_ns, log_time_order=True):
+                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
                 log_ns = message.log_time
                 msgtype = schema.name if schema else ""
                 first = types.setdefault(channel.topic, msgtype)

@@ -72,13 +72,14 @@ class TopicInfo:
     unsupported: str | None = None   # why its payloads cannot be decoded, if so
 
 
-def _get(obj: Any, name: str) -> Any:
+def get_field(obj: Any, name: str) -> Any:
+    """A field of a decoded message: attribute (ROS classes) or key (JSON dicts)."""
     return obj[name] if isinstance(obj, dict) else getattr(obj, name)
 
 
 def has_header(msg: Any) -> bool:
     try:
-        _get(_get(msg, "header"), "stamp")
+        get_field(get_field(msg, "header"), "stamp")
         return True
     except (AttributeError, KeyError, TypeError):
         return False
@@ -86,10 +87,10 @@ def has_header(msg: Any) -> bool:
 
 def header_stamp_ns(msg: Any) -> int:
     """header.stamp as int ns (ROS 1 and ROS 2 spellings of nanoseconds)."""
-    stamp = _get(_get(msg, "header"), "stamp")
+    stamp = get_field(get_field(msg, "header"), "stamp")
     for ns_name in ("nanosec", "nsec"):
         try:
-            return int(_get(stamp, "sec")) * 1_000_000_000 + int(_get(stamp, ns_name))
+            return int(get_field(stamp, "sec")) * 1_000_000_000 + int(get_field(stamp, ns_name))
         except (AttributeError, KeyError):
             continue
     raise AttributeError("header.stamp has neither nanosec nor nsec")
@@ -109,11 +110,11 @@ class ImagePayload:
 def image_payload(msg: Any, msgtype: str, topic: str) -> ImagePayload:
     """The undecoded image of an Image / CompressedImage message (checks the encoding)."""
     t = canonical_type(msgtype)
-    data = _get(msg, "data")
+    data = get_field(msg, "data")
     if isinstance(data, str):        # JSON carries bytes as base64
         data = base64.b64decode(data)
     if t == "sensor_msgs/CompressedImage":
-        fmt = str(_get(msg, "format")).lower()
+        fmt = str(get_field(msg, "format")).lower()
         # ROS image_transport writes e.g. "rgb8; jpeg compressed bgr8"; plain "jpeg" elsewhere.
         if "compresseddepth" in fmt.replace(" ", ""):
             raise SourceError(f"compressedDepth images ({fmt!r}) are not supported", topic=topic)
@@ -122,12 +123,12 @@ def image_payload(msg: Any, msgtype: str, topic: str) -> ImagePayload:
                 return ImagePayload(data, "png" if codec == "png" else "jpeg")
         raise SourceError(f"CompressedImage format {fmt!r} is not supported (jpeg, png)", topic=topic)
     if t == "sensor_msgs/Image":
-        enc = str(_get(msg, "encoding"))
+        enc = str(get_field(msg, "encoding"))
         if enc not in RAW_ENCODINGS:
             raise SourceError(f"Image encoding {enc!r} is not supported ({', '.join(sorted(RAW_ENCODINGS))})",
                               topic=topic)
-        return ImagePayload(data, enc, int(_get(msg, "height")), int(_get(msg, "width")),
-                            int(_get(msg, "step")), bool(_get(msg, "is_bigendian")))
+        return ImagePayload(data, enc, int(get_field(msg, "height")), int(get_field(msg, "width")),
+                            int(get_field(msg, "step")), bool(get_field(msg, "is_bigendian")))
     raise SourceError(f"type {msgtype} is not an image type (sensor_msgs/Image, CompressedImage)",
                       topic=topic)
 
@@ -168,7 +169,7 @@ def _numbers(value: Any, where: str) -> np.ndarray:
     for group in (("position", "orientation"), ("linear", "angular"), ("translation", "rotation"),
                   ("force", "torque"), ("x", "y", "z", "w"), ("x", "y", "z")):
         try:
-            parts = [_get(value, g) for g in group]
+            parts = [get_field(value, g) for g in group]
         except (AttributeError, KeyError, TypeError):
             continue
         return np.concatenate([_numbers(p, where) for p in parts])
@@ -178,7 +179,7 @@ def _numbers(value: Any, where: str) -> np.ndarray:
 def resolve_field(msg: Any, path: str) -> Any:
     value = msg
     for name in [p for p in path.split(".") if p]:
-        value = _get(value, name)
+        value = get_field(value, name)
     return value
 
 
@@ -201,7 +202,7 @@ def vector_from(msg: Any, msgtype: str, field: str | None, names: list[str] | No
         value = resolve_field(msg, f"{root}.{field}")
     vec = _numbers(value, field)
     if names:
-        have = list(_get(msg, "name"))
+        have = list(get_field(msg, "name"))
         missing = [n for n in names if n not in have]
         if missing:
             raise KeyError(f"joint names {missing} not in message (has {have})")
@@ -212,7 +213,7 @@ def vector_from(msg: Any, msgtype: str, field: str | None, names: list[str] | No
 
 
 def text_from(msg: Any) -> str:
-    return str(_get(msg, "data"))
+    return str(get_field(msg, "data"))
 
 
 class FrameDecodeError(ValueError):

@@ -75,7 +75,7 @@ class _Collector:
                 fld = _field_of(r)
                 value = m.vector_from(msg, msgtype, fld, getattr(spec, "names", None), getattr(spec, "index", None))
                 if self.names is None and m.canonical_type(msgtype) == "sensor_msgs/JointState":
-                    self.names = list(getattr(spec, "names", None) or msg.name)
+                    self.names = list(getattr(spec, "names", None) or m.get_field(msg, "name"))
         except SourceError as e:
             raise SourceError(str(e).split(": ", 1)[-1], file=file, topic=r.topic, time_ns=log_ns) from None
         except (AttributeError, KeyError, ValueError, IndexError, TypeError) as e:
@@ -88,19 +88,20 @@ class _Collector:
     def stream(self, file: str) -> RawStream:
         r = self.role
         clock = r.clock if self.header_ok else "log"
-        ts = np.asarray(self.stamps, np.int64)
+        ts, logs = np.asarray(self.stamps, np.int64), np.asarray(self.logs, np.int64)
         if len(ts) == 0:
             raise SourceError(f"no messages for {r.role} {r.name}", file=file, topic=r.topic)
-        _check_times(ts, clock, file, r.topic)
+        # errors give the log time: where the message sits in the recording
+        _check_times(ts, logs, clock, file, r.topic)
         if self.kind == "image":
-            _check_raw_sizes(self.values, ts, file, r.topic)
+            _check_raw_sizes(self.values, logs, file, r.topic)
             values: Any = m.ImageFrames(self.values)
         elif self.kind == "text":
             values = self.values
         else:
-            values = _stack(self.values, ts, file, r.topic)
+            values = _stack(self.values, logs, file, r.topic)
         return RawStream(name=r.name, kind=self.kind, timestamps=ts, values=values, clock=clock,
-                         log_times=np.asarray(self.logs, np.int64), msgtype=self.msgtype,
+                         log_times=logs, msgtype=self.msgtype,
                          source=f"{file}:{r.topic}", names=self.names)
 
 
@@ -113,14 +114,15 @@ def _field_of(r: StreamRole) -> str | None:
     return spec.field
 
 
-def _check_times(ts: np.ndarray, clock: str, file: str, topic: str) -> None:
+def _check_times(ts: np.ndarray, logs: np.ndarray, clock: str, file: str, topic: str) -> None:
     if clock == "header" and (bad := np.flatnonzero(ts <= 0)).size:
         raise SourceError(f"header stamp {ts[bad[0]] / 1e9:.6f}s is zero or negative (unset stamps? "
-                          f"use clock: log)", file=file, topic=topic, time_ns=int(ts[bad[0]]))
+                          f"use clock: log)", file=file, topic=topic, time_ns=int(logs[bad[0]]))
     if (back := np.flatnonzero(np.diff(ts) < 0)).size:
         k = back[0] + 1
         raise SourceError(f"{clock} timestamps go backwards by {(ts[k - 1] - ts[k]) / 1e6:.3f} ms "
-                          f"(message {k})", file=file, topic=topic, time_ns=int(ts[k]))
+                          f"(message {k}, stamp {ts[k] / 1e9:.6f}s)", file=file, topic=topic,
+                          time_ns=int(logs[k]))
 
 
 def _check_raw_sizes(payloads: list[m.ImagePayload], ts: np.ndarray, file: str, topic: str) -> None:
@@ -163,6 +165,8 @@ def _discover_roles(rec: McapRecording | RosbagRecording) -> list[tuple[StreamRo
 
 def _profile_roles(profile: Profile, topics: list[m.TopicInfo], file: str) -> list[tuple[StreamRole, str]]:
     have = {t.topic: t for t in topics}
+    if not have:
+        raise SourceError("the recording is empty (no topics, no messages)", file=file)
     out = []
     for r in stream_roles(profile):
         t = have.get(r.topic)

@@ -269,8 +269,10 @@ class WorldPilotPolicy(nn.Module):
         A_hat = self.head(x_tau, tau, rep(batch["state"]), rep(prior), rep(H))
         w = 1.0 / (1 - t).clamp(min=0.05)
         err = ((A_hat.float() - x_tau) * w - (A - x_tau) * w) ** 2
-        mask = (~rep(batch["action_pad"]))[..., None] & self.dim_mask
-        return (err * mask).sum() / mask.expand_as(err).sum().clamp(min=1)
+        mask = ((~rep(batch["action_pad"]))[..., None] & self.dim_mask).expand_as(err).float()
+        # per-sample mean, then the batch mean: every sample weighs the same, so rank means
+        # average to the global-batch mean under DDP
+        return ((err * mask).sum((1, 2)) / mask.sum((1, 2)).clamp(min=1)).mean()
 
     forward = loss     # DDP synchronises gradients through forward()
 

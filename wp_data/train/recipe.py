@@ -125,12 +125,17 @@ def dump_recipe(recipe: Recipe, path: Path) -> None:
     path.write_text(yaml.safe_dump(json.loads(recipe.model_dump_json()), sort_keys=False))
 
 
-def write_schemas(out_dir: Path = Path("schemas")) -> list[Path]:
-    """(Re)generate the recipe and shard-manifest JSON Schemas; a test checks they are current."""
-    from wp_data.train.shards import ShardManifest
+SCHEMAS = {"recipe.schema.json": "wp_data.train.recipe:Recipe",
+           "shards_manifest.schema.json": "wp_data.train.shards:ShardManifest"}
+
+
+def write_schemas(out_dir: Path | None = None) -> list[Path]:
+    """(Re)generate the recipe and shard-manifest JSON Schemas with the project's renderer
+    (`wp_data.schemas.render`); a test checks they are current."""
+    from wp_data.schemas import SCHEMA_DIR, render
     written = []
-    for name, model in (("recipe", Recipe), ("shards_manifest", ShardManifest)):
-        p = Path(out_dir) / f"{name}.schema.json"
-        p.write_text(json.dumps(model.model_json_schema(), indent=2) + "\n")
+    for file, target in SCHEMAS.items():
+        p = Path(out_dir or SCHEMA_DIR) / file
+        p.write_text(render(target))
         written.append(p)
     return written

@@ -1,0 +1,365 @@
+"""Recordings in (MCAP, ROS 1 bag, ROS 2 bags with sqlite3 and mcap storage), episodes out.
+
+Recordings are written by the real writers (tests/recording_factory.py); bad input must
+come back as one SourceError naming file, topic and time, never a traceback.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from recording_factory import FORMATS, JOINTS, TOPICS, frame_id_of, ros_message, write_teleop_recording
+from rosbags.typesys import Stores, get_typestore
+
+from wp_data import cli
+from wp_data.model import SourceError
+from wp_data.profile import Profile, load_profile
+from wp_data.sources import messages as m
+from wp_data.sources import recording
+
+PANDA = Path(__file__).resolve().parents[1] / "pipelines" / "teleop_ros2_panda.yaml"
+SUFFIX = {"mcap": ".mcap", "rosbag1": ".bag", "rosbag2_sqlite3": "", "rosbag2_mcap": ""}
+
+
+def small_panda() -> Profile:
+    """The shipped Panda profile with small images, so tests stay fast."""
+    p = load_profile(PANDA)
+    for c in p.cameras:
+        c.resize = (48, 64)
+    return p
+
+
+def write(tmp_path: Path, fmt: str = "mcap", name: str = "rec", **kw) -> dict:
+    return write_teleop_recording(tmp_path / f"{name}_{fmt}{SUFFIX[fmt]}", fmt, **kw)
+
+
+# ---------------------------------------------------------------- the four containers
+
+@pytest.fixture(scope="module")
+def four(tmp_path_factory) -> dict[str, dict]:
+    d = tmp_path_factory.mktemp("formats")
+    return {fmt: write(d, fmt, seconds=1.5, episodes=2, seed=7) for fmt in FORMATS}
+
+
+def test_every_container_gives_the_same_episodes(four):
+    p = small_panda()
+    reference = None
+    for fmt, truth in four.items():
+        assert recording.detect(truth["path"]), fmt
+        assert recording.list_episodes(truth["path"], p) == ["0", "1"], fmt
+        eps = [recording.read_episode(truth["path"], i, p) for i in ("0", "1")]
+        for ep in eps:
+            assert ep.features["observation.images.front"].shape[1:] == (48, 64, 3)
+            assert ep.features["observation.state"].shape[1] == 8 and ep.features["action"].shape[1] == 7
+            assert ep.task == "pick up the red block" and ep.fps == 20
+            assert ep.provenance["image_orientation"] == {"front": "upright", "wrist": "upright"}
+        if reference is None:
+            reference = eps
+            continue
+        for a, b in zip(reference, eps):
+            assert a.features.keys() == b.features.keys()
+            for k in a.features:
+                np.testing.assert_array_equal(a.features[k], b.features[k], err_msg=f"{fmt} {k}")
+
+
+def test_read_streams_without_profile_finds_topics_by_type(four):
+    truth = four["rosbag2_sqlite3"]
+    streams = {s.name: s for s in recording.read_streams(truth["path"], None)}
+    assert streams[TOPICS["front"]].kind == "image" and streams[TOPICS["wrist"]].kind == "image"
+    assert streams[TOPICS["joints"]].kind == "vector" and streams[TOPICS["task"]].kind == "text"
+    assert streams[TOPICS["task"]].values == ["pick up the red block"] * 2
+    for key in ("front", "wrist", "joints"):
+        t = truth["topics"][TOPICS[key]]
+        np.testing.assert_array_equal(streams[TOPICS[key]].timestamps, t["header_ns"])
+        np.testing.assert_array_equal(streams[TOPICS[key]].log_times, t["log_ns"])
+    wrist = streams[TOPICS["wrist"]]
+    assert frame_id_of(wrist.values[5]) == truth["topics"][TOPICS["wrist"]]["frame_ids"][5]
+    np.testing.assert_allclose(streams[TOPICS["joints"]].values, truth["topics"][TOPICS["joints"]]["values"])
+    assert streams[TOPICS["joints"]].names == JOINTS
+
+
+def test_ingest_writes_a_dataset_lerobot_loads_and_quarantines_bad_files(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from wp_data.ingest import ingest
+    good = write(tmp_path, "mcap", "good", seconds=1.5, episodes=2, seed=2)
+    bad = write(tmp_path, "rosbag1", "bad", seconds=1.5, episodes=2, seed=2, defects={"nan": "joints"})
+    prof = tmp_path / "profile.yaml"
+    spec = yaml.safe_load(PANDA.read_text())
+    for c in spec["cameras"]:
+        c["resize"] = [48, 64]
+    prof.write_text(yaml.safe_dump(spec))
+    p = load_profile(prof)
+    expected = [recording.read_episode(good["path"], i, p) for i in ("0", "1")]
+    out = tmp_path / "ds"
+    report = ingest([good["path"], bad["path"]], out, prof, progress=False)
+    assert report["totals"]["episodes_written"] == 2
+    reasons = [q["reason"] for q in report["quarantined"]]
+    nan_t = truth_time_of_nan(bad)
+    assert any("NaN" in r and TOPICS["joints"] in r and bad["path"] in r and f"t={nan_t / 1e9:.6f}s" in r
+               for r in reasons), reasons
+    ds = LeRobotDataset("local/dataset", root=out)
+    assert ds.meta.total_episodes == 2 and ds.num_frames == sum(e.length for e in expected)
+    frame = ds[expected[0].length + 3]     # episode 1, frame 3
+    np.testing.assert_allclose(frame["observation.state"].numpy(), expected[1].features["observation.state"][3],
+                               atol=1e-6)
+    np.testing.assert_allclose(frame["action"].numpy(), expected[1].features["action"][3], atol=1e-6)
+    img = (frame["observation.images.front"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    assert abs(int(img.mean()) - int(expected[1].features["observation.images.front"][3].mean())) <= 6
+    assert frame["task"] == "pick up the red block"
+
+
+def truth_time_of_nan(truth: dict) -> int:
+    t = truth["topics"][TOPICS["joints"]]
+    return int(t["log_ns"][np.flatnonzero(np.isnan(t["values"]).any(axis=1))[0]])
+
+
+# ---------------------------------------------------------------- bad input
+
+def one_line(e: pytest.ExceptionInfo) -> str:
+    msg = str(e.value)
+    assert "\n" not in msg and "Traceback" not in msg
+    return msg
+
+
+def stamp(ns: int) -> str:
+    return f"t={ns / 1e9:.6f}s"
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag2_sqlite3"])
+def test_type_change_names_topic_and_time(tmp_path, fmt):
+    truth = write(tmp_path, fmt, seconds=1.0, defects={"type_change": "twist"})
+    log = truth["topics"][TOPICS["twist"]]["log_ns"]
+    with pytest.raises(SourceError) as e:
+        recording.read_episode(truth["path"], "0", Profile.model_validate(_per_file()))
+    msg = one_line(e)
+    assert "type changes from geometry_msgs/msg/TwistStamped to geometry_msgs/msg/Twist" in msg
+    assert TOPICS["twist"] in msg and stamp(log[len(log) // 2]) in msg
+
+
+def _per_file() -> dict:
+    spec = yaml.safe_load(PANDA.read_text())
+    spec["episodes"] = {"split": "per_file"}
+    for c in spec["cameras"]:
+        c["resize"] = [48, 64]
+    return spec
+
+
+@pytest.mark.parametrize("defect, key, words, fmt", [
+    ("nan", "joints", "NaN or infinite", "mcap"),
+    ("non_monotonic", "joints", "header timestamps go backwards", "rosbag1"),
+    ("negative_stamp", "gripper", "zero or negative", "rosbag2_mcap"),
+    ("size_change", "wrist", "image size changes from 80x64 to 40x32", "mcap"),
+    ("size_change", "front", "image size changes from 80x64 to 40x32 mid-episode", "mcap"),
+])
+def test_bad_streams_name_file_topic_and_time(tmp_path, defect, key, words, fmt):
+    truth = write(tmp_path, fmt, seconds=1.0, defects={defect: key})
+    p = Profile.model_validate(_per_file() | {"cameras": [{"name": "front", "topic": TOPICS["front"]},
+                                                          {"name": "wrist", "topic": TOPICS["wrist"]}]})
+    with pytest.raises(SourceError) as e:
+        recording.read_episode(truth["path"], "0", p)
+    msg = one_line(e)
+    t = truth["topics"][TOPICS[key]]
+    k = len(t["header_ns"]) // 2
+    when = t["log_ns"][k + 1 if defect == "non_monotonic" else k]   # errors give the message's log time
+    assert words in msg and TOPICS[key] in msg and truth["path"] in msg, msg
+    if defect != "size_change" or key == "wrist":   # JPEG sizes are seen at the first decoded frame after k
+        assert stamp(when) in msg, msg
+    else:
+        assert "t=" in msg
+
+
+def test_missing_topic_and_empty_recording(tmp_path):
+    p = Profile.model_validate(_per_file())
+    missing = write(tmp_path, "mcap", "missing", seconds=1.0, defects={"missing_topic": "joints"})
+    with pytest.raises(SourceError) as e:
+        recording.read_episode(missing["path"], "0", p)
+    assert "required topic" in one_line(e) and TOPICS["joints"] in str(e.value)
+    for fmt in ("mcap", "rosbag1", "rosbag2_sqlite3"):
+        empty = write(tmp_path, fmt, "empty", seconds=1.0, defects={"empty": True})
+        with pytest.raises(SourceError) as e:
+            recording.read_episode(empty["path"], "0", p)
+        assert "empty" in one_line(e) and empty["path"] in str(e.value)
+        with pytest.raises(SourceError):
+            recording.read_streams(empty["path"], None)
+
+
+def test_truncated_and_bad_crc_files(tmp_path, capsys):
+    p = Profile.model_validate(_per_file())
+    for fmt in ("mcap", "rosbag1"):
+        cut = write(tmp_path, fmt, "cut", seconds=1.0, defects={"truncate": 0.6})
+        with pytest.raises(SourceError) as e:
+            recording.read_episode(cut["path"], "0", p)
+        assert cut["path"] in one_line(e)
+        assert cli.main(["inspect", cut["path"]]) == 2
+        assert capsys.readouterr().err.count("\n") == 1
+    crc = write(tmp_path, "mcap", "crc", seconds=1.0, defects={"bad_crc": True})
+    with pytest.raises(SourceError) as e:
+        recording.read_episode(crc["path"], "0", p)
+    assert "crc validation failed" in one_line(e).lower() and crc["path"] in str(e.value)
+
+
+def test_mcap_without_summary_is_read_by_linear_scan(tmp_path):
+    from mcap.writer import Writer as McapWriter
+    truth = write(tmp_path, "mcap", "indexed", seconds=1.0, seed=5)
+    # rewrite the same records with no chunks, indexes or summary
+    from mcap.reader import make_reader
+    bare = tmp_path / "bare.mcap"
+    with open(truth["path"], "rb") as src, open(bare, "wb") as dst:
+        r = make_reader(src)
+        w = McapWriter(dst, use_chunking=False, use_statistics=False, use_summary_offsets=False,
+                       repeat_channels=False, repeat_schemas=False)
+        w.start(profile="ros2", library="test")
+        ids = {}
+        for schema, channel, msg in r.iter_messages(log_time_order=False):
+            if channel.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            w.add_message(ids[channel.topic], msg.log_time, msg.data, msg.publish_time)
+        w.finish()
+    p = Profile.model_validate(_per_file())
+    a = recording.read_episode(truth["path"], "0", p)
+    b = recording.read_episode(bare, "0", p)
+    for k in a.features:
+        np.testing.assert_array_equal(a.features[k], b.features[k])
+
+
+# ---------------------------------------------------------------- messages
+
+def test_json_channels_decode(tmp_path):
+    from mcap.writer import Writer as McapWriter
+    path = tmp_path / "json.mcap"
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start()
+        sid = w.register_schema("sensor_msgs/JointState", "jsonschema", b'{"type": "object"}')
+        cid = w.register_channel("/joints", "json", sid)
+        for k in range(30):
+            stamp_ns = 10**18 + k * 10**7
+            msg = {"header": {"stamp": {"sec": stamp_ns // 10**9, "nsec": stamp_ns % 10**9}},
+                   "name": ["a", "b"], "position": [k * 0.1, -k * 0.1]}
+            w.add_message(cid, stamp_ns + 10**6, json.dumps(msg).encode(), stamp_ns + 10**6)
+        w.finish()
+    [s] = recording.read_streams(path, None)
+    assert s.kind == "vector" and s.clock == "header" and s.timestamps[0] == 10**18
+    np.testing.assert_allclose(s.values[:, 1], -np.arange(30) * 0.1)
+
+
+def _img_msg(ts, encoding: str, img: np.ndarray, pad: int = 4):
+    h, w = img.shape[:2]
+    row = img.reshape(h, -1).view(np.uint8) if img.dtype != np.uint8 else img.reshape(h, -1)
+    step = row.shape[1] + pad
+    data = np.zeros((h, step), np.uint8)
+    data[:, : row.shape[1]] = row
+    return ros_message(ts, "sensor_msgs/msg/Image", {"height": h, "width": w, "encoding": encoding,
+                                                     "step": step, "data": data.tobytes()})
+
+
+def test_image_encodings_decode_to_rgb():
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (6, 5, 3), dtype=np.uint8)
+    alpha = np.full((6, 5, 1), 200, np.uint8)
+    cases = {"rgb8": rgb, "bgr8": rgb[..., ::-1], "rgba8": np.concatenate([rgb, alpha], 2),
+             "bgra8": np.concatenate([rgb[..., ::-1], alpha], 2)}
+    for enc, px in cases.items():
+        msg = _img_msg(ts, enc, np.ascontiguousarray(px))
+        np.testing.assert_array_equal(m.decode_image(m.image_payload(msg, "sensor_msgs/msg/Image", "/c")), rgb, enc)
+    mono = rgb[..., 0].copy()
+    got = m.decode_image(m.image_payload(_img_msg(ts, "mono8", mono), "sensor_msgs/msg/Image", "/c"))
+    np.testing.assert_array_equal(got, np.repeat(mono[..., None], 3, 2))
+    depth = rng.integers(0, 5000, (6, 5), dtype=np.uint16)
+    got = m.decode_image(m.image_payload(_img_msg(ts, "16UC1", depth), "sensor_msgs/msg/Image", "/d"))
+    assert got.dtype == np.uint16
+    np.testing.assert_array_equal(got, depth)
+    import cv2
+    ok, png = cv2.imencode(".png", rgb[..., ::-1])
+    msg = ros_message(ts, "sensor_msgs/msg/CompressedImage", {"format": "png", "data": png.tobytes()})
+    np.testing.assert_array_equal(m.decode_image(m.image_payload(msg, "sensor_msgs/msg/CompressedImage", "/c")), rgb)
+    for bad, typ in (({"encoding": "yuv422", "height": 1, "width": 1, "step": 2, "data": b"\0\0"}, "sensor_msgs/msg/Image"),
+                     ({"format": "theora", "data": b""}, "sensor_msgs/msg/CompressedImage")):
+        with pytest.raises(SourceError, match=r"topic/key /cam: .*(yuv422|theora).*not supported"):
+            m.image_payload(ros_message(ts, typ, bad), typ, "/cam")
+    with pytest.raises(SourceError, match="sensor_msgs/msg/JointState is not an image type"):
+        m.image_payload(ros_message(ts, "sensor_msgs/msg/JointState", {}), "sensor_msgs/msg/JointState", "/cam")
+
+
+def test_vectors_from_each_message_type():
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    pose = ros_message(ts, "geometry_msgs/msg/PoseStamped", {"pose": {
+        "position": {"x": 1, "y": 2, "z": 3}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}})
+    np.testing.assert_array_equal(m.vector_from(pose, "geometry_msgs/msg/PoseStamped", None), [1, 2, 3, 0, 0, 0, 1])
+    np.testing.assert_array_equal(m.vector_from(pose, "geometry_msgs/msg/PoseStamped", "position"), [1, 2, 3])
+    twist = ros_message(ts, "geometry_msgs/msg/TwistStamped", {"twist": {"linear": {"x": 1}, "angular": {"z": 2}}})
+    np.testing.assert_array_equal(m.vector_from(twist, "geometry_msgs/msg/TwistStamped", None), [1, 0, 0, 0, 0, 2])
+    np.testing.assert_array_equal(m.vector_from(twist, "geometry_msgs/msg/TwistStamped", "angular"), [0, 0, 2])
+    for typ in ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray"):
+        arr = ros_message(ts, typ, {"data": [1.5, 2.5]})
+        np.testing.assert_array_equal(m.vector_from(arr, typ, "data", index=[1]), [2.5])
+    joy = ros_message(ts, "sensor_msgs/msg/Joy", {"axes": [0.1, -0.2], "buttons": [1, 0]})
+    np.testing.assert_allclose(m.vector_from(joy, "sensor_msgs/msg/Joy", None), [0.1, -0.2], rtol=1e-6)
+    np.testing.assert_array_equal(m.vector_from(joy, "sensor_msgs/msg/Joy", "buttons"), [1, 0])
+    js = ros_message(ts, "sensor_msgs/msg/JointState", {"name": ["b", "a"], "position": [2.0, 1.0]})
+    np.testing.assert_array_equal(m.vector_from(js, "sensor_msgs/msg/JointState", "position", names=["a", "b"]), [1, 2])
+    wrench = ros_message(ts, "geometry_msgs/msg/WrenchStamped", {"wrench": {"force": {"x": 4, "y": 5, "z": 6}}})
+    np.testing.assert_array_equal(m.vector_from(wrench, "geometry_msgs/msg/WrenchStamped", "wrench.force"), [4, 5, 6])
+    assert m.text_from(ros_message(ts, "std_msgs/msg/String", {"data": "hi"})) == "hi"
+    with pytest.raises(ValueError, match="not numbers"):
+        m.vector_from(js, "sensor_msgs/msg/JointState", "header.frame_id")
+
+
+def test_custom_message_definitions_from_the_profile(tmp_path):
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import get_types_from_msg
+    definition = "std_msgs/Header header\nfloat64 width\nbool grasp\n"
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts.register(get_types_from_msg(definition, "rig_msgs/msg/GripperCommand"))
+    path = tmp_path / "custom_bag"
+    with Writer(path, version=8) as w:   # version 8 bags carry no message definitions
+        conn = w.add_connection("/rig/gripper", "rig_msgs/msg/GripperCommand", typestore=ts)
+        for k in range(5):
+            msg = ros_message(ts, "rig_msgs/msg/GripperCommand",
+                              {"header": {"stamp": {"sec": 100, "nanosec": k * 1000}}, "width": 0.01 * k, "grasp": True})
+            w.write(conn, 100 * 10**9 + k * 1000 + 500, ts.serialize_cdr(msg, "rig_msgs/msg/GripperCommand"))
+    spec = {"fps": 10, "state": [{"topic": "/rig/gripper", "field": "width"}]}
+    with pytest.raises(SourceError, match=r"topic/key /rig/gripper: .*rig_msgs/msg/GripperCommand"):
+        recording.read_streams(path, Profile.model_validate(spec))
+    spec["messages"] = {"rig_msgs/msg/GripperCommand": definition}
+    [s] = recording.read_streams(path, Profile.model_validate(spec))
+    np.testing.assert_allclose(s.values[:, 0], 0.01 * np.arange(5))
+    assert s.clock == "header" and s.timestamps[1] == 100 * 10**9 + 1000
+
+
+# ---------------------------------------------------------------- inspect
+
+def test_inspect_prints_topics_and_writes_a_starter_profile(four, tmp_path, capsys):
+    truth = four["rosbag1"]
+    out = tmp_path / "starter.yaml"
+    assert cli.main(["inspect", truth["path"], "--json", "--write-profile", str(out),
+                     "--action-topic", TOPICS["twist"], "--gripper-topic", TOPICS["gripper_cmd"]]) == 0
+    report = json.loads(capsys.readouterr().out)
+    got = {t["topic"]: t for t in report["topics"]}
+    for topic, t in truth["topics"].items():
+        assert got[topic]["count"] == len(t["log_ns"])
+        assert got[topic]["first_ns"] == t["log_ns"].min() and got[topic]["last_ns"] == t["log_ns"].max()
+    assert got[TOPICS["front"]]["rate_hz"] == pytest.approx(30, rel=0.05)
+    assert got[TOPICS["front"]]["header_minus_log_ms"]["median"] == pytest.approx(-33.5, abs=1.0)
+    assert got[TOPICS["gripper_cmd"]]["header_minus_log_ms"] is None
+    starter = load_profile(out)
+    assert [c.topic for c in starter.cameras] == sorted([TOPICS["front"], TOPICS["wrist"]], key=lambda t: [
+        x["topic"] for x in report["topics"]].index(t))
+    assert starter.state[0].topic == TOPICS["joints"] and starter.state[0].names == JOINTS
+    assert starter.gripper.topic == TOPICS["gripper"] and starter.task.topic == TOPICS["task"]
+    assert starter.episodes.split == "marker" and starter.episodes.topic == TOPICS["marker"]
+    assert starter.action.topic == TOPICS["twist"] and starter.action.gripper_topic == TOPICS["gripper_cmd"]
+    assert starter.fps == 30
+    for c in starter.cameras:
+        c.resize = (48, 64)
+    ep = recording.read_episode(truth["path"], "1", starter)   # the starter profile reads as written
+    assert ep.fps == 30 and ep.features["action"].shape[1] == 7
+    assert cli.main(["inspect", truth["path"]]) == 0
+    text = capsys.readouterr().out
+    assert TOPICS["front"] in text and "sensor_msgs/msg/CompressedImage" in text and "-33." in text

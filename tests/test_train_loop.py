@@ -1,0 +1,121 @@
+"""The training loop as a user runs it: train, resume, DDP, held-out MSE, smoke, act."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from train_synthetic import cached_demo
+from wp_data.cli import main
+from wp_data.train.loop import train
+from wp_data.train.recipe import load_recipe
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "train" / "tiny_cpu.yaml"
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    return cached_demo(tmp_path_factory, name="loop", episodes=10, length=30)
+
+
+def small(demo, shards: Path, *extra: str):
+    ds, cache = demo
+    return load_recipe(TINY, [f"data.dataset={ds}", f"data.cache={cache}", f"data.shards={shards}",
+                              "data.image_size=32", "model.d_model=32", "model.n_heads=2", "model.backbone_layers=1",
+                              "model.head_layers=1", "model.conv_channels=[8,16]", "model.prior_hidden=64",
+                              "train.batch_size=4", "train.warmup_steps=2", "train.log_every=1", *extra])
+
+
+def weights(run: Path) -> dict:
+    latest = json.loads((run / "checkpoints" / "latest.json").read_text())["path"]
+    return load_file(run / "checkpoints" / latest / "model.safetensors")
+
+
+def test_resume_equals_training_straight_through(demo, tmp_path):
+    recipe = small(demo, tmp_path / "shards", "train.steps=6", "train.ckpt_every=3", "train.ema_decay=0.9")
+    train(recipe, tmp_path / "straight", progress=False)
+    train(recipe, tmp_path / "resumed", progress=False, stop_after=3)          # interrupted at step 3
+    assert json.loads((tmp_path / "resumed/checkpoints/latest.json").read_text())["step"] == 3
+    with pytest.raises(Exception, match="--resume"):
+        train(recipe, tmp_path / "resumed", progress=False)
+    train(recipe, tmp_path / "resumed", resume=True, progress=False)
+    a, b = weights(tmp_path / "straight"), weights(tmp_path / "resumed")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    rows = [json.loads(l) for l in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    straight = [json.loads(l) for l in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(1, 7)) and [r["loss"] for r in rows] == [r["loss"] for r in straight]
+    for f in ("recipe.yaml", "normalization.json", "shards_manifest.json", "policy_config.json"):
+        assert (tmp_path / "resumed" / f).exists()
+
+
+def _ddp_worker(rank: int, world: int, port: int, recipe_json: str, out: str) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    from wp_data.train.recipe import Recipe
+    train(Recipe.model_validate_json(recipe_json), Path(out), progress=False)
+    torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_processes_match_one_at_equal_global_batch(demo, tmp_path):
+    steps = ["train.steps=4", "train.ckpt_every=4", "model.dropout_mode=batch"]
+    one = small(demo, tmp_path / "shards", "train.batch_size=4", *steps)
+    two = small(demo, tmp_path / "shards", "train.batch_size=2", *steps)
+    train(one, tmp_path / "one", progress=False)                     # also builds the shards
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, two.model_dump_json(), str(tmp_path / "two")),
+                                nprocs=2, join=True)
+    losses = [[json.loads(l)["loss"] for l in (tmp_path / r / "metrics.jsonl").read_text().splitlines()]
+              for r in ("one", "two")]
+    np.testing.assert_allclose(losses[0], losses[1], rtol=1e-4)        # same global batches, same draws
+    a, b = weights(tmp_path / "one"), weights(tmp_path / "two")
+    diff = torch.cat([(a[k] - b[k]).abs().flatten() for k in a])
+    # float reduction order differs; Adam can turn a near-zero gradient's rounding into a
+    # full lr-sized step, so the bound is steps * lr, and nearly all weights agree closely
+    assert float(diff.max()) < 4 * 1e-3 and float(diff.median()) < 1e-6
+
+
+def test_tiny_recipe_beats_the_mean_action_baseline(demo, tmp_path, capsys):
+    ds, cache = demo
+    rc = main(["train", "--recipe", str(TINY), "--out", str(tmp_path / "run"), f"data.dataset={ds}",
+               f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32",
+               "train.steps=250", "train.batch_size=16", "train.log_every=50"])
+    assert rc == 0
+    result = json.loads((tmp_path / "run" / "eval.json").read_text())
+    assert result["heldout_rows"] == 60
+    assert result["heldout_mse"] < 0.7 * result["mean_action_mse"], result
+    metrics = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert 0.15 < metrics[-1]["drop_rate_realised"] < 0.45        # sample mode, 0.3 over 250 x 16 draws
+    assert (tmp_path / "run" / "tb").is_dir()
+
+    from wp_data.train.runtime import load_policy
+    policy = load_policy(tmp_path / "run")                        # no WAM: the learned null tokens
+    policy.reset()
+    rng = np.random.default_rng(0)
+    obs = {"agentview": rng.integers(0, 255, (48, 48, 3), dtype=np.uint8),
+           "wrist": rng.integers(0, 255, (48, 48, 3), dtype=np.uint8),
+           "state": np.zeros(8, np.float32), "instruction": "reach the red target"}
+    act = policy.act(obs)
+    assert act.shape == (8, 7) and np.isfinite(act).all() and set(np.unique(np.sign(act[:, 6]))) <= {-1, 0, 1}
+
+
+def test_smoke_checklist_passes_and_names_a_bad_cache(demo, tmp_path, capsys):
+    ds, cache = demo
+    args = ["train", "--smoke", "--smoke-steps", "30", "--recipe", str(TINY), "--out", str(tmp_path / "run"),
+            f"data.dataset={ds}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32", "train.batch_size=8",
+            "model.d_model=32", "model.conv_channels=[8,16]"]
+    assert main([*args, f"data.cache={cache}"]) == 0
+    table = capsys.readouterr().out
+    assert table.count("PASS") == 8 and "loss falls" in table
+    assert main([*args, f"data.cache={tmp_path / 'nowhere'}", f"data.shards={tmp_path / 'other'}"]) == 1
+    table = capsys.readouterr().out
+    assert "FAIL" in table and "nowhere" in table and "SKIP" in table
