@@ -85,8 +85,8 @@ def test_ingest_writes_a_dataset_lerobot_loads_and_quarantines_bad_files(tmp_pat
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from wp_data.ingest import ingest
-    good = write(tmp_path, "mcap", "good", seconds=1.5, episodes=2, seed=2)
-    bad = write(tmp_path, "rosbag1", "bad", seconds=1.5, episodes=2, seed=2, defects={"nan": "joints"})
+    good = write(tmp_path, "mcap", "good", seconds=1.0, episodes=2, seed=2)
+    bad = write(tmp_path, "rosbag1", "bad", seconds=1.0, seed=2, defects={"nan": "joints"})
     prof = tmp_path / "profile.yaml"
     spec = yaml.safe_load(PANDA.read_text())
     for c in spec["cameras"]:
@@ -318,15 +318,20 @@ def test_custom_message_definitions_from_the_profile(tmp_path):
     ts = get_typestore(Stores.ROS2_HUMBLE)
     ts.register(get_types_from_msg(definition, "rig_msgs/msg/GripperCommand"))
     path = tmp_path / "custom_bag"
-    with Writer(path, version=8) as w:   # version 8 bags carry no message definitions
+    with Writer(path, version=9) as w:
         conn = w.add_connection("/rig/gripper", "rig_msgs/msg/GripperCommand", typestore=ts)
         for k in range(5):
             msg = ros_message(ts, "rig_msgs/msg/GripperCommand",
                               {"header": {"stamp": {"sec": 100, "nanosec": k * 1000}}, "width": 0.01 * k, "grasp": True})
             w.write(conn, 100 * 10**9 + k * 1000 + 500, ts.serialize_cdr(msg, "rig_msgs/msg/GripperCommand"))
+    # like a bag from before rosbag2 stored message definitions: drop the stored one
+    import sqlite3
+    with sqlite3.connect(next(path.glob("*.db3"))) as db:
+        db.execute("DELETE FROM message_definitions WHERE topic_type = 'rig_msgs/msg/GripperCommand'")
     spec = {"fps": 10, "state": [{"topic": "/rig/gripper", "field": "width"}]}
-    with pytest.raises(SourceError, match=r"topic/key /rig/gripper: .*rig_msgs/msg/GripperCommand"):
+    with pytest.raises(SourceError, match=r"custom_bag, topic/key /rig/gripper: .*GripperCommand has no definition") as e:
         recording.read_streams(path, Profile.model_validate(spec))
+    one_line(e)
     spec["messages"] = {"rig_msgs/msg/GripperCommand": definition}
     [s] = recording.read_streams(path, Profile.model_validate(spec))
     np.testing.assert_allclose(s.values[:, 0], 0.01 * np.arange(5))

@@ -110,6 +110,9 @@ class ImagePayload:
 def image_payload(msg: Any, msgtype: str, topic: str) -> ImagePayload:
     """The undecoded image of an Image / CompressedImage message (checks the encoding)."""
     t = canonical_type(msgtype)
+    if t not in IMAGE_TYPES:
+        raise SourceError(f"type {msgtype} is not an image type (sensor_msgs/Image, CompressedImage)",
+                          topic=topic)
     data = get_field(msg, "data")
     if isinstance(data, str):        # JSON carries bytes as base64
         data = base64.b64decode(data)
@@ -129,8 +132,6 @@ def image_payload(msg: Any, msgtype: str, topic: str) -> ImagePayload:
                               topic=topic)
         return ImagePayload(data, enc, int(get_field(msg, "height")), int(get_field(msg, "width")),
                             int(get_field(msg, "step")), bool(get_field(msg, "is_bigendian")))
-    raise SourceError(f"type {msgtype} is not an image type (sensor_msgs/Image, CompressedImage)",
-                      topic=topic)
 
 
 def decode_image(p: ImagePayload) -> np.ndarray:

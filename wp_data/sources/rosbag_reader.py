@@ -62,7 +62,9 @@ class RosbagRecording:
             self._reader = AnyReader([self.path], default_typestore=stock)
             self._reader.open()
         except BAG_ERRORS as e:
-            raise SourceError(f"cannot open bag: {e}", file=str(self.path)) from None
+            hint = ("; the bag carries no definition of this type and ours differs: give the rig's "
+                    ".msg text in the profile's messages") if "hash mismatch" in str(e) else ""
+            raise SourceError(f"cannot open bag: {e}{hint}", file=str(self.path)) from None
         # Connections the bag does not describe take the profile's types, then the stock ones.
         known = self._reader.typestore.fielddefs
         missing = {c.msgtype for c in self._reader.connections if c.msgtype not in known}
