@@ -21,7 +21,8 @@ COMMAND_MODULES = [
     "wp_data.sim.cli",         # sim record, eval, serve policy
     "wp_data.wam.cli",         # wam train, serve wam, precompute, cache, hub
     "wp_data.train.cli",       # shards build, train
-    "wp_data.demo",            # demo, run, probe
+    "wp_data.pipeline",        # run
+    "wp_data.demo",            # demo, probe, summarize
 ]
 
 

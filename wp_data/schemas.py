@@ -12,6 +12,7 @@ from pathlib import Path
 # schema file -> "module:Model"; modules that are not built yet are skipped.
 SCHEMAS = {
     "profile.schema.json": "wp_data.profile:Profile",
+    "pipeline.schema.json": "wp_data.pipeline:PipelineFile",
 }
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
