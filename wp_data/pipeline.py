@@ -4,7 +4,9 @@ A pipeline file (YAML, schema in `schemas/pipeline.schema.json`) names variables
 stages; each stage is one `wp-data` command line with `{var}` placeholders. A stage's key
 hashes its expanded command, the files it reads (`inputs`, by size and mtime) and the key
 of the stage before it, so changing one stage reruns it and everything after it; a stage
-whose key is unchanged and whose outputs exist is skipped. Records live in
+whose key is unchanged and whose outputs exist is skipped. The key also chains on the
+previous stage's outputs as they were when it finished, so a rerun upstream that changes
+its files reruns what depends on it. Records live in
 `<out>/.pipeline/<stage>.json`.
 """
 from __future__ import annotations
@@ -102,13 +104,13 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
         command = _expand(stage.run, env) if stage.run else json.dumps(stage.truncate.model_dump())
         key = hashlib.sha256("|".join([previous_key, command,
                                        _files_stamp([_expand(p, env) for p in stage.inputs])]).encode()).hexdigest()
-        previous_key = key
         record_path = state / f"{stage.name}.json"
         outputs = [Path(_expand(p, env)) for p in stage.outputs]
         old = json.loads(record_path.read_text()) if record_path.exists() else {}
         selected = only is None or stage.name in only
         if not selected or (not force and old.get("key") == key and all(p.exists() for p in outputs)):
             records.append(dict(old, stage=stage.name, status="skipped"))
+            previous_key = hashlib.sha256(f"{key}|{old.get('outputs_stamp', '')}".encode()).hexdigest()
             print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: up to date, skipped", file=sys.stderr)
             continue
         print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: wp-data {command}", file=sys.stderr)
@@ -120,7 +122,10 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
             code = 0
         else:
             code = wp_main(shlex.split(command))
-        record = {"stage": stage.name, "command": command, "key": key, "exit": code,
+        # what the next stage's key chains on: this stage's key and the outputs it produced
+        stamp = _files_stamp([str(p) for p in outputs])
+        previous_key = hashlib.sha256(f"{key}|{stamp}".encode()).hexdigest()
+        record = {"stage": stage.name, "command": command, "key": key, "exit": code, "outputs_stamp": stamp,
                   "seconds": round(time.perf_counter() - start, 2), "status": "ran"}
         if code not in stage.ok_exit:
             record_path.unlink(missing_ok=True)
