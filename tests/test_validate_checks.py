@@ -104,7 +104,7 @@ def test_stamp_going_back_is_non_monotonic():
 
 def test_fps_mismatch_against_declared_rate():
     a, b, j = camera("a", seed=1), camera("b", n=45, hz=15.0, seed=2), vector("joints")
-    found = check_streams([a, b, j], Config(fps=20.0), Evidence())
+    found = check_streams([a, b, j], Config({"FPS_MISMATCH": {"fps": 20.0}}), Evidence())
     fps = [(f.check, f.stream, f.value, f.threshold) for f in found if f.check == "FPS_MISMATCH"]
     assert fps == [("FPS_MISMATCH", "b", 15.0, 20.0)]
     # a 15 Hz camera beside a 20 Hz one is also out of sync: check that independently
@@ -112,6 +112,12 @@ def test_fps_mismatch_against_declared_rate():
     skew = [np.abs(tb - t).min() / 1e6 for t in a.timestamps if tb[0] <= t <= tb[-1]]
     assert np.percentile(skew, 95) > 20
     assert keyed(found) == {("FPS_MISMATCH", None), ("CAMERA_SKEW", None)}
+    # nothing declared: each camera against the others; a 20 Hz dataset grid flags only b
+    alone = check_streams([a, b, j], Config(fps=20.0), Evidence())
+    assert [(f.stream, f.value) for f in alone if f.check == "FPS_MISMATCH"] == [
+        ("a", 20.0), ("b", 15.0)]
+    only_grid = check_streams([b, j], Config(fps=20.0), Evidence())
+    assert [(f.stream, f.threshold) for f in only_grid] == [("b", 20.0)]
 
 
 def test_frozen_camera():
@@ -203,13 +209,14 @@ def test_gripper_values_and_profile_range():
     chatter.features["action"][:, 6] = 2 * k - 1
     _grip(chatter, np.r_[0.0, k[:-1]])
     assert [f.value for f in run(chatter)] == [9.0]
-    # a profile whose gripper is normalised to 0 open .. 1 closed: raw qpos (0.04 -> 0) then
-    # moves 4% of that range, i.e. looks inert, and a 1.5 "unit" state is out of range
+    # a profile with a gripper: the aligner appends it to the state (last dim), normalised to
+    # 0 open .. 1 closed; a raw finger qpos (-0.04 -> 0) then moves 4% of that range, i.e.
+    # looks inert, and a 1.5 "unit" state is out of range
     unit = Config.from_profile(Profile.model_validate({"gripper": {"topic": "/g", "normalize": "unit"}}))
     assert keyed(run(clean_episode(0), unit)) == {("GRIPPER_INERT", "7")}
-    ep = _grip(clean_episode(0), np.clip((T - 30) / 3.0, 0, 1))
-    ep.features["observation.state"][:, 6] = np.clip((T - 30) / 3.0, 0, 1)
-    ep.features["observation.state"][50:, 6] = 1.5
+    ep = clean_episode(0)
+    ep.features["observation.state"][:, 7] = np.clip((T - 30) / 3.0, 0, 1)
+    ep.features["observation.state"][50:, 7] = 1.5
     assert [(f.check, f.frame_start, f.frame_end) for f in run(ep, unit)] == [
         ("GRIPPER_RANGE", 50, 59)]
 

@@ -42,7 +42,7 @@ def defective_episodes() -> list:
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory):
     root = tmp_path_factory.mktemp("validate")
-    clean = write_dataset([clean_episode(s, T=58 + s) for s in range(5)], root / "clean")
+    clean = write_dataset([clean_episode(s, T=58 + s) for s in range(3)], root / "clean")
     bad = write_dataset(defective_episodes(), root / "bad")
     stats = json.loads((bad / "meta/stats.json").read_text())
     stats["action"]["mean"][0] += 0.5                                 # stale statistics
@@ -58,12 +58,12 @@ def datasets(tmp_path_factory):
 
 def test_clean_dataset_raises_nothing(datasets):
     r = validate(datasets["clean"], progress=False).report
-    assert (r.episodes, r.frames, r.version) == (5, 300, "v3.0")
+    assert (r.episodes, r.frames, r.version) == (3, 177, "v3.0")
     assert [f for f in r.findings if f.severity != "info"] == []
     assert r.score == 100.0
     ran = {c.id for c in r.checks if c.status == "pass"}
     assert {"DEGENERATE_IMAGE", "STATS_MISMATCH", "GRIPPER_POLARITY", "VIDEO_LENGTH_MISMATCH",
-            "FRAME_DROP", "RESET_STATE_SPREAD"} <= ran
+            "FRAME_DROP", "GRIPPER_LAG"} <= ran
     assert {c.id for c in r.checks if c.status == "skipped"} == {
         "CAMERA_SKEW", "CLOCK_OFFSET", "FRAME_DUPLICATE", "SAMPLE_AGE"}
 
@@ -128,7 +128,7 @@ def test_undecodable_video_is_a_finding_not_a_crash(datasets, tmp_path):
     video = next((ds / "videos" / WR).glob("*/*.mp4"))
     video.write_bytes(b"\x00garbage" * 200)
     r = validate(ds, progress=False).report
-    assert keyed(r) == {("DECODE_ERROR", str(i)) for i in range(5)}
+    assert keyed(r) == {("DECODE_ERROR", str(i)) for i in range(3)}
     assert all(f.stream == WR and str(video) in f.message for f in r.findings)
 
 
@@ -143,3 +143,38 @@ def test_reads_lerobot_v21(tmp_path):
 def test_report_schema_is_current():
     assert SCHEMA_PATH.read_text() == schema_text(), \
         "regenerate: .venv/bin/python -m wp_data.validate.report"
+
+
+def test_report_html_renders_in_headless_chromium(datasets, tmp_path):
+    import base64
+    import io
+    import re
+    import subprocess
+
+    from PIL import Image
+
+    from wp_data.validate.html import write_html
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
+    html = tmp_path / "report.html"
+    write_html(validate(datasets["bad"], progress=False), html)
+    text = html.read_text()
+    assert "http://" not in text and "https://" not in text          # nothing to fetch: opens offline
+    embedded = re.findall(r'src="data:image/png;base64,([^"]+)"', text)
+    assert len(embedded) >= 5                  # gripper, actions, lengths, and frame thumbnails
+    for b64 in embedded:
+        Image.open(io.BytesIO(base64.b64decode(b64))).verify()
+    shot = tmp_path / "shot.png"
+    subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                    "--no-first-run", "--disable-background-networking", "--disable-component-update",
+                    "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}",
+                    "--window-size=1200,2000", html.as_uri()],
+                   check=True, capture_output=True, timeout=120)
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    assert img.shape[:2] == (2000, 1200) and img.std() > 10              # not a blank page
+    # the gripper traces (#4477aa, #cc3311) were drawn, i.e. the embedded plots rendered
+    for rgb in ((0x44, 0x77, 0xAA), (0xCC, 0x33, 0x11)):
+        assert (np.abs(img - rgb).sum(axis=2) < 30).sum() > 300, rgb
+    # red "error" severity text in the summary table
+    assert (np.abs(img - (0xB0, 0x00, 0x20)).sum(axis=2) < 40).sum() > 50

@@ -38,7 +38,7 @@ def check_streams(streams: list[RawStream], cfg: Config, evidence: Evidence | No
     images = [s for s in streams if s.kind == "image" and len(s)]
     found: list[Finding] = []
     for s in streams:
-        if len(s) < 2:
+        if len(s) < 2 or s.kind not in ("image", "vector"):    # text/events are irregular by nature
             continue
         run = [(NON_MONOTONIC, non_monotonic), (FRAME_DROP, frame_drop),
                (FRAME_DUPLICATE, frame_duplicate)]
@@ -160,22 +160,27 @@ def frozen_camera(s: RawStream, cfg: Config, t0: int, episode, evidence: Evidenc
 
 
 def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidence) -> list[Finding]:
-    """Declared rate: the check's `fps`, else the profile's fps, else the other cameras' rate."""
+    """Declared camera rate: the check's `fps` setting, else the other cameras' rate.
+
+    The profile's fps is the dataset grid, not a camera rate: a camera may run faster, but
+    one slower than the grid makes aligned frames repeat, so that is flagged too.
+    """
     p = cfg.params(FPS_MISMATCH)
     rates = {s.name: 1e9 / per for s in images if len(s) > 2 and (per := _period_ns(s))}
-    declared, source = (p["fps"], "declared") if p["fps"] else (cfg.fps, "profile fps")
     out = []
     for name, rate in rates.items():
-        want, src = declared, source
-        if not want:
-            others = [r for n, r in rates.items() if n != name]
-            if not others:
-                continue
-            want, src = float(np.median(others)), "other cameras"
-        if abs(rate - want) > p["rel_tol"] * want:
+        others = [r for n, r in rates.items() if n != name]
+        want, src = (p["fps"], "declared") if p["fps"] else (
+            (float(np.median(others)), "other cameras") if others else (None, ""))
+        if want and abs(rate - want) > p["rel_tol"] * want:
             out.append(cfg.finding(
                 FPS_MISMATCH, f"measured {rate:.2f} Hz vs {src} {want:.2f} Hz", episode=episode,
                 stream=name, value=round(rate, 3), threshold=round(want, 3)))
+        elif cfg.fps and rate < cfg.fps * (1 - p["rel_tol"]):
+            out.append(cfg.finding(
+                FPS_MISMATCH, f"measured {rate:.2f} Hz is below the dataset fps {cfg.fps:g}: "
+                "aligned frames will repeat", episode=episode, stream=name,
+                value=round(rate, 3), threshold=cfg.fps))
     return out
 
 
@@ -241,9 +246,10 @@ def clock_offset(streams: list[RawStream], cfg: Config, t0: int, episode, eviden
 
 def sample_age(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
     """Frames whose aligned sample (from provenance) is older than the tolerance."""
-    tol = cfg.params(SAMPLE_AGE)["tolerance_ms"] or cfg.sample_age_ms or 50.0
+    fixed = cfg.params(SAMPLE_AGE)["tolerance_ms"]      # 0: the profile's align tolerances
     out = []
     for stream, age in (ep.provenance.get("sample_age_ms") or {}).items():
+        tol = fixed or cfg.sample_age_per_stream.get(stream) or cfg.sample_age_ms or 50.0
         age = np.abs(np.asarray(age, dtype=float))
         for a, b in frame_runs(age > tol):
             out.append(cfg.finding(

@@ -71,7 +71,8 @@ class Config:
     def __init__(self, overrides: dict[str, dict[str, Any]] | None = None, *,
                  horizon: int = 10, fps: float | None = None,
                  action_convention: str = "delta", gripper_convention: str = "signed",
-                 sample_age_ms: float | None = None):
+                 sample_age_ms: float | None = None,
+                 sample_age_per_stream: dict[str, float] | None = None):
         self.overrides = dict(overrides or {})
         unknown = sorted(set(self.overrides) - set(CHECKS))
         if unknown:
@@ -82,12 +83,13 @@ class Config:
         self.action_convention = action_convention
         self.gripper_convention = gripper_convention
         self.sample_age_ms = sample_age_ms
+        self.sample_age_per_stream = dict(sample_age_per_stream or {})
 
     @classmethod
     def from_profile(cls, profile, horizon: int | None = None) -> "Config":
         overrides = {k: dict(v) for k, v in profile.validate_.items()}
         g = profile.gripper
-        if g is not None:   # the recorded gripper range, after the profile's normalisation
+        if g is not None:   # the aligner appends the gripper to the state, normalised
             opened, closed = {"unit": (0.0, 1.0), "signed": (-1.0, 1.0)}.get(
                 g.normalize, (g.open, g.closed))
             for spec in CHECKS.values():
@@ -95,10 +97,14 @@ class Config:
                     o = overrides.setdefault(spec.id, {})
                     o.setdefault("open", opened)
                     o.setdefault("closed", closed)
-        tol = profile.align.tolerance_ms if profile.cameras or profile.state else None
+                    o.setdefault("state_dim", -1)
+        aligned = bool(profile.cameras or profile.state)
         return cls(overrides, horizon=horizon or 10, fps=profile.fps,
                    action_convention=profile.conventions.action,
-                   gripper_convention=profile.conventions.gripper_action, sample_age_ms=tol)
+                   gripper_convention=profile.conventions.gripper_action,
+                   sample_age_ms=profile.align.tolerance_ms if aligned else None,
+                   sample_age_per_stream={k: o.tolerance_ms for k, o in profile.align.overrides.items()
+                                          if o.tolerance_ms is not None})
 
     def params(self, check: str) -> dict[str, Any]:
         spec = CHECKS[check]

@@ -58,14 +58,16 @@ def _plots(family: str, ev) -> list[str]:
     import matplotlib.pyplot as plt
     out = []
     if family.startswith("Camera") and ev.skew_ms:
-        fig, axes = plt.subplots(1, len(ev.skew_ms), figsize=(5 * len(ev.skew_ms), 3), squeeze=False)
+        fig, axes = plt.subplots(1, len(ev.skew_ms), figsize=(5 * len(ev.skew_ms), 3), squeeze=False,
+                                 constrained_layout=True)
         for ax, (pair, skew) in zip(axes[0], ev.skew_ms.items()):
             ax.hist(skew, bins=50, color="#4477aa")
             ax.set_title(f"skew {pair}", fontsize=9)
             ax.set_xlabel("ms")
         out.append(_png(fig))
     if family.startswith("Camera") and ev.gaps:
-        fig, axes = plt.subplots(len(ev.gaps), 1, figsize=(11, 1.8 * len(ev.gaps)), squeeze=False)
+        fig, axes = plt.subplots(len(ev.gaps), 1, figsize=(11, 1.8 * len(ev.gaps)), squeeze=False,
+                                 constrained_layout=True)
         for ax, (name, (t, dt, limit)) in zip(axes[:, 0], ev.gaps.items()):
             ax.plot(t, dt, lw=0.8, color="#4477aa")
             ax.axhline(limit, color="#cc3311", lw=0.8, ls="--")
@@ -74,7 +76,8 @@ def _plots(family: str, ev) -> list[str]:
         axes[-1, 0].set_xlabel("s from recording start")
         out.append(_png(fig))
     if family == "Gripper" and ev.gripper:
-        fig, axes = plt.subplots(len(ev.gripper), 1, figsize=(11, 1.9 * len(ev.gripper)), squeeze=False)
+        fig, axes = plt.subplots(len(ev.gripper), 1, figsize=(11, 1.9 * len(ev.gripper)), squeeze=False,
+                                 constrained_layout=True)
         for ax, (ep, fps, cmd, state, flagged) in zip(axes[:, 0], ev.gripper):
             t = np.arange(len(cmd)) / fps
             ax.step(t, cmd, where="post", label="command (closed=1)", color="#cc3311")
@@ -86,7 +89,8 @@ def _plots(family: str, ev) -> list[str]:
     if family.startswith("Actions") and ev.actions:
         act = np.concatenate(ev.actions)
         n = act.shape[1]
-        fig, axes = plt.subplots(1, n, figsize=(min(2.2 * n, 15), 2.2), squeeze=False)
+        fig, axes = plt.subplots(1, n, figsize=(min(2.2 * n, 15), 2.2), squeeze=False,
+                                 constrained_layout=True)
         names = ev.action_names if ev.action_names and len(ev.action_names) == n else [
             f"dim {i}" for i in range(n)]
         for i, ax in enumerate(axes[0]):
@@ -95,7 +99,7 @@ def _plots(family: str, ev) -> list[str]:
             ax.tick_params(labelsize=6)
         out.append(_png(fig))
     if family.startswith("Episodes") and ev.lengths:
-        fig, ax = plt.subplots(figsize=(6, 2.6))
+        fig, ax = plt.subplots(figsize=(6, 2.6), constrained_layout=True)
         ax.hist(ev.lengths, bins=min(40, max(5, len(ev.lengths))), color="#aa3377")
         ax.set_xlabel("episode length (frames)")
         ax.set_ylabel("episodes")
@@ -128,13 +132,17 @@ def _findings_table(findings) -> str:
             f"<th>threshold</th><th>message</th></tr>{rows}</table>{more}")
 
 
+_ORDER = {"fail": 0, "pass": 1, "skipped": 2}
+
+
 def render(result) -> str:
     r, ev = result.report, result.evidence
+    checks = sorted(r.checks, key=lambda c: _ORDER[c.status])        # failing checks first
     summary = "".join(
         f"<tr><td><a href='#{c.id}'>{c.id}</a></td><td>{escape(c.title)}</td>"
         f"<td class='{c.severity}'>{c.severity}</td><td class='{c.status}'>{c.status}</td>"
         f"<td>{c.findings}</td><td>{escape(', '.join(c.episodes[:10]))}"
-        f"{' ...' if len(c.episodes) > 10 else ''}</td></tr>" for c in r.checks)
+        f"{' ...' if len(c.episodes) > 10 else ''}</td></tr>" for c in checks)
     body = [f"<h1>Validation report: {escape(Path(r.target).name)}</h1>",
             f"<div class='meta'>{escape(r.target)} &middot; {r.kind} {escape(r.version)} &middot; "
             f"{r.episodes} episodes, {r.frames} frames &middot; fps {r.fps} &middot; horizon {r.horizon}</div>",
@@ -149,8 +157,11 @@ def render(result) -> str:
     for f in r.findings:
         by_check.setdefault(f.check, []).append(f)
     for family, ids in _FAMILIES:
+        plots = _plots(family, ev)
+        if not plots and not any(cid in by_check for cid in ids):
+            continue
         body.append(f"<h2>{family}</h2>")
-        body += _plots(family, ev)
+        body += plots
         for cid in ids:
             if cid in by_check:
                 body.append(f"<h3 id='{cid}'>{cid} ({len(by_check[cid])})</h3>")
