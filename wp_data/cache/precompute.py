@@ -44,7 +44,7 @@ class PrecomputeOptions:
     shard_rows: int = DEFAULT_SHARD_ROWS
     in_flight: int = 4
     retries: int = 3
-    threads: int | None = None            # torch threads for a local WAM
+    threads: int | None = 1               # torch threads for a local WAM (more oversubscribes a shared box)
 
 
 # ----------------------------------------------------------------------------- one episode

@@ -17,13 +17,13 @@ def register(cli) -> None:
     p.add_argument("--no-proprio", action="store_true", help="condition on the instruction only")
     p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
 
     p = cli.add("wam", _serve, "serve a tiny WAM over the Cosmos websocket protocol", group="serve")
     p.add_argument("wam_dir", metavar="WAM_DIR")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
 
     p = cli.add("precompute", _precompute, "run a frozen WAM over a dataset into a sharded prior cache")
     p.add_argument("dataset", metavar="DATASET")

@@ -35,7 +35,7 @@ class TrainOptions:
     lr: float = 2e-3
     holdout: float = 0.2
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
     state_key: str = "observation.state"
     action_key: str = "action"
 
