@@ -86,7 +86,7 @@ def test_ingest_writes_a_dataset_lerobot_loads_and_quarantines_bad_files(tmp_pat
 
     from wp_data.ingest import ingest
     good = write(tmp_path, "mcap", "good", seconds=1.0, episodes=2, seed=2)
-    bad = write(tmp_path, "rosbag1", "bad", seconds=1.0, seed=2, defects={"nan": "joints"})
+    bad = write(tmp_path, "rosbag1", "bad", seconds=1.0, episodes=2, seed=2, defects={"nan": "joints"})
     prof = tmp_path / "profile.yaml"
     spec = yaml.safe_load(PANDA.read_text())
     for c in spec["cameras"]:
