@@ -35,10 +35,14 @@ def _text_tile(text: str, size: int) -> np.ndarray:
     return np.asarray(tile)
 
 
-def perturbation_strip(task: str, out: Path, size: int = 96, seed: int = 0) -> Path:
-    """Write the grid PNG (rows: axes, columns: levels 0-5) atomically; returns its path."""
+def perturbation_strip(task: str, out: Path, size: int = 96, seed: int = 0,
+                       images: dict[tuple[str, int], dict] | None = None) -> Path:
+    """Write the grid PNG (rows: axes, columns: levels 0-5) atomically; returns its path.
+
+    `images` (from `perturbation_images`) saves rendering them again."""
     from PIL import Image, ImageDraw
-    images = perturbation_images(task, size, seed)
+    images = images or perturbation_images(task, size, seed)
+    size = next(iter(images.values()))["agentview"].shape[0]
     label_w, head_h, gap = 84, 18, 2
     width = label_w + len(LEVELS) * (size + gap)
     height = head_h + len(AXES) * (size + gap)
