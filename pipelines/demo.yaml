@@ -35,7 +35,7 @@ stages:
     run: sim record --task {task} --episodes 1 --out {out}/recordings_corrupt --format mcap --seed 999 --image-size {image_size}
     outputs: ["{out}/recordings_corrupt/truth.json"]
   - name: corrupt
-    truncate: {file: "{out}/recordings_corrupt/episode_000000.mcap", keep_fraction: 0.5}
+    truncate: {file: "{out}/recordings_corrupt/episode_0000.mcap", keep_fraction: 0.5}
   - name: validate_recordings     # raw-stream checks: sync, drops, clock offsets
     run: >-
       validate {out}/recordings --profile pipelines/sim_mcap.yaml --json {out}/validation/recordings.json

@@ -22,5 +22,5 @@ action: {from: command, topic: /teleop/twist, type: twist, gripper_topic: /teleo
 align:
   reference: agentview
   policy: nearest
-  tolerance_ms: 30
+  tolerance_ms: 60          # one dropped 20 Hz frame still finds a neighbour (50 ms); a longer gap quarantines the episode
 conventions: {action: delta, gripper_action: signed, image_orientation: upright}

@@ -101,7 +101,8 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
     state.mkdir(parents=True, exist_ok=True)
     previous_key, records = "", []
     for i, stage in enumerate(spec.stages):
-        command = _expand(stage.run, env) if stage.run else json.dumps(stage.truncate.model_dump())
+        command = (_expand(stage.run, env) if stage.run else
+                   f"(truncate {_expand(stage.truncate.file, env)} to {stage.truncate.keep_fraction:.0%})")
         key = hashlib.sha256("|".join([previous_key, command,
                                        _files_stamp([_expand(p, env) for p in stage.inputs])]).encode()).hexdigest()
         record_path = state / f"{stage.name}.json"
@@ -109,14 +110,17 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
         old = json.loads(record_path.read_text()) if record_path.exists() else {}
         selected = only is None or stage.name in only
         if not selected or (not force and old.get("key") == key and all(p.exists() for p in outputs)):
-            records.append(dict(old, stage=stage.name, status="skipped"))
+            records.append(dict(old, stage=stage.name, status="skipped" if selected else "not selected"))
             previous_key = hashlib.sha256(f"{key}|{old.get('outputs_stamp', '')}".encode()).hexdigest()
-            print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: up to date, skipped", file=sys.stderr)
+            why = "up to date, skipped" if selected else "not selected (--only)"
+            print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: {why}", file=sys.stderr)
             continue
         print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: wp-data {command}", file=sys.stderr)
         start = time.perf_counter()
         if stage.truncate:
             target = Path(_expand(stage.truncate.file, env))
+            if not target.is_file():
+                raise UserError(f"pipeline stage {stage.name!r}: no file {target} to truncate")
             data = target.read_bytes()
             target.write_bytes(data[:int(len(data) * stage.truncate.keep_fraction)])
             code = 0
