@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 from wp_data.model import AlignedEpisode
-from wp_data.validate.findings import Config, Finding, capped, frame_runs, index_list, register
+from wp_data.validate.findings import (Config, Finding, capped, frame_runs, frames_at, index_list,
+                                      register)
 
 SHORT = register("CHUNK_SHORT_EPISODE", "error", "episode", "Episode shorter than the horizon K")
 PADDING = register("CHUNK_PADDING", "warning", "dataset", "Share of chunks that need padding",
@@ -28,11 +29,6 @@ DELTA_ABS = register("ACTION_DELTA_ABSOLUTE", "warning", "episode",
                      action_dims="0,1,2", state_dims="0,1,2", ratio=0.5)
 
 
-def _where(ep: AlignedEpisode, a: int, b: int) -> dict:
-    return dict(frame_start=int(a), frame_end=int(b), t_start_s=round(a / ep.fps, 6),
-                t_end_s=round(b / ep.fps, 6))
-
-
 def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
     act = ep.features.get("action")
     state = ep.features.get("observation.state")
@@ -41,7 +37,7 @@ def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]
     if cfg.enabled(SHORT) and T < K:
         found.append(cfg.finding(SHORT, f"{T} frames < horizon K={K}: no full chunk",
                                  episode=episode, value=float(T), threshold=float(K),
-                                 **_where(ep, 0, max(T - 1, 0))))
+                                 **frames_at(ep, 0, max(T - 1, 0))))
     if act is None or act.ndim != 2:
         return found
     want = cfg.params(DIM)["dim"]
@@ -55,7 +51,7 @@ def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]
                 bad = ~np.isfinite(arr).all(axis=1)
                 found += capped([cfg.finding(NAN, f"{b - a + 1} frame(s) with NaN/inf", episode=episode,
                                              stream=key, value=float(b - a + 1), threshold=0.0,
-                                             **_where(ep, a, b)) for a, b in frame_runs(bad)])
+                                             **frames_at(ep, a, b)) for a, b in frame_runs(bad)])
     finite = np.nan_to_num(act.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     for check, fn in [(RANGE, action_range), (WRAP, rotation_wrap)]:
         if cfg.enabled(check):
@@ -90,7 +86,7 @@ def action_range(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding
                                f"[{p['low']}, {p['high']}]", episode=episode, stream="action",
                                value=round(float(worst), 6),
                                threshold=p["high"] if worst > p["high"] else p["low"],
-                               **_where(ep, a, b)))
+                               **frames_at(ep, a, b)))
     return out
 
 
@@ -106,7 +102,7 @@ def rotation_wrap(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Findin
     return [cfg.finding(WRAP, f"rotation step of {rot[a:b + 1][bad[a:b + 1]][0]:.3f} rad "
                         "(a +-pi wrap, not a motion)", episode=episode, stream="action",
                         value=round(float(np.abs(rot[a:b + 1]).max()), 6),
-                        threshold=round(p["threshold"], 6), **_where(ep, a, b))
+                        threshold=round(p["threshold"], 6), **frames_at(ep, a, b))
             for a, b in frame_runs(bad.any(axis=1))]
 
 
@@ -136,7 +132,7 @@ def divergence(act, s, ep, cfg: Config, episode: str) -> list[Finding]:
     return [cfg.finding(DIVERGENCE, f"action vs state motion correlation {min(corrs):.2f} "
                         f"(per dim: {', '.join(f'{c:.2f}' for c in corrs)})", episode=episode,
                         stream="action", value=round(min(corrs), 4), threshold=p["min_corr"],
-                        **_where(ep, 0, ep.length - 1))]
+                        **frames_at(ep, 0, ep.length - 1))]
 
 
 def delta_absolute(act, s, ep, cfg: Config, episode: str) -> list[Finding]:
@@ -156,4 +152,4 @@ def delta_absolute(act, s, ep, cfg: Config, episode: str) -> list[Finding]:
     return [cfg.finding(DELTA_ABS, f"action looks {looks} (|action - next state| / |action| = "
                         f"{ratio:.3f}) but the convention is {cfg.action_convention}",
                         episode=episode, stream="action", value=round(ratio, 4),
-                        threshold=p["ratio"], **_where(ep, 0, ep.length - 1))]
+                        threshold=p["ratio"], **frames_at(ep, 0, ep.length - 1))]

@@ -11,7 +11,7 @@ import numpy as np
 
 from wp_data.model import AlignedEpisode
 from wp_data.validate import chunks
-from wp_data.validate.findings import Config, Finding, frame_runs, register
+from wp_data.validate.findings import Config, Finding, frame_runs, frames_at, register
 
 SHORT = register("SHORT_EPISODE", "warning", "episode", "Episode shorter than a minimum duration",
                  min_seconds=1.0)
@@ -30,11 +30,6 @@ RESET = register("RESET_STATE_SPREAD", "warning", "dataset",
                  min_scale=0.1)
 
 
-def _where(ep: AlignedEpisode, a: int, b: int) -> dict:
-    return dict(frame_start=int(a), frame_end=int(b), t_start_s=round(a / ep.fps, 6),
-                t_end_s=round(b / ep.fps, 6))
-
-
 def check_episode_labels(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
     found: list[Finding] = []
     T = ep.length
@@ -43,7 +38,7 @@ def check_episode_labels(ep: AlignedEpisode, cfg: Config, episode: str) -> list[
         if T < min_s * ep.fps:
             found.append(cfg.finding(SHORT, f"{T} frames = {T / ep.fps:.2f} s < {min_s} s",
                                      episode=episode, value=round(T / ep.fps, 6), threshold=min_s,
-                                     **_where(ep, 0, max(T - 1, 0))))
+                                     **frames_at(ep, 0, max(T - 1, 0))))
     if cfg.enabled(MISSING_TASK) and not (ep.task or "").strip():
         found.append(cfg.finding(MISSING_TASK, "no task / language instruction", episode=episode))
     if cfg.enabled(NOOP):
@@ -68,7 +63,7 @@ def noop_steps(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
     listed = ", ".join(f"{a}-{b}" for a, b in runs[:5]) + (" ..." if len(runs) > 5 else "")
     return [cfg.finding(NOOP, f"{n} no-op steps ({n / len(act):.0%}) at frames {listed}",
                         episode=episode, stream="action", value=round(n / len(act), 4),
-                        threshold=p["max_share"], **_where(ep, runs[0][0], runs[-1][1]))]
+                        threshold=p["max_share"], **frames_at(ep, runs[0][0], runs[-1][1]))]
 
 
 def idle_head_tail(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
@@ -89,7 +84,7 @@ def idle_head_tail(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Findin
             out.append(cfg.finding(IDLE, f"{n} idle steps ({n / ep.fps:.2f} s) at the {name}",
                                    episode=episode, stream="observation.state",
                                    value=round(n / ep.fps, 6), threshold=p["max_seconds"],
-                                   **_where(ep, a, b)))
+                                   **frames_at(ep, a, b)))
     return out
 
 

@@ -135,6 +135,12 @@ def frame_runs(mask) -> list[tuple[int, int]]:
     return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
 
 
+def frames_at(ep, a: int, b: int) -> dict:
+    """Finding location for frames a..b (inclusive) of an aligned episode: frames and seconds."""
+    return dict(frame_start=int(a), frame_end=int(b), t_start_s=round(a / ep.fps, 6),
+                t_end_s=round(b / ep.fps, 6))
+
+
 def index_list(text: str) -> list[int]:
     """Parse a profile setting like "0,1,2" (profile values are scalars) into indices."""
     return [int(p) for p in str(text).split(",") if p.strip()]

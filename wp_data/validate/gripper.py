@@ -11,7 +11,7 @@ import numpy as np
 
 from wp_data.model import AlignedEpisode
 from wp_data.validate.evidence import Evidence
-from wp_data.validate.findings import Config, Finding, capped, frame_runs, register
+from wp_data.validate.findings import Config, Finding, capped, frame_runs, frames_at, register
 
 _AXES = dict(action_dim=-1, state_dim=-2, open=0.04, closed=0.0)
 RANGE = register("GRIPPER_RANGE", "warning", "episode",
@@ -63,11 +63,6 @@ def check_gripper(ep: AlignedEpisode, cfg: Config, episode: str,
     return found
 
 
-def _where(ep, a: int, b: int) -> dict:
-    return dict(frame_start=int(a), frame_end=int(b), t_start_s=round(a / ep.fps, 6),
-                t_end_s=round(b / ep.fps, 6))
-
-
 def gripper_range(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     _, c, _, s, (opened, closed) = axes
     tol = cfg.params(RANGE)["tol"]
@@ -78,7 +73,7 @@ def gripper_range(axes, ep, cfg: Config, episode: str) -> list[Finding]:
             RANGE, f"state {worst:.4f} outside [{min(opened, closed)}, {max(opened, closed)}] "
             f"(+-{tol:.0%})", episode=episode, stream="observation.state",
             value=round(float(worst), 6), threshold=max(opened, closed) if worst > max(opened, closed)
-            else min(opened, closed), **_where(ep, a, b)))
+            else min(opened, closed), **frames_at(ep, a, b)))
     return out
 
 
@@ -86,7 +81,7 @@ def not_normalized(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     cmd = axes[2]
     tol = cfg.params(NOT_NORMALIZED)["tol"]
     lo, hi = (-1.0, 1.0) if cfg.gripper_convention == "signed" else (0.0, 1.0)
-    where = dict(episode=episode, stream="action", **_where(ep, 0, len(cmd) - 1))
+    where = dict(episode=episode, stream="action", **frames_at(ep, 0, len(cmd) - 1))
     if cmd.min() < lo - tol or cmd.max() > hi + tol:
         bad = cmd[(cmd < lo - tol) | (cmd > hi + tol)]
         return [cfg.finding(NOT_NORMALIZED, f"gripper command {bad[0]:.3f} outside the "
@@ -115,7 +110,7 @@ def inert(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     return [cfg.finding(INERT, f"gripper state never changes (spread {np.ptp(c):.3f} of the "
                         f"open-closed range) although {why}", episode=episode,
                         stream="observation.state", value=round(float(np.ptp(c)), 6),
-                        threshold=p["min_change"], **_where(ep, 0, len(c) - 1))]
+                        threshold=p["min_change"], **frames_at(ep, 0, len(c) - 1))]
 
 
 def _corr(x: np.ndarray, y: np.ndarray) -> float:
@@ -136,7 +131,7 @@ def polarity(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     return [cfg.finding(POLARITY, f"state closes when the command opens (correlation {corr:.2f}): "
                         "inverted gripper convention", episode=episode, stream="observation.state",
                         value=round(corr, 4), threshold=-p["min_corr"],
-                        **_where(ep, 0, len(k) - 1))]
+                        **frames_at(ep, 0, len(k) - 1))]
 
 
 def _toggles(k: np.ndarray) -> np.ndarray:
@@ -157,7 +152,7 @@ def chatter(axes, ep, cfg: Config, episode: str) -> list[Finding]:
             worst = max(worst, j - i)
     return [cfg.finding(CHATTER, f"{worst} command toggles within {p['window_s']} s",
                         episode=episode, stream="action", value=float(worst),
-                        threshold=float(p["max_toggles"]), **_where(ep, a, b))
+                        threshold=float(p["max_toggles"]), **frames_at(ep, a, b))
             for a, b in frame_runs(dense)]
 
 
@@ -179,4 +174,4 @@ def lag(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     return [cfg.finding(LAG, f"state follows the command {ms:.0f} ms late (median of "
                         f"{len(lags)} toggles)", episode=episode, stream="observation.state",
                         value=round(ms, 3), threshold=p["max_lag_ms"],
-                        **_where(ep, first, first + int(np.median(lags))))]
+                        **frames_at(ep, first, first + int(np.median(lags))))]

@@ -12,7 +12,7 @@ import numpy as np
 from wp_data.model import AlignedEpisode
 from wp_data.validate.camera_sync import FROZEN_CAMERA
 from wp_data.validate.evidence import Evidence
-from wp_data.validate.findings import Config, Finding, capped, frame_runs, register
+from wp_data.validate.findings import Config, Finding, capped, frame_runs, frames_at, register
 
 DEGENERATE = register("DEGENERATE_IMAGE", "warning", "episode",
                       "Black, saturated or constant images", black=8.0, saturated=247.0,
@@ -26,11 +26,6 @@ STATS = register("STATS_MISMATCH", "error", "dataset", "stats.json disagrees wit
                  rel_tol=0.01)
 
 
-def _where(ep: AlignedEpisode, a: int, b: int) -> dict:
-    return dict(frame_start=int(a), frame_end=int(b), t_start_s=round(a / ep.fps, 6),
-                t_end_s=round(b / ep.fps, 6))
-
-
 def check_images(ep: AlignedEpisode, cfg: Config, episode: str,
                  evidence: Evidence | None = None) -> list[Finding]:
     found: list[Finding] = []
@@ -38,7 +33,7 @@ def check_images(ep: AlignedEpisode, cfg: Config, episode: str,
         frames = ep.features[key]
         if not len(frames):
             continue
-        step = max(1, frames.shape[1] // 64)              # a ~64 px grid is enough for these stats
+        step = max(1, frames.shape[1] // 32)              # a ~32 px grid is enough for these stats
         small = frames[:, ::step, ::step].astype(np.float32)
         if cfg.enabled(DEGENERATE):
             found += capped(degenerate(small, frames, ep, cfg, episode, key, evidence))
@@ -60,7 +55,7 @@ def degenerate(small, frames, ep, cfg: Config, episode: str, key: str,
         for a, b in frame_runs(mask):
             out.append(cfg.finding(DEGENERATE, f"{b - a + 1} {kind} frame(s)", episode=episode,
                                    stream=key, value=round(float(value[a]), 3), threshold=thr,
-                                   **_where(ep, a, b)))
+                                   **frames_at(ep, a, b)))
             if evidence is not None:
                 evidence.add_thumb(f"{kind}: episode {episode} {key} frame {a}", frames[a])
     return sorted(out, key=lambda f: f.frame_start)
@@ -86,7 +81,7 @@ def frozen(small, frames, ep, cfg: Config, episode: str, key: str,
         out.append(cfg.finding(FROZEN_CAMERA, f"{b - a + 1} frames unchanged "
                                f"({(b - a + 1) / ep.fps:.2f} s) while the state moves",
                                episode=episode, stream=key, value=round((b - a + 1) / ep.fps, 6),
-                               threshold=p["min_seconds"], **_where(ep, a, b)))
+                               threshold=p["min_seconds"], **frames_at(ep, a, b)))
         if evidence is not None:
             evidence.add_thumb(f"frozen: episode {episode} {key} frames {a}-{b}", frames[a])
     return out
