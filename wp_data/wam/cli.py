@@ -11,6 +11,7 @@ def register(cli) -> None:
     p.add_argument("--out", required=True, metavar="WAM_DIR")
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--image-size", type=int, default=32, help="side the WAM sees (px, multiple of 8)")
     p.add_argument("--horizon", type=int, default=16, help="steps ahead the latent and chunk cover")
     p.add_argument("--width", type=int, default=32)
@@ -89,7 +90,7 @@ def _train(args) -> int:
 
     cfg = TinyWamConfig(image_size=args.image_size, horizon=args.horizon, width=args.width,
                         proprio_dim=None if args.no_proprio else 8)
-    opts = TrainOptions(steps=args.steps, batch_size=args.batch_size, seed=args.seed, threads=args.threads)
+    opts = TrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads)
     figures = train(args.datasets, args.out, cfg, opts, parse_views(args.view))
     print(format_figures(figures))
     print(f"saved {args.out}/weights.safetensors, config.json, heldout.json, heldout.png")

@@ -112,7 +112,7 @@ class TinyWamNet(nn.Module):
 
 def preprocess(images: np.ndarray, size: int, crop: float = 1.0, flip: bool = False) -> torch.Tensor:
     """uint8 [B, H, W, 3] -> float [B, 3, size, size] in [0, 1] (rotate 180, centre crop, resize)."""
-    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
+    x = torch.from_numpy(np.array(images, dtype=np.uint8)).permute(0, 3, 1, 2).float() / 255.0  # owned copy
     if flip:
         x = torch.flip(x, dims=(2, 3))
     if crop < 1.0:
