@@ -113,9 +113,14 @@ class _Plan:
     """All messages of a recording as per-topic arrays: times first, payloads built lazily."""
 
     def __init__(self, seconds: float, episodes: int, joint_hz: float, size: tuple[int, int],
-                 defects: dict, rng: np.random.Generator, texture: bool, jpeg_quality: int):
+                 defects: dict, rng: np.random.Generator, texture: bool, jpeg_quality: int,
+                 wrist_jpeg: bool = False, unique_frames: int | None = None):
         self.seconds, self.size, self.defects, self.rng = seconds, size, defects, rng
-        self.jpeg_quality = jpeg_quality
+        self.jpeg_quality, self.unique_frames = jpeg_quality, unique_frames
+        self.types = dict(TYPES)
+        if wrist_jpeg:
+            self.types["wrist"] = "sensor_msgs/msg/CompressedImage"
+        self._jpeg_cache: dict[tuple, bytes] = {}
         self.texture = None
         if texture:
             noise = rng.integers(0, 256, (size[0] // 8 + 1, size[1] // 8 + 1, 3)).astype(np.uint8)
@@ -178,16 +183,24 @@ class _Plan:
         """(msgtype, message as a dict) for message k of a topic."""
         tr = self.truth[key]
         header_ns = int(tr["header_ns"][k])
-        msgtype = TYPES[key]
+        msgtype = self.types[key]
         second_half = k >= len(tr["header_ns"]) // 2
         if key in ("front", "wrist"):
             size = self.size
             if self.defects.get("size_change") == key and second_half:
                 size = (size[0] // 2, size[1] // 2)
-            img = frame_image(int(tr["frame_ids"][k]), size, self.texture if size == self.size else None)
-            if key == "front":
-                ok, jpg = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-                return msgtype, {"header": _header(header_ns, "cam_front"), "format": "jpeg", "data": jpg.tobytes()}
+            frame = int(tr["frame_ids"][k])
+            if self.unique_frames:   # long benchmark recordings reuse a few distinct frames
+                frame %= self.unique_frames
+            img = frame_image(frame, size, self.texture if size == self.size else None)
+            if msgtype.endswith("CompressedImage"):
+                cache_key = (key, frame, size)
+                jpg = self._jpeg_cache.get(cache_key) if self.unique_frames else None
+                if jpg is None:
+                    jpg = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])[1].tobytes()
+                    if self.unique_frames:
+                        self._jpeg_cache[cache_key] = jpg
+                return msgtype, {"header": _header(header_ns, f"cam_{key}"), "format": "jpeg", "data": jpg}
             return msgtype, {"header": _header(header_ns, "cam_wrist"), "height": size[0], "width": size[1],
                              "encoding": "bgr8", "is_bigendian": 0, "step": size[1] * 3,
                              "data": np.ascontiguousarray(img[..., ::-1]).tobytes()}
@@ -261,7 +274,7 @@ def _write_mcap(path: Path, plan: _Plan, task: str, compress: bool) -> None:
             if msgtype not in schemas:
                 schemas[msgtype] = w.register_msgdef(msgtype, ts.generate_msgdef(msgtype, ros_version=2)[0])
             schema = schemas[msgtype]
-            if msgtype != TYPES[_key(topic)]:
+            if msgtype != plan.types[_key(topic)]:
                 # mcap_ros2's Writer keeps one channel per topic; a type change needs a second
                 # channel on the same topic, registered on the underlying mcap writer.
                 if topic not in extra_channels:
@@ -303,11 +316,15 @@ def write_teleop_recording(path: str | Path, fmt: str = "mcap", seconds: float =
                            episodes: int = 1, size: tuple[int, int] = (64, 80), joint_hz: float = 200.0,
                            task: str = "pick up the red block", seed: int = 0,
                            defects: dict | None = None, texture: bool = False,
-                           jpeg_quality: int = 90) -> dict:
+                           jpeg_quality: int = 90, wrist_jpeg: bool = False,
+                           unique_frames: int | None = None) -> dict:
     """Write a teleop recording; returns the truth (see the module docstring).
 
     `path`: a .mcap / .bag file or a ROS 2 bag folder (must not exist). Each of
     `episodes` lasts `seconds` (0.5 s apart, /episode_event marks them when > 1).
+    `texture` fills the lower frame with moving noise (realistic JPEG sizes),
+    `wrist_jpeg` publishes the wrist camera as JPEG too, `unique_frames` reuses that many
+    distinct (pre-encoded) frames so long recordings are quick to write.
     Returns {"path", "fmt", "topics": {topic: {"type", "header_ns", "log_ns", "values" |
     "frame_ids"}}, "episodes": [(start_ns, stop_ns)], "task", "size", "joint_names"}.
     """
@@ -316,7 +333,7 @@ def write_teleop_recording(path: str | Path, fmt: str = "mcap", seconds: float =
     defects = dict(defects or {})
     path = Path(path)
     plan = _Plan(seconds, episodes, joint_hz, tuple(size), defects, np.random.default_rng(seed),
-                 texture, jpeg_quality)
+                 texture, jpeg_quality, wrist_jpeg, unique_frames)
     if fmt == "mcap":
         _write_mcap(path, plan, task, compress=not defects.get("bad_crc"))
     else:
@@ -327,7 +344,7 @@ def write_teleop_recording(path: str | Path, fmt: str = "mcap", seconds: float =
         size_bytes = os.path.getsize(path)
         with open(path, "r+b") as f:
             f.truncate(int(size_bytes * frac))
-    topics = {TOPICS[k]: {"type": TYPES[k], **v} for k, v in plan.truth.items()}
+    topics = {TOPICS[k]: {"type": plan.types[k], **v} for k, v in plan.truth.items()}
     return {"path": str(path), "fmt": fmt, "topics": topics, "episodes": plan.spans, "task": task,
             "size": tuple(size), "joint_names": JOINTS, "seconds": seconds}
 

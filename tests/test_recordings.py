@@ -157,7 +157,8 @@ def _per_file() -> dict:
 ])
 def test_bad_streams_name_file_topic_and_time(tmp_path, defect, key, words, fmt):
     truth = write(tmp_path, fmt, seconds=1.0, defects={defect: key})
-    p = Profile.model_validate(_per_file() | {"cameras": [{"name": "front", "topic": TOPICS["front"]},
+    # front is resized: a size change must show even though every output frame is 48x64
+    p = Profile.model_validate(_per_file() | {"cameras": [{"name": "front", "topic": TOPICS["front"], "resize": [48, 64]},
                                                           {"name": "wrist", "topic": TOPICS["wrist"]}]})
     with pytest.raises(SourceError) as e:
         recording.read_episode(truth["path"], "0", p)

@@ -175,29 +175,40 @@ def _camera(s: RawStream, idx: np.ndarray, r: StreamRole, source: str, episode: 
     resize, flip = r.spec.resize, r.spec.flip
     try:
         if hasattr(s.values, "decode_many"):
-            frames = s.values.decode_many(list(uniq), resize=resize, flip=flip)
+            frames, decoded = s.values.decode_many(list(uniq), resize=resize, flip=flip)
         else:
-            frames = [_resize_flip(np.asarray(s.values[i]), resize, flip) for i in uniq]
+            raw = [np.asarray(s.values[i]) for i in uniq]
+            decoded = np.array([f.shape[:2] for f in raw])
+            frames = [_resize_flip(f, resize, flip) for f in raw]
+            frames = np.stack(frames) if len({f.shape for f in frames}) == 1 else frames
     except ValueError as e:
-        i = uniq[getattr(e, "index", 0)] if hasattr(e, "index") else uniq[0]
+        i = uniq[getattr(e, "index", 0)]
         raise SourceError(f"camera {r.name}: corrupt image: {e}", file=source, topic=r.topic,
                           episode=episode, time_ns=int(s.log_times[i])) from None
-    first = frames[0].shape
-    for j, f in enumerate(frames):
-        if f.shape != first:
-            raise SourceError(f"camera {r.name}: image size changes from {first[1]}x{first[0]} to "
-                              f"{f.shape[1]}x{f.shape[0]} mid-episode", file=source, topic=r.topic,
-                              episode=episode, time_ns=int(s.log_times[uniq[j]]))
-    if len(first) != 3 or frames[0].dtype != np.uint8:
-        raise SourceError(f"camera {r.name}: {frames[0].dtype} images of shape {first} (e.g. 16UC1 depth) "
-                          f"cannot be written as a LeRobot camera feature", file=source, topic=r.topic)
-    return np.stack(frames)[inverse]
+    changed = np.flatnonzero((decoded != decoded[0]).any(axis=1))
+    if changed.size:
+        j = int(changed[0])
+        sizes = [_source_size(s, uniq[k], decoded[k]) for k in (0, j)]
+        raise SourceError(f"camera {r.name}: image size changes from {sizes[0][1]}x{sizes[0][0]} to "
+                          f"{sizes[1][1]}x{sizes[1][0]} mid-episode", file=source, topic=r.topic,
+                          episode=episode, time_ns=int(s.log_times[uniq[j]]))
+    if frames.ndim != 4 or frames.dtype != np.uint8:
+        raise SourceError(f"camera {r.name}: {frames.dtype} images of shape {frames.shape[1:]} (e.g. 16UC1 "
+                          f"depth) cannot be written as a LeRobot camera feature", file=source, topic=r.topic)
+    # hold/nearest repeat a frame when the camera is slower than the grid
+    return frames if len(uniq) == len(idx) else frames[inverse]
+
+
+def _source_size(s: RawStream, i: int, decoded) -> tuple[int, int]:
+    if hasattr(s.values, "source_size"):   # decoded sizes may be of a reduced-scale decode
+        return s.values.source_size(i)
+    return tuple(int(x) for x in decoded)
 
 
 def _resize_flip(img: np.ndarray, resize, flip: bool) -> np.ndarray:
-    import cv2
     if resize is not None and img.shape[:2] != tuple(resize):
-        img = cv2.resize(img, (resize[1], resize[0]), interpolation=cv2.INTER_AREA)
+        from wp_data.sources.messages import resize_image
+        img = resize_image(img, resize)
     return np.ascontiguousarray(img[::-1, ::-1]) if flip else img
 
 

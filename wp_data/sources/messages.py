@@ -11,6 +11,7 @@ it needs, then decoded once by `decode_image`.
 from __future__ import annotations
 
 import base64
+import io
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -134,10 +135,17 @@ def image_payload(msg: Any, msgtype: str, topic: str) -> ImagePayload:
                             int(get_field(msg, "step")), bool(get_field(msg, "is_bigendian")))
 
 
-def decode_image(p: ImagePayload) -> np.ndarray:
-    """HxWx3 uint8 RGB (HxW uint16 for 16UC1 depth). Raises ValueError on a corrupt image."""
+REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+           8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def decode_image(p: ImagePayload, reduce: int = 1) -> np.ndarray:
+    """HxWx3 uint8 RGB (HxW uint16 for 16UC1 depth); JPEG/PNG at 1/`reduce` scale.
+
+    Raises ValueError on a corrupt image.
+    """
     if p.encoding in ("jpeg", "png"):
-        img = cv2.imdecode(np.frombuffer(p.data, np.uint8), cv2.IMREAD_COLOR)
+        img = cv2.imdecode(np.frombuffer(p.data, np.uint8), REDUCED[reduce])
         if img is None:
             raise ValueError(f"cannot decode {p.encoding} image ({len(p.data)} bytes)")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -243,19 +251,74 @@ class ImageFrames(Sequence):
         return decode_image(self.payloads[i])
 
     def decode_many(self, indices: Sequence[int], resize: tuple[int, int] | None = None,
-                    flip: bool = False) -> list[np.ndarray]:
-        """Decoded (then resized to (height, width), then rotated 180 deg) frames at `indices`."""
-        def one(i: int) -> np.ndarray:
+                    flip: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Frames at `indices` decoded, resized to (height, width), rotated 180 deg if `flip`.
+
+        Returns (frames [n, ...], decoded (height, width) of each frame before resizing [n, 2]),
+        so a caller can tell a size change even when resizing hides it. A JPEG that is at
+        least twice the target size is decoded at 1/2, 1/4 or 1/8 scale (libjpeg's DCT
+        scaling: much faster than a full decode and a large resize).
+        """
+        reduce = self._reduction(indices[0], resize)
+        decoded = np.zeros((len(indices), 2), np.int64)
+
+        def one(j: int) -> np.ndarray:
             try:
-                img = decode_image(self.payloads[i])
+                img = decode_image(self.payloads[indices[j]], reduce)
             except ValueError as e:
-                raise FrameDecodeError(i, str(e)) from None
+                raise FrameDecodeError(j, str(e)) from None
+            decoded[j] = img.shape[:2]
             if resize is not None and img.shape[:2] != tuple(resize):
-                h, w = resize
-                shrink = h * w < img.shape[0] * img.shape[1]
-                img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-            return np.ascontiguousarray(img[::-1, ::-1]) if flip else img
+                img = resize_image(img, resize)
+            return img[::-1, ::-1] if flip else img
+
+        first = one(0)
+        out = np.empty((len(indices),) + first.shape, first.dtype)
+        out[0] = first
+
+        def into(j: int) -> None:
+            img = one(j)
+            if img.shape == first.shape:
+                out[j] = img
+        rest = range(1, len(indices))
         if len(indices) < 8:
-            return [one(i) for i in indices]
-        with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
-            return list(pool.map(one, indices, chunksize=16))
+            for j in rest:
+                into(j)
+        else:
+            with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+                list(pool.map(into, rest))
+        return out, decoded
+
+    def source_size(self, i: int) -> tuple[int, int]:
+        """(height, width) of frame i as recorded."""
+        return payload_size(self.payloads[i])
+
+    def _reduction(self, i: int, resize: tuple[int, int] | None) -> int:
+        p = self.payloads[i]
+        if resize is None or p.encoding != "jpeg":
+            return 1
+        h, w = payload_size(p)
+        for r in (8, 4, 2):
+            if h // r >= resize[0] and w // r >= resize[1]:
+                return r
+        return 1
+
+
+def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize to (height, width): area averaging for large shrinks, bilinear otherwise (as
+    good below 2x and several times faster)."""
+    h, w = size
+    big_shrink = img.shape[0] >= 2 * h or img.shape[1] >= 2 * w
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if big_shrink else cv2.INTER_LINEAR)
+
+
+def payload_size(p: ImagePayload) -> tuple[int, int]:
+    """(height, width) of an image without decoding its pixels."""
+    if p.encoding not in ("jpeg", "png"):
+        return p.height, p.width
+    from PIL import Image
+    try:
+        with Image.open(io.BytesIO(bytes(p.data))) as im:
+            return im.height, im.width
+    except Exception as e:  # PIL raises several types for a corrupt header
+        raise ValueError(f"cannot read the {p.encoding} header: {e}") from None
