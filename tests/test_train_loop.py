@@ -88,13 +88,14 @@ def test_tiny_recipe_beats_the_mean_action_baseline(demo, tmp_path, capsys):
     ds, cache = demo
     rc = main(["train", "--recipe", str(TINY), "--out", str(tmp_path / "run"), f"data.dataset={ds}",
                f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32",
-               "train.steps=250", "train.batch_size=16", "train.log_every=50"])
+               "model.d_model=32", "model.conv_channels=[8,16]", "model.prior_hidden=128",
+               "train.steps=200", "train.batch_size=16", "train.warmup_steps=20", "train.log_every=50"])
     assert rc == 0
     result = json.loads((tmp_path / "run" / "eval.json").read_text())
     assert result["heldout_rows"] == 60
     assert result["heldout_mse"] < 0.7 * result["mean_action_mse"], result
     metrics = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert 0.15 < metrics[-1]["drop_rate_realised"] < 0.45        # sample mode, 0.3 over 250 x 16 draws
+    assert 0.2 < metrics[-1]["drop_rate_realised"] < 0.4         # sample mode, 0.3 over 200 x 16 draws
     assert (tmp_path / "run" / "tb").is_dir()
 
     from wp_data.train.runtime import load_policy

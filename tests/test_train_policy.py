@@ -8,7 +8,7 @@ from wp_data.train.loop import Dist, step_draws
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy, sample_tau
 from wp_data.train.recipe import ModelSpec, Recipe
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)   # faster than 2 on a shared 2-core machine
 B, K, A = 8, 6, 7
 
 

@@ -1,4 +1,6 @@
 # The demo recipe: a few minutes on 2 CPU cores, 64 px images, K=8.
+# threads: 1 because on a shared 2-core box one intra-op thread is several times faster
+# than two fighting other processes (measured); raise it on a dedicated machine.
 # Paths are relative to where you run `wp-data train`; override them, e.g.
 #   wp-data train --recipe train/tiny_cpu.yaml data.dataset=out/ds data.cache=out/cache --out runs/tiny
 version: 1
@@ -11,7 +13,7 @@ data:
   val_episodes: 2
   normalization: {mode: minmax, action_skip: [6]}
 model:
-  d_model: 96
+  d_model: 64
   n_heads: 4
   backbone_layers: 2
   head_layers: 2
@@ -24,7 +26,7 @@ model:
   dropout_mode: sample
   inference_steps: 4
 train:
-  steps: 1500
+  steps: 1200
   batch_size: 32
   lr: 1.0e-3
   min_lr: 1.0e-5
@@ -39,4 +41,4 @@ train:
   ckpt_every: 500
   eval_every: 0
   num_workers: 0
-  threads: 2
+  threads: 1
