@@ -326,4 +326,30 @@ def test_profile_thresholds_override_defaults():
     with pytest.raises(UserError, match="unknown check ID"):
         Config({"NOT_A_CHECK": {}})
     with pytest.raises(UserError, match="unknown setting"):
-        run(ep, Config({"ACTION_RANGE": {"hihg": 2.0}}))
+        Config({"ACTION_RANGE": {"hihg": 2.0}})
+    with pytest.raises(UserError, match="severity"):
+        Config({"ACTION_RANGE": {"severity": "fatal"}})
+
+
+def test_chunk_padding_share_over_the_dataset():
+    from wp_data.validate.episodes import DatasetChecks
+
+    def share(horizon):
+        dc = DatasetChecks(Config(horizon=horizon))
+        for s in range(3):
+            dc.add(clean_episode(s, T=30), str(s))
+        return [(f.check, f.episode, f.value, f.threshold) for f in dc.finish()]
+
+    assert share(10) == [("CHUNK_PADDING", None, 0.3, 0.2)]     # 9 of every 30 chunks padded
+    assert share(4) == []                                         # 3 of 30
+
+
+def test_score():
+    from wp_data.validate.findings import Finding
+    from wp_data.validate.report import score
+    err = Finding("ACTION_NAN", "error", "x", episode="0")
+    warn = Finding("NOOP_STEPS", "warning", "x", episode="1")
+    wide = [Finding("FRAME_DROP", "warning", "x") for _ in range(30)]
+    assert score([], 4) == 100.0
+    assert score([err, warn], 4) == 100 - 50 / 4 - 10 / 4
+    assert score(wide, 4) == 98.0                 # one check's many gaps cost once

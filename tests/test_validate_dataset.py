@@ -178,3 +178,12 @@ def test_report_html_renders_in_headless_chromium(datasets, tmp_path):
         assert (np.abs(img - rgb).sum(axis=2) < 30).sum() > 300, rgb
     # red "error" severity text in the summary table
     assert (np.abs(img - (0xB0, 0x00, 0x20)).sum(axis=2) < 40).sum() > 50
+
+
+def test_image_features_stored_in_parquet(tmp_path):
+    eps = [clean_episode(s, T=40) for s in range(2)]
+    eps[1].features[WR][5:8] = 0
+    root = write_dataset(eps, tmp_path / "img", use_videos=False)
+    r = validate(root, horizon=4, progress=False).report
+    assert [(f.check, f.episode, f.stream, f.frame_start, f.frame_end) for f in r.findings] == [
+        ("DEGENERATE_IMAGE", "1", WR, 5, 7)]

@@ -78,6 +78,9 @@ class Config:
         if unknown:
             raise UserError(f"profile validate: unknown check ID(s) {', '.join(unknown)}; "
                             f"known: {', '.join(sorted(CHECKS))}")
+        for check in self.overrides:
+            self.params(check)               # refuse unknown settings now, not mid-run
+            self.severity(check)
         self.horizon = horizon
         self.fps = fps
         self.action_convention = action_convention

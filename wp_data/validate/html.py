@@ -116,7 +116,7 @@ def _where(f) -> str:
     if f.frame_start is not None:
         parts.append(f"frames {f.frame_start}-{f.frame_end}")
     if f.t_start_s is not None:
-        parts.append(f"t {f.t_start_s:g}-{f.t_end_s:g} s")
+        parts.append(f"t {f.t_start_s:.3f}-{f.t_end_s:.3f} s")
     return ", ".join(parts)
 
 

@@ -5,7 +5,8 @@ that the committed schema is current.
 
 Score (0-100): starts at 100; each episode with an error costs 50/N points and each
 episode with only warnings 10/N (N = episodes), so a dataset where every episode has an
-error scores 50; each dataset- or recording-wide error finding costs 10 and each warning 2.
+error scores 50; each check with dataset- or recording-wide findings (no episode) costs
+10 when one of them is an error, else 2.
 """
 from __future__ import annotations
 
@@ -67,16 +68,15 @@ class Report(BaseModel):
 
 def score(findings: list[Finding], episodes: int) -> float:
     worst: dict[str, int] = {}
-    wide = 0.0
+    wide: dict[str, int] = {}
     for f in findings:
         rank = SEVERITY_RANK[f.severity]
-        if f.episode is None:
-            wide += {2: 10.0, 1: 2.0}.get(rank, 0.0)
-        else:
-            worst[f.episode] = max(worst.get(f.episode, 0), rank)
+        into, key = (wide, f.check) if f.episode is None else (worst, f.episode)
+        into[key] = max(into.get(key, 0), rank)
     per = Counter(worst.values())
     n = max(episodes, len(worst), 1)
-    return round(max(0.0, 100.0 - (50.0 * per[2] + 10.0 * per[1]) / n - wide), 2)
+    penalty = sum({2: 10.0, 1: 2.0}.get(rank, 0.0) for rank in wide.values())
+    return round(max(0.0, 100.0 - (50.0 * per[2] + 10.0 * per[1]) / n - penalty), 2)
 
 
 def build_report(*, target: str, kind: str, version: str, fps: float | None, episodes: int,
