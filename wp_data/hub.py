@@ -102,10 +102,21 @@ def dataset_card(root: Path, repo_id: str) -> str:
     return "\n".join(lines)
 
 
+def check_repo_id(repo_id: str) -> str:
+    """OWNER/NAME as the Hub spells it, checked before it names a URL or a cache folder."""
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError as e:
+        raise UserError(f"repo id {repo_id!r}: {e}") from None
+    if repo_id.count("/") != 1:
+        raise UserError(f"repo id {repo_id!r}: expected OWNER/NAME")
+    return repo_id
+
+
 def plan_push(path: str | Path, repo_id: str) -> PushPlan:
     root = Path(path)
-    if "/" not in repo_id:
-        raise UserError(f"--repo-id {repo_id!r}: expected OWNER/NAME")
+    check_repo_id(repo_id)
     kind = kind_of(root)
     card = cache_card(root, repo_id) if kind == "cache" else dataset_card(root, repo_id)
     return PushPlan(repo_id, kind, root, _files(root), card)
@@ -136,6 +147,7 @@ def pull(repo_id: str, out: str | Path, revision: str | None = None, cache_dir: 
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
+    check_repo_id(repo_id)
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise UserError(f"{out}: exists and is not empty")

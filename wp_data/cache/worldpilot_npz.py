@@ -23,12 +23,20 @@ from wp_data.errors import UserError
 
 KEYS = {"future_image_latents": np.float16, "action_chunk": np.float16, "value": np.float32}
 EPISODE_FILE = re.compile(r"episode_(\d{6})\.npz")
+SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
+def check_split_name(split: str) -> str:
+    """A split names one folder under --out: no separators, no '..', nothing absolute."""
+    if not isinstance(split, str) or not SPLIT_NAME.fullmatch(split) or ".." in split:
+        raise UserError(f"--split {split!r}: expected one folder name (letters, digits, '.', '_', '-')")
+    return split
 
 
 def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path]:
     """Write one World Pilot .npz per cached episode under `<out>/<split>/`."""
+    folder = Path(out) / check_split_name(split)
     cache = PriorCache.open(cache_path)
-    folder = Path(out) / split
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for ep in tqdm(cache.episodes, desc="export npz", unit="ep", file=sys.stderr):
@@ -44,8 +52,8 @@ def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path
 
 
 def _split_dir(src: Path, split: str | None) -> Path:
-    if split:
-        return src / split
+    if split is not None:
+        return src / check_split_name(split)
     if any(src.glob("episode_*.npz")):
         return src
     subs = [d for d in sorted(src.iterdir()) if d.is_dir() and any(d.glob("episode_*.npz"))] if src.is_dir() else []

@@ -1,0 +1,26 @@
+"""Shared pieces of the reliability suite: paths, tree hashing."""
+from __future__ import annotations
+
+import hashlib
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests"))          # the real-writer factories live there
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def tree_hashes(root: Path) -> dict[str, str]:
+    """relative path -> sha256 of every file under root (empty dict if root is missing)."""
+    root = Path(root)
+    if root.is_file():
+        return {root.name: sha256(root)}
+    return {str(p.relative_to(root)): sha256(p) for p in sorted(root.rglob("*")) if p.is_file()} if root.exists() else {}

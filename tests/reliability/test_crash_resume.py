@@ -1,0 +1,218 @@
+"""Crash safety: SIGKILL `ingest`, `precompute`, `shards build` and `train` at seeded random
+points, rerun, and the result equals an uninterrupted run.
+
+Each stage runs as a real child process (forked from a zygote that has the heavy imports
+done, see zygote.py). Per stage: one uninterrupted run (timed: D seconds), then a chain of
+runs killed at seeded random times in [0.1 D, 0.8 D] and rerun with the same command, and a
+last rerun to the end. Outputs compared: datasets by parquet tables + every decoded video
+frame, caches and shards by the sha256 of every file, training by the parameters after N
+steps (CPU, torch deterministic algorithms). Kill points are written to
+benchmarks/results/crash_resume.json for docs/reliability.md.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reliability.common import REPO, RESULTS, tree_hashes
+
+SEED = 20261213
+KILLS_PER_STAGE = 3
+LIBERO_PROFILE = REPO / "pipelines" / "libero_hdf5.yaml"
+TRAIN_RECIPE = REPO / "train" / "tiny_cpu.yaml"
+KILL_LOG: dict[str, list[dict]] = {}
+
+
+class Zygote:
+    def __init__(self, work: Path):
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("zygote.py"))], cwd=work,
+                                     env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert "ready" in json.loads(self.proc.stdout.readline())
+        self.work = work
+        self.n = 0
+
+    def _ask(self, req: dict) -> dict:
+        self.proc.stdin.write(json.dumps(req) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def start(self, argv: list[str], deterministic: bool = False) -> tuple[int, Path]:
+        self.n += 1
+        log = self.work / f"run{self.n:03d}.log"
+        return self._ask({"run": argv, "log": str(log), "deterministic": deterministic})["pid"], log
+
+    def wait(self, pid: int) -> int:
+        return self._ask({"wait": pid})["rc"]
+
+    def run(self, argv: list[str], **kw) -> float:
+        t0 = time.perf_counter()
+        pid, log = self.start(argv, **kw)
+        rc = self.wait(pid)
+        assert rc == 0, f"wp-data {' '.join(argv)} exited {rc}:\n{log.read_text()[-3000:]}"
+        return time.perf_counter() - t0
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def zygote(tmp_path_factory):
+    z = Zygote(tmp_path_factory.mktemp("crash"))
+    yield z
+    z.close()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "crash_resume.json").write_text(json.dumps({"seed": SEED, "stages": KILL_LOG}, indent=2))
+
+
+def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: Path, watch: list[Path],
+                 **kw) -> Path:
+    """Uninterrupted run -> out.ref; then kill/rerun chain into out; returns out.ref."""
+    duration = z.run(argv, **kw)
+    ref = out.with_name(out.name + ".ref")
+    os.replace(out, ref)
+    rng = random.Random(f"{SEED}-{stage}")
+    log = KILL_LOG.setdefault(stage, [])
+    cmd = argv
+    for i in range(KILLS_PER_STAGE):
+        delay = rng.uniform(0.1, 0.8) * duration
+        pid, _ = z.start(cmd, **kw)
+        time.sleep(delay)
+        files = sum(len(tree_hashes(p)) for p in watch)   # what the run had written when killed
+        os.kill(pid, signal.SIGKILL)
+        rc = z.wait(pid)
+        log.append({"kill": i, "after_s": round(delay, 3), "straight_run_s": round(duration, 3),
+                    "killed": rc == -signal.SIGKILL, "files_on_disk_at_kill": files})
+        cmd = rerun
+    z.run(rerun, **kw)
+    assert log[0]["killed"], f"{stage}: the first run finished before its kill at {log[0]['after_s']} s"
+    return ref
+
+
+def assert_same_files(a: Path, b: Path) -> None:
+    ha, hb = tree_hashes(a), tree_hashes(b)
+    assert sorted(ha) == sorted(hb), f"file sets differ: {sorted(set(ha) ^ set(hb))}"
+    differ = [f for f in ha if ha[f] != hb[f]]
+    assert not differ, f"sha256 differs for {differ}"
+
+
+def decoded_frames(mp4: Path) -> np.ndarray:
+    import av
+    with av.open(str(mp4)) as c:
+        return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
+
+
+def assert_same_dataset(a: Path, b: Path) -> None:
+    import pyarrow.parquet as pq
+    pa_, pb = sorted(p.relative_to(a) for p in a.rglob("*.parquet")), sorted(p.relative_to(b) for p in b.rglob("*.parquet"))
+    assert pa_ == pb and pa_, f"parquet files differ: {pa_} vs {pb}"
+    for f in pa_:
+        assert pq.read_table(a / f).equals(pq.read_table(b / f)), f"{f}: tables differ"
+    va, vb = sorted(p.relative_to(a) for p in a.rglob("*.mp4")), sorted(p.relative_to(b) for p in b.rglob("*.mp4"))
+    assert va == vb and va, f"videos differ: {va} vs {vb}"
+    for f in va:
+        fa, fb = decoded_frames(a / f), decoded_frames(b / f)
+        assert fa.shape == fb.shape and np.array_equal(fa, fb), f"{f}: decoded frames differ"
+    for f in ("meta/info.json", "meta/tasks.parquet", "meta/stats.json"):
+        if (a / f).exists():
+            assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
+@pytest.fixture(scope="module")
+def source(zygote):
+    from factories import write_libero_hdf5
+    src = zygote.work / "src"
+    src.mkdir()
+    write_libero_hdf5(src / "demo.hdf5", n_demos=4, T=14, size=32)
+    return src
+
+
+@pytest.fixture(scope="module")
+def wam(zygote):
+    from blob_episodes import untrained_wam_dir
+    return untrained_wam_dir(zygote.work / "wam")
+
+
+def ingest_argv(z: Zygote, src: Path) -> list[str]:
+    return ["ingest", str(src), "--profile", str(LIBERO_PROFILE), "--out", str(z.work / "ds"), "--segment-size", "1"]
+
+
+def precompute_argv(z: Zygote, wam: Path) -> list[str]:
+    return ["precompute", str(z.work / "ds"), "--wam", str(wam), "--out", str(z.work / "cache"),
+            "--batch-size", "4", "--shard-rows", "8",
+            "--view", "primary=observation.images.image", "--view", "wrist=observation.images.wrist_image"]
+
+
+def shards_argv(z: Zygote) -> list[str]:
+    return ["shards", "build", str(z.work / "ds"), "--cache", str(z.work / "cache"), "--out", str(z.work / "shards"),
+            "--image-size", "32", "--horizon", "4", "--rows-per-shard", "8"]
+
+
+def train_argv(z: Zygote) -> list[str]:
+    return ["train", "--recipe", str(TRAIN_RECIPE), "--out", str(z.work / "run"),
+            f"data.dataset={z.work / 'ds'}", f"data.cache={z.work / 'cache'}", f"data.shards={z.work / 'shards'}",
+            "data.image_size=32", "data.horizon=4", "data.views=[image,wrist_image]", "data.val_episodes=1",
+            "model.d_model=16", "model.n_heads=2", "model.backbone_layers=1", "model.head_layers=1",
+            "model.conv_channels=[4,8]", "model.prior_hidden=16", "model.future_queries=2",
+            "train.batch_size=4", "train.warmup_steps=1", "train.log_every=1", "train.steps=8",
+            "train.ckpt_every=2", "train.noise_draws=1"]
+
+
+def test_killed_ingest_reruns_to_the_same_dataset(zygote, source):
+    out = zygote.work / "ds"
+    argv = ingest_argv(zygote, source)
+    ref = killed_chain(zygote, "ingest", argv, argv, out, [out, zygote.work / ".ds.wp_staging"])
+    assert_same_dataset(ref, out)
+    assert not (zygote.work / ".ds.wp_staging").exists()
+
+
+def test_killed_precompute_reruns_to_the_same_cache(zygote, source, wam):
+    if not (zygote.work / "ds").exists():
+        zygote.run(ingest_argv(zygote, source))
+    out = zygote.work / "cache"
+    argv = precompute_argv(zygote, wam)
+    ref = killed_chain(zygote, "precompute", argv, argv, out, [out])
+    assert_same_files(ref, out)
+
+
+def test_killed_shards_build_reruns_to_the_same_shards(zygote, source, wam):
+    if not (zygote.work / "cache").exists():
+        zygote.run(ingest_argv(zygote, source))
+        zygote.run(precompute_argv(zygote, wam))
+    out = zygote.work / "shards"
+    argv = shards_argv(zygote)
+    ref = killed_chain(zygote, "shards build", argv, argv, out, [out])
+    assert_same_files(ref, out)
+
+
+def test_killed_train_resumes_to_the_same_parameters(zygote, source, wam):
+    from safetensors.numpy import load_file
+    if not (zygote.work / "shards").exists():
+        zygote.run(ingest_argv(zygote, source))
+        zygote.run(precompute_argv(zygote, wam))
+        zygote.run(shards_argv(zygote))
+    out = zygote.work / "run"
+    argv = train_argv(zygote)
+    ref = killed_chain(zygote, "train", argv, argv + ["--resume"], out, [out / "checkpoints"], deterministic=True)
+
+    def final(run: Path) -> dict:
+        latest = json.loads((run / "checkpoints" / "latest.json").read_text())
+        assert latest["step"] == 8
+        return load_file(run / "checkpoints" / latest["path"] / "model.safetensors")
+    a, b = final(ref), final(out)
+    assert sorted(a) == sorted(b) and a
+    for k in a:
+        assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), f"parameter {k} differs"
+    rows = lambda run: [json.loads(l)["loss"] for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows(ref) == rows(out)
