@@ -135,25 +135,24 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
     from tqdm import tqdm
     bar = tqdm(total=len(trials), desc="eval", unit="ep", file=sys.stderr, disable=not progress)
     start = time.perf_counter()
-    records, ok = [], 0
+    records, ok, pool = [], 0, None
     try:
+        _worker_init(cfg)   # here first: a policy that cannot load fails once, clearly
         if workers <= 1:
-            _worker_init(cfg)
             results = map(_worker_run, trials)
-            pool = None
         else:
             pool = multiprocessing.get_context("spawn").Pool(workers, _worker_init, (cfg,))
             results = pool.imap(_worker_run, trials)
         for rec in results:
             records.append(rec)
             ok += rec["success"]
+            bar.set_postfix(success=f"{ok}/{len(records)}", refresh=False)
             bar.update(1)
-            bar.set_postfix(success=f"{ok}/{len(records)}")
         if pool is not None:
             pool.close()
             pool.join()
     except BaseException:
-        if workers > 1 and pool is not None:
+        if pool is not None:
             pool.terminate()
         raise
     finally:

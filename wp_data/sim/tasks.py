@@ -37,7 +37,7 @@ class TaskSpec:
     instruction: str             # LIBERO style: lower case imperative
     env_kwargs: tuple = ()
     # where distractors may sit: (x range, y range) in world coordinates, and their z
-    distractor_region: tuple = ((-0.15, 0.15), (-0.25, 0.25))
+    distractor_region: tuple = ((-0.12, 0.12), (-0.18, 0.18))
 
 
 TASKS: dict[str, TaskSpec] = {

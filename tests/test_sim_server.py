@@ -1,0 +1,70 @@
+"""`wp-data serve policy`: metadata on connect, the request/response shapes of the
+Cosmos / World Pilot policy protocol, clear errors for bad requests, loopback by default."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from wp_data.cli import build_parser
+from wp_data.protocol import Client
+from wp_data.sim.policy_server import policy_handler, serve_policy
+from wp_data.sim.policies import RandomPolicy
+
+
+@pytest.fixture(scope="module")
+def url():
+    ready, port = threading.Event(), {}
+    threading.Thread(target=serve_policy, args=("random",), daemon=True,
+                     kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
+    assert ready.wait(20)
+    return f"ws://127.0.0.1:{port['p']}"
+
+
+def _example(size: int = 24) -> dict:
+    img = np.zeros((size, size, 3), np.uint8)
+    return {"image": [img, img], "lang": "pick up the red cube", "state": np.zeros(8, np.float32)}
+
+
+def test_metadata_and_inference(url):
+    with Client(url) as c:
+        assert c.metadata["views"] == ["wrist", "agentview"] and c.metadata["action_dim"] == 7
+        assert c.metadata["chunk_size"] == 8 and c.metadata["image_orientation"] == "upright"
+        r = c.call({"type": "infer", "examples": [_example()], "request_id": 7})
+        assert r["ok"] and r["type"] == "inference_result" and r["request_id"] == 7
+        actions = r["data"]["normalized_actions"]
+        assert actions.shape == (1, 8, 7) and actions.dtype == np.float32 and np.abs(actions).max() <= 1
+        assert c.call({"type": "infer", "examples": [_example(), _example()]})["data"]["normalized_actions"].shape == (2, 8, 7)
+        assert c.call({"type": "reset"})["ok"]
+
+
+@pytest.mark.parametrize("request_, message", [
+    ({"type": "infer"}, "non-empty list 'examples'"),
+    ({"type": "infer", "examples": [{"image": [np.zeros((4, 4), np.uint8)] * 2, "lang": "x"}]}, "HxWx3 uint8"),
+    ({"type": "infer", "examples": [{**_example(), "lang": 3}]}, "lang must be a string"),
+    ({"type": "infer", "examples": [{**_example(), "state": np.full(8, np.nan)}]}, "8 finite floats"),
+    ({"type": "infer", "examples": [{**_example(), "image": [np.zeros((4, 4, 3), np.uint8)]}]}, "list of 2 views"),
+    ({"type": "dance"}, "unknown request type"),
+])
+def test_bad_requests_get_errors_and_the_connection_survives(url, request_, message):
+    with Client(url) as c:
+        r = c.call(request_)
+        assert r["ok"] is False and message in r["error"]
+        assert c.call({"type": "infer", "examples": [_example()]})["ok"]
+
+
+def test_handler_is_plain_function():
+    handle = policy_handler(RandomPolicy(chunk=4))
+    assert handle({"examples": [_example()]})["data"]["normalized_actions"].shape == (1, 4, 7)
+
+
+def test_cli_binds_loopback_by_default():
+    args = build_parser().parse_args(["serve", "policy", "runs/x", "--port", "9000"])
+    assert args.host == "127.0.0.1" and args.port == 9000 and args.checkpoint == "runs/x"
+
+
+def test_missing_run_folder_is_a_user_error(capsys):
+    from wp_data.cli import main
+    assert main(["serve", "policy", "/nonexistent/run", "--port", "0"]) == 2
+    assert "not a training run folder" in capsys.readouterr().err
