@@ -30,7 +30,7 @@ def shards(demo, tmp_path_factory):
 
 def test_build_holds_every_frame_with_chunks_and_priors(shards, demo):
     m = load_manifest(shards)
-    assert m.rows == 8 * 30 and [s.rows for s in m.shards] == [100, 100, 40]
+    assert m.rows == 10 * 30 and [s.rows for s in m.shards] == [100, 100, 100]
     assert m.views == ["agentview", "wrist"] and m.horizon == 8 and m.latent_shape == [2, 4, 2, 2]
     assert m.cache_manifest_sha256 and m.wam["name"] == "oracle-test-wam"
     sample = ShardDataset(shards)[29]                # last frame of episode 0
@@ -47,7 +47,7 @@ def test_images_match_lerobot_decode_and_actions_round_trip(shards, demo):
     lr = LeRobotDataset("local/synthetic", root=ds_root)
     sd = ShardDataset(shards)
     norm = sd.manifest.normalization
-    for i in (0, 45, 239):
+    for i in (0, 45, 299):
         ours, theirs = sd[i], lr[i]
         ref = (theirs["observation.images.agentview"].permute(1, 2, 0) * 255).round().numpy()
         assert np.abs(ours["images"][0].numpy().astype(float) - ref).mean() < 2.0
@@ -64,14 +64,14 @@ def test_dataset_reads_without_the_videos(shards, demo, tmp_path):
     shutil.move(videos, tmp_path / "videos")
     try:
         loader = torch.utils.data.DataLoader(ShardDataset(shards), batch_size=16, shuffle=True, num_workers=2)
-        assert sum(len(b["state"]) for b in loader) == 240
+        assert sum(len(b["state"]) for b in loader) == 300
     finally:
         shutil.move(tmp_path / "videos", videos)
 
 
 def test_refuses_a_cache_from_another_dataset(demo, tmp_path, capsys):
     ds, cache = demo
-    other = write_demo_dataset(tmp_path / "other", episodes=8, seed=1, use_videos=False)
+    other = write_demo_dataset(tmp_path / "other", episodes=2, length=10, seed=1, use_videos=False)
     rc = main(["shards", "build", str(other), "--cache", str(cache), "--out", str(tmp_path / "s")])
     assert rc == 2
     err = capsys.readouterr().err

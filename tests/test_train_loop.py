@@ -22,7 +22,7 @@ TINY = ROOT / "train" / "tiny_cpu.yaml"
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    return cached_demo(tmp_path_factory, name="loop", episodes=10, length=30)
+    return cached_demo(tmp_path_factory)
 
 
 def small(demo, shards: Path, *extra: str):
@@ -72,8 +72,8 @@ def test_ddp_two_processes_match_one_at_equal_global_batch(demo, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, two.model_dump_json(), str(tmp_path / "two")),
-                                nprocs=2, join=True)
+    torch.multiprocessing.start_processes(_ddp_worker, args=(2, port, two.model_dump_json(), str(tmp_path / "two")),
+                                          nprocs=2, join=True, start_method="fork")
     losses = [[json.loads(l)["loss"] for l in (tmp_path / r / "metrics.jsonl").read_text().splitlines()]
               for r in ("one", "two")]
     np.testing.assert_allclose(losses[0], losses[1], rtol=1e-4)        # same global batches, same draws

@@ -110,7 +110,7 @@ def write_oracle_cache(dataset: Path, out: Path, horizon: int = 16, latent_shape
     return out
 
 
-def cached_demo(tmp_path_factory, name: str = "demo", episodes: int = 8, size: int = 32, length: int = 30,
+def cached_demo(tmp_path_factory, name: str = "demo", episodes: int = 10, size: int = 32, length: int = 30,
                 use_videos: bool = True, cache: bool = True) -> tuple[Path, Path | None]:
     """A dataset (+ oracle prior cache) built once per test session and shared by test modules."""
     base = tmp_path_factory.getbasetemp() / f"train-{name}"

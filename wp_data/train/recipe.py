@@ -110,8 +110,10 @@ def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as e:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise UserError(f"recipe {path}: cannot read: {e}") from None
+    if not isinstance(raw, dict):
+        raise UserError(f"recipe {path}: expected a mapping at the top, got {type(raw).__name__}")
     raw = apply_overrides(raw, list(overrides))
     try:
         return Recipe.model_validate(raw)

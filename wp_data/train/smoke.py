@@ -120,7 +120,8 @@ def _forward(state: dict) -> str:
     model = WorldPilotPolicy(policy_config(r, state["ds"]))
     R, (K, A) = r.train.noise_draws, batch["actions"].shape[1:]
     B = len(batch["state"])
-    loss = model(batch, torch.randn(B * R, K, A), torch.rand(B * R))
+    with torch.no_grad():
+        loss = model(batch, torch.randn(B * R, K, A), torch.rand(B * R))
     if not math.isfinite(float(loss)):
         raise UserError(f"loss is {float(loss)}")
     actions = model.sample(batch)
