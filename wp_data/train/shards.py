@@ -247,9 +247,13 @@ def action_chunks(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.nda
 
 def _open_cache(cache: Path, dataset: Path):
     """Open the prior cache, refusing one whose provenance does not match this dataset."""
-    from wp_data.cache.prior_cache import PriorCache
+    from wp_data.cache.prior_cache import PriorCache, sha256_file
     pc = PriorCache.open(cache)
     pc.check_dataset(dataset)
+    for f in [pc.manifest["index"], *pc.manifest["shards"]]:   # its rows are copied: no silent corruption
+        if sha256_file(Path(cache) / f["file"]) != f["sha256"]:
+            raise UserError(f"cache {cache}: {f['file']}: sha256 differs from manifest.json (corrupted; "
+                            f"see wp-data cache verify)")
     return pc, pc.manifest
 
 
@@ -328,6 +332,8 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     table = _read_table(dataset, info, ["index", "episode_index", "frame_index", "task_index",
                                         "observation.state", "action"])
     out.parent.mkdir(parents=True, exist_ok=True)
+    for stale in out.parent.glob(f".{out.name}.tmp-*"):      # left by a killed build
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         writer = _ShardWriter(tmp, rows_per_shard)
