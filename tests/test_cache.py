@@ -62,6 +62,9 @@ def test_precompute_verify_export_import_round_trip(setup, tmp_path, capsys):
     np.testing.assert_array_equal(c.latents[rows], out.latents.astype(np.float16))
     np.testing.assert_array_equal(c.trajectory[rows], out.trajectory.astype(np.float16))
     assert c.rows_for_episode(3) == slice(120, 160)
+    lat, traj, value = c.read(int(rows[2]))
+    assert np.array_equal(lat, c.latents[rows[2]]) and np.array_equal(traj, c.trajectory[rows[2]])
+    assert value == c.value[rows[2]]
 
     assert main(["cache", "verify", str(cache), "--dataset", str(dataset)]) == 0
     exported = tmp_path / "wp"

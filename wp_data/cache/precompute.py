@@ -79,24 +79,26 @@ def episode_batch(reader: EpisodeReader, ep: int, spec: WamSpec, keys: dict[str,
     return WamBatch(images, [reader.task(ep)] * n, proprio)
 
 
-def episode_priors(reader: EpisodeReader, wam, ep: int, keys: dict[str, str], opts: PrecomputeOptions,
-                   flip: bool) -> WamOutput:
-    """The WAM's answer for every frame of one episode, in batches that stay inside it."""
-    spec = wam.spec
+def load_episode(reader: EpisodeReader, ep: int, spec: WamSpec, keys: dict[str, str], opts: PrecomputeOptions,
+                 flip: bool) -> WamBatch:
     batch = episode_batch(reader, ep, spec, keys, opts.state_key)
     if flip:
         batch.images = {k: np.ascontiguousarray(v[:, ::-1, ::-1]) for k, v in batch.images.items()}
-    where = f"{reader.root} episode {ep}"
+    return batch
+
+
+def infer_episode(wam, batch: WamBatch, batch_size: int, where: str) -> WamOutput:
+    """The WAM's answer for every frame of one episode, in batches that stay inside it."""
     if hasattr(wam, "url"):   # a server: the client splits, pipelines and retries
         return wam.predict(batch, where=where)
-    parts = [wam.predict(batch.slice(s, s + opts.batch_size)) for s in range(0, len(batch), opts.batch_size)]
-    return check_output(spec, WamOutput.concat(parts), len(batch), where)
+    parts = [wam.predict(batch.slice(s, s + batch_size)) for s in range(0, len(batch), batch_size)]
+    return check_output(wam.spec, WamOutput.concat(parts), len(batch), where)
 
 
 # ----------------------------------------------------------------------------- engines
 
 class EpisodeWorker:
-    """Computes whole episodes: one reader and one WAM (or server connection) per worker."""
+    """Loads (decodes) and infers whole episodes: one reader and one WAM or server connection."""
 
     def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam=None):
         self.reader = EpisodeReader(dataset)
@@ -109,33 +111,36 @@ class EpisodeWorker:
         self.opts = opts
         self.flip = needs_flip(self.wam.spec, opts.image_orientation)
 
+    def load(self, ep: int, reader: EpisodeReader | None = None) -> WamBatch:
+        return load_episode(reader or self.reader, ep, self.wam.spec, self.keys, self.opts, self.flip)
+
+    def infer(self, ep: int, batch: WamBatch) -> WamOutput:
+        return infer_episode(self.wam, batch, self.opts.batch_size, f"{self.reader.root} episode {ep}")
+
     def __call__(self, ep: int) -> tuple[int, WamOutput]:
-        return ep, episode_priors(self.reader, self.wam, ep, self.keys, self.opts, self.flip)
+        return ep, self.infer(ep, self.load(ep))
 
 
 def run_local(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions,
               wam=None) -> Iterator[tuple[int, WamOutput]]:
-    """Episodes in order; `workers` threads decode and infer ahead (a bounded window)."""
+    """Episodes in order. `workers` threads decode ahead (PyAV releases the GIL) while this
+    thread feeds the WAM, one episode after another, so inference never waits on video."""
+    worker = EpisodeWorker(dataset, wam_source, opts, wam=wam)
     local = threading.local()
-    shared = wam if wam is not None and not hasattr(wam, "url") else None
 
-    def work(ep: int):
-        if not hasattr(local, "worker"):
-            local.worker = EpisodeWorker(dataset, wam_source, opts, wam=shared)
-        return local.worker(ep)
+    def load(ep: int) -> WamBatch:
+        if not hasattr(local, "reader"):   # parquet/video readers are not shared between threads
+            local.reader = EpisodeReader(dataset)
+        return worker.load(ep, local.reader)
 
-    if opts.workers <= 1:
-        worker = EpisodeWorker(dataset, wam_source, opts, wam=wam)
-        yield from map(worker, episodes)
-        return
-    with ThreadPoolExecutor(opts.workers) as pool:
-        window = [pool.submit(work, ep) for ep in episodes[:2 * opts.workers]]
-        for i in range(len(episodes)):
-            result = window.pop(0).result()
-            nxt = i + 2 * opts.workers
-            if nxt < len(episodes):
-                window.append(pool.submit(work, episodes[nxt]))
-            yield result
+    ahead = max(1, opts.workers) + 1
+    with ThreadPoolExecutor(max(1, opts.workers)) as pool:
+        window = [pool.submit(load, ep) for ep in episodes[:ahead]]
+        for i, ep in enumerate(episodes):
+            batch = window.pop(0).result()
+            if i + ahead < len(episodes):
+                window.append(pool.submit(load, episodes[i + ahead]))
+            yield ep, worker.infer(ep, batch)
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -200,6 +205,8 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
         if done["dataset"]["fingerprint"] == ds_identity.fingerprint and done["wam"] == identity.model_dump(mode="json") \
                 and done["index"]["episodes"] == len(episodes) and done["rows"] == total:
             log.info("%s: already complete", out)
+            if hasattr(probe, "close") and wam is None:
+                probe.close()
             return done
         raise UserError(f"{out}: holds a finished cache of another dataset/WAM/episode set; choose another --out")
     trajectory_shape = [spec.horizon, spec.action_dim]
@@ -210,12 +217,12 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
     start_row = _start(out, plan, total, dtype, opts.shard_rows)
     writer = CacheWriter(out, spec.latent_shape, trajectory_shape, opts.shard_rows, start_row)
     todo = [(int(ep), int(s), int(n)) for ep, s, n in index if s + n > start_row]
-    if hasattr(probe, "close") and wam is None:
-        probe.close()
+    if opts.engine == "ray" and hasattr(probe, "close") and wam is None:
+        probe.close()   # Ray actors open their own connections
     engine = run_local if opts.engine == "local" else _ray_engine()
     with tqdm(total=total, initial=start_row, desc=f"precompute {Path(dataset).name}", unit="frame",
               file=sys.stderr, dynamic_ncols=True) as bar:
-        results = engine(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=wam) if todo else []
+        results = engine(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=probe) if todo else []
         for (ep, first, n), (got_ep, priors) in zip(todo, results):
             assert got_ep == ep
             skip = max(0, start_row - first)   # rows of this episode already in an intact shard
@@ -223,6 +230,8 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
                                priors.value.astype(np.float32))
             writer.append(rows[skip:])
             bar.update(n - skip)
+    if hasattr(probe, "close") and wam is None:
+        probe.close()
     manifest = writer.finish(index, identity, ds_identity)
     (out / PLAN).unlink(missing_ok=True)
     return manifest

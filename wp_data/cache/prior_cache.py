@@ -273,6 +273,14 @@ class PriorCache:
     def __len__(self) -> int:
         return self.manifest["rows"]
 
+    def read(self, row: int) -> tuple[np.ndarray, np.ndarray, np.float32]:
+        """(latents, trajectory, value) of one global row in one contiguous read (copies)."""
+        if not 0 <= row < len(self):
+            raise IndexError(f"row {row} out of range [0, {len(self)})")
+        shard, at = divmod(int(row), self.manifest["shard_rows"])
+        rec = np.array(self._shards[shard][at])
+        return rec["latents"], rec["trajectory"], rec["value"]
+
     @property
     def episodes(self) -> list[int]:
         return list(self._episodes)

@@ -37,6 +37,7 @@ class RayEpisodeActor:
 
 def run_ray(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions,
             wam=None) -> Iterator[tuple[int, WamOutput]]:
+    """Episodes in plan order, computed by Ray actors (`wam` is unused: each actor opens its own)."""
     try:
         import ray
     except ImportError:

@@ -1,0 +1,146 @@
+"""Precompute throughput: our pipelined, batching client vs the reference per-frame pattern,
+and the whole precompute pipeline vs a bare batched forward of the same model.
+
+One demo dataset (blob episodes, two 64 px cameras, AV1 video) and one tiny WAM (the
+`wam train` defaults; untrained weights: throughput does not depend on them).
+  A  reference pattern: one blocking `infer` request per frame, to `wp-data serve wam`
+  B  our client (RemoteWam): `infer_batch` requests, several in flight, same server, same frames
+  C  `precompute --wam WAM_DIR`: decode, batch, infer, write shards (in process), with 1 and
+     with --workers decode-ahead threads (inference itself is always one thread, in order)
+  D  bare batched forward: TinyWam.predict on the same frames, already decoded, same batches
+Goals: B/A >= 5, 1 - C/D <= 15%. Torch runs 1 thread everywhere (a shared 2-core box).
+
+    .venv/bin/python benchmarks/precompute.py [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+RESULTS = Path(__file__).parent / "results" / "precompute.json"
+
+
+def start_server(wam_dir: Path) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "wp_data.cli", "serve", "wam", str(wam_dir), "--port", "0",
+                             "--threads", "1"], cwd=REPO, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = proc.stdout.readline()
+    if "serving WAM" not in line:
+        proc.kill()
+        raise SystemExit(f"server did not start: {line!r}")
+    return proc, line.strip().rsplit(" ", 1)[-1]
+
+
+def per_frame_reference(url: str, batches) -> int:
+    from wp_data.protocol import Client
+    n = 0
+    with Client(url) as c:
+        for b in batches:
+            for i in range(len(b)):
+                r = c.call({"type": "infer", "primary": b.images["primary"][i], "wrist": b.images["wrist"][i],
+                            "lang": b.instructions[i], "proprio": b.proprio[i].tolist(), "flip_images": False})
+                assert r["ok"], r
+                n += 1
+    return n
+
+
+def ours_client(url: str, batches, batch_size: int) -> int:
+    from wp_data.wam.client import RemoteWam
+    wam = RemoteWam(url, batch_size=batch_size, in_flight=4)
+    n = sum(len(wam.predict(b).value) for b in batches)
+    wam.close()
+    return n
+
+
+def bare_forward(wam, batches, batch_size: int) -> int:
+    return sum(len(wam.predict(b.slice(s, s + batch_size)).value)
+               for b in batches for s in range(0, len(b), batch_size))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="6 episodes x 60 frames instead of 12 x 100")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--workers", type=int, default=2, help="precompute decode-ahead workers")
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved repetitions; the best counts")
+    args = ap.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+    torch.set_num_threads(1)
+    from blob_episodes import blob_dataset, untrained_wam_dir
+    from wp_data.cache.precompute import PrecomputeOptions, episode_batch, precompute
+    from wp_data.wam.episode_frames import EpisodeReader
+    from wp_data.wam.tiny import TinyWam
+
+    episodes, length = (6, 60) if args.quick else (12, 100)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        print(f"writing {episodes} x {length} demo frames ...", file=sys.stderr)
+        dataset = blob_dataset(tmp / "ds", episodes, length, size=64)
+        wam_dir = untrained_wam_dir(tmp / "wam")
+        wam = TinyWam.load(wam_dir)
+        reader = EpisodeReader(dataset)
+        keys = reader.view_keys({}, wam.spec.views)
+        batches = [episode_batch(reader, ep, wam.spec, keys, "observation.state") for ep in reader.episodes]
+        frames = sum(len(b) for b in batches)
+        bare_forward(wam, batches[:1], args.batch_size)   # warm up
+        runs: dict[str, list[float]] = {}
+
+        def timed(name: str, fn) -> None:
+            t = time.perf_counter()
+            n = fn()
+            runs.setdefault(name, []).append(n / (time.perf_counter() - t))
+
+        proc, url = start_server(wam_dir)
+        try:
+            ours_client(url, batches[:1], args.batch_size)   # warm up the server
+            for rep in range(args.repeat):   # interleaved, best of N: the box is shared
+                timed("D_bare_batched_forward", lambda: bare_forward(wam, batches, args.batch_size))
+                for workers in sorted({1, args.workers}):
+                    timed(f"C_precompute_pipeline_workers{workers}", lambda: precompute(
+                        dataset, str(wam_dir), tmp / f"cache{workers}_{rep}",
+                        PrecomputeOptions(batch_size=args.batch_size, workers=workers))["rows"])
+                timed("A_reference_per_frame", lambda: per_frame_reference(url, batches))
+                timed("B_our_client", lambda: ours_client(url, batches, args.batch_size))
+                timed("E_precompute_via_server", lambda: precompute(
+                    dataset, url, tmp / f"cache_ws_{rep}", PrecomputeOptions(batch_size=args.batch_size,
+                                                                             workers=args.workers))["rows"])
+        finally:
+            proc.kill()
+            proc.wait()
+        rates = {k: max(v) for k, v in runs.items()}
+        same = all((tmp / "cache1_0" / f).read_bytes() == (tmp / "cache_ws_0" / f).read_bytes()
+                   for f in ("manifest.json", "index.npy", "shards/shard-00000.npy"))
+    result = {"frames": frames, "episodes": episodes, "image_px": 64, "wam_input_px": wam.spec.preprocessing["size"],
+              "batch_size": args.batch_size, "workers": args.workers,
+              "repeat": args.repeat, "frames_per_s_best": {k: round(v, 1) for k, v in rates.items()},
+              "frames_per_s_all": {k: [round(x, 1) for x in v] for k, v in runs.items()},
+              "client_speedup_vs_per_frame": round(rates["B_our_client"] / rates["A_reference_per_frame"], 2),
+              # workers=1: decode, infer and write in turn, so this is the pipeline's own cost
+              "pipeline_overhead_vs_bare_forward": round(1 - rates["C_precompute_pipeline_workers1"]
+                                                         / rates["D_bare_batched_forward"], 3),
+              "server_cache_equals_local_cache": same,
+              "goals": {"client_speedup": ">= 5", "pipeline_overhead": "<= 0.15"}}
+    print(f"{'path':<34}{'frames/s':>10}")
+    for k, v in rates.items():
+        print(f"{k:<34}{v:>10.1f}")
+    print(f"our client vs per-frame requests: x{result['client_speedup_vs_per_frame']} (goal >= x5)")
+    print(f"pipeline (1 worker) overhead vs bare forward: {result['pipeline_overhead_vs_bare_forward']:.1%} "
+          "(goal <= 15%)")
+    RESULTS.parent.mkdir(exist_ok=True)
+    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
