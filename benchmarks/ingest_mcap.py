@@ -60,7 +60,7 @@ def plain_loop(path: Path, spans: list[tuple[int, int]], out: Path) -> int:
             latest: dict[str, object] = {}
             next_tick = start
             for _, channel, message, msg in reader.iter_decoded_messages(
-                    topics=list(topics), start_time=start, end_time=stop):
+                    topics=list(topics), starting_at=start, ending_before=stop):
                 key = topics[channel.topic]
                 if key in ("front", "wrist"):
                     img = Image.open(io.BytesIO(msg.data)).convert("RGB").resize((SIZE, SIZE))
@@ -112,14 +112,17 @@ def main() -> None:
               f"written in {write_s:.0f} s", file=sys.stderr)
         prof = ROOT / "pipelines" / "teleop_ros2_panda.yaml"
         # decode + align alone, for the breakdown (one episode is enough to see the rate)
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         ep0 = recording.read_episode(rec, "0", load_profile(prof))
-        read_one_s = time.perf_counter() - t
+        read_one_s, read_one_cpu = time.perf_counter() - t, time.process_time() - cpu
         del ep0
         t = time.perf_counter()
         report = ingest([str(rec)], work / "ours", prof, workers=args.workers, progress=True)
         ours_s = time.perf_counter() - t
         frames = report["totals"]["frames_written"]
+        quarantined = [q["reason"] for q in report["quarantined"]]
+        for reason in quarantined:
+            print(f"quarantined: {reason}", file=sys.stderr)
         plain_s = plain_frames = None
         if not args.skip_plain:
             t = time.perf_counter()
@@ -131,8 +134,12 @@ def main() -> None:
         "case": "mcap_teleop", "recording_s": recorded_s, "episodes": episodes, "cameras": 2,
         "camera_hz": 30, "source_size": [480, 640], "out_size": [SIZE, SIZE], "fps": FPS, "joint_hz": 200,
         "workers": args.workers, "frames": frames, "cpu_count": os.cpu_count(),
+        "load_average_1min_at_end": os.getloadavg()[0],   # the machine is shared: wall times vary
         "wp_data_s": ours_s, "wp_data_fps": frames / ours_s, "wp_data_x_realtime": recorded_s / ours_s,
+        "episodes_quarantined": len(quarantined),
         "read_align_one_episode_s": read_one_s, "read_align_x_realtime": EPISODE_S / read_one_s,
+        # CPU seconds of decode + align for one 30 s episode: our share, free of the machine's load
+        "read_align_one_episode_cpu_s": read_one_cpu,
     }
     if plain_s is not None:
         result.update(plain_frames=plain_frames, plain_s=plain_s, plain_fps=plain_frames / plain_s,
@@ -146,9 +153,12 @@ def main() -> None:
     print(f"{'  read+align only (1 episode)':<34}{'':>8}{read_one_s:>9.1f}{'':>10}{result['read_align_x_realtime']:>13.2f}")
     if plain_s is not None:
         print(f"ratio wp_data / plain (frames/s): {result['ratio']:.2f}x")
+    # one entry per recording length, so the quick run and the full case sit side by side
     out = ROOT / "benchmarks" / "results" / "ingest_mcap.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    runs = json.loads(out.read_text()).get("runs", {}) if out.exists() else {}
+    runs[f"{minutes:g}min"] = result
+    out.write_text(json.dumps({"case": "mcap_teleop", "runs": runs}, indent=2))
 
 
 if __name__ == "__main__":

@@ -64,8 +64,8 @@ class _Collector:
         r = self.role
         if self.header_ok is None:
             self.msgtype, self.header_ok = msgtype, m.has_header(msg)
-        stamp = m.header_stamp_ns(msg) if r.clock == "header" and self.header_ok else log_ns
         try:
+            stamp = m.header_stamp_ns(msg) if r.clock == "header" and self.header_ok else log_ns
             if self.kind == "image":
                 value = m.image_payload(msg, msgtype, r.topic)
             elif self.kind == "text":
@@ -76,8 +76,9 @@ class _Collector:
                 value = m.vector_from(msg, msgtype, fld, getattr(spec, "names", None), getattr(spec, "index", None))
                 if self.names is None and m.canonical_type(msgtype) == "sensor_msgs/JointState":
                     self.names = list(getattr(spec, "names", None) or m.get_field(msg, "name"))
-        except SourceError as e:
-            raise SourceError(str(e).split(": ", 1)[-1], file=file, topic=r.topic, time_ns=log_ns) from None
+        except SourceError as e:   # raised naming the topic only: add file and time
+            raise SourceError(str(e).removeprefix(f"topic/key {r.topic}: "), file=file, topic=r.topic,
+                              time_ns=log_ns) from None
         except (AttributeError, KeyError, ValueError, IndexError, TypeError) as e:
             raise SourceError(f"cannot read {r.role} from {msgtype}: {e}", file=file, topic=r.topic,
                               time_ns=log_ns) from None
@@ -107,8 +108,6 @@ class _Collector:
 
 def _field_of(r: StreamRole) -> str | None:
     spec = r.spec
-    if r.role == "action":
-        return spec.field if spec.field is not None else None
     if r.role == "action_gripper":
         return spec.gripper_field
     return spec.field
