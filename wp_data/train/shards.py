@@ -176,16 +176,16 @@ def _read_meta(root: Path) -> tuple[dict, dict, list[str], list[dict]]:
     return info, stats, tasks, sorted(episodes, key=lambda r: r["episode_index"])
 
 
-def _read_table(root: Path, info: dict, columns: list[str]) -> dict[str, np.ndarray]:
-    files = sorted(root.glob("data/chunk-*/file-*.parquet"))
+def _read_table(root: Path, columns: list[str], vectors: tuple[str, ...] = ("observation.state", "action")) -> dict:
+    """Columns of every data parquet file, ordered by global index; vector columns stacked."""
     tab = {c: [] for c in columns}
-    for f in files:
+    for f in sorted(root.glob("data/chunk-*/file-*.parquet")):
         t = pq.read_table(f, columns=columns)
         for c in columns:
             tab[c].append(t.column(c).to_numpy(zero_copy_only=False))
     out = {c: np.concatenate(v) for c, v in tab.items()}
     order = np.argsort(out["index"], kind="stable")
-    return {c: (np.stack(v[order]) if v.dtype == object else v[order]) for c, v in out.items()}
+    return {c: (np.stack(v[order]).astype(np.float32) if c in vectors else v[order]) for c, v in out.items()}
 
 
 class _VideoDecoder:
@@ -224,16 +224,12 @@ class _VideoDecoder:
             c.close()
 
 
-def _image_column(root: Path, info: dict, key: str, rows: np.ndarray, size: int) -> np.ndarray:
-    """Frames of an image (not video) feature: PNG bytes in the parquet rows."""
+def _image_frames(cells: np.ndarray, size: int) -> np.ndarray:
+    """Frames of an image (not video) feature: PNG/JPEG bytes in the parquet rows."""
     import io
     from PIL import Image
-    tab = _read_table(root, info, ["index", key])
-    out = []
-    for r in rows:
-        cell = tab[key][r]
-        out.append(resize_image(np.asarray(Image.open(io.BytesIO(cell["bytes"])).convert("RGB")), size))
-    return np.stack(out)
+    return np.stack([resize_image(np.asarray(Image.open(io.BytesIO(c["bytes"])).convert("RGB")), size)
+                     for c in cells])
 
 
 def action_chunks(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -329,8 +325,9 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
         raise UserError(f"dataset {dataset}: meta/stats.json has no stats for {e}") from None
     fingerprint = dataset_fingerprint(dataset)
     pc, cache_meta = _open_cache(cache, dataset) if cache else (None, None)
-    table = _read_table(dataset, info, ["index", "episode_index", "frame_index", "task_index",
-                                        "observation.state", "action"])
+    image_cols = [IMAGE_PREFIX + v for v in views if info["features"][IMAGE_PREFIX + v]["dtype"] == "image"]
+    table = _read_table(dataset, ["index", "episode_index", "frame_index", "task_index",
+                                  "observation.state", "action", *image_cols])
     out.parent.mkdir(parents=True, exist_ok=True)
     for stale in out.parent.glob(f".{out.name}.tmp-*"):      # left by a killed build
         shutil.rmtree(stale, ignore_errors=True)
@@ -381,7 +378,7 @@ def _episode_block(root, info, table, ep, views, size, horizon, normalization, d
         if info["features"][key]["dtype"] == "video":
             images.append(decoder.episode(key, ep, size))
         else:
-            images.append(_image_column(root, info, key, rows, size))
+            images.append(_image_frames(table[key][rows], size))
     chunks, pad = action_chunks(normalization.actions(table["action"][rows]), horizon)
     block = {
         "images": np.stack(images, axis=1),

@@ -61,7 +61,8 @@ def _recipe(state: dict, path: Path, overrides: list[str]) -> str:
 def _backbone(state: dict) -> str:
     from wp_data.train.policy import ConvBackbone, PolicyConfig
     r = state["recipe"]
-    cfg = PolicyConfig(spec=r.model, image_size=r.data.image_size, n_views=2, state_dim=8, action_dim=7,
+    cfg = PolicyConfig(spec=r.model, image_size=r.data.image_size, n_views=len(r.data.views or [0, 0]),
+                       state_dim=8, action_dim=7,
                        horizon=r.data.horizon, instruction_dim=64)
     n = sum(p.numel() for p in ConvBackbone(cfg).parameters())
     return f"torch {torch.__version__}, {r.model.backbone} backbone {n / 1e6:.2f}M params"
