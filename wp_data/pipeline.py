@@ -57,7 +57,7 @@ def load_pipeline(path: str | Path) -> PipelineFile:
     try:
         data = yaml.safe_load(path.read_text())
         return PipelineFile.model_validate(data)
-    except (OSError, yaml.YAMLError) as e:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise UserError(f"pipeline {path}: cannot read: {e}") from None
     except ValidationError as e:
         lines = [f"  {'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors()]

@@ -151,7 +151,7 @@ def load_profile(path: str | Path | None) -> Profile:
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as e:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise ProfileError(f"profile {path}: cannot read: {e}") from None
     if not isinstance(data, dict):
         raise ProfileError(f"profile {path}: expected a mapping at the top, got {type(data).__name__}")

@@ -82,6 +82,32 @@ def error_response(message: str, request_id: Any = None) -> dict:
     return {"status": "error", "ok": False, "type": "error", "request_id": request_id, "error": message}
 
 
+def decode_request(raw: bytes | str) -> dict:
+    """One request frame -> its map; anything else raises ProtocolError (the server then
+    answers with an error and closes the connection)."""
+    if isinstance(raw, str):
+        raise ProtocolError("text frames are not part of the protocol; send msgpack bytes")
+    request = unpackb(raw)
+    if not isinstance(request, dict):
+        raise ProtocolError(f"a request must be a map, got {type(request).__name__}")
+    return request
+
+
+def respond(handler: Callable[[dict], dict], request: dict) -> bytes:
+    """The packed answer to a decoded request. A handler exception or an answer that cannot
+    be packed becomes an error answer: the server answers, it does not die."""
+    request_id = request.get("request_id")
+    try:
+        response = handler(request)
+        return packb(response)
+    except Exception as e:
+        log.exception("handler failed")
+        try:
+            return packb(error_response(f"{type(e).__name__}: {e}", request_id))
+        except Exception:   # e.g. an unpackable request_id
+            return packb(error_response(f"{type(e).__name__}: {e}"))
+
+
 async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "127.0.0.1",
                 port: int = 8000, max_size: int = MAX_MESSAGE_BYTES, idle_timeout_s: float = 300.0,
                 ready: Callable[[int], None] | None = None) -> None:
@@ -101,22 +127,17 @@ async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "12
             except (asyncio.TimeoutError, websockets.ConnectionClosed):
                 return
             try:
-                if isinstance(raw, str):
-                    raise ProtocolError("text frames are not part of the protocol; send msgpack bytes")
-                request = unpackb(raw)
-                if not isinstance(request, dict):
-                    raise ProtocolError(f"a request must be a map, got {type(request).__name__}")
+                request = decode_request(raw)
             except ProtocolError as e:
-                await ws.send(packb(error_response(str(e))))
-                await ws.close(code=1003, reason="malformed request")
+                try:
+                    await ws.send(packb(error_response(str(e))))
+                    await ws.close(code=1003, reason="malformed request")
+                except websockets.ConnectionClosed:
+                    pass
                 return
+            answer = await asyncio.get_running_loop().run_in_executor(None, respond, handler, request)
             try:
-                response = await asyncio.get_running_loop().run_in_executor(None, handler, request)
-            except Exception as e:  # the server answers, it does not die
-                log.exception("handler failed")
-                response = error_response(f"{type(e).__name__}: {e}", request.get("request_id"))
-            try:
-                await ws.send(packb(response))
+                await ws.send(answer)
             except websockets.ConnectionClosed:
                 return
 

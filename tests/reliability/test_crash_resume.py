@@ -76,27 +76,66 @@ def zygote(tmp_path_factory):
     (RESULTS / "crash_resume.json").write_text(json.dumps({"seed": SEED, "stages": KILL_LOG}, indent=2))
 
 
-def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: Path, watch: list[Path],
-                 **kw) -> Path:
-    """Uninterrupted run -> out.ref; then kill/rerun chain into out; returns out.ref."""
-    duration = z.run(argv, **kw)
+def files_of(out: Path) -> int:
+    """Files the stage has on disk for `out`: the output itself and its hidden staging /
+    temp folders beside it (.ds.wp_staging, .shards.tmp-*), never the reference copy."""
+    n = 0
+    for child in out.parent.iterdir():
+        if child.name == out.name or child.name.startswith(f".{out.name}."):
+            n += len(tree_hashes(child))
+    return n
+
+
+def run_polled(z: Zygote, argv: list[str], out: Path, kill_at_files: int | None = None,
+               kill_after_s: float | None = None, jitter_s: float = 0.0, **kw) -> dict:
+    """Run once; SIGKILL when `kill_at_files` files exist (plus a seeded jitter) or after
+    `kill_after_s`. Returns what happened, including the most files seen."""
+    t0 = time.perf_counter()
+    pid, log = z.start(argv, **kw)
+    seen, killed_at = 0, None
+    while True:
+        seen = max(seen, files_of(out))
+        elapsed = time.perf_counter() - t0
+        if killed_at is None and ((kill_at_files is not None and seen >= kill_at_files)
+                                  or (kill_after_s is not None and elapsed >= kill_after_s)):
+            time.sleep(jitter_s)
+            os.kill(pid, signal.SIGKILL)
+            killed_at = (time.perf_counter() - t0, max(seen, files_of(out)))
+            break
+        try:   # exited already? (a zombie until the zygote reaps it)
+            if open(f"/proc/{pid}/stat").read().split(")")[-1].split()[0] == "Z":
+                break
+        except FileNotFoundError:
+            break
+        time.sleep(0.01)
+    rc = z.wait(pid)
+    return {"rc": rc, "seconds": time.perf_counter() - t0, "max_files": seen, "killed_at": killed_at, "log": log}
+
+
+def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: Path, **kw) -> Path:
+    """Uninterrupted run -> out.ref; then a chain of runs killed at seeded points, each
+    rerun with `rerun`, and a last rerun to the end, into `out`. Returns out.ref."""
+    straight = run_polled(z, argv, out, **kw)
+    assert straight["rc"] == 0, straight["log"].read_text()[-3000:]
     ref = out.with_name(out.name + ".ref")
     os.replace(out, ref)
     rng = random.Random(f"{SEED}-{stage}")
     log = KILL_LOG.setdefault(stage, [])
     cmd = argv
     for i in range(KILLS_PER_STAGE):
-        delay = rng.uniform(0.1, 0.8) * duration
-        pid, _ = z.start(cmd, **kw)
-        time.sleep(delay)
-        files = sum(len(tree_hashes(p)) for p in watch)   # what the run had written when killed
-        os.kill(pid, signal.SIGKILL)
-        rc = z.wait(pid)
-        log.append({"kill": i, "after_s": round(delay, 3), "straight_run_s": round(duration, 3),
-                    "killed": rc == -signal.SIGKILL, "files_on_disk_at_kill": files})
+        # kill when a seeded number of the straight run's files exist (mid-write), or at a
+        # seeded time when the run writes everything at once at the end
+        by_files = straight["max_files"] > 2
+        target = rng.randint(1, straight["max_files"] - 1) if by_files else None
+        after = None if by_files else rng.uniform(0.1, 0.8) * straight["seconds"]
+        r = run_polled(z, cmd, out, kill_at_files=target, kill_after_s=after, jitter_s=rng.uniform(0.0, 0.05), **kw)
+        log.append({"kill": i, "target_files": target, "straight_files": straight["max_files"],
+                    "after_s": round(r["killed_at"][0], 3) if r["killed_at"] else None,
+                    "files_on_disk_at_kill": r["killed_at"][1] if r["killed_at"] else None,
+                    "killed": r["rc"] == -signal.SIGKILL, "straight_run_s": round(straight["seconds"], 3)})
         cmd = rerun
     z.run(rerun, **kw)
-    assert log[0]["killed"], f"{stage}: the first run finished before its kill at {log[0]['after_s']} s"
+    assert log[0]["killed"], f"{stage}: the first run finished before its kill: {log[0]}"
     return ref
 
 
@@ -172,7 +211,7 @@ def train_argv(z: Zygote) -> list[str]:
 def test_killed_ingest_reruns_to_the_same_dataset(zygote, source):
     out = zygote.work / "ds"
     argv = ingest_argv(zygote, source)
-    ref = killed_chain(zygote, "ingest", argv, argv, out, [out, zygote.work / ".ds.wp_staging"])
+    ref = killed_chain(zygote, "ingest", argv, argv, out)
     assert_same_dataset(ref, out)
     assert not (zygote.work / ".ds.wp_staging").exists()
 
@@ -182,7 +221,7 @@ def test_killed_precompute_reruns_to_the_same_cache(zygote, source, wam):
         zygote.run(ingest_argv(zygote, source))
     out = zygote.work / "cache"
     argv = precompute_argv(zygote, wam)
-    ref = killed_chain(zygote, "precompute", argv, argv, out, [out])
+    ref = killed_chain(zygote, "precompute", argv, argv, out)
     assert_same_files(ref, out)
 
 
@@ -192,7 +231,7 @@ def test_killed_shards_build_reruns_to_the_same_shards(zygote, source, wam):
         zygote.run(precompute_argv(zygote, wam))
     out = zygote.work / "shards"
     argv = shards_argv(zygote)
-    ref = killed_chain(zygote, "shards build", argv, argv, out, [out])
+    ref = killed_chain(zygote, "shards build", argv, argv, out)
     assert_same_files(ref, out)
 
 
@@ -204,7 +243,7 @@ def test_killed_train_resumes_to_the_same_parameters(zygote, source, wam):
         zygote.run(shards_argv(zygote))
     out = zygote.work / "run"
     argv = train_argv(zygote)
-    ref = killed_chain(zygote, "train", argv, argv + ["--resume"], out, [out / "checkpoints"], deterministic=True)
+    ref = killed_chain(zygote, "train", argv, argv + ["--resume"], out, deterministic=True)
 
     def final(run: Path) -> dict:
         latest = json.loads((run / "checkpoints" / "latest.json").read_text())

@@ -124,8 +124,16 @@ def _data_table(root: Path, info: dict, row: dict, episode: str):
         table = pq.read_table(path)
     except Exception as e:
         raise SourceError(f"cannot read episode data: {e}", file=str(path), episode=episode) from None
+    missing = [k for k, f in info["features"].items() if f.get("dtype") != "video" and k not in table.column_names]
+    if missing:
+        raise SourceError(f"columns {missing} listed in meta/info.json are missing", file=str(path), episode=episode)
     idx = np.asarray(table.column("episode_index").to_numpy())
     table = table.filter(idx == int(row["episode_index"]))
+    ts = table.column("timestamp").to_numpy() if "timestamp" in table.column_names else np.zeros(0)
+    if len(ts) and (ts[0] < 0 or (np.diff(ts) <= 0).any()):   # lerobot seeks video frames by these
+        k = 0 if ts[0] < 0 else int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
+        raise SourceError(f"timestamps negative or not increasing at frame {k} ({ts[k]:.6f}s)", file=str(path),
+                          topic="timestamp", episode=episode)
     if table.num_rows != int(row["length"]):
         raise SourceError(f"metadata says {row['length']} frames but the data file holds {table.num_rows}",
                           file=str(path), episode=episode)

@@ -146,7 +146,7 @@ class McapRecording:
             for factory in self._factories:
                 try:
                     dec = factory.decoder_for(channel.message_encoding, schema)
-                except CONTAINER_ERRORS as e:
+                except Exception as e:  # schema text from the file: any parser error is bad input
                     error = f"schema {schema.name if schema else ''!r} cannot be parsed: {e}"
                     break
                 if dec is not None:

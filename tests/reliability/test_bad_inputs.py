@@ -1,0 +1,451 @@
+"""A corpus of bad inputs, generated here with the real writers (mcap_ros2, rosbags, h5py,
+lerobot, our own precompute / shards build) and then corrupted. Every case must give a
+specific one-line-per-cause message (no traceback), exit 2, and leave the existing output
+folder byte-for-byte as it was (sha256 of every file before and after).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+import yaml
+
+from reliability.common import REPO, tree_hashes
+from wp_data.cli import main
+
+PANDA = REPO / "pipelines" / "teleop_ros2_panda.yaml"
+LIBERO = REPO / "pipelines" / "libero_hdf5.yaml"
+TRAIN_RECIPE = REPO / "train" / "tiny_cpu.yaml"
+
+
+# ---------------------------------------------------------------- shared valid inputs
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """Valid inputs every case starts from: a profile, a LIBERO file, a v3.0 dataset written by
+    our ingest, a prior cache and training shards of it."""
+    from blob_episodes import untrained_wam_dir
+    from factories import write_libero_hdf5
+    root = tmp_path_factory.mktemp("bad_inputs")
+    spec = yaml.safe_load(PANDA.read_text())
+    spec["episodes"] = {"split": "per_file"}
+    for c in spec["cameras"]:
+        c["resize"] = [48, 64]
+    (root / "panda.yaml").write_text(yaml.safe_dump(spec))
+    write_libero_hdf5(root / "libero.hdf5", n_demos=2, T=12, size=32)
+    ds = root / "ds"
+    assert main(["ingest", str(root / "libero.hdf5"), "--profile", str(LIBERO), "--out", str(ds)]) == 0
+    wam = untrained_wam_dir(root / "wam")
+    views = ["--view", "primary=observation.images.image", "--view", "wrist=observation.images.wrist_image"]
+    assert main(["precompute", str(ds), "--wam", str(wam), "--out", str(root / "cache"), "--batch-size", "8",
+                 "--shard-rows", "8", *views]) == 0
+    assert main(["shards", "build", str(ds), "--cache", str(root / "cache"), "--out", str(root / "shards"),
+                 "--image-size", "32", "--horizon", "4", "--rows-per-shard", "8"]) == 0
+    return {"root": root, "profile": root / "panda.yaml", "hdf5": root / "libero.hdf5", "ds": ds,
+            "wam": wam, "cache": root / "cache", "shards": root / "shards", "views": views}
+
+
+@dataclass
+class Case:
+    argv: list[str]
+    out: Path               # the existing output that must stay untouched
+    words: list[str]        # what the message must say (cause + where)
+    absent: Path | None = None   # a new output that must not appear (no partial result)
+
+
+def existing_output(tmp: Path, base: dict, name: str = "out") -> Path:
+    """A previous good result where the failing command would write."""
+    out = tmp / name
+    shutil.copytree(base["ds"], out)
+    return out
+
+
+# ---------------------------------------------------------------- recordings (MCAP, ROS 1, ROS 2)
+
+SUFFIX = {"mcap": ".mcap", "rosbag1": ".bag", "rosbag2_sqlite3": "", "rosbag2_mcap": ""}
+
+
+def recording(tmp: Path, base: dict, fmt: str, defects: dict, words: list[str], topic: str | None = None) -> Case:
+    from recording_factory import TOPICS, write_teleop_recording
+    path = tmp / f"rec_{fmt}{SUFFIX[fmt]}"
+    write_teleop_recording(path, fmt, seconds=1.0, defects=defects)
+    words = [*words, path.name] + ([TOPICS[topic]] if topic else [])
+    return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
+                 "--strict"], tmp / "out", words)
+
+
+def raw_file(tmp: Path, base: dict, name: str, data: bytes, words: list[str]) -> Case:
+    path = tmp / name
+    path.write_bytes(data)
+    return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
+                 "--strict"], tmp / "out", [*words, name])
+
+
+def ros2_bad_metadata(tmp: Path, base: dict) -> Case:
+    from recording_factory import write_teleop_recording
+    path = tmp / "bag2"
+    write_teleop_recording(path, "rosbag2_sqlite3", seconds=1.0)
+    (path / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 5, storage_identifier: [unclosed\n")
+    return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
+                 "--strict"], tmp / "out", ["bag2", "metadata"])
+
+
+def ros2_missing_storage(tmp: Path, base: dict) -> Case:
+    from recording_factory import write_teleop_recording
+    path = tmp / "bag2"
+    write_teleop_recording(path, "rosbag2_mcap", seconds=1.0)
+    for f in path.glob("*.mcap"):
+        f.unlink()
+    return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
+                 "--strict"], tmp / "out", ["bag2"])
+
+
+# ---------------------------------------------------------------- LIBERO HDF5
+
+def hdf5(tmp: Path, base: dict, edit: Callable, words: list[str]) -> Case:
+    import h5py
+    path = tmp / "demo.hdf5"
+    shutil.copy(base["hdf5"], path)
+    with h5py.File(path, "r+") as f:
+        edit(f["data/demo_1"])
+    return Case(["ingest", str(path), "--profile", str(LIBERO), "--out", str(existing_output(tmp, base)), "--strict"],
+                tmp / "out", [*words, "demo.hdf5"])
+
+
+def _replace(g, key: str, value) -> None:
+    del g[key]
+    g.create_dataset(key, data=value)
+
+
+def truncated(tmp: Path, base: dict, src: Path, name: str, fraction: float, words: list[str], profile=LIBERO) -> Case:
+    path = tmp / name
+    data = src.read_bytes()
+    path.write_bytes(data[: int(len(data) * fraction)])
+    return Case(["ingest", str(path), "--profile", str(profile), "--out", str(existing_output(tmp, base)), "--strict"],
+                tmp / "out", [*words, name])
+
+
+# ---------------------------------------------------------------- LeRobot v2.1 / v3.0 folders
+
+def v21(tmp: Path, base: dict, edit: Callable[[Path], None], words: list[str]) -> Case:
+    from factories import write_lerobot_v21
+    src = tmp / "v21"
+    write_lerobot_v21(src, n_episodes=2, T=10, size=32)
+    edit(src)
+    return Case(["ingest", str(src), "--out", str(existing_output(tmp, base)), "--strict"], tmp / "out", [*words, "v21"])
+
+
+def v30(tmp: Path, base: dict, edit: Callable[[Path], None], words: list[str]) -> Case:
+    src = tmp / "v30"
+    shutil.copytree(base["ds"], src)
+    edit(src)
+    return Case(["ingest", str(src), "--out", str(existing_output(tmp, base)), "--strict"], tmp / "out", [*words, "v30"])
+
+
+def _jsonl_edit(path: Path, fn: Callable[[list[dict]], list[dict]]) -> None:
+    rows = [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
+    path.write_text("".join(json.dumps(r) + "\n" for r in fn(rows)))
+
+
+def _parquet_edit(path: Path, fn) -> None:
+    import pyarrow.parquet as pq
+    pq.write_table(fn(pq.read_table(path)), path)
+
+
+def _set_column(table, name: str, values):
+    import pyarrow as pa
+    i = table.schema.get_field_index(name)
+    return table.set_column(i, name, pa.array(values, type=table.schema.field(name).type))
+
+
+def _info_edit(root: Path, **changes) -> None:
+    info = json.loads((root / "meta/info.json").read_text())
+    info.update(changes)
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+def _short_video(root: Path) -> None:
+    from factories import _encode_mp4
+    p = root / "videos/chunk-000/observation.images.image/episode_000001.mp4"
+    _encode_mp4(p, np.zeros((4, 32, 32, 3), np.uint8), 20)
+
+
+def _v30_episode_lengths(root: Path, fn) -> None:
+    for p in sorted((root / "meta/episodes").rglob("*.parquet")):
+        _parquet_edit(p, lambda t: _set_column(t, "length", fn(t.column("length").to_pylist())))
+
+
+def _v21_consistent_lie(root: Path) -> None:
+    """Episode lengths and total_frames agree with each other, not with the data files."""
+    _jsonl_edit(root / "meta/episodes.jsonl", lambda rows: [dict(e, length=e["length"] + 5) for e in rows])
+    info = json.loads((root / "meta/info.json").read_text())
+    _info_edit(root, total_frames=info["total_frames"] + 5 * info["total_episodes"])
+
+
+def _v30_consistent_lie(root: Path) -> None:
+    _v30_episode_lengths(root, lambda ls: [n + 7 for n in ls])
+    info = json.loads((root / "meta/info.json").read_text())
+    _info_edit(root, total_frames=info["total_frames"] + 7 * info["total_episodes"])
+
+
+def _v30_data(root: Path, fn) -> None:
+    for p in sorted((root / "data").rglob("*.parquet")):
+        _parquet_edit(p, fn)
+
+
+# ---------------------------------------------------------------- caches and shards
+
+def copy_of(tmp: Path, base: dict, key: str) -> Path:
+    dst = tmp / key
+    shutil.copytree(base[key], dst)
+    return dst
+
+
+def shards_with_cache(tmp: Path, base: dict, cache: Path, words: list[str], dataset: Path | None = None) -> Case:
+    """shards build refuses an existing --out, so: the cache read must stay as it was, and
+    no shard folder (not even a partial one) may appear."""
+    out = tmp / "shards_out"
+    return Case(["shards", "build", str(dataset or base["ds"]), "--cache", str(cache), "--out", str(out),
+                 "--image-size", "32", "--horizon", "4"], cache, words, absent=out)
+
+
+def _flip_byte(path: Path, at: float = 0.5) -> None:
+    data = bytearray(path.read_bytes())
+    data[int(len(data) * at)] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def bad_cache_shard(tmp: Path, base: dict) -> Case:
+    cache = copy_of(tmp, base, "cache")
+    shard = sorted((cache / "shards").glob("*.npy"))[0]
+    _flip_byte(shard, 0.9)
+    return shards_with_cache(tmp, base, cache, ["sha256", shard.name])
+
+
+def cache_wrong_shape(tmp: Path, base: dict) -> Case:
+    """A shard rewritten with latents of another shape; its sha256 updated, so only the shape tells."""
+    from wp_data.cache.prior_cache import sha256_file
+    cache = copy_of(tmp, base, "cache")
+    shard = cache / "shards" / "shard-00000.npy"
+    rows = np.load(shard, allow_pickle=False)
+    dt = np.dtype([(n, rows.dtype[n].base, rows.dtype[n].shape[:1] + (4,) + rows.dtype[n].shape[2:])
+                   if n == "latents" else (n, rows.dtype[n]) for n in rows.dtype.names])
+    np.save(shard, np.zeros(len(rows), dt), allow_pickle=False)
+    m = json.loads((cache / "manifest.json").read_text())
+    m["shards"][0]["sha256"] = sha256_file(shard)
+    (cache / "manifest.json").write_text(json.dumps(m))
+    return shards_with_cache(tmp, base, cache, ["shard-00000.npy", "manifest"])
+
+
+def cache_other_dataset(tmp: Path, base: dict) -> Case:
+    other = v30_copy_with(tmp, base, lambda r: _v30_data(r, lambda t: _set_column(
+        t, "action", [[float(x) + 0.5 for x in a] for a in t.column("action").to_pylist()])))
+    return shards_with_cache(tmp, base, base["cache"], ["different dataset"], dataset=other)
+
+
+def v30_copy_with(tmp: Path, base: dict, edit) -> Path:
+    d = tmp / "other_ds"
+    shutil.copytree(base["ds"], d)
+    edit(d)
+    return d
+
+
+def cache_other_orientation(tmp: Path, base: dict) -> Case:
+    """Resuming / rebuilding a finished cache with the frames read the other way up."""
+    cache = copy_of(tmp, base, "cache")
+    return Case(["precompute", str(base["ds"]), "--wam", str(base["wam"]), "--out", str(cache), "--batch-size", "8",
+                 "--shard-rows", "8", "--image-orientation", "rotated_180", *base["views"]], cache, ["cache", "another"])
+
+
+def cache_truncated_manifest(tmp: Path, base: dict) -> Case:
+    cache = copy_of(tmp, base, "cache")
+    text = (cache / "manifest.json").read_text()
+    (cache / "manifest.json").write_text(text[: len(text) // 2])
+    return shards_with_cache(tmp, base, cache, ["manifest.json"])
+
+
+def train_case(tmp: Path, base: dict, shards: Path, words: list[str], *extra: str) -> Case:
+    run = tmp / "run"
+    run.mkdir()
+    (run / "keep.txt").write_text("an earlier run's file")
+    return Case(["train", "--recipe", str(TRAIN_RECIPE), "--out", str(run), f"data.dataset={base['ds']}",
+                 f"data.cache={base['cache']}", f"data.shards={shards}", "data.image_size=32", "data.horizon=4",
+                 "data.views=[image,wrist_image]", "data.val_episodes=0", "train.steps=1", "train.batch_size=2",
+                 "model.d_model=16", "model.n_heads=2", "model.backbone_layers=1", "model.head_layers=1",
+                 "model.conv_channels=[4,8]", "model.prior_hidden=16", *extra], run, words)
+
+
+def bad_shard_checksum(tmp: Path, base: dict) -> Case:
+    shards = copy_of(tmp, base, "shards")
+    f = sorted(shards.rglob("*.npy"))[1]
+    _flip_byte(f, 0.95)
+    return train_case(tmp, base, shards, ["sha256", f.name])
+
+
+def shard_truncated(tmp: Path, base: dict) -> Case:
+    shards = copy_of(tmp, base, "shards")
+    f = sorted(p for p in shards.rglob("*.npy") if "images" in p.name or p.stat().st_size > 1000)[0]
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    return train_case(tmp, base, shards, [f.name])
+
+
+def shard_manifest_lies(tmp: Path, base: dict) -> Case:
+    shards = copy_of(tmp, base, "shards")
+    m = json.loads((shards / "manifest.json").read_text())
+    m["rows"] = m["rows"] * 10
+    (shards / "manifest.json").write_text(json.dumps(m))
+    return train_case(tmp, base, shards, ["rows"])
+
+
+# ---------------------------------------------------------------- profiles, pipelines, recipes
+
+def yaml_file(tmp: Path, name: str, text: str | bytes) -> Path:
+    p = tmp / name
+    p.write_bytes(text if isinstance(text, bytes) else text.encode())
+    return p
+
+
+def profile_case(tmp: Path, base: dict, text, words: list[str]) -> Case:
+    p = yaml_file(tmp, "profile.yaml", text)
+    return Case(["ingest", str(base["hdf5"]), "--profile", str(p), "--out", str(existing_output(tmp, base))],
+                tmp / "out", [*words, "profile.yaml"])
+
+
+def pipeline_case(tmp: Path, base: dict, text, words: list[str], named: bool = True) -> Case:
+    p = yaml_file(tmp, "pipe.yaml", text)
+    out = existing_output(tmp, base)
+    return Case(["run", str(p)], out, [*words, "pipe.yaml"] if named else words)
+
+
+def recipe_case(tmp: Path, base: dict, text, words: list[str], *overrides: str) -> Case:
+    p = yaml_file(tmp, "recipe.yaml", text)
+    run = tmp / "run"
+    run.mkdir()
+    (run / "keep.txt").write_text("x")
+    return Case(["train", "--recipe", str(p), "--out", str(run), *overrides], run, words)
+
+
+GOOD_PROFILE = LIBERO.read_text()
+
+CASES: dict[str, Callable[[Path, dict], Case]] = {
+    # MCAP
+    "mcap_truncated": lambda t, b: recording(t, b, "mcap", {"truncate": 0.6}, []),
+    "mcap_bad_crc": lambda t, b: recording(t, b, "mcap", {"bad_crc": True}, ["crc"]),
+    "mcap_missing_topic": lambda t, b: recording(t, b, "mcap", {"missing_topic": "joints"}, ["required topic"], "joints"),
+    "mcap_nan": lambda t, b: recording(t, b, "mcap", {"nan": "joints"}, ["NaN"], "joints"),
+    "mcap_wrong_schema": lambda t, b: recording(t, b, "mcap", {"type_change": "twist"}, [], "twist"),
+    "mcap_image_size_changes": lambda t, b: recording(t, b, "mcap", {"size_change": "wrist"}, ["image size changes"], "wrist"),
+    "mcap_empty": lambda t, b: recording(t, b, "mcap", {"empty": True}, ["empty"]),
+    "mcap_not_mcap": lambda t, b: raw_file(t, b, "garbage.mcap", b"\x89MCAP0\r\n" + bytes(range(256)) * 8, []),
+    "mcap_zero_bytes": lambda t, b: raw_file(t, b, "zero.mcap", b"", []),
+    # ROS 1
+    "rosbag1_truncated": lambda t, b: recording(t, b, "rosbag1", {"truncate": 0.5}, []),
+    "rosbag1_reversed_time": lambda t, b: recording(t, b, "rosbag1", {"non_monotonic": "joints"}, ["backwards"], "joints"),
+    "rosbag1_not_a_bag": lambda t, b: raw_file(t, b, "noise.bag", b"#ROSBAG V2.0\n" + b"\x07" * 3000, []),
+    # ROS 2
+    "rosbag2_negative_time": lambda t, b: recording(t, b, "rosbag2_mcap", {"negative_stamp": "gripper"}, ["negative"], "gripper"),
+    "rosbag2_empty": lambda t, b: recording(t, b, "rosbag2_sqlite3", {"empty": True}, ["empty"]),
+    "rosbag2_bad_metadata": ros2_bad_metadata,
+    "rosbag2_missing_storage": ros2_missing_storage,
+    # LIBERO HDF5
+    "hdf5_truncated": lambda t, b: truncated(t, b, b["hdf5"], "cut.hdf5", 0.5, []),
+    "hdf5_missing_key": lambda t, b: hdf5(t, b, lambda g: g.__delitem__("obs/agentview_rgb"), ["missing key", "obs/agentview_rgb", "demo_1"]),
+    "hdf5_nan_action": lambda t, b: hdf5(t, b, lambda g: _replace(g, "actions", np.where(np.arange(g["actions"].shape[0])[:, None] == 3, np.nan, g["actions"][:])), ["non-finite", "actions", "demo_1"]),
+    "hdf5_inf_state": lambda t, b: hdf5(t, b, lambda g: _replace(g, "obs/ee_states", np.full(g["obs/ee_states"].shape, np.inf)), ["non-finite", "ee_states", "demo_1"]),
+    "hdf5_absurd_image_shape": lambda t, b: hdf5(t, b, lambda g: _replace(g, "obs/agentview_rgb", np.zeros((g["actions"].shape[0], 32, 32, 7), np.uint8)), ["uint8 images", "agentview_rgb", "demo_1"]),
+    "hdf5_length_mismatch": lambda t, b: hdf5(t, b, lambda g: _replace(g, "actions", g["actions"][:-3]), ["number of steps", "demo_1"]),
+    "hdf5_no_data_group": lambda t, b: truncated(t, b, _empty_hdf5(t), "empty.hdf5", 1.0, ["no 'data' group"]),
+    # LeRobot v2.1
+    "v21_episode_length_lies": lambda t, b: v21(t, b, _v21_consistent_lie, ["metadata says", "data file holds", "episode_000000.parquet"]),
+    "v21_duplicate_episode_index": lambda t, b: v21(t, b, lambda r: _jsonl_edit(r / "meta/episodes.jsonl", lambda rows: [dict(e, episode_index=0) for e in rows]), ["episode"]),
+    "v21_video_shorter_than_data": lambda t, b: v21(t, b, _short_video, ["episode_000001", "frames"]),
+    "v21_info_not_json": lambda t, b: v21(t, b, lambda r: (r / "meta/info.json").write_text("{\"codebase_version\": \"v2.1\","), ["info.json"]),
+    "v21_parquet_truncated": lambda t, b: v21(t, b, lambda r: _cut(r / "data/chunk-000/episode_000001.parquet"), ["episode_000001.parquet"]),
+    "v21_reversed_timestamps": lambda t, b: v21(t, b, lambda r: _parquet_edit(r / "data/chunk-000/episode_000000.parquet", lambda tb: _set_column(tb, "timestamp", tb.column("timestamp").to_numpy()[::-1].copy())), ["timestamp"]),
+    "v21_action_missing": lambda t, b: v21(t, b, lambda r: _parquet_edit(r / "data/chunk-000/episode_000000.parquet", lambda tb: tb.drop(["action"])), ["action"]),
+    # LeRobot v3.0
+    "v30_unknown_version": lambda t, b: v30(t, b, lambda r: _info_edit(r, codebase_version="v9.9"), ["v9.9"]),
+    "v30_total_frames_lie": lambda t, b: v30(t, b, lambda r: _info_edit(r, total_frames=10_000), ["total_frames"]),
+    "v30_episode_length_lies": lambda t, b: v30(t, b, _v30_consistent_lie, ["metadata says", "data file holds"]),
+    "v30_data_parquet_truncated": lambda t, b: v30(t, b, lambda r: _cut(sorted((r / "data").rglob("*.parquet"))[0]), ["parquet"]),
+    "v30_negative_timestamps": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "timestamp", -tb.column("timestamp").to_numpy())), ["timestamp"]),
+    "v30_nan_action": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "action", [[float("nan")] * 7] + tb.column("action").to_pylist()[1:])), ["action"]),
+    # prior caches
+    "cache_checksum_mismatch": bad_cache_shard,
+    "cache_wrong_shape": cache_wrong_shape,
+    "cache_for_another_dataset": cache_other_dataset,
+    "cache_for_another_orientation": cache_other_orientation,
+    "cache_manifest_truncated": cache_truncated_manifest,
+    # training shards
+    "shards_checksum_mismatch": bad_shard_checksum,
+    "shards_file_truncated": shard_truncated,
+    "shards_manifest_lies_about_rows": shard_manifest_lies,
+    # profiles
+    "profile_not_yaml": lambda t, b: profile_case(t, b, "format: hdf5\nfps: [20\n", ["cannot read"]),
+    "profile_unknown_field": lambda t, b: profile_case(t, b, GOOD_PROFILE + "\nframerate: 20\n", ["framerate"]),
+    "profile_wrong_type": lambda t, b: profile_case(t, b, GOOD_PROFILE.replace("fps: 20", "fps: fast"), ["fps"]),
+    "profile_python_tag": lambda t, b: profile_case(t, b, "!!python/object/apply:os.system ['echo pwned']\n", ["cannot read"]),
+    "profile_not_utf8": lambda t, b: profile_case(t, b, b"format: hdf5\nfps: \xff\xfe\x00\x81\n", ["cannot read"]),
+    "profile_a_list": lambda t, b: profile_case(t, b, "- format: hdf5\n", ["mapping"]),
+    # pipeline files
+    "pipeline_not_yaml": lambda t, b: pipeline_case(t, b, "name: x\nstages: [\n", ["cannot read"]),
+    "pipeline_no_stages": lambda t, b: pipeline_case(t, b, "name: x\n", ["stages"]),
+    "pipeline_unknown_variable": lambda t, b: pipeline_case(t, b, f"name: x\nout: {t / 'pipe_out'}\nstages:\n  - name: a\n    run: ingest {{nope}} --out {t / 'out'}\n", ["unknown variable", "nope"], named=False),
+    "pipeline_not_utf8": lambda t, b: pipeline_case(t, b, b"name: \xff\xfe\n", ["cannot read"]),
+    # train recipes
+    "recipe_unknown_key": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text() + "\nextra: 1\n", ["extra"]),
+    "recipe_bad_override": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text(), ["train.steps"], "train.steps=many"),
+    "recipe_a_list": lambda t, b: recipe_case(t, b, "- 1\n- 2\n", ["recipe.yaml"], "train.steps=3"),
+}
+
+
+def _empty_hdf5(tmp: Path) -> Path:
+    import h5py
+    p = tmp / "src_empty.hdf5"
+    with h5py.File(p, "w") as f:
+        f.create_group("not_data")
+    return p
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+XFAIL: dict[str, str] = {
+    "shards_checksum_mismatch": "wp_data/train/loop.py: train reads shards without checking their sha256 "
+                                "(verify_shards exists but train does not call it): a flipped byte trains silently",
+    "shards_file_truncated": "wp_data/train/loop.py + train/shards.py: a truncated shard .npy is not refused "
+                             "at start; train exits 0",
+    "shards_manifest_lies_about_rows": "wp_data/train/shards.py: ShardDataset trusts manifest rows without "
+                                       "checking them against the shard files; train exits 0",
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_path, capsys, request):
+    if name in XFAIL:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=XFAIL[name]))
+    case = CASES[name](tmp_path, base)
+    before = tree_hashes(case.out)
+    assert before, "the case must start from an existing output"
+    capsys.readouterr()
+    rc = main(case.argv)
+    err = capsys.readouterr().err
+    print(f"[{name}] rc={rc} err={err.strip()[:600]}")
+    assert "Traceback" not in err
+    assert rc == 2, f"exit {rc}, expected 2 (bad input): {err}"
+    lower = err.lower()
+    missing = [w for w in case.words if w.lower() not in lower]
+    assert not missing, f"message lacks {missing}: {err}"
+    assert tree_hashes(case.out) == before, "the existing output was modified"
+    if case.absent is not None:
+        assert not case.absent.exists(), f"a partial output {case.absent} was left"
+
+
+def test_the_corpus_is_large_enough():
+    assert len(CASES) >= 30
