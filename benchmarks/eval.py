@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="benchmarks/results/eval.json")
     args = ap.parse_args(argv)
     episodes, horizon = (4, 30) if args.quick else (args.episodes, args.horizon)
+    load = os.getloadavg()[0]   # the machine is shared: record how busy it was
     rows = [measure(1, episodes, horizon, True), measure(2, episodes, horizon, True),
             measure(1, episodes, horizon, False)]
     anchor = rows[0]
@@ -52,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"benchmark": "eval", "task": "lift", "policy": "random", "image_size": 64,
-                               "horizon": horizon, "cpus": os.cpu_count(), "rows": rows}, indent=2))
+                               "horizon": horizon, "cpus": os.cpu_count(), "load_avg_1m_at_start": round(load, 2),
+                               "rows": rows}, indent=2))
     return 0
 
 

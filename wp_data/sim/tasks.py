@@ -102,6 +102,8 @@ def _with_distractors(base: type, count: int, region: tuple) -> type:
 def quiet_robosuite() -> None:
     """Import robosuite with its console chatter (controller warnings per env) turned down."""
     import logging
+    import warnings
+    warnings.filterwarnings("ignore", "invalid escape sequence", SyntaxWarning)   # robosuite's logo
     logger = logging.getLogger("robosuite_logs")
     if not logger.filters:   # before the import: robosuite logs its optional-package notes then
         logger.addFilter(lambda record: record.levelno >= logging.ERROR)
