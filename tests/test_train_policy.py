@@ -96,3 +96,29 @@ def test_trajectory_alignment_truncates_or_resamples():
     assert make().action_steering.aligned(traj)[0, :, 0].tolist() == list(range(K))
     resampled = make(trajectory_align="resample").action_steering.aligned(traj)[0, :, 0]
     assert resampled[0] == 0 and resampled[-1] == 15 and len(resampled) == K
+
+
+@pytest.mark.parametrize("name", ["tiny_cpu", "libero_worldpilot"])
+def test_recipes_load_and_build(name):
+    from pathlib import Path
+    from wp_data.train.recipe import load_recipe
+    r = load_recipe(Path(__file__).resolve().parents[1] / "train" / f"{name}.yaml")
+    cfg = PolicyConfig(spec=r.model, image_size=r.data.image_size, n_views=2, state_dim=8, action_dim=7,
+                       horizon=r.data.horizon, instruction_dim=64, latent_shape=[2, 16, 28, 28], trajectory_shape=[16, 7])
+    with torch.device("meta"):                       # shapes only: the reference size needs no memory
+        model = WorldPilotPolicy(cfg)
+    assert sum(p.numel() for p in model.parameters()) > 0
+    if name == "libero_worldpilot":
+        t = r.train
+        assert (r.data.horizon, r.data.image_size, t.batch_size, t.steps, t.lr, t.min_lr, t.betas, t.grad_clip) == \
+            (10, 224, 8, 50_000, 1e-4, 1e-6, (0.9, 0.95), 1.0)
+        assert r.model.condition_dropout == 0.3
+
+
+def test_a_bad_override_is_one_clear_line(tmp_path, capsys):
+    from pathlib import Path
+    from wp_data.cli import main
+    recipe = str(Path(__file__).resolve().parents[1] / "train" / "tiny_cpu.yaml")
+    rc = main(["train", "--recipe", recipe, "--out", str(tmp_path / "run"), "train.stepz=3"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "train.stepz" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

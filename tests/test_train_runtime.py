@@ -1,6 +1,8 @@
 """A run folder acts on live observations, querying the WAM it was trained with."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,8 @@ def run(tmp_path_factory):
     work = tmp_path_factory.mktemp("runtime")
     wam = untrained_wam_dir(work / "wam")
     precompute(ds, str(wam), work / "cache")                      # the WAM engineer's precompute
-    rc = main(["train", "--recipe", "train/tiny_cpu.yaml", "--out", str(work / "run"), f"data.dataset={ds}",
+    recipe = Path(__file__).resolve().parents[1] / "train" / "tiny_cpu.yaml"
+    rc = main(["train", "--recipe", str(recipe), "--out", str(work / "run"), f"data.dataset={ds}",
                f"data.cache={work / 'cache'}", f"data.shards={work / 'shards'}", "data.image_size=32",
                "model.d_model=32", "model.conv_channels=[8,16]", "train.steps=4", "train.batch_size=4",
                "train.warmup_steps=1"])
