@@ -25,7 +25,7 @@ from wp_data.sources import messages as m
 from wp_data.sources.mcap_reader import McapRecording, is_mcap
 from wp_data.sources.rosbag_reader import RosbagRecording, is_rosbag1, is_rosbag2
 
-MARGIN_NS = 2 * 10**9   # read this much around an episode's markers: header clocks lag log time
+MARGIN_NS = 5 * 10**8   # read this much around an episode's markers: header clocks lag log time
 
 
 def detect(path: str | Path) -> bool:
