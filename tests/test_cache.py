@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from blob_episodes import blob_dataset, shared_blob_dataset, untrained_wam_dir  # noqa: E402
+from blob_episodes import shared_blob_dataset, untrained_wam_dir  # noqa: E402
 
 from wp_data.cache.prior_cache import CacheError, PriorCache, dataset_fingerprint, manifest_schema  # noqa: E402
 from wp_data.cli import main  # noqa: E402
