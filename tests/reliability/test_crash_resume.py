@@ -82,7 +82,7 @@ def files_of(out: Path) -> int:
     n = 0
     for child in out.parent.iterdir():
         if child.name == out.name or child.name.startswith(f".{out.name}."):
-            n += len(tree_hashes(child))
+            n += sum(1 for f in child.rglob("*") if f.is_file()) if child.is_dir() else 1
     return n
 
 
@@ -92,9 +92,11 @@ def run_polled(z: Zygote, argv: list[str], out: Path, kill_at_files: int | None 
     `kill_after_s`. Returns what happened, including the most files seen."""
     t0 = time.perf_counter()
     pid, log = z.start(argv, **kw)
-    seen, killed_at = 0, None
+    seen, killed_at, counts = 0, None, set()
     while True:
-        seen = max(seen, files_of(out))
+        now = files_of(out)
+        seen = max(seen, now)
+        counts.add(now)
         elapsed = time.perf_counter() - t0
         if killed_at is None and ((kill_at_files is not None and seen >= kill_at_files)
                                   or (kill_after_s is not None and elapsed >= kill_after_s)):
@@ -109,12 +111,17 @@ def run_polled(z: Zygote, argv: list[str], out: Path, kill_at_files: int | None 
             break
         time.sleep(0.01)
     rc = z.wait(pid)
-    return {"rc": rc, "seconds": time.perf_counter() - t0, "max_files": seen, "killed_at": killed_at, "log": log}
+    return {"rc": rc, "seconds": time.perf_counter() - t0, "max_files": seen, "counts": sorted(counts),
+            "killed_at": killed_at, "log": log}
 
 
-def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: Path, **kw) -> Path:
+def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: Path,
+                 finished_if_exists: bool = False, **kw) -> Path:
     """Uninterrupted run -> out.ref; then a chain of runs killed at seeded points, each
-    rerun with `rerun`, and a last rerun to the end, into `out`. Returns out.ref."""
+    rerun with `rerun`, and a last rerun to the end, into `out`. Returns out.ref.
+
+    `finished_if_exists`: the stage appears by one rename and refuses an existing --out, so
+    a kill that lands after the rename leaves the finished output, which a user keeps."""
     straight = run_polled(z, argv, out, **kw)
     assert straight["rc"] == 0, straight["log"].read_text()[-3000:]
     ref = out.with_name(out.name + ".ref")
@@ -125,17 +132,23 @@ def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: 
     for i in range(KILLS_PER_STAGE):
         # kill when a seeded number of the straight run's files exist (mid-write), or at a
         # seeded time when the run writes everything at once at the end
-        by_files = straight["max_files"] > 2
-        target = rng.randint(1, straight["max_files"] - 1) if by_files else None
-        after = None if by_files else rng.uniform(0.1, 0.8) * straight["seconds"]
-        r = run_polled(z, cmd, out, kill_at_files=target, kill_after_s=after, jitter_s=rng.uniform(0.0, 0.05), **kw)
-        log.append({"kill": i, "target_files": target, "straight_files": straight["max_files"],
+        # a seeded number of files beyond those already on disk (mid-write), or a seeded
+        # time when few files are left to write
+        if finished_if_exists and out.exists():
+            break
+        have = files_of(out)
+        reachable = [c for c in straight["counts"] if have < c < straight["max_files"]]   # seen while polling
+        target = rng.choice(reachable) if reachable else None
+        after = None if target else rng.uniform(0.05, 0.6) * straight["seconds"]
+        r = run_polled(z, cmd, out, kill_at_files=target, kill_after_s=after, jitter_s=rng.uniform(0.0, 0.02), **kw)
+        log.append({"kill": i, "files_before": have, "target_files": target, "straight_files": straight["max_files"],
                     "after_s": round(r["killed_at"][0], 3) if r["killed_at"] else None,
                     "files_on_disk_at_kill": r["killed_at"][1] if r["killed_at"] else None,
                     "killed": r["rc"] == -signal.SIGKILL, "straight_run_s": round(straight["seconds"], 3)})
         cmd = rerun
-    z.run(rerun, **kw)
-    assert log[0]["killed"], f"{stage}: the first run finished before its kill: {log[0]}"
+    if not (finished_if_exists and out.exists()):
+        z.run(rerun, **kw)
+    assert any(k["killed"] for k in log), f"{stage}: every run finished before its kill: {log}"
     return ref
 
 
@@ -231,7 +244,7 @@ def test_killed_shards_build_reruns_to_the_same_shards(zygote, source, wam):
         zygote.run(precompute_argv(zygote, wam))
     out = zygote.work / "shards"
     argv = shards_argv(zygote)
-    ref = killed_chain(zygote, "shards build", argv, argv, out)
+    ref = killed_chain(zygote, "shards build", argv, argv, out, finished_if_exists=True)
     assert_same_files(ref, out)
 
 
