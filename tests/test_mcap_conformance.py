@@ -4,20 +4,24 @@
 .mcap files there are Git LFS pointers (oid sha256 + size), not the files. So the test
 rebuilds every variant it can from its JSON with the `mcap` library's own Writer (the
 variant's features -> writer options; "pad" -> 3 extra bytes at the end of the records
-the corpus pads) and keeps a rebuilt file only when its sha256 equals the pointer's oid:
-what we read is then byte for byte the corpus file.
+the corpus pads) and requires its sha256 to equal the pointer's oid: what we read is then
+byte for byte the corpus file, all 416 of them.
 """
 from __future__ import annotations
 
 import hashlib
 import io
 import json
+import struct
+import zlib
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from mcap._chunk_builder import ChunkBuilder
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
+from mcap.records import Attachment
 from mcap.writer import CompressionType, IndexType, Writer
 
 from wp_data import cli
@@ -29,30 +33,53 @@ CORPUS = Path(__file__).resolve().parents[1].parent / "shared" / "testdata" / "m
 if not CORPUS.is_dir():
     CORPUS = Path("/work/shared/testdata/mcap-conformance")
 PAD = b"\x01\xff\xff"
+# In "pad" variants these records end with PAD (records inside chunks are not padded);
+# found by rebuilding until every sha256 matched.
 PADDED = {Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS, Opcode.METADATA,
-          Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET}
+          Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET, Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX,
+          Opcode.ATTACHMENT, Opcode.ATTACHMENT_INDEX}
 INDEXES = {"mx": IndexType.MESSAGE, "chx": IndexType.CHUNK, "ax": IndexType.ATTACHMENT, "mdx": IndexType.METADATA}
+
+
+def _padded_attachment(self: Attachment, stream: RecordBuilder) -> None:
+    """An Attachment record with PAD after its CRC (mcap's own write would cut it off)."""
+    body = (struct.pack("<QQ", self.log_time, self.create_time) + _prefixed(self.name)
+            + _prefixed(self.media_type) + struct.pack("<Q", len(self.data)) + self.data)
+    record = body + struct.pack("<I", zlib.crc32(body)) + PAD
+    stream.write(struct.pack("<BQ", Opcode.ATTACHMENT, len(record)) + record)
+
+
+def _prefixed(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack("<I", len(raw)) + raw
 
 
 @contextmanager
 def _padding(enabled: bool):
-    """While rebuilding a "pad" variant, records of the padded kinds end with PAD."""
+    """While rebuilding a "pad" variant, records of the PADDED kinds end with PAD."""
     start, finish = RecordBuilder.start_record, RecordBuilder.finish_record
+    chunk_init, attachment_write = ChunkBuilder.__init__, Attachment.write
 
     def start_record(self, opcode):
         self._wp_opcode = opcode
         start(self, opcode)
 
     def finish_record(self):
-        if getattr(self, "_wp_opcode", None) in PADDED:
+        if getattr(self, "_wp_opcode", None) in PADDED and not getattr(self, "_wp_in_chunk", False):
             self.write(PAD)
         finish(self)
+
+    def chunk_builder_init(self, *args, **kwargs):
+        chunk_init(self, *args, **kwargs)
+        self.record_writer._wp_in_chunk = True
     if enabled:
         RecordBuilder.start_record, RecordBuilder.finish_record = start_record, finish_record
+        ChunkBuilder.__init__, Attachment.write = chunk_builder_init, _padded_attachment
     try:
         yield
     finally:
         RecordBuilder.start_record, RecordBuilder.finish_record = start, finish
+        ChunkBuilder.__init__, Attachment.write = chunk_init, attachment_write
 
 
 def _bytes(values: list[str]) -> bytes:
@@ -107,19 +134,18 @@ def corpus(tmp_path_factory) -> list[tuple[Path, dict]]:
     """(rebuilt file, its JSON) for every variant whose rebuild is byte-identical to the corpus."""
     assert CORPUS.is_dir(), f"conformance corpus missing at {CORPUS}"
     out = tmp_path_factory.mktemp("mcap-conformance")
-    files, unpadded_mismatch = [], []
+    files, mismatch = [], []
     for spec_path in sorted(CORPUS.rglob("*.json")):
         spec = json.loads(spec_path.read_text())
         data = rebuild(spec)
         if hashlib.sha256(data).hexdigest() != _pointer_oid(spec_path.with_suffix(".mcap")):
-            if "pad" not in spec["meta"]["variant"]["features"]:
-                unpadded_mismatch.append(spec_path.name)
+            mismatch.append(spec_path.name)
             continue
         path = out / spec_path.with_suffix(".mcap").name
         path.write_bytes(data)
         files.append((path, spec))
-    assert not unpadded_mismatch, f"rebuilds differ from the corpus: {unpadded_mismatch}"
-    assert len(files) >= 255, f"only {len(files)} corpus files rebuilt byte-identically"
+    assert not mismatch, f"rebuilds differ from the corpus: {mismatch}"
+    assert len(files) == 416, f"{len(files)} corpus files"
     return files
 
 
