@@ -12,8 +12,14 @@ profile) by its policy:
 
 With `hold` and `nearest` a frame whose sample is older/farther than `tolerance_ms`
 refuses the episode (SourceError naming the stream and time): a stalled camera must not
-pass silently. Provenance keeps, per stream, the age of each frame's sample
-(`sample_age_ms`, frame time minus sample time) and the header-minus-log delay.
+pass silently.
+
+`AlignedEpisode.provenance` holds, by stream name (camera name, state topic, "gripper",
+"action", "action.gripper"): `sample_age_ms` [T] (frame time minus sample time),
+`sample_index` [T] (into the RawStream), `header_minus_log_ms` {median, p95, max} for
+header-clock streams, `clock`, `topics`, `dropped_frames` (drop policy); and
+`frame_times_ns` [T], `fps`, `image_orientation` {camera: "upright" | "rotated_180"} as
+stored, `image_flipped` {camera: bool}.
 """
 from __future__ import annotations
 
@@ -107,27 +113,7 @@ def align_episode(streams: dict[str, RawStream], profile: Profile, *, task: str,
         raise SourceError(f"align reference {ref_name!r} is not a camera or stream of the profile", file=source)
     fps = float(profile.fps or reference_fps(streams[ref_name]))
     grid = _grid(streams, roles, fps, source)
-    picks, keep, age_ms, dropped = {}, np.ones(len(grid), bool), {}, {}
-    for r in roles:
-        s = streams[r.name]
-        over = profile.align.overrides.get(r.name)
-        policy = (over and over.policy) or profile.align.policy
-        tol_ms = over.tolerance_ms if over and over.tolerance_ms is not None else profile.align.tolerance_ms
-        idx = sample(s.timestamps, grid, policy)
-        age = (grid - s.timestamps[idx]) / 1e6
-        ok = np.abs(age) <= tol_ms
-        if policy == "drop":
-            dropped[r.name] = int((~ok & keep).sum())
-            keep &= ok
-        elif not ok.all():
-            k = int(np.argmin(ok))
-            raise SourceError(f"stream {r.name}: no sample within {tol_ms:g} ms of frame {k} "
-                              f"(nearest is {age[k]:+.1f} ms away, policy {policy}); a gap in the "
-                              f"recording - raise tolerance_ms or use policy drop",
-                              file=source, topic=r.topic, episode=episode, time_ns=int(grid[k]))
-        picks[r.name], age_ms[r.name] = idx, age
-    if not keep.any():
-        raise SourceError("no frame has every stream within tolerance", file=source, episode=episode)
+    picks, keep, dropped = _pick(streams, roles, profile, grid, source, episode)
     grid = grid[keep]
     picks = {k: v[keep] for k, v in picks.items()}
     features, names = {}, {}
@@ -145,22 +131,53 @@ def align_episode(streams: dict[str, RawStream], profile: Profile, *, task: str,
         picks = {k: v[:-1] for k, v in picks.items()}
     if len(grid) < 1:
         raise SourceError("episode has no frames after alignment", file=source, episode=episode)
-    source_orientation = profile.conventions.image_orientation
+    provenance = _provenance(streams, roles, profile, fps, grid, picks, dropped)
+    return AlignedEpisode(fps=fps, features=features, task=task, source=source, source_episode=episode,
+                          names=names, provenance=provenance, raw_streams=list(streams.values()))
+
+
+def _pick(streams, roles, profile, grid, source, episode):
+    """Per stream the sample index of each frame; frames kept (drop policy); drops per stream."""
+    picks, keep, dropped = {}, np.ones(len(grid), bool), {}
+    for r in roles:
+        s = streams[r.name]
+        over = profile.align.overrides.get(r.name)
+        policy = (over and over.policy) or profile.align.policy
+        tol_ms = over.tolerance_ms if over and over.tolerance_ms is not None else profile.align.tolerance_ms
+        idx = sample(s.timestamps, grid, policy)
+        age = (grid - s.timestamps[idx]) / 1e6
+        ok = np.abs(age) <= tol_ms
+        if policy == "drop":
+            dropped[r.name] = int((~ok & keep).sum())
+            keep &= ok
+        elif not ok.all():
+            k = int(np.argmin(ok))
+            raise SourceError(f"stream {r.name}: no sample within {tol_ms:g} ms of frame {k} "
+                              f"(nearest is {age[k]:+.1f} ms away, policy {policy}); a gap in the "
+                              f"recording - raise tolerance_ms or use policy drop",
+                              file=source, topic=r.topic, episode=episode, time_ns=int(grid[k]))
+        picks[r.name] = idx
+    if not keep.any():
+        raise SourceError("no frame has every stream within tolerance", file=source, episode=episode)
+    return picks, keep, dropped
+
+
+def _provenance(streams, roles, profile, fps, grid, picks, dropped) -> dict:
+    """What validation needs after alignment (see the module docstring)."""
     flipped = {c.name: c.flip for c in profile.cameras}
-    provenance = {
+    orientation = profile.conventions.image_orientation
+    return {
         "fps": fps,
         "frame_times_ns": grid,
         "sample_age_ms": {k: (grid - streams[k].timestamps[v]) / 1e6 for k, v in picks.items()},
         "sample_index": picks,
         "header_minus_log_ms": {k: d for k, s in streams.items() if (d := delay_stats(s))},
         "clock": {r.name: streams[r.name].clock for r in roles},
-        "image_orientation": {c: _stored_orientation(source_orientation, f) for c, f in flipped.items()},
+        "image_orientation": {c: _stored_orientation(orientation, f) for c, f in flipped.items()},
         "image_flipped": flipped,
         "dropped_frames": dropped,
         "topics": {r.name: r.topic for r in roles},
     }
-    return AlignedEpisode(fps=fps, features=features, task=task, source=source, source_episode=episode,
-                          names=names, provenance=provenance, raw_streams=list(streams.values()))
 
 
 def _stored_orientation(source: str, flipped: bool) -> str:
