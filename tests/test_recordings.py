@@ -369,3 +369,47 @@ def test_inspect_prints_topics_and_writes_a_starter_profile(four, tmp_path, caps
     assert cli.main(["inspect", truth["path"]]) == 0
     text = capsys.readouterr().out
     assert TOPICS["front"] in text and "sensor_msgs/msg/CompressedImage" in text and "-33." in text
+
+
+def test_reduced_scale_jpeg_decode_matches_a_full_decode_and_sees_size_changes():
+    import cv2
+    from recording_factory import frame_image
+    rng = np.random.default_rng(1)
+    texture = cv2.resize(rng.integers(0, 256, (17, 21, 3)).astype(np.uint8), (160, 128))
+
+    def jpeg(k, size=(128, 160)):
+        img = frame_image(k, size, texture if size == (128, 160) else None)
+        return m.ImagePayload(cv2.imencode(".jpg", img[..., ::-1])[1].tobytes(), "jpeg")
+    frames = m.ImageFrames([jpeg(k) for k in range(12)])
+    assert frames._reduction(0, (32, 40)) == 4
+    out, decoded = frames.decode_many(list(range(12)), resize=(32, 40))
+    assert out.shape == (12, 32, 40, 3) and (decoded == [32, 40]).all()
+    full = np.stack([cv2.resize(frames[k], (40, 32), interpolation=cv2.INTER_AREA) for k in range(12)])
+    assert np.abs(out.astype(int) - full).mean() < 3
+    assert [frame_id_of(f) for f in out] == list(range(12))
+    frames.payloads[7] = jpeg(7, (64, 80))        # a camera that changes resolution mid-way
+    out, decoded = frames.decode_many(list(range(12)), resize=(32, 40))
+    assert (decoded[7] == [16, 20]).all() and (np.delete(decoded, 7, 0) == [32, 40]).all()
+    assert frames.source_size(7) == (64, 80)
+
+
+def test_json_compressed_images_carry_base64(tmp_path):
+    import base64
+
+    import cv2
+    from mcap.writer import Writer as McapWriter
+    img = np.zeros((8, 10, 3), np.uint8)
+    img[..., 0] = 200
+    png = base64.b64encode(cv2.imencode(".png", img[..., ::-1])[1].tobytes()).decode()
+    path = tmp_path / "json_img.mcap"
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start()
+        cid = w.register_channel("/cam", "json", w.register_schema("sensor_msgs/msg/CompressedImage", "jsonschema", b"{}"))
+        for k in range(3):
+            msg = {"header": {"stamp": {"sec": 5, "nanosec": k}}, "format": "png", "data": png}
+            w.add_message(cid, 5 * 10**9 + k + 100, json.dumps(msg).encode(), 5 * 10**9 + k + 100)
+        w.finish()
+    [s] = recording.read_streams(path, None)
+    assert s.kind == "image" and len(s) == 3
+    np.testing.assert_array_equal(s.values[2], img)
