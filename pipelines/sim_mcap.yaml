@@ -24,3 +24,12 @@ align:
   policy: nearest
   tolerance_ms: 60          # one dropped 20 Hz frame still finds a neighbour (50 ms); a longer gap quarantines the episode
 conventions: {action: delta, gripper_action: signed, image_orientation: upright}
+# the finger joints are appended raw: validate the gripper on finger 1 (finger 2 is its
+# mirror, negative by the MuJoCo model's convention, like LIBERO's gripper_states)
+validate:
+  GRIPPER_RANGE: {state_dim: -2}
+  GRIPPER_POLARITY: {state_dim: -2}
+  GRIPPER_INERT: {state_dim: -2}
+  GRIPPER_CHATTER: {state_dim: -2}
+  GRIPPER_LAG: {state_dim: -2}
+  GRIPPER_NOT_NORMALIZED: {state_dim: -2}

@@ -49,6 +49,17 @@ def test_clean_recording_reads_back_exactly(clean_ros2):
     assert np.median(np.diff(streams["/eef_state"].timestamps)) == 10_000_000      # 100 Hz
 
 
+def _validate(path: Path, report: Path, profile: Path = PROFILE) -> list[dict]:
+    assert main(["validate", str(path), "--profile", str(profile), "--json", str(report)]) in (0, 1)
+    return json.loads(report.read_text())["findings"]
+
+
+def test_clean_recording_validates_without_rig_findings(clean_ros2, tmp_path):
+    out, truth = clean_ros2
+    found = [f["check"] for f in _validate(out / truth["episodes"][0]["file"], tmp_path / "report.json")]
+    assert not [f for f in found if f.startswith(("CAMERA", "CLOCK", "FRAME", "GRIPPER", "TIMESTAMP"))], found
+
+
 def test_lerobot_format_matches_the_recording(clean_ros2, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     _, truth = clean_ros2
@@ -90,6 +101,14 @@ def test_defects_round_trip_through_ingest_with_their_truth(tmp_path):
     expected = np.load(out / "truth" / "episode_0000.npz")
     width = streams["action.gripper"].values[:, 0]
     assert np.array_equal(width == 0.0, expected["action"][:, 6] < 0)
+    # validation finds the rig defects the truth file names, at the cameras and times it names
+    findings = _validate(path, tmp_path / "report.json")
+    found = [f["check"] for f in findings]
+    assert {"CAMERA_SKEW", "CLOCK_OFFSET", "FRAME_DROP"} <= set(found) and found.count("CLOCK_OFFSET") == 2
+    for cam in ("agentview", "wrist"):
+        gaps = [f for f in findings if f["check"] == "FRAME_DROP" and f["stream"] == cam]
+        missing = sum(round(f["value"] / 50) - 1 for f in gaps)
+        assert missing == len(ep["cameras"][cam]["dropped_frames"]), cam
     # a user who saw the findings ingests with log clocks and a wider tolerance: it goes through
     profile = yaml.safe_load(PROFILE.read_text())
     for cam in profile["cameras"]:
@@ -98,6 +117,8 @@ def test_defects_round_trip_through_ingest_with_their_truth(tmp_path):
     (tmp_path / "p.yaml").write_text(yaml.safe_dump(profile))
     ds_dir = tmp_path / "ds"
     assert main(["ingest", str(out), "--profile", str(tmp_path / "p.yaml"), "--out", str(ds_dir)]) == 0
+    aligned = [f["check"] for f in _validate(path, tmp_path / "aligned.json", tmp_path / "p.yaml")]
+    assert "GRIPPER_POLARITY" in aligned                                      # the inverted command
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     ds = LeRobotDataset("local/dataset", root=ds_dir)
     assert ds.num_episodes == 1 and ep["frames"] - 3 <= ds.num_frames <= ep["frames"]
