@@ -413,3 +413,25 @@ def test_json_compressed_images_carry_base64(tmp_path):
     [s] = recording.read_streams(path, None)
     assert s.kind == "image" and len(s) == 3
     np.testing.assert_array_equal(s.values[2], img)
+
+
+def test_mcap_with_ros1_channels(tmp_path):
+    """What `mcap convert` makes of a ROS 1 bag: ros1 messages with ros1msg schemas."""
+    from mcap.writer import Writer as McapWriter
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    msgdef = ts.generate_msgdef("sensor_msgs/msg/JointState", ros_version=1)[0]
+    path = tmp_path / "ros1.mcap"
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start(profile="ros1")
+        cid = w.register_channel("/joint_states", "ros1", w.register_schema("sensor_msgs/JointState", "ros1msg",
+                                                                           msgdef.encode()))
+        for k in range(20):
+            msg = ros_message(ts, "sensor_msgs/msg/JointState", {
+                "header": {"stamp": {"sec": 7, "nanosec": k * 10**7}}, "name": JOINTS, "position": [k * 0.5] * 7})
+            w.add_message(cid, 7 * 10**9 + k * 10**7 + 10**6, ts.serialize_ros1(msg, "sensor_msgs/msg/JointState"),
+                          7 * 10**9 + k * 10**7 + 10**6)
+        w.finish()
+    [s] = recording.read_streams(path, None)
+    assert s.clock == "header" and s.timestamps[3] == 7 * 10**9 + 3 * 10**7 and s.names == JOINTS
+    np.testing.assert_allclose(s.values[:, 0], np.arange(20) * 0.5)

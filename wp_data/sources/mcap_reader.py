@@ -1,4 +1,4 @@
-"""MCAP files: ROS 2 (`cdr` + `ros2msg`) and JSON (`json` + `jsonschema`) channels.
+"""MCAP files: ROS 2 (`cdr` + `ros2msg`), ROS 1 (`ros1` + `ros1msg`) and JSON channels.
 
 Reads through the `mcap` library's seeking reader: by topic and log-time range through
 the summary's chunk indexes, and a linear scan when a file has no summary or no chunk
@@ -11,6 +11,7 @@ import json
 import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -20,15 +21,17 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.base import TypesysError
 
 from wp_data.model import SourceError
 from wp_data.sources.messages import TopicInfo
 
 MAGIC = b"\x89MCAP0\r\n"
-SUPPORTED = "cdr with ros2msg schemas, json with jsonschema (or no) schemas"
+SUPPORTED = "cdr with ros2msg schemas, ros1 with ros1msg schemas, json with jsonschema (or no) schemas"
 # What a corrupt file can raise from inside the mcap library and its decompressors.
 CONTAINER_ERRORS = (McapError, struct.error, zlib.error, ValueError, KeyError, EOFError,
-                    IndexError, RuntimeError, OSError)
+                    IndexError, RuntimeError, OSError, TypesysError)
 try:  # zstd / lz4 chunk errors are their own classes
     import zstandard
     CONTAINER_ERRORS += (zstandard.ZstdError,)
@@ -45,6 +48,22 @@ class JsonDecoderFactory(McapDecoderFactory):
         return json.loads
 
 
+class Ros1DecoderFactory(McapDecoderFactory):
+    """ROS 1 channels (`ros1` + `ros1msg`, as `mcap convert` writes from .bag files), through
+    rosbags' ROS 1 deserializer and the definitions in the schema."""
+
+    def __init__(self) -> None:
+        self._store = get_typestore(Stores.EMPTY)
+
+    def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], Any] | None:
+        if message_encoding != "ros1" or schema is None or schema.encoding != "ros1msg":
+            return None
+        name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
+        if name not in self._store.fielddefs:
+            self._store.register(get_types_from_msg(schema.data.decode(), name))
+        return partial(self._store.deserialize_ros1, typename=name)
+
+
 def is_mcap(path: Path) -> bool:
     try:
         with open(path, "rb") as f:
@@ -58,6 +77,8 @@ def _unsupported(channel: Channel, schema: Schema | None) -> str | None:
     if enc == "cdr" and senc == "ros2msg":
         return None
     if enc == "json" and senc in ("jsonschema", ""):
+        return None
+    if enc == "ros1" and senc == "ros1msg":
         return None
     return (f"message encoding {enc!r} with schema encoding {senc or 'none'!r} "
             f"(schema {schema.name if schema else 'none'!r}) is not supported; supported: {SUPPORTED}")
@@ -76,7 +97,7 @@ class McapRecording:
             self._file.close()
             raise SourceError(f"not a complete MCAP file (truncated or corrupt): {e}", file=str(path)) from None
         self._channels, self._schemas = self._channel_records()
-        self._factories = [Ros2DecoderFactory(), JsonDecoderFactory()]
+        self._factories = [Ros2DecoderFactory(), Ros1DecoderFactory(), JsonDecoderFactory()]
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
 
     def __enter__(self) -> McapRecording:
