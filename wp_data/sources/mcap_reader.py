@@ -96,7 +96,11 @@ class McapRecording:
         except CONTAINER_ERRORS as e:
             self._file.close()
             raise SourceError(f"not a complete MCAP file (truncated or corrupt): {e}", file=str(path)) from None
-        self._channels, self._schemas = self._channel_records()
+        try:
+            self._channels, self._schemas = self._channel_records()
+        except SourceError:
+            self._file.close()
+            raise
         self._factories = [Ros2DecoderFactory(), Ros1DecoderFactory(), JsonDecoderFactory()]
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
 

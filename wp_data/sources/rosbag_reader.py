@@ -56,8 +56,10 @@ class RosbagRecording:
         self.path = Path(path)
         ros1 = self.path.suffix == ".bag"
         stock = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-        extra = custom_types(messages or {})
-        stock.register(extra)
+        try:
+            stock.register(custom_types(messages or {}))
+        except TypesysError as e:
+            raise SourceError(f"profile messages conflict with the stock ROS types: {e}") from None
         try:
             self._reader = AnyReader([self.path], default_typestore=stock)
             self._reader.open()
@@ -72,6 +74,7 @@ class RosbagRecording:
             try:
                 self._reader.typestore.register({k: v for k, v in stock.fielddefs.items() if k not in known})
             except TypesysError as e:
+                self._reader.close()
                 raise SourceError(f"cannot register message types {sorted(missing)}: {e}",
                                   file=str(self.path)) from None
 
