@@ -226,3 +226,16 @@ def test_load_8_clients_x_200_requests_without_errors(wam_server):
     print(json.dumps(figures))
     assert lat.size == CLIENTS * REQUESTS and errors == 0
     assert proc.poll() is None
+
+
+def test_respond_turns_handler_failures_into_error_answers():
+    """The protocol layer's last line: a raising handler, or an answer that cannot be packed
+    (an object array), still produces an error map on the wire."""
+    from wp_data.protocol import respond
+
+    def boom(request):
+        raise RuntimeError("model fell over")
+    r = unpackb(respond(boom, {"request_id": 5}))
+    assert r["ok"] is False and r["error"] == "RuntimeError: model fell over" and r["request_id"] == 5
+    r = unpackb(respond(lambda req: {"ok": True, "data": np.array([object()])}, {"request_id": 6}))
+    assert r["ok"] is False and "refused numpy dtype" in r["error"]
