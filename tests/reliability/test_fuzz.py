@@ -206,16 +206,10 @@ def test_serve_policy_answers_every_fuzzed_request():
     _policy_fuzz(specific=False, n=200)
 
 
-@pytest.mark.xfail(strict=True, reason="wp_data/wam/server.py parse_request: some wrong-typed fields raise "
-                   "TypeError/ValueError instead of a UserError naming the field, e.g. lang=None -> "
-                   "'TypeError: NoneType object is not iterable' (answered generically by protocol.respond)")
 def test_serve_wam_bad_fields_get_specific_messages(tiny_wam):
     _wam_fuzz(tiny_wam, specific=True, n=100)
 
 
-@pytest.mark.xfail(strict=True, reason="wp_data/sim/policy_server.py policy_handler: a non-string 'type' "
-                   "(e.g. an empty uint8 array) raises ValueError ('truth value of an empty array is "
-                   "ambiguous') instead of a UserError (answered generically by protocol.respond)")
 def test_serve_policy_bad_fields_get_specific_messages():
     _policy_fuzz(specific=True, n=100)
 

@@ -74,6 +74,8 @@ def policy_handler(policy) -> Callable[[dict], dict]:
         rid = request.get("request_id")
         kind = request.get("type", "infer")
         try:
+            if not isinstance(kind, str):
+                raise UserError(f"'type' must be a string (infer, reset), got {type(kind).__name__}")
             if kind == "reset":
                 with lock:
                     policy.reset()
@@ -83,7 +85,10 @@ def policy_handler(policy) -> Callable[[dict], dict]:
             examples = request.get("examples")
             if not isinstance(examples, list) or not examples:
                 raise UserError("request needs a non-empty list 'examples'")
-            observations = [_example_obs(e, i) for i, e in enumerate(examples)]
+            try:
+                observations = [_example_obs(e, i) for i, e in enumerate(examples)]
+            except (TypeError, ValueError) as e:   # numpy could not convert a field
+                raise UserError(f"examples: a field has the wrong type: {e}") from None
             with lock:
                 chunks = [np.asarray(policy.act(o), np.float32).reshape(-1, 7) for o in observations]
         except UserError as e:

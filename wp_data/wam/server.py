@@ -55,12 +55,15 @@ def parse_request(request: dict, wam) -> tuple[WamBatch, bool]:
     if request.get("flip_images"):
         images = {k: np.ascontiguousarray(v[:, ::-1, ::-1]) for k, v in images.items()}
     lang = request.get("lang", "")
-    langs = [lang] * n if isinstance(lang, str) else list(lang)
+    langs = [lang] * n if isinstance(lang, str) else list(lang) if isinstance(lang, (list, tuple)) else []
     if len(langs) != n or not all(isinstance(t, str) for t in langs):
         raise UserError(f"'lang' must be a string or {n} strings")
     proprio = request.get("proprio")
     if proprio is not None:
-        proprio = np.asarray(proprio, np.float32).reshape(n, -1)
+        try:
+            proprio = np.asarray(proprio, np.float32).reshape(n, -1)
+        except (TypeError, ValueError) as e:
+            raise UserError(f"'proprio' must be {n} rows of floats: {e}") from None
     return WamBatch(images, langs, proprio), batched
 
 
