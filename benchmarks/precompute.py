@@ -8,7 +8,7 @@ One demo dataset (blob episodes, two 64 px cameras, AV1 video) and one tiny WAM 
   C  `precompute --wam WAM_DIR`: decode, batch, infer, write shards (in process), with 1 and
      with --workers decode-ahead threads (inference itself is always one thread, in order)
   D  bare batched forward: TinyWam.predict on the same frames, already decoded, same batches
-Goals: B/A >= 5, 1 - C/D <= 15%. Torch runs 1 thread everywhere (a shared 2-core box).
+Goals: B/A >= 5, 1 - C/D <= 15% (medians of per-repetition ratios). Torch runs 1 thread everywhere (a shared 2-core box).
 
     .venv/bin/python benchmarks/precompute.py [--quick]
 """
@@ -65,6 +65,11 @@ def ours_client(url: str, batches, batch_size: int) -> int:
 def bare_forward(wam, batches, batch_size: int) -> int:
     return sum(len(wam.predict(b.slice(s, s + batch_size)).value)
                for b in batches for s in range(0, len(b), batch_size))
+
+
+def paired(num: list[float], den: list[float]) -> float:
+    """Median over repetitions of num_i / den_i (the shared box's load drifts between repetitions)."""
+    return round(float(sorted(n / d for n, d in zip(num, den))[len(num) // 2]), 3)
 
 
 def main() -> None:
@@ -125,17 +130,19 @@ def main() -> None:
               "batch_size": args.batch_size, "workers": args.workers,
               "repeat": args.repeat, "frames_per_s_best": {k: round(v, 1) for k, v in rates.items()},
               "frames_per_s_all": {k: [round(x, 1) for x in v] for k, v in runs.items()},
-              "client_speedup_vs_per_frame": round(rates["B_our_client"] / rates["A_reference_per_frame"], 2),
-              # workers=1: decode, infer and write in turn, so this is the pipeline's own cost
-              "pipeline_overhead_vs_bare_forward": round(1 - rates["C_precompute_pipeline_workers1"]
-                                                         / rates["D_bare_batched_forward"], 3),
+              # paired: each repetition's two figures were measured back to back, then the median
+              "client_speedup_vs_per_frame": paired(runs["B_our_client"], runs["A_reference_per_frame"]),
+              "pipeline_overhead_vs_bare_forward": round(1 - paired(runs["C_precompute_pipeline_workers1"],
+                                                                    runs["D_bare_batched_forward"]), 3),
               "server_cache_equals_local_cache": same,
               "goals": {"client_speedup": ">= 5", "pipeline_overhead": "<= 0.15"}}
-    print(f"{'path':<34}{'frames/s':>10}")
+    print(f"{'path':<34}{'best frames/s':>14}   all repetitions")
     for k, v in rates.items():
-        print(f"{k:<34}{v:>10.1f}")
-    print(f"our client vs per-frame requests: x{result['client_speedup_vs_per_frame']} (goal >= x5)")
-    print(f"pipeline (1 worker) overhead vs bare forward: {result['pipeline_overhead_vs_bare_forward']:.1%} "
+        print(f"{k:<34}{v:>14.1f}   {' '.join(f'{x:.0f}' for x in runs[k])}")
+    print(f"our client vs per-frame requests (median of paired runs): x{result['client_speedup_vs_per_frame']} "
+          "(goal >= x5)")
+    print(f"pipeline (1 worker) overhead vs bare forward (median of paired runs): "
+          f"{result['pipeline_overhead_vs_bare_forward']:.1%} "
           "(goal <= 15%)")
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")

@@ -38,11 +38,10 @@ class EpisodeReader:
         self.features = self.info["features"]
         rows: list[dict] = []
         for f in sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-            t = pq.read_table(f)
-            cols = [c for c in t.column_names if not c.startswith("stats/")]
-            rows += t.select(cols).to_pylist()
+            cols = [c for c in pq.read_schema(f).names if not c.startswith("stats/")]
+            rows += pq.read_table(f, columns=cols).to_pylist()
         self._episodes = {int(r["episode_index"]): r for r in rows}
-        self._data_cache: tuple[Path, dict] | None = None
+        self._data_cache: tuple | None = None
 
     @property
     def episodes(self) -> list[int]:
@@ -73,25 +72,30 @@ class EpisodeReader:
             out[view] = key
         return out
 
-    def _data(self, ep: int) -> dict:
+    def _rows(self, ep: int):
+        """(data table of the episode's file, its rows of this episode in frame order)."""
         import pyarrow.parquet as pq
 
         m = self.meta(ep)
         f = self.root / self.info["data_path"].format(chunk_index=m["data/chunk_index"],
                                                        file_index=m["data/file_index"])
         if self._data_cache is None or self._data_cache[0] != f:
-            self._data_cache = (f, pq.read_table(f).to_pydict())
-        return self._data_cache[1]
+            table = pq.read_table(f)
+            self._data_cache = (f, table, table.column("episode_index").to_numpy(),
+                                table.column("frame_index").to_numpy())
+        _, table, episodes, frames = self._data_cache
+        sel = np.flatnonzero(episodes == ep)
+        return table, sel[np.argsort(frames[sel], kind="stable")]
 
     def vectors(self, ep: int, key: str) -> np.ndarray:
         """A float feature of one episode as float32 [T, D], in frame order."""
-        data = self._data(ep)
-        if key not in data:
+        table, rows = self._rows(ep)
+        if key not in table.column_names:
             raise UserError(f"{self.root}: episode {ep} has no feature {key!r}")
-        sel = [i for i, e in enumerate(data["episode_index"]) if e == ep]
-        sel.sort(key=lambda i: data["frame_index"][i])
-        arr = np.asarray([data[key][i] for i in sel], np.float32)
-        return arr.reshape(len(sel), -1)
+        col = table.column(key).take(rows).combine_chunks()
+        if hasattr(col, "flatten"):   # list<float> column: one fixed-size list per frame
+            return col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(rows), -1)
+        return col.to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(rows), -1)
 
     def frames(self, ep: int, key: str) -> np.ndarray:
         """All frames of one camera of one episode, uint8 [T, H, W, 3], decoded once in order."""
@@ -106,9 +110,9 @@ class EpisodeReader:
     def _image_frames(self, ep: int, key: str) -> np.ndarray:
         from PIL import Image
 
-        data = self._data(ep)
-        sel = sorted((i for i, e in enumerate(data["episode_index"]) if e == ep), key=lambda i: data["frame_index"][i])
-        return np.stack([np.asarray(Image.open(io.BytesIO(data[key][i]["bytes"])).convert("RGB")) for i in sel])
+        table, rows = self._rows(ep)
+        cells = table.column(key).take(rows).to_pylist()
+        return np.stack([np.asarray(Image.open(io.BytesIO(c["bytes"])).convert("RGB")) for c in cells])
 
 
 def decode_range(path: Path, start_s: float, count: int, fps: float, where: str = "") -> np.ndarray:
