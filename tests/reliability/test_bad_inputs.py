@@ -92,7 +92,7 @@ def ros2_bad_metadata(tmp: Path, base: dict) -> Case:
     write_teleop_recording(path, "rosbag2_sqlite3", seconds=1.0)
     (path / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 5, storage_identifier: [unclosed\n")
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
-                 "--strict"], tmp / "out", ["bag2", "metadata"])
+                 "--strict"], tmp / "out", ["bag2", "metadata.yaml"])
 
 
 def ros2_missing_storage(tmp: Path, base: dict) -> Case:
@@ -102,7 +102,7 @@ def ros2_missing_storage(tmp: Path, base: dict) -> Case:
     for f in path.glob("*.mcap"):
         f.unlink()
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
-                 "--strict"], tmp / "out", ["bag2"])
+                 "--strict"], tmp / "out", ["bag2", "database files are missing"])
 
 
 # ---------------------------------------------------------------- LIBERO HDF5
@@ -334,26 +334,26 @@ GOOD_PROFILE = LIBERO.read_text()
 
 CASES: dict[str, Callable[[Path, dict], Case]] = {
     # MCAP
-    "mcap_truncated": lambda t, b: recording(t, b, "mcap", {"truncate": 0.6}, []),
+    "mcap_truncated": lambda t, b: recording(t, b, "mcap", {"truncate": 0.6}, ["not a complete mcap"]),
     "mcap_bad_crc": lambda t, b: recording(t, b, "mcap", {"bad_crc": True}, ["crc"]),
     "mcap_missing_topic": lambda t, b: recording(t, b, "mcap", {"missing_topic": "joints"}, ["required topic"], "joints"),
     "mcap_nan": lambda t, b: recording(t, b, "mcap", {"nan": "joints"}, ["NaN"], "joints"),
-    "mcap_wrong_schema": lambda t, b: recording(t, b, "mcap", {"type_change": "twist"}, [], "twist"),
+    "mcap_wrong_schema": lambda t, b: recording(t, b, "mcap", {"type_change": "twist"}, ["message type changes"], "twist"),
     "mcap_image_size_changes": lambda t, b: recording(t, b, "mcap", {"size_change": "wrist"}, ["image size changes"], "wrist"),
     "mcap_empty": lambda t, b: recording(t, b, "mcap", {"empty": True}, ["empty"]),
-    "mcap_not_mcap": lambda t, b: raw_file(t, b, "garbage.mcap", b"\x89MCAP0\r\n" + bytes(range(256)) * 8, []),
-    "mcap_zero_bytes": lambda t, b: raw_file(t, b, "zero.mcap", b"", []),
+    "mcap_not_mcap": lambda t, b: raw_file(t, b, "garbage.mcap", b"\x89MCAP0\r\n" + bytes(range(256)) * 8, ["not a complete mcap"]),
+    "mcap_zero_bytes": lambda t, b: raw_file(t, b, "zero.mcap", b"", ["not a recognised source"]),
     # ROS 1
-    "rosbag1_truncated": lambda t, b: recording(t, b, "rosbag1", {"truncate": 0.5}, []),
+    "rosbag1_truncated": lambda t, b: recording(t, b, "rosbag1", {"truncate": 0.5}, ["cannot open bag"]),
     "rosbag1_reversed_time": lambda t, b: recording(t, b, "rosbag1", {"non_monotonic": "joints"}, ["backwards"], "joints"),
-    "rosbag1_not_a_bag": lambda t, b: raw_file(t, b, "noise.bag", b"#ROSBAG V2.0\n" + b"\x07" * 3000, []),
+    "rosbag1_not_a_bag": lambda t, b: raw_file(t, b, "noise.bag", b"#ROSBAG V2.0\n" + b"\x07" * 3000, ["cannot open bag"]),
     # ROS 2
     "rosbag2_negative_time": lambda t, b: recording(t, b, "rosbag2_mcap", {"negative_stamp": "gripper"}, ["negative"], "gripper"),
     "rosbag2_empty": lambda t, b: recording(t, b, "rosbag2_sqlite3", {"empty": True}, ["empty"]),
     "rosbag2_bad_metadata": ros2_bad_metadata,
     "rosbag2_missing_storage": ros2_missing_storage,
     # LIBERO HDF5
-    "hdf5_truncated": lambda t, b: truncated(t, b, b["hdf5"], "cut.hdf5", 0.5, []),
+    "hdf5_truncated": lambda t, b: truncated(t, b, b["hdf5"], "cut.hdf5", 0.5, ["cannot open as hdf5"]),
     "hdf5_missing_key": lambda t, b: hdf5(t, b, lambda g: g.__delitem__("obs/agentview_rgb"), ["missing key", "obs/agentview_rgb", "demo_1"]),
     "hdf5_nan_action": lambda t, b: hdf5(t, b, lambda g: _replace(g, "actions", np.where(np.arange(g["actions"].shape[0])[:, None] == 3, np.nan, g["actions"][:])), ["non-finite", "actions", "demo_1"]),
     "hdf5_inf_state": lambda t, b: hdf5(t, b, lambda g: _replace(g, "obs/ee_states", np.full(g["obs/ee_states"].shape, np.inf)), ["non-finite", "ee_states", "demo_1"]),
@@ -362,7 +362,7 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "hdf5_no_data_group": lambda t, b: truncated(t, b, _empty_hdf5(t), "empty.hdf5", 1.0, ["no 'data' group"]),
     # LeRobot v2.1
     "v21_episode_length_lies": lambda t, b: v21(t, b, _v21_consistent_lie, ["metadata says", "data file holds", "episode_000000.parquet"]),
-    "v21_duplicate_episode_index": lambda t, b: v21(t, b, lambda r: _jsonl_edit(r / "meta/episodes.jsonl", lambda rows: [dict(e, episode_index=0) for e in rows]), ["episode"]),
+    "v21_duplicate_episode_index": lambda t, b: v21(t, b, lambda r: _jsonl_edit(r / "meta/episodes.jsonl", lambda rows: [dict(e, episode_index=0) for e in rows]), ["duplicate episode_index"]),
     "v21_video_shorter_than_data": lambda t, b: v21(t, b, _short_video, ["episode_000001", "frames"]),
     "v21_info_not_json": lambda t, b: v21(t, b, lambda r: (r / "meta/info.json").write_text("{\"codebase_version\": \"v2.1\","), ["info.json"]),
     "v21_parquet_truncated": lambda t, b: v21(t, b, lambda r: _cut(r / "data/chunk-000/episode_000001.parquet"), ["episode_000001.parquet"]),
