@@ -26,10 +26,11 @@ sys.path.insert(0, str(ROOT / "tests"))          # the synthetic demo writer the
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-def samples_per_s(dataset, batch: int, workers: int, budget_s: float, max_batches: int) -> tuple[float, int]:
+def samples_per_s(dataset, batch: int, workers: int, budget_s: float, max_batches: int,
+                  collate_fn=None) -> tuple[float, int]:
     import torch
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch, shuffle=True, num_workers=workers,
-                                         generator=torch.Generator().manual_seed(0))
+                                         generator=torch.Generator().manual_seed(0), collate_fn=collate_fn)
     it, n = iter(loader), 0
     next(it)                                      # first batch opens files / starts workers
     start = time.perf_counter()
@@ -43,7 +44,7 @@ def samples_per_s(dataset, batch: int, workers: int, budget_s: float, max_batche
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small data, short budgets")
-    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--length", type=int, default=50)
     p.add_argument("--size", type=int, default=128, help="image side (stored = training resolution)")
     p.add_argument("--horizon", type=int, default=8)
@@ -51,12 +52,14 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--seconds", type=float, default=30.0, help="time budget per loader")
     p.add_argument("--train-steps", type=int, default=100)
-    p.add_argument("--keep", type=Path, help="keep the data in this folder")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads, both sides (on a shared 2-core box 2 threads make collation ~18x slower)")
+    p.add_argument("--keep", type=Path, help="keep (and reuse) the data in this folder")
     a = p.parse_args()
     if a.quick:
         a.episodes, a.length, a.size, a.seconds, a.train_steps = 16, 40, 64, 12.0, 40
     import torch
-    torch.set_num_threads(2)
+    torch.set_num_threads(a.threads)
     from train_synthetic import write_demo_dataset, write_oracle_cache
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from wp_data.train.loop import train
@@ -78,13 +81,15 @@ def main() -> int:
 
     lerobot = LeRobotDataset("local/synthetic", root=ds,
                              delta_timestamps={"action": [k / 20 for k in range(a.horizon)]})
-    ours_rate, ours_n = samples_per_s(ShardDataset(shards), a.batch, a.workers, a.seconds, 10_000)
+    ours_rate, ours_n = samples_per_s(ShardDataset(shards), a.batch, a.workers, a.seconds, 10_000,
+                                      collate_fn=ShardDataset.collate)   # as the training loop loads
     lr_rate, lr_n = samples_per_s(lerobot, a.batch, a.workers, a.seconds, 10_000)
 
     recipe = load_recipe(ROOT / "train" / "tiny_cpu.yaml", [
         f"data.dataset={ds}", f"data.cache={cache}", f"data.shards={shards}", f"data.image_size={a.size}",
         f"data.horizon={a.horizon}", f"train.steps={a.train_steps}", f"train.log_every={a.train_steps}",
-        f"train.ckpt_every={a.train_steps}", f"train.batch_size={a.batch}", f"train.num_workers={a.workers}"])
+        f"train.ckpt_every={a.train_steps}", f"train.batch_size={a.batch}", f"train.num_workers={a.workers}",
+        f"train.threads={a.threads}"])
     run = work / "run"
     shutil.rmtree(run, ignore_errors=True)
     t0 = time.perf_counter()
@@ -94,7 +99,7 @@ def main() -> int:
 
     result = {
         "frames": a.episodes * a.length, "image_size": a.size, "views": 2, "horizon": a.horizon,
-        "batch": a.batch, "workers": a.workers, "torch_threads": 2,
+        "batch": a.batch, "workers": a.workers, "torch_threads": a.threads,
         "shards_samples_per_s": round(ours_rate, 1), "shards_samples": ours_n,
         "lerobot_samples_per_s": round(lr_rate, 1), "lerobot_samples": lr_n,
         "speedup": round(ours_rate / lr_rate, 1), "goal_speedup": 50,

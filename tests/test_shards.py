@@ -63,10 +63,21 @@ def test_dataset_reads_without_the_videos(shards, demo, tmp_path):
     videos = demo[0] / "videos"
     shutil.move(videos, tmp_path / "videos")
     try:
-        loader = torch.utils.data.DataLoader(ShardDataset(shards), batch_size=16, shuffle=True, num_workers=2)
+        loader = torch.utils.data.DataLoader(ShardDataset(shards), batch_size=16, shuffle=True, num_workers=2,
+                                             collate_fn=ShardDataset.collate)
         assert sum(len(b["state"]) for b in loader) == 300
     finally:
         shutil.move(tmp_path / "videos", videos)
+
+
+def test_batched_reads_equal_per_sample_reads(shards):
+    sd = ShardDataset(shards)
+    rows = [250, 3, 101, 3, 199]                     # across shards, unsorted, repeated
+    batch = sd.__getitems__(rows)
+    for k, v in batch.items():
+        assert torch.equal(v, torch.stack([sd[r][k] for r in rows])), k
+    with pytest.raises(IndexError):
+        sd.__getitems__([300])
 
 
 def test_refuses_a_cache_from_another_dataset(demo, tmp_path, capsys):

@@ -201,7 +201,7 @@ def heldout_mse(model: WorldPilotPolicy, ds: ShardDataset, rows: np.ndarray, mea
     g = torch.Generator().manual_seed(seed)
     se = base = n = 0.0
     for i in range(0, len(rows), batch):
-        b = to_device(torch.utils.data.default_collate([ds[int(r)] for r in rows[i:i + batch]]), device)
+        b = to_device(ds.__getitems__(rows[i:i + batch].tolist()), device)
         noise = torch.randn(len(b["actions"]), *b["actions"].shape[1:], generator=g).to(device)
         pred = model.sample(b, noise=noise)
         mask = (~b["action_pad"])[..., None].expand_as(pred).float()
@@ -272,7 +272,8 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
             model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
             find_unused_parameters=unused)
     sampler = StepSampler(train_rows, t.batch_size, dist, t.seed, start, t.steps)
-    loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, num_workers=t.num_workers,
+    loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, collate_fn=ShardDataset.collate,
+                                         num_workers=t.num_workers,
                                          pin_memory=dist.device.type == "cuda",
                                          persistent_workers=t.num_workers > 0)
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if (t.amp and dist.device.type == "cuda") else nullcontext()

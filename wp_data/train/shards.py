@@ -455,6 +455,31 @@ class ShardDataset:
         sample["instruction"] = torch.from_numpy(self.instructions[int(a["task_index"][r])])
         return sample
 
+    def __getitems__(self, indices: list[int]) -> dict:
+        """A whole batch at once (the DataLoader calls this): one fancy-indexed read per shard
+        and array, straight into the batch buffer, instead of per-sample copies + a stack."""
+        import torch
+        idx = np.asarray(indices, np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"row out of range [0, {len(self)})")
+        shard, row = np.divmod(idx, self.manifest.rows_per_shard)
+        first = self._shard(int(shard[0])) if idx.size else {}
+        out = {k: np.empty((len(idx), *v.shape[1:]), v.dtype) for k, v in first.items()}
+        for s in np.unique(shard):
+            pos = np.nonzero(shard == s)[0]
+            order = pos[np.argsort(row[pos])]          # ascending rows: sequential page reads
+            for k, arr in self._shard(int(s)).items():
+                out[k][order] = arr[row[order]]
+        batch = {k: torch.from_numpy(v) for k, v in out.items()}
+        batch["instruction"] = torch.from_numpy(self.instructions[out["task_index"]])
+        return batch
+
+    @staticmethod
+    def collate(batch):
+        """collate_fn for a DataLoader over ShardDataset: batches from __getitems__ pass through."""
+        import torch
+        return batch if isinstance(batch, dict) else torch.utils.data.default_collate(batch)
+
     def episode_rows(self, episodes: list[int]) -> np.ndarray:
         """Row indices of the given episode indices (for held-out splits)."""
         keep = set(episodes)
