@@ -160,13 +160,27 @@ class Client:
         except Exception as e:
             raise UserError(f"cannot connect to {url}: {e}") from None
         self.timeout_s = timeout_s
-        self.metadata = unpackb(self._ws.recv(timeout=timeout_s))
+        self.metadata = unpackb(self._recv())
+
+    def _recv(self) -> bytes:
+        """One frame; a silent or vanished server is a ProtocolError (one clear line), not a hang."""
+        from websockets.exceptions import ConnectionClosed
+        try:
+            return self._ws.recv(timeout=self.timeout_s)
+        except TimeoutError:
+            raise ProtocolError(f"{self.url}: no answer within {self.timeout_s:g} s") from None
+        except ConnectionClosed as e:
+            raise ProtocolError(f"{self.url}: connection closed ({e})") from None
 
     def send(self, request: dict) -> None:
-        self._ws.send(packb(request))
+        from websockets.exceptions import ConnectionClosed
+        try:
+            self._ws.send(packb(request))
+        except ConnectionClosed as e:
+            raise ProtocolError(f"{self.url}: connection closed ({e})") from None
 
     def receive(self) -> dict:
-        response = unpackb(self._ws.recv(timeout=self.timeout_s))
+        response = unpackb(self._recv())
         if not isinstance(response, dict):
             raise ProtocolError(f"{self.url}: response is not a map")
         return response

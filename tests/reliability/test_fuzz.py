@@ -7,6 +7,7 @@ benchmarks/results/fuzz.json for docs/reliability.md.
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 from collections import Counter
 from pathlib import Path
@@ -31,6 +32,7 @@ SCRATCH = Path(tempfile.mkdtemp(prefix="wp_fuzz_"))
 @pytest.fixture(scope="module", autouse=True)
 def record_counts():
     yield
+    shutil.rmtree(SCRATCH, ignore_errors=True)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "fuzz.json").write_text(json.dumps({"examples": dict(RUNS), "total": sum(RUNS.values())}, indent=2))
 
@@ -40,7 +42,8 @@ def record_counts():
 @pytest.fixture(scope="module")
 def recordings():
     from recording_factory import write_teleop_recording
-    d = Path(tempfile.mkdtemp(prefix="wp_fuzz_rec_"))
+    d = SCRATCH / "recordings"
+    d.mkdir()
     out = {}
     for fmt, name in (("mcap", "r.mcap"), ("rosbag1", "r.bag")):
         write_teleop_recording(d / name, fmt, seconds=0.4, size=(16, 20), joint_hz=100.0)
@@ -146,7 +149,7 @@ def _valid_wam_request(rng_seed: int) -> dict:
 def tiny_wam():
     from blob_episodes import untrained_wam_dir
     from wp_data.wam.tiny import TinyWam
-    return TinyWam.load(untrained_wam_dir(Path(tempfile.mkdtemp(prefix="wp_fuzz_wam_")) / "wam"))
+    return TinyWam.load(untrained_wam_dir(SCRATCH / "wam"))
 
 
 def _answered(handler, request: dict, specific: bool) -> None:

@@ -163,31 +163,16 @@ def test_bad_field_is_an_error_answer_and_the_connection_stays_open(wam_server):
 
 
 def test_idle_connection_is_dropped():
-    loop, ready, port = asyncio.new_event_loop(), threading.Event(), {}
-
-    def run():
-        asyncio.set_event_loop(loop)
-        task = loop.create_task(serve(lambda r: {"ok": True}, {"env": "idle"}, port=0, idle_timeout_s=0.5,
-                                      ready=lambda p: (port.setdefault("p", p), ready.set())))
-        port["task"] = task
-        try:
-            loop.run_until_complete(task)
-        except asyncio.CancelledError:
-            pass
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    assert ready.wait(10)
+    srv = ThreadServer(lambda r: {"ok": True}, idle_timeout_s=0.5)
     try:
-        with connect(f"ws://127.0.0.1:{port['p']}") as ws:
+        with connect(srv.url) as ws:
             ws.recv(timeout=5)
             t0 = time.perf_counter()
             with pytest.raises(ConnectionClosed):
                 ws.recv(timeout=10)
             assert time.perf_counter() - t0 < 5
     finally:
-        loop.call_soon_threadsafe(port["task"].cancel)
-        t.join(10)
+        srv.stop()
 
 
 def test_load_8_clients_x_200_requests_without_errors(wam_server):
@@ -239,3 +224,51 @@ def test_respond_turns_handler_failures_into_error_answers():
     assert r["ok"] is False and r["error"] == "RuntimeError: model fell over" and r["request_id"] == 5
     r = unpackb(respond(lambda req: {"ok": True, "data": np.array([object()])}, {"request_id": 6}))
     assert r["ok"] is False and "refused numpy dtype" in r["error"]
+
+
+class ThreadServer:
+    """protocol.serve in a thread, for handlers that are slow on purpose."""
+
+    def __init__(self, handler, **kw):
+        self.loop, ready, self.port = asyncio.new_event_loop(), threading.Event(), None
+
+        def run():
+            asyncio.set_event_loop(self.loop)
+            self.task = self.loop.create_task(serve(handler, {"env": "test"}, port=0, **kw,
+                                                    ready=lambda p: (setattr(self, "port", p), ready.set())))
+            try:
+                self.loop.run_until_complete(self.task)
+            except asyncio.CancelledError:
+                pass
+
+        self.thread = threading.Thread(target=run, daemon=True)
+        self.thread.start()
+        assert ready.wait(10)
+        self.url = f"ws://127.0.0.1:{self.port}"
+
+    def stop(self):
+        self.loop.call_soon_threadsafe(self.task.cancel)
+        self.thread.join(10)
+
+
+def test_client_times_out_on_a_silent_server_and_names_a_closed_connection():
+    from wp_data.protocol import ProtocolError
+
+    def slow(request):
+        time.sleep(float(request.get("sleep", 0)))
+        return {"ok": True}
+    srv = ThreadServer(slow)
+    try:
+        with Client(srv.url, timeout_s=0.3) as c:
+            assert c.call({"sleep": 0})["ok"] is True
+            t0 = time.perf_counter()
+            with pytest.raises(ProtocolError, match=r"no answer within 0.3 s"):
+                c.call({"sleep": 1.5})
+            assert time.perf_counter() - t0 < 1.2
+        c = Client(srv.url, timeout_s=5)
+        c._ws.send(b"\xc1")                        # malformed: the server answers, then closes
+        assert c.receive()["ok"] is False
+        with pytest.raises(ProtocolError, match="connection closed"):
+            c.call({"sleep": 0})
+    finally:
+        srv.stop()
