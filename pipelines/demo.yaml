@@ -29,7 +29,7 @@ stages:
     run: >-
       sim record --task {task} --episodes {episodes} --out {out}/recordings --format mcap --seed 0
       --image-size {image_size} --workers {workers}
-      --camera-lag-ms agentview=35,wrist=5 --camera-jitter-ms 3 --drop-rate 0.03 --clock-offset-ms 20
+      --camera-lag-ms agentview=35,wrist=5 --camera-jitter-ms 3 --drop-rate 0.03 --clock-offset-ms 40
     outputs: ["{out}/recordings/truth.json"]
   - name: record_corrupt          # one more recording, then cut short: ingest must quarantine it
     run: sim record --task {task} --episodes 1 --out {out}/recordings_corrupt --format mcap --seed 999 --image-size {image_size}

@@ -11,7 +11,6 @@ by rename, with `ingest_report.json` inside.
 """
 from __future__ import annotations
 
-import glob
 import hashlib
 import json
 import multiprocessing
@@ -26,10 +25,9 @@ from wp_data import dataset_writer
 from wp_data.errors import UserError
 from wp_data.filters import apply_filters, task_selected
 from wp_data.profile import Profile, load_profile
-from wp_data.sources import source_for
+from wp_data.sources import expand_sources, source_for
 
 REPORT_VERSION = 1
-RECORDING_SUFFIXES = (".hdf5", ".h5", ".mcap", ".bag")
 
 
 @dataclass(frozen=True)
@@ -37,32 +35,6 @@ class Job:
     index: int
     source: str
     episode: str
-
-
-def expand_sources(specs: list[str]) -> list[Path]:
-    """Files, folders (a dataset / ROS 2 bag folder, or a folder to search) and globs."""
-    found: list[Path] = []
-    for spec in specs:
-        matches = [Path(p) for p in sorted(glob.glob(spec))] if glob.has_magic(spec) else [Path(spec)]
-        if not matches or not all(m.exists() for m in matches):
-            raise UserError(f"source {spec}: no such file or folder")
-        for m in matches:
-            found += _walk(m)
-    if not found:
-        raise UserError(f"no recordings, demo files or datasets found in {' '.join(specs)}")
-    return list(dict.fromkeys(p.resolve() for p in found))
-
-
-def _walk(path: Path) -> list[Path]:
-    if path.is_file() or (path / "meta" / "info.json").is_file() or (path / "metadata.yaml").is_file():
-        return [path]
-    out: list[Path] = []
-    for child in sorted(path.iterdir()):
-        if child.name.startswith("."):
-            continue
-        if child.is_dir() or child.suffix.lower() in RECORDING_SUFFIXES:
-            out += _walk(child)
-    return out
 
 
 def _fingerprint(sources: list[Path], profile: Profile, options: dict) -> str:

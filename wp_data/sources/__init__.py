@@ -6,11 +6,14 @@ also offer `read_streams(path, profile) -> list[RawStream]` for raw-stream valid
 """
 from __future__ import annotations
 
+import glob
 import importlib
 from pathlib import Path
 from types import ModuleType
 
 from wp_data.errors import UserError
+
+RECORDING_SUFFIXES = (".hdf5", ".h5", ".mcap", ".bag")
 
 # Tried in order; the first whose detect() accepts the path reads it.
 SOURCE_MODULES = {
@@ -35,3 +38,29 @@ def source_for(path: Path, fmt: str = "auto") -> ModuleType:
             return module
     raise UserError(f"{path}: not a recognised source (HDF5 demo file, LeRobot dataset folder, "
                     ".mcap, ROS1 .bag or ROS2 bag folder)")
+
+
+def expand_sources(specs: list[str]) -> list[Path]:
+    """Files, folders (a dataset / ROS 2 bag folder, or a folder to search) and globs."""
+    found: list[Path] = []
+    for spec in specs:
+        matches = [Path(p) for p in sorted(glob.glob(spec))] if glob.has_magic(spec) else [Path(spec)]
+        if not matches or not all(m.exists() for m in matches):
+            raise UserError(f"source {spec}: no such file or folder")
+        for m in matches:
+            found += _walk(m)
+    if not found:
+        raise UserError(f"no recordings, demo files or datasets found in {' '.join(specs)}")
+    return list(dict.fromkeys(p.resolve() for p in found))
+
+
+def _walk(path: Path) -> list[Path]:
+    if path.is_file() or (path / "meta" / "info.json").is_file() or (path / "metadata.yaml").is_file():
+        return [path]
+    out: list[Path] = []
+    for child in sorted(path.iterdir()):
+        if child.name.startswith("."):
+            continue
+        if child.is_dir() or child.suffix.lower() in RECORDING_SUFFIXES:
+            out += _walk(child)
+    return out

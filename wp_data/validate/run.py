@@ -42,7 +42,10 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
         raise UserError(f"{path}: no such file or directory")
     if is_lerobot_dataset(path):
         return validate_dataset(path, profile, horizon, progress)
-    return validate_recording(path, profile, horizon, progress)
+    if path.is_dir() and not (path / "metadata.yaml").is_file():   # a folder of recordings
+        from wp_data.sources import expand_sources
+        return validate_recording(expand_sources([str(path)]), profile, horizon, progress, target=path)
+    return validate_recording([path], profile, horizon, progress)
 
 
 def check_episode(ep: AlignedEpisode, label: str, cfg: Config, evidence: Evidence) -> list[Finding]:
@@ -119,38 +122,47 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     return Validation(report, evidence)
 
 
-def validate_recording(path: Path, profile: Profile | None, horizon: int | None,
-                       progress: bool = True) -> Validation:
+def validate_recording(paths: list[Path], profile: Profile | None, horizon: int | None,
+                       progress: bool = True, target: Path | None = None) -> Validation:
+    """Raw-stream checks per recording file, then (with a profile) the aligned checks on
+    every episode; dataset-wide checks span all files. Episodes are labelled by file."""
     try:
         from wp_data.sources import recording
     except ModuleNotFoundError as e:
-        raise UserError(f"{path}: not a LeRobot dataset (no meta/info.json), and the "
+        raise UserError(f"{paths[0]}: not a LeRobot dataset (no meta/info.json), and the "
                         f"recording reader is not available ({e.name})") from None
     cfg = Config.from_profile(profile or Profile(), horizon)
     evidence = Evidence()
-    streams = recording.read_streams(path, profile)
-    if not streams:
-        raise UserError(f"{path}: no readable streams")
-    found = camera_sync.check_streams(streams, cfg, evidence)
-    notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE}
     eps = _Episodes(cfg, evidence)
-    if profile is not None and (profile.cameras or profile.state):
-        ids = recording.list_episodes(path, profile)
-        for eid in tqdm(ids, unit="ep", desc="validate", file=sys.stderr, disable=not progress):
+    aligned = profile is not None and bool(profile.cameras or profile.state)
+    found: list[Finding] = []
+    many = len(paths) > 1
+    bar = tqdm(paths, unit="file", desc="validate", file=sys.stderr, disable=not progress or not many)
+    for path in bar:
+        streams = recording.read_streams(path, profile)
+        if not streams:
+            raise UserError(f"{path}: no readable streams")
+        found += camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
+        if not aligned:
+            continue
+        for eid in recording.list_episodes(path, profile):
+            label = (f"{path.name}#{eid}" if eid != "0" else path.name) if many else eid
             try:
                 ep = recording.read_episode(path, eid, profile)
             except SourceError as e:
-                found.append(cfg.finding(images.DECODE, f"cannot read episode: {e}", episode=eid))
+                found.append(cfg.finding(images.DECODE, f"cannot read episode: {e}", episode=label))
                 continue
-            found += eps.add(ep, eid)
+            found += eps.add(ep, label)
+    notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE}
+    if aligned:
         found += eps.finish(None)
         ran |= _ran({"episode", "dataset"}) - {images.STATS}
         notes.append("STATS_MISMATCH: recordings have no stats.json")
     else:
         notes.append("aligned checks (gripper, chunks, episodes, images) need a profile that "
                      "maps topics to features; only the raw-stream checks ran")
-    fps = cfg.fps
-    report = build_report(target=str(path), kind="recording", version=path.suffix or "ros2 bag",
-                          fps=fps, episodes=eps.count, frames=eps.frames, findings=found,
-                          cfg=cfg, ran=ran, notes=notes)
+    first = paths[0]
+    report = build_report(target=str(target or first), kind="recording",
+                          version=first.suffix or "ros2 bag", fps=cfg.fps, episodes=eps.count,
+                          frames=eps.frames, findings=found, cfg=cfg, ran=ran, notes=notes)
     return Validation(report, evidence)
