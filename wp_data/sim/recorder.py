@@ -91,37 +91,52 @@ class EpisodeLog:
         return len(self.actions)
 
 
-def simulate(task, seed: int) -> EpisodeLog:
-    """Run the seeded expert for one episode, sampling the arm every 5th physics substep."""
-    from wp_data.sim.experts import Expert
-    from wp_data.sim.tasks import CONTROL_HZ
-    env = task.env
-    substep_ns = int(round(env.model_timestep * 1e9))
-    every = int(round(1e9 / JOINT_RATE_HZ / substep_ns))
-    samples: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
-    count = [0]
+class SubstepSampler:
+    """Samples arm joints and eef state every few physics substeps (wrapping the sim's step).
 
-    def sample() -> None:
-        q, dq = task.joint_state()
-        samples.append((count[0] * substep_ns, q, dq, task.eef_state()))
+    robosuite runs 25 substeps of 2 ms per 20 Hz control step; every 5th gives 100 Hz.
+    """
 
-    obs = task.reset(seed)
-    expert = Expert(task, seed)
-    sample()
-    original = {name: getattr(env.sim, name) for name in ("step", "step2")}
+    def __init__(self, task, rate_hz: int = JOINT_RATE_HZ):
+        self.task, self.sim = task, task.env.sim
+        self.substep_ns = int(round(task.env.model_timestep * 1e9))
+        self.every = int(round(1e9 / rate_hz / self.substep_ns))
+        self.count, self.samples = 0, []
 
-    def hooked(name):
-        def run(*a, **k):
-            original[name](*a, **k)
-            count[0] += 1
-            if count[0] % every == 0:
-                sample()
+    def sample(self) -> None:
+        q, dq = self.task.joint_state()
+        self.samples.append((self.count * self.substep_ns, q, dq, self.task.eef_state()))
+
+    def _wrap(self, step):
+        def run(*args, **kwargs):
+            step(*args, **kwargs)
+            self.count += 1
+            if self.count % self.every == 0:
+                self.sample()
         return run
 
+    def __enter__(self) -> "SubstepSampler":
+        self.sample()
+        self.sim.step, self.sim.step2 = self._wrap(self.sim.step), self._wrap(self.sim.step2)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        del self.sim.step, self.sim.step2   # back to the class's own methods
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        t, q, dq, eef = (np.array(v) for v in zip(*self.samples))
+        return t.astype(np.int64), q, dq, eef
+
+
+def simulate(task, seed: int) -> EpisodeLog:
+    """Run the seeded expert for one episode, sampling the arm at 100 Hz from the physics."""
+    from wp_data.sim.experts import Expert
+    from wp_data.sim.tasks import CONTROL_HZ
+    obs = task.reset(seed)
+    expert = Expert(task, seed)
     images = {c: [] for c in task.cameras}
     states, actions = [], []
-    try:
-        env.sim.step, env.sim.step2 = hooked("step"), hooked("step2")
+    with SubstepSampler(task) as sampler:
         for _ in range(task.spec.horizon):
             for c in task.cameras:
                 images[c].append(obs[c])
@@ -131,13 +146,10 @@ def simulate(task, seed: int) -> EpisodeLog:
             obs = task.step(action)
             if task.success():
                 break
-    finally:
-        del env.sim.step, env.sim.step2   # back to the class's methods
-    assert count[0] * substep_ns == len(actions) * 10**9 // CONTROL_HZ, "substeps per control step changed"
-    t, q, dq, eef = (np.array(v) for v in zip(*samples))
+    assert sampler.count * sampler.substep_ns == len(actions) * 10**9 // CONTROL_HZ, "substeps per step changed"
     return EpisodeLog(seed, task.success(), {c: np.stack(v) for c, v in images.items()},
                       np.stack(states).astype(np.float32), np.stack(actions).astype(np.float32),
-                      t.astype(np.int64), q, dq, eef)
+                      *sampler.arrays())
 
 
 # -- the rig: messages with stamps --------------------------------------------------------
