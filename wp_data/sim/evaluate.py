@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wp_data.errors import UserError
 from wp_data.sim.perturb import Perturbation
 
 RESULTS_VERSION = 1
@@ -100,6 +101,9 @@ class Runner:
         while steps < horizon and not success:
             chunk = np.asarray(self.policy.act(obs), np.float64).reshape(-1, 7)
             queries += 1
+            if not len(chunk) or not np.isfinite(chunk).all():
+                raise UserError(f"policy {self.cfg.policy}: empty or non-finite action chunk at step {steps} "
+                                f"of {trial.task}/{trial.axis}/L{trial.level} episode {trial.episode}")
             for action in chunk[: self.cfg.replan or len(chunk)]:
                 obs = env.step(action)
                 steps += 1
