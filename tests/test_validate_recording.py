@@ -95,3 +95,21 @@ def test_unreadable_recording_exits_2(tmp_path, capsys):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file")
     assert main(["validate", str(junk), "--no-progress"]) == 2
+
+
+def test_a_folder_of_recordings_is_one_report_labelled_by_file(recording, tmp_path):
+    """A lab validates a whole batch: findings name the file they came from."""
+    path, truth = recording
+    batch = tmp_path / "batch"
+    batch.mkdir()
+    (batch / "a.mcap").write_bytes(path.read_bytes())
+    write_teleop_recording(batch / "b.mcap", "mcap", seconds=2.0, episodes=2, size=(24, 32), seed=4)
+    (batch / "c.mcap").write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])   # cut short
+    r = validate(batch, load_profile(PROFILE), progress=False).report
+    single = validate(path, load_profile(PROFILE), progress=False).report
+    drops = {(f.episode, f.stream, f.t_start_s) for f in r.findings if f.check == "FRAME_DROP"}
+    assert {(e, s, t) for e, s, t in drops if e == "a.mcap"} == {
+        ("a.mcap", f.stream, f.t_start_s) for f in single.findings if f.check == "FRAME_DROP"}
+    assert r.episodes == 2 * single.episodes and r.target == str(batch)
+    [bad] = [f for f in r.findings if f.episode == "c.mcap"]
+    assert bad.check == "DECODE_ERROR" and "c.mcap" in bad.message

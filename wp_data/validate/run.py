@@ -139,13 +139,19 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     many = len(paths) > 1
     bar = tqdm(paths, unit="file", desc="validate", file=sys.stderr, disable=not progress or not many)
     for path in bar:
-        streams = recording.read_streams(path, profile)
-        if not streams:
-            raise UserError(f"{path}: no readable streams")
-        found += camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
-        if not aligned:
+        try:
+            streams = recording.read_streams(path, profile)
+            if not streams:
+                raise UserError(f"{path}: no readable streams")
+            ids = recording.list_episodes(path, profile) if aligned else []
+        except UserError as e:
+            if not many:
+                raise
+            # in a batch, one unreadable file is a finding; the others are still checked
+            found.append(cfg.finding(images.DECODE, f"cannot read recording: {e}", episode=path.name))
             continue
-        for eid in recording.list_episodes(path, profile):
+        found += camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
+        for eid in ids:
             label = (f"{path.name}#{eid}" if eid != "0" else path.name) if many else eid
             try:
                 ep = recording.read_episode(path, eid, profile)
