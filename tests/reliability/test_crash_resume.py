@@ -116,12 +116,13 @@ def run_polled(z: Zygote, argv: list[str], out: Path, kill_at_files: int | None 
 
 
 def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: Path,
-                 finished_if_exists: bool = False, **kw) -> Path:
+                 finished_if_exists: bool = False, after_kill=None, **kw) -> Path:
     """Uninterrupted run -> out.ref; then a chain of runs killed at seeded points, each
     rerun with `rerun`, and a last rerun to the end, into `out`. Returns out.ref.
 
     `finished_if_exists`: the stage appears by one rename and refuses an existing --out, so
-    a kill that lands after the rename leaves the finished output, which a user keeps."""
+    a kill that lands after the rename leaves the finished output, which a user keeps.
+    `after_kill(ref, out)` checks what a kill left: nothing half-written may look finished."""
     straight = run_polled(z, argv, out, **kw)
     assert straight["rc"] == 0, straight["log"].read_text()[-3000:]
     ref = out.with_name(out.name + ".ref")
@@ -145,6 +146,8 @@ def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: 
                     "after_s": round(r["killed_at"][0], 3) if r["killed_at"] else None,
                     "files_on_disk_at_kill": r["killed_at"][1] if r["killed_at"] else None,
                     "killed": r["rc"] == -signal.SIGKILL, "straight_run_s": round(straight["seconds"], 3)})
+        if after_kill is not None:
+            after_kill(ref, out)
         cmd = rerun
     if not (finished_if_exists and out.exists()):
         z.run(rerun, **kw)
@@ -221,10 +224,33 @@ def train_argv(z: Zygote) -> list[str]:
             "train.ckpt_every=2", "train.noise_draws=1"]
 
 
+def complete_or_absent(ref: Path, out: Path) -> None:
+    """The output appears by one rename: after a kill it is missing or whole."""
+    if out.exists():
+        assert_same_files(ref, out) if not (out / "meta").exists() else assert_same_dataset(ref, out)
+
+
+def cache_whole_once_manifest(ref: Path, out: Path) -> None:
+    """The manifest is written last: a cache that has one is the finished cache."""
+    if (out / "manifest.json").exists():
+        assert_same_files(ref, out)
+
+
+def checkpoint_loadable(ref: Path, out: Path) -> None:
+    """latest.json only ever names a checkpoint that was written whole."""
+    from safetensors.numpy import load_file
+    latest = out / "checkpoints" / "latest.json"
+    if latest.exists():
+        ck = out / "checkpoints" / json.loads(latest.read_text())["path"]
+        ref_ck = ref / "checkpoints" / ck.name
+        a, b = load_file(ck / "model.safetensors"), load_file(ref_ck / "model.safetensors")
+        assert all(np.array_equal(a[k], b[k]) for k in b), f"{ck.name} differs from the uninterrupted run's"
+
+
 def test_killed_ingest_reruns_to_the_same_dataset(zygote, source):
     out = zygote.work / "ds"
     argv = ingest_argv(zygote, source)
-    ref = killed_chain(zygote, "ingest", argv, argv, out)
+    ref = killed_chain(zygote, "ingest", argv, argv, out, after_kill=complete_or_absent)
     assert_same_dataset(ref, out)
     assert not (zygote.work / ".ds.wp_staging").exists()
 
@@ -234,7 +260,7 @@ def test_killed_precompute_reruns_to_the_same_cache(zygote, source, wam):
         zygote.run(ingest_argv(zygote, source))
     out = zygote.work / "cache"
     argv = precompute_argv(zygote, wam)
-    ref = killed_chain(zygote, "precompute", argv, argv, out)
+    ref = killed_chain(zygote, "precompute", argv, argv, out, after_kill=cache_whole_once_manifest)
     assert_same_files(ref, out)
 
 
@@ -244,7 +270,8 @@ def test_killed_shards_build_reruns_to_the_same_shards(zygote, source, wam):
         zygote.run(precompute_argv(zygote, wam))
     out = zygote.work / "shards"
     argv = shards_argv(zygote)
-    ref = killed_chain(zygote, "shards build", argv, argv, out, finished_if_exists=True)
+    ref = killed_chain(zygote, "shards build", argv, argv, out, finished_if_exists=True,
+                       after_kill=complete_or_absent)
     assert_same_files(ref, out)
 
 
@@ -256,7 +283,8 @@ def test_killed_train_resumes_to_the_same_parameters(zygote, source, wam):
         zygote.run(shards_argv(zygote))
     out = zygote.work / "run"
     argv = train_argv(zygote)
-    ref = killed_chain(zygote, "train", argv, argv + ["--resume"], out, deterministic=True)
+    ref = killed_chain(zygote, "train", argv, argv + ["--resume"], out, deterministic=True,
+                       after_kill=checkpoint_loadable)
 
     def final(run: Path) -> dict:
         latest = json.loads((run / "checkpoints" / "latest.json").read_text())
