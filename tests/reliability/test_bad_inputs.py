@@ -449,3 +449,19 @@ def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_p
 
 def test_the_corpus_is_large_enough():
     assert len(CASES) >= 30
+
+
+def test_a_real_process_exits_2_with_the_message_last_and_no_traceback(tmp_path):
+    """The same contract seen from outside: `wp-data` as a process, stderr as the user sees it."""
+    import os
+    import subprocess
+    import sys
+    bad = tmp_path / "zero.mcap"
+    bad.write_bytes(b"")
+    r = subprocess.run([sys.executable, "-m", "wp_data.cli", "ingest", str(bad), "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=300, cwd=REPO, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("wp-data ingest: error: ") and "zero.mcap" in last and "not a recognised source" in last
+    assert not (tmp_path / "out").exists()
