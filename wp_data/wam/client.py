@@ -25,6 +25,10 @@ COSMOS_DEFAULTS = {"latent_shape": [2, 16, 28, 28], "proprio_dim": 9,
                    "preprocessing": {"size": 224, "crop": 0.9, "flip": False, "image_orientation": "upright"}}
 
 
+class WamChanged(UserError):
+    """The server behind the URL now runs a different model."""
+
+
 def spec_from_metadata(meta: dict, url: str) -> WamSpec:
     try:
         return WamSpec(name=str(meta.get("name") or meta.get("env") or url), horizon=int(meta["chunk_size"]),
@@ -58,10 +62,18 @@ class RemoteWam:
                 pass
         self._client = None
         self._client = Client(self.url, timeout_s=self.timeout_s)
-        self.metadata = self._client.metadata
-        if not isinstance(self.metadata, dict):
+        meta = self._client.metadata
+        if not isinstance(meta, dict):
             raise UserError(f"{self.url}: server metadata is not a map")
-        self.spec = spec_from_metadata(self.metadata, self.url)
+        spec = spec_from_metadata(meta, self.url)
+        old = getattr(self, "spec", None)
+        if old is not None and (spec.name, spec.weights_sha256) != (old.name, old.weights_sha256):
+            # a reconnect reached another model: its priors must not mix into this cache
+            self._client.close()
+            self._client = None
+            raise WamChanged(f"{self.url}: after reconnecting the server runs {spec.name} "
+                            f"{str(spec.weights_sha256)[:12]}, not {old.name} {str(old.weights_sha256)[:12]}")
+        self.metadata, self.spec = meta, spec
 
     def close(self) -> None:
         if self._client is not None:
@@ -111,6 +123,8 @@ class RemoteWam:
                 log.warning("%s: %s; reconnecting (%d/%d)", self.url, msg, failures, self.retries)
                 try:
                     self._connect()
+                except WamChanged:
+                    raise
                 except UserError as ce:
                     log.warning("%s", ce)
         return WamOutput.concat([results[i] for i in range(len(spans))])
