@@ -19,9 +19,8 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.model import SourceError
-from wp_data.profile import Profile
-from wp_data.sources import messages as m
-from wp_data.sources.recording import open_recording
+
+# The readers (cv2, mcap, rosbags) load inside the functions, so `wp-data --help` stays fast.
 
 HEADER_SAMPLE = 200      # messages per topic decoded for header offsets and first values
 GRIPPER_WORDS = re.compile(r"gripper|finger|hand", re.I)
@@ -32,6 +31,9 @@ GENERIC_PARTS = {"image_raw", "compressed", "image", "image_rect", "image_color"
 def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, progress: bool = True) -> dict:
     """Topics with counts, log-time spans, rates and header-minus-log offsets (ms)."""
     from tqdm import tqdm
+
+    from wp_data.sources import messages as m
+    from wp_data.sources.recording import open_recording
     path = Path(path)
     with open_recording(path) as rec:
         infos = {t.topic: t for t in rec.topics()}
@@ -63,7 +65,8 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
     return _report(path, infos, samples, offsets, notes, times)
 
 
-def _report(path: Path, infos: dict[str, m.TopicInfo], samples, offsets, notes, times) -> dict:
+def _report(path: Path, infos: dict, samples, offsets, notes, times) -> dict:
+    from wp_data.sources import messages as m
     topics = []
     for name, t in infos.items():
         dt = np.diff(np.sort(np.asarray(times[name], np.int64)))
@@ -90,8 +93,9 @@ def _report(path: Path, infos: dict[str, m.TopicInfo], samples, offsets, notes, 
             "duration_s": (max(lasts) - min(firsts)) / 1e9 if firsts else 0.0}
 
 
-def _first_values(t: m.TopicInfo, msgs: list[Any]) -> dict:
+def _first_values(t, msgs: list[Any]) -> dict:
     """What a starter profile needs from the first messages: image size, joint names, texts."""
+    from wp_data.sources import messages as m
     if not msgs:
         return {}
     kind, ctype = m.kind_of(t.msgtype), m.canonical_type(t.msgtype)
@@ -124,6 +128,7 @@ def _camera_name(topic: str, taken: set[str]) -> str:
 
 def starter_profile(report: dict, action_topic: str | None = None, gripper_topic: str | None = None) -> dict:
     """A profile dict a user edits: see the module docstring for what goes where."""
+    from wp_data.sources import messages as m
     by_topic = {t["topic"]: t for t in report["topics"]}
     clock = lambda t: "header" if t["header_minus_log_ms"] is not None else "log"  # noqa: E731
     usable = [t for t in report["topics"] if not t["note"] and t["count"]]
@@ -154,11 +159,13 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     profile["action"] = _action_section(by_topic, action_topic, gripper_topic)
     profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "policy": "nearest",
                         "tolerance_ms": 50.0}
+    from wp_data.profile import Profile
     Profile.model_validate(profile)   # what we write must load
     return profile
 
 
 def _action_section(by_topic: dict, action_topic: str | None, gripper_topic: str | None) -> dict:
+    from wp_data.sources import messages as m
     if not action_topic:
         return {"from": "state_delta"}
     t = by_topic.get(action_topic)
