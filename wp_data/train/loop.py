@@ -104,6 +104,15 @@ def step_draws(recipe: Recipe, step: int, dist: Dist, shape: tuple[int, int]) ->
             "sample_drop": sample_drop[lo:lo + B], "batch_drop": batch_drop}
 
 
+def optimizer(model: torch.nn.Module, recipe: Recipe) -> torch.optim.AdamW:
+    """AdamW; norms, biases and learned tokens (1-D) get no weight decay."""
+    t = recipe.train
+    decay = [p for p in model.parameters() if p.ndim >= 2]
+    no_decay = [p for p in model.parameters() if p.ndim < 2]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": t.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=t.lr, betas=t.betas, fused=True)
+
+
 def lr_factor(step: int, recipe: Recipe) -> float:
     """Linear warmup, then cosine from lr to min_lr at the last step."""
     t = recipe.train
@@ -253,10 +262,7 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
     ema = WorldPilotPolicy(cfg).to(dist.device).requires_grad_(False) if t.ema_decay else None
     if ema is not None:
         ema.load_state_dict(model.state_dict())
-    decay = [p for p in model.parameters() if p.ndim >= 2]
-    no_decay = [p for p in model.parameters() if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": t.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=t.lr, betas=t.betas, fused=True)
+    opt = optimizer(model, recipe)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, recipe))
     if dist.main:
         prepare_run(out, recipe, cfg, ds, resume)
@@ -316,15 +322,16 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
             logs.write(last)
             bar.set_postfix(loss=f"{last['loss']:.4f}")
         if t.eval_every and done % t.eval_every == 0 and dist.main and len(val_rows):
-            logs.write({"step": done, **heldout_mse(ema or model, ds, val_rows, mean_chunk(ds, train_rows),
-                                                     dist.device, seed=t.seed)})
+            logs.write({"step": done, **heldout_mse(ema if ema is not None else model, ds, val_rows,
+                                                     mean_chunk(ds, train_rows), dist.device, seed=t.seed)})
         if dist.main and (done % t.ckpt_every == 0 or done == stop):
             save_checkpoint(out, done, model, ema, opt, sched, counters)
     bar.close()
     dist.barrier()
     result = dict(last)
     if dist.main and len(val_rows) and stop == t.steps:
-        result.update(heldout_mse(ema or model, ds, val_rows, mean_chunk(ds, train_rows), dist.device, seed=t.seed))
+        result.update(heldout_mse(ema if ema is not None else model, ds, val_rows, mean_chunk(ds, train_rows),
+                                  dist.device, seed=t.seed))
         (out / "eval.json").write_text(json.dumps(result, indent=1))
     logs.close()
     return result
