@@ -142,6 +142,8 @@ def open_shards(recipe: Recipe, dist: Dist) -> ShardDataset:
                      views=d.views, norm=d.normalization, rows_per_shard=d.rows_per_shard)
     dist.barrier()
     ds = ShardDataset(path)
+    if d.views and list(d.views) != ds.manifest.views:
+        raise UserError(f"shards {path}: views {ds.manifest.views}, the recipe wants {d.views}")
     if ds.manifest.horizon != d.horizon or ds.manifest.image_size != d.image_size:
         raise UserError(f"shards {path}: built for K={ds.manifest.horizon}, {ds.manifest.image_size}px; the recipe "
                         f"wants K={d.horizon}, {d.image_size}px (point data.shards elsewhere)")
