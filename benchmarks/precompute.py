@@ -76,6 +76,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="6 episodes x 60 frames instead of 12 x 100")
     ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--image-px", type=int, default=64, help="camera size in the dataset (the WAM sees 32)")
     ap.add_argument("--workers", type=int, default=2, help="precompute decode-ahead workers")
     ap.add_argument("--repeat", type=int, default=3, help="interleaved repetitions; the best counts")
     args = ap.parse_args()
@@ -91,7 +92,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         print(f"writing {episodes} x {length} demo frames ...", file=sys.stderr)
-        dataset = blob_dataset(tmp / "ds", episodes, length, size=64)
+        dataset = blob_dataset(tmp / "ds", episodes, length, size=args.image_px)
         wam_dir = untrained_wam_dir(tmp / "wam")
         wam = TinyWam.load(wam_dir)
         reader = EpisodeReader(dataset)
@@ -126,7 +127,7 @@ def main() -> None:
         rates = {k: max(v) for k, v in runs.items()}
         same = all((tmp / "cache1_0" / f).read_bytes() == (tmp / "cache_ws_0" / f).read_bytes()
                    for f in ("manifest.json", "index.npy", "shards/shard-00000.npy"))
-    result = {"frames": frames, "episodes": episodes, "image_px": 64, "wam_input_px": wam.spec.preprocessing["size"],
+    result = {"frames": frames, "episodes": episodes, "image_px": args.image_px, "wam_input_px": wam.spec.preprocessing["size"],
               "batch_size": args.batch_size, "workers": args.workers,
               "repeat": args.repeat, "frames_per_s_best": {k: round(v, 1) for k, v in rates.items()},
               "frames_per_s_all": {k: [round(x, 1) for x in v] for k, v in runs.items()},
@@ -144,8 +145,9 @@ def main() -> None:
     print(f"pipeline (1 worker) overhead vs bare forward (median of paired runs): "
           f"{result['pipeline_overhead_vs_bare_forward']:.1%} "
           "(goal <= 15%)")
-    RESULTS.parent.mkdir(exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    out = RESULTS if args.image_px == 64 else RESULTS.with_name(f"precompute_{args.image_px}px.json")
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":

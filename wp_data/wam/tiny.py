@@ -9,6 +9,7 @@ episode progress. Weights: `weights.safetensors`; everything else: `config.json`
 """
 from __future__ import annotations
 
+import functools
 import json
 import re
 import zlib
@@ -45,10 +46,11 @@ class TinyWamConfig:
         return self.image_size // 4
 
 
-def instruction_tokens(text: str, buckets: int) -> list[int]:
+@functools.lru_cache(maxsize=4096)   # an episode repeats one instruction on every frame
+def instruction_tokens(text: str, buckets: int) -> tuple[int, ...]:
     """Hashed bag of words: stable across processes (crc32, not Python's salted hash)."""
     words = re.findall(r"[a-z0-9]+", text.lower()) or [""]
-    return [zlib.crc32(w.encode()) % buckets for w in words]
+    return tuple(zlib.crc32(w.encode()) % buckets for w in words)
 
 
 class FiLMBlock(nn.Module):
