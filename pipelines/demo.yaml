@@ -31,9 +31,11 @@ stages:
       --image-size {image_size} --workers {workers}
       --camera-lag-ms agentview=35,wrist=5 --camera-jitter-ms 3 --drop-rate 0.03 --clock-offset-ms 40
     outputs: ["{out}/recordings/truth.json"]
+    clean: ["{out}/recordings"]
   - name: record_corrupt          # one more recording, then cut short: ingest must quarantine it
     run: sim record --task {task} --episodes 1 --out {out}/recordings_corrupt --format mcap --seed 999 --image-size {image_size}
     outputs: ["{out}/recordings_corrupt/truth.json"]
+    clean: ["{out}/recordings_corrupt"]
   - name: corrupt
     truncate: {file: "{out}/recordings_corrupt/episode_0000.mcap", keep_fraction: 0.5}
   - name: validate_recordings     # raw-stream checks: sync, drops, clock offsets
@@ -56,6 +58,7 @@ stages:
       sim record --task {task} --episodes {wam_episodes} --out {out}/wam_recordings --format mcap --seed 1000
       --image-size {image_size} --workers {workers} --randomize camera,light,background
     outputs: ["{out}/wam_recordings/truth.json"]
+    clean: ["{out}/wam_recordings"]
   - name: ingest_wam_corpus
     run: ingest {out}/wam_recordings --profile pipelines/sim_mcap.yaml --out {out}/wam_dataset --workers {workers}
     outputs: ["{out}/wam_dataset/meta/info.json"]

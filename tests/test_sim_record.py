@@ -137,3 +137,15 @@ def test_bad_record_arguments(tmp_path, capsys):
     assert main(["sim", "record", "--out", str(tmp_path / "c"), "--camera-lag-ms", "top=3"]) == 2
     assert main(["sim", "record", "--out", str(tmp_path / "d"), "--task", "juggle"]) == 2
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())        # no staging left behind
+
+
+def test_scene_randomisation_is_seeded_and_limited_to_scene_axes():
+    from wp_data.errors import UserError
+    from wp_data.sim.recorder import Knobs, randomization
+    picks = [randomization(s, ("camera", "light", "background"), 3) for s in range(60)]
+    assert picks == [randomization(s, ("camera", "light", "background"), 3) for s in range(60)]
+    assert {p.axis for p in picks} == {"camera", "light", "background"}
+    assert {p.level for p in picks} == {1, 2, 3} and all(p.seed == s for s, p in enumerate(picks))
+    assert randomization(0, (), 3) is None
+    with pytest.raises(UserError, match="layout"):
+        Knobs(randomize=("layout",)).check()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -40,6 +41,7 @@ class Stage(_Model):
     truncate: Truncate | None = None
     inputs: list[str] = []                # files/folders read besides earlier stages' outputs
     outputs: list[str] = []               # must exist for the stage to count as done
+    clean: list[str] = []                 # folders removed before the stage (re)runs
     ok_exit: list[int] = [0]              # exit codes that do not stop the pipeline
 
 
@@ -117,6 +119,10 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
             continue
         print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: wp-data {command}", file=sys.stderr)
         start = time.perf_counter()
+        for folder in (Path(_expand(p, env)) for p in stage.clean):
+            if Path(env["out"]).resolve() not in folder.resolve().parents:
+                raise UserError(f"pipeline stage {stage.name!r}: clean: {folder} is outside {env['out']}")
+            shutil.rmtree(folder, ignore_errors=True)
         if stage.truncate:
             target = Path(_expand(stage.truncate.file, env))
             if not target.is_file():

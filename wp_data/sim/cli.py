@@ -37,7 +37,8 @@ def _record(args: argparse.Namespace) -> int:
     from wp_data.sim.recorder import Knobs, record
     knobs = Knobs(camera_jitter_ms=args.camera_jitter_ms, camera_lag_ms=_lags(args.camera_lag_ms),
                   drop_rate=args.drop_rate, clock_offset_ms=args.clock_offset_ms,
-                  invert_gripper=args.invert_gripper)
+                  invert_gripper=args.invert_gripper, randomize=tuple(_split(args.randomize or "")),
+                  randomize_max_level=args.randomize_max_level)
     truth = record(args.task, args.episodes, Path(args.out), args.format, seed=args.seed,
                    workers=args.workers, image_size=args.image_size, knobs=knobs,
                    keep_failed=args.keep_failed)
@@ -89,6 +90,10 @@ def register(cli) -> None:
     p.add_argument("--drop-rate", type=float, default=0.0, help="probability a camera frame is dropped")
     p.add_argument("--clock-offset-ms", type=float, default=0.0, help="camera header clock minus log clock")
     p.add_argument("--invert-gripper", action="store_true", help="publish the gripper command inverted")
+    p.add_argument("--randomize", metavar="AXES",
+                   help="scene randomisation: each episode gets one of these perturbation axes "
+                        "(camera,robot,language,light,background,noise) at a random level")
+    p.add_argument("--randomize-max-level", type=int, default=3)
     p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert failed")
 
     p = cli.add("eval", _eval, "closed-loop evaluation in MuJoCo with LIBERO-Plus-like perturbations")

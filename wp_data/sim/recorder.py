@@ -60,8 +60,16 @@ class Knobs:
     drop_rate: float = 0.0                                 # probability a camera frame is lost
     clock_offset_ms: float = 0.0                           # camera header clock minus log clock
     invert_gripper: bool = False                           # gripper command published inverted
+    # Scene randomisation (not a rig defect): each episode gets one of these perturbation
+    # axes at a random level, e.g. a broader corpus for the WAM than the policy sees.
+    randomize: tuple[str, ...] = ()
+    randomize_max_level: int = 3
 
     def check(self) -> None:
+        if bad := [a for a in self.randomize if a not in RANDOMIZABLE]:
+            raise UserError(f"--randomize: cannot randomise {bad}; choose from {', '.join(RANDOMIZABLE)}")
+        if not 1 <= self.randomize_max_level <= 5:
+            raise UserError(f"--randomize-max-level must be 1-5, got {self.randomize_max_level}")
         if not 0 <= self.drop_rate < 1:
             raise UserError(f"--drop-rate must be in [0, 1), got {self.drop_rate}")
         if self.camera_jitter_ms < 0:
@@ -128,11 +136,11 @@ class SubstepSampler:
         return t.astype(np.int64), q, dq, eef
 
 
-def simulate(task, seed: int) -> EpisodeLog:
+def simulate(task, seed: int, perturbation=None) -> EpisodeLog:
     """Run the seeded expert for one episode, sampling the arm at 100 Hz from the physics."""
     from wp_data.sim.experts import Expert
     from wp_data.sim.tasks import CONTROL_HZ
-    obs = task.reset(seed)
+    obs = task.reset(seed, perturbation)
     expert = Expert(task, seed)
     images = {c: [] for c in task.cameras}
     states, actions = [], []
@@ -233,6 +241,18 @@ def episode_name(index: int, fmt: str) -> str:
 _TASK = None
 
 
+RANDOMIZABLE = ("camera", "robot", "language", "light", "background", "noise")  # layout rebuilds the scene
+
+
+def randomization(seed: int, axes: tuple[str, ...], max_level: int):
+    """The perturbation a randomised recording gets for `seed`: one of `axes` at level 1..max."""
+    from wp_data.sim.perturb import Perturbation
+    if not axes:
+        return None
+    rng = np.random.default_rng([seed, 7])
+    return Perturbation(str(rng.choice(axes)), int(rng.integers(1, max_level + 1)), seed)
+
+
 def _worker_init(task: str, image_size: int) -> None:
     global _TASK
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -243,8 +263,11 @@ def _worker_init(task: str, image_size: int) -> None:
 def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
     """Simulate one seed; write its recording under a temporary name. Returns its record."""
     seed, fmt, knobs, staging = job
-    log = simulate(_TASK, seed)
+    perturbation = randomization(seed, knobs.randomize, knobs.randomize_max_level)
+    log = simulate(_TASK, seed, perturbation)
     rec = {"seed": seed, "success": log.success, "steps": log.steps}
+    if perturbation is not None:
+        rec["perturbation"] = {"axis": perturbation.axis, "level": perturbation.level}
     if fmt == "lerobot":
         rec["log"] = log
         return rec
