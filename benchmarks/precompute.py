@@ -135,6 +135,9 @@ def main() -> None:
               "client_speedup_vs_per_frame": paired(runs["B_our_client"], runs["A_reference_per_frame"]),
               "pipeline_overhead_vs_bare_forward": round(1 - paired(runs["C_precompute_pipeline_workers1"],
                                                                     runs["D_bare_batched_forward"]), 3),
+              # decode (client process) and inference (server process) on separate cores, no shared GIL
+              "pipeline_via_server_overhead_vs_bare_forward": round(1 - paired(runs["E_precompute_via_server"],
+                                                                               runs["D_bare_batched_forward"]), 3),
               "server_cache_equals_local_cache": same,
               "goals": {"client_speedup": ">= 5", "pipeline_overhead": "<= 0.15"}}
     print(f"{'path':<34}{'best frames/s':>14}   all repetitions")
@@ -145,6 +148,8 @@ def main() -> None:
     print(f"pipeline (1 worker) overhead vs bare forward (median of paired runs): "
           f"{result['pipeline_overhead_vs_bare_forward']:.1%} "
           "(goal <= 15%)")
+    print(f"pipeline via serve wam overhead vs bare forward (median of paired runs): "
+          f"{result['pipeline_via_server_overhead_vs_bare_forward']:.1%}")
     out = RESULTS if args.image_px == 64 else RESULTS.with_name(f"precompute_{args.image_px}px.json")
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
