@@ -59,7 +59,8 @@ def _quiet_lerobot():
     logger = logging.getLogger("lerobot")
     level = logger.level
     logger.setLevel(logging.WARNING)
-    av.logging.set_level(av.logging.ERROR)
+    # lerobot restores libav's own stderr callback after each video; its level must be set natively
+    av.logging.set_libav_level(av.logging.ERROR)
     try:
         with open(os.devnull, "w") as devnull, redirect_stderr(devnull):
             yield
