@@ -89,9 +89,11 @@ class SegmentWriter:
         has_video = any(f["dtype"] == "video" for f in self.features.values())
         self.fps = lerobot_fps(ep.fps)
         with _quiet_lerobot():
+            # lerobot's streaming encoder DROPS a frame when its queue stays full for 0.1 s;
+            # we feed from memory faster than AV1 encodes, so the queue must be unbounded (0).
             self._ds = LeRobotDataset.create(STAGED_REPO, fps=self.fps, features=self.features, root=self.tmp,
                                              robot_type=self.robot_type, use_videos=self.use_videos,
-                                             streaming_encoding=has_video)
+                                             streaming_encoding=has_video, encoder_queue_maxsize=0)
 
     def add(self, ep: AlignedEpisode) -> None:
         """Append one episode; refuses one whose features or fps differ from the first's."""
@@ -127,10 +129,27 @@ class SegmentWriter:
             return False
         with _quiet_lerobot():
             self._ds.finalize()
+        _check_video_lengths(self.tmp)
         if self.dest.exists():
             shutil.rmtree(self.dest)
         os.replace(self.tmp, self.dest)
         return True
+
+
+def _check_video_lengths(root: Path) -> None:
+    """Every video holds exactly as many frames as the episodes it stores (a dropped frame
+    would shift every later timestamp of the file)."""
+    import av
+    import pyarrow.parquet as pq
+    rows = pq.read_table(next((root / "meta" / "episodes").glob("*/*.parquet"))).to_pylist()
+    frames = sum(r["length"] for r in rows)
+    for key_dir in sorted(p for p in (root / "videos").glob("*") if p.is_dir()):
+        packets = 0
+        for video in sorted(key_dir.rglob("*.mp4")):
+            with av.open(str(video)) as container:
+                packets += sum(1 for p in container.demux(video=0) if p.size)
+        if packets != frames:
+            raise RuntimeError(f"{key_dir}: the encoder wrote {packets} frames for {frames} episode frames")
 
 
 def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str, str] | None = None) -> Path:

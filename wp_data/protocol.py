@@ -156,7 +156,8 @@ class Client:
         from websockets.sync.client import connect
         self.url = url
         try:
-            self._ws = connect(url, max_size=max_size, compression=None, open_timeout=timeout_s)
+            # entered like a context manager (closed in close()): websockets >= 17.1 warns otherwise
+            self._ws = connect(url, max_size=max_size, compression=None, open_timeout=timeout_s).__enter__()
         except Exception as e:
             raise UserError(f"cannot connect to {url}: {e}") from None
         self.timeout_s = timeout_s
