@@ -15,6 +15,7 @@ vars:
   eval_episodes: 10       # per (axis, level)
   eval_levels: "3"
   eval_axes: none,camera,robot,language,light,background,noise,layout
+  eval_horizon: 80        # lift's own horizon; the expert needs ~32 steps
   workers: 2
 presets:
   quick:
@@ -24,6 +25,7 @@ presets:
     train_steps: 40
     eval_episodes: 1
     eval_levels: "5"
+    eval_horizon: 40
 stages:
   - name: record
     run: >-
@@ -86,12 +88,12 @@ stages:
   - name: eval_priors
     run: >-
       eval --policy {out}/runs/priors --wam {out}/wam --tasks {task} --axes {eval_axes} --levels {eval_levels}
-      --episodes {eval_episodes} --out {out}/eval/priors --workers {workers} --video 1 --image-size {image_size}
+      --episodes {eval_episodes} --horizon {eval_horizon} --out {out}/eval/priors --workers {workers} --video 1 --image-size {image_size}
     outputs: ["{out}/eval/priors/results.json"]
   - name: eval_no_priors
     run: >-
       eval --policy {out}/runs/no_priors --tasks {task} --axes {eval_axes} --levels {eval_levels}
-      --episodes {eval_episodes} --out {out}/eval/no_priors --workers {workers} --video 1 --image-size {image_size}
+      --episodes {eval_episodes} --horizon {eval_horizon} --out {out}/eval/no_priors --workers {workers} --video 1 --image-size {image_size}
     outputs: ["{out}/eval/no_priors/results.json"]
   - name: summary
     run: summarize {out}

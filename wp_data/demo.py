@@ -146,9 +146,12 @@ def summarize(out: str | Path) -> dict:
                    f"{ingest_report['totals']['episodes_quarantined']} quarantined"]
         md += [f"  - quarantined: {q['reason']}" for q in ingest_report["quarantined"]]
     md += ["", "## Models", ""]
-    if wam:
-        md.append("- tiny WAM held-out: " + ", ".join(f"{k} {v:.4g}" for k, v in wam.items()
-                                                        if isinstance(v, (int, float))))
+    if wam and "heldout" in wam:
+        h = wam["heldout"]
+        md.append(f"- tiny WAM ({wam.get('steps')} steps, {wam.get('train_frames')} training frames), "
+                  f"held-out {h.get('frames')} frames: future-latent MSE {h['future_latent_mse']:.4g} vs "
+                  f"{h['future_latent_mse_copy_current']:.4g} copying the current latent; trajectory MSE "
+                  f"{h['trajectory_mse']:.4g} vs {h['trajectory_mse_mean_chunk']:.4g} for the mean chunk")
     for name, res in train.items():
         if res:
             md.append(f"- policy `{name}` held-out action MSE: " + ", ".join(
