@@ -416,14 +416,7 @@ def _cut(path: Path) -> None:
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
-XFAIL: dict[str, str] = {
-    "shards_checksum_mismatch": "wp_data/train/loop.py: train reads shards without checking their sha256 "
-                                "(verify_shards exists but train does not call it): a flipped byte trains silently",
-    "shards_file_truncated": "wp_data/train/loop.py + train/shards.py: a truncated shard .npy is not refused "
-                             "at start; train exits 0",
-    "shards_manifest_lies_about_rows": "wp_data/train/shards.py: ShardDataset trusts manifest rows without "
-                                       "checking them against the shard files; train exits 0",
-}
+XFAIL: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("name", sorted(CASES))

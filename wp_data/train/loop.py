@@ -33,7 +33,7 @@ from tqdm import tqdm
 from wp_data.errors import UserError
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
 from wp_data.train.recipe import Recipe, dump_recipe
-from wp_data.train.shards import ShardDataset, build_shards
+from wp_data.train.shards import ShardDataset, build_shards, verify_shards
 
 
 @dataclass
@@ -142,6 +142,9 @@ def open_shards(recipe: Recipe, dist: Dist) -> ShardDataset:
                      views=d.views, norm=d.normalization, rows_per_shard=d.rows_per_shard)
     dist.barrier()
     ds = ShardDataset(path)
+    if d.verify_checksums and (bad := verify_shards(path)):
+        raise UserError(f"shards {path}: sha256 mismatch in {', '.join(bad[:3])}"
+                        f"{' and more' if len(bad) > 3 else ''}; rebuild them (wp-data shards build)")
     if d.views and list(d.views) != ds.manifest.views:
         raise UserError(f"shards {path}: views {ds.manifest.views}, the recipe wants {d.views}")
     if ds.manifest.horizon != d.horizon or ds.manifest.image_size != d.image_size:

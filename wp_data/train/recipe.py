@@ -37,6 +37,7 @@ class DataSpec(_Model):
     views: list[str] | None = None     # camera names (observation.images.<name>); None: all
     rows_per_shard: int = 1024
     val_episodes: int = 0              # the last N episodes are held out for action MSE
+    verify_checksums: bool = True      # sha256 of every shard file before training starts
     normalization: NormSpec = Field(default_factory=NormSpec)
 
     def shards_path(self) -> Path:

@@ -432,6 +432,25 @@ class ShardDataset:
         self.instructions = np.load(self.path / "instructions.npy")
         self._maps: list[dict | None] = [None] * len(self.manifest.shards)
         self._pid = os.getpid()
+        self._check_layout()
+
+    def _check_layout(self) -> None:
+        """Cheap, at open: every file's header matches the manifest and rows add up, so a
+        truncated file or a manifest that lies fails here instead of mid-training."""
+        m = self.manifest
+        if sum(sh.rows for sh in m.shards) != m.rows:
+            raise UserError(f"shards {self.path}: manifest says {m.rows} rows, its shards hold "
+                            f"{sum(sh.rows for sh in m.shards)}")
+        for i, shard in enumerate(m.shards):
+            for k, f in shard.files.items():
+                p = self.path / shard.name / f"{k}.npy"
+                try:
+                    arr = np.load(p, mmap_mode="r")
+                except (OSError, ValueError) as e:
+                    raise UserError(f"shards {self.path}: cannot map {p}: {e}") from None
+                if list(arr.shape) != f.shape or arr.dtype.str != f.dtype or arr.shape[0] != shard.rows:
+                    raise UserError(f"shards {self.path}: {p} is {arr.dtype.str} {list(arr.shape)}, the manifest "
+                                    f"says {f.dtype} {f.shape} ({shard.rows} rows)")
 
     def __len__(self) -> int:
         return self.manifest.rows
