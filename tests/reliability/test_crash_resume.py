@@ -130,22 +130,27 @@ def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: 
     rng = random.Random(f"{SEED}-{stage}")
     log = KILL_LOG.setdefault(stage, [])
     cmd = argv
-    for i in range(KILLS_PER_STAGE):
-        # kill when a seeded number of the straight run's files exist (mid-write), or at a
-        # seeded time when the run writes everything at once at the end
-        # a seeded number of files beyond those already on disk (mid-write), or a seeded
-        # time when few files are left to write
-        if finished_if_exists and out.exists():
+    kills = 0
+    for i in range(4 * KILLS_PER_STAGE):   # a run that outruns its kill point is tried again, earlier
+        if kills == KILLS_PER_STAGE:
             break
+        if finished_if_exists and out.exists():
+            if kills:
+                break
+            shutil.rmtree(out)   # it finished before any kill landed: that proves nothing yet
         have = files_of(out)
         reachable = [c for c in straight["counts"] if have < c < straight["max_files"]]   # seen while polling
-        target = rng.choice(reachable) if reachable else None
-        after = None if target else rng.uniform(0.05, 0.6) * straight["seconds"]
+        # a seeded number of files beyond those already on disk (mid-write); after a run that
+        # outran its target, or when few files are left to write, a seeded early time instead
+        target = rng.choice(reachable) if reachable and i < KILLS_PER_STAGE else None
+        after = None if target else rng.uniform(0.05, 0.6) * straight["seconds"] / (1 + i // KILLS_PER_STAGE)
         r = run_polled(z, cmd, out, kill_at_files=target, kill_after_s=after, jitter_s=rng.uniform(0.0, 0.02), **kw)
+        killed = r["rc"] == -signal.SIGKILL
+        kills += killed
         log.append({"kill": i, "files_before": have, "target_files": target, "straight_files": straight["max_files"],
                     "after_s": round(r["killed_at"][0], 3) if r["killed_at"] else None,
                     "files_on_disk_at_kill": r["killed_at"][1] if r["killed_at"] else None,
-                    "killed": r["rc"] == -signal.SIGKILL, "straight_run_s": round(straight["seconds"], 3)})
+                    "killed": killed, "straight_run_s": round(straight["seconds"], 3)})
         if after_kill is not None:
             after_kill(ref, out)
         cmd = rerun
