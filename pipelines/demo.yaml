@@ -6,16 +6,16 @@ description: MuJoCo demos as MCAP -> validate -> ingest -> tiny WAM -> prior cac
 out: demo_out
 vars:
   task: lift
-  episodes: 24            # policy demos (scripted expert, MCAP with realistic timing)
-  wam_episodes: 24        # extra randomised demos for the WAM only (camera, light, background)
+  episodes: 20            # policy demos (scripted expert, MCAP with realistic timing)
+  wam_episodes: 20        # extra randomised demos for the WAM only (camera, light, background)
   image_size: 64
   horizon: 8              # policy chunk K
-  wam_steps: 1500
-  train_steps: 1500
-  eval_episodes: 10       # per (axis, level)
+  wam_steps: 800
+  train_steps: 1000
+  eval_episodes: 5        # per (axis, level)
   eval_levels: "3"
   eval_axes: none,camera,robot,language,light,background,noise,layout
-  eval_horizon: 80        # lift's own horizon; the expert needs ~32 steps
+  eval_horizon: 50        # steps per episode (lift's own horizon is 80; the expert needs ~32)
   workers: 2
 presets:
   quick:
