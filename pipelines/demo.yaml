@@ -1,6 +1,7 @@
 # The demo: `wp-data demo` runs this file (`--quick` uses the quick preset); so does
 # `wp-data run pipelines/demo.yaml [--preset quick] [--set name=value]`.
 # Every stage is a wp-data command; a stage whose command and inputs did not change is skipped.
+# Variables: those below, {out} (the output folder) and {here} (this file's folder).
 name: demo
 description: MuJoCo demos as MCAP -> validate -> ingest -> tiny WAM -> prior cache -> shards -> policy with/without priors -> closed-loop eval
 out: demo_out
@@ -42,16 +43,16 @@ stages:
     truncate: {file: "{out}/recordings_corrupt/episode_0000.mcap", keep_fraction: 0.5}
   - name: validate_recordings     # raw-stream checks: sync, drops, clock offsets
     run: >-
-      validate {out}/recordings --profile pipelines/sim_mcap.yaml --json {out}/validation/recordings.json
+      validate {out}/recordings --profile {here}/sim_mcap.yaml --json {out}/validation/recordings.json
       --html {out}/validation/recordings.html --horizon {horizon} --no-progress
     ok_exit: [0, 1]
     outputs: ["{out}/validation/recordings.json"]
   - name: ingest
-    run: ingest {out}/recordings {out}/recordings_corrupt --profile pipelines/sim_mcap.yaml --out {out}/dataset --workers {workers}
+    run: ingest {out}/recordings {out}/recordings_corrupt --profile {here}/sim_mcap.yaml --out {out}/dataset --workers {workers}
     outputs: ["{out}/dataset/meta/info.json"]
   - name: validate_dataset
     run: >-
-      validate {out}/dataset --profile pipelines/sim_mcap.yaml --json {out}/validation/dataset.json
+      validate {out}/dataset --profile {here}/sim_mcap.yaml --json {out}/validation/dataset.json
       --html {out}/validation/dataset.html --horizon {horizon} --no-progress
     ok_exit: [0, 1]
     outputs: ["{out}/validation/dataset.json"]
@@ -62,7 +63,7 @@ stages:
     outputs: ["{out}/wam_recordings/truth.json"]
     clean: ["{out}/wam_recordings"]
   - name: ingest_wam_corpus
-    run: ingest {out}/wam_recordings --profile pipelines/sim_mcap.yaml --out {out}/wam_dataset --workers {workers}
+    run: ingest {out}/wam_recordings --profile {here}/sim_mcap.yaml --out {out}/wam_dataset --workers {workers}
     outputs: ["{out}/wam_dataset/meta/info.json"]
   - name: wam_train
     run: wam train {out}/dataset {out}/wam_dataset --out {out}/wam --steps {wam_steps} --image-size {image_size}
@@ -75,13 +76,13 @@ stages:
     outputs: ["{out}/shards/manifest.json"]
   - name: train_priors
     run: >-
-      train --recipe train/tiny_cpu.yaml --out {out}/runs/priors data.dataset={out}/dataset
+      train --recipe {here}/../train/tiny_cpu.yaml --out {out}/runs/priors data.dataset={out}/dataset
       data.cache={out}/prior_cache data.shards={out}/shards data.horizon={horizon} data.image_size={image_size}
       train.steps={train_steps} model.priors=both
     outputs: ["{out}/runs/priors/checkpoints/latest.json"]
   - name: train_no_priors
     run: >-
-      train --recipe train/tiny_cpu.yaml --out {out}/runs/no_priors data.dataset={out}/dataset
+      train --recipe {here}/../train/tiny_cpu.yaml --out {out}/runs/no_priors data.dataset={out}/dataset
       data.cache={out}/prior_cache data.shards={out}/shards data.horizon={horizon} data.image_size={image_size}
       train.steps={train_steps} model.priors=none
     outputs: ["{out}/runs/no_priors/checkpoints/latest.json"]

@@ -18,3 +18,18 @@ def test_shipped_profiles_validate():
         if "stages:" in text:   # pipeline files have their own schema
             continue
         load_profile(path)
+
+
+def test_shipped_pipeline_files_load_and_name_known_commands():
+    from pathlib import Path
+    import shlex
+    from wp_data.cli import build_parser
+    from wp_data.pipeline import load_pipeline
+    commands = set(build_parser()._subparsers._group_actions[0].choices)
+    for path in sorted((Path(__file__).resolve().parents[1] / "pipelines").glob("*.yaml")):
+        if "stages:" not in path.read_text():
+            continue
+        spec = load_pipeline(path)
+        for stage in spec.stages:
+            if stage.run:
+                assert shlex.split(stage.run)[0] in commands, f"{path.name}: {stage.name}: {stage.run}"

@@ -98,7 +98,7 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
         env.update(spec.presets[preset])
     env.update(overrides or {})
     env["out"] = out or str(env.get("out", spec.out))
-    env.setdefault("python", sys.executable)
+    env.setdefault("here", str(Path(path).resolve().parent))   # the pipeline file's folder
     state = Path(env["out"]) / ".pipeline"
     state.mkdir(parents=True, exist_ok=True)
     previous_key, records = "", []
