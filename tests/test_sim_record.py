@@ -79,7 +79,8 @@ def test_defects_round_trip_through_ingest_with_their_truth(tmp_path):
     truth = _record(out, "mcap", "--camera-lag-ms", "agentview=35,wrist=5", "--camera-jitter-ms", "1.5",
                     "--drop-rate", "0.15", "--clock-offset-ms", "120", "--invert-gripper", seed=2)
     assert truth["knobs"] == {"camera_jitter_ms": 1.5, "camera_lag_ms": {"agentview": 35.0, "wrist": 5.0},
-                              "drop_rate": 0.15, "clock_offset_ms": 120.0, "invert_gripper": True}
+                              "drop_rate": 0.15, "clock_offset_ms": 120.0, "invert_gripper": True,
+                              "randomize": [], "randomize_max_level": 3}
     (ep,) = truth["episodes"]
     path = out / ep["file"]
     streams = {s.name: s for s in recording.read_streams(path, load_profile(PROFILE))}
