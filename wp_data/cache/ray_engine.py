@@ -9,6 +9,7 @@ to the local engine's. Without a running cluster we start a local Ray with 2 CPU
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Iterator
 
 import numpy as np
@@ -44,7 +45,11 @@ def run_ray(dataset: str, wam_source: str, episodes: list[int], opts: Precompute
         raise UserError("--engine ray needs Ray: install wp-data[ray]") from None
     started = not ray.is_initialized()
     if started:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        quiet = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+        if os.environ.get("RAY_ADDRESS"):   # an existing cluster brings its own resources
+            ray.init(**quiet)
+        else:
+            ray.init(num_cpus=os.cpu_count() or 2, **quiet)
     # Ray Data logs a progress table every few seconds; our tqdm bar is the progress
     logging.getLogger("ray.data").setLevel(logging.WARNING)
     ray.data.DataContext.get_current().enable_progress_bars = False
