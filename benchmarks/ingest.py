@@ -3,7 +3,7 @@
 The anchor is what a LeRobot user writes by hand: LeRobotDataset.create with default
 settings, then add_frame per step, save_episode per demo, finalize. Same files, same run.
 
-    uv run python benchmarks/ingest.py            # 20 demos x 120 steps, 2 x 128 px cameras
+    uv run python benchmarks/ingest.py            # 40 demos x 150+ steps, 2 x 128 px cameras
     uv run python benchmarks/ingest.py --quick    # 6 demos x 60 steps
 """
 from __future__ import annotations
@@ -56,7 +56,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    demos, steps, size = (6, 60, 128) if args.quick else (20, 120, 128)
+    demos, steps, size = (6, 60, 128) if args.quick else (40, 150, 128)
     from factories import write_libero_hdf5
     from wp_data.ingest import ingest
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import time is not part of either path)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import multiprocessing
 import os
 import shutil
@@ -117,7 +118,7 @@ def _check_segments(segments: list[tuple[str, dict]], records: list[dict]) -> No
 
 def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
            repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
-           use_videos: bool | None = None, progress: bool = True, segment_size: int = 16) -> dict:
+           use_videos: bool | None = None, progress: bool = True, segment_size: int | None = None) -> dict:
     """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report."""
     from tqdm import tqdm
 
@@ -126,6 +127,15 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     out = Path(out).resolve()
     paths = expand_sources(sources)
     staging = dataset_writer.staging_dir(out)
+    jobs, broken = _list_jobs(paths, profile)
+    selected = profile.filters.select.episodes
+    skipped = [{"source": j.source, "source_episode": j.episode, "status": "filtered",
+                "reason": "episode index not selected"} for j in jobs if selected is not None and j.index not in selected]
+    jobs = [j for j in jobs if selected is None or j.index in selected]
+    # Segments are fixed by the job list alone (not by --workers), so a resumed run stages
+    # exactly the same ones. Auto: about 8 segments, so workers share the load, at most 16
+    # episodes each (lerobot's metadata load per segment costs a second or two to merge).
+    segment_size = segment_size or min(16, max(1, math.ceil(len(jobs) / 8)))
     fingerprint = _fingerprint(paths, profile, {"use_videos": use_videos, "repo_id": repo_id,
                                                  "segment_size": segment_size})
     stamp = staging / "fingerprint.txt"
@@ -133,13 +143,6 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
         shutil.rmtree(staging)  # inputs or settings changed: an old partial run is not ours
     staging.mkdir(parents=True, exist_ok=True)
     stamp.write_text(fingerprint)
-
-    jobs, broken = _list_jobs(paths, profile)
-    selected = profile.filters.select.episodes
-    skipped = [{"source": j.source, "source_episode": j.episode, "status": "filtered",
-                "reason": "episode index not selected"} for j in jobs if selected is not None and j.index not in selected]
-    jobs = [j for j in jobs if selected is None or j.index in selected]
-    # Segments are fixed by job order alone, so a resumed run stages exactly the same ones.
     segments = {f"segment_{i // segment_size:06d}": jobs[i:i + segment_size] for i in range(0, len(jobs), segment_size)}
     done: dict[str, dict] = {}
     for name in segments:
@@ -217,5 +220,6 @@ def register(cli) -> None:
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
     p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
     p.add_argument("--images", action="store_true", help="store image features as images, not video")
-    p.add_argument("--segment-size", type=int, default=16,
-                   help="episodes per staged segment (the unit of parallelism and resume)")
+    p.add_argument("--segment-size", type=int, default=None,
+                   help="episodes per staged segment, the unit of parallelism and resume "
+                        "(default: about an eighth of the episodes, at most 16)")
