@@ -13,7 +13,7 @@ vars:
   horizon: 8              # policy chunk K
   wam_steps: 800
   train_steps: 1000
-  eval_episodes: 5        # per (axis, level)
+  eval_episodes: 12       # per (axis, level)
   eval_levels: "3"
   eval_axes: none,camera,robot,language,light,background,noise,layout
   eval_horizon: 50        # steps per episode (lift's own horizon is 80; the expert needs ~32)

@@ -78,7 +78,8 @@ def _ood_drop(res: dict | None) -> str:
     if not ood:
         return "-"
     ood_rate = sum(c["successes"] for c in ood) / max(sum(c["trials"] for c in ood), 1)
-    return f"{100 * (res['by_axis']['none']['rate'] - ood_rate):+.0f} points".replace("+-", "-")
+    id_rate = res["by_axis"]["none"]["rate"]
+    return f"{100 * (id_rate - ood_rate):.0f} points ({100 * id_rate:.0f}% ID, {100 * ood_rate:.0f}% OOD)"
 
 
 def _curves_png(out: Path) -> str | None:
