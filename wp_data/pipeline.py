@@ -19,10 +19,10 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from wp_data.errors import UserError
+from wp_data.yaml_files import read_mapping, validated
 
 
 class _Model(BaseModel):
@@ -56,14 +56,7 @@ class PipelineFile(_Model):
 
 def load_pipeline(path: str | Path) -> PipelineFile:
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-        return PipelineFile.model_validate(data)
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-        raise UserError(f"pipeline {path}: cannot read: {e}") from None
-    except ValidationError as e:
-        lines = [f"  {'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors()]
-        raise UserError(f"pipeline {path}: invalid:\n" + "\n".join(lines)) from None
+    return validated(PipelineFile, read_mapping(path, "pipeline"), path, "pipeline")
 
 
 def _expand(text: str, env: dict) -> str:

@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from wp_data.errors import UserError
+from wp_data.yaml_files import read_mapping, validated
 
 
 class _Model(BaseModel):
@@ -149,14 +149,4 @@ def load_profile(path: str | Path | None) -> Profile:
     if path is None:
         return Profile()
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-        raise ProfileError(f"profile {path}: cannot read: {e}") from None
-    if not isinstance(data, dict):
-        raise ProfileError(f"profile {path}: expected a mapping at the top, got {type(data).__name__}")
-    try:
-        return Profile.model_validate(data)
-    except ValidationError as e:
-        lines = [f"  {'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors()]
-        raise ProfileError(f"profile {path}: invalid:\n" + "\n".join(lines)) from None
+    return validated(Profile, read_mapping(path, "profile", ProfileError), path, "profile", ProfileError)

@@ -15,6 +15,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from wp_data.errors import UserError
+from wp_data.yaml_files import read_mapping
 
 
 class _Model(BaseModel):
@@ -109,13 +110,7 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
 def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
     """Read a recipe YAML, apply overrides; relative data paths resolve against the CWD."""
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-        raise UserError(f"recipe {path}: cannot read: {e}") from None
-    if not isinstance(raw, dict):
-        raise UserError(f"recipe {path}: expected a mapping at the top, got {type(raw).__name__}")
-    raw = apply_overrides(raw, list(overrides))
+    raw = apply_overrides(read_mapping(path, "recipe"), list(overrides))
     try:
         return Recipe.model_validate(raw)
     except ValidationError as e:
