@@ -3,7 +3,6 @@ dataset out that lerobot itself loads, every frame matching the source."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path

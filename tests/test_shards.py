@@ -1,14 +1,13 @@
 """Training shards: a user builds them from a dataset + prior cache and trains from them."""
 from __future__ import annotations
 
-import json
 import shutil
 
 import numpy as np
 import pytest
 import torch
 
-from train_synthetic import cached_demo, write_demo_dataset, write_oracle_cache
+from train_synthetic import cached_demo, write_demo_dataset
 from wp_data.cli import main
 from wp_data.train.shards import ShardDataset, load_manifest, verify_shards
 

@@ -13,7 +13,6 @@ import base64
 import html
 import io
 import json
-import sys
 import time
 from pathlib import Path
 

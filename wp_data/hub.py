@@ -94,7 +94,7 @@ def dataset_card(root: Path, repo_id: str) -> str:
             sources = json.loads(report.read_text()).get("sources") or json.loads(report.read_text()).get("inputs")
         except json.JSONDecodeError:
             sources = None
-        lines.append(f"- ingested by `wp-data ingest`; report in `ingest_report.json`"
+        lines.append("- ingested by `wp-data ingest`; report in `ingest_report.json`"
                      + (f"; sources: {sources}" if sources else ""))
     lines += ["", "## Features", "", *feats, "", "## Use", "", "```",
               f"wp-data hub pull {repo_id} --out data/", "```",
