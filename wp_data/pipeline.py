@@ -101,6 +101,8 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
         key = hashlib.sha256("|".join([previous_key, command,
                                        _files_stamp([_expand(p, env) for p in stage.inputs])]).encode()).hexdigest()
         record_path = state / f"{stage.name}.json"
+        # this run so far, so a stage like `summarize` reports the stages before it
+        (state / "last_run.json").write_text(json.dumps(records, indent=2))
         outputs = [Path(_expand(p, env)) for p in stage.outputs]
         old = json.loads(record_path.read_text()) if record_path.exists() else {}
         selected = only is None or stage.name in only
