@@ -1,7 +1,6 @@
 """Shared pieces of the reliability suite: paths, tree hashing."""
 from __future__ import annotations
 
-import hashlib
 import sys
 from pathlib import Path
 
@@ -9,13 +8,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))          # the real-writer factories live there
 RESULTS = REPO / "benchmarks" / "results"
 
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+from wp_data.cache.prior_cache import sha256_file as sha256  # noqa: E402  (one file-hash helper)
 
 
 def tree_hashes(root: Path) -> dict[str, str]:

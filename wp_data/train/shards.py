@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict
 from tqdm import tqdm
 
+from wp_data.cache.prior_cache import sha256_file
 from wp_data.errors import UserError
 from wp_data.model import SourceError
 from wp_data.train.recipe import NormSpec
@@ -259,17 +260,9 @@ def _manifest_sha(cache: Path) -> str:
 
 # ---------------------------------------------------------------- building
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _save(path: Path, arr: np.ndarray) -> ArrayFile:
     np.save(path, np.ascontiguousarray(arr))
-    return ArrayFile(shape=list(arr.shape), dtype=arr.dtype.str, sha256=_sha256(path))
+    return ArrayFile(shape=list(arr.shape), dtype=arr.dtype.str, sha256=sha256_file(path))
 
 
 class _ShardWriter:
@@ -413,9 +406,9 @@ def verify_shards(path: Path) -> list[str]:
     for shard in m.shards:
         for k, f in shard.files.items():
             p = Path(path) / shard.name / f"{k}.npy"
-            if not p.exists() or _sha256(p) != f.sha256:
+            if not p.exists() or sha256_file(p) != f.sha256:
                 bad.append(str(p))
-    if _sha256(Path(path) / "instructions.npy") != m.instructions.sha256:
+    if sha256_file(Path(path) / "instructions.npy") != m.instructions.sha256:
         bad.append(str(Path(path) / "instructions.npy"))
     return bad
 
