@@ -77,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         print(f"wp-data {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
+    except OSError as e:   # disk full, read-only, permissions: one line, not a traceback
+        print(f"wp-data {args.command}: error: {e.strerror or e}: {e.filename or ''}".rstrip(": "), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wp_data import outputs
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
 
@@ -152,50 +153,53 @@ def _check_video_lengths(root: Path) -> None:
             raise RuntimeError(f"{key_dir}: the encoder wrote {packets} frames for {frames} episode frames")
 
 
-def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str, str] | None = None) -> Path:
-    """Merge staged one-episode datasets (in this order) into `out`, atomically replacing it."""
+def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str, str] | None = None,
+              command: str = "ingest") -> Path:
+    """Merge staged datasets (in this order) into a temp folder and publish it at `out`.
+
+    The caller has claimed `out` (`outputs.claim_output`); the temp folder is removed on error.
+    """
     from lerobot.datasets.aggregate import aggregate_datasets
 
     if not staged:
         raise UserError(f"{out}: no episodes to write (all quarantined or filtered out)")
-    tmp = out.with_name(f".{out.name}.wp_tmp")
+    tmp = out.with_name(f".{out.name[:100]}.wp_tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    if len(staged) == 1:  # already a complete dataset
-        os.replace(staged[0], tmp)
-    else:
-        with _quiet_lerobot():
-            aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
-    for name, text in (extra_files or {}).items():
-        (tmp / name).write_text(text)
-    old = out.with_name(f".{out.name}.wp_old")
-    if out.exists():
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
-    return out
+    try:
+        if len(staged) == 1:  # already a complete dataset
+            os.replace(staged[0], tmp)
+        else:
+            with _quiet_lerobot():
+                aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
+        for name, text in (extra_files or {}).items():
+            outputs.write_text(tmp / name, text)
+        return outputs.publish_dir(tmp, out, command)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def staging_dir(out: Path) -> Path:
     """Where staged episodes live: beside the output, so the final rename never crosses it."""
-    return out.with_name(f".{out.name}.wp_staging")
+    return out.with_name(f".{out.name[:100]}.wp_staging")
 
 
 def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, repo_id: str = "local/dataset",
-                  use_videos: bool = True, robot_type: str | None = None) -> Path:
+                  use_videos: bool = True, robot_type: str | None = None, overwrite: bool = False) -> Path:
     """Write episodes (in order) as a LeRobot v3.0 dataset at `out`; returns `out`.
 
     The simple library entry point (no filters, no resume); `wp-data ingest` adds those.
+    `out` follows the output rule of `wp_data.outputs`.
     """
-    out = Path(out)
-    staging = staging_dir(out)
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    try:
-        writer = SegmentWriter(staging / "segment_000000", use_videos, robot_type)
-        for ep in episodes:
-            writer.add(ep)
-        aggregate([writer.dest] if writer.close() else [], out, repo_id)
-    finally:
+    with outputs.claim_output(out, "ingest", overwrite=overwrite) as out:
+        staging = staging_dir(out)
         shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        try:
+            writer = SegmentWriter(staging / "segment_000000", use_videos, robot_type)
+            for ep in episodes:
+                writer.add(ep)
+            aggregate([writer.dest] if writer.close() else [], out, repo_id)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     return out

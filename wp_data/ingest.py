@@ -15,20 +15,20 @@ import hashlib
 import json
 import math
 import multiprocessing
-import os
 import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from wp_data import dataset_writer
+from wp_data import dataset_writer, outputs
 from wp_data.errors import UserError
 from wp_data.filters import apply_filters, task_selected
 from wp_data.profile import Profile, load_profile
 from wp_data.sources import expand_sources, source_for
 
 REPORT_VERSION = 1
+COMMAND = "ingest"
 
 
 @dataclass(frozen=True)
@@ -46,12 +46,6 @@ def _fingerprint(sources: list[Path], profile: Profile, options: dict) -> str:
     h.update(profile.model_dump_json(by_alias=True).encode())
     h.update(json.dumps(options, sort_keys=True).encode())
     return h.hexdigest()
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)
 
 
 def read_job(job: Job, profile: Profile):
@@ -87,7 +81,7 @@ def run_segment(name: str, jobs: list[Job], profile: Profile, staging: Path, use
                 record.update(status="quarantined", reason=str(e))
         records.append(record)
     written = writer.close()
-    _write_json(staging / f"{name}.json", {"records": records, "features": writer.features if written else None})
+    outputs.write_json(staging / f"{name}.json", {"records": records, "features": writer.features if written else None})
     return records
 
 
@@ -118,15 +112,36 @@ def _check_segments(segments: list[tuple[str, dict]], records: list[dict]) -> No
 
 def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
            repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
-           use_videos: bool | None = None, progress: bool = True, segment_size: int | None = None) -> dict:
-    """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report."""
-    from tqdm import tqdm
+           use_videos: bool | None = None, progress: bool = True, segment_size: int | None = None,
+           overwrite: bool = False) -> dict:
+    """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report.
 
+    `out` follows the output rule (`wp_data.outputs`): absent, empty, or an earlier ingest's
+    output (replaced on success), and never an input or a folder holding one.
+    """
     profile = load_profile(profile_path)
     use_videos = profile.video if use_videos is None else use_videos
-    out = Path(out).resolve()
     paths = expand_sources(sources)
-    staging = dataset_writer.staging_dir(out)
+    # AV1 video is a small fraction of raw frames; a tenth of the sources is a generous floor
+    need = sum(_size(p) for p in paths) // 10
+    with outputs.claim_output(out, COMMAND, inputs=paths, overwrite=overwrite, need_bytes=need) as out:
+        staging = dataset_writer.staging_dir(out)
+        try:
+            return _ingest(paths, out, staging, profile, profile_path, repo_id, workers, strict, use_videos,
+                           progress, segment_size)
+        except OSError as e:   # disk full, read-only: the staging is useless, the output untouched
+            shutil.rmtree(staging, ignore_errors=True)
+            raise UserError(f"{out}: {e.strerror or e}: {e.filename or ''}".rstrip(": ")) from None
+
+
+def _size(path: Path) -> int:
+    return path.stat().st_size if path.is_file() else sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profile_path, repo_id: str, workers: int,
+            strict: bool, use_videos: bool, progress: bool, segment_size: int | None) -> dict:
+    from tqdm import tqdm
+
     jobs, broken = _list_jobs(paths, profile)
     selected = profile.filters.select.episodes
     skipped = [{"source": j.source, "source_episode": j.episode, "status": "filtered",
@@ -194,7 +209,8 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
         raise UserError(f"{out}: segments disagree on features; see the quarantine list: "
                         + "; ".join(q["reason"] for q in quarantined))
     dataset_writer.aggregate([staging / n for n in keep], out, repo_id,
-                             extra_files={"ingest_report.json": json.dumps(report, indent=2, default=str)})
+                             extra_files={"ingest_report.json": json.dumps(report, indent=2, default=str)},
+                             command=COMMAND)
     shutil.rmtree(staging, ignore_errors=True)
     return report
 
@@ -202,7 +218,7 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
 def _cmd_ingest(args) -> int:
     report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
                     strict=args.strict, use_videos=False if args.images else None,
-                    segment_size=args.segment_size)
+                    segment_size=args.segment_size, overwrite=args.overwrite)
     t = report["totals"]
     print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
@@ -217,6 +233,8 @@ def register(cli) -> None:
     p.add_argument("--profile", help="profile YAML (optional for LeRobot sources: pass-through)")
     p.add_argument("--out", required=True, help="output dataset folder")
     p.add_argument("--repo-id", default="local/dataset")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that is not an earlier ingest's output (never an input)")
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
     p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
     p.add_argument("--images", action="store_true", help="store image features as images, not video")

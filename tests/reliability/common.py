@@ -8,7 +8,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))          # the real-writer factories live there
 RESULTS = REPO / "benchmarks" / "results"
 
-from wp_data.cache.prior_cache import sha256_file as sha256  # noqa: E402  (one file-hash helper)
+from wp_data.outputs import sha256_file as sha256  # noqa: E402  (one file-hash helper)
 
 
 def tree_hashes(root: Path) -> dict[str, str]:

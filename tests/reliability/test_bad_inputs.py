@@ -229,7 +229,7 @@ def bad_cache_shard(tmp: Path, base: dict) -> Case:
 
 def cache_wrong_shape(tmp: Path, base: dict) -> Case:
     """A shard rewritten with latents of another shape; its sha256 updated, so only the shape tells."""
-    from wp_data.cache.prior_cache import sha256_file
+    from wp_data.outputs import sha256_file
     cache = copy_of(tmp, base, "cache")
     shard = cache / "shards" / "shard-00000.npy"
     rows = np.load(shard, allow_pickle=False)

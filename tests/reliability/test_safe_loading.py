@@ -4,7 +4,6 @@ functions that check repo ids and split names before they become paths."""
 from __future__ import annotations
 
 import ast
-from pathlib import Path
 
 import pytest
 

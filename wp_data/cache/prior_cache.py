@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -30,6 +29,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from wp_data.errors import UserError
+from wp_data.outputs import save_npy, sha256_file, write_json
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -109,27 +109,6 @@ def manifest_schema() -> dict:
 
 
 # ----------------------------------------------------------------------------- files
-
-def sha256_file(path: Path, block: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def replace_atomically(tmp: Path, dest: Path) -> None:
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, dest)
-
-
-def save_npy_atomically(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, array, allow_pickle=False)
-    replace_atomically(tmp, path)
-
 
 def row_dtype(latent_shape: Iterable[int], trajectory_shape: Iterable[int]) -> np.dtype:
     return np.dtype([("latents", "<f2", tuple(latent_shape)), ("trajectory", "<f2", tuple(trajectory_shape)),
@@ -402,7 +381,7 @@ class CacheWriter:
 
     def _flush(self) -> None:
         if self._fill:
-            save_npy_atomically(self.path / shard_name(self.rows_written // self.shard_rows), self._buf[:self._fill])
+            save_npy(self.path / shard_name(self.rows_written // self.shard_rows), self._buf[:self._fill])
             self.rows_written += self._fill
             self._fill = 0
 
@@ -412,7 +391,7 @@ class CacheWriter:
         total = int(index[:, 2].sum()) if len(index) else 0
         if total != self.rows_written:
             raise CacheError(f"{self.path}: wrote {self.rows_written} rows but the index covers {total}")
-        save_npy_atomically(self.path / INDEX, index)
+        save_npy(self.path / INDEX, index)
         return write_manifest(self.path, wam, dataset, self.shard_rows,
                               {"latents": self.latent_shape, "trajectory": self.trajectory_shape}, total)
 
@@ -443,7 +422,5 @@ def write_manifest(path: Path, wam: WamIdentity, dataset: DatasetIdentity, shard
     manifest = CacheManifest(wam=wam, dataset=dataset, rows=rows, shard_rows=shard_rows, shapes=shapes,
                              index=IndexEntry(episodes=len(index), sha256=sha256_file(path / INDEX)), shards=shards)
     doc = manifest.model_dump(mode="json")
-    tmp = path / f".{MANIFEST}.tmp"
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    replace_atomically(tmp, path / MANIFEST)
+    write_json(path / MANIFEST, doc)
     return doc

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.outputs import write_text
 from wp_data.sim.perturb import Perturbation
 
 RESULTS_VERSION = 1
@@ -206,9 +207,9 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
     summary = summarize(records)
     steps = sum(r["steps"] for r in records)
     videos = [_write_video(out / "videos", r) for r in records if r.get("frames") is not None]
-    _atomic_text(out / "trials.jsonl", "".join(
+    write_text(out / "trials.jsonl", "".join(
         json.dumps({k: v for k, v in r.items() if k != "frames"}) + "\n" for r in records))
-    _atomic_text(out / "results.md", results_table(summary))
+    write_text(out / "results.md", results_table(summary))
     plot_results(summary, out / "results.png")
     busy = sum(r["seconds"] for r in records)
     result = {"version": RESULTS_VERSION, "policy": cfg.policy, "config": asdict(cfg), "workers": workers,
@@ -217,14 +218,8 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
               "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
               "env_steps_per_s_per_worker": round(steps / busy, 2) if busy else None,
               **summary, "videos": [str(v.relative_to(out)) for v in videos]}
-    _atomic_text(out / "results.json", json.dumps(result, indent=2))
+    write_text(out / "results.json", json.dumps(result, indent=2))
     return result
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def results_table(summary: dict) -> str:

@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict
 from tqdm import tqdm
 
-from wp_data.cache.prior_cache import sha256_file
+from wp_data.outputs import sha256_file
 from wp_data.errors import UserError
 from wp_data.model import SourceError
 from wp_data.train.recipe import NormSpec
@@ -244,7 +244,8 @@ def action_chunks(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.nda
 
 def _open_cache(cache: Path, dataset: Path):
     """Open the prior cache, refusing one whose provenance does not match this dataset."""
-    from wp_data.cache.prior_cache import PriorCache, sha256_file
+    from wp_data.cache.prior_cache import PriorCache
+    from wp_data.outputs import sha256_file
     pc = PriorCache.open(cache)
     pc.check_dataset(dataset)
     for f in [pc.manifest["index"], *pc.manifest["shards"]]:   # its rows are copied: no silent corruption

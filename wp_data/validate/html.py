@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.validate.report import write_atomic
+from wp_data.outputs import write_text
 
 MAX_ROWS = 50        # findings listed per check (report.json has them all)
 
@@ -172,4 +172,4 @@ def render(result) -> str:
 
 
 def write_html(result, path: str | Path) -> None:
-    write_atomic(path, render(result))
+    write_text(path, render(result))

@@ -11,14 +11,13 @@ error scores 50; each check with dataset- or recording-wide findings (no episode
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections import Counter
 from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from wp_data.outputs import write_text
 from wp_data.validate.findings import CHECKS, SEVERITY_RANK, Finding, Severity
 
 FORMAT = "wp_data.validate.report/1"
@@ -112,24 +111,8 @@ def reaches(report: Report, fail_on: str) -> bool:
     return any(SEVERITY_RANK[f.severity] >= SEVERITY_RANK[fail_on] for f in report.findings)
 
 
-def write_atomic(path: str | Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)          # mkstemp makes 0600; a report is for sharing
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json(report: Report, path: str | Path) -> None:
-    write_atomic(path, report.model_dump_json(indent=2) + "\n")
+    write_text(path, report.model_dump_json(indent=2) + "\n")
 
 
 def schema_text() -> str:
@@ -137,7 +120,7 @@ def schema_text() -> str:
 
 
 def write_schema(path: Path = SCHEMA_PATH) -> Path:
-    write_atomic(path, schema_text())
+    write_text(path, schema_text())
     return path
 
 

@@ -146,7 +146,7 @@ class TinyWam:
     @classmethod
     def load(cls, wam_dir: str | Path) -> "TinyWam":
         from safetensors.torch import load_file
-        from wp_data.cache.prior_cache import sha256_file
+        from wp_data.outputs import sha256_file
 
         d = Path(wam_dir)
         if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():
@@ -162,7 +162,7 @@ class TinyWam:
 
     def save(self, wam_dir: str | Path, extra: dict | None = None) -> None:
         from safetensors.torch import save_file
-        from wp_data.cache.prior_cache import sha256_file
+        from wp_data.outputs import sha256_file
 
         d = Path(wam_dir)
         d.mkdir(parents=True, exist_ok=True)
