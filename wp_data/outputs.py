@@ -126,10 +126,10 @@ def mark_output(folder: str | Path, command: str, **extra) -> None:
 
 
 def check_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (), overwrite: bool = False,
-                 need_bytes: int = 0, resumable: bool = False) -> Path:
+                 need_bytes: int = 0) -> Path:
     """Refuse an output that would destroy what this command did not write; returns it resolved.
 
-    `resumable`: an existing folder of this command's in progress is fine (the stage resumes).
+    This command's own output passes: the stage itself decides to resume it or replace it.
     """
     out = Path(out).resolve()
     for inp in inputs:
@@ -143,7 +143,7 @@ def check_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (
                                 "choose another --out (or pass --overwrite to replace it)")
         elif os.path.ismount(out):
             raise UserError(f"{out}: is a mount point and cannot be replaced; write into a folder inside it")
-        elif any(out.iterdir()) and not (own_output(out, command) or resumable or overwrite):
+        elif any(out.iterdir()) and not (own_output(out, command) or overwrite):
             raise UserError(f"{out}: exists and is not an output of `wp-data {command}`; choose another --out "
                             "(or pass --overwrite to replace it)")
     check_writable(out.parent, need_bytes)
@@ -227,10 +227,10 @@ def output_lock(out: str | Path, command: str) -> Iterator[Path]:
 
 @contextmanager
 def claim_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (), overwrite: bool = False,
-                 need_bytes: int = 0, resumable: bool = False) -> Iterator[Path]:
+                 need_bytes: int = 0) -> Iterator[Path]:
     """`check_output` under `output_lock`: the whole stage runs inside this block."""
     out = Path(out).resolve()
     inputs = list(inputs)
-    check_output(out, command, inputs, overwrite, need_bytes, resumable)   # fail fast, before waiting
+    check_output(out, command, inputs, overwrite, need_bytes)   # fail fast, before waiting
     with output_lock(out, command):
-        yield check_output(out, command, inputs, overwrite, need_bytes, resumable)
+        yield check_output(out, command, inputs, overwrite, need_bytes)

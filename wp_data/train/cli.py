@@ -24,6 +24,7 @@ def register(cli) -> None:
     p.add_argument("--recipe", type=Path, required=True, help="e.g. train/tiny_cpu.yaml")
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out that is not an earlier run")
     p.add_argument("--smoke", action="store_true", help="run the pre-flight checklist instead")
     p.add_argument("--smoke-steps", type=int, default=200)
     p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. train.steps=200 model.priors=none")
@@ -55,6 +56,7 @@ def _train(args: argparse.Namespace) -> int:
         return 0 if run_smoke(args.recipe, args.overrides, args.out, steps=args.smoke_steps) else 1
     from wp_data.train.loop import train
     from wp_data.train.recipe import load_recipe
-    result = train(load_recipe(args.recipe, args.overrides), args.out, resume=args.resume)
+    result = train(load_recipe(args.recipe, args.overrides), args.out, resume=args.resume,
+                   overwrite=args.overwrite)
     print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
     return 0

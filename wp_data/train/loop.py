@@ -30,10 +30,13 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from wp_data import outputs
 from wp_data.errors import UserError
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
 from wp_data.train.recipe import Recipe, dump_recipe
 from wp_data.train.shards import ShardDataset, build_shards, verify_shards
+
+RUN_COMMAND = "train"
 
 
 @dataclass
@@ -245,6 +248,7 @@ def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, 
     if out.exists() and latest_checkpoint(out) and not resume:
         raise UserError(f"run {out}: already has checkpoints; pass --resume or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
+    outputs.mark_output(out, RUN_COMMAND)
     dump_recipe(recipe, out / "recipe.yaml")
     (out / "policy_config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
     shutil.copyfile(ds.path / "manifest.json", out / "shards_manifest.json")
@@ -252,10 +256,19 @@ def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, 
 
 
 def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True,
-          stop_after: int | None = None) -> dict:
+          stop_after: int | None = None, overwrite: bool = False) -> dict:
     """Train the policy; returns the last logged metrics plus the held-out evaluation.
-    `stop_after` ends the process early at that step (checkpointed), as an interruption would."""
-    t, out = recipe.train, Path(out)
+    `stop_after` ends the process early at that step (checkpointed), as an interruption would.
+    The run folder follows the output rule (`wp_data.outputs`); rank 0 holds its lock."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        return _train(recipe, Path(out), resume, progress, stop_after)
+    inputs = [p for p in (recipe.data.dataset, recipe.data.cache, recipe.data.shards) if p]
+    with outputs.claim_output(out, RUN_COMMAND, inputs=inputs, overwrite=overwrite) as out:
+        return _train(recipe, out, resume, progress, stop_after)
+
+
+def _train(recipe: Recipe, out: Path, resume: bool, progress: bool, stop_after: int | None) -> dict:
+    t = recipe.train
     dist = Dist.from_env()
     if dist.device.type == "cpu" and t.threads:
         torch.set_num_threads(t.threads)
