@@ -9,6 +9,7 @@ def register(cli) -> None:
     p = cli.add("train", _train, "train the embedded tiny WAM on LeRobot datasets", group="wam")
     p.add_argument("datasets", nargs="+", metavar="DATASET")
     p.add_argument("--out", required=True, metavar="WAM_DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier `wam train`'s")
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=2e-3)
@@ -91,7 +92,7 @@ def _train(args) -> int:
     cfg = TinyWamConfig(image_size=args.image_size, horizon=args.horizon, width=args.width,
                         proprio_dim=None if args.no_proprio else 8)
     opts = TrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads)
-    figures = train(args.datasets, args.out, cfg, opts, parse_views(args.view))
+    figures = train(args.datasets, args.out, cfg, opts, parse_views(args.view), overwrite=args.overwrite)
     print(format_figures(figures))
     print(f"saved {args.out}/weights.safetensors, config.json, heldout.json, heldout.png")
     return 0

@@ -8,8 +8,8 @@ against the trivial baselines: copying the current latent, and the mean training
 """
 from __future__ import annotations
 
-import json
 import logging
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -20,10 +20,13 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from wp_data import outputs
 from wp_data.errors import UserError
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import WamBatch, normalise_actions
 from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet, preprocess
+
+COMMAND = "wam train"
 
 log = logging.getLogger(__name__)
 
@@ -137,9 +140,27 @@ def evaluate(wam: TinyWam, data: Episodes, chunks: np.ndarray, rows: np.ndarray,
 
 
 def train(datasets: list[str], out: str | Path, cfg: TinyWamConfig | None = None, opts: TrainOptions | None = None,
-          views: dict[str, str] | None = None) -> dict:
-    """Train a tiny WAM, save it to `out` with its held-out figures; returns the figures."""
-    cfg, opts = cfg or TinyWamConfig(), opts or TrainOptions()
+          views: dict[str, str] | None = None, overwrite: bool = False) -> dict:
+    """Train a tiny WAM, save it to `out` with its held-out figures; returns the figures.
+
+    `out` follows the output rule (`wp_data.outputs`) and appears whole, by rename, at the end."""
+    with outputs.claim_output(out, COMMAND, inputs=datasets, overwrite=overwrite) as out:
+        wam, figures = _fit(datasets, cfg or TinyWamConfig(), opts or TrainOptions(), views)
+        tmp = out.with_name(f".{out.name[:100]}.wp_tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            wam.save(tmp, {"training": {"datasets": figures["datasets"], "steps": figures["steps"],
+                                        "seed": figures["seed"], "views": views or {}}})
+            outputs.write_json(tmp / "heldout.json", figures)
+            plot_heldout(figures["heldout"], tmp / "heldout.png")
+            outputs.publish_dir(tmp, out, COMMAND)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    return figures
+
+
+def _fit(datasets: list[str], cfg: TinyWamConfig, opts: TrainOptions, views: dict[str, str] | None):
     torch.manual_seed(opts.seed)
     torch.set_num_threads(opts.threads)
     data = load_episodes(datasets, cfg, views, opts)
@@ -169,16 +190,11 @@ def train(datasets: list[str], out: str | Path, cfg: TinyWamConfig | None = None
             if step % 50 == 0:
                 bar.set_postfix({k: f"{v.item():.3f}" for k, v in parts.items()})
     wam.net.eval()
-    figures = {"train_seconds": round(time.time() - start, 1), "steps": opts.steps,
+    figures = {"train_seconds": round(time.time() - start, 1), "steps": opts.steps, "seed": opts.seed,
                "train_frames": int(len(train_rows)), "heldout_episodes": int(len(held)),
                "datasets": [str(Path(d).resolve()) for d in datasets],
                "heldout": evaluate(wam, data, chunks, held_rows, mean_chunk)}
-    out = Path(out)
-    wam.save(out, {"training": {"datasets": figures["datasets"], "steps": opts.steps, "seed": opts.seed,
-                                "views": views or {}}})
-    (out / "heldout.json").write_text(json.dumps(figures, indent=2) + "\n")
-    plot_heldout(figures["heldout"], out / "heldout.png")
-    return figures
+    return wam, figures
 
 
 def plot_heldout(h: dict, path: Path) -> None:
