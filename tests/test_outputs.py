@@ -55,7 +55,7 @@ def test_a_plain_file_at_out_is_refused(demo, tmp_path):
 def test_an_input_is_never_the_output(demo, where):
     out = demo if where == "same" else demo.parent
     before = sorted(p.name for p in demo.iterdir())
-    with pytest.raises(UserError, match="is or contains the input"):
+    with pytest.raises(UserError, match="is, contains or lies inside the input"):
         ingest([str(demo)], out, PROFILE, progress=False, overwrite=True)   # not even with --overwrite
     assert sorted(p.name for p in demo.iterdir()) == before
 
@@ -173,3 +173,12 @@ def test_a_read_only_filesystem_fails_before_the_work(demo, tmp_path, monkeypatc
     with pytest.raises(UserError, match="cannot write here .Read-only file system"):
         ingest([str(demo)], tmp_path / "ds", PROFILE, progress=False)
     assert not (tmp_path / "ds").exists()
+
+
+def test_an_output_inside_an_input_folder_is_refused(tmp_path):
+    dataset = tmp_path / "dataset"
+    (dataset / "meta").mkdir(parents=True)
+    (dataset / "meta" / "info.json").write_text("{}")
+    with pytest.raises(UserError, match="lies inside the input"):
+        outputs.check_output(dataset / "meta", "precompute", inputs=[dataset], overwrite=True)
+    assert (dataset / "meta" / "info.json").exists()

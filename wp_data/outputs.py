@@ -108,8 +108,9 @@ def require_finite(array: np.ndarray, what: str) -> None:
 # ----------------------------------------------------------------------------- the output rule
 
 def _overlaps(out: Path, inp: Path) -> bool:
-    """True when `out` is `inp`, or holds it (replacing `out` would delete the input)."""
-    return out == inp or out in inp.parents
+    """True when `out` is `inp`, holds it, or lies inside an input folder (a dataset, a bag
+    directory): replacing `out` would delete input."""
+    return out == inp or out in inp.parents or (inp.is_dir() and inp in out.parents)
 
 
 def own_output(out: Path, command: str) -> bool:
@@ -135,7 +136,7 @@ def check_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (
     for inp in inputs:
         inp = Path(inp).resolve()
         if _overlaps(out, inp):
-            raise UserError(f"{out}: is or contains the input {inp}; write the output somewhere else")
+            raise UserError(f"{out}: is, contains or lies inside the input {inp}; write the output somewhere else")
     if out.exists() or out.is_symlink():
         if out.is_symlink() or not out.is_dir():
             if not overwrite:
