@@ -59,10 +59,10 @@ def test_every_frame_equals_lerobots_for_every_episode(datasets, name):
     root = datasets[name]
     reader = DatasetReader(root)
     lr, theirs = _lerobot_frames(root, f"local/{name}")
-    froms = [reader.files(e).videos[CAMS[0]][1] for e in reader.episodes]
+    froms = [reader.meta(e).videos[CAMS[0]][1] for e in reader.episodes]
     assert reader.episodes == list(range(5)) and all(f > 0 for f in froms[1:])
     if name == "agg":    # files concatenated by aggregate_datasets: offsets of a later file
-        assert len({reader.files(e).videos[CAMS[0]][0] for e in reader.episodes}) == 1
+        assert len({reader.meta(e).videos[CAMS[0]][0] for e in reader.episodes}) == 1
     for e in reader.episodes:
         assert reader.length(e) == datasets["episodes"][e].length
         for key in CAMS:

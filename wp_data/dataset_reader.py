@@ -44,8 +44,8 @@ _NO_SEEK_GAP_S = 1.0
 
 
 @dataclass
-class EpisodeFiles:
-    """Where one episode lives: its data parquet and, per video key, (file, from_s, to_s)."""
+class EpisodeMeta:
+    """One episode: length, tasks, its data parquet and, per video key, (file, from_s, to_s)."""
     index: int
     length: int
     tasks: list[str]
@@ -94,7 +94,7 @@ class DatasetReader:
 
     # ------------------------------------------------------------------ metadata
 
-    def _episodes_v3(self) -> tuple[list[EpisodeFiles], dict[int, str]]:
+    def _episodes_v3(self) -> tuple[list[EpisodeMeta], dict[int, str]]:
         meta = self.root / "meta"
         paths = sorted((meta / "episodes").glob("chunk-*/file-*.parquet"))
         if not paths:
@@ -108,13 +108,13 @@ class DatasetReader:
                     for k in self.video_keys}
                 data = self.info["data_path"].format(chunk_index=row["data/chunk_index"],
                                                      file_index=row["data/file_index"])
-                files.append(EpisodeFiles(int(row["episode_index"]), int(row["length"]),
+                files.append(EpisodeMeta(int(row["episode_index"]), int(row["length"]),
                                           [str(t) for t in row.get("tasks") or []], self.root / data, videos))
         table = _parquet(meta / "tasks.parquet").to_pandas()
         tasks = {int(i): str(t) for t, i in zip(table.index, table["task_index"])}
         return files, tasks
 
-    def _episodes_v2(self) -> tuple[list[EpisodeFiles], dict[int, str]]:
+    def _episodes_v2(self) -> tuple[list[EpisodeMeta], dict[int, str]]:
         size = int(self.info.get("chunks_size", 1000))
         files = []
         for row in _jsonl(self.root / "meta" / "episodes.jsonl"):
@@ -122,7 +122,7 @@ class DatasetReader:
             where = dict(episode_chunk=i // size, episode_index=i)
             videos = {k: (self.root / self.info["video_path"].format(video_key=k, **where), 0.0, None)
                       for k in self.video_keys}
-            files.append(EpisodeFiles(i, int(row["length"]), [str(t) for t in row.get("tasks") or []],
+            files.append(EpisodeMeta(i, int(row["length"]), [str(t) for t in row.get("tasks") or []],
                                       self.root / self.info["data_path"].format(**where), videos))
         tasks = {int(r["task_index"]): str(r["task"]) for r in _jsonl(self.root / "meta" / "tasks.jsonl")}
         return files, tasks
@@ -132,7 +132,7 @@ class DatasetReader:
         """Episode indices, ascending."""
         return list(self._files)
 
-    def files(self, ep: int) -> EpisodeFiles:
+    def meta(self, ep: int) -> EpisodeMeta:
         try:
             return self._files[int(ep)]
         except KeyError:
@@ -140,7 +140,7 @@ class DatasetReader:
             raise SourceError(f"no episode {ep} (episodes: {shown})", file=str(self.root)) from None
 
     def length(self, ep: int) -> int:
-        return self.files(ep).length
+        return self.meta(ep).length
 
     def lengths(self) -> dict[int, int]:
         """episode_index -> length, ascending."""
@@ -148,7 +148,7 @@ class DatasetReader:
 
     def task(self, ep: int) -> str:
         """The episode's (first) task string: from the episode metadata, else its first row's task_index."""
-        f = self.files(ep)
+        f = self.meta(ep)
         if f.tasks:
             return f.tasks[0]
         table = self.table(ep, strict=False)
@@ -180,7 +180,7 @@ class DatasetReader:
         rows, timestamps non-negative and increasing); otherwise SourceError. Validation reads
         with strict=False, because it reports those problems as findings.
         """
-        f = self.files(ep)
+        f = self.meta(ep)
         if self._table is None or self._table[0] != f.data_file:
             table = _parquet(f.data_file, episode=str(ep))
             if "episode_index" not in table.column_names:
@@ -192,7 +192,7 @@ class DatasetReader:
             self._check_rows(f, table)
         return table
 
-    def _check_rows(self, f: EpisodeFiles, table: pa.Table) -> None:
+    def _check_rows(self, f: EpisodeMeta, table: pa.Table) -> None:
         where = dict(file=str(f.data_file), episode=str(f.index))
         missing = [k for k, s in self.features.items() if s.get("dtype") != "video" and k not in table.column_names]
         if missing:
@@ -230,7 +230,7 @@ class DatasetReader:
         PNG/JPEG bytes of the rows. strict: exactly stop - start frames, else SourceError;
         strict=False returns what the rule finds (validation counts them).
         """
-        f = self.files(ep)
+        f = self.meta(ep)
         stop = f.length if stop is None else min(stop, f.length)
         spec = self.features.get(key)
         if spec is None or spec.get("dtype") not in ("video", "image"):

@@ -28,6 +28,7 @@ from typing import Any, Iterable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from wp_data.dataset_reader import DatasetReader
 from wp_data.errors import UserError
 from wp_data.outputs import save_npy, sha256_file, write_json
 
@@ -121,28 +122,9 @@ def shard_name(i: int) -> str:
 
 # ----------------------------------------------------------------------------- dataset identity
 
-def _read_info(root: Path) -> dict:
-    try:
-        return json.loads((root / "meta" / "info.json").read_text())
-    except FileNotFoundError:
-        raise UserError(f"{root}: not a LeRobot dataset (no meta/info.json)") from None
-    except json.JSONDecodeError as e:
-        raise UserError(f"{root / 'meta' / 'info.json'}: invalid JSON: {e}") from None
-
-
 def episode_lengths(dataset_root: str | Path) -> dict[int, int]:
-    """episode_index -> length, from a LeRobot v3.0 dataset's meta/episodes parquet files."""
-    import pyarrow.parquet as pq
-
-    root = Path(dataset_root)
-    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-    if not files:
-        raise UserError(f"{root}: no meta/episodes/*/*.parquet (only LeRobot v3.0 datasets are supported)")
-    lengths: dict[int, int] = {}
-    for f in files:
-        t = pq.read_table(f, columns=["episode_index", "length"]).to_pydict()
-        lengths.update(zip(map(int, t["episode_index"]), map(int, t["length"])))
-    return dict(sorted(lengths.items()))
+    """episode_index -> length, from the dataset's episode metadata (`DatasetReader`)."""
+    return DatasetReader(dataset_root).lengths()
 
 
 def dataset_fingerprint(dataset_root: str | Path) -> str:
@@ -150,24 +132,25 @@ def dataset_fingerprint(dataset_root: str | Path) -> str:
     feature dtypes/shapes, totals), every episode's length, and every data parquet's sha256.
     Paths, repo ids and video encoder metadata do not enter it."""
     root = Path(dataset_root)
-    info = _read_info(root)
+    reader = DatasetReader(root)
+    info = reader.info
     essentials = {
         "codebase_version": info.get("codebase_version"), "fps": info.get("fps"),
         "total_episodes": info.get("total_episodes"), "total_frames": info.get("total_frames"),
         "features": {k: {"dtype": v.get("dtype"), "shape": list(v.get("shape") or [])}
                      for k, v in sorted(info.get("features", {}).items())},
     }
-    data = sorted((root / "data").glob("chunk-*/*.parquet"))
+    data = reader.data_files()
     if not data:
-        raise UserError(f"{root}: no data/*/*.parquet files")
-    doc = {"info": essentials, "episode_lengths": list(episode_lengths(root).items()),
+        raise UserError(f"{root}: no data parquet files")
+    doc = {"info": essentials, "episode_lengths": list(reader.lengths().items()),
            "data": [[str(p.relative_to(root)), sha256_file(p)] for p in data]}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
 def dataset_identity(dataset_root: str | Path) -> DatasetIdentity:
     root = Path(dataset_root)
-    info = _read_info(root)
+    info = DatasetReader(root).info
     repo = info.get("repo_id") or root.name
     return DatasetIdentity(root=str(root.resolve()), repo_id=repo, fingerprint=dataset_fingerprint(root),
                            total_frames=info.get("total_frames"), total_episodes=info.get("total_episodes"))
