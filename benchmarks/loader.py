@@ -64,7 +64,7 @@ def main() -> int:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from wp_data.train.loop import train
     from wp_data.train.recipe import load_recipe
-    from wp_data.train.shards import ShardDataset, build_shards
+    from wp_data.shards import ShardDataset, build_shards
 
     work = a.keep or Path(tempfile.mkdtemp(prefix="wp-loader-"))
     ds, cache, shards = work / "dataset", work / "cache", work / "shards"

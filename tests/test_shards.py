@@ -9,7 +9,7 @@ import torch
 
 from train_synthetic import cached_demo, write_demo_dataset
 from wp_data.cli import main
-from wp_data.train.shards import ShardDataset, load_manifest, verify_shards
+from wp_data.shards import ShardDataset, load_manifest, verify_shards
 
 
 @pytest.fixture(scope="module")
@@ -40,18 +40,24 @@ def test_build_holds_every_frame_with_chunks_and_priors(shards, demo):
     assert torch.equal(sample["actions"][1:], sample["actions"][:1].expand(7, -1))
 
 
-def test_images_match_lerobot_decode_and_actions_round_trip(shards, demo):
+def test_frames_equal_lerobots_and_actions_round_trip(shards, demo):
+    """Every row of the shards shows the frames LeRobotDataset gives (same size: no resize)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     ds_root, _ = demo
     lr = LeRobotDataset("local/synthetic", root=ds_root)
     sd = ShardDataset(shards)
     norm = sd.manifest.normalization
-    for i in (0, 45, 299):
-        ours, theirs = sd[i], lr[i]
-        ref = (theirs["observation.images.agentview"].permute(1, 2, 0) * 255).round().numpy()
-        assert np.abs(ours["images"][0].numpy().astype(float) - ref).mean() < 2.0
-        np.testing.assert_allclose(norm.unactions(ours["actions"][0].numpy()), theirs["action"].numpy(), atol=1e-5)
-        assert int(ours["task_index"]) == int(theirs["task_index"])
+    batch = sd.__getitems__(list(range(len(sd))))
+    for i in range(len(lr)):
+        theirs = lr[i]
+        assert (int(batch["episode_index"][i]), int(batch["frame_index"][i])) == \
+            (int(theirs["episode_index"]), int(theirs["frame_index"]))
+        for v, view in enumerate(sd.manifest.views):
+            ref = (theirs[f"observation.images.{view}"].permute(1, 2, 0) * 255).round().to(torch.uint8)
+            assert torch.equal(batch["images"][i, v], ref), (i, view)
+        np.testing.assert_allclose(norm.unactions(batch["actions"][i, 0].numpy()), theirs["action"].numpy(),
+                                   atol=1e-5)
+        assert int(batch["task_index"][i]) == int(theirs["task_index"])
     actions = np.concatenate([np.load(shards / s.name / "actions.npy") for s in sd.manifest.shards])
     assert actions[..., :2].min() >= -1 - 1e-5 and actions[..., :2].max() <= 1 + 1e-5
     assert set(np.unique(actions[..., 6])) <= {-1.0, 1.0}       # the gripper is not rescaled
@@ -101,13 +107,74 @@ def test_checksums_catch_a_corrupted_shard(shards, tmp_path):
     assert main(["shards", "verify", str(copy)]) == 1
 
 
-def test_image_feature_dataset_and_existing_output(tmp_path):
+def test_rebuild_replaces_its_own_output_and_refuses_anything_else(tmp_path, capsys):
     ds = write_demo_dataset(tmp_path / "ds", episodes=2, length=12, use_videos=False)
-    assert main(["shards", "build", str(ds), "--out", str(tmp_path / "s"), "--image-size", "16",
-                 "--horizon", "4"]) == 0
-    m = load_manifest(tmp_path / "s")
+    build = ["shards", "build", str(ds), "--horizon", "4"]
+    out = tmp_path / "s"
+    assert main([*build, "--out", str(out), "--image-size", "16"]) == 0
+    m = load_manifest(out)
     assert m.latent_shape is None and m.rows == 24 and m.image_size == 16
-    assert main(["shards", "build", str(ds), "--out", str(tmp_path / "s")]) == 2   # never overwrites
+    assert main([*build, "--out", str(out), "--image-size", "8"]) == 0        # its own earlier output
+    assert load_manifest(out).image_size == 8 and verify_shards(out) == []
+    thesis = tmp_path / "thesis"
+    thesis.mkdir()
+    (thesis / "thesis.tex").write_text("three years")
+    capsys.readouterr()
+    assert main([*build, "--out", str(thesis)]) == 2
+    assert "not an output of `wp-data shards build`" in capsys.readouterr().err
+    assert (thesis / "thesis.tex").read_text() == "three years"
+    assert main([*build, "--out", str(thesis), "--overwrite"]) == 0
+    assert load_manifest(thesis).rows == 24 and not (thesis / "thesis.tex").exists()
+    for inp in (ds, tmp_path):                       # never an input, not even with --overwrite
+        assert main([*build, "--out", str(inp), "--overwrite"]) == 2
+        assert "is or contains the input" in capsys.readouterr().err
+    assert (ds / "meta" / "info.json").exists() and (tmp_path / "s" / "manifest.json").exists()
+
+
+def _cache_with_nan(cache, dst, episode, frame):
+    """A copy of `cache` with one NaN latent at (episode, frame), its checksums made to agree."""
+    import json
+    from wp_data.outputs import sha256_file
+    shutil.copytree(cache, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    index = np.load(dst / "index.npy")
+    row = int(index[index[:, 0] == episode][0, 1]) + frame
+    entry = m["shards"][row // m["shard_rows"]]
+    rows = np.load(dst / entry["file"])
+    rows["latents"][row - entry["row_start"]].flat[3] = np.nan
+    np.save(dst / entry["file"], rows, allow_pickle=False)
+    entry["sha256"] = sha256_file(dst / entry["file"])
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+def test_a_nan_prior_stops_the_build_naming_episode_and_frame(demo, tmp_path, capsys):
+    ds, cache = demo
+    bad = _cache_with_nan(cache, tmp_path / "cache", episode=7, frame=12)
+    capsys.readouterr()
+    rc = main(["shards", "build", str(ds), "--cache", str(bad), "--out", str(tmp_path / "s"),
+               "--image-size", "16", "--horizon", "4"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert "episode 7: latents, frame 12" in err and "non-finite" in err
+    assert not (tmp_path / "s").exists() and not list(tmp_path.glob(".s.*"))
+
+
+def test_a_nan_action_stops_the_build_naming_episode_and_frame(tmp_path, capsys):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    ds = write_demo_dataset(tmp_path / "ds", episodes=3, length=10, use_videos=False)
+    f = sorted((ds / "data").rglob("*.parquet"))[0]
+    t = pq.read_table(f)
+    actions = t.column("action").to_pylist()
+    actions[14][2] = float("inf")                      # episode 1, frame 4
+    pq.write_table(t.set_column(t.schema.get_field_index("action"), "action",
+                                pa.array(actions, t.schema.field("action").type)), f)
+    capsys.readouterr()
+    assert main(["shards", "build", str(ds), "--out", str(tmp_path / "s"), "--horizon", "4"]) == 2
+    err = capsys.readouterr().err
+    assert "episode 1: action, frame 4" in err and "non-finite" in err
+    assert not (tmp_path / "s").exists()
 
 
 def test_schemas_are_current():

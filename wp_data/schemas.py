@@ -14,7 +14,7 @@ SCHEMAS = {
     "profile.schema.json": "wp_data.profile:Profile",
     "pipeline.schema.json": "wp_data.pipeline:PipelineFile",
     "recipe.schema.json": "wp_data.train.recipe:Recipe",
-    "shards_manifest.schema.json": "wp_data.train.shards:ShardManifest",
+    "shards_manifest.schema.json": "wp_data.shards:ShardManifest",
 }
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"

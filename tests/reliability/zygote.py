@@ -18,7 +18,7 @@ import wp_data.cache.precompute  # noqa: F401
 import wp_data.cli
 import wp_data.ingest  # noqa: F401
 import wp_data.train.loop  # noqa: F401
-import wp_data.train.shards  # noqa: F401
+import wp_data.shards  # noqa: F401
 
 
 def child(req: dict) -> None:

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from wp_data.errors import UserError
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
 from wp_data.train.recipe import Recipe, dump_recipe
-from wp_data.train.shards import ShardDataset, build_shards, verify_shards
+from wp_data.shards import ShardDataset, build_shards, verify_shards
 
 
 @dataclass

@@ -124,7 +124,7 @@ def dump_recipe(recipe: Recipe, path: Path) -> None:
 
 
 SCHEMAS = {"recipe.schema.json": "wp_data.train.recipe:Recipe",
-           "shards_manifest.schema.json": "wp_data.train.shards:ShardManifest"}
+           "shards_manifest.schema.json": "wp_data.shards:ShardManifest"}
 
 
 def write_schemas(out_dir: Path | None = None) -> list[Path]:

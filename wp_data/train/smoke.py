@@ -69,9 +69,10 @@ def _backbone(state: dict) -> str:
 
 
 def _dataset(state: dict) -> str:
-    from wp_data.train.shards import _read_meta
-    info, stats, tasks, episodes = _read_meta(state["recipe"].data.dataset)
-    return f"{len(episodes)} episodes, {info['total_frames']} frames, {len(tasks)} tasks, stats for {len(stats)} keys"
+    from wp_data.dataset_reader import DatasetReader
+    r = DatasetReader(state["recipe"].data.dataset)
+    return (f"{len(r.episodes)} episodes, {r.total_frames} frames, {len(r.tasks)} tasks, "
+            f"stats for {len(r.stats or {})} keys")
 
 
 def _cache(state: dict) -> str:
@@ -88,7 +89,7 @@ def _cache(state: dict) -> str:
 
 def _shards(state: dict) -> str:
     from wp_data.train.loop import Dist, open_shards
-    from wp_data.train.shards import verify_shards
+    from wp_data.shards import verify_shards
     ds = open_shards(state["recipe"], Dist())
     bad = verify_shards(ds.path)
     if bad:

@@ -1,0 +1,199 @@
+"""`wp-data shards build`: decode a dataset once into training shards.
+
+Reads the LeRobot dataset through `wp_data.dataset_reader` (episode by episode, frames
+decoded front to back), resizes images to the training resolution, cuts the K x A action
+chunk of every frame (padded past the episode end by repeating the last action, with a pad
+mask), normalises actions and state with the dataset's meta/stats.json, and joins the WAM
+prior cache rows (latent + anticipated trajectory) by (episode_index, frame_index). Rows go
+into fixed-size shards (`shard-00000/<array>.npy`), each file with its sha256;
+`manifest.json` is written last and the folder is published by one rename under the output
+rule of `wp_data.outputs`. A non-finite value from the dataset or the cache stops the build,
+naming the episode and frame.
+"""
+from __future__ import annotations
+
+import hashlib
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
+from wp_data.dataset_reader import DatasetReader
+from wp_data.errors import UserError
+from wp_data.outputs import claim_output, publish_dir, require_finite, sha256_file, write_text
+from wp_data.shards.instructions import embed_instruction
+from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
+from wp_data.shards.normalization import Normalization
+from wp_data.train.recipe import NormSpec
+
+IMAGE_PREFIX = "observation.images."
+STATE = "observation.state"
+
+
+def resize_image(img: np.ndarray, size: int) -> np.ndarray:
+    """HxWx3 uint8 -> size x size x 3 (PIL bilinear); the runtime uses the same function."""
+    if img.shape[0] == size and img.shape[1] == size:
+        return np.ascontiguousarray(img)
+    from PIL import Image
+    return np.asarray(Image.fromarray(img).resize((size, size), Image.BILINEAR))
+
+
+def action_chunks(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """[T, A] -> chunks [T, K, A] and pad mask [T, K]; past the end, the last action repeats."""
+    T = len(actions)
+    idx = np.arange(T)[:, None] + np.arange(horizon)[None, :]
+    return actions[np.minimum(idx, T - 1)], idx >= T
+
+
+def _open_cache(cache: Path, dataset: Path) -> PriorCache:
+    """Open the prior cache, refusing one whose provenance does not match this dataset."""
+    pc = PriorCache.open(cache)
+    pc.check_dataset(dataset)
+    for f in [pc.manifest["index"], *pc.manifest["shards"]]:   # its rows are copied: no silent corruption
+        if sha256_file(Path(cache) / f["file"]) != f["sha256"]:
+            raise UserError(f"cache {cache}: {f['file']}: sha256 differs from manifest.json (corrupted; "
+                            f"see wp-data cache verify)")
+    return pc
+
+
+def _finite(arr: np.ndarray, what: str, frames: np.ndarray) -> None:
+    """Non-finite values stop the build, naming the frame (require_finite names the element)."""
+    bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+    if bad.any():
+        require_finite(arr, f"{what}, frame {int(frames[np.argmax(bad)])}")
+
+
+class _ShardWriter:
+    """Buffers per-episode row blocks and writes full shards of `rows_per_shard` rows."""
+
+    def __init__(self, folder: Path, rows_per_shard: int):
+        self.folder, self.rows_per_shard = folder, rows_per_shard
+        self.buffer: dict[str, list[np.ndarray]] = {}
+        self.buffered = 0
+        self.shards: list[Shard] = []
+
+    def add(self, block: dict[str, np.ndarray]) -> None:
+        for k, v in block.items():
+            self.buffer.setdefault(k, []).append(v)
+        self.buffered += len(next(iter(block.values())))
+        while self.buffered >= self.rows_per_shard:
+            self._flush(self.rows_per_shard)
+
+    def close(self) -> list[Shard]:
+        if self.buffered:
+            self._flush(self.buffered)
+        return self.shards
+
+    def _flush(self, n: int) -> None:
+        name = f"shard-{len(self.shards):05d}"
+        (self.folder / name).mkdir()
+        files = {}
+        for k, parts in self.buffer.items():
+            arr = np.concatenate(parts)
+            files[k] = save_array(self.folder / name / f"{k}.npy", arr[:n])
+            self.buffer[k] = [arr[n:]]
+        self.buffered -= n
+        self.shards.append(Shard(name=name, rows=n, files=files))
+
+
+def _episode_block(reader: DatasetReader, ep: int, views: list[str], size: int, horizon: int,
+                   normalization: Normalization, pc: PriorCache | None) -> dict[str, np.ndarray]:
+    table = reader.table(ep)                  # rows match the metadata, or SourceError
+    frames = table.column("frame_index").to_numpy().astype(np.int64)
+    where = f"dataset {reader.root}: episode {ep}"
+    state, action = reader.vectors(ep, STATE), reader.vectors(ep, "action")
+    _finite(state, f"{where}: {STATE}", frames)
+    _finite(action, f"{where}: action", frames)
+    images = [np.stack([resize_image(img, size) for img in reader.frames(ep, IMAGE_PREFIX + v)]) for v in views]
+    chunks, pad = action_chunks(normalization.actions(action), horizon)
+    block = {
+        "images": np.stack(images, axis=1),
+        "state": normalization.state(state),
+        "actions": chunks.astype(np.float32), "action_pad": pad,
+        "task_index": table.column("task_index").to_numpy().astype(np.int64),
+        "episode_index": np.full(len(frames), ep, np.int64),
+        "frame_index": frames,
+    }
+    if pc is not None:                 # rows by (episode, frame); a missing one is a CacheError
+        idx = [pc.row(ep, int(f)) for f in frames]
+        block["latents"] = np.asarray(pc.latents[idx], np.float16)
+        block["trajectory"] = np.asarray(pc.trajectory[idx], np.float16)
+        _finite(block["latents"], f"cache {pc.path}: episode {ep}: latents", frames)
+        _finite(block["trajectory"], f"cache {pc.path}: episode {ep}: trajectory", frames)
+    return block
+
+
+def _row_bytes(reader: DatasetReader, views: list[str], size: int, horizon: int, pc: PriorCache | None) -> int:
+    dims = [int(np.prod(reader.features[k]["shape"])) for k in (STATE, "action")]
+    row = len(views) * size * size * 3 + 4 * dims[0] + horizon * (4 * dims[1] + 1) + 3 * 8
+    if pc is not None:
+        row += 2 * (int(np.prod(pc.latents.shape[1:])) + int(np.prod(pc.trajectory.shape[1:])))
+    return row
+
+
+def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size: int = 64,
+                 horizon: int = 10, views: list[str] | None = None, norm: NormSpec | None = None,
+                 rows_per_shard: int = 1024, overwrite: bool = False) -> ShardManifest:
+    """Decode `dataset` once into training shards at `out`, published atomically.
+
+    Refuses a cache whose provenance does not match the dataset, an `out` that is or holds
+    an input, and any existing `out` other than an earlier `shards build` output (unless
+    `overwrite`); non-finite values in the dataset or the cache stop it (UserError).
+    """
+    dataset = Path(dataset)
+    reader = DatasetReader(dataset)
+    cams = [k for k in reader.video_keys + reader.image_keys if k.startswith(IMAGE_PREFIX)]
+    views = views or [k[len(IMAGE_PREFIX):] for k in cams]
+    for v in views:
+        if IMAGE_PREFIX + v not in cams:
+            raise UserError(f"dataset {dataset}: no camera {IMAGE_PREFIX + v} (has {', '.join(cams)})")
+    stats = reader.stats
+    if stats is None:
+        raise UserError(f"dataset {dataset}: no meta/stats.json (needed to normalise actions and state)")
+    try:
+        normalization = Normalization.from_stats(stats, norm or NormSpec())
+    except KeyError as e:
+        raise UserError(f"dataset {dataset}: meta/stats.json has no stats for {e}") from None
+    for name in ("action_offset", "action_scale", "state_offset", "state_scale"):
+        require_finite(np.asarray(getattr(normalization, name)), f"dataset {dataset}: meta/stats.json ({name})")
+    fingerprint = dataset_fingerprint(dataset)
+    pc = _open_cache(cache, dataset) if cache else None
+    inputs = [dataset, *([cache] if cache else [])]
+    need = reader.total_frames * _row_bytes(reader, views, image_size, horizon, pc)
+    with claim_output(out, COMMAND, inputs=inputs, overwrite=overwrite, need_bytes=need) as out:
+        for stale in out.parent.glob(f".{out.name}.tmp-*"):      # left by a killed build
+            shutil.rmtree(stale, ignore_errors=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+        try:
+            writer = _ShardWriter(tmp, rows_per_shard)
+            ep_rows, row = [], 0
+            for ep in tqdm(reader.episodes, desc="shards", unit="ep"):
+                writer.add(_episode_block(reader, ep, views, image_size, horizon, normalization, pc))
+                ep_rows.append(EpisodeRows(episode_index=ep, start_row=row, length=reader.length(ep)))
+                row += reader.length(ep)
+            shards = writer.close()
+            tasks = [reader.tasks.get(i, "") for i in range(max(reader.tasks, default=-1) + 1)]
+            instr = save_array(tmp / "instructions.npy", np.stack([embed_instruction(t) for t in tasks]))
+            manifest = ShardManifest(
+                dataset=str(dataset.resolve()), dataset_fingerprint=fingerprint,
+                cache=str(Path(cache).resolve()) if cache else None,
+                cache_manifest_sha256=hashlib.sha256((Path(cache) / "manifest.json").read_bytes()).hexdigest()
+                if cache else None,
+                wam=dict(pc.manifest["wam"]) if pc else None, image_size=image_size, horizon=horizon, views=views,
+                state_dim=int(np.prod(reader.features[STATE]["shape"])),
+                action_dim=int(np.prod(reader.features["action"]["shape"])),
+                latent_shape=list(pc.latents.shape[1:]) if pc else None,
+                trajectory_shape=list(pc.trajectory.shape[1:]) if pc else None,
+                rows=row, rows_per_shard=rows_per_shard, tasks=tasks, episodes=ep_rows,
+                normalization=normalization, instructions=instr, shards=shards)
+            write_text(tmp / "manifest.json", manifest.model_dump_json(indent=1))   # last
+            publish_dir(tmp, out, COMMAND)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        finally:
+            reader.close()
+    return manifest

@@ -1,0 +1,46 @@
+"""Action and state normalisation of the training shards, from the dataset's meta/stats.json."""
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from wp_data.train.recipe import NormSpec
+
+
+class Normalization(BaseModel):
+    """Per-dimension affine maps y = (x - offset) / scale, from the dataset's stats."""
+    model_config = ConfigDict(extra="forbid")
+    mode: str
+    action_offset: list[float]
+    action_scale: list[float]
+    state_offset: list[float]
+    state_scale: list[float]
+
+    @classmethod
+    def from_stats(cls, stats: dict, spec: NormSpec, state_key: str = "observation.state") -> Normalization:
+        def affine(key: str, skip: list[int]) -> tuple[list[float], list[float]]:
+            s = {k: np.asarray(v, np.float64).reshape(-1) for k, v in stats[key].items()}
+            if spec.mode == "minmax":     # [min, max] -> [-1, 1]
+                offset, scale = (s["max"] + s["min"]) / 2, (s["max"] - s["min"]) / 2
+            elif spec.mode == "meanstd":
+                offset, scale = s["mean"], s["std"]
+            else:
+                offset, scale = np.zeros_like(s["mean"]), np.ones_like(s["mean"])
+            scale = np.where(scale < 1e-6, 1.0, scale)    # constant dims (a locked gripper) stay finite
+            for i in skip:
+                if i < len(offset):
+                    offset[i], scale[i] = 0.0, 1.0
+            return offset.tolist(), scale.tolist()
+        a_off, a_scale = affine("action", spec.action_skip)
+        s_off, s_scale = affine(state_key, spec.state_skip)
+        return cls(mode=spec.mode, action_offset=a_off, action_scale=a_scale,
+                   state_offset=s_off, state_scale=s_scale)
+
+    def actions(self, x: np.ndarray) -> np.ndarray:
+        return ((x - np.float32(self.action_offset)) / np.float32(self.action_scale)).astype(np.float32)
+
+    def unactions(self, y: np.ndarray) -> np.ndarray:
+        return (y * np.float32(self.action_scale) + np.float32(self.action_offset)).astype(np.float32)
+
+    def state(self, x: np.ndarray) -> np.ndarray:
+        return ((x - np.float32(self.state_offset)) / np.float32(self.state_scale)).astype(np.float32)
