@@ -41,6 +41,8 @@ SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 # Decoding forward through a gap this short is cheaper than a seek (which re-decodes a GOP).
 _NO_SEEK_GAP_S = 1.0
+# Videos kept open: a few per camera is plenty; v2.x has one file per episode and camera.
+_OPEN_VIDEOS = 8
 
 
 @dataclass
@@ -56,7 +58,9 @@ class EpisodeMeta:
 class DatasetReader:
     """A LeRobot dataset opened read-only; metadata is read and cross-checked at open.
 
-    Errors are `SourceError`s (exit 2) naming the file, key and episode.
+    Errors are `SourceError`s (exit 2) naming the file, key and episode. A reader keeps
+    one data file and a few videos open: use one reader per thread, and `close()` it (or
+    use it as a context manager) when done.
     """
 
     def __init__(self, root: str | Path):
@@ -77,15 +81,15 @@ class DatasetReader:
         self.video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
         self.image_keys = [k for k, f in self.features.items() if f.get("dtype") == "image"]
         try:
-            files, self.tasks = self._episodes_v3() if self.version == "v3.0" else self._episodes_v2()
+            metas, self.tasks = self._episodes_v3() if self.version == "v3.0" else self._episodes_v2()
         except (KeyError, ValueError, TypeError, IndexError) as e:
             raise SourceError(f"cannot read the {self.version} episode metadata: {type(e).__name__}: {e}",
                               file=str(self.root / "meta")) from None
-        self._files = {f.index: f for f in sorted(files, key=lambda f: f.index)}
-        if len(self._files) != len(files):
+        self._meta = {f.index: f for f in sorted(metas, key=lambda f: f.index)}
+        if len(self._meta) != len(metas):
             raise SourceError("duplicate episode_index values in the episodes metadata", file=str(self.root / "meta"))
-        self.total_frames = sum(f.length for f in files)
-        for key, have in (("total_frames", self.total_frames), ("total_episodes", len(files))):
+        self.total_frames = sum(f.length for f in metas)
+        for key, have in (("total_frames", self.total_frames), ("total_episodes", len(metas))):
             if self.info.get(key) is not None and self.info[key] != have:
                 raise SourceError(f"meta/info.json says {key}={self.info[key]} but the episodes metadata "
                                   f"gives {have}", file=str(info_path))
@@ -99,7 +103,7 @@ class DatasetReader:
         paths = sorted((meta / "episodes").glob("chunk-*/file-*.parquet"))
         if not paths:
             raise SourceError("no episode metadata parquet files", file=str(meta / "episodes"))
-        files = []
+        metas = []
         for p in paths:
             for row in _parquet(p, without_prefix="stats/").to_pylist():
                 videos = {k: (self.root / self.info["video_path"].format(
@@ -108,35 +112,35 @@ class DatasetReader:
                     for k in self.video_keys}
                 data = self.info["data_path"].format(chunk_index=row["data/chunk_index"],
                                                      file_index=row["data/file_index"])
-                files.append(EpisodeMeta(int(row["episode_index"]), int(row["length"]),
-                                          [str(t) for t in row.get("tasks") or []], self.root / data, videos))
+                metas.append(EpisodeMeta(int(row["episode_index"]), int(row["length"]),
+                                         [str(t) for t in row.get("tasks") or []], self.root / data, videos))
         table = _parquet(meta / "tasks.parquet").to_pandas()
         tasks = {int(i): str(t) for t, i in zip(table.index, table["task_index"])}
-        return files, tasks
+        return metas, tasks
 
     def _episodes_v2(self) -> tuple[list[EpisodeMeta], dict[int, str]]:
         size = int(self.info.get("chunks_size", 1000))
-        files = []
+        metas = []
         for row in _jsonl(self.root / "meta" / "episodes.jsonl"):
             i = int(row["episode_index"])
             where = dict(episode_chunk=i // size, episode_index=i)
             videos = {k: (self.root / self.info["video_path"].format(video_key=k, **where), 0.0, None)
                       for k in self.video_keys}
-            files.append(EpisodeMeta(i, int(row["length"]), [str(t) for t in row.get("tasks") or []],
-                                      self.root / self.info["data_path"].format(**where), videos))
+            metas.append(EpisodeMeta(i, int(row["length"]), [str(t) for t in row.get("tasks") or []],
+                                     self.root / self.info["data_path"].format(**where), videos))
         tasks = {int(r["task_index"]): str(r["task"]) for r in _jsonl(self.root / "meta" / "tasks.jsonl")}
-        return files, tasks
+        return metas, tasks
 
     @property
     def episodes(self) -> list[int]:
         """Episode indices, ascending."""
-        return list(self._files)
+        return list(self._meta)
 
     def meta(self, ep: int) -> EpisodeMeta:
         try:
-            return self._files[int(ep)]
+            return self._meta[int(ep)]
         except KeyError:
-            shown = ", ".join(map(str, self.episodes[:5])) + (" ..." if len(self._files) > 5 else "")
+            shown = ", ".join(map(str, self.episodes[:5])) + (" ..." if len(self._meta) > 5 else "")
             raise SourceError(f"no episode {ep} (episodes: {shown})", file=str(self.root)) from None
 
     def length(self, ep: int) -> int:
@@ -144,7 +148,7 @@ class DatasetReader:
 
     def lengths(self) -> dict[int, int]:
         """episode_index -> length, ascending."""
-        return {i: f.length for i, f in self._files.items()}
+        return {i: f.length for i, f in self._meta.items()}
 
     def task(self, ep: int) -> str:
         """The episode's (first) task string: from the episode metadata, else its first row's task_index."""
@@ -169,7 +173,7 @@ class DatasetReader:
 
     def data_files(self) -> list[Path]:
         """Every data parquet file, sorted."""
-        return sorted({f.data_file for f in self._files.values()})
+        return sorted({f.data_file for f in self._meta.values()})
 
     # ------------------------------------------------------------------ tables and vectors
 
@@ -248,9 +252,11 @@ class DatasetReader:
         where = dict(file=str(path), topic=key, episode=str(ep), time_ns=int(lo * 1e9))
         if not path.is_file():
             raise SourceError("video file missing", **where)
-        if path not in self._videos:
-            self._videos[path] = _VideoFile(path)
-        out = self._videos[path].read(lo, hi, 0.5 / self.fps, where)
+        video = self._videos.pop(path, None) or _VideoFile(path)
+        self._videos[path] = video                       # most recently used last
+        while len(self._videos) > _OPEN_VIDEOS:
+            self._videos.pop(next(iter(self._videos))).close()
+        out = video.read(lo, hi, 0.5 / self.fps, where)
         if strict and len(out) != stop - start:
             raise SourceError(f"video holds {len(out)} frames for frames {start}..{stop - 1} of this episode, "
                               f"metadata says {stop - start}", **where)
