@@ -121,3 +121,16 @@ def test_a_video_that_ends_early_names_file_key_and_episode(datasets, tmp_path):
     assert len(reader.frames(2, CAMS[0], strict=False)) == reader.length(2) - 5
     with pytest.raises(SourceError, match=rf"{CAMS[0]}.*episode 2.*metadata says {reader.length(2)}"):
         reader.frames(2, CAMS[0])
+
+
+def test_a_v21_video_longer_than_its_episode_is_refused(tmp_path):
+    """v2.x: the file is the episode, so a frame past its length is a mismatch, not ignored."""
+    from factories import _encode_mp4
+    truth = write_lerobot_v21(tmp_path / "v21", n_episodes=2, T=10, size=32)
+    video = tmp_path / "v21/videos/chunk-000/observation.images.image/episode_000001.mp4"
+    _encode_mp4(video, np.concatenate([truth[1]["agentview"], truth[1]["agentview"][-1:]]), 20)
+    reader = DatasetReader(tmp_path / "v21")
+    assert len(reader.frames(1, "observation.images.image", strict=False)) == 12
+    with pytest.raises(SourceError, match="episode_000001.mp4.*episode 1.*holds 12 frames"):
+        reader.frames(1, "observation.images.image")
+    assert len(reader.frames(1, "observation.images.image", 2, 10)) == 8    # a range inside it reads

@@ -93,7 +93,8 @@ class DatasetReader:
             if self.info.get(key) is not None and self.info[key] != have:
                 raise SourceError(f"meta/info.json says {key}={self.info[key]} but the episodes metadata "
                                   f"gives {have}", file=str(info_path))
-        self._table: tuple[Path, pa.Table, np.ndarray] | None = None
+        self._table: tuple[Path, pa.Table, np.ndarray] | None = None    # the last data file read
+        self._rows: tuple[int, pa.Table] | None = None                  # the last episode's rows
         self._videos: dict[Path, _VideoFile] = {}
 
     # ------------------------------------------------------------------ metadata
@@ -190,8 +191,11 @@ class DatasetReader:
             if "episode_index" not in table.column_names:
                 raise SourceError("no episode_index column", file=str(f.data_file), episode=str(ep))
             self._table = (f.data_file, table, table.column("episode_index").to_numpy())
-        _, table, episode_of_row = self._table
-        table = table.filter(pa.array(episode_of_row == f.index))
+            self._rows = None
+        if self._rows is None or self._rows[0] != f.index:     # vectors() of one episode reuse it
+            _, table, episode_of_row = self._table
+            self._rows = (f.index, table.filter(pa.array(episode_of_row == f.index)))
+        table = self._rows[1]
         if strict:
             self._check_rows(f, table)
         return table
@@ -266,7 +270,7 @@ class DatasetReader:
         for v in self._videos.values():
             v.close()
         self._videos.clear()
-        self._table = None
+        self._table = self._rows = None
 
     def __enter__(self) -> DatasetReader:
         return self
