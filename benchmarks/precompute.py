@@ -4,7 +4,7 @@ and the whole precompute pipeline vs a bare batched forward of the same model.
 One demo dataset (blob episodes, two 64 px cameras, AV1 video) and one tiny WAM (the
 `wam train` defaults; untrained weights: throughput does not depend on them).
   A  reference pattern: one blocking `infer` request per frame, to `wp-data serve wam`
-  B  our client (RemoteWam): `infer_batch` requests, several in flight, same server, same frames
+  B  our client (open_wam(url)):: `infer_batch` requests, several in flight, same server, same frames
   C  `precompute --wam WAM_DIR`: decode, batch, infer, write shards (in process), with 1 and
      with --workers decode-ahead threads (inference itself is always one thread, in order)
   D  bare batched forward: TinyWam.predict on the same frames, already decoded, same batches
@@ -55,11 +55,9 @@ def per_frame_reference(url: str, batches) -> int:
 
 
 def ours_client(url: str, batches, batch_size: int) -> int:
-    from wp_data.wam.client import RemoteWam
-    wam = RemoteWam(url, batch_size=batch_size, in_flight=4)
-    n = sum(len(wam.predict(b).value) for b in batches)
-    wam.close()
-    return n
+    from wp_data.wam.source import open_wam
+    with open_wam(url, batch_size=batch_size, in_flight=4) as wam:
+        return sum(len(wam.predict(b).value) for b in batches)
 
 
 def bare_forward(wam, batches, batch_size: int) -> int:
@@ -84,8 +82,8 @@ def main() -> None:
     import torch
     torch.set_num_threads(1)
     from blob_episodes import blob_dataset, untrained_wam_dir
-    from wp_data.cache.precompute import PrecomputeOptions, episode_batch, precompute
-    from wp_data.wam.episode_frames import EpisodeReader
+    from wp_data.cache.episode_worker import EpisodeWorker
+    from wp_data.cache.precompute import PrecomputeOptions, precompute
     from wp_data.wam.tiny import TinyWam
 
     episodes, length = (6, 60) if args.quick else (12, 100)
@@ -95,9 +93,8 @@ def main() -> None:
         dataset = blob_dataset(tmp / "ds", episodes, length, size=args.image_px)
         wam_dir = untrained_wam_dir(tmp / "wam")
         wam = TinyWam.load(wam_dir)
-        reader = EpisodeReader(dataset)
-        keys = reader.view_keys({}, wam.spec.views)
-        batches = [episode_batch(reader, ep, wam.spec, keys, "observation.state") for ep in reader.episodes]
+        worker = EpisodeWorker(dataset, str(wam_dir), PrecomputeOptions(batch_size=args.batch_size), wam=wam)
+        batches = [worker.load(ep) for ep in worker.reader.episodes]
         frames = sum(len(b) for b in batches)
         bare_forward(wam, batches[:1], args.batch_size)   # warm up
         runs: dict[str, list[float]] = {}

@@ -46,7 +46,10 @@ def test_precompute_verify_export_import_round_trip(setup, tmp_path, capsys):
     m = c.manifest
     assert m["rows"] == 240 and m["index"]["episodes"] == 6 and len(m["shards"]) == 15
     assert m["dataset"]["fingerprint"] == dataset_fingerprint(dataset)
-    assert m["wam"]["preprocessing"] == {"size": 32, "crop": 1.0, "flip": False, "image_orientation": "upright"}
+    assert m["wam"]["preprocessing"] == {
+        "size": 32, "crop": 1.0, "flip": False, "image_orientation": "upright", "proprio": "identity",
+        "state_key": "observation.state",
+        "views": {"wrist": "observation.images.wrist", "primary": "observation.images.agentview"}}
     assert c.latents.shape == (240, 2, 8, 8, 8) and c.latents.dtype == np.float16
     assert c.trajectory.shape == (240, 16, 7) and c.value.shape == (240,)
 

@@ -68,3 +68,67 @@ def test_missing_run_folder_is_a_user_error(capsys):
     from wp_data.cli import main
     assert main(["serve", "policy", "/nonexistent/run", "--port", "0"]) == 2
     assert "not a training run folder" in capsys.readouterr().err
+
+
+class SlowPolicy(RandomPolicy):
+    """A policy that takes 50 ms per example (a real one on a loaded box)."""
+
+    def act(self, obs: dict) -> np.ndarray:
+        import time
+        time.sleep(0.05)
+        return super().act(obs)
+
+
+def _serve_in_thread(policy, **limits) -> str:
+    import asyncio
+    from wp_data.protocol import serve
+    ready, port = threading.Event(), {}
+    handler = policy_handler(policy, **limits)
+    threading.Thread(target=lambda: asyncio.run(serve(handler, {"env": "test"}, port=0, ready=lambda p: (
+        port.setdefault("p", p), ready.set()))), daemon=True).start()
+    assert ready.wait(20)
+    return f"ws://127.0.0.1:{port['p']}"
+
+
+def test_a_1000_example_request_is_refused_at_once_and_others_are_served():
+    import time
+    url = _serve_in_thread(SlowPolicy(), max_examples=16)
+    with Client(url) as greedy, Client(url) as other:
+        start = time.monotonic()
+        r = greedy.call({"type": "infer", "examples": [_example(8)] * 1000, "request_id": 1})
+        # 1000 x 50 ms would hold the policy for 50 s
+        assert time.monotonic() - start < 5
+        assert r["ok"] is False and r["request_id"] == 1
+        assert "request holds 1000 examples; this server takes at most 16 per request" in r["error"]
+        assert other.call({"type": "infer", "examples": [_example()]})["ok"]
+        assert greedy.call({"type": "infer", "examples": [_example()] * 16})["ok"]
+
+
+def test_bytes_per_request_are_capped():
+    url = _serve_in_thread(RandomPolicy(), max_bytes=100_000)
+    with Client(url) as c:
+        r = c.call({"type": "infer", "examples": [_example(224)]})   # 2 x 224 x 224 x 3 = 301 kB
+        assert r["ok"] is False and "request carries 0.3 MB of arrays; this server takes at most 0.1 MB" in r["error"]
+        assert c.call({"type": "infer", "examples": [_example(64)]})["ok"]
+
+
+def test_compute_timeout_is_per_request_and_frees_the_policy_for_the_next_client():
+    import time
+    url = _serve_in_thread(SlowPolicy(), max_examples=100, timeout_s=1.0)
+    results = {}
+
+    def slow_client():
+        with Client(url) as c:
+            results["slow"] = c.call({"type": "infer", "examples": [_example(8)] * 100})   # 5 s of compute
+
+    t = threading.Thread(target=slow_client)
+    t.start()
+    time.sleep(0.5)   # the slow request holds the policy now
+    with Client(url) as c:
+        start = time.monotonic()
+        r = c.call({"type": "infer", "examples": [_example(8)]})
+        waited = time.monotonic() - start
+    t.join(10)
+    assert results["slow"]["ok"] is False and "compute timeout:" in results["slow"]["error"]
+    assert "of 100 examples done in 1 s; send fewer examples per request" in results["slow"]["error"]
+    assert r["ok"] and waited < 2   # served within its own 1 s budget, once the slow one stopped

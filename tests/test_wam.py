@@ -18,9 +18,9 @@ from blob_episodes import shared_blob_dataset  # noqa: E402
 from wp_data.cli import main  # noqa: E402
 from wp_data.errors import UserError  # noqa: E402
 from wp_data.protocol import Client, serve  # noqa: E402
-from wp_data.wam.client import RemoteWam  # noqa: E402
 from wp_data.wam.interface import WamBatch  # noqa: E402
 from wp_data.wam.server import handle, wam_metadata  # noqa: E402
+from wp_data.wam.source import open_wam  # noqa: E402
 from wp_data.wam.tiny import TinyWam  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -91,7 +91,7 @@ def test_serve_wam_speaks_the_cosmos_protocol(trained, frames, server, tmp_path)
                       "lang": "x", "proprio": None})
         assert bad["ok"] is False and "'primary' must be a uint8" in bad["error"]
 
-    remote = RemoteWam(url, batch_size=8, in_flight=3)
+    remote = open_wam(url, batch_size=8, in_flight=3)
     out = remote.predict(frames)
     parts = [local.predict(frames.slice(s, s + 8)) for s in range(0, 40, 8)]
     np.testing.assert_array_equal(out.latents, np.concatenate([p.latents for p in parts]))
@@ -106,9 +106,10 @@ def test_serve_wam_speaks_the_cosmos_protocol(trained, frames, server, tmp_path)
 
     proc.kill()
     proc.wait()
-    with pytest.raises(UserError, match=r"failed 3 times on episode 7 \(last: cannot connect"):
+    with pytest.raises(UserError, match=r"failed 3 times \(last: cannot connect"):
         remote.retries = 2
-        remote.predict(frames, where="episode 7")
+        remote.predict(frames)
+    remote.close()
 
 
 class ThreadServer:
@@ -150,7 +151,8 @@ def test_client_retries_malformed_answers_then_fails_clearly(trained, frames):
 
     srv = ThreadServer(flaky, wam_metadata(wam))
     try:
-        out = RemoteWam(srv.url, batch_size=16, retries=3).predict(frames)
+        with open_wam(srv.url, batch_size=16, retries=3) as remote:
+            out = remote.predict(frames)
         assert out.latents.shape == (40, 2, 8, 8, 8) and calls["n"] >= 5
     finally:
         srv.stop()
@@ -158,7 +160,8 @@ def test_client_retries_malformed_answers_then_fails_clearly(trained, frames):
     srv = ThreadServer(lambda req: {"status": "ok", "ok": True, "data": {"action_chunk": np.zeros(3)}},
                        wam_metadata(wam))
     try:
-        with pytest.raises(UserError, match="failed 3 times on episode 4.*malformed|failed 3 times on episode 4"):
-            RemoteWam(srv.url, retries=2).predict(frames, where="episode 4")
+        with open_wam(srv.url, retries=2) as remote, pytest.raises(
+                UserError, match=r"failed 3 times \(last: malformed response data: KeyError\('future_image_latents'\)\)"):
+            remote.predict(frames)
     finally:
         srv.stop()

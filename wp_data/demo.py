@@ -245,14 +245,12 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
             return {k: list(np.shape(v)) if not isinstance(v, str) else v for k, v in o.items()}
         check(f"sim {sim}", sim_check)
     if wam:
-        def wam_check():
-            from wp_data.wam.interface import WamBatch, check_output, open_wam
-            model = open_wam(wam)
-            spec = model.spec
-            views = {"primary": obs["agentview"][None], "wrist": obs["wrist"][None]}
-            batch = WamBatch({v: views[v] for v in spec.views}, [obs["instruction"]],
-                             None if spec.proprio_dim is None else np.zeros((1, spec.proprio_dim), np.float32))
-            out = check_output(spec, model.predict(batch), 1, f"probe {wam}")
+        def wam_check():   # the live observation through the same WAM input transform as eval
+            from wp_data.wam.live import LivePriors
+            from wp_data.wam.source import open_wam
+            with open_wam(wam, batch_size=1) as model:
+                spec = model.spec
+                out = LivePriors(model, state_dim=len(obs["state"]))(obs)
             return {"latents": list(out.latents.shape), "trajectory": list(out.trajectory.shape),
                     "declared": {"latent_shape": spec.latent_shape, "horizon": spec.horizon}}
         check(f"wam {wam}", wam_check)

@@ -1,11 +1,14 @@
 """`wp-data precompute`: run a frozen WAM over a LeRobot dataset into a prior cache.
 
-Each episode's videos are decoded once, front to back; its frames go to the WAM in
-batches of `batch_size` that never cross an episode (so every engine, and a resumed run,
-feed the model the very same batches and get the same bytes). Rows stream into fixed-size
-shards in global order; each shard appears by an atomic rename, the index and manifest
-last. A plan file pins what is being built: a rerun after kill -9 keeps the intact
-leading shards and recomputes from the episode that straddles the first missing one.
+Each episode's videos are decoded once, front to back, and fed to the WAM through the WAM
+input transform (`wp_data.wam.transform`, recorded in the manifest), whole: the WAM splits
+it into batches of `batch_size` that never cross an episode (so every engine, and a
+resumed run, feed the model the very same batches and get the same bytes). Rows stream
+into fixed-size shards in global order; each shard appears by an atomic rename, the index
+and manifest last. A plan file pins what is being built: a rerun after kill -9 keeps the
+intact leading shards and recomputes from the episode that straddles the first missing
+one. The output follows `wp_data.outputs`: one writer at a time (a lock), never over an
+input or a folder precompute did not write unless --overwrite, non-finite priors stop it.
 """
 from __future__ import annotations
 
@@ -16,131 +19,54 @@ import sys
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, MANIFEST, SHARD_DIR, CacheWriter, Preprocessing,
-                                       WamIdentity, complete_shards, dataset_identity, read_manifest, row_dtype)
+from wp_data.cache.episode_worker import EpisodeWorker, PrecomputeOptions, dataset_transform
+from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preprocessing, WamIdentity,
+                                       complete_shards, dataset_identity, read_manifest, row_dtype)
+from wp_data.cache.ray_engine import run_ray
 from wp_data.errors import UserError
+from wp_data.outputs import check_writable, claim_output, mark_output, remove_output, require_finite
 from wp_data.wam.episode_frames import EpisodeReader
-from wp_data.wam.interface import WamBatch, WamOutput, WamSpec, check_output, open_wam
+from wp_data.wam.interface import Wam, WamOutput, WamSpec
+from wp_data.wam.source import is_server
+from wp_data.wam.transform import WamInputTransform
+
+__all__ = ["PrecomputeOptions", "precompute", "parse_views"]
 
 log = logging.getLogger(__name__)
 PLAN = ".precompute_plan.json"
-
-
-@dataclass
-class PrecomputeOptions:
-    batch_size: int = 32
-    workers: int = 1
-    engine: str = "local"                 # local | ray
-    episodes: list[int] | None = None
-    views: dict[str, str] = field(default_factory=dict)   # WAM view -> dataset image key
-    state_key: str = "observation.state"
-    image_orientation: str = "upright"    # how the dataset's frames are stored
-    shard_rows: int = DEFAULT_SHARD_ROWS
-    in_flight: int = 4
-    retries: int = 3
-    threads: int | None = 1               # torch threads for a local WAM (more oversubscribes a shared box)
-
-
-# ----------------------------------------------------------------------------- one episode
-
-def libero_proprio(state: np.ndarray) -> np.ndarray:
-    """8-D sim state (eef xyz, eef axis-angle, gripper qpos 2) -> Cosmos's 9 floats for LIBERO
-    (gripper qpos 2, eef pos 3, eef quaternion xyzw 4)."""
-    aa = state[:, 3:6]
-    angle = np.linalg.norm(aa, axis=1, keepdims=True)
-    axis = np.divide(aa, angle, out=np.zeros_like(aa), where=angle > 1e-12)
-    quat = np.concatenate([axis * np.sin(angle / 2), np.cos(angle / 2)], axis=1)
-    return np.concatenate([state[:, 6:8], state[:, 0:3], quat], axis=1).astype(np.float32)
-
-
-def needs_flip(spec: WamSpec, dataset_orientation: str) -> bool:
-    return dataset_orientation != spec.preprocessing.get("image_orientation", "upright")
-
-
-def episode_batch(reader: EpisodeReader, ep: int, spec: WamSpec, keys: dict[str, str], state_key: str) -> WamBatch:
-    """Everything the WAM sees of one episode: all frames of every view, decoded once."""
-    n = reader.length(ep)
-    images = {view: reader.frames(ep, key) for view, key in keys.items()}
-    proprio = None
-    if spec.proprio_dim:
-        state = reader.vectors(ep, state_key)
-        if state.shape[1] == 8 and spec.proprio_dim == 9:
-            state = libero_proprio(state)
-        if state.shape[1] != spec.proprio_dim:
-            raise UserError(f"{reader.root}: episode {ep}: {state_key} has {state.shape[1]} dims, WAM {spec.name} "
-                            f"takes proprio of {spec.proprio_dim}")
-        proprio = state
-    return WamBatch(images, [reader.task(ep)] * n, proprio)
-
-
-def load_episode(reader: EpisodeReader, ep: int, spec: WamSpec, keys: dict[str, str], opts: PrecomputeOptions,
-                 flip: bool) -> WamBatch:
-    batch = episode_batch(reader, ep, spec, keys, opts.state_key)
-    if flip:
-        batch.images = {k: np.ascontiguousarray(v[:, ::-1, ::-1]) for k, v in batch.images.items()}
-    return batch
-
-
-def infer_episode(wam, batch: WamBatch, batch_size: int, where: str) -> WamOutput:
-    """The WAM's answer for every frame of one episode, in batches that stay inside it."""
-    if hasattr(wam, "url"):   # a server: the client splits, pipelines and retries
-        return wam.predict(batch, where=where)
-    parts = [wam.predict(batch.slice(s, s + batch_size)) for s in range(0, len(batch), batch_size)]
-    return check_output(wam.spec, WamOutput.concat(parts), len(batch), where)
+COMMAND = "precompute"
 
 
 # ----------------------------------------------------------------------------- engines
 
-class EpisodeWorker:
-    """Loads (decodes) and infers whole episodes: one reader and one WAM or server connection."""
-
-    def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam=None):
-        self.reader = EpisodeReader(dataset)
-        if opts.threads:
-            import torch
-            torch.set_num_threads(opts.threads)
-        self.wam = wam or open_wam(wam_source, batch_size=opts.batch_size, in_flight=opts.in_flight,
-                                   retries=opts.retries)
-        self.keys = self.reader.view_keys(opts.views, self.wam.spec.views)
-        self.opts = opts
-        self.flip = needs_flip(self.wam.spec, opts.image_orientation)
-
-    def load(self, ep: int, reader: EpisodeReader | None = None) -> WamBatch:
-        return load_episode(reader or self.reader, ep, self.wam.spec, self.keys, self.opts, self.flip)
-
-    def infer(self, ep: int, batch: WamBatch) -> WamOutput:
-        return infer_episode(self.wam, batch, self.opts.batch_size, f"{self.reader.root} episode {ep}")
-
-    def __call__(self, ep: int) -> tuple[int, WamOutput]:
-        return ep, self.infer(ep, self.load(ep))
-
-
 def run_local(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions,
-              wam=None) -> Iterator[tuple[int, WamOutput]]:
+              wam: Wam | None = None) -> Iterator[tuple[int, WamOutput]]:
     """Episodes in order. `workers` threads decode ahead (PyAV releases the GIL) while this
     thread feeds the WAM, one episode after another, so inference never waits on video."""
     worker = EpisodeWorker(dataset, wam_source, opts, wam=wam)
     local = threading.local()
 
-    def load(ep: int) -> WamBatch:
+    def load(ep: int):
         if not hasattr(local, "reader"):   # parquet/video readers are not shared between threads
             local.reader = EpisodeReader(dataset)
         return worker.load(ep, local.reader)
 
     ahead = max(1, opts.workers) + 1
-    with ThreadPoolExecutor(max(1, opts.workers)) as pool:
-        window = [pool.submit(load, ep) for ep in episodes[:ahead]]
-        for i, ep in enumerate(episodes):
-            batch = window.pop(0).result()
-            if i + ahead < len(episodes):
-                window.append(pool.submit(load, episodes[i + ahead]))
-            yield ep, worker.infer(ep, batch)
+    try:
+        with ThreadPoolExecutor(max(1, opts.workers)) as pool:
+            window = [pool.submit(load, ep) for ep in episodes[:ahead]]
+            for i, ep in enumerate(episodes):
+                batch = window.pop(0).result()
+                if i + ahead < len(episodes):
+                    window.append(pool.submit(load, episodes[i + ahead]))
+                yield ep, worker.infer(ep, batch)
+    finally:
+        worker.close()
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -154,15 +80,23 @@ def plan_index(reader: EpisodeReader, episodes: list[int]) -> np.ndarray:
     return np.asarray(index, np.int64).reshape(-1, 3)
 
 
-def wam_identity(spec: WamSpec, flip: bool, orientation: str) -> WamIdentity:
-    prep = dict(spec.preprocessing)
-    prep["flip"] = bool(prep.get("flip", False)) != flip   # rotated before the model, all told
-    prep["image_orientation"] = orientation
+def wam_identity(spec: WamSpec, transform: WamInputTransform) -> WamIdentity:
+    """The manifest's record of the WAM and of the input transform that fed it."""
+    prep = transform.record()
+    prep["flip"] = bool(spec.preprocessing.get("flip", False)) != transform.flip   # rotated before the model, all told
     return WamIdentity(name=spec.name, weights_sha256=spec.weights_sha256, horizon=spec.horizon,
                        action_dim=spec.action_dim, views=spec.views, latent_shape=spec.latent_shape,
-                       preprocessing=Preprocessing(**{k: prep[k] for k in ("size", "crop", "flip", "image_orientation")
-                                                      if k in prep}),
-                       trajectory_normalisation=spec.trajectory_normalisation)
+                       preprocessing=Preprocessing(**prep), trajectory_normalisation=spec.trajectory_normalisation)
+
+
+def finite_priors(out: WamOutput, where: str) -> None:
+    """Non-finite priors (from the WAM, or past float16's range) never reach a cache: name the frame."""
+    for key in ("latents", "trajectory", "value"):
+        arr = getattr(out, key)
+        bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+        if bad.any():
+            frame = int(np.flatnonzero(bad)[0])
+            require_finite(arr[frame], f"{where} frame {frame}: WAM {key} (as stored, {arr.dtype})")
 
 
 def _start(out: Path, plan: dict, total: int, dtype: np.dtype, shard_rows: int) -> int:
@@ -177,6 +111,7 @@ def _start(out: Path, plan: dict, total: int, dtype: np.dtype, shard_rows: int) 
     for stale in (out / SHARD_DIR).glob("*") if (out / SHARD_DIR).exists() else []:
         stale.unlink()
     out.mkdir(parents=True, exist_ok=True)
+    mark_output(out, COMMAND)
     tmp = out / f".{PLAN}.tmp"
     tmp.write_text(json.dumps(plan, indent=2))
     os.replace(tmp, plan_file)
@@ -184,19 +119,33 @@ def _start(out: Path, plan: dict, total: int, dtype: np.dtype, shard_rows: int) 
 
 
 def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: PrecomputeOptions | None = None,
-               wam=None) -> dict:
-    """Build the prior cache of `dataset` with the WAM at `wam_source` (dir or ws:// URL); returns the manifest."""
+               wam: Wam | None = None, overwrite: bool = False) -> dict:
+    """Build the prior cache of `dataset` with the WAM at `wam_source` (dir or ws:// URL); returns the manifest.
+
+    `wam`: an open WAM to use instead of opening `wam_source` (local engine). A second run
+    into the same `out` refuses at once, naming the holder; an `out` holding anything but
+    this run's own cache (in progress or finished) is refused unless `overwrite`.
+    """
     opts = opts or PrecomputeOptions()
     dataset, out = str(dataset), Path(out)
     reader = EpisodeReader(dataset)
     episodes = sorted(opts.episodes) if opts.episodes else reader.episodes
     for ep in episodes:
         reader.meta(ep)   # unknown episode -> clear error before any work
-    probe = wam or open_wam(wam_source, batch_size=opts.batch_size, in_flight=opts.in_flight, retries=opts.retries)
-    spec = probe.spec
-    reader.view_keys(opts.views, spec.views)
-    flip = needs_flip(spec, opts.image_orientation)
-    identity = wam_identity(spec, flip, opts.image_orientation)
+    inputs = [dataset] + ([wam_source] if wam_source and not is_server(wam_source) else [])
+    ours = (out / PLAN).exists() or (out / MANIFEST).exists()   # a prior cache: the identity check decides
+    with claim_output(out, COMMAND, inputs, overwrite, resumable=ours) as out:
+        if wam is not None:
+            return _build(reader, wam_source, out, episodes, opts, wam, overwrite)
+        with opts.open_wam(wam_source) as opened:
+            return _build(reader, wam_source, out, episodes, opts, opened, overwrite)
+
+
+def _build(reader: EpisodeReader, wam_source: str, out: Path, episodes: list[int], opts: PrecomputeOptions,
+           wam: Wam, overwrite: bool) -> dict:
+    dataset = str(reader.root)
+    spec = wam.spec
+    identity = wam_identity(spec, dataset_transform(reader, spec, opts))
     ds_identity = dataset_identity(dataset)
     index = plan_index(reader, episodes)
     total = int(index[:, 2].sum())
@@ -205,41 +154,39 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
         if done["dataset"]["fingerprint"] == ds_identity.fingerprint and done["wam"] == identity.model_dump(mode="json") \
                 and done["index"]["episodes"] == len(episodes) and done["rows"] == total:
             log.info("%s: already complete", out)
-            if hasattr(probe, "close") and wam is None:
-                probe.close()
             return done
-        raise UserError(f"{out}: holds a finished cache of another dataset/WAM/episode set; choose another --out")
+        if not overwrite:
+            raise UserError(f"{out}: holds a finished cache of another dataset/WAM/episode set; choose another "
+                            "--out (or pass --overwrite to replace it)")
+    if overwrite and not (out / PLAN).exists():
+        remove_output(out)   # --overwrite: what is there goes (inputs were refused by claim_output)
     trajectory_shape = [spec.horizon, spec.action_dim]
     dtype = row_dtype(spec.latent_shape, trajectory_shape)
+    check_writable(out.parent, total * dtype.itemsize)
     plan = {"dataset": ds_identity.fingerprint, "wam": identity.model_dump(mode="json"), "episodes": episodes,
-            "batch_size": opts.batch_size if not hasattr(probe, "url") else probe.batch_size,
-            "shard_rows": opts.shard_rows, "row_dtype": str(dtype)}
+            "batch_size": wam.batch_size, "shard_rows": opts.shard_rows, "row_dtype": str(dtype)}
     start_row = _start(out, plan, total, dtype, opts.shard_rows)
     writer = CacheWriter(out, spec.latent_shape, trajectory_shape, opts.shard_rows, start_row)
     todo = [(int(ep), int(s), int(n)) for ep, s, n in index if s + n > start_row]
-    if opts.engine == "ray" and hasattr(probe, "close") and wam is None:
-        probe.close()   # Ray actors open their own connections
-    engine = run_local if opts.engine == "local" else _ray_engine()
     with tqdm(total=total, initial=start_row, desc=f"precompute {Path(dataset).name}", unit="frame",
               file=sys.stderr, dynamic_ncols=True) as bar:
-        results = engine(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=probe) if todo else []
+        if not todo:
+            results = iter(())
+        elif opts.engine == "ray":   # Ray actors open their own WAMs
+            results = run_ray(dataset, wam_source, [ep for ep, _, _ in todo], opts)
+        else:
+            results = run_local(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=wam)
         for (ep, first, n), (got_ep, priors) in zip(todo, results):
             assert got_ep == ep
-            skip = max(0, start_row - first)   # rows of this episode already in an intact shard
-            rows = writer.rows(priors.latents.astype(np.float16), priors.trajectory.astype(np.float16),
+            stored = WamOutput(priors.latents.astype(np.float16), priors.trajectory.astype(np.float16),
                                priors.value.astype(np.float32))
-            writer.append(rows[skip:])
+            finite_priors(stored, f"{dataset} episode {ep}")
+            skip = max(0, start_row - first)   # rows of this episode already in an intact shard
+            writer.append(writer.rows(stored.latents, stored.trajectory, stored.value)[skip:])
             bar.update(n - skip)
-    if hasattr(probe, "close") and wam is None:
-        probe.close()
     manifest = writer.finish(index, identity, ds_identity)
     (out / PLAN).unlink(missing_ok=True)
     return manifest
-
-
-def _ray_engine():
-    from wp_data.cache.ray_engine import run_ray
-    return run_ray
 
 
 def parse_views(pairs: list[str] | None) -> dict[str, str]:

@@ -51,6 +51,10 @@ class Preprocessing(BaseModel):
     crop: float = Field(1.0, description="centre-crop area fraction before resizing back (1 = none)")
     flip: bool = Field(False, description="images rotated 180 degrees before the WAM sees them")
     image_orientation: str = Field("upright", description="orientation of the dataset frames fed in")
+    views: dict[str, str] | None = Field(None, description="WAM view -> dataset image key fed to it")
+    proprio: str | None = Field(None, description="state -> WAM proprio mapping: identity, libero_8_to_9; "
+                                                  "null when the WAM takes none")
+    state_key: str | None = Field(None, description="dataset feature the proprio came from")
 
 
 class WamIdentity(BaseModel):

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from wp_data.cache.precompute import EpisodeWorker, PrecomputeOptions
+from wp_data.cache.episode_worker import EpisodeWorker, PrecomputeOptions
 from wp_data.errors import UserError
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import WamOutput
@@ -36,9 +36,9 @@ class RayEpisodeActor:
                 "value": np.concatenate([p.value for _, p in parts]).astype(np.float32)}
 
 
-def run_ray(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions,
-            wam=None) -> Iterator[tuple[int, WamOutput]]:
-    """Episodes in plan order, computed by Ray actors (`wam` is unused: each actor opens its own)."""
+def run_ray(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions
+            ) -> Iterator[tuple[int, WamOutput]]:
+    """Episodes in plan order, computed by Ray actors (each opens its own WAM from `wam_source`)."""
     try:
         import ray
     except ImportError:

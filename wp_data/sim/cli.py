@@ -71,7 +71,8 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     from wp_data.sim.policy_server import serve_policy
-    serve_policy(args.checkpoint, host=args.host, port=args.port, wam=args.wam)
+    serve_policy(args.checkpoint, host=args.host, port=args.port, wam=args.wam, max_examples=args.max_examples,
+                 max_bytes=int(args.max_mb * 1e6), timeout_s=args.timeout)
     return 0
 
 
@@ -119,3 +120,6 @@ def register(cli) -> None:
     p.add_argument("--port", type=int, default=8001)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")
+    p.add_argument("--max-examples", type=int, default=16, help="examples per request, at most")
+    p.add_argument("--max-mb", type=float, default=16.0, help="MB of arrays per request, at most")
+    p.add_argument("--timeout", type=float, default=10.0, help="compute seconds per request, at most")

@@ -11,12 +11,15 @@ orientation). Requests:
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
 
 Bad requests get an error response naming what was wrong; the connection stays usable.
-Bound to 127.0.0.1 unless --host says otherwise.
+One client cannot hold the policy for others: a request carries at most `max_examples`
+examples and `max_bytes` of arrays, and its compute (waiting for the policy included)
+stops after `timeout_s` with an error answer. Bound to 127.0.0.1 unless --host says otherwise.
 """
 from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from typing import Any, Callable
 
 import numpy as np
@@ -24,6 +27,11 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.protocol import error_response
 from wp_data.sim.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
+
+
+MAX_EXAMPLES = 16                      # a closed loop sends 1; a batched evaluator a few envs
+MAX_REQUEST_BYTES = 16_000_000         # 16 examples of two 224 px views are 4.8 MB
+COMPUTE_TIMEOUT_S = 10.0
 
 
 def load_served_policy(checkpoint: str, wam: str | None = None):
@@ -66,31 +74,67 @@ def _example_obs(example: Any, i: int) -> dict:
     return obs
 
 
-def policy_handler(policy) -> Callable[[dict], dict]:
-    """The request -> response function (serialised: a policy holds per-episode state)."""
+def _request_bytes(observations: list[dict]) -> int:
+    return sum(v.nbytes for o in observations for v in o.values() if isinstance(v, np.ndarray))
+
+
+def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MAX_REQUEST_BYTES,
+                   timeout_s: float = COMPUTE_TIMEOUT_S) -> Callable[[dict], dict]:
+    """The request -> response function (serialised: a policy holds per-episode state).
+
+    A request over `max_examples` examples or `max_bytes` of arrays is refused before any
+    compute; one whose compute, waiting for the policy included, passes `timeout_s` gets an
+    error answer instead of its actions (checked between examples)."""
     lock = threading.Lock()
 
+    def acquire(deadline: float) -> None:
+        if not lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
+            raise UserError(f"compute timeout: the policy stayed busy with other requests for {timeout_s:g} s")
+
+    def act_all(observations: list[dict], deadline: float) -> list[np.ndarray]:
+        acquire(deadline)
+        try:
+            chunks = []
+            for o in observations:
+                if time.monotonic() > deadline:
+                    raise UserError(f"compute timeout: {len(chunks)} of {len(observations)} examples done in "
+                                    f"{timeout_s:g} s; send fewer examples per request")
+                chunks.append(np.asarray(policy.act(o), np.float32).reshape(-1, 7))
+            return chunks
+        finally:
+            lock.release()
+
     def handle(request: dict) -> dict:
+        deadline = time.monotonic() + timeout_s
         rid = request.get("request_id")
         kind = request.get("type", "infer")
         try:
             if not isinstance(kind, str):
                 raise UserError(f"'type' must be a string (infer, reset), got {type(kind).__name__}")
             if kind == "reset":
-                with lock:
+                acquire(deadline)
+                try:
                     policy.reset()
+                finally:
+                    lock.release()
                 return {"status": "ok", "ok": True, "type": "reset", "request_id": rid}
             if kind != "infer":
                 raise UserError(f"unknown request type {kind!r} (infer, reset)")
             examples = request.get("examples")
             if not isinstance(examples, list) or not examples:
                 raise UserError("request needs a non-empty list 'examples'")
+            if len(examples) > max_examples:
+                raise UserError(f"request holds {len(examples)} examples; this server takes at most {max_examples} "
+                                "per request (send several requests)")
             try:
                 observations = [_example_obs(e, i) for i, e in enumerate(examples)]
             except (TypeError, ValueError) as e:   # numpy could not convert a field
                 raise UserError(f"examples: a field has the wrong type: {e}") from None
-            with lock:
-                chunks = [np.asarray(policy.act(o), np.float32).reshape(-1, 7) for o in observations]
+            size = _request_bytes(observations)
+            if size > max_bytes:
+                raise UserError(f"request carries {size / 1e6:.1f} MB of arrays; this server takes at most "
+                                f"{max_bytes / 1e6:.1f} MB per request")
+            chunks = act_all(observations, deadline)
         except UserError as e:
             return error_response(str(e), rid)
         return {"status": "ok", "ok": True, "type": "inference_result", "request_id": rid,
@@ -100,8 +144,9 @@ def policy_handler(policy) -> Callable[[dict], dict]:
 
 
 def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam: str | None = None,
-                 ready: Callable[[int], None] | None = None) -> None:
-    """Load the policy and serve it until interrupted."""
+                 ready: Callable[[int], None] | None = None, max_examples: int = MAX_EXAMPLES,
+                 max_bytes: int = MAX_REQUEST_BYTES, timeout_s: float = COMPUTE_TIMEOUT_S) -> None:
+    """Load the policy and serve it until interrupted (limits per request: see `policy_handler`)."""
     policy = load_served_policy(checkpoint, wam)
 
     def announce(bound: int) -> None:
@@ -111,6 +156,7 @@ def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam
 
     from wp_data.protocol import serve
     try:
-        asyncio.run(serve(policy_handler(policy), metadata_for(policy, checkpoint), host, port, ready=announce))
+        asyncio.run(serve(policy_handler(policy, max_examples, max_bytes, timeout_s), metadata_for(policy, checkpoint),
+                          host, port, ready=announce))
     except OSError as e:
         raise UserError(f"cannot listen on {host}:{port}: {e}") from None

@@ -3,8 +3,10 @@
 `load_policy(RUN, wam=...)` needs nothing but the run folder (policy_config.json, the shard
 manifest with the normalisation and task table, the latest checkpoint; EMA weights when
 the run kept them) and, when the policy uses WAM priors, a WAM to query online from the
-live observation: a tiny-WAM directory or a `ws://host:port` Cosmos-protocol server.
-Without a WAM the priors are dropped the way training dropped them (null tokens in
+live observation: a tiny-WAM directory or a `ws://host:port` Cosmos-protocol server. The
+WAM is fed through the same WAM input transform as precompute (`LivePriors`): the cached
+views by their camera names, flipped when live frames are stored otherwise than the WAM
+expects, the state mapped to the WAM's proprio. Without a WAM the priors are dropped the way training dropped them (null tokens in
 `sample` mode, skipped in `batch` mode).
 
     obs = {"agentview": HxWx3 uint8 (upright), "wrist": HxWx3 uint8, "state": 8 floats,
@@ -25,21 +27,25 @@ from wp_data.errors import UserError
 from wp_data.train.loop import latest_checkpoint
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
 from wp_data.train.shards import ShardManifest, embed_instruction, resize_image
+from wp_data.wam.interface import Wam
+from wp_data.wam.live import LivePriors, live_cameras
+from wp_data.wam.source import open_wam
 
 log = logging.getLogger(__name__)
 
-# our camera names -> the WAM's view names (Cosmos order is [wrist, primary])
-WAM_VIEW = {"agentview": "primary", "wrist": "wrist"}
-
-
 class Policy:
-    """reset() at an episode start; act(obs) -> [K, A] actions in the robot's units."""
+    """reset() at an episode start; act(obs) -> [K, A] actions in the robot's units.
 
-    def __init__(self, model: WorldPilotPolicy, manifest: ShardManifest, wam=None, seed: int = 0):
+    `image_orientation`: how the live frames are stored (the simulator's are upright)."""
+
+    def __init__(self, model: WorldPilotPolicy, manifest: ShardManifest, wam: Wam | None = None, seed: int = 0,
+                 image_orientation: str = "upright"):
         self.model, self.manifest, self.wam, self.seed = model.eval(), manifest, wam, seed
         self.cfg: PolicyConfig = model.cfg
         self.norm = manifest.normalization
         self.device = next(model.parameters()).device
+        self.priors = None if wam is None else LivePriors(wam, live_cameras(manifest.wam), self.cfg.state_dim,
+                                                          image_orientation)
         self.reset()
 
     @property
@@ -78,17 +84,12 @@ class Policy:
                 "instruction": torch.from_numpy(embed_instruction(obs["instruction"]))[None]}
 
     def _priors(self, obs: dict) -> dict:
-        from wp_data.wam.interface import WamBatch
-        spec = self.wam.spec
-        images = {WAM_VIEW.get(v, v): np.asarray(obs[v], np.uint8)[None] for v in self.manifest.views}
-        state = np.asarray(obs["state"], np.float32).reshape(1, -1)
-        proprio = state if spec.proprio_dim == state.shape[1] else None
-        out = self.wam.predict(WamBatch(images=images, instructions=[obs["instruction"]], proprio=proprio))
+        out = self.priors(obs)
         return {"latents": torch.from_numpy(np.asarray(out.latents, np.float32)),
                 "trajectory": torch.from_numpy(np.asarray(out.trajectory, np.float32))}
 
 
-def check_wam(manifest: ShardManifest, wam) -> None:
+def check_wam(manifest: ShardManifest, wam: Wam) -> None:
     """Refuse an online WAM other than the one whose cache the policy was trained on."""
     trained = manifest.wam or {}
     spec = wam.spec
@@ -102,8 +103,10 @@ def check_wam(manifest: ShardManifest, wam) -> None:
                         f"{trained['weights_sha256'][:12]}")
 
 
-def load_policy(run_dir: str | Path, wam=None, device: str = "cpu", ema: bool = True) -> Policy:
-    """The latest checkpoint of a run folder as a Policy; `wam` is a WAM_DIR, ws:// URL or WAM object."""
+def load_policy(run_dir: str | Path, wam: str | Path | Wam | None = None, device: str = "cpu", ema: bool = True,
+                image_orientation: str = "upright") -> Policy:
+    """The latest checkpoint of a run folder as a Policy; `wam` is a WAM_DIR, ws:// URL or open Wam;
+    `image_orientation` says how the live frames it will be given are stored."""
     run = Path(run_dir)
     try:
         cfg = PolicyConfig.from_dict(json.loads((run / "policy_config.json").read_text()))
@@ -119,10 +122,9 @@ def load_policy(run_dir: str | Path, wam=None, device: str = "cpu", ema: bool = 
     model.to(device)
     if cfg.spec.priors != "none" and wam is not None:
         if isinstance(wam, (str, Path)):
-            from wp_data.wam.interface import open_wam
-            wam = open_wam(str(wam))
+            wam = open_wam(str(wam), batch_size=1)
         check_wam(manifest, wam)
     elif cfg.spec.priors != "none":
         log.warning("policy %s uses WAM priors but runs without a WAM: priors dropped (%s mode)",
                     run, cfg.spec.dropout_mode)
-    return Policy(model, manifest, wam if cfg.spec.priors != "none" else None)
+    return Policy(model, manifest, wam if cfg.spec.priors != "none" else None, image_orientation=image_orientation)

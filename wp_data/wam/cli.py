@@ -40,6 +40,8 @@ def register(cli) -> None:
     p.add_argument("--shard-rows", type=int, default=1024)
     p.add_argument("--in-flight", type=int, default=4, help="requests kept on the wire to a server")
     p.add_argument("--retries", type=int, default=3)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what is at --out (never an input), e.g. a finished cache of another dataset")
 
     p = cli.add("verify", _verify, "check a prior cache: checksums, shapes, coverage of its dataset", group="cache")
     p.add_argument("cache", metavar="CACHE")
@@ -111,7 +113,7 @@ def _precompute(args) -> int:
                              episodes=parse_episodes(args.episodes), views=parse_views(args.view),
                              image_orientation=args.image_orientation, shard_rows=args.shard_rows,
                              in_flight=args.in_flight, retries=args.retries)
-    m = precompute(args.dataset, args.wam, args.out, opts)
+    m = precompute(args.dataset, args.wam, args.out, opts, overwrite=args.overwrite)
     print(f"{args.out}: {m['rows']} rows, {m['index']['episodes']} episodes, {len(m['shards'])} shards "
           f"(WAM {m['wam']['name']} {str(m['wam']['weights_sha256'])[:12]})")
     return 0

@@ -1,11 +1,12 @@
 """A Cosmos-protocol WAM client that keeps the server busy.
 
-`RemoteWam(url)` is a `WorldActionModel`: it reads the server's metadata, batches frames
+`RemoteWam(url)` is a `Wam` (open it with `wp_data.wam.source.open_wam`): it reads the server's metadata, batches frames
 into `infer_batch` requests when the server advertises them (else one `infer` per frame,
 as a Cosmos Policy server expects), and keeps up to `in_flight` requests on the wire so
 the server never waits for a round trip. A disconnect, timeout, malformed answer or error
 reply reconnects and resends what is unanswered, at most `retries` times per call; then
-the call fails with one clear line naming the server and the episode.
+the call fails with one clear line naming the server (the caller adds the episode).
+Images go as given: orientation is the input transform's job, so `flip_images` is False.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.protocol import Client
-from wp_data.wam.interface import VIEWS, WamBatch, WamOutput, WamSpec, check_output
+from wp_data.wam.interface import VIEWS, WamBackend, WamBatch, WamOutput, WamSpec, check_output
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +45,7 @@ def spec_from_metadata(meta: dict, url: str) -> WamSpec:
         raise UserError(f"{url}: server metadata is not a WAM's ({e!r}; got keys {sorted(meta)})") from None
 
 
-class RemoteWam:
+class RemoteWam(WamBackend):
     def __init__(self, url: str, batch_size: int = 32, in_flight: int = 4, retries: int = 3,
                  timeout_s: float = 60.0):
         self.url, self.in_flight, self.retries, self.timeout_s = url, max(1, in_flight), retries, timeout_s
@@ -80,18 +81,18 @@ class RemoteWam:
             self._client.close()
             self._client = None
 
-    def request(self, batch: WamBatch, start: int, stop: int, flip: bool = False) -> dict:
+    def request(self, batch: WamBatch, start: int, stop: int) -> dict:
         """The protocol request for frames [start, stop) of `batch`."""
         self._next_id += 1
         if not self.batched:
             return {"type": "infer", "primary": batch.images["primary"][start],
                     "wrist": batch.images["wrist"][start], "lang": batch.instructions[start],
                     "proprio": None if batch.proprio is None else [float(x) for x in batch.proprio[start]],
-                    "flip_images": flip, "request_id": self._next_id}
+                    "flip_images": False, "request_id": self._next_id}
         return {"type": self.metadata["batch_request"], "primary": batch.images["primary"][start:stop],
                 "wrist": batch.images["wrist"][start:stop], "lang": batch.instructions[start:stop],
                 "proprio": None if batch.proprio is None else np.ascontiguousarray(batch.proprio[start:stop]),
-                "flip_images": flip, "request_id": self._next_id}
+                "flip_images": False, "request_id": self._next_id}
 
     def _parse(self, response: dict, n: int) -> WamOutput:
         if not response.get("ok", response.get("status") == "ok"):
@@ -107,19 +108,20 @@ class RemoteWam:
             arrays = [a[None] for a in arrays[:2]] + [arrays[2].reshape(1)]
         return check_output(self.spec, WamOutput(*arrays), n, self.url)
 
-    def predict(self, batch: WamBatch, where: str = "", flip: bool = False) -> WamOutput:
+    def predict(self, batch: WamBatch) -> WamOutput:
+        """Every frame of `batch`, in requests of `batch_size`, `in_flight` at a time, retried."""
         spans = [(s, min(s + self.batch_size, len(batch))) for s in range(0, len(batch), self.batch_size)]
         results: dict[int, WamOutput] = {}
         failures = 0
         while len(results) < len(spans):
             try:
-                self._pipeline(batch, spans, results, flip)
+                self._pipeline(batch, spans, results)
             except Exception as e:  # disconnect, timeout, malformed or error reply: reconnect, resend the rest
                 failures += 1
                 msg = str(e).splitlines()[0] if str(e) else type(e).__name__
                 if failures > self.retries:
-                    raise UserError(f"{self.url}: WAM server failed {failures} times{' on ' + where if where else ''}"
-                                    f" (last: {msg}); giving up") from None
+                    raise UserError(f"{self.url}: WAM server failed {failures} times (last: {msg}); giving up"
+                                    ) from None
                 log.warning("%s: %s; reconnecting (%d/%d)", self.url, msg, failures, self.retries)
                 try:
                     self._connect()
@@ -129,7 +131,7 @@ class RemoteWam:
                     log.warning("%s", ce)
         return WamOutput.concat([results[i] for i in range(len(spans))])
 
-    def _pipeline(self, batch: WamBatch, spans: list[tuple[int, int]], results: dict, flip: bool) -> None:
+    def _pipeline(self, batch: WamBatch, spans: list[tuple[int, int]], results: dict) -> None:
         if self._client is None:
             self._connect()
         todo = deque(i for i in range(len(spans)) if i not in results)
@@ -137,7 +139,7 @@ class RemoteWam:
         while todo or pending:
             while todo and len(pending) < self.in_flight:
                 i = todo.popleft()
-                req = self.request(batch, *spans[i], flip=flip)
+                req = self.request(batch, *spans[i])
                 self._client.send(req)
                 pending.append((i, req["request_id"]))
             i, rid = pending.popleft()

@@ -5,7 +5,9 @@ optional proprio) and returns scene-evolution latents [B, V, C, h, w], an antici
 trajectory [B, H, A] in the WAM's declared normalisation, and a value [B] in [0, 1].
 Each backend declares a `WamSpec`: its name and weights hash, horizon, action dim,
 views order, latent shape, proprio size and input preprocessing. Backends: the embedded
-tiny WAM (`wp_data.wam.tiny`) and any Cosmos-protocol server (`wp_data.wam.client`).
+tiny WAM (`wp_data.wam.tiny`) and any Cosmos-protocol server (`wp_data.wam.client`);
+`wp_data.wam.source.open_wam` opens either. What the WAM is fed is decided in one place,
+`wp_data.wam.transform`.
 """
 from __future__ import annotations
 
@@ -65,22 +67,47 @@ class WamOutput:
         return WamOutput(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("latents", "trajectory", "value")))
 
 
-class WorldActionModel(Protocol):
+class Wam(Protocol):
+    """What every backend is: `with open_wam(...) as wam: wam.predict(batch)`.
+
+    `predict` answers every frame of the batch, in order, however long the batch is: the
+    backend splits it into passes (or requests) of `batch_size` frames that never mix two
+    calls, so the same call gives the same bytes on every backend and every run.
+    Non-finite values are passed through; the stage that keeps them decides.
+    """
     spec: WamSpec
+    batch_size: int
 
     def predict(self, batch: WamBatch) -> WamOutput: ...
 
+    def close(self) -> None: ...
+
+    def __enter__(self) -> "Wam": ...
+
+    def __exit__(self, *exc) -> None: ...
+
+
+class WamBackend:
+    """Shared by the backends: the context manager over `close`."""
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 def check_output(spec: WamSpec, out: WamOutput, n: int, where: str) -> WamOutput:
-    """Shapes and finiteness of a backend's answer; a malformed one is a clear error."""
+    """Shapes of a backend's answer; a malformed one is a clear error."""
     want = {"latents": (n, *spec.latent_shape), "trajectory": (n, spec.horizon, spec.action_dim), "value": (n,)}
     for key, shape in want.items():
         arr = getattr(out, key)
         if not isinstance(arr, np.ndarray) or arr.shape != shape:
             got = getattr(arr, "shape", type(arr).__name__)
             raise UserError(f"{where}: WAM {key} has shape {got}, expected {shape}")
-        if not np.isfinite(arr).all():
-            raise UserError(f"{where}: WAM {key} holds non-finite values")
     return out
 
 
@@ -101,12 +128,3 @@ def denormalise_actions(normalised: np.ndarray, norm: dict) -> np.ndarray:
     keep = list(norm.get("unscaled", []))
     out[..., keep] = normalised[..., keep]
     return out.astype(np.float32)
-
-
-def open_wam(source: str, **client_options) -> WorldActionModel:
-    """A WAM from a tiny-WAM directory or a `ws://host:port` Cosmos-protocol server."""
-    if source.startswith(("ws://", "wss://")):
-        from wp_data.wam.client import RemoteWam
-        return RemoteWam(source, **client_options)
-    from wp_data.wam.tiny import TinyWam
-    return TinyWam.load(source)

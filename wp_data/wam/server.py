@@ -72,7 +72,7 @@ def handle(wam, request: dict) -> dict:
     try:
         batch, batched = parse_request(request, wam)
         want_images = not batched or bool(request.get("return_images"))
-        out, future = wam.predict(batch, decode_future=True) if want_images else (wam.predict(batch), None)
+        out, future = wam.predict_with_images(batch) if want_images else (wam.predict(batch), None)
     except UserError as e:
         return error_response(str(e), rid)
     data: dict[str, Any] = {"action_chunk": out.trajectory.astype(np.float32),
@@ -94,5 +94,5 @@ def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: 
 
     if threads:
         torch.set_num_threads(threads)
-    wam = TinyWam.load(wam_dir)
+    wam = TinyWam.load(wam_dir, batch_size=TinyWam.max_batch)   # one request, one forward pass
     asyncio.run(serve(lambda req: handle(wam, req), wam_metadata(wam), host, port, ready=ready))

@@ -22,7 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from wp_data.errors import UserError
-from wp_data.wam.interface import VIEWS, WamBatch, WamOutput, WamSpec
+from wp_data.wam.interface import VIEWS, WamBackend, WamBatch, WamOutput, WamSpec
 
 WEIGHTS, CONFIG = "weights.safetensors", "config.json"
 
@@ -127,13 +127,16 @@ def preprocess(images: np.ndarray, size: int, crop: float = 1.0, flip: bool = Fa
     return x
 
 
-class TinyWam:
-    """The tiny WAM as a `WorldActionModel` backend (CPU, no gradients)."""
+class TinyWam(WamBackend):
+    """The tiny WAM as a `Wam` backend (CPU, no gradients), `batch_size` frames per pass."""
 
     name = "wp_data/tiny-wam"
+    max_batch = 256
 
-    def __init__(self, net: TinyWamNet, weights_sha256: str | None = None, preprocessing: dict | None = None):
+    def __init__(self, net: TinyWamNet, weights_sha256: str | None = None, preprocessing: dict | None = None,
+                 batch_size: int = 32):
         self.net = net.eval()
+        self.batch_size = max(1, min(batch_size, self.max_batch))
         cfg = net.cfg
         self.preprocessing = preprocessing or {"size": cfg.image_size, "crop": 1.0, "flip": False,
                                                "image_orientation": "upright"}
@@ -141,10 +144,11 @@ class TinyWam:
             name=self.name, horizon=cfg.horizon, action_dim=cfg.action_dim,
             latent_shape=[len(cfg.views), cfg.latent_channels, cfg.latent_size, cfg.latent_size],
             views=list(cfg.views), proprio_dim=cfg.proprio_dim, weights_sha256=weights_sha256,
-            preprocessing=self.preprocessing, trajectory_normalisation=cfg.trajectory_normalisation, max_batch=256)
+            preprocessing=self.preprocessing, trajectory_normalisation=cfg.trajectory_normalisation,
+            max_batch=self.max_batch)
 
     @classmethod
-    def load(cls, wam_dir: str | Path) -> "TinyWam":
+    def load(cls, wam_dir: str | Path, batch_size: int = 32) -> "TinyWam":
         from safetensors.torch import load_file
         from wp_data.outputs import sha256_file
 
@@ -158,7 +162,7 @@ class TinyWam:
             net.load_state_dict(load_file(d / WEIGHTS))
         except (RuntimeError, OSError) as e:
             raise UserError(f"{d / WEIGHTS}: does not match {CONFIG}: {str(e).splitlines()[0]}") from None
-        return cls(net, sha256_file(d / WEIGHTS), doc.get("preprocessing"))
+        return cls(net, sha256_file(d / WEIGHTS), doc.get("preprocessing"), batch_size)
 
     def save(self, wam_dir: str | Path, extra: dict | None = None) -> None:
         from safetensors.torch import save_file
@@ -193,14 +197,23 @@ class TinyWam:
             if batch.proprio is None or batch.proprio.shape[1:] != (cfg.proprio_dim,):
                 got = None if batch.proprio is None else batch.proprio.shape
                 raise UserError(f"{self.name}: needs proprio [B, {cfg.proprio_dim}], got {got}")
-            proprio = torch.from_numpy(np.asarray(batch.proprio, np.float32))
+            proprio = torch.from_numpy(np.array(batch.proprio, np.float32))   # owned: msgpack arrays are read-only
         return self.net.condition(flat, offsets, proprio)
 
+    def predict(self, batch: WamBatch) -> WamOutput:
+        """Every frame of `batch`, in forward passes of `batch_size` frames."""
+        parts = [self._forward(batch.slice(s, s + self.batch_size))[0] for s in range(0, len(batch), self.batch_size)]
+        return WamOutput.concat(parts)
+
     @torch.inference_mode()
-    def predict(self, batch: WamBatch, decode_future: bool = False):
+    def predict_with_images(self, batch: WamBatch) -> tuple[WamOutput, dict[str, np.ndarray]]:
+        """One pass over `batch`, plus the decoded future image of each view (the server's
+        future_primary / future_wrist)."""
+        out, future = self._forward(batch)
+        pixels = (self.net.decode(future).permute(0, 1, 3, 4, 2) * 255).round().to(torch.uint8).numpy()
+        return out, {v: pixels[:, i] for i, v in enumerate(self.spec.views)}
+
+    @torch.inference_mode()
+    def _forward(self, batch: WamBatch) -> tuple[WamOutput, torch.Tensor]:
         future, chunk, value = self.net(self.net.encode(self.images(batch)), self.condition(batch))
-        out = WamOutput(future.numpy(), chunk.numpy(), value.numpy())
-        if decode_future:  # the server's future_primary / future_wrist images
-            pixels = (self.net.decode(future).permute(0, 1, 3, 4, 2) * 255).round().to(torch.uint8).numpy()
-            return out, {v: pixels[:, i] for i, v in enumerate(self.spec.views)}
-        return out
+        return WamOutput(future.numpy(), chunk.numpy(), value.numpy()), future

@@ -1,0 +1,83 @@
+"""The per-episode work of `precompute`, shared by its engines (the local pool and Ray).
+
+An `EpisodeWorker` holds one dataset reader and one WAM (embedded, or a server connection)
+and turns an episode into its priors: decode every frame once, feed the WAM through the
+WAM input transform, check the answer's shapes (the driver checks values). Both engines import it; it imports neither.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
+from wp_data.errors import UserError
+from wp_data.wam.episode_frames import EpisodeReader
+from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_output
+from wp_data.wam.source import open_wam
+from wp_data.wam.transform import WamInputTransform, input_transform
+
+
+@dataclass
+class PrecomputeOptions:
+    batch_size: int = 32
+    workers: int = 1
+    engine: str = "local"                 # local | ray
+    episodes: list[int] | None = None
+    views: dict[str, str] = field(default_factory=dict)   # WAM view -> dataset image key
+    state_key: str = "observation.state"
+    image_orientation: str = "upright"    # how the dataset's frames are stored
+    shard_rows: int = DEFAULT_SHARD_ROWS
+    in_flight: int = 4
+    retries: int = 3
+    threads: int | None = 1               # torch threads for a local WAM (more oversubscribes a shared box)
+
+    def open_wam(self, source: str) -> Wam:
+        return open_wam(source, batch_size=self.batch_size, in_flight=self.in_flight, retries=self.retries)
+
+
+def dataset_transform(reader: EpisodeReader, spec: WamSpec, opts: PrecomputeOptions) -> WamInputTransform:
+    """The WAM input transform from this dataset's frames and state to `spec`'s WAM."""
+    keys = reader.view_keys(opts.views, spec.views)
+    state_dim = None
+    if spec.proprio_dim:
+        feature = reader.features.get(opts.state_key)
+        if feature is None:
+            raise UserError(f"{reader.root}: WAM {spec.name} takes proprio, the dataset has no {opts.state_key!r}")
+        state_dim = int(np.prod(feature["shape"]))
+    return input_transform(spec, keys, opts.image_orientation, state_dim, opts.state_key)
+
+
+class EpisodeWorker:
+    """Loads (decodes) and infers whole episodes: one reader and one WAM or server connection."""
+
+    def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam: Wam | None = None):
+        self.reader = EpisodeReader(dataset)
+        if opts.threads:
+            import torch
+            torch.set_num_threads(opts.threads)
+        self._owned = wam is None
+        self.wam = wam or opts.open_wam(wam_source)
+        self.transform = dataset_transform(self.reader, self.wam.spec, opts)
+
+    def load(self, ep: int, reader: EpisodeReader | None = None) -> WamBatch:
+        """Everything the WAM sees of one episode: all frames of every view, decoded once."""
+        reader = reader or self.reader
+        images = {key: reader.frames(ep, key) for key in self.transform.views.values()}
+        state = reader.vectors(ep, self.transform.state_key) if self.transform.proprio else None
+        return self.transform.apply(images, state, [reader.task(ep)] * reader.length(ep))
+
+    def infer(self, ep: int, batch: WamBatch) -> WamOutput:
+        where = f"{self.reader.root} episode {ep}"
+        try:
+            out = self.wam.predict(batch)
+        except UserError as e:
+            raise UserError(f"{where}: {e}") from None
+        return check_output(self.wam.spec, out, len(batch), where)
+
+    def __call__(self, ep: int) -> tuple[int, WamOutput]:
+        return ep, self.infer(ep, self.load(ep))
+
+    def close(self) -> None:
+        if self._owned:
+            self.wam.close()
