@@ -1,0 +1,117 @@
+"""The prior a policy sees live equals the prior it was trained on.
+
+A WAM trained on rotated frames that takes Cosmos's 9-D proprio, over a dataset stored
+upright with LIBERO's 8-D state: precompute and online inference must both flip the
+images and map the state, through the one WAM input transform. Checked for the embedded
+WAM and for the same WAM behind `serve wam` (a real websocket server, in this process).
+"""
+from __future__ import annotations
+
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from blob_episodes import shared_blob_dataset  # noqa: E402
+
+from wp_data.cache.precompute import PrecomputeOptions, precompute  # noqa: E402
+from wp_data.cache.prior_cache import PriorCache  # noqa: E402
+from wp_data.errors import UserError  # noqa: E402
+from wp_data.wam.episode_frames import EpisodeReader  # noqa: E402
+from wp_data.wam.interface import WamBatch  # noqa: E402
+from wp_data.wam.live import LivePriors, live_cameras  # noqa: E402
+from wp_data.wam.source import open_wam  # noqa: E402
+from wp_data.wam.transform import input_transform, libero_proprio  # noqa: E402
+
+EPISODE = 2
+RTOL, ATOL = 2e-3, 1e-4   # the cache keeps float16 (relative step 2**-11); latents are ~0.1
+
+
+@pytest.fixture(scope="module")
+def flip_wam(tmp_path_factory):
+    """A tiny WAM whose training frames were rotated 180 degrees and that takes 9-D proprio."""
+    import torch
+    from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet
+
+    torch.manual_seed(0)
+    out = tmp_path_factory.mktemp("flip_wam") / "wam"
+    cfg = TinyWamConfig(image_size=32, width=16, proprio_dim=9)
+    TinyWam(TinyWamNet(cfg), preprocessing={"size": 32, "crop": 1.0, "flip": False,
+                                            "image_orientation": "rotated_180"}).save(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def served(flip_wam):
+    """`serve wam` for the same WAM directory, in a thread of this process."""
+    from wp_data.wam.server import serve_wam
+    ready, port = threading.Event(), {}
+    threading.Thread(target=serve_wam, args=(str(flip_wam),), daemon=True,
+                     kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
+    assert ready.wait(60)
+    return f"ws://127.0.0.1:{port['p']}"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return shared_blob_dataset(tmp_path_factory)
+
+
+def live_episode(dataset, ep: int) -> list[dict]:
+    """The episode as the live observations a policy gets: upright cameras by name, 8-D state."""
+    reader = EpisodeReader(dataset)
+    agent, wrist = reader.frames(ep, "observation.images.agentview"), reader.frames(ep, "observation.images.wrist")
+    state = reader.vectors(ep, "observation.state")
+    return [{"agentview": agent[t], "wrist": wrist[t], "state": state[t], "instruction": reader.task(ep)}
+            for t in range(reader.length(ep))]
+
+
+@pytest.mark.parametrize("kind", ["embedded", "server"])
+def test_online_prior_equals_the_cached_prior_frame_by_frame(kind, flip_wam, served, dataset, tmp_path):
+    source = str(flip_wam) if kind == "embedded" else served
+    cache_dir = tmp_path / "cache"
+    precompute(dataset, source, cache_dir, PrecomputeOptions(batch_size=8, episodes=[EPISODE]))
+    cache = PriorCache.open(cache_dir)
+    prep = cache.manifest["wam"]["preprocessing"]
+    assert prep["flip"] is True and prep["proprio"] == "libero_8_to_9" and prep["image_orientation"] == "upright"
+
+    observations = live_episode(dataset, EPISODE)
+    with open_wam(source, batch_size=1) as wam:
+        priors = LivePriors(wam, live_cameras(cache.manifest["wam"]), state_dim=8)   # what Policy builds
+        for t, obs in enumerate(observations):
+            online = priors(obs)
+            row = cache.row(EPISODE, t)
+            np.testing.assert_allclose(online.latents[0], cache.latents[row].astype(np.float32), rtol=RTOL,
+                                       atol=ATOL, err_msg=f"{kind}: latents of frame {t}")
+            np.testing.assert_allclose(online.trajectory[0], cache.trajectory[row].astype(np.float32), rtol=RTOL,
+                                       atol=ATOL, err_msg=f"{kind}: trajectory of frame {t}")
+
+        # the check has teeth: the frames as they come (not rotated) give another prior
+        t = 20
+        obs = observations[t]
+        raw = wam.predict(WamBatch({"primary": obs["agentview"][None], "wrist": obs["wrist"][None]},
+                                   [obs["instruction"]], libero_proprio(obs["state"][None])))
+        cached = cache.latents[cache.row(EPISODE, t)].astype(np.float32)
+        assert not np.allclose(raw.latents[0], cached, rtol=10 * RTOL, atol=10 * ATOL)
+
+
+def test_the_transform_is_data_and_refuses_what_it_cannot_feed(flip_wam):
+    with open_wam(str(flip_wam)) as wam:
+        spec = wam.spec
+    t = input_transform(spec, {"primary": "cam_a", "wrist": "cam_b"}, "upright", 8, "state")
+    assert (t.flip, t.proprio, list(t.views)) == (True, "libero_8_to_9", ["wrist", "primary"])
+    assert not input_transform(spec, {"primary": "a", "wrist": "b"}, "rotated_180", 8).flip
+    assert input_transform(spec, {"primary": "a", "wrist": "b"}, "upright", 9).proprio == "identity"
+    with pytest.raises(UserError, match="takes proprio of 9 floats; no mapping from a state of 7"):
+        input_transform(spec, {"primary": "a", "wrist": "b"}, "upright", 7)
+    with pytest.raises(UserError, match=r"no source image for \['wrist'\]"):
+        input_transform(spec, {"primary": "a"}, "upright", 8)
+    frame = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(1, 2, 3, 3)
+    batch = t.apply({"cam_a": frame, "cam_b": frame}, np.zeros((1, 8), np.float32), ["x"])
+    assert np.array_equal(batch.images["primary"][0], frame[0, ::-1, ::-1])
+    assert batch.proprio.shape == (1, 9) and batch.proprio[0, 8] == 1.0   # identity rotation: quaternion w = 1
+    with pytest.raises(UserError, match=r"state 'state' has shape \(1, 7\), expected \[B, 8\]"):
+        t.apply({"cam_a": frame, "cam_b": frame}, np.zeros((1, 7), np.float32), ["x"])
