@@ -178,8 +178,9 @@ def _build(reader: EpisodeReader, wam_source: str, out: Path, episodes: list[int
             results = run_local(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=wam)
         for (ep, first, n), (got_ep, priors) in zip(todo, results):
             assert got_ep == ep
-            stored = WamOutput(priors.latents.astype(np.float16), priors.trajectory.astype(np.float16),
-                               priors.value.astype(np.float32))
+            with np.errstate(over="ignore"):   # past float16's range becomes inf, which the gate names
+                stored = WamOutput(priors.latents.astype(np.float16), priors.trajectory.astype(np.float16),
+                                   priors.value.astype(np.float32))
             finite_priors(stored, f"{dataset} episode {ep}")
             skip = max(0, start_row - first)   # rows of this episode already in an intact shard
             writer.append(writer.rows(stored.latents, stored.trajectory, stored.value)[skip:])
