@@ -52,9 +52,10 @@ def run_local(dataset: str, wam_source: str, episodes: list[int], opts: Precompu
     local = threading.local()
 
     def load(ep: int):
-        if not hasattr(local, "reader"):   # parquet/video readers are not shared between threads
-            local.reader = EpisodeReader(dataset)
-        return worker.load(ep, local.reader)
+        reader = getattr(local, "reader", None)
+        if reader is None:   # parquet/video readers are not shared between threads
+            reader = local.reader = EpisodeReader(dataset)
+        return worker.load(ep, reader)
 
     ahead = max(1, opts.workers) + 1
     try:
@@ -103,6 +104,8 @@ def _start(out: Path, plan: dict, total: int, dtype: np.dtype, shard_rows: int) 
     """Rows already safely on disk from an interrupted run of the same plan (0 for a new one)."""
     plan_file = out / PLAN
     if plan_file.exists():
+        for tmp in (*out.glob(".*.tmp"), *(out / SHARD_DIR).glob(".*.tmp")):
+            tmp.unlink()   # half-written files of the killed run
         if json.loads(plan_file.read_text()) == plan:
             return complete_shards(out, shard_rows, total, dtype) * shard_rows
         log.warning("%s: an interrupted precompute of a different plan; starting over", out)
