@@ -115,3 +115,18 @@ def test_the_transform_is_data_and_refuses_what_it_cannot_feed(flip_wam):
     assert batch.proprio.shape == (1, 9) and batch.proprio[0, 8] == 1.0   # identity rotation: quaternion w = 1
     with pytest.raises(UserError, match=r"state 'state' has shape \(1, 7\), expected \[B, 8\]"):
         t.apply({"cam_a": frame, "cam_b": frame}, np.zeros((1, 7), np.float32), ["x"])
+
+
+def test_probe_feeds_the_live_observation_through_the_transform(flip_wam, served, tmp_path):
+    import torch
+    from wp_data.demo import probe
+    from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet
+
+    rows = probe(wam=str(flip_wam)) + probe(wam=served)
+    assert [r["ok"] for r in rows] == [True, True], rows
+    assert rows[1]["detail"]["latents"] == [1, 2, 8, 8, 8]
+    # a WAM that the live 8-D state cannot feed fails the probe, as it would fail eval
+    torch.manual_seed(0)
+    TinyWam(TinyWamNet(TinyWamConfig(width=16, proprio_dim=7))).save(tmp_path / "wam7")
+    [row] = probe(wam=str(tmp_path / "wam7"))
+    assert row["ok"] is False and "takes proprio of 7 floats; no mapping from a state of 8" in row["detail"]
