@@ -121,6 +121,7 @@ def test_non_finite_priors_stop_precompute_naming_episode_and_frame(setup, tmp_p
     assert not (out / "manifest.json").exists()
 
     # float16 overflow is caught too: the cache stores what a WAM says in float16
-    with open_wam(str(wam_dir), batch_size=8) as inner, pytest.raises(UserError, match=r"episode 0 frame \d+: WAM latents"):
+    overflow = r"episode 0 frame \d+: WAM latents \(as stored, float16\)"
+    with open_wam(str(wam_dir), batch_size=8) as inner, pytest.raises(UserError, match=overflow):
         precompute(dataset, str(wam_dir), tmp_path / "huge", PrecomputeOptions(batch_size=8, episodes=[0]),
                    wam=WrappedWam(inner, lambda c, a: WamOutput(a.latents * 1e6, a.trajectory, a.value)))

@@ -160,8 +160,8 @@ def test_client_retries_malformed_answers_then_fails_clearly(trained, frames):
     srv = ThreadServer(lambda req: {"status": "ok", "ok": True, "data": {"action_chunk": np.zeros(3)}},
                        wam_metadata(wam))
     try:
-        with open_wam(srv.url, retries=2) as remote, pytest.raises(
-                UserError, match=r"failed 3 times \(last: malformed response data: KeyError\('future_image_latents'\)\)"):
+        malformed = r"failed 3 times \(last: malformed response data: KeyError\('future_image_latents'\)\)"
+        with open_wam(srv.url, retries=2) as remote, pytest.raises(UserError, match=malformed):
             remote.predict(frames)
     finally:
         srv.stop()

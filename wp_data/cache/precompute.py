@@ -154,8 +154,9 @@ def _build(reader: EpisodeReader, wam_source: str, out: Path, episodes: list[int
     total = int(index[:, 2].sum())
     if (out / MANIFEST).exists():
         done = read_manifest(out)
-        if done["dataset"]["fingerprint"] == ds_identity.fingerprint and done["wam"] == identity.model_dump(mode="json") \
-                and done["index"]["episodes"] == len(episodes) and done["rows"] == total:
+        same = (done["dataset"]["fingerprint"] == ds_identity.fingerprint and done["rows"] == total
+                and done["wam"] == identity.model_dump(mode="json") and done["index"]["episodes"] == len(episodes))
+        if same:
             log.info("%s: already complete", out)
             return done
         if not overwrite:
