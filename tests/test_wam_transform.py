@@ -3,7 +3,8 @@
 A WAM trained on rotated frames that takes Cosmos's 9-D proprio, over a dataset stored
 upright with LIBERO's 8-D state: precompute and online inference must both flip the
 images and map the state, through the one WAM input transform. Checked for the embedded
-WAM and for the same WAM behind `serve wam` (a real websocket server, in this process).
+WAM, for the same WAM behind `serve wam` (a real websocket server, in this process, with
+the batched form) and behind a plain Cosmos-protocol server (one frame per request).
 """
 from __future__ import annotations
 
@@ -56,6 +57,29 @@ def served(flip_wam):
 
 
 @pytest.fixture(scope="module")
+def cosmos_served(flip_wam):
+    """The same WAM as a plain Cosmos Policy server: no batched form, one `infer` per frame."""
+    import asyncio
+    from wp_data.protocol import serve
+    from wp_data.wam.server import handle, wam_metadata
+    from wp_data.wam.tiny import TinyWam
+
+    wam = TinyWam.load(flip_wam)
+    kinds = []
+
+    def one_frame_only(request):
+        kinds.append(request.get("type"))
+        return handle(wam, request)
+
+    meta = {k: v for k, v in wam_metadata(wam).items() if k not in ("batch_request", "max_batch")}
+    ready, port = threading.Event(), {}
+    threading.Thread(target=lambda: asyncio.run(serve(one_frame_only, meta, port=0, ready=lambda p: (
+        port.setdefault("p", p), ready.set()))), daemon=True).start()
+    assert ready.wait(60)
+    return f"ws://127.0.0.1:{port['p']}", kinds
+
+
+@pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return shared_blob_dataset(tmp_path_factory)
 
@@ -69,9 +93,10 @@ def live_episode(dataset, ep: int) -> list[dict]:
             for t in range(reader.length(ep))]
 
 
-@pytest.mark.parametrize("kind", ["embedded", "server"])
-def test_online_prior_equals_the_cached_prior_frame_by_frame(kind, flip_wam, served, dataset, tmp_path):
-    source = str(flip_wam) if kind == "embedded" else served
+@pytest.mark.parametrize("kind", ["embedded", "server", "cosmos_server"])
+def test_online_prior_equals_the_cached_prior_frame_by_frame(kind, flip_wam, served, cosmos_served, dataset,
+                                                             tmp_path):
+    source = {"embedded": str(flip_wam), "server": served, "cosmos_server": cosmos_served[0]}[kind]
     cache_dir = tmp_path / "cache"
     precompute(dataset, source, cache_dir, PrecomputeOptions(batch_size=8, episodes=[EPISODE]))
     cache = PriorCache.open(cache_dir)
@@ -96,6 +121,8 @@ def test_online_prior_equals_the_cached_prior_frame_by_frame(kind, flip_wam, ser
                                    [obs["instruction"]], libero_proprio(obs["state"][None])))
         cached = cache.latents[cache.row(EPISODE, t)].astype(np.float32)
         assert not np.allclose(raw.latents[0], cached, rtol=10 * RTOL, atol=10 * ATOL)
+    if kind == "cosmos_server":   # the client spoke the plain protocol: one frame per request
+        assert set(cosmos_served[1]) == {"infer"} and len(cosmos_served[1]) >= 2 * len(observations)
 
 
 def test_the_transform_is_data_and_refuses_what_it_cannot_feed(flip_wam):
