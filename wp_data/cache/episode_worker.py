@@ -2,7 +2,8 @@
 
 An `EpisodeWorker` holds one dataset reader and one WAM (embedded, or a server connection)
 and turns an episode into its priors: decode every frame once, feed the WAM through the
-WAM input transform, check the answer's shapes (the driver checks values). Both engines import it; it imports neither.
+WAM input transform, check the answer's shapes (the driver checks the values). Both
+engines import this module; it imports neither.
 """
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ def dataset_transform(reader: EpisodeReader, spec: WamSpec, opts: PrecomputeOpti
         if feature is None:
             raise UserError(f"{reader.root}: WAM {spec.name} takes proprio, the dataset has no {opts.state_key!r}")
         state_dim = int(np.prod(feature["shape"]))
-    return input_transform(spec, keys, opts.image_orientation, state_dim, opts.state_key)
+    return input_transform(spec, keys, opts.image_orientation, state_dim, opts.state_key if state_dim else None)
 
 
 class EpisodeWorker:
@@ -57,7 +58,7 @@ class EpisodeWorker:
             import torch
             torch.set_num_threads(opts.threads)
         self._owned = wam is None
-        self.wam = wam or opts.open_wam(wam_source)
+        self.wam = wam if wam is not None else opts.open_wam(wam_source)
         self.transform = dataset_transform(self.reader, self.wam.spec, opts)
 
     def load(self, ep: int, reader: EpisodeReader | None = None) -> WamBatch:
