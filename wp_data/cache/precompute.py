@@ -29,7 +29,7 @@ from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preproc
                                        complete_shards, dataset_identity, read_manifest, row_dtype)
 from wp_data.cache.ray_engine import run_ray
 from wp_data.errors import UserError
-from wp_data.outputs import check_writable, claim_output, mark_output, remove_output, require_finite
+from wp_data.outputs import MARKER, check_writable, claim_output, mark_output, remove_output, require_finite
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import Wam, WamOutput, WamSpec
 from wp_data.wam.source import is_server
@@ -103,13 +103,13 @@ def finite_priors(out: WamOutput, where: str) -> None:
 def _start(out: Path, plan: dict, total: int, dtype: np.dtype, shard_rows: int) -> int:
     """Rows already safely on disk from an interrupted run of the same plan (0 for a new one)."""
     plan_file = out / PLAN
+    for tmp in (*out.glob(".*.tmp"), *(out / SHARD_DIR).glob(".*.tmp")):
+        tmp.unlink()   # half-written files of a killed run
     if plan_file.exists():
-        for tmp in (*out.glob(".*.tmp"), *(out / SHARD_DIR).glob(".*.tmp")):
-            tmp.unlink()   # half-written files of the killed run
         if json.loads(plan_file.read_text()) == plan:
             return complete_shards(out, shard_rows, total, dtype) * shard_rows
         log.warning("%s: an interrupted precompute of a different plan; starting over", out)
-    elif out.exists() and any(out.iterdir()):
+    elif out.exists() and any(p.name != MARKER for p in out.iterdir()):   # a bare marker: killed before the plan
         raise UserError(f"{out}: exists and is not a prior cache in progress; choose another --out or remove it")
     for stale in (out / SHARD_DIR).glob("*") if (out / SHARD_DIR).exists() else []:
         stale.unlink()
