@@ -6,8 +6,8 @@ the run kept them) and, when the policy uses WAM priors, a WAM to query online f
 live observation: a tiny-WAM directory or a `ws://host:port` Cosmos-protocol server. The
 WAM is fed through the same WAM input transform as precompute (`LivePriors`): the cached
 views by their camera names, flipped when live frames are stored otherwise than the WAM
-expects, the state mapped to the WAM's proprio. Without a WAM the priors are dropped the way training dropped them (null tokens in
-`sample` mode, skipped in `batch` mode).
+expects, the state mapped to the WAM's proprio. Without a WAM the priors are dropped the
+way training dropped them (null tokens in `sample` mode, skipped in `batch` mode).
 
     obs = {"agentview": HxWx3 uint8 (upright), "wrist": HxWx3 uint8, "state": 8 floats,
            "instruction": "put the bowl on the plate"}
@@ -32,6 +32,7 @@ from wp_data.wam.live import LivePriors, live_cameras
 from wp_data.wam.source import open_wam
 
 log = logging.getLogger(__name__)
+
 
 class Policy:
     """reset() at an episode start; act(obs) -> [K, A] actions in the robot's units.
