@@ -31,6 +31,7 @@ def test_metadata_and_inference(url):
     with Client(url) as c:
         assert c.metadata["views"] == ["wrist", "agentview"] and c.metadata["action_dim"] == 7
         assert c.metadata["chunk_size"] == 8 and c.metadata["image_orientation"] == "upright"
+        assert (c.metadata["max_examples"], c.metadata["max_request_bytes"]) == (16, 16_000_000)
         r = c.call({"type": "infer", "examples": [_example()], "request_id": 7})
         assert r["ok"] and r["type"] == "inference_result" and r["request_id"] == 7
         actions = r["data"]["normalized_actions"]

@@ -1,7 +1,7 @@
 """`wp-data serve policy`: a trained policy behind the Cosmos / World Pilot websocket protocol.
 
 On connect the server sends metadata (chunk_size, action_dim, views order, image
-orientation). Requests:
+orientation, the per-request limits). Requests:
 
 - `{"type": "infer", "examples": [{"image": [wrist, agentview] HxWx3 uint8 (upright),
   "lang": str, "state": 8 floats}], "request_id": any}` -> `{"status": "ok", "ok": True,
@@ -43,13 +43,15 @@ def load_served_policy(checkpoint: str, wam: str | None = None):
     return CheckpointPolicy(checkpoint, wam)
 
 
-def metadata_for(policy, checkpoint: str) -> dict:
+def metadata_for(policy, checkpoint: str, max_examples: int = MAX_EXAMPLES, max_bytes: int = MAX_REQUEST_BYTES,
+                 timeout_s: float = COMPUTE_TIMEOUT_S) -> dict:
     inner = getattr(policy, "policy", None)
     meta = dict(getattr(inner, "metadata", {}) or {})
     return {"env": "wp_data_policy", "policy": checkpoint,
             "chunk_size": int(meta.get("horizon", getattr(policy, "chunk", 0)) or 0),
             "action_dim": 7, "state_dim": 8, "views": VIEWS, "image_orientation": "upright",
-            "action_space": "osc_delta_normalized"}
+            "action_space": "osc_delta_normalized",
+            "max_examples": max_examples, "max_request_bytes": max_bytes, "timeout_s": timeout_s}
 
 
 def _example_obs(example: Any, i: int) -> dict:
@@ -156,7 +158,8 @@ def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam
 
     from wp_data.protocol import serve
     try:
-        asyncio.run(serve(policy_handler(policy, max_examples, max_bytes, timeout_s), metadata_for(policy, checkpoint),
-                          host, port, ready=announce))
+        asyncio.run(serve(policy_handler(policy, max_examples, max_bytes, timeout_s),
+                          metadata_for(policy, checkpoint, max_examples, max_bytes, timeout_s), host, port,
+                          ready=announce))
     except OSError as e:
         raise UserError(f"cannot listen on {host}:{port}: {e}") from None

@@ -1,0 +1,52 @@
+"""The WAM contract's module structure: no import cycles among the WAM and cache modules,
+the engines share one worker module, and the library parts named here never import a CLI."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
+
+
+def imports(path: Path) -> set[str]:
+    """wp_data modules `path` imports, at any depth (a function-level import still ties modules)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("wp_data"):
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("wp_data")}
+    return out
+
+
+def graph(packages: list[str]) -> dict[str, set[str]]:
+    mods = {}
+    for pkg in packages:
+        for f in (PACKAGE / pkg).glob("*.py"):
+            if f.stem != "__init__":
+                mods[f"wp_data.{pkg}.{f.stem}"] = f
+    return {m: imports(f) & set(mods) for m, f in mods.items()}
+
+
+def test_no_import_cycles_among_the_wam_and_cache_modules():
+    g = graph(["wam", "cache"])
+    assert "wp_data.wam.interface" in g and "wp_data.cache.precompute" in g
+
+    def reaches(start: str, target: str, seen: set[str]) -> bool:
+        return any(n == target or (n not in seen and not seen.add(n) and reaches(n, target, seen)) for n in g[start])
+
+    cycles = sorted(m for m in g if reaches(m, m, set()))
+    assert cycles == [], f"modules on an import cycle: {cycles}"
+
+
+def test_engines_share_the_worker_and_the_library_imports_no_cli():
+    g = graph(["wam", "cache"])
+    for engine in ("wp_data.cache.precompute", "wp_data.cache.ray_engine"):
+        assert "wp_data.cache.episode_worker" in g[engine]
+    assert "wp_data.cache.precompute" not in g["wp_data.cache.ray_engine"]
+    assert not imports(PACKAGE / "wam" / "interface.py") & {"wp_data.wam.client", "wp_data.wam.tiny"}
+    for f in [*(PACKAGE / "wam").glob("*.py"), *(PACKAGE / "cache").glob("*.py"), PACKAGE / "train" / "runtime.py",
+              PACKAGE / "sim" / "policy_server.py"]:
+        if f.stem != "cli":
+            assert not {m for m in imports(f) if m.endswith(".cli") or m == "wp_data.cli"}, f
