@@ -175,7 +175,8 @@ def test_precompute_refuses_bad_input(setup, tmp_path, capsys):
     assert main(["precompute", str(dataset), "--wam", str(wam), "--out", str(tmp_path / "c"),
                  "--view", "primary=observation.images.nope"]) == 2
     assert "no image feature for WAM view 'primary'" in capsys.readouterr().err
-    assert main(["precompute", str(dataset), "--wam", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
+    (tmp_path / "not_a_wam").mkdir()
+    assert main(["precompute", str(dataset), "--wam", str(tmp_path / "not_a_wam"), "--out", str(tmp_path / "c")]) == 2
     assert "not a tiny WAM directory" in capsys.readouterr().err
 
 

@@ -89,7 +89,7 @@ def test_other_outputs_are_refused_unless_overwrite_and_inputs_always(setup, tmp
     for victim in (dataset, wam_dir, Path(dataset).parent):
         assert main(["precompute", str(dataset), "--wam", str(wam_dir), "--out", str(victim), *ONE,
                      "--overwrite"]) == 2
-        assert "is or contains the input" in capsys.readouterr().err
+        assert "is, contains or lies inside the input" in capsys.readouterr().err
     assert PriorCache.open(out).manifest["rows"] == 30 and (Path(dataset) / "meta" / "info.json").exists()
 
 

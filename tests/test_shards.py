@@ -127,7 +127,7 @@ def test_rebuild_replaces_its_own_output_and_refuses_anything_else(tmp_path, cap
     assert load_manifest(thesis).rows == 24 and not (thesis / "thesis.tex").exists()
     for inp in (ds, tmp_path):                       # never an input, not even with --overwrite
         assert main([*build, "--out", str(inp), "--overwrite"]) == 2
-        assert "is or contains the input" in capsys.readouterr().err
+        assert "is, contains or lies inside the input" in capsys.readouterr().err
     assert (ds / "meta" / "info.json").exists() and (tmp_path / "s" / "manifest.json").exists()
 
 
