@@ -1,7 +1,9 @@
 # The demo: `wp-data demo` runs this file (`--quick` uses the quick preset); so does
 # `wp-data run pipelines/demo.yaml [--preset quick] [--set name=value]`.
-# Every stage is a wp-data command; a stage whose command and inputs did not change is skipped.
-# Variables: those below, {out} (the output folder) and {here} (this file's folder).
+# Every stage calls a library function with keyword arguments (`call`, `args`); a stage
+# whose call, arguments and inputs did not change is skipped.
+# Variables: those below, {out} (the output folder) and {here} (this file's folder);
+# "{name}" alone keeps the variable's type (a number, a list).
 name: demo
 description: MuJoCo demos as MCAP -> validate -> ingest -> tiny WAM -> prior cache -> shards -> policy with/without priors -> closed-loop eval
 out: demo_out
@@ -15,7 +17,7 @@ vars:
   train_steps: 1000
   eval_episodes: 12       # per (axis, level)
   eval_levels: "3"
-  eval_axes: none,camera,robot,language,light,background,noise,layout
+  eval_axes: [none, camera, robot, language, light, background, noise, layout]
   eval_horizon: 50        # steps per episode (lift's own horizon is 80; the expert needs ~32)
   workers: 2
 presets:
@@ -29,73 +31,149 @@ presets:
     eval_horizon: 40
 stages:
   - name: record
-    run: >-
-      sim record --task {task} --episodes {episodes} --out {out}/recordings --format mcap --seed 0
-      --image-size {image_size} --workers {workers}
-      --camera-lag-ms agentview=35,wrist=5 --camera-jitter-ms 3 --drop-rate 0.03 --clock-offset-ms 40
+    call: wp_data.sim.recorder:record
+    args:
+      task: "{task}"
+      episodes: "{episodes}"
+      out: "{out}/recordings"
+      fmt: mcap
+      seed: 0
+      image_size: "{image_size}"
+      workers: "{workers}"
+      knobs: {camera_lag_ms: {agentview: 35, wrist: 5}, camera_jitter_ms: 3, drop_rate: 0.03, clock_offset_ms: 40}
     outputs: ["{out}/recordings/truth.json"]
     clean: ["{out}/recordings"]
   - name: record_corrupt          # one more recording, then cut short: ingest must quarantine it
-    run: sim record --task {task} --episodes 1 --out {out}/recordings_corrupt --format mcap --seed 999 --image-size {image_size}
+    call: wp_data.sim.recorder:record
+    args: {task: "{task}", episodes: 1, out: "{out}/recordings_corrupt", fmt: mcap, seed: 999, image_size: "{image_size}"}
     outputs: ["{out}/recordings_corrupt/truth.json"]
     clean: ["{out}/recordings_corrupt"]
   - name: corrupt
-    truncate: {file: "{out}/recordings_corrupt/episode_0000.mcap", keep_fraction: 0.5}
+    call: wp_data.demo:truncate
+    args: {file: "{out}/recordings_corrupt/episode_0000.mcap", keep_fraction: 0.5}
   - name: validate_recordings     # raw-stream checks: sync, drops, clock offsets
-    run: >-
-      validate {out}/recordings --profile {here}/sim_mcap.yaml --json {out}/validation/recordings.json
-      --html {out}/validation/recordings.html --horizon {horizon} --no-progress
-    ok_exit: [0, 1]
+    call: wp_data.validate.run:validate_to_files
+    args:
+      target: "{out}/recordings"
+      profile: "{here}/sim_mcap.yaml"
+      json: "{out}/validation/recordings.json"
+      html: "{out}/validation/recordings.html"
+      horizon: "{horizon}"
+      progress: false
     outputs: ["{out}/validation/recordings.json"]
   - name: ingest
-    run: ingest {out}/recordings {out}/recordings_corrupt --profile {here}/sim_mcap.yaml --out {out}/dataset --workers {workers}
+    call: wp_data.ingest:ingest
+    args:
+      sources: ["{out}/recordings", "{out}/recordings_corrupt"]
+      profile_path: "{here}/sim_mcap.yaml"
+      out: "{out}/dataset"
+      workers: "{workers}"
     outputs: ["{out}/dataset/meta/info.json"]
   - name: validate_dataset
-    run: >-
-      validate {out}/dataset --profile {here}/sim_mcap.yaml --json {out}/validation/dataset.json
-      --html {out}/validation/dataset.html --horizon {horizon} --no-progress
-    ok_exit: [0, 1]
+    call: wp_data.validate.run:validate_to_files
+    args:
+      target: "{out}/dataset"
+      profile: "{here}/sim_mcap.yaml"
+      json: "{out}/validation/dataset.json"
+      html: "{out}/validation/dataset.html"
+      horizon: "{horizon}"
+      progress: false
     outputs: ["{out}/validation/dataset.json"]
   - name: record_wam_corpus       # the stand-in for video pretraining: broader scenes than the policy sees
-    run: >-
-      sim record --task {task} --episodes {wam_episodes} --out {out}/wam_recordings --format mcap --seed 1000
-      --image-size {image_size} --workers {workers} --randomize camera,light,background
+    call: wp_data.sim.recorder:record
+    args:
+      task: "{task}"
+      episodes: "{wam_episodes}"
+      out: "{out}/wam_recordings"
+      fmt: mcap
+      seed: 1000
+      image_size: "{image_size}"
+      workers: "{workers}"
+      knobs: {randomize: [camera, light, background]}
     outputs: ["{out}/wam_recordings/truth.json"]
     clean: ["{out}/wam_recordings"]
   - name: ingest_wam_corpus
-    run: ingest {out}/wam_recordings --profile {here}/sim_mcap.yaml --out {out}/wam_dataset --workers {workers}
+    call: wp_data.ingest:ingest
+    args: {sources: ["{out}/wam_recordings"], profile_path: "{here}/sim_mcap.yaml", out: "{out}/wam_dataset", workers: "{workers}"}
     outputs: ["{out}/wam_dataset/meta/info.json"]
   - name: wam_train
-    run: wam train {out}/dataset {out}/wam_dataset --out {out}/wam --steps {wam_steps} --image-size {image_size}
+    call: wp_data.wam.training:train
+    args:
+      datasets: ["{out}/dataset", "{out}/wam_dataset"]
+      out: "{out}/wam"
+      cfg: {image_size: "{image_size}"}
+      opts: {steps: "{wam_steps}"}
     outputs: ["{out}/wam/heldout.json"]
   - name: precompute
-    run: precompute {out}/dataset --wam {out}/wam --out {out}/prior_cache --workers 1
+    call: wp_data.cache.precompute:precompute
+    args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache", opts: {workers: 1}}
     outputs: ["{out}/prior_cache/manifest.json"]
   - name: shards
-    run: shards build {out}/dataset --cache {out}/prior_cache --out {out}/shards --image-size {image_size} --horizon {horizon}
+    call: wp_data.train.shards:build_shards
+    args:
+      dataset: "{out}/dataset"
+      cache: "{out}/prior_cache"
+      out: "{out}/shards"
+      image_size: "{image_size}"
+      horizon: "{horizon}"
     outputs: ["{out}/shards/manifest.json"]
   - name: train_priors
-    run: >-
-      train --recipe {here}/../train/tiny_cpu.yaml --out {out}/runs/priors data.dataset={out}/dataset
-      data.cache={out}/prior_cache data.shards={out}/shards data.horizon={horizon} data.image_size={image_size}
-      train.steps={train_steps} model.priors=both
+    call: wp_data.train.loop:train_recipe
+    args:
+      recipe: "{here}/../train/tiny_cpu.yaml"
+      out: "{out}/runs/priors"
+      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
+                  "data.horizon={horizon}", "data.image_size={image_size}", "train.steps={train_steps}",
+                  "model.priors=both"]
     outputs: ["{out}/runs/priors/checkpoints/latest.json"]
   - name: train_no_priors
-    run: >-
-      train --recipe {here}/../train/tiny_cpu.yaml --out {out}/runs/no_priors data.dataset={out}/dataset
-      data.cache={out}/prior_cache data.shards={out}/shards data.horizon={horizon} data.image_size={image_size}
-      train.steps={train_steps} model.priors=none
+    call: wp_data.train.loop:train_recipe
+    args:
+      recipe: "{here}/../train/tiny_cpu.yaml"
+      out: "{out}/runs/no_priors"
+      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
+                  "data.horizon={horizon}", "data.image_size={image_size}", "train.steps={train_steps}",
+                  "model.priors=none"]
     outputs: ["{out}/runs/no_priors/checkpoints/latest.json"]
   - name: eval_priors
-    run: >-
-      eval --policy {out}/runs/priors --wam {out}/wam --tasks {task} --axes {eval_axes} --levels {eval_levels}
-      --episodes {eval_episodes} --horizon {eval_horizon} --out {out}/eval/priors --workers {workers} --video 1 --image-size {image_size}
+    call: wp_data.sim.evaluate:evaluate
+    args:
+      policy: "{out}/runs/priors"
+      wam: "{out}/wam"
+      tasks: ["{task}"]
+      axes: "{eval_axes}"
+      levels: "{eval_levels}"
+      episodes: "{eval_episodes}"
+      horizon: "{eval_horizon}"
+      out: "{out}/eval/priors"
+      workers: "{workers}"
+      videos: 1
+      image_size: "{image_size}"
     outputs: ["{out}/eval/priors/results.json"]
   - name: eval_no_priors
-    run: >-
-      eval --policy {out}/runs/no_priors --tasks {task} --axes {eval_axes} --levels {eval_levels}
-      --episodes {eval_episodes} --horizon {eval_horizon} --out {out}/eval/no_priors --workers {workers} --video 1 --image-size {image_size}
+    call: wp_data.sim.evaluate:evaluate
+    args:
+      policy: "{out}/runs/no_priors"
+      tasks: ["{task}"]
+      axes: "{eval_axes}"
+      levels: "{eval_levels}"
+      episodes: "{eval_episodes}"
+      horizon: "{eval_horizon}"
+      out: "{out}/eval/no_priors"
+      workers: "{workers}"
+      videos: 1
+      image_size: "{image_size}"
     outputs: ["{out}/eval/no_priors/results.json"]
   - name: summary
-    run: summarize {out}
+    call: wp_data.demo:summarize
+    args:
+      out: "{out}"
+      stages: "{out}/.pipeline/last_run.json"
+      truth: "{out}/recordings/truth.json"
+      recordings_report: "{out}/validation/recordings.json"
+      ingest_report: "{out}/dataset/ingest_report.json"
+      dataset_report: "{out}/validation/dataset.json"
+      wam: "{out}/wam"
+      runs: {priors: "{out}/runs/priors", no_priors: "{out}/runs/no_priors"}
+      evals: {"with priors": "{out}/eval/priors", "without priors": "{out}/eval/no_priors"}
     outputs: ["{out}/summary.md"]

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import filecmp
-import json
 import os
 import signal
 import subprocess
@@ -16,7 +15,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from blob_episodes import shared_blob_dataset, untrained_wam_dir  # noqa: E402
 
-from wp_data.cache.prior_cache import CacheError, PriorCache, dataset_fingerprint, manifest_schema  # noqa: E402
+from wp_data.cache.prior_cache import CacheError, PriorCache, dataset_fingerprint  # noqa: E402
 from wp_data.cli import main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -174,8 +173,3 @@ def test_precompute_refuses_bad_input(setup, tmp_path, capsys):
     assert "no image feature for WAM view 'primary'" in capsys.readouterr().err
     assert main(["precompute", str(dataset), "--wam", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
     assert "not a tiny WAM directory" in capsys.readouterr().err
-
-
-def test_manifest_schema_is_current():
-    on_disk = json.loads((REPO / "schemas" / "cache_manifest.schema.json").read_text())
-    assert on_disk == manifest_schema(), "regenerate: wp-data cache schema > schemas/cache_manifest.schema.json"

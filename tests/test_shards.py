@@ -108,11 +108,3 @@ def test_image_feature_dataset_and_existing_output(tmp_path):
     m = load_manifest(tmp_path / "s")
     assert m.latent_shape is None and m.rows == 24 and m.image_size == 16
     assert main(["shards", "build", str(ds), "--out", str(tmp_path / "s")]) == 2   # never overwrites
-
-
-def test_schemas_are_current():
-    from wp_data.schemas import SCHEMA_DIR, render
-    from wp_data.train.recipe import SCHEMAS
-    for file, target in SCHEMAS.items():
-        assert (SCHEMA_DIR / file).read_text() == render(target), \
-            f"schemas/{file} is stale: run python -c 'from wp_data.train.recipe import write_schemas; write_schemas()'"

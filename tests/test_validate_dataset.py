@@ -18,7 +18,7 @@ from test_validate_common import clean_episode, keyed, reintegrate
 from wp_data.cli import main
 from wp_data.dataset_writer import write_dataset
 from wp_data.validate import validate
-from wp_data.validate.report import SCHEMA_PATH, Report, schema_text
+from wp_data.validate.report import Report
 
 AG, WR = "observation.images.agentview", "observation.images.wrist"
 
@@ -138,11 +138,6 @@ def test_reads_lerobot_v21(tmp_path):
     r = validate(tmp_path / "v21", progress=False).report
     assert (r.version, r.episodes, r.frames) == ("v2.1", 2, sum(len(t["state"]) for t in truth))
     assert not {"DECODE_ERROR", "VIDEO_LENGTH_MISMATCH"} & {f.check for f in r.findings}
-
-
-def test_report_schema_is_current():
-    assert SCHEMA_PATH.read_text() == schema_text(), \
-        "regenerate: .venv/bin/python -m wp_data.validate.report"
 
 
 def test_report_html_renders_in_headless_chromium(datasets, tmp_path):

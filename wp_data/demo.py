@@ -1,11 +1,12 @@
-"""`wp-data demo`, `wp-data summarize` and `wp-data probe`: the closed loop and its checks.
+"""The demo's closed loop and its checks: `demo`, `summarize`, `truncate` and `probe`.
 
-The demo is `pipelines/demo.yaml` run by the pipeline runner (`--quick` picks its `quick`
-preset): record scripted MuJoCo demos as MCAP with known defects -> validate the raw
-recordings -> ingest (a truncated recording is quarantined) -> validate the dataset ->
+The demo is the shipped `pipelines/demo.yaml` run by the pipeline runner (`quick` picks its
+`quick` preset): record scripted MuJoCo demos as MCAP with known defects -> validate the
+raw recordings -> ingest (a truncated recording is quarantined) -> validate the dataset ->
 train the tiny WAM on a broader, randomised corpus -> precompute the prior cache -> build
 shards -> train the policy with and without priors -> evaluate both online in MuJoCo on
-every perturbation axis -> `summary.md` / `summary.html`.
+every perturbation axis -> `summary.md` / `summary.html`. Which file is where is the
+pipeline file's business: its stages pass every path.
 """
 from __future__ import annotations
 
@@ -18,11 +19,23 @@ from pathlib import Path
 
 from wp_data.errors import UserError
 
-DEMO_PIPELINE = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
+DEMO_PIPELINE = "demo"   # the shipped pipelines/demo.yaml
 
 
-def _load(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.exists() else None
+def _load(path: str | Path | None) -> dict | list | None:
+    return json.loads(Path(path).read_text()) if path and Path(path).exists() else None
+
+
+def truncate(file: str | Path, keep_fraction: float = 0.6) -> Path:
+    """Cut `file` to a fraction of its bytes: the demo's injected corrupt recording."""
+    file = Path(file)
+    if not 0 < keep_fraction < 1:
+        raise UserError(f"truncate: keep_fraction must be in (0, 1), got {keep_fraction}")
+    if not file.is_file():
+        raise UserError(f"truncate: no file {file}")
+    data = file.read_bytes()
+    file.write_bytes(data[:int(len(data) * keep_fraction)])
+    return file
 
 
 def _defects_found(truth: dict | None, report: dict | None) -> list[dict]:
@@ -44,9 +57,8 @@ def _defects_found(truth: dict | None, report: dict | None) -> list[dict]:
     return rows
 
 
-def _eval_rows(out: Path) -> tuple[list[dict], dict]:
-    runs = {"with priors": _load(out / "eval" / "priors" / "results.json"),
-            "without priors": _load(out / "eval" / "no_priors" / "results.json")}
+def _eval_rows(evals: dict[str, Path]) -> tuple[list[dict], dict]:
+    runs = {label: _load(Path(folder) / "results.json") for label, folder in evals.items()}
     axes = []
     for res in runs.values():
         for a in (res or {}).get("by_axis", {}):
@@ -81,14 +93,14 @@ def _ood_drop(res: dict | None) -> str:
     return f"{100 * (id_rate - ood_rate):.0f} points ({100 * id_rate:.0f}% ID, {100 * ood_rate:.0f}% OOD)"
 
 
-def _curves_png(out: Path) -> str | None:
+def _curves_png(out: Path, runs: dict[str, Path]) -> str | None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 3))
     drawn = False
-    for name in ("priors", "no_priors"):
-        path = out / "runs" / name / "metrics.jsonl"
+    for name, folder in runs.items():
+        path = Path(folder) / "metrics.jsonl"
         if not path.exists():
             continue
         rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
@@ -109,27 +121,31 @@ def _curves_png(out: Path) -> str | None:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def summarize(out: str | Path) -> dict:
-    """Write `summary.md` and `summary.html` from a demo/pipeline output folder."""
-    out = Path(out)
+def summarize(out: str | Path, stages: str | Path | None = None, truth: str | Path | None = None,
+              recordings_report: str | Path | None = None, ingest_report: str | Path | None = None,
+              dataset_report: str | Path | None = None, wam: str | Path | None = None,
+              runs: dict[str, Path] | None = None, evals: dict[str, Path] | None = None) -> dict:
+    """Write `summary.md`, `summary.html` (and `training_curves.png`) into `out` from the
+    files named: the pipeline's stage records, the recorder's truth.json, the validation
+    reports of the recordings and the dataset, ingest_report.json, a tiny WAM folder,
+    policy run folders by name and evaluation folders by column label. Missing files
+    leave their part out; returns the table rows, defects and stages."""
+    out, runs, evals = Path(out), runs or {}, evals or {}
     if not out.is_dir():
         raise UserError(f"{out}: no such output folder")
-    raw = _load(out / "validation" / "recordings.json")
-    ds_report = _load(out / "validation" / "dataset.json")
-    ingest_report = _load(out / "dataset" / "ingest_report.json")
-    truth = _load(out / "recordings" / "truth.json")
-    wam = _load(out / "wam" / "heldout.json")
-    train = {n: _load(out / "runs" / n / "eval.json") for n in ("priors", "no_priors")}
-    stages = _load(out / ".pipeline" / "last_run.json") or []
-    rows, runs = _eval_rows(out)
+    raw, ds_report = _load(recordings_report), _load(dataset_report)
+    ingested, truth = _load(ingest_report), _load(truth)
+    wam = _load(Path(wam) / "heldout.json") if wam else None
+    train = {n: _load(Path(folder) / "eval.json") for n, folder in runs.items()}
+    stages = _load(stages) or []
+    rows, results = _eval_rows(evals)
     defects = _defects_found(truth, raw)
     md = ["# wp_data demo summary", "",
           f"Output folder: `{out}`. Stages: " + ", ".join(f"{s['stage']} ({s['status']})" for s in stages), ""]
     md += ["## Closed-loop success (MuJoCo, WAM online)", "",
-           "| axis | with priors | without priors |", "|---|---|---|"]
-    md += [f"| {r['axis']} | {_fmt(r['with priors'])} | {_fmt(r['without priors'])} |" for r in rows]
-    md += ["", f"ID-to-OOD drop: with priors {_ood_drop(runs['with priors'])}, "
-               f"without priors {_ood_drop(runs['without priors'])}.",
+           "| axis | " + " | ".join(evals) + " |", "|---" * (len(evals) + 1) + "|"]
+    md += [f"| {r['axis']} | " + " | ".join(_fmt(r[label]) for label in evals) + " |" for r in rows]
+    md += ["", "ID-to-OOD drop: " + ", ".join(f"{label} {_ood_drop(res)}" for label, res in results.items()) + ".",
            "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials.", ""]
     md += ["## Validation", ""]
     for name, rep in (("raw recordings", raw), ("dataset", ds_report)):
@@ -141,10 +157,10 @@ def summarize(out: str | Path) -> dict:
         md += ["", "| injected defect | expected checks | reported |", "|---|---|---|"]
         md += [f"| {d['defect']} | {', '.join(d['expected'])} | {', '.join(d['found']) or 'NOT FOUND'} |"
                for d in defects]
-    if ingest_report:
-        md += ["", f"- ingest: {ingest_report['totals']['episodes_written']} episodes written, "
-                   f"{ingest_report['totals']['episodes_quarantined']} quarantined"]
-        md += [f"  - quarantined: {q['reason']}" for q in ingest_report["quarantined"]]
+    if ingested:
+        md += ["", f"- ingest: {ingested['totals']['episodes_written']} episodes written, "
+                   f"{ingested['totals']['episodes_quarantined']} quarantined"]
+        md += [f"  - quarantined: {q['reason']}" for q in ingested["quarantined"]]
     md += ["", "## Models", ""]
     if wam and "heldout" in wam:
         h = wam["heldout"]
@@ -156,7 +172,7 @@ def summarize(out: str | Path) -> dict:
         if res:
             md.append(f"- policy `{name}` held-out action MSE: " + ", ".join(
                 f"{k} {v:.4g}" for k, v in res.items() if "mse" in k and isinstance(v, (int, float))))
-    curves = _curves_png(out)
+    curves = _curves_png(out, runs)
     if curves:
         md += ["", "![training curves](training_curves.png)"]
     text = "\n".join(md) + "\n"
@@ -166,7 +182,15 @@ def summarize(out: str | Path) -> dict:
                                       f"<style>body{{font-family:sans-serif;max-width:960px;margin:2em auto}}"
                                       f"table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px}}"
                                       f"</style>{body}")
-    return {"rows": rows, "defects": defects, "stages": stages, "validation": {"raw": raw, "dataset": ds_report}}
+    return {"rows": rows, "defects": defects, "stages": stages, "markdown": out / "summary.md",
+            "validation": {"raw": raw, "dataset": ds_report}}
+
+
+def demo(out: str | Path = "demo_out", quick: bool = False, force: bool = False) -> list[dict]:
+    """Run the shipped demo pipeline into `out` (`quick`: its CI-sized preset); returns the
+    stage records. Its last stage writes `out/summary.md`."""
+    from wp_data.pipeline import run_pipeline
+    return run_pipeline(DEMO_PIPELINE, out=str(out), preset="quick" if quick else None, force=force)
 
 
 def _markdown_to_html(text: str, curves_b64: str | None) -> str:
@@ -193,22 +217,6 @@ def _markdown_to_html(text: str, curves_b64: str | None) -> str:
         elif line.strip():
             parts.append(f"<p>{html.escape(line)}</p>")
     return "\n".join(parts)
-
-
-def _cmd_demo(args) -> int:
-    from wp_data.pipeline import run_pipeline
-    start = time.perf_counter()
-    run_pipeline(DEMO_PIPELINE, out=args.out, preset="quick" if args.quick else None, force=args.force)
-    summary = summarize(args.out)
-    print((Path(args.out) / "summary.md").read_text())
-    print(f"demo finished in {time.perf_counter() - start:.0f} s; open {args.out}/summary.html")
-    return 0 if summary["rows"] else 1
-
-
-def _cmd_summarize(args) -> int:
-    summarize(args.out)
-    print(f"wrote {args.out}/summary.md and {args.out}/summary.html")
-    return 0
 
 
 def _timed(fn):
@@ -267,28 +275,3 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
             return {"chunk": list(chunk.shape)}
         check(f"policy {policy}", policy_check)
     return rows
-
-
-def _cmd_probe(args) -> int:
-    if not (args.wam or args.policy or args.sim):
-        raise UserError("probe: give at least one of --wam, --policy, --sim")
-    rows = probe(args.wam, args.policy, args.sim, args.image_size)
-    print(f"{'layer':<40}{'ok':<6}{'ms':>9}  detail")
-    for r in rows:
-        ms = f"{r['ms']:.1f}" if r["ms"] is not None else "-"
-        print(f"{r['layer'][:39]:<40}{'PASS' if r['ok'] else 'FAIL':<6}{ms:>9}  {r['detail']}")
-    return 0 if all(r["ok"] for r in rows) else 1
-
-
-def register(cli) -> None:
-    p = cli.add("demo", _cmd_demo, "the main job end to end on embedded data (MuJoCo demos -> eval table)")
-    p.add_argument("--quick", action="store_true", help="a smoke run for CI (minutes)")
-    p.add_argument("--out", default="demo_out")
-    p.add_argument("--force", action="store_true", help="rerun every stage")
-    p = cli.add("summarize", _cmd_summarize, "write summary.md/.html for a demo or pipeline output folder")
-    p.add_argument("out")
-    p = cli.add("probe", _cmd_probe, "check the WAM server, the policy server and the simulator one at a time")
-    p.add_argument("--wam", help="WAM_DIR or ws://host:port")
-    p.add_argument("--policy", help="run folder, ws://host:port, expert, zero or random")
-    p.add_argument("--sim", help="task name, e.g. lift")
-    p.add_argument("--image-size", type=int, default=64)

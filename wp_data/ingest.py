@@ -213,31 +213,3 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
                              command=COMMAND)
     shutil.rmtree(staging, ignore_errors=True)
     return report
-
-
-def _cmd_ingest(args) -> int:
-    report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
-                    strict=args.strict, use_videos=False if args.images else None,
-                    segment_size=args.segment_size, overwrite=args.overwrite)
-    t = report["totals"]
-    print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
-          f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
-    for q in report["quarantined"]:
-        print(f"  quarantined: {q['reason']}", file=sys.stderr)
-    return 0
-
-
-def register(cli) -> None:
-    p = cli.add("ingest", _cmd_ingest, "ingest recordings, LIBERO HDF5 or LeRobot datasets into LeRobot v3.0")
-    p.add_argument("sources", nargs="+", metavar="SRC", help="files, folders or globs")
-    p.add_argument("--profile", help="profile YAML (optional for LeRobot sources: pass-through)")
-    p.add_argument("--out", required=True, help="output dataset folder")
-    p.add_argument("--repo-id", default="local/dataset")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing --out that is not an earlier ingest's output (never an input)")
-    p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
-    p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
-    p.add_argument("--images", action="store_true", help="store image features as images, not video")
-    p.add_argument("--segment-size", type=int, default=None,
-                   help="episodes per staged segment, the unit of parallelism and resume "
-                        "(default: about an eighth of the episodes, at most 16)")

@@ -9,7 +9,6 @@ start/stop.
 """
 from __future__ import annotations
 
-import json
 import re
 import sys
 from pathlib import Path
@@ -205,29 +204,12 @@ def print_report(report: dict, out=None) -> None:
             print(f"note: {t['topic']}: {t['note']}", file=out)
 
 
-def _cmd_inspect(args) -> int:
+def write_starter_profile(report: dict, path: str | Path, action_topic: str | None = None,
+                          gripper_topic: str | None = None) -> Path:
+    """Write `starter_profile(report, ...)` as YAML to `path` (atomically), headed by what to check."""
     import yaml
-    report = inspect_recording(args.src, progress=not args.json)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print_report(report)
-    if args.write_profile:
-        profile = starter_profile(report, args.action_topic, args.gripper_topic)
-        out = Path(args.write_profile)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(f"# starter recording profile written by wp-data inspect {report['file']}\n"
-                       f"# check gripper open/closed, joint names, clocks and the action section\n"
-                       + yaml.safe_dump(profile, sort_keys=False))
-        tmp.replace(out)
-        print(f"wrote starter profile {out}", file=sys.stderr)
-    return 0
-
-
-def register(cli) -> None:
-    p = cli.add("inspect", _cmd_inspect, "show a recording's topics, types, rates, time span and clock offsets")
-    p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")
-    p.add_argument("--write-profile", metavar="FILE", help="also write a starter recording profile (YAML)")
-    p.add_argument("--action-topic", help="take actions from this command topic (default: state deltas)")
-    p.add_argument("--gripper-topic", help="with --action-topic: the gripper command topic")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    from wp_data.outputs import write_text
+    profile = starter_profile(report, action_topic, gripper_topic)
+    return write_text(path, f"# starter recording profile written by wp-data inspect {report['file']}\n"
+                            f"# check gripper open/closed, joint names, clocks and the action section\n"
+                            + yaml.safe_dump(profile, sort_keys=False))

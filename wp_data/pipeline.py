@@ -1,69 +1,133 @@
-"""Pipeline files: several `wp-data` stages in order, skipped when nothing they depend on changed.
+"""Pipeline files: library functions called in order, skipped when nothing they depend on changed.
 
 A pipeline file (YAML, schema in `schemas/pipeline.schema.json`) names variables and
-stages; each stage is one `wp-data` command line with `{var}` placeholders. A stage's key
-hashes its expanded command, the files it reads (`inputs`, by size and mtime) and the key
-of the stage before it, so changing one stage reruns it and everything after it; a stage
-whose key is unchanged and whose outputs exist is skipped. The key also chains on the
-previous stage's outputs as they were when it finished, so a rerun upstream that changes
-its files reruns what depends on it. Records live in
+stages; each stage names a library function (`call: wp_data.ingest:ingest`) and its
+keyword arguments (`args`), where strings may hold `{var}` placeholders and a string that
+is one placeholder alone (`"{episodes}"`) takes the variable's value with its type. The
+arguments are checked against the function's signature before any stage runs, and
+converted to its annotated types (paths, numbers, dataclass options from mappings) when
+the stage runs.
+
+A stage's key hashes its call and expanded arguments, the files it reads (`inputs`, by
+size and mtime) and the key of the stage before it, so changing one stage reruns it and
+everything after it; a stage whose key is unchanged and whose outputs exist is skipped.
+The key also chains on the previous stage's outputs as they were when it finished, so a
+rerun upstream that changes its files reruns what depends on it. Records live in
 `<out>/.pipeline/<stage>.json`.
 """
 from __future__ import annotations
 
 import hashlib
+import importlib
+import inspect
 import json
-import shlex
+import re
 import shutil
 import sys
 import time
+import typing
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
+from wp_data import shipped
 from wp_data.errors import UserError
 from wp_data.yaml_files import read_mapping, validated
+
+Value = str | int | float | bool | list[str | int | float | bool]
+_WHOLE = re.compile(r"^\{(\w+)\}$")
+_ARGUMENTS = ConfigDict(arbitrary_types_allowed=True)
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class Truncate(_Model):
-    """Cut a file to a fraction of its bytes: the demo's injected corrupt recording."""
-    file: str
-    keep_fraction: float = Field(0.6, gt=0, lt=1)
-
-
 class Stage(_Model):
     name: str
-    run: str | None = None               # a wp-data command line, e.g. "ingest {out}/rec --out {out}/ds"
-    truncate: Truncate | None = None
+    call: str = Field(pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$",
+                      description="the library function, module:function, e.g. wp_data.ingest:ingest")
+    args: dict[str, Any] = Field({}, description="keyword arguments; strings may hold {var} placeholders")
     inputs: list[str] = []                # files/folders read besides earlier stages' outputs
     outputs: list[str] = []               # must exist for the stage to count as done
     clean: list[str] = []                 # folders removed before the stage (re)runs
-    ok_exit: list[int] = [0]              # exit codes that do not stop the pipeline
 
 
 class PipelineFile(_Model):
     name: str
     description: str = ""
     out: str = "out"
-    vars: dict[str, str | int | float | bool] = {}
-    presets: dict[str, dict[str, str | int | float | bool]] = {}
+    vars: dict[str, Value] = {}
+    presets: dict[str, dict[str, Value]] = {}
     stages: list[Stage]
 
 
 def load_pipeline(path: str | Path) -> PipelineFile:
-    path = Path(path)
+    """The pipeline file at `path`, or the shipped one of that name (`demo`, `pipelines/demo.yaml`)."""
+    path = shipped.find(path, "pipelines")
     return validated(PipelineFile, read_mapping(path, "pipeline"), path, "pipeline")
 
 
-def _expand(text: str, env: dict) -> str:
+def expand(value: Any, env: dict) -> Any:
+    """`value` with `{var}` placeholders filled in, through lists and mappings."""
+    if isinstance(value, str):
+        if (m := _WHOLE.match(value)) and m.group(1) in env:
+            return env[m.group(1)]
+        try:
+            return value.format(**env)
+        except KeyError as e:
+            raise UserError(f"pipeline: unknown variable {e} in {value!r}") from None
+    if isinstance(value, list):
+        return [expand(v, env) for v in value]
+    if isinstance(value, dict):
+        return {k: expand(v, env) for k, v in value.items()}
+    return value
+
+
+def stage_function(stage: Stage) -> Callable:
+    """The function a stage names; UserError when it cannot be imported."""
+    module, _, name = stage.call.partition(":")
     try:
-        return text.format(**env)
-    except KeyError as e:
-        raise UserError(f"pipeline: unknown variable {e} in {text!r}") from None
+        fn = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise UserError(f"pipeline stage {stage.name!r}: cannot find {stage.call}: {e}") from None
+    if not callable(fn):
+        raise UserError(f"pipeline stage {stage.name!r}: {stage.call} is not a function")
+    return fn
+
+
+def bind_stage(stage: Stage, args: dict) -> tuple[Callable, dict]:
+    """The stage's function and its arguments converted to the annotated types (a path
+    from text, a dataclass of options from a mapping); UserError naming the stage and the
+    argument when one is not the function's or does not convert."""
+    fn = stage_function(stage)
+    where = f"pipeline stage {stage.name!r}: {stage.call}"
+    try:
+        inspect.signature(fn).bind(**args)
+        hints = typing.get_type_hints(fn)
+    except (TypeError, NameError) as e:
+        raise UserError(f"{where}: {e}") from None
+    typed, problems = {}, []
+    for name, value in args.items():
+        try:
+            typed[name] = value if name not in hints else \
+                TypeAdapter(hints[name], config=_ARGUMENTS).validate_python(value)
+        except ValidationError as e:
+            problems += [f"  {'.'.join(map(str, (name, *err['loc'])))}: {err['msg']}" for err in e.errors()]
+    if problems:
+        raise UserError(f"{where}: invalid arguments:\n" + "\n".join(problems))
+    return fn, typed
+
+
+def call_stage(stage: Stage, fn: Callable, typed: dict) -> Any:
+    """Call the stage's function; its UserError comes back naming the stage."""
+    try:
+        return fn(**typed)
+    except UserError as e:
+        raise UserError(f"pipeline stage {stage.name!r}: {e}", exit_code=e.exit_code) from None
 
 
 def _files_stamp(paths: list[str]) -> str:
@@ -77,33 +141,48 @@ def _files_stamp(paths: list[str]) -> str:
     return h.hexdigest()
 
 
-def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = None,
-                 overrides: dict[str, str] | None = None, only: list[str] | None = None,
-                 force: bool = False) -> list[dict]:
-    """Run the stages in order; returns one record per stage (ran / skipped, seconds, exit)."""
-    from wp_data.cli import main as wp_main
+def _described(stage: Stage, args: dict) -> str:
+    return f"{stage.call}({', '.join(f'{k}={v!r}' for k, v in args.items())})"
 
-    spec = load_pipeline(path)
+
+def variables(spec: PipelineFile, path: Path, out: str | None, preset: str | None,
+              overrides: dict[str, Any] | None) -> dict:
+    """The variables a run sees: the file's, its preset's, the overrides, `out` and `here`."""
     env = dict(spec.vars)
     if preset:
         if preset not in spec.presets:
             raise UserError(f"pipeline {path}: no preset {preset!r}; have {sorted(spec.presets)}")
         env.update(spec.presets[preset])
     env.update(overrides or {})
-    env["out"] = out or str(env.get("out", spec.out))
-    env.setdefault("here", str(Path(path).resolve().parent))   # the pipeline file's folder
+    env["out"] = str(out or env.get("out", spec.out))
+    env.setdefault("here", str(path.resolve().parent))   # the pipeline file's folder
+    # a variable may use the others, e.g. profile: "{here}/libero_hdf5.yaml"
+    return {k: expand(v, env) for k, v in env.items()}
+
+
+def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = None,
+                 overrides: dict[str, Any] | None = None, only: list[str] | None = None,
+                 force: bool = False) -> list[dict]:
+    """Run the stages in order; returns one record per stage (ran / skipped, seconds).
+
+    Every stage's function and argument names are checked before the first one runs; a
+    stage that raises stops the run with a UserError naming the stage."""
+    path = shipped.find(path, "pipelines")
+    spec = load_pipeline(path)
+    env = variables(spec, path, out, preset, overrides)
+    planned = [(stage, expand(stage.args, env)) for stage in spec.stages]
+    bound = [bind_stage(stage, args) for stage, args in planned]   # every stage checked before the first runs
     state = Path(env["out"]) / ".pipeline"
     state.mkdir(parents=True, exist_ok=True)
     previous_key, records = "", []
-    for i, stage in enumerate(spec.stages):
-        command = (_expand(stage.run, env) if stage.run else
-                   f"(truncate {_expand(stage.truncate.file, env)} to {stage.truncate.keep_fraction:.0%})")
-        key = hashlib.sha256("|".join([previous_key, command,
-                                       _files_stamp([_expand(p, env) for p in stage.inputs])]).encode()).hexdigest()
+    for i, ((stage, args), (fn, typed)) in enumerate(zip(planned, bound)):
+        described = _described(stage, args)
+        key = hashlib.sha256("|".join([previous_key, stage.call, json.dumps(args, sort_keys=True, default=str),
+                                       _files_stamp([expand(p, env) for p in stage.inputs])]).encode()).hexdigest()
         record_path = state / f"{stage.name}.json"
-        # this run so far, so a stage like `summarize` reports the stages before it
+        # this run so far, so a stage like `summary` reports the stages before it
         (state / "last_run.json").write_text(json.dumps(records, indent=2))
-        outputs = [Path(_expand(p, env)) for p in stage.outputs]
+        outputs = [Path(expand(p, env)) for p in stage.outputs]
         old = json.loads(record_path.read_text()) if record_path.exists() else {}
         selected = only is None or stage.name in only
         if not selected or (not force and old.get("key") == key and all(p.exists() for p in outputs)):
@@ -112,63 +191,50 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
             why = "up to date, skipped" if selected else "not selected (--only)"
             print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: {why}", file=sys.stderr)
             continue
-        print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: wp-data {command}", file=sys.stderr)
+        print(f"[{i + 1}/{len(spec.stages)}] {stage.name}: {described}", file=sys.stderr)
         start = time.perf_counter()
-        for folder in (Path(_expand(p, env)) for p in stage.clean):
+        for folder in (Path(expand(p, env)) for p in stage.clean):
             if Path(env["out"]).resolve() not in folder.resolve().parents:
                 raise UserError(f"pipeline stage {stage.name!r}: clean: {folder} is outside {env['out']}")
             shutil.rmtree(folder, ignore_errors=True)
-        if stage.truncate:
-            target = Path(_expand(stage.truncate.file, env))
-            if not target.is_file():
-                raise UserError(f"pipeline stage {stage.name!r}: no file {target} to truncate")
-            data = target.read_bytes()
-            target.write_bytes(data[:int(len(data) * stage.truncate.keep_fraction)])
-            code = 0
-        else:
-            code = wp_main(shlex.split(command))
+        record_path.unlink(missing_ok=True)   # a stage that fails leaves no record of success
+        call_stage(stage, fn, typed)
         # what the next stage's key chains on: this stage's key and the outputs it produced
         stamp = _files_stamp([str(p) for p in outputs])
         previous_key = hashlib.sha256(f"{key}|{stamp}".encode()).hexdigest()
-        record = {"stage": stage.name, "command": command, "key": key, "exit": code, "outputs_stamp": stamp,
-                  "seconds": round(time.perf_counter() - start, 2), "status": "ran"}
-        if code not in stage.ok_exit:
-            record_path.unlink(missing_ok=True)
-            raise UserError(f"pipeline stage {stage.name!r} failed with exit {code}: wp-data {command}",
-                            exit_code=1)
+        record = {"stage": stage.name, "call": described, "key": key, "outputs": [str(p) for p in outputs],
+                  "outputs_stamp": stamp, "seconds": round(time.perf_counter() - start, 2), "status": "ran"}
         record_path.write_text(json.dumps(record, indent=2))
         records.append(record)
     (state / "last_run.json").write_text(json.dumps(records, indent=2))
     return records
 
 
-def _parse_sets(pairs: list[str]) -> dict[str, str]:
+def run_stage(path: str | Path, name: str, out: str | None = None, preset: str | None = None,
+              overrides: dict[str, Any] | None = None) -> Any:
+    """Call stage `name` of a pipeline file now, with the file's variables, and return what
+    its function returns; the run's records are neither read nor written."""
+    path = shipped.find(path, "pipelines")
+    spec = load_pipeline(path)
+    env = variables(spec, path, out, preset, overrides)
+    stage = next((s for s in spec.stages if s.name == name), None)
+    if stage is None:
+        raise UserError(f"pipeline {path}: no stage {name!r}; have {[s.name for s in spec.stages]}")
+    return call_stage(stage, *bind_stage(stage, expand(stage.args, env)))
+
+
+def parse_sets(pairs: list[str]) -> dict[str, Any]:
+    """NAME=VALUE pairs -> variables. Values stay text (a stage converts them to the
+    argument's type), except a YAML flow list such as `[none, camera]`."""
     out = {}
     for p in pairs:
         if "=" not in p:
             raise UserError(f"--set expects NAME=VALUE, got {p!r}")
         k, v = p.split("=", 1)
+        if v.startswith("[") and v.endswith("]"):
+            try:
+                v = yaml.safe_load(v)
+            except yaml.YAMLError:
+                raise UserError(f"--set {k}: {v!r} is not a list like [a, b]") from None
         out[k] = v
     return out
-
-
-def _cmd_run(args) -> int:
-    records = run_pipeline(args.pipeline, out=args.out, preset=args.preset, overrides=_parse_sets(args.set),
-                           only=args.only.split(",") if args.only else None, force=args.force)
-    ran = sum(r["status"] == "ran" for r in records)
-    print(f"pipeline done: {ran} stage(s) ran, {len(records) - ran} up to date")
-    return 0
-
-
-def add_run_arguments(p) -> None:
-    p.add_argument("--out", help="output folder (the {out} variable)")
-    p.add_argument("--preset", help="a named preset of variables from the pipeline file")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a variable")
-    p.add_argument("--only", help="comma-separated stage names to run (others are skipped)")
-    p.add_argument("--force", action="store_true", help="rerun stages even when up to date")
-
-
-def register(cli) -> None:
-    p = cli.add("run", _cmd_run, "run a pipeline file (stages skipped when their inputs did not change)")
-    p.add_argument("pipeline", help="e.g. pipelines/demo.yaml")
-    add_run_arguments(p)

@@ -1,6 +1,8 @@
-"""JSON Schemas for every file a user writes or a tool reads, generated from the models.
+"""The one registry of JSON Schemas: every file a user writes or a tool reads, generated
+from its model.
 
-`python -m wp_data.schemas` rewrites `schemas/`; a test fails when a file there is stale.
+`python -m wp_data.schemas [FOLDER]` rewrites them (default: the shipped `schemas/`);
+`tests/test_schemas.py` fails when a committed file is stale.
 """
 from __future__ import annotations
 
@@ -9,32 +11,46 @@ import json
 import sys
 from pathlib import Path
 
-# schema file -> "module:Model"; modules that are not built yet are skipped.
+from wp_data import shipped
+
+# schema file -> "module:Model"
 SCHEMAS = {
     "profile.schema.json": "wp_data.profile:Profile",
     "pipeline.schema.json": "wp_data.pipeline:PipelineFile",
     "recipe.schema.json": "wp_data.train.recipe:Recipe",
+    "report.schema.json": "wp_data.validate.report:Report",
+    "cache_manifest.schema.json": "wp_data.cache.prior_cache:CacheManifest",
     "shards_manifest.schema.json": "wp_data.train.shards:ShardManifest",
 }
 
-SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
 
-
-def render(target: str) -> str:
-    module, name = target.split(":")
+def schema(file: str) -> dict:
+    """The JSON Schema registered as `file`, e.g. `report.schema.json`."""
+    if file not in SCHEMAS:
+        raise KeyError(f"no schema {file!r}; have {sorted(SCHEMAS)}")
+    module, name = SCHEMAS[file].split(":")
     model = getattr(importlib.import_module(module), name)
-    schema = model.model_json_schema(by_alias=True)
-    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    return json.dumps(schema, indent=2, sort_keys=True) + "\n"
+    out = model.model_json_schema(by_alias=True)
+    out["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return out
 
 
-def main() -> int:
-    SCHEMA_DIR.mkdir(exist_ok=True)
-    for file, target in SCHEMAS.items():
-        (SCHEMA_DIR / file).write_text(render(target))
-        print(f"wrote schemas/{file}")
-    return 0
+def render(file: str) -> str:
+    """The text of schema `file` as committed: sorted keys, two-space indent."""
+    return json.dumps(schema(file), indent=2, sort_keys=True) + "\n"
+
+
+def write_schemas(folder: str | Path | None = None) -> list[Path]:
+    """Write every registered schema into `folder` (default: the shipped `schemas/`)."""
+    folder = Path(folder) if folder else shipped.folder("schemas")
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for file in SCHEMAS:
+        (folder / file).write_text(render(file))
+        written.append(folder / file)
+    return written
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    for p in write_schemas(sys.argv[1] if len(sys.argv) > 1 else None):
+        print(f"wrote {p}")

@@ -104,10 +104,6 @@ class CacheManifest(BaseModel):
     shards: list[ShardEntry]
 
 
-def manifest_schema() -> dict:
-    return CacheManifest.model_json_schema()
-
-
 # ----------------------------------------------------------------------------- files
 
 def row_dtype(latent_shape: Iterable[int], trajectory_shape: Iterable[int]) -> np.dtype:

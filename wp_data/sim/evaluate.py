@@ -300,3 +300,21 @@ class EvalRun:
         records, wall = run_trials(self.cfg, trials, self.workers)
         self.result = write_results(self.out, self.cfg, records, wall, self.workers)
         return self.result
+
+
+def evaluate(policy: str, out: str | Path, tasks: list[str] = ("lift",), axes: list[str] = ("none",),
+             levels: list[int] | str = "1-5", episodes: int = 10, workers: int = 1, videos: int = 0,
+             wam: str | None = None, image_size: int = 64, replan: int | None = None,
+             render_all: bool = False, horizon: int | None = None, seed: int = 0) -> dict:
+    """Evaluate `policy` on every (task, axis, level) `episodes` times and write `out`
+    (results.json, results.md, plots, videos); returns the results. `levels` is a list or
+    the CLI's text form (`1-5`, `1,3,5`); axis `none` always runs level 0."""
+    from wp_data.sim.perturb import AXES, parse_levels
+    if unknown := [a for a in axes if a not in AXES and a != "none"]:
+        raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
+    if episodes < 1 or workers < 1:
+        raise UserError("--episodes and --workers must be at least 1")
+    cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size, replan=replan, render_all=render_all,
+                     horizon=horizon, seed=seed)
+    levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
+    return EvalRun(cfg, list(tasks), list(axes), levels, episodes, Path(out), workers, videos).run()

@@ -401,6 +401,13 @@ class MetricsLog:
             self.tb.close()
 
 
+def train_recipe(recipe: str | Path, out: str | Path, overrides: list[str] = (), resume: bool = False,
+                 overwrite: bool = False) -> dict:
+    """What `wp-data train` does: `train` on the recipe file with its `key=value` overrides."""
+    from wp_data.train.recipe import load_recipe
+    return train(load_recipe(recipe, list(overrides)), Path(out), resume=resume, overwrite=overwrite)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point for torchrun: `python -m wp_data.train.loop --recipe R --out RUN [k=v ...]`."""
     import argparse

@@ -3,7 +3,7 @@
 A recipe is data, not code: `train/tiny_cpu.yaml` (the demo) and
 `train/libero_worldpilot.yaml` (the reference's settings) differ only in values.
 Command-line overrides use dotted keys, e.g. `train.steps=200 model.priors=none`.
-`schemas/recipe.schema.json` is generated from `Recipe` (see `write_schemas`).
+`schemas/recipe.schema.json` is generated from `Recipe` (see `wp_data.schemas`).
 """
 from __future__ import annotations
 
@@ -121,19 +121,3 @@ def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
 
 def dump_recipe(recipe: Recipe, path: Path) -> None:
     path.write_text(yaml.safe_dump(json.loads(recipe.model_dump_json()), sort_keys=False))
-
-
-SCHEMAS = {"recipe.schema.json": "wp_data.train.recipe:Recipe",
-           "shards_manifest.schema.json": "wp_data.train.shards:ShardManifest"}
-
-
-def write_schemas(out_dir: Path | None = None) -> list[Path]:
-    """(Re)generate the recipe and shard-manifest JSON Schemas with the project's renderer
-    (`wp_data.schemas.render`); a test checks they are current."""
-    from wp_data.schemas import SCHEMA_DIR, render
-    written = []
-    for file, target in SCHEMAS.items():
-        p = Path(out_dir or SCHEMA_DIR) / file
-        p.write_text(render(target))
-        written.append(p)
-    return written

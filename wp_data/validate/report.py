@@ -1,7 +1,6 @@
 """report.json: the versioned, machine-readable result of a validation run.
 
-`schemas/report.schema.json` is generated from `Report` (`write_schema`); a test checks
-that the committed schema is current.
+`schemas/report.schema.json` is generated from `Report` (see `wp_data.schemas`).
 
 Score (0-100): starts at 100; each episode with an error costs 50/N points and each
 episode with only warnings 10/N (N = episodes), so a dataset where every episode has an
@@ -10,7 +9,6 @@ error scores 50; each check with dataset- or recording-wide findings (no episode
 """
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 from typing import Literal
@@ -21,7 +19,6 @@ from wp_data.outputs import write_text
 from wp_data.validate.findings import CHECKS, SEVERITY_RANK, Finding, Severity
 
 FORMAT = "wp_data.validate.report/1"
-SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "report.schema.json"
 
 
 class FindingModel(BaseModel):
@@ -113,16 +110,3 @@ def reaches(report: Report, fail_on: str) -> bool:
 
 def write_json(report: Report, path: str | Path) -> None:
     write_text(path, report.model_dump_json(indent=2) + "\n")
-
-
-def schema_text() -> str:
-    return json.dumps(Report.model_json_schema(), indent=2, sort_keys=True) + "\n"
-
-
-def write_schema(path: Path = SCHEMA_PATH) -> Path:
-    write_text(path, schema_text())
-    return path
-
-
-if __name__ == "__main__":      # python -m wp_data.validate.report  (regenerates the schema)
-    print(write_schema())

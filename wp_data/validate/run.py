@@ -172,3 +172,28 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                           version=first.suffix or "ros2 bag", fps=cfg.fps, episodes=eps.count,
                           frames=eps.frames, findings=found, cfg=cfg, ran=ran, notes=notes)
     return Validation(report, evidence)
+
+
+def validate_to_files(target: str | Path, profile: str | Path | None = None, json: str | Path | None = None,
+                      html: str | Path | None = None, horizon: int | None = None, progress: bool = True,
+                      fail_on: str | None = None) -> Validation:
+    """What `wp-data validate` does: `validate` with the profile read from its YAML file,
+    then report.json and the self-contained report.html written where asked. With
+    `fail_on` (error / warning), a finding at that severity raises UserError (exit 1)
+    after the reports are written: a pipeline's gate."""
+    from wp_data.profile import load_profile
+    from wp_data.validate.findings import SEVERITY_RANK
+    from wp_data.validate.report import reaches, write_json
+    if horizon is not None and horizon < 1:
+        raise UserError(f"--horizon must be >= 1, got {horizon}")
+    result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress)
+    if json:
+        write_json(result.report, json)
+    if html:
+        from wp_data.validate.html import write_html
+        write_html(result, html)
+    if fail_on and reaches(result.report, fail_on):
+        failed = sorted({f.check for f in result.report.findings
+                         if SEVERITY_RANK[f.severity] >= SEVERITY_RANK[fail_on]})
+        raise UserError(f"{target}: findings at {fail_on} or above: {', '.join(failed)}", exit_code=1)
+    return result

@@ -54,9 +54,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.smoke:
         from wp_data.train.smoke import run_smoke
         return 0 if run_smoke(args.recipe, args.overrides, args.out, steps=args.smoke_steps) else 1
-    from wp_data.train.loop import train
-    from wp_data.train.recipe import load_recipe
-    result = train(load_recipe(args.recipe, args.overrides), args.out, resume=args.resume,
-                   overwrite=args.overwrite)
+    from wp_data.train.loop import train_recipe
+    result = train_recipe(args.recipe, args.out, args.overrides, resume=args.resume, overwrite=args.overwrite)
     print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
     return 0

@@ -1,8 +1,5 @@
-"""CLI for the WAM stages: `wam train`, `serve wam`, `precompute`, `cache ...`, `hub ...`."""
+"""CLI for the WAM stages: `wam train`, `serve wam`, `precompute`."""
 from __future__ import annotations
-
-import json
-import sys
 
 
 def register(cli) -> None:
@@ -40,33 +37,6 @@ def register(cli) -> None:
     p.add_argument("--shard-rows", type=int, default=1024)
     p.add_argument("--in-flight", type=int, default=4, help="requests kept on the wire to a server")
     p.add_argument("--retries", type=int, default=3)
-
-    p = cli.add("verify", _verify, "check a prior cache: checksums, shapes, coverage of its dataset", group="cache")
-    p.add_argument("cache", metavar="CACHE")
-    p.add_argument("--dataset", metavar="DATASET")
-    p = cli.add("export", _export, "write the World Pilot <out>/<split>/episode_XXXXXX.npz layout", group="cache")
-    p.add_argument("cache", metavar="CACHE")
-    p.add_argument("--out", required=True)
-    p.add_argument("--split", required=True, help="e.g. libero_10_no_noops_1.0.0_lerobot")
-    p = cli.add("import", _import, "read a World Pilot .npz cache into prior-cache shards", group="cache")
-    p.add_argument("src", metavar="NPZ_DIR")
-    p.add_argument("--out", required=True, metavar="CACHE")
-    p.add_argument("--split")
-    p.add_argument("--dataset", metavar="DATASET", help="bind to this dataset (checks episode lengths)")
-    p.add_argument("--shard-rows", type=int, default=1024)
-    p = cli.add("info", _info, "summarise a prior cache", group="cache")
-    p.add_argument("cache", metavar="CACHE")
-    cli.add("schema", _schema, "print the JSON Schema of manifest.json", group="cache")
-
-    p = cli.add("push", _push, "upload a dataset or prior cache to the Hugging Face Hub", group="hub")
-    p.add_argument("path", metavar="PATH")
-    p.add_argument("--repo-id", required=True)
-    p.add_argument("--dry-run", action="store_true", help="show the files and card, send nothing")
-    p.add_argument("--private", action="store_true")
-    p = cli.add("pull", _pull, "download a dataset or prior cache from the Hugging Face Hub", group="hub")
-    p.add_argument("repo_id", metavar="ID")
-    p.add_argument("--out", required=True, metavar="PATH")
-    p.add_argument("--revision")
 
 
 def parse_episodes(text: str | None) -> list[int] | None:
@@ -114,62 +84,4 @@ def _precompute(args) -> int:
     m = precompute(args.dataset, args.wam, args.out, opts)
     print(f"{args.out}: {m['rows']} rows, {m['index']['episodes']} episodes, {len(m['shards'])} shards "
           f"(WAM {m['wam']['name']} {str(m['wam']['weights_sha256'])[:12]})")
-    return 0
-
-
-def _verify(args) -> int:
-    from wp_data.cache.prior_cache import CacheError
-    from wp_data.cache.worldpilot_npz import verify
-    try:
-        findings = verify(args.cache, args.dataset)
-    except CacheError as e:
-        findings = [str(e)]
-    for f in findings:
-        print(f"FAIL {f}")
-    if not findings:
-        print(f"{args.cache}: ok")
-    return 1 if findings else 0
-
-
-def _export(args) -> int:
-    from wp_data.cache.worldpilot_npz import export_npz
-    files = export_npz(args.cache, args.out, args.split)
-    print(f"wrote {len(files)} episode files to {args.out}/{args.split}")
-    return 0
-
-
-def _import(args) -> int:
-    from wp_data.cache.worldpilot_npz import import_npz
-    m = import_npz(args.src, args.out, args.split, args.dataset, args.shard_rows)
-    print(f"{args.out}: imported {m['rows']} rows of {m['index']['episodes']} episodes"
-          + (f", bound to {args.dataset}" if args.dataset else ""))
-    return 0
-
-
-def _info(args) -> int:
-    from wp_data.cache.worldpilot_npz import info
-    print(info(args.cache))
-    return 0
-
-
-def _schema(args) -> int:
-    from wp_data.cache.prior_cache import manifest_schema
-    json.dump(manifest_schema(), sys.stdout, indent=2)
-    print()
-    return 0
-
-
-def _push(args) -> int:
-    from wp_data.hub import push
-    plan = push(args.path, args.repo_id, args.dry_run, args.private)
-    print(plan.summary())
-    if args.dry_run:
-        print(f"--- {plan.repo_id}/README.md (not sent: --dry-run) ---")
-        print(plan.card)
-    return 0
-
-
-def _pull(args) -> int:
-    from wp_data.hub import pull
-    print(f"pulled {args.repo_id} to {pull(args.repo_id, args.out, args.revision)}")
     return 0

@@ -50,18 +50,11 @@ def _record(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     _quiet_robosuite()
-    from wp_data.sim.evaluate import EvalConfig, EvalRun
-    from wp_data.sim.perturb import AXES, parse_levels
-    axes = _split(args.axes)
-    if unknown := [a for a in axes if a not in AXES and a != "none"]:
-        raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
-    if args.episodes < 1 or args.workers < 1:
-        raise UserError("--episodes and --workers must be at least 1")
-    cfg = EvalConfig(policy=args.policy, wam=args.wam, image_size=args.image_size, replan=args.replan,
-                     render_all=args.render_all, horizon=args.horizon, seed=args.seed)
-    run = EvalRun(cfg, _split(args.tasks), axes, parse_levels(args.levels), args.episodes,
-                  Path(args.out), args.workers, args.video)
-    result = run.run()
+    from wp_data.sim.evaluate import evaluate
+    result = evaluate(args.policy, args.out, tasks=_split(args.tasks), axes=_split(args.axes), levels=args.levels,
+                      episodes=args.episodes, workers=args.workers, videos=args.video, wam=args.wam,
+                      image_size=args.image_size, replan=args.replan, render_all=args.render_all,
+                      horizon=args.horizon, seed=args.seed)
     t = result["total"]
     print(Path(args.out, "results.md").read_text())
     print(f"total {t['successes']}/{t['trials']} = {t['rate']:.2f}; "

@@ -1,9 +1,11 @@
-"""The `wp-data` command line: a thin shell over the library.
+"""The `wp-data` command line: argparse over the library's functions, and nothing else.
 
-Each stage module exposes `register(cli: Commands)` and adds its subcommands; handlers
-take the parsed args and return an exit code. Exit codes everywhere: 0 ok, 1 findings at
-or above --fail-on / a failed run, 2 bad input (cannot be read, --strict quarantine).
-Heavy imports (torch, lerobot) happen inside handlers, so `--help` stays fast.
+Every command is registered here, in this package and nowhere else: each module below
+adds its commands with `register(cli: Commands)`, and each handler parses nothing itself,
+calls one library function and prints what it returned. No library module imports this
+package; a pipeline file calls the same functions directly. Exit codes everywhere: 0 ok,
+1 findings at or above --fail-on / a failed run, 2 bad input (cannot be read, --strict
+quarantine). Heavy imports (torch, lerobot) happen inside handlers, so `--help` stays fast.
 """
 from __future__ import annotations
 
@@ -13,16 +15,16 @@ import logging
 import os
 import sys
 
-# Stage modules that contribute commands, in help order.
+# The modules of this package that add commands, in help order.
 COMMAND_MODULES = [
-    "wp_data.ingest",          # ingest
-    "wp_data.inspect",         # inspect
-    "wp_data.validate.cli",    # validate
-    "wp_data.sim.cli",         # sim record, eval, serve policy
-    "wp_data.wam.cli",         # wam train, serve wam, precompute, cache, hub
-    "wp_data.train.cli",       # shards build, train
-    "wp_data.pipeline",        # run
-    "wp_data.demo",            # demo, probe, summarize
+    "wp_data.cli.ingest",      # ingest, inspect
+    "wp_data.cli.validate",    # validate
+    "wp_data.cli.sim",         # sim record, eval, serve policy
+    "wp_data.cli.wam",         # wam train, serve wam, precompute
+    "wp_data.cli.cache",       # cache ...
+    "wp_data.cli.hub",         # hub push, hub pull
+    "wp_data.cli.train",       # shards build, train
+    "wp_data.cli.pipeline",    # run, demo, summarize, probe, schemas
 ]
 
 
@@ -52,13 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     cli = Commands(parser)
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name and name.startswith(e.name):   # that stage is not built yet
-                continue
-            raise
-        module.register(cli)
+        importlib.import_module(name).register(cli)
     return parser
 
 
@@ -83,7 +79,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,7 +1,5 @@
-"""`wp-data validate TARGET`: the thin shell over `wp_data.validate.validate`."""
+"""`wp-data validate TARGET`: the thin shell over `wp_data.validate.run.validate_to_files`."""
 from __future__ import annotations
-
-import sys
 
 
 def register(cli) -> None:
@@ -19,20 +17,11 @@ def register(cli) -> None:
 
 
 def handle(args) -> int:
-    from wp_data.errors import UserError
-    from wp_data.profile import load_profile
-    from wp_data.validate import validate
-    from wp_data.validate.report import reaches, write_json
+    from wp_data.validate.report import reaches
+    from wp_data.validate.run import validate_to_files
 
-    if args.horizon is not None and args.horizon < 1:
-        raise UserError(f"--horizon must be >= 1, got {args.horizon}")
-    profile = load_profile(args.profile) if args.profile else None
-    result = validate(args.target, profile, args.horizon, progress=not args.no_progress)
-    if args.json_out:
-        write_json(result.report, args.json_out)
-    if args.html_out:
-        from wp_data.validate.html import write_html
-        write_html(result, args.html_out)
+    result = validate_to_files(args.target, profile=args.profile, json=args.json_out, html=args.html_out,
+                               horizon=args.horizon, progress=not args.no_progress)
     print(summary_table(result.report))
     return 1 if reaches(result.report, args.fail_on) else 0
 
@@ -47,7 +36,3 @@ def summary_table(report) -> str:
             rows.append(f"  {c.severity:<7} {c.id:<24} {c.findings:>5}  {eps}")
     return "\n".join(rows)
 
-
-if __name__ == "__main__":
-    from wp_data.cli import main
-    sys.exit(main(["validate", *sys.argv[1:]]))

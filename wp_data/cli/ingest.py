@@ -1,0 +1,54 @@
+"""`wp-data ingest` and `wp-data inspect`: recordings, LIBERO and LeRobot sets in."""
+from __future__ import annotations
+
+import json
+import sys
+
+
+def _ingest(args) -> int:
+    from wp_data.ingest import ingest
+    report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
+                    strict=args.strict, use_videos=False if args.images else None,
+                    segment_size=args.segment_size, overwrite=args.overwrite)
+    t = report["totals"]
+    print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
+          f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
+    for q in report["quarantined"]:
+        print(f"  quarantined: {q['reason']}", file=sys.stderr)
+    return 0
+
+
+def _inspect(args) -> int:
+    from wp_data.inspect import inspect_recording, print_report, write_starter_profile
+    report = inspect_recording(args.src, progress=not args.json)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print_report(report)
+    if args.write_profile:
+        out = write_starter_profile(report, args.write_profile, args.action_topic, args.gripper_topic)
+        print(f"wrote starter profile {out}", file=sys.stderr)
+    return 0
+
+
+def register(cli) -> None:
+    p = cli.add("ingest", _ingest, "ingest recordings, LIBERO HDF5 or LeRobot datasets into LeRobot v3.0")
+    p.add_argument("sources", nargs="+", metavar="SRC", help="files, folders or globs")
+    p.add_argument("--profile", help="profile YAML (optional for LeRobot sources: pass-through)")
+    p.add_argument("--out", required=True, help="output dataset folder")
+    p.add_argument("--repo-id", default="local/dataset")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that is not an earlier ingest's output (never an input)")
+    p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
+    p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
+    p.add_argument("--images", action="store_true", help="store image features as images, not video")
+    p.add_argument("--segment-size", type=int, default=None,
+                   help="episodes per staged segment, the unit of parallelism and resume "
+                        "(default: about an eighth of the episodes, at most 16)")
+
+    p = cli.add("inspect", _inspect, "show a recording's topics, types, rates, time span and clock offsets")
+    p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")
+    p.add_argument("--write-profile", metavar="FILE", help="also write a starter recording profile (YAML)")
+    p.add_argument("--action-topic", help="take actions from this command topic (default: state deltas)")
+    p.add_argument("--gripper-topic", help="with --action-topic: the gripper command topic")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
