@@ -11,6 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from wp_data import shipped
 from wp_data.errors import UserError
 from wp_data.yaml_files import read_mapping, validated
 
@@ -145,8 +146,9 @@ class ProfileError(UserError):
 
 
 def load_profile(path: str | Path | None) -> Profile:
-    """Read and validate a profile YAML; None gives the defaults (pass-through)."""
+    """Read and validate a profile YAML; None gives the defaults (pass-through). A path
+    that does not exist may name a shipped profile (`pipelines/sim_mcap.yaml`, `sim_mcap`)."""
     if path is None:
         return Profile()
-    path = Path(path)
+    path = shipped.find(path, "pipelines")
     return validated(Profile, read_mapping(path, "profile", ProfileError), path, "profile", ProfileError)

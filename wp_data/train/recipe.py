@@ -14,6 +14,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from wp_data import shipped
 from wp_data.errors import UserError
 from wp_data.yaml_files import read_mapping
 
@@ -108,8 +109,9 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
 
 
 def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
-    """Read a recipe YAML, apply overrides; relative data paths resolve against the CWD."""
-    path = Path(path)
+    """Read a recipe YAML, apply overrides; relative data paths resolve against the CWD. A
+    path that does not exist may name a shipped recipe (`train/tiny_cpu.yaml`, `tiny_cpu`)."""
+    path = shipped.find(path, "train")
     raw = apply_overrides(read_mapping(path, "recipe"), list(overrides))
     try:
         return Recipe.model_validate(raw)
