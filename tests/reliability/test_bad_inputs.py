@@ -395,7 +395,7 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     # pipeline files
     "pipeline_not_yaml": lambda t, b: pipeline_case(t, b, "name: x\nstages: [\n", ["cannot read"]),
     "pipeline_no_stages": lambda t, b: pipeline_case(t, b, "name: x\n", ["stages"]),
-    "pipeline_unknown_variable": lambda t, b: pipeline_case(t, b, f"name: x\nout: {t / 'pipe_out'}\nstages:\n  - name: a\n    run: ingest {{nope}} --out {t / 'out'}\n", ["unknown variable", "nope"], named=False),
+    "pipeline_unknown_variable": lambda t, b: pipeline_case(t, b, f"name: x\nout: {t / 'pipe_out'}\nstages:\n  - name: a\n    call: wp_data.ingest:ingest\n    args: {{sources: ['{{nope}}'], out: '{t / 'out'}'}}\n", ["unknown variable", "nope"], named=False),
     "pipeline_not_utf8": lambda t, b: pipeline_case(t, b, b"name: \xff\xfe\n", ["cannot read"]),
     # train recipes
     "recipe_unknown_key": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text() + "\nextra: 1\n", ["extra"]),
