@@ -1,8 +1,8 @@
 """The `wp-data` command line: argparse over the library's functions, and nothing else.
 
 Every command is registered here, in this package and nowhere else: each module below
-adds its commands with `register(cli: Commands)`, and each handler parses nothing itself,
-calls one library function and prints what it returned. No library module imports this
+adds its commands with `register(cli: Commands)`, and each handler turns its arguments
+into one library call and prints what it returned. No library module imports this
 package; a pipeline file calls the same functions directly. Exit codes everywhere: 0 ok,
 1 findings at or above --fail-on / a failed run, 2 bad input (cannot be read, --strict
 quarantine). Heavy imports (torch, lerobot) happen inside handlers, so `--help` stays fast.
