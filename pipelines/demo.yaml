@@ -109,7 +109,7 @@ stages:
     args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache", opts: {workers: 1}}
     outputs: ["{out}/prior_cache/manifest.json"]
   - name: shards
-    call: wp_data.train.shards:build_shards
+    call: wp_data.shards:build_shards
     args:
       dataset: "{out}/dataset"
       cache: "{out}/prior_cache"

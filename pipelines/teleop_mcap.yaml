@@ -46,7 +46,7 @@ stages:
     args: {dataset: "{out}/dataset", wam_source: "{wam}", out: "{out}/prior_cache", opts: {batch_size: 32}}
     outputs: ["{out}/prior_cache/manifest.json"]
   - name: shards
-    call: wp_data.train.shards:build_shards
+    call: wp_data.shards:build_shards
     args:
       dataset: "{out}/dataset"
       cache: "{out}/prior_cache"

@@ -20,7 +20,7 @@ SCHEMAS = {
     "recipe.schema.json": "wp_data.train.recipe:Recipe",
     "report.schema.json": "wp_data.validate.report:Report",
     "cache_manifest.schema.json": "wp_data.cache.prior_cache:CacheManifest",
-    "shards_manifest.schema.json": "wp_data.train.shards:ShardManifest",
+    "shards_manifest.schema.json": "wp_data.shards:ShardManifest",
 }
 
 

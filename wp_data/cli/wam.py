@@ -6,6 +6,7 @@ def register(cli) -> None:
     p = cli.add("train", _train, "train the embedded tiny WAM on LeRobot datasets", group="wam")
     p.add_argument("datasets", nargs="+", metavar="DATASET")
     p.add_argument("--out", required=True, metavar="WAM_DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier `wam train`'s")
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=2e-3)
@@ -37,6 +38,8 @@ def register(cli) -> None:
     p.add_argument("--shard-rows", type=int, default=1024)
     p.add_argument("--in-flight", type=int, default=4, help="requests kept on the wire to a server")
     p.add_argument("--retries", type=int, default=3)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what is at --out (never an input), e.g. a finished cache of another dataset")
 
 
 def parse_episodes(text: str | None) -> list[int] | None:
@@ -61,7 +64,7 @@ def _train(args) -> int:
     cfg = TinyWamConfig(image_size=args.image_size, horizon=args.horizon, width=args.width,
                         proprio_dim=None if args.no_proprio else 8)
     opts = TrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads)
-    figures = train(args.datasets, args.out, cfg, opts, parse_views(args.view))
+    figures = train(args.datasets, args.out, cfg, opts, parse_views(args.view), overwrite=args.overwrite)
     print(format_figures(figures))
     print(f"saved {args.out}/weights.safetensors, config.json, heldout.json, heldout.png")
     return 0
@@ -81,7 +84,7 @@ def _precompute(args) -> int:
                              episodes=parse_episodes(args.episodes), views=parse_views(args.view),
                              image_orientation=args.image_orientation, shard_rows=args.shard_rows,
                              in_flight=args.in_flight, retries=args.retries)
-    m = precompute(args.dataset, args.wam, args.out, opts)
+    m = precompute(args.dataset, args.wam, args.out, opts, overwrite=args.overwrite)
     print(f"{args.out}: {m['rows']} rows, {m['index']['episodes']} episodes, {len(m['shards'])} shards "
           f"(WAM {m['wam']['name']} {str(m['wam']['weights_sha256'])[:12]})")
     return 0

@@ -34,7 +34,7 @@ from wp_data import outputs
 from wp_data.errors import UserError
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
 from wp_data.train.recipe import Recipe, dump_recipe
-from wp_data.train.shards import ShardDataset, build_shards, verify_shards
+from wp_data.shards import ShardDataset, build_shards, verify_shards
 
 RUN_COMMAND = "train"
 
