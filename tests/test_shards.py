@@ -175,11 +175,3 @@ def test_a_nan_action_stops_the_build_naming_episode_and_frame(tmp_path, capsys)
     err = capsys.readouterr().err
     assert "episode 1: action, frame 4" in err and "non-finite" in err
     assert not (tmp_path / "s").exists()
-
-
-def test_schemas_are_current():
-    from wp_data.schemas import SCHEMA_DIR, render
-    from wp_data.train.recipe import SCHEMAS
-    for file, target in SCHEMAS.items():
-        assert (SCHEMA_DIR / file).read_text() == render(target), \
-            f"schemas/{file} is stale: run python -c 'from wp_data.train.recipe import write_schemas; write_schemas()'"

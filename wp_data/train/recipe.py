@@ -3,7 +3,7 @@
 A recipe is data, not code: `train/tiny_cpu.yaml` (the demo) and
 `train/libero_worldpilot.yaml` (the reference's settings) differ only in values.
 Command-line overrides use dotted keys, e.g. `train.steps=200 model.priors=none`.
-`schemas/recipe.schema.json` is generated from `Recipe` (see `write_schemas`).
+`schemas/recipe.schema.json` is generated from `Recipe` (see `wp_data.schemas`).
 """
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from wp_data import shipped
 from wp_data.errors import UserError
 from wp_data.yaml_files import read_mapping
 
@@ -108,8 +109,9 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
 
 
 def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
-    """Read a recipe YAML, apply overrides; relative data paths resolve against the CWD."""
-    path = Path(path)
+    """Read a recipe YAML, apply overrides; relative data paths resolve against the CWD. A
+    path that does not exist may name a shipped recipe (`train/tiny_cpu.yaml`, `tiny_cpu`)."""
+    path = shipped.find(path, "train")
     raw = apply_overrides(read_mapping(path, "recipe"), list(overrides))
     try:
         return Recipe.model_validate(raw)
@@ -121,19 +123,3 @@ def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
 
 def dump_recipe(recipe: Recipe, path: Path) -> None:
     path.write_text(yaml.safe_dump(json.loads(recipe.model_dump_json()), sort_keys=False))
-
-
-SCHEMAS = {"recipe.schema.json": "wp_data.train.recipe:Recipe",
-           "shards_manifest.schema.json": "wp_data.shards:ShardManifest"}
-
-
-def write_schemas(out_dir: Path | None = None) -> list[Path]:
-    """(Re)generate the recipe and shard-manifest JSON Schemas with the project's renderer
-    (`wp_data.schemas.render`); a test checks they are current."""
-    from wp_data.schemas import SCHEMA_DIR, render
-    written = []
-    for file, target in SCHEMAS.items():
-        p = Path(out_dir or SCHEMA_DIR) / file
-        p.write_text(render(target))
-        written.append(p)
-    return written
