@@ -106,7 +106,39 @@ def test_tiny_recipe_beats_the_mean_action_baseline(demo, tmp_path, capsys):
            "wrist": rng.integers(0, 255, (48, 48, 3), dtype=np.uint8),
            "state": np.zeros(8, np.float32), "instruction": "reach the red target"}
     act = policy.act(obs)
-    assert act.shape == (8, 7) and np.isfinite(act).all() and set(np.unique(np.sign(act[:, 6]))) <= {-1, 0, 1}
+    actions = json.loads((ds / "meta" / "stats.json").read_text())["action"]
+    lo, hi = np.array(actions["min"]), np.array(actions["max"])
+    slack = 0.25 * np.maximum(hi - lo, 0.1)                     # un-normalised back into the data's range
+    assert act.shape == (8, 7) and np.isfinite(act).all()
+    assert ((act >= lo - slack) & (act <= hi + slack)).all(), (act, lo, hi)
+
+
+def test_a_nan_prior_stops_training_naming_the_step_and_the_episodes(demo, tmp_path, capsys):
+    from wp_data.outputs import sha256_file
+    recipe = small(demo, tmp_path / "shards", "train.steps=1")
+    train(recipe, tmp_path / "first", progress=False)             # builds the shards
+    shards = tmp_path / "shards"
+    m = json.loads((shards / "manifest.json").read_text())
+    shard = m["shards"][0]
+    key = next(k for k in shard["files"] if "latent" in k)
+    f = shards / shard["name"] / f"{key}.npy"
+    arr = np.load(f)
+    arr[:] = np.nan                                              # a poisoned prior, checksum made to match
+    np.save(f, arr)
+    shard["files"][key]["sha256"] = sha256_file(f)
+    (shards / "manifest.json").write_text(json.dumps(m))
+    episodes = np.load(shards / shard["name"] / "episode_index.npy")
+    ds, cache = demo
+    rc = main(["train", "--recipe", str(TINY), "--out", str(tmp_path / "run"), f"data.dataset={ds}",
+               f"data.cache={cache}", f"data.shards={shards}", "data.image_size=32", "model.d_model=32",
+               "model.n_heads=2", "model.backbone_layers=1", "model.head_layers=1", "model.conv_channels=[8,16]",
+               "model.prior_hidden=64", "train.batch_size=4", "train.warmup_steps=2", "train.steps=3",
+               "model.condition_dropout=0"])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert "step 0" in err and "not finite" in err and key in err, err
+    assert any(f"{int(e)} ({key})" in err for e in set(episodes.tolist())), err
+    assert not (tmp_path / "run" / "checkpoints" / "latest.json").exists()   # nothing trained on NaN is kept
 
 
 def test_smoke_checklist_passes_and_names_a_bad_cache(demo, tmp_path, capsys):

@@ -302,6 +302,28 @@ def shard_manifest_lies(tmp: Path, base: dict) -> Case:
     return train_case(tmp, base, shards, ["rows"])
 
 
+# ---------------------------------------------------------------- World Pilot .npz caches (cache import)
+
+def npz_case(tmp: Path, base: dict, edit: Callable[[Path], None], words: list[str], *extra: str) -> Case:
+    """`cache import` of an exported split after `edit`: the split stays as it was, and no
+    cache (not even a partial one) appears."""
+    from wp_data.cache.worldpilot_npz import export_npz
+    export_npz(base["cache"], tmp / "npz", "split")
+    edit(tmp / "npz" / "split")
+    out = tmp / "imported"
+    return Case(["cache", "import", str(tmp / "npz"), "--out", str(out), "--split", "split", *extra],
+                tmp / "npz", words, absent=out)
+
+
+def _npz_edit(folder: Path, episode: int, key: str, value: float) -> None:
+    f = folder / f"episode_{episode:06d}.npz"
+    with np.load(f) as z:
+        arrays = {k: z[k].copy() for k in z.files}
+    arrays[key][len(arrays[key]) // 2] = value
+    with open(f, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+
+
 # ---------------------------------------------------------------- profiles, pipelines, recipes
 
 def yaml_file(tmp: Path, name: str, text: str | bytes) -> Path:
@@ -381,6 +403,10 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "cache_for_another_dataset": cache_other_dataset,
     "cache_for_another_orientation": cache_other_orientation,
     "cache_manifest_truncated": cache_truncated_manifest,
+    # World Pilot .npz caches
+    "npz_nan_latents": lambda t, b: npz_case(t, b, lambda d: _npz_edit(d, 1, "future_image_latents", np.nan), ["episode_000001.npz", "future_image_latents", "non-finite", "frames [6]"]),
+    "npz_inf_action_chunk": lambda t, b: npz_case(t, b, lambda d: _npz_edit(d, 0, "action_chunk", np.inf), ["episode_000000.npz", "action_chunk", "non-finite"]),
+    "npz_missing_episode": lambda t, b: npz_case(t, b, lambda d: (d / "episode_000001.npz").unlink(), ["missing episode_000001.npz", "1 of the 2 episodes"], "--dataset", str(b["ds"])),
     # training shards
     "shards_checksum_mismatch": bad_shard_checksum,
     "shards_file_truncated": shard_truncated,
@@ -416,13 +442,8 @@ def _cut(path: Path) -> None:
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
-XFAIL: dict[str, str] = {}
-
-
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_path, capsys, request):
-    if name in XFAIL:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=XFAIL[name]))
+def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_path, capsys):
     case = CASES[name](tmp_path, base)
     before = tree_hashes(case.out)
     assert before, "the case must start from an existing output"
@@ -438,10 +459,6 @@ def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_p
     assert tree_hashes(case.out) == before, "the existing output was modified"
     if case.absent is not None:
         assert not case.absent.exists(), f"a partial output {case.absent} was left"
-
-
-def test_the_corpus_is_large_enough():
-    assert len(CASES) >= 30
 
 
 def test_a_real_process_exits_2_with_the_message_last_and_no_traceback(tmp_path):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import sys
 from pathlib import Path
 
@@ -80,6 +81,11 @@ def read_episode_npz(f: Path) -> dict[str, np.ndarray]:
     if len(t) != 1 or arrays["future_image_latents"].ndim != 5 or arrays["action_chunk"].ndim != 3 \
             or arrays["value"].ndim != 1:
         raise UserError(f"{f}: inconsistent shapes {({k: a.shape for k, a in arrays.items()})}")
+    for k, a in arrays.items():   # a NaN prior trains a NaN policy: refuse it here
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            raise UserError(f"{f}: {k} has non-finite values (NaN/Inf) at frames {np.flatnonzero(bad)[:5].tolist()}"
+                            f"{' ...' if bad.sum() > 5 else ''}")
     return arrays
 
 
@@ -94,9 +100,28 @@ def import_npz(src: str | Path, out: str | Path, split: str | None = None, datas
     if (out / MANIFEST).exists() or (out.exists() and any(out.iterdir())):
         raise UserError(f"{out}: exists; import into a new folder")
     lengths = episode_lengths(dataset) if dataset else None
+    if lengths is not None:
+        missing = sorted(set(lengths) - {ep for ep, _ in files})
+        if missing:
+            raise UserError(f"{folder}: no .npz for {len(missing)} of the {len(lengths)} episodes of dataset {dataset} "
+                            f"(missing episode_{missing[0]:06d}.npz{' ...' if len(missing) > 1 else ''})")
     first = read_episode_npz(files[0][1])
     latent_shape, traj_shape = first["future_image_latents"].shape[1:], first["action_chunk"].shape[1:]
+    wam = WamIdentity(name=wam_name or f"imported:{folder.name}", weights_sha256=None, horizon=int(traj_shape[0]),
+                      action_dim=int(traj_shape[1]), views=["wrist", "primary"], latent_shape=list(latent_shape))
+    ident = dataset_identity(dataset) if dataset else DatasetIdentity(repo_id=folder.name)
     writer = CacheWriter(out, latent_shape, traj_shape, shard_rows)
+    try:
+        index = _import_rows(files, writer, lengths, dataset)
+        return writer.finish(index, wam, ident)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)   # nothing half-imported stays behind
+        raise
+
+
+def _import_rows(files: list[tuple[int, Path]], writer: CacheWriter, lengths: dict[int, int] | None,
+                 dataset) -> np.ndarray:
+    latent_shape, traj_shape = tuple(writer.latent_shape), tuple(writer.trajectory_shape)
     index, start = [], 0
     for ep, f in tqdm(files, desc="import npz", unit="ep", file=sys.stderr):
         arrays = read_episode_npz(f)
@@ -110,10 +135,7 @@ def import_npz(src: str | Path, out: str | Path, split: str | None = None, datas
         writer.append(writer.rows(arrays["future_image_latents"], arrays["action_chunk"], arrays["value"]))
         index.append((ep, start, n))
         start += n
-    wam = WamIdentity(name=wam_name or f"imported:{folder.name}", weights_sha256=None, horizon=int(traj_shape[0]),
-                      action_dim=int(traj_shape[1]), views=["wrist", "primary"], latent_shape=list(latent_shape))
-    ident = dataset_identity(dataset) if dataset else DatasetIdentity(repo_id=folder.name)
-    return writer.finish(np.asarray(index, np.int64), wam, ident)
+    return np.asarray(index, np.int64)
 
 
 def verify(cache_path: str | Path, dataset: str | Path | None = None) -> list[str]:

@@ -308,6 +308,7 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
         opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+        check_finite(loss, grad_norm, batch, step, dist)   # before the step: no NaN reaches the weights
         opt.step()
         sched.step()
         if ema is not None:
@@ -340,6 +341,25 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
         (out / "eval.json").write_text(json.dumps(result, indent=1))
     logs.close()
     return result
+
+
+def check_finite(loss: torch.Tensor, grad_norm: torch.Tensor, batch: dict, step: int, dist: Dist) -> None:
+    """A non-finite loss or gradient stops training (exit 1), naming the step and the batch's
+    episodes, and which of them carry non-finite inputs. Every rank stops together."""
+    bad = (~torch.isfinite(torch.stack([loss.detach().float(), grad_norm.detach().float()]))).any().float()
+    if dist.world > 1:
+        torch.distributed.all_reduce(bad, op=torch.distributed.ReduceOp.MAX)
+    if not bad.item():
+        return
+    episodes = batch["episode_index"].cpu()
+    poisoned = set()
+    for k, v in batch.items():
+        if v.is_floating_point():
+            rows = ~torch.isfinite(v.reshape(len(v), -1)).all(dim=1).cpu()
+            poisoned |= {f"{int(e)} ({k})" for e in episodes[rows]}
+    raise UserError(f"train step {step}: loss {float(loss.detach()):.4g}, grad_norm {float(grad_norm):.4g} is not finite; "
+                    f"batch episodes {sorted(set(episodes.tolist()))}"
+                    + (f", non-finite inputs in episodes {sorted(poisoned)}" if poisoned else ""), exit_code=1)
 
 
 def dropout_for(recipe: Recipe, draws: dict, device: torch.device) -> tuple[torch.Tensor | str | None, float]:
