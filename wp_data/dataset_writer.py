@@ -22,6 +22,7 @@ import numpy as np
 from wp_data import outputs
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
+from wp_data.offline import local_only
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ def lerobot_fps(fps: float) -> int:
 @contextmanager
 def _quiet_lerobot():
     # lerobot logs each aggregation step and draws its own tqdm bars, and libav chats about
-    # moov atoms; the progress a user sees is ours.
+    # moov atoms; the progress a user sees is ours. Our folders are local: never the Hub.
     import av
     logger = logging.getLogger("lerobot")
     level = logger.level
@@ -63,7 +64,7 @@ def _quiet_lerobot():
     # lerobot restores libav's own stderr callback after each video; its level must be set natively
     av.logging.set_libav_level(av.logging.ERROR)
     try:
-        with open(os.devnull, "w") as devnull, redirect_stderr(devnull):
+        with local_only(), open(os.devnull, "w") as devnull, redirect_stderr(devnull):
             yield
     finally:
         logger.setLevel(level)
