@@ -6,6 +6,8 @@ driver lag (33 ms front, 21 ms wrist) and are not hardware-synced.
 """
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import yaml
@@ -86,12 +88,16 @@ def test_recording_with_profile_runs_aligned_checks(recording, tmp_path):
     assert ages and all(f.value > 5.0 and f.episode in {"0", "1"} for f in ages)
 
 
-def test_unreadable_recording_exits_2(tmp_path, capsys):
+def test_backwards_stamps_are_a_finding_and_junk_exits_2(tmp_path, capsys):
     bad = tmp_path / "broken.mcap"
-    write_teleop_recording(bad, "mcap", seconds=1.0, defects={"non_monotonic": "front"})
-    assert main(["validate", str(bad), "--no-progress"]) == 2
-    err = capsys.readouterr().err
-    assert "backwards" in err and "Traceback" not in err
+    truth = write_teleop_recording(bad, "mcap", seconds=1.0, defects={"non_monotonic": "front"})
+    assert main(["validate", str(bad), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    found = [f for f in json.loads((tmp_path / "r.json").read_text())["findings"]
+             if f["check"] == "TIMESTAMP_NON_MONOTONIC"]
+    h = truth["topics"][TOPICS["front"]]["header_ns"]
+    k = len(h) // 2 + 1                                   # the factory swapped messages k-1 and k
+    assert [(f["stream"], f["frame_start"]) for f in found] == [(TOPICS["front"], k)], found
+    assert f"{h[k] / 1e9:.6f}s after {h[k - 1] / 1e9:.6f}s" in found[0]["message"], found
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file")
     assert main(["validate", str(junk), "--no-progress"]) == 2

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from reliability.common import REPO, tree_hashes
+from reliability.common import REPO, mcap_with_backwards_log_time, tree_hashes
 from wp_data.cli import main
 
 PANDA = REPO / "pipelines" / "teleop_ros2_panda.yaml"
@@ -77,6 +77,26 @@ def recording(tmp: Path, base: dict, fmt: str, defects: dict, words: list[str], 
     words = [*words, path.name] + ([TOPICS[topic]] if topic else [])
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
                  "--strict"], tmp / "out", words)
+
+
+def log_clock_profile(tmp: Path, base: dict) -> Path:
+    """The corpus profile with the joint states on the log clock."""
+    spec = yaml.safe_load(base["profile"].read_text())
+    spec["state"][0]["clock"] = "log"
+    (tmp / "log_clock.yaml").write_text(yaml.safe_dump(spec))
+    return tmp / "log_clock.yaml"
+
+
+def mcap_log_backwards(tmp: Path, base: dict) -> Case:
+    """A log-clocked stream whose log time steps back 30 ms (was re-sorted, the sample lost)."""
+    from recording_factory import TOPICS, write_teleop_recording
+    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    path = tmp / "log_back.mcap"
+    t = mcap_with_backwards_log_time(tmp / "good.mcap", path, TOPICS["joints"])
+    return Case(["ingest", str(path), "--profile", str(log_clock_profile(tmp, base)), "--out",
+                 str(existing_output(tmp, base)), "--strict"], tmp / "out",
+                ["TIMESTAMP_NON_MONOTONIC", "log timestamps go backwards by 30.000 ms", f"{t / 1e9:.6f}s",
+                 TOPICS["joints"], path.name])
 
 
 def raw_file(tmp: Path, base: dict, name: str, data: bytes, words: list[str]) -> Case:
@@ -362,6 +382,7 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "mcap_nan": lambda t, b: recording(t, b, "mcap", {"nan": "joints"}, ["NaN"], "joints"),
     "mcap_wrong_schema": lambda t, b: recording(t, b, "mcap", {"type_change": "twist"}, ["message type changes"], "twist"),
     "mcap_image_size_changes": lambda t, b: recording(t, b, "mcap", {"size_change": "wrist"}, ["image size changes"], "wrist"),
+    "mcap_log_time_backwards": mcap_log_backwards,
     "mcap_empty": lambda t, b: recording(t, b, "mcap", {"empty": True}, ["empty"]),
     "mcap_not_mcap": lambda t, b: raw_file(t, b, "garbage.mcap", b"\x89MCAP0\r\n" + bytes(range(256)) * 8, ["not a complete mcap"]),
     "mcap_zero_bytes": lambda t, b: raw_file(t, b, "zero.mcap", b"", ["not a recognised source"]),

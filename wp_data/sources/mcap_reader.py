@@ -185,7 +185,9 @@ class McapRecording:
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None, check_types: bool = True
                  ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any]]]:
-        """(topic, msgtype, log_time_ns, payload, decode) in log-time order, each topic read once.
+        """(topic, msgtype, log_time_ns, payload, decode) in file order (as recorded), each topic
+        read once. Not re-sorted by log time: a message logged out of order keeps its place, so
+        the stream checks see its time go backwards instead of losing it silently.
 
         With `check_types`, a topic whose message type changes raises SourceError at the
         first message of the second type.
@@ -195,7 +197,7 @@ class McapRecording:
         log_ns = None
         try:
             for schema, channel, message in self._reader.iter_messages(
-                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
+                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=False):
                 log_ns = message.log_time
                 msgtype = schema.name if schema else ""
                 first = types.setdefault(channel.topic, msgtype)

@@ -86,14 +86,16 @@ class _Collector:
         self.logs.append(log_ns)
         self.values.append(value)
 
-    def stream(self, file: str) -> RawStream:
+    def stream(self, file: str, check_order: bool = True) -> RawStream:
+        """`check_order`: refuse timestamps that go backwards (False: keep them for the
+        TIMESTAMP_NON_MONOTONIC check to report)."""
         r = self.role
         clock = r.clock if self.header_ok else "log"
         ts, logs = np.asarray(self.stamps, np.int64), np.asarray(self.logs, np.int64)
         if len(ts) == 0:
             raise SourceError(f"no messages for {r.role} {r.name}", file=file, topic=r.topic)
         # errors give the log time: where the message sits in the recording
-        _check_times(ts, logs, clock, file, r.topic)
+        _check_times(ts, logs, clock, file, r.topic, check_order)
         if self.kind == "image":
             _check_raw_sizes(self.values, logs, file, r.topic)
             values: Any = m.ImageFrames(self.values)
@@ -113,15 +115,16 @@ def _field_of(r: StreamRole) -> str | None:
     return spec.field
 
 
-def _check_times(ts: np.ndarray, logs: np.ndarray, clock: str, file: str, topic: str) -> None:
+def _check_times(ts: np.ndarray, logs: np.ndarray, clock: str, file: str, topic: str,
+                 check_order: bool = True) -> None:
     if clock == "header" and (bad := np.flatnonzero(ts <= 0)).size:
         raise SourceError(f"header stamp {ts[bad[0]] / 1e9:.6f}s is zero or negative (unset stamps? "
                           f"use clock: log)", file=file, topic=topic, time_ns=int(logs[bad[0]]))
-    if (back := np.flatnonzero(np.diff(ts) < 0)).size:
+    if check_order and (back := np.flatnonzero(np.diff(ts) < 0)).size:
         k = back[0] + 1
-        raise SourceError(f"{clock} timestamps go backwards by {(ts[k - 1] - ts[k]) / 1e6:.3f} ms "
-                          f"(message {k}, stamp {ts[k] / 1e9:.6f}s)", file=file, topic=topic,
-                          time_ns=int(logs[k]))
+        raise SourceError(f"TIMESTAMP_NON_MONOTONIC: {clock} timestamps go backwards by "
+                          f"{(ts[k - 1] - ts[k]) / 1e6:.3f} ms (message {k}, stamp {ts[k] / 1e9:.6f}s after "
+                          f"{ts[k - 1] / 1e9:.6f}s)", file=file, topic=topic, time_ns=int(logs[k]))
 
 
 def _check_raw_sizes(payloads: list[m.ImagePayload], ts: np.ndarray, file: str, topic: str) -> None:
@@ -183,7 +186,7 @@ def _profile_roles(profile: Profile, topics: list[m.TopicInfo], file: str) -> li
 
 
 def _read(rec, roles: list[tuple[StreamRole, str]], start_ns: int | None = None,
-          end_ns: int | None = None) -> dict[str, RawStream]:
+          end_ns: int | None = None, check_order: bool = True) -> dict[str, RawStream]:
     """One pass over the needed topics; each message decoded once, fed to its streams."""
     file = str(rec.path)
     by_topic: dict[str, list[_Collector]] = {}
@@ -201,7 +204,7 @@ def _read(rec, roles: list[tuple[StreamRole, str]], start_ns: int | None = None,
                               topic=topic, time_ns=log_ns) from None
         for c in by_topic[topic]:
             c.add(msg, msgtype, log_ns, file)
-    return {c.role.name: c.stream(file) for cs in by_topic.values() for c in cs}
+    return {c.role.name: c.stream(file, check_order) for cs in by_topic.values() for c in cs}
 
 
 @dataclass
@@ -215,14 +218,15 @@ class _DefaultSpec:
 
 def read_streams(path: str | Path, profile: Profile | None) -> list[RawStream]:
     """The recording's raw streams: the profile's (all required), or with None every
-    topic we can decode (images found by message type)."""
+    topic we can decode (images found by message type). Timestamps stay in recorded order,
+    backwards steps included: the raw checks report them (TIMESTAMP_NON_MONOTONIC)."""
     with open_recording(path, profile) as rec:
         if profile is None:
             roles = _discover_roles(rec)
         else:
             roles = _profile_roles(profile, rec.topics(), str(rec.path))
             roles += _task_roles(profile)
-        return list(_read(rec, roles).values())
+        return list(_read(rec, roles, check_order=False).values())
 
 
 def _task_roles(profile: Profile) -> list[tuple[StreamRole, str]]:

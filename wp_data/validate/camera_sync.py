@@ -60,7 +60,9 @@ def _rel_s(t_ns, t0: int) -> float:
 
 def non_monotonic(s: RawStream, cfg: Config, t0: int, episode, evidence) -> list[Finding]:
     dt = np.diff(s.timestamps)
-    return [cfg.finding(NON_MONOTONIC, f"stamp goes back {-dt[i - 1] / 1e6:.3f} ms at message {i}",
+    return [cfg.finding(NON_MONOTONIC, f"{s.clock} time goes back {-dt[i - 1] / 1e6:.3f} ms at message {i}: "
+                        f"{s.timestamps[i] / 1e9:.6f}s after {s.timestamps[i - 1] / 1e9:.6f}s"
+                        + (f" (log time {s.log_times[i] / 1e9:.6f}s)" if s.clock != "log" else ""),
                         episode=episode, stream=s.name, frame_start=int(i), frame_end=int(i),
                         t_start_s=_rel_s(s.timestamps[i], t0), t_end_s=_rel_s(s.timestamps[i], t0),
                         value=float(dt[i - 1] / 1e6), threshold=0.0)
