@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data import outputs
+from wp_data.dataset_stats import rewrite_exact_stats
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
 from wp_data.offline import local_only
@@ -172,6 +173,7 @@ def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str
         else:
             with _quiet_lerobot():
                 aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
+        rewrite_exact_stats(tmp)   # lerobot's float32 std cancels (see dataset_stats)
         for name, text in (extra_files or {}).items():
             outputs.write_text(tmp / name, text)
         return outputs.publish_dir(tmp, out, command)

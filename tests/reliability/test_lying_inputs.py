@@ -44,3 +44,33 @@ def test_a_backwards_log_time_is_reported_with_its_time(tmp_path):
     assert main(["validate", str(tmp_path / "good.mcap"), "--profile", str(profile), "--no-progress",
                  "--json", str(tmp_path / "good.json")]) in (0, 1)
     assert not findings(tmp_path / "good.json", "TIMESTAMP_NON_MONOTONIC")
+
+
+# ---------------------------------------------------------------- item 8: our own stats pass our own check
+
+def roll_near_pi_episode(T: int = 150):
+    """A state dimension whose mean is large against its spread (a roll angle near pi)."""
+    import numpy as np
+    from wp_data.model import AlignedEpisode
+    rng = np.random.default_rng(0)
+    state = np.c_[rng.normal(0, 0.3, (T, 3)), 3.1 + 0.005 * rng.standard_normal(T),
+                  rng.normal(0, 0.01, (T, 4))].astype(np.float32)
+    return AlignedEpisode(fps=20.0, task="hold the roll", source="synthetic", features={
+        "observation.images.front": rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
+        "observation.state": state, "action": rng.normal(0, 0.1, (T, 7)).astype(np.float32)})
+
+
+def test_a_fresh_ingest_passes_its_own_stats_check_and_repeats_byte_for_byte(tmp_path):
+    """lerobot's float32 sqrt(E[x^2] - E[x]^2) put std[3] 12% off; the definition (population
+    std over every frame) is what validate checks, so the stats are rewritten exactly."""
+    import numpy as np
+    from wp_data.dataset_writer import write_dataset
+    ep = roll_near_pi_episode()
+    write_dataset([ep], tmp_path / "a")
+    write_dataset([roll_near_pi_episode()], tmp_path / "b")
+    stats = json.loads((tmp_path / "a" / "meta" / "stats.json").read_text())
+    want = ep.features["observation.state"].astype(np.float64).std(0)
+    np.testing.assert_allclose(stats["observation.state"]["std"], want, rtol=1e-9)
+    assert main(["validate", str(tmp_path / "a"), "--no-progress", "--json", str(tmp_path / "r.json")]) in (0, 1)
+    assert not findings(tmp_path / "r.json", "STATS_MISMATCH")
+    assert (tmp_path / "a/meta/stats.json").read_bytes() == (tmp_path / "b/meta/stats.json").read_bytes()
