@@ -19,16 +19,13 @@ def tree_hashes(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): sha256(p) for p in sorted(root.rglob("*")) if p.is_file()} if root.exists() else {}
 
 
-def mcap_with_backwards_log_time(src: Path, dst: Path, topic: str, back_ms: float = 30.0) -> int:
-    """Copy an MCAP in file order, logging `topic`'s middle message `back_ms` before the
-    message ahead of it (a clock step back on the recording machine). Returns that log time."""
+def rewrite_mcap(src: Path, dst: Path, edit) -> None:
+    """Copy an MCAP message by message in file order; `edit(i, channel, message)` returns
+    the (log_time, data) to write for message i."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
     with open(src, "rb") as f:
-        records = [(s, c, m) for s, c, m in make_reader(f).iter_messages(log_time_order=False)]
-    mine = [i for i, (_, c, _) in enumerate(records) if c.topic == topic]
-    k = mine[len(mine) // 2]
-    new_time = records[mine[len(mine) // 2 - 1]][2].log_time - int(back_ms * 1e6)
+        records = list(make_reader(f).iter_messages(log_time_order=False))
     schemas, channels = {}, {}
     with open(dst, "wb") as f:
         w = Writer(f)
@@ -38,7 +35,42 @@ def mcap_with_backwards_log_time(src: Path, dst: Path, topic: str, back_ms: floa
                 schemas[s.id] = w.register_schema(s.name, s.encoding, s.data)
             if c.id not in channels:
                 channels[c.id] = w.register_channel(c.topic, c.message_encoding, schemas[s.id], c.metadata)
-            t = new_time if i == k else m.log_time
-            w.add_message(channels[c.id], t, m.data, t if i == k else m.publish_time, m.sequence)
+            t, data = edit(i, c, m)
+            w.add_message(channels[c.id], t, data, t if t != m.log_time else m.publish_time, m.sequence)
         w.finish()
+
+
+def topic_messages(path: Path, topic: str) -> list:
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        return [m for _, c, m in make_reader(f).iter_messages(log_time_order=False) if c.topic == topic]
+
+
+def mcap_with_backwards_log_time(src: Path, dst: Path, topic: str, back_ms: float = 30.0) -> int:
+    """`topic`'s middle message logged `back_ms` before the message ahead of it (a clock
+    step back on the recording machine), in its place in the file. Returns that log time."""
+    mine = topic_messages(src, topic)
+    k = len(mine) // 2
+    target, new_time = mine[k].log_time, mine[k - 1].log_time - int(back_ms * 1e6)
+    rewrite_mcap(src, dst, lambda i, c, m: (new_time if c.topic == topic and m.log_time == target else m.log_time,
+                                            m.data))
     return new_time
+
+
+def mcap_with_corrupt_jpeg(src: Path, dst: Path, topic: str, frames: int = 3, junk: int = 10) -> list[int]:
+    """`frames` consecutive CompressedImage messages mid-way get `junk` bytes before their
+    JPEG end marker: libjpeg warns "Corrupt JPEG data: N extraneous bytes" and still returns
+    an image. Returns their log times."""
+    import struct
+    mine = topic_messages(src, topic)
+    bad = {m.log_time for m in mine[len(mine) // 2:len(mine) // 2 + frames]}
+
+    def edit(i, c, m):
+        if c.topic != topic or m.log_time not in bad:
+            return m.log_time, m.data
+        soi = m.data.index(b"\xff\xd8")                 # CDR: ..., uint32 length, the JPEG (last field)
+        jpeg = m.data[soi:]
+        jpeg = jpeg[:-2] + b"\x13" * junk + jpeg[-2:]
+        return m.log_time, m.data[:soi - 4] + struct.pack("<I", len(jpeg)) + jpeg
+    rewrite_mcap(src, dst, edit)
+    return sorted(bad)

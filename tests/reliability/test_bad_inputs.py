@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from reliability.common import REPO, mcap_with_backwards_log_time, tree_hashes
+from reliability.common import REPO, mcap_with_backwards_log_time, mcap_with_corrupt_jpeg, tree_hashes
 from wp_data.cli import main
 
 PANDA = REPO / "pipelines" / "teleop_ros2_panda.yaml"
@@ -97,6 +97,17 @@ def mcap_log_backwards(tmp: Path, base: dict) -> Case:
                  str(existing_output(tmp, base)), "--strict"], tmp / "out",
                 ["TIMESTAMP_NON_MONOTONIC", "log timestamps go backwards by 30.000 ms", f"{t / 1e9:.6f}s",
                  TOPICS["joints"], path.name])
+
+
+def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
+    """JPEG frames libjpeg decodes with a warning only ("Corrupt JPEG data: N extraneous bytes")."""
+    from recording_factory import TOPICS, write_teleop_recording
+    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    path = tmp / "bad_jpeg.mcap"
+    times = mcap_with_corrupt_jpeg(tmp / "good.mcap", path, TOPICS["front"])
+    return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
+                 "--strict"], tmp / "out", ["Corrupt JPEG data", "extraneous bytes", "camera front",
+                                             TOPICS["front"], path.name, "t=1700000000.5"])
 
 
 def raw_file(tmp: Path, base: dict, name: str, data: bytes, words: list[str]) -> Case:
@@ -383,6 +394,7 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "mcap_wrong_schema": lambda t, b: recording(t, b, "mcap", {"type_change": "twist"}, ["message type changes"], "twist"),
     "mcap_image_size_changes": lambda t, b: recording(t, b, "mcap", {"size_change": "wrist"}, ["image size changes"], "wrist"),
     "mcap_log_time_backwards": mcap_log_backwards,
+    "mcap_corrupt_jpeg": mcap_corrupt_jpeg,
     "mcap_empty": lambda t, b: recording(t, b, "mcap", {"empty": True}, ["empty"]),
     "mcap_not_mcap": lambda t, b: raw_file(t, b, "garbage.mcap", b"\x89MCAP0\r\n" + bytes(range(256)) * 8, ["not a complete mcap"]),
     "mcap_zero_bytes": lambda t, b: raw_file(t, b, "zero.mcap", b"", ["not a recognised source"]),

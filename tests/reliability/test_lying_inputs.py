@@ -7,7 +7,7 @@ from pathlib import Path
 
 import yaml
 
-from reliability.common import REPO, mcap_with_backwards_log_time
+from reliability.common import REPO, mcap_with_backwards_log_time, mcap_with_corrupt_jpeg
 from wp_data.cli import main
 
 PANDA = REPO / "pipelines" / "teleop_ros2_panda.yaml"
@@ -44,6 +44,28 @@ def test_a_backwards_log_time_is_reported_with_its_time(tmp_path):
     assert main(["validate", str(tmp_path / "good.mcap"), "--profile", str(profile), "--no-progress",
                  "--json", str(tmp_path / "good.json")]) in (0, 1)
     assert not findings(tmp_path / "good.json", "TIMESTAMP_NON_MONOTONIC")
+
+
+# ---------------------------------------------------------------- item 6: a decoder warning is an error
+
+def test_a_jpeg_the_decoder_warns_about_quarantines_its_episode(tmp_path, capfd):
+    from recording_factory import TOPICS, write_teleop_recording
+    write_teleop_recording(tmp_path / "good.mcap", "mcap", seconds=1.0)
+    bad = tmp_path / "bad_jpeg.mcap"
+    times = mcap_with_corrupt_jpeg(tmp_path / "good.mcap", bad, TOPICS["front"])
+    profile = panda_profile(tmp_path)
+    assert main(["ingest", str(bad), "--profile", str(profile), "--out", str(tmp_path / "ds")]) == 2
+    err = capfd.readouterr().err
+    assert "quarantined" in err and "Corrupt JPEG data" in err and TOPICS["front"] in err, err
+    assert any(f"t={t / 1e9:.6f}s" in err for t in times), err
+    assert not (tmp_path / "ds").exists()
+    # validate: a DECODE_ERROR finding for that episode (its severity set by the profile)
+    assert main(["validate", str(bad), "--profile", str(profile), "--no-progress",
+                 "--json", str(tmp_path / "r.json")]) == 1
+    found = findings(tmp_path / "r.json", "DECODE_ERROR")
+    assert len(found) == 1 and "Corrupt JPEG data" in found[0]["message"] and found[0]["episode"] == "0", found
+    # the good recording decodes without a warning
+    assert main(["ingest", str(tmp_path / "good.mcap"), "--profile", str(profile), "--out", str(tmp_path / "ok")]) == 0
 
 
 # ---------------------------------------------------------------- item 8: our own stats pass our own check

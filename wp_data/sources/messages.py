@@ -6,15 +6,21 @@ are compared in their ROS 1 spelling (`sensor_msgs/Image`), so `sensor_msgs/msg/
 and `sensor_msgs/Image` are the same type.
 
 Images are kept as `ImagePayload` (still encoded) until alignment has chosen which frames
-it needs, then decoded once by `decode_image`.
+it needs, then decoded once by `decode_image`. A decoder warning is an error: libjpeg
+conceals corrupt data ("Corrupt JPEG data: 10 extraneous bytes before marker 0xd9") and
+returns an image, printing only to stderr, so we read what it prints.
 """
 from __future__ import annotations
 
 import base64
 import io
 import os
-from collections.abc import Sequence
+import sys
+import tempfile
+import threading
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -139,11 +145,51 @@ REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_RED
            8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
+# what libjpeg / libpng print when they conceal damage (their warnings, not their errors)
+DECODER_WARNINGS = ("Corrupt JPEG data", "Premature end of JPEG file", "Invalid SOS parameters",
+                    "Inconsistent progression sequence", "libpng warning", "libpng error")
+_STDERR = threading.Lock()
+
+
+@contextmanager
+def decoder_warnings() -> Iterator[list[str]]:
+    """The decoder warnings printed to stderr (fd 2) inside the block, filled on exit.
+
+    Anything else printed meanwhile is passed on to stderr afterwards."""
+    warnings: list[str] = []
+    with _STDERR, tempfile.TemporaryFile() as buf:   # a file, not a pipe: it never fills up
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(buf.fileno(), 2)
+        try:
+            yield warnings
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            buf.seek(0)
+            for line in buf.read().decode(errors="replace").splitlines(keepends=True):
+                if line.startswith(DECODER_WARNINGS):
+                    warnings.append(line.strip())
+                else:
+                    sys.stderr.write(line)
+
+
 def decode_image(p: ImagePayload, reduce: int = 1) -> np.ndarray:
     """HxWx3 uint8 RGB (HxW uint16 for 16UC1 depth); JPEG/PNG at 1/`reduce` scale.
 
-    Raises ValueError on a corrupt image.
+    Raises ValueError on a corrupt image, including one the decoder only warned about.
     """
+    if p.encoding not in ("jpeg", "png"):
+        return _decode(p, reduce)
+    with decoder_warnings() as warned:
+        img = _decode(p, reduce)
+    if warned:
+        raise ValueError(f"{p.encoding} decoder: {warned[0]}")
+    return img
+
+
+def _decode(p: ImagePayload, reduce: int = 1) -> np.ndarray:
     if p.encoding in ("jpeg", "png"):
         img = cv2.imdecode(np.frombuffer(p.data, np.uint8), REDUCED[reduce])
         if img is None:
@@ -264,7 +310,7 @@ class ImageFrames(Sequence):
 
         def one(j: int) -> np.ndarray:
             try:
-                img = decode_image(self.payloads[indices[j]], reduce)
+                img = _decode(self.payloads[indices[j]], reduce)
             except ValueError as e:
                 raise FrameDecodeError(j, str(e)) from None
             decoded[j] = img.shape[:2]
@@ -272,22 +318,34 @@ class ImageFrames(Sequence):
                 img = resize_image(img, resize)
             return img[::-1, ::-1] if flip else img
 
-        first = one(0)
-        out = np.empty((len(indices),) + first.shape, first.dtype)
-        out[0] = first
+        with decoder_warnings() as warned:    # one capture for the batch; the bad frame is found below
+            first = one(0)
+            out = np.empty((len(indices),) + first.shape, first.dtype)
+            out[0] = first
 
-        def into(j: int) -> None:
-            img = one(j)
-            if img.shape == first.shape:
-                out[j] = img
-        rest = range(1, len(indices))
-        if len(indices) < 8:
-            for j in rest:
-                into(j)
-        else:
-            with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
-                list(pool.map(into, rest))
+            def into(j: int) -> None:
+                img = one(j)
+                if img.shape == first.shape:
+                    out[j] = img
+            rest = range(1, len(indices))
+            if len(indices) < 8:
+                for j in rest:
+                    into(j)
+            else:
+                with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+                    list(pool.map(into, rest))
+        if warned:
+            self._raise_warned(indices, reduce, warned[0])
         return out, decoded
+
+    def _raise_warned(self, indices: Sequence[int], reduce: int, first: str) -> None:
+        """Decode one by one to name the frame the decoder warned about."""
+        for j, i in enumerate(indices):
+            try:
+                decode_image(self.payloads[i], reduce)
+            except ValueError as e:
+                raise FrameDecodeError(j, str(e)) from None
+        raise FrameDecodeError(0, f"decoder warning in this batch: {first}")
 
     def source_size(self, i: int) -> tuple[int, int]:
         """(height, width) of frame i as recorded."""

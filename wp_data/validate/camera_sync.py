@@ -108,10 +108,14 @@ def _image_diffs(s: RawStream) -> np.ndarray:
         return hit[1]
     _DIFFS.clear()
     prev, out = None, np.zeros(max(len(s) - 1, 0))
-    for i, img in enumerate(s.values):
-        small = np.asarray(img)[::4, ::4].astype(np.int16)
-        if prev is not None:
-            out[i - 1] = np.abs(small - prev).mean() if small.shape == prev.shape else 255.0
+    for i in range(len(s)):
+        try:
+            small = np.asarray(s.values[i])[::4, ::4].astype(np.int16)
+        except ValueError:     # a corrupt frame: the episode's DECODE_ERROR names it; it differs from both sides
+            small = None
+        if i:
+            same = small is not None and prev is not None and small.shape == prev.shape
+            out[i - 1] = np.abs(small - prev).mean() if same else 255.0
         prev = small
     _DIFFS[id(s)] = (s, out)
     return out
