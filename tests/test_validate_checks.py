@@ -140,9 +140,13 @@ def test_dataset_timestamp_column_checks():
     assert [where(f) for f in found] == [
         ("TIMESTAMP_NON_MONOTONIC", "timestamp", 30, 30, 1.54, 1.54),
         ("FRAME_DROP", "timestamp", 9, 10, 0.45, 0.6),
-        ("FRAME_DROP", "timestamp", 30, 31, 1.54, 1.65)]
-    slow = check_timestamps(np.arange(40) / 10.0, FPS, Config(), "3")
-    assert [(f.check, f.value) for f in slow] == [("FPS_MISMATCH", 10.0)]
+        ("FRAME_DROP", "timestamp", 30, 31, 1.54, 1.65),
+        ("TIMESTAMP_FPS_MISMATCH", "timestamp", 10, 10, 0.6, 0.6)]   # 2 frames off frame_index / fps
+    one_frame = ts.copy()
+    one_frame[10:] += 0.9 / FPS                                        # within a frame: only the drop
+    assert "TIMESTAMP_FPS_MISMATCH" not in {f.check for f in check_timestamps(one_frame, FPS, Config(), "3")}
+    slow = check_timestamps(np.arange(40) / 10.0, FPS, Config(), "3")   # info.json fps lies
+    assert [(f.check, f.value) for f in slow] == [("TIMESTAMP_FPS_MISMATCH", 0.1), ("FPS_MISMATCH", 10.0)]
 
 
 # ---- aligned episodes -------------------------------------------------------------------
@@ -346,10 +350,12 @@ def test_chunk_padding_share_over_the_dataset():
 
 def test_score():
     from wp_data.validate.findings import Finding
-    from wp_data.validate.report import score
+    from wp_data.validate.report import EPISODE_WEIGHT, WIDE_WEIGHT, score
     err = Finding("ACTION_NAN", "error", "x", episode="0")
     warn = Finding("NOOP_STEPS", "warning", "x", episode="1")
     wide = [Finding("FRAME_DROP", "warning", "x") for _ in range(30)]
     assert score([], 4) == 100.0
-    assert score([err, warn], 4) == 100 - 50 / 4 - 10 / 4
-    assert score(wide, 4) == 98.0                 # one check's many gaps cost once
+    assert score([err, warn], 4) == 100 - EPISODE_WEIGHT["error"] / 4 - EPISODE_WEIGHT["warning"] / 4
+    assert score([err, Finding("GRIPPER_LAG", "warning", "x", episode="0")], 4) == 100 - EPISODE_WEIGHT["error"] / 4
+    assert score(wide, 4) == 100 - WIDE_WEIGHT["warning"]       # one check's many gaps cost once
+    assert score([err] * 8, 1) == 100 - EPISODE_WEIGHT["error"]   # an episode costs once, at its worst

@@ -23,6 +23,7 @@ from wp_data import outputs
 from wp_data.dataset_stats import rewrite_exact_stats
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
+from wp_data.sources.lerobot_truth import write_fingerprints
 from wp_data.offline import local_only
 
 log = logging.getLogger(__name__)
@@ -174,6 +175,7 @@ def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str
             with _quiet_lerobot():
                 aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
         rewrite_exact_stats(tmp)   # lerobot's float32 std cancels (see dataset_stats)
+        write_fingerprints(tmp)    # first/last frame per episode: a swapped video is caught
         for name, text in (extra_files or {}).items():
             outputs.write_text(tmp / name, text)
         return outputs.publish_dir(tmp, out, command)

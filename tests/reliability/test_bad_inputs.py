@@ -224,6 +224,15 @@ def _v30_consistent_lie(root: Path) -> None:
     _info_edit(root, total_frames=info["total_frames"] + 7 * info["total_episodes"])
 
 
+def _v30_video_from_another_recording(tmp: Path, base: dict):
+    """Replace the camera video with another recording's that has the same frame counts."""
+    from factories import write_libero_hdf5
+    write_libero_hdf5(tmp / "another.hdf5", n_demos=2, T=12, size=32, seed=7)
+    assert main(["ingest", str(tmp / "another.hdf5"), "--profile", str(LIBERO), "--out", str(tmp / "another")]) == 0
+    rel = "videos/observation.images.image/chunk-000/file-000.mp4"
+    return lambda root: shutil.copy(tmp / "another" / rel, root / rel)
+
+
 def _v30_data(root: Path, fn) -> None:
     for p in sorted((root / "data").rglob("*.parquet")):
         _parquet_edit(p, fn)
@@ -429,6 +438,8 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "v30_episode_length_lies": lambda t, b: v30(t, b, _v30_consistent_lie, ["metadata says", "data file holds"]),
     "v30_data_parquet_truncated": lambda t, b: v30(t, b, lambda r: _cut(sorted((r / "data").rglob("*.parquet"))[0]), ["parquet"]),
     "v30_negative_timestamps": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "timestamp", -tb.column("timestamp").to_numpy())), ["timestamp"]),
+    "v30_fps_lies": lambda t, b: v30(t, b, lambda r: _info_edit(r, fps=10), ["frame_index / fps", "info.json fps 10", "timestamps step at 20.00 hz"]),
+    "v30_video_from_another_recording": lambda t, b: v30(t, b, _v30_video_from_another_recording(t, b), ["observation.images.image", "fingerprint", "does not hold this episode's frames"]),
     "v30_nan_action": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "action", [[float("nan")] * 7] + tb.column("action").to_pylist()[1:])), ["action"]),
     # prior caches
     "cache_checksum_mismatch": bad_cache_shard,

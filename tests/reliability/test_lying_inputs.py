@@ -27,6 +27,53 @@ def findings(report: Path, check: str) -> list[dict]:
     return [f for f in json.loads(report.read_text())["findings"] if f["check"] == check]
 
 
+# ---------------------------------------------------------------- item 5: lying LeRobot metadata
+
+def lerobot_dataset(tmp: Path, name: str, seed: int) -> Path:
+    from factories import write_libero_hdf5
+    write_libero_hdf5(tmp / f"{name}.hdf5", n_demos=2, T=12, size=32, seed=seed)
+    assert main(["ingest", str(tmp / f"{name}.hdf5"), "--profile", str(REPO / "pipelines/libero_hdf5.yaml"),
+                 "--out", str(tmp / name)]) == 0
+    return tmp / name
+
+
+def errors(report: Path) -> dict[str, set[str]]:
+    out: dict[str, set[str]] = {}
+    for f in json.loads(report.read_text())["findings"]:
+        if f["severity"] == "error":
+            out.setdefault(f["check"], set()).add(f["episode"])
+    return out
+
+
+def test_lying_fps_and_a_swapped_video_are_errors(tmp_path):
+    import shutil
+    ds, other = lerobot_dataset(tmp_path, "ds", 0), lerobot_dataset(tmp_path, "other", 7)
+    assert main(["validate", str(ds), "--no-progress", "--json", str(tmp_path / "good.json")]) in (0, 1)
+    assert not {"TIMESTAMP_FPS_MISMATCH", "VIDEO_MISMATCH"} & set(errors(tmp_path / "good.json"))
+
+    fps = tmp_path / "fps"                     # info.json says 10 fps, the data is 20 Hz
+    shutil.copytree(ds, fps)
+    info = json.loads((fps / "meta/info.json").read_text())
+    (fps / "meta/info.json").write_text(json.dumps({**info, "fps": 10}))
+    assert main(["validate", str(fps), "--no-progress", "--json", str(tmp_path / "fps.json")]) == 1
+    assert errors(tmp_path / "fps.json")["TIMESTAMP_FPS_MISMATCH"] == {"0", "1"}
+
+    rel = "videos/observation.images.image/chunk-000/file-000.mp4"
+    swap = tmp_path / "swap"                   # another recording's video, same frame counts
+    shutil.copytree(ds, swap)
+    shutil.copy(other / rel, swap / rel)
+    assert main(["validate", str(swap), "--no-progress", "--json", str(tmp_path / "swap.json")]) == 1
+    assert errors(tmp_path / "swap.json")["VIDEO_MISMATCH"] == {"0", "1"}
+
+    # written elsewhere (no fingerprints): the decoded frames against the episode's image stats
+    from factories import _encode_mp4
+    import numpy as np
+    (swap / "meta/wp_frames.json").unlink()
+    _encode_mp4(swap / rel, np.full((25, 32, 32, 3), 230, np.uint8), 20)
+    assert main(["validate", str(swap), "--no-progress", "--json", str(tmp_path / "stats.json")]) == 1
+    assert errors(tmp_path / "stats.json")["VIDEO_MISMATCH"] == {"0", "1"}
+
+
 # ---------------------------------------------------------------- item 7: a log clock stepping back
 
 def test_a_backwards_log_time_is_reported_with_its_time(tmp_path):

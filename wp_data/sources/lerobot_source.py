@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
+from wp_data.sources.lerobot_truth import fps_lie, read_fingerprints, video_lie
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 LEROBOT_DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -134,6 +135,8 @@ def _data_table(root: Path, info: dict, row: dict, episode: str):
         k = 0 if ts[0] < 0 else int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
         raise SourceError(f"timestamps negative or not increasing at frame {k} ({ts[k]:.6f}s)", file=str(path),
                           topic="timestamp", episode=episode)
+    if lie := fps_lie(ts, float(info["fps"])):   # info.json's fps is not the data's rate
+        raise SourceError(lie, file=str(path), topic="timestamp", episode=episode)
     if table.num_rows != int(row["length"]):
         raise SourceError(f"metadata says {row['length']} frames but the data file holds {table.num_rows}",
                           file=str(path), episode=episode)
@@ -216,6 +219,8 @@ def read_episode(path: Path, episode: str, profile: Profile) -> AlignedEpisode:
                               topic=src, episode=episode)
         if spec["dtype"] == "video":
             arr = _video(root, info, row, src, episode)
+            if lie := video_lie(arr, src, int(row["episode_index"]), read_fingerprints(root), None):
+                raise SourceError(lie, file=str(root), topic=src, episode=episode)
         elif spec["dtype"] == "image":
             arr = _images_column(table.column(src), src, data_path, episode)
         elif spec["dtype"] in ("string",):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from wp_data.model import AlignedEpisode, RawStream
+from wp_data.sources.lerobot_truth import fps_drift, fps_lie
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import Config, Finding, capped, frame_runs, register
 
@@ -24,6 +25,8 @@ NON_MONOTONIC = register("TIMESTAMP_NON_MONOTONIC", "error", "raw",
                          "Timestamps going backwards")
 FPS_MISMATCH = register("FPS_MISMATCH", "warning", "raw", "Measured vs declared rate",
                         fps=0.0, rel_tol=0.05)
+TIMESTAMP_FPS = register("TIMESTAMP_FPS_MISMATCH", "error", "raw",
+                         "Frame timestamps disagree with the declared fps by more than a frame")
 FROZEN_CAMERA = register("FROZEN_CAMERA", "warning", "raw",
                          "Camera image unchanged for a long run", min_seconds=0.5, pixel_tol=0.5)
 SAMPLE_AGE = register("SAMPLE_AGE", "warning", "episode",
@@ -278,6 +281,12 @@ def check_timestamps(timestamps_s: np.ndarray, fps: float, cfg: Config,
     for check, fn in [(NON_MONOTONIC, non_monotonic), (FRAME_DROP, frame_drop)]:
         if cfg.enabled(check):
             found += capped(fn(s, cfg, t0, episode, _NO_EVIDENCE))
+    if cfg.enabled(TIMESTAMP_FPS) and (lie := fps_lie(timestamps_s, fps)):
+        k, drift = fps_drift(timestamps_s, fps)
+        found.append(cfg.finding(TIMESTAMP_FPS, lie, episode=episode, stream="timestamp", frame_start=k,
+                                 frame_end=k, t_start_s=round(float(timestamps_s[k]), 6),
+                                 t_end_s=round(float(timestamps_s[k]), 6), value=round(drift, 6),
+                                 threshold=round(1 / fps, 6)))
     period = _period_ns(s)
     p = cfg.params(FPS_MISMATCH)
     if cfg.enabled(FPS_MISMATCH) and period and abs(1e9 / period - fps) > p["rel_tol"] * fps:

@@ -22,6 +22,8 @@ VIDEO_LENGTH = register("VIDEO_LENGTH_MISMATCH", "error", "episode",
 DECODE = register("DECODE_ERROR", "error", "episode", "Video or episode data cannot be decoded")
 CONSTANT = register("CONSTANT_DIM", "warning", "dataset",
                     "Dimension with zero spread (normalisation divides by zero)", min_std=1e-8)
+VIDEO_MISMATCH = register("VIDEO_MISMATCH", "error", "episode",
+                          "Decoded video is not the episode's (fingerprints or image stats disagree)")
 STATS = register("STATS_MISMATCH", "error", "dataset", "stats.json disagrees with the data",
                  rel_tol=0.01)
 
@@ -179,4 +181,19 @@ def stats_mismatch(running: dict[str, RunningStats], stats: dict | None,
                 out.append(cfg.finding(STATS, f"{name}[{d}] is {want[d]:.6g} in stats.json, "
                                        f"{have[d]:.6g} in the data", stream=key,
                                        value=round(float(want[d]), 6), threshold=round(float(have[d]), 6)))
+    return out
+
+
+def video_mismatch(ep: AlignedEpisode, keys: list[str], fingerprints: dict | None, episode_stats: dict,
+                   cfg: Config, episode: str) -> list[Finding]:
+    """Each video's decoded frames against the fingerprints / stats the dataset carries."""
+    from wp_data.sources.lerobot_truth import video_lie
+    out = []
+    for key in keys:
+        frames = ep.features.get(key)
+        if frames is None or frames.ndim != 4 or not len(frames):
+            continue
+        lie = video_lie(frames, key, int(episode), fingerprints, episode_stats.get(key))
+        if lie:
+            out.append(cfg.finding(VIDEO_MISMATCH, lie, episode=episode, stream=key))
     return out

@@ -65,6 +65,12 @@ class Report(BaseModel):
     notes: list[str] = Field(default_factory=list, description="checks skipped and why")
 
 
+# points lost, by the worst severity: per episode (divided by N), per dataset-wide check
+EPISODE_WEIGHT = {"error": 50.0, "warning": 10.0}
+WIDE_WEIGHT = {"error": 10.0, "warning": 2.0}
+_SEVERITY_OF = {rank: sev for sev, rank in SEVERITY_RANK.items()}
+
+
 def score(findings: list[Finding], episodes: int) -> float:
     worst: dict[str, int] = {}
     wide: dict[str, int] = {}
@@ -72,10 +78,10 @@ def score(findings: list[Finding], episodes: int) -> float:
         rank = SEVERITY_RANK[f.severity]
         into, key = (wide, f.check) if f.episode is None else (worst, f.episode)
         into[key] = max(into.get(key, 0), rank)
-    per = Counter(worst.values())
     n = max(episodes, len(worst), 1)
-    penalty = sum({2: 10.0, 1: 2.0}.get(rank, 0.0) for rank in wide.values())
-    return round(max(0.0, 100.0 - (50.0 * per[2] + 10.0 * per[1]) / n - penalty), 2)
+    lost = sum(EPISODE_WEIGHT.get(_SEVERITY_OF[r], 0.0) for r in worst.values()) / n
+    lost += sum(WIDE_WEIGHT.get(_SEVERITY_OF[r], 0.0) for r in wide.values())
+    return round(max(0.0, 100.0 - lost), 2)
 
 
 def build_report(*, target: str, kind: str, version: str, fps: float | None, episodes: int,

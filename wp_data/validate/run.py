@@ -16,6 +16,7 @@ from tqdm import tqdm
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
+from wp_data.sources.lerobot_truth import episode_image_stats, read_fingerprints
 from wp_data.validate import camera_sync, chunks, episodes, gripper, images
 from wp_data.validate.dataset_reader import LeRobotReader, is_lerobot_dataset
 from wp_data.validate.evidence import Evidence
@@ -24,7 +25,7 @@ from wp_data.validate.report import Report, build_report
 
 # Raw-stream checks that also run on a dataset's timestamp column / decoded frames.
 _ON_DATASETS = {camera_sync.NON_MONOTONIC, camera_sync.FRAME_DROP, camera_sync.FPS_MISMATCH,
-                camera_sync.FROZEN_CAMERA}
+                camera_sync.FROZEN_CAMERA, camera_sync.TIMESTAMP_FPS}
 _NUMERIC = ("observation.state", "action")
 
 
@@ -102,6 +103,7 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     evidence = Evidence()
     eps = _Episodes(cfg, evidence)
     found: list[Finding] = []
+    fingerprints, episode_stats = read_fingerprints(path), episode_image_stats(path, reader.info)
     bar = tqdm(reader.episodes(), total=len(reader.plans), unit="ep", desc="validate",
                file=sys.stderr, disable=not progress)
     for item in bar:
@@ -109,6 +111,10 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
         found += images.video_problems(label, item.length, item.video_frames,
                                        item.decode_errors, cfg)
         found += camera_sync.check_timestamps(item.timestamps, reader.fps, cfg, label)
+        whole = not item.decode_errors and all(n == item.length for n in item.video_frames.values())
+        if cfg.enabled(images.VIDEO_MISMATCH) and whole:     # else VIDEO_LENGTH_MISMATCH / DECODE say it
+            found += images.video_mismatch(item.episode, reader.video_keys, fingerprints,
+                                           episode_stats.get(item.index, {}), cfg, label)
         found += eps.add(item.episode, label)
     found += eps.finish(reader.stats)
     notes = ["raw-stream checks (CAMERA_SKEW, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
@@ -159,10 +165,10 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                 found.append(cfg.finding(images.DECODE, f"cannot read episode: {e}", episode=label))
                 continue
             found += eps.add(ep, label)
-    notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE}
+    notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE, camera_sync.TIMESTAMP_FPS}
     if aligned:
         found += eps.finish(None)
-        ran |= _ran({"episode", "dataset"}) - {images.STATS}
+        ran |= _ran({"episode", "dataset"}) - {images.STATS, images.VIDEO_MISMATCH}
         notes.append("STATS_MISMATCH: recordings have no stats.json")
     else:
         notes.append("aligned checks (gripper, chunks, episodes, images) need a profile that "
