@@ -91,3 +91,20 @@ def test_pull_from_local_hf_cache_offline(cache, tmp_path, monkeypatch):
     with pytest.raises(UserError, match="fails verify: shards/shard-00000.npy"):
         pull("lab/bad", tmp_path / "bad_out", cache_dir=hf2)
     assert not (tmp_path / "bad_out").exists()
+
+
+def test_push_refuses_a_symlink_out_of_the_dataset_and_the_card_names_sources_relatively(cache, tmp_path):
+    dataset, _ = cache
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    (ds / "ingest_report.json").write_text(
+        '{"sources": ["/home/alice/rigs/secret_lab/run_0042.mcap"], "profile": "/home/alice/p.yaml"}')
+    card = plan_push(ds, "lab/blob").card
+    assert "run_0042.mcap" in card and "/home/alice" not in card and str(tmp_path) not in card
+    (ds / "meta" / "notes.txt").symlink_to("/etc/hostname")
+    with pytest.raises(UserError, match=r"meta/notes.txt: a symlink to /etc/hostname, outside"):
+        plan_push(ds, "lab/blob")
+    assert main(["hub", "push", str(ds), "--repo-id", "lab/blob", "--dry-run"]) == 2
+    (ds / "meta" / "notes.txt").unlink()
+    (ds / "meta" / "notes.txt").symlink_to(ds / "meta" / "info.json")       # inside the root: fine
+    assert "meta/notes.txt" in plan_push(ds, "lab/blob").files

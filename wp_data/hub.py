@@ -47,10 +47,25 @@ def kind_of(path: Path) -> str:
 
 
 def _files(root: Path) -> list[str]:
-    # hidden files are work files (plans, temps); the card is generated
-    return sorted(str(p.relative_to(root)) for p in root.rglob("*")
-                  if p.is_file() and not any(part.startswith(".") for part in p.relative_to(root).parts)
-                  and str(p.relative_to(root)) != CARD)
+    """Relative paths to upload. Hidden files are work files (plans, temps); the card is
+    generated; a symlink that leaves the root is refused (it would upload, e.g., /etc files)."""
+    real = root.resolve()
+    out = []
+    for folder, dirs, names in os.walk(root):          # does not follow linked folders
+        for name in [*dirs, *names]:
+            p = Path(folder) / name
+            rel = p.relative_to(root)
+            if any(part.startswith(".") for part in rel.parts):
+                continue
+            if p.is_symlink():
+                target = p.resolve()
+                if target != real and real not in target.parents:
+                    raise UserError(f"{p}: a symlink to {target}, outside {root}; copy the file in or remove the link")
+                if target.is_dir():
+                    raise UserError(f"{p}: a symlink to a folder; hub push uploads files only")
+            if name in names and str(rel) != CARD and p.is_file():
+                out.append(str(rel))
+    return sorted(out)
 
 
 def cache_card(root: Path, repo_id: str) -> str:
@@ -94,8 +109,9 @@ def dataset_card(root: Path, repo_id: str) -> str:
             sources = json.loads(report.read_text()).get("sources") or json.loads(report.read_text()).get("inputs")
         except json.JSONDecodeError:
             sources = None
+        names = [Path(str(s)).name for s in sources] if isinstance(sources, list) else None
         lines.append("- ingested by `wp-data ingest`; report in `ingest_report.json`"
-                     + (f"; sources: {sources}" if sources else ""))
+                     + (f"; sources: {', '.join(names)}" if names else ""))
     lines += ["", "## Features", "", *feats, "", "## Use", "", "```",
               f"wp-data hub pull {repo_id} --out data/", "```",
               "then `LeRobotDataset(repo_id, root='data/')` loads it.", ""]
