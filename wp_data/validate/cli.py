@@ -18,8 +18,15 @@ def register(cli) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+# about what a report needs on disk (report.html embeds plots and thumbnails)
+REPORT_BYTES = {"json_out": 2 << 20, "html_out": 16 << 20}
+
+
 def handle(args) -> int:
+    from pathlib import Path
+
     from wp_data.errors import UserError
+    from wp_data.outputs import check_writable
     from wp_data.profile import load_profile
     from wp_data.validate import validate
     from wp_data.validate.report import reaches, write_json
@@ -27,6 +34,9 @@ def handle(args) -> int:
     if args.horizon is not None and args.horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {args.horizon}")
     profile = load_profile(args.profile) if args.profile else None
+    for name, need in REPORT_BYTES.items():   # a read-only or full disk fails now, not after the work
+        if getattr(args, name):
+            check_writable(Path(getattr(args, name)).resolve().parent, need)
     result = validate(args.target, profile, args.horizon, progress=not args.no_progress)
     if args.json_out:
         write_json(result.report, args.json_out)
