@@ -397,7 +397,7 @@ GOOD_PROFILE = LIBERO.read_text()
 CASES: dict[str, Callable[[Path, dict], Case]] = {
     # MCAP
     "mcap_truncated": lambda t, b: recording(t, b, "mcap", {"truncate": 0.6}, ["not a complete mcap"]),
-    "mcap_bad_crc": lambda t, b: recording(t, b, "mcap", {"bad_crc": True}, ["crc"]),
+    "mcap_bad_crc": lambda t, b: recording(t, b, "mcap", {"bad_crc": True}, ["crc", "corrupt mcap data before the first message"]),
     "mcap_missing_topic": lambda t, b: recording(t, b, "mcap", {"missing_topic": "joints"}, ["required topic"], "joints"),
     "mcap_nan": lambda t, b: recording(t, b, "mcap", {"nan": "joints"}, ["NaN"], "joints"),
     "mcap_wrong_schema": lambda t, b: recording(t, b, "mcap", {"type_change": "twist"}, ["message type changes"], "twist"),

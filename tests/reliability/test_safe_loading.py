@@ -164,3 +164,25 @@ def test_good_names_pass():
         assert check_split_name(s) == s
     for r in ("IPEC-COMMUNITY/libero_10_no_noops_1.0.0_lerobot", "me/cache.v2"):
         assert check_repo_id(r) == r
+
+
+def test_a_300_character_split_is_a_clear_error_not_an_os_error(tmp_path, capsys):
+    from wp_data.cli import main
+    long = "s" * 300
+    assert main(["cache", "export", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--split", long]) == 2
+    err = capsys.readouterr().err
+    assert "300 characters; a split name has at most 200" in err and "File name too long" not in err, err
+    assert main(["cache", "import", str(tmp_path), "--out", str(tmp_path / "c"), "--split", long]) == 2
+    assert "300 characters" in capsys.readouterr().err
+
+
+def test_export_refuses_to_write_through_a_symlinked_split_folder(tmp_path):
+    from wp_data.cache.worldpilot_npz import export_npz
+    from wp_data.errors import UserError
+    elsewhere = tmp_path / "someone_elses"
+    elsewhere.mkdir()
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "train").symlink_to(elsewhere)
+    with pytest.raises(UserError, match="split folder is a symlink"):
+        export_npz(tmp_path / "no_cache_needed", tmp_path / "out", "train")
+    assert list(elsewhere.iterdir()) == []

@@ -25,18 +25,23 @@ from wp_data.errors import UserError
 KEYS = {"future_image_latents": np.float16, "action_chunk": np.float16, "value": np.float32}
 EPISODE_FILE = re.compile(r"episode_(\d{6})\.npz")
 SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+SPLIT_MAX = 200     # a folder name (NAME_MAX 255), room left for temp names
 
 
 def check_split_name(split: str) -> str:
-    """A split names one folder under --out: no separators, no '..', nothing absolute."""
+    """A split names one folder under --out: no separators, no '..', nothing absolute, not too long."""
     if not isinstance(split, str) or not SPLIT_NAME.fullmatch(split) or ".." in split:
         raise UserError(f"--split {split!r}: expected one folder name (letters, digits, '.', '_', '-')")
+    if len(split) > SPLIT_MAX:
+        raise UserError(f"--split {split[:20]}...: {len(split)} characters; a split name has at most {SPLIT_MAX}")
     return split
 
 
 def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path]:
     """Write one World Pilot .npz per cached episode under `<out>/<split>/`."""
     folder = Path(out) / check_split_name(split)
+    if folder.is_symlink():   # writing through it would put files wherever the link points
+        raise UserError(f"{folder}: the split folder is a symlink (to {folder.resolve()}); export into a real folder")
     cache = PriorCache.open(cache_path)
     folder.mkdir(parents=True, exist_ok=True)
     written = []

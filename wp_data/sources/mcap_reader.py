@@ -206,6 +206,6 @@ class McapRecording:
                                       file=str(self.path), topic=channel.topic, time_ns=log_ns)
                 yield channel.topic, msgtype, log_ns, message.data, self.decoder(channel)
         except CONTAINER_ERRORS as e:
-            raise SourceError(f"corrupt MCAP data after this time: {e}", file=str(self.path),
-                              time_ns=log_ns) from None
+            where = "before the first message" if log_ns is None else f"after the message at {log_ns / 1e9:.6f}s"
+            raise SourceError(f"corrupt MCAP data {where}: {e}", file=str(self.path), time_ns=log_ns) from None
 

@@ -119,5 +119,5 @@ class RosbagRecording:
                                       file=str(self.path), topic=conn.topic, time_ns=log_ns)
                 yield conn.topic, conn.msgtype, log_ns, raw, decoders[conn.msgtype]
         except BAG_ERRORS as e:
-            raise SourceError(f"corrupt bag data after this time: {e}", file=str(self.path),
-                              time_ns=log_ns) from None
+            where = "before the first message" if log_ns is None else f"after the message at {log_ns / 1e9:.6f}s"
+            raise SourceError(f"corrupt bag data {where}: {e}", file=str(self.path), time_ns=log_ns) from None
