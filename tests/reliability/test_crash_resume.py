@@ -204,24 +204,43 @@ def wam(zygote):
     return untrained_wam_dir(zygote.work / "wam")
 
 
-def ingest_argv(z: Zygote, src: Path) -> list[str]:
-    return ["ingest", str(src), "--profile", str(LIBERO_PROFILE), "--out", str(z.work / "ds"), "--segment-size", "1"]
+@pytest.fixture(scope="module")
+def inputs(zygote, source, wam) -> Path:
+    """Each stage's inputs, built once by uninterrupted runs in their own folder: no test
+    reads what another test's killed-and-resumed run left."""
+    root = zygote.work / "inputs"
+    root.mkdir()
+    zygote.run(ingest_argv(source, root / "ds"))
+    zygote.run(precompute_argv(root / "ds", wam, root / "cache"))
+    zygote.run(shards_argv(root / "ds", root / "cache", root / "shards"))
+    return root
 
 
-def precompute_argv(z: Zygote, wam: Path) -> list[str]:
-    return ["precompute", str(z.work / "ds"), "--wam", str(wam), "--out", str(z.work / "cache"),
+def own(zygote, name: str) -> Path:
+    """A fresh folder for one test's output."""
+    folder = zygote.work / name
+    folder.mkdir()
+    return folder
+
+
+def ingest_argv(src: Path, out: Path) -> list[str]:
+    return ["ingest", str(src), "--profile", str(LIBERO_PROFILE), "--out", str(out), "--segment-size", "1"]
+
+
+def precompute_argv(ds: Path, wam: Path, out: Path) -> list[str]:
+    return ["precompute", str(ds), "--wam", str(wam), "--out", str(out),
             "--batch-size", "4", "--shard-rows", "8",
             "--view", "primary=observation.images.image", "--view", "wrist=observation.images.wrist_image"]
 
 
-def shards_argv(z: Zygote) -> list[str]:
-    return ["shards", "build", str(z.work / "ds"), "--cache", str(z.work / "cache"), "--out", str(z.work / "shards"),
+def shards_argv(ds: Path, cache: Path, out: Path) -> list[str]:
+    return ["shards", "build", str(ds), "--cache", str(cache), "--out", str(out),
             "--image-size", "32", "--horizon", "4", "--rows-per-shard", "8"]
 
 
-def train_argv(z: Zygote) -> list[str]:
-    return ["train", "--recipe", str(TRAIN_RECIPE), "--out", str(z.work / "run"),
-            f"data.dataset={z.work / 'ds'}", f"data.cache={z.work / 'cache'}", f"data.shards={z.work / 'shards'}",
+def train_argv(inputs: Path, out: Path) -> list[str]:
+    return ["train", "--recipe", str(TRAIN_RECIPE), "--out", str(out),
+            f"data.dataset={inputs / 'ds'}", f"data.cache={inputs / 'cache'}", f"data.shards={inputs / 'shards'}",
             "data.image_size=32", "data.horizon=4", "data.views=[image,wrist_image]", "data.val_episodes=1",
             "model.d_model=16", "model.n_heads=2", "model.backbone_layers=1", "model.head_layers=1",
             "model.conv_channels=[4,8]", "model.prior_hidden=16", "model.future_queries=2",
@@ -253,41 +272,32 @@ def checkpoint_loadable(ref: Path, out: Path) -> None:
 
 
 def test_killed_ingest_reruns_to_the_same_dataset(zygote, source):
-    out = zygote.work / "ds"
-    argv = ingest_argv(zygote, source)
+    out = own(zygote, "ingest") / "ds"
+    argv = ingest_argv(source, out)
     ref = killed_chain(zygote, "ingest", argv, argv, out, after_kill=complete_or_absent)
     assert_same_dataset(ref, out)
-    assert not (zygote.work / ".ds.wp_staging").exists()
+    assert not (out.parent / ".ds.wp_staging").exists()
 
 
-def test_killed_precompute_reruns_to_the_same_cache(zygote, source, wam):
-    if not (zygote.work / "ds").exists():
-        zygote.run(ingest_argv(zygote, source))
-    out = zygote.work / "cache"
-    argv = precompute_argv(zygote, wam)
+def test_killed_precompute_reruns_to_the_same_cache(zygote, inputs, wam):
+    out = own(zygote, "precompute") / "cache"
+    argv = precompute_argv(inputs / "ds", wam, out)
     ref = killed_chain(zygote, "precompute", argv, argv, out, after_kill=cache_whole_once_manifest)
     assert_same_files(ref, out)
 
 
-def test_killed_shards_build_reruns_to_the_same_shards(zygote, source, wam):
-    if not (zygote.work / "cache").exists():
-        zygote.run(ingest_argv(zygote, source))
-        zygote.run(precompute_argv(zygote, wam))
-    out = zygote.work / "shards"
-    argv = shards_argv(zygote)
+def test_killed_shards_build_reruns_to_the_same_shards(zygote, inputs):
+    out = own(zygote, "shards") / "shards"
+    argv = shards_argv(inputs / "ds", inputs / "cache", out)
     ref = killed_chain(zygote, "shards build", argv, argv, out, finished_if_exists=True,
                        after_kill=complete_or_absent)
     assert_same_files(ref, out)
 
 
-def test_killed_train_resumes_to_the_same_parameters(zygote, source, wam):
+def test_killed_train_resumes_to_the_same_parameters(zygote, inputs):
     from safetensors.numpy import load_file
-    if not (zygote.work / "shards").exists():
-        zygote.run(ingest_argv(zygote, source))
-        zygote.run(precompute_argv(zygote, wam))
-        zygote.run(shards_argv(zygote))
-    out = zygote.work / "run"
-    argv = train_argv(zygote)
+    out = own(zygote, "train") / "run"
+    argv = train_argv(inputs, out)
     ref = killed_chain(zygote, "train", argv, argv + ["--resume"], out, deterministic=True,
                        after_kill=checkpoint_loadable)
 
