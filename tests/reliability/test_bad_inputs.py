@@ -233,6 +233,15 @@ def _v30_video_from_another_recording(tmp: Path, base: dict):
     return lambda root: shutil.copy(tmp / "another" / rel, root / rel)
 
 
+def _v30_video_bytes_garbled(root: Path) -> None:
+    """40 bytes mid-way through the camera video: PyAV's decoder error must not pass."""
+    p = root / "videos/observation.images.image/chunk-000/file-000.mp4"
+    data = bytearray(p.read_bytes())
+    at = len(data) // 2
+    data[at:at + 40] = bytes(b ^ 0x5A for b in data[at:at + 40])
+    p.write_bytes(bytes(data))
+
+
 def _v30_data(root: Path, fn) -> None:
     for p in sorted((root / "data").rglob("*.parquet")):
         _parquet_edit(p, fn)
@@ -440,6 +449,7 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "v30_negative_timestamps": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "timestamp", -tb.column("timestamp").to_numpy())), ["timestamp"]),
     "v30_fps_lies": lambda t, b: v30(t, b, lambda r: _info_edit(r, fps=10), ["frame_index / fps", "info.json fps 10", "timestamps step at 20.00 hz"]),
     "v30_video_from_another_recording": lambda t, b: v30(t, b, _v30_video_from_another_recording(t, b), ["observation.images.image", "fingerprint", "does not hold this episode's frames"]),
+    "v30_video_bytes_garbled": lambda t, b: v30(t, b, _v30_video_bytes_garbled, ["cannot decode video", "invalid data", "observation.images.image"]),
     "v30_nan_action": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "action", [[float("nan")] * 7] + tb.column("action").to_pylist()[1:])), ["action"]),
     # prior caches
     "cache_checksum_mismatch": bad_cache_shard,
