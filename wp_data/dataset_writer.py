@@ -20,8 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from wp_data import outputs
+from wp_data.dataset_stats import rewrite_exact_stats
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
+from wp_data.sources.lerobot_truth import write_fingerprints
+from wp_data.offline import local_only
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +58,7 @@ def lerobot_fps(fps: float) -> int:
 @contextmanager
 def _quiet_lerobot():
     # lerobot logs each aggregation step and draws its own tqdm bars, and libav chats about
-    # moov atoms; the progress a user sees is ours.
+    # moov atoms; the progress a user sees is ours. Our folders are local: never the Hub.
     import av
     logger = logging.getLogger("lerobot")
     level = logger.level
@@ -63,7 +66,7 @@ def _quiet_lerobot():
     # lerobot restores libav's own stderr callback after each video; its level must be set natively
     av.logging.set_libav_level(av.logging.ERROR)
     try:
-        with open(os.devnull, "w") as devnull, redirect_stderr(devnull):
+        with local_only(), open(os.devnull, "w") as devnull, redirect_stderr(devnull):
             yield
     finally:
         logger.setLevel(level)
@@ -171,6 +174,8 @@ def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str
         else:
             with _quiet_lerobot():
                 aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
+        rewrite_exact_stats(tmp)   # lerobot's float32 std cancels (see dataset_stats)
+        write_fingerprints(tmp)    # first/last frame per episode: a swapped video is caught
         for name, text in (extra_files or {}).items():
             outputs.write_text(tmp / name, text)
         return outputs.publish_dir(tmp, out, command)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from reliability.common import REPO, tree_hashes
+from reliability.common import REPO, mcap_with_backwards_log_time, mcap_with_corrupt_jpeg, tree_hashes
 from wp_data.cli import main
 
 PANDA = REPO / "pipelines" / "teleop_ros2_panda.yaml"
@@ -77,6 +77,37 @@ def recording(tmp: Path, base: dict, fmt: str, defects: dict, words: list[str], 
     words = [*words, path.name] + ([TOPICS[topic]] if topic else [])
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
                  "--strict"], tmp / "out", words)
+
+
+def log_clock_profile(tmp: Path, base: dict) -> Path:
+    """The corpus profile with the joint states on the log clock."""
+    spec = yaml.safe_load(base["profile"].read_text())
+    spec["state"][0]["clock"] = "log"
+    (tmp / "log_clock.yaml").write_text(yaml.safe_dump(spec))
+    return tmp / "log_clock.yaml"
+
+
+def mcap_log_backwards(tmp: Path, base: dict) -> Case:
+    """A log-clocked stream whose log time steps back 30 ms (was re-sorted, the sample lost)."""
+    from recording_factory import TOPICS, write_teleop_recording
+    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    path = tmp / "log_back.mcap"
+    t = mcap_with_backwards_log_time(tmp / "good.mcap", path, TOPICS["joints"])
+    return Case(["ingest", str(path), "--profile", str(log_clock_profile(tmp, base)), "--out",
+                 str(existing_output(tmp, base)), "--strict"], tmp / "out",
+                ["TIMESTAMP_NON_MONOTONIC", "log timestamps go backwards by 30.000 ms", f"{t / 1e9:.6f}s",
+                 TOPICS["joints"], path.name])
+
+
+def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
+    """JPEG frames libjpeg decodes with a warning only ("Corrupt JPEG data: N extraneous bytes")."""
+    from recording_factory import TOPICS, write_teleop_recording
+    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    path = tmp / "bad_jpeg.mcap"
+    mcap_with_corrupt_jpeg(tmp / "good.mcap", path, TOPICS["front"])
+    return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
+                 "--strict"], tmp / "out", ["Corrupt JPEG data", "extraneous bytes", "camera front",
+                                             TOPICS["front"], path.name, "t=1700000000.5"])
 
 
 def raw_file(tmp: Path, base: dict, name: str, data: bytes, words: list[str]) -> Case:
@@ -193,6 +224,24 @@ def _v30_consistent_lie(root: Path) -> None:
     _info_edit(root, total_frames=info["total_frames"] + 7 * info["total_episodes"])
 
 
+def _v30_video_from_another_recording(tmp: Path, base: dict):
+    """Replace the camera video with another recording's that has the same frame counts."""
+    from factories import write_libero_hdf5
+    write_libero_hdf5(tmp / "another.hdf5", n_demos=2, T=12, size=32, seed=7)
+    assert main(["ingest", str(tmp / "another.hdf5"), "--profile", str(LIBERO), "--out", str(tmp / "another")]) == 0
+    rel = "videos/observation.images.image/chunk-000/file-000.mp4"
+    return lambda root: shutil.copy(tmp / "another" / rel, root / rel)
+
+
+def _v30_video_bytes_garbled(root: Path) -> None:
+    """40 bytes mid-way through the camera video: PyAV's decoder error must not pass."""
+    p = root / "videos/observation.images.image/chunk-000/file-000.mp4"
+    data = bytearray(p.read_bytes())
+    at = len(data) // 2
+    data[at:at + 40] = bytes(b ^ 0x5A for b in data[at:at + 40])
+    p.write_bytes(bytes(data))
+
+
 def _v30_data(root: Path, fn) -> None:
     for p in sorted((root / "data").rglob("*.parquet")):
         _parquet_edit(p, fn)
@@ -302,6 +351,28 @@ def shard_manifest_lies(tmp: Path, base: dict) -> Case:
     return train_case(tmp, base, shards, ["rows"])
 
 
+# ---------------------------------------------------------------- World Pilot .npz caches (cache import)
+
+def npz_case(tmp: Path, base: dict, edit: Callable[[Path], None], words: list[str], *extra: str) -> Case:
+    """`cache import` of an exported split after `edit`: the split stays as it was, and no
+    cache (not even a partial one) appears."""
+    from wp_data.cache.worldpilot_npz import export_npz
+    export_npz(base["cache"], tmp / "npz", "split")
+    edit(tmp / "npz" / "split")
+    out = tmp / "imported"
+    return Case(["cache", "import", str(tmp / "npz"), "--out", str(out), "--split", "split", *extra],
+                tmp / "npz", words, absent=out)
+
+
+def _npz_edit(folder: Path, episode: int, key: str, value: float) -> None:
+    f = folder / f"episode_{episode:06d}.npz"
+    with np.load(f) as z:
+        arrays = {k: z[k].copy() for k in z.files}
+    arrays[key][len(arrays[key]) // 2] = value
+    with open(f, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+
+
 # ---------------------------------------------------------------- profiles, pipelines, recipes
 
 def yaml_file(tmp: Path, name: str, text: str | bytes) -> Path:
@@ -335,11 +406,13 @@ GOOD_PROFILE = LIBERO.read_text()
 CASES: dict[str, Callable[[Path, dict], Case]] = {
     # MCAP
     "mcap_truncated": lambda t, b: recording(t, b, "mcap", {"truncate": 0.6}, ["not a complete mcap"]),
-    "mcap_bad_crc": lambda t, b: recording(t, b, "mcap", {"bad_crc": True}, ["crc"]),
+    "mcap_bad_crc": lambda t, b: recording(t, b, "mcap", {"bad_crc": True}, ["crc", "corrupt mcap data before the first message"]),
     "mcap_missing_topic": lambda t, b: recording(t, b, "mcap", {"missing_topic": "joints"}, ["required topic"], "joints"),
     "mcap_nan": lambda t, b: recording(t, b, "mcap", {"nan": "joints"}, ["NaN"], "joints"),
     "mcap_wrong_schema": lambda t, b: recording(t, b, "mcap", {"type_change": "twist"}, ["message type changes"], "twist"),
     "mcap_image_size_changes": lambda t, b: recording(t, b, "mcap", {"size_change": "wrist"}, ["image size changes"], "wrist"),
+    "mcap_log_time_backwards": mcap_log_backwards,
+    "mcap_corrupt_jpeg": mcap_corrupt_jpeg,
     "mcap_empty": lambda t, b: recording(t, b, "mcap", {"empty": True}, ["empty"]),
     "mcap_not_mcap": lambda t, b: raw_file(t, b, "garbage.mcap", b"\x89MCAP0\r\n" + bytes(range(256)) * 8, ["not a complete mcap"]),
     "mcap_zero_bytes": lambda t, b: raw_file(t, b, "zero.mcap", b"", ["not a recognised source"]),
@@ -374,6 +447,9 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "v30_episode_length_lies": lambda t, b: v30(t, b, _v30_consistent_lie, ["metadata says", "data file holds"]),
     "v30_data_parquet_truncated": lambda t, b: v30(t, b, lambda r: _cut(sorted((r / "data").rglob("*.parquet"))[0]), ["parquet"]),
     "v30_negative_timestamps": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "timestamp", -tb.column("timestamp").to_numpy())), ["timestamp"]),
+    "v30_fps_lies": lambda t, b: v30(t, b, lambda r: _info_edit(r, fps=10), ["frame_index / fps", "info.json fps 10", "timestamps step at 20.00 hz"]),
+    "v30_video_from_another_recording": lambda t, b: v30(t, b, _v30_video_from_another_recording(t, b), ["observation.images.image", "fingerprint", "does not hold this episode's frames"]),
+    "v30_video_bytes_garbled": lambda t, b: v30(t, b, _v30_video_bytes_garbled, ["cannot decode video", "invalid data", "observation.images.image"]),
     "v30_nan_action": lambda t, b: v30(t, b, lambda r: _v30_data(r, lambda tb: _set_column(tb, "action", [[float("nan")] * 7] + tb.column("action").to_pylist()[1:])), ["action"]),
     # prior caches
     "cache_checksum_mismatch": bad_cache_shard,
@@ -381,6 +457,10 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "cache_for_another_dataset": cache_other_dataset,
     "cache_for_another_orientation": cache_other_orientation,
     "cache_manifest_truncated": cache_truncated_manifest,
+    # World Pilot .npz caches
+    "npz_nan_latents": lambda t, b: npz_case(t, b, lambda d: _npz_edit(d, 1, "future_image_latents", np.nan), ["episode_000001.npz", "future_image_latents", "non-finite", "frames [6]"]),
+    "npz_inf_action_chunk": lambda t, b: npz_case(t, b, lambda d: _npz_edit(d, 0, "action_chunk", np.inf), ["episode_000000.npz", "action_chunk", "non-finite"]),
+    "npz_missing_episode": lambda t, b: npz_case(t, b, lambda d: (d / "episode_000001.npz").unlink(), ["missing episode_000001.npz", "1 of the 2 episodes"], "--dataset", str(b["ds"])),
     # training shards
     "shards_checksum_mismatch": bad_shard_checksum,
     "shards_file_truncated": shard_truncated,
@@ -416,13 +496,8 @@ def _cut(path: Path) -> None:
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
-XFAIL: dict[str, str] = {}
-
-
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_path, capsys, request):
-    if name in XFAIL:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=XFAIL[name]))
+def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_path, capsys):
     case = CASES[name](tmp_path, base)
     before = tree_hashes(case.out)
     assert before, "the case must start from an existing output"
@@ -438,10 +513,6 @@ def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_p
     assert tree_hashes(case.out) == before, "the existing output was modified"
     if case.absent is not None:
         assert not case.absent.exists(), f"a partial output {case.absent} was left"
-
-
-def test_the_corpus_is_large_enough():
-    assert len(CASES) >= 30
 
 
 def test_a_real_process_exits_2_with_the_message_last_and_no_traceback(tmp_path):

@@ -185,7 +185,9 @@ class McapRecording:
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None, check_types: bool = True
                  ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any]]]:
-        """(topic, msgtype, log_time_ns, payload, decode) in log-time order, each topic read once.
+        """(topic, msgtype, log_time_ns, payload, decode) in file order (as recorded), each topic
+        read once. Not re-sorted by log time: a message logged out of order keeps its place, so
+        the stream checks see its time go backwards instead of losing it silently.
 
         With `check_types`, a topic whose message type changes raises SourceError at the
         first message of the second type.
@@ -195,7 +197,7 @@ class McapRecording:
         log_ns = None
         try:
             for schema, channel, message in self._reader.iter_messages(
-                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
+                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=False):
                 log_ns = message.log_time
                 msgtype = schema.name if schema else ""
                 first = types.setdefault(channel.topic, msgtype)
@@ -204,6 +206,6 @@ class McapRecording:
                                       file=str(self.path), topic=channel.topic, time_ns=log_ns)
                 yield channel.topic, msgtype, log_ns, message.data, self.decoder(channel)
         except CONTAINER_ERRORS as e:
-            raise SourceError(f"corrupt MCAP data after this time: {e}", file=str(self.path),
-                              time_ns=log_ns) from None
+            where = "before the first message" if log_ns is None else f"after the message at {log_ns / 1e9:.6f}s"
+            raise SourceError(f"corrupt MCAP data {where}: {e}", file=str(self.path), time_ns=log_ns) from None
 
