@@ -182,3 +182,31 @@ def test_an_output_inside_an_input_folder_is_refused(tmp_path):
     with pytest.raises(UserError, match="lies inside the input"):
         outputs.check_output(dataset / "meta", "precompute", inputs=[dataset], overwrite=True)
     assert (dataset / "meta" / "info.json").exists()
+
+
+def test_cache_import_and_export_follow_the_rule(tmp_path):
+    import numpy as np
+    from wp_data.cache.worldpilot_npz import export_npz, import_npz
+    split = tmp_path / "wp_cache" / "toy_split"
+    split.mkdir(parents=True)
+    for ep in range(2):
+        np.savez_compressed(split / f"episode_{ep:06d}.npz",
+                            future_image_latents=np.zeros((3, 2, 4, 2, 2), np.float16),
+                            action_chunk=np.zeros((3, 4, 7), np.float16), value=np.zeros(3, np.float32))
+    with pytest.raises(UserError, match="lies inside the input"):
+        import_npz(split.parent, split / "cache", split="toy_split")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "keep.txt").write_text("keep")
+    with pytest.raises(UserError, match="not an output of `wp-data cache import`"):
+        import_npz(split.parent, mine, split="toy_split")
+    assert (mine / "keep.txt").exists()
+    cache = tmp_path / "cache"
+    assert import_npz(split.parent, cache, split="toy_split")["rows"] == 6
+    with outputs.output_lock(tmp_path / "out" / "again", "cache export"):
+        with pytest.raises(UserError, match="in use by `wp-data cache export`"):
+            export_npz(cache, tmp_path / "out", "again")
+    assert [p.name for p in export_npz(cache, tmp_path / "out", "again")] == ["episode_000000.npz",
+                                                                             "episode_000001.npz"]
+    with pytest.raises(UserError, match="contains or lies inside the input"):
+        export_npz(cache, tmp_path, "cache")

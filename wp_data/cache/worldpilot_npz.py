@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, MANIFEST, CacheError, CacheWriter, DatasetIdentity,
+from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, CacheError, CacheWriter, DatasetIdentity,
                                        PriorCache, WamIdentity, check_lengths, dataset_identity,
                                        episode_lengths, sha256_file)
 from wp_data.errors import UserError
+from wp_data.outputs import check_output, claim_output, output_lock, remove_output
 
 KEYS = {"future_image_latents": np.float16, "action_chunk": np.float16, "value": np.float32}
 EPISODE_FILE = re.compile(r"episode_(\d{6})\.npz")
@@ -42,7 +43,12 @@ def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path
     folder = Path(out) / check_split_name(split)
     if folder.is_symlink():   # writing through it would put files wherever the link points
         raise UserError(f"{folder}: the split folder is a symlink (to {folder.resolve()}); export into a real folder")
-    cache = PriorCache.open(cache_path)
+    check_output(folder, "cache export", inputs=[cache_path], overwrite=True)   # the layout's files are ours
+    with output_lock(folder, "cache export"):
+        return _export(PriorCache.open(cache_path), folder)
+
+
+def _export(cache: PriorCache, folder: Path) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for ep in tqdm(cache.episodes, desc="export npz", unit="ep", file=sys.stderr):
@@ -95,15 +101,25 @@ def read_episode_npz(f: Path) -> dict[str, np.ndarray]:
 
 
 def import_npz(src: str | Path, out: str | Path, split: str | None = None, dataset: str | Path | None = None,
-               shard_rows: int = DEFAULT_SHARD_ROWS, wam_name: str | None = None) -> dict:
-    """Read a World Pilot cache split into a prior cache at `out`; returns its manifest."""
+               shard_rows: int = DEFAULT_SHARD_ROWS, wam_name: str | None = None, overwrite: bool = False) -> dict:
+    """Read a World Pilot cache split into a prior cache at `out`; returns its manifest.
+
+    `out` follows the output rule (`wp_data.outputs`): new or empty, or replaced with `overwrite`."""
     folder = _split_dir(Path(src), split)
     files = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := EPISODE_FILE.fullmatch(p.name)))
     if not files:
         raise UserError(f"{folder}: no episode_XXXXXX.npz files")
-    out = Path(out)
-    if (out / MANIFEST).exists() or (out.exists() and any(out.iterdir())):
-        raise UserError(f"{out}: exists; import into a new folder")
+    inputs = [folder] + ([dataset] if dataset else [])
+    with claim_output(out, "cache import", inputs=inputs, overwrite=overwrite) as out:
+        if overwrite:
+            remove_output(out)
+        elif out.exists() and any(out.iterdir()):
+            raise UserError(f"{out}: exists; import into a new folder (or pass --overwrite)")
+        return _import(files, folder, out, dataset, shard_rows, wam_name)
+
+
+def _import(files: list[tuple[int, Path]], folder: Path, out: Path, dataset, shard_rows: int,
+            wam_name: str | None) -> dict:
     lengths = episode_lengths(dataset) if dataset else None
     if lengths is not None:
         missing = sorted(set(lengths) - {ep for ep, _ in files})

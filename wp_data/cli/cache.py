@@ -16,6 +16,7 @@ def register(cli) -> None:
     p.add_argument("--split")
     p.add_argument("--dataset", metavar="DATASET", help="bind to this dataset (checks episode lengths)")
     p.add_argument("--shard-rows", type=int, default=1024)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     p = cli.add("info", _info, "summarise a prior cache", group="cache")
     p.add_argument("cache", metavar="CACHE")
     cli.add("schema", _schema, "print the JSON Schema of manifest.json", group="cache")
@@ -44,7 +45,7 @@ def _export(args) -> int:
 
 def _import(args) -> int:
     from wp_data.cache.worldpilot_npz import import_npz
-    m = import_npz(args.src, args.out, args.split, args.dataset, args.shard_rows)
+    m = import_npz(args.src, args.out, args.split, args.dataset, args.shard_rows, overwrite=args.overwrite)
     print(f"{args.out}: imported {m['rows']} rows of {m['index']['episodes']} episodes"
           + (f", bound to {args.dataset}" if args.dataset else ""))
     return 0
