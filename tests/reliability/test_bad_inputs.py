@@ -322,6 +322,8 @@ def train_case(tmp: Path, base: dict, shards: Path, words: list[str], *extra: st
     run = tmp / "run"
     run.mkdir()
     (run / "keep.txt").write_text("an earlier run's file")
+    from wp_data.outputs import mark_output
+    mark_output(run, "train")   # an earlier run: the output rule lets train proceed to its input checks
     return Case(["train", "--recipe", str(TRAIN_RECIPE), "--out", str(run), f"data.dataset={base['ds']}",
                  f"data.cache={base['cache']}", f"data.shards={shards}", "data.image_size=32", "data.horizon=4",
                  "data.views=[image,wrist_image]", "data.val_episodes=0", "train.steps=1", "train.batch_size=2",
