@@ -109,6 +109,8 @@ def quiet_robosuite() -> None:
         logger.addFilter(lambda record: record.levelno >= logging.ERROR)
     logger.propagate = False
     import robosuite  # noqa: F401
+    from wp_data.sim import robosuite_compat
+    robosuite_compat.apply()
 
 
 class SimTask:
