@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 
 OPEN, CLOSE = -1.0, 1.0
-POS_SCALE = 0.05      # the BASIC controller maps action 1.0 to a 5 cm position goal
+POS_SCALE = 0.05      # OSC_POSE maps action 1.0 to a 5 cm position goal
 ROT_SCALE = 0.5       # ... and to 0.5 rad of rotation
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.sim.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -160,6 +161,7 @@ class LiberoTask:
     def reset(self, init_index: int, render: bool = True) -> dict:
         """Load the suite's init state `init_index` (modulo their number)."""
         self.env.reset()   # clears controller state and the env's step counter
+        reset_gripper(self.robosuite_env.robots[0])
         state = self.init_states[int(init_index) % len(self.init_states)]
         self._raw = self.env.set_init_state(state)
         return self.observation(render)

@@ -125,11 +125,11 @@ class SubstepSampler:
 
     def __enter__(self) -> "SubstepSampler":
         self.sample()
-        self.sim.step, self.sim.step2 = self._wrap(self.sim.step), self._wrap(self.sim.step2)
+        self.sim.step = self._wrap(self.sim.step)   # robosuite 1.4 steps physics only here
         return self
 
     def __exit__(self, *exc) -> None:
-        del self.sim.step, self.sim.step2   # back to the class's own methods
+        del self.sim.step   # back to the class's own method
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         t, q, dq, eef = (np.array(v) for v in zip(*self.samples))

@@ -7,6 +7,10 @@ data, dst), but the MuJoCo 3.9 binding still takes (model, dst, qM) and raises a
 TypeError on the first controller update. So we probe the binding and, where it is the
 old one, hand the patched controller a MuJoCo whose `mj_fullM` takes either form.
 Both the robosuite tasks and LIBERO go through `apply()`, so they run the same physics.
+
+robosuite's EGL renderer terminates its display at exit before the contexts still alive are
+garbage collected, and each then prints an EGL_NOT_INITIALIZED traceback; freeing a
+context of a terminated display is made a no-op.
 """
 from __future__ import annotations
 
@@ -40,6 +44,22 @@ class _MujocoOldFullM:
         self._mujoco.mj_fullM(model, dst, data.qM)
 
 
+def _quiet_egl_teardown() -> None:
+    import os
+    if os.environ.get("MUJOCO_GL", "egl") != "egl":
+        return
+    from robosuite.renderers.context import egl_context
+    free = egl_context.EGLGLContext.free
+
+    def free_unless_terminated(self):
+        try:
+            free(self)
+        except egl_context.EGL.EGLError:   # the display is gone, and its contexts with it
+            self._context = None
+
+    egl_context.EGLGLContext.free = free_unless_terminated
+
+
 def apply() -> None:
     """Patch robosuite 1.4 once per process (idempotent)."""
     global _applied
@@ -51,4 +71,13 @@ def apply() -> None:
     _compat.configure_robosuite()
     if not _fullm_takes_data(_compat.mujoco):
         _compat.mujoco = _MujocoOldFullM(_compat.mujoco)
+    _quiet_egl_teardown()
     _applied = True
+
+
+def reset_gripper(robot) -> None:
+    """Forget the gripper's integrated command: robosuite 1.4 keeps it across env resets, so
+    an episode would start with the last one's grip and the same seed would not replay."""
+    gripper = robot.gripper
+    if hasattr(gripper, "current_action"):
+        gripper.current_action = np.zeros(gripper.dof)

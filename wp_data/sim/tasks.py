@@ -1,7 +1,7 @@
 """The embedded MuJoCo task suite: robosuite Lift, Stack, PickPlaceCan and Door with a Panda.
 
-Built to mirror LIBERO: the BASIC composite controller (OSC pose, delta input) takes 7-D
-actions (dx dy dz, droll dpitch dyaw, gripper -1 open / +1 close), control at 20 Hz, two
+Built to mirror LIBERO, on the same robosuite (1.4): the OSC_POSE controller (delta input)
+takes 7-D actions (dx dy dz, droll dpitch dyaw, gripper -1 open / +1 close), control at 20 Hz, two
 cameras (agentview, robot0_eye_in_hand as "wrist"), an 8-D state (eef xyz, eef axis-angle,
 gripper finger qpos 2) and one LIBERO-style instruction per task.
 
@@ -19,6 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.sim.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -84,7 +85,7 @@ def _with_distractors(base: type, count: int, region: tuple) -> type:
             z = self._distractor_table_z()
             for obj in self.distractors:
                 for _ in range(50):   # rejection sampling away from everything placed so far
-                    xy = np.array([self.rng.uniform(x0, x1), self.rng.uniform(y0, y1)])
+                    xy = np.random.uniform([x0, y0], [x1, y1])   # robosuite 1.4's samplers draw here too
                     if all(np.linalg.norm(xy - t) > 0.09 for t in taken):
                         break
                 taken.append(xy)
@@ -104,6 +105,7 @@ def quiet_robosuite() -> None:
     import logging
     import warnings
     warnings.filterwarnings("ignore", "invalid escape sequence", SyntaxWarning)   # robosuite's logo
+    warnings.filterwarnings("ignore", "The 'warn' method is deprecated", DeprecationWarning)   # 1.4's macros note
     logger = logging.getLogger("robosuite_logs")
     if not logger.filters:   # before the import: robosuite logs its optional-package notes then
         logger.addFilter(lambda record: record.levelno >= logging.ERROR)
@@ -125,7 +127,7 @@ class SimTask:
     def __init__(self, task: str, image_size: int = 64, cameras: tuple[str, ...] = ("agentview", "wrist"),
                  distractors: int = 0):
         quiet_robosuite()
-        from robosuite.controllers import load_composite_controller_config
+        from robosuite.controllers import load_controller_config
         from robosuite.environments.base import REGISTERED_ENVS
 
         self.spec = task_spec(task)
@@ -135,13 +137,14 @@ class SimTask:
             if cam not in CAMERAS:
                 raise UserError(f"unknown camera {cam!r}; known: {', '.join(CAMERAS)}")
         cls = REGISTERED_ENVS[self.spec.env_name]
+        np.random.seed(0)   # robosuite 1.4 draws model details (Lift's cube size) from numpy's generator
         if distractors:
             cls = _with_distractors(cls, distractors, self.spec.distractor_region)
         self.env = cls(
-            robots="Panda", controller_configs=load_composite_controller_config(controller="BASIC"),
+            robots="Panda", controller_configs=load_controller_config(default_controller="OSC_POSE"),
             has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
             use_object_obs=True, control_freq=CONTROL_HZ, horizon=self.spec.horizon,
-            ignore_done=True, hard_reset=False, reward_shaping=False, seed=0,
+            ignore_done=True, hard_reset=False, reward_shaping=False,
             **dict(self.spec.env_kwargs))
         self.robot = self.env.robots[0]
         self.perturbation = None
@@ -185,8 +188,9 @@ class SimTask:
     # -- episode ------------------------------------------------------------------------
     def reset(self, seed: int, perturbation=None) -> dict:
         self._restore()
-        # re-seed robosuite's generator in place: the samplers hold the same object
-        self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        # robosuite 1.4 draws placements and init noise from numpy's global generator
+        np.random.seed(seed)
+        reset_gripper(self.robot)
         self.perturbation = perturbation
         if perturbation is not None:
             perturbation.before_reset(self)
@@ -219,9 +223,9 @@ class SimTask:
         position of the grip site, orientation of the eef body (xyzw -> axis-angle)."""
         from robosuite.utils.transform_utils import convert_quat, quat2axisangle
         d, r = self.env.sim.data, self.robot
-        pos = d.site_xpos[r.eef_site_id["right"]]
-        quat = convert_quat(d.get_body_xquat(r.robot_model.eef_name["right"]), to="xyzw")
-        fingers = d.qpos[r._ref_gripper_joint_pos_indexes["right"]]
+        pos = d.site_xpos[r.eef_site_id]
+        quat = convert_quat(d.get_body_xquat(r.robot_model.eef_name), to="xyzw")
+        fingers = d.qpos[r._ref_gripper_joint_pos_indexes]
         return np.concatenate([pos, quat2axisangle(quat), fingers])
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
