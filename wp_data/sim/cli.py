@@ -57,9 +57,14 @@ def _eval(args: argparse.Namespace) -> int:
         raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
     if args.episodes < 1 or args.workers < 1:
         raise UserError("--episodes and --workers must be at least 1")
-    cfg = EvalConfig(policy=args.policy, wam=args.wam, image_size=args.image_size, replan=args.replan,
-                     render_all=args.render_all, horizon=args.horizon, seed=args.seed)
-    run = EvalRun(cfg, _split(args.tasks), axes, parse_levels(args.levels), args.episodes,
+    tasks, image_size = _split(args.tasks or "lift"), args.image_size or 64
+    if args.suite:
+        from wp_data.sim.libero_env import get_suite, parse_tasks
+        tasks = [str(i) for i in parse_tasks(args.tasks, get_suite(args.suite).get_num_tasks())]
+        image_size = args.image_size or 128   # LIBERO's own demos are 128 px
+    cfg = EvalConfig(policy=args.policy, wam=args.wam, image_size=image_size, replan=args.replan,
+                     render_all=args.render_all, horizon=args.horizon, seed=args.seed, suite=args.suite)
+    run = EvalRun(cfg, tasks, axes, parse_levels(args.levels), args.episodes,
                   Path(args.out), args.workers, args.video)
     result = run.run()
     t = result["total"]
@@ -98,18 +103,25 @@ def register(cli) -> None:
 
     p = cli.add("eval", _eval, "closed-loop evaluation in MuJoCo with LIBERO-Plus-like perturbations")
     p.add_argument("--policy", required=True, help="run folder, ws://host:port, expert, zero or random")
-    p.add_argument("--tasks", default="lift")
+    p.add_argument("--suite", default=None,
+                   help="a LIBERO suite (libero_object, libero_spatial, libero_goal, libero_10) or a "
+                        "LIBERO-PRO one (e.g. libero_object_swap); LIBERO's protocol, init states in order")
+    p.add_argument("--tasks", default=None,
+                   help="robosuite tasks (lift,stack,pickplacecan,door; default lift) or, with --suite, "
+                        "task ids like 0-9 or 0,3 (default all)")
     p.add_argument("--axes", default="none", help="none,camera,robot,language,light,background,noise,layout")
     p.add_argument("--levels", default="1-5", help="e.g. 1-5 or 1,3,5 (axis none always runs level 0)")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per (task, axis, level)")
+    p.add_argument("--episodes", type=int, default=10,
+                   help="episodes per (task, axis, level); with --suite, init states 0..N-1")
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--video", type=int, default=0, metavar="K", help="save K rollout videos")
     p.add_argument("--replan", type=int, default=None, metavar="N",
                    help="execute N actions of each chunk before re-querying (default: the whole chunk)")
     p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--horizon", type=int, default=None, help="override the tasks' horizons")
+    p.add_argument("--image-size", type=int, default=None, help="default 64, with --suite 128")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="override the tasks' horizons (with --suite: the policy steps after the wait)")
     p.add_argument("--render-all", action="store_true", help="render both cameras for every policy")
     p.add_argument("--seed", type=int, default=0)
 

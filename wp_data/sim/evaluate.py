@@ -7,6 +7,14 @@ own environments and its own policy (a ws:// policy gets one connection per work
 Episode seeds are shared across axes and levels, so every cell starts from the same
 initial states (paired, as LIBERO-Plus does).
 
+With a LIBERO suite (`--suite libero_object`, or a LIBERO-PRO suite such as
+`libero_object_swap`), tasks are the suite's task ids and LIBERO's protocol holds: episode
+e starts from the suite's fixed init state e (in order), 10 waiting steps come first, the
+policy then has the suite's max steps (spatial 220, object 280, goal 300, libero_10 520),
+and success is the env's own predicate. One env per task and worker, reused across
+episodes. Images are rendered only where a policy looks (before each query) or a video
+records.
+
 Outputs in OUT: results.json (per task, axis and level: successes, trials, rate and its
 95% Wilson interval; per axis; total weighted by trials), results.md (the table),
 results.png (rate against level per axis), videos/*.mp4 (K rollouts), trials.jsonl.
@@ -50,14 +58,18 @@ class EvalConfig:
     render_all: bool = False         # render both cameras even if the policy needs none
     horizon: int | None = None       # override every task's horizon (short smoke runs)
     seed: int = 0
+    suite: str | None = None         # a LIBERO (or LIBERO-PRO) suite; None: the robosuite tasks
 
 
 def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: int,
-                seed: int = 0, videos: int = 0) -> list[Trial]:
-    """Every (task, axis, level, episode); axis `none` runs once at level 0."""
+                seed: int = 0, videos: int = 0, suite: str | None = None) -> list[Trial]:
+    """Every (task, axis, level, episode); axis `none` runs once at level 0.
+
+    With a LIBERO `suite`, `tasks` are task ids (strings) and episode e is init state e."""
     from wp_data.sim.tasks import task_spec
+    names = tasks if suite else [task_spec(t).name for t in tasks]
     trials = []
-    for ti, task in enumerate(task_spec(t).name for t in tasks):
+    for ti, task in enumerate(names):
         for axis in axes:
             for level in ([0] if axis == "none" else levels):
                 trials += [Trial(task, axis, level, e, seed + 1000 * ti + e) for e in range(episodes)]
@@ -79,23 +91,34 @@ class Runner:
         self.envs: dict = {}
 
     def env(self, task: str, distractors: int, cameras: tuple[str, ...]):
-        from wp_data.sim.tasks import SimTask
         key = (task, distractors)
         if key not in self.envs:
-            self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
+            if self.cfg.suite:
+                from wp_data.sim.libero_env import LiberoTask
+                self.envs[key] = LiberoTask(self.cfg.suite, int(task), self.cfg.image_size, cameras)
+            else:
+                from wp_data.sim.tasks import SimTask
+                self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
         self.envs[key].cameras = cameras
         return self.envs[key]
+
+    def _start(self, env, trial: Trial, pert: Perturbation) -> tuple[dict, int, int]:
+        """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
+        if not self.cfg.suite:
+            return env.reset(trial.seed, pert), self.cfg.horizon or env.spec.horizon, 0
+        from wp_data.sim.libero_env import WAIT_STEPS, max_steps
+        env.reset(trial.episode, pert, render=False)
+        return env.wait(WAIT_STEPS), self.cfg.horizon or max_steps(self.cfg.suite), WAIT_STEPS
 
     def run(self, trial: Trial) -> dict:
         pert = Perturbation(trial.axis, trial.level, trial.seed)
         cameras = ("agentview", "wrist") if trial.video else self.cameras
-        env = self.env(trial.task, pert.distractors, cameras)
+        env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
-        obs = env.reset(trial.seed, pert)
+        obs, horizon, waited = self._start(env, trial, pert)
         if hasattr(self.policy, "bind"):
             self.policy.bind(env, trial.seed)
         self.policy.reset()
-        horizon = self.cfg.horizon or env.spec.horizon
         frames = [_frame(obs)] if trial.video else None
         steps = queries = 0
         success = False
@@ -105,15 +128,17 @@ class Runner:
             if not len(chunk) or not np.isfinite(chunk).all():
                 raise UserError(f"policy {self.cfg.policy}: empty or non-finite action chunk at step {steps} "
                                 f"of {trial.task}/{trial.axis}/L{trial.level} episode {trial.episode}")
-            for action in chunk[: self.cfg.replan or len(chunk)]:
-                obs = env.step(action)
+            todo = chunk[: self.cfg.replan or len(chunk)]
+            for i, action in enumerate(todo):
+                # the frames inside an open-loop chunk are never looked at: render before a query
+                obs = env.step(action, render=frames is not None or i == len(todo) - 1)
                 steps += 1
                 if frames is not None:
                     frames.append(_frame(obs))
                 success = env.success()
                 if success or steps >= horizon:
                     break
-        return {**asdict(trial), "success": bool(success), "steps": steps, "queries": queries,
+        return {**asdict(trial), "success": bool(success), "steps": steps + waited, "queries": queries,
                 "instruction": obs["instruction"], "seconds": time.perf_counter() - start,
                 "frames": np.stack(frames) if frames is not None else None}
 
@@ -212,7 +237,8 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
     write_text(out / "results.md", results_table(summary))
     plot_results(summary, out / "results.png")
     busy = sum(r["seconds"] for r in records)
-    result = {"version": RESULTS_VERSION, "policy": cfg.policy, "config": asdict(cfg), "workers": workers,
+    result = {"version": RESULTS_VERSION, "policy": cfg.policy, "suite": cfg.suite or "robosuite",
+              "config": asdict(cfg), "workers": workers,
               "env_steps": steps, "wall_s": round(wall_s, 3),
               # wall: everything incl. starting workers and building scenes; per worker: inside episodes
               "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
@@ -296,7 +322,8 @@ class EvalRun:
     result: dict = field(default_factory=dict)
 
     def run(self) -> dict:
-        trials = plan_trials(self.tasks, self.axes, self.levels, self.episodes, self.cfg.seed, self.videos)
+        trials = plan_trials(self.tasks, self.axes, self.levels, self.episodes, self.cfg.seed, self.videos,
+                             self.cfg.suite)
         records, wall = run_trials(self.cfg, trials, self.workers)
         self.result = write_results(self.out, self.cfg, records, wall, self.workers)
         return self.result

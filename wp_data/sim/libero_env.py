@@ -123,11 +123,14 @@ def parse_tasks(spec: str | None, n_tasks: int) -> list[int]:
 class LiberoTask:
     """One LIBERO task's env, built once and reset to the suite's fixed init states.
 
-    `reset(i)` loads init state i (LIBERO's `set_init_state`) and returns the observation:
+    `reset(i, perturbation)` restores the nominal scene, loads init state i (LIBERO's
+    `set_init_state`), lets the perturbation change it and returns the observation:
     `agentview`, `wrist` (uint8 HxWx3, upright), `state` (8-D float32), `instruction`.
     `step(action, render)` applies one 7-D action; with render=False the images are left
     out (the cost of a step is almost all rendering).
     """
+
+    fixed_init_states = True   # perturbations act after the init state is loaded
 
     def __init__(self, suite: str, task_id: int, image_size: int = 128,
                  cameras: tuple[str, ...] = ("agentview", "wrist")):
@@ -135,7 +138,9 @@ class LiberoTask:
         self.suite = get_suite(suite)
         self.task_id = int(parse_tasks(str(task_id), self.suite.get_num_tasks())[0])
         self.task = self.suite.get_task(self.task_id)
-        self.instruction = self.task.language
+        self.name = self.task.name
+        self.language = self.task.language
+        self.instruction = self.language
         self.bddl_file = self.suite.get_task_bddl_file_path(self.task_id)
         self.init_states = np.asarray(self.suite.get_task_init_states(self.task_id))
         self.image_size = int(image_size)
@@ -144,6 +149,7 @@ class LiberoTask:
             if cam not in CAMERAS:
                 raise UserError(f"unknown camera {cam!r}; known: {', '.join(CAMERAS)}")
         from libero.libero.envs import OffScreenRenderEnv
+        from wp_data.sim.tasks import scene_snapshot
         self.env_args = {"bddl_file_name": self.bddl_file, "camera_heights": self.image_size,
                          "camera_widths": self.image_size}
         # cameras are rendered by hand, only at the steps that need them
@@ -151,6 +157,11 @@ class LiberoTask:
                                       horizon=10_000)
         self.env.seed(0)
         self.env.reset()
+        self.robot = self.robosuite_env.robots[0]
+        self.table_z = float(self.robosuite_env.workspace_offset[2])   # for the camera axis' pivot
+        self.image_hooks: list = []
+        self.perturbation = None
+        self._nominal = scene_snapshot(self.env.sim.model)
         self._raw: dict = {}
 
     @property
@@ -158,12 +169,20 @@ class LiberoTask:
         """The underlying robosuite env (sim, robots, objects)."""
         return self.env.env
 
-    def reset(self, init_index: int, render: bool = True) -> dict:
-        """Load the suite's init state `init_index` (modulo their number)."""
+    def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
+        """Load the suite's init state `init_index` (modulo their number), then perturb it."""
+        from wp_data.sim.tasks import scene_restore
+        scene_restore(self.env.sim.model, self._nominal)
+        self.instruction, self.image_hooks = self.language, []
         self.env.reset()   # clears controller state and the env's step counter
-        reset_gripper(self.robosuite_env.robots[0])
+        reset_gripper(self.robot)
         state = self.init_states[int(init_index) % len(self.init_states)]
         self._raw = self.env.set_init_state(state)
+        self.perturbation = perturbation
+        if perturbation is not None and perturbation.active:
+            perturbation.after_reset(self)
+            self.env.sim.forward()
+            self._raw = self.robosuite_env._get_observations(force_update=True)
         return self.observation(render)
 
     def step(self, action: np.ndarray, render: bool = True) -> dict:
@@ -173,6 +192,7 @@ class LiberoTask:
 
     def wait(self, steps: int = WAIT_STEPS) -> dict:
         """LIBERO's settling steps (no motion, gripper open); renders after the last."""
+        obs = self.observation(render=steps == 0)
         for i in range(steps):
             obs = self.step(WAIT_ACTION, render=i == steps - 1)
         return obs
@@ -193,13 +213,33 @@ class LiberoTask:
 
     def render(self, camera: str) -> np.ndarray:
         img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
-        return np.ascontiguousarray(img[::-1, ::-1])   # raw render -> the LeRobot LIBERO layout
+        img = np.ascontiguousarray(img[::-1, ::-1])   # raw render -> the LeRobot LIBERO layout
+        for hook in self.image_hooks:
+            img = hook(camera, img)
+        return img
 
     def observation(self, render: bool = True) -> dict:
         obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
         obs["state"] = self.state()
         obs["instruction"] = self.instruction
         return obs
+
+    # -- what the perturbation axes change after the init state is loaded ------------------
+    def offset_arm(self, offsets: np.ndarray) -> None:
+        """Move the arm's joints by `offsets` (rad) from the loaded init state, at rest."""
+        d = self.env.sim.data
+        d.qpos[self.robot._ref_joint_pos_indexes] += offsets
+        d.qvel[self.robot._ref_joint_vel_indexes] = 0.0
+
+    def shift_object(self, dx: float, dy: float) -> None:
+        """Move the task's first object of interest by (dx, dy) m; the wait steps settle it."""
+        env = self.robosuite_env
+        obj = env.objects_dict.get(env.obj_of_interest[0]) if env.obj_of_interest else None
+        if obj is None or not obj.joints:   # a fixture (a drawer, the stove): nothing to move
+            return
+        qpos = env.sim.data.get_joint_qpos(obj.joints[-1]).copy()
+        qpos[:2] += [dx, dy]
+        env.sim.data.set_joint_qpos(obj.joints[-1], qpos)
 
     def sim_state(self) -> np.ndarray:
         """The flattened MuJoCo state (what LIBERO's HDF5 `states` hold)."""

@@ -6,6 +6,11 @@ diffuse, ambient), background (table, floor and wall colours and textures), nois
 (Gaussian noise, blur, motion blur or fog on the agentview image), layout (object
 placement range shifted, distractor objects). The same (axis, level, seed) always gives the
 same scene. `SimTask.reset` restores the nominal scene before applying one.
+
+On LIBERO scenes (`LiberoTask`, whose init states are fixed) every axis acts after the init
+state is loaded: robot offsets the loaded arm joints, layout moves the task's first object
+of interest (no distractors: LIBERO-PRO's `*_with_*` suites add those), language
+paraphrases LIBERO's instruction by rule, the others change the model as for robosuite.
 """
 from __future__ import annotations
 
@@ -19,7 +24,8 @@ AXES = ["camera", "robot", "language", "light", "background", "noise", "layout"]
 LEVELS = range(0, 6)
 DISTRACTORS = [0, 1, 1, 2, 2, 3]           # layout level -> distractor objects
 BACKGROUND_MATERIALS = {"floorplane", "walls_mat", "table_ceramic", "table_mat",
-                        "table_legs_metal", "light-wood", "dark-wood"}
+                        "table_legs_metal", "light-wood", "dark-wood",
+                        "table_texture", "table_legs"}   # the last two: LIBERO's arenas
 
 # Paraphrases get further from the training instruction as the level rises (LIBERO-Plus
 # style: synonyms, then reordering, then verbose or indirect commands).
@@ -60,25 +66,34 @@ class Perturbation:
         """Distractor objects the scene must be built with (only the layout axis adds any)."""
         return DISTRACTORS[self.level] if self.axis == "layout" else 0
 
+    def _arm_offsets(self) -> np.ndarray:
+        return self.rng().uniform(0.5, 1.0, 7) * self.rng(1).choice([-1, 1], 7) * 0.035 * self.level
+
     def rng(self, salt: int = 0) -> np.random.Generator:
         return np.random.default_rng([self.seed, AXES.index(self.axis) if self.active else 99, self.level, salt])
 
     def before_reset(self, task) -> None:
-        if not self.active:
+        if not self.active or getattr(task, "fixed_init_states", False):
             return
         if self.axis == "robot":
-            offsets = self.rng().uniform(0.5, 1.0, 7) * self.rng(1).choice([-1, 1], 7) * 0.035 * self.level
-            task.robot.init_qpos = np.asarray(task.robot.init_qpos, float) + offsets
+            task.robot.init_qpos = np.asarray(task.robot.init_qpos, float) + self._arm_offsets()
         elif self.axis == "layout":
             _shift_layout(task, self.rng(), self.level)
 
     def after_reset(self, task) -> None:
         if not self.active:
             return
-        if self.axis == "camera":
+        fixed = getattr(task, "fixed_init_states", False)
+        if fixed and self.axis == "robot":
+            task.offset_arm(self._arm_offsets())
+        elif fixed and self.axis == "layout":
+            angle = self.rng().uniform(0, 2 * np.pi)
+            task.shift_object(0.015 * self.level * np.cos(angle), 0.015 * self.level * np.sin(angle))
+        elif self.axis == "camera":
             _move_camera(task, self.rng(), self.level)
         elif self.axis == "language":
-            task.instruction = PARAPHRASES[task.spec.name][self.level - 1]
+            task.instruction = (paraphrase(task.instruction, self.level) if fixed
+                                else PARAPHRASES[task.spec.name][self.level - 1])
         elif self.axis == "light":
             _change_light(task, self.rng(), self.level)
         elif self.axis == "background":
@@ -107,7 +122,7 @@ def _move_camera(task, rng: np.random.Generator, level: int) -> None:
     mujoco.mju_quat2Mat(mat, quat)
     mat = mat.reshape(3, 3)
     forward, right = -mat[:, 2], mat[:, 0]
-    table_z = 0.8   # every task's table (or bin) top sits at z = 0.8 m
+    table_z = getattr(task, "table_z", 0.8)   # robosuite's tables (and bins) sit at z = 0.8 m
     pivot = pos + forward * (pos[2] - table_z) / max(-forward[2], 0.2)
     sign = rng.choice([-1, 1], 3)
     azimuth = np.deg2rad(6.0 * level) * rng.uniform(0.8, 1.0) * sign[0]
@@ -121,6 +136,23 @@ def _move_camera(task, rng: np.random.Generator, level: int) -> None:
     mujoco.mju_mulQuat(new_quat, q, quat)
     m.cam_pos[cam] = pivot + rot @ (pos - pivot) * scale
     m.cam_quat[cam] = new_quat
+
+
+# LIBERO instructions are templated ("pick up the X and place it in the basket"), so their
+# paraphrases are made by rule: verb synonyms, then politeness, questions, indirection.
+_SYNONYMS = [("pick up", "grab"), ("place", "set"), ("put", "move"), ("turn on", "switch on"),
+             ("turn off", "switch off"), ("open", "pull open"), ("close", "shut")]
+_FRAMES = ["{}", "please {}", "could you {}?", "i need you to {}, thanks",
+           "look at the scene in front of the robot; your job is to {}, carefully"]
+
+
+def paraphrase(instruction: str, level: int) -> str:
+    """A LIBERO instruction reworded, further from the original as `level` (1-5) rises."""
+    text = " " + instruction.strip().lower() + " "
+    for word, other in _SYNONYMS:
+        if f" {word} " in text:
+            text = text.replace(f" {word} ", f" {other} ", 1)
+    return _FRAMES[min(max(level, 1), 5) - 1].format(text.strip())
 
 
 def _change_light(task, rng: np.random.Generator, level: int) -> None:

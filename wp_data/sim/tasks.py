@@ -115,6 +115,23 @@ def quiet_robosuite() -> None:
     robosuite_compat.apply()
 
 
+_SCENE_FIELDS = ("cam_pos", "cam_quat", "cam_fovy", "light_dir", "light_pos", "light_diffuse",
+                 "light_ambient", "light_specular", "geom_rgba", "geom_matid", "mat_rgba")
+
+
+def scene_snapshot(model) -> dict:
+    """The model fields the perturbation axes change (cameras, lights, colours, materials)."""
+    snap = {key: getattr(model, key).copy() for key in _SCENE_FIELDS}
+    snap["headlight"] = (model.vis.headlight.ambient.copy(), model.vis.headlight.diffuse.copy())
+    return snap
+
+
+def scene_restore(model, snap: dict) -> None:
+    for key in _SCENE_FIELDS:
+        getattr(model, key)[:] = snap[key]
+    model.vis.headlight.ambient[:], model.vis.headlight.diffuse[:] = snap["headlight"]
+
+
 class SimTask:
     """One robosuite task, reset from a seed (and optionally a perturbation), stepped at 20 Hz.
 
@@ -155,25 +172,16 @@ class SimTask:
 
     # -- nominal scene, restored before every reset -------------------------------------
     def _snapshot(self) -> dict:
-        m = self.env.sim.model
         samplers = self.samplers()
         return {
-            "cam_pos": m.cam_pos.copy(), "cam_quat": m.cam_quat.copy(), "cam_fovy": m.cam_fovy.copy(),
-            "light_dir": m.light_dir.copy(), "light_pos": m.light_pos.copy(),
-            "light_diffuse": m.light_diffuse.copy(), "light_ambient": m.light_ambient.copy(),
-            "light_specular": m.light_specular.copy(), "geom_rgba": m.geom_rgba.copy(),
-            "geom_matid": m.geom_matid.copy(), "mat_rgba": m.mat_rgba.copy(),
-            "headlight": (m.vis.headlight.ambient.copy(), m.vis.headlight.diffuse.copy()),
+            "scene": scene_snapshot(self.env.sim.model),
             "init_qpos": np.array(self.robot.init_qpos, dtype=float).copy(),
             "ranges": [(list(s.x_range), list(s.y_range)) for s in samplers],
         }
 
     def _restore(self) -> None:
-        m, n = self.env.sim.model, self._nominal
-        for key in ("cam_pos", "cam_quat", "cam_fovy", "light_dir", "light_pos", "light_diffuse",
-                    "light_ambient", "light_specular", "geom_rgba", "geom_matid", "mat_rgba"):
-            getattr(m, key)[:] = n[key]
-        m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = n["headlight"]
+        n = self._nominal
+        scene_restore(self.env.sim.model, n["scene"])
         self.robot.init_qpos = n["init_qpos"].copy()
         for s, (xr, yr) in zip(self.samplers(), n["ranges"]):
             s.x_range, s.y_range = list(xr), list(yr)
@@ -201,10 +209,11 @@ class SimTask:
             self._raw = self.env._get_observations(force_update=True)
         return self.observation()
 
-    def step(self, action: np.ndarray) -> dict:
+    def step(self, action: np.ndarray, render: bool = True) -> dict:
+        """One 7-D action; with render=False the images are left out of the observation."""
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
         self._raw, _, _, _ = self.env.step(action)
-        return self.observation()
+        return self.observation(render)
 
     def success(self) -> bool:
         return bool(self.env._check_success())
@@ -240,8 +249,8 @@ class SimTask:
             img = hook(camera, img)
         return img
 
-    def observation(self) -> dict:
-        obs = {cam: self.render(cam) for cam in self.cameras}
+    def observation(self, render: bool = True) -> dict:
+        obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
         obs["state"] = self.state()
         obs["instruction"] = self.instruction
         return obs
