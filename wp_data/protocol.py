@@ -93,12 +93,14 @@ def decode_request(raw: bytes | str) -> dict:
     return request
 
 
-def respond(handler: Callable[[dict], dict], request: dict) -> bytes:
+def respond(handler: Callable[[dict], dict | str], request: dict) -> bytes | str:
     """The packed answer to a decoded request. A handler exception or an answer that cannot
     be packed becomes an error answer: the server answers, it does not die."""
     request_id = request.get("request_id")
     try:
         response = handler(request)
+        if isinstance(response, str):   # a text frame: how openpi's servers report an error
+            return response
         return packb(response)
     except Exception as e:
         log.exception("handler failed")

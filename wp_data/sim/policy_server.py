@@ -9,6 +9,8 @@ orientation). Requests:
   The actions are in the controller's own units (the BASIC OSC controller's input range
   [-1, 1], gripper -1 open / +1 close), i.e. what the robot executes.
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
+- openpi's bare observation map (`observation/image`, ..., `prompt`) -> `{"actions": (K, 7)}`,
+  so openpi's LIBERO client works unchanged (wp_data.sim.openpi_adapter).
 
 Bad requests get an error response naming what was wrong; the connection stays usable.
 Bound to 127.0.0.1 unless --host says otherwise.
@@ -23,6 +25,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.protocol import error_response
+from wp_data.sim import openpi_adapter
 from wp_data.sim.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
 
 
@@ -70,7 +73,9 @@ def policy_handler(policy) -> Callable[[dict], dict]:
     """The request -> response function (serialised: a policy holds per-episode state)."""
     lock = threading.Lock()
 
-    def handle(request: dict) -> dict:
+    def handle(request: dict) -> dict | str:
+        if openpi_adapter.is_openpi_request(request):
+            return openpi_adapter.answer(policy, request, lock)
         rid = request.get("request_id")
         kind = request.get("type", "infer")
         try:

@@ -1,0 +1,112 @@
+"""LIBERO for real: a LIBERO eval episode through `wp-data serve policy`, LIBERO's protocol,
+openpi's wire format, and a LIBERO config that stays inside the environment."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import threading
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from wp_data.cli import main
+from wp_data.errors import UserError
+from wp_data.sim import libero_env
+from wp_data.sim.perturb import paraphrase
+from wp_data.sim.policy_server import serve_policy
+
+
+def _serve(policy: str) -> str:
+    ready, port = threading.Event(), {}
+    threading.Thread(target=serve_policy, args=(policy,), daemon=True,
+                     kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
+    assert ready.wait(20)
+    return f"ws://127.0.0.1:{port['p']}"
+
+
+def test_libero_config_is_the_projects_own():
+    bench = libero_env.benchmark()
+    assert Path(os.environ["LIBERO_CONFIG_PATH"]).is_relative_to(sys.prefix)
+    assert (Path(os.environ["LIBERO_CONFIG_PATH"]) / "config.yaml").is_file()
+    assert {"libero_object", "libero_object_swap", "libero_spatial", "libero_10"} <= set(bench.get_benchmark_dict())
+
+
+def test_protocol_limits_and_task_lists():
+    assert [libero_env.max_steps(s) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] \
+        == [220, 280, 300, 520]
+    assert libero_env.max_steps("libero_object_swap") == 280 and libero_env.max_steps("libero_10_lan") == 520
+    assert libero_env.parse_tasks("0-2,7", 10) == [0, 1, 2, 7] and libero_env.parse_tasks(None, 3) == [0, 1, 2]
+    with pytest.raises(UserError, match="out of range"):
+        libero_env.parse_tasks("9-10", 10)
+    with pytest.raises(UserError, match="unknown LIBERO suite"):
+        libero_env.get_suite("libero_nope")
+
+
+def test_language_axis_rewords_libero_instructions():
+    base = "pick up the alphabet soup and place it in the basket"
+    levels = [paraphrase(base, lv) for lv in range(1, 6)]
+    assert len(set(levels)) == 5 and base not in levels
+    assert all("alphabet soup" in p and "basket" in p for p in levels)
+
+
+def test_libero_episode_through_serve_policy(tmp_path):
+    """A served policy drives a real libero_object episode: init state 0, 10 waiting steps,
+    then 8 policy steps in chunks re-queried every 4; 64 px to stay quick."""
+    url = _serve("zero")
+    out = tmp_path / "libero"
+    assert main(["eval", "--policy", url, "--suite", "libero_object", "--tasks", "0", "--episodes", "1",
+                 "--horizon", "8", "--replan", "4", "--image-size", "64", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["suite"] == "libero_object" and res["total"]["trials"] == 1
+    assert res["total"]["successes"] == 0 and len(res["total"]["ci95"]) == 2
+    (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert (trial["task"], trial["episode"], trial["steps"], trial["queries"]) == ("0", 0, 18, 2)
+    assert trial["instruction"] == "pick up the alphabet soup and place it in the basket"
+
+
+# -- openpi's client, as openpi_client 0.1.2 speaks it (its package pins numpy < 2, so the
+#    two calls it makes are replayed here: msgpack_numpy.Packer / unpackb over websockets)
+
+def _pack_array(obj):
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    return obj
+
+
+def _unpack_array(obj):
+    if b"__ndarray__" in obj:
+        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=obj[b"shape"])
+    if b"__npgeneric__" in obj:
+        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
+    return obj
+
+
+def _openpi_obs(image=None) -> dict:
+    img = np.zeros((224, 224, 3), np.uint8)
+    return {"observation/image": img if image is None else image, "observation/wrist_image": img,
+            "observation/state": np.zeros(8), "prompt": "pick up the alphabet soup and place it in the basket"}
+
+
+def test_openpi_client_gets_bare_actions_and_text_errors():
+    from websockets.sync.client import connect
+    with connect(_serve("random"), compression=None, max_size=None) as ws:
+        metadata = msgpack.unpackb(ws.recv(), object_hook=_unpack_array)
+        assert metadata["action_dim"] == 7
+        packer = msgpack.Packer(default=_pack_array)
+        ws.send(packer.pack(_openpi_obs()))
+        reply = msgpack.unpackb(ws.recv(), object_hook=_unpack_array)
+        assert list(reply) == ["actions"]
+        assert reply["actions"].shape == (8, 7) and reply["actions"].dtype == np.float32
+        ws.send(packer.pack(_openpi_obs(image=np.zeros((4, 4), np.float32))))
+        error = ws.recv()
+        assert isinstance(error, str) and "observation/image" in error   # openpi raises text frames
+        ws.send(packer.pack(_openpi_obs()))
+        assert msgpack.unpackb(ws.recv(), object_hook=_unpack_array)["actions"].shape == (8, 7)
