@@ -59,7 +59,11 @@ def _eval(args: argparse.Namespace) -> int:
         raise UserError("--episodes and --workers must be at least 1")
     tasks, image_size = _split(args.tasks or "lift"), args.image_size or 64
     if args.suite:
-        from wp_data.sim.libero_env import get_suite, parse_tasks
+        from wp_data.sim.libero_env import get_suite, parse_tasks, suites_with_init_states
+        if args.suite not in suites_with_init_states():
+            get_suite(args.suite)   # an unknown name: its own error
+            raise UserError(f"--suite {args.suite}: the package ships no init states for it; suites "
+                            f"that have them: {', '.join(suites_with_init_states())}")
         tasks = [str(i) for i in parse_tasks(args.tasks, get_suite(args.suite).get_num_tasks())]
         image_size = args.image_size or 128   # LIBERO's own demos are 128 px
     cfg = EvalConfig(policy=args.policy, wam=args.wam, image_size=image_size, replan=args.replan,

@@ -81,6 +81,14 @@ def suite_names() -> list[str]:
     return sorted(benchmark().get_benchmark_dict())
 
 
+def suites_with_init_states() -> list[str]:
+    """The suites whose fixed init states the package ships (some LIBERO-PRO ones do not)."""
+    from libero.libero import get_libero_path
+    benchmark()
+    folders = set(os.listdir(get_libero_path("init_states")))
+    return [s for s in suite_names() if s in folders]
+
+
 def base_suite(suite: str) -> str:
     """The LIBERO suite a (LIBERO-PRO) suite derives from: libero_object_swap -> libero_object."""
     for name in sorted(MAX_STEPS, key=len, reverse=True):
@@ -139,10 +147,12 @@ class LiberoTask:
         self.task_id = int(parse_tasks(str(task_id), self.suite.get_num_tasks())[0])
         self.task = self.suite.get_task(self.task_id)
         self.name = self.task.name
-        self.language = self.task.language
-        self.instruction = self.language
         self.bddl_file = self.suite.get_task_bddl_file_path(self.task_id)
-        self.init_states = np.asarray(self.suite.get_task_init_states(self.task_id))
+        try:
+            self.init_states = np.asarray(self.suite.get_task_init_states(self.task_id))
+        except FileNotFoundError:
+            raise UserError(f"suite {suite} ships no init states for task {self.task_id}; suites that do: "
+                            f"{', '.join(suites_with_init_states())}") from None
         self.image_size = int(image_size)
         self.cameras = tuple(cameras)
         for cam in self.cameras:
@@ -157,6 +167,11 @@ class LiberoTask:
                                       horizon=10_000)
         self.env.seed(0)
         self.env.reset()
+        # LIBERO's protocol prompts with the task's language. A LIBERO-PRO suite changes the
+        # instruction (lan) or the goal (task) in its BDDL file, so there the BDDL's own counts.
+        derived = self.suite_name != base_suite(self.suite_name)
+        self.language = self.env.language_instruction if derived else self.task.language
+        self.instruction = self.language
         self.robot = self.robosuite_env.robots[0]
         self.table_z = float(self.robosuite_env.workspace_offset[2])   # for the camera axis' pivot
         self.image_hooks: list = []

@@ -40,7 +40,8 @@ class RandomPolicy(ZeroPolicy):
 
 
 class ExpertPolicy:
-    """The scripted expert as a policy; `bind` gives it the episode's SimTask and seed."""
+    """The scripted expert as a policy; `bind` gives it the episode's task (a SimTask, or a
+    LiberoTask for `wp_data.sim.libero_experts.LiberoExpert(task, seed)`) and seed."""
 
     cameras: tuple[str, ...] = ()
 
@@ -48,6 +49,14 @@ class ExpertPolicy:
         self.expert = None
 
     def bind(self, task, seed: int) -> None:
+        if getattr(task, "fixed_init_states", False):   # a LiberoTask: the LIBERO experts
+            try:
+                from wp_data.sim.libero_experts import LiberoExpert
+            except ImportError:
+                raise UserError("--policy expert on LIBERO needs wp_data.sim.libero_experts, "
+                                "which this build does not have") from None
+            self.expert = LiberoExpert(task, seed)
+            return
         from wp_data.sim.experts import Expert
         self.expert = Expert(task, seed)
 
