@@ -6,7 +6,7 @@ orientation). Requests:
 - `{"type": "infer", "examples": [{"image": [wrist, agentview] HxWx3 uint8 (upright),
   "lang": str, "state": 8 floats}], "request_id": any}` -> `{"status": "ok", "ok": True,
   "type": "inference_result", "request_id", "data": {"normalized_actions": (B, K, 7) f32}}`.
-  The actions are in the controller's own units (the BASIC OSC controller's input range
+  The actions are in the controller's own units (the OSC_POSE controller's input range
   [-1, 1], gripper -1 open / +1 close), i.e. what the robot executes.
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
 - openpi's bare observation map (`observation/image`, ..., `prompt`) -> `{"actions": (K, 7)}`,
