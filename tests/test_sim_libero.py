@@ -110,3 +110,31 @@ def test_openpi_client_gets_bare_actions_and_text_errors():
         assert isinstance(error, str) and "observation/image" in error   # openpi raises text frames
         ws.send(packer.pack(_openpi_obs()))
         assert msgpack.unpackb(ws.recv(), object_hook=_unpack_array)["actions"].shape == (8, 7)
+
+
+def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
+    """`--policy openpi://` speaks openpi's protocol (here to our own server's openpi side)."""
+    url = _serve("zero").replace("ws://", "openpi://")
+    out = tmp_path / "openpi"
+    assert main(["eval", "--policy", url, "--tasks", "lift", "--episodes", "1", "--horizon", "8",
+                 "--replan", "4", "--image-size", "32", "--out", str(out)]) == 0
+    (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert (trial["steps"], trial["queries"]) == (8, 2)
+
+
+def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
+    from wp_data.sim.perturb import Perturbation
+    task = libero_env.LiberoTask("libero_object", 0, image_size=32)
+    try:
+        nominal = task.reset(1)
+        np.testing.assert_array_equal(task.sim_state(), task.init_states[1])   # init state 1, as loaded
+        changed = {}
+        for axis in ("camera", "light", "background", "noise", "robot", "layout", "language"):
+            obs = task.reset(1, Perturbation(axis, 5, seed=3))
+            changed[axis] = (not np.array_equal(obs["agentview"], nominal["agentview"])
+                             or obs["instruction"] != nominal["instruction"])
+        assert all(changed.values()), changed
+        again = task.reset(1, Perturbation("none", 0))
+        np.testing.assert_array_equal(again["agentview"], nominal["agentview"])   # the scene is restored
+    finally:
+        task.close()

@@ -106,7 +106,9 @@ def register(cli) -> None:
     p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert failed")
 
     p = cli.add("eval", _eval, "closed-loop evaluation in MuJoCo with LIBERO-Plus-like perturbations")
-    p.add_argument("--policy", required=True, help="run folder, ws://host:port, expert, zero or random")
+    p.add_argument("--policy", required=True,
+                   help="run folder, ws://host:port (World Pilot protocol), openpi://host:port (openpi's), "
+                        "expert, zero or random")
     p.add_argument("--suite", default=None,
                    help="a LIBERO suite (libero_object, libero_spatial, libero_goal, libero_10) or a "
                         "LIBERO-PRO one (e.g. libero_object_swap); LIBERO's protocol, init states in order")

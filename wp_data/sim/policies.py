@@ -1,7 +1,8 @@
 """What the evaluator can run: a policy is `reset()` + `act(obs) -> [n, 7]` action chunk.
 
 SPEC strings: a trained run folder (wp_data.train.runtime.load_policy), `ws://host:port`
-(a policy server speaking the protocol of wp_data.protocol), `expert` (the scripted
+(a policy server speaking the protocol of wp_data.protocol), `openpi://host:port` (a
+server speaking openpi's, e.g. openpi's own serve_policy.py), `expert` (the scripted
 expert; it reads privileged state, so it checks the harness, not vision), `zero`, `random`.
 `cameras` says which images a policy needs rendered (rendering is most of the cost).
 """
@@ -97,6 +98,35 @@ class WebsocketPolicy:
         return actions[0, :, :7]
 
 
+class OpenpiPolicy:
+    """A remote policy on openpi's protocol: sends the bare observation map openpi's LIBERO
+    example sends and reads `reply["actions"]`; a text frame is the server's error."""
+
+    cameras = ALL_CAMERAS
+
+    def __init__(self, url: str):
+        from wp_data.protocol import Client
+        self.client = Client("ws://" + url.removeprefix("openpi://"))
+        self.metadata = self.client.metadata
+
+    def reset(self) -> None:
+        pass   # openpi's servers keep no episode state
+
+    def act(self, obs: dict) -> np.ndarray:
+        from wp_data.protocol import unpackb
+        from wp_data.sim import openpi_adapter as openpi
+        self.client.send({openpi.IMAGE: np.asarray(obs["agentview"], np.uint8),
+                          openpi.WRIST: np.asarray(obs["wrist"], np.uint8),
+                          openpi.STATE: np.asarray(obs["state"], np.float64), openpi.PROMPT: obs["instruction"]})
+        raw = self.client._recv()
+        if isinstance(raw, str):
+            raise UserError(f"openpi server {self.client.url}: {raw}")
+        actions = np.asarray(unpackb(raw).get("actions"), np.float64)
+        if actions.ndim != 2 or actions.shape[1] < 7:
+            raise UserError(f"openpi server {self.client.url}: actions shape {actions.shape}, expected (K, >=7)")
+        return actions[:, :7]
+
+
 class CheckpointPolicy:
     """A trained run folder, loaded through the trainer's runtime."""
 
@@ -126,6 +156,8 @@ def make_policy(spec: str, wam: str | None = None, seed: int = 0):
         return ExpertPolicy()
     if spec.startswith(("ws://", "wss://")):
         return WebsocketPolicy(spec)
+    if spec.startswith("openpi://"):
+        return OpenpiPolicy(spec)
     if Path(spec).is_dir():
         return CheckpointPolicy(spec, wam)
-    raise UserError(f"--policy {spec!r}: not a run folder, ws:// URL, expert, zero or random")
+    raise UserError(f"--policy {spec!r}: not a run folder, ws:// or openpi:// URL, expert, zero or random")
