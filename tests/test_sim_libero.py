@@ -64,6 +64,7 @@ def test_libero_episode_through_serve_policy(tmp_path):
                  "--horizon", "8", "--replan", "4", "--image-size", "64", "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["suite"] == "libero_object" and res["total"]["trials"] == 1
+    assert res["instructions"] == {"0": "pick up the alphabet soup and place it in the basket"}
     assert res["total"]["successes"] == 0 and len(res["total"]["ci95"]) == 2
     (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert (trial["task"], trial["episode"], trial["steps"], trial["queries"]) == ("0", 0, 18, 2)

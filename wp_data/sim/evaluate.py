@@ -243,6 +243,8 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
               # wall: everything incl. starting workers and building scenes; per worker: inside episodes
               "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
               "env_steps_per_s_per_worker": round(steps / busy, 2) if busy else None,
+              # each task's own instruction (the language axis rewords it per trial)
+              "instructions": {r["task"]: r["instruction"] for r in reversed(records) if r["axis"] != "language"},
               **summary, "videos": [str(v.relative_to(out)) for v in videos]}
     write_text(out / "results.json", json.dumps(result, indent=2))
     return result

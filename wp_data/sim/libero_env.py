@@ -226,9 +226,14 @@ class LiberoTask:
         return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
                                r["robot0_gripper_qpos"]]).astype(np.float32)
 
+    def render_raw(self, camera: str) -> np.ndarray:
+        """The frame as robosuite renders it (OpenGL rows): what LIBERO's HDF5 files hold
+        under `macros_image_convention: opengl`; no perturbation hooks."""
+        return self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
+
     def render(self, camera: str) -> np.ndarray:
-        img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
-        img = np.ascontiguousarray(img[::-1, ::-1])   # raw render -> the LeRobot LIBERO layout
+        """The frame upright (raw rotated 180 degrees), after the perturbation hooks."""
+        img = np.ascontiguousarray(self.render_raw(camera)[::-1, ::-1])   # -> the LeRobot LIBERO layout
         for hook in self.image_hooks:
             img = hook(camera, img)
         return img
