@@ -39,11 +39,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--horizon", type=int, default=100, help="policy steps per episode (after the wait)")
+    ap.add_argument("--workers-only", action="store_true", help="skip the render-every-step row")
     ap.add_argument("--out", default="benchmarks/results/eval_libero.json")
     args = ap.parse_args(argv)
     rows = [measure(args.suite, 1, args.episodes, args.horizon, 8),
-            measure(args.suite, 2, args.episodes, args.horizon, 8),
-            measure(args.suite, 1, args.episodes, args.horizon, 1)]
+            measure(args.suite, 2, args.episodes, args.horizon, 8)]
+    if not args.workers_only:
+        rows.append(measure(args.suite, 1, args.episodes, args.horizon, 1))
     anchor = rows[0]["steps_per_s_in_episode"]
     print("| workers | render | env steps | wall s | steps/s wall | steps/s in-episode | ratio |")
     print("|---|---|---|---|---|---|---|")
