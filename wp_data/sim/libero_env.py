@@ -56,12 +56,13 @@ def configure() -> Path:
     folder = config_dir()
     os.environ["LIBERO_CONFIG_PATH"] = str(folder)
     target = folder / "config.yaml"
-    if not target.is_file():
-        import yaml
-        from libero.libero import get_default_path_dict   # path helpers only: writes nothing
+    import yaml
+    from libero.libero import get_default_path_dict   # path helpers only: writes nothing
+    text = yaml.safe_dump(get_default_path_dict())
+    if not target.is_file() or target.read_text() != text:   # absent, or paths of an older install
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_suffix(".tmp")
-        tmp.write_text(yaml.safe_dump(get_default_path_dict()))
+        tmp = target.with_suffix(f".{os.getpid()}.tmp")   # workers may start together
+        tmp.write_text(text)
         tmp.replace(target)
     return target
 
