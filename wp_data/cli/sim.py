@@ -54,7 +54,8 @@ def _eval(args: argparse.Namespace) -> int:
     result = evaluate(args.policy, args.out, tasks=_split(args.tasks) if args.tasks else None, axes=_split(args.axes),
                       levels=args.levels, episodes=args.episodes, workers=args.workers, videos=args.video,
                       wam=args.wam, image_size=args.image_size, replan=args.replan, render_all=args.render_all,
-                      horizon=args.horizon, seed=args.seed, suite=args.suite)
+                      horizon=args.horizon, seed=args.seed, suite=args.suite,
+                      overwrite=args.overwrite)
     t = result["total"]
     print(Path(args.out, "results.md").read_text())
     print(f"total {t['successes']}/{t['trials']} = {t['rate']:.2f}; "
@@ -114,6 +115,7 @@ def register(cli) -> None:
     p.add_argument("--horizon", type=int, default=None,
                    help="override the tasks' horizons (with --suite: the policy steps after the wait)")
     p.add_argument("--render-all", action="store_true", help="render both cameras for every policy")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out that is not an earlier eval's")
     p.add_argument("--seed", type=int, default=0)
 
     p = cli.add("policy", _serve, "serve a trained policy over websocket+msgpack (Cosmos/World Pilot protocol)",

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.outputs import write_text
+from wp_data.outputs import claim_output, mark_output, write_text
 from wp_data.sim.perturb import Perturbation
 
 RESULTS_VERSION = 1
@@ -334,12 +334,14 @@ class EvalRun:
 def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes: list[str] = ("none",),
              levels: list[int] | str = "1-5", episodes: int = 10, workers: int = 1, videos: int = 0,
              wam: str | None = None, image_size: int | None = None, replan: int | None = None,
-             render_all: bool = False, horizon: int | None = None, seed: int = 0, suite: str | None = None) -> dict:
+             render_all: bool = False, horizon: int | None = None, seed: int = 0, suite: str | None = None,
+             overwrite: bool = False) -> dict:
     """Evaluate `policy` on every (task, axis, level) `episodes` times and write `out`
     (results.json, results.md, plots, videos); returns the results. `levels` is a list or
     the CLI's text form (`1-5`, `1,3,5`); axis `none` always runs level 0. With `suite` (a
     LIBERO or LIBERO-PRO suite), `tasks` are task ids (text like `0-9`, default all) and
-    LIBERO's protocol applies; otherwise robosuite tasks (default lift)."""
+    LIBERO's protocol applies; otherwise robosuite tasks (default lift). `out` follows the
+    output rule (`wp_data.outputs`)."""
     from wp_data.sim.perturb import AXES, parse_levels
     if unknown := [a for a in axes if a not in AXES and a != "none"]:
         raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
@@ -358,4 +360,8 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size, replan=replan, render_all=render_all,
                      horizon=horizon, seed=seed, suite=suite)
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
-    return EvalRun(cfg, tasks, list(axes), levels, episodes, Path(out), workers, videos).run()
+    inputs = [p for p in (policy, wam) if p and Path(p).exists()]
+    with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
+        result = EvalRun(cfg, tasks, list(axes), levels, episodes, out, workers, videos).run()
+        mark_output(out, "eval")
+        return result
