@@ -39,7 +39,7 @@ class LeRobotReader:
     def __init__(self, root: str | Path):
         self.reader = DatasetReader(root)
         self.root, self.fps, self.version = self.reader.root, self.reader.fps, str(self.reader.version)
-        self.features = self.reader.features
+        self.info, self.features, self.video_keys = self.reader.info, self.reader.features, self.reader.video_keys
         self.stats = self.reader.stats
         self.plans = [self.reader.meta(e) for e in self.reader.episodes]
         self.total_frames = self.reader.total_frames
