@@ -32,15 +32,37 @@ def _lags(text: str | None) -> dict[str, float]:
     return out
 
 
+def _record_libero(args: argparse.Namespace) -> int:
+    from wp_data.sim.libero_env import get_suite, parse_tasks
+    from wp_data.sim.libero_record import record_libero
+    if (args.format or "libero-hdf5") != "libero-hdf5":
+        raise UserError(f"--suite records --format libero-hdf5 (LIBERO's demo layout), not {args.format}")
+    task_ids = parse_tasks(args.tasks, get_suite(args.suite).get_num_tasks())
+    summary = record_libero(args.suite, task_ids, args.episodes, Path(args.out), image_size=args.image_size or 128)
+    short = [t for t in summary["tasks"] if t["demos"] < args.episodes]
+    for t in summary["tasks"]:
+        ok = sum(r["success"] for r in t["tried"])
+        print(f"task {t['task_id']}: {t['demos']} demo(s), expert {ok}/{len(t['tried'])} init states  "
+              f"{t['instruction']}")
+    print(f"recorded {args.suite} as LIBERO HDF5 in {args.out} ({len(short)} task(s) short of "
+          f"{args.episodes} demos); summary in {args.out}/record.json")
+    return 0 if not short else 1
+
+
 def _record(args: argparse.Namespace) -> int:
     _quiet_robosuite()
+    if args.suite:
+        return _record_libero(args)
+    if args.format == "libero-hdf5":
+        raise UserError("--format libero-hdf5 needs --suite (a LIBERO suite, e.g. libero_object)")
     from wp_data.sim.recorder import Knobs, record
+    args.format = args.format or "mcap"
     knobs = Knobs(camera_jitter_ms=args.camera_jitter_ms, camera_lag_ms=_lags(args.camera_lag_ms),
                   drop_rate=args.drop_rate, clock_offset_ms=args.clock_offset_ms,
                   invert_gripper=args.invert_gripper, randomize=tuple(_split(args.randomize or "")),
                   randomize_max_level=args.randomize_max_level)
     truth = record(args.task, args.episodes, Path(args.out), args.format, seed=args.seed,
-                   workers=args.workers, image_size=args.image_size, knobs=knobs,
+                   workers=args.workers, image_size=args.image_size or 64, knobs=knobs,
                    keep_failed=args.keep_failed)
     kept = len(truth["episodes"])
     print(f"recorded {kept} {args.task} episode(s) as {args.format} in {args.out} "
@@ -79,12 +101,17 @@ def register(cli) -> None:
     p = cli.add("record", _record, "record scripted sim demos like a teleop rig (MCAP, ROS bags, LeRobot)",
                 group="sim")
     p.add_argument("--task", default="lift", help="lift, stack, pickplacecan, door")
-    p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep")
-    p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json)")
-    p.add_argument("--format", default="mcap", choices=["mcap", "rosbag1", "rosbag2", "lerobot"])
+    p.add_argument("--suite", default=None,
+                   help="a LIBERO suite instead of --task: libero_object or libero_spatial (scripted experts)")
+    p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default all)")
+    p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (per task with --suite)")
+    p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json; "
+                                                 "with --suite one <task>_demo.hdf5 per task + record.json)")
+    p.add_argument("--format", default=None, choices=["mcap", "rosbag1", "rosbag2", "lerobot", "libero-hdf5"],
+                   help="default mcap (libero-hdf5 with --suite)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--image-size", type=int, default=None, help="default 64 (128 with --suite)")
     p.add_argument("--camera-jitter-ms", type=float, default=0.0, help="std of camera stamp jitter")
     p.add_argument("--camera-lag-ms", default=None, help="constant lag: 35, or agentview=35,wrist=5")
     p.add_argument("--drop-rate", type=float, default=0.0, help="probability a camera frame is dropped")

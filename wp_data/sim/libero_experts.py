@@ -32,6 +32,7 @@ GAIN = 10.0           # position P gain: action per metre of error (saturates at
 HAND = (0.11, 0.038, 0.027)
 FINGERS = (0.055, 0.014, -0.013)
 MAX_SPAN = 0.072      # widest grasp the open fingers (8 cm) take with some margin
+STALL_STEPS = 6       # no progress over this many steps ends a phase
 FLOOR_CLEARANCE = 0.016   # lowest grip site height above the object's support (fingertips clear it)
 
 
@@ -151,6 +152,7 @@ class PickPlaceExpert:
     index: int = 0
     steps_in_phase: int = 0
     held: int = 0
+    trail: list = field(default_factory=list)   # recent eef positions (stall detection)
 
     def __post_init__(self):
         self.rot_goal = _quat_to_mat(self.obs["robot0_eef_quat"])
@@ -228,9 +230,9 @@ class PickPlaceExpert:
         lift = eef.copy()
         lift[2] = max(above, eef[2] + 0.1)
         self.phases += [
-            Phase("lift", lift, CLOSE, tol=0.02, speed=0.8),
-            Phase("carry", place * [1, 1, 0] + [0, 0, lift[2]], CLOSE, tol=0.015, speed=0.8),
-            Phase("lower", place, CLOSE, tol=0.01, speed=0.5),
+            Phase("lift", lift, CLOSE, tol=0.02),
+            Phase("carry", place * [1, 1, 0] + [0, 0, lift[2]], CLOSE, tol=0.015),
+            Phase("lower", place, CLOSE, tol=0.01, speed=0.7),
             Phase("release", place, OPEN, tol=1.0, hold=10),
             Phase("retreat", place + [0, 0, 0.1], OPEN, tol=0.02),
         ]
@@ -256,6 +258,12 @@ class PickPlaceExpert:
         rot = np.clip(rot / ROT_SCALE * 2.0, -0.5, 0.5)
         return np.concatenate([pos, rot, [p.gripper]])
 
+    def _stalled(self, obs: dict) -> bool:
+        """The arm has stopped short of the goal (e.g. fingers on a drawer edge): move on."""
+        self.trail = (self.trail + [obs["robot0_eef_pos"].copy()])[-STALL_STEPS:]
+        return (self.steps_in_phase >= 2 * STALL_STEPS and len(self.trail) == STALL_STEPS
+                and np.linalg.norm(self.trail[-1] - self.trail[0]) < 0.002)
+
     def _advance(self, obs: dict) -> None:
         while not self.done:
             p = self.phases[self.index]
@@ -264,8 +272,8 @@ class PickPlaceExpert:
             if reached and self.held < p.hold:
                 self.held += 1
                 return
-            if not (reached or self.steps_in_phase >= p.max_steps):
+            if not (reached or self._stalled(obs) or self.steps_in_phase >= p.max_steps):
                 return
-            self.index, self.steps_in_phase, self.held = self.index + 1, 0, 0
+            self.index, self.steps_in_phase, self.held, self.trail = self.index + 1, 0, 0, []
             if p.name == "grasp":
                 self._plan_place(obs)

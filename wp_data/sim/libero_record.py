@@ -1,0 +1,167 @@
+"""Scripted LIBERO demos: the expert over a suite's fixed init states, kept as LIBERO HDF5.
+
+`record_libero` runs the expert on init states 0, 1, 2, ... of each task (LIBERO's 10
+settling steps first) until it has `episodes` successes or runs out of init states, and
+writes one `<task>_demo.hdf5` per task. The expert runs without cameras (rendering is
+almost all of a step's cost); a successful episode's frames are then rendered from its
+recorded MuJoCo states, which is exactly what a replay of `states` reproduces.
+`record.json` lists, per task, the init states tried and which succeeded.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from wp_data.errors import UserError
+from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
+from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
+
+RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
+
+
+@dataclass
+class Rollout:
+    """One expert episode: observation t (robosuite's dict), MuJoCo state t, action t."""
+    init_index: int
+    success: bool
+    obs: list[dict]
+    states: np.ndarray
+    actions: np.ndarray
+
+
+def task_goal(task) -> Goal:
+    """The goal of a LiberoTask, from its BDDL file."""
+    return parse_goal(Path(task.bddl_file).read_text())
+
+
+def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | None = None) -> Rollout:
+    """Run the expert from init state `init_index` until success or the suite's max steps.
+
+    Steps count LIBERO's settling steps, as the public evaluations do; the episode ends at
+    the first step after which the env's own predicate holds.
+    """
+    from wp_data.sim.libero_env import WAIT_ACTION, WAIT_STEPS
+    from wp_data.sim.libero_env import max_steps as suite_max_steps
+    goal = goal or task_goal(task)
+    limit = max_steps or suite_max_steps(task.suite_name)
+    task.reset(init_index, render=False)
+    obs, states, actions = [], [], []
+    expert, success = None, False
+    for t in range(limit):
+        raw = task.raw
+        if t == WAIT_STEPS:
+            expert = PickPlaceExpert(task.robosuite_env, goal, raw)
+        action = WAIT_ACTION.copy() if expert is None else expert.act(raw)
+        obs.append(raw)
+        states.append(task.sim_state())
+        actions.append(action)
+        task.step(action, render=False)
+        if task.success():
+            success = True
+            break
+    return Rollout(init_index, success, obs, np.array(states), np.array(actions))
+
+
+def _render(task, state: np.ndarray, size: int) -> dict[str, np.ndarray]:
+    """Both cameras at `state`, as robosuite renders them (OpenGL convention: upside down)."""
+    sim = task.robosuite_env.sim
+    sim.set_state_from_flattened(state)
+    sim.forward()
+    return {key: sim.render(width=size, height=size, camera_name=cam)[..., :3].copy()
+            for key, cam in RAW_CAMERAS.items()}
+
+
+def to_demo(task, run: Rollout, image_size: int) -> LiberoDemo:
+    """The LIBERO HDF5 arrays of a rollout, its frames rendered from its states."""
+    from robosuite.utils.transform_utils import quat2axisangle
+    frames = [_render(task, s, image_size) for s in run.states]
+    eef_pos = np.array([o["robot0_eef_pos"] for o in run.obs])
+    eef_ori = np.array([quat2axisangle(o["robot0_eef_quat"]) for o in run.obs])
+    grip = np.array([o["robot0_gripper_qpos"] for o in run.obs])
+    obs = {k: np.stack([f[k] for f in frames]) for k in RAW_CAMERAS}
+    obs.update(joint_states=np.array([o["robot0_joint_pos"] for o in run.obs]), gripper_states=grip,
+               ee_states=np.hstack([eef_pos, eef_ori]), ee_pos=eef_pos, ee_ori=eef_ori)
+    robot_states = np.hstack([grip, eef_pos, np.array([o["robot0_eef_quat"] for o in run.obs])])
+    return LiberoDemo(actions=run.actions, states=run.states, robot_states=robot_states, obs=obs,
+                      model_file=task.robosuite_env.sim.model.get_xml())
+
+
+def task_info(task) -> TaskInfo:
+    """The file attributes of a LiberoTask.
+
+    The instruction is the benchmark's (`task.language`, what evaluations prompt with and
+    the public LeRobot conversions carry), not the BDDL's own `:language` line, which
+    differs in places ("pick the alphabet soup ..."); the BDDL text is kept whole in
+    `bddl_file_content`. The BDDL path is relative to LIBERO's bddl_files folder.
+    """
+    from libero.libero import get_libero_path
+    from libero.libero.envs.bddl_utils import get_problem_info
+    info = get_problem_info(task.bddl_file)
+    rel = os.path.relpath(task.bddl_file, get_libero_path("bddl_files"))
+    return TaskInfo(problem_name=info["problem_name"], domain_name=info["domain_name"],
+                    language_instruction=task.instruction, bddl_file_name=rel,
+                    bddl_file_content=Path(task.bddl_file).read_text(),
+                    env_args={"type": 1, "env_name": info["problem_name"], "problem_name": info["problem_name"],
+                              "bddl_file": rel, "env_kwargs": {
+                                  **{k: v for k, v in task.env_args.items() if k != "bddl_file_name"},
+                                  "robots": ["Panda"], "controller": "OSC_POSE", "control_freq": 20,
+                                  "camera_names": list(RAW_CAMERAS.values())}})
+
+
+def record_task(suite: str, task_id: int, episodes: int, out: Path, image_size: int = 128) -> dict:
+    """Record up to `episodes` successful demos of one task into `out/<task>_demo.hdf5`."""
+    from tqdm import tqdm
+    from wp_data.sim.libero_env import LiberoTask
+    task = LiberoTask(suite, task_id, image_size=image_size, cameras=())
+    try:
+        goal = task_goal(task)
+        demos, tried = [], []
+        with tqdm(total=episodes, desc=f"record {suite} {task_id}", unit="ep", file=sys.stderr) as bar:
+            for i in range(len(task.init_states)):
+                if len(demos) == episodes:
+                    break
+                run = rollout(task, i, goal)
+                tried.append({"init_state": i, "success": run.success, "steps": len(run.actions)})
+                if run.success:
+                    demos.append(to_demo(task, run, image_size))
+                    bar.update(1)
+        info = task_info(task)
+        if demos:
+            write_demo_file(out / info.file_name, info, demos)
+        return {"task_id": task_id, "instruction": info.language_instruction,
+                "file": info.file_name if demos else None, "demos": len(demos), "tried": tried}
+    finally:
+        task.close()
+
+
+def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128) -> dict:
+    """Record `episodes` expert demos per task of `suite` into `out` (one HDF5 file per task).
+
+    `out` must be new or empty; files are written into a staging folder that replaces it
+    at the end, with `record.json` (per task: init states tried, successes) written last.
+    """
+    if episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if out.exists() and any(out.iterdir()):
+        raise UserError(f"--out {out}: folder exists and is not empty")
+    staging = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        tasks = [record_task(suite, t, episodes, staging, image_size) for t in task_ids]
+        summary = {"version": 1, "suite": suite, "format": "libero-hdf5", "fps": 20, "image_size": image_size,
+                   "image_convention": "opengl", "episodes_per_task": episodes, "tasks": tasks}
+        (staging / "record.json").write_text(json.dumps(summary, indent=2))
+        if out.exists():
+            out.rmdir()
+        os.replace(staging, out)
+        return summary
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
+        raise
