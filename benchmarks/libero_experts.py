@@ -1,10 +1,11 @@
 """Scripted LIBERO expert success per task, over each suite's own fixed init states.
 
     .venv/bin/python benchmarks/libero_experts.py --suite libero_object --inits 0-9 [--tasks 0-9]
+    (libero_goal: the tasks the expert covers, 1 2 4 6 8)
 
 Runs the expert camera-less (rendering does not change the physics) from init states in
 order, LIBERO's 10 settling steps first, up to the suite's max steps (object 280,
-spatial 220), success from the env's own predicate: the protocol of the public
+spatial 220, goal 300), success from the env's own predicate: the protocol of the public
 evaluations. Prints a markdown table and writes benchmarks/results/libero_experts_<suite>.json.
 """
 from __future__ import annotations
@@ -49,12 +50,14 @@ def table(suite: str, rows: list[dict]) -> str:
 
 def main() -> None:
     from wp_data.sim.libero_env import get_suite, parse_tasks
+    from wp_data.sim.libero_experts import expert_tasks
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--tasks", default=None, help="e.g. 0-9 (default all)")
     ap.add_argument("--inits", default="0-9", help="init state indices, e.g. 0-9 or 0-49")
     args = ap.parse_args()
-    task_ids = parse_tasks(args.tasks, get_suite(args.suite).get_num_tasks())
+    n_tasks = get_suite(args.suite).get_num_tasks()
+    task_ids = expert_tasks(args.suite, parse_tasks(args.tasks, n_tasks) if args.tasks else None)
     inits = parse_tasks(args.inits, 50)
     rows = measure(args.suite, task_ids, inits)
     print(table(args.suite, rows))

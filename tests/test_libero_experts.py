@@ -9,7 +9,8 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from wp_data.sim.libero_experts import Goal, parse_goal
+from wp_data.cli import main
+from wp_data.sim.libero_experts import Goal, expert_tasks, parse_goal
 
 SUITES = ("libero_object", "libero_spatial")
 
@@ -33,9 +34,20 @@ def test_goal_parser_refuses_a_goal_that_is_not_one_pick_and_place():
     assert parse_goal(text.replace("(Open wooden_cabinet_1_top_region) ", "")) == Goal("On", "a_1", "b_1")
 
 
-@pytest.mark.parametrize("suite,task_id", [("libero_object", 7), ("libero_spatial", 4)])
+def test_record_refuses_libero_tasks_the_expert_does_not_cover(tmp_path, capsys):
+    assert expert_tasks("libero_goal") == [1, 2, 4, 6, 8]
+    with pytest.raises(ValueError, match=r"\[0, 7\] have no scripted expert"):
+        expert_tasks("libero_goal", [0, 1, 7])
+    code = main(["sim", "record", "--suite", "libero_goal", "--tasks", "0", "--episodes", "1",
+                 "--out", str(tmp_path / "out")])
+    assert code != 0 and "no scripted expert" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("suite,task_id", [("libero_object", 7), ("libero_spatial", 4), ("libero_goal", 2)])
 def test_expert_solves_an_episode_from_the_suites_init_state(suite, task_id):
-    # milk (a tall carton) and the bowl in the cabinet drawer: the cases a naive expert fails
+    # milk (a tall carton), the bowl in the cabinet drawer, the wine bottle onto the cabinet
+    # (a region target): the cases a naive expert fails
     from wp_data.sim.libero_env import LiberoTask, max_steps
     from wp_data.sim.libero_record import rollout
     task = LiberoTask(suite, task_id, cameras=())

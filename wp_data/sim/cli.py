@@ -34,10 +34,15 @@ def _lags(text: str | None) -> dict[str, float]:
 
 def _record_libero(args: argparse.Namespace) -> int:
     from wp_data.sim.libero_env import get_suite, parse_tasks
+    from wp_data.sim.libero_experts import expert_tasks
     from wp_data.sim.libero_record import record_libero
     if (args.format or "libero-hdf5") != "libero-hdf5":
         raise UserError(f"--suite records --format libero-hdf5 (LIBERO's demo layout), not {args.format}")
-    task_ids = parse_tasks(args.tasks, get_suite(args.suite).get_num_tasks())
+    n_tasks = get_suite(args.suite).get_num_tasks()
+    try:
+        task_ids = expert_tasks(args.suite, parse_tasks(args.tasks, n_tasks) if args.tasks else None)
+    except ValueError as e:
+        raise UserError(f"--suite/--tasks: {e}") from None
     summary = record_libero(args.suite, task_ids, args.episodes, Path(args.out), image_size=args.image_size or 128)
     short = [t for t in summary["tasks"] if t["demos"] < args.episodes]
     for t in summary["tasks"]:
@@ -102,8 +107,9 @@ def register(cli) -> None:
                 group="sim")
     p.add_argument("--task", default="lift", help="lift, stack, pickplacecan, door")
     p.add_argument("--suite", default=None,
-                   help="a LIBERO suite instead of --task: libero_object or libero_spatial (scripted experts)")
-    p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default all)")
+                   help="a LIBERO suite instead of --task: libero_object, libero_spatial (all tasks) or "
+                        "libero_goal (tasks 1, 2, 4, 6, 8), by scripted experts")
+    p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default: all the expert covers)")
     p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (per task with --suite)")
     p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json; "
                                                  "with --suite one <task>_demo.hdf5 per task + record.json)")

@@ -36,6 +36,28 @@ STALL_STEPS = 6       # no progress over this many steps ends a phase
 FLOOR_CLEARANCE = 0.016   # lowest grip site height above the object's support (fingertips clear it)
 
 
+# Tasks the expert solves, per suite. libero_goal's others are not one pick-and-place:
+# 0 open the middle drawer, 3 open the top drawer and put the bowl inside, 5 push the
+# plate, 7 turn on the stove, 9 put the wine bottle on the rack (needs the bottle laid in
+# the rack's slot).
+EXPERT_TASKS = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)),
+                "libero_goal": (1, 2, 4, 6, 8)}
+
+
+def expert_tasks(suite: str, requested: list[int] | None = None) -> list[int]:
+    """The task ids of `suite` the expert solves (all of them, or those `requested`); ValueError if none
+    or if a requested one is not covered."""
+    covered = EXPERT_TASKS.get(suite)
+    if covered is None:
+        raise ValueError(f"no scripted LIBERO expert for suite {suite!r}; have {', '.join(EXPERT_TASKS)}")
+    if requested is None:
+        return list(covered)
+    if missing := [t for t in requested if t not in covered]:
+        raise ValueError(f"{suite} task(s) {missing} have no scripted expert; covered: "
+                         f"{', '.join(map(str, covered))}")
+    return list(requested)
+
+
 @dataclass(frozen=True)
 class Goal:
     """What the task asks: put `obj` In or On `target` (body names in the env)."""
@@ -44,6 +66,7 @@ class Goal:
     target: str
 
 
+# `basket_1_contain_region` is the basket's own inside: aim at the basket body
 _GOAL = re.compile(r"\(\s*(In|On)\s+(\w+)\s+(\w+?)(?:_contain_region)?\s*\)", re.IGNORECASE)
 
 
@@ -57,10 +80,26 @@ def parse_goal(bddl: str) -> Goal:
     return Goal(rel.capitalize(), obj, target)
 
 
+def _root_body(env, name: str) -> int:
+    """Body id of an object or fixture, or of the fixture a region site (`..._top_side`) is on."""
+    if name in env.obj_body_id:
+        return env.obj_body_id[name]
+    model = env.sim.model
+    return int(model.body_rootid[model.site_bodyid[model.site_name2id(name)]])
+
+
+def target_position(env, name: str) -> np.ndarray:
+    """World position of an object, a fixture or a region site."""
+    if name in env.obj_body_id:
+        return np.array(env.sim.data.body_xpos[env.obj_body_id[name]])
+    return np.array(env.sim.data.get_site_xpos(name))
+
+
 def body_points(env, name: str) -> np.ndarray:
-    """World corners (N, 3) of the collision geoms' bounding boxes in body `name`'s subtree."""
+    """World corners (N, 3) of the collision geoms' bounding boxes in body `name`'s subtree
+    (for a region site: the fixture it belongs to)."""
     model, data = env.sim.model, env.sim.data
-    root = env.obj_body_id[name]
+    root = _root_body(env, name)
     bodies = {root}
     for b in range(model.nbody):   # parents come before children in MuJoCo's body order
         if model.body_parentid[b] in bodies:
@@ -224,7 +263,7 @@ class PickPlaceExpert:
         obj_lo, _ = body_box(self.env, self.goal.obj)
         hang = eef[2] - obj_lo[2]                  # eef height above the object's bottom
         obj_xy_off = (obs[f"{self.goal.obj}_pos"] - eef)[:2]
-        spot = obs[f"{self.goal.target}_pos"].copy()
+        spot = target_position(self.env, self.goal.target)
         above = hi[2] + hang + (0.04 if self.goal.relation == "In" else 0.02)
         place = np.array([spot[0] - obj_xy_off[0], spot[1] - obj_xy_off[1], above])
         lift = eef.copy()
