@@ -1,7 +1,7 @@
 """Scripted LIBERO expert success per task, over each suite's own fixed init states.
 
     .venv/bin/python benchmarks/libero_experts.py --suite libero_object --inits 0-9 [--tasks 0-9]
-    (libero_goal: the tasks the expert covers, 1 2 4 6 8)
+    (libero_goal: the tasks the expert covers, 1 2 4 6 8 9)
 
 Runs the expert camera-less (rendering does not change the physics) from init states in
 order, LIBERO's 10 settling steps first, up to the suite's max steps (object 280,

@@ -35,7 +35,7 @@ def test_goal_parser_refuses_a_goal_that_is_not_one_pick_and_place():
 
 
 def test_record_refuses_libero_tasks_the_expert_does_not_cover(tmp_path, capsys):
-    assert expert_tasks("libero_goal") == [1, 2, 4, 6, 8]
+    assert expert_tasks("libero_goal") == [1, 2, 4, 6, 8, 9]
     with pytest.raises(ValueError, match=r"\[0, 7\] have no scripted expert"):
         expert_tasks("libero_goal", [0, 1, 7])
     code = main(["sim", "record", "--suite", "libero_goal", "--tasks", "0", "--episodes", "1",

@@ -108,7 +108,7 @@ def register(cli) -> None:
     p.add_argument("--task", default="lift", help="lift, stack, pickplacecan, door")
     p.add_argument("--suite", default=None,
                    help="a LIBERO suite instead of --task: libero_object, libero_spatial (all tasks) or "
-                        "libero_goal (tasks 1, 2, 4, 6, 8), by scripted experts")
+                        "libero_goal (tasks 1, 2, 4, 6, 8, 9), by scripted experts")
     p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default: all the expert covers)")
     p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (per task with --suite)")
     p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json; "

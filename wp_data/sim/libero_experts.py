@@ -38,10 +38,9 @@ FLOOR_CLEARANCE = 0.016   # lowest grip site height above the object's support (
 
 # Tasks the expert solves, per suite. libero_goal's others are not one pick-and-place:
 # 0 open the middle drawer, 3 open the top drawer and put the bowl inside, 5 push the
-# plate, 7 turn on the stove, 9 put the wine bottle on the rack (needs the bottle laid in
-# the rack's slot).
+# plate, 7 turn on the stove.
 EXPERT_TASKS = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)),
-                "libero_goal": (1, 2, 4, 6, 8)}
+                "libero_goal": (1, 2, 4, 6, 8, 9)}
 
 
 def expert_tasks(suite: str, requested: list[int] | None = None) -> list[int]:
