@@ -2,6 +2,7 @@
 suite solved from the suite's own init state, judged by the env's own predicate."""
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -59,3 +60,12 @@ def test_expert_solves_an_episode_from_the_suites_init_state(suite, task_id):
     assert len(run.actions) <= max_steps(suite)
     assert run.actions.shape[1] == 7 and abs(run.actions).max() <= 1.0
     assert set(run.actions[:, 6]) == {-1.0, 1.0}          # opened, closed, opened
+
+
+def test_eval_with_the_expert_policy_solves_a_libero_task(tmp_path):
+    # `--policy expert` on a suite binds wp_data.sim.libero_experts.LiberoExpert per episode
+    out = tmp_path / "eval"
+    assert main(["eval", "--policy", "expert", "--suite", "libero_object", "--tasks", "5", "--episodes", "1",
+                 "--image-size", "64", "--out", str(out)]) == 0
+    total = json.loads((out / "results.json").read_text())["total"]
+    assert (total["successes"], total["trials"]) == (1, 1)

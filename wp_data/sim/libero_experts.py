@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -315,3 +316,24 @@ class PickPlaceExpert:
             self.index, self.steps_in_phase, self.held, self.trail = self.index + 1, 0, 0, []
             if p.name == "grasp":
                 self._plan_place(obs)
+
+
+class LiberoExpert:
+    """The scripted expert on a LiberoTask (`wp-data eval --policy expert --suite ...`).
+
+    Build it per episode once the init state is loaded (and LIBERO's settling steps run);
+    `act(obs)` ignores the policy observation and reads the task's privileged robosuite
+    observation. The expert is deterministic: `seed` is accepted for the policy interface.
+    """
+
+    def __init__(self, task, seed: int = 0):
+        from wp_data.errors import UserError
+        try:
+            goal = parse_goal(Path(task.bddl_file).read_text())
+        except ValueError as e:
+            raise UserError(f"no scripted LIBERO expert for {task.suite_name} task {task.task_id}: {e}") from None
+        self.task, self.seed = task, seed
+        self.expert = PickPlaceExpert(task.robosuite_env, goal, task.raw)
+
+    def act(self, obs: dict | None = None) -> np.ndarray:
+        return self.expert.act(self.task.raw)
