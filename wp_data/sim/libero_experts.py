@@ -10,11 +10,10 @@ gripper -1 open / +1 close) at 20 Hz.
 
 Phases: hover over the grasp point, descend, close, lift, carry over the target, lower,
 open, retreat. Grasps by kind of object:
-- boxes, cans and bottles (libero_object): fingers across the narrow side, at a height
-  that keeps tall bottles and cartons from tipping (about 60% up their height, capped so
-  the fingers stay below the top);
-- bowls (libero_spatial): one finger inside, one outside the rim, on the side nearest
-  the robot.
+- boxes, cans and bottles: at their centre height, or 3 cm below the top of objects
+  taller than 8 cm (bottles, cartons); the fingers close along the direction that spans
+  the object and keeps the hand's footprint clear of the other objects;
+- bowls: one finger inside, one outside the rim, on the side nearest the robot.
 """
 from __future__ import annotations
 
@@ -220,11 +219,10 @@ class PickPlaceExpert:
             grasp[2] = hi[2] - 0.025
         else:
             grasp = center.copy()
-            grasp[2] = max(lo[2] + 0.6 * size[2], hi[2] - 0.03) if size[2] > 0.08 else center[2]
+            # tall bottles and cartons 3 cm below the top: held low they tip over the fingers
+            grasp[2] = hi[2] - 0.03 if size[2] > 0.08 else center[2]
             grasp[2] = max(grasp[2], lo[2] + FLOOR_CLEARANCE)
             self._turn(self._grasp_yaw(grasp) - np.arctan2(self._closing_axis()[1], self._closing_axis()[0]))
-        self.grasp_offset = grasp - self.obs[f"{self.goal.obj}_pos"]
-        self.obj_height = size[2]
         self.phases = [
             Phase("hover", grasp + [0, 0, 0.1], OPEN, tol=0.02),
             Phase("descend", grasp, OPEN, tol=0.008, speed=0.5),
@@ -259,7 +257,7 @@ class PickPlaceExpert:
     def _plan_place(self, obs: dict) -> None:
         """After the grasp: the carry and place waypoints from where the object now hangs."""
         eef = obs["robot0_eef_pos"]
-        lo, hi = body_box(self.env, self.goal.target)
+        _, hi = body_box(self.env, self.goal.target)
         obj_lo, _ = body_box(self.env, self.goal.obj)
         hang = eef[2] - obj_lo[2]                  # eef height above the object's bottom
         obj_xy_off = (obs[f"{self.goal.obj}_pos"] - eef)[:2]

@@ -117,6 +117,7 @@ def task_info(task) -> TaskInfo:
 def record_task(suite: str, task_id: int, episodes: int, out: Path, image_size: int = 128) -> dict:
     """Record up to `episodes` successful demos of one task into `out/<task>_demo.hdf5`."""
     from tqdm import tqdm
+
     from wp_data.sim.libero_env import LiberoTask
     task = LiberoTask(suite, task_id, image_size=image_size, cameras=())
     try:
