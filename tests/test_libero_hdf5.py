@@ -120,3 +120,18 @@ def test_ingest_with_the_shipped_profile_gives_the_public_lerobot_layout(recorde
     upright_err = np.abs(img - raw[:, ::-1, ::-1]).mean()
     assert upright_err < CODEC_TOL and upright_err < np.abs(img - raw).mean() / 2
     assert frames[0]["observation.images.wrist_image"].shape == (3, SIZE, SIZE)
+
+
+def test_record_lerobot_format_writes_the_same_demo_straight_to_a_dataset(demo, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    out = tmp_path / "rec"
+    assert main(["sim", "record", "--suite", SUITE, "--tasks", str(TASK), "--episodes", "1", "--format", "lerobot",
+                 "--image-size", str(SIZE), "--out", str(out)]) == 0
+    ds = LeRobotDataset(f"local/{SUITE}", root=out / "dataset", video_backend="pyav")
+    assert ds.num_episodes == 1 and len(ds) == len(demo["actions"])   # every frame, as the HDF5 has them
+    frames = [ds[i] for i in range(len(ds))]
+    assert {f["task"] for f in frames} == {INSTRUCTION}
+    # the same init state replays the same episode: the HDF5 demo's actions and upright frames
+    np.testing.assert_allclose(np.stack([f["action"].numpy() for f in frames]), demo["actions"], rtol=1e-6)
+    img = np.stack([(f["observation.images.image"].numpy().transpose(1, 2, 0) * 255).round() for f in frames])
+    assert np.abs(img - demo["obs/agentview_rgb"][:, ::-1, ::-1].astype(float)).mean() < CODEC_TOL

@@ -36,20 +36,22 @@ def _record_libero(args: argparse.Namespace) -> int:
     from wp_data.sim.libero_env import get_suite, parse_tasks
     from wp_data.sim.libero_experts import expert_tasks
     from wp_data.sim.libero_record import record_libero
-    if (args.format or "libero-hdf5") != "libero-hdf5":
-        raise UserError(f"--suite records --format libero-hdf5 (LIBERO's demo layout), not {args.format}")
+    fmt = args.format or "libero-hdf5"
+    if fmt not in ("libero-hdf5", "lerobot"):
+        raise UserError(f"--suite records --format libero-hdf5 (LIBERO's demo layout) or lerobot, not {fmt}")
     n_tasks = get_suite(args.suite).get_num_tasks()
     try:
         task_ids = expert_tasks(args.suite, parse_tasks(args.tasks, n_tasks) if args.tasks else None)
     except ValueError as e:
         raise UserError(f"--suite/--tasks: {e}") from None
-    summary = record_libero(args.suite, task_ids, args.episodes, Path(args.out), image_size=args.image_size or 128)
+    summary = record_libero(args.suite, task_ids, args.episodes, Path(args.out), image_size=args.image_size or 128,
+                            fmt=fmt)
     short = [t for t in summary["tasks"] if t["demos"] < args.episodes]
     for t in summary["tasks"]:
         ok = sum(r["success"] for r in t["tried"])
         print(f"task {t['task_id']}: {t['demos']} demo(s), expert {ok}/{len(t['tried'])} init states  "
               f"{t['instruction']}")
-    print(f"recorded {args.suite} as LIBERO HDF5 in {args.out} ({len(short)} task(s) short of "
+    print(f"recorded {args.suite} as {fmt} in {args.out} ({len(short)} task(s) short of "
           f"{args.episodes} demos); summary in {args.out}/record.json")
     return 0 if not short else 1
 

@@ -1,4 +1,5 @@
-"""Scripted LIBERO demos: the expert over a suite's fixed init states, kept as LIBERO HDF5.
+"""Scripted LIBERO demos: the expert over a suite's fixed init states, kept as LIBERO HDF5
+(or straight as a LeRobot v3.0 dataset).
 
 `record_libero` runs the expert on init states 0, 1, 2, ... of each task (LIBERO's 10
 settling steps first) until it has `episodes` successes or runs out of init states, and
@@ -19,10 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.model import AlignedEpisode
 from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
 
 RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
+LIBERO_FORMATS = ("libero-hdf5", "lerobot")
 
 
 @dataclass
@@ -114,8 +117,8 @@ def task_info(task) -> TaskInfo:
                                   "camera_names": list(RAW_CAMERAS.values())}})
 
 
-def record_task(suite: str, task_id: int, episodes: int, out: Path, image_size: int = 128) -> dict:
-    """Record up to `episodes` successful demos of one task into `out/<task>_demo.hdf5`."""
+def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128) -> tuple[TaskInfo, list, dict]:
+    """Up to `episodes` successful demos of one task: (file facts, demos, summary of the tries)."""
     from tqdm import tqdm
 
     from wp_data.sim.libero_env import LiberoTask
@@ -133,20 +136,39 @@ def record_task(suite: str, task_id: int, episodes: int, out: Path, image_size: 
                     demos.append(to_demo(task, run, image_size))
                     bar.update(1)
         info = task_info(task)
-        if demos:
-            write_demo_file(out / info.file_name, info, demos)
-        return {"task_id": task_id, "instruction": info.language_instruction,
-                "file": info.file_name if demos else None, "demos": len(demos), "tried": tried}
+        return info, demos, {"task_id": task_id, "instruction": info.language_instruction,
+                             "demos": len(demos), "tried": tried}
     finally:
         task.close()
 
 
-def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128) -> dict:
-    """Record `episodes` expert demos per task of `suite` into `out` (one HDF5 file per task).
+def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> AlignedEpisode:
+    """A demo as the LeRobot LIBERO layout has it: upright images, 8-D state, 7-D action, the task."""
+    from wp_data.sim.libero_env import STATE_NAMES
+    from wp_data.sim.tasks import ACTION_NAMES
+    upright = {k: np.ascontiguousarray(demo.obs[k][:, ::-1, ::-1]) for k in RAW_CAMERAS}   # raw render turned 180
+    features = {"observation.images.image": upright["agentview_rgb"],
+                "observation.images.wrist_image": upright["eye_in_hand_rgb"],
+                "observation.state": np.hstack([demo.obs["ee_states"], demo.obs["gripper_states"]]).astype(np.float32),
+                "action": demo.actions.astype(np.float32)}
+    init = [r["init_state"] for r in summary["tried"] if r["success"]][index]
+    return AlignedEpisode(fps=20.0, features=features, task=summary["instruction"],
+                          source=f"sim:{suite}/{summary['task_id']}", source_episode=f"init_state_{init}",
+                          names={"observation.state": STATE_NAMES, "action": ACTION_NAMES},
+                          provenance={"image_orientation": "upright"})
 
-    `out` must be new or empty; files are written into a staging folder that replaces it
-    at the end, with `record.json` (per task: init states tried, successes) written last.
+
+def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128,
+                  fmt: str = "libero-hdf5") -> dict:
+    """Record `episodes` expert demos per task of `suite` into `out`.
+
+    `libero-hdf5`: one `<task>_demo.hdf5` per task; `lerobot`: one LeRobot v3.0 dataset in
+    `out/dataset` (every frame, settling steps included, as the HDF5 has them). `out` must
+    be new or empty; everything is written into a staging folder that replaces it at the
+    end, with `record.json` (per task: init states tried, successes) written last.
     """
+    if fmt not in LIBERO_FORMATS:
+        raise UserError(f"--format with --suite must be one of {', '.join(LIBERO_FORMATS)}, got {fmt!r}")
     if episodes < 1:
         raise UserError("--episodes must be at least 1")
     if out.exists() and any(out.iterdir()):
@@ -154,10 +176,29 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
     staging = out.with_name(f".{out.name}.partial")
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
+    tasks: list[dict] = []
+
+    def recorded():   # one task's demos in memory at a time
+        for t in task_ids:
+            info, demos, summary = task_demos(suite, t, episodes, image_size)
+            tasks.append(summary)
+            if fmt == "libero-hdf5":
+                summary["file"] = info.file_name if demos else None
+                if demos:
+                    write_demo_file(staging / info.file_name, info, demos)
+            else:
+                yield from (aligned_episode(suite, summary, i, d) for i, d in enumerate(demos))
+
     try:
-        tasks = [record_task(suite, t, episodes, staging, image_size) for t in task_ids]
-        summary = {"version": 1, "suite": suite, "format": "libero-hdf5", "fps": 20, "image_size": image_size,
-                   "image_convention": "opengl", "episodes_per_task": episodes, "tasks": tasks}
+        if fmt == "lerobot":
+            from wp_data.dataset_writer import write_dataset
+            write_dataset(recorded(), staging / "dataset", repo_id=f"local/{suite}", robot_type="panda")
+        else:
+            for _ in recorded():
+                pass
+        summary = {"version": 1, "suite": suite, "format": fmt, "fps": 20, "image_size": image_size,
+                   "image_convention": "opengl" if fmt == "libero-hdf5" else "upright",
+                   "episodes_per_task": episodes, "tasks": tasks}
         (staging / "record.json").write_text(json.dumps(summary, indent=2))
         if out.exists():
             out.rmdir()
