@@ -6,7 +6,8 @@
 Runs the expert camera-less (rendering does not change the physics) from init states in
 order, LIBERO's 10 settling steps first, up to the suite's max steps (object 280,
 spatial 220, goal 300), success from the env's own predicate: the protocol of the public
-evaluations. Prints a markdown table and writes benchmarks/results/libero_experts_<suite>.json.
+evaluations. Prints a markdown table and writes
+benchmarks/results/libero_experts_<suite>_inits<INITS>.json.
 """
 from __future__ import annotations
 
@@ -61,7 +62,7 @@ def main() -> None:
     inits = parse_tasks(args.inits, 50)
     rows = measure(args.suite, task_ids, inits)
     print(table(args.suite, rows))
-    out = Path(__file__).parent / "results" / f"libero_experts_{args.suite}.json"
+    out = Path(__file__).parent / "results" / f"libero_experts_{args.suite}_inits{args.inits}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"suite": args.suite, "inits": inits, "tasks": rows}, indent=2))
 
