@@ -56,12 +56,13 @@ def configure() -> Path:
     folder = config_dir()
     os.environ["LIBERO_CONFIG_PATH"] = str(folder)
     target = folder / "config.yaml"
-    if not target.is_file():
-        import yaml
-        from libero.libero import get_default_path_dict   # path helpers only: writes nothing
+    import yaml
+    from libero.libero import get_default_path_dict   # path helpers only: writes nothing
+    text = yaml.safe_dump(get_default_path_dict())
+    if not target.is_file() or target.read_text() != text:   # absent, or paths of an older install
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_suffix(".tmp")
-        tmp.write_text(yaml.safe_dump(get_default_path_dict()))
+        tmp = target.with_suffix(f".{os.getpid()}.tmp")   # workers may start together
+        tmp.write_text(text)
         tmp.replace(target)
     return target
 
@@ -226,9 +227,14 @@ class LiberoTask:
         return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
                                r["robot0_gripper_qpos"]]).astype(np.float32)
 
+    def render_raw(self, camera: str) -> np.ndarray:
+        """The frame as robosuite renders it (OpenGL rows): what LIBERO's HDF5 files hold
+        under `macros_image_convention: opengl`; no perturbation hooks."""
+        return self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
+
     def render(self, camera: str) -> np.ndarray:
-        img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
-        img = np.ascontiguousarray(img[::-1, ::-1])   # raw render -> the LeRobot LIBERO layout
+        """The frame upright (raw rotated 180 degrees), after the perturbation hooks."""
+        img = np.ascontiguousarray(self.render_raw(camera)[::-1, ::-1])   # -> the LeRobot LIBERO layout
         for hook in self.image_hooks:
             img = hook(camera, img)
         return img
