@@ -24,7 +24,8 @@ from wp_data.model import AlignedEpisode
 from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
 
-RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
+RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}   # robosuite's names
+HDF5_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "wrist"}                 # LiberoTask's
 LIBERO_FORMATS = ("libero-hdf5", "lerobot")
 
 
@@ -71,19 +72,18 @@ def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | No
     return Rollout(init_index, success, obs, np.array(states), np.array(actions))
 
 
-def _render(task, state: np.ndarray, size: int) -> dict[str, np.ndarray]:
+def _render(task, state: np.ndarray) -> dict[str, np.ndarray]:
     """Both cameras at `state`, as robosuite renders them (OpenGL convention: upside down)."""
     sim = task.robosuite_env.sim
     sim.set_state_from_flattened(state)
     sim.forward()
-    return {key: sim.render(width=size, height=size, camera_name=cam)[..., :3].copy()
-            for key, cam in RAW_CAMERAS.items()}
+    return {key: task.render_raw(camera) for key, camera in HDF5_CAMERAS.items()}
 
 
-def to_demo(task, run: Rollout, image_size: int) -> LiberoDemo:
+def to_demo(task, run: Rollout) -> LiberoDemo:
     """The LIBERO HDF5 arrays of a rollout, its frames rendered from its states."""
     from robosuite.utils.transform_utils import quat2axisangle
-    frames = [_render(task, s, image_size) for s in run.states]
+    frames = [_render(task, s) for s in run.states]
     eef_pos = np.array([o["robot0_eef_pos"] for o in run.obs])
     eef_ori = np.array([quat2axisangle(o["robot0_eef_quat"]) for o in run.obs])
     grip = np.array([o["robot0_gripper_qpos"] for o in run.obs])
@@ -133,7 +133,7 @@ def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128) -
                 run = rollout(task, i, goal)
                 tried.append({"init_state": i, "success": run.success, "steps": len(run.actions)})
                 if run.success:
-                    demos.append(to_demo(task, run, image_size))
+                    demos.append(to_demo(task, run))
                     bar.update(1)
         info = task_info(task)
         return info, demos, {"task_id": task_id, "instruction": info.language_instruction,
