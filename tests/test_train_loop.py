@@ -120,3 +120,35 @@ def test_smoke_checklist_passes_and_names_a_bad_cache(demo, tmp_path, capsys):
     assert main([*args, f"data.cache={tmp_path / 'nowhere'}", f"data.shards={tmp_path / 'other'}"]) == 1
     table = capsys.readouterr().out
     assert "FAIL" in table and "nowhere" in table and "SKIP" in table
+
+
+def test_a_batch_too_big_for_the_data_names_the_fix_and_leaves_no_run_folder(demo, tmp_path, capsys):
+    ds, cache = demo                                      # 10 episodes x 30 frames; the recipe holds out 2
+    rc = main(["train", "--recipe", str(TINY), "--out", str(tmp_path / "run"), f"data.dataset={ds}",
+               f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32",
+               "train.batch_size=4096"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot fill one global batch of 4096" in err
+    assert "train.batch_size=128" in err and "data.val_episodes=0" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_recipe_names_no_data_of_another_run(tmp_path, capsys):
+    r = load_recipe(TINY)
+    assert r.data.dataset is None and r.data.cache is None and r.data.shards is None
+    rc = main(["train", "--recipe", str(TINY), "--out", str(tmp_path / "run"), f"data.dataset={tmp_path}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "data.cache=CACHE" in err and "model.priors=none" in err and not (tmp_path / "run").exists()
+    assert main(["train", "--recipe", str(TINY), "data.dataset=x"]) == 2
+    assert "--out RUN is required" in capsys.readouterr().err
+
+
+def test_smoke_needs_no_out_and_priors_none_needs_no_cache(demo, tmp_path, capsys, monkeypatch):
+    ds, _ = demo
+    monkeypatch.chdir(tmp_path)
+    rc = main(["train", "--smoke", "--smoke-steps", "20", "--recipe", str(TINY), f"data.dataset={ds}",
+               "data.shards=shards", "data.image_size=32", "train.batch_size=8", "model.d_model=32",
+               "model.conv_channels=[8,16]", "model.priors=none"])
+    table = capsys.readouterr().out
+    assert rc == 0 and table.count("PASS") == 8 and "no cache (model.priors=none)" in table
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shards"]      # the loss check ran in a temp folder

@@ -7,8 +7,6 @@
 # for the extension point). The reference flips one dropout coin per batch: dropout_mode: batch.
 version: 1
 data:
-  dataset: data/libero_lerobot
-  cache: data/libero_prior_cache
   image_size: 224
   horizon: 10
   views: null

@@ -1,12 +1,12 @@
 # The demo recipe: a few minutes on 2 CPU cores, 64 px images, K=8.
 # threads: 1 because on a shared 2-core box one intra-op thread is several times faster
 # than two fighting other processes (measured); raise it on a dedicated machine.
-# Paths are relative to where you run `wp-data train`; override them, e.g.
-#   wp-data train --recipe train/tiny_cpu.yaml data.dataset=out/ds data.cache=out/cache --out runs/tiny
+# A recipe names no data (no output of another run): pass it, relative to where you run
+# `wp-data train`, e.g.
+#   wp-data train --recipe train/tiny_cpu.yaml data.dataset=out/ds data.cache=out/cache data.shards=out/shards --out runs/tiny
+# (data.cache is not needed with model.priors=none; data.shards, when built, carries everything).
 version: 1
 data:
-  dataset: demo_out/dataset
-  cache: demo_out/prior_cache
   image_size: 64
   horizon: 8
   views: [agentview, wrist]

@@ -23,7 +23,8 @@ def register(cli) -> None:
 
     p = cli.add("train", _train, "train the World Pilot policy from shards (a recipe + overrides)")
     p.add_argument("--recipe", type=Path, required=True, help="e.g. train/tiny_cpu.yaml")
-    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--out", type=Path, help="run folder (required, except with --smoke: then its loss check "
+                                            "runs in OUT/smoke, or in a temporary folder when --out is left out)")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
     p.add_argument("--overwrite", action="store_true", help="write into an --out that is not an earlier run")
     p.add_argument("--smoke", action="store_true", help="run the pre-flight checklist instead")
@@ -55,6 +56,9 @@ def _train(args: argparse.Namespace) -> int:
     if args.smoke:
         from wp_data.train.smoke import run_smoke
         return 0 if run_smoke(args.recipe, args.overrides, args.out, steps=args.smoke_steps) else 1
+    if args.out is None:
+        from wp_data.errors import UserError
+        raise UserError("--out RUN is required: the run folder to write (e.g. --out runs/panda)")
     from wp_data.train.loop import train_recipe
     result = train_recipe(args.recipe, args.out, args.overrides, resume=args.resume, overwrite=args.overwrite)
     print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))

@@ -156,6 +156,20 @@ def open_shards(recipe: Recipe, dist: Dist) -> ShardDataset:
     return ds
 
 
+def check_batch(ds: ShardDataset, train_rows: np.ndarray, recipe: Recipe, dist: Dist) -> None:
+    """Refuse, before the run folder is written, when the data cannot fill one global batch."""
+    n, per_device, world = len(train_rows), recipe.train.batch_size, dist.world
+    if n >= per_device * world:
+        return
+    episodes, held = len(ds.manifest.episodes), recipe.data.val_episodes
+    fit = 1 << max(0, (n // world).bit_length() - 1)       # the largest power of two that fits
+    fixes = [f"train.batch_size={fit}"] if n >= world else []
+    if held:
+        fixes.append(f"data.val_episodes=0 (now {held} of {episodes} episodes are held out)")
+    raise UserError(f"shards {ds.path}: {n} training rows cannot fill one global batch of {per_device * world} "
+                    f"({per_device} per device x {world}); pass {' or '.join(fixes) or 'more data'}")
+
+
 def split_rows(ds: ShardDataset, val_episodes: int) -> tuple[np.ndarray, np.ndarray]:
     eps = [e.episode_index for e in ds.manifest.episodes]
     held = eps[len(eps) - val_episodes:] if val_episodes else []
@@ -260,6 +274,7 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
     """Train the policy; returns the last logged metrics plus the held-out evaluation.
     `stop_after` ends the process early at that step (checkpointed), as an interruption would.
     The run folder follows the output rule (`wp_data.outputs`); rank 0 holds its lock."""
+    recipe.check_inputs()
     if int(os.environ.get("RANK", "0")) != 0:
         return _train(recipe, Path(out), resume, progress, stop_after)
     inputs = [p for p in (recipe.data.dataset, recipe.data.cache, recipe.data.shards) if p]
@@ -275,6 +290,7 @@ def _train(recipe: Recipe, out: Path, resume: bool, progress: bool, stop_after: 
     torch.manual_seed(t.seed)
     ds = open_shards(recipe, dist)
     train_rows, val_rows = split_rows(ds, recipe.data.val_episodes)
+    check_batch(ds, train_rows, recipe, dist)
     cfg = policy_config(recipe, ds)
     model = WorldPilotPolicy(cfg).to(dist.device)
     ema = WorldPilotPolicy(cfg).to(dist.device).requires_grad_(False) if t.ema_decay else None

@@ -31,7 +31,7 @@ class NormSpec(_Model):
 
 
 class DataSpec(_Model):
-    dataset: Path                      # LeRobot v3.0 folder
+    dataset: Path | None = None        # LeRobot v3.0 folder; a recipe leaves it to data.dataset=
     cache: Path | None = None          # WAM prior cache (wp-data precompute); None: no priors
     shards: Path | None = None         # default: <dataset>.shards-<size>px-k<horizon>
     image_size: int = 64
@@ -45,6 +45,9 @@ class DataSpec(_Model):
     def shards_path(self) -> Path:
         if self.shards is not None:
             return self.shards
+        if self.dataset is None:
+            raise UserError("the recipe names no dataset: pass data.dataset=DATASET (a LeRobot v3.0 folder) "
+                            "or data.shards=SHARDS (wp-data shards build)")
         return self.dataset.with_name(f"{self.dataset.name}.shards-{self.image_size}px-k{self.horizon}")
 
 
@@ -87,9 +90,21 @@ class TrainSpec(_Model):
 
 class Recipe(_Model):
     version: Literal[1] = 1
-    data: DataSpec
+    data: DataSpec = Field(default_factory=DataSpec)
     model: ModelSpec = Field(default_factory=ModelSpec)
     train: TrainSpec = Field(default_factory=TrainSpec)
+
+    def check_inputs(self) -> None:
+        """Fail before any work when the data the recipe needs is not named."""
+        d = self.data
+        if d.shards is not None and (d.shards / "manifest.json").exists():
+            return                            # built shards carry everything
+        if d.dataset is None:
+            raise UserError("the recipe names no dataset: pass data.dataset=DATASET (a LeRobot v3.0 folder) "
+                            "or data.shards=SHARDS (wp-data shards build)")
+        if self.model.priors != "none" and d.cache is None:
+            raise UserError(f"model.priors={self.model.priors} needs the WAM priors: pass data.cache=CACHE "
+                            "(wp-data precompute) or data.shards=SHARDS built with --cache, or model.priors=none")
 
 
 def apply_overrides(raw: dict, overrides: list[str]) -> dict:

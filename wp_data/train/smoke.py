@@ -11,6 +11,7 @@ import json
 import math
 import shutil
 import sys
+import tempfile
 import traceback
 from pathlib import Path
 
@@ -20,7 +21,14 @@ from wp_data.errors import UserError
 from wp_data.train.recipe import Recipe, load_recipe
 
 
-def run_smoke(recipe_path: Path, overrides: list[str], out: Path, steps: int = 200, file=sys.stdout) -> bool:
+def run_smoke(recipe_path: Path, overrides: list[str], out: Path | None, steps: int = 200,
+              file=None) -> bool:
+    """Print the checklist; True when every check passed. The loss check trains into OUT/smoke,
+    or into a temporary folder (removed afterwards) when `out` is None."""
+    if out is None:
+        with tempfile.TemporaryDirectory(prefix="wp_smoke_") as tmp:
+            return run_smoke(recipe_path, overrides, Path(tmp), steps, file)
+    file = file or sys.stdout
     state: dict = {}
     checks = [
         ("recipe valid", lambda: _recipe(state, recipe_path, overrides)),
@@ -54,6 +62,7 @@ def run_smoke(recipe_path: Path, overrides: list[str], out: Path, steps: int = 2
 
 def _recipe(state: dict, path: Path, overrides: list[str]) -> str:
     recipe: Recipe = load_recipe(path, overrides)
+    recipe.check_inputs()
     state["recipe"] = recipe
     return f"{path}: {recipe.train.steps} steps, batch {recipe.train.batch_size}, priors {recipe.model.priors}"
 
@@ -70,6 +79,8 @@ def _backbone(state: dict) -> str:
 
 def _dataset(state: dict) -> str:
     from wp_data.dataset_reader import DatasetReader
+    if state["recipe"].data.dataset is None:
+        return "no dataset named (data.shards carries the rows)"
     r = DatasetReader(state["recipe"].data.dataset)
     return (f"{len(r.episodes)} episodes, {r.total_frames} frames, {len(r.tasks)} tasks, "
             f"stats for {len(r.stats or {})} keys")
@@ -83,6 +94,8 @@ def _cache(state: dict) -> str:
         return "no cache (model.priors=none)"
     from wp_data.cache.prior_cache import PriorCache
     pc = PriorCache.open(d.cache)
+    if d.dataset is None:
+        return f"{len(pc)} rows from {pc.manifest['wam']['name']} (no dataset named to match)"
     pc.check_dataset(d.dataset)
     return f"{len(pc)} rows from {pc.manifest['wam']['name']}, fingerprint matches"
 
