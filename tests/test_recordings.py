@@ -435,3 +435,18 @@ def test_mcap_with_ros1_channels(tmp_path):
     [s] = recording.read_streams(path, None)
     assert s.clock == "header" and s.timestamps[3] == 7 * 10**9 + 3 * 10**7 and s.names == JOINTS
     np.testing.assert_allclose(s.values[:, 0], np.arange(20) * 0.5)
+
+
+def test_the_starter_profile_uses_the_recipes_camera_roles_and_the_recorded_command(four, tmp_path, capsys):
+    truth = four["mcap"]
+    out = tmp_path / "my_rig.yaml"
+    assert cli.main(["inspect", truth["path"], "--write-profile", str(out)]) == 0
+    err = capsys.readouterr().err
+    starter = load_profile(out)
+    names = {c.topic: c.name for c in starter.cameras}
+    assert names == {TOPICS["front"]: "agentview", TOPICS["wrist"]: "wrist"}
+    assert starter.action.source == "command"
+    assert starter.action.topic == TOPICS["twist"] and starter.action.gripper_topic == TOPICS["gripper_cmd"]
+    assert f"guessed: action -> command {TOPICS['twist']}" in err and "agentview (the first camera" in err
+    assert "0msg" not in err                                  # no empty progress bar for a short read
+    assert "# guessed: camera" in out.read_text()

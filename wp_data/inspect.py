@@ -23,6 +23,9 @@ from wp_data.model import SourceError
 
 HEADER_SAMPLE = 200      # messages per topic decoded for header offsets and first values
 GRIPPER_WORDS = re.compile(r"gripper|finger|hand", re.I)
+WRIST_WORDS = re.compile(r"wrist|hand|eye_in_hand", re.I)
+COMMAND_TYPES = {"geometry_msgs/TwistStamped": "twist", "geometry_msgs/Twist": "twist", "sensor_msgs/Joy": "joy",
+                 "geometry_msgs/PoseStamped": "pose"}
 EVENT_WORDS = re.compile(r"episode|event|marker", re.I)
 GENERIC_PARTS = {"image_raw", "compressed", "image", "image_rect", "image_color", "color", "rgb", "raw", "camera"}
 
@@ -40,7 +43,8 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
         offsets: dict[str, list[float]] = {t: [] for t in infos}
         times: dict[str, list[int]] = {t: [] for t in infos}
         notes: dict[str, str] = {}
-        bar = tqdm(desc="inspect", unit="msg", disable=not progress, file=sys.stderr, mininterval=0.5)
+        # delay: a recording read in under a second shows no bar at all
+        bar = tqdm(desc="inspect", unit="msg", disable=not progress, file=sys.stderr, mininterval=0.5, delay=1.0)
         n = 0
         for topic, msgtype, log_ns, data, decode in rec.messages(check_types=False):
             t = infos[topic]
@@ -60,6 +64,7 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
             n += 1
             if n % 2000 == 0:
                 bar.update(2000)
+        bar.update(n % 2000)
         bar.close()
     return _report(path, infos, samples, offsets, notes, times)
 
@@ -114,9 +119,20 @@ def _first_values(t, msgs: list[Any]) -> dict:
     return {}
 
 
-def _camera_name(topic: str, taken: set[str]) -> str:
+def _camera_name(topic: str, taken: set[str], guesses: list[str]) -> str:
+    """The role name the recipes and the simulator use: `wrist` for a topic that says wrist or
+    hand, `agentview` for the first other camera; further cameras are named after their topic."""
     parts = [p for p in topic.strip("/").split("/") if p and p.lower() not in GENERIC_PARTS]
     name = re.sub(r"\W", "_", parts[0] if parts else "camera")
+    if WRIST_WORDS.search(topic) and "wrist" not in taken:
+        name = "wrist"
+        guesses.append(f"camera {topic} -> wrist (the topic names a wrist/hand camera)")
+    elif "agentview" not in taken and not WRIST_WORDS.search(topic):
+        name = "agentview"
+        guesses.append(f"camera {topic} -> agentview (the first camera not on the wrist; the recipes "
+                       "want agentview + wrist)")
+    else:
+        guesses.append(f"camera {topic} -> {name} (after its topic; not a role the recipes use)")
     base, k = name, 1
     while name in taken:
         k += 1
@@ -125,14 +141,20 @@ def _camera_name(topic: str, taken: set[str]) -> str:
     return name
 
 
-def starter_profile(report: dict, action_topic: str | None = None, gripper_topic: str | None = None) -> dict:
-    """A profile dict a user edits: see the module docstring for what goes where."""
+def starter_profile(report: dict, action_topic: str | None = None, gripper_topic: str | None = None,
+                    guesses: list[str] | None = None) -> dict:
+    """A profile dict a user edits: see the module docstring for what goes where. What was
+    guessed, and why, is appended to `guesses`."""
     from wp_data.sources import messages as m
+    guesses = [] if guesses is None else guesses
     by_topic = {t["topic"]: t for t in report["topics"]}
     clock = lambda t: "header" if t["header_minus_log_ms"] is not None else "log"  # noqa: E731
     usable = [t for t in report["topics"] if not t["note"] and t["count"]]
     taken: set[str] = set()
-    cameras = [{"name": _camera_name(t["topic"], taken), "topic": t["topic"], "clock": clock(t)}
+    # the wrist camera first, so "agentview" goes to the first camera that is not on the wrist
+    images = sorted((t for t in usable if t["kind"] == "image"), key=lambda t: not WRIST_WORDS.search(t["topic"]))
+    named = {t["topic"]: _camera_name(t["topic"], taken, guesses) for t in images}
+    cameras = [{"name": named[t["topic"]], "topic": t["topic"], "clock": clock(t)}
                for t in usable if t["kind"] == "image"]
     joints = [t for t in usable if m.canonical_type(t["type"]) == "sensor_msgs/JointState"]
     grippers = [t for t in joints if GRIPPER_WORDS.search(t["topic"])]
@@ -155,12 +177,32 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
         g = grippers[0]
         profile["gripper"] = {"topic": g["topic"], "field": "position", "index": 0, "open": 0.04,
                               "closed": 0.0, "normalize": "unit", "clock": clock(g)}
+    if not action_topic:
+        action_topic, gripper_topic = _command_topics(usable, guesses)
     profile["action"] = _action_section(by_topic, action_topic, gripper_topic)
     profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "policy": "nearest",
                         "tolerance_ms": 50.0}
     from wp_data.profile import Profile
     Profile.model_validate(profile)   # what we write must load
     return profile
+
+
+def _command_topics(usable: list[dict], guesses: list[str]) -> tuple[str | None, str | None]:
+    """The recorded teleop command (twist, joy or pose) and a gripper command beside it, if any."""
+    from wp_data.sources import messages as m
+    commands = [t for t in usable if m.canonical_type(t["type"]) in COMMAND_TYPES]
+    if not commands:
+        guesses.append("action -> state_delta (no twist/joy/pose command topic is recorded)")
+        return None, None
+    c = commands[0]
+    guesses.append(f"action -> command {c['topic']} ({m.canonical_type(c['type'])}, the recorded teleop command"
+                   f"{'; also ' + ', '.join(t['topic'] for t in commands[1:]) if commands[1:] else ''})")
+    grippers = [t for t in usable if GRIPPER_WORDS.search(t["topic"]) and m.kind_of(t["type"]) != "image"
+                and m.canonical_type(t["type"]) not in ("sensor_msgs/JointState", *COMMAND_TYPES)
+                and t["kind"] != "text"]
+    if grippers:
+        guesses.append(f"gripper command -> {grippers[0]['topic']} (named like a gripper, not a joint state)")
+    return c["topic"], grippers[0]["topic"] if grippers else None
 
 
 def _action_section(by_topic: dict, action_topic: str | None, gripper_topic: str | None) -> dict:
@@ -170,9 +212,7 @@ def _action_section(by_topic: dict, action_topic: str | None, gripper_topic: str
     t = by_topic.get(action_topic)
     if t is None:
         raise UserError(f"--action-topic {action_topic}: not a topic of the recording")
-    kinds = {"geometry_msgs/TwistStamped": "twist", "geometry_msgs/Twist": "twist", "sensor_msgs/Joy": "joy",
-             "geometry_msgs/PoseStamped": "pose"}
-    action = {"from": "command", "topic": action_topic, "type": kinds.get(m.canonical_type(t["type"]), "array"),
+    action = {"from": "command", "topic": action_topic, "type": COMMAND_TYPES.get(m.canonical_type(t["type"]), "array"),
               "clock": "header" if t["header_minus_log_ms"] is not None else "log"}
     if gripper_topic:
         if gripper_topic not in by_topic:
@@ -209,7 +249,11 @@ def write_starter_profile(report: dict, path: str | Path, action_topic: str | No
     """Write `starter_profile(report, ...)` as YAML to `path` (atomically), headed by what to check."""
     import yaml
     from wp_data.outputs import write_text
-    profile = starter_profile(report, action_topic, gripper_topic)
+    guesses: list[str] = []
+    profile = starter_profile(report, action_topic, gripper_topic, guesses)
+    for g in guesses:
+        print(f"guessed: {g}", file=sys.stderr)
     return write_text(path, f"# starter recording profile written by wp-data inspect {report['file']}\n"
                             f"# check gripper open/closed, joint names, clocks and the action section\n"
+                            + "".join(f"# guessed: {g}\n" for g in guesses)
                             + yaml.safe_dump(profile, sort_keys=False))
