@@ -152,3 +152,17 @@ def test_smoke_needs_no_out_and_priors_none_needs_no_cache(demo, tmp_path, capsy
     table = capsys.readouterr().out
     assert rc == 0 and table.count("PASS") == 8 and "no cache (model.priors=none)" in table
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shards"]      # the loss check ran in a temp folder
+
+
+def test_a_policy_trained_with_priors_is_not_served_without_its_wam(demo, tmp_path, capsys):
+    recipe = small(demo, tmp_path / "shards", "train.steps=2", "model.priors=both")
+    train(recipe, tmp_path / "run", progress=False)
+    assert main(["serve", "policy", str(tmp_path / "run"), "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "model.priors=both" in err and "--wam" in err and "--no-priors" in err
+    from wp_data.demo import probe
+    [row] = probe(policy=str(tmp_path / "run"))
+    assert not row["ok"] and "--no-priors" in row["detail"]
+    from wp_data.sim.policy_server import load_served_policy, metadata_for
+    meta = metadata_for(load_served_policy(str(tmp_path / "run")), "run")    # what a probe of the server sees
+    assert meta["priors"] == "both" and meta["wam"] is False

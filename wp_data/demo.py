@@ -264,8 +264,16 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
         check(f"wam {wam}", wam_check)
     if policy:
         def policy_check():
+            from pathlib import Path
             from wp_data.sim.policies import make_policy
+            if Path(policy).is_dir():
+                from wp_data.train.runtime import check_priors
+                check_priors(policy, wam, no_priors=False)
             p = make_policy(policy, wam=wam)
+            meta = getattr(p, "metadata", None) or {}
+            if meta.get("priors") not in (None, "none") and not meta.get("wam"):
+                raise UserError(f"policy server {policy}: serves a policy trained with WAM priors "
+                                f"({meta['priors']}) without a WAM: its priors are dropped")
             p.reset()
             chunk = np.asarray(p.act(obs))
             if chunk.ndim != 2 or not np.isfinite(chunk).all():

@@ -50,6 +50,7 @@ def _record(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     _quiet_robosuite()
+    _check_priors(args.policy, args.wam, args.no_priors)
     from wp_data.sim.evaluate import evaluate
     result = evaluate(args.policy, args.out, tasks=_split(args.tasks), axes=_split(args.axes), levels=args.levels,
                       episodes=args.episodes, workers=args.workers, videos=args.video, wam=args.wam,
@@ -62,8 +63,15 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_priors(policy: str, wam: str | None, no_priors: bool) -> None:
+    if Path(policy).is_dir():
+        from wp_data.train.runtime import check_priors
+        check_priors(policy, wam, no_priors)
+
+
 def _serve(args: argparse.Namespace) -> int:
     from wp_data.sim.policy_server import serve_policy
+    _check_priors(args.checkpoint, args.wam, args.no_priors)
     serve_policy(args.checkpoint, host=args.host, port=args.port, wam=args.wam, max_examples=args.max_examples,
                  max_bytes=int(args.max_mb * 1e6), timeout_s=args.timeout)
     return 0
@@ -102,6 +110,8 @@ def register(cli) -> None:
     p.add_argument("--replan", type=int, default=None, metavar="N",
                    help="execute N actions of each chunk before re-querying (default: the whole chunk)")
     p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")
+    p.add_argument("--no-priors", action="store_true",
+                   help="run a policy trained with WAM priors without a WAM (priors dropped)")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--horizon", type=int, default=None, help="override the tasks' horizons")
     p.add_argument("--render-all", action="store_true", help="render both cameras for every policy")
@@ -113,6 +123,8 @@ def register(cli) -> None:
     p.add_argument("--port", type=int, default=8001)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")
+    p.add_argument("--no-priors", action="store_true",
+                   help="serve a policy trained with WAM priors without a WAM (priors dropped)")
     p.add_argument("--max-examples", type=int, default=16, help="examples per request, at most")
     p.add_argument("--max-mb", type=float, default=16.0, help="MB of arrays per request, at most")
     p.add_argument("--timeout", type=float, default=10.0, help="compute seconds per request, at most")

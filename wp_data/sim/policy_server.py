@@ -51,7 +51,8 @@ def metadata_for(policy, checkpoint: str, max_examples: int = MAX_EXAMPLES, max_
             "chunk_size": int(meta.get("horizon", getattr(policy, "chunk", 0)) or 0),
             "action_dim": 7, "state_dim": 8, "views": VIEWS, "image_orientation": "upright",
             "action_space": "osc_delta_normalized",
-            "max_examples": max_examples, "max_request_bytes": max_bytes, "timeout_s": timeout_s}
+            "max_examples": max_examples, "max_request_bytes": max_bytes, "timeout_s": timeout_s,
+            "priors": meta.get("priors"), "wam": bool(meta.get("wam"))}
 
 
 def _example_obs(example: Any, i: int) -> dict:

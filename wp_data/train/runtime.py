@@ -104,6 +104,23 @@ def check_wam(manifest: ShardManifest, wam: Wam) -> None:
                         f"{trained['weights_sha256'][:12]}")
 
 
+def trained_priors(run_dir: str | Path) -> str:
+    """Which WAM priors a run was trained with (`model.priors`): both, latent, action or none."""
+    try:
+        return PolicyConfig.from_dict(json.loads((Path(run_dir) / "policy_config.json").read_text())).spec.priors
+    except FileNotFoundError:
+        raise UserError(f"run {run_dir}: not a training run folder (missing policy_config.json)") from None
+
+
+def check_priors(run_dir: str | Path, wam, no_priors: bool) -> None:
+    """Refuse to run a policy trained with WAM priors without a WAM, unless the user says so."""
+    priors = trained_priors(run_dir)
+    if priors != "none" and wam is None and not no_priors:
+        raise UserError(f"run {run_dir}: trained with WAM priors (model.priors={priors}); pass --wam WAM "
+                        "(the WAM its cache came from: a tiny-WAM folder or ws://HOST:PORT), or --no-priors "
+                        "to run it with the priors dropped as in condition dropout")
+
+
 def load_policy(run_dir: str | Path, wam: str | Path | Wam | None = None, device: str = "cpu", ema: bool = True,
                 image_orientation: str = "upright") -> Policy:
     """The latest checkpoint of a run folder as a Policy; `wam` is a WAM_DIR, ws:// URL or open Wam;
