@@ -209,3 +209,19 @@ def test_killed_ingest_resumes_to_the_same_dataset(tmp_path):
     for i in range(a.meta.total_frames):
         np.testing.assert_array_equal(a[i]["observation.images.image"].numpy(), b[i]["observation.images.image"].numpy())
     assert not staging.exists()
+
+
+def test_a_hub_repo_id_is_ingested_from_the_local_hf_cache_or_names_hub_pull(tmp_path, monkeypatch, capsys):
+    from wp_data.cli import main
+    repo = "IPEC-COMMUNITY/libero_10_no_noops_1.0.0_lerobot"
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "lerobot_home"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.chdir(tmp_path)
+    assert main(["ingest", repo, "--profile", str(IPEC_PROFILE), "--out", "data/libero_10"]) == 2
+    err = capsys.readouterr().err
+    assert f"wp-data hub pull {repo}" in err and "HF_HUB_CACHE" in err and not (tmp_path / "data").exists()
+    snapshot = tmp_path / "hub" / f"datasets--{repo.replace('/', '--')}" / "snapshots" / "0123abcd"
+    write_lerobot_v21(snapshot, n_episodes=2, T=12)
+    assert main(["ingest", repo, "--profile", str(IPEC_PROFILE), "--out", "data/libero_10"]) == 0
+    assert "wrote 2 episodes" in capsys.readouterr().out

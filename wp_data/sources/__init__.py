@@ -45,6 +45,8 @@ def expand_sources(specs: list[str]) -> list[Path]:
     found: list[Path] = []
     for spec in specs:
         matches = [Path(p) for p in sorted(glob.glob(spec))] if glob.has_magic(spec) else [Path(spec)]
+        if not glob.has_magic(spec) and (cached := _hub_dataset(spec)):
+            matches = [cached]                     # a Hub repo id, from the local HF cache
         if not matches or not all(m.exists() for m in matches):
             raise UserError(f"source {spec}: no such file or folder")
         for m in matches:
@@ -52,6 +54,11 @@ def expand_sources(specs: list[str]) -> list[Path]:
     if not found:
         raise UserError(f"no recordings, demo files or datasets found in {' '.join(specs)}")
     return list(dict.fromkeys(p.resolve() for p in found))
+
+
+def _hub_dataset(spec: str) -> Path | None:
+    from wp_data.sources.lerobot_source import hub_dataset
+    return hub_dataset(spec)
 
 
 def _walk(path: Path) -> list[Path]:

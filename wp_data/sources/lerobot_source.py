@@ -7,6 +7,7 @@ degree flip). Without one every feature passes through (a plain v2.x -> v3.0 upg
 from __future__ import annotations
 
 import os
+import re
 from functools import lru_cache
 from pathlib import Path
 
@@ -17,21 +18,46 @@ from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 
+REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*")
+
+
+def _caches() -> tuple[Path, Path]:
+    lerobot_home = Path(os.environ.get("HF_LEROBOT_HOME", Path.home() / ".cache/huggingface/lerobot"))
+    hub = Path(os.environ.get("HF_HUB_CACHE", Path(os.environ.get("HF_HOME", Path.home() / ".cache/huggingface")) / "hub"))
+    return lerobot_home, hub
+
+
+def _cached(repo: str) -> Path | None:
+    lerobot_home, hub = _caches()
+    if (lerobot_home / repo / "meta" / "info.json").is_file():
+        return lerobot_home / repo
+    snapshots = sorted((hub / f"datasets--{repo.replace('/', '--')}" / "snapshots").glob("*/meta/info.json"),
+                       key=lambda p: p.stat().st_mtime)
+    return snapshots[-1].parent.parent if snapshots else None
+
+
 def resolve(path_or_repo: str | Path) -> Path:
     """A dataset folder, or a repo id found in the local LeRobot / Hugging Face caches."""
     path = Path(path_or_repo)
     if (path / "meta" / "info.json").is_file():
         return path
-    repo = str(path_or_repo)
-    lerobot_home = Path(os.environ.get("HF_LEROBOT_HOME", Path.home() / ".cache/huggingface/lerobot"))
-    if (lerobot_home / repo / "meta" / "info.json").is_file():
-        return lerobot_home / repo
-    hub = Path(os.environ.get("HF_HUB_CACHE", Path(os.environ.get("HF_HOME", Path.home() / ".cache/huggingface")) / "hub"))
-    snapshots = sorted((hub / f"datasets--{repo.replace('/', '--')}" / "snapshots").glob("*/meta/info.json"),
-                       key=lambda p: p.stat().st_mtime)
-    if snapshots:
-        return snapshots[-1].parent.parent
+    if found := _cached(str(path_or_repo)):
+        return found
     raise UserError(f"{path_or_repo}: no LeRobot dataset here (no meta/info.json) nor in the local caches")
+
+
+def hub_dataset(spec: str) -> Path | None:
+    """A source spec that is no local path but a Hub repo id (`owner/name`): its copy in the
+    local HF caches. None when `spec` does not look like a repo id; an error saying how to get
+    it when it is not cached (ingest never downloads)."""
+    if Path(spec).exists() or not REPO_ID.fullmatch(spec):
+        return None
+    if found := _cached(spec):
+        return found
+    lerobot_home, hub = _caches()
+    raise UserError(f"source {spec}: no such file or folder, and as a Hugging Face dataset it is not in the local "
+                    f"caches ({hub}, {lerobot_home}); run `wp-data hub pull {spec} --out data/{spec.split('/')[1]}` "
+                    f"and ingest that folder, or set HF_HUB_CACHE (or HF_LEROBOT_HOME) to a cache that holds it")
 
 
 def detect(path: Path) -> bool:
