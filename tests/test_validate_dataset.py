@@ -182,3 +182,16 @@ def test_image_features_stored_in_parquet(tmp_path):
     r = validate(root, horizon=4, progress=False).report
     assert [(f.check, f.episode, f.stream, f.frame_start, f.frame_end) for f in r.findings] == [
         ("DEGENERATE_IMAGE", "1", WR, 5, 7)]
+
+
+def test_the_console_summary_shows_messages_and_k_comes_from_the_recipe(datasets, capsys):
+    from pathlib import Path
+    recipe = Path(__file__).resolve().parents[1] / "train" / "tiny_cpu.yaml"
+    assert main(["validate", str(datasets["bad"]), "--no-progress"]) == 1
+    out = capsys.readouterr().out
+    assert "'lift the cube' has 9 episodes, 'stack the cubes' only 1" in out       # TASK_IMBALANCE's message
+    with_k8 = keyed(validate(datasets["bad"], horizon=8, progress=False).report)
+    assert main(["validate", str(datasets["bad"]), "--no-progress", "--recipe", str(recipe)]) == 1
+    out = capsys.readouterr().out
+    assert ("CHUNK_SHORT_EPISODE" in out) == any(k[0] == "CHUNK_SHORT_EPISODE" for k in with_k8)
+    assert with_k8 != keyed(validate(datasets["bad"], progress=False).report)    # K=8 differs from the default 10

@@ -28,16 +28,27 @@ COMMAND_MODULES = [
 ]
 
 
+class DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows each option's default, except where there is none to show (None, off)."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False) or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 class Commands:
     """Hands out (nested) subparsers so two modules can share a group like `serve`."""
 
     def __init__(self, parser: argparse.ArgumentParser):
         self._root = parser.add_subparsers(dest="command", metavar="COMMAND")
         self._groups: dict[str, argparse._SubParsersAction] = {}
+        self.parsers: list[argparse.ArgumentParser] = []
 
     def add(self, name: str, handler, help: str, group: str | None = None) -> argparse.ArgumentParser:
         parent = self._root if group is None else self._group(group)
-        p = parent.add_parser(name, help=help, description=help)
+        p = parent.add_parser(name, help=help, description=help, formatter_class=DefaultsHelp)
+        self.parsers.append(p)
         p.set_defaults(handler=handler)
         return p
 
@@ -55,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     cli = Commands(parser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(cli)
+    for p in cli.parsers:
+        for action in p._actions:       # an option without help text still shows its default
+            if action.help is None and action.default not in (None, False, argparse.SUPPRESS):
+                action.help = "default: %(default)s"
     return parser
 
 

@@ -12,7 +12,9 @@ def register(cli) -> None:
     p.add_argument("--html", dest="html_out", help="write the self-contained report.html here")
     p.add_argument("--fail-on", choices=["error", "warning"], default="error",
                    help="exit 1 when a finding reaches this severity (default error)")
-    p.add_argument("--horizon", type=int, default=None, help="action chunk horizon K (default 10)")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="action chunk horizon K for the chunk checks (default: --recipe's data.horizon, else 10)")
+    p.add_argument("--recipe", help="take K from this training recipe (e.g. train/tiny_cpu.yaml: K=8)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -20,10 +22,17 @@ def handle(args) -> int:
     from wp_data.validate.report import reaches
     from wp_data.validate.run import validate_to_files
 
+    horizon = args.horizon
+    if horizon is None and args.recipe:
+        from wp_data.train.recipe import load_recipe
+        horizon = load_recipe(args.recipe).data.horizon
     result = validate_to_files(args.target, profile=args.profile, json=args.json_out, html=args.html_out,
-                               horizon=args.horizon, progress=not args.no_progress)
+                               horizon=horizon, progress=not args.no_progress)
     print(summary_table(result.report))
     return 1 if reaches(result.report, args.fail_on) else 0
+
+
+SHOWN_PER_CHECK = 3     # messages printed per check; report.json has them all
 
 
 def summary_table(report) -> str:
@@ -34,5 +43,10 @@ def summary_table(report) -> str:
         if c.findings:
             eps = ", ".join(c.episodes[:8]) + (" ..." if len(c.episodes) > 8 else "")
             rows.append(f"  {c.severity:<7} {c.id:<24} {c.findings:>5}  {eps}")
+            mine = [f for f in report.findings if f.check == c.id]
+            for f in mine[:SHOWN_PER_CHECK]:
+                rows.append(f"      {f.episode + ': ' if f.episode else ''}{f.message}")
+            if len(mine) > SHOWN_PER_CHECK:
+                rows.append(f"      ... and {len(mine) - SHOWN_PER_CHECK} more (report.json)")
     return "\n".join(rows)
 
