@@ -450,3 +450,18 @@ def test_the_starter_profile_uses_the_recipes_camera_roles_and_the_recorded_comm
     assert f"guessed: action -> command {TOPICS['twist']}" in err and "agentview (the first camera" in err
     assert "0msg" not in err                                  # no empty progress bar for a short read
     assert "# guessed: camera" in out.read_text()
+
+
+def test_a_misspelled_topic_is_one_grouped_line_that_suggests_the_topic(tmp_path, capsys):
+    import yaml
+    (tmp_path / "rec").mkdir()
+    for i in range(3):
+        write_teleop_recording(tmp_path / "rec" / f"s{i}.mcap", "mcap", seconds=0.5, episodes=2)
+    spec = yaml.safe_load(PANDA.read_text())
+    spec["cameras"][1]["topic"] = "/cam_wirst/image_raw"
+    (tmp_path / "typo.yaml").write_text(yaml.safe_dump(spec))
+    rc = cli.main(["ingest", str(tmp_path / "rec"), "--profile", str(tmp_path / "typo.yaml"),
+                   "--out", str(tmp_path / "ds")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("/cam_wirst/image_raw") == 1, err
+    assert "6 episode(s) in 3 file(s) (s0.mcap, s1.mcap, s2.mcap)" in err and f"did you mean {TOPICS['wrist']}?" in err

@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import multiprocessing
+import re
 import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -110,6 +111,21 @@ def _check_segments(segments: list[tuple[str, dict]], records: list[dict]) -> No
                                     f"segment's: {seg['features']} vs {reference}")
 
 
+def grouped_reasons(quarantined: list[dict]) -> list[str]:
+    """One line per distinct reason, naming the files it hit, not one line per file."""
+    groups: dict[str, list[str]] = {}
+    for q in quarantined:
+        m = re.match(r"file ([^,]+), (.*)", q["reason"], re.S)
+        reason, where = (m.group(2), Path(m.group(1)).name) if m else (q["reason"], "")
+        groups.setdefault(reason, []).append(where)
+    lines = []
+    for reason, hits in groups.items():
+        files = list(dict.fromkeys(f for f in hits if f))
+        names = ", ".join(files[:5]) + (f" and {len(files) - 5} more" if len(files) > 5 else "")
+        lines.append(f"{len(hits)} episode(s) in {len(files)} file(s) ({names}): {reason}" if files else reason)
+    return lines
+
+
 def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
            repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
            use_videos: bool | None = None, progress: bool = True, segment_size: int | None = None,
@@ -201,9 +217,9 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     }
     if not written:
         raise UserError(f"{out}: no episodes to write; quarantined: "
-                        + ("; ".join(q["reason"] for q in quarantined) or "none") + f"; filtered: {len(report['filtered'])}")
+                        + ("; ".join(grouped_reasons(quarantined)) or "none") + f"; filtered: {len(report['filtered'])}")
     if strict and quarantined:
-        raise UserError("--strict: quarantined " + "; ".join(q["reason"] for q in quarantined), exit_code=2)
+        raise UserError("--strict: quarantined " + "; ".join(grouped_reasons(quarantined)), exit_code=2)
     keep = [n for n, seg in staged if any(r.get("segment") == n and r["status"] == "written" for r in seg["records"])]
     if len(keep) != len([n for n, seg in staged if seg["features"]]):
         raise UserError(f"{out}: segments disagree on features; see the quarantine list: "

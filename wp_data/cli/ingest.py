@@ -6,15 +6,19 @@ import sys
 
 
 def _ingest(args) -> int:
-    from wp_data.ingest import ingest
+    from pathlib import Path
+    from wp_data.ingest import grouped_reasons, ingest
+    from wp_data.outputs import MARKER
+    if (Path(args.out) / MARKER).exists():
+        print(f"{args.out}: replacing the dataset an earlier ingest wrote there", file=sys.stderr)
     report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
                     strict=args.strict, use_videos=False if args.images else None,
                     segment_size=args.segment_size, overwrite=args.overwrite)
     t = report["totals"]
     print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
-    for q in report["quarantined"]:
-        print(f"  quarantined: {q['reason']}", file=sys.stderr)
+    for line in grouped_reasons(report["quarantined"]):
+        print(f"  quarantined: {line}", file=sys.stderr)
     return 0
 
 

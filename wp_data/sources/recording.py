@@ -9,6 +9,8 @@ and aligns it (wp_data.align).
 """
 from __future__ import annotations
 
+import difflib
+
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -170,7 +172,9 @@ def _profile_roles(profile: Profile, topics: list[m.TopicInfo], file: str) -> li
     for r in stream_roles(profile):
         t = have.get(r.topic)
         if t is None:
-            raise SourceError(f"required topic for {r.role} {r.name} is not in the recording "
+            close = difflib.get_close_matches(r.topic, list(have), n=1, cutoff=0.6)
+            hint = f"did you mean {close[0]}? " if close else ""
+            raise SourceError(f"required topic for {r.role} {r.name} is not in the recording; {hint}"
                               f"(has {sorted(have)})", file=file, topic=r.topic)
         if t.unsupported:
             raise SourceError(f"cannot decode: {t.unsupported}", file=file, topic=r.topic)
@@ -233,8 +237,11 @@ def _task_roles(profile: Profile) -> list[tuple[StreamRole, str]]:
 
 
 def _texts(rec, topic: str) -> list[tuple[int, str]]:
-    if topic not in {t.topic for t in rec.topics()}:
-        raise SourceError("topic is not in the recording", file=str(rec.path), topic=topic)
+    have = [t.topic for t in rec.topics()]
+    if topic not in have:
+        close = difflib.get_close_matches(topic, have, n=1, cutoff=0.6)
+        raise SourceError("topic is not in the recording" + (f"; did you mean {close[0]}?" if close else ""),
+                          file=str(rec.path), topic=topic)
     out = []
     for _, msgtype, log_ns, data, decode in rec.messages([topic]):
         try:

@@ -187,8 +187,8 @@ def _fit(datasets: list[str], cfg: TinyWamConfig, opts: TrainOptions, views: dic
             torch.nn.utils.clip_grad_norm_(wam.net.parameters(), 1.0)
             optim.step()
             sched.step()
-            if step % 50 == 0:
-                bar.set_postfix({k: f"{v.item():.3f}" for k, v in parts.items()})
+            if step % 5 == 0 or step == opts.steps - 1:     # tqdm itself limits redraws
+                bar.set_postfix({k: f"{v.item():.3f}" for k, v in parts.items()}, refresh=False)
     wam.net.eval()
     figures = {"train_seconds": round(time.time() - start, 1), "steps": opts.steps, "seed": opts.seed,
                "train_frames": int(len(train_rows)), "heldout_episodes": int(len(held)),
