@@ -1,5 +1,6 @@
 # Recording profile: a ROS 2 Panda-style teleop rig (wp-data ingest/inspect --profile).
-# Two cameras (front JPEG CompressedImage, wrist raw Image), 7 arm joints on
+# Two cameras (the front JPEG CompressedImage as agentview, the role name the recipes and the
+# simulator use; wrist raw Image), 7 arm joints on
 # /joint_states, the Franka hand on /gripper/joint_states, SpaceMouse-style twist commands
 # on /teleop/twist and a gripper width command on /teleop/gripper (std_msgs/Float64).
 format: auto
@@ -8,7 +9,7 @@ robot_type: panda
 episodes: {split: marker, topic: /episode_event, start: start, stop: stop}
 task: {topic: /task}
 cameras:
-  - {name: front, topic: /cam_front/image_raw/compressed, clock: header, resize: [224, 224]}
+  - {name: agentview, topic: /cam_front/image_raw/compressed, clock: header, resize: [224, 224]}
   - {name: wrist, topic: /cam_wrist/image_raw, clock: header, resize: [224, 224]}
 state:
   - topic: /joint_states
@@ -20,7 +21,7 @@ gripper: {topic: /gripper/joint_states, field: position, index: 0, open: 0.04, c
 action: {from: command, topic: /teleop/twist, type: twist, gripper_topic: /teleop/gripper,
          gripper_field: data, clock: header}
 align:
-  reference: front
+  reference: agentview
   policy: nearest
   tolerance_ms: 50
   overrides:

@@ -52,10 +52,10 @@ def test_every_container_gives_the_same_episodes(four):
         assert recording.list_episodes(truth["path"], p) == ["0", "1"], fmt
         eps = [recording.read_episode(truth["path"], i, p) for i in ("0", "1")]
         for ep in eps:
-            assert ep.features["observation.images.front"].shape[1:] == (48, 64, 3)
+            assert ep.features["observation.images.agentview"].shape[1:] == (48, 64, 3)
             assert ep.features["observation.state"].shape[1] == 8 and ep.features["action"].shape[1] == 7
             assert ep.task == "pick up the red block" and ep.fps == 20
-            assert ep.provenance["image_orientation"] == {"front": "upright", "wrist": "upright"}
+            assert ep.provenance["image_orientation"] == {"agentview": "upright", "wrist": "upright"}
         if reference is None:
             reference = eps
             continue
@@ -107,8 +107,8 @@ def test_ingest_writes_a_dataset_lerobot_loads_and_quarantines_bad_files(tmp_pat
     np.testing.assert_allclose(frame["observation.state"].numpy(), expected[1].features["observation.state"][3],
                                atol=1e-6)
     np.testing.assert_allclose(frame["action"].numpy(), expected[1].features["action"][3], atol=1e-6)
-    img = (frame["observation.images.front"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
-    assert abs(int(img.mean()) - int(expected[1].features["observation.images.front"][3].mean())) <= 6
+    img = (frame["observation.images.agentview"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    assert abs(int(img.mean()) - int(expected[1].features["observation.images.agentview"][3].mean())) <= 6
     assert frame["task"] == "pick up the red block"
 
 
