@@ -10,33 +10,45 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, MANIFEST, CacheError, CacheWriter, DatasetIdentity,
+from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, CacheError, CacheWriter, DatasetIdentity,
                                        PriorCache, WamIdentity, check_lengths, dataset_identity,
                                        episode_lengths, sha256_file)
 from wp_data.errors import UserError
+from wp_data.outputs import check_output, claim_output, output_lock, remove_output
 
 KEYS = {"future_image_latents": np.float16, "action_chunk": np.float16, "value": np.float32}
 EPISODE_FILE = re.compile(r"episode_(\d{6})\.npz")
 SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+SPLIT_MAX = 200     # a folder name (NAME_MAX 255), room left for temp names
 
 
 def check_split_name(split: str) -> str:
-    """A split names one folder under --out: no separators, no '..', nothing absolute."""
+    """A split names one folder under --out: no separators, no '..', nothing absolute, not too long."""
     if not isinstance(split, str) or not SPLIT_NAME.fullmatch(split) or ".." in split:
         raise UserError(f"--split {split!r}: expected one folder name (letters, digits, '.', '_', '-')")
+    if len(split) > SPLIT_MAX:
+        raise UserError(f"--split {split[:20]}...: {len(split)} characters; a split name has at most {SPLIT_MAX}")
     return split
 
 
 def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path]:
     """Write one World Pilot .npz per cached episode under `<out>/<split>/`."""
     folder = Path(out) / check_split_name(split)
-    cache = PriorCache.open(cache_path)
+    if folder.is_symlink():   # writing through it would put files wherever the link points
+        raise UserError(f"{folder}: the split folder is a symlink (to {folder.resolve()}); export into a real folder")
+    check_output(folder, "cache export", inputs=[cache_path], overwrite=True)   # the layout's files are ours
+    with output_lock(folder, "cache export"):
+        return _export(PriorCache.open(cache_path), folder)
+
+
+def _export(cache: PriorCache, folder: Path) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for ep in tqdm(cache.episodes, desc="export npz", unit="ep", file=sys.stderr):
@@ -80,23 +92,57 @@ def read_episode_npz(f: Path) -> dict[str, np.ndarray]:
     if len(t) != 1 or arrays["future_image_latents"].ndim != 5 or arrays["action_chunk"].ndim != 3 \
             or arrays["value"].ndim != 1:
         raise UserError(f"{f}: inconsistent shapes {({k: a.shape for k, a in arrays.items()})}")
+    for k, a in arrays.items():   # a NaN prior trains a NaN policy: refuse it here
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            raise UserError(f"{f}: {k} has non-finite values (NaN/Inf) at frames {np.flatnonzero(bad)[:5].tolist()}"
+                            f"{' ...' if bad.sum() > 5 else ''}")
     return arrays
 
 
 def import_npz(src: str | Path, out: str | Path, split: str | None = None, dataset: str | Path | None = None,
-               shard_rows: int = DEFAULT_SHARD_ROWS, wam_name: str | None = None) -> dict:
-    """Read a World Pilot cache split into a prior cache at `out`; returns its manifest."""
+               shard_rows: int = DEFAULT_SHARD_ROWS, wam_name: str | None = None, overwrite: bool = False) -> dict:
+    """Read a World Pilot cache split into a prior cache at `out`; returns its manifest.
+
+    `out` follows the output rule (`wp_data.outputs`): new or empty, or replaced with `overwrite`."""
     folder = _split_dir(Path(src), split)
     files = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := EPISODE_FILE.fullmatch(p.name)))
     if not files:
         raise UserError(f"{folder}: no episode_XXXXXX.npz files")
-    out = Path(out)
-    if (out / MANIFEST).exists() or (out.exists() and any(out.iterdir())):
-        raise UserError(f"{out}: exists; import into a new folder")
+    inputs = [folder] + ([dataset] if dataset else [])
+    with claim_output(out, "cache import", inputs=inputs, overwrite=overwrite) as out:
+        if overwrite:
+            remove_output(out)
+        elif out.exists() and any(out.iterdir()):
+            raise UserError(f"{out}: exists; import into a new folder (or pass --overwrite)")
+        return _import(files, folder, out, dataset, shard_rows, wam_name)
+
+
+def _import(files: list[tuple[int, Path]], folder: Path, out: Path, dataset, shard_rows: int,
+            wam_name: str | None) -> dict:
     lengths = episode_lengths(dataset) if dataset else None
+    if lengths is not None:
+        missing = sorted(set(lengths) - {ep for ep, _ in files})
+        if missing:
+            raise UserError(f"{folder}: no .npz for {len(missing)} of the {len(lengths)} episodes of dataset {dataset} "
+                            f"(missing episode_{missing[0]:06d}.npz{' ...' if len(missing) > 1 else ''})")
     first = read_episode_npz(files[0][1])
     latent_shape, traj_shape = first["future_image_latents"].shape[1:], first["action_chunk"].shape[1:]
+    wam = WamIdentity(name=wam_name or f"imported:{folder.name}", weights_sha256=None, horizon=int(traj_shape[0]),
+                      action_dim=int(traj_shape[1]), views=["wrist", "primary"], latent_shape=list(latent_shape))
+    ident = dataset_identity(dataset) if dataset else DatasetIdentity(repo_id=folder.name)
     writer = CacheWriter(out, latent_shape, traj_shape, shard_rows)
+    try:
+        index = _import_rows(files, writer, lengths, dataset)
+        return writer.finish(index, wam, ident)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)   # nothing half-imported stays behind
+        raise
+
+
+def _import_rows(files: list[tuple[int, Path]], writer: CacheWriter, lengths: dict[int, int] | None,
+                 dataset) -> np.ndarray:
+    latent_shape, traj_shape = tuple(writer.latent_shape), tuple(writer.trajectory_shape)
     index, start = [], 0
     for ep, f in tqdm(files, desc="import npz", unit="ep", file=sys.stderr):
         arrays = read_episode_npz(f)
@@ -110,10 +156,7 @@ def import_npz(src: str | Path, out: str | Path, split: str | None = None, datas
         writer.append(writer.rows(arrays["future_image_latents"], arrays["action_chunk"], arrays["value"]))
         index.append((ep, start, n))
         start += n
-    wam = WamIdentity(name=wam_name or f"imported:{folder.name}", weights_sha256=None, horizon=int(traj_shape[0]),
-                      action_dim=int(traj_shape[1]), views=["wrist", "primary"], latent_shape=list(latent_shape))
-    ident = dataset_identity(dataset) if dataset else DatasetIdentity(repo_id=folder.name)
-    return writer.finish(np.asarray(index, np.int64), wam, ident)
+    return np.asarray(index, np.int64)
 
 
 def verify(cache_path: str | Path, dataset: str | Path | None = None) -> list[str]:

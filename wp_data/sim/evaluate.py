@@ -7,6 +7,14 @@ own environments and its own policy (a ws:// policy gets one connection per work
 Episode seeds are shared across axes and levels, so every cell starts from the same
 initial states (paired, as LIBERO-Plus does).
 
+With a LIBERO suite (`--suite libero_object`, or a LIBERO-PRO suite such as
+`libero_object_swap`), tasks are the suite's task ids and LIBERO's protocol holds: episode
+e starts from the suite's fixed init state e (in order), 10 waiting steps come first, the
+policy then has the suite's max steps (spatial 220, object 280, goal 300, libero_10 520),
+and success is the env's own predicate. One env per task and worker, reused across
+episodes. Images are rendered only where a policy looks (before each query) or a video
+records.
+
 Outputs in OUT: results.json (per task, axis and level: successes, trials, rate and its
 95% Wilson interval; per axis; total weighted by trials), results.md (the table),
 results.png (rate against level per axis), videos/*.mp4 (K rollouts), trials.jsonl.
@@ -25,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.outputs import write_text
+from wp_data.outputs import claim_output, mark_output, write_text
 from wp_data.sim.perturb import Perturbation
 
 RESULTS_VERSION = 1
@@ -50,14 +58,18 @@ class EvalConfig:
     render_all: bool = False         # render both cameras even if the policy needs none
     horizon: int | None = None       # override every task's horizon (short smoke runs)
     seed: int = 0
+    suite: str | None = None         # a LIBERO (or LIBERO-PRO) suite; None: the robosuite tasks
 
 
 def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: int,
-                seed: int = 0, videos: int = 0) -> list[Trial]:
-    """Every (task, axis, level, episode); axis `none` runs once at level 0."""
+                seed: int = 0, videos: int = 0, suite: str | None = None) -> list[Trial]:
+    """Every (task, axis, level, episode); axis `none` runs once at level 0.
+
+    With a LIBERO `suite`, `tasks` are task ids (strings) and episode e is init state e."""
     from wp_data.sim.tasks import task_spec
+    names = tasks if suite else [task_spec(t).name for t in tasks]
     trials = []
-    for ti, task in enumerate(task_spec(t).name for t in tasks):
+    for ti, task in enumerate(names):
         for axis in axes:
             for level in ([0] if axis == "none" else levels):
                 trials += [Trial(task, axis, level, e, seed + 1000 * ti + e) for e in range(episodes)]
@@ -79,23 +91,34 @@ class Runner:
         self.envs: dict = {}
 
     def env(self, task: str, distractors: int, cameras: tuple[str, ...]):
-        from wp_data.sim.tasks import SimTask
         key = (task, distractors)
         if key not in self.envs:
-            self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
+            if self.cfg.suite:
+                from wp_data.sim.libero_env import LiberoTask
+                self.envs[key] = LiberoTask(self.cfg.suite, int(task), self.cfg.image_size, cameras)
+            else:
+                from wp_data.sim.tasks import SimTask
+                self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
         self.envs[key].cameras = cameras
         return self.envs[key]
+
+    def _start(self, env, trial: Trial, pert: Perturbation) -> tuple[dict, int, int]:
+        """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
+        if not self.cfg.suite:
+            return env.reset(trial.seed, pert), self.cfg.horizon or env.spec.horizon, 0
+        from wp_data.sim.libero_env import WAIT_STEPS, max_steps
+        env.reset(trial.episode, pert, render=False)
+        return env.wait(WAIT_STEPS), self.cfg.horizon or max_steps(self.cfg.suite), WAIT_STEPS
 
     def run(self, trial: Trial) -> dict:
         pert = Perturbation(trial.axis, trial.level, trial.seed)
         cameras = ("agentview", "wrist") if trial.video else self.cameras
-        env = self.env(trial.task, pert.distractors, cameras)
+        env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
-        obs = env.reset(trial.seed, pert)
+        obs, horizon, waited = self._start(env, trial, pert)
         if hasattr(self.policy, "bind"):
             self.policy.bind(env, trial.seed)
         self.policy.reset()
-        horizon = self.cfg.horizon or env.spec.horizon
         frames = [_frame(obs)] if trial.video else None
         steps = queries = 0
         success = False
@@ -105,15 +128,17 @@ class Runner:
             if not len(chunk) or not np.isfinite(chunk).all():
                 raise UserError(f"policy {self.cfg.policy}: empty or non-finite action chunk at step {steps} "
                                 f"of {trial.task}/{trial.axis}/L{trial.level} episode {trial.episode}")
-            for action in chunk[: self.cfg.replan or len(chunk)]:
-                obs = env.step(action)
+            todo = chunk[: self.cfg.replan or len(chunk)]
+            for i, action in enumerate(todo):
+                # the frames inside an open-loop chunk are never looked at: render before a query
+                obs = env.step(action, render=frames is not None or i == len(todo) - 1)
                 steps += 1
                 if frames is not None:
                     frames.append(_frame(obs))
                 success = env.success()
                 if success or steps >= horizon:
                     break
-        return {**asdict(trial), "success": bool(success), "steps": steps, "queries": queries,
+        return {**asdict(trial), "success": bool(success), "steps": steps + waited, "queries": queries,
                 "instruction": obs["instruction"], "seconds": time.perf_counter() - start,
                 "frames": np.stack(frames) if frames is not None else None}
 
@@ -212,11 +237,14 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
     write_text(out / "results.md", results_table(summary))
     plot_results(summary, out / "results.png")
     busy = sum(r["seconds"] for r in records)
-    result = {"version": RESULTS_VERSION, "policy": cfg.policy, "config": asdict(cfg), "workers": workers,
+    result = {"version": RESULTS_VERSION, "policy": cfg.policy, "suite": cfg.suite or "robosuite",
+              "config": asdict(cfg), "workers": workers,
               "env_steps": steps, "wall_s": round(wall_s, 3),
               # wall: everything incl. starting workers and building scenes; per worker: inside episodes
               "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
               "env_steps_per_s_per_worker": round(steps / busy, 2) if busy else None,
+              # each task's own instruction (the language axis rewords it per trial)
+              "instructions": {r["task"]: r["instruction"] for r in reversed(records) if r["axis"] != "language"},
               **summary, "videos": [str(v.relative_to(out)) for v in videos]}
     write_text(out / "results.json", json.dumps(result, indent=2))
     return result
@@ -296,25 +324,44 @@ class EvalRun:
     result: dict = field(default_factory=dict)
 
     def run(self) -> dict:
-        trials = plan_trials(self.tasks, self.axes, self.levels, self.episodes, self.cfg.seed, self.videos)
+        trials = plan_trials(self.tasks, self.axes, self.levels, self.episodes, self.cfg.seed, self.videos,
+                             self.cfg.suite)
         records, wall = run_trials(self.cfg, trials, self.workers)
         self.result = write_results(self.out, self.cfg, records, wall, self.workers)
         return self.result
 
 
-def evaluate(policy: str, out: str | Path, tasks: list[str] = ("lift",), axes: list[str] = ("none",),
+def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes: list[str] = ("none",),
              levels: list[int] | str = "1-5", episodes: int = 10, workers: int = 1, videos: int = 0,
-             wam: str | None = None, image_size: int = 64, replan: int | None = None,
-             render_all: bool = False, horizon: int | None = None, seed: int = 0) -> dict:
+             wam: str | None = None, image_size: int | None = None, replan: int | None = None,
+             render_all: bool = False, horizon: int | None = None, seed: int = 0, suite: str | None = None,
+             overwrite: bool = False) -> dict:
     """Evaluate `policy` on every (task, axis, level) `episodes` times and write `out`
     (results.json, results.md, plots, videos); returns the results. `levels` is a list or
-    the CLI's text form (`1-5`, `1,3,5`); axis `none` always runs level 0."""
+    the CLI's text form (`1-5`, `1,3,5`); axis `none` always runs level 0. With `suite` (a
+    LIBERO or LIBERO-PRO suite), `tasks` are task ids (text like `0-9`, default all) and
+    LIBERO's protocol applies; otherwise robosuite tasks (default lift). `out` follows the
+    output rule (`wp_data.outputs`)."""
     from wp_data.sim.perturb import AXES, parse_levels
     if unknown := [a for a in axes if a not in AXES and a != "none"]:
         raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
     if episodes < 1 or workers < 1:
         raise UserError("--episodes and --workers must be at least 1")
+    if suite:
+        from wp_data.sim.libero_env import get_suite, parse_tasks, suites_with_init_states
+        if suite not in suites_with_init_states():
+            get_suite(suite)   # an unknown name: its own error
+            raise UserError(f"--suite {suite}: the package ships no init states for it; suites "
+                            f"that have them: {', '.join(suites_with_init_states())}")
+        tasks = [str(i) for i in parse_tasks(",".join(tasks) if tasks else None, get_suite(suite).get_num_tasks())]
+        image_size = image_size or 128   # LIBERO's own demos are 128 px
+    else:
+        tasks, image_size = list(tasks or ["lift"]), image_size or 64
     cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size, replan=replan, render_all=render_all,
-                     horizon=horizon, seed=seed)
+                     horizon=horizon, seed=seed, suite=suite)
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
-    return EvalRun(cfg, list(tasks), list(axes), levels, episodes, Path(out), workers, videos).run()
+    inputs = [p for p in (policy, wam) if p and Path(p).exists()]
+    with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
+        result = EvalRun(cfg, tasks, list(axes), levels, episodes, out, workers, videos).run()
+        mark_output(out, "eval")
+        return result

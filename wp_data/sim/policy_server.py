@@ -6,9 +6,11 @@ orientation, the per-request limits). Requests:
 - `{"type": "infer", "examples": [{"image": [wrist, agentview] HxWx3 uint8 (upright),
   "lang": str, "state": 8 floats}], "request_id": any}` -> `{"status": "ok", "ok": True,
   "type": "inference_result", "request_id", "data": {"normalized_actions": (B, K, 7) f32}}`.
-  The actions are in the controller's own units (the BASIC OSC controller's input range
+  The actions are in the controller's own units (the OSC_POSE controller's input range
   [-1, 1], gripper -1 open / +1 close), i.e. what the robot executes.
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
+- openpi's bare observation map (`observation/image`, ..., `prompt`) -> `{"actions": (K, 7)}`,
+  so openpi's LIBERO client works unchanged (wp_data.sim.openpi_adapter).
 
 Bad requests get an error response naming what was wrong; the connection stays usable.
 One client cannot hold the policy for others: a request carries at most `max_examples`
@@ -26,6 +28,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.protocol import error_response
+from wp_data.sim import openpi_adapter
 from wp_data.sim.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
 
 
@@ -107,8 +110,10 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
         finally:
             lock.release()
 
-    def handle(request: dict) -> dict:
+    def handle(request: dict) -> dict | str:
         deadline = time.monotonic() + timeout_s
+        if openpi_adapter.is_openpi_request(request):
+            return openpi_adapter.answer(policy, request, lambda: acquire(deadline), lock.release)
         rid = request.get("request_id")
         kind = request.get("type", "infer")
         try:

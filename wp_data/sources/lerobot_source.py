@@ -17,6 +17,7 @@ from wp_data.dataset_reader import DEFAULT_KEYS, DatasetReader, column_array, is
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
+from wp_data.sources.lerobot_truth import fps_lie, read_fingerprints, video_lie
 
 REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*")
 
@@ -96,6 +97,8 @@ def read_episode(path: Path, episode: str, profile: Profile) -> AlignedEpisode:
 def _episode(reader: DatasetReader, ep: int, episode: str, profile: Profile) -> AlignedEpisode:
     table = reader.table(ep)
     data_path = reader.meta(ep).data_file
+    if lie := fps_lie(reader.timestamps(ep), reader.fps):   # info.json's fps is not the data's rate
+        raise SourceError(lie, file=str(data_path), topic="timestamp", episode=episode)
     features_info = reader.features
     wanted = ({k: (s.key, s.flip) for k, s in profile.features.items()} if profile.features else
               {k: (k, False) for k in features_info if k not in DEFAULT_KEYS})
@@ -109,6 +112,8 @@ def _episode(reader: DatasetReader, ep: int, episode: str, profile: Profile) -> 
                               topic=src, episode=episode)
         if spec["dtype"] in ("video", "image"):
             arr = reader.frames(ep, src)
+            if spec["dtype"] == "video" and (lie := video_lie(arr, src, ep, read_fingerprints(reader.root), None)):
+                raise SourceError(lie, file=str(reader.root), topic=src, episode=episode)
         elif spec["dtype"] in ("string",):
             continue
         else:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from wp_data.model import AlignedEpisode, RawStream
+from wp_data.sources.lerobot_truth import fps_drift, fps_lie
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import Config, Finding, capped, frame_runs, register
 
@@ -24,6 +25,8 @@ NON_MONOTONIC = register("TIMESTAMP_NON_MONOTONIC", "error", "raw",
                          "Timestamps going backwards")
 FPS_MISMATCH = register("FPS_MISMATCH", "warning", "raw", "Measured vs declared rate",
                         fps=0.0, rel_tol=0.05)
+TIMESTAMP_FPS = register("TIMESTAMP_FPS_MISMATCH", "error", "raw",
+                         "Frame timestamps disagree with the declared fps by more than a frame")
 FROZEN_CAMERA = register("FROZEN_CAMERA", "warning", "raw",
                          "Camera image unchanged for a long run", min_seconds=0.5, pixel_tol=0.5)
 SAMPLE_AGE = register("SAMPLE_AGE", "warning", "episode",
@@ -60,7 +63,9 @@ def _rel_s(t_ns, t0: int) -> float:
 
 def non_monotonic(s: RawStream, cfg: Config, t0: int, episode, evidence) -> list[Finding]:
     dt = np.diff(s.timestamps)
-    return [cfg.finding(NON_MONOTONIC, f"stamp goes back {-dt[i - 1] / 1e6:.3f} ms at message {i}",
+    return [cfg.finding(NON_MONOTONIC, f"{s.clock} time goes back {-dt[i - 1] / 1e6:.3f} ms at message {i}: "
+                        f"{s.timestamps[i] / 1e9:.6f}s after {s.timestamps[i - 1] / 1e9:.6f}s"
+                        + (f" (log time {s.log_times[i] / 1e9:.6f}s)" if s.clock != "log" else ""),
                         episode=episode, stream=s.name, frame_start=int(i), frame_end=int(i),
                         t_start_s=_rel_s(s.timestamps[i], t0), t_end_s=_rel_s(s.timestamps[i], t0),
                         value=float(dt[i - 1] / 1e6), threshold=0.0)
@@ -106,10 +111,14 @@ def _image_diffs(s: RawStream) -> np.ndarray:
         return hit[1]
     _DIFFS.clear()
     prev, out = None, np.zeros(max(len(s) - 1, 0))
-    for i, img in enumerate(s.values):
-        small = np.asarray(img)[::4, ::4].astype(np.int16)
-        if prev is not None:
-            out[i - 1] = np.abs(small - prev).mean() if small.shape == prev.shape else 255.0
+    for i in range(len(s)):
+        try:
+            small = np.asarray(s.values[i])[::4, ::4].astype(np.int16)
+        except ValueError:     # a corrupt frame: the episode's DECODE_ERROR names it; it differs from both sides
+            small = None
+        if i:
+            same = small is not None and prev is not None and small.shape == prev.shape
+            out[i - 1] = np.abs(small - prev).mean() if same else 255.0
         prev = small
     _DIFFS[id(s)] = (s, out)
     return out
@@ -272,6 +281,12 @@ def check_timestamps(timestamps_s: np.ndarray, fps: float, cfg: Config,
     for check, fn in [(NON_MONOTONIC, non_monotonic), (FRAME_DROP, frame_drop)]:
         if cfg.enabled(check):
             found += capped(fn(s, cfg, t0, episode, _NO_EVIDENCE))
+    if cfg.enabled(TIMESTAMP_FPS) and (lie := fps_lie(timestamps_s, fps)):
+        k, drift = fps_drift(timestamps_s, fps)
+        found.append(cfg.finding(TIMESTAMP_FPS, lie, episode=episode, stream="timestamp", frame_start=k,
+                                 frame_end=k, t_start_s=round(float(timestamps_s[k]), 6),
+                                 t_end_s=round(float(timestamps_s[k]), 6), value=round(drift, 6),
+                                 threshold=round(1 / fps, 6)))
     period = _period_ns(s)
     p = cfg.params(FPS_MISMATCH)
     if cfg.enabled(FPS_MISMATCH) and period and abs(1e9 / period - fps) > p["rel_tol"] * fps:
