@@ -45,7 +45,7 @@ NOT_HERE = {
 def readme_block() -> list[str]:
     """The command lines of the README's "One example per command" block."""
     text = (ROOT / "README.md").read_text()
-    block = re.search(r"## One example per command\n\n```\n(.*?)```", text, re.S)
+    block = re.search(r"## One example per command\n.*?```\n(.*?)```", text, re.S)
     assert block, "README.md: no 'One example per command' block"
     return [line for line in block.group(1).splitlines() if line.strip() and not line.startswith("#")]
 
