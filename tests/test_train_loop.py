@@ -158,13 +158,19 @@ def test_smoke_checklist_passes_and_names_a_bad_cache(demo, tmp_path, capsys):
 
 def test_a_batch_too_big_for_the_data_names_the_fix_and_leaves_no_run_folder(demo, tmp_path, capsys):
     ds, cache = demo                                      # 10 episodes x 30 frames; the recipe holds out 2
-    rc = main(["train", "--recipe", str(TINY), "--out", str(tmp_path / "run"), f"data.dataset={ds}",
-               f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32",
-               "train.batch_size=4096"])
-    err = capsys.readouterr().err
-    assert rc == 2 and "cannot fill one global batch of 4096" in err
-    assert "train.batch_size=128" in err and "data.val_episodes=0" in err
-    assert not (tmp_path / "run").exists()
+    args = ["train", "--recipe", str(TINY), "--out", str(tmp_path / "runs" / "small"), f"data.dataset={ds}",
+            f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32", "train.batch_size=4096"]
+    for shards_before in (False, True):
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "cannot fill one global batch of 4096" in err
+        assert "train.batch_size=128" in err and "data.val_episodes=0" in err
+        assert (tmp_path / "shards" / "manifest.json").exists() and not (tmp_path / "runs" / "small").exists()
+        if shards_before:
+            assert not (tmp_path / "runs").exists()    # refused before anything at all is written
+        else:
+            (tmp_path / "runs").rmdir()                # the lock's parent folder, empty
+
 
 
 def test_the_recipe_names_no_data_of_another_run(tmp_path, capsys):

@@ -156,9 +156,9 @@ def open_shards(recipe: Recipe, dist: Dist) -> ShardDataset:
     return ds
 
 
-def check_batch(ds: ShardDataset, train_rows: np.ndarray, recipe: Recipe, dist: Dist) -> None:
+def check_batch(ds: ShardDataset, train_rows: np.ndarray, recipe: Recipe, world: int) -> None:
     """Refuse, before the run folder is written, when the data cannot fill one global batch."""
-    n, per_device, world = len(train_rows), recipe.train.batch_size, dist.world
+    n, per_device = len(train_rows), recipe.train.batch_size
     if n >= per_device * world:
         return
     episodes, held = len(ds.manifest.episodes), recipe.data.val_episodes
@@ -275,6 +275,10 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
     `stop_after` ends the process early at that step (checkpointed), as an interruption would.
     The run folder follows the output rule (`wp_data.outputs`); rank 0 holds its lock."""
     recipe.check_inputs()
+    shards = recipe.data.shards_path()
+    if (shards / "manifest.json").exists():     # built already: check the batch before anything is written
+        ds = ShardDataset(shards)
+        check_batch(ds, split_rows(ds, recipe.data.val_episodes)[0], recipe, int(os.environ.get("WORLD_SIZE", "1")))
     if int(os.environ.get("RANK", "0")) != 0:
         return _train(recipe, Path(out), resume, progress, stop_after)
     inputs = [p for p in (recipe.data.dataset, recipe.data.cache, recipe.data.shards) if p]
@@ -290,7 +294,7 @@ def _train(recipe: Recipe, out: Path, resume: bool, progress: bool, stop_after: 
     torch.manual_seed(t.seed)
     ds = open_shards(recipe, dist)
     train_rows, val_rows = split_rows(ds, recipe.data.val_episodes)
-    check_batch(ds, train_rows, recipe, dist)
+    check_batch(ds, train_rows, recipe, dist.world)
     cfg = policy_config(recipe, ds)
     model = WorldPilotPolicy(cfg).to(dist.device)
     ema = WorldPilotPolicy(cfg).to(dist.device).requires_grad_(False) if t.ema_decay else None
