@@ -52,10 +52,10 @@ def test_every_container_gives_the_same_episodes(four):
         assert recording.list_episodes(truth["path"], p) == ["0", "1"], fmt
         eps = [recording.read_episode(truth["path"], i, p) for i in ("0", "1")]
         for ep in eps:
-            assert ep.features["observation.images.front"].shape[1:] == (48, 64, 3)
+            assert ep.features["observation.images.agentview"].shape[1:] == (48, 64, 3)
             assert ep.features["observation.state"].shape[1] == 8 and ep.features["action"].shape[1] == 7
             assert ep.task == "pick up the red block" and ep.fps == 20
-            assert ep.provenance["image_orientation"] == {"front": "upright", "wrist": "upright"}
+            assert ep.provenance["image_orientation"] == {"agentview": "upright", "wrist": "upright"}
         if reference is None:
             reference = eps
             continue
@@ -107,8 +107,8 @@ def test_ingest_writes_a_dataset_lerobot_loads_and_quarantines_bad_files(tmp_pat
     np.testing.assert_allclose(frame["observation.state"].numpy(), expected[1].features["observation.state"][3],
                                atol=1e-6)
     np.testing.assert_allclose(frame["action"].numpy(), expected[1].features["action"][3], atol=1e-6)
-    img = (frame["observation.images.front"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
-    assert abs(int(img.mean()) - int(expected[1].features["observation.images.front"][3].mean())) <= 6
+    img = (frame["observation.images.agentview"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    assert abs(int(img.mean()) - int(expected[1].features["observation.images.agentview"][3].mean())) <= 6
     assert frame["task"] == "pick up the red block"
 
 
@@ -435,3 +435,33 @@ def test_mcap_with_ros1_channels(tmp_path):
     [s] = recording.read_streams(path, None)
     assert s.clock == "header" and s.timestamps[3] == 7 * 10**9 + 3 * 10**7 and s.names == JOINTS
     np.testing.assert_allclose(s.values[:, 0], np.arange(20) * 0.5)
+
+
+def test_the_starter_profile_uses_the_recipes_camera_roles_and_the_recorded_command(four, tmp_path, capsys):
+    truth = four["mcap"]
+    out = tmp_path / "my_rig.yaml"
+    assert cli.main(["inspect", truth["path"], "--write-profile", str(out)]) == 0
+    err = capsys.readouterr().err
+    starter = load_profile(out)
+    names = {c.topic: c.name for c in starter.cameras}
+    assert names == {TOPICS["front"]: "agentview", TOPICS["wrist"]: "wrist"}
+    assert starter.action.source == "command"
+    assert starter.action.topic == TOPICS["twist"] and starter.action.gripper_topic == TOPICS["gripper_cmd"]
+    assert f"guessed: action -> command {TOPICS['twist']}" in err and "agentview (the first camera" in err
+    assert "0msg" not in err                                  # no empty progress bar for a short read
+    assert "# guessed: camera" in out.read_text()
+
+
+def test_a_misspelled_topic_is_one_grouped_line_that_suggests_the_topic(tmp_path, capsys):
+    import yaml
+    (tmp_path / "rec").mkdir()
+    for i in range(3):
+        write_teleop_recording(tmp_path / "rec" / f"s{i}.mcap", "mcap", seconds=0.5, episodes=2)
+    spec = yaml.safe_load(PANDA.read_text())
+    spec["cameras"][1]["topic"] = "/cam_wirst/image_raw"
+    (tmp_path / "typo.yaml").write_text(yaml.safe_dump(spec))
+    rc = cli.main(["ingest", str(tmp_path / "rec"), "--profile", str(tmp_path / "typo.yaml"),
+                   "--out", str(tmp_path / "ds")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("/cam_wirst/image_raw") == 1, err
+    assert "6 episode(s) in 3 file(s) (s0.mcap, s1.mcap, s2.mcap)" in err and f"did you mean {TOPICS['wrist']}?" in err

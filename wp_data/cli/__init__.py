@@ -28,16 +28,27 @@ COMMAND_MODULES = [
 ]
 
 
+class DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows each option's default, except where there is none to show (None, off)."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False) or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 class Commands:
     """Hands out (nested) subparsers so two modules can share a group like `serve`."""
 
     def __init__(self, parser: argparse.ArgumentParser):
         self._root = parser.add_subparsers(dest="command", metavar="COMMAND")
         self._groups: dict[str, argparse._SubParsersAction] = {}
+        self.parsers: list[argparse.ArgumentParser] = []
 
     def add(self, name: str, handler, help: str, group: str | None = None) -> argparse.ArgumentParser:
         parent = self._root if group is None else self._group(group)
-        p = parent.add_parser(name, help=help, description=help)
+        p = parent.add_parser(name, help=help, description=help, formatter_class=DefaultsHelp)
+        self.parsers.append(p)
         p.set_defaults(handler=handler)
         return p
 
@@ -55,13 +66,23 @@ def build_parser() -> argparse.ArgumentParser:
     cli = Commands(parser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(cli)
+    for p in cli.parsers:
+        for action in p._actions:       # an option without help text still shows its default
+            if action.help is None and action.default not in (None, False, argparse.SUPPRESS):
+                action.help = "default: %(default)s"
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # key=value overrides may follow options (`train --recipe R --out RUN train.steps=9`)
+    if extra and isinstance(getattr(args, "overrides", None), list) and all(
+            "=" in e and not e.startswith("-") for e in extra):
+        args.overrides += extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     if not getattr(args, "handler", None):
