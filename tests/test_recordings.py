@@ -450,6 +450,10 @@ def test_the_starter_profile_uses_the_recipes_camera_roles_and_the_recorded_comm
     assert f"guessed: action -> command {TOPICS['twist']}" in err and "agentview (the first camera" in err
     assert "0msg" not in err                                  # no empty progress bar for a short read
     assert "# guessed: camera" in out.read_text()
+    out.write_text("# my edits\n")                              # a second inspect keeps the edited profile
+    assert cli.main(["inspect", truth["path"], "--write-profile", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err and out.read_text() == "# my edits\n"
+    assert cli.main(["inspect", truth["path"], "--write-profile", str(out), "--overwrite"]) == 0
 
 
 def test_a_misspelled_topic_is_one_grouped_line_that_suggests_the_topic(tmp_path, capsys):

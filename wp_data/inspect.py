@@ -245,10 +245,13 @@ def print_report(report: dict, out=None) -> None:
 
 
 def write_starter_profile(report: dict, path: str | Path, action_topic: str | None = None,
-                          gripper_topic: str | None = None) -> Path:
-    """Write `starter_profile(report, ...)` as YAML to `path` (atomically), headed by what to check."""
+                          gripper_topic: str | None = None, overwrite: bool = False) -> Path:
+    """Write `starter_profile(report, ...)` as YAML to `path` (atomically), headed by what to check.
+    An existing file (perhaps the profile the user edited since) is kept unless `overwrite`."""
     import yaml
     from wp_data.outputs import write_text
+    if Path(path).exists() and not overwrite:
+        raise UserError(f"{path}: exists (a profile you may have edited); choose another file or pass --overwrite")
     guesses: list[str] = []
     profile = starter_profile(report, action_topic, gripper_topic, guesses)
     for g in guesses:

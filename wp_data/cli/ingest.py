@@ -30,7 +30,8 @@ def _inspect(args) -> int:
     else:
         print_report(report)
     if args.write_profile:
-        out = write_starter_profile(report, args.write_profile, args.action_topic, args.gripper_topic)
+        out = write_starter_profile(report, args.write_profile, args.action_topic, args.gripper_topic,
+                                    overwrite=args.overwrite)
         print(f"wrote starter profile {out}", file=sys.stderr)
     return 0
 
@@ -53,6 +54,7 @@ def register(cli) -> None:
     p = cli.add("inspect", _inspect, "show a recording's topics, types, rates, time span and clock offsets")
     p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")
     p.add_argument("--write-profile", metavar="FILE", help="also write a starter recording profile (YAML)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --write-profile file")
     p.add_argument("--action-topic", help="take actions from this command topic (default: state deltas)")
     p.add_argument("--gripper-topic", help="with --action-topic: the gripper command topic")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
