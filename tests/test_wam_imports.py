@@ -1,4 +1,4 @@
-"""The WAM contract's module structure: no import cycles among the WAM and cache modules,
+"""The module structure: no import cycles anywhere in wp_data (the WAM and cache modules included),
 the engines share one worker module, and the library parts named here never import a CLI."""
 from __future__ import annotations
 
@@ -20,18 +20,18 @@ def imports(path: Path) -> set[str]:
     return out
 
 
-def graph(packages: list[str]) -> dict[str, set[str]]:
-    mods = {}
-    for pkg in packages:
-        for f in (PACKAGE / pkg).glob("*.py"):
-            if f.stem != "__init__":
-                mods[f"wp_data.{pkg}.{f.stem}"] = f
+def graph(packages: list[str] | None = None) -> dict[str, set[str]]:
+    """module -> the wp_data modules it imports; `packages` None: the whole library."""
+    files = ([f for pkg in packages for f in (PACKAGE / pkg).glob("*.py")] if packages is not None
+             else list(PACKAGE.rglob("*.py")))
+    mods = {"wp_data." + ".".join(f.relative_to(PACKAGE).with_suffix("").parts): f
+            for f in files if f.stem != "__init__"}
     return {m: imports(f) & set(mods) for m, f in mods.items()}
 
 
-def test_no_import_cycles_among_the_wam_and_cache_modules():
-    g = graph(["wam", "cache"])
-    assert "wp_data.wam.interface" in g and "wp_data.cache.precompute" in g
+def test_no_import_cycles_in_the_library():
+    g = graph()
+    assert "wp_data.wam.interface" in g and "wp_data.cache.precompute" in g and "wp_data.sim.libero_env" in g
 
     def reaches(start: str, target: str, seen: set[str]) -> bool:
         return any(n == target or (n not in seen and not seen.add(n) and reaches(n, target, seen)) for n in g[start])

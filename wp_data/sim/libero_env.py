@@ -21,12 +21,11 @@ from __future__ import annotations
 import contextlib
 import io
 import os
-import sys
-from pathlib import Path
 
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.sim.libero_config import configure
 from wp_data.sim.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -40,31 +39,6 @@ MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300,
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 IMAGE_CONVENTION = "upright"   # raw render rotated 180 deg: the public LeRobot LIBERO layout
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
-
-
-def config_dir() -> Path:
-    """The folder holding the LIBERO config this project writes (inside the environment)."""
-    return Path(sys.prefix) / "var" / "wp_data" / "libero"
-
-
-def configure() -> Path:
-    """Write the project's LIBERO config (package-relative paths) and point LIBERO at it.
-
-    Overrides any LIBERO_CONFIG_PATH in the environment: a config left by another LIBERO
-    install would point at assets this environment does not have.
-    """
-    folder = config_dir()
-    os.environ["LIBERO_CONFIG_PATH"] = str(folder)
-    target = folder / "config.yaml"
-    import yaml
-    from libero.libero import get_default_path_dict   # path helpers only: writes nothing
-    text = yaml.safe_dump(get_default_path_dict())
-    if not target.is_file() or target.read_text() != text:   # absent, or paths of an older install
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_suffix(f".{os.getpid()}.tmp")   # workers may start together
-        tmp.write_text(text)
-        tmp.replace(target)
-    return target
 
 
 def benchmark():
