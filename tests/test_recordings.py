@@ -158,7 +158,8 @@ def _per_file() -> dict:
 def test_bad_streams_name_file_topic_and_time(tmp_path, defect, key, words, fmt):
     truth = write(tmp_path, fmt, seconds=1.0, defects={defect: key})
     # front is resized: a size change must show even though every output frame is 48x64
-    p = Profile.model_validate(_per_file() | {"cameras": [{"name": "front", "topic": TOPICS["front"], "resize": [48, 64]},
+    p = Profile.model_validate(_per_file() | {"cameras": [{"name": "agentview", "topic": TOPICS["front"],
+                                                           "resize": [48, 64]},
                                                           {"name": "wrist", "topic": TOPICS["wrist"]}]})
     with pytest.raises(SourceError) as e:
         recording.read_episode(truth["path"], "0", p)
@@ -468,4 +469,6 @@ def test_a_misspelled_topic_is_one_grouped_line_that_suggests_the_topic(tmp_path
                    "--out", str(tmp_path / "ds")])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("/cam_wirst/image_raw") == 1, err
-    assert "6 episode(s) in 3 file(s) (s0.mcap, s1.mcap, s2.mcap)" in err and f"did you mean {TOPICS['wrist']}?" in err
+    rec = tmp_path / "rec"
+    assert f"6 episode(s) in 3 file(s) ({rec / 's0.mcap'}, {rec / 's1.mcap'}, {rec / 's2.mcap'})" in err
+    assert f"did you mean {TOPICS['wrist']}?" in err

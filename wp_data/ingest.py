@@ -116,7 +116,7 @@ def grouped_reasons(quarantined: list[dict]) -> list[str]:
     groups: dict[str, list[str]] = {}
     for q in quarantined:
         m = re.match(r"file ([^,]+), (.*)", q["reason"], re.S)
-        reason, where = (m.group(2), Path(m.group(1)).name) if m else (q["reason"], "")
+        reason, where = (m.group(2), m.group(1)) if m else (q["reason"], "")
         groups.setdefault(reason, []).append(where)
     lines = []
     for reason, hits in groups.items():

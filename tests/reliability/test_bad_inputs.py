@@ -106,7 +106,7 @@ def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
     path = tmp / "bad_jpeg.mcap"
     mcap_with_corrupt_jpeg(tmp / "good.mcap", path, TOPICS["front"])
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
-                 "--strict"], tmp / "out", ["Corrupt JPEG data", "extraneous bytes", "camera front",
+                 "--strict"], tmp / "out", ["Corrupt JPEG data", "extraneous bytes", "camera agentview",
                                              TOPICS["front"], path.name, "t=1700000000.5"])
 
 
