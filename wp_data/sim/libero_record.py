@@ -1,0 +1,209 @@
+"""Scripted LIBERO demos: the expert over a suite's fixed init states, kept as LIBERO HDF5
+(or straight as a LeRobot v3.0 dataset).
+
+`record_libero` runs the expert on init states 0, 1, 2, ... of each task (LIBERO's 10
+settling steps first) until it has `episodes` successes or runs out of init states, and
+writes one `<task>_demo.hdf5` per task. The expert runs without cameras (rendering is
+almost all of a step's cost); a successful episode's frames are then rendered from its
+recorded MuJoCo states, which is exactly what a replay of `states` reproduces.
+`record.json` lists, per task, the init states tried and which succeeded.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from wp_data.errors import UserError
+from wp_data.model import AlignedEpisode
+from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
+from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
+
+RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
+LIBERO_FORMATS = ("libero-hdf5", "lerobot")
+
+
+@dataclass
+class Rollout:
+    """One expert episode: observation t (robosuite's dict), MuJoCo state t, action t."""
+    init_index: int
+    success: bool
+    obs: list[dict]
+    states: np.ndarray
+    actions: np.ndarray
+
+
+def task_goal(task) -> Goal:
+    """The goal of a LiberoTask, from its BDDL file."""
+    return parse_goal(Path(task.bddl_file).read_text())
+
+
+def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | None = None) -> Rollout:
+    """Run the expert from init state `init_index` until success or the suite's max steps.
+
+    Steps count LIBERO's settling steps, as the public evaluations do; the episode ends at
+    the first step after which the env's own predicate holds.
+    """
+    from wp_data.sim.libero_env import WAIT_ACTION, WAIT_STEPS
+    from wp_data.sim.libero_env import max_steps as suite_max_steps
+    goal = goal or task_goal(task)
+    limit = max_steps or suite_max_steps(task.suite_name)
+    task.reset(init_index, render=False)
+    obs, states, actions = [], [], []
+    expert, success = None, False
+    for t in range(limit):
+        raw = task.raw
+        if t == WAIT_STEPS:
+            expert = PickPlaceExpert(task.robosuite_env, goal, raw)
+        action = WAIT_ACTION.copy() if expert is None else expert.act(raw)
+        obs.append(raw)
+        states.append(task.sim_state())
+        actions.append(action)
+        task.step(action, render=False)
+        if task.success():
+            success = True
+            break
+    return Rollout(init_index, success, obs, np.array(states), np.array(actions))
+
+
+def _render(task, state: np.ndarray, size: int) -> dict[str, np.ndarray]:
+    """Both cameras at `state`, as robosuite renders them (OpenGL convention: upside down)."""
+    sim = task.robosuite_env.sim
+    sim.set_state_from_flattened(state)
+    sim.forward()
+    return {key: sim.render(width=size, height=size, camera_name=cam)[..., :3].copy()
+            for key, cam in RAW_CAMERAS.items()}
+
+
+def to_demo(task, run: Rollout, image_size: int) -> LiberoDemo:
+    """The LIBERO HDF5 arrays of a rollout, its frames rendered from its states."""
+    from robosuite.utils.transform_utils import quat2axisangle
+    frames = [_render(task, s, image_size) for s in run.states]
+    eef_pos = np.array([o["robot0_eef_pos"] for o in run.obs])
+    eef_ori = np.array([quat2axisangle(o["robot0_eef_quat"]) for o in run.obs])
+    grip = np.array([o["robot0_gripper_qpos"] for o in run.obs])
+    obs = {k: np.stack([f[k] for f in frames]) for k in RAW_CAMERAS}
+    obs.update(joint_states=np.array([o["robot0_joint_pos"] for o in run.obs]), gripper_states=grip,
+               ee_states=np.hstack([eef_pos, eef_ori]), ee_pos=eef_pos, ee_ori=eef_ori)
+    robot_states = np.hstack([grip, eef_pos, np.array([o["robot0_eef_quat"] for o in run.obs])])
+    return LiberoDemo(actions=run.actions, states=run.states, robot_states=robot_states, obs=obs,
+                      model_file=task.robosuite_env.sim.model.get_xml())
+
+
+def task_info(task) -> TaskInfo:
+    """The file attributes of a LiberoTask.
+
+    The instruction is the benchmark's (`task.language`, what evaluations prompt with and
+    the public LeRobot conversions carry), not the BDDL's own `:language` line, which
+    differs in places ("pick the alphabet soup ..."); the BDDL text is kept whole in
+    `bddl_file_content`. The BDDL path is relative to LIBERO's bddl_files folder.
+    """
+    from libero.libero import get_libero_path
+    from libero.libero.envs.bddl_utils import get_problem_info
+    info = get_problem_info(task.bddl_file)
+    rel = os.path.relpath(task.bddl_file, get_libero_path("bddl_files"))
+    return TaskInfo(problem_name=info["problem_name"], domain_name=info["domain_name"],
+                    language_instruction=task.instruction, bddl_file_name=rel,
+                    bddl_file_content=Path(task.bddl_file).read_text(),
+                    env_args={"type": 1, "env_name": info["problem_name"], "problem_name": info["problem_name"],
+                              "bddl_file": rel, "env_kwargs": {
+                                  **{k: v for k, v in task.env_args.items() if k != "bddl_file_name"},
+                                  "robots": ["Panda"], "controller": "OSC_POSE", "control_freq": 20,
+                                  "camera_names": list(RAW_CAMERAS.values())}})
+
+
+def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128) -> tuple[TaskInfo, list, dict]:
+    """Up to `episodes` successful demos of one task: (file facts, demos, summary of the tries)."""
+    from tqdm import tqdm
+
+    from wp_data.sim.libero_env import LiberoTask
+    task = LiberoTask(suite, task_id, image_size=image_size, cameras=())
+    try:
+        goal = task_goal(task)
+        demos, tried = [], []
+        with tqdm(total=episodes, desc=f"record {suite} {task_id}", unit="ep", file=sys.stderr) as bar:
+            for i in range(len(task.init_states)):
+                if len(demos) == episodes:
+                    break
+                run = rollout(task, i, goal)
+                tried.append({"init_state": i, "success": run.success, "steps": len(run.actions)})
+                if run.success:
+                    demos.append(to_demo(task, run, image_size))
+                    bar.update(1)
+        info = task_info(task)
+        return info, demos, {"task_id": task_id, "instruction": info.language_instruction,
+                             "demos": len(demos), "tried": tried}
+    finally:
+        task.close()
+
+
+def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> AlignedEpisode:
+    """A demo as the LeRobot LIBERO layout has it: upright images, 8-D state, 7-D action, the task."""
+    from wp_data.sim.libero_env import STATE_NAMES
+    from wp_data.sim.tasks import ACTION_NAMES
+    upright = {k: np.ascontiguousarray(demo.obs[k][:, ::-1, ::-1]) for k in RAW_CAMERAS}   # raw render turned 180
+    features = {"observation.images.image": upright["agentview_rgb"],
+                "observation.images.wrist_image": upright["eye_in_hand_rgb"],
+                "observation.state": np.hstack([demo.obs["ee_states"], demo.obs["gripper_states"]]).astype(np.float32),
+                "action": demo.actions.astype(np.float32)}
+    init = [r["init_state"] for r in summary["tried"] if r["success"]][index]
+    return AlignedEpisode(fps=20.0, features=features, task=summary["instruction"],
+                          source=f"sim:{suite}/{summary['task_id']}", source_episode=f"init_state_{init}",
+                          names={"observation.state": STATE_NAMES, "action": ACTION_NAMES},
+                          provenance={"image_orientation": "upright"})
+
+
+def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128,
+                  fmt: str = "libero-hdf5") -> dict:
+    """Record `episodes` expert demos per task of `suite` into `out`.
+
+    `libero-hdf5`: one `<task>_demo.hdf5` per task; `lerobot`: one LeRobot v3.0 dataset in
+    `out/dataset` (every frame, settling steps included, as the HDF5 has them). `out` must
+    be new or empty; everything is written into a staging folder that replaces it at the
+    end, with `record.json` (per task: init states tried, successes) written last.
+    """
+    if fmt not in LIBERO_FORMATS:
+        raise UserError(f"--format with --suite must be one of {', '.join(LIBERO_FORMATS)}, got {fmt!r}")
+    if episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if out.exists() and any(out.iterdir()):
+        raise UserError(f"--out {out}: folder exists and is not empty")
+    staging = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    tasks: list[dict] = []
+
+    def recorded():   # one task's demos in memory at a time
+        for t in task_ids:
+            info, demos, summary = task_demos(suite, t, episodes, image_size)
+            tasks.append(summary)
+            if fmt == "libero-hdf5":
+                summary["file"] = info.file_name if demos else None
+                if demos:
+                    write_demo_file(staging / info.file_name, info, demos)
+            else:
+                yield from (aligned_episode(suite, summary, i, d) for i, d in enumerate(demos))
+
+    try:
+        if fmt == "lerobot":
+            from wp_data.dataset_writer import write_dataset
+            write_dataset(recorded(), staging / "dataset", repo_id=f"local/{suite}", robot_type="panda")
+        else:
+            for _ in recorded():
+                pass
+        summary = {"version": 1, "suite": suite, "format": fmt, "fps": 20, "image_size": image_size,
+                   "image_convention": "opengl" if fmt == "libero-hdf5" else "upright",
+                   "episodes_per_task": episodes, "tasks": tasks}
+        (staging / "record.json").write_text(json.dumps(summary, indent=2))
+        if out.exists():
+            out.rmdir()
+        os.replace(staging, out)
+        return summary
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
+        raise
