@@ -57,20 +57,41 @@ def _defects_found(truth: dict | None, report: dict | None) -> list[dict]:
     return rows
 
 
-def _eval_rows(evals: dict[str, Path]) -> tuple[list[dict], dict]:
-    runs = {label: _load(Path(folder) / "results.json") for label, folder in evals.items()}
-    axes = []
+def _merged(folders: list[Path]) -> dict | None:
+    """Evaluation folders as one result: cells by (suite, axis), the total. A folder without
+    results.json stands for its subfolders that have one (one per suite), in name order."""
+    from wp_data.sim.evaluate import wilson
+    files = []
+    for folder in map(Path, folders):
+        files += [folder / "results.json"] if (folder / "results.json").exists() else sorted(folder.glob("*/results.json"))
+    found = [r for r in map(_load, files) if r]
+    if not found:
+        return None
+    cells = {(r.get("suite", "robosuite"), a): c for r in found for a, c in r["by_axis"].items()}
+    s, n = sum(r["total"]["successes"] for r in found), sum(r["total"]["trials"] for r in found)
+    total = {"successes": s, "trials": n, "rate": s / n if n else 0.0, "ci95": [round(v, 4) for v in wilson(s, n)]}
+    return {"first_suite": found[0].get("suite", "robosuite"), "cells": cells, "total": total}
+
+
+def _setting(first_suite: str, suite: str, axis: str) -> str:
+    """A row's name: the axis on the first suite (ID = none), else the suite (and axis)."""
+    if suite == first_suite:
+        return "ID (none)" if axis == "none" else axis
+    return suite if axis == "none" else f"{suite} {axis}"
+
+
+def _eval_rows(evals: dict[str, Path | list[Path]]) -> tuple[list[dict], dict]:
+    runs = {label: _merged(folders if isinstance(folders, list) else [folders]) for label, folders in evals.items()}
+    first = next((r["first_suite"] for r in runs.values() if r), None)
+    keys = []
     for res in runs.values():
-        for a in (res or {}).get("by_axis", {}):
-            if a not in axes:
-                axes.append(a)
-    axes.sort(key=lambda a: (a != "none", a))
+        keys += [k for k in (res or {}).get("cells", {}) if k not in keys]
+    keys.sort(key=lambda k: (k[0] != first, k[0], k[1] != "none", k[1]))
     rows = []
-    for axis in axes + ["total"]:
-        row = {"axis": "ID (none)" if axis == "none" else axis}
+    for key in keys + ["total"]:
+        row = {"axis": "total" if key == "total" else _setting(first, *key)}
         for name, res in runs.items():
-            cell = None if res is None else (res["total"] if axis == "total" else res["by_axis"].get(axis))
-            row[name] = cell
+            row[name] = None if res is None else (res["total"] if key == "total" else res["cells"].get(key))
         rows.append(row)
     return rows, runs
 
@@ -83,13 +104,14 @@ def _fmt(cell: dict | None) -> str:
 
 
 def _ood_drop(res: dict | None) -> str:
-    if not res or "none" not in res["by_axis"]:
+    nominal = (res or {}).get("first_suite"), "none"
+    if not res or nominal not in res["cells"]:
         return "-"
-    ood = [c for a, c in res["by_axis"].items() if a != "none"]
+    ood = [c for k, c in res["cells"].items() if k != nominal]
     if not ood:
         return "-"
     ood_rate = sum(c["successes"] for c in ood) / max(sum(c["trials"] for c in ood), 1)
-    id_rate = res["by_axis"]["none"]["rate"]
+    id_rate = res["cells"][nominal]["rate"]
     return f"{100 * (id_rate - ood_rate):.0f} points ({100 * id_rate:.0f}% ID, {100 * ood_rate:.0f}% OOD)"
 
 
@@ -124,11 +146,15 @@ def _curves_png(out: Path, runs: dict[str, Path]) -> str | None:
 def summarize(out: str | Path, stages: str | Path | None = None, truth: str | Path | None = None,
               recordings_report: str | Path | None = None, ingest_report: str | Path | None = None,
               dataset_report: str | Path | None = None, wam: str | Path | None = None,
-              runs: dict[str, Path] | None = None, evals: dict[str, Path] | None = None) -> dict:
+              runs: dict[str, Path] | None = None, evals: dict[str, Path | list[Path]] | None = None,
+              wam_axes: str | Path | None = None, title: str = "wp_data demo summary",
+              sim: str = "MuJoCo") -> dict:
     """Write `summary.md`, `summary.html` (and `training_curves.png`) into `out` from the
     files named: the pipeline's stage records, the recorder's truth.json, the validation
     reports of the recordings and the dataset, ingest_report.json, a tiny WAM folder,
-    policy run folders by name and evaluation folders by column label. Missing files
+    policy run folders by name, evaluation folders by column label (one folder, or one per
+    suite: the first suite's rows are its axes, the others' are named by suite) and the
+    WAM's held-out error per perturbation axis (`wp_data.sim.wam_check`). Missing files
     leave their part out; returns the table rows, defects and stages."""
     out, runs, evals = Path(out), runs or {}, evals or {}
     if not out.is_dir():
@@ -140,9 +166,9 @@ def summarize(out: str | Path, stages: str | Path | None = None, truth: str | Pa
     stages = _load(stages) or []
     rows, results = _eval_rows(evals)
     defects = _defects_found(truth, raw)
-    md = ["# wp_data demo summary", "",
+    md = [f"# {title}", "",
           f"Output folder: `{out}`. Stages: " + ", ".join(f"{s['stage']} ({s['status']})" for s in stages), ""]
-    md += ["## Closed-loop success (MuJoCo, WAM online)", "",
+    md += [f"## Closed-loop success ({sim}, WAM online)", "",
            "| axis | " + " | ".join(evals) + " |", "|---" * (len(evals) + 1) + "|"]
     md += [f"| {r['axis']} | " + " | ".join(_fmt(r[label]) for label in evals) + " |" for r in rows]
     md += ["", "ID-to-OOD drop: " + ", ".join(f"{label} {_ood_drop(res)}" for label, res in results.items()) + ".",
@@ -168,6 +194,14 @@ def summarize(out: str | Path, stages: str | Path | None = None, truth: str | Pa
                   f"held-out {h.get('frames')} frames: future-latent MSE {h['future_latent_mse']:.4g} vs "
                   f"{h['future_latent_mse_copy_current']:.4g} copying the current latent; trajectory MSE "
                   f"{h['trajectory_mse']:.4g} vs {h['trajectory_mse_mean_chunk']:.4g} for the mean chunk")
+    by_axis = _load(wam_axes)
+    if by_axis:
+        from wp_data.sim.wam_check import format_table
+        md += ["", f"WAM held-out error per perturbation axis ({by_axis['suite']}, expert episodes from init states "
+                   f"{by_axis['first_init']}+, every {by_axis['stride']}th frame vs the frame "
+                   f"{by_axis['horizon']} steps on; WAM / copy near 1: it predicts no better than \"nothing "
+                   f"changes\", so its priors carry little there):", ""]
+        md += format_table(by_axis) + [""]
     for name, res in train.items():
         if res:
             md.append(f"- policy `{name}` held-out action MSE: " + ", ".join(

@@ -365,3 +365,18 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
         result = EvalRun(cfg, tasks, list(axes), levels, episodes, out, workers, videos).run()
         mark_output(out, "eval")
         return result
+
+
+
+def evaluate_suites(policy: str, suites: list[str], out: str | Path, tasks: list[str] | None = None,
+                    axes: list[str] = ("none",), levels: list[int] | str = "1-5", episodes: int = 10,
+                    workers: int = 1, wam: str | None = None, image_size: int | None = None,
+                    horizon: int | None = None, seed: int = 0, overwrite: bool = False) -> dict[str, dict]:
+    """`evaluate` on each LIBERO (or LIBERO-PRO) suite in turn, into `out/<suite>`, with the
+    same arguments; returns the results by suite."""
+    if not suites:
+        raise UserError("evaluate_suites: no suites given")
+    return {suite: evaluate(policy, Path(out) / suite, tasks=tasks, axes=axes, levels=levels, episodes=episodes,
+                            workers=workers, wam=wam, image_size=image_size, horizon=horizon, seed=seed,
+                            suite=suite, overwrite=overwrite)
+            for suite in suites}

@@ -38,6 +38,9 @@ WAIT_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)   # no motion, 
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300,
              "libero_10": 520, "libero_90": 400}
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
+# the same frames under the camera names of the public LeRobot LIBERO layout
+# (pipelines/libero_hdf5.yaml), so a policy trained on such a dataset finds its views live
+DATASET_CAMERAS = {"image": "agentview", "wrist_image": "wrist"}
 IMAGE_CONVENTION = "upright"   # raw render rotated 180 deg: the public LeRobot LIBERO layout
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
 
@@ -241,6 +244,7 @@ class LiberoTask:
 
     def observation(self, render: bool = True) -> dict:
         obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
+        obs.update({name: obs[cam] for name, cam in DATASET_CAMERAS.items() if cam in obs})
         obs["state"] = self.state()
         obs["instruction"] = self.instruction
         return obs

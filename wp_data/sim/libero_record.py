@@ -7,6 +7,11 @@ writes one `<task>_demo.hdf5` per task. The expert runs without cameras (renderi
 almost all of a step's cost); a successful episode's frames are then rendered from its
 recorded MuJoCo states, which is exactly what a replay of `states` reproduces.
 `record.json` lists, per task, the init states tried and which succeeded.
+
+`randomize` (e.g. camera, light, background) gives each episode one of those perturbation
+axes at a random level 1..`randomize_max_level`, as `wp-data eval` applies them to LIBERO
+scenes: a broader corpus, e.g. for the WAM. `first_init` starts at a later init state, so
+two recordings of a task can use different ones.
 """
 from __future__ import annotations
 
@@ -26,6 +31,9 @@ from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
 
 RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
 LIBERO_FORMATS = ("libero-hdf5", "lerobot")
+# the axes a LIBERO recording can randomise: language would change the task's instruction,
+# which a LIBERO file holds once; layout moves objects the expert was planned around
+LIBERO_RANDOMIZABLE = ("camera", "robot", "light", "background", "noise")
 
 
 @dataclass
@@ -43,8 +51,10 @@ def task_goal(task) -> Goal:
     return parse_goal(Path(task.bddl_file).read_text())
 
 
-def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | None = None) -> Rollout:
-    """Run the expert from init state `init_index` until success or the suite's max steps.
+def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | None = None,
+            perturbation=None) -> Rollout:
+    """Run the expert from init state `init_index` (perturbed by `perturbation`, a
+    `wp_data.sim.perturb.Perturbation`) until success or the suite's max steps.
 
     Steps count LIBERO's settling steps, as the public evaluations do; the episode ends at
     the first step after which the env's own predicate holds.
@@ -53,7 +63,7 @@ def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | No
     from wp_data.sim.libero_env import max_steps as suite_max_steps
     goal = goal or task_goal(task)
     limit = max_steps or suite_max_steps(task.suite_name)
-    task.reset(init_index, render=False)
+    task.reset(init_index, perturbation, render=False)
     obs, states, actions = [], [], []
     expert, success = None, False
     for t in range(limit):
@@ -72,12 +82,18 @@ def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | No
 
 
 def _render(task, state: np.ndarray, size: int) -> dict[str, np.ndarray]:
-    """Both cameras at `state`, as robosuite renders them (OpenGL convention: upside down)."""
+    """Both cameras at `state`, as robosuite renders them (OpenGL convention: upside down),
+    through the perturbation's image hooks (sensor noise) if it has any."""
     sim = task.robosuite_env.sim
     sim.set_state_from_flattened(state)
     sim.forward()
-    return {key: sim.render(width=size, height=size, camera_name=cam)[..., :3].copy()
-            for key, cam in RAW_CAMERAS.items()}
+    frames = {}
+    for (key, cam), name in zip(RAW_CAMERAS.items(), ("agentview", "wrist")):
+        img = sim.render(width=size, height=size, camera_name=cam)[..., :3]
+        for hook in task.image_hooks:   # hooks see frames upright, as in evaluation
+            img = hook(name, np.ascontiguousarray(img[::-1, ::-1]))[::-1, ::-1]
+        frames[key] = np.ascontiguousarray(img)
+    return frames
 
 
 def to_demo(task, run: Rollout, image_size: int) -> LiberoDemo:
@@ -117,21 +133,27 @@ def task_info(task) -> TaskInfo:
                                   "camera_names": list(RAW_CAMERAS.values())}})
 
 
-def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128) -> tuple[TaskInfo, list, dict]:
-    """Up to `episodes` successful demos of one task: (file facts, demos, summary of the tries)."""
+def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128, randomize: tuple[str, ...] = (),
+               randomize_max_level: int = 3, first_init: int = 0) -> tuple[TaskInfo, list, dict]:
+    """Up to `episodes` successful demos of one task from init state `first_init` on:
+    (file facts, demos, summary of the tries)."""
     from tqdm import tqdm
 
     from wp_data.sim.libero_env import LiberoTask
+    from wp_data.sim.recorder import randomization
     task = LiberoTask(suite, task_id, image_size=image_size, cameras=())
     try:
         goal = task_goal(task)
         demos, tried = [], []
         with tqdm(total=episodes, desc=f"record {suite} {task_id}", unit="ep", file=sys.stderr) as bar:
-            for i in range(len(task.init_states)):
+            for i in range(first_init, len(task.init_states)):
                 if len(demos) == episodes:
                     break
-                run = rollout(task, i, goal)
+                perturbation = randomization(1000 * task_id + i, randomize, randomize_max_level)
+                run = rollout(task, i, goal, perturbation=perturbation)
                 tried.append({"init_state": i, "success": run.success, "steps": len(run.actions)})
+                if perturbation is not None:
+                    tried[-1]["perturbation"] = {"axis": perturbation.axis, "level": perturbation.level}
                 if run.success:
                     demos.append(to_demo(task, run, image_size))
                     bar.update(1)
@@ -159,8 +181,10 @@ def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> 
 
 
 def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128,
-                  fmt: str = "libero-hdf5") -> dict:
-    """Record `episodes` expert demos per task of `suite` into `out`.
+                  fmt: str = "libero-hdf5", randomize: tuple[str, ...] = (), randomize_max_level: int = 3,
+                  first_init: int = 0) -> dict:
+    """Record `episodes` expert demos per task of `suite` into `out`, from init state
+    `first_init` on, each episode randomised on one of `randomize` (see the module doc).
 
     `libero-hdf5`: one `<task>_demo.hdf5` per task; `lerobot`: one LeRobot v3.0 dataset in
     `out/dataset` (every frame, settling steps included, as the HDF5 has them). `out` must
@@ -171,6 +195,10 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
         raise UserError(f"--format with --suite must be one of {', '.join(LIBERO_FORMATS)}, got {fmt!r}")
     if episodes < 1:
         raise UserError("--episodes must be at least 1")
+    if bad := [a for a in randomize if a not in LIBERO_RANDOMIZABLE]:
+        raise UserError(f"--randomize with --suite: cannot randomise {bad}; choose from {', '.join(LIBERO_RANDOMIZABLE)}")
+    if not 1 <= randomize_max_level <= 5:
+        raise UserError(f"--randomize-max-level must be 1-5, got {randomize_max_level}")
     if out.exists() and any(out.iterdir()):
         raise UserError(f"--out {out}: folder exists and is not empty")
     staging = out.with_name(f".{out.name}.partial")
@@ -180,7 +208,8 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
 
     def recorded():   # one task's demos in memory at a time
         for t in task_ids:
-            info, demos, summary = task_demos(suite, t, episodes, image_size)
+            info, demos, summary = task_demos(suite, t, episodes, image_size, tuple(randomize),
+                                              randomize_max_level, first_init)
             tasks.append(summary)
             if fmt == "libero-hdf5":
                 summary["file"] = info.file_name if demos else None
@@ -198,7 +227,8 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
                 pass
         summary = {"version": 1, "suite": suite, "format": fmt, "fps": 20, "image_size": image_size,
                    "image_convention": "opengl" if fmt == "libero-hdf5" else "upright",
-                   "episodes_per_task": episodes, "tasks": tasks}
+                   "episodes_per_task": episodes, "randomize": list(randomize),
+                   "randomize_max_level": randomize_max_level, "first_init": first_init, "tasks": tasks}
         (staging / "record.json").write_text(json.dumps(summary, indent=2))
         if out.exists():
             out.rmdir()

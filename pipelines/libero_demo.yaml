@@ -1,0 +1,167 @@
+# The LIBERO demo: `wp-data run pipelines/libero_demo.yaml [--preset quick] [--set name=value]`.
+# The whole loop on libero_object: scripted demos as LIBERO HDF5 -> ingest (the shipped
+# LIBERO profile) -> validate -> a broader, randomised WAM corpus -> tiny WAM -> its held-out
+# error per perturbation axis -> prior cache -> shards -> the multi-task, language-conditioned
+# policy with and without priors -> eval on the nominal suite, our axes at one level and the
+# LIBERO-PRO suites -> summary.md. Same runner and conventions as pipelines/demo.yaml.
+name: libero_demo
+description: libero_object demos as LIBERO HDF5 -> ingest -> validate -> tiny WAM on a randomised corpus -> prior cache -> shards -> policy with/without priors -> LIBERO, LIBERO-PRO and perturbation-axis eval
+out: libero_demo_out
+vars:
+  suite: libero_object
+  tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  episodes: 5              # policy demos per task (init states 0, 1, ...)
+  wam_episodes: 10         # randomised demos per task for the WAM only, from init state 20 on
+  wam_randomize: [camera, light, background]
+  image_size: 64
+  horizon: 8               # policy chunk K
+  wam_steps: 1500
+  train_steps: 2000
+  val_episodes: 2
+  eval_tasks: ["0-9"]
+  eval_episodes: 2         # per (task, axis): init states 0..N-1, LIBERO's order
+  eval_level: "3"
+  eval_axes: [none, camera, robot, language, light, background, noise, layout]
+  eval_horizon: 280        # policy steps after the 10 wait steps (the public libero_object limit)
+  pro_suites: [libero_object_lan, libero_object_object, libero_object_swap, libero_object_task,
+               libero_object_matched_two_episodes, libero_object_not_matched_two_episodes,
+               libero_object_triggered_episode, libero_object_two_normal_episodes,
+               libero_object_with_blue_stick, libero_object_with_diffpos_stick, libero_object_with_mug,
+               libero_object_with_red_box, libero_object_with_red_stick, libero_object_with_trigger_new,
+               libero_object_with_yellow_book]
+  pro_episodes: 1
+  check_tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # WAM error per axis: expert episodes from init state 40 on
+  check_episodes: 1
+  workers: 2
+presets:
+  quick:
+    tasks: [0, 1]
+    episodes: 2
+    wam_episodes: 2
+    wam_steps: 60
+    train_steps: 40
+    val_episodes: 1
+    eval_tasks: ["0"]
+    eval_episodes: 1
+    eval_horizon: 40
+    pro_suites: [libero_object_swap]
+    check_tasks: [0]
+    workers: 1
+stages:
+  - name: record
+    call: wp_data.sim.libero_record:record_libero
+    args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{episodes}", out: "{out}/recordings",
+           image_size: "{image_size}", fmt: libero-hdf5}
+    outputs: ["{out}/recordings/record.json"]
+    clean: ["{out}/recordings"]
+  - name: ingest
+    call: wp_data.ingest:ingest
+    args:
+      sources: ["{out}/recordings/*.hdf5"]
+      profile_path: "{here}/libero_hdf5.yaml"
+      out: "{out}/dataset"
+      workers: "{workers}"
+    outputs: ["{out}/dataset/meta/info.json"]
+  - name: validate_dataset
+    call: wp_data.validate.run:validate_to_files
+    args:
+      target: "{out}/dataset"
+      profile: "{here}/libero_hdf5.yaml"
+      json: "{out}/validation/dataset.json"
+      html: "{out}/validation/dataset.html"
+      horizon: "{horizon}"
+      progress: false
+    outputs: ["{out}/validation/dataset.json"]
+  - name: record_wam_corpus       # broader than the policy's: other init states, randomised scenes
+    call: wp_data.sim.libero_record:record_libero
+    args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{wam_episodes}", out: "{out}/wam_recordings",
+           image_size: "{image_size}", fmt: lerobot, randomize: "{wam_randomize}", randomize_max_level: 3,
+           first_init: 20}
+    outputs: ["{out}/wam_recordings/record.json"]
+    clean: ["{out}/wam_recordings"]
+  - name: wam_train
+    call: wp_data.wam.training:train
+    args:
+      datasets: ["{out}/dataset", "{out}/wam_recordings/dataset"]
+      out: "{out}/wam"
+      cfg: {image_size: "{image_size}"}
+      opts: {steps: "{wam_steps}"}
+    outputs: ["{out}/wam/heldout.json"]
+  - name: wam_error_by_axis       # explains the eval: where the WAM predicts better than "nothing changes"
+    call: wp_data.sim.wam_check:wam_error_by_axis
+    args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_axis.json", tasks: "{check_tasks}",
+           axes: "{eval_axes}", level: "{eval_level}", episodes: "{check_episodes}", first_init: 40,
+           image_size: "{image_size}"}
+    outputs: ["{out}/wam_by_axis.json"]
+  - name: precompute
+    call: wp_data.cache.precompute:precompute
+    args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache", opts: {workers: 1}}
+    outputs: ["{out}/prior_cache/manifest.json"]
+  - name: shards
+    call: wp_data.shards:build_shards
+    args:
+      dataset: "{out}/dataset"
+      cache: "{out}/prior_cache"
+      out: "{out}/shards"
+      image_size: "{image_size}"
+      horizon: "{horizon}"
+    outputs: ["{out}/shards/manifest.json"]
+  - name: train_priors
+    call: wp_data.train.loop:train_recipe
+    args:
+      recipe: "{here}/../train/libero_tiny_cpu.yaml"
+      out: "{out}/runs/priors"
+      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
+                  "data.horizon={horizon}", "data.image_size={image_size}", "data.val_episodes={val_episodes}",
+                  "train.steps={train_steps}", "model.priors=both"]
+    outputs: ["{out}/runs/priors/checkpoints/latest.json"]
+  - name: train_no_priors
+    call: wp_data.train.loop:train_recipe
+    args:
+      recipe: "{here}/../train/libero_tiny_cpu.yaml"
+      out: "{out}/runs/no_priors"
+      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
+                  "data.horizon={horizon}", "data.image_size={image_size}", "data.val_episodes={val_episodes}",
+                  "train.steps={train_steps}", "model.priors=none"]
+    outputs: ["{out}/runs/no_priors/checkpoints/latest.json"]
+  - name: eval_priors             # the nominal suite (axis none) and our axes on its scenes
+    call: wp_data.sim.evaluate:evaluate
+    args: {policy: "{out}/runs/priors", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
+           axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
+           out: "{out}/eval/priors/{suite}", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval/priors/{suite}/results.json"]
+  - name: eval_no_priors
+    call: wp_data.sim.evaluate:evaluate
+    args: {policy: "{out}/runs/no_priors", suite: "{suite}", tasks: "{eval_tasks}",
+           axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
+           out: "{out}/eval/no_priors/{suite}", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval/no_priors/{suite}/results.json"]
+  - name: eval_pro_priors         # LIBERO-PRO: the same tasks with changed objects, positions, language
+    call: wp_data.sim.evaluate:evaluate_suites
+    args: {policy: "{out}/runs/priors", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{eval_tasks}",
+           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/priors",
+           workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_pro/priors"]
+    clean: ["{out}/eval_pro/priors"]
+  - name: eval_pro_no_priors
+    call: wp_data.sim.evaluate:evaluate_suites
+    args: {policy: "{out}/runs/no_priors", suites: "{pro_suites}", tasks: "{eval_tasks}",
+           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/no_priors",
+           workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_pro/no_priors"]
+    clean: ["{out}/eval_pro/no_priors"]
+  - name: summary
+    call: wp_data.demo:summarize
+    args:
+      out: "{out}"
+      title: LIBERO demo summary
+      sim: "{suite} and LIBERO-PRO"
+      stages: "{out}/.pipeline/last_run.json"
+      ingest_report: "{out}/dataset/ingest_report.json"
+      dataset_report: "{out}/validation/dataset.json"
+      wam: "{out}/wam"
+      wam_axes: "{out}/wam_by_axis.json"
+      runs: {priors: "{out}/runs/priors", no_priors: "{out}/runs/no_priors"}
+      evals: {"with priors": ["{out}/eval/priors", "{out}/eval_pro/priors"],
+              "without priors": ["{out}/eval/no_priors", "{out}/eval_pro/no_priors"]}
+    outputs: ["{out}/summary.md"]
