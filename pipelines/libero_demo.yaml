@@ -10,7 +10,9 @@ out: libero_demo_out
 vars:
   suite: libero_object
   tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
-  episodes: 5              # policy demos per task (init states 0, 1, ...)
+  # init states per task (50 each): eval 0..9 (LIBERO's order), policy demos 10.., WAM corpus
+  # 20.., WAM error per axis 40..; so no evaluated scene is one the policy or the WAM trained on
+  episodes: 5              # policy demos per task, from init state 10 on
   wam_episodes: 10         # randomised demos per task for the WAM only, from init state 20 on
   wam_randomize: [camera, light, background]
   image_size: 64
@@ -19,7 +21,7 @@ vars:
   train_steps: 2000
   val_episodes: 2
   eval_tasks: ["0-9"]
-  eval_episodes: 2         # per (task, axis): init states 0..N-1, LIBERO's order
+  eval_episodes: 2         # per (task, axis): init states 0..N-1 (N <= 10), LIBERO's order
   eval_level: "3"
   eval_axes: [none, camera, robot, language, light, background, noise, layout]
   eval_horizon: 280        # policy steps after the 10 wait steps (the public libero_object limit)
@@ -51,7 +53,7 @@ stages:
   - name: record
     call: wp_data.sim.libero_record:record_libero
     args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{episodes}", out: "{out}/recordings",
-           image_size: "{image_size}", fmt: libero-hdf5}
+           image_size: "{image_size}", fmt: libero-hdf5, first_init: 10}
     outputs: ["{out}/recordings/record.json"]
     clean: ["{out}/recordings"]
   - name: ingest

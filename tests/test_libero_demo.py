@@ -1,0 +1,66 @@
+"""The LIBERO demo end to end: `wp-data run pipelines/libero_demo.yaml --preset quick`."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from wp_data.cli import main
+
+pytest.importorskip("libero.libero")
+
+AXES = {"none", "camera", "robot", "language", "light", "background", "noise", "layout"}
+
+
+@pytest.mark.timeout(1800)   # about 8 minutes on 2 quiet cores; CI boxes are shared
+def test_quick_libero_demo_runs_every_stage_and_reports_both_policies_and_the_wam_per_axis(tmp_path, capsys):
+    out = tmp_path / "libero_demo"
+    assert main(["run", "pipelines/libero_demo.yaml", "--preset", "quick", "--out", str(out)]) == 0
+    stages = json.loads((out / ".pipeline" / "last_run.json").read_text())
+    assert [s["stage"] for s in stages if s["status"] != "ran"] == []
+    assert {"record", "ingest", "validate_dataset", "record_wam_corpus", "wam_train", "wam_error_by_axis",
+            "precompute", "shards", "train_priors", "train_no_priors", "eval_priors", "eval_no_priors",
+            "eval_pro_priors", "eval_pro_no_priors", "summary"} == {s["stage"] for s in stages}
+
+    # the recorded LIBERO HDF5 demos ingest into a dataset LeRobot itself loads
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    ds = LeRobotDataset("local/libero_demo", root=out / "dataset", video_backend="pyav")
+    assert ds.num_episodes == 4   # quick: tasks 0 and 1, two demos each
+    frame = ds[0]
+    assert frame["observation.state"].shape == (8,) and frame["action"].shape == (7,)
+    assert {ds[0]["task"], ds[ds.num_frames - 1]["task"]} == {
+        t["instruction"] for t in json.loads((out / "recordings" / "record.json").read_text())["tasks"]}
+    # the WAM corpus is broader: other init states, each episode on a randomised scene;
+    # evaluation (init states 0..) sees neither's scenes
+    policy_record = json.loads((out / "recordings" / "record.json").read_text())
+    assert min(r["init_state"] for t in policy_record["tasks"] for r in t["tried"]) >= 10
+    wam_record = json.loads((out / "wam_recordings" / "record.json").read_text())
+    tried = [r for t in wam_record["tasks"] for r in t["tried"]]
+    assert min(r["init_state"] for r in tried) >= 20
+    assert {r["perturbation"]["axis"] for r in tried} <= {"camera", "light", "background"}
+
+    # both policies on the nominal suite (every axis at level 3) and on the LIBERO-PRO suite
+    for run in ("priors", "no_priors"):
+        res = json.loads((out / "eval" / run / "libero_object" / "results.json").read_text())
+        assert res["suite"] == "libero_object" and set(res["by_axis"]) == AXES
+        assert {c["level"] for c in res["cells"] if c["axis"] != "none"} == {3}
+        pro = json.loads((out / "eval_pro" / run / "libero_object_swap" / "results.json").read_text())
+        assert pro["suite"] == "libero_object_swap" and pro["total"]["trials"] == 1
+    assert json.loads((out / "eval" / "priors" / "libero_object" / "results.json").read_text())["config"]["wam"]
+
+    summary = (out / "summary.md").read_text()
+    table = summary.split("## Closed-loop success")[1].split("##")[0]
+    assert "| axis | with priors | without priors |" in table
+    for row in ["ID (none)", "camera", "layout", "libero_object_swap", "total"]:
+        assert f"| {row} |" in table, row
+    # the WAM's held-out error per axis, against copying the current latent
+    by_axis = json.loads((out / "wam_by_axis.json").read_text())["by_axis"]
+    assert set(by_axis) == AXES and all(r["frames"] > 0 and r["future_latent_mse_copy_current"] > 0
+                                        for r in by_axis.values())
+    for row in ["nominal (none)", "camera L3", "noise L3"]:
+        assert f"| {row} |" in summary, row
+
+    # a rerun has nothing to do
+    capsys.readouterr()
+    assert main(["run", "pipelines/libero_demo.yaml", "--preset", "quick", "--out", str(out)]) == 0
+    assert "0 stage(s) ran" in capsys.readouterr().out
