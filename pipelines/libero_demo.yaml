@@ -31,6 +31,7 @@ vars:
                libero_object_with_blue_stick, libero_object_with_diffpos_stick, libero_object_with_mug,
                libero_object_with_red_box, libero_object_with_red_stick, libero_object_with_trigger_new,
                libero_object_with_yellow_book]
+  pro_tasks: ["0-4"]       # each suite builds one env per task and worker (~16 s each): 15 suites x 5 tasks
   pro_episodes: 1
   check_tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # WAM error per axis: expert episodes from init state 40 on
   check_episodes: 1
@@ -47,6 +48,7 @@ presets:
     eval_episodes: 1
     eval_horizon: 40
     pro_suites: [libero_object_swap]
+    pro_tasks: ["0"]
     check_tasks: [0]
     workers: 1
 stages:
@@ -140,14 +142,14 @@ stages:
     outputs: ["{out}/eval/no_priors/{suite}/results.json"]
   - name: eval_pro_priors         # LIBERO-PRO: the same tasks with changed objects, positions, language
     call: wp_data.sim.evaluate:evaluate_suites
-    args: {policy: "{out}/runs/priors", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{eval_tasks}",
+    args: {policy: "{out}/runs/priors", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/priors",
            workers: "{workers}", image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/priors"]
     clean: ["{out}/eval_pro/priors"]
   - name: eval_pro_no_priors
     call: wp_data.sim.evaluate:evaluate_suites
-    args: {policy: "{out}/runs/no_priors", suites: "{pro_suites}", tasks: "{eval_tasks}",
+    args: {policy: "{out}/runs/no_priors", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/no_priors",
            workers: "{workers}", image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/no_priors"]
