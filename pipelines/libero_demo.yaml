@@ -18,6 +18,7 @@ vars:
   image_size: 64
   horizon: 8               # policy chunk K
   wam_steps: 1500
+  wam_batch: 64
   train_steps: 2000
   val_episodes: 2
   eval_tasks: ["0-9"]
@@ -35,21 +36,24 @@ vars:
   pro_episodes: 1
   check_tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # WAM error per axis: expert episodes from init state 40 on
   check_episodes: 1
+  check_stride: 8          # score every 8th frame (each scored frame renders two)
   workers: 2
 presets:
   quick:
     tasks: [0, 1]
-    episodes: 2
+    episodes: 1
     wam_episodes: 2
     wam_steps: 60
+    wam_batch: 32
     train_steps: 40
-    val_episodes: 1
+    val_episodes: 0
     eval_tasks: ["0"]
     eval_episodes: 1
     eval_horizon: 40
     pro_suites: [libero_object_swap]
     pro_tasks: ["0"]
     check_tasks: [0]
+    check_stride: 16
     workers: 1
 stages:
   - name: record
@@ -89,13 +93,13 @@ stages:
       datasets: ["{out}/dataset", "{out}/wam_recordings/dataset"]
       out: "{out}/wam"
       cfg: {image_size: "{image_size}"}
-      opts: {steps: "{wam_steps}"}
+      opts: {steps: "{wam_steps}", batch_size: "{wam_batch}"}
     outputs: ["{out}/wam/heldout.json"]
   - name: wam_error_by_axis       # explains the eval: where the WAM predicts better than "nothing changes"
     call: wp_data.sim.wam_check:wam_error_by_axis
     args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_axis.json", tasks: "{check_tasks}",
            axes: "{eval_axes}", level: "{eval_level}", episodes: "{check_episodes}", first_init: 40,
-           image_size: "{image_size}"}
+           stride: "{check_stride}", image_size: "{image_size}"}
     outputs: ["{out}/wam_by_axis.json"]
   - name: precompute
     call: wp_data.cache.precompute:precompute

@@ -25,7 +25,7 @@ def test_quick_libero_demo_runs_every_stage_and_reports_both_policies_and_the_wa
     # the recorded LIBERO HDF5 demos ingest into a dataset LeRobot itself loads
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     ds = LeRobotDataset("local/libero_demo", root=out / "dataset", video_backend="pyav")
-    assert ds.num_episodes == 4   # quick: tasks 0 and 1, two demos each
+    assert ds.num_episodes == 2   # quick: tasks 0 and 1, one demo each
     frame = ds[0]
     assert frame["observation.state"].shape == (8,) and frame["action"].shape == (7,)
     assert {ds[0]["task"], ds[ds.num_frames - 1]["task"]} == {
