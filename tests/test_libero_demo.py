@@ -7,8 +7,6 @@ import pytest
 
 from wp_data.cli import main
 
-pytest.importorskip("libero.libero")
-
 AXES = {"none", "camera", "robot", "language", "light", "background", "noise", "layout"}
 
 
