@@ -62,3 +62,12 @@ def test_quick_libero_demo_runs_every_stage_and_reports_both_policies_and_the_wa
     capsys.readouterr()
     assert main(["run", "pipelines/libero_demo.yaml", "--preset", "quick", "--out", str(out)]) == 0
     assert "0 stage(s) ran" in capsys.readouterr().out
+
+
+def test_a_randomised_libero_recording_refuses_axes_a_libero_file_cannot_hold(tmp_path):
+    from wp_data.errors import UserError
+    from wp_data.sim.libero_record import record_libero
+    # language would change the instruction that a LIBERO file holds once per task
+    with pytest.raises(UserError, match="cannot randomise \\['language'\\]"):
+        record_libero("libero_object", [0], 1, tmp_path / "rec", randomize=("camera", "language"))
+    assert not (tmp_path / "rec").exists()
