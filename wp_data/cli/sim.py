@@ -123,7 +123,8 @@ def register(cli) -> None:
     p.add_argument("--invert-gripper", action="store_true", help="publish the gripper command inverted")
     p.add_argument("--randomize", metavar="AXES",
                    help="scene randomisation: each episode gets one of these perturbation axes "
-                        "(camera,robot,language,light,background,noise) at a random level")
+                        "(camera,robot,language,light,background,noise; with --suite not language) "
+                        "at a random level")
     p.add_argument("--randomize-max-level", type=int, default=3)
     p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert failed")
 
