@@ -45,7 +45,8 @@ def _record_libero(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UserError(f"--suite/--tasks: {e}") from None
     summary = record_libero(args.suite, task_ids, args.episodes, Path(args.out), image_size=args.image_size or 128,
-                            fmt=fmt)
+                            fmt=fmt, randomize=tuple(_split(args.randomize or "")),
+                            randomize_max_level=args.randomize_max_level)
     short = [t for t in summary["tasks"] if t["demos"] < args.episodes]
     for t in summary["tasks"]:
         ok = sum(r["success"] for r in t["tried"])
@@ -130,7 +131,8 @@ def register(cli) -> None:
     p.add_argument("--invert-gripper", action="store_true", help="publish the gripper command inverted")
     p.add_argument("--randomize", metavar="AXES",
                    help="scene randomisation: each episode gets one of these perturbation axes "
-                        "(camera,robot,language,light,background,noise) at a random level")
+                        "(camera,robot,language,light,background,noise; with --suite not language) "
+                        "at a random level")
     p.add_argument("--randomize-max-level", type=int, default=3)
     p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert failed")
 
