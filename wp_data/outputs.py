@@ -22,9 +22,10 @@ import shutil
 import socket
 import tempfile
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -50,14 +51,14 @@ def _shared_mode(path: str) -> None:
     os.chmod(path, 0o666 & ~umask)
 
 
-def write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write `data` to `path` atomically (temp beside it, fsync, rename)."""
+def _write_atomically(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
+    """`write(file)` into a temp file beside `path`, fsync, rename onto `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name[:100]}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         _shared_mode(tmp)
@@ -66,6 +67,11 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write `data` to `path` atomically (temp beside it, fsync, rename)."""
+    return _write_atomically(path, lambda f: f.write(data))
 
 
 def write_text(path: str | Path, text: str) -> Path:
@@ -79,19 +85,7 @@ def write_json(path: str | Path, obj, indent: int | None = 2) -> Path:
 
 def save_npy(path: str | Path, array: np.ndarray) -> Path:
     """np.save, atomically and without pickle."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, array, allow_pickle=False)
-            f.flush()
-            os.fsync(f.fileno())
-        _shared_mode(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return _write_atomically(path, lambda f: np.save(f, array, allow_pickle=False))
 
 
 def require_finite(array: np.ndarray, what: str) -> None:
