@@ -13,6 +13,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from wp_data.cli import main
 from wp_data.sim.evaluate import plan_trials, summarize, wilson
+from wp_data.sim.tasks import TASKS
 
 
 def _results(out) -> dict:
@@ -60,7 +61,7 @@ def test_websocket_policy_server_drives_the_loop(tmp_path):
                  "--levels", "3", "--episodes", "1", "--horizon", "10", "--replan", "4", "--out", str(out)]) == 0
     (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert trial["steps"] == 10 and trial["queries"] == 3      # 4 + 4 + 2 steps of 8-step chunks
-    assert trial["instruction"] != "pick up the red cube"        # the paraphrase reached the policy
+    assert trial["instruction"] != TASKS["lift"].instruction     # the paraphrase reached the policy
     assert _results(out)["total"]["successes"] == 0
 
 
