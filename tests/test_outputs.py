@@ -210,3 +210,15 @@ def test_cache_import_and_export_follow_the_rule(tmp_path):
                                                                              "episode_000001.npz"]
     with pytest.raises(UserError, match="contains or lies inside the input"):
         export_npz(cache, tmp_path, "cache")
+
+
+def test_a_second_sim_recorder_into_the_same_out_refuses_and_leaves_the_first_alone(tmp_path):
+    from wp_data.sim.recorder import record
+    out = tmp_path / "rec"
+    with outputs.output_lock(out, "sim record"):      # the first recorder, still at work
+        staging = tmp_path / ".rec.partial"
+        staging.mkdir()
+        (staging / "episode_000.mcap").write_text("half a recording")
+        with pytest.raises(UserError, match="in use by `wp-data sim record`"):
+            record("lift", 1, out)
+        assert (staging / "episode_000.mcap").exists()  # its staging folder was not cleared

@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import sys
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
+from wp_data.outputs import output_lock
 from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
 
@@ -202,6 +204,8 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
         raise UserError(f"--randomize-max-level must be 1-5, got {randomize_max_level}")
     if out.exists() and any(out.iterdir()):
         raise UserError(f"--out {out}: folder exists and is not empty")
+    lock = ExitStack()   # one recorder per --out: a second would clear the first's staging folder
+    lock.enter_context(output_lock(out, "sim record"))
     staging = out.with_name(f".{out.name}.partial")
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
@@ -238,3 +242,5 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
         raise
+    finally:
+        lock.close()

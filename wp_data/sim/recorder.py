@@ -26,12 +26,14 @@ import multiprocessing
 import os
 import shutil
 import sys
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.outputs import output_lock
 
 FORMATS = ("mcap", "rosbag1", "rosbag2", "lerobot")
 TOPICS = {
@@ -311,6 +313,8 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
         raise UserError("--episodes must be at least 1")
     if out.exists() and any(out.iterdir()):
         raise UserError(f"--out {out}: folder exists and is not empty")
+    lock = ExitStack()   # one recorder per --out: a second would clear the first's staging folder
+    lock.enter_context(output_lock(out, "sim record"))
     staging = out.with_name(f".{out.name}.partial")
     shutil.rmtree(staging, ignore_errors=True)
     (staging / "truth").mkdir(parents=True)
@@ -334,6 +338,8 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
         raise
+    finally:
+        lock.close()
 
 
 def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, image_size: int,
