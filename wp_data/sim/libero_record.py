@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
-from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,9 +25,9 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
-from wp_data.outputs import output_lock
 from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
+from wp_data.sim.recorder import staged_recording
 
 RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}   # robosuite's names
 HDF5_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "wrist"}                 # LiberoTask's
@@ -202,13 +200,6 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
         raise UserError(f"--randomize with --suite: cannot randomise {bad}; choose from {', '.join(LIBERO_RANDOMIZABLE)}")
     if not 1 <= randomize_max_level <= 5:
         raise UserError(f"--randomize-max-level must be 1-5, got {randomize_max_level}")
-    if out.exists() and any(out.iterdir()):
-        raise UserError(f"--out {out}: folder exists and is not empty")
-    lock = ExitStack()   # one recorder per --out: a second would clear the first's staging folder
-    lock.enter_context(output_lock(out, "sim record"))
-    staging = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
     tasks: list[dict] = []
 
     def recorded():   # one task's demos in memory at a time
@@ -223,7 +214,7 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
             else:
                 yield from (aligned_episode(suite, summary, i, d) for i, d in enumerate(demos))
 
-    try:
+    with staged_recording(out) as staging:
         if fmt == "lerobot":
             from wp_data.dataset_writer import write_dataset
             write_dataset(recorded(), staging / "dataset", repo_id=f"local/{suite}", robot_type="panda")
@@ -235,12 +226,4 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
                    "episodes_per_task": episodes, "randomize": list(randomize),
                    "randomize_max_level": randomize_max_level, "first_init": first_init, "tasks": tasks}
         (staging / "record.json").write_text(json.dumps(summary, indent=2))
-        if out.exists():
-            out.rmdir()
-        os.replace(staging, out)
-        return summary
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
-        raise
-    finally:
-        lock.close()
+    return summary

@@ -26,7 +26,8 @@ import multiprocessing
 import os
 import shutil
 import sys
-from contextlib import ExitStack
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -311,14 +312,8 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
                         "format (mcap, rosbag1, rosbag2), not lerobot")
     if episodes < 1:
         raise UserError("--episodes must be at least 1")
-    if out.exists() and any(out.iterdir()):
-        raise UserError(f"--out {out}: folder exists and is not empty")
-    lock = ExitStack()   # one recorder per --out: a second would clear the first's staging folder
-    lock.enter_context(output_lock(out, "sim record"))
-    staging = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(staging, ignore_errors=True)
-    (staging / "truth").mkdir(parents=True)
-    try:
+    with staged_recording(out) as staging:
+        (staging / "truth").mkdir()
         kept, discarded = _run_attempts(spec.name, episodes, fmt, seed, workers, image_size, knobs,
                                         keep_failed, staging)
         if fmt == "lerobot":
@@ -331,15 +326,30 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
                  "knobs": asdict(knobs), "episodes": [{k: v for k, v in r.items() if k not in ("log", "path")}
                                                       for r in kept], "discarded": discarded}
         (staging / "truth.json").write_text(json.dumps(truth, indent=2))
-        if out.exists():
-            out.rmdir()
-        os.replace(staging, out)
-        return truth
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
-        raise
-    finally:
-        lock.close()
+    return truth
+
+
+@contextmanager
+def staged_recording(out: Path) -> Iterator[Path]:
+    """A fresh staging folder beside `out`, renamed onto it when the block ends without error.
+
+    `out` must be new or empty; one recorder per `out` holds its lock (a second would clear
+    the first's staging folder); on any error the staging folder goes, and `out` is untouched.
+    """
+    if out.exists() and any(out.iterdir()):
+        raise UserError(f"--out {out}: folder exists and is not empty")
+    with output_lock(out, "sim record"):
+        staging = out.with_name(f".{out.name}.partial")
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        try:
+            yield staging
+            if out.exists():
+                out.rmdir()
+            os.replace(staging, out)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
+            raise
 
 
 def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, image_size: int,
