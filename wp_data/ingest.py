@@ -129,7 +129,7 @@ def grouped_reasons(quarantined: list[dict]) -> list[str]:
 def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
            repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
            use_videos: bool | None = None, progress: bool = True, segment_size: int | None = None,
-           overwrite: bool = False) -> dict:
+           overwrite: bool = False, engine: str = "local") -> dict:
     """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report.
 
     `out` follows the output rule (`wp_data.outputs`): absent, empty, or an earlier ingest's
@@ -144,7 +144,7 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
         staging = dataset_writer.staging_dir(out)
         try:
             return _ingest(paths, out, staging, profile, profile_path, repo_id, workers, strict, use_videos,
-                           progress, segment_size)
+                           progress, segment_size, engine)
         except OSError as e:   # disk full, read-only: the staging is useless, the output untouched
             shutil.rmtree(staging, ignore_errors=True)
             raise UserError(f"{out}: {e.strerror or e}: {e.filename or ''}".rstrip(": ")) from None
@@ -155,7 +155,7 @@ def _size(path: Path) -> int:
 
 
 def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profile_path, repo_id: str, workers: int,
-            strict: bool, use_videos: bool, progress: bool, segment_size: int | None) -> dict:
+            strict: bool, use_videos: bool, progress: bool, segment_size: int | None, engine: str = "local") -> dict:
     from tqdm import tqdm
 
     jobs, broken = _list_jobs(paths, profile)
@@ -185,7 +185,11 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     todo = [n for n in segments if n not in done]
     bar = tqdm(total=len(jobs), initial=sum(len(segments[n]) for n in done), desc="ingest", unit="ep",
                disable=not progress, file=sys.stderr)
-    if workers > 1 and len(todo) > 1:
+    if engine == "ray":     # the same segments, on Ray workers (see wp_data.ray_engine)
+        from wp_data.ray_engine import map_ordered
+        for n, _ in zip(todo, map_ordered(run_segment, [(n, segments[n], profile, staging, use_videos) for n in todo])):
+            bar.update(len(segments[n]))
+    elif workers > 1 and len(todo) > 1:
         # forkserver: no fork of a threaded parent; the server preloads lerobot once for all workers
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["lerobot.datasets.lerobot_dataset", "wp_data.ingest"])

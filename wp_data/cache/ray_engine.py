@@ -4,22 +4,19 @@ Episodes become rows of a Ray dataset; `map_batches` hands them, one episode per
 an actor pool of `EpisodeWorker`s (one GPU per actor when the cluster has GPUs). Ray does
 not keep output order, so every output row carries (episode, frame) and the driver puts
 episodes back in order before they reach the shard writer: the cache is byte-identical
-to the local engine's. Without a running cluster we start a local Ray with 2 CPUs.
+to the local engine's. Ray is joined or started by `wp_data.ray_engine.ray_session`.
 """
 from __future__ import annotations
 
-import logging
-import os
 from collections.abc import Iterator
 
 import numpy as np
 
 from wp_data.cache.episode_worker import EpisodeWorker, PrecomputeOptions
 from wp_data.errors import UserError
+from wp_data.ray_engine import ray_session
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import WamOutput
-
-log = logging.getLogger(__name__)
 
 
 class RayEpisodeActor:
@@ -39,35 +36,23 @@ class RayEpisodeActor:
 def run_ray(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions
             ) -> Iterator[tuple[int, WamOutput]]:
     """Episodes in plan order, computed by Ray actors (each opens its own WAM from `wam_source`)."""
-    try:
-        import ray
-    except ImportError:
-        raise UserError("--engine ray needs Ray: install wp-data[ray]") from None
-    started = not ray.is_initialized()
-    if started:
-        quiet = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
-        if os.environ.get("RAY_ADDRESS"):   # an existing cluster brings its own resources
-            ray.init(**quiet)
-        else:
-            ray.init(num_cpus=os.cpu_count() or 2, **quiet)
-    # Ray Data logs a progress table every few seconds; our tqdm bar is the progress
-    logging.getLogger("ray.data").setLevel(logging.WARNING)
-    ray.data.DataContext.get_current().enable_progress_bars = False
-    try:
-        gpus = int(ray.cluster_resources().get("GPU", 0))
-        size = max(1, min(opts.workers, len(episodes)))
-        # threads=1 in actors: they already run side by side; torch's own pool would oversubscribe
-        actor_opts = PrecomputeOptions(**{**opts.__dict__, "threads": opts.threads or 1})
-        ds = ray.data.from_items([{"episode": ep} for ep in episodes], override_num_blocks=len(episodes))
-        ds = ds.map_batches(RayEpisodeActor, fn_constructor_args=(dataset, wam_source, actor_opts),
-                            batch_size=1, batch_format="numpy", num_gpus=1 if gpus else 0, num_cpus=1,
-                            compute=ray.data.ActorPoolStrategy(size=min(size, gpus) if gpus else size))
-        reader = EpisodeReader(dataset)
-        lengths = {ep: reader.length(ep) for ep in episodes}
-        yield from _in_order(ds.iter_batches(batch_size=None, batch_format="numpy"), episodes, lengths)
-    finally:
-        if started:
-            ray.shutdown()
+    with ray_session() as ray:
+        yield from _run(ray, dataset, wam_source, episodes, opts)
+
+
+def _run(ray, dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions
+         ) -> Iterator[tuple[int, WamOutput]]:
+    gpus = int(ray.cluster_resources().get("GPU", 0))
+    size = max(1, min(opts.workers, len(episodes)))
+    # threads=1 in actors: they already run side by side; torch's own pool would oversubscribe
+    actor_opts = PrecomputeOptions(**{**opts.__dict__, "threads": opts.threads or 1})
+    ds = ray.data.from_items([{"episode": ep} for ep in episodes], override_num_blocks=len(episodes))
+    ds = ds.map_batches(RayEpisodeActor, fn_constructor_args=(dataset, wam_source, actor_opts),
+                        batch_size=1, batch_format="numpy", num_gpus=1 if gpus else 0, num_cpus=1,
+                        compute=ray.data.ActorPoolStrategy(size=min(size, gpus) if gpus else size))
+    reader = EpisodeReader(dataset)
+    lengths = {ep: reader.length(ep) for ep in episodes}
+    yield from _in_order(ds.iter_batches(batch_size=None, batch_format="numpy"), episodes, lengths)
 
 
 def _in_order(batches, episodes: list[int], lengths: dict[int, int]) -> Iterator[tuple[int, WamOutput]]:

@@ -13,7 +13,7 @@ def _ingest(args) -> int:
         print(f"{args.out}: replacing the dataset an earlier ingest wrote there", file=sys.stderr)
     report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
                     strict=args.strict, use_videos=False if args.images else None,
-                    segment_size=args.segment_size, overwrite=args.overwrite)
+                    segment_size=args.segment_size, overwrite=args.overwrite, engine=args.engine)
     t = report["totals"]
     print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
@@ -50,6 +50,8 @@ def register(cli) -> None:
     p.add_argument("--segment-size", type=int, default=None,
                    help="episodes per staged segment, the unit of parallelism and resume "
                         "(default: about an eighth of the episodes, at most 16)")
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="ray: segments in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
 
     p = cli.add("inspect", _inspect, "show a recording's topics, types, rates, time span and clock offsets")
     p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")

@@ -17,6 +17,8 @@ def register(cli) -> None:
     p.add_argument("--rows-per-shard", type=int, default=1024)
     p.add_argument("--norm", choices=["minmax", "meanstd", "none"], default="minmax")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier shards build")
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="ray: episodes decoded in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
 
     p = cli.add("verify", _shards_verify, "recompute the sha256 of every shard file", group="shards")
     p.add_argument("shards", type=Path)
@@ -37,7 +39,7 @@ def _shards_build(args: argparse.Namespace) -> int:
     from wp_data.shards import build_shards
     m = build_shards(args.dataset, args.out, cache=args.cache, image_size=args.image_size, horizon=args.horizon,
                      views=args.views.split(",") if args.views else None, norm=NormSpec(mode=args.norm),
-                     rows_per_shard=args.rows_per_shard, overwrite=args.overwrite)
+                     rows_per_shard=args.rows_per_shard, overwrite=args.overwrite, engine=args.engine)
     print(f"{args.out}: {m.rows} rows, {len(m.shards)} shards, views {m.views}, K={m.horizon}, "
           f"{m.image_size}px, priors {'yes' if m.latent_shape else 'no'}")
     return 0

@@ -16,6 +16,8 @@ def register(cli) -> None:
                    help="action chunk horizon K for the chunk checks (default: --recipe's data.horizon, else 10)")
     p.add_argument("--recipe", help="take K from this training recipe (e.g. train/tiny_cpu.yaml: K=8)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="ray: a dataset's episodes checked in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
 
 
 def handle(args) -> int:
@@ -27,7 +29,7 @@ def handle(args) -> int:
         from wp_data.train.recipe import load_recipe
         horizon = load_recipe(args.recipe).data.horizon
     result = validate_to_files(args.target, profile=args.profile, json=args.json_out, html=args.html_out,
-                               horizon=horizon, progress=not args.no_progress)
+                               horizon=horizon, progress=not args.no_progress, engine=args.engine)
     print(summary_table(result.report))
     return 1 if reaches(result.report, args.fail_on) else 0
 

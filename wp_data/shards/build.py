@@ -136,7 +136,7 @@ def _row_bytes(reader: DatasetReader, views: list[str], size: int, horizon: int,
 
 def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size: int = 64,
                  horizon: int = 10, views: list[str] | None = None, norm: NormSpec | None = None,
-                 rows_per_shard: int = 1024, overwrite: bool = False) -> ShardManifest:
+                 rows_per_shard: int = 1024, overwrite: bool = False, engine: str = "local") -> ShardManifest:
     """Decode `dataset` once into training shards at `out`, published atomically.
 
     Refuses a cache whose provenance does not match the dataset, an `out` that is or holds
@@ -170,8 +170,16 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
         try:
             writer = _ShardWriter(tmp, rows_per_shard)
             ep_rows, row = [], 0
-            for ep in tqdm(reader.episodes, desc="shards", unit="ep"):
-                writer.add(_episode_block(reader, ep, views, image_size, horizon, normalization, pc))
+            if engine == "ray":   # episode blocks from Ray workers, in episode order
+                from wp_data.ray_engine import map_ordered, shard_block
+                where = (str(dataset.resolve()), str(Path(cache).resolve()) if cache else None)
+                blocks = map_ordered(shard_block, [(*where, ep, views, image_size, horizon, normalization)
+                                                   for ep in reader.episodes])
+            else:
+                blocks = (_episode_block(reader, ep, views, image_size, horizon, normalization, pc)
+                          for ep in reader.episodes)
+            for ep, block in zip(reader.episodes, tqdm(blocks, total=len(reader.episodes), desc="shards", unit="ep")):
+                writer.add(block)
                 ep_rows.append(EpisodeRows(episode_index=ep, start_row=row, length=reader.length(ep)))
                 row += reader.length(ep)
             shards = writer.close()

@@ -47,11 +47,11 @@ class LeRobotReader:
     def episodes(self) -> Iterator[DatasetEpisode]:
         try:
             for meta in self.plans:
-                yield self._episode(meta.index)
+                yield self.episode(meta.index)
         finally:
             self.reader.close()
 
-    def _episode(self, ep: int) -> DatasetEpisode:
+    def episode(self, ep: int) -> DatasetEpisode:
         meta = self.reader.meta(ep)
         features: dict[str, np.ndarray] = {}
         errors: dict[str, str] = {}

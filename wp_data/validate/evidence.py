@@ -76,3 +76,12 @@ class Evidence:
         buf = io.BytesIO()
         img.save(buf, format="PNG")
         self.thumbs.append((caption, buf.getvalue()))
+
+    def merge(self, part: Evidence) -> None:
+        """Add what one episode's checks collected elsewhere (`--engine ray`), as if they had
+        run here: the same caps and replacement rules, in the same order."""
+        self.skew_ms.update(part.skew_ms)
+        self.gaps.update(part.gaps)
+        for item in part.gripper:
+            self.add_gripper(*item)
+        self.thumbs += part.thumbs[:max(0, MAX_THUMBS - len(self.thumbs))]

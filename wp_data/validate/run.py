@@ -36,13 +36,15 @@ class Validation:
 
 
 def validate(target: str | Path, profile: Profile | None = None, horizon: int | None = None,
-             progress: bool = True) -> Validation:
+             progress: bool = True, engine: str = "local") -> Validation:
     """Validate a LeRobot dataset or a recording; raises UserError when it cannot be read."""
     path = Path(target)
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
     if is_lerobot_dataset(path):
-        return validate_dataset(path, profile, horizon, progress)
+        return validate_dataset(path, profile, horizon, progress, engine)
+    if engine == "ray":
+        raise UserError(f"{path}: --engine ray validates LeRobot datasets; recordings run with --engine local")
     if path.is_dir() and not (path / "metadata.yaml").is_file():   # a folder of recordings
         from wp_data.sources import expand_sources
         return validate_recording(expand_sources([str(path)]), profile, horizon, progress, target=path)
@@ -70,6 +72,11 @@ class _Episodes:
         self.count = self.frames = 0
 
     def add(self, ep: AlignedEpisode, label: str) -> list[Finding]:
+        self.keep(ep, label)
+        return check_episode(ep, label, self.cfg, self.evidence)
+
+    def keep(self, ep: AlignedEpisode, label: str) -> None:
+        """What the dataset-wide checks and the plots need from one episode."""
         self.count += 1
         self.frames += ep.length
         self.dataset.add(ep, label)
@@ -80,7 +87,6 @@ class _Episodes:
         if "action" in ep.features and ep.features["action"].ndim == 2:
             self.evidence.add_actions(np.nan_to_num(ep.features["action"]))
             self.evidence.action_names = ep.names.get("action")
-        return check_episode(ep, label, self.cfg, self.evidence)
 
     def finish(self, stats: dict | None) -> list[Finding]:
         found = self.dataset.finish()
@@ -95,8 +101,21 @@ def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
     return {c.id for c in CHECKS.values() if c.scope in scopes} | set(extra)
 
 
+def episode_findings(item, reader: LeRobotReader, cfg: Config, fingerprints: dict, episode_stats: dict,
+                     evidence: Evidence) -> list[Finding]:
+    """Every per-episode check on one dataset episode (`--engine ray` runs it on workers)."""
+    label = str(item.index)
+    found = images.video_problems(label, item.length, item.video_frames, item.decode_errors, cfg)
+    found += camera_sync.check_timestamps(item.timestamps, reader.fps, cfg, label)
+    whole = not item.decode_errors and all(n == item.length for n in item.video_frames.values())
+    if cfg.enabled(images.VIDEO_MISMATCH) and whole:     # else VIDEO_LENGTH_MISMATCH / DECODE say it
+        found += images.video_mismatch(item.episode, reader.video_keys, fingerprints,
+                                       episode_stats.get(item.index, {}), cfg, label)
+    return found + check_episode(item.episode, label, cfg, evidence)
+
+
 def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
-                     progress: bool = True) -> Validation:
+                     progress: bool = True, engine: str = "local") -> Validation:
     reader = LeRobotReader(path)
     cfg = Config.from_profile(profile or Profile(), horizon)
     cfg.fps = cfg.fps or reader.fps
@@ -104,18 +123,19 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     eps = _Episodes(cfg, evidence)
     found: list[Finding] = []
     fingerprints, episode_stats = read_fingerprints(path), episode_image_stats(path, reader.info)
-    bar = tqdm(reader.episodes(), total=len(reader.plans), unit="ep", desc="validate",
-               file=sys.stderr, disable=not progress)
-    for item in bar:
-        label = str(item.index)
-        found += images.video_problems(label, item.length, item.video_frames,
-                                       item.decode_errors, cfg)
-        found += camera_sync.check_timestamps(item.timestamps, reader.fps, cfg, label)
-        whole = not item.decode_errors and all(n == item.length for n in item.video_frames.values())
-        if cfg.enabled(images.VIDEO_MISMATCH) and whole:     # else VIDEO_LENGTH_MISMATCH / DECODE say it
-            found += images.video_mismatch(item.episode, reader.video_keys, fingerprints,
-                                           episode_stats.get(item.index, {}), cfg, label)
-        found += eps.add(item.episode, label)
+    if engine == "ray":      # per-episode checks on Ray workers, merged here in episode order
+        from wp_data.ray_engine import map_ordered, validate_episode
+        parts = map_ordered(validate_episode, [(str(path), m.index, cfg, fingerprints, episode_stats)
+                                               for m in reader.plans])
+    else:
+        parts = ((episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence), item, None)
+                 for item in reader.episodes())
+    bar = tqdm(parts, total=len(reader.plans), unit="ep", desc="validate", file=sys.stderr, disable=not progress)
+    for ep_found, item, ep_evidence in bar:
+        eps.keep(item.episode, str(item.index))
+        if ep_evidence is not None:
+            evidence.merge(ep_evidence)
+        found += ep_found
     found += eps.finish(reader.stats)
     notes = ["raw-stream checks (CAMERA_SKEW, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
              "need recordings: a LeRobot dataset keeps no per-stream stamps"]
@@ -186,7 +206,7 @@ REPORT_BYTES = {"json": 2 << 20, "html": 16 << 20}
 
 def validate_to_files(target: str | Path, profile: str | Path | None = None, json: str | Path | None = None,
                       html: str | Path | None = None, horizon: int | None = None, progress: bool = True,
-                      fail_on: str | None = None) -> Validation:
+                      fail_on: str | None = None, engine: str = "local") -> Validation:
     """What `wp-data validate` does: `validate` with the profile read from its YAML file,
     then report.json and the self-contained report.html written where asked. With
     `fail_on` (error / warning), a finding at that severity raises UserError (exit 1)
@@ -200,7 +220,8 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
     for path, need in ((json, REPORT_BYTES["json"]), (html, REPORT_BYTES["html"])):
         if path:   # a read-only or full disk fails now, not after the work
             check_writable(Path(path).resolve().parent, need)
-    result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress)
+    result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress,
+                      engine=engine)
     if json:
         write_json(result.report, json)
     if html:
