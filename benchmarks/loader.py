@@ -4,8 +4,13 @@ Both sides serve the same frames, the same K-step action chunks (LeRobot through
 delta_timestamps, with its `action_is_pad` mask) and the same images (two AV1 video views,
 stored at the training resolution so neither side resizes), through a torch DataLoader
 with random sampling, the same batch size and worker count, in the same run. Ours also
-serves the WAM priors. Then the share of a training step spent waiting for data, on the
-tiny recipe at the same image size.
+serves the WAM priors. The anchors, side by side: LeRobotDataset with PyAV, with torchcodec
+(float frames, and uint8 frames: its best configuration), and StreamingLeRobotDataset (an
+iterable dataset: its own shuffle buffer, timed from the start so the buffer fill counts).
+torchcodec needs FFmpeg's shared libraries (`apt-get install ffmpeg`); without them those
+rows are null with the reason. The physical ceiling: bytes per shard sample times samples/s
+against np.copyto of one batch of the same bytes. Then the share of a training step spent
+waiting for data, on the tiny recipe at the same image size.
 
     .venv/bin/python benchmarks/loader.py --quick      # a few minutes on 2 cores
 Writes benchmarks/results/loader.json.
@@ -27,18 +32,42 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def samples_per_s(dataset, batch: int, workers: int, budget_s: float, max_batches: int,
-                  collate_fn=None) -> tuple[float, int]:
+                  collate_fn=None, iterable: bool = False) -> tuple[float, int]:
     import torch
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch, shuffle=True, num_workers=workers,
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch, shuffle=not iterable, num_workers=workers,
                                          generator=torch.Generator().manual_seed(0), collate_fn=collate_fn)
     it, n = iter(loader), 0
-    next(it)                                      # first batch opens files / starts workers
     start = time.perf_counter()
+    if not iterable:       # first batch opens files / starts workers; a stream's first fills its buffer
+        next(it)
+        start = time.perf_counter()
     for i, b in enumerate(it):
         n += len(b["action"] if "action" in b else b["actions"])
         if time.perf_counter() - start > budget_s or i + 1 >= max_batches:
             break
     return n / (time.perf_counter() - start), n
+
+
+def torchcodec_missing() -> str | None:
+    """Why torchcodec cannot decode here (its FFmpeg shared libraries), or None."""
+    try:
+        from torchcodec.decoders import VideoDecoder  # noqa: F401  (loads libavcodec)
+    except (ImportError, OSError, RuntimeError) as e:
+        return f"torchcodec unavailable ({type(e).__name__}); apt-get install ffmpeg"
+    return None
+
+
+def memcpy_ceiling(ours, batch: int, repeats: int = 50) -> dict:
+    """np.copyto of one batch's bytes (as the shard loader serves it) between two buffers."""
+    import numpy as np
+    sample = ours.__getitems__(list(range(batch)))
+    nbytes = sum(v.numpy().nbytes for v in sample.values())
+    src, dst = np.random.default_rng(0).integers(0, 255, nbytes, np.uint8), np.empty(nbytes, np.uint8)
+    np.copyto(dst, src)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        np.copyto(dst, src)
+    return {"sample_bytes": nbytes // batch, "bytes_per_s": repeats * nbytes / (time.perf_counter() - start)}
 
 
 def main() -> int:
@@ -79,11 +108,30 @@ def main() -> int:
         build_shards(ds, shards, cache=cache, image_size=a.size, horizon=a.horizon)
     build_s = time.perf_counter() - t0
 
-    lerobot = LeRobotDataset("local/synthetic", root=ds,
-                             delta_timestamps={"action": [k / 20 for k in range(a.horizon)]})
-    ours_rate, ours_n = samples_per_s(ShardDataset(shards), a.batch, a.workers, a.seconds, 10_000,
+    deltas = {"action": [k / 20 for k in range(a.horizon)]}
+    ours = ShardDataset(shards)
+    ours_rate, ours_n = samples_per_s(ours, a.batch, a.workers, a.seconds, 10_000,
                                       collate_fn=ShardDataset.collate)   # as the training loop loads
-    lr_rate, lr_n = samples_per_s(lerobot, a.batch, a.workers, a.seconds, 10_000)
+    lr_rate, lr_n = samples_per_s(LeRobotDataset("local/synthetic", root=ds, delta_timestamps=deltas,
+                                                 video_backend="pyav"), a.batch, a.workers, a.seconds, 10_000)
+    anchors = {"lerobot_pyav": {"samples_per_s": round(lr_rate, 1), "samples": lr_n}}
+    why_not = torchcodec_missing()
+    for name, kw in (("lerobot_torchcodec", {}), ("lerobot_torchcodec_uint8", {"return_uint8": True})):
+        if why_not:
+            anchors[name] = {"samples_per_s": None, "skipped": why_not}
+            continue
+        rate, n = samples_per_s(LeRobotDataset("local/synthetic", root=ds, delta_timestamps=deltas,
+                                               video_backend="torchcodec", **kw), a.batch, a.workers, a.seconds, 10_000)
+        anchors[name] = {"samples_per_s": round(rate, 1), "samples": n}
+    if why_not:
+        anchors["streaming_lerobot"] = {"samples_per_s": None, "skipped": why_not}
+    else:
+        from lerobot.datasets.streaming_dataset import StreamingLeRobotDataset
+        stream = StreamingLeRobotDataset("local/synthetic", root=ds, delta_timestamps=deltas, return_uint8=True)
+        rate, n = samples_per_s(stream, a.batch, a.workers, a.seconds, 10_000, iterable=True)
+        anchors["streaming_lerobot"] = {"samples_per_s": round(rate, 1), "samples": n}
+    best = max((k for k in anchors if anchors[k]["samples_per_s"]), key=lambda k: anchors[k]["samples_per_s"])
+    ceiling = memcpy_ceiling(ours, a.batch)
 
     recipe = load_recipe(ROOT / "train" / "tiny_cpu.yaml", [
         f"data.dataset={ds}", f"data.cache={cache}", f"data.shards={shards}", f"data.image_size={a.size}",
@@ -103,15 +151,26 @@ def main() -> int:
         "shards_samples_per_s": round(ours_rate, 1), "shards_samples": ours_n,
         "lerobot_samples_per_s": round(lr_rate, 1), "lerobot_samples": lr_n,
         "speedup": round(ours_rate / lr_rate, 1), "goal_speedup": 50,
+        "anchors": anchors, "best_anchor": best,
+        "speedup_vs_best": round(ours_rate / anchors[best]["samples_per_s"], 1),
+        "sample_bytes": ceiling["sample_bytes"],
+        "shards_bytes_per_s": round(ours_rate * ceiling["sample_bytes"]),
+        "memcpy_bytes_per_s": round(ceiling["bytes_per_s"]),
+        "memcpy_samples_per_s": round(ceiling["bytes_per_s"] / ceiling["sample_bytes"], 1),
+        "share_of_memcpy": round(ours_rate * ceiling["sample_bytes"] / ceiling["bytes_per_s"], 4),
         "dataset_write_s": round(write_s, 1), "shards_build_s": round(build_s, 1),
         "train_steps": a.train_steps, "train_step_s": round(step_s, 3),
         "data_wait_share": round(wait, 4), "goal_data_wait_share": 0.05,
-        "note": "same run, same DataLoader settings; LeRobot decodes AV1 with PyAV (torchcodec unavailable)",
+        "note": "same run, same data, same DataLoader settings (random sampling; the stream shuffles itself)",
     }
     print(f"{'loader':<28}{'samples/s':>12}")
     print(f"{'shards (ShardDataset)':<28}{ours_rate:>12.1f}")
-    print(f"{'LeRobotDataset + deltas':<28}{lr_rate:>12.1f}")
-    print(f"{'speedup (goal >= 50x)':<28}{ours_rate / lr_rate:>11.1f}x")
+    for name, row in anchors.items():
+        print(f"{name:<28}{row['samples_per_s'] or float('nan'):>12.1f}  {row.get('skipped', '')}")
+    print(f"{'speedup vs PyAV (goal 50x)':<28}{ours_rate / lr_rate:>11.1f}x")
+    print(f"{'speedup vs ' + best:<28}{result['speedup_vs_best']:>11.1f}x")
+    print(f"{'memcpy ceiling':<28}{result['memcpy_samples_per_s']:>12.1f}  ({ceiling['sample_bytes']} B/sample; "
+          f"shards reach {100 * result['share_of_memcpy']:.1f}% of it)")
     print(f"{'data wait share (goal <5%)':<28}{100 * wait:>11.2f}%  (tiny recipe, {step_s:.3f} s/step)")
     out = ROOT / "benchmarks" / "results" / "loader.json"
     out.parent.mkdir(parents=True, exist_ok=True)
