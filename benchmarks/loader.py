@@ -168,7 +168,7 @@ def main() -> int:
     for name, row in anchors.items():
         print(f"{name:<28}{row['samples_per_s'] or float('nan'):>12.1f}  {row.get('skipped', '')}")
     print(f"{'speedup vs PyAV (goal 50x)':<28}{ours_rate / lr_rate:>11.1f}x")
-    print(f"{'speedup vs ' + best:<28}{result['speedup_vs_best']:>11.1f}x")
+    print(f"{'speedup vs best anchor':<28}{result['speedup_vs_best']:>11.1f}x  ({best})")
     print(f"{'memcpy ceiling':<28}{result['memcpy_samples_per_s']:>12.1f}  ({ceiling['sample_bytes']} B/sample; "
           f"shards reach {100 * result['share_of_memcpy']:.1f}% of it)")
     print(f"{'data wait share (goal <5%)':<28}{100 * wait:>11.2f}%  (tiny recipe, {step_s:.3f} s/step)")

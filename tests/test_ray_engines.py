@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 
 from factories import write_libero_hdf5
+from recording_factory import write_teleop_recording
 from train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.ingest import ingest
+from wp_data.profile import load_profile
 from wp_data.validate.run import validate
 
 ray = pytest.importorskip("ray")
@@ -60,7 +62,7 @@ def test_validate_equals_local(ingested, tmp_path):
     local, remote = validate(dataset, progress=False), validate(dataset, progress=False, engine="ray")
     assert local.report.model_dump() == remote.report.model_dump()
     assert local.report.episodes == 3 and local.report.findings      # the toys trip some checks
-    for field in ("lengths", "thumbs", "skew_ms", "action_names"):
+    for field in ("lengths", "thumbs", "action_names"):
         assert getattr(local.evidence, field) == getattr(remote.evidence, field), field
     assert [g[0] for g in local.evidence.gripper] == [g[0] for g in remote.evidence.gripper]
     for x, y in zip(local.evidence.actions, remote.evidence.actions, strict=True):
@@ -68,6 +70,22 @@ def test_validate_equals_local(ingested, tmp_path):
     rc = [main(["validate", str(dataset), "--json", str(tmp_path / f"{e}.json"), "--engine", e,
                 "--fail-on", "error", "--no-progress"]) for e in ("local", "ray")]
     assert rc[0] == rc[1] and (tmp_path / "local.json").read_bytes() == (tmp_path / "ray.json").read_bytes()
+
+
+def test_validate_recordings_equals_local(tmp_path):
+    """A folder of recordings: one Ray task per file, the dataset-wide checks over all of them."""
+    for i, defects in enumerate([{"drop_frames": 0.05}, {}]):
+        write_teleop_recording(tmp_path / f"teleop{i}.mcap", "mcap", seconds=2.0, episodes=2, size=(24, 32),
+                               texture=True, defects=defects, seed=3 + i)
+    profile = load_profile(ROOT / "pipelines" / "teleop_ros2_panda.yaml")
+    local, remote = (validate(tmp_path, profile, progress=False, engine=e) for e in ("local", "ray"))
+    assert local.report.model_dump() == remote.report.model_dump()
+    assert local.report.episodes == 4 and {f.check for f in local.report.findings} >= {"FRAME_DROP"}
+    assert local.evidence.skew_ms.keys() == remote.evidence.skew_ms.keys() and local.evidence.gaps.keys()
+    for pair in local.evidence.skew_ms:
+        np.testing.assert_array_equal(local.evidence.skew_ms[pair], remote.evidence.skew_ms[pair])
+    assert local.evidence.thumbs == remote.evidence.thumbs and local.evidence.lengths == remote.evidence.lengths
+    assert [g[0] for g in local.evidence.gripper] == [g[0] for g in remote.evidence.gripper]
 
 
 def test_shards_equal_local_byte_for_byte(tmp_path_factory, tmp_path):

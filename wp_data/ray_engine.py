@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.validate.evidence import Evidence
 
 
 @contextmanager
@@ -79,28 +80,44 @@ def map_ordered(fn: Callable, items: Iterable[tuple]) -> Iterator:
                 nxt += 1
 
 
-# validate: per-episode checks on workers, the dataset-wide ones on the driver
+# validate: per-episode checks on workers, the dataset-wide ones on the driver, which gets
+# each episode without its frames and the plots' evidence to merge in order
+
+class _AllTraces(Evidence):
+    """A worker's evidence keeps every gripper trace: the driver's merge applies the cap, in order."""
+
+    def add_gripper(self, episode, fps, command, state, flagged):
+        self.gripper.append((episode, fps, command.astype(np.float32), state.astype(np.float32), flagged))
+
+
+def _without_frames(ep):
+    """The dataset-wide checks read vectors, lengths and tasks: frames become [T, 0]."""
+    from wp_data.model import AlignedEpisode
+    kept = {k: (np.empty((len(v), 0), np.uint8) if k in ep.image_keys() else v) for k, v in ep.features.items()}
+    return AlignedEpisode(ep.fps, kept, ep.task, ep.source, ep.source_episode, ep.names, ep.provenance)
+
 
 def validate_episode(root: str, index: int, cfg, fingerprints: dict, episode_stats: dict):
-    """One dataset episode's findings, plus what the driver keeps from it: the episode with
-    its frames dropped (the dataset-wide checks read vectors, lengths and tasks) and the
-    plots' evidence it added."""
-    from wp_data.model import AlignedEpisode
+    """One dataset episode: its findings, itself without frames, the evidence it added."""
     from wp_data.validate.dataset_reader import LeRobotReader
-    from wp_data.validate.evidence import Evidence
     from wp_data.validate.run import episode_findings
     reader = LeRobotReader(root)
     try:
-        item = reader.episode(index)
-        evidence = Evidence()
+        item, evidence = reader.episode(index), _AllTraces()
         found = episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence)
     finally:
         reader.reader.close()
-    ep = item.episode
-    # frames become [T, 0]: the episode keeps its length, not its pixels
-    kept = {k: (np.empty((len(v), 0), np.uint8) if k in ep.image_keys() else v) for k, v in ep.features.items()}
-    item.episode = AlignedEpisode(ep.fps, kept, ep.task, ep.source, ep.source_episode, ep.names, ep.provenance)
+    item.episode = _without_frames(item.episode)
     return found, item, evidence
+
+
+def validate_file(path, profile, cfg, many: bool):
+    """One recording file: its findings, its episodes without frames, the evidence it added."""
+    from wp_data.validate.run import recording_findings
+    kept, evidence = [], _AllTraces()
+    found = recording_findings(path, profile, cfg, evidence, many, lambda ep, label: kept.append(
+        (_without_frames(ep), label)))
+    return found, kept, evidence
 
 
 # shards build: episode blocks on workers, shards written in row order by the driver

@@ -43,12 +43,11 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
         raise UserError(f"{path}: no such file or directory")
     if is_lerobot_dataset(path):
         return validate_dataset(path, profile, horizon, progress, engine)
-    if engine == "ray":
-        raise UserError(f"{path}: --engine ray validates LeRobot datasets; recordings run with --engine local")
     if path.is_dir() and not (path / "metadata.yaml").is_file():   # a folder of recordings
         from wp_data.sources import expand_sources
-        return validate_recording(expand_sources([str(path)]), profile, horizon, progress, target=path)
-    return validate_recording([path], profile, horizon, progress)
+        return validate_recording(expand_sources([str(path)]), profile, horizon, progress, target=path,
+                                  engine=engine)
+    return validate_recording([path], profile, horizon, progress, engine=engine)
 
 
 def check_episode(ep: AlignedEpisode, label: str, cfg: Config, evidence: Evidence) -> list[Finding]:
@@ -148,12 +147,41 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     return Validation(report, evidence)
 
 
+def recording_findings(path: Path, profile: Profile | None, cfg: Config, evidence: Evidence, many: bool,
+                       keep) -> list[Finding]:
+    """Raw-stream checks on one recording file, then the per-episode checks on each of its
+    episodes; `keep(ep, label)` takes each episode for the dataset-wide checks."""
+    from wp_data.sources import recording
+    aligned = profile is not None and bool(profile.cameras or profile.state)
+    try:
+        streams = recording.read_streams(path, profile)
+        if not streams:
+            raise UserError(f"{path}: no readable streams")
+        ids = recording.list_episodes(path, profile) if aligned else []
+    except UserError as e:
+        if not many:
+            raise
+        # in a batch, one unreadable file is a finding; the others are still checked
+        return [cfg.finding(images.DECODE, f"cannot read recording: {e}", episode=path.name)]
+    found = camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
+    for eid in ids:
+        label = (f"{path.name}#{eid}" if eid != "0" else path.name) if many else eid
+        try:
+            ep = recording.read_episode(path, eid, profile)
+        except SourceError as e:
+            found.append(cfg.finding(images.DECODE, f"cannot read episode: {e}", episode=label))
+            continue
+        keep(ep, label)
+        found += check_episode(ep, label, cfg, evidence)
+    return found
+
+
 def validate_recording(paths: list[Path], profile: Profile | None, horizon: int | None,
-                       progress: bool = True, target: Path | None = None) -> Validation:
+                       progress: bool = True, target: Path | None = None, engine: str = "local") -> Validation:
     """Raw-stream checks per recording file, then (with a profile) the aligned checks on
     every episode; dataset-wide checks span all files. Episodes are labelled by file."""
     try:
-        from wp_data.sources import recording
+        from wp_data.sources import recording  # noqa: F401  (the readers' optional dependencies)
     except ModuleNotFoundError as e:
         raise UserError(f"{paths[0]}: not a LeRobot dataset (no meta/info.json), and the "
                         f"recording reader is not available ({e.name})") from None
@@ -163,28 +191,18 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     aligned = profile is not None and bool(profile.cameras or profile.state)
     found: list[Finding] = []
     many = len(paths) > 1
-    bar = tqdm(paths, unit="file", desc="validate", file=sys.stderr, disable=not progress or not many)
-    for path in bar:
-        try:
-            streams = recording.read_streams(path, profile)
-            if not streams:
-                raise UserError(f"{path}: no readable streams")
-            ids = recording.list_episodes(path, profile) if aligned else []
-        except UserError as e:
-            if not many:
-                raise
-            # in a batch, one unreadable file is a finding; the others are still checked
-            found.append(cfg.finding(images.DECODE, f"cannot read recording: {e}", episode=path.name))
-            continue
-        found += camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
-        for eid in ids:
-            label = (f"{path.name}#{eid}" if eid != "0" else path.name) if many else eid
-            try:
-                ep = recording.read_episode(path, eid, profile)
-            except SourceError as e:
-                found.append(cfg.finding(images.DECODE, f"cannot read episode: {e}", episode=label))
-                continue
-            found += eps.add(ep, label)
+    if engine == "ray":      # one file per Ray task, merged here in file order
+        from wp_data.ray_engine import map_ordered, validate_file
+        parts = map_ordered(validate_file, [(p, profile, cfg, many) for p in paths])
+    else:
+        parts = ((recording_findings(p, profile, cfg, evidence, many, eps.keep), [], None) for p in paths)
+    bar = tqdm(parts, total=len(paths), unit="file", desc="validate", file=sys.stderr, disable=not progress or not many)
+    for file_found, kept, file_evidence in bar:
+        for ep, label in kept:
+            eps.keep(ep, label)
+        if file_evidence is not None:
+            evidence.merge(file_evidence)
+        found += file_found
     notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE, camera_sync.TIMESTAMP_FPS}
     if aligned:
         found += eps.finish(None)
