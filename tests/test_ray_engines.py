@@ -25,7 +25,14 @@ LIBERO_PROFILE = ROOT / "pipelines" / "libero_hdf5.yaml"
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    for attempt in (1, 2):   # Ray gives its raylet a fixed 30 s to register: an overloaded box can miss it
+        try:
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            break
+        except Exception:
+            ray.shutdown()
+            if attempt == 2:
+                raise
     yield
     ray.shutdown()
 
@@ -107,3 +114,18 @@ def test_an_error_on_a_worker_reaches_the_user_as_one_line(tmp_path_factory, tmp
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err and "episode 2: latents, frame 5" in err
     assert not (tmp_path / "s").exists()
+
+
+def test_the_cli_joins_the_cluster_named_by_ray_address(tmp_path_factory, tmp_path):
+    """A second process with RAY_ADDRESS set joins this module's Ray (it would fail, not start
+    its own, if it could not reach it) and builds the same shards."""
+    import os
+    import subprocess
+    import sys
+    ds, cache = cached_demo(tmp_path_factory, name="ray", episodes=3, length=20)
+    args = [str(ds), "--cache", str(cache), "--image-size", "16", "--horizon", "4", "--rows-per-shard", "25"]
+    assert main(["shards", "build", *args, "--out", str(tmp_path / "local")]) == 0
+    env = {**os.environ, "RAY_ADDRESS": ray.get_runtime_context().gcs_address}
+    subprocess.run([sys.executable, "-m", "wp_data.cli", "shards", "build", *args, "--out", str(tmp_path / "joined"),
+                    "--engine", "ray"], env=env, check=True, capture_output=True, timeout=300)
+    assert files_under(tmp_path / "local") == files_under(tmp_path / "joined")
