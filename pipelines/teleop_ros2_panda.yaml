@@ -28,3 +28,11 @@ align:
     # the gripper width command comes at 10 Hz without a header: hold the latest one
     action.gripper: {policy: hold, tolerance_ms: 150}
 conventions: {action: delta, gripper_action: signed, image_orientation: upright}
+validate:
+  # Franka Panda joint limits (rad, panda_joint1..7, the robot's datasheet); the gripper
+  # width the aligner appends last has no entry
+  JOINT_LIMIT_SATURATION:
+    lower: "-2.8973,-1.7628,-2.8973,-3.0718,-2.8973,-0.0175,-2.8973"
+    upper: "2.8973,1.7628,2.8973,-0.0698,2.8973,3.7525,2.8973"
+    margin: 0.05
+    max_share: 0.1

@@ -66,6 +66,9 @@ DEFECTS = {
 }
 
 
+PANDA_READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+
+
 def frame_id_of(img: np.ndarray) -> int:
     """Frame number encoded in a decoded RGB frame (robust to JPEG and to resizing)."""
     r, g = (float(img[: max(1, img.shape[0] // 4), :, c].mean()) for c in (0, 1))
@@ -83,9 +86,10 @@ def frame_image(k: int, size: tuple[int, int], texture: np.ndarray | None = None
 
 
 def joint_positions(t_s: np.ndarray) -> np.ndarray:
-    """Smooth 7-joint trajectory at header time t (s since recording start)."""
+    """Smooth 7-joint trajectory at header time t (s since recording start), around the
+    Panda's ready pose and inside its joint limits (the shipped profile declares them)."""
     j = np.arange(7)
-    return 0.5 * np.sin(2 * np.pi * 0.3 * (j + 1) * t_s[:, None] + j)
+    return PANDA_READY + 0.5 * np.sin(2 * np.pi * 0.3 * (j + 1) * t_s[:, None] + j)
 
 
 def finger_position(t_s: np.ndarray, seconds: float) -> np.ndarray:

@@ -15,6 +15,11 @@ def register(cli) -> None:
     p.add_argument("--horizon", type=int, default=None,
                    help="action chunk horizon K for the chunk checks (default: --recipe's data.horizon, else 10)")
     p.add_argument("--recipe", help="take K from this training recipe (e.g. train/tiny_cpu.yaml: K=8)")
+    p.add_argument("--baseline", metavar="OLD_REPORT_JSON",
+                   help="a previous run's report.json: DRIFT names the features whose statistics moved")
+    p.add_argument("--sample", type=int, metavar="N",
+                   help="validate a seeded random subset of N episodes (recording files for a folder)")
+    p.add_argument("--seed", type=int, default=0, help="the --sample seed (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -27,7 +32,8 @@ def handle(args) -> int:
         from wp_data.train.recipe import load_recipe
         horizon = load_recipe(args.recipe).data.horizon
     result = validate_to_files(args.target, profile=args.profile, json=args.json_out, html=args.html_out,
-                               horizon=horizon, progress=not args.no_progress)
+                               horizon=horizon, progress=not args.no_progress, sample=args.sample,
+                               seed=args.seed, baseline=args.baseline)
     print(summary_table(result.report))
     return 1 if reaches(result.report, args.fail_on) else 0
 
@@ -39,6 +45,8 @@ def summary_table(report) -> str:
     rows = [f"{report.target}: {report.kind} {report.version}, {report.episodes} episodes, "
             f"{report.frames} frames, score {report.score:.1f}, "
             f"{report.counts['error']} error(s), {report.counts['warning']} warning(s)"]
+    if report.sample:
+        rows[0] += f" (sample of {report.sample.episodes}/{report.sample.of}, seed {report.sample.seed})"
     for c in report.checks:
         if c.findings:
             eps = ", ".join(c.episodes[:8]) + (" ..." if len(c.episodes) > 8 else "")

@@ -46,6 +46,21 @@ class CheckSummary(BaseModel):
     thresholds: dict[str, float | int | str | bool] = Field(default_factory=dict)
 
 
+class FeatureStats(BaseModel):
+    n: int
+    mean: list[float]
+    std: list[float]
+    min: list[float]
+    max: list[float]
+
+
+class Sample(BaseModel):
+    episodes: int = Field(description="episodes validated")
+    of: int = Field(description="episodes (or recording files) in the target")
+    seed: int
+    chosen: list[str] = Field(description="the validated episodes' labels")
+
+
 class Report(BaseModel):
     format: Literal["wp_data.validate.report/1"] = FORMAT
     target: str
@@ -60,6 +75,13 @@ class Report(BaseModel):
     checks: list[CheckSummary]
     findings: list[FindingModel]
     notes: list[str] = Field(default_factory=list, description="checks skipped and why")
+    complete: bool = Field(True, description="false while the run is going (or when it died): "
+                           "the findings so far; dataset-wide checks have not run yet")
+    sample: Sample | None = Field(None, description="set when --sample validated a subset")
+    baseline: str | None = Field(None, description="the --baseline report DRIFT compared with")
+    stats: dict[str, FeatureStats] = Field(default_factory=dict, description=(
+        "per-feature statistics over the validated frames (episode_length: over episodes); "
+        "what a later run's --baseline compares with"))
 
 
 # points lost, by the worst severity: per episode (divided by N), per dataset-wide check
@@ -83,7 +105,8 @@ def score(findings: list[Finding], episodes: int) -> float:
 
 def build_report(*, target: str, kind: str, version: str, fps: float | None, episodes: int,
                  frames: int, findings: list[Finding], cfg, ran: set[str],
-                 notes: list[str]) -> Report:
+                 notes: list[str], complete: bool = True, stats: dict | None = None,
+                 sample: Sample | None = None, baseline: str | None = None) -> Report:
     by_check: dict[str, list[Finding]] = {}
     for f in findings:
         by_check.setdefault(f.check, []).append(f)
@@ -91,7 +114,8 @@ def build_report(*, target: str, kind: str, version: str, fps: float | None, epi
     for spec in CHECKS.values():
         mine = by_check.get(spec.id, [])
         status = "fail" if any(SEVERITY_RANK[f.severity] >= 1 for f in mine) else (
-            "pass" if spec.id in ran and cfg.enabled(spec.id) else "skipped")
+            "pass" if spec.id in ran and cfg.enabled(spec.id) and (complete or spec.scope != "dataset")
+            else "skipped")
         checks.append(CheckSummary(
             id=spec.id, title=spec.title, scope=spec.scope, severity=cfg.severity(spec.id),
             status=status, findings=len(mine),
@@ -102,7 +126,7 @@ def build_report(*, target: str, kind: str, version: str, fps: float | None, epi
                   frames=frames, horizon=cfg.horizon, score=score(findings, episodes),
                   counts={s: counts.get(s, 0) for s in ("error", "warning", "info")},
                   checks=checks, findings=[FindingModel(**f.to_dict()) for f in findings],
-                  notes=notes)
+                  notes=notes, complete=complete, stats=stats or {}, sample=sample, baseline=baseline)
 
 
 def _natural(label: str):

@@ -7,8 +7,10 @@ aligned checks on each episode the recording source produces.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -17,11 +19,11 @@ from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 from wp_data.sources.lerobot_truth import episode_image_stats, read_fingerprints
-from wp_data.validate import camera_sync, chunks, episodes, gripper, images
+from wp_data.validate import camera_sync, chunks, consistency, episodes, gripper, images, quality
 from wp_data.validate.dataset_reader import LeRobotReader, is_lerobot_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, Finding
-from wp_data.validate.report import Report, build_report
+from wp_data.validate.report import Report, Sample, build_report
 
 # Raw-stream checks that also run on a dataset's timestamp column / decoded frames.
 _ON_DATASETS = {camera_sync.NON_MONOTONIC, camera_sync.FRAME_DROP, camera_sync.FPS_MISMATCH,
@@ -35,18 +37,51 @@ class Validation:
     evidence: Evidence
 
 
+@dataclass
+class RunOptions:
+    """How much to validate and what to compare with, beyond the profile's thresholds."""
+    sample: int | None = None            # validate a seeded random subset of this many episodes
+    seed: int = 0
+    baseline: dict | None = None         # a previous report's `stats` (DRIFT)
+    baseline_name: str | None = None
+    partial: Callable[[Report], None] | None = None   # gets the report so far as episodes finish
+    partial_every_s: float = 1.0
+    _last: float = field(default=-1e9, repr=False)
+
+    def choose(self, labels: list, what: str) -> tuple[list, Sample | None]:
+        if self.sample is None:
+            return labels, None
+        if self.sample < 1:
+            raise UserError(f"--sample must be >= 1, got {self.sample}")
+        if self.sample >= len(labels):
+            return labels, None
+        rng = np.random.default_rng(self.seed)
+        chosen = [labels[i] for i in sorted(rng.choice(len(labels), self.sample, replace=False))]
+        return chosen, Sample(episodes=len(chosen), of=len(labels), seed=self.seed,
+                              chosen=[str(getattr(c, "index", getattr(c, "name", c))) for c in chosen])
+
+    def tick(self, snapshot: Callable[[], Report], first: bool = False) -> None:
+        """Hand the report so far to `partial`, at most every `partial_every_s` seconds."""
+        now = time.monotonic()
+        if self.partial and (first or now - self._last >= self.partial_every_s):
+            self._last = now
+            self.partial(snapshot())
+
+
 def validate(target: str | Path, profile: Profile | None = None, horizon: int | None = None,
-             progress: bool = True) -> Validation:
+             progress: bool = True, options: RunOptions | None = None) -> Validation:
     """Validate a LeRobot dataset or a recording; raises UserError when it cannot be read."""
     path = Path(target)
+    opts = options or RunOptions()
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
     if is_lerobot_dataset(path):
-        return validate_dataset(path, profile, horizon, progress)
+        return validate_dataset(path, profile, horizon, progress, opts)
     if path.is_dir() and not (path / "metadata.yaml").is_file():   # a folder of recordings
         from wp_data.sources import expand_sources
-        return validate_recording(expand_sources([str(path)]), profile, horizon, progress, target=path)
-    return validate_recording([path], profile, horizon, progress)
+        return validate_recording(expand_sources([str(path)]), profile, horizon, progress, target=path,
+                                  options=opts)
+    return validate_recording([path], profile, horizon, progress, options=opts)
 
 
 def check_episode(ep: AlignedEpisode, label: str, cfg: Config, evidence: Evidence) -> list[Finding]:
@@ -55,6 +90,7 @@ def check_episode(ep: AlignedEpisode, label: str, cfg: Config, evidence: Evidenc
     found += chunks.check_chunks(ep, cfg, label)
     found += gripper.check_gripper(ep, cfg, label, evidence)
     found += images.check_images(ep, cfg, label, evidence)
+    found += quality.check_quality(ep, cfg, label)
     if cfg.enabled(camera_sync.SAMPLE_AGE):
         found += camera_sync.sample_age(ep, cfg, label)
     return found
@@ -66,6 +102,7 @@ class _Episodes:
     def __init__(self, cfg: Config, evidence: Evidence):
         self.cfg, self.evidence = cfg, evidence
         self.dataset = episodes.DatasetChecks(cfg)
+        self.consistency = consistency.Consistency(cfg)
         self.running = {k: images.RunningStats() for k in _NUMERIC}
         self.count = self.frames = 0
 
@@ -73,6 +110,7 @@ class _Episodes:
         self.count += 1
         self.frames += ep.length
         self.dataset.add(ep, label)
+        self.consistency.add(ep, label)
         for key, rs in self.running.items():
             if key in ep.features and ep.features[key].ndim == 2:
                 rs.add(ep.features[key])
@@ -82,13 +120,32 @@ class _Episodes:
             self.evidence.action_names = ep.names.get("action")
         return check_episode(ep, label, self.cfg, self.evidence)
 
-    def finish(self, stats: dict | None) -> list[Finding]:
-        found = self.dataset.finish()
+    def finish(self, stats: dict | None, opts: "RunOptions") -> list[Finding]:
+        found = self.dataset.finish() + self.consistency.finish()
+        if opts.baseline is not None and self.cfg.enabled(consistency.DRIFT):
+            found += consistency.drift(self.stats(), opts.baseline, self.cfg, opts.baseline_name)
         if self.cfg.enabled(images.CONSTANT):
             found += images.constant_dims(self.running, self.cfg)
         if self.cfg.enabled(images.STATS):
             found += images.stats_mismatch(self.running, stats, self.cfg)
         return found
+
+    def stats(self) -> dict:
+        """report.json's `stats`: per feature over frames, episode_length over episodes."""
+        out = {k: rs for k, rs in self.running.items() if rs.mean is not None}
+        lengths = images.RunningStats()
+        if self.evidence.lengths:
+            lengths.add(np.asarray(self.evidence.lengths, float)[:, None])
+            out["episode_length"] = lengths
+        return {k: dict(n=rs.n, mean=rs.mean.tolist(), std=rs.std.tolist(), min=rs.min.tolist(),
+                        max=rs.max.tolist()) for k, rs in out.items()}
+
+    def not_run(self, opts: "RunOptions") -> dict[str, str]:
+        """Checks that cannot run with this configuration, and why (for the report's notes)."""
+        out = quality.not_run(self.cfg)
+        if opts.baseline is None:
+            out[consistency.DRIFT] = "DRIFT: no --baseline report to compare with"
+        return out
 
 
 def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
@@ -96,14 +153,35 @@ def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
 
 
 def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
-                     progress: bool = True) -> Validation:
+                     progress: bool = True, options: RunOptions | None = None) -> Validation:
+    opts = options or RunOptions()
     reader = LeRobotReader(path)
+    reader.plans, sample = opts.choose(reader.plans, "episodes")
     cfg = Config.from_profile(profile or Profile(), horizon)
     cfg.fps = cfg.fps or reader.fps
     evidence = Evidence()
     eps = _Episodes(cfg, evidence)
     found: list[Finding] = []
     fingerprints, episode_stats = read_fingerprints(path), episode_image_stats(path, reader.info)
+    notes = ["raw-stream checks (CAMERA_SKEW, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
+             "need recordings: a LeRobot dataset keeps no per-stream stamps"]
+    if reader.stats is None:
+        notes.append("STATS_MISMATCH: the dataset has no meta/stats.json")
+    skipped = eps.not_run(opts)
+    if sample:
+        notes.append(f"--sample: {sample.episodes} of {sample.of} episodes (seed {sample.seed}); "
+                     "dataset-wide checks see only those")
+        skipped[images.STATS] = "STATS_MISMATCH: stats.json covers every episode, not the sample"
+    notes += list(skipped.values())
+    ran = _ran({"episode", "dataset"}, _ON_DATASETS) - {camera_sync.SAMPLE_AGE} - set(skipped)
+
+    def snapshot(complete: bool = False) -> Report:
+        return build_report(target=str(path), kind="lerobot", version=reader.version,
+                            fps=reader.fps, episodes=eps.count, frames=eps.frames, findings=found,
+                            cfg=cfg, ran=ran if eps.count else set(), notes=notes, complete=complete,
+                            stats=eps.stats(), sample=sample, baseline=opts.baseline_name)
+
+    opts.tick(snapshot, first=True)
     bar = tqdm(reader.episodes(), total=len(reader.plans), unit="ep", desc="validate",
                file=sys.stderr, disable=not progress)
     for item in bar:
@@ -116,20 +194,15 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
             found += images.video_mismatch(item.episode, reader.video_keys, fingerprints,
                                            episode_stats.get(item.index, {}), cfg, label)
         found += eps.add(item.episode, label)
-    found += eps.finish(reader.stats)
-    notes = ["raw-stream checks (CAMERA_SKEW, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
-             "need recordings: a LeRobot dataset keeps no per-stream stamps"]
-    if reader.stats is None:
-        notes.append("STATS_MISMATCH: the dataset has no meta/stats.json")
-    ran = _ran({"episode", "dataset"}, _ON_DATASETS) - {camera_sync.SAMPLE_AGE}
-    report = build_report(target=str(path), kind="lerobot", version=reader.version,
-                          fps=reader.fps, episodes=eps.count, frames=eps.frames, findings=found,
-                          cfg=cfg, ran=ran if eps.count else set(), notes=notes)
-    return Validation(report, evidence)
+        opts.tick(snapshot)
+    # STATS_MISMATCH holds the dataset's stats.json to all its episodes, not a sample
+    found += eps.finish(None if sample else reader.stats, opts)
+    return Validation(snapshot(complete=True), evidence)
 
 
 def validate_recording(paths: list[Path], profile: Profile | None, horizon: int | None,
-                       progress: bool = True, target: Path | None = None) -> Validation:
+                       progress: bool = True, target: Path | None = None,
+                       options: RunOptions | None = None) -> Validation:
     """Raw-stream checks per recording file, then (with a profile) the aligned checks on
     every episode; dataset-wide checks span all files. Episodes are labelled by file."""
     try:
@@ -137,12 +210,34 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     except ModuleNotFoundError as e:
         raise UserError(f"{paths[0]}: not a LeRobot dataset (no meta/info.json), and the "
                         f"recording reader is not available ({e.name})") from None
+    opts = options or RunOptions()
     cfg = Config.from_profile(profile or Profile(), horizon)
     evidence = Evidence()
     eps = _Episodes(cfg, evidence)
     aligned = profile is not None and bool(profile.cameras or profile.state)
     found: list[Finding] = []
     many = len(paths) > 1
+    first = paths[0]
+    paths, sample = opts.choose(list(paths), "recordings")
+    notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE, camera_sync.TIMESTAMP_FPS}
+    if sample:
+        notes.append(f"--sample: {sample.episodes} of {sample.of} recording files (seed {sample.seed})")
+    if aligned:
+        skipped = eps.not_run(opts)
+        ran |= _ran({"episode", "dataset"}) - {images.STATS, images.VIDEO_MISMATCH} - set(skipped)
+        notes += ["STATS_MISMATCH: recordings have no stats.json"] + list(skipped.values())
+    else:
+        notes.append("aligned checks (gripper, chunks, episodes, images) need a profile that "
+                     "maps topics to features; only the raw-stream checks ran")
+
+    def snapshot(complete: bool = False) -> Report:
+        return build_report(target=str(target or first), kind="recording",
+                            version=first.suffix or "ros2 bag", fps=cfg.fps, episodes=eps.count,
+                            frames=eps.frames, findings=found, cfg=cfg, ran=ran, notes=notes,
+                            complete=complete, stats=eps.stats(), sample=sample,
+                            baseline=opts.baseline_name)
+
+    opts.tick(snapshot, first=True)
     bar = tqdm(paths, unit="file", desc="validate", file=sys.stderr, disable=not progress or not many)
     for path in bar:
         try:
@@ -165,19 +260,10 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                 found.append(cfg.finding(images.DECODE, f"cannot read episode: {e}", episode=label))
                 continue
             found += eps.add(ep, label)
-    notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE, camera_sync.TIMESTAMP_FPS}
+        opts.tick(snapshot)
     if aligned:
-        found += eps.finish(None)
-        ran |= _ran({"episode", "dataset"}) - {images.STATS, images.VIDEO_MISMATCH}
-        notes.append("STATS_MISMATCH: recordings have no stats.json")
-    else:
-        notes.append("aligned checks (gripper, chunks, episodes, images) need a profile that "
-                     "maps topics to features; only the raw-stream checks ran")
-    first = paths[0]
-    report = build_report(target=str(target or first), kind="recording",
-                          version=first.suffix or "ros2 bag", fps=cfg.fps, episodes=eps.count,
-                          frames=eps.frames, findings=found, cfg=cfg, ran=ran, notes=notes)
-    return Validation(report, evidence)
+        found += eps.finish(None, opts)
+    return Validation(snapshot(complete=True), evidence)
 
 
 # about what a report needs on disk (report.html embeds plots and thumbnails)
@@ -186,9 +272,12 @@ REPORT_BYTES = {"json": 2 << 20, "html": 16 << 20}
 
 def validate_to_files(target: str | Path, profile: str | Path | None = None, json: str | Path | None = None,
                       html: str | Path | None = None, horizon: int | None = None, progress: bool = True,
-                      fail_on: str | None = None) -> Validation:
+                      fail_on: str | None = None, sample: int | None = None, seed: int = 0,
+                      baseline: str | Path | None = None) -> Validation:
     """What `wp-data validate` does: `validate` with the profile read from its YAML file,
-    then report.json and the self-contained report.html written where asked. With
+    then report.json and the self-contained report.html written where asked. report.json
+    is rewritten (atomically) as episodes finish, with `complete: false`, so a run that
+    dies halfway leaves valid JSON with the findings so far. With
     `fail_on` (error / warning), a finding at that severity raises UserError (exit 1)
     after the reports are written: a pipeline's gate."""
     from wp_data.profile import load_profile
@@ -200,7 +289,12 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
     for path, need in ((json, REPORT_BYTES["json"]), (html, REPORT_BYTES["html"])):
         if path:   # a read-only or full disk fails now, not after the work
             check_writable(Path(path).resolve().parent, need)
-    result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress)
+    opts = RunOptions(sample=sample, seed=seed,
+                      baseline=consistency.read_baseline(baseline) if baseline else None,
+                      baseline_name=str(baseline) if baseline else None,
+                      partial=(lambda report: write_json(report, json)) if json else None)
+    result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress,
+                      options=opts)
     if json:
         write_json(result.report, json)
     if html:
