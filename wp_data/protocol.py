@@ -112,12 +112,16 @@ def respond(handler: Callable[[dict], dict | str], request: dict) -> bytes | str
 
 async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "127.0.0.1",
                 port: int = 8000, max_size: int = MAX_MESSAGE_BYTES, idle_timeout_s: float = 300.0,
-                ready: Callable[[int], None] | None = None) -> None:
+                ready: Callable[[int], None] | None = None, compute_timeout_s: float | None = None) -> None:
     """Serve `handler(request) -> response` until cancelled.
 
     A malformed or oversized request gets an error response and the connection is closed;
     a handler exception gets an error response and the connection stays open. Never crashes
     the server. `ready(port)` is called once listening (port 0 picks a free one).
+
+    A handler still busy after `compute_timeout_s` gets a "compute timeout" error answer and
+    the connection serves the next request; Python cannot stop the stuck thread, so its
+    result is dropped when it comes (the handler's own lock keeps it from running twice).
     """
     import websockets
 
@@ -137,7 +141,7 @@ async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "12
                 except websockets.ConnectionClosed:
                     pass
                 return
-            answer = await asyncio.get_running_loop().run_in_executor(None, respond, handler, request)
+            answer = await _answer(handler, request, compute_timeout_s)
             try:
                 await ws.send(answer)
             except websockets.ConnectionClosed:
@@ -149,6 +153,22 @@ async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "12
         if ready:
             ready(bound)
         await asyncio.Future()
+
+
+async def _answer(handler: Callable[[dict], dict], request: dict, timeout_s: float | None) -> bytes | str:
+    work = asyncio.get_running_loop().run_in_executor(None, respond, handler, request)
+    if timeout_s is None:
+        return await work
+    try:
+        return await asyncio.wait_for(asyncio.shield(work), timeout_s)
+    except asyncio.TimeoutError:
+        message = (f"compute timeout: no answer within {timeout_s:g} s; the request was abandoned "
+                   "and the server is still up (retry, or send a smaller request)")
+        log.warning(message)
+        try:
+            return packb(error_response(message, request.get("request_id")))
+        except Exception:   # an unpackable request_id
+            return packb(error_response(message))
 
 
 class Client:

@@ -23,6 +23,8 @@ def register(cli) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--timeout", type=float, default=30.0,
+                   help="compute seconds per request, at most (then an error answer; the server stays up)")
 
     p = cli.add("precompute", _precompute, "run a frozen WAM over a dataset into a sharded prior cache")
     p.add_argument("dataset", metavar="DATASET")
@@ -72,7 +74,7 @@ def _train(args) -> int:
 
 def _serve(args) -> int:
     from wp_data.wam.server import serve_wam
-    serve_wam(args.wam_dir, args.host, args.port, args.threads,
+    serve_wam(args.wam_dir, args.host, args.port, args.threads, timeout_s=args.timeout,
               ready=lambda port: print(f"serving WAM {args.wam_dir} on ws://{args.host}:{port}", flush=True))
     return 0
 

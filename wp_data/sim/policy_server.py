@@ -15,7 +15,10 @@ orientation, the per-request limits). Requests:
 Bad requests get an error response naming what was wrong; the connection stays usable.
 One client cannot hold the policy for others: a request carries at most `max_examples`
 examples and `max_bytes` of arrays, and its compute (waiting for the policy included)
-stops after `timeout_s` with an error answer. Bound to 127.0.0.1 unless --host says otherwise.
+stops after `timeout_s` with an error answer: between examples the handler checks it, and a
+single `act` that hangs is answered by the server (`protocol.serve`'s compute timeout, a
+grace later) while the connection and the server stay up. Bound to 127.0.0.1 unless
+--host says otherwise.
 """
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ from wp_data.sim.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPoli
 MAX_EXAMPLES = 16                      # a closed loop sends 1; a batched evaluator a few envs
 MAX_REQUEST_BYTES = 16_000_000         # 16 examples of two 224 px views are 4.8 MB
 COMPUTE_TIMEOUT_S = 10.0
+GRACE_S = 0.5                          # the handler's own, more precise timeout answers first
 
 
 def load_served_policy(checkpoint: str, wam: str | None = None):
@@ -153,9 +157,10 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
 
 def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam: str | None = None,
                  ready: Callable[[int], None] | None = None, max_examples: int = MAX_EXAMPLES,
-                 max_bytes: int = MAX_REQUEST_BYTES, timeout_s: float = COMPUTE_TIMEOUT_S) -> None:
-    """Load the policy and serve it until interrupted (limits per request: see `policy_handler`)."""
-    policy = load_served_policy(checkpoint, wam)
+                 max_bytes: int = MAX_REQUEST_BYTES, timeout_s: float = COMPUTE_TIMEOUT_S, policy=None) -> None:
+    """Load the policy (or serve `policy`, a loaded one) until interrupted (limits per
+    request: see `policy_handler`)."""
+    policy = policy if policy is not None else load_served_policy(checkpoint, wam)
 
     def announce(bound: int) -> None:
         print(f"serving policy {checkpoint} on ws://{host}:{bound}", flush=True)
@@ -166,6 +171,6 @@ def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam
     try:
         asyncio.run(serve(policy_handler(policy, max_examples, max_bytes, timeout_s),
                           metadata_for(policy, checkpoint, max_examples, max_bytes, timeout_s), host, port,
-                          ready=announce))
+                          ready=announce, compute_timeout_s=timeout_s + GRACE_S))
     except OSError as e:
         raise UserError(f"cannot listen on {host}:{port}: {e}") from None

@@ -6,11 +6,16 @@ future_primary, future_wrist, value), so a client written for a Cosmos Policy se
 here and ours works there. On top, the metadata advertises `batch_request: infer_batch`
 and `max_batch`: the same fields with a leading batch axis (lang: one string or a list),
 answered with batched arrays and, unless `return_images` is set, no decoded images.
+
+One request computes at a time (a lock); a request whose compute, waiting for the lock
+included, passes `timeout_s` gets a "compute timeout" error answer and the server stays up.
 """
 from __future__ import annotations
 
 import asyncio
 import logging
+import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -22,15 +27,31 @@ from wp_data.wam.interface import WamBatch
 log = logging.getLogger(__name__)
 
 BATCH_REQUEST = "infer_batch"
+COMPUTE_TIMEOUT_S = 30.0
 
 
-def wam_metadata(wam) -> dict:
+class Busy:
+    """One forward pass at a time; a request that cannot get the model in time is refused."""
+
+    def __init__(self, timeout_s: float = COMPUTE_TIMEOUT_S):
+        self.timeout_s, self.lock = timeout_s, threading.Lock()
+
+    def run(self, fn, deadline: float):
+        if not self.lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
+            raise UserError(f"compute timeout: the WAM stayed busy with other requests for {self.timeout_s:g} s")
+        try:
+            return fn()
+        finally:
+            self.lock.release()
+
+
+def wam_metadata(wam, timeout_s: float = COMPUTE_TIMEOUT_S) -> dict:
     s = wam.spec
     return {"env": "wp_data_tiny_wam", "name": s.name, "chunk_size": s.horizon, "action_dim": s.action_dim,
             "views": s.views, "latent_shape": s.latent_shape, "proprio_dim": s.proprio_dim,
             "weights_sha256": s.weights_sha256, "preprocessing": s.preprocessing,
             "trajectory_normalisation": s.trajectory_normalisation,
-            "batch_request": BATCH_REQUEST, "max_batch": s.max_batch}
+            "batch_request": BATCH_REQUEST, "max_batch": s.max_batch, "timeout_s": timeout_s}
 
 
 def _image(request: dict, key: str, batched: bool) -> np.ndarray:
@@ -67,12 +88,16 @@ def parse_request(request: dict, wam) -> tuple[WamBatch, bool]:
     return WamBatch(images, langs, proprio), batched
 
 
-def handle(wam, request: dict) -> dict:
+def handle(wam, request: dict, busy: Busy | None = None) -> dict:
     rid = request.get("request_id")
+    deadline = time.monotonic() + (busy.timeout_s if busy else 0.0)
     try:
         batch, batched = parse_request(request, wam)
         want_images = not batched or bool(request.get("return_images"))
-        out, future = wam.predict_with_images(batch) if want_images else (wam.predict(batch), None)
+
+        def compute():
+            return wam.predict_with_images(batch) if want_images else (wam.predict(batch), None)
+        out, future = busy.run(compute, deadline) if busy else compute()
     except UserError as e:
         return error_response(str(e), rid)
     data: dict[str, Any] = {"action_chunk": out.trajectory.astype(np.float32),
@@ -87,12 +112,15 @@ def handle(wam, request: dict) -> dict:
 
 
 def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: int | None = None,
-              ready=None) -> None:
-    """Load the tiny WAM and serve it until interrupted."""
+              ready=None, timeout_s: float = COMPUTE_TIMEOUT_S, wam=None) -> None:
+    """Load the tiny WAM (or serve `wam`, a loaded one) and serve it until interrupted."""
     import torch
     from wp_data.wam.tiny import TinyWam
 
     if threads:
         torch.set_num_threads(threads)
-    wam = TinyWam.load(wam_dir, batch_size=TinyWam.max_batch)   # one request, one forward pass
-    asyncio.run(serve(lambda req: handle(wam, req), wam_metadata(wam), host, port, ready=ready))
+    if wam is None:
+        wam = TinyWam.load(wam_dir, batch_size=TinyWam.max_batch)   # one request, one forward pass
+    busy = Busy(timeout_s)
+    asyncio.run(serve(lambda req: handle(wam, req, busy), wam_metadata(wam, timeout_s), host, port,
+                      ready=ready, compute_timeout_s=timeout_s))
