@@ -30,16 +30,16 @@ from wp_data.validate.findings import Config, Finding, register
 
 TRAJECTORY = register("TRAJECTORY_INCONSISTENT", "warning", "dataset",
                       "Episode path far from its task's median path (robust z)",
-                      max_z=3.5, min_distance=0.1, min_episodes=5)
+                      max_z=6.0, min_distance=0.1, min_scale=0.05, min_episodes=10)
 ENDPOINT = register("ENDPOINT_DISAGREEMENT", "warning", "dataset",
                     "Final state far from its task's median final state (robust z)",
-                    max_z=3.5, min_distance=0.1, min_episodes=5)
+                    max_z=6.0, min_distance=0.1, min_scale=0.05, min_episodes=10)
 DUPLICATE = register("NEAR_DUPLICATE_EPISODES", "warning", "dataset",
                      "Episodes whose state and action nearly coincide with another's",
                      max_distance=0.005, min_length_ratio=0.95)
 LOW_DIVERSITY = register("LOW_DIVERSITY", "warning", "dataset",
                          "Episodes' state centroids barely spread (lerobot-lint's LOW_DIVERSITY)",
-                         min_spread=0.05, min_episodes=2, max_pairs_episodes=500)
+                         min_spread=0.05, min_episodes=5, max_pairs_episodes=500)
 DRIFT = register("DRIFT", "warning", "dataset",
                  "Per-feature statistics moved against a baseline report (--baseline)",
                  max_shift=0.5, max_std_ratio=2.0, min_std=1e-6)
@@ -66,12 +66,19 @@ class _Summary:
     hi: np.ndarray
 
 
-def _robust_outliers(dist: np.ndarray, max_z: float, min_distance: float) -> list[tuple[int, float]]:
-    """(index, robust z) of distances that are both unusual and large in range units."""
-    med = float(np.median(dist))
-    scale = max(1.4826 * float(np.median(np.abs(dist - med))), 0.05 * med, 1e-6)
-    z = (dist - med) / scale
-    return [(i, float(z[i])) for i in np.flatnonzero((z > max_z) & (dist > min_distance))]
+def _robust_outliers(dist: np.ndarray, max_z: float, min_distance: float,
+                     min_scale: float) -> list[tuple[int, int, float]]:
+    """(episode, worst dimension, robust z) for episodes far from the others.
+
+    `dist` is episodes x dimensions, in range units. Per dimension, an episode's robust z
+    is its distance above the median distance in units of the episodes' spread (1.4826 MAD,
+    at least `min_scale`: a dimension every demo repeats exactly would otherwise turn any
+    difference into a huge z). Flagged: z above `max_z` and at least `min_distance` away."""
+    med = np.median(dist, axis=0)
+    scale = np.maximum(1.4826 * np.median(np.abs(dist - med), axis=0), min_scale)
+    z = np.where(dist >= min_distance, (dist - med) / scale, 0.0)
+    worst = z.argmax(axis=1)
+    return [(i, int(worst[i]), float(z[i, worst[i]])) for i in np.flatnonzero(z.max(axis=1) > max_z)]
 
 
 class Consistency:
@@ -128,20 +135,21 @@ class Consistency:
         out = []
         for task, labels in self._groups(p["min_episodes"]).items():
             x = np.stack([(values(self.episodes[k]) - lo) / rng for k in labels])
-            med = np.median(x, axis=0)
-            dist = np.sqrt(((x - med) ** 2).reshape(len(x), -1).mean(axis=1))
-            for i, z in _robust_outliers(dist, p["max_z"], p["min_distance"]):
+            # per state dimension: RMS over time (a path) or the gap (an endpoint) to the median
+            dist = np.sqrt(((x - np.median(x, axis=0)) ** 2).reshape(len(x), -1, x.shape[-1]).mean(axis=1))
+            for i, d, z in _robust_outliers(dist, p["max_z"], p["min_distance"], p["min_scale"]):
                 out.append(self.cfg.finding(
-                    check, f"{what} is {dist[i]:.2f} of the state range from task {task!r}'s median "
-                    f"(robust z {z:.1f}, {len(labels)} episodes)", episode=labels[i],
-                    stream="observation.state", value=round(float(dist[i]), 4), threshold=p["min_distance"]))
+                    check, f"{what} in state dim {d} is {dist[i, d]:.2f} of its range from task {task!r}'s "
+                    f"median (robust z {z:.1f} over {len(labels)} episodes)", episode=labels[i],
+                    stream=f"observation.state[{d}]", value=round(float(dist[i, d]), 4),
+                    threshold=p["min_distance"]))
         return out
 
     def _trajectory(self) -> list[Finding]:
         return self._per_task(TRAJECTORY, lambda s: s.state_path, "path (RMS over time)")
 
     def _endpoint(self) -> list[Finding]:
-        return self._per_task(ENDPOINT, lambda s: s.end, "final state (RMS)")
+        return self._per_task(ENDPOINT, lambda s: s.end, "final state")
 
     def _duplicates(self) -> list[Finding]:
         p = self.cfg.params(DUPLICATE)

@@ -45,8 +45,10 @@ class RunOptions:
     baseline: dict | None = None         # a previous report's `stats` (DRIFT)
     baseline_name: str | None = None
     partial: Callable[[Report], None] | None = None   # gets the report so far as episodes finish
-    partial_every_s: float = 1.0
+    partial_every_s: float = 1.0          # after the first `partial_always` episodes
+    partial_always: int = 10
     _last: float = field(default=-1e9, repr=False)
+    _ticks: int = field(default=0, repr=False)
 
     def choose(self, labels: list, what: str) -> tuple[list, Sample | None]:
         if self.sample is None:
@@ -61,9 +63,12 @@ class RunOptions:
                               chosen=[str(getattr(c, "index", getattr(c, "name", c))) for c in chosen])
 
     def tick(self, snapshot: Callable[[], Report], first: bool = False) -> None:
-        """Hand the report so far to `partial`, at most every `partial_every_s` seconds."""
+        """Hand the report so far to `partial`: after each of the first episodes, then at
+        most every `partial_every_s` (a run that dies loses at most that much work)."""
         now = time.monotonic()
-        if self.partial and (first or now - self._last >= self.partial_every_s):
+        self._ticks += 1
+        if self.partial and (first or self._ticks <= self.partial_always + 1
+                             or now - self._last >= self.partial_every_s):
             self._last = now
             self.partial(snapshot())
 
