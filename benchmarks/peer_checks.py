@@ -32,6 +32,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "peer_checks.json"
 PEERS = {"lerobot-lint": "0.1.1", "lerobot-doctor": "0.2.0", "deepen-grade": "0.4.1"}
+EXTRAS = {"deepen-grade": "[mcap,ros]"}     # its MCAP and ROS bag readers
 WP = [sys.executable, "-m", "wp_data.cli"]
 PLANTED = {"defects": {"1": "stuttering state (held at half rate)", "2": "copy of episode 0",
                        "3": "drifts 50 cm off in the second half"}}
@@ -40,11 +41,11 @@ DEFECTS_PROFILE = {"validate": {"SMOOTHNESS_LOW": {"state_dims": "0,1,2,3,4,5", 
 
 
 def ensure_peers(venv: Path) -> Path:
-    if not (venv / "bin" / "deepen").exists():
+    if not (venv / "bin" / "python").exists():
         subprocess.run(["uv", "venv", str(venv), "-p", f"{sys.version_info.major}.{sys.version_info.minor}"],
                        check=True)
-        subprocess.run(["uv", "pip", "install", "-p", str(venv)] + [f"{k}=={v}" for k, v in PEERS.items()],
-                       check=True)
+    subprocess.run(["uv", "pip", "install", "-q", "-p", str(venv)]     # a no-op once installed
+                   + [f"{k}{EXTRAS.get(k, '')}=={v}" for k, v in PEERS.items()], check=True)
     return venv / "bin"
 
 

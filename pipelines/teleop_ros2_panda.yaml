@@ -29,6 +29,12 @@ align:
     action.gripper: {policy: hold, tolerance_ms: 150}
 conventions: {action: delta, gripper_action: signed, image_orientation: upright}
 validate:
+  # the state is joint space and the action a Cartesian twist: the action/state comparisons
+  # do not apply
+  ACTION_STATE_DIVERGENCE: {enabled: false}
+  ACTION_DELTA_ABSOLUTE: {enabled: false}
+  # smoothness of the arm: the 7 joints (the gripper width is appended last)
+  SMOOTHNESS_LOW: {state_dims: "0,1,2,3,4,5,6"}
   # Franka Panda joint limits (rad, panda_joint1..7, the robot's datasheet); the gripper
   # width the aligner appends last has no entry
   JOINT_LIMIT_SATURATION:

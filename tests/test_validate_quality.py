@@ -8,7 +8,6 @@ in clean data.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -18,7 +17,6 @@ import numpy as np
 import pytest
 import yaml
 
-from factories import write_lerobot_v21
 from recording_factory import write_teleop_recording
 from test_validate_common import clean_episode, reintegrate
 from wp_data.cli import main

@@ -50,7 +50,8 @@ class RunOptions:
     _last: float = field(default=-1e9, repr=False)
     _ticks: int = field(default=0, repr=False)
 
-    def choose(self, labels: list, what: str) -> tuple[list, Sample | None]:
+    def choose(self, labels: list) -> tuple[list, Sample | None]:
+        """A seeded random subset of `labels` (dataset episode plans or recording files), in order."""
         if self.sample is None:
             return labels, None
         if self.sample < 1:
@@ -161,7 +162,7 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                      progress: bool = True, options: RunOptions | None = None) -> Validation:
     opts = options or RunOptions()
     reader = LeRobotReader(path)
-    reader.plans, sample = opts.choose(reader.plans, "episodes")
+    reader.plans, sample = opts.choose(reader.plans)
     cfg = Config.from_profile(profile or Profile(), horizon)
     cfg.fps = cfg.fps or reader.fps
     evidence = Evidence()
@@ -223,7 +224,7 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     found: list[Finding] = []
     many = len(paths) > 1
     first = paths[0]
-    paths, sample = opts.choose(list(paths), "recordings")
+    paths, sample = opts.choose(list(paths))
     notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE, camera_sync.TIMESTAMP_FPS}
     if sample:
         notes.append(f"--sample: {sample.episodes} of {sample.of} recording files (seed {sample.seed})")
