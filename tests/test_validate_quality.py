@@ -226,3 +226,11 @@ def test_report_is_valid_json_when_the_run_is_killed_halfway(tmp_path):
     status = {c["id"]: c["status"] for c in report["checks"]}
     assert status["DURATION_OUTLIER"] == "skipped" and status["NEAR_DUPLICATE_EPISODES"] == "skipped"
     assert not list(tmp_path.glob(".report.json.*"))      # no temp file left beside it
+
+
+def test_a_target_refused_before_any_episode_leaves_no_report(tmp_path, capsys):
+    path = tmp_path / "teleop.mcap"
+    write_teleop_recording(path, "mcap", seconds=1.0, size=(16, 16))     # one episode, no markers
+    out = tmp_path / "report.json"
+    assert main(["validate", str(path), "--profile", PANDA, "--json", str(out), "--no-progress"]) == 2
+    assert "/episode_event" in capsys.readouterr().err and not out.exists()

@@ -295,12 +295,22 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
     for path, need in ((json, REPORT_BYTES["json"]), (html, REPORT_BYTES["html"])):
         if path:   # a read-only or full disk fails now, not after the work
             check_writable(Path(path).resolve().parent, need)
+    written = []
+
+    def partial(report: Report) -> None:
+        write_json(report, json)
+        written.append(report.episodes)
+
     opts = RunOptions(sample=sample, seed=seed,
                       baseline=consistency.read_baseline(baseline) if baseline else None,
-                      baseline_name=str(baseline) if baseline else None,
-                      partial=(lambda report: write_json(report, json)) if json else None)
-    result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress,
-                      options=opts)
+                      baseline_name=str(baseline) if baseline else None, partial=partial if json else None)
+    try:
+        result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress,
+                          options=opts)
+    except UserError:
+        if written and not any(written):     # refused before any episode: no report, the error says it
+            Path(json).unlink(missing_ok=True)
+        raise
     if json:
         write_json(result.report, json)
     if html:
