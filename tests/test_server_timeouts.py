@@ -101,3 +101,10 @@ def test_serve_wam_answers_a_stuck_request_with_a_timeout_and_stays_up(wam_dir):
         wam.release.set()
         r = c.call({**request, "lang": "open the drawer", "request_id": "b"})
         assert r["ok"] and r["request_id"] == "b" and r["data"]["action_chunk"].shape == (16, 7)
+
+
+def test_both_servers_take_a_timeout_flag():
+    from wp_data.cli import build_parser
+    assert build_parser().parse_args(["serve", "wam", "wam/tiny", "--timeout", "5"]).timeout == 5.0
+    assert build_parser().parse_args(["serve", "wam", "wam/tiny"]).timeout == 30.0
+    assert build_parser().parse_args(["serve", "policy", "runs/x", "--timeout", "2"]).timeout == 2.0
