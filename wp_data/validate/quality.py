@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
 from wp_data.validate.findings import Config, Finding, frame_runs, frames_at, index_list, register
 
@@ -56,7 +57,6 @@ def limits_of(cfg: Config) -> tuple[np.ndarray, np.ndarray] | None:
     if not lo and not hi:
         return None
     if len(lo) != len(hi) or any(a >= b for a, b in zip(lo, hi)):
-        from wp_data.errors import UserError
         raise UserError(f"profile validate.{JOINT_LIMITS}: lower and upper need one value per joint, "
                         f"lower < upper (got {len(lo)} lower, {len(hi)} upper)")
     return np.array(lo), np.array(hi)
