@@ -31,6 +31,14 @@ PANDA = "pipelines/teleop_ros2_panda.yaml"
 ARM = {"validate": {"SMOOTHNESS_LOW": {"state_dims": "0,1,2,3,4,5", "min_ldlj": -10.0}}}
 
 
+def motion_only(ep):
+    """The episode without its cameras: these checks read state and action, and the
+    datasets write in a fraction of the time without video encoding."""
+    for key in [k for k in ep.features if k.startswith("observation.images.")]:
+        del ep.features[key]
+    return ep
+
+
 def new_findings(report) -> set[tuple]:
     return {(f.check, f.episode) for f in report.findings if f.check in NEW}
 
@@ -59,25 +67,25 @@ def data(tmp_path_factory):
     prof = root / "arm.yaml"
     prof.write_text(yaml.safe_dump(ARM))
     eps = [clean_episode(s) for s in range(12)]
-    clean = write_dataset(eps, root / "clean")
+    clean = write_dataset([motion_only(e) for e in eps], root / "clean")
     bad = [clean_episode(s) for s in range(12)]
     bad[1] = stuttering(1)
     bad[2] = clean_episode(0)                      # episode 0 saved twice
     bad[3] = wandering(3)
-    defective = write_dataset(bad, root / "defective")
+    defective = write_dataset([motion_only(e) for e in bad], root / "defective")
     # a scripted demo replayed with sensor noise only: five copies of one trajectory
     rng = np.random.default_rng(0)
     same = [clean_episode(0, T=60 + k) for k in range(5)]
     for ep in same:
         ep.features["observation.state"][:, :6] += rng.normal(0, 1e-4, (ep.length, 6)).astype(np.float32)
-    replayed = write_dataset(same, root / "replayed")
+    replayed = write_dataset([motion_only(e) for e in same], root / "replayed")
     # the controller gain tripled between two collection runs
     gained = [clean_episode(s) for s in range(8)]
     for ep in gained:
         ep.features["action"][:, :6] *= 3.0
         reintegrate(ep)
     return {"root": root, "profile": load_profile(prof), "profile_path": prof, "clean": clean,
-            "defective": defective, "replayed": replayed, "gained": write_dataset(gained, root / "gained")}
+            "defective": defective, "replayed": replayed, "gained": write_dataset([motion_only(e) for e in gained], root / "gained")}
 
 
 def test_clean_dataset_raises_none_of_the_new_checks(data):
@@ -127,7 +135,8 @@ def panda_episode(seed: int, parked: bool = False):
 
 def test_joint_limits_come_from_the_shipped_panda_profile(tmp_path):
     panda = load_profile(PANDA)
-    ds = write_dataset([panda_episode(0), panda_episode(1, parked=True), panda_episode(2)], tmp_path / "panda")
+    ds = write_dataset([motion_only(panda_episode(0)), motion_only(panda_episode(1, parked=True)),
+                        motion_only(panda_episode(2))], tmp_path / "panda")
     spec = {"validate": dict(panda.validate_)}       # the shipped limits, on a dataset
     prof = tmp_path / "limits.yaml"
     prof.write_text(yaml.safe_dump(spec))
