@@ -16,7 +16,7 @@ from train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.ingest import ingest
 from wp_data.profile import load_profile
-from wp_data.validate.run import validate
+from wp_data.validate.run import RunOptions, validate
 
 ray = pytest.importorskip("ray")
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,7 +66,7 @@ def test_ingest_equals_local_byte_for_byte(ingested):
 
 def test_validate_equals_local(ingested, tmp_path):
     dataset = ingested[0]
-    local, remote = validate(dataset, progress=False), validate(dataset, progress=False, engine="ray")
+    local, remote = validate(dataset, progress=False), validate(dataset, progress=False, options=RunOptions(engine="ray"))
     assert local.report.model_dump() == remote.report.model_dump()
     assert local.report.episodes == 3 and local.report.findings      # the toys trip some checks
     for field in ("lengths", "thumbs", "action_names"):
@@ -85,7 +85,7 @@ def test_validate_recordings_equals_local(tmp_path):
         write_teleop_recording(tmp_path / f"teleop{i}.mcap", "mcap", seconds=2.0, episodes=2, size=(24, 32),
                                texture=True, defects=defects, seed=3 + i)
     profile = load_profile(ROOT / "pipelines" / "teleop_ros2_panda.yaml")
-    local, remote = (validate(tmp_path, profile, progress=False, engine=e) for e in ("local", "ray"))
+    local, remote = (validate(tmp_path, profile, progress=False, options=RunOptions(engine=e)) for e in ("local", "ray"))
     assert local.report.model_dump() == remote.report.model_dump()
     assert local.report.episodes == 4 and {f.check for f in local.report.findings} >= {"FRAME_DROP"}
     assert local.evidence.skew_ms.keys() == remote.evidence.skew_ms.keys() and local.evidence.gaps.keys()
