@@ -60,6 +60,8 @@ def _record_libero(args: argparse.Namespace) -> int:
 def _record(args: argparse.Namespace) -> int:
     _quiet_robosuite()
     if args.suite:
+        if args.fps not in (None, 20):
+            raise UserError("--fps: LIBERO suites record at their own 20 Hz")
         return _record_libero(args)
     if args.format == "libero-hdf5":
         raise UserError("--format libero-hdf5 needs --suite (a LIBERO suite, e.g. libero_object)")
@@ -71,7 +73,7 @@ def _record(args: argparse.Namespace) -> int:
                   randomize_max_level=args.randomize_max_level)
     truth = record(args.task, args.episodes, Path(args.out), args.format, seed=args.seed,
                    workers=args.workers, image_size=args.image_size or 64, knobs=knobs,
-                   keep_failed=args.keep_failed)
+                   keep_failed=args.keep_failed, fps=args.fps or 20)
     kept = len(truth["episodes"])
     print(f"recorded {kept} {args.task} episode(s) as {args.format} in {args.out} "
           f"({len(truth['discarded'])} failed attempt(s) discarded); truth in {args.out}/truth.json")
@@ -124,6 +126,8 @@ def register(cli) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--image-size", type=int, default=None, help="default 64 (128 with --suite)")
+    p.add_argument("--fps", type=int, default=None,
+                   help="control and camera rate: 10, 20 (default) or 30; joint states stay at 100 Hz")
     p.add_argument("--camera-jitter-ms", type=float, default=0.0, help="std of camera stamp jitter")
     p.add_argument("--camera-lag-ms", default=None, help="constant lag: 35, or agentview=35,wrist=5")
     p.add_argument("--drop-rate", type=float, default=0.0, help="probability a camera frame is dropped")

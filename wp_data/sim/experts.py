@@ -135,7 +135,8 @@ class Expert:
             reached = np.linalg.norm(err) < phase.tol
             if reached:
                 self.held += 1
-            if (reached and self.held > phase.hold) or self.steps > phase.max_steps:
+            # holds and limits are tuned in 20 Hz steps: the same seconds at any control rate
+            if (reached and self.held > self.task.steps(phase.hold)) or self.steps > self.task.steps(phase.max_steps):
                 self.index, self.steps, self.held = self.index + 1, 0, 0
         action = np.zeros(7)
         action[:3] = np.clip(2.0 * self.gain * err / POS_SCALE, -1, 1)

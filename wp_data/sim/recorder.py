@@ -4,17 +4,19 @@ Per episode one recording (MCAP, ROS 1 .bag or ROS 2 bag folder) with:
 
 | topic | type | rate | clock |
 |---|---|---|---|
-| /cam_agentview/image_raw/compressed, /cam_wrist/image_raw/compressed | sensor_msgs/CompressedImage (JPEG) | 20 Hz | header = capture + lag + jitter + clock offset |
+| /cam_agentview/image_raw/compressed, /cam_wrist/image_raw/compressed | sensor_msgs/CompressedImage (JPEG) | fps (20 Hz; `--fps` 10, 30) | header = capture + lag + jitter + clock offset |
 | /joint_states | sensor_msgs/JointState (7 arm joints, position + velocity) | 100 Hz (every 5th physics substep) | header |
 | /gripper/joint_states | sensor_msgs/JointState (2 finger joints, robosuite signs) | 100 Hz | header |
 | /eef_state | std_msgs/Float64MultiArray [x y z ax ay az] | 100 Hz | log only |
-| /teleop/twist | geometry_msgs/TwistStamped: the OSC delta command in controller units [-1, 1] | 20 Hz | header |
-| /teleop/gripper | std_msgs/Float32: commanded finger width, 0.04 open .. 0.0 closed | 20 Hz | log only |
+| /teleop/twist | geometry_msgs/TwistStamped: the OSC delta command in controller units [-1, 1] | fps | header |
+| /teleop/gripper | std_msgs/Float32: commanded finger width, 0.04 open .. 0.0 closed | fps | log only |
 | /task | std_msgs/String: the instruction | once | log only |
 
 Realism knobs with known ground truth (`Knobs`) are written to `truth.json`: camera stamp
 jitter, a constant lag per camera, dropped frames, a camera-header vs log clock offset and
-an inverted gripper command. `truth/episode_NNNN.npz` keeps the exact per-frame state and
+an inverted gripper command. A camera lag means the image shows the scene `lag` ms before
+its stamp: content of capture time t, stamped t + lag, while the joint states are stamped
+when sampled. `truth/episode_NNNN.npz` keeps the exact per-frame state and
 action, so a round trip through `wp-data ingest` can be checked to the bit. `--format
 lerobot` skips the rig and writes the frames straight through the dataset writer.
 """
@@ -86,7 +88,7 @@ class Knobs:
 
 @dataclass
 class EpisodeLog:
-    """What the sim produced: frames and commands at 20 Hz, joint samples at 100 Hz."""
+    """What the sim produced: frames and commands at `fps`, joint samples at 100 Hz."""
     seed: int
     success: bool
     images: dict[str, np.ndarray]      # camera -> [T, H, W, 3] (observation before action k)
@@ -96,6 +98,11 @@ class EpisodeLog:
     arm_q: np.ndarray                  # [S, 7]
     arm_dq: np.ndarray                 # [S, 7]
     eef: np.ndarray                    # [S, 8] eef xyz, axis-angle, finger q (float64)
+    fps: int = 20
+
+    def frame_ns(self, k) -> int:
+        """Capture time of frame k from episode start (whole ns; 30 fps is not)."""
+        return k * 10**9 // self.fps
 
     @property
     def steps(self) -> int:
@@ -105,18 +112,20 @@ class EpisodeLog:
 class SubstepSampler:
     """Samples arm joints and eef state every few physics substeps (wrapping the sim's step).
 
-    robosuite runs 25 substeps of 2 ms per 20 Hz control step; every 5th gives 100 Hz.
+    robosuite runs 25 substeps of 2 ms per 20 Hz control step; every 5th gives 100 Hz (at
+    30 Hz: 20 substeps of 1/600 s, every 6th).
     """
 
     def __init__(self, task, rate_hz: int = JOINT_RATE_HZ):
         self.task, self.sim = task, task.env.sim
-        self.substep_ns = int(round(task.env.model_timestep * 1e9))
-        self.every = int(round(1e9 / rate_hz / self.substep_ns))
+        self.substeps_per_s = int(round(1 / task.env.model_timestep))
+        self.every = self.substeps_per_s // rate_hz
+        assert self.every * rate_hz == self.substeps_per_s, "joint rate is not a whole number of substeps"
         self.count, self.samples = 0, []
 
     def sample(self) -> None:
         q, dq = self.task.joint_state()
-        self.samples.append((self.count * self.substep_ns, q, dq, self.task.eef_state()))
+        self.samples.append((self.count * 10**9 // self.substeps_per_s, q, dq, self.task.eef_state()))
 
     def _wrap(self, step):
         def run(*args, **kwargs):
@@ -142,13 +151,12 @@ class SubstepSampler:
 def simulate(task, seed: int, perturbation=None) -> EpisodeLog:
     """Run the seeded expert for one episode, sampling the arm at 100 Hz from the physics."""
     from wp_data.sim.experts import Expert
-    from wp_data.sim.tasks import CONTROL_HZ
     obs = task.reset(seed, perturbation)
     expert = Expert(task, seed)
     images = {c: [] for c in task.cameras}
     states, actions = [], []
     with SubstepSampler(task) as sampler:
-        for _ in range(task.spec.horizon):
+        for _ in range(task.steps(task.spec.horizon)):
             for c in task.cameras:
                 images[c].append(obs[c])
             states.append(obs["state"])
@@ -157,10 +165,10 @@ def simulate(task, seed: int, perturbation=None) -> EpisodeLog:
             obs = task.step(action)
             if task.success():
                 break
-    assert sampler.count * sampler.substep_ns == len(actions) * 10**9 // CONTROL_HZ, "substeps per step changed"
+    assert sampler.count * task.control_hz == len(actions) * sampler.substeps_per_s, "substeps per step changed"
     return EpisodeLog(seed, task.success(), {c: np.stack(v) for c, v in images.items()},
                       np.stack(states).astype(np.float32), np.stack(actions).astype(np.float32),
-                      *sampler.arrays())
+                      *sampler.arrays(), fps=task.control_hz)
 
 
 # -- the rig: messages with stamps --------------------------------------------------------
@@ -183,9 +191,7 @@ def _jpeg(img: np.ndarray) -> bytes:
 
 def rig_messages(log: EpisodeLog, instruction: str, knobs: Knobs, t0_ns: int) -> tuple[list, dict]:
     """(messages [(log_ns, topic, msgtype, fields)], ground truth) for one episode."""
-    from wp_data.sim.tasks import CONTROL_HZ
     rng = np.random.default_rng([log.seed, 7])
-    period = 10**9 // CONTROL_HZ
     ms = 10**6
     msgs = [(t0_ns, TOPICS["task"], "std_msgs/msg/String", {"data": instruction})]
     truth = {"t0_ns": t0_ns, "frames": log.steps, "cameras": {}}
@@ -195,7 +201,7 @@ def rig_messages(log: EpisodeLog, instruction: str, knobs: Knobs, t0_ns: int) ->
         for k, img in enumerate(frames):
             jitter = rng.normal(0, knobs.camera_jitter_ms) if knobs.camera_jitter_ms else 0.0
             lost = knobs.drop_rate and rng.random() < knobs.drop_rate and 0 < k < len(frames) - 1
-            capture = t0_ns + k * period
+            capture = t0_ns + log.frame_ns(k)
             if lost:
                 dropped.append(k)
                 continue
@@ -207,7 +213,7 @@ def rig_messages(log: EpisodeLog, instruction: str, knobs: Knobs, t0_ns: int) ->
             "topic": TOPICS[cam], "lag_ms": lag, "jitter_ms": knobs.camera_jitter_ms,
             "clock_offset_ms": knobs.clock_offset_ms, "transport_ms": TRANSPORT_MS,
             "header_minus_log_ms": knobs.clock_offset_ms - TRANSPORT_MS,
-            "dropped_frames": dropped, "dropped_capture_ns": [t0_ns + k * period for k in dropped]}
+            "dropped_frames": dropped, "dropped_capture_ns": [t0_ns + log.frame_ns(k) for k in dropped]}
     for i, t in enumerate(log.sample_ns):
         t = t0_ns + int(t)
         log_ns = t   # logged on the robot PC itself: log time = stamp
@@ -220,7 +226,7 @@ def rig_messages(log: EpisodeLog, instruction: str, knobs: Knobs, t0_ns: int) ->
         msgs.append((log_ns, TOPICS["eef_state"], "std_msgs/msg/Float64MultiArray",
                      {"layout": {"dim": [], "data_offset": 0}, "data": log.eef[i, :6]}))
     for k, a in enumerate(log.actions.astype(np.float64)):
-        t = t0_ns + k * period
+        t = t0_ns + log.frame_ns(k)
         closing = a[6] > 0
         if knobs.invert_gripper:
             closing = not closing
@@ -256,11 +262,11 @@ def randomization(seed: int, axes: tuple[str, ...], max_level: int):
     return Perturbation(str(rng.choice(axes)), int(rng.integers(1, max_level + 1)), seed)
 
 
-def _worker_init(task: str, image_size: int) -> None:
+def _worker_init(task: str, image_size: int, fps: int) -> None:
     global _TASK
     os.environ.setdefault("MUJOCO_GL", "egl")
     from wp_data.sim.tasks import SimTask
-    _TASK = SimTask(task, image_size)
+    _TASK = SimTask(task, image_size, control_hz=fps)
 
 
 def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
@@ -286,25 +292,26 @@ def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
     return rec
 
 
-def _attempts(task: str, image_size: int, jobs: list, workers: int):
+def _attempts(task: str, image_size: int, fps: int, jobs: list, workers: int):
     if workers <= 1:
-        _worker_init(task, image_size)
+        _worker_init(task, image_size, fps)
         yield from map(_attempt, jobs)
         return
-    with multiprocessing.get_context("spawn").Pool(workers, _worker_init, (task, image_size)) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers, _worker_init, (task, image_size, fps)) as pool:
         yield from pool.imap(_attempt, jobs)
 
 
 def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0, workers: int = 1,
-           image_size: int = 64, knobs: Knobs | None = None, keep_failed: bool = False) -> dict:
+           image_size: int = 64, knobs: Knobs | None = None, keep_failed: bool = False, fps: int = 20) -> dict:
     """Record `episodes` (successful, unless keep_failed) expert episodes into `out`.
 
     Tries seeds seed, seed+1, ... (at most 3x + 5 attempts). Everything is written into a
     staging folder and renamed into place at the end; truth.json is written last.
     """
-    from wp_data.sim.tasks import IMAGE_CONVENTION, task_spec
+    from wp_data.sim.tasks import IMAGE_CONVENTION, physics_timestep, task_spec
     spec, knobs = task_spec(task), knobs or Knobs()
     knobs.check()
+    physics_timestep(fps)     # refuses a rate the physics cannot step evenly
     if fmt not in FORMATS:
         raise UserError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fmt == "lerobot" and knobs.any:
@@ -314,13 +321,13 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
         raise UserError("--episodes must be at least 1")
     with staged_recording(out) as staging:
         (staging / "truth").mkdir()
-        kept, discarded = _run_attempts(spec.name, episodes, fmt, seed, workers, image_size, knobs,
+        kept, discarded = _run_attempts(spec.name, episodes, fmt, seed, workers, image_size, fps, knobs,
                                         keep_failed, staging)
         if fmt == "lerobot":
             from wp_data.dataset_writer import write_dataset
             write_dataset((_aligned(r.pop("log"), spec) for r in kept), staging / "dataset",
                           repo_id=f"local/sim_{spec.name}", robot_type="panda")
-        truth = {"version": 1, "task": spec.name, "instruction": spec.instruction, "format": fmt, "fps": 20,
+        truth = {"version": 1, "task": spec.name, "instruction": spec.instruction, "format": fmt, "fps": fps,
                  "image_size": image_size, "image_orientation": IMAGE_CONVENTION, "topics": TOPICS,
                  "gripper_command": {"open": GRIPPER_OPEN_WIDTH, "closed": GRIPPER_CLOSED_WIDTH},
                  "knobs": asdict(knobs), "episodes": [{k: v for k, v in r.items() if k not in ("log", "path")}
@@ -352,7 +359,7 @@ def staged_recording(out: Path) -> Iterator[Path]:
             raise
 
 
-def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, image_size: int,
+def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, image_size: int, fps: int,
                   knobs: Knobs, keep_failed: bool, staging: Path) -> tuple[list[dict], list[int]]:
     """Try seeds in order until `episodes` are kept; returns (kept records, failed seeds)."""
     from tqdm import tqdm
@@ -362,7 +369,7 @@ def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, i
         while len(kept) < episodes and next_seed < limit:
             batch = list(range(next_seed, min(limit, next_seed + max(workers, episodes - len(kept)))))
             next_seed = batch[-1] + 1
-            for rec in _attempts(task, image_size, [(s, fmt, knobs, str(staging)) for s in batch], workers):
+            for rec in _attempts(task, image_size, fps, [(s, fmt, knobs, str(staging)) for s in batch], workers):
                 if len(kept) < episodes and (rec["success"] or keep_failed):
                     _place(rec, len(kept), fmt, staging)
                     kept.append(rec)
@@ -396,7 +403,7 @@ def _aligned(log: EpisodeLog, spec):
     from wp_data.sim.tasks import ACTION_NAMES, IMAGE_CONVENTION, STATE_NAMES
     features = {f"observation.images.{c}": v for c, v in log.images.items()}
     features.update({"observation.state": log.states, "action": log.actions})
-    return AlignedEpisode(fps=20.0, features=features, task=spec.instruction, source=f"sim:{spec.name}",
+    return AlignedEpisode(fps=float(log.fps), features=features, task=spec.instruction, source=f"sim:{spec.name}",
                           source_episode=str(log.seed),
                           names={"observation.state": STATE_NAMES, "action": ACTION_NAMES},
                           provenance={"image_orientation": {c: IMAGE_CONVENTION for c in log.images}})

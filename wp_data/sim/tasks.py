@@ -24,6 +24,7 @@ from wp_data.sim.robosuite_compat import reset_gripper
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 CONTROL_HZ = 20
+FRAME_RATES = (10, 20, 30)     # control (= camera) rates `sim record --fps` offers
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 IMAGE_CONVENTION = "upright"   # rows flipped from MuJoCo's OpenGL order (robosuite "opencv")
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
@@ -51,6 +52,16 @@ TASKS: dict[str, TaskSpec] = {
                      distractor_region=((-0.25, -0.05), (0.1, 0.3))),
 }
 ALIASES = {"can": "pickplacecan", "pick_place_can": "pickplacecan"}
+
+
+def physics_timestep(control_hz: int, joint_hz: int = 100) -> float:
+    """The physics step (s) for a control rate: robosuite's 2 ms unless a control step would
+    not be a whole number of them, or a `joint_hz` sample not a whole number of substeps
+    (30 Hz: 20 substeps of 1/600 s, a 100 Hz sample every 6th)."""
+    if control_hz not in FRAME_RATES:
+        raise UserError(f"--fps must be one of {', '.join(map(str, FRAME_RATES))}, got {control_hz}")
+    n = next(n for n in range(1, 1000) if control_hz * n % joint_hz == 0 and control_hz * n >= 500)
+    return 1.0 / (control_hz * n)
 
 
 def task_spec(name: str) -> TaskSpec:
@@ -142,8 +153,9 @@ class SimTask:
     """
 
     def __init__(self, task: str, image_size: int = 64, cameras: tuple[str, ...] = ("agentview", "wrist"),
-                 distractors: int = 0):
+                 distractors: int = 0, control_hz: int = CONTROL_HZ):
         quiet_robosuite()
+        import robosuite.macros
         from robosuite.controllers import load_controller_config
         from robosuite.environments.base import REGISTERED_ENVS
 
@@ -157,18 +169,28 @@ class SimTask:
         np.random.seed(0)   # robosuite 1.4 draws model details (Lift's cube size) from numpy's generator
         if distractors:
             cls = _with_distractors(cls, distractors, self.spec.distractor_region)
-        self.env = cls(
-            robots="Panda", controller_configs=load_controller_config(default_controller="OSC_POSE"),
-            has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
-            use_object_obs=True, control_freq=CONTROL_HZ, horizon=self.spec.horizon,
-            ignore_done=True, hard_reset=False, reward_shaping=False,
-            **dict(self.spec.env_kwargs))
+        self.control_hz = int(control_hz)
+        default_timestep = robosuite.macros.SIMULATION_TIMESTEP
+        robosuite.macros.SIMULATION_TIMESTEP = physics_timestep(self.control_hz)   # read while the env is built
+        try:
+            self.env = cls(
+                robots="Panda", controller_configs=load_controller_config(default_controller="OSC_POSE"),
+                has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
+                use_object_obs=True, control_freq=self.control_hz, horizon=self.steps(self.spec.horizon),
+                ignore_done=True, hard_reset=False, reward_shaping=False,
+                **dict(self.spec.env_kwargs))
+        finally:
+            robosuite.macros.SIMULATION_TIMESTEP = default_timestep
         self.robot = self.env.robots[0]
         self.perturbation = None
         self.instruction = self.spec.instruction
         self.image_hooks: list[Callable[[str, np.ndarray], np.ndarray]] = []
         self._nominal = self._snapshot()
         self._raw: dict[str, Any] = {}
+
+    def steps(self, steps_at_20hz: int) -> int:
+        """A step count tuned at 20 Hz (horizons, expert holds), for this task's control rate."""
+        return max(1, round(steps_at_20hz * self.control_hz / CONTROL_HZ))
 
     # -- nominal scene, restored before every reset -------------------------------------
     def _snapshot(self) -> dict:

@@ -29,6 +29,7 @@ class Evidence:
     action_names: list[str] | None = None
     lengths: list[int] = field(default_factory=list)
     thumbs: list[tuple[str, bytes]] = field(default_factory=list)
+    latency: dict[str, dict] = field(default_factory=dict)                 # CAMERA_LATENCY per camera
     _action_rows: int = 0
     _action_seen: int = 0
 

@@ -18,6 +18,7 @@ from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 from wp_data.sources.lerobot_truth import episode_image_stats, read_fingerprints
 from wp_data.validate import camera_sync, chunks, episodes, gripper, images
+from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
 from wp_data.validate.dataset_reader import LeRobotReader, is_lerobot_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, Finding
@@ -143,6 +144,7 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     aligned = profile is not None and bool(profile.cameras or profile.state)
     found: list[Finding] = []
     many = len(paths) > 1
+    latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
     bar = tqdm(paths, unit="file", desc="validate", file=sys.stderr, disable=not progress or not many)
     for path in bar:
         try:
@@ -157,6 +159,8 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
             found.append(cfg.finding(images.DECODE, f"cannot read recording: {e}", episode=path.name))
             continue
         found += camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
+        if latency:
+            latency.add(streams, path.name if many else None)
         for eid in ids:
             label = (f"{path.name}#{eid}" if eid != "0" else path.name) if many else eid
             try:
@@ -166,6 +170,10 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                 continue
             found += eps.add(ep, label)
     notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE, camera_sync.TIMESTAMP_FPS}
+    if latency:
+        found += latency.finish()
+        notes += [f"CAMERA_LATENCY {cam}: {m['reason']}" for cam, m in evidence.latency.items()
+                  if "reason" in m and (cam in latency.pooled or not many)]
     if aligned:
         found += eps.finish(None)
         ran |= _ran({"episode", "dataset"}) - {images.STATS, images.VIDEO_MISMATCH}

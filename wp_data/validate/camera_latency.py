@@ -1,0 +1,179 @@
+"""CAMERA_LATENCY: how far a camera's stamps run behind what its images show, in ms.
+
+Camera-vs-camera skew (CAMERA_SKEW) is measured frame to nearest frame, so it aliases
+modulo the frame period: at 20 fps a 35 ms lag reads as 15 ms, at 30 fps as 1.7 ms. This
+check measures against something that does not alias: the arm's own motion. Each frame
+difference (mean absolute pixel change between consecutive images) is compared with how
+far the arm moved between the two frames' times, taken from the fastest state stream
+(the arm's joint states when the recording has them) on a 1 ms grid of candidate lags; the
+lag whose arm motion best correlates with the image motion is the camera-to-state latency.
+A lag L means the image stamped t shows the scene at t - L. The header-minus-log offset of
+the camera is reported beside it (CLOCK_OFFSET judges that one).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from wp_data.model import RawStream
+from wp_data.validate.findings import Config, Finding, register
+
+CAMERA_LATENCY = register(
+    "CAMERA_LATENCY", "warning", "raw",
+    "Camera images older than their stamps, vs the arm's motion (frame differences against joint travel)",
+    max_latency_ms=20.0, search_ms=150.0, min_frames=20, min_fit=0.5, min_motion=0.5)
+LAG_STEP_MS = 1.0
+
+
+class LatencyCheck:
+    """CAMERA_LATENCY over one recording or a batch: a camera's latency is a property of
+    the rig, so the fit pools every file's frames (per-file estimates go to the evidence).
+
+    For a candidate lag L, frame k's image motion is fitted (least squares, intercept) by
+    how far the arm and the gripper moved between stamp[k-1] - L and stamp[k] - L; the L
+    with the best fit (R^2) is the latency, refined between 1 ms steps by a parabola.
+    """
+
+    def __init__(self, cfg: Config, evidence):
+        self.cfg, self.evidence = cfg, evidence
+        self.p = cfg.params(CAMERA_LATENCY)
+        self.lags = np.arange(-self.p["search_ms"], self.p["search_ms"] + LAG_STEP_MS / 2, LAG_STEP_MS)
+        self.pooled: dict[str, list] = {}        # camera -> [sum of fit curves x frames, frames, recordings]
+        self.header: dict[str, list[float]] = {}
+        self.reference: dict[str, str] = {}
+
+    def add(self, streams: list[RawStream], label: str | None = None) -> None:
+        """One recording's cameras; what cannot be measured is said in the evidence."""
+        arm, grip = motion_reference(streams)
+        for cam in (s for s in streams if s.kind == "image" and len(s) > 2):
+            key = f"{label}: {cam.name}" if label else cam.name
+            if arm is None:
+                self.evidence.latency[key] = {"reason": "no arm state stream at twice the camera rate"}
+                continue
+            if cam.clock == "header":
+                self.header.setdefault(cam.name, []).append(float(np.median(cam.timestamps - cam.log_times)) / 1e6)
+            terms = latency_terms(cam, arm, grip, self.lags, self.p["min_motion"])
+            if isinstance(terms, str):
+                self.evidence.latency[key] = {"reason": terms}
+                continue
+            curve, n = fit_curve(*terms), len(terms[0])
+            if not np.isfinite(curve).any():
+                self.evidence.latency[key] = {"reason": "no image motion to fit"}
+                continue
+            lag, fit, edge = peak(self.lags, curve)
+            self.evidence.latency[key] = {"latency_ms": lag, "fit": fit, "frames": n, "at_edge": edge}
+            # each recording keeps its own weights (lighting, scene); the curves add up, by frames
+            pool = self.pooled.setdefault(cam.name, [np.zeros(len(self.lags)), 0, 0])
+            pool[0] += np.nan_to_num(curve) * n
+            pool[1] += n
+            pool[2] += 1
+            self.reference[cam.name] = " + ".join(s.name for s in (arm, grip) if s is not None)
+
+    def finish(self, episode: str | None = None) -> list[Finding]:
+        out, p = [], self.p
+        for name, (curve, frames, episodes) in self.pooled.items():
+            lag, fit, edge = peak(self.lags, curve / frames)
+            offset = np.median(self.header[name]) if self.header.get(name) else None
+            m = {"latency_ms": lag, "fit": fit, "frames": frames, "episodes": episodes, "at_edge": edge,
+                 "header_minus_log_ms": None if offset is None else round(float(offset), 3),
+                 "reference": self.reference[name]}
+            self.evidence.latency[name] = m
+            if frames < p["min_frames"]:
+                m["reason"] = f"{frames} frames with motion (< {p['min_frames']}): latency not judged"
+            elif fit < p["min_fit"]:
+                m["reason"] = (f"image motion follows the arm at R^2 {fit:.2f} only (< {p['min_fit']}): "
+                               "latency not judged")
+            elif abs(lag) > p["max_latency_ms"]:
+                clock = (f"; header stamps {offset:+.1f} ms vs log time (CLOCK_OFFSET)"
+                         if offset is not None else "")
+                what = "older than" if lag > 0 else "ahead of"
+                out.append(self.cfg.finding(
+                    CAMERA_LATENCY, f"images {what} their stamps by {abs(lag):.1f} ms vs "
+                    f"{m['reference']} (R^2 {fit:.2f} over {frames} frames, {episodes} recording(s)"
+                    f"{clock})", episode=episode, stream=name, value=lag, threshold=p["max_latency_ms"]))
+        return out
+
+
+def fit_curve(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """R^2 per lag of y [N] on x [lags, N, 2] plus an intercept (least squares)."""
+    x = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=2)
+    w = np.linalg.lstsq(x[0], y, rcond=None)[0] if len(x) == 1 else None
+    res = [y - xi @ np.linalg.lstsq(xi, y, rcond=None)[0] for xi in x] if w is None else [y - x[0] @ w]
+    total = float(((y - y.mean()) ** 2).sum())
+    return np.array([1 - float(r @ r) / total if total > 0 else np.nan for r in res])
+
+
+def peak(lags: np.ndarray, fit: np.ndarray) -> tuple[float, float, bool]:
+    """(lag at the best fit refined by a parabola through its neighbours, that fit, at the search edge)."""
+    i = int(np.nanargmax(fit))
+    lag = float(lags[i])
+    if 0 < i < len(lags) - 1 and np.isfinite(fit[i - 1:i + 2]).all():
+        den = fit[i - 1] - 2 * fit[i] + fit[i + 1]
+        lag += 0.5 * (fit[i - 1] - fit[i + 1]) / den * (lags[1] - lags[0]) if den < 0 else 0.0
+    return round(lag, 2), round(float(fit[i]), 3), i in (0, len(lags) - 1)
+
+
+def motion_reference(streams: list[RawStream]) -> tuple[RawStream | None, RawStream | None]:
+    """(arm, gripper) state streams to measure against, each sampled at least twice as
+    fast as the fastest camera (so the lag resolves below a frame). The arm: joint states
+    first, else the fastest state stream that is not an action or the gripper."""
+    cam_rate = max((_rate(s) for s in streams if s.kind == "image" and len(s) > 2), default=0.0)
+    fast = [s for s in streams if s.kind == "vector" and len(s) > 3 and np.ndim(s.values) == 2
+            and not s.name.startswith("action") and _rate(s) >= 2 * cam_rate]
+    grip = [s for s in fast if "gripper" in f"{s.name} {s.source}"]
+    arm = [s for s in fast if s not in grip]
+    pick = (lambda ss: max(ss, key=lambda s: ("JointState" in s.msgtype, _rate(s))) if ss else None)
+    return pick(arm), pick(grip)
+
+
+def _rate(s: RawStream) -> float:
+    span = float(s.timestamps[-1] - s.timestamps[0]) if len(s) > 1 else 0.0
+    return (len(s) - 1) * 1e9 / span if span > 0 else 0.0
+
+
+def frame_motion(s: RawStream) -> np.ndarray:
+    """Mean absolute pixel change between consecutive images (about 64x64 points each)."""
+    frames = []
+    for i in range(len(s)):
+        try:
+            a = np.asarray(s.values[i])
+        except ValueError:      # a corrupt frame (DECODE_ERROR names it): no motion measured there
+            frames.append(None)
+            continue
+        step = max(1, min(a.shape[:2]) // 64)
+        frames.append(a[::step, ::step].astype(np.int16))
+    return np.array([np.abs(b - a).mean() if a is not None and b is not None and a.shape == b.shape
+                     else np.nan for a, b in zip(frames, frames[1:])], dtype=float)
+
+
+def latency_terms(cam: RawStream, arm: RawStream, grip: RawStream | None, lags_ms: np.ndarray,
+                  min_motion: float) -> tuple[np.ndarray, np.ndarray] | str:
+    """(image motion [N], travel [lags, N, 2]) of the frames whose interval stays inside
+    the state streams for every lag; a str says why there is nothing to fit."""
+    a, b = cam.timestamps[:-1].astype(np.float64), cam.timestamps[1:].astype(np.float64)
+    motion = frame_motion(cam)
+    refs = [arm] + ([grip] if grip is not None else [])
+    lo = max(float(r.timestamps[0]) for r in refs)
+    hi = min(float(r.timestamps[-1]) for r in refs)
+    inside = (a - lags_ms[-1] * 1e6 >= lo) & (b - lags_ms[0] * 1e6 <= hi) & np.isfinite(motion) & (b > a)
+    if not inside.any():
+        return f"no frame overlaps {arm.name} within +-{lags_ms[-1]:g} ms"
+    motion, a, b = motion[inside], a[inside], b[inside]
+    if np.percentile(motion, 90) < min_motion:
+        return (f"too little image motion (90th percentile {np.percentile(motion, 90):.2f} < {min_motion} "
+                "grey levels per frame)")
+    shift = lags_ms[:, None] * 1e6
+    # joint states move as a whole; another state stream is taken as a pose, whose first
+    # three values are the position (rotation adds little image motion and much noise)
+    cols = [_travel(r, a, b, shift, None if "JointState" in r.msgtype or r is grip else 3) for r in refs]
+    if grip is None:
+        cols.append(np.zeros_like(cols[0]))
+    return motion, np.stack(cols, axis=2)
+
+
+def _travel(ref: RawStream, a: np.ndarray, b: np.ndarray, shift: np.ndarray, dims: int | None) -> np.ndarray:
+    """[lags, N] norm of the stream's change (its first `dims` values) between a - shift
+    and b - shift, interpolated."""
+    t = ref.timestamps.astype(np.float64)
+    v = np.nan_to_num(np.asarray(ref.values, dtype=np.float64))[:, :dims]
+    d = np.stack([np.interp(b - shift, t, c) - np.interp(a - shift, t, c) for c in v.T], axis=-1)
+    return np.linalg.norm(d, axis=-1)
