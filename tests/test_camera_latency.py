@@ -1,0 +1,97 @@
+"""CAMERA_LATENCY against the recorder's truth: a camera lag is found at 20 and 30 fps
+(where nearest-frame skew aliases it: 35 ms reads as 15 ms at 20 fps, 1.7 ms at 30 fps),
+a small one is not flagged."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from wp_data.cli import main
+
+PROFILE = Path(__file__).resolve().parents[1] / "pipelines" / "sim_mcap.yaml"
+LAGS = (0.0, 5.0, 35.0)
+EPISODES = 2
+
+
+@pytest.fixture(scope="module", params=[20, 30])
+def recordings(request, tmp_path_factory):
+    """Per fps: the same two expert episodes written once per lag by the recorder's rig."""
+    from wp_data.sim.bag_writers import write_mcap
+    from wp_data.sim.recorder import EPOCH_NS, Knobs, rig_messages, simulate
+    from wp_data.sim.tasks import SimTask
+    fps = request.param
+    task = SimTask("lift", 64, control_hz=fps)
+    logs = [simulate(task, seed) for seed in range(EPISODES)]
+    task.close()
+    assert all(log.success and log.fps == fps for log in logs)
+    root = tmp_path_factory.mktemp(f"lat{fps}")
+    out = {}
+    for lag in LAGS:
+        folder = root / f"lag{lag:g}"
+        folder.mkdir()
+        knobs = Knobs(camera_lag_ms={"agentview": lag, "wrist": lag})
+        for i, log in enumerate(logs):
+            msgs, truth = rig_messages(log, task.instruction, knobs, EPOCH_NS + i * 100 * 10**9)
+            assert truth["cameras"]["agentview"]["lag_ms"] == lag
+            write_mcap(folder / f"episode_{i:04d}.mcap", msgs)
+        out[lag] = folder
+    return fps, out
+
+
+def _latency(folder: Path, tmp_path: Path) -> tuple[list[dict], dict]:
+    report = tmp_path / f"{folder.name}.json"
+    assert main(["validate", str(folder), "--profile", str(PROFILE), "--json", str(report)]) in (0, 1)
+    found = json.loads(report.read_text())["findings"]
+    return [f for f in found if f["check"] == "CAMERA_LATENCY"], [f for f in found if f["check"] == "CAMERA_SKEW"]
+
+
+@pytest.mark.parametrize("lag", LAGS)
+def test_camera_latency_matches_the_recorder_truth(recordings, lag, tmp_path):
+    fps, folders = recordings
+    latency, skew = _latency(folders[lag], tmp_path)
+    flagged = {f["stream"]: f["value"] for f in latency}
+    if lag > 20:
+        # both cameras lag alike: pairwise skew sees nothing, the arm's motion does
+        assert not skew
+        assert set(flagged) == {"agentview", "wrist"}, latency
+        assert flagged["agentview"] == pytest.approx(lag, abs=8.0), latency
+        assert flagged["wrist"] == pytest.approx(lag, abs=12.0), latency
+        assert "older than their stamps" in latency[0]["message"]
+    else:
+        assert not flagged, latency
+
+
+def test_measured_latency_and_header_offset_go_to_the_evidence(recordings):
+    from wp_data.profile import load_profile
+    from wp_data.validate.run import validate
+    fps, folders = recordings
+    result = validate(folders[35.0], load_profile(PROFILE), progress=False)
+    m = result.evidence.latency["agentview"]
+    assert m["episodes"] == EPISODES and m["frames"] >= 20 and m["fit"] > 0.5
+    assert m["header_minus_log_ms"] == pytest.approx(-1.0)              # the 1 ms transport
+    per_file = [v["latency_ms"] for k, v in result.evidence.latency.items() if k.endswith(": agentview")]
+    assert len(per_file) == EPISODES and np.all(np.abs(np.array(per_file) - 35) < 15), per_file
+
+
+def test_no_motion_is_not_judged(tmp_path):
+    """A camera that sees nothing move gets no finding, and the report says why."""
+    from wp_data.model import RawStream
+    from wp_data.validate.camera_latency import LatencyCheck
+    from wp_data.validate.evidence import Evidence
+    from wp_data.validate.findings import Config
+    t_cam = np.arange(40) * 50_000_000
+    t_arm = np.arange(200) * 10_000_000
+    cam = RawStream("cam", "image", t_cam, [np.full((16, 16, 3), 90, np.uint8)] * 40, clock="header")
+    arm = RawStream("/joint_states", "vector", t_arm, np.sin(t_arm / 3e8)[:, None] * np.ones(7),
+                    msgtype="sensor_msgs/msg/JointState")
+    evidence = Evidence()
+    check = LatencyCheck(Config(), evidence)
+    check.add([cam, arm])
+    assert check.finish() == [] and "too little image motion" in evidence.latency["cam"]["reason"]
