@@ -150,3 +150,18 @@ def test_scene_randomisation_is_seeded_and_limited_to_scene_axes():
     assert randomization(0, (), 3) is None
     with pytest.raises(UserError, match="layout"):
         Knobs(randomize=("layout",)).check()
+
+
+def test_fps_30_records_at_30_hz_with_joint_states_at_100(tmp_path):
+    out = tmp_path / "fps30"
+    truth = _record(out, "mcap", "--fps", "30", "--camera-lag-ms", "agentview=35")
+    (ep,) = truth["episodes"]
+    assert truth["fps"] == 30 and ep["success"]                    # the expert still works at 30 Hz
+    streams = {s.name: s for s in recording.read_streams(out / ep["file"], None)}
+    cam = streams["/cam_wrist/image_raw/compressed"]
+    assert len(cam) == ep["frames"]
+    assert np.diff(cam.timestamps).min() >= 33_333_333 and np.diff(cam.timestamps).max() <= 33_333_334
+    assert np.median(np.diff(streams["/joint_states"].timestamps)) == 10_000_000
+    lagged = streams["/cam_agentview/image_raw/compressed"].timestamps - cam.timestamps
+    assert np.all(lagged == 35_000_000)
+    assert main(["sim", "record", "--out", str(tmp_path / "bad"), "--fps", "25"]) == 2

@@ -42,7 +42,7 @@ def _defects_found(truth: dict | None, report: dict | None) -> list[dict]:
     """Each defect the recorder injected, and whether raw validation reported it."""
     if not truth or not report:
         return []
-    expected = {"camera_lag_ms": ["CLOCK_OFFSET", "CAMERA_SKEW"], "drop_rate": ["FRAME_DROP"],
+    expected = {"camera_lag_ms": ["CLOCK_OFFSET", "CAMERA_SKEW", "CAMERA_LATENCY"], "drop_rate": ["FRAME_DROP"],
                 "clock_offset_ms": ["CLOCK_OFFSET"], "invert_gripper": ["GRIPPER_POLARITY"],
                 "camera_jitter_ms": ["CAMERA_SKEW", "FPS_MISMATCH"]}
     knobs = truth.get("knobs", {})
