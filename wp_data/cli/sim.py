@@ -37,8 +37,9 @@ def _record_libero(args: argparse.Namespace) -> int:
     from wp_data.sim.libero_experts import expert_tasks
     from wp_data.sim.libero_record import record_libero
     fmt = args.format or "libero-hdf5"
-    if fmt not in ("libero-hdf5", "lerobot"):
-        raise UserError(f"--suite records --format libero-hdf5 (LIBERO's demo layout) or lerobot, not {fmt}")
+    from wp_data.sim.libero_record import LIBERO_FORMATS
+    if fmt not in LIBERO_FORMATS:
+        raise UserError(f"--suite records --format {', '.join(LIBERO_FORMATS)}, not {fmt}")
     n_tasks = get_suite(args.suite).get_num_tasks()
     try:
         task_ids = expert_tasks(args.suite, parse_tasks(args.tasks, n_tasks) if args.tasks else None)

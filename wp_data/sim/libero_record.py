@@ -1,5 +1,5 @@
-"""Scripted LIBERO demos: the expert over a suite's fixed init states, kept as LIBERO HDF5
-(or straight as a LeRobot v3.0 dataset).
+"""Scripted LIBERO demos: the expert over a suite's fixed init states, kept as LIBERO HDF5,
+straight as a LeRobot v3.0 dataset, or as rig recordings (MCAP, ROS 1 .bag, ROS 2 bag).
 
 `record_libero` runs the expert on init states 0, 1, 2, ... of each task (LIBERO's 10
 settling steps first) until it has `episodes` successes or runs out of init states, and
@@ -7,6 +7,13 @@ writes one `<task>_demo.hdf5` per task. The expert runs without cameras (renderi
 almost all of a step's cost); a successful episode's frames are then rendered from its
 recorded MuJoCo states, which is exactly what a replay of `states` reproduces.
 `record.json` lists, per task, the init states tried and which succeeded.
+
+The rig formats write one recording per demo (`episode_NNNN`, numbered across tasks) with
+the topics of `wp-data sim record` (`recorder.rig_messages`, no rig defects): both
+cameras upright as JPEG, joint states, gripper fingers, eef state, the twist and gripper
+commands, the instruction; state and commands at the 20 Hz control rate (LIBERO keeps
+no substeps), joint velocities by finite differences. `pipelines/sim_mcap.yaml` ingests
+them into LIBERO's 8-D state and 7-D action.
 
 `randomize` (e.g. camera, light, background) gives each episode one of those perturbation
 axes at a random level 1..`randomize_max_level`, as `wp-data eval` applies them to LIBERO
@@ -31,7 +38,8 @@ from wp_data.sim.recorder import staged_recording
 
 RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}   # robosuite's names
 HDF5_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "wrist"}                 # LiberoTask's
-LIBERO_FORMATS = ("libero-hdf5", "lerobot")
+RIG_FORMATS = ("mcap", "rosbag1", "rosbag2")
+LIBERO_FORMATS = ("libero-hdf5", "lerobot", *RIG_FORMATS)
 # the axes a LIBERO recording can randomise: language would change the task's instruction,
 # which a LIBERO file holds once; layout moves objects the expert was planned around
 LIBERO_RANDOMIZABLE = ("camera", "robot", "light", "background", "noise")
@@ -181,6 +189,30 @@ def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> 
                           provenance={"image_orientation": "upright"})
 
 
+def episode_log(demo: LiberoDemo, index: int) -> "EpisodeLog":
+    """A demo as the robosuite recorder's EpisodeLog: samples at the control rate."""
+    from wp_data.sim.recorder import EpisodeLog
+    upright = {cam: np.ascontiguousarray(demo.obs[key][:, ::-1, ::-1]) for key, cam in HDF5_CAMERAS.items()}
+    q = demo.obs["joint_states"].astype(np.float64)
+    eef = np.hstack([demo.obs["ee_states"], demo.obs["gripper_states"]]).astype(np.float64)
+    t = np.arange(len(q), dtype=np.int64) * (10**9 // 20)
+    return EpisodeLog(seed=index, success=True, images=upright, states=eef.astype(np.float32),
+                      actions=demo.actions.astype(np.float32), sample_ns=t, arm_q=q,
+                      arm_dq=np.gradient(q, 1 / 20, axis=0) if len(q) > 1 else np.zeros_like(q), eef=eef, fps=20)
+
+
+def write_rig_recording(path: Path, fmt: str, demo: LiberoDemo, index: int, instruction: str) -> dict:
+    """One demo as a rig recording at `path`; returns the recorder's truth for it."""
+    from wp_data.sim.bag_writers import write_mcap, write_rosbag
+    from wp_data.sim.recorder import EPOCH_NS, Knobs, rig_messages
+    msgs, truth = rig_messages(episode_log(demo, index), instruction, Knobs(), EPOCH_NS + index * 1000 * 10**9)
+    if fmt == "mcap":
+        write_mcap(path, msgs)
+    else:
+        write_rosbag(path, msgs, 1 if fmt == "rosbag1" else 2)
+    return truth
+
+
 def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128,
                   fmt: str = "libero-hdf5", randomize: tuple[str, ...] = (), randomize_max_level: int = 3,
                   first_init: int = 0) -> dict:
@@ -188,7 +220,8 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
     `first_init` on, each episode randomised on one of `randomize` (see the module doc).
 
     `libero-hdf5`: one `<task>_demo.hdf5` per task; `lerobot`: one LeRobot v3.0 dataset in
-    `out/dataset` (every frame, settling steps included, as the HDF5 has them). `out` must
+    `out/dataset` (every frame, settling steps included, as the HDF5 has them); `mcap`,
+    `rosbag1`, `rosbag2`: one rig recording per demo (see the module doc). `out` must
     be new or empty; everything is written into a staging folder that replaces it at the
     end, with `record.json` (per task: init states tried, successes) written last.
     """
@@ -211,6 +244,13 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
                 summary["file"] = info.file_name if demos else None
                 if demos:
                     write_demo_file(staging / info.file_name, info, demos)
+            elif fmt in RIG_FORMATS:
+                from wp_data.sim.recorder import episode_name
+                summary["files"] = []
+                for d in demos:
+                    index = sum(len(t.get("files", [])) for t in tasks)    # numbered across tasks
+                    write_rig_recording(staging / episode_name(index, fmt), fmt, d, index, info.language_instruction)
+                    summary["files"].append(episode_name(index, fmt))
             else:
                 yield from (aligned_episode(suite, summary, i, d) for i, d in enumerate(demos))
 
@@ -223,6 +263,7 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
                 pass
         summary = {"version": 1, "suite": suite, "format": fmt, "fps": 20, "image_size": image_size,
                    "image_convention": "opengl" if fmt == "libero-hdf5" else "upright",
+                   "profile": "pipelines/sim_mcap.yaml" if fmt in RIG_FORMATS else None,
                    "episodes_per_task": episodes, "randomize": list(randomize),
                    "randomize_max_level": randomize_max_level, "first_init": first_init, "tasks": tasks}
         (staging / "record.json").write_text(json.dumps(summary, indent=2))
