@@ -34,7 +34,7 @@ from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
 from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
-from wp_data.sim.recorder import staged_recording
+from wp_data.sim.recorder import EpisodeLog, staged_recording
 
 RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}   # robosuite's names
 HDF5_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "wrist"}                 # LiberoTask's
@@ -189,9 +189,8 @@ def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> 
                           provenance={"image_orientation": "upright"})
 
 
-def episode_log(demo: LiberoDemo, index: int) -> "EpisodeLog":
+def episode_log(demo: LiberoDemo, index: int) -> EpisodeLog:
     """A demo as the robosuite recorder's EpisodeLog: samples at the control rate."""
-    from wp_data.sim.recorder import EpisodeLog
     upright = {cam: np.ascontiguousarray(demo.obs[key][:, ::-1, ::-1]) for key, cam in HDF5_CAMERAS.items()}
     q = demo.obs["joint_states"].astype(np.float64)
     eef = np.hstack([demo.obs["ee_states"], demo.obs["gripper_states"]]).astype(np.float64)
