@@ -190,7 +190,7 @@ class SimTask:
 
     def steps(self, steps_at_20hz: int) -> int:
         """A step count tuned at 20 Hz (horizons, expert holds), for this task's control rate."""
-        return max(1, round(steps_at_20hz * self.control_hz / CONTROL_HZ))
+        return round(steps_at_20hz * self.control_hz / CONTROL_HZ)
 
     # -- nominal scene, restored before every reset -------------------------------------
     def _snapshot(self) -> dict:

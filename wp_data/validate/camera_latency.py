@@ -1,14 +1,13 @@
-"""CAMERA_LATENCY: how far a camera's stamps run behind what its images show, in ms.
+"""CAMERA_LATENCY: how much older a camera's images are than their stamps, in ms.
 
-Camera-vs-camera skew (CAMERA_SKEW) is measured frame to nearest frame, so it aliases
-modulo the frame period: at 20 fps a 35 ms lag reads as 15 ms, at 30 fps as 1.7 ms. This
-check measures against something that does not alias: the arm's own motion. Each frame
-difference (mean absolute pixel change between consecutive images) is compared with how
-far the arm moved between the two frames' times, taken from the fastest state stream
-(the arm's joint states when the recording has them) on a 1 ms grid of candidate lags; the
-lag whose arm motion best correlates with the image motion is the camera-to-state latency.
-A lag L means the image stamped t shows the scene at t - L. The header-minus-log offset of
-the camera is reported beside it (CLOCK_OFFSET judges that one).
+Camera-vs-camera skew (CAMERA_SKEW) pairs each frame with the nearest other frame, so it
+reads a lag modulo the frame period (at 20 fps 35 ms reads as 15 ms, at 30 fps as 1.7 ms)
+and a lag both cameras share as nothing. This check measures against what does not alias:
+the arm's motion. Each frame difference (mean absolute pixel change between consecutive
+images) is fitted by how far the arm and the gripper moved between the two frames' stamps
+shifted by a candidate lag, on a 1 ms grid; the best-fitting lag is the camera-to-state
+latency. A lag L means the image stamped t shows the scene at t - L. The camera's
+header-minus-log offset is reported beside it (CLOCK_OFFSET judges that one).
 """
 from __future__ import annotations
 
@@ -26,7 +25,7 @@ LAG_STEP_MS = 1.0
 
 class LatencyCheck:
     """CAMERA_LATENCY over one recording or a batch: a camera's latency is a property of
-    the rig, so the fit pools every file's frames (per-file estimates go to the evidence).
+    the rig, so the recordings' fit curves are pooled (per-file estimates go to the evidence).
 
     For a candidate lag L, frame k's image motion is fitted (least squares, intercept) by
     how far the arm and the gripper moved between stamp[k-1] - L and stamp[k] - L; the L
@@ -68,7 +67,7 @@ class LatencyCheck:
             pool[2] += 1
             self.reference[cam.name] = " + ".join(s.name for s in (arm, grip) if s is not None)
 
-    def finish(self, episode: str | None = None) -> list[Finding]:
+    def finish(self) -> list[Finding]:
         out, p = [], self.p
         for name, (curve, frames, episodes) in self.pooled.items():
             lag, fit, edge = peak(self.lags, curve / frames)
@@ -85,21 +84,23 @@ class LatencyCheck:
             elif abs(lag) > p["max_latency_ms"]:
                 clock = (f"; header stamps {offset:+.1f} ms vs log time (CLOCK_OFFSET)"
                          if offset is not None else "")
-                what = "older than" if lag > 0 else "ahead of"
+                what = "older than" if lag > 0 else "newer than"
+                size = f"at least {abs(lag):.0f} ms (the search's edge)" if edge else f"{abs(lag):.1f} ms"
                 out.append(self.cfg.finding(
-                    CAMERA_LATENCY, f"images {what} their stamps by {abs(lag):.1f} ms vs "
+                    CAMERA_LATENCY, f"images {what} their stamps by {size} vs "
                     f"{m['reference']} (R^2 {fit:.2f} over {frames} frames, {episodes} recording(s)"
-                    f"{clock})", episode=episode, stream=name, value=lag, threshold=p["max_latency_ms"]))
+                    f"{clock})", stream=name, value=lag, threshold=p["max_latency_ms"]))
         return out
 
 
 def fit_curve(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     """R^2 per lag of y [N] on x [lags, N, 2] plus an intercept (least squares)."""
-    x = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=2)
-    w = np.linalg.lstsq(x[0], y, rcond=None)[0] if len(x) == 1 else None
-    res = [y - xi @ np.linalg.lstsq(xi, y, rcond=None)[0] for xi in x] if w is None else [y - x[0] @ w]
     total = float(((y - y.mean()) ** 2).sum())
-    return np.array([1 - float(r @ r) / total if total > 0 else np.nan for r in res])
+    if total <= 0:
+        return np.full(len(x), np.nan)
+    x = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=2)
+    res = [y - xi @ np.linalg.lstsq(xi, y, rcond=None)[0] for xi in x]
+    return np.array([1 - float(r @ r) / total for r in res])
 
 
 def peak(lags: np.ndarray, fit: np.ndarray) -> tuple[float, float, bool]:
