@@ -65,7 +65,7 @@ def test_clean_dataset_raises_nothing(datasets):
     assert {"DEGENERATE_IMAGE", "STATS_MISMATCH", "GRIPPER_POLARITY", "VIDEO_LENGTH_MISMATCH",
             "FRAME_DROP", "GRIPPER_LAG"} <= ran
     assert {c.id for c in r.checks if c.status == "skipped"} == {
-        "CAMERA_SKEW", "CLOCK_OFFSET", "FRAME_DUPLICATE", "SAMPLE_AGE"}
+        "CAMERA_SKEW", "CAMERA_LATENCY", "CLOCK_OFFSET", "FRAME_DUPLICATE", "SAMPLE_AGE"}
 
 
 def test_defective_dataset_reports_exactly_its_defects(datasets):

@@ -30,7 +30,7 @@ th{background:#f3f3f3;text-align:left} .error{color:#b00020;font-weight:600}
 """
 
 _FAMILIES = [
-    ("Camera sync and timing", ("CAMERA_SKEW", "CLOCK_OFFSET", "FRAME_DROP", "FRAME_DUPLICATE",
+    ("Camera sync and timing", ("CAMERA_SKEW", "CAMERA_LATENCY", "CLOCK_OFFSET", "FRAME_DROP", "FRAME_DUPLICATE",
                                 "TIMESTAMP_NON_MONOTONIC", "FPS_MISMATCH", "SAMPLE_AGE")),
     ("Gripper", ("GRIPPER_RANGE", "GRIPPER_POLARITY", "GRIPPER_INERT", "GRIPPER_CHATTER",
                  "GRIPPER_LAG", "GRIPPER_NOT_NORMALIZED")),

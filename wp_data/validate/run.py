@@ -118,7 +118,7 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                                            episode_stats.get(item.index, {}), cfg, label)
         found += eps.add(item.episode, label)
     found += eps.finish(reader.stats)
-    notes = ["raw-stream checks (CAMERA_SKEW, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
+    notes = ["raw-stream checks (CAMERA_SKEW, CAMERA_LATENCY, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
              "need recordings: a LeRobot dataset keeps no per-stream stamps"]
     if reader.stats is None:
         notes.append("STATS_MISMATCH: the dataset has no meta/stats.json")
