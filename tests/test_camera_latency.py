@@ -1,6 +1,6 @@
-"""CAMERA_LATENCY against the recorder's truth: a camera lag is found at 20 and 30 fps
-(where nearest-frame skew aliases it: 35 ms reads as 15 ms at 20 fps, 1.7 ms at 30 fps),
-a small one is not flagged."""
+"""CAMERA_LATENCY against the recorder's truth: an agentview lag is found at 20 and 30 fps,
+where CAMERA_SKEW against the unlagged wrist camera aliases it below its tolerance (35 ms
+reads as 15 ms at 20 fps, 1.7 ms at 30 fps); a small lag is not flagged."""
 from __future__ import annotations
 
 import json
@@ -22,7 +22,7 @@ EPISODES = 2
 
 @pytest.fixture(scope="module", params=[20, 30])
 def recordings(request, tmp_path_factory):
-    """Per fps: the same two expert episodes written once per lag by the recorder's rig."""
+    """Per fps: the same two expert episodes written once per agentview lag by the recorder's rig."""
     from wp_data.sim.bag_writers import write_mcap
     from wp_data.sim.recorder import EPOCH_NS, Knobs, rig_messages, simulate
     from wp_data.sim.tasks import SimTask
@@ -36,7 +36,7 @@ def recordings(request, tmp_path_factory):
     for lag in LAGS:
         folder = root / f"lag{lag:g}"
         folder.mkdir()
-        knobs = Knobs(camera_lag_ms={"agentview": lag, "wrist": lag})
+        knobs = Knobs(camera_lag_ms={"agentview": lag})
         for i, log in enumerate(logs):
             msgs, truth = rig_messages(log, task.instruction, knobs, EPOCH_NS + i * 100 * 10**9)
             assert truth["cameras"]["agentview"]["lag_ms"] == lag
@@ -57,12 +57,10 @@ def test_camera_latency_matches_the_recorder_truth(recordings, lag, tmp_path):
     fps, folders = recordings
     latency, skew = _latency(folders[lag], tmp_path)
     flagged = {f["stream"]: f["value"] for f in latency}
+    assert not skew            # the issue: nearest-frame skew reads 35 ms as 15 (20 fps) or 1.7 ms (30 fps)
     if lag > 20:
-        # both cameras lag alike: pairwise skew sees nothing, the arm's motion does
-        assert not skew
-        assert set(flagged) == {"agentview", "wrist"}, latency
+        assert set(flagged) == {"agentview"}, latency
         assert flagged["agentview"] == pytest.approx(lag, abs=8.0), latency
-        assert flagged["wrist"] == pytest.approx(lag, abs=12.0), latency
         assert "older than their stamps" in latency[0]["message"]
     else:
         assert not flagged, latency
