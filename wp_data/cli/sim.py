@@ -121,7 +121,8 @@ def register(cli) -> None:
     p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default: all the expert covers)")
     p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (per task with --suite)")
     p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json; "
-                                                 "with --suite one <task>_demo.hdf5 per task + record.json)")
+                                                 "with --suite one <task>_demo.hdf5 per task, or one recording "
+                                                 "per demo, + record.json)")
     p.add_argument("--format", default=None, choices=["mcap", "rosbag1", "rosbag2", "lerobot", "libero-hdf5"],
                    help="default mcap (libero-hdf5 with --suite)")
     p.add_argument("--seed", type=int, default=0)
