@@ -112,12 +112,15 @@ def validate_episode(root: str, index: int, cfg, fingerprints: dict, episode_sta
 
 
 def validate_file(path, profile, cfg, many: bool):
-    """One recording file: its findings, its episodes without frames, the evidence it added."""
+    """One recording file: its findings, its episodes without frames, the evidence it added,
+    its camera-latency fits (pooled by the driver)."""
+    from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
     from wp_data.validate.run import recording_findings
     kept, evidence = [], _AllTraces()
+    latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
     found = recording_findings(path, profile, cfg, evidence, many, lambda ep, label: kept.append(
-        (_without_frames(ep), label)))
-    return found, kept, evidence
+        (_without_frames(ep), label)), latency)
+    return found, kept, evidence, latency
 
 
 # shards build: episode blocks on workers, shards written in row order by the driver

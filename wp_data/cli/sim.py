@@ -37,8 +37,9 @@ def _record_libero(args: argparse.Namespace) -> int:
     from wp_data.sim.libero_experts import expert_tasks
     from wp_data.sim.libero_record import record_libero
     fmt = args.format or "libero-hdf5"
-    if fmt not in ("libero-hdf5", "lerobot"):
-        raise UserError(f"--suite records --format libero-hdf5 (LIBERO's demo layout) or lerobot, not {fmt}")
+    from wp_data.sim.libero_record import LIBERO_FORMATS
+    if fmt not in LIBERO_FORMATS:
+        raise UserError(f"--suite records --format {', '.join(LIBERO_FORMATS)}, not {fmt}")
     n_tasks = get_suite(args.suite).get_num_tasks()
     try:
         task_ids = expert_tasks(args.suite, parse_tasks(args.tasks, n_tasks) if args.tasks else None)
@@ -60,6 +61,8 @@ def _record_libero(args: argparse.Namespace) -> int:
 def _record(args: argparse.Namespace) -> int:
     _quiet_robosuite()
     if args.suite:
+        if args.fps not in (None, 20):
+            raise UserError("--fps: LIBERO suites record at their own 20 Hz")
         return _record_libero(args)
     if args.format == "libero-hdf5":
         raise UserError("--format libero-hdf5 needs --suite (a LIBERO suite, e.g. libero_object)")
@@ -71,7 +74,7 @@ def _record(args: argparse.Namespace) -> int:
                   randomize_max_level=args.randomize_max_level)
     truth = record(args.task, args.episodes, Path(args.out), args.format, seed=args.seed,
                    workers=args.workers, image_size=args.image_size or 64, knobs=knobs,
-                   keep_failed=args.keep_failed)
+                   keep_failed=args.keep_failed, fps=args.fps or 20)
     kept = len(truth["episodes"])
     print(f"recorded {kept} {args.task} episode(s) as {args.format} in {args.out} "
           f"({len(truth['discarded'])} failed attempt(s) discarded); truth in {args.out}/truth.json")
@@ -118,12 +121,15 @@ def register(cli) -> None:
     p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default: all the expert covers)")
     p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (per task with --suite)")
     p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json; "
-                                                 "with --suite one <task>_demo.hdf5 per task + record.json)")
+                                                 "with --suite one <task>_demo.hdf5 per task, or one recording "
+                                                 "per demo, + record.json)")
     p.add_argument("--format", default=None, choices=["mcap", "rosbag1", "rosbag2", "lerobot", "libero-hdf5"],
                    help="default mcap (libero-hdf5 with --suite)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--image-size", type=int, default=None, help="default 64 (128 with --suite)")
+    p.add_argument("--fps", type=int, default=None,
+                   help="control and camera rate: 10, 20 (default) or 30; joint states stay at 100 Hz")
     p.add_argument("--camera-jitter-ms", type=float, default=0.0, help="std of camera stamp jitter")
     p.add_argument("--camera-lag-ms", default=None, help="constant lag: 35, or agentview=35,wrist=5")
     p.add_argument("--drop-rate", type=float, default=0.0, help="probability a camera frame is dropped")

@@ -29,6 +29,7 @@ class Evidence:
     action_names: list[str] | None = None
     lengths: list[int] = field(default_factory=list)
     thumbs: list[tuple[str, bytes]] = field(default_factory=list)
+    latency: dict[str, dict] = field(default_factory=dict)                 # CAMERA_LATENCY per camera
     _action_rows: int = 0
     _action_seen: int = 0
 
@@ -81,6 +82,7 @@ class Evidence:
         """Add what one episode's checks collected elsewhere (`--engine ray`), as if they had
         run here: the same caps and replacement rules, in the same order."""
         self.skew_ms.update(part.skew_ms)
+        self.latency.update(part.latency)
         self.gaps.update(part.gaps)
         for item in part.gripper:
             self.add_gripper(*item)

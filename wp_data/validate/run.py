@@ -20,6 +20,7 @@ from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 from wp_data.sources.lerobot_truth import episode_image_stats, read_fingerprints
 from wp_data.validate import camera_sync, chunks, consistency, episodes, gripper, images, quality
+from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
 from wp_data.validate.dataset_reader import LeRobotReader, is_lerobot_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, Finding
@@ -187,7 +188,7 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     eps = _Episodes(cfg, evidence)
     found: list[Finding] = []
     fingerprints, episode_stats = read_fingerprints(path), episode_image_stats(path, reader.info)
-    notes = ["raw-stream checks (CAMERA_SKEW, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
+    notes = ["raw-stream checks (CAMERA_SKEW, CAMERA_LATENCY, CLOCK_OFFSET, FRAME_DUPLICATE, SAMPLE_AGE) "
              "need recordings: a LeRobot dataset keeps no per-stream stamps"]
     if reader.stats is None:
         notes.append("STATS_MISMATCH: the dataset has no meta/stats.json")
@@ -227,9 +228,10 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
 
 
 def recording_findings(path: Path, profile: Profile | None, cfg: Config, evidence: Evidence, many: bool,
-                       keep) -> list[Finding]:
+                       keep, latency: LatencyCheck | None) -> list[Finding]:
     """Raw-stream checks on one recording file, then the per-episode checks on each of its
-    episodes; `keep(ep, label)` takes each episode for the dataset-wide checks."""
+    episodes; `keep(ep, label)` takes each episode for the dataset-wide checks, `latency`
+    pools the file's camera motion for CAMERA_LATENCY (judged over all files)."""
     from wp_data.sources import recording
     aligned = profile is not None and bool(profile.cameras or profile.state)
     try:
@@ -243,6 +245,8 @@ def recording_findings(path: Path, profile: Profile | None, cfg: Config, evidenc
         # in a batch, one unreadable file is a finding; the others are still checked
         return [cfg.finding(images.DECODE, f"cannot read recording: {e}", episode=path.name)]
     found = camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
+    if latency:
+        latency.add(streams, path.name if many else None)
     for eid in ids:
         label = (f"{path.name}#{eid}" if eid != "0" else path.name) if many else eid
         try:
@@ -293,20 +297,28 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                             baseline=opts.baseline_name)
 
     opts.tick(snapshot, first=True)
+    latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
     if opts.engine == "ray":      # one file per Ray task, merged here in file order
         from wp_data.ray_engine import map_ordered, validate_file
         parts = map_ordered(validate_file, [(p, profile, cfg, many) for p in paths])
     else:
-        parts = ((recording_findings(p, profile, cfg, evidence, many, eps.keep), [], None) for p in paths)
+        parts = ((recording_findings(p, profile, cfg, evidence, many, eps.keep, latency), [], None, None)
+                 for p in paths)
     bar = tqdm(parts, total=len(paths), unit="file", desc="validate", file=sys.stderr,
                disable=not progress or not many)
-    for file_found, kept, file_evidence in bar:
+    for file_found, kept, file_evidence, file_latency in bar:
         for ep, label in kept:
             eps.keep(ep, label)
         if file_evidence is not None:
             evidence.merge(file_evidence)
+        if latency and file_latency:
+            latency.merge(file_latency)
         found += file_found
         opts.tick(snapshot)
+    if latency:
+        found += latency.finish()
+        notes += [f"CAMERA_LATENCY {cam}: {m['reason']}" for cam, m in evidence.latency.items()
+                  if "reason" in m and (cam in latency.pooled or not many)]
     if aligned:
         found += eps.finish(None, opts)
     return Validation(snapshot(complete=True), evidence)
