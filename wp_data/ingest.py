@@ -5,7 +5,9 @@ a segment's episodes, runs the filters and writes them as one staged dataset (se
 `dataset_writer`) plus a JSON record; a rerun with the same arguments skips segments whose
 record exists, so an interrupted ingest finishes where it stopped and gives the same
 dataset. Bad input quarantines that episode (or that whole
-source) with a message naming file, key/topic, episode and time; `--strict` turns any
+source) with a message naming file, key/topic, episode and time; timestamps going backwards
+and truncated recordings follow the profile's `timestamps.non_monotonic` and `salvage`
+(what was repaired is in each episode's `repairs`); `--strict` turns any
 quarantine into exit 2 without touching the output. The output appears only at the end,
 by rename, with `ingest_report.json` inside.
 """
@@ -55,6 +57,8 @@ def read_job(job: Job, profile: Profile):
     try:
         ep = source_for(Path(job.source), profile.format).read_episode(Path(job.source), job.episode, profile)
         record.update(task=ep.task, frames_in=ep.length)
+        if repairs := ep.provenance.get("repairs"):   # the profile's timestamps policy acted
+            record["repairs"] = repairs
         if not task_selected(ep.task, profile.filters):
             record.update(status="filtered", reason=f"task {ep.task!r} not selected")
             return None, record

@@ -1,7 +1,9 @@
 """`wp-data inspect SRC`: what a recording holds, the first thing to run on a new rig.
 
 Prints every topic with its type, encoding, message count, rate, time span and
-header-minus-log offset (from the first messages of each topic), and can write a starter
+header-minus-log offset (from the first messages of each topic), the findings of the
+read (counts that disagree with metadata.yaml or the MCAP statistics, missing split files,
+a truncated file: `wp_data.sources.integrity`), and can write a starter
 recording profile: image topics as cameras, JointState topics as state (a topic named
 like a gripper as the gripper), actions from state deltas unless a command topic is
 chosen, the task from a String topic, a marker split when an episode-event topic says
@@ -35,6 +37,7 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
     from tqdm import tqdm
 
     from wp_data.sources import messages as m
+    from wp_data.sources.integrity import count_problems
     from wp_data.sources.recording import open_recording
     path = Path(path)
     with open_recording(path) as rec:
@@ -66,7 +69,11 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
                 bar.update(2000)
         bar.update(n % 2000)
         bar.close()
-    return _report(path, infos, samples, offsets, notes, times)
+        # what the indexes declare against what was read, plus missing files and a cut
+        problems = list(rec.problems) + count_problems(rec.declared_counts(), {k: t.count for k, t in infos.items()})
+    report = _report(path, infos, samples, offsets, notes, times)
+    report["findings"] = [p.to_dict() for p in problems]
+    return report
 
 
 def _report(path: Path, infos: dict, samples, offsets, notes, times) -> dict:
@@ -242,6 +249,8 @@ def print_report(report: dict, out=None) -> None:
     for t in report["topics"]:
         if t["note"]:
             print(f"note: {t['topic']}: {t['note']}", file=out)
+    for f in report.get("findings", []):
+        print(f"finding: {f['check']}: {f['topic'] or report['file']}: {f['message']}", file=out)
 
 
 def write_starter_profile(report: dict, path: str | Path, action_topic: str | None = None,

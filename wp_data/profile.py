@@ -120,6 +120,13 @@ class Conventions(_Model):
     image_orientation: Literal["upright", "rotated_180"] = "upright"
 
 
+class TimestampPolicy(_Model):
+    """What ingest does with a stream whose timestamps go backwards (TIMESTAMP_NON_MONOTONIC):
+    quarantine the episode, sort the messages into stamp order, or drop each message stamped
+    before one already seen. The ingest report lists what was done."""
+    non_monotonic: Literal["quarantine", "sort", "drop"] = "quarantine"
+
+
 class Profile(_Model):
     """A source description. Sections that do not apply to a format are ignored by it."""
     format: Literal["auto", "hdf5", "lerobot", "mcap", "rosbag1", "rosbag2"] = "auto"
@@ -137,6 +144,8 @@ class Profile(_Model):
     video: bool = True                  # image features as video (lerobot's codec defaults)
     conventions: Conventions = Conventions()
     messages: dict[str, str] = {}       # custom ROS message definitions: type -> .msg text
+    timestamps: TimestampPolicy = TimestampPolicy()
+    salvage: bool = False               # a truncated recording: keep the episodes that ended before the cut
     validate_: dict[str, dict[str, float | int | str | bool]] = Field({}, alias="validate")
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 

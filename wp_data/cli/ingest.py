@@ -19,6 +19,9 @@ def _ingest(args) -> int:
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
     for line in grouped_reasons(report["quarantined"]):
         print(f"  quarantined: {line}", file=sys.stderr)
+    for ep in report["episodes"]:
+        for line in ep.get("repairs", []):
+            print(f"  repaired {ep['source']}#{ep['source_episode']}: {line}", file=sys.stderr)
     return 0
 
 
@@ -29,6 +32,8 @@ def _inspect(args) -> int:
         print(json.dumps(report, indent=2))
     else:
         print_report(report)
+    for f in report["findings"]:   # never silent, also beside --json
+        print(f"warning: {f['check']}: {f['topic'] or report['file']}: {f['message']}", file=sys.stderr)
     if args.write_profile:
         out = write_starter_profile(report, args.write_profile, args.action_topic, args.gripper_topic,
                                     overwrite=args.overwrite)

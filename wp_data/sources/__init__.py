@@ -62,7 +62,8 @@ def _hub_dataset(spec: str) -> Path | None:
 
 
 def _walk(path: Path) -> list[Path]:
-    if path.is_file() or (path / "meta" / "info.json").is_file() or (path / "metadata.yaml").is_file():
+    from wp_data.sources.rosbag_reader import is_rosbag2   # a bag folder, indexed or not, is one recording
+    if path.is_file() or (path / "meta" / "info.json").is_file() or is_rosbag2(path):
         return [path]
     out: list[Path] = []
     for child in sorted(path.iterdir()):

@@ -2,8 +2,13 @@
 
 Reads through the `mcap` library's seeking reader: by topic and log-time range through
 the summary's chunk indexes, and a linear scan when a file has no summary or no chunk
-indexes. Chunk CRCs are checked. Every failure of the container (truncation, bad CRC,
-missing records) becomes a SourceError naming the file and, where known, topic and time.
+indexes. Chunk CRCs are checked. Every failure of the container (bad CRC, missing
+records) becomes a SourceError naming the file and, where known, topic and time.
+
+A file that does not end with the MCAP magic was cut short (the recorder died): it is read
+linearly up to its last whole chunk or message, and the cut is a RECORDING_TRUNCATED
+problem giving the last time read (`cut_ns`); what a reader then does with the partial
+recording is its choice (ingest: the profile's `salvage`).
 """
 from __future__ import annotations
 
@@ -18,13 +23,14 @@ from typing import Any
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 
 from wp_data.model import SourceError
+from wp_data.sources.integrity import TRUNCATED, ReadProblem
 from wp_data.sources.messages import TopicInfo
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -72,6 +78,17 @@ def is_mcap(path: Path) -> bool:
         return False
 
 
+def _ends_with_magic(f) -> bool:
+    """A whole MCAP file ends with the magic after its footer; a cut one (almost surely) not."""
+    f.seek(0, 2)
+    if f.tell() < 2 * len(MAGIC):
+        return False
+    f.seek(-len(MAGIC), 2)
+    whole = f.read(len(MAGIC)) == MAGIC
+    f.seek(0)
+    return whole
+
+
 def _unsupported(channel: Channel, schema: Schema | None) -> str | None:
     enc, senc = channel.message_encoding, (schema.encoding if schema else "")
     if enc == "cdr" and senc == "ros2msg":
@@ -89,15 +106,20 @@ class McapRecording:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self.problems: list[ReadProblem] = []
+        self.cut_ns: int | None = None          # truncated: the last log time read
         self._file = open(self.path, "rb")
         try:
-            self._reader = SeekingReader(self._file, validate_crcs=True)
-            self._summary = self._reader.get_summary()
+            if _ends_with_magic(self._file):
+                self._reader = SeekingReader(self._file, validate_crcs=True)
+                self._summary = self._reader.get_summary()
+                self._channels, self._schemas = self._channel_records()
+            else:
+                self._reader, self._summary = None, None
+                self._channels, self._schemas = self._salvage_scan()
         except CONTAINER_ERRORS as e:
             self._file.close()
             raise SourceError(f"not a complete MCAP file (truncated or corrupt): {e}", file=str(path)) from None
-        try:
-            self._channels, self._schemas = self._channel_records()
         except SourceError:
             self._file.close()
             raise
@@ -138,6 +160,54 @@ class McapRecording:
             s.channels.update(channels)
             s.schemas.update(schemas)
         return channels, schemas
+
+    def _salvage_scan(self) -> tuple[dict[int, Channel], dict[int, Schema]]:
+        """A cut file: the records up to the cut, which becomes a RECORDING_TRUNCATED problem."""
+        channels, schemas, n, last = {}, {}, 0, None
+        self._file.seek(0)
+        try:
+            for record in StreamReader(self._file, validate_crcs=True).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Message):
+                    n, last = n + 1, record.log_time if last is None else max(last, record.log_time)
+        except CONTAINER_ERRORS:
+            pass    # the cut: the stream ends inside a record
+        if last is None:
+            raise SourceError("not a complete MCAP file (truncated or corrupt): no whole message before "
+                              "the end of the file", file=str(self.path))
+        self.cut_ns = last
+        self.problems.append(ReadProblem(
+            TRUNCATED, f"not a complete MCAP file (truncated: no footer): read {n} message(s) up to the last "
+                       f"whole chunk or message, cut after t={last / 1e9:.6f}s", time_ns=last))
+        return channels, schemas
+
+    def declared_counts(self) -> dict[str, dict[str, int]]:
+        """Messages per topic by the summary statistics (none for a file without them)."""
+        stats = self._summary.statistics if self._summary is not None else None
+        if stats is None or (not stats.channel_message_counts and stats.message_count):
+            return {}
+        counts: dict[str, int] = {}
+        for cid, n in stats.channel_message_counts.items():
+            topic = self._channels[cid].topic if cid in self._channels else f"channel {cid}"
+            counts[topic] = counts.get(topic, 0) + n
+        return {"the MCAP summary statistics": counts}
+
+    def _salvaged_messages(self, topics: list[str] | None, start_ns: int | None, end_ns: int | None):
+        """(schema, channel, message) of a cut file in file order, up to the cut."""
+        self._file.seek(0)
+        try:
+            for record in StreamReader(self._file, validate_crcs=True).records:
+                if not isinstance(record, Message) or record.channel_id not in self._channels:
+                    continue
+                channel = self._channels[record.channel_id]
+                if ((topics is None or channel.topic in topics) and (start_ns is None or record.log_time >= start_ns)
+                        and (end_ns is None or record.log_time < end_ns)):
+                    yield self._schema(channel), channel, record
+        except CONTAINER_ERRORS:
+            return   # the cut, found and reported when the file was opened
 
     def _schema(self, channel: Channel) -> Schema | None:
         return self._schemas.get(channel.schema_id) if channel.schema_id else None
@@ -196,8 +266,10 @@ class McapRecording:
         types: dict[str, str] = {}
         log_ns = None
         try:
-            for schema, channel, message in self._reader.iter_messages(
-                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=False):
+            records = (self._salvaged_messages(topics, start_ns, end_ns) if self._reader is None else
+                       self._reader.iter_messages(topics=topics, starting_at=start_ns, ending_before=end_ns,
+                                                  log_time_order=False))
+            for schema, channel, message in records:
                 log_ns = message.log_time
                 msgtype = schema.name if schema else ""
                 first = types.setdefault(channel.topic, msgtype)

@@ -88,16 +88,17 @@ class _Collector:
         self.logs.append(log_ns)
         self.values.append(value)
 
-    def stream(self, file: str, check_order: bool = True) -> RawStream:
-        """`check_order`: refuse timestamps that go backwards (False: keep them for the
-        TIMESTAMP_NON_MONOTONIC check to report)."""
+    def stream(self, file: str, order: str = "quarantine", repairs: list[str] | None = None) -> RawStream:
+        """`order`: what to do when timestamps go backwards (see `_order`)."""
         r = self.role
         clock = r.clock if self.header_ok else "log"
         ts, logs = np.asarray(self.stamps, np.int64), np.asarray(self.logs, np.int64)
         if len(ts) == 0:
             raise SourceError(f"no messages for {r.role} {r.name}", file=file, topic=r.topic)
         # errors give the log time: where the message sits in the recording
-        _check_times(ts, logs, clock, file, r.topic, check_order)
+        _check_times(ts, logs, clock, file, r.topic, order == "quarantine")
+        if (keep := _order(ts, logs, order, clock, r.topic, repairs)) is not None:
+            ts, logs, self.values = ts[keep], logs[keep], [self.values[i] for i in keep]
         if self.kind == "image":
             _check_raw_sizes(self.values, logs, file, r.topic)
             values: Any = m.ImageFrames(self.values)
@@ -127,6 +128,30 @@ def _check_times(ts: np.ndarray, logs: np.ndarray, clock: str, file: str, topic:
         raise SourceError(f"TIMESTAMP_NON_MONOTONIC: {clock} timestamps go backwards by "
                           f"{(ts[k - 1] - ts[k]) / 1e6:.3f} ms (message {k}, stamp {ts[k] / 1e9:.6f}s after "
                           f"{ts[k - 1] / 1e9:.6f}s)", file=file, topic=topic, time_ns=int(logs[k]))
+
+
+def _order(ts: np.ndarray, logs: np.ndarray, order: str, clock: str, topic: str,
+           repairs: list[str] | None) -> np.ndarray | None:
+    """The profile's `timestamps.non_monotonic` policy: "sort" puts the messages in stamp
+    order, "drop" drops each message stamped before one already seen ("keep": as recorded,
+    for the TIMESTAMP_NON_MONOTONIC check). Returns the indices kept, None when nothing
+    changes; what was done is appended to `repairs`."""
+    back = np.flatnonzero(np.diff(ts) < 0) + 1
+    if order not in ("sort", "drop") or not back.size:
+        return None
+    k = int(back[0])
+    first = (f"first at log time {logs[k] / 1e9:.6f}s: stamp {ts[k] / 1e9:.6f}s after "
+             f"{ts[k - 1] / 1e9:.6f}s")
+    if order == "sort":
+        keep = np.argsort(ts, kind="stable")
+        done = f"sorted {int((keep != np.arange(len(ts))).sum())} message(s) into stamp order"
+    else:
+        keep = np.flatnonzero(ts >= np.maximum.accumulate(ts))
+        done = f"dropped {len(ts) - len(keep)} message(s) stamped before an earlier one"
+    if repairs is not None:
+        repairs.append(f"TIMESTAMP_NON_MONOTONIC: topic {topic}: {clock} timestamps go backwards "
+                       f"{back.size} time(s) ({first}); {done}")
+    return keep
 
 
 def _check_raw_sizes(payloads: list[m.ImagePayload], ts: np.ndarray, file: str, topic: str) -> None:
@@ -190,8 +215,10 @@ def _profile_roles(profile: Profile, topics: list[m.TopicInfo], file: str) -> li
 
 
 def _read(rec, roles: list[tuple[StreamRole, str]], start_ns: int | None = None,
-          end_ns: int | None = None, check_order: bool = True) -> dict[str, RawStream]:
-    """One pass over the needed topics; each message decoded once, fed to its streams."""
+          end_ns: int | None = None, order: str = "quarantine",
+          repairs: list[str] | None = None) -> dict[str, RawStream]:
+    """One pass over the needed topics; each message decoded once, fed to its streams.
+    `order`: the non-monotonic timestamp policy (see `_order`)."""
     file = str(rec.path)
     by_topic: dict[str, list[_Collector]] = {}
     for r, kind in roles:
@@ -208,7 +235,7 @@ def _read(rec, roles: list[tuple[StreamRole, str]], start_ns: int | None = None,
                               topic=topic, time_ns=log_ns) from None
         for c in by_topic[topic]:
             c.add(msg, msgtype, log_ns, file)
-    return {c.role.name: c.stream(file, check_order) for cs in by_topic.values() for c in cs}
+    return {c.role.name: c.stream(file, order, repairs) for cs in by_topic.values() for c in cs}
 
 
 @dataclass
@@ -230,7 +257,7 @@ def read_streams(path: str | Path, profile: Profile | None) -> list[RawStream]:
         else:
             roles = _profile_roles(profile, rec.topics(), str(rec.path))
             roles += _task_roles(profile)
-        return list(_read(rec, roles, check_order=False).values())
+        return list(_read(rec, roles, order="keep").values())
 
 
 def _task_roles(profile: Profile) -> list[tuple[StreamRole, str]]:
@@ -278,7 +305,22 @@ def _spans(rec, profile: Profile) -> list[tuple[int | None, int | None]]:
 def list_episodes(path: str | Path, profile: Profile) -> list[str]:
     """["0"] per file, or one id per start/stop span of the marker topic."""
     with open_recording(path, profile) as rec:
+        _refuse_cut(rec, profile)
         return [str(i) for i in range(len(_spans(rec, profile)))]
+
+
+def _refuse_cut(rec, profile: Profile, end_ns: int | None = None, whole: bool = False) -> None:
+    """A truncated recording is refused, unless the profile says `salvage: true`; then an
+    episode is read only when it ended (stop marker) before the cut (`whole`)."""
+    cut = getattr(rec, "cut_ns", None)
+    if cut is None:
+        return
+    reason = next(p.message for p in rec.problems if p.time_ns == cut)
+    if not profile.salvage:
+        raise SourceError(f"{reason} (salvage: true in the profile keeps its whole episodes)", file=str(rec.path))
+    if whole and (end_ns is None or end_ns > cut):
+        raise SourceError(f"{reason}: the episode runs past the cut, so it is not whole", file=str(rec.path),
+                          time_ns=cut)
 
 
 def _task(rec, profile: Profile, end_ns: int | None) -> str:
@@ -304,13 +346,18 @@ def read_episode(path: str | Path, episode_id: str, profile: Profile) -> Aligned
             start, end = spans[int(episode_id)]
         except (ValueError, IndexError):
             raise SourceError(f"no episode {episode_id!r} (has {len(spans)})", file=str(path)) from None
+        _refuse_cut(rec, profile, end, whole=True)
         roles = _profile_roles(profile, rec.topics(), str(rec.path))
+        repairs: list[str] = []
         streams = _read(rec, roles, None if start is None else start - MARGIN_NS,
-                        None if end is None else end + MARGIN_NS)
+                        None if end is None else end + MARGIN_NS, profile.timestamps.non_monotonic, repairs)
         if start is not None:
             streams = {k: _window(s, start, end, str(path)) for k, s in streams.items()}
         task = _task(rec, profile, end)
-    return align_episode(streams, profile, task=task, source=str(path), episode=episode_id)
+    ep = align_episode(streams, profile, task=task, source=str(path), episode=episode_id)
+    if repairs:
+        ep.provenance["repairs"] = repairs
+    return ep
 
 
 def _window(s: RawStream, start: int, end: int | None, file: str) -> RawStream:

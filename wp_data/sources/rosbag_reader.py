@@ -3,9 +3,22 @@
 `rosbags.highlevel.AnyReader` uses the definitions embedded in the bag; types a bag does
 not describe come from the profile's `messages` (custom .msg text) and then from the
 stock typestore of the bag's ROS version (ROS 1 noetic, ROS 2 humble).
+
+A ROS 2 folder is read from its storage files, not through metadata.yaml: rosbag2 writes
+the QoS text of metadata.yaml and of the storage differently (`deadline: sec 0` against
+`sec 2147483647`), and rosbags' directory reader keeps a storage connection only when the
+two are equal, so it would read no message at all. metadata.yaml gives the file list and
+the counts that are cross-checked against what was read (`wp_data.sources.integrity`).
+The storage files present are read, merged in time order: a file metadata.yaml lists but
+is missing is a RECORDING_FILE_MISSING problem, and a folder without metadata.yaml whose
+files are named like rosbag2's splits (`<folder>_0.mcap`, `<folder>_1.mcap`, the case
+`ros2 bag reindex` repairs) is one recording. Compressed bags (zstd per file or per
+message) still go through the directory reader, with its connections matched to the
+storage's on topic and type.
 """
 from __future__ import annotations
 
+import re
 import sqlite3
 import struct
 from collections.abc import Callable, Iterable, Iterator
@@ -21,6 +34,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 
 from wp_data.model import SourceError
+from wp_data.sources.integrity import FILE_MISSING, ReadProblem
 from wp_data.sources.messages import TopicInfo
 
 BAG_ERRORS = (AnyReaderError, Bag1Error, Bag2Error, SerdeError, TypesysError, sqlite3.Error,
@@ -34,8 +48,55 @@ def is_rosbag1(path: Path) -> bool:
         return f.read(13) == b"#ROSBAG V2.0\n"
 
 
+def split_files(path: Path) -> list[Path]:
+    """Storage files named as rosbag2 names a bag's splits, `<folder>_<n>.mcap|db3`, by n."""
+    pattern = re.compile(rf"{re.escape(path.name)}_(\d+)\.(mcap|db3)")
+    found = [(int(m.group(1)), f) for f in path.iterdir() if (m := pattern.fullmatch(f.name)) and f.is_file()]
+    return [f for _, f in sorted(found)]
+
+
 def is_rosbag2(path: Path) -> bool:
-    return path.is_dir() and (path / "metadata.yaml").is_file()
+    return path.is_dir() and ((path / "metadata.yaml").is_file() or bool(split_files(path)))
+
+
+def read_metadata(path: Path) -> dict | None:
+    """metadata.yaml's `rosbag2_bagfile_information`, or None for a folder without one."""
+    import yaml
+    file = path / "metadata.yaml"
+    if not file.is_file():
+        return None
+    try:
+        info = yaml.safe_load(file.read_text())["rosbag2_bagfile_information"]
+        info["relative_file_paths"] = [str(p) for p in info["relative_file_paths"]]
+        return info
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+        raise SourceError(f"cannot read metadata.yaml: {type(e).__name__}: {e}", file=str(file)) from None
+
+
+def metadata_counts(info: dict) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for t in info.get("topics_with_message_count") or []:
+        name = t["topic_metadata"]["name"]
+        counts[name] = counts.get(name, 0) + int(t["message_count"])
+    return counts
+
+
+def mcap_statistics(files: list[Path]) -> dict[str, int] | None:
+    """Messages per topic by the MCAP summary statistics of these files (None: a file has none)."""
+    from mcap.reader import SeekingReader
+    counts: dict[str, int] = {}
+    for file in files:
+        try:
+            with open(file, "rb") as f:
+                summary = SeekingReader(f).get_summary()
+        except Exception:   # a storage file without a readable summary: nothing to cross-check
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        for cid, n in summary.statistics.channel_message_counts.items():
+            topic = summary.channels[cid].topic
+            counts[topic] = counts.get(topic, 0) + n
+    return counts
 
 
 def custom_types(messages: dict[str, str]) -> dict:
@@ -60,9 +121,14 @@ class RosbagRecording:
             stock.register(custom_types(messages or {}))
         except TypesysError as e:
             raise SourceError(f"profile messages conflict with the stock ROS types: {e}") from None
+        self.problems: list[ReadProblem] = []
+        self._metadata = None if ros1 else read_metadata(self.path)
+        self._files = [self.path] if ros1 else self._storage_files()
         try:
-            self._reader = AnyReader([self.path], default_typestore=stock)
+            self._reader = AnyReader(self._files, default_typestore=stock)
             self._reader.open()
+            if self._files == [self.path] and not ros1:
+                _match_storage_connections(self._reader)
         except BAG_ERRORS as e:
             hint = ("; the bag carries no definition of this type and ours differs: give the rig's "
                     ".msg text in the profile's messages") if "hash mismatch" in str(e) else ""
@@ -77,6 +143,34 @@ class RosbagRecording:
                 self._reader.close()
                 raise SourceError(f"cannot register message types {sorted(missing)}: {e}",
                                   file=str(self.path)) from None
+
+    def _storage_files(self) -> list[Path]:
+        """The files to read: the folder itself for a compressed bag, else its storage files."""
+        info = self._metadata
+        if info is None:
+            return split_files(self.path)
+        if (info.get("compression_mode") or "none").lower() != "none":
+            return [self.path]
+        listed = [self.path / Path(p).name for p in info["relative_file_paths"]]
+        for f in listed:
+            if not f.is_file():
+                self.problems.append(ReadProblem(FILE_MISSING, f"metadata.yaml lists {f.name}, which is missing: "
+                                                 "the files present are read"))
+        present = [f for f in listed if f.is_file()]
+        if not present:
+            raise SourceError(f"none of the storage files metadata.yaml lists is present "
+                              f"({', '.join(f.name for f in listed) or 'none listed'})", file=str(self.path))
+        return present
+
+    def declared_counts(self) -> dict[str, dict[str, int]]:
+        """Messages per topic as the bag's indexes declare them, by index."""
+        out = {}
+        if self._metadata is not None:
+            out["metadata.yaml"] = metadata_counts(self._metadata)
+        mcaps = [f for f in self._files if f.suffix == ".mcap"]
+        if mcaps and (stats := mcap_statistics(mcaps)) is not None:
+            out["the MCAP summary statistics"] = stats
+        return out
 
     def __enter__(self) -> RosbagRecording:
         return self
@@ -121,3 +215,15 @@ class RosbagRecording:
         except BAG_ERRORS as e:
             where = "before the first message" if log_ns is None else f"after the message at {log_ns / 1e9:.6f}s"
             raise SourceError(f"corrupt bag data {where}: {e}", file=str(self.path), time_ns=log_ns) from None
+
+
+def _match_storage_connections(reader: AnyReader) -> None:
+    """A compressed ROS 2 bag goes through rosbags' directory reader, which drops every
+    storage connection whose QoS text differs from metadata.yaml's: give each metadata
+    connection the storage's QoS and digest (matched on topic and type) so none is dropped."""
+    directory = reader.readers[0].storage
+    storage = {(c.topic, c.msgtype): c for s in getattr(directory, "storages", []) for c in s.connections}
+    for conns in (directory.connections, reader.connections):
+        for i, c in enumerate(conns):
+            if (twin := storage.get((c.topic, c.msgtype))) is not None:
+                conns[i] = c._replace(ext=twin.ext, digest=twin.digest or c.digest)

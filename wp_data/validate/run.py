@@ -17,7 +17,7 @@ from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 from wp_data.sources.lerobot_truth import episode_image_stats, read_fingerprints
-from wp_data.validate import camera_sync, chunks, episodes, gripper, images
+from wp_data.validate import camera_sync, chunks, container, episodes, gripper, images
 from wp_data.validate.dataset_reader import LeRobotReader, is_lerobot_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, Finding
@@ -43,7 +43,8 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
         raise UserError(f"{path}: no such file or directory")
     if is_lerobot_dataset(path):
         return validate_dataset(path, profile, horizon, progress)
-    if path.is_dir() and not (path / "metadata.yaml").is_file():   # a folder of recordings
+    from wp_data.sources.rosbag_reader import is_rosbag2
+    if path.is_dir() and not is_rosbag2(path):   # a folder of recordings
         from wp_data.sources import expand_sources
         return validate_recording(expand_sources([str(path)]), profile, horizon, progress, target=path)
     return validate_recording([path], profile, horizon, progress)
@@ -157,6 +158,8 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
             found.append(cfg.finding(images.DECODE, f"cannot read recording: {e}", episode=path.name))
             continue
         found += camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
+        t0 = min((int(s.timestamps[0]) for s in streams if len(s)), default=None)
+        found += container.check_container(path, profile, cfg, episode=path.name if many else None, t0_ns=t0)
         for eid in ids:
             label = (f"{path.name}#{eid}" if eid != "0" else path.name) if many else eid
             try:

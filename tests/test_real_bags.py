@@ -1,0 +1,274 @@
+"""Recordings as other tools leave them (issue 16 items 1, 2, 3, 5), made with the real
+writers (rosbags, mcap) and then changed the way rosbag2 and a dying recorder change them:
+metadata.yaml with rosbag2's QoS text, split files without metadata.yaml or with one
+missing, stamps going backwards, an MCAP file cut short."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from recording_factory import TOPICS, write_teleop_recording
+from wp_data.cli import main
+from wp_data.inspect import inspect_recording
+from wp_data.profile import Profile
+from wp_data.sources import recording
+
+PANDA = Path(__file__).resolve().parents[1] / "pipelines" / "teleop_ros2_panda.yaml"
+
+# offered_qos_profiles as rosbag2 writes it into metadata.yaml (a YAML string; the form of
+# rosbag2_tests/resources/reindex_test_bags/target_metadata/multiple_files/metadata.yaml).
+# The storage written beside it carries other QoS text, so the two never compare equal.
+ROSBAG2_QOS = ("- history: 1\n  depth: 1\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 9223372036\n"
+               "    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n  liveliness: 1\n"
+               "  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n"
+               "  avoid_ros_namespace_conventions: false")
+
+
+def truth_counts(truth: dict) -> dict[str, int]:
+    return {t: len(v["log_ns"]) for t, v in truth["topics"].items()}
+
+
+def edit_metadata(bag: Path, edit) -> None:
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    edit(meta["rosbag2_bagfile_information"])
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+
+
+def rosbag2_qos(info: dict) -> None:
+    for t in info["topics_with_message_count"]:
+        t["topic_metadata"]["offered_qos_profiles"] = ROSBAG2_QOS
+
+
+def profile(tmp: Path, **extra) -> Path:
+    spec = yaml.safe_load(PANDA.read_text())
+    spec["episodes"] = {"split": "per_file"}
+    for c in spec["cameras"]:
+        c["resize"] = [48, 64]
+    spec.update(extra)
+    (tmp / "profile.yaml").write_text(yaml.safe_dump(spec))
+    return tmp / "profile.yaml"
+
+
+def findings(report: Path, check: str) -> list[dict]:
+    return [f for f in json.loads(report.read_text())["findings"] if f["check"] == check]
+
+
+# ---------------------------------------------------------------- item 1: count what the bag says
+
+@pytest.mark.parametrize("fmt", ["rosbag2_sqlite3", "rosbag2_mcap"])
+def test_rosbag2_qos_text_in_metadata_does_not_drop_messages(tmp_path, fmt):
+    bag = tmp_path / "bag"
+    truth = write_teleop_recording(bag, fmt, seconds=0.5)
+    edit_metadata(bag, rosbag2_qos)
+    from rosbags.highlevel import AnyReader
+    with AnyReader([bag]) as r:    # the upstream behaviour this works around: every connection dropped
+        assert sum(1 for _ in r.messages()) == 0
+    report = inspect_recording(bag, progress=False)
+    assert {t["topic"]: t["count"] for t in report["topics"]} == truth_counts(truth)
+    assert report["findings"] == []
+    ep = recording.read_episode(bag, "0", Profile.model_validate(yaml.safe_load(profile(tmp_path).read_text())))
+    assert ep.length >= 8     # 0.5 s at 20 fps
+
+    # metadata.yaml that counts wrong: a finding naming the topic and both counts, in both commands
+    joints = TOPICS["joints"]
+    n = truth_counts(truth)[joints]
+    edit_metadata(bag, lambda info: next(t for t in info["topics_with_message_count"]
+                                         if t["topic_metadata"]["name"] == joints).update(message_count=n + 5))
+    report = inspect_recording(bag, progress=False)
+    assert [(f["check"], f["topic"], f["message"]) for f in report["findings"]] == [
+        ("RECORDING_COUNT_MISMATCH", joints, f"{n} message(s) read, metadata.yaml says {n + 5}")]
+    assert main(["validate", str(bag), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    found = findings(tmp_path / "r.json", "RECORDING_COUNT_MISMATCH")
+    assert [(f["stream"], f["message"], f["severity"]) for f in found] == [
+        (joints, f"{n} message(s) read, metadata.yaml says {n + 5}", "error")]
+
+
+def test_mcap_storage_statistics_are_cross_checked(tmp_path):
+    bag = tmp_path / "bag"
+    truth = write_teleop_recording(bag, "rosbag2_mcap", seconds=0.5)
+    rec = recording.RosbagRecording(bag)
+    with rec:
+        declared = rec.declared_counts()
+    # both indexes are read, and both agree with the messages the writer wrote
+    assert declared == {"metadata.yaml": truth_counts(truth), "the MCAP summary statistics": truth_counts(truth)}
+    with recording.McapRecording(next(bag.glob("*.mcap"))) as rec:
+        assert rec.declared_counts() == {"the MCAP summary statistics": truth_counts(truth)}
+
+
+# ---------------------------------------------------------------- item 2: split and index-less bags
+
+def split_bag(src: Path, dst: Path, parts: int) -> list[Path]:
+    """Re-record `src` as rosbag2 splits `dst/<dst.name>_<i>.mcap` (each by rosbags' writer),
+    cut at equal log-time steps, with rosbag2's metadata.yaml listing them all."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    dst.mkdir()
+    with AnyReader([src]) as r:
+        msgs = list(r.messages())
+        first, span = msgs[0][1], msgs[-1][1] + 1 - msgs[0][1]
+        edges = [first + span * i // parts for i in range(parts + 1)]   # ints: ns at 1.7e18 overflow a float
+        files, topics = [], {}
+        for i in range(parts):
+            tmp = dst.parent / f"part{i}"
+            with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+                conns = {}
+                for c, t, raw in msgs:
+                    if edges[i] <= t < edges[i + 1]:
+                        if c.topic not in conns:
+                            conns[c.topic] = w.add_connection(c.topic, c.msgtype, typestore=ts)
+                        w.write(conns[c.topic], t, raw)
+                        topics[c.topic, c.msgtype] = topics.get((c.topic, c.msgtype), 0) + 1
+            files.append(dst / f"{dst.name}_{i}.mcap")
+            shutil.move(next(tmp.glob("*.mcap")), files[-1])
+            shutil.rmtree(tmp)
+    info = {"version": 9, "storage_identifier": "mcap", "relative_file_paths": [f.name for f in files],
+            "duration": {"nanoseconds": int(msgs[-1][1] - msgs[0][1])},
+            "starting_time": {"nanoseconds_since_epoch": int(msgs[0][1])}, "message_count": len(msgs),
+            "topics_with_message_count": [{"topic_metadata": {"name": t, "type": ty, "serialization_format": "cdr",
+                                                              "offered_qos_profiles": ROSBAG2_QOS},
+                                           "message_count": n} for (t, ty), n in topics.items()],
+            "compression_format": "", "compression_mode": ""}
+    (dst / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
+    return files
+
+
+def test_split_mcap_files_without_metadata_are_one_recording_in_time_order(tmp_path):
+    truth = write_teleop_recording(tmp_path / "whole", "rosbag2_mcap", seconds=1.0)
+    bag = tmp_path / "rec"
+    split_bag(tmp_path / "whole", bag, 3)
+    (bag / "metadata.yaml").unlink()            # what `ros2 bag reindex` is for
+    report = inspect_recording(bag, progress=False)
+    assert {t["topic"]: t["count"] for t in report["topics"]} == truth_counts(truth)
+    assert report["findings"] == []
+    # one recording, in log-time order: the streams match the writer's log times exactly
+    for s in recording.read_streams(bag, None):
+        want = truth["topics"][s.source.rsplit(":", 1)[-1]]["log_ns"]
+        assert np.array_equal(s.log_times, want), s.name
+    # a folder walk takes the bag folder as one source, validate reads it as one recording
+    from wp_data.sources import expand_sources
+    assert expand_sources([str(tmp_path)]) == [bag.resolve(), (tmp_path / "whole").resolve()]
+    assert main(["validate", str(bag), "--no-progress", "--json", str(tmp_path / "r.json")]) in (0, 1)
+    checks = {f["check"] for f in json.loads((tmp_path / "r.json").read_text())["findings"]}
+    assert not checks & {"TIMESTAMP_NON_MONOTONIC", "RECORDING_COUNT_MISMATCH", "DECODE_ERROR"}, checks
+
+
+def test_a_split_listed_but_missing_is_a_finding_and_the_rest_is_read(tmp_path):
+    truth = write_teleop_recording(tmp_path / "whole", "rosbag2_mcap", seconds=1.0)
+    bag = tmp_path / "rec"
+    files = split_bag(tmp_path / "whole", bag, 3)
+    report = inspect_recording(bag, progress=False)
+    assert {t["topic"]: t["count"] for t in report["topics"]} == truth_counts(truth) and not report["findings"]
+    with recording.McapRecording(files[1]) as middle:
+        lost = {}
+        for topic, *_ in middle.messages():
+            lost[topic] = lost.get(topic, 0) + 1
+    files[1].unlink()
+    report = inspect_recording(bag, progress=False)
+    read = {t["topic"]: t["count"] for t in report["topics"]}
+    assert read == {t: n - lost.get(t, 0) for t, n in truth_counts(truth).items()}
+    checks = [(f["check"], f["topic"]) for f in report["findings"]]
+    assert checks[0] == ("RECORDING_FILE_MISSING", None) and files[1].name in report["findings"][0]["message"]
+    assert sorted(checks[1:]) == sorted(("RECORDING_COUNT_MISMATCH", t) for t in lost)
+    assert main(["validate", str(bag), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    assert [f["message"] for f in findings(tmp_path / "r.json", "RECORDING_FILE_MISSING")] == [
+        report["findings"][0]["message"]]
+
+
+# ---------------------------------------------------------------- item 3: stamps going backwards
+
+@pytest.mark.parametrize("policy", ["quarantine", "sort", "drop"])
+def test_backwards_stamps_follow_the_profile_policy(tmp_path, policy, capfd):
+    bag = tmp_path / "bag"
+    truth = write_teleop_recording(bag, "rosbag2_sqlite3", seconds=1.0, defects={"non_monotonic": "joints"})
+    joints = truth["topics"][TOPICS["joints"]]
+    k = len(joints["header_ns"]) // 2           # the factory swapped the stamps of messages k and k+1
+    prof = profile(tmp_path, timestamps={"non_monotonic": policy})
+    # validate: a finding with both stamps, whatever the policy
+    assert main(["validate", str(bag), "--profile", str(prof), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    found = findings(tmp_path / "r.json", "TIMESTAMP_NON_MONOTONIC")
+    a, b = joints["header_ns"][k + 1], joints["header_ns"][k]
+    assert [f["stream"] for f in found] == [TOPICS["joints"]]
+    assert f"{a / 1e9:.6f}s after {b / 1e9:.6f}s" in found[0]["message"]
+    out = tmp_path / "ds"
+    code = main(["ingest", str(bag), "--profile", str(prof), "--out", str(out)])
+    err = capfd.readouterr().err
+    if policy == "quarantine":
+        assert code == 2 and "TIMESTAMP_NON_MONOTONIC" in err and not out.exists()
+        return
+    assert code == 0
+    ep = json.loads((out / "ingest_report.json").read_text())["episodes"][0]
+    done = "sorted 2 message(s) into stamp order" if policy == "sort" else "dropped 1 message(s) stamped before"
+    assert len(ep["repairs"]) == 1 and done in ep["repairs"][0] and TOPICS["joints"] in ep["repairs"][0]
+    assert f"stamp {a / 1e9:.6f}s after {b / 1e9:.6f}s" in ep["repairs"][0] and done in err
+    # what the repaired stream holds
+    p = Profile.model_validate(yaml.safe_load(prof.read_text()))
+    with recording.open_recording(bag, p) as rec:
+        roles = [r for r in recording._profile_roles(p, rec.topics(), str(bag)) if r[0].topic == TOPICS["joints"]]
+        s = recording._read(rec, roles, order=policy)[roles[0][0].name]
+    assert np.all(np.diff(s.timestamps) >= 0)
+    assert len(s.timestamps) == len(joints["header_ns"]) - (policy == "drop")
+
+
+# ---------------------------------------------------------------- item 5: a truncated MCAP
+
+def whole_chunks(path: Path, cut: int) -> int | None:
+    """From the intact file's chunk index: the last message time of the chunks wholly before `cut`."""
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    ends = [c.message_end_time for c in chunks if c.chunk_start_offset + c.chunk_length <= cut]
+    return max(ends) if ends else None
+
+
+def test_a_truncated_mcap_is_read_to_its_last_whole_chunk(tmp_path):
+    full = tmp_path / "full.mcap"
+    truth = write_teleop_recording(full, "mcap", seconds=2.0, episodes=2)
+    data = full.read_bytes()
+    seen = []
+    for frac in (0.3, 0.55, 0.8, 0.999):
+        cut = tmp_path / f"cut_{frac}.mcap"
+        cut.write_bytes(data[:int(len(data) * frac)])
+        end = whole_chunks(full, int(len(data) * frac))
+        report = inspect_recording(cut, progress=False)
+        want = {t: int((v["log_ns"] <= end).sum()) for t, v in truth["topics"].items()}
+        assert {t["topic"]: t["count"] for t in report["topics"] if t["count"]} == {t: n for t, n in want.items() if n}
+        assert [f["check"] for f in report["findings"]] == ["RECORDING_TRUNCATED"]
+        assert f"cut after t={end / 1e9:.6f}s" in report["findings"][0]["message"]
+        seen.append(report["messages"])
+    assert seen == sorted(seen) and seen[-1] == sum(truth_counts(truth).values())
+    assert main(["inspect", str(tmp_path / "cut_0.55.mcap")]) == 0
+
+
+def test_ingest_salvages_the_whole_episodes_of_a_truncated_mcap_when_asked(tmp_path, capfd):
+    full = tmp_path / "full.mcap"
+    truth = write_teleop_recording(full, "mcap", seconds=1.0, episodes=3)
+    data = full.read_bytes()
+    (first_stop, second_stop) = truth["episodes"][0][1], truth["episodes"][1][1]
+    # cut inside the second episode: the first is whole, the second is not
+    frac = next(f for f in np.arange(0.3, 1.0, 0.02) if first_stop + 5e8 < (whole_chunks(full, int(len(data) * f)) or 0)
+                < second_stop)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:int(len(data) * frac)])
+    spec = yaml.safe_load(PANDA.read_text())
+    for c in spec["cameras"]:
+        c["resize"] = [48, 64]
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(spec))
+    assert main(["ingest", str(cut), "--profile", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "no")]) == 2
+    assert "not a complete MCAP file" in capfd.readouterr().err and not (tmp_path / "no").exists()
+    spec["salvage"] = True
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(spec))
+    assert main(["ingest", str(cut), "--profile", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "ds")]) == 0
+    report = json.loads((tmp_path / "ds" / "ingest_report.json").read_text())
+    assert [e["source_episode"] for e in report["episodes"]] == ["0"]
+    assert [q["source_episode"] for q in report["quarantined"]] == ["1"]
+    assert "runs past the cut" in report["quarantined"][0]["reason"]
+    # validate reports the cut as a finding
+    assert main(["validate", str(cut), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    assert len(findings(tmp_path / "r.json", "RECORDING_TRUNCATED")) == 1
