@@ -196,8 +196,12 @@ def test_truncated_and_bad_crc_files(tmp_path, capsys):
         with pytest.raises(SourceError) as e:
             recording.read_episode(cut["path"], "0", p)
         assert cut["path"] in one_line(e)
-        assert cli.main(["inspect", cut["path"]]) == 2
-        assert capsys.readouterr().err.count("\n") == 1
+        if fmt == "mcap":   # read up to the cut, which inspect reports (issue 16 item 5)
+            assert cli.main(["inspect", cut["path"]]) == 0
+            assert "RECORDING_TRUNCATED" in capsys.readouterr().err
+        else:
+            assert cli.main(["inspect", cut["path"]]) == 2
+            assert capsys.readouterr().err.count("\n") == 1
     crc = write(tmp_path, "mcap", "crc", seconds=1.0, defects={"bad_crc": True})
     with pytest.raises(SourceError) as e:
         recording.read_episode(crc["path"], "0", p)
