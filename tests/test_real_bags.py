@@ -88,6 +88,27 @@ def test_rosbag2_qos_text_in_metadata_does_not_drop_messages(tmp_path, fmt):
         (joints, f"{n} message(s) read, metadata.yaml says {n + 5}", "error")]
 
 
+@pytest.mark.parametrize("mode", ["FILE", "MESSAGE"])
+def test_a_compressed_bag_with_rosbag2_qos_text_is_read_whole(tmp_path, mode):
+    """Compressed bags go through rosbags' directory reader: its connections are matched to
+    the storage's on topic and type, so rosbag2's QoS text drops nothing there either."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    String = ts.types["std_msgs/msg/String"]
+    bag = tmp_path / "bag"
+    w = Writer(bag, version=9, storage_plugin=StoragePlugin.SQLITE3)
+    w.set_compression(getattr(CompressionMode, mode), CompressionFormat.ZSTD)
+    with w:
+        conn = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        for i in range(20):
+            w.write(conn, 10**18 + i * 10**8, ts.serialize_cdr(String(data=f"hello {i}"), "std_msgs/msg/String"))
+    edit_metadata(bag, rosbag2_qos)
+    report = inspect_recording(bag, progress=False)
+    assert [(t["topic"], t["count"]) for t in report["topics"]] == [("/chatter", 20)] and not report["findings"]
+    assert report["topics"][0]["texts"][:2] == ["hello 0", "hello 1"]
+
+
 def test_mcap_storage_statistics_are_cross_checked(tmp_path):
     bag = tmp_path / "bag"
     truth = write_teleop_recording(bag, "rosbag2_mcap", seconds=0.5)

@@ -158,8 +158,8 @@ class RosbagRecording:
                                                  "the files present are read"))
         present = [f for f in listed if f.is_file()]
         if not present:
-            raise SourceError(f"none of the storage files metadata.yaml lists is present "
-                              f"({', '.join(f.name for f in listed) or 'none listed'})", file=str(self.path))
+            raise SourceError(f"all the database files are missing: metadata.yaml lists "
+                              f"{', '.join(f.name for f in listed) or 'none'}, none is present", file=str(self.path))
         return present
 
     def declared_counts(self) -> dict[str, dict[str, int]]:
