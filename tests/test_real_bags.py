@@ -290,6 +290,7 @@ def test_ingest_salvages_the_whole_episodes_of_a_truncated_mcap_when_asked(tmp_p
     assert [e["source_episode"] for e in report["episodes"]] == ["0"]
     assert [q["source_episode"] for q in report["quarantined"]] == ["1"]
     assert "runs past the cut" in report["quarantined"][0]["reason"]
-    # validate reports the cut as a finding
-    assert main(["validate", str(cut), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
-    assert len(findings(tmp_path / "r.json", "RECORDING_TRUNCATED")) == 1
+    # validate reports the cut as a finding, with or without a profile
+    for args in ([], ["--profile", str(tmp_path / "p.yaml")]):
+        assert main(["validate", str(cut), *args, "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+        assert len(findings(tmp_path / "r.json", "RECORDING_TRUNCATED")) == 1

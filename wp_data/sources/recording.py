@@ -304,8 +304,7 @@ def _spans(rec, profile: Profile) -> list[tuple[int | None, int | None]]:
 
 def list_episodes(path: str | Path, profile: Profile) -> list[str]:
     """["0"] per file, or one id per start/stop span of the marker topic."""
-    with open_recording(path, profile) as rec:
-        _refuse_cut(rec, profile)
+    with open_recording(path, profile) as rec:   # a truncated file lists what it holds; read_episode decides
         return [str(i) for i in range(len(_spans(rec, profile)))]
 
 
