@@ -68,8 +68,9 @@ def read_metadata(path: Path) -> dict | None:
     try:
         info = yaml.safe_load(file.read_text())["rosbag2_bagfile_information"]
         info["relative_file_paths"] = [str(p) for p in info["relative_file_paths"]]
+        metadata_counts(info)    # what the cross-check reads must be there
         return info
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+    except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError) as e:
         raise SourceError(f"cannot read metadata.yaml: {type(e).__name__}: {e}", file=str(file)) from None
 
 
@@ -84,18 +85,19 @@ def metadata_counts(info: dict) -> dict[str, int]:
 def mcap_statistics(files: list[Path]) -> dict[str, int] | None:
     """Messages per topic by the MCAP summary statistics of these files (None: a file has none)."""
     from mcap.reader import SeekingReader
+    from wp_data.sources.mcap_reader import CONTAINER_ERRORS
     counts: dict[str, int] = {}
     for file in files:
         try:
             with open(file, "rb") as f:
                 summary = SeekingReader(f).get_summary()
-        except Exception:   # a storage file without a readable summary: nothing to cross-check
-            return None
-        if summary is None or summary.statistics is None:
-            return None
-        for cid, n in summary.statistics.channel_message_counts.items():
-            topic = summary.channels[cid].topic
-            counts[topic] = counts.get(topic, 0) + n
+            if summary is None or summary.statistics is None:
+                return None
+            for cid, n in summary.statistics.channel_message_counts.items():
+                topic = summary.channels[cid].topic
+                counts[topic] = counts.get(topic, 0) + n
+        except CONTAINER_ERRORS:   # no readable summary: the messages read are still cross-checked
+            return None            # against metadata.yaml
     return counts
 
 
