@@ -40,8 +40,9 @@ def edit_metadata(bag: Path, edit) -> None:
 
 
 def rosbag2_qos(info: dict) -> None:
+    """The topic metadata as rosbag2's own test bags have it: its QoS string, no type hash."""
     for t in info["topics_with_message_count"]:
-        t["topic_metadata"]["offered_qos_profiles"] = ROSBAG2_QOS
+        t["topic_metadata"].update(offered_qos_profiles=ROSBAG2_QOS, type_description_hash="")
 
 
 def profile(tmp: Path, **extra) -> Path:
@@ -265,6 +266,35 @@ def test_a_truncated_mcap_is_read_to_its_last_whole_chunk(tmp_path):
         seen.append(report["messages"])
     assert seen == sorted(seen) and seen[-1] == sum(truth_counts(truth).values())
     assert main(["inspect", str(tmp_path / "cut_0.55.mcap")]) == 0
+
+
+def test_a_truncated_unchunked_mcap_is_read_to_its_last_whole_message(tmp_path):
+    """The mcap writer without chunks writes each message as it comes: a cut keeps every
+    message whose record ends before it (offsets taken from the writer as it wrote)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    src = tmp_path / "chunked.mcap"
+    write_teleop_recording(src, "mcap", seconds=0.5)
+    flat = tmp_path / "flat.mcap"
+    ends = []
+    with open(src, "rb") as f, open(flat, "wb") as out:
+        w = Writer(out, use_chunking=False)
+        w.start(profile="ros2", library="test")
+        ids = {}
+        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic not in ids:
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding,
+                                                        w.register_schema(schema.name, schema.encoding, schema.data))
+            w.add_message(ids[channel.topic], msg.log_time, msg.data, msg.publish_time)
+            ends.append((out.tell(), msg.log_time))
+        w.finish()
+    data = flat.read_bytes()
+    for cut in (len(data) // 3, len(data) // 3 + 7, 2 * len(data) // 3):
+        (tmp_path / "cut.mcap").write_bytes(data[:cut])
+        whole = [t for end, t in ends if end <= cut]
+        report = inspect_recording(tmp_path / "cut.mcap", progress=False)
+        assert report["messages"] == len(whole)
+        assert f"cut after t={max(whole) / 1e9:.6f}s" in report["findings"][0]["message"]
 
 
 def test_ingest_salvages_the_whole_episodes_of_a_truncated_mcap_when_asked(tmp_path, capfd):
