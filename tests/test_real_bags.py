@@ -297,6 +297,32 @@ def test_a_truncated_unchunked_mcap_is_read_to_its_last_whole_message(tmp_path):
         assert f"cut after t={max(whole) / 1e9:.6f}s" in report["findings"][0]["message"]
 
 
+def test_a_rosbag2_folder_left_by_a_dead_recorder_is_read_to_the_cut(tmp_path):
+    """rosbag2 killed mid-recording: its last split is cut short and metadata.yaml was never
+    written. The splits are read in time order, the last one up to its last whole chunk."""
+    # frames large enough that rosbags' 1 MiB chunks close several times per split
+    truth = write_teleop_recording(tmp_path / "whole", "rosbag2_mcap", seconds=1.0, size=(240, 320))
+    bag = tmp_path / "rec"
+    files = split_bag(tmp_path / "whole", bag, 2)
+    (bag / "metadata.yaml").unlink()
+    intact = files[1].read_bytes()
+    cut = len(intact) * 6 // 10
+    files[1].write_bytes(intact[:cut])
+    end = whole_chunks_of(intact, cut, tmp_path)
+    report = inspect_recording(bag, progress=False)
+    want = {t: int((v["log_ns"] <= end).sum()) for t, v in truth["topics"].items()}
+    assert {t["topic"]: t["count"] for t in report["topics"]} == want
+    assert [f["check"] for f in report["findings"]] == ["RECORDING_TRUNCATED"]
+    assert f"cut after t={end / 1e9:.6f}s" in report["findings"][0]["message"]
+    assert main(["validate", str(bag), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    assert len(findings(tmp_path / "r.json", "RECORDING_TRUNCATED")) == 1
+
+
+def whole_chunks_of(data: bytes, cut: int, tmp: Path) -> int:
+    (tmp / "intact.mcap").write_bytes(data)
+    return whole_chunks(tmp / "intact.mcap", cut)
+
+
 def test_ingest_salvages_the_whole_episodes_of_a_truncated_mcap_when_asked(tmp_path, capfd):
     full = tmp_path / "full.mcap"
     truth = write_teleop_recording(full, "mcap", seconds=1.0, episodes=3)

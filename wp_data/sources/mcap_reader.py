@@ -78,6 +78,12 @@ def is_mcap(path: Path) -> bool:
         return False
 
 
+def is_whole_mcap(path: Path) -> bool:
+    """False for a file cut short (no footer magic at its end)."""
+    with open(path, "rb") as f:
+        return _ends_with_magic(f)
+
+
 def _ends_with_magic(f) -> bool:
     """A whole MCAP file ends with the magic after its footer; a cut one (almost surely) not."""
     f.seek(0, 2)

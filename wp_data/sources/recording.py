@@ -25,7 +25,8 @@ from wp_data.model import AlignedEpisode, RawStream, SourceError
 from wp_data.profile import Profile
 from wp_data.sources import messages as m
 from wp_data.sources.mcap_reader import McapRecording, is_mcap
-from wp_data.sources.rosbag_reader import RosbagRecording, is_rosbag1, is_rosbag2
+from wp_data.sources.rosbag_reader import (McapBagRecording, RosbagRecording, is_rosbag1, is_rosbag2,
+                                           open_rosbag)
 
 MARGIN_NS = 5 * 10**8   # read this much around an episode's markers: header clocks lag log time
 
@@ -36,14 +37,15 @@ def detect(path: str | Path) -> bool:
 
 
 @contextmanager
-def open_recording(path: str | Path, profile: Profile | None = None) -> Iterator[McapRecording | RosbagRecording]:
+def open_recording(path: str | Path, profile: Profile | None = None
+                   ) -> Iterator[McapRecording | RosbagRecording | McapBagRecording]:
     path = Path(path)
     if not path.exists():
         raise SourceError("no such file or folder", file=str(path))
     if path.is_file() and is_mcap(path):
         rec = McapRecording(path)
     elif is_rosbag1(path) or is_rosbag2(path):
-        rec = RosbagRecording(path, profile.messages if profile else None)
+        rec = open_rosbag(path, profile.messages if profile else None)
     else:
         raise SourceError("not an MCAP file, ROS 1 .bag or ROS 2 bag folder", file=str(path))
     with rec:

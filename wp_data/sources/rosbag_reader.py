@@ -18,6 +18,7 @@ storage's on topic and type.
 """
 from __future__ import annotations
 
+import heapq
 import re
 import sqlite3
 import struct
@@ -35,6 +36,7 @@ from rosbags.typesys.base import TypesysError
 
 from wp_data.model import SourceError
 from wp_data.sources.integrity import FILE_MISSING, ReadProblem
+from wp_data.sources.mcap_reader import McapRecording, is_whole_mcap
 from wp_data.sources.messages import TopicInfo
 
 BAG_ERRORS = (AnyReaderError, Bag1Error, Bag2Error, SerdeError, TypesysError, sqlite3.Error,
@@ -101,6 +103,35 @@ def mcap_statistics(files: list[Path]) -> dict[str, int] | None:
     return counts
 
 
+def storage_files(path: Path, info: dict | None) -> tuple[list[Path], list[ReadProblem]]:
+    """A ROS 2 folder's storage files present (the folder itself when compressed), and a
+    RECORDING_FILE_MISSING problem for each file metadata.yaml lists that is missing."""
+    if info is None:
+        return split_files(path), []
+    if (info.get("compression_mode") or "none").lower() != "none":
+        return [path], []
+    listed = [path / Path(p).name for p in info["relative_file_paths"]]
+    problems = [ReadProblem(FILE_MISSING, f"metadata.yaml lists {f.name}, which is missing: the files present are read")
+                for f in listed if not f.is_file()]
+    present = [f for f in listed if f.is_file()]
+    if not present:
+        raise SourceError(f"all the database files are missing: metadata.yaml lists "
+                          f"{', '.join(f.name for f in listed) or 'none'}, none is present", file=str(path))
+    return present, problems
+
+
+def open_rosbag(path: Path, messages: dict[str, str] | None = None) -> RosbagRecording | McapBagRecording:
+    """A ROS 1 bag or ROS 2 folder; a ROS 2 folder whose MCAP storage was cut short (the
+    recorder died, often before writing metadata.yaml) is read by the mcap library, which
+    reads a cut file up to its last whole chunk (rosbags refuses it)."""
+    if path.is_dir():
+        info = read_metadata(path)
+        files, problems = storage_files(path, info)
+        if files != [path] and any(f.suffix == ".mcap" and not is_whole_mcap(f) for f in files):
+            return McapBagRecording(path, files, info, problems)
+    return RosbagRecording(path, messages)
+
+
 def custom_types(messages: dict[str, str]) -> dict:
     """The profile's `messages` (type name -> .msg text) as a rosbags types dict."""
     typs: dict = {}
@@ -148,21 +179,9 @@ class RosbagRecording:
 
     def _storage_files(self) -> list[Path]:
         """The files to read: the folder itself for a compressed bag, else its storage files."""
-        info = self._metadata
-        if info is None:
-            return split_files(self.path)
-        if (info.get("compression_mode") or "none").lower() != "none":
-            return [self.path]
-        listed = [self.path / Path(p).name for p in info["relative_file_paths"]]
-        for f in listed:
-            if not f.is_file():
-                self.problems.append(ReadProblem(FILE_MISSING, f"metadata.yaml lists {f.name}, which is missing: "
-                                                 "the files present are read"))
-        present = [f for f in listed if f.is_file()]
-        if not present:
-            raise SourceError(f"all the database files are missing: metadata.yaml lists "
-                              f"{', '.join(f.name for f in listed) or 'none'}, none is present", file=str(self.path))
-        return present
+        files, problems = storage_files(self.path, self._metadata)
+        self.problems += problems
+        return files
 
     def declared_counts(self) -> dict[str, dict[str, int]]:
         """Messages per topic as the bag's indexes declare them, by index."""
@@ -229,3 +248,63 @@ def _match_storage_connections(reader: AnyReader) -> None:
         for i, c in enumerate(conns):
             if (twin := storage.get((c.topic, c.msgtype))) is not None:
                 conns[i] = c._replace(ext=twin.ext, digest=twin.digest or c.digest)
+
+
+
+class McapBagRecording:
+    """A ROS 2 bag folder of MCAP storage files, read file by file through McapRecording and
+    merged in log-time order (used when a storage file was cut short)."""
+
+    def __init__(self, path: Path, files: list[Path], metadata: dict | None, problems: list[ReadProblem]):
+        self.path, self._metadata = path, metadata
+        self._recs: list[McapRecording] = []
+        try:
+            for f in files:
+                self._recs.append(McapRecording(f))
+        except SourceError:
+            self.__exit__()
+            raise
+        self.problems = problems + [p for r in self._recs for p in r.problems]
+        cuts = [r.cut_ns for r in self._recs if r.cut_ns is not None]
+        self.cut_ns = min(cuts) if cuts else None
+
+    def __enter__(self) -> McapBagRecording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for r in self._recs:
+            r.__exit__()
+
+    def topics(self) -> list[TopicInfo]:
+        out: dict[str, TopicInfo] = {}
+        for r in self._recs:
+            for t in r.topics():
+                have = out.setdefault(t.topic, t)
+                if t.msgtype not in have.msgtype.split(" | "):
+                    have.msgtype = f"{have.msgtype} | {t.msgtype}"
+        return list(out.values())
+
+    def declared_counts(self) -> dict[str, dict[str, int]]:
+        out = {"metadata.yaml": metadata_counts(self._metadata)} if self._metadata is not None else {}
+        stats = [r.declared_counts().get("the MCAP summary statistics") for r in self._recs]
+        if stats and all(s is not None for s in stats):
+            total: dict[str, int] = {}
+            for by_topic in stats:
+                for topic, n in by_topic.items():
+                    total[topic] = total.get(topic, 0) + n
+            out["the MCAP summary statistics"] = total
+        return out
+
+    def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
+                 end_ns: int | None = None, check_types: bool = True
+                 ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any]]]:
+        """As McapRecording.messages, the files merged on log time."""
+        topics = None if topics is None else list(topics)
+        types: dict[str, str] = {}
+        for item in heapq.merge(*(r.messages(topics, start_ns, end_ns, check_types) for r in self._recs),
+                                key=lambda x: x[2]):
+            first = types.setdefault(item[0], item[1])
+            if first != item[1] and check_types:
+                raise SourceError(f"message type changes from {first} to {item[1]}", file=str(self.path),
+                                  topic=item[0], time_ns=item[2])
+            yield item
