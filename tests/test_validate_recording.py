@@ -117,5 +117,9 @@ def test_a_folder_of_recordings_is_one_report_labelled_by_file(recording, tmp_pa
     assert {(e, s, t) for e, s, t in drops if e == "a.mcap"} == {
         ("a.mcap", f.stream, f.t_start_s) for f in single.findings if f.check == "FRAME_DROP"}
     assert r.episodes == 2 * single.episodes and r.target == str(batch)
-    [bad] = [f for f in r.findings if f.episode == "c.mcap"]
-    assert bad.check == "DECODE_ERROR" and "c.mcap" in bad.message
+    # the cut file is read up to the cut (issue 16 item 5): the cut is a finding, and its
+    # episode, not whole, cannot be read
+    bad = [f for f in r.findings if f.episode == "c.mcap"]
+    assert [f.check for f in bad if f.check == "RECORDING_TRUNCATED"] == ["RECORDING_TRUNCATED"]
+    assert any(f.check == "DECODE_ERROR" and "c.mcap" in f.message and "not a complete MCAP" in f.message
+               for f in bad), [(f.check, f.message) for f in bad]
