@@ -82,11 +82,11 @@ def test_rosbag2_qos_text_in_metadata_does_not_drop_messages(tmp_path, fmt):
                                          if t["topic_metadata"]["name"] == joints).update(message_count=n + 5))
     report = inspect_recording(bag, progress=False)
     assert [(f["check"], f["topic"], f["message"]) for f in report["findings"]] == [
-        ("RECORDING_COUNT_MISMATCH", joints, f"{n} message(s) read, metadata.yaml says {n + 5}")]
+        ("RECORDING_COUNT_MISMATCH", joints, f"{n} message(s) read; metadata.yaml: {n + 5}")]
     assert main(["validate", str(bag), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
     found = findings(tmp_path / "r.json", "RECORDING_COUNT_MISMATCH")
     assert [(f["stream"], f["message"], f["severity"]) for f in found] == [
-        (joints, f"{n} message(s) read, metadata.yaml says {n + 5}", "error")]
+        (joints, f"{n} message(s) read; metadata.yaml: {n + 5}", "error")]
 
 
 @pytest.mark.parametrize("mode", ["FILE", "MESSAGE"])
@@ -120,6 +120,34 @@ def test_mcap_storage_statistics_are_cross_checked(tmp_path):
     assert declared == {"metadata.yaml": truth_counts(truth), "the MCAP summary statistics": truth_counts(truth)}
     with recording.McapRecording(next(bag.glob("*.mcap"))) as rec:
         assert rec.declared_counts() == {"the MCAP summary statistics": truth_counts(truth)}
+
+
+def test_mcap_statistics_that_disagree_with_the_messages_are_a_finding(tmp_path):
+    """The mcap writer, its statistics record raised by 3 for one channel before it is written
+    (a writer that counted a message it lost): the messages are all read, the count is a finding."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    src = tmp_path / "src.mcap"
+    truth = write_teleop_recording(src, "mcap", seconds=0.5)
+    lying = tmp_path / "lying.mcap"
+    with open(src, "rb") as f, open(lying, "wb") as out:
+        w = Writer(out)
+        w.start(profile="ros2", library="test")
+        ids = {}
+        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic not in ids:
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding,
+                                                        w.register_schema(schema.name, schema.encoding, schema.data))
+            w.add_message(ids[channel.topic], msg.log_time, msg.data, msg.publish_time)
+        w._Writer__statistics.channel_message_counts[ids[TOPICS["joints"]]] += 3
+        w.finish()
+    n = truth_counts(truth)[TOPICS["joints"]]
+    report = inspect_recording(lying, progress=False)
+    assert report["messages"] == sum(truth_counts(truth).values())
+    assert [(f["check"], f["topic"], f["message"]) for f in report["findings"]] == [
+        ("RECORDING_COUNT_MISMATCH", TOPICS["joints"], f"{n} message(s) read; the MCAP summary statistics: {n + 3}")]
+    assert main(["validate", str(lying), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    assert [f["stream"] for f in findings(tmp_path / "r.json", "RECORDING_COUNT_MISMATCH")] == [TOPICS["joints"]]
 
 
 # ---------------------------------------------------------------- item 2: split and index-less bags

@@ -30,7 +30,7 @@ def count_problems(declared: dict[str, dict[str, int]], counts: dict[str, int]) 
         for topic in sorted(set(by_topic) | set(counts)):
             want, got = by_topic.get(topic, 0), counts.get(topic, 0)
             if want != got:
-                out.append(ReadProblem(COUNT_MISMATCH, f"{got} message(s) read, {index} says {want}", topic))
+                out.append(ReadProblem(COUNT_MISMATCH, f"{got} message(s) read; {index}: {want}", topic))
     return out
 
 
