@@ -1,7 +1,9 @@
 """HDF5 (LIBERO layout) -> LeRobot v3.0: wp_data ingest vs the plain lerobot loop.
 
 The anchor is what a LeRobot user writes by hand: LeRobotDataset.create with default
-settings, then add_frame per step, save_episode per demo, finalize. Same files, same run.
+settings, then add_frame per step, save_episode per demo, finalize. The anchor that counts:
+the pure PyAV encode of the same frames with the same encoder settings (benchmarks/encoders.py;
+goal: ingest <= 1.15x it, with 1 and with 2 workers). Same files, same run.
 
     uv run python benchmarks/ingest.py            # 40 demos x 150+ steps, 2 x 128 px cameras
     uv run python benchmarks/ingest.py --quick    # 6 demos x 60 steps
@@ -20,6 +22,8 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT))
 
 
 def plain_loop(files: list[Path], out: Path) -> int:
@@ -54,10 +58,12 @@ def plain_loop(files: list[Path], out: Path) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     args = ap.parse_args()
     demos, steps, size = (6, 60, 128) if args.quick else (40, 150, 128)
     from factories import write_libero_hdf5
+    from encoders import pure_encode
+    from ingest_mcap import cpu_seconds
     from wp_data.ingest import ingest
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import time is not part of either path)
 
@@ -73,19 +79,35 @@ def main() -> None:
         frames = plain_loop(files, work / "plain")
         plain_s = time.perf_counter() - t
         profile = ROOT / "pipelines" / "libero_hdf5.yaml"
-        t = time.perf_counter()
-        report = ingest([str(src)], work / "ours", profile, workers=args.workers, progress=False)
-        ours_s = time.perf_counter() - t
-        assert report["totals"]["frames_written"] == frames, (report["totals"], frames)
+        plain_load = os.getloadavg()[0]
+        encode_s, encode_cpu, encode_frames = pure_encode([src], profile, work / "encode", {})
+        encode_load = os.getloadavg()[0]
+        runs = {}
+        for w in args.workers:
+            t, cpu = time.perf_counter(), cpu_seconds()
+            report = ingest([str(src)], work / f"ours{w}", profile, workers=w, progress=False)
+            ours_s, ours_cpu = time.perf_counter() - t, cpu_seconds() - cpu
+            assert report["totals"]["frames_written"] == frames == encode_frames, (report["totals"], frames)
+            runs[f"workers{w}"] = {"s": ours_s, "fps": frames / ours_s, "x_plain": plain_s / ours_s,
+                                   "x_pure_encode": ours_s / encode_s, "cpu_s": ours_cpu,
+                                   "cpu_x_pure_encode": ours_cpu / encode_cpu,
+                                   "load_average_1min": os.getloadavg()[0]}
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    best = min(r["s"] for r in runs.values())
     result = {"case": "libero_hdf5", "demos": demos, "frames": frames, "image_size": size, "cameras": 2,
-              "workers": args.workers, "plain_add_frame_fps": frames / plain_s, "wp_data_fps": frames / ours_s,
-              "ratio": plain_s / ours_s, "cpu_count": os.cpu_count()}
-    print(f"{'path':<32}{'frames/s':>10}")
-    print(f"{'plain LeRobotDataset.add_frame':<32}{result['plain_add_frame_fps']:>10.1f}")
-    print(f"{'wp-data ingest (workers=%d)' % args.workers:<32}{result['wp_data_fps']:>10.1f}")
-    print(f"ratio wp_data / plain: {result['ratio']:.2f}x  ({frames} frames)")
+              "encoder": "lerobot default (libsvtav1 preset 12 crf 30 g 2)",
+              "plain_s": plain_s, "plain_add_frame_fps": frames / plain_s, "plain_load_average_1min": plain_load,
+              "pure_encode_s": encode_s, "pure_encode_cpu_s": encode_cpu, "pure_encode_load_average_1min": encode_load,
+              "ingest": runs, "wp_data_fps": frames / best, "ratio": plain_s / best,
+              "goal_x_pure_encode": 1.15, "cpu_count": os.cpu_count()}
+    print(f"{'path':<32}{'seconds':>9}{'frames/s':>10}{'x encode':>10}{'CPU x encode':>14}")
+    print(f"{'plain LeRobotDataset.add_frame':<32}{plain_s:>9.1f}{frames / plain_s:>10.1f}{plain_s / encode_s:>10.2f}")
+    print(f"{'pure PyAV encode (anchor)':<32}{encode_s:>9.1f}{frames / encode_s:>10.1f}{1:>10.2f}{1:>14.2f}")
+    for w, r in runs.items():
+        print(f"{'wp-data ingest (%s)' % w:<32}{r['s']:>9.1f}{r['fps']:>10.1f}{r['x_pure_encode']:>10.2f}"
+              f"{r['cpu_x_pure_encode']:>14.2f}   load {r['load_average_1min']:.1f}")
+    print(f"ratio wp_data (best) / plain: {result['ratio']:.2f}x  ({frames} frames)")
     out = ROOT / "benchmarks" / "results" / "ingest.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

@@ -9,10 +9,15 @@ between start/stop markers. Both paths go from the .mcap file to a finished data
   iterator over the file per episode, every JPEG decoded with PIL, the latest sample of
   each topic held at each 20 fps tick, LeRobotDataset.create (defaults) -> add_frame ->
   save_episode -> finalize;
-- ours: `wp_data.ingest.ingest` with the shipped Panda profile (resize 224x224).
+- ours: `wp_data.ingest.ingest` with the shipped Panda profile (resize 224x224), with 1 and
+  with 2 workers;
+- pure encode (the anchor that counts, video encoding being most of ingest's CPU): the same
+  frames (read before the clock starts), the same encoder settings, PyAV alone
+  (benchmarks/encoders.py `encode_episode`). Goal: ingest <= 1.15x this, on 1 and 2 workers.
 
     uv run python benchmarks/ingest_mcap.py --quick     # 1 minute of recording
     uv run python benchmarks/ingest_mcap.py             # 10 minutes (the issue's case)
+    ... --vcodec h264 --preset ultrafast --crf 23        # other encoder settings, same flags as ingest
 """
 from __future__ import annotations
 
@@ -84,42 +89,72 @@ def plain_loop(path: Path, spans: list[tuple[int, int]], out: Path) -> int:
     return frames
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (ingest's workers): free of the
+    shared machine's load, unlike wall time."""
+    import resource
+    c = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + c.ru_utime + c.ru_stime
+
+
+def make_recording(work: Path, minutes: float):
+    """The benchmark's .mcap: (path, truth, episodes)."""
+    from recording_factory import write_teleop_recording
+    episodes = max(1, int(round(minutes * 60 / EPISODE_S)))
+    rec = work / "teleop.mcap"
+    t = time.perf_counter()
+    truth = write_teleop_recording(rec, "mcap", seconds=EPISODE_S, episodes=episodes, size=(480, 640),
+                                   texture=True, wrist_jpeg=True, unique_frames=60, jpeg_quality=90)
+    print(f"recording: {minutes:g} min, {episodes} episodes, {rec.stat().st_size / 1e6:.0f} MB, "
+          f"written in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    return rec, truth, episodes
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the recording")
     ap.add_argument("--quick", action="store_true", help="1 minute of recording")
-    ap.add_argument("--workers", type=int, default=2, help="ingest worker processes")
-    ap.add_argument("--skip-plain", action="store_true", help="time only wp-data ingest")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="ingest worker processes (each timed)")
+    ap.add_argument("--skip-plain", action="store_true", help="skip the (slow) plain add_frame loop")
+    ap.add_argument("--vcodec")
+    ap.add_argument("--preset", type=lambda t: int(t) if t.isdigit() else t)
+    ap.add_argument("--crf", type=int)
+    ap.add_argument("--gop", type=int)
     args = ap.parse_args()
     minutes = 1.0 if args.quick else args.minutes
-    episodes = max(1, int(round(minutes * 60 / EPISODE_S)))
-    from recording_factory import write_teleop_recording
+    settings = {k: v for k, v in {"vcodec": args.vcodec, "preset": args.preset, "crf": args.crf,
+                                  "g": args.gop}.items() if v is not None}
 
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import time is not part of either path)
     from wp_data.ingest import ingest
+    from encoders import pure_encode
     from wp_data.profile import load_profile
     from wp_data.sources import recording
 
     work = Path(tempfile.mkdtemp(prefix="wp_bench_mcap_"))
     try:
-        rec = work / "teleop.mcap"
-        t = time.perf_counter()
-        truth = write_teleop_recording(rec, "mcap", seconds=EPISODE_S, episodes=episodes, size=(480, 640),
-                                       texture=True, wrist_jpeg=True, unique_frames=60, jpeg_quality=90)
-        write_s = time.perf_counter() - t
+        rec, truth, episodes = make_recording(work, minutes)
         recorded_s = (truth["episodes"][-1][1] - truth["episodes"][0][0]) / 1e9
-        print(f"recording: {recorded_s:.0f} s, {episodes} episodes, {rec.stat().st_size / 1e6:.0f} MB, "
-              f"written in {write_s:.0f} s", file=sys.stderr)
         prof = ROOT / "pipelines" / "teleop_ros2_panda.yaml"
         # decode + align alone, for the breakdown (one episode is enough to see the rate)
         t, cpu = time.perf_counter(), time.process_time()
         ep0 = recording.read_episode(rec, "0", load_profile(prof))
         read_one_s, read_one_cpu = time.perf_counter() - t, time.process_time() - cpu
         del ep0
-        t = time.perf_counter()
-        report = ingest([str(rec)], work / "ours", prof, workers=args.workers, progress=True)
-        ours_s = time.perf_counter() - t
+        # side by side, in this order, on the same file: pure encode, then ingest per worker count
+        encode_s, encode_cpu, encode_frames = pure_encode([rec], prof, work / "encode", settings)
+        encode_load = os.getloadavg()[0]
+        ingest_runs = {}
+        for w in args.workers:
+            t, cpu = time.perf_counter(), cpu_seconds()
+            report = ingest([str(rec)], work / f"ours{w}", prof, workers=w, progress=True, encoder=settings)
+            ours_s, ours_cpu = time.perf_counter() - t, cpu_seconds() - cpu
+            ingest_runs[w] = {"s": ours_s, "x_realtime": recorded_s / ours_s, "x_pure_encode": ours_s / encode_s,
+                              "cpu_s": ours_cpu, "cpu_x_pure_encode": ours_cpu / encode_cpu,
+                              "load_average_1min": os.getloadavg()[0]}
+            shutil.rmtree(work / f"ours{w}")
         frames = report["totals"]["frames_written"]
+        assert frames == encode_frames, (frames, encode_frames)
         quarantined = [q["reason"] for q in report["quarantined"]]
         for reason in quarantined:
             print(f"quarantined: {reason}", file=sys.stderr)
@@ -133,23 +168,32 @@ def main() -> None:
     result = {
         "case": "mcap_teleop", "recording_s": recorded_s, "episodes": episodes, "cameras": 2,
         "camera_hz": 30, "source_size": [480, 640], "out_size": [SIZE, SIZE], "fps": FPS, "joint_hz": 200,
-        "workers": args.workers, "frames": frames, "cpu_count": os.cpu_count(),
+        "encoder": settings or "lerobot default (libsvtav1 preset 12 crf 30 g 2)",
+        "frames": frames, "cpu_count": os.cpu_count(),
         "load_average_1min_at_end": os.getloadavg()[0],   # the machine is shared: wall times vary
-        "wp_data_s": ours_s, "wp_data_fps": frames / ours_s, "wp_data_x_realtime": recorded_s / ours_s,
+        "pure_encode_s": encode_s, "pure_encode_cpu_s": encode_cpu, "pure_encode_x_realtime": recorded_s / encode_s,
+        "pure_encode_load_average_1min": encode_load,
+        "ingest": {f"workers{w}": r for w, r in ingest_runs.items()},
+        "goal_x_pure_encode": 1.15,
         "episodes_quarantined": len(quarantined),
         "read_align_one_episode_s": read_one_s, "read_align_x_realtime": EPISODE_S / read_one_s,
         # CPU seconds of decode + align for one 30 s episode: our share, free of the machine's load
         "read_align_one_episode_cpu_s": read_one_cpu,
     }
+    best = min(r["s"] for r in ingest_runs.values())
     if plain_s is not None:
         result.update(plain_frames=plain_frames, plain_s=plain_s, plain_fps=plain_frames / plain_s,
-                      plain_x_realtime=recorded_s / plain_s, ratio=(frames / ours_s) / (plain_frames / plain_s))
-    print(f"{'path':<34}{'frames':>8}{'seconds':>9}{'frames/s':>10}{'x real time':>13}")
+                      plain_x_realtime=recorded_s / plain_s, ratio=(frames / best) / (plain_frames / plain_s))
+    print(f"{'path':<34}{'frames':>8}{'seconds':>9}{'frames/s':>10}{'x real time':>13}{'x encode':>10}")
     if plain_s is not None:
         print(f"{'plain add_frame loop':<34}{plain_frames:>8}{plain_s:>9.1f}{result['plain_fps']:>10.1f}"
               f"{result['plain_x_realtime']:>13.2f}")
-    print(f"{'wp-data ingest (workers=%d)' % args.workers:<34}{frames:>8}{ours_s:>9.1f}{result['wp_data_fps']:>10.1f}"
-          f"{result['wp_data_x_realtime']:>13.2f}")
+    print(f"{'pure PyAV encode (anchor)':<34}{frames:>8}{encode_s:>9.1f}{frames / encode_s:>10.1f}"
+          f"{recorded_s / encode_s:>13.2f}{1:>10.2f}")
+    for w, r in ingest_runs.items():
+        print(f"{'wp-data ingest (workers=%d)' % w:<34}{frames:>8}{r['s']:>9.1f}{frames / r['s']:>10.1f}"
+              f"{r['x_realtime']:>13.2f}{r['x_pure_encode']:>10.2f}   CPU x{r['cpu_x_pure_encode']:.2f}"
+              f"   load {r['load_average_1min']:.1f}")
     print(f"{'  read+align only (1 episode)':<34}{'':>8}{read_one_s:>9.1f}{'':>10}{result['read_align_x_realtime']:>13.2f}")
     if plain_s is not None:
         print(f"ratio wp_data / plain (frames/s): {result['ratio']:.2f}x")
@@ -157,7 +201,7 @@ def main() -> None:
     out = ROOT / "benchmarks" / "results" / "ingest_mcap.json"
     out.parent.mkdir(exist_ok=True)
     runs = json.loads(out.read_text()).get("runs", {}) if out.exists() else {}
-    runs[f"{minutes:g}min"] = result
+    runs[f"{minutes:g}min" + "".join(f"_{k}{v}" for k, v in settings.items())] = result
     out.write_text(json.dumps({"case": "mcap_teleop", "runs": runs}, indent=2))
 
 

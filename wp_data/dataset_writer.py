@@ -29,6 +29,25 @@ from wp_data.offline import local_only
 log = logging.getLogger(__name__)
 
 STAGED_REPO = "wp_data/staged"
+VIDEO_CODECS = ("libsvtav1", "h264", "hevc")
+X26X_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow")
+
+
+def video_encoder(settings: dict | None = None):
+    """lerobot's RGB encoder config from `settings` (vcodec, preset, crf, g); absent keys keep
+    LeRobot's defaults (libsvtav1, preset 12, crf 30, g 2). Bad values are a UserError."""
+    from lerobot.configs.video import RGBEncoderConfig
+    settings = {k: v for k, v in (settings or {}).items() if v is not None}
+    if settings.get("vcodec", "libsvtav1") not in VIDEO_CODECS:
+        raise UserError(f"--vcodec {settings['vcodec']!r}: expected one of {', '.join(VIDEO_CODECS)}")
+    # lerobot range-checks libsvtav1's presets only; libx264/x265 would fail in the encoder thread
+    if settings.get("vcodec") in ("h264", "hevc") and settings.get("preset", "medium") not in X26X_PRESETS:
+        raise UserError(f"--preset {settings['preset']!r} for {settings['vcodec']}: expected one of "
+                        f"{', '.join(X26X_PRESETS)}")
+    try:
+        return RGBEncoderConfig(**settings)
+    except (ValueError, TypeError) as e:   # lerobot checks each option against the codec
+        raise UserError(f"video encoder settings {settings}: {e}") from None
 
 
 def lerobot_features(ep: AlignedEpisode, use_videos: bool = True) -> dict:
@@ -72,6 +91,21 @@ def _quiet_lerobot():
         logger.setLevel(level)
 
 
+def _embed_only_images(dataset):
+    """lerobot's `embed_images`, skipped for a table without image columns: it maps the
+    episode row by row through HF `datasets` (seconds per episode) to embed nothing."""
+    import datasets
+    from lerobot.datasets.io_utils import embed_images
+    if any(isinstance(f, datasets.Image) for f in dataset.features.values()):
+        return embed_images(dataset)
+    return dataset
+
+
+def _skip_empty_embeds() -> None:
+    import lerobot.datasets.dataset_writer as lerobot_writer
+    lerobot_writer.embed_images = _embed_only_images
+
+
 class SegmentWriter:
     """Writes consecutive episodes into one LeRobot dataset folder, renamed into place on close.
 
@@ -79,8 +113,10 @@ class SegmentWriter:
     seconds per dataset, so aggregating one dataset per episode would not scale.
     """
 
-    def __init__(self, dest: Path, use_videos: bool = True, robot_type: str | None = None):
+    def __init__(self, dest: Path, use_videos: bool = True, robot_type: str | None = None,
+                 encoder: dict | None = None):
         self.dest, self.use_videos, self.robot_type = Path(dest), use_videos, robot_type
+        self.encoder = encoder   # video encoder settings (see `video_encoder`); a plain dict crosses processes
         self.tmp = self.dest.with_name(self.dest.name + ".tmp")
         self.features: dict | None = None
         self.episodes = 0
@@ -88,6 +124,7 @@ class SegmentWriter:
 
     def _open(self, ep: AlignedEpisode) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        _skip_empty_embeds()
         shutil.rmtree(self.tmp, ignore_errors=True)
         self.features = lerobot_features(ep, self.use_videos)
         has_video = any(f["dtype"] == "video" for f in self.features.values())
@@ -97,7 +134,8 @@ class SegmentWriter:
             # we feed from memory faster than AV1 encodes, so the queue must be unbounded (0).
             self._ds = LeRobotDataset.create(STAGED_REPO, fps=self.fps, features=self.features, root=self.tmp,
                                              robot_type=self.robot_type, use_videos=self.use_videos,
-                                             streaming_encoding=has_video, encoder_queue_maxsize=0)
+                                             streaming_encoding=has_video, encoder_queue_maxsize=0,
+                                             rgb_encoder=video_encoder(self.encoder))
 
     def add(self, ep: AlignedEpisode) -> None:
         """Append one episode; refuses one whose features or fps differ from the first's."""

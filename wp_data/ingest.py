@@ -18,7 +18,7 @@ import multiprocessing
 import re
 import shutil
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,22 +68,33 @@ def read_job(job: Job, profile: Profile):
         return None, record
 
 
-def run_segment(name: str, jobs: list[Job], profile: Profile, staging: Path, use_videos: bool) -> list[dict]:
+def run_segment(name: str, jobs: list[Job], profile: Profile, staging: Path, use_videos: bool,
+                encoder: dict | None = None) -> list[dict]:
     """Read, filter and write a run of consecutive jobs as one staged segment, then record it."""
-    writer = dataset_writer.SegmentWriter(staging / name, use_videos, profile.robot_type)
+    writer = dataset_writer.SegmentWriter(staging / name, use_videos, profile.robot_type, encoder)
     records = []
-    for job in jobs:
-        ep, record = read_job(job, profile)
-        if ep is not None:
-            try:
-                writer.add(ep)
-                record.update(status="written", segment=name)
-            except UserError as e:
-                record.update(status="quarantined", reason=str(e))
-        records.append(record)
+    # one episode read ahead in a thread while this one is written: JPEG decoding and video
+    # encoding both release the GIL, so reading hides behind the encoder
+    with ThreadPoolExecutor(1) as reader:
+        ahead = reader.submit(read_job, jobs[0], profile) if jobs else None
+        for i in range(len(jobs)):
+            ep, record = ahead.result()
+            ahead = reader.submit(read_job, jobs[i + 1], profile) if i + 1 < len(jobs) else None
+            _write(writer, ep, record, name)
+            records.append(record)
+            del ep   # two episodes in memory at most
     written = writer.close()
     outputs.write_json(staging / f"{name}.json", {"records": records, "features": writer.features if written else None})
     return records
+
+
+def _write(writer: dataset_writer.SegmentWriter, ep, record: dict, name: str) -> None:
+    if ep is not None:
+        try:
+            writer.add(ep)
+            record.update(status="written", segment=name)
+        except UserError as e:
+            record.update(status="quarantined", reason=str(e))
 
 
 def _list_jobs(sources: list[Path], profile: Profile) -> tuple[list[Job], list[dict]]:
@@ -129,8 +140,11 @@ def grouped_reasons(quarantined: list[dict]) -> list[str]:
 def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
            repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
            use_videos: bool | None = None, progress: bool = True, segment_size: int | None = None,
-           overwrite: bool = False) -> dict:
+           overwrite: bool = False, encoder: dict | None = None) -> dict:
     """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report.
+
+    `encoder`: video encoder settings (vcodec, preset, crf, g; see `dataset_writer.video_encoder`),
+    LeRobot's defaults where absent.
 
     `out` follows the output rule (`wp_data.outputs`): absent, empty, or an earlier ingest's
     output (replaced on success), and never an input or a folder holding one.
@@ -138,13 +152,15 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     profile = load_profile(profile_path)
     use_videos = profile.video if use_videos is None else use_videos
     paths = expand_sources(sources)
+    encoder = {k: v for k, v in (encoder or {}).items() if v is not None}
+    dataset_writer.video_encoder(encoder)   # bad settings fail here, not in a worker
     # AV1 video is a small fraction of raw frames; a tenth of the sources is a generous floor
     need = sum(_size(p) for p in paths) // 10
     with outputs.claim_output(out, COMMAND, inputs=paths, overwrite=overwrite, need_bytes=need) as out:
         staging = dataset_writer.staging_dir(out)
         try:
             return _ingest(paths, out, staging, profile, profile_path, repo_id, workers, strict, use_videos,
-                           progress, segment_size)
+                           progress, segment_size, encoder)
         except OSError as e:   # disk full, read-only: the staging is useless, the output untouched
             shutil.rmtree(staging, ignore_errors=True)
             raise UserError(f"{out}: {e.strerror or e}: {e.filename or ''}".rstrip(": ")) from None
@@ -155,7 +171,7 @@ def _size(path: Path) -> int:
 
 
 def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profile_path, repo_id: str, workers: int,
-            strict: bool, use_videos: bool, progress: bool, segment_size: int | None) -> dict:
+            strict: bool, use_videos: bool, progress: bool, segment_size: int | None, encoder: dict) -> dict:
     from tqdm import tqdm
 
     jobs, broken = _list_jobs(paths, profile)
@@ -168,7 +184,7 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     # episodes each (lerobot's metadata load per segment costs a second or two to merge).
     segment_size = segment_size or min(16, max(1, math.ceil(len(jobs) / 8)))
     fingerprint = _fingerprint(paths, profile, {"use_videos": use_videos, "repo_id": repo_id,
-                                                 "segment_size": segment_size})
+                                                 "segment_size": segment_size, "encoder": encoder})
     stamp = staging / "fingerprint.txt"
     if staging.exists() and (not stamp.exists() or stamp.read_text() != fingerprint):
         shutil.rmtree(staging)  # inputs or settings changed: an old partial run is not ours
@@ -186,17 +202,25 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     bar = tqdm(total=len(jobs), initial=sum(len(segments[n]) for n in done), desc="ingest", unit="ep",
                disable=not progress, file=sys.stderr)
     if workers > 1 and len(todo) > 1:
-        # forkserver: no fork of a threaded parent; the server preloads lerobot once for all workers
+        # The parent is one of the workers: it starts writing at once, while the pool's
+        # processes start (seconds: forkserver, no fork of a threaded parent, preloads lerobot
+        # once for all). The pool takes segments from the front, the parent from the back,
+        # each one the pool has not started yet (a queued future can still be cancelled).
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["lerobot.datasets.lerobot_dataset", "wp_data.ingest"])
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = {pool.submit(run_segment, n, segments[n], profile, staging, use_videos): n for n in todo}
-            for fut in as_completed(futures):
+        with ProcessPoolExecutor(workers - 1, mp_context=ctx) as pool:
+            futures = {pool.submit(run_segment, n, segments[n], profile, staging, use_videos, encoder): n
+                       for n in todo}
+            for fut in reversed(list(futures)):
+                if fut.cancel():
+                    run_segment(futures[fut], segments[futures[fut]], profile, staging, use_videos, encoder)
+                    bar.update(len(segments[futures[fut]]))
+            for fut in as_completed([f for f in futures if not f.cancelled()]):
                 fut.result()
                 bar.update(len(segments[futures[fut]]))
     else:
         for n in todo:
-            run_segment(n, segments[n], profile, staging, use_videos)
+            run_segment(n, segments[n], profile, staging, use_videos, encoder)
             bar.update(len(segments[n]))
     bar.close()
     staged = [(n, json.loads((staging / f"{n}.json").read_text())) for n in segments]

@@ -13,13 +13,23 @@ def _ingest(args) -> int:
         print(f"{args.out}: replacing the dataset an earlier ingest wrote there", file=sys.stderr)
     report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
                     strict=args.strict, use_videos=False if args.images else None,
-                    segment_size=args.segment_size, overwrite=args.overwrite)
+                    segment_size=args.segment_size, overwrite=args.overwrite,
+                    encoder={"vcodec": args.vcodec, "preset": args.preset, "crf": args.crf, "g": args.gop})
     t = report["totals"]
     print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
     for line in grouped_reasons(report["quarantined"]):
         print(f"  quarantined: {line}", file=sys.stderr)
     return 0
+
+
+def _preset(text: str) -> int | str:
+    return int(text) if text.isdigit() else text
+
+
+def _number(text: str) -> int | float:
+    value = float(text)   # an integral crf stays an int: libsvtav1 takes no "30.0"
+    return int(value) if value.is_integer() else value
 
 
 def _inspect(args) -> int:
@@ -50,6 +60,11 @@ def register(cli) -> None:
     p.add_argument("--segment-size", type=int, default=None,
                    help="episodes per staged segment, the unit of parallelism and resume "
                         "(default: about an eighth of the episodes, at most 16)")
+    v = p.add_argument_group("video encoder (defaults: LeRobot's, libsvtav1 preset 12 crf 30 gop 2)")
+    v.add_argument("--vcodec", choices=["libsvtav1", "h264", "hevc"], help="video codec")
+    v.add_argument("--preset", type=_preset, help="speed preset: 0-13 for libsvtav1, ultrafast..veryslow for h264/hevc")
+    v.add_argument("--crf", type=_number, help="quality: lower is better and larger")
+    v.add_argument("--gop", type=int, help="keyframe interval in frames (small: fast random access)")
 
     p = cli.add("inspect", _inspect, "show a recording's topics, types, rates, time span and clock offsets")
     p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")
