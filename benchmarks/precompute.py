@@ -76,7 +76,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--image-px", type=int, default=64, help="camera size in the dataset (the WAM sees 32)")
     ap.add_argument("--workers", type=int, default=2, help="precompute decode-ahead workers")
-    ap.add_argument("--repeat", type=int, default=3, help="interleaved repetitions; the best counts")
+    ap.add_argument("--repeat", type=int, default=5, help="interleaved repetitions; ratios are medians of pairs")
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
@@ -107,7 +107,7 @@ def main() -> None:
         proc, url = start_server(wam_dir)
         try:
             ours_client(url, batches[:1], args.batch_size)   # warm up the server
-            for rep in range(args.repeat):   # interleaved, best of N: the box is shared
+            for rep in range(args.repeat):   # interleaved, paired: the box is shared
                 timed("D_bare_batched_forward", lambda: bare_forward(wam, batches, args.batch_size))
                 for workers in sorted({1, args.workers}):
                     timed(f"C_precompute_pipeline_workers{workers}", lambda: precompute(
@@ -136,6 +136,7 @@ def main() -> None:
               "pipeline_via_server_overhead_vs_bare_forward": round(1 - paired(runs["E_precompute_via_server"],
                                                                                runs["D_bare_batched_forward"]), 3),
               "server_cache_equals_local_cache": same,
+              "load_average_1min_at_end": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
               "goals": {"client_speedup": ">= 5", "pipeline_overhead": "<= 0.15"}}
     print(f"{'path':<34}{'best frames/s':>14}   all repetitions")
     for k, v in rates.items():

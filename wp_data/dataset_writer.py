@@ -101,9 +101,27 @@ def _embed_only_images(dataset):
     return dataset
 
 
-def _skip_empty_embeds() -> None:
+STATS_GRID_PX = 64
+
+
+def _stats_grid(img: np.ndarray, target_size: int = 150, max_size_threshold: int = 300) -> np.ndarray:
+    """lerobot's `auto_downsample_height_width`, down to a <= 64 px grid (CHW in, CHW out).
+
+    lerobot's streaming encoder updates the image stats (histograms for the quantiles) with
+    every full frame below 300 px: 5 ms of CPU per 224 px frame, more than encoding it. Its
+    own non-streaming path samples images too, and our validate checks image stats on a 32
+    px grid; a 64 px grid costs a sixteenth."""
+    step = -(-max(img.shape[1:]) // STATS_GRID_PX)
+    return img[:, ::step, ::step] if step > 1 else img
+
+
+def _lighten_lerobot() -> None:
+    # both are looked up by name when a writer or encoder thread runs, so patching the
+    # module attribute reaches them; no other lerobot behaviour changes
+    import lerobot.datasets.compute_stats as lerobot_stats
     import lerobot.datasets.dataset_writer as lerobot_writer
     lerobot_writer.embed_images = _embed_only_images
+    lerobot_stats.auto_downsample_height_width = _stats_grid
 
 
 class SegmentWriter:
@@ -124,7 +142,7 @@ class SegmentWriter:
 
     def _open(self, ep: AlignedEpisode) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
-        _skip_empty_embeds()
+        _lighten_lerobot()
         shutil.rmtree(self.tmp, ignore_errors=True)
         self.features = lerobot_features(ep, self.use_videos)
         has_video = any(f["dtype"] == "video" for f in self.features.values())

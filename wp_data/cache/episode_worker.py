@@ -52,8 +52,9 @@ def dataset_transform(reader: EpisodeReader, spec: WamSpec, opts: PrecomputeOpti
 class EpisodeWorker:
     """Loads (decodes) and infers whole episodes: one reader and one WAM or server connection."""
 
-    def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam: Wam | None = None):
-        self.reader = EpisodeReader(dataset)
+    def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam: Wam | None = None,
+                 reader: EpisodeReader | None = None):
+        self.reader = reader or EpisodeReader(dataset)
         if opts.threads:
             import torch
             torch.set_num_threads(opts.threads)

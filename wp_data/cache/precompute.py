@@ -45,17 +45,23 @@ COMMAND = "precompute"
 # ----------------------------------------------------------------------------- engines
 
 def run_local(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions,
-              wam: Wam | None = None) -> Iterator[tuple[int, WamOutput]]:
+              wam: Wam | None = None, reader: EpisodeReader | None = None) -> Iterator[tuple[int, WamOutput]]:
     """Episodes in order. `workers` threads decode ahead (PyAV releases the GIL) while this
-    thread feeds the WAM, one episode after another, so inference never waits on video."""
-    worker = EpisodeWorker(dataset, wam_source, opts, wam=wam)
+    thread feeds the WAM, one episode after another, so inference never waits on video; at
+    most workers + 1 decoded episodes wait (the window below is the bounded queue)."""
+    worker = EpisodeWorker(dataset, wam_source, opts, wam=wam, reader=reader)
     local = threading.local()
+    # this thread never decodes: the first decode thread takes its reader (opening one
+    # reads all episode metadata, a real share of a small dataset's run); the others open theirs
+    spare, lock = [worker.reader], threading.Lock()
 
     def load(ep: int):
-        reader = getattr(local, "reader", None)
-        if reader is None:   # parquet/video readers are not shared between threads
-            reader = local.reader = EpisodeReader(dataset)
-        return worker.load(ep, reader)
+        mine = getattr(local, "reader", None)
+        if mine is None:   # parquet/video readers are not shared between threads
+            with lock:
+                mine = spare.pop() if spare else None
+            mine = local.reader = mine or EpisodeReader(dataset)
+        return worker.load(ep, mine)
 
     ahead = max(1, opts.workers) + 1
     try:
@@ -179,7 +185,7 @@ def _build(reader: EpisodeReader, wam_source: str, out: Path, episodes: list[int
         elif opts.engine == "ray":   # Ray actors open their own WAMs
             results = run_ray(dataset, wam_source, [ep for ep, _, _ in todo], opts)
         else:
-            results = run_local(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=wam)
+            results = run_local(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=wam, reader=reader)
         for (ep, first, n), (got_ep, priors) in zip(todo, results):
             assert got_ep == ep
             with np.errstate(over="ignore"):   # past float16's range becomes inf, which the gate names
