@@ -89,8 +89,8 @@ def main() -> None:
             ours_s, ours_cpu = time.perf_counter() - t, cpu_seconds() - cpu
             assert report["totals"]["frames_written"] == frames == encode_frames, (report["totals"], frames)
             runs[f"workers{w}"] = {"s": ours_s, "fps": frames / ours_s, "x_plain": plain_s / ours_s,
-                                   "x_pure_encode": ours_s / encode_s, "cpu_s": ours_cpu,
-                                   "cpu_x_pure_encode": ours_cpu / encode_cpu,
+                                   "x_pure_encode": ours_s / encode_s, "cpu_s": ours_cpu if w == 1 else None,
+                                   "cpu_x_pure_encode": ours_cpu / encode_cpu if w == 1 else None,
                                    "load_average_1min": os.getloadavg()[0]}
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -106,7 +106,7 @@ def main() -> None:
     print(f"{'pure PyAV encode (anchor)':<32}{encode_s:>9.1f}{frames / encode_s:>10.1f}{1:>10.2f}{1:>14.2f}")
     for w, r in runs.items():
         print(f"{'wp-data ingest (%s)' % w:<32}{r['s']:>9.1f}{r['fps']:>10.1f}{r['x_pure_encode']:>10.2f}"
-              f"{r['cpu_x_pure_encode']:>14.2f}   load {r['load_average_1min']:.1f}")
+              f"{r['cpu_x_pure_encode'] or float('nan'):>14.2f}   load {r['load_average_1min']:.1f}")
     print(f"ratio wp_data (best) / plain: {result['ratio']:.2f}x  ({frames} frames)")
     out = ROOT / "benchmarks" / "results" / "ingest.json"
     out.parent.mkdir(exist_ok=True)

@@ -90,8 +90,9 @@ def plain_loop(path: Path, spans: list[tuple[int, int]], out: Path) -> int:
 
 
 def cpu_seconds() -> float:
-    """CPU seconds of this process and its finished children (ingest's workers): free of the
-    shared machine's load, unlike wall time."""
+    """CPU seconds of this process and its finished children: free of the shared machine's
+    load, unlike wall time. Ingest's pool workers are the forkserver's children, not ours:
+    CPU is reported for 1 worker only."""
     import resource
     c = resource.getrusage(resource.RUSAGE_CHILDREN)
     return time.process_time() + c.ru_utime + c.ru_stime
@@ -150,7 +151,7 @@ def main() -> None:
             report = ingest([str(rec)], work / f"ours{w}", prof, workers=w, progress=True, encoder=settings)
             ours_s, ours_cpu = time.perf_counter() - t, cpu_seconds() - cpu
             ingest_runs[w] = {"s": ours_s, "x_realtime": recorded_s / ours_s, "x_pure_encode": ours_s / encode_s,
-                              "cpu_s": ours_cpu, "cpu_x_pure_encode": ours_cpu / encode_cpu,
+                              "cpu_s": ours_cpu if w == 1 else None, "cpu_x_pure_encode": ours_cpu / encode_cpu if w == 1 else None,
                               "load_average_1min": os.getloadavg()[0]}
             shutil.rmtree(work / f"ours{w}")
         frames = report["totals"]["frames_written"]
@@ -192,7 +193,7 @@ def main() -> None:
           f"{recorded_s / encode_s:>13.2f}{1:>10.2f}")
     for w, r in ingest_runs.items():
         print(f"{'wp-data ingest (workers=%d)' % w:<34}{frames:>8}{r['s']:>9.1f}{frames / r['s']:>10.1f}"
-              f"{r['x_realtime']:>13.2f}{r['x_pure_encode']:>10.2f}   CPU x{r['cpu_x_pure_encode']:.2f}"
+              f"{r['x_realtime']:>13.2f}{r['x_pure_encode']:>10.2f}   CPU x{r['cpu_x_pure_encode'] or float('nan'):.2f}"
               f"   load {r['load_average_1min']:.1f}")
     print(f"{'  read+align only (1 episode)':<34}{'':>8}{read_one_s:>9.1f}{'':>10}{result['read_align_x_realtime']:>13.2f}")
     if plain_s is not None:
