@@ -44,6 +44,8 @@ def video_encoder(settings: dict | None = None):
     if settings.get("vcodec") in ("h264", "hevc") and settings.get("preset", "medium") not in X26X_PRESETS:
         raise UserError(f"--preset {settings['preset']!r} for {settings['vcodec']}: expected one of "
                         f"{', '.join(X26X_PRESETS)}")
+    if settings.get("vcodec") == "hevc":   # x265 prints its own info lines to stderr, past libav's level
+        settings.setdefault("extra_options", {"x265-params": "log-level=error"})
     try:
         return RGBEncoderConfig(**settings)
     except (ValueError, TypeError) as e:   # lerobot checks each option against the codec
