@@ -171,9 +171,9 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
             writer = _ShardWriter(tmp, rows_per_shard)
             ep_rows, row = [], 0
             if engine == "ray":   # episode blocks from Ray workers, in episode order
-                from wp_data.ray_engine import map_ordered, shard_block
+                from wp_data.ray_engine import map_ordered
                 where = (str(dataset.resolve()), str(Path(cache).resolve()) if cache else None)
-                blocks = map_ordered(shard_block, [(*where, ep, views, image_size, horizon, normalization)
+                blocks = map_ordered(_ray_block, [(*where, ep, views, image_size, horizon, normalization)
                                                    for ep in reader.episodes])
             else:
                 blocks = (_episode_block(reader, ep, views, image_size, horizon, normalization, pc)
@@ -205,3 +205,15 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
         finally:
             reader.close()
     return manifest
+
+
+# --engine ray: episode blocks on workers, shards written in row order by the driver
+
+def _ray_block(dataset: str, cache: str | None, ep: int, views: list[str], size: int, horizon: int,
+               normalization):
+    reader = DatasetReader(Path(dataset))
+    try:   # the driver has checked the cache's provenance and checksums
+        pc = PriorCache.open(Path(cache)) if cache else None
+        return _episode_block(reader, ep, views, size, horizon, normalization, pc)
+    finally:
+        reader.close()

@@ -32,13 +32,3 @@ def count_problems(declared: dict[str, dict[str, int]], counts: dict[str, int]) 
             if want != got:
                 out.append(ReadProblem(COUNT_MISMATCH, f"{got} message(s) read; {index}: {want}", topic))
     return out
-
-
-def scan(path, profile=None) -> tuple[dict[str, int], list[ReadProblem]]:
-    """Count every message of a recording (payloads not decoded) and cross-check the counts."""
-    from wp_data.sources.recording import open_recording
-    counts: dict[str, int] = {}
-    with open_recording(path, profile) as rec:
-        for topic, *_ in rec.messages(check_types=False):
-            counts[topic] = counts.get(topic, 0) + 1
-        return counts, list(rec.problems) + count_problems(rec.declared_counts(), counts)

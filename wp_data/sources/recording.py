@@ -23,6 +23,7 @@ import numpy as np
 from wp_data.align import StreamRole, align_episode, stream_roles
 from wp_data.model import AlignedEpisode, RawStream, SourceError
 from wp_data.profile import Profile
+from wp_data.sources import integrity
 from wp_data.sources import messages as m
 from wp_data.sources.mcap_reader import McapRecording, is_mcap
 from wp_data.sources.rosbag_reader import (McapBagRecording, RosbagRecording, is_rosbag1, is_rosbag2,
@@ -371,3 +372,12 @@ def _window(s: RawStream, start: int, end: int | None, file: str) -> RawStream:
     values = s.values[lo:hi]
     return RawStream(name=s.name, kind=s.kind, timestamps=ts[lo:hi], values=values, clock=s.clock,
                      log_times=s.log_times[lo:hi], msgtype=s.msgtype, source=s.source, names=s.names)
+
+
+def scan_counts(path, profile=None) -> tuple[dict[str, int], list[integrity.ReadProblem]]:
+    """Count every message of a recording (payloads not decoded) and cross-check the counts."""
+    counts: dict[str, int] = {}
+    with open_recording(path, profile) as rec:
+        for topic, *_ in rec.messages(check_types=False):
+            counts[topic] = counts.get(topic, 0) + 1
+        return counts, list(rec.problems) + integrity.count_problems(rec.declared_counts(), counts)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from wp_data.sources import integrity
+from wp_data.sources import integrity, recording
 from wp_data.validate.findings import Config, Finding, register
 
 COUNT_MISMATCH = register(integrity.COUNT_MISMATCH, "error", "raw",
@@ -18,7 +18,7 @@ TRUNCATED = register(integrity.TRUNCATED, "error", "raw", "The recording file is
 
 def check_container(path: Path, profile, cfg: Config, episode: str | None = None,
                     t0_ns: int | None = None) -> list[Finding]:
-    _, problems = integrity.scan(path, profile)
+    _, problems = recording.scan_counts(path, profile)
     out = []
     for p in problems:
         if cfg.enabled(p.check):

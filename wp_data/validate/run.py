@@ -209,8 +209,8 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
 
     opts.tick(snapshot, first=True)
     if opts.engine == "ray":      # per-episode checks on Ray workers, merged here in episode order
-        from wp_data.ray_engine import map_ordered, validate_episode
-        parts = map_ordered(validate_episode, [(str(path), m.index, cfg, fingerprints, episode_stats)
+        from wp_data.ray_engine import map_ordered
+        parts = map_ordered(_ray_episode, [(str(path), m.index, cfg, fingerprints, episode_stats)
                                                for m in reader.plans])
     else:
         parts = ((episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence), item, None)
@@ -302,8 +302,8 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     opts.tick(snapshot, first=True)
     latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
     if opts.engine == "ray":      # one file per Ray task, merged here in file order
-        from wp_data.ray_engine import map_ordered, validate_file
-        parts = map_ordered(validate_file, [(p, profile, cfg, many) for p in paths])
+        from wp_data.ray_engine import map_ordered
+        parts = map_ordered(_ray_file, [(p, profile, cfg, many) for p in paths])
     else:
         parts = ((recording_findings(p, profile, cfg, evidence, many, eps.keep, latency), [], None, None)
                  for p in paths)
@@ -377,3 +377,41 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
                          if SEVERITY_RANK[f.severity] >= SEVERITY_RANK[fail_on]})
         raise UserError(f"{target}: findings at {fail_on} or above: {', '.join(failed)}", exit_code=1)
     return result
+
+
+# --engine ray: per-episode checks on workers, the dataset-wide ones on the driver, which gets
+# each episode without its frames and the plots' evidence to merge in order
+
+class _AllTraces(Evidence):
+    """A worker's evidence keeps every gripper trace: the driver's merge applies the cap, in order."""
+
+    def add_gripper(self, episode, fps, command, state, flagged):
+        self.gripper.append((episode, fps, command.astype(np.float32), state.astype(np.float32), flagged))
+
+
+def _without_frames(ep):
+    """The dataset-wide checks read vectors, lengths and tasks: frames become [T, 0]."""
+    kept = {k: (np.empty((len(v), 0), np.uint8) if k in ep.image_keys() else v) for k, v in ep.features.items()}
+    return AlignedEpisode(ep.fps, kept, ep.task, ep.source, ep.source_episode, ep.names, ep.provenance)
+
+
+def _ray_episode(root: str, index: int, cfg, fingerprints: dict, episode_stats: dict):
+    """One dataset episode: its findings, itself without frames, the evidence it added."""
+    reader = LeRobotReader(root)
+    try:
+        item, evidence = reader.episode(index), _AllTraces()
+        found = episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence)
+    finally:
+        reader.reader.close()
+    item.episode = _without_frames(item.episode)
+    return found, item, evidence
+
+
+def _ray_file(path, profile, cfg, many: bool):
+    """One recording file: its findings, its episodes without frames, the evidence it added,
+    its camera-latency fits (pooled by the driver)."""
+    kept, evidence = [], _AllTraces()
+    latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
+    found = recording_findings(path, profile, cfg, evidence, many, lambda ep, label: kept.append(
+        (_without_frames(ep), label)), latency)
+    return found, kept, evidence, latency
