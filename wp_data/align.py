@@ -38,7 +38,7 @@ NS = 1_000_000_000
 class StreamRole:
     """One stream the profile asks for: its name in RawStream/provenance and its role."""
     name: str
-    role: str          # camera | state | gripper | action | action_gripper
+    role: str          # camera | depth | state | gripper | action | action_gripper
     topic: str
     spec: Any
     clock: str
@@ -47,6 +47,7 @@ class StreamRole:
 def stream_roles(profile: Profile) -> list[StreamRole]:
     """The streams a profile needs, all required, in feature order."""
     roles = [StreamRole(c.name, "camera", c.topic, c, c.clock) for c in profile.cameras]
+    roles += [StreamRole(c.name, "depth", c.topic, c, c.clock) for c in profile.depth.cameras]
     topics = [s.topic for s in profile.state]
     for s in profile.state:
         name = s.topic if topics.count(s.topic) == 1 else f"{s.topic}:{s.field}"
@@ -120,6 +121,8 @@ def align_episode(streams: dict[str, RawStream], profile: Profile, *, task: str,
     for r in roles:
         if r.role == "camera":
             features[f"observation.images.{r.name}"] = _camera(streams[r.name], picks[r.name], r, source, episode)
+        elif r.role == "depth":
+            features[f"observation.images.{r.name}"] = _depth(streams[r.name], picks[r.name], r, source, episode)
     state, state_names, grip = _state(streams, picks, roles, profile)
     features["observation.state"], names["observation.state"] = state, state_names
     action, action_names, trim = _action(streams, picks, roles, profile, state, grip, state_names)
@@ -177,6 +180,9 @@ def _provenance(streams, roles, profile, fps, grid, picks, dropped) -> dict:
         "image_flipped": flipped,
         "dropped_frames": dropped,
         "topics": {r.name: r.topic for r in roles},
+        # how the writer quantises each depth feature (lerobot's DepthEncoderConfig)
+        "depth": {f"observation.images.{c.name}": {"min_m": profile.depth.min, "max_m": profile.depth.max,
+                                                   "log": profile.depth.log} for c in profile.depth.cameras},
     }
 
 
@@ -186,8 +192,8 @@ def _stored_orientation(source: str, flipped: bool) -> str:
     return "upright" if source == "rotated_180" else "rotated_180"
 
 
-def _camera(s: RawStream, idx: np.ndarray, r: StreamRole, source: str, episode: str) -> np.ndarray:
-    """Decode each needed frame once, resized and flipped per the profile: uint8 [T, H, W, 3]."""
+def _decoded(s: RawStream, idx: np.ndarray, r: StreamRole, source: str, episode: str) -> np.ndarray:
+    """Decode each needed frame once, resized and flipped per the profile: [T, ...] in grid order."""
     uniq, inverse = np.unique(idx, return_inverse=True)
     resize, flip = r.spec.resize, r.spec.flip
     try:
@@ -200,20 +206,39 @@ def _camera(s: RawStream, idx: np.ndarray, r: StreamRole, source: str, episode: 
             frames = np.stack(frames) if len({f.shape for f in frames}) == 1 else frames
     except ValueError as e:
         i = uniq[getattr(e, "index", 0)]
-        raise SourceError(f"camera {r.name}: corrupt image: {e}", file=source, topic=r.topic,
+        raise SourceError(f"{r.role} {r.name}: corrupt image: {e}", file=source, topic=r.topic,
                           episode=episode, time_ns=int(s.log_times[i])) from None
     changed = np.flatnonzero((decoded != decoded[0]).any(axis=1))
     if changed.size:
         j = int(changed[0])
         sizes = [_source_size(s, uniq[k], decoded[k]) for k in (0, j)]
-        raise SourceError(f"camera {r.name}: image size changes from {sizes[0][1]}x{sizes[0][0]} to "
+        raise SourceError(f"{r.role} {r.name}: image size changes from {sizes[0][1]}x{sizes[0][0]} to "
                           f"{sizes[1][1]}x{sizes[1][0]} mid-episode", file=source, topic=r.topic,
                           episode=episode, time_ns=int(s.log_times[uniq[j]]))
-    if frames.ndim != 4 or frames.dtype != np.uint8:
-        raise SourceError(f"camera {r.name}: {frames.dtype} images of shape {frames.shape[1:]} (e.g. 16UC1 "
-                          f"depth) cannot be written as a LeRobot camera feature", file=source, topic=r.topic)
     # hold/nearest repeat a frame when the camera is slower than the grid
     return frames if len(uniq) == len(idx) else frames[inverse]
+
+
+def _camera(s: RawStream, idx: np.ndarray, r: StreamRole, source: str, episode: str) -> np.ndarray:
+    """uint8 [T, H, W, 3]."""
+    frames = _decoded(s, idx, r, source, episode)
+    if frames.ndim != 4 or frames.dtype != np.uint8:
+        raise SourceError(f"camera {r.name}: {frames.dtype} images of shape {frames.shape[1:]} (e.g. 16UC1 "
+                          f"depth) cannot be written as a LeRobot camera feature; declare it under depth",
+                          file=source, topic=r.topic)
+    return frames
+
+
+def _depth(s: RawStream, idx: np.ndarray, r: StreamRole, source: str, episode: str) -> np.ndarray:
+    """[T, H, W, 1]: uint16 mm (16UC1) or float32 m (32FC1, where NaN/inf, no reading, become
+    0 as in 16UC1)."""
+    frames = _decoded(s, idx, r, source, episode)
+    if frames.ndim != 3 or frames.dtype not in (np.uint16, np.float32):
+        raise SourceError(f"depth {r.name}: {frames.dtype} images of shape {frames.shape[1:]} are not depth "
+                          f"(sensor_msgs/Image 16UC1 or 32FC1)", file=source, topic=r.topic)
+    if frames.dtype == np.float32:
+        frames = np.where(np.isfinite(frames), frames, np.float32(0))
+    return frames[..., None]
 
 
 def _source_size(s: RawStream, i: int, decoded) -> tuple[int, int]:
@@ -225,7 +250,7 @@ def _source_size(s: RawStream, i: int, decoded) -> tuple[int, int]:
 def _resize_flip(img: np.ndarray, resize, flip: bool) -> np.ndarray:
     if resize is not None and img.shape[:2] != tuple(resize):
         from wp_data.sources.messages import resize_image
-        img = resize_image(img, resize)
+        img = resize_image(img, resize, nearest=img.dtype != np.uint8)
     return np.ascontiguousarray(img[::-1, ::-1]) if flip else img
 
 

@@ -10,6 +10,7 @@ is renamed onto the output last, so the output never holds a half-written episod
 """
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import shutil
@@ -32,10 +33,17 @@ STAGED_REPO = "wp_data/staged"
 
 
 def lerobot_features(ep: AlignedEpisode, use_videos: bool = True) -> dict:
-    """LeRobot feature specs from an episode's arrays (images -> video/image, vectors -> float32)."""
+    """LeRobot feature specs from an episode's arrays (images -> video/image, depth -> a depth
+    video, vectors -> float32)."""
     features = {}
+    depth = ep.provenance.get("depth") or {}
     for key, arr in ep.features.items():
-        if arr.ndim == 4 and arr.dtype == np.uint8:
+        if key in depth:
+            if not use_videos:
+                raise UserError(f"{ep.label}: depth feature {key} needs video (lossless HEVC): set video: true")
+            features[key] = {"dtype": "video", "shape": tuple(arr.shape[1:]),
+                             "names": ["height", "width", "channels"], "info": {"is_depth_map": True}}
+        elif arr.ndim == 4 and arr.dtype == np.uint8:
             features[key] = {"dtype": "video" if use_videos else "image", "shape": tuple(arr.shape[1:]),
                              "names": ["height", "width", "channels"]}
         elif arr.ndim in (1, 2):
@@ -72,6 +80,20 @@ def _quiet_lerobot():
         logger.setLevel(level)
 
 
+def _depth_encoder(ep: AlignedEpisode):
+    """lerobot's depth encoder (12-bit codes, lossless HEVC Main 12) for the episode's depth
+    range; None without depth features. lerobot has one for all depth features."""
+    ranges = {tuple(r.values()) for r in (ep.provenance.get("depth") or {}).values()}
+    if not ranges:
+        return None
+    if len(ranges) > 1:
+        raise UserError(f"{ep.label}: depth features with different ranges {sorted(ranges)}: lerobot has one "
+                        f"depth encoder per dataset")
+    from lerobot.configs import DepthEncoderConfig
+    (depth_min, depth_max, use_log), = ranges
+    return DepthEncoderConfig(depth_min=depth_min, depth_max=depth_max, use_log=use_log)
+
+
 class SegmentWriter:
     """Writes consecutive episodes into one LeRobot dataset folder, renamed into place on close.
 
@@ -85,6 +107,7 @@ class SegmentWriter:
         self.features: dict | None = None
         self.episodes = 0
         self._ds = None
+        self._depth: dict = {}
 
     def _open(self, ep: AlignedEpisode) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -92,12 +115,16 @@ class SegmentWriter:
         self.features = lerobot_features(ep, self.use_videos)
         has_video = any(f["dtype"] == "video" for f in self.features.values())
         self.fps = lerobot_fps(ep.fps)
+        depth_encoder = _depth_encoder(ep)
+        self._depth = ep.provenance.get("depth") or {}
         with _quiet_lerobot():
             # lerobot's streaming encoder DROPS a frame when its queue stays full for 0.1 s;
             # we feed from memory faster than AV1 encodes, so the queue must be unbounded (0).
-            self._ds = LeRobotDataset.create(STAGED_REPO, fps=self.fps, features=self.features, root=self.tmp,
-                                             robot_type=self.robot_type, use_videos=self.use_videos,
-                                             streaming_encoding=has_video, encoder_queue_maxsize=0)
+            # a copy: lerobot records each depth feature's unit into the dict it is given
+            self._ds = LeRobotDataset.create(STAGED_REPO, fps=self.fps, features=copy.deepcopy(self.features),
+                                             root=self.tmp, robot_type=self.robot_type,
+                                             use_videos=self.use_videos, streaming_encoding=has_video,
+                                             encoder_queue_maxsize=0, depth_encoder=depth_encoder)
 
     def add(self, ep: AlignedEpisode) -> None:
         """Append one episode; refuses one whose features or fps differ from the first's."""
@@ -113,7 +140,10 @@ class SegmentWriter:
                 raise UserError(f"{ep.label}: features differ from the dataset's first episode "
                                 f"(feature: (expected shape, got)): {diff}" if diff else
                                 f"{ep.label}: fps {ep.fps} differs from the dataset's {self.fps}")
-        arrays = {k: (v if v.dtype == np.uint8 else v.astype(np.float32, copy=False).reshape(len(v), -1))
+        depth = ep.provenance.get("depth") or {}
+        if depth and depth != self._depth:
+            raise UserError(f"{ep.label}: depth range {depth} differs from the dataset's first episode {self._depth}")
+        arrays = {k: (v if v.dtype == np.uint8 or k in depth else v.astype(np.float32, copy=False).reshape(len(v), -1))
                   for k, v in ep.features.items()}
         with _quiet_lerobot():
             try:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from wp_data import shipped
 from wp_data.errors import UserError
@@ -41,6 +41,25 @@ class CameraSpec(_Model):
     clock: Literal["header", "log"] = "header"
     resize: tuple[int, int] | None = None   # (height, width)
     flip: bool = False                      # rotate 180 degrees to make the image upright
+
+
+class DepthSpec(_Model):
+    """Depth cameras (sensor_msgs/Image 16UC1 in mm or 32FC1 in m) -> LeRobot depth features.
+
+    lerobot's DepthEncoderConfig stores them as 12-bit codes between `min` and `max`
+    (metres; linear, or logarithmic with `log`) in lossless HEVC Main 12: depth outside the
+    range is clipped, and the round trip is good to (max - min) / 4095 when linear. One
+    range for every depth camera of a dataset (lerobot has one depth encoder)."""
+    min: float = Field(0.1, gt=0)
+    max: float = 4.0
+    log: bool = False
+    cameras: list[CameraSpec] = []
+
+    @model_validator(mode="after")
+    def _range(self) -> DepthSpec:
+        if self.max <= self.min:
+            raise ValueError(f"depth: max ({self.max} m) must be above min ({self.min} m)")
+        return self
 
 
 class VectorSpec(_Model):
@@ -128,6 +147,7 @@ class Profile(_Model):
     task: TaskSpec = TaskSpec()
     episodes: EpisodeSplit = EpisodeSplit()
     cameras: list[CameraSpec] = []
+    depth: DepthSpec = DepthSpec()
     state: list[VectorSpec] = []
     gripper: GripperSpec | None = None
     action: ActionSpec | None = None

@@ -6,7 +6,8 @@ are compared in their ROS 1 spelling (`sensor_msgs/Image`), so `sensor_msgs/msg/
 and `sensor_msgs/Image` are the same type.
 
 Images are kept as `ImagePayload` (still encoded) until alignment has chosen which frames
-it needs, then decoded once by `decode_image`. A decoder warning is an error: libjpeg
+it needs, then decoded once by `decode_image`. A reader spills them to disk as they go by
+(`SpilledPayloads`), so a long recording's images never sit in memory. A decoder warning is an error: libjpeg
 conceals corrupt data ("Corrupt JPEG data: 10 extraneous bytes before marker 0xd9") and
 returns an image, printing only to stderr, so we read what it prints.
 """
@@ -18,6 +19,7 @@ import os
 import sys
 import tempfile
 import threading
+from array import array
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -30,7 +32,9 @@ import numpy as np
 from wp_data.model import SourceError
 
 IMAGE_TYPES = {"sensor_msgs/Image", "sensor_msgs/CompressedImage"}
-RAW_ENCODINGS = {"rgb8", "bgr8", "rgba8", "bgra8", "mono8", "16UC1"}
+RAW_ENCODINGS = {"rgb8", "bgr8", "rgba8", "bgra8", "mono8", "16UC1", "32FC1"}
+# depth images as REP 118 has them: 16UC1 in millimetres, 32FC1 in metres (0 / NaN: no reading)
+DEPTH_ENCODINGS = {"16UC1", "32FC1"}
 TEXT_TYPES = {"std_msgs/String"}
 # Where the numbers live in each known vector type (field paths are tried under it too).
 DEFAULT_FIELD = {
@@ -141,6 +145,58 @@ def image_payload(msg: Any, msgtype: str, topic: str) -> ImagePayload:
                             int(get_field(msg, "step")), bool(get_field(msg, "is_bigendian")))
 
 
+class SpilledPayloads(Sequence):
+    """Image payloads in an unlinked temp file (under TMPDIR), read back one at a time.
+
+    A 30-minute recording of two JPEG cameras holds ~100k images (GBs): only each image's
+    offset, length and header (encoding, size) stay in memory. Reads use `os.pread`, so the
+    decode thread pool shares the file; slices share it too, and the file goes with the
+    last of them.
+    """
+
+    def __init__(self) -> None:
+        self._file = tempfile.TemporaryFile(prefix="wp_data_images_", buffering=0)
+        self._end = 0
+        self._offsets, self._lengths, self._head_of = array("q"), array("q"), array("l")
+        self._heads: list[tuple] = []          # distinct (encoding, height, width, step, bigendian)
+        self._head_ids: dict[tuple, int] = {}
+
+    def append(self, p: ImagePayload) -> None:
+        view = memoryview(p.data).cast("B")
+        self._offsets.append(self._end)
+        self._lengths.append(len(view))
+        fd = self._file.fileno()
+        while view:                                   # os.write may write less than asked
+            view = view[os.write(fd, view):]
+        self._end += self._lengths[-1]
+        head = (p.encoding, p.height, p.width, p.step, p.bigendian)
+        k = self._head_ids.setdefault(head, len(self._heads))
+        if k == len(self._heads):
+            self._heads.append(head)
+        self._head_of.append(k)
+
+    def __len__(self) -> int:
+        return len(self._offsets)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            view = SpilledPayloads.__new__(SpilledPayloads)
+            view._file, view._end, view._heads = self._file, self._end, self._heads
+            view._offsets, view._lengths, view._head_of = self._offsets[i], self._lengths[i], self._head_of[i]
+            return view
+        data = os.pread(self._file.fileno(), self._lengths[i], self._offsets[i])
+        return ImagePayload(data, *self._heads[self._head_of[i]])
+
+    def sizes(self) -> list[tuple[int, int]]:
+        """(height, width) of each raw image as its message declares it ((0, 0): compressed)."""
+        return [self._heads[h][1:3] for h in self._head_of]
+
+    @property
+    def resident_bytes(self) -> int:
+        """What this index holds in memory (the payloads themselves are on disk)."""
+        return sum(a.itemsize * len(a) for a in (self._offsets, self._lengths, self._head_of))
+
+
 REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
            8: cv2.IMREAD_REDUCED_COLOR_8}
 
@@ -176,7 +232,8 @@ def decoder_warnings() -> Iterator[list[str]]:
 
 
 def decode_image(p: ImagePayload, reduce: int = 1) -> np.ndarray:
-    """HxWx3 uint8 RGB (HxW uint16 for 16UC1 depth); JPEG/PNG at 1/`reduce` scale.
+    """HxWx3 uint8 RGB (depth: HxW uint16 mm for 16UC1, float32 m for 32FC1); JPEG/PNG at
+    1/`reduce` scale.
 
     Raises ValueError on a corrupt image, including one the decoder only warned about.
     """
@@ -196,15 +253,16 @@ def _decode(p: ImagePayload, reduce: int = 1) -> np.ndarray:
             raise ValueError(f"cannot decode {p.encoding} image ({len(p.data)} bytes)")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     buf = np.frombuffer(p.data, np.uint8)
-    if p.encoding == "16UC1":
-        rows = buf[: p.height * p.step].reshape(p.height, p.step)[:, : p.width * 2]
-        return rows.copy().view(">u2" if p.bigendian else "<u2").astype(np.uint16).reshape(p.height, p.width)
-    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}[p.encoding]
-    if p.height * p.step > buf.size or p.step < p.width * channels:
+    pixel_bytes = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "16UC1": 2, "32FC1": 4}[p.encoding]
+    if p.height * p.step > buf.size or p.step < p.width * pixel_bytes:
         raise ValueError(f"{p.encoding} image {p.width}x{p.height} step {p.step} "
                          f"needs {p.height * p.step} bytes, has {buf.size}")
-    px = buf[: p.height * p.step].reshape(p.height, p.step)[:, : p.width * channels]
-    px = px.reshape(p.height, p.width, channels)
+    px = buf[: p.height * p.step].reshape(p.height, p.step)[:, : p.width * pixel_bytes]
+    if p.encoding in DEPTH_ENCODINGS:
+        order = ">" if p.bigendian else "<"
+        kind = f"{order}u2" if p.encoding == "16UC1" else f"{order}f4"
+        return px.copy().view(kind).astype(kind[1:]).reshape(p.height, p.width)
+    px = px.reshape(p.height, p.width, pixel_bytes)      # one byte per channel
     if p.encoding == "mono8":
         return np.repeat(px, 3, axis=2)
     if p.encoding.startswith("bgr"):
@@ -299,6 +357,7 @@ class ImageFrames(Sequence):
     def decode_many(self, indices: Sequence[int], resize: tuple[int, int] | None = None,
                     flip: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Frames at `indices` decoded, resized to (height, width), rotated 180 deg if `flip`.
+        Depth is resized nearest-neighbour: averaging would invent depths across edges and holes.
 
         Returns (frames [n, ...], decoded (height, width) of each frame before resizing [n, 2]),
         so a caller can tell a size change even when resizing hides it. A JPEG that is at
@@ -315,7 +374,7 @@ class ImageFrames(Sequence):
                 raise FrameDecodeError(j, str(e)) from None
             decoded[j] = img.shape[:2]
             if resize is not None and img.shape[:2] != tuple(resize):
-                img = resize_image(img, resize)
+                img = resize_image(img, resize, nearest=img.dtype != np.uint8)
             return img[::-1, ::-1] if flip else img
 
         with decoder_warnings() as warned:    # one capture for the batch; the bad frame is found below
@@ -362,10 +421,12 @@ class ImageFrames(Sequence):
         return 1
 
 
-def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def resize_image(img: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
     """Resize to (height, width): area averaging for large shrinks, bilinear otherwise (as
-    good below 2x and several times faster)."""
+    good below 2x and several times faster); `nearest` for depth."""
     h, w = size
+    if nearest:
+        return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST)
     big_shrink = img.shape[0] >= 2 * h or img.shape[1] >= 2 * w
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if big_shrink else cv2.INTER_LINEAR)
 

@@ -62,14 +62,21 @@ class _Collector:
     names: list[str] | None = None
     header_ok: bool | None = None
 
+    def __post_init__(self) -> None:
+        if self.kind in ("image", "depth"):   # payloads go to disk as they arrive: hours of images are GBs
+            self.values = m.SpilledPayloads()
+
     def add(self, msg: Any, msgtype: str, log_ns: int, file: str) -> None:
         r = self.role
         if self.header_ok is None:
             self.msgtype, self.header_ok = msgtype, m.has_header(msg)
         try:
             stamp = m.header_stamp_ns(msg) if r.clock == "header" and self.header_ok else log_ns
-            if self.kind == "image":
+            if self.kind in ("image", "depth"):
                 value = m.image_payload(msg, msgtype, r.topic)
+                if self.kind == "depth" and value.encoding not in m.DEPTH_ENCODINGS:
+                    raise SourceError(f"depth {r.name}: encoding {value.encoding!r} is not depth "
+                                      f"({', '.join(sorted(m.DEPTH_ENCODINGS))})", topic=r.topic)
             elif self.kind == "text":
                 value = m.text_from(msg)
             else:
@@ -98,7 +105,7 @@ class _Collector:
             raise SourceError(f"no messages for {r.role} {r.name}", file=file, topic=r.topic)
         # errors give the log time: where the message sits in the recording
         _check_times(ts, logs, clock, file, r.topic, check_order)
-        if self.kind == "image":
+        if self.kind in ("image", "depth"):
             _check_raw_sizes(self.values, logs, file, r.topic)
             values: Any = m.ImageFrames(self.values)
         elif self.kind == "text":
@@ -129,8 +136,8 @@ def _check_times(ts: np.ndarray, logs: np.ndarray, clock: str, file: str, topic:
                           f"{ts[k - 1] / 1e9:.6f}s)", file=file, topic=topic, time_ns=int(logs[k]))
 
 
-def _check_raw_sizes(payloads: list[m.ImagePayload], ts: np.ndarray, file: str, topic: str) -> None:
-    sizes = [(p.height, p.width) for p in payloads]
+def _check_raw_sizes(payloads: m.SpilledPayloads, ts: np.ndarray, file: str, topic: str) -> None:
+    sizes = payloads.sizes()
     if sizes and sizes[0] != (0, 0):
         for k, s in enumerate(sizes):
             if s != sizes[0]:
@@ -181,10 +188,13 @@ def _profile_roles(profile: Profile, topics: list[m.TopicInfo], file: str) -> li
                               f"(has {sorted(have)})", file=file, topic=r.topic)
         if t.unsupported:
             raise SourceError(f"cannot decode: {t.unsupported}", file=file, topic=r.topic)
-        kind = "image" if r.role == "camera" else "vector"
+        kind = {"camera": "image", "depth": "depth"}.get(r.role, "vector")
         if kind == "image" and m.kind_of(t.msgtype) != "image":
             raise SourceError(f"camera {r.name}: type {t.msgtype} is not an image type "
                               f"(sensor_msgs/Image, sensor_msgs/CompressedImage)", file=file, topic=r.topic)
+        if kind == "depth" and m.canonical_type(t.msgtype) != "sensor_msgs/Image":
+            raise SourceError(f"depth {r.name}: type {t.msgtype} is not sensor_msgs/Image (16UC1, 32FC1)",
+                              file=file, topic=r.topic)
         out.append((r, kind))
     return out
 

@@ -41,7 +41,8 @@ def check_streams(streams: list[RawStream], cfg: Config, evidence: Evidence | No
     images = [s for s in streams if s.kind == "image" and len(s)]
     found: list[Finding] = []
     for s in streams:
-        if len(s) < 2 or s.kind not in ("image", "vector"):    # text/events are irregular by nature
+        # text/events are irregular by nature; depth gets the timing checks (its pixels are not uint8)
+        if len(s) < 2 or s.kind not in ("image", "vector", "depth"):
             continue
         run = [(NON_MONOTONIC, non_monotonic), (FRAME_DROP, frame_drop),
                (FRAME_DUPLICATE, frame_duplicate)]
