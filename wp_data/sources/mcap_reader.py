@@ -17,9 +17,10 @@ from typing import Any
 
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.exceptions import McapError
+from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
@@ -182,6 +183,36 @@ class McapRecording:
             raise SourceError(error, file=str(self.path), topic=channel.topic)
         return refuse
 
+    def _in_file_order(self, topics: list[str] | None, start_ns: int | None, end_ns: int | None
+                       ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """The matching messages in file order, one chunk in memory at a time.
+
+        mcap's own `SeekingReader.iter_messages(log_time_order=False)` (1.6) queues the
+        messages of every matching chunk before it yields the first: a whole recording's
+        images in memory. Without chunk indexes its linear scan streams, so it is used.
+        """
+        s = self._summary
+        if s is None or not s.chunk_indexes:
+            yield from self._reader.iter_messages(topics=topics, starting_at=start_ns, ending_before=end_ns,
+                                                  log_time_order=False)
+            return
+        wanted = None if topics is None else {cid for cid, c in s.channels.items() if c.topic in topics}
+        for ci in sorted(s.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            if (start_ns is not None and ci.message_end_time < start_ns) or (
+                    end_ns is not None and ci.message_start_time >= end_ns):
+                continue
+            if wanted is not None and ci.message_index_offsets and not wanted & ci.message_index_offsets.keys():
+                continue
+            self._file.seek(ci.chunk_start_offset + 1 + 8)     # past the record's opcode and length
+            for record in breakup_chunk(Chunk.read(ReadDataStream(self._file)), validate_crc=True):
+                if not isinstance(record, Message) or (wanted is not None and record.channel_id not in wanted):
+                    continue
+                if (start_ns is not None and record.log_time < start_ns) or (
+                        end_ns is not None and record.log_time >= end_ns):
+                    continue
+                channel = s.channels[record.channel_id]
+                yield s.schemas.get(channel.schema_id) if channel.schema_id else None, channel, record
+
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None, check_types: bool = True
                  ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any]]]:
@@ -196,8 +227,7 @@ class McapRecording:
         types: dict[str, str] = {}
         log_ns = None
         try:
-            for schema, channel, message in self._reader.iter_messages(
-                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=False):
+            for schema, channel, message in self._in_file_order(topics, start_ns, end_ns):
                 log_ns = message.log_time
                 msgtype = schema.name if schema else ""
                 first = types.setdefault(channel.topic, msgtype)

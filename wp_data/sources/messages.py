@@ -343,8 +343,8 @@ class ImageFrames(Sequence):
     every core.
     """
 
-    def __init__(self, payloads: list[ImagePayload]):
-        self.payloads = payloads
+    def __init__(self, payloads: Sequence[ImagePayload]):
+        self.payloads = payloads            # a list, or SpilledPayloads read back from disk
 
     def __len__(self) -> int:
         return len(self.payloads)
