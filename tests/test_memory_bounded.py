@@ -52,11 +52,13 @@ def test_read_streams_holds_no_image_payloads_in_memory(rec, tmp_path, monkeypat
     tracemalloc.start()
     try:
         streams = recording.read_streams(path, profile)
-        held, _ = tracemalloc.get_traced_memory()
+        held, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
     # what the streams keep: stamps, vectors and a per-image index, not the images
     assert held < 0.1 * payload, f"streams hold {held / 1e6:.1f} MB for {payload / 1e6:.1f} MB of images"
+    # and the reader never had them all at once (mcap's own file-order iteration queues them)
+    assert peak < 0.25 * payload, f"peak {peak / 1e6:.1f} MB while reading {payload / 1e6:.1f} MB of images"
     spilled = _spill_files(tmp_path)
     assert len(spilled) == 2 and all(s.endswith("(deleted)") for s in spilled)   # unlinked: nothing to clean up
     assert not list(tmp_path.iterdir())
