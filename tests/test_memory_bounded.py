@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from mcap.reader import make_reader
 
 from recording_factory import TOPICS, frame_id_of, write_teleop_recording
@@ -85,3 +86,27 @@ def test_episode_slices_share_the_spill_and_decode_the_right_frames(rec):
     want = frame_ids[np.searchsorted(header, stamps)] % 1024
     got = [frame_id_of(f) for f in ep.features["observation.images.agentview"][:: len(picks) // 8]]
     assert got == list(want[:: len(picks) // 8])
+
+
+@pytest.mark.parametrize("policy", ["sort", "drop"])
+def test_a_timestamp_repair_reorders_the_spilled_frames_with_their_stamps(tmp_path, policy):
+    """`timestamps.non_monotonic: sort|drop` on a camera: each kept stamp still reads its own frame."""
+    path = tmp_path / "cam.mcap"
+    truth = write_teleop_recording(path, "mcap", seconds=1.0, size=(32, 32), defects={"non_monotonic": "front"})
+    spec = yaml.safe_load((ROOT / "pipelines" / "teleop_ros2_panda.yaml").read_text())
+    spec["timestamps"] = {"non_monotonic": policy}
+    (tmp_path / "profile.yaml").write_text(yaml.safe_dump(spec))
+    profile = load_profile(tmp_path / "profile.yaml")
+    with recording.open_recording(path, profile) as rec:
+        roles = recording._profile_roles(profile, rec.topics(), str(path))
+        front = next(r for r, _ in roles if r.topic == TOPICS["front"])
+        streams = recording._read(rec, [(front, "image")], order=policy, repairs=(repairs := []))
+    s = next(iter(streams.values()))
+    header = np.asarray(truth["topics"][TOPICS["front"]]["header_ns"])
+    ids = truth["topics"][TOPICS["front"]]["frame_ids"]
+    k = len(header) // 2                                   # the factory swapped the stamps of k and k+1
+    assert header[k] > header[k + 1] and len(repairs) == 1
+    assert np.all(np.diff(s.timestamps) >= 0) and len(s) == len(header) - (policy == "drop")
+    for i, stamp in enumerate(s.timestamps):               # message j was stamped header[j], showing frame ids[j]
+        j = int(np.flatnonzero(header == stamp)[0])
+        assert frame_id_of(s.values[i]) == ids[j] % 1024
