@@ -114,20 +114,19 @@ def test_a_lock_left_by_a_killed_writer_is_taken_over(tmp_path):
         assert json.loads(lock.read_text())["pid"] == os.getpid()
 
 
-def test_two_concurrent_ingests_one_refuses_one_writes(demo, tmp_path):
+def test_two_concurrent_ingests_one_refuses_one_writes(tmp_path):
+    # both start at once; each takes seconds to write, far longer than the two start-ups differ
+    src = tmp_path / "rec"
+    src.mkdir()
+    write_libero_hdf5(src / "LIVING_ROOM_SCENE2_put_the_box_in_the_basket_demo.hdf5", 16, T=100, seed=3)
     out = tmp_path / "ds"
-    args = ["ingest", str(demo), "--profile", str(PROFILE), "--out", str(out)]
-    first = subprocess.Popen([sys.executable, "-m", "wp_data.cli", *args], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
-    lock = tmp_path / ".ds.wp_lock"
-    deadline = time.monotonic() + 60
-    while not (lock.exists() and lock.read_text()) and first.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    second = wp_data(*args)
-    _, err = first.communicate(timeout=300)
-    assert first.returncode == 0, err
-    assert second.returncode == 2 and "in use by `wp-data ingest`" in second.stderr
-    assert "Traceback" not in second.stderr
+    args = [sys.executable, "-m", "wp_data.cli", "ingest", str(src), "--profile", str(PROFILE), "--out", str(out)]
+    runs = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    errs = [p.communicate(timeout=300)[1] for p in runs]
+    done = [(p.returncode, e) for p, e in zip(runs, errs)]
+    (ok, ok_err), (refused, refused_err) = sorted(done, key=lambda d: d[0])
+    assert (ok, refused) == (0, 2), done
+    assert "in use by `wp-data ingest`" in refused_err and "Traceback" not in refused_err
     assert outputs.own_output(out, "ingest")
 
 

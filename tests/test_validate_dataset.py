@@ -66,7 +66,8 @@ def test_clean_dataset_raises_nothing(datasets):
             "FRAME_DROP", "GRIPPER_LAG"} <= ran
     assert {c.id for c in r.checks if c.status == "skipped"} == {
         "CAMERA_SKEW", "CAMERA_LATENCY", "CLOCK_OFFSET", "FRAME_DUPLICATE", "SAMPLE_AGE",
-        "JOINT_LIMIT_SATURATION", "DRIFT"}          # no declared joint limits, no --baseline
+        "JOINT_LIMIT_SATURATION", "DRIFT",
+        "RECORDING_COUNT_MISMATCH", "RECORDING_FILE_MISSING", "RECORDING_TRUNCATED"}   # containers of recordings          # no declared joint limits, no --baseline
 
 
 def test_defective_dataset_reports_exactly_its_defects(datasets):

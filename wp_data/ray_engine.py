@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import os
-import pickle
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
@@ -51,15 +50,17 @@ def _run_row(row: dict, fn: Callable) -> dict:
     """One work item on a Ray worker. A UserError comes back as data: the driver raises it
     with its own message and exit code, not wrapped in Ray's task error."""
     try:
-        out = ("ok", fn(*pickle.loads(row["item"])))
+        out = ("ok", fn(*row["item"]))
     except UserError as e:
         out = ("error", (str(e), e.exit_code))
-    return {"i": row["i"], "out": pickle.dumps(out)}
+    return {"i": row["i"], "out": out}
 
 
 def map_ordered(fn: Callable, items: Iterable[tuple]) -> Iterator:
     """`fn(*item)` for every item on Ray workers (one CPU each), yielded in item order."""
-    rows = [{"i": i, "item": pickle.dumps(item)} for i, item in enumerate(items)]
+    # items and results are Python objects (paths, profiles, findings, arrays): Ray Data keeps
+    # such a column as Python objects and moves it with Ray's own serializer
+    rows = [{"i": i, "item": item} for i, item in enumerate(items)]
     if not rows:
         return
     with ray_session() as ray:
@@ -68,7 +69,7 @@ def map_ordered(fn: Callable, items: Iterable[tuple]) -> Iterator:
         done: dict[int, tuple] = {}
         nxt = 0
         for row in ds.iter_rows():   # Ray does not keep order: hold results until their turn
-            done[int(row["i"])] = pickle.loads(row["out"])
+            done[int(row["i"])] = row["out"]
             while nxt in done:
                 status, value = done.pop(nxt)
                 if status == "error":
