@@ -111,14 +111,19 @@ def measured(stage: str, path: Path, workers: int = 1) -> dict:
     def peak_by(share: float, col: int = 1) -> float:   # highest seen in the first `share` of the run
         return round(max([x[col] for x in samples if x[0] <= share * wall] or [samples[0][col]]), 1)
 
-    pss = {s: peak_by(s) for s in (0.25, 0.5, 0.75, 1.0)}
+    shares = (0.25, 0.5, 0.75, 1.0)
+    pss, rss = {s: peak_by(s) for s in shares}, {s: peak_by(s, 2) for s in shares}
+    # the goal is on peak RSS: the largest process's (PSS splits pages shared with other processes)
     return {"seconds": round(wall, 1), "pss_peak_mb_by_share_of_run": pss, "pss_peak_mb": pss[1.0],
-            "largest_process_rss_peak_mb": peak_by(1.0, 2), "under_limit": pss[1.0] < LIMIT_MB,
+            "largest_process_rss_mb_by_share_of_run": rss, "largest_process_rss_peak_mb": rss[1.0],
+            "under_limit": max(pss[1.0], rss[1.0]) < LIMIT_MB,
             **json.loads(out.strip().splitlines()[-1])}
 
 
 def run_stage(stage: str, path: Path, workers: int = 1) -> dict:
+    from wp_data.malloc import limit_arenas
     from wp_data.profile import load_profile
+    limit_arenas()      # as `wp-data` does at start
     if stage == "validate":
         report = __import__("wp_data.validate", fromlist=["validate"]).validate(
             path, load_profile(PROFILE), progress=False).report

@@ -14,6 +14,7 @@ import copy
 import logging
 import os
 import shutil
+import time
 from collections.abc import Iterable
 from contextlib import contextmanager, redirect_stderr
 from pathlib import Path
@@ -30,6 +31,7 @@ from wp_data.offline import local_only
 log = logging.getLogger(__name__)
 
 STAGED_REPO = "wp_data/staged"
+ENCODER_BACKLOG = 32    # frames per camera queued for the encoder before add_frame waits
 VIDEO_CODECS = ("libsvtav1", "h264", "hevc")
 X26X_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow")
 
@@ -208,12 +210,28 @@ class SegmentWriter:
                 for t in range(ep.length):
                     frame = {k: v[t] for k, v in arrays.items()}
                     frame["task"] = ep.task
+                    self._wait_for_encoder()
                     self._ds.add_frame(frame)
                 self._ds.save_episode()
             except (ValueError, TypeError) as e:  # lerobot's frame validation
                 self._ds.clear_episode_buffer()
                 raise UserError(f"{ep.label}: lerobot refused a frame: {e}") from None
         self.episodes += 1
+
+    def _wait_for_encoder(self) -> None:
+        """Hold the next frame while a camera's encoder is ENCODER_BACKLOG frames behind.
+
+        lerobot's streaming encoder copies each frame into a queue that must be unbounded
+        (a full queue drops frames), so when reading outpaces AV1 a second copy of the whole
+        episode piles up there. Waiting here bounds it without dropping anything: the encoder
+        is the pace-setter anyway."""
+        encoder = getattr(getattr(self._ds, "writer", None), "_streaming_encoder", None)
+        queues = getattr(encoder, "_frame_queues", None) or {}
+        threads = getattr(encoder, "_threads", None) or {}
+        # a dead encoder thread never drains its queue: add_frame then raises lerobot's error
+        while any(q.qsize() > ENCODER_BACKLOG and threads.get(k) is not None and threads[k].is_alive()
+                  for k, q in queues.items()):
+            time.sleep(0.002)
 
     def close(self) -> bool:
         """Finalize and rename into place; False (and nothing on disk) when no episode was added."""

@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
+    from wp_data.malloc import limit_arenas
+    limit_arenas()     # before any thread starts: hours of frames must not fragment the heap
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     # key=value overrides may follow options (`train --recipe R --out RUN train.steps=9`)
