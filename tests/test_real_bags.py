@@ -55,6 +55,27 @@ def profile(tmp: Path, **extra) -> Path:
     return tmp / "profile.yaml"
 
 
+def rewrite_mcap(src: Path, dst: Path, use_chunking: bool = True, after_message=None, before_finish=None) -> None:
+    """Copy an MCAP message by message through the mcap library's own writer; the hooks see
+    the output file after each message and the writer (with its channel ids) before finish."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        w = Writer(out, use_chunking=use_chunking)
+        w.start(profile="ros2", library="test")
+        ids = {}
+        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic not in ids:
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding,
+                                                        w.register_schema(schema.name, schema.encoding, schema.data))
+            w.add_message(ids[channel.topic], msg.log_time, msg.data, msg.publish_time)
+            if after_message:
+                after_message(out, msg)
+        if before_finish:
+            before_finish(w, ids)
+        w.finish()
+
+
 def findings(report: Path, check: str) -> list[dict]:
     return [f for f in json.loads(report.read_text())["findings"] if f["check"] == check]
 
@@ -125,22 +146,12 @@ def test_mcap_storage_statistics_are_cross_checked(tmp_path):
 def test_mcap_statistics_that_disagree_with_the_messages_are_a_finding(tmp_path):
     """The mcap writer, its statistics record raised by 3 for one channel before it is written
     (a writer that counted a message it lost): the messages are all read, the count is a finding."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
     src = tmp_path / "src.mcap"
     truth = write_teleop_recording(src, "mcap", seconds=0.5)
     lying = tmp_path / "lying.mcap"
-    with open(src, "rb") as f, open(lying, "wb") as out:
-        w = Writer(out)
-        w.start(profile="ros2", library="test")
-        ids = {}
-        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
-            if channel.topic not in ids:
-                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding,
-                                                        w.register_schema(schema.name, schema.encoding, schema.data))
-            w.add_message(ids[channel.topic], msg.log_time, msg.data, msg.publish_time)
+    def lie(w, ids):
         w._Writer__statistics.channel_message_counts[ids[TOPICS["joints"]]] += 3
-        w.finish()
+    rewrite_mcap(src, lying, before_finish=lie)
     n = truth_counts(truth)[TOPICS["joints"]]
     report = inspect_recording(lying, progress=False)
     assert report["messages"] == sum(truth_counts(truth).values())
@@ -299,23 +310,11 @@ def test_a_truncated_mcap_is_read_to_its_last_whole_chunk(tmp_path):
 def test_a_truncated_unchunked_mcap_is_read_to_its_last_whole_message(tmp_path):
     """The mcap writer without chunks writes each message as it comes: a cut keeps every
     message whose record ends before it (offsets taken from the writer as it wrote)."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
     src = tmp_path / "chunked.mcap"
     write_teleop_recording(src, "mcap", seconds=0.5)
     flat = tmp_path / "flat.mcap"
     ends = []
-    with open(src, "rb") as f, open(flat, "wb") as out:
-        w = Writer(out, use_chunking=False)
-        w.start(profile="ros2", library="test")
-        ids = {}
-        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
-            if channel.topic not in ids:
-                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding,
-                                                        w.register_schema(schema.name, schema.encoding, schema.data))
-            w.add_message(ids[channel.topic], msg.log_time, msg.data, msg.publish_time)
-            ends.append((out.tell(), msg.log_time))
-        w.finish()
+    rewrite_mcap(src, flat, use_chunking=False, after_message=lambda out, msg: ends.append((out.tell(), msg.log_time)))
     data = flat.read_bytes()
     for cut in (len(data) // 3, len(data) // 3 + 7, 2 * len(data) // 3):
         (tmp_path / "cut.mcap").write_bytes(data[:cut])

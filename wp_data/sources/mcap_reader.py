@@ -153,23 +153,16 @@ class McapRecording:
                 c.schema_id in s.schemas for c in s.channels.values() if c.schema_id))
             if complete:
                 return dict(s.channels), dict(s.schemas)
-        channels, schemas = {}, {}
-        self._file.seek(0)
-        try:
-            for record in StreamReader(self._file, validate_crcs=True).records:
-                if isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-        except CONTAINER_ERRORS as e:
-            raise SourceError(f"corrupt or truncated MCAP data: {e}", file=str(self.path)) from None
+        channels, schemas, _, _ = self._scan(to_cut=False)
         if s is not None:
             s.channels.update(channels)
             s.schemas.update(schemas)
         return channels, schemas
 
-    def _salvage_scan(self) -> tuple[dict[int, Channel], dict[int, Schema]]:
-        """A cut file: the records up to the cut, which becomes a RECORDING_TRUNCATED problem."""
+    def _scan(self, to_cut: bool) -> tuple[dict[int, Channel], dict[int, Schema], int, int | None]:
+        """One linear pass over the records: channels, schemas, the message count and the last
+        log time. `to_cut`: a stream ending inside a record is the cut of a truncated file,
+        not an error."""
         channels, schemas, n, last = {}, {}, 0, None
         self._file.seek(0)
         try:
@@ -180,8 +173,14 @@ class McapRecording:
                     schemas[record.id] = record
                 elif isinstance(record, Message):
                     n, last = n + 1, record.log_time if last is None else max(last, record.log_time)
-        except CONTAINER_ERRORS:
-            pass    # the cut: the stream ends inside a record
+        except CONTAINER_ERRORS as e:
+            if not to_cut:
+                raise SourceError(f"corrupt or truncated MCAP data: {e}", file=str(self.path)) from None
+        return channels, schemas, n, last
+
+    def _salvage_scan(self) -> tuple[dict[int, Channel], dict[int, Schema]]:
+        """A cut file: the records up to the cut, which becomes a RECORDING_TRUNCATED problem."""
+        channels, schemas, n, last = self._scan(to_cut=True)
         if last is None:
             raise SourceError("not a complete MCAP file (truncated or corrupt): no whole message before "
                               "the end of the file", file=str(self.path))
