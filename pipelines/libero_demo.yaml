@@ -59,7 +59,8 @@ stages:
   - name: record
     call: wp_data.sim.libero_record:record_libero
     args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{episodes}", out: "{out}/recordings",
-           image_size: "{image_size}", fmt: libero-hdf5, first_init: 10}
+           image_size: "{image_size}", fmt: libero-hdf5, first_init: 10,
+           workers: "{workers}"}
     outputs: ["{out}/recordings/record.json"]
     clean: ["{out}/recordings"]
   - name: ingest
@@ -84,7 +85,7 @@ stages:
     call: wp_data.sim.libero_record:record_libero
     args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{wam_episodes}", out: "{out}/wam_recordings",
            image_size: "{image_size}", fmt: lerobot, randomize: "{wam_randomize}", randomize_max_level: 3,
-           first_init: 20}
+           first_init: 20, workers: "{workers}"}
     outputs: ["{out}/wam_recordings/record.json"]
     clean: ["{out}/wam_recordings"]
   - name: wam_train
@@ -99,7 +100,8 @@ stages:
     call: wp_data.sim.wam_check:wam_error_by_axis
     args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_axis.json", tasks: "{check_tasks}",
            axes: "{eval_axes}", level: "{eval_level}", episodes: "{check_episodes}", first_init: 40,
-           stride: "{check_stride}", image_size: "{image_size}"}
+           stride: "{check_stride}", image_size: "{image_size}",
+           workers: "{workers}"}
     outputs: ["{out}/wam_by_axis.json"]
   - name: precompute
     call: wp_data.cache.precompute:precompute

@@ -1,8 +1,9 @@
 """The one dataset reader gives the frames LeRobotDataset gives, for every episode.
 
 Datasets are written by our writer (episodes concatenated in each mp4, so from_timestamp
-is non-zero from the second episode on) and by lerobot's own aggregate_datasets over
-several segments (files concatenated without re-encoding), plus a v2.1 folder.
+is non-zero from the second episode on), by `wp-data ingest`'s merge of several segments
+(one file per segment) and by lerobot's own aggregate_datasets over the same segments
+(files concatenated without re-encoding, as on the Hub), plus a v2.1 folder.
 """
 from __future__ import annotations
 
@@ -18,8 +19,7 @@ from wp_data.model import SourceError
 CAMS = ["observation.images.agentview", "observation.images.wrist"]
 
 
-def _aggregated(root, episodes, per_segment):
-    """What `wp-data ingest` makes of several segments: lerobot's aggregate_datasets."""
+def _segments(root, episodes, per_segment):
     staged = []
     for i in range(0, len(episodes), per_segment):
         w = SegmentWriter(root / "staging" / f"segment_{i:06d}")
@@ -27,7 +27,7 @@ def _aggregated(root, episodes, per_segment):
             w.add(ep)
         assert w.close()
         staged.append(w.dest)
-    return aggregate(staged, root / "agg", "local/agg")
+    return staged
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +35,11 @@ def datasets(tmp_path_factory):
     root = tmp_path_factory.mktemp("reader")
     eps = [blob_episode(s, length=17 + 3 * s, size=32) for s in range(5)]
     one = write_dataset(eps, root / "one", repo_id="local/one")
-    agg = _aggregated(root, eps, per_segment=2)
-    return {"one": one, "agg": agg, "episodes": eps}
+    from lerobot.datasets.aggregate import aggregate_datasets
+    staged = _segments(root, eps, per_segment=2)
+    aggregate_datasets(["local/s"] * len(staged), "local/lerobot_agg", roots=staged, aggr_root=root / "lerobot_agg")
+    agg = aggregate(staged, root / "agg", "local/agg")   # what `wp-data ingest` makes of them
+    return {"one": one, "agg": agg, "lerobot_agg": root / "lerobot_agg", "episodes": eps}
 
 
 def _lerobot_frames(root, repo):
@@ -54,15 +57,17 @@ def _lerobot_frames(root, repo):
     return lr, out
 
 
-@pytest.mark.parametrize("name", ["one", "agg"])
+@pytest.mark.parametrize("name", ["one", "agg", "lerobot_agg"])
 def test_every_frame_equals_lerobots_for_every_episode(datasets, name):
     root = datasets[name]
     reader = DatasetReader(root)
     lr, theirs = _lerobot_frames(root, f"local/{name}")
-    froms = [reader.meta(e).videos[CAMS[0]][1] for e in reader.episodes]
-    assert reader.episodes == list(range(5)) and all(f > 0 for f in froms[1:])
-    if name == "agg":    # files concatenated by aggregate_datasets: offsets of a later file
-        assert len({reader.meta(e).videos[CAMS[0]][0] for e in reader.episodes}) == 1
+    files, froms = zip(*(reader.meta(e).videos[CAMS[0]][:2] for e in reader.episodes))
+    assert reader.episodes == list(range(5))
+    if name == "agg":    # one file per segment of 2 episodes, the second episode of each at an offset
+        assert len(set(files)) == 3 and [f > 0 for f in froms] == [False, True, False, True, False]
+    else:                # one file: every episode after the first at an offset
+        assert len(set(files)) == 1 and all(f > 0 for f in froms[1:])
     for e in reader.episodes:
         assert reader.length(e) == datasets["episodes"][e].length
         for key in CAMS:

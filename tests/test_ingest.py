@@ -203,9 +203,10 @@ def test_killed_ingest_resumes_to_the_same_dataset(tmp_path):
     a, b = load(straight), load(resumed)
     assert a.meta.total_frames == b.meta.total_frames and a.meta.total_episodes == b.meta.total_episodes
     import pyarrow.parquet as pq
-    ta = pq.read_table(straight / "data/chunk-000/file-000.parquet")
-    tb = pq.read_table(resumed / "data/chunk-000/file-000.parquet")
-    assert ta.equals(tb)
+    files = sorted(p.relative_to(straight) for p in (straight / "data").rglob("*.parquet"))
+    assert files == sorted(p.relative_to(resumed) for p in (resumed / "data").rglob("*.parquet"))
+    for rel in files:
+        assert pq.read_table(straight / rel).equals(pq.read_table(resumed / rel)), rel
     for i in range(a.meta.total_frames):
         np.testing.assert_array_equal(a[i]["observation.images.image"].numpy(), b[i]["observation.images.image"].numpy())
     assert not staging.exists()

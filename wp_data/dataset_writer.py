@@ -4,9 +4,9 @@ Episodes are written in segments: runs of consecutive episodes, each a LeRobot d
 a staging folder (LeRobotDataset.create -> add_frame -> save_episode -> finalize, with
 lerobot's streaming video encoder, so frames never round-trip through PNG files), renamed
 into place when complete. Segments are the unit of parallelism and of resume. `aggregate`
-merges the segments in order with lerobot's `aggregate_datasets` (videos concatenated
-without re-encoding, stats incl. quantiles aggregated by lerobot) into a temp folder that
-is renamed onto the output last, so the output never holds a half-written episode.
+merges the segments in order (`dataset_merge`: their files numbered on, videos linked, not
+re-encoded; stats incl. quantiles aggregated by lerobot) into a temp folder that is
+renamed onto the output last, so the output never holds a half-written episode.
 """
 from __future__ import annotations
 
@@ -268,7 +268,7 @@ def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str
 
     The caller has claimed `out` (`outputs.claim_output`); the temp folder is removed on error.
     """
-    from lerobot.datasets.aggregate import aggregate_datasets
+    from wp_data.dataset_merge import merge_segments
 
     if not staged:
         raise UserError(f"{out}: no episodes to write (all quarantined or filtered out)")
@@ -278,8 +278,7 @@ def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str
         if len(staged) == 1:  # already a complete dataset
             os.replace(staged[0], tmp)
         else:
-            with _quiet_lerobot():
-                aggregate_datasets([STAGED_REPO] * len(staged), repo_id, roots=list(staged), aggr_root=tmp)
+            merge_segments(staged, tmp)
         rewrite_exact_stats(tmp)   # lerobot's float32 std cancels (see dataset_stats)
         write_fingerprints(tmp)    # first/last frame per episode: a swapped video is caught
         for name, text in (extra_files or {}).items():

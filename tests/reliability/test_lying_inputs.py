@@ -58,18 +58,24 @@ def test_lying_fps_and_a_swapped_video_are_errors(tmp_path):
     assert main(["validate", str(fps), "--no-progress", "--json", str(tmp_path / "fps.json")]) == 1
     assert errors(tmp_path / "fps.json")["TIMESTAMP_FPS_MISMATCH"] == {"0", "1"}
 
-    rel = "videos/observation.images.image/chunk-000/file-000.mp4"
-    swap = tmp_path / "swap"                   # another recording's video, same frame counts
+    # another recording's video, same frame counts (one file per ingest segment: swap them all)
+    videos = sorted(p.relative_to(ds) for p in (ds / "videos/observation.images.image").rglob("*.mp4"))
+    swap = tmp_path / "swap"
     shutil.copytree(ds, swap)
-    shutil.copy(other / rel, swap / rel)
+    for rel in videos:
+        shutil.copy(other / rel, swap / rel)
     assert main(["validate", str(swap), "--no-progress", "--json", str(tmp_path / "swap.json")]) == 1
     assert errors(tmp_path / "swap.json")["VIDEO_MISMATCH"] == {"0", "1"}
 
     # written elsewhere (no fingerprints): the decoded frames against the episode's image stats
-    from factories import _encode_mp4
+    import av
     import numpy as np
+    from factories import _encode_mp4
     (swap / "meta/wp_frames.json").unlink()
-    _encode_mp4(swap / rel, np.full((25, 32, 32, 3), 230, np.uint8), 20)
+    for rel in videos:
+        with av.open(str(swap / rel)) as c:
+            n = sum(1 for _ in c.decode(video=0))
+        _encode_mp4(swap / rel, np.full((n, 32, 32, 3), 230, np.uint8), 20)
     assert main(["validate", str(swap), "--no-progress", "--json", str(tmp_path / "stats.json")]) == 1
     assert errors(tmp_path / "stats.json")["VIDEO_MISMATCH"] == {"0", "1"}
 

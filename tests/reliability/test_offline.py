@@ -1,8 +1,10 @@
 """A local dataset never touches the network, whatever the environment says (issue 14 item 4).
 
-Run as a real process with HF_HUB_OFFLINE unset and HF_ENDPOINT pointing at a closed port:
-lerobot's metadata load fails on a staged segment with a missing meta file, and lerobot
-would then ask the Hub which versions exist (`get_safe_version` -> `list_repo_refs`)."""
+Run as a real process with HF_HUB_OFFLINE unset and HF_ENDPOINT pointing at a closed port.
+Segments are written through lerobot (inside `wp_data.offline.local_only`), and merging a
+staged segment with a missing meta file is refused with the file's name: lerobot's
+metadata load would instead ask the Hub which versions exist (`get_safe_version` ->
+`list_repo_refs`); the merge (`wp_data.dataset_merge`) reads the files itself."""
 from __future__ import annotations
 
 import os
@@ -43,6 +45,6 @@ def test_an_incomplete_local_dataset_never_asks_the_hub(tmp_path):
                        env=env, timeout=300)
     out = r.stdout + r.stderr
     assert r.returncode == 0 and "Traceback" not in out, out
-    assert "refused:" in r.stdout and "tried to reach the Hugging Face Hub" in r.stdout, out
-    assert "nothing was sent" in r.stdout and "ConnectError" not in out, out
+    assert "refused:" in r.stdout and "segment_1: staged segment is incomplete, missing meta/tasks.parquet" in r.stdout, out
+    assert "ConnectError" not in out and "huggingface.co" not in out, out
     assert not (tmp_path / "out").exists() and not (tmp_path / ".out.wp_tmp").exists()

@@ -47,7 +47,7 @@ def _record_libero(args: argparse.Namespace) -> int:
         raise UserError(f"--suite/--tasks: {e}") from None
     summary = record_libero(args.suite, task_ids, args.episodes, Path(args.out), image_size=args.image_size or 128,
                             fmt=fmt, randomize=tuple(_split(args.randomize or "")),
-                            randomize_max_level=args.randomize_max_level)
+                            randomize_max_level=args.randomize_max_level, workers=args.workers)
     short = [t for t in summary["tasks"] if t["demos"] < args.episodes]
     for t in summary["tasks"]:
         ok = sum(r["success"] for r in t["tried"])

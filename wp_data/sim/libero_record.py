@@ -23,6 +23,7 @@ two recordings of a task can use different ones.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import sys
 from dataclasses import dataclass
@@ -173,6 +174,21 @@ def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128, r
         task.close()
 
 
+def _task_demos(job: tuple) -> tuple[TaskInfo, list, dict]:
+    return task_demos(*job)
+
+
+def by_task(fn, jobs: list, workers: int = 1):
+    """`fn` over `jobs` (one per task), results in order, in up to `workers` spawned
+    processes: each builds its own LIBERO env (about 16 s), so tasks, not episodes, are
+    what parallelises."""
+    if workers <= 1 or len(jobs) <= 1:
+        yield from map(fn, jobs)
+        return
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        yield from pool.imap(fn, jobs)
+
+
 def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> AlignedEpisode:
     """A demo as the LeRobot LIBERO layout has it: upright images, 8-D state, 7-D action, the task."""
     from wp_data.sim.libero_env import STATE_NAMES
@@ -214,9 +230,10 @@ def write_rig_recording(path: Path, fmt: str, demo: LiberoDemo, index: int, inst
 
 def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128,
                   fmt: str = "libero-hdf5", randomize: tuple[str, ...] = (), randomize_max_level: int = 3,
-                  first_init: int = 0) -> dict:
+                  first_init: int = 0, workers: int = 1) -> dict:
     """Record `episodes` expert demos per task of `suite` into `out`, from init state
-    `first_init` on, each episode randomised on one of `randomize` (see the module doc).
+    `first_init` on, each episode randomised on one of `randomize` (see the module doc),
+    `workers` tasks at a time. The output does not depend on `workers`.
 
     `libero-hdf5`: one `<task>_demo.hdf5` per task; `lerobot`: one LeRobot v3.0 dataset in
     `out/dataset` (every frame, settling steps included, as the HDF5 has them); `mcap`,
@@ -233,11 +250,10 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
     if not 1 <= randomize_max_level <= 5:
         raise UserError(f"--randomize-max-level must be 1-5, got {randomize_max_level}")
     tasks: list[dict] = []
+    jobs = [(suite, t, episodes, image_size, tuple(randomize), randomize_max_level, first_init) for t in task_ids]
 
-    def recorded():   # one task's demos in memory at a time
-        for t in task_ids:
-            info, demos, summary = task_demos(suite, t, episodes, image_size, tuple(randomize),
-                                              randomize_max_level, first_init)
+    def recorded():   # a task's demos are in memory from its end until they are written
+        for info, demos, summary in by_task(_task_demos, jobs, workers):
             tasks.append(summary)
             if fmt == "libero-hdf5":
                 summary["file"] = info.file_name if demos else None

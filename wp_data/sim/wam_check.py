@@ -49,42 +49,59 @@ def _errors(wam, now: dict, future: dict, instruction: str) -> tuple[float, floa
     return float(((pred - z_future) ** 2).sum()), float(((z - z_future) ** 2).sum()), z.numel()
 
 
-def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[int] | None = None,
-                      axes: list[str] = ("none", "camera", "light", "background"), level: int = 3,
-                      episodes: int = 1, first_init: int = 40, stride: int = 8, image_size: int = 64) -> dict:
-    """Score the tiny WAM at `wam` per axis (see the module doc) and write `out` (JSON):
-    per axis the frames scored, the future-latent MSE, the MSE of copying the current
-    latent, and their ratio. Episodes use init states `first_init`, `first_init + 1`, ...
-    of each task (default all tasks the expert covers), which the demos should not use."""
-    from wp_data.sim.libero_env import LiberoTask, get_suite, parse_tasks
-    from wp_data.sim.libero_experts import expert_tasks
+def _task_sums(job: tuple) -> dict[str, list]:
+    """Per axis for one task: model SSE, copy SSE, elements, frames."""
+    from wp_data.sim.libero_env import LiberoTask
     from wp_data.sim.libero_record import rollout, task_goal
     from wp_data.sim.perturb import Perturbation
     from wp_data.wam.tiny import TinyWam
+    wam, suite, task_id, axes, level, episodes, first_init, stride, image_size = job
+    model = TinyWam.load(wam)
+    sums = {a: [0.0, 0.0, 0, 0] for a in axes}
+    task = LiberoTask(suite, task_id, image_size, cameras=("agentview", "wrist"))
+    try:
+        goal = task_goal(task)
+        for axis in axes:
+            for e in range(episodes):
+                init = first_init + e
+                pert = Perturbation(axis, 0 if axis == "none" else level, 1000 * task_id + init)
+                run = rollout(task, init, goal, perturbation=pert)
+                n = len(run.actions)
+                rows = list(range(0, n, stride))
+                future = [min(t + model.spec.horizon, n - 1) for t in rows]
+                model_sse, copy_sse, count = _errors(model, _frames(task, run, rows), _frames(task, run, future),
+                                                     task.instruction)
+                s = sums[axis]
+                s[0], s[1], s[2], s[3] = s[0] + model_sse, s[1] + copy_sse, s[2] + count, s[3] + len(rows)
+    finally:
+        task.close()
+    return sums
+
+
+def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[int] | None = None,
+                      axes: list[str] = ("none", "camera", "light", "background"), level: int = 3,
+                      episodes: int = 1, first_init: int = 40, stride: int = 8, image_size: int = 64,
+                      workers: int = 1) -> dict:
+    """Score the tiny WAM at `wam` per axis (see the module doc) and write `out` (JSON):
+    per axis the frames scored, the future-latent MSE, the MSE of copying the current
+    latent, and their ratio. Episodes use init states `first_init`, `first_init + 1`, ...
+    of each task (default all tasks the expert covers), which the demos should not use.
+    `workers` tasks run at a time; the sums add up in task order whatever `workers` is."""
+    from wp_data.sim.libero_env import get_suite, parse_tasks
+    from wp_data.sim.libero_experts import expert_tasks
+    from wp_data.sim.libero_record import by_task
+    from wp_data.wam.tiny import TinyWam
     if stride < 1 or episodes < 1:
         raise UserError("wam_error_by_axis: stride and episodes must be at least 1")
-    model = TinyWam.load(wam)
+    model = TinyWam.load(wam)   # fails here, not in a worker, on a bad path
     ids = expert_tasks(suite, parse_tasks(",".join(map(str, tasks)), get_suite(suite).get_num_tasks())
                        if tasks is not None else None)
-    sums = {a: [0.0, 0.0, 0, 0] for a in axes}   # model SSE, copy SSE, elements, frames
-    for task_id in ids:
-        task = LiberoTask(suite, task_id, image_size, cameras=("agentview", "wrist"))
-        try:
-            goal = task_goal(task)
-            for axis in axes:
-                for e in range(episodes):
-                    init = first_init + e
-                    pert = Perturbation(axis, 0 if axis == "none" else level, 1000 * task_id + init)
-                    run = rollout(task, init, goal, perturbation=pert)
-                    n = len(run.actions)
-                    rows = list(range(0, n, stride))
-                    future = [min(t + model.spec.horizon, n - 1) for t in rows]
-                    model_sse, copy_sse, count = _errors(model, _frames(task, run, rows), _frames(task, run, future),
-                                                         task.instruction)
-                    s = sums[axis]
-                    s[0], s[1], s[2], s[3] = s[0] + model_sse, s[1] + copy_sse, s[2] + count, s[3] + len(rows)
-        finally:
-            task.close()
+    jobs = [(str(wam), suite, t, tuple(axes), level, episodes, first_init, stride, image_size) for t in ids]
+    sums = {a: [0.0, 0.0, 0, 0] for a in axes}
+    for task_sums in by_task(_task_sums, jobs, workers):
+        for a, (m, cp, c, f) in task_sums.items():
+            s = sums[a]
+            s[0], s[1], s[2], s[3] = s[0] + m, s[1] + cp, s[2] + c, s[3] + f
     by_axis = {a: {"frames": f, "future_latent_mse": m / c, "future_latent_mse_copy_current": cp / c,
                    "ratio": m / cp if cp else None}
                for a, (m, cp, c, f) in sums.items()}
