@@ -3,7 +3,9 @@
 
 Segments of 5 episodes (2 x 128 px cameras, 100 frames each) are written once with
 `SegmentWriter`; each round merges copies of them both ways, in alternating order, and
-checks that LeRobotDataset reads the same frame count from both. Median of the rounds.
+checks that LeRobotDataset reads the same frame count from both. Median of the rounds, in
+wall seconds and in CPU seconds of this process (both merges run in it; the CPU figure
+holds up on a shared machine, the wall figure does not).
 
     uv run python benchmarks/merge.py                 # 8 and 32 segments, 5 rounds
     uv run python benchmarks/merge.py --segments 8 --rounds 3
@@ -67,28 +69,34 @@ def main() -> None:
         for n in args.segments:
             staged = stage(work / f"staged{n}", n)
             times = {"lerobot": [], "wp_data": []}
+            cpu = {"lerobot": [], "wp_data": []}
             for r in range(args.rounds):
                 order = [("lerobot", lerobot_merge), ("wp_data", wp_merge)]
                 for name, fn in order if r % 2 == 0 else order[::-1]:
                     out = work / f"out_{name}"
                     shutil.rmtree(out, ignore_errors=True)
-                    t = time.perf_counter()
+                    t, c = time.perf_counter(), time.process_time()
                     fn(staged, out)
                     times[name].append(time.perf_counter() - t)
+                    cpu[name].append(time.process_time() - c)
             count = {name: frames(work / f"out_{name}") for name in times}
             assert count["lerobot"] == count["wp_data"] == n * 5 * 100, count
             med = {k: statistics.median(v) for k, v in times.items()}
+            med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
             cases.append({"segments": n, "episodes": n * 5, "frames": count["wp_data"],
                           "lerobot_aggregate_s": med["lerobot"], "wp_data_merge_s": med["wp_data"],
-                          "speedup": med["lerobot"] / med["wp_data"], "rounds": times,
-                          "load_average_1min": os.getloadavg()[0]})
+                          "speedup": med["lerobot"] / med["wp_data"],
+                          "lerobot_aggregate_cpu_s": med_cpu["lerobot"], "wp_data_merge_cpu_s": med_cpu["wp_data"],
+                          "cpu_speedup": med_cpu["lerobot"] / med_cpu["wp_data"], "rounds_s": times,
+                          "rounds_cpu_s": cpu, "load_average_1min": os.getloadavg()[0]})
             shutil.rmtree(work / f"staged{n}", ignore_errors=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    print(f"{'segments':>9}{'episodes':>10}{'aggregate_datasets s':>22}{'wp_data merge s':>17}{'speedup':>9}")
+    print(f"{'segments':>9}{'episodes':>10}{'aggregate_datasets s (CPU)':>28}{'wp_data merge s (CPU)':>24}"
+          f"{'speedup (CPU)':>16}")
     for c in cases:
-        print(f"{c['segments']:>9}{c['episodes']:>10}{c['lerobot_aggregate_s']:>22.2f}{c['wp_data_merge_s']:>17.3f}"
-              f"{c['speedup']:>8.1f}x")
+        print(f"{c['segments']:>9}{c['episodes']:>10}{c['lerobot_aggregate_s']:>19.2f} ({c['lerobot_aggregate_cpu_s']:.2f})"
+              f"{c['wp_data_merge_s']:>16.3f} ({c['wp_data_merge_cpu_s']:.3f}){c['speedup']:>8.1f}x ({c['cpu_speedup']:.1f}x)")
     out = ROOT / "benchmarks" / "results" / "merge.json"
     out.write_text(json.dumps({"cases": cases, "cameras": 2, "image_size": 128, "frames_per_episode": 100,
                                "episodes_per_segment": 5, "cpu_count": os.cpu_count()}, indent=2))

@@ -38,7 +38,7 @@ def datasets(tmp_path_factory):
     from lerobot.datasets.aggregate import aggregate_datasets
     staged = _segments(root, eps, per_segment=2)
     aggregate_datasets(["local/s"] * len(staged), "local/lerobot_agg", roots=staged, aggr_root=root / "lerobot_agg")
-    agg = aggregate(staged, root / "agg", "local/agg")   # what `wp-data ingest` makes of them
+    agg = aggregate(staged, root / "agg")   # what `wp-data ingest` makes of them
     return {"one": one, "agg": agg, "lerobot_agg": root / "lerobot_agg", "episodes": eps}
 
 

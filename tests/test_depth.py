@@ -98,7 +98,7 @@ def test_16uc1_depth_topic_ingests_to_a_lerobot_depth_feature_within_one_quantis
     truths = [write_depth_recording(tmp_path / f"rec{i}.mcap", "16UC1", seconds_offset=100.0 * i) for i in range(2)]
     out = tmp_path / "ds"
     report = ingest([str(tmp_path / "rec0.mcap"), str(tmp_path / "rec1.mcap")], out, prof, segment_size=1,
-                    progress=False)      # two segments: lerobot's aggregation carries the depth feature
+                    progress=False)      # two segments: the merge carries the depth feature
     assert report["totals"] == {"episodes_written": 2, "episodes_quarantined": 0, "frames_written": 2 * FRAMES}
     info = json.loads((out / "meta" / "info.json").read_text())["features"]["observation.images.depth"]
     assert info["shape"] == [H, W, 1] and info["info"]["is_depth_map"] is True

@@ -74,6 +74,18 @@ def test_record_writes_one_file_per_task_in_libero_layout(recorded, demo):
     assert demo["demo_attrs"]["model_file"].startswith("<mujoco")
 
 
+def test_two_workers_record_the_same_demos_in_task_order(demo, tmp_path):
+    out = tmp_path / "two"
+    assert main(["sim", "record", "--suite", SUITE, "--tasks", "0,1", "--episodes", "1", "--image-size", "32",
+                 "--workers", "2", "--out", str(out)]) == 0
+    summary = json.loads((out / "record.json").read_text())
+    assert [t["task_id"] for t in summary["tasks"]] == [0, 1] and all(t["demos"] == 1 for t in summary["tasks"])
+    assert sorted(p.name for p in out.glob("*.hdf5")) == sorted(t["file"] for t in summary["tasks"])
+    with h5py.File(out / FILE, "r") as f:   # task 0 as the one-worker fixture recorded it (64 px there)
+        np.testing.assert_array_equal(f["data/demo_0/actions"][()], demo["actions"])
+        np.testing.assert_array_equal(f["data/demo_0/states"][()], demo["states"])
+
+
 def test_replaying_states_and_actions_reproduces_the_demo(demo):
     from wp_data.sim.libero_env import LiberoTask
     task = LiberoTask(SUITE, TASK, image_size=SIZE, cameras=())

@@ -262,7 +262,7 @@ def _check_video_lengths(root: Path) -> None:
             raise RuntimeError(f"{key_dir}: the encoder wrote {packets} frames for {frames} episode frames")
 
 
-def aggregate(staged: list[Path], out: Path, repo_id: str, extra_files: dict[str, str] | None = None,
+def aggregate(staged: list[Path], out: Path, extra_files: dict[str, str] | None = None,
               command: str = "ingest") -> Path:
     """Merge staged datasets (in this order) into a temp folder and publish it at `out`.
 
@@ -309,7 +309,7 @@ def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, repo_id: 
             writer = SegmentWriter(staging / "segment_000000", use_videos, robot_type)
             for ep in episodes:
                 writer.add(ep)
-            aggregate([writer.dest] if writer.close() else [], out, repo_id)
+            aggregate([writer.dest] if writer.close() else [], out)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     return out

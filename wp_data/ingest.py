@@ -258,7 +258,7 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     if len(keep) != len([n for n, seg in staged if seg["features"]]):
         raise UserError(f"{out}: segments disagree on features; see the quarantine list: "
                         + "; ".join(q["reason"] for q in quarantined))
-    dataset_writer.aggregate([staging / n for n in keep], out, repo_id,
+    dataset_writer.aggregate([staging / n for n in keep], out,
                              extra_files={"ingest_report.json": json.dumps(report, indent=2, default=str)},
                              command=COMMAND)
     shutil.rmtree(staging, ignore_errors=True)

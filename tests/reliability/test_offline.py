@@ -31,7 +31,7 @@ for i in range(2):
     w.close()
 (root / "segment_1" / "meta" / "tasks.parquet").unlink()     # a segment lost a metadata file
 try:
-    aggregate([root / "segment_0", root / "segment_1"], root / "out", "local/x")
+    aggregate([root / "segment_0", root / "segment_1"], root / "out")
 except UserError as e:
     print("refused:", e)
 """
