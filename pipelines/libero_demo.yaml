@@ -21,8 +21,11 @@ vars:
   wam_batch: 64
   train_steps: 2000
   val_episodes: 2
-  eval_tasks: ["0-9"]
-  eval_episodes: 2         # per (task, axis): init states 0..N-1 (N <= 10), LIBERO's order
+  # evaluation is most of the full run: an episode that fails runs all 290 env steps at ~8-10
+  # steps/s on 2 CPU cores (each camera frame renders through Mesa on both), so the full run
+  # takes every setting on tasks 0-4, one episode each, to stay near 2 hours
+  eval_tasks: ["0-4"]
+  eval_episodes: 1         # per (task, axis): init states 0..N-1 (N <= 10), LIBERO's order
   eval_level: "3"
   eval_axes: [none, camera, robot, language, light, background, noise, layout]
   eval_horizon: 280        # policy steps after the 10 wait steps (the public libero_object limit)
@@ -32,7 +35,7 @@ vars:
                libero_object_with_blue_stick, libero_object_with_diffpos_stick, libero_object_with_mug,
                libero_object_with_red_box, libero_object_with_red_stick, libero_object_with_trigger_new,
                libero_object_with_yellow_book]
-  pro_tasks: ["0-4"]       # each suite builds one env per task and worker (~16 s each): 15 suites x 5 tasks
+  pro_tasks: ["0"]         # each suite builds one env per task and worker (~16 s each): 15 suites x 1 task
   pro_episodes: 1
   check_tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # WAM error per axis: expert episodes from init state 40 on
   check_episodes: 1
