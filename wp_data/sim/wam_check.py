@@ -10,6 +10,7 @@ it carry little there, which helps explain a closed-loop result.
 """
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +99,9 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
                        if tasks is not None else None)
     jobs = [(str(wam), suite, t, tuple(axes), level, episodes, first_init, stride, image_size) for t in ids]
     sums = {a: [0.0, 0.0, 0, 0] for a in axes}
-    for task_sums in by_task(_task_sums, jobs, workers):
+    from tqdm import tqdm
+    for task_sums in tqdm(by_task(_task_sums, jobs, workers), total=len(jobs), desc="WAM error per axis",
+                          unit="task", file=sys.stderr):
         for a, (m, cp, c, f) in task_sums.items():
             s = sums[a]
             s[0], s[1], s[2], s[3] = s[0] + m, s[1] + cp, s[2] + c, s[3] + f
