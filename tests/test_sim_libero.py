@@ -48,6 +48,12 @@ def test_protocol_limits_and_task_lists():
         libero_env.get_suite("libero_nope")
 
 
+def test_a_libero_pro_scene_with_a_missing_asset_is_refused_by_name():
+    with pytest.raises(UserError, match=r"suite libero_object_with_red_box task 0 .*red_box\.xml, which the "
+                                        r"installed LIBERO assets do not have"):
+        libero_env.LiberoTask("libero_object_with_red_box", 0, image_size=32, cameras=())
+
+
 def test_language_axis_rewords_libero_instructions():
     base = "pick up the alphabet soup and place it in the basket"
     levels = [paraphrase(base, lv) for lv in range(1, 6)]

@@ -141,8 +141,12 @@ class LiberoTask:
         self.env_args = {"bddl_file_name": self.bddl_file, "camera_heights": self.image_size,
                          "camera_widths": self.image_size}
         # cameras are rendered by hand, only at the steps that need them
-        self.env = OffScreenRenderEnv(**self.env_args, use_camera_obs=False, ignore_done=True,
-                                      horizon=10_000)
+        try:
+            self.env = OffScreenRenderEnv(**self.env_args, use_camera_obs=False, ignore_done=True,
+                                          horizon=10_000)
+        except FileNotFoundError as e:   # some LIBERO-PRO scenes name objects the asset wheels lack
+            raise UserError(f"suite {suite} task {self.task_id} ({self.bddl_file}): its scene needs "
+                            f"{e.filename}, which the installed LIBERO assets do not have") from None
         self.env.seed(0)
         self.env.reset()
         # LIBERO's protocol prompts with the task's language. A LIBERO-PRO suite changes the
