@@ -26,9 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def measure(fps: int, lags: list[float], episodes: int, work: Path) -> list[dict]:
     from wp_data.profile import load_profile
-    from wp_data.sim.bag_writers import write_mcap
-    from wp_data.sim.recorder import EPOCH_NS, Knobs, rig_messages, simulate
-    from wp_data.sim.tasks import SimTask
+    from wp_data.sim.recording.bag_writers import write_mcap
+    from wp_data.sim.recording.recorder import EPOCH_NS, Knobs, rig_messages, simulate
+    from wp_data.sim.envs.tasks import SimTask
     from wp_data.validate.run import validate
     task = SimTask("lift", 64, control_hz=fps)
     logs = [simulate(task, seed) for seed in range(episodes)]

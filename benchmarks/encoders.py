@@ -58,7 +58,7 @@ def _encode_one(frames: np.ndarray, path: Path, fps: int, options: dict, pix_fmt
 def encode_episode(cameras: dict[str, np.ndarray], out_dir: Path, fps: int, settings: dict | None = None) -> float:
     """Encode each camera's frames (T, H, W, 3 uint8) to out_dir/<key>.mp4, cameras in parallel
     threads (libav releases the GIL); returns the wall seconds."""
-    from wp_data.dataset_writer import video_encoder
+    from wp_data.lerobot.writer import video_encoder
     enc = video_encoder(settings)
     options = enc.get_codec_options(as_strings=True)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -88,7 +88,7 @@ def decode_error(path: Path, frames: np.ndarray) -> tuple[float, float]:
 def pure_encode(sources: list[Path], profile_path: Path, out: Path, settings: dict) -> tuple[float, float, int]:
     """The anchor: (wall s, CPU s, frames) to encode every camera of every episode ingest
     writes from `sources`, read first with ingest's own reader and filters (untimed)."""
-    from wp_data.dataset_writer import lerobot_fps
+    from wp_data.lerobot.writer import lerobot_fps
     from wp_data.ingest import _list_jobs, read_job
     from wp_data.profile import load_profile
     from wp_data.sources import expand_sources

@@ -22,7 +22,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int) -> dict:
-    from wp_data.sim.evaluate import EvalConfig, plan_trials, run_trials
+    from wp_data.sim.evaluation.evaluate import EvalConfig, plan_trials, run_trials
     cfg = EvalConfig(policy="random", horizon=horizon, render_all=True, image_size=128, replan=replan,
                      suite=suite)
     trials = plan_trials(["0"], ["none"], [0], episodes, suite=suite)

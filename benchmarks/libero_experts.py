@@ -22,8 +22,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def measure(suite: str, task_ids: list[int], inits: list[int]) -> list[dict]:
-    from wp_data.sim.libero_env import LiberoTask
-    from wp_data.sim.libero_record import rollout, task_goal
+    from wp_data.sim.envs.libero_env import LiberoTask
+    from wp_data.sim.recording.libero_record import rollout, task_goal
     rows = []
     for t in task_ids:
         task = LiberoTask(suite, t, cameras=())
@@ -50,8 +50,8 @@ def table(suite: str, rows: list[dict]) -> str:
 
 
 def main() -> None:
-    from wp_data.sim.libero_env import get_suite, parse_tasks
-    from wp_data.sim.libero_experts import expert_tasks
+    from wp_data.sim.envs.libero_env import get_suite, parse_tasks
+    from wp_data.sim.envs.libero_experts import expert_tasks
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--tasks", default=None, help="e.g. 0-9 (default all)")

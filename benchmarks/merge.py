@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 def stage(root: Path, segments: int, per_segment: int = 5, length: int = 100, size: int = 128) -> list[Path]:
     from blob_episodes import blob_episode
-    from wp_data.dataset_writer import SegmentWriter
+    from wp_data.lerobot.writer import SegmentWriter
     staged = []
     for s in range(segments):
         w = SegmentWriter(root / f"segment_{s:06d}")
@@ -47,7 +47,7 @@ def lerobot_merge(staged: list[Path], out: Path) -> None:
 
 
 def wp_merge(staged: list[Path], out: Path) -> None:
-    from wp_data.dataset_merge import merge_segments
+    from wp_data.lerobot.merge import merge_segments
     merge_segments(staged, out)
 
 

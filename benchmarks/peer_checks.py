@@ -67,7 +67,7 @@ def make_defects(data: Path) -> Path:
         sys.path.insert(0, str(REPO / "tests"))
         import numpy as np
         from test_validate_common import clean_episode
-        from wp_data.dataset_writer import write_dataset
+        from wp_data.lerobot.writer import write_dataset
         eps = [clean_episode(s) for s in range(12)]
         s = eps[1].features["observation.state"]
         s[:, :6] = s[(np.arange(len(s)) // 2) * 2, :6]

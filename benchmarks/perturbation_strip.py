@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="docs/img/perturbation_strip.png")
     args = ap.parse_args(argv)
-    from wp_data.sim.strip import perturbation_strip
+    from wp_data.sim.envs.strip import perturbation_strip
     path = perturbation_strip(args.task, Path(args.out), size=args.size, seed=args.seed)
     print(path)
     return 0

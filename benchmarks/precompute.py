@@ -42,7 +42,7 @@ def start_server(wam_dir: Path) -> tuple[subprocess.Popen, str]:
 
 
 def per_frame_reference(url: str, batches) -> int:
-    from wp_data.protocol import Client
+    from wp_data.serving.protocol import Client
     n = 0
     with Client(url) as c:
         for b in batches:

@@ -31,7 +31,7 @@ presets:
     eval_horizon: 40
 stages:
   - name: record
-    call: wp_data.sim.recorder:record
+    call: wp_data.sim.recording.recorder:record
     args:
       task: "{task}"
       episodes: "{episodes}"
@@ -44,7 +44,7 @@ stages:
     outputs: ["{out}/recordings/truth.json"]
     clean: ["{out}/recordings"]
   - name: record_corrupt          # one more recording, then cut short: ingest must quarantine it
-    call: wp_data.sim.recorder:record
+    call: wp_data.sim.recording.recorder:record
     args: {task: "{task}", episodes: 1, out: "{out}/recordings_corrupt", fmt: mcap, seed: 999, image_size: "{image_size}"}
     outputs: ["{out}/recordings_corrupt/truth.json"]
     clean: ["{out}/recordings_corrupt"]
@@ -80,7 +80,7 @@ stages:
       progress: false
     outputs: ["{out}/validation/dataset.json"]
   - name: record_wam_corpus       # the stand-in for video pretraining: broader scenes than the policy sees
-    call: wp_data.sim.recorder:record
+    call: wp_data.sim.recording.recorder:record
     args:
       task: "{task}"
       episodes: "{wam_episodes}"
@@ -136,7 +136,7 @@ stages:
                   "model.priors=none"]
     outputs: ["{out}/runs/no_priors/checkpoints/latest.json"]
   - name: eval_priors
-    call: wp_data.sim.evaluate:evaluate
+    call: wp_data.sim.evaluation.evaluate:evaluate
     args:
       policy: "{out}/runs/priors"
       wam: "{out}/wam"
@@ -151,7 +151,7 @@ stages:
       image_size: "{image_size}"
     outputs: ["{out}/eval/priors/results.json"]
   - name: eval_no_priors
-    call: wp_data.sim.evaluate:evaluate
+    call: wp_data.sim.evaluation.evaluate:evaluate
     args:
       policy: "{out}/runs/no_priors"
       tasks: ["{task}"]

@@ -60,7 +60,7 @@ presets:
     workers: 1
 stages:
   - name: record
-    call: wp_data.sim.libero_record:record_libero
+    call: wp_data.sim.recording.libero_record:record_libero
     args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{episodes}", out: "{out}/recordings",
            image_size: "{image_size}", fmt: libero-hdf5, first_init: 10,
            workers: "{workers}"}
@@ -85,7 +85,7 @@ stages:
       progress: false
     outputs: ["{out}/validation/dataset.json"]
   - name: record_wam_corpus       # broader than the policy's: other init states, randomised scenes
-    call: wp_data.sim.libero_record:record_libero
+    call: wp_data.sim.recording.libero_record:record_libero
     args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{wam_episodes}", out: "{out}/wam_recordings",
            image_size: "{image_size}", fmt: lerobot, randomize: "{wam_randomize}", randomize_max_level: 3,
            first_init: 20, workers: "{workers}"}
@@ -100,7 +100,7 @@ stages:
       opts: {steps: "{wam_steps}", batch_size: "{wam_batch}"}
     outputs: ["{out}/wam/heldout.json"]
   - name: wam_error_by_axis       # explains the eval: where the WAM predicts better than "nothing changes"
-    call: wp_data.sim.wam_check:wam_error_by_axis
+    call: wp_data.sim.evaluation.wam_check:wam_error_by_axis
     args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_axis.json", tasks: "{check_tasks}",
            axes: "{eval_axes}", level: "{eval_level}", episodes: "{check_episodes}", first_init: 40,
            stride: "{check_stride}", image_size: "{image_size}",
@@ -138,26 +138,26 @@ stages:
                   "train.steps={train_steps}", "model.priors=none"]
     outputs: ["{out}/runs/no_priors/checkpoints/latest.json"]
   - name: eval_priors             # the nominal suite (axis none) and our axes on its scenes
-    call: wp_data.sim.evaluate:evaluate
+    call: wp_data.sim.evaluation.evaluate:evaluate
     args: {policy: "{out}/runs/priors", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
            out: "{out}/eval/priors/{suite}", workers: "{workers}", image_size: "{image_size}"}
     outputs: ["{out}/eval/priors/{suite}/results.json"]
   - name: eval_no_priors
-    call: wp_data.sim.evaluate:evaluate
+    call: wp_data.sim.evaluation.evaluate:evaluate
     args: {policy: "{out}/runs/no_priors", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
            out: "{out}/eval/no_priors/{suite}", workers: "{workers}", image_size: "{image_size}"}
     outputs: ["{out}/eval/no_priors/{suite}/results.json"]
   - name: eval_pro_priors         # LIBERO-PRO: the same tasks with changed objects, positions, language
-    call: wp_data.sim.evaluate:evaluate_suites
+    call: wp_data.sim.evaluation.evaluate:evaluate_suites
     args: {policy: "{out}/runs/priors", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/priors",
            workers: "{workers}", image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/priors"]
     clean: ["{out}/eval_pro/priors"]
   - name: eval_pro_no_priors
-    call: wp_data.sim.evaluate:evaluate_suites
+    call: wp_data.sim.evaluation.evaluate:evaluate_suites
     args: {policy: "{out}/runs/no_priors", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/no_priors",
            workers: "{workers}", image_size: "{image_size}"}

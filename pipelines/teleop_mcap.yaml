@@ -63,7 +63,7 @@ stages:
                   "data.horizon={horizon}", "data.image_size={image_size}"]
     outputs: ["{out}/policy/checkpoints/latest.json"]
   - name: eval
-    call: wp_data.sim.evaluate:evaluate
+    call: wp_data.sim.evaluation.evaluate:evaluate
     args:
       policy: "{out}/policy"
       wam: "{wam}"

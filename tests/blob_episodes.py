@@ -52,7 +52,7 @@ def blob_episode(seed: int, length: int = 40, size: int = 32) -> AlignedEpisode:
 
 def blob_dataset(out, episodes: int = 6, length: int = 40, size: int = 32, seed: int = 0,
                  use_videos: bool = True):
-    from wp_data.dataset_writer import write_dataset
+    from wp_data.lerobot.writer import write_dataset
     return write_dataset((blob_episode(seed + i, length, size) for i in range(episodes)), out,
                          repo_id="test/blob", use_videos=use_videos)
 

@@ -23,9 +23,9 @@ EPISODES = 2
 @pytest.fixture(scope="module", params=[20, 30])
 def recordings(request, tmp_path_factory):
     """Per fps: the same two expert episodes written once per agentview lag by the recorder's rig."""
-    from wp_data.sim.bag_writers import write_mcap
-    from wp_data.sim.recorder import EPOCH_NS, Knobs, rig_messages, simulate
-    from wp_data.sim.tasks import SimTask
+    from wp_data.sim.recording.bag_writers import write_mcap
+    from wp_data.sim.recording.recorder import EPOCH_NS, Knobs, rig_messages, simulate
+    from wp_data.sim.envs.tasks import SimTask
     fps = request.param
     task = SimTask("lift", 64, control_hz=fps)
     logs = [simulate(task, seed) for seed in range(EPISODES)]

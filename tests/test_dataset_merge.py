@@ -1,4 +1,4 @@
-"""The segment merge (`wp_data.dataset_merge`) gives the dataset lerobot's aggregate_datasets
+"""The segment merge (`wp_data.lerobot.merge`) gives the dataset lerobot's aggregate_datasets
 gives, file numbering aside: the same frames through LeRobotDataset, the same info, tasks,
 stats and episode table; new chunks every `chunks_size` files; incomplete segments refused."""
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pandas as pd
 import pytest
 
 from blob_episodes import blob_episode
-from wp_data.dataset_merge import merge_segments
-from wp_data.dataset_writer import SegmentWriter
+from wp_data.lerobot.merge import merge_segments
+from wp_data.lerobot.writer import SegmentWriter
 from wp_data.errors import UserError
 
 # where the two merges may differ: which file an episode lives in and its offset in it

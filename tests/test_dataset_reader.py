@@ -12,8 +12,8 @@ import pytest
 
 from blob_episodes import blob_episode
 from factories import write_lerobot_v21
-from wp_data.dataset_reader import DatasetReader
-from wp_data.dataset_writer import SegmentWriter, aggregate, write_dataset
+from wp_data.lerobot.reader import DatasetReader
+from wp_data.lerobot.writer import SegmentWriter, aggregate, write_dataset
 from wp_data.model import SourceError
 
 CAMS = ["observation.images.agentview", "observation.images.wrist"]

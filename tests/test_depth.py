@@ -118,7 +118,7 @@ def test_16uc1_depth_topic_ingests_to_a_lerobot_depth_feature_within_one_quantis
 
 
 def test_32fc1_depth_in_metres_with_nan_holes(tmp_path):
-    from wp_data.dataset_writer import write_dataset
+    from wp_data.lerobot.writer import write_dataset
     truth = np.stack(write_depth_recording(tmp_path / "rec.mcap", "32FC1"))
     prof = tmp_path / "depth.yaml"
     prof.write_text(PROFILE)

@@ -20,7 +20,7 @@ name: tiny
 out: out
 stages:
   - name: record
-    call: wp_data.sim.recorder:record
+    call: wp_data.sim.recording.recorder:record
     args: {task: lift, episodes: 1, out: "{out}/rec", image_size: 32}
     outputs: ["{out}/rec/truth.json"]
   - name: ingest

@@ -66,7 +66,7 @@ def test_quick_libero_demo_runs_every_stage_and_reports_both_policies_and_the_wa
 
 def test_a_randomised_libero_recording_refuses_axes_a_libero_file_cannot_hold(tmp_path):
     from wp_data.errors import UserError
-    from wp_data.sim.libero_record import record_libero
+    from wp_data.sim.recording.libero_record import record_libero
     # language would change the instruction that a LIBERO file holds once per task
     with pytest.raises(UserError, match="cannot randomise \\['language'\\]"):
         record_libero("libero_object", [0], 1, tmp_path / "rec", randomize=("camera", "language"))

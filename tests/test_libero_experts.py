@@ -11,14 +11,14 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from wp_data.cli import main
-from wp_data.sim.libero_experts import Goal, expert_tasks, parse_goal
+from wp_data.sim.envs.libero_experts import Goal, expert_tasks, parse_goal
 
 SUITES = ("libero_object", "libero_spatial")
 
 
 @pytest.mark.parametrize("suite", SUITES)
 def test_every_task_goal_names_an_object_and_target_of_its_instruction(suite):
-    from wp_data.sim.libero_env import get_suite
+    from wp_data.sim.envs.libero_env import get_suite
     s = get_suite(suite)
     for i in range(s.get_num_tasks()):
         goal = parse_goal(Path(s.get_task_bddl_file_path(i)).read_text())
@@ -49,8 +49,8 @@ def test_record_refuses_libero_tasks_the_expert_does_not_cover(tmp_path, capsys)
 def test_expert_solves_an_episode_from_the_suites_init_state(suite, task_id):
     # milk (a tall carton), the bowl in the cabinet drawer, the wine bottle onto the cabinet
     # (a region target): the cases a naive expert fails
-    from wp_data.sim.libero_env import LiberoTask, max_steps
-    from wp_data.sim.libero_record import rollout
+    from wp_data.sim.envs.libero_env import LiberoTask, max_steps
+    from wp_data.sim.recording.libero_record import rollout
     task = LiberoTask(suite, task_id, cameras=())
     try:
         run = rollout(task, init_index=0)
@@ -63,7 +63,7 @@ def test_expert_solves_an_episode_from_the_suites_init_state(suite, task_id):
 
 
 def test_eval_with_the_expert_policy_solves_a_libero_task(tmp_path):
-    # `--policy expert` on a suite binds wp_data.sim.libero_experts.LiberoExpert per episode
+    # `--policy expert` on a suite binds wp_data.sim.envs.libero_experts.LiberoExpert per episode
     out = tmp_path / "eval"
     assert main(["eval", "--policy", "expert", "--suite", "libero_object", "--tasks", "5", "--episodes", "1",
                  "--image-size", "64", "--out", str(out)]) == 0

@@ -26,8 +26,8 @@ CODEC_TOL = 12.0   # mean abs error per pixel allowed after JPEG and the video c
 @pytest.fixture(scope="module")
 def expected():
     """The expert's episode from init state 0, rendered: what every recording must hold."""
-    from wp_data.sim.libero_env import LiberoTask
-    from wp_data.sim.libero_record import rollout, to_demo
+    from wp_data.sim.envs.libero_env import LiberoTask
+    from wp_data.sim.recording.libero_record import rollout, to_demo
     task = LiberoTask(SUITE, TASK, image_size=SIZE, cameras=())
     try:
         run = rollout(task, 0)
@@ -68,7 +68,7 @@ def test_suite_records_mcap_that_ingests_into_the_libero_layout(expected, tmp_pa
 
 
 def test_rosbag2_recording_of_a_libero_demo_ingests_the_same(expected, tmp_path):
-    from wp_data.sim.libero_record import write_rig_recording
+    from wp_data.sim.recording.libero_record import write_rig_recording
     rec = tmp_path / "bags"
     rec.mkdir()
     truth = write_rig_recording(rec / "episode_0000", "rosbag2", expected, 0, INSTRUCTION)

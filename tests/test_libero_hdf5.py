@@ -87,7 +87,7 @@ def test_two_workers_record_the_same_demos_in_task_order(demo, tmp_path):
 
 
 def test_replaying_states_and_actions_reproduces_the_demo(demo):
-    from wp_data.sim.libero_env import LiberoTask
+    from wp_data.sim.envs.libero_env import LiberoTask
     task = LiberoTask(SUITE, TASK, image_size=SIZE, cameras=())
     try:
         sim = task.robosuite_env.sim

@@ -212,7 +212,7 @@ def test_cache_import_and_export_follow_the_rule(tmp_path):
 
 
 def test_a_second_sim_recorder_into_the_same_out_refuses_and_leaves_the_first_alone(tmp_path):
-    from wp_data.sim.recorder import record
+    from wp_data.sim.recording.recorder import record
     out = tmp_path / "rec"
     with outputs.output_lock(out, "sim record"):      # the first recorder, still at work
         staging = tmp_path / ".rec.partial"

@@ -1,7 +1,7 @@
 """`serve policy` and `serve wam` with a request whose compute hangs: the client gets a
 "compute timeout" error answer in about the timeout, other clients still connect, and the
 next request is served once the model is free again. Real servers (websockets + msgpack
-through wp_data.protocol) in threads of this process; the models are real ones whose
+through wp_data.serving.protocol) in threads of this process; the models are real ones whose
 forward pass blocks on an event the test controls (a stuck GPU call, a deadlocked driver)."""
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from wp_data.protocol import Client
-from wp_data.sim.policies import RandomPolicy
+from wp_data.serving.protocol import Client
+from wp_data.sim.evaluation.policies import RandomPolicy
 
 
 def _start(target, **kwargs) -> str:
@@ -42,7 +42,7 @@ def _example(lang: str) -> dict:
 
 
 def test_serve_policy_answers_a_stuck_request_with_a_timeout_and_stays_up():
-    from wp_data.sim.policy_server import GRACE_S, serve_policy
+    from wp_data.serving.policy_server import GRACE_S, serve_policy
     policy = StuckPolicy()
     url = _start(serve_policy, checkpoint="stuck", policy=policy, timeout_s=0.5)
     with Client(url, timeout_s=10) as c:
@@ -73,7 +73,7 @@ def wam_dir(tmp_path_factory):
 
 
 def test_serve_wam_answers_a_stuck_request_with_a_timeout_and_stays_up(wam_dir):
-    from wp_data.wam.server import serve_wam
+    from wp_data.serving.wam_server import serve_wam
     from wp_data.wam.tiny import TinyWam
 
     class StuckWam(TinyWam):

@@ -12,8 +12,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from wp_data.cli import main
-from wp_data.sim.evaluate import plan_trials, summarize, wilson
-from wp_data.sim.tasks import TASKS
+from wp_data.sim.evaluation.evaluate import plan_trials, summarize, wilson
+from wp_data.sim.envs.tasks import TASKS
 
 
 def _results(out) -> dict:
@@ -51,7 +51,7 @@ def test_zero_policy_fails_with_two_workers_and_a_video(tmp_path):
 
 
 def test_websocket_policy_server_drives_the_loop(tmp_path):
-    from wp_data.sim.policy_server import serve_policy
+    from wp_data.serving.policy_server import serve_policy
     ready, port = threading.Event(), {}
     threading.Thread(target=serve_policy, args=("zero",), daemon=True,
                      kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()

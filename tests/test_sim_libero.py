@@ -17,9 +17,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from wp_data.cli import main
 from wp_data.errors import UserError
-from wp_data.sim import libero_env
-from wp_data.sim.perturb import paraphrase
-from wp_data.sim.policy_server import serve_policy
+from wp_data.sim.envs import libero_env
+from wp_data.sim.envs.perturb import paraphrase
+from wp_data.serving.policy_server import serve_policy
 
 
 def _serve(policy: str) -> str:
@@ -130,7 +130,7 @@ def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
 
 
 def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
-    from wp_data.sim.perturb import Perturbation
+    from wp_data.sim.envs.perturb import Perturbation
     task = libero_env.LiberoTask("libero_object", 0, image_size=32)
     try:
         nominal = task.reset(1)

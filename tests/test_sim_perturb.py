@@ -11,8 +11,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from wp_data.errors import UserError
-from wp_data.sim.perturb import AXES, Perturbation, parse_levels
-from wp_data.sim.strip import perturbation_images, perturbation_strip
+from wp_data.sim.envs.perturb import AXES, Perturbation, parse_levels
+from wp_data.sim.envs.strip import perturbation_images, perturbation_strip
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def test_levels_grow_for_the_camera_axis(images):
 
 
 def test_same_seed_same_scene():
-    from wp_data.sim.tasks import SimTask
+    from wp_data.sim.envs.tasks import SimTask
     task = SimTask("lift", 32, cameras=("agentview",))
     p = Perturbation("background", 4, seed=11)
     a, b = task.reset(11, p), task.reset(11, p)

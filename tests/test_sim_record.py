@@ -142,7 +142,7 @@ def test_bad_record_arguments(tmp_path, capsys):
 
 def test_scene_randomisation_is_seeded_and_limited_to_scene_axes():
     from wp_data.errors import UserError
-    from wp_data.sim.recorder import Knobs, randomization
+    from wp_data.sim.recording.recorder import Knobs, randomization
     picks = [randomization(s, ("camera", "light", "background"), 3) for s in range(60)]
     assert picks == [randomization(s, ("camera", "light", "background"), 3) for s in range(60)]
     assert {p.axis for p in picks} == {"camera", "light", "background"}

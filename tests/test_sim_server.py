@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from wp_data.cli import build_parser
-from wp_data.protocol import Client
-from wp_data.sim.policy_server import policy_handler, serve_policy
-from wp_data.sim.policies import RandomPolicy
+from wp_data.serving.protocol import Client
+from wp_data.serving.policy_server import policy_handler, serve_policy
+from wp_data.sim.evaluation.policies import RandomPolicy
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ class SlowPolicy(RandomPolicy):
 
 def _serve_in_thread(policy, **limits) -> str:
     import asyncio
-    from wp_data.protocol import serve
+    from wp_data.serving.protocol import serve
     ready, port = threading.Event(), {}
     handler = policy_handler(policy, **limits)
     threading.Thread(target=lambda: asyncio.run(serve(handler, {"env": "test"}, port=0, ready=lambda p: (

@@ -203,6 +203,6 @@ def test_a_policy_trained_with_priors_is_not_served_without_its_wam(demo, tmp_pa
     from wp_data.demo import probe
     [row] = probe(policy=str(tmp_path / "run"))
     assert not row["ok"] and "--no-priors" in row["detail"]
-    from wp_data.sim.policy_server import load_served_policy, metadata_for
+    from wp_data.serving.policy_server import load_served_policy, metadata_for
     meta = metadata_for(load_served_policy(str(tmp_path / "run")), "run")    # what a probe of the server sees
     assert meta["priors"] == "both" and meta["wam"] is False

@@ -16,7 +16,7 @@ import pytest
 
 from test_validate_common import clean_episode, keyed, reintegrate
 from wp_data.cli import main
-from wp_data.dataset_writer import write_dataset
+from wp_data.lerobot.writer import write_dataset
 from wp_data.validate import validate
 from wp_data.validate.report import Report
 

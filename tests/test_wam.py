@@ -17,9 +17,9 @@ from blob_episodes import shared_blob_dataset  # noqa: E402
 
 from wp_data.cli import main  # noqa: E402
 from wp_data.errors import UserError  # noqa: E402
-from wp_data.protocol import Client, serve  # noqa: E402
+from wp_data.serving.protocol import Client, serve  # noqa: E402
 from wp_data.wam.interface import WamBatch  # noqa: E402
-from wp_data.wam.server import handle, wam_metadata  # noqa: E402
+from wp_data.serving.wam_server import handle, wam_metadata  # noqa: E402
 from wp_data.wam.source import open_wam  # noqa: E402
 from wp_data.wam.tiny import TinyWam  # noqa: E402
 

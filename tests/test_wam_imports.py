@@ -31,7 +31,7 @@ def graph(packages: list[str] | None = None) -> dict[str, set[str]]:
 
 def test_no_import_cycles_in_the_library():
     g = graph()
-    assert "wp_data.wam.interface" in g and "wp_data.cache.precompute" in g and "wp_data.sim.libero_env" in g
+    assert "wp_data.wam.interface" in g and "wp_data.cache.precompute" in g and "wp_data.sim.envs.libero_env" in g
 
     def reaches(start: str, target: str, seen: set[str]) -> bool:
         return any(n == target or (n not in seen and not seen.add(n) and reaches(n, target, seen)) for n in g[start])

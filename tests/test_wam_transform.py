@@ -48,7 +48,7 @@ def flip_wam(tmp_path_factory):
 @pytest.fixture(scope="module")
 def served(flip_wam):
     """`serve wam` for the same WAM directory, in a thread of this process."""
-    from wp_data.wam.server import serve_wam
+    from wp_data.serving.wam_server import serve_wam
     ready, port = threading.Event(), {}
     threading.Thread(target=serve_wam, args=(str(flip_wam),), daemon=True,
                      kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
@@ -60,8 +60,8 @@ def served(flip_wam):
 def cosmos_served(flip_wam):
     """The same WAM as a plain Cosmos Policy server: no batched form, one `infer` per frame."""
     import asyncio
-    from wp_data.protocol import serve
-    from wp_data.wam.server import handle, wam_metadata
+    from wp_data.serving.protocol import serve
+    from wp_data.serving.wam_server import handle, wam_metadata
     from wp_data.wam.tiny import TinyWam
 
     wam = TinyWam.load(flip_wam)

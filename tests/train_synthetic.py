@@ -55,7 +55,7 @@ def write_demo_dataset(out: Path, episodes: int = 8, size: int = 32, length: int
     rng = np.random.default_rng(seed)
     eps = [make_episode(rng, size, length) for _ in range(episodes)]
     try:
-        from wp_data.dataset_writer import write_dataset
+        from wp_data.lerobot.writer import write_dataset
     except ModuleNotFoundError:
         return _write_with_lerobot(eps, out, use_videos)
     return write_dataset(eps, out, repo_id="local/synthetic", use_videos=use_videos)

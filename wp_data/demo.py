@@ -60,7 +60,7 @@ def _defects_found(truth: dict | None, report: dict | None) -> list[dict]:
 def _merged(folders: list[Path]) -> dict | None:
     """Evaluation folders as one result: cells by (suite, axis), the total. A folder without
     results.json stands for its subfolders that have one (one per suite), in name order."""
-    from wp_data.sim.evaluate import wilson
+    from wp_data.sim.evaluation.evaluate import wilson
     files = []
     for folder in map(Path, folders):
         files += [folder / "results.json"] if (folder / "results.json").exists() else sorted(folder.glob("*/results.json"))
@@ -154,7 +154,7 @@ def summarize(out: str | Path, stages: str | Path | None = None, truth: str | Pa
     reports of the recordings and the dataset, ingest_report.json, a tiny WAM folder,
     policy run folders by name, evaluation folders by column label (one folder, or one per
     suite: the first suite's rows are its axes, the others' are named by suite) and the
-    WAM's held-out error per perturbation axis (`wp_data.sim.wam_check`). Missing files
+    WAM's held-out error per perturbation axis (`wp_data.sim.evaluation.wam_check`). Missing files
     leave their part out; returns the table rows, defects and stages."""
     out, runs, evals = Path(out), runs or {}, evals or {}
     if not out.is_dir():
@@ -196,7 +196,7 @@ def summarize(out: str | Path, stages: str | Path | None = None, truth: str | Pa
                   f"{h['trajectory_mse']:.4g} vs {h['trajectory_mse_mean_chunk']:.4g} for the mean chunk")
     by_axis = _load(wam_axes)
     if by_axis:
-        from wp_data.sim.wam_check import format_table
+        from wp_data.sim.evaluation.wam_check import format_table
         md += ["", f"WAM held-out error per perturbation axis ({by_axis['suite']}, expert episodes from init states "
                    f"{by_axis['first_init']}+, every {by_axis['stride']}th frame vs the frame "
                    f"{by_axis['horizon']} steps on; WAM / copy near 1: it predicts no better than \"nothing "
@@ -277,7 +277,7 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
            "state": np.zeros(8, np.float32), "instruction": "lift the red cube"}
     if sim:
         def sim_check():
-            from wp_data.sim.tasks import SimTask
+            from wp_data.sim.envs.tasks import SimTask
             task = SimTask(sim, image_size=image_size)
             try:
                 o = task.reset(seed=0)
@@ -299,7 +299,7 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
     if policy:
         def policy_check():
             from pathlib import Path
-            from wp_data.sim.policies import make_policy
+            from wp_data.sim.evaluation.policies import make_policy
             if Path(policy).is_dir():
                 from wp_data.train.runtime import check_priors
                 check_priors(policy, wam, no_priors=False)

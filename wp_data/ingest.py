@@ -24,7 +24,8 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_compl
 from dataclasses import dataclass
 from pathlib import Path
 
-from wp_data import dataset_writer, outputs
+from wp_data import outputs
+from wp_data.lerobot import writer as dataset_writer
 from wp_data.errors import UserError
 from wp_data.filters import apply_filters, task_selected
 from wp_data.profile import Profile, load_profile

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from reliability.common import REPO, RESULTS
 from wp_data.errors import UserError
-from wp_data.protocol import ProtocolError, packb, unpackb
+from wp_data.serving.protocol import ProtocolError, packb, unpackb
 
 RUNS: Counter = Counter()
 FAST = dict(deadline=None, derandomize=True, database=None,
@@ -156,7 +156,7 @@ def _answered(handler, request: dict, specific: bool) -> None:
     """The server's path: the request crosses the wire (msgpack), `protocol.respond` answers.
     With `specific`, the handler itself must answer (a UserError message naming the field),
     not fall through to the generic 'SomeError: ...' answer of the protocol layer."""
-    from wp_data.protocol import decode_request, respond
+    from wp_data.serving.protocol import decode_request, respond
     req = decode_request(packb(request))
     if specific:
         response = handler(req)
@@ -169,7 +169,7 @@ def _answered(handler, request: dict, specific: bool) -> None:
 
 
 def _wam_fuzz(tiny_wam, specific: bool, n: int) -> None:
-    from wp_data.wam.server import handle
+    from wp_data.serving.wam_server import handle
 
     @settings(max_examples=n, **FAST)
     @given(base=st.booleans(), changes=st.dictionaries(st.sampled_from(WAM_KEYS), values
@@ -186,8 +186,8 @@ def _wam_fuzz(tiny_wam, specific: bool, n: int) -> None:
 
 
 def _policy_fuzz(specific: bool, n: int) -> None:
-    from wp_data.sim.policies import RandomPolicy
-    from wp_data.sim.policy_server import policy_handler
+    from wp_data.sim.evaluation.policies import RandomPolicy
+    from wp_data.serving.policy_server import policy_handler
     handle = policy_handler(RandomPolicy())
     example = st.fixed_dictionaries({}, optional={"image": st.lists(arrays | values, max_size=3) | values,
                                                   "lang": values, "state": values})

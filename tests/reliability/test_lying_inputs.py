@@ -139,7 +139,7 @@ def test_a_fresh_ingest_passes_its_own_stats_check_and_repeats_byte_for_byte(tmp
     """lerobot's float32 sqrt(E[x^2] - E[x]^2) put std[3] 12% off; the definition (population
     std over every frame) is what validate checks, so the stats are rewritten exactly."""
     import numpy as np
-    from wp_data.dataset_writer import write_dataset
+    from wp_data.lerobot.writer import write_dataset
     ep = roll_near_pi_episode()
     write_dataset([ep], tmp_path / "a")
     write_dataset([roll_near_pi_episode()], tmp_path / "b")

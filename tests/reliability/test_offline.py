@@ -4,7 +4,7 @@ Run as a real process with HF_HUB_OFFLINE unset and HF_ENDPOINT pointing at a cl
 Segments are written through lerobot (inside `wp_data.offline.local_only`), and merging a
 staged segment with a missing meta file is refused with the file's name: lerobot's
 metadata load would instead ask the Hub which versions exist (`get_safe_version` ->
-`list_repo_refs`); the merge (`wp_data.dataset_merge`) reads the files itself."""
+`list_repo_refs`); the merge (`wp_data.lerobot.merge`) reads the files itself."""
 from __future__ import annotations
 
 import os
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 sys.path.insert(0, "tests")
 from train_synthetic import make_episode
-from wp_data.dataset_writer import SegmentWriter, aggregate
+from wp_data.lerobot.writer import SegmentWriter, aggregate
 from wp_data.errors import UserError
 import huggingface_hub.constants as c
 assert not c.HF_HUB_OFFLINE, "the environment must leave the Hub online for this test"

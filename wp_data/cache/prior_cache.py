@@ -28,7 +28,7 @@ from typing import Any, Iterable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from wp_data.dataset_reader import DatasetReader
+from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError
 from wp_data.outputs import save_npy, sha256_file, write_json
 

@@ -18,7 +18,7 @@ def _split(text: str) -> list[str]:
 
 def _lags(text: str | None) -> dict[str, float]:
     """'35' (every camera) or 'agentview=35,wrist=5' -> {camera: ms}."""
-    from wp_data.sim.tasks import CAMERAS
+    from wp_data.sim.envs.tasks import CAMERAS
     if not text:
         return {}
     try:
@@ -33,11 +33,11 @@ def _lags(text: str | None) -> dict[str, float]:
 
 
 def _record_libero(args: argparse.Namespace) -> int:
-    from wp_data.sim.libero_env import get_suite, parse_tasks
-    from wp_data.sim.libero_experts import expert_tasks
-    from wp_data.sim.libero_record import record_libero
+    from wp_data.sim.envs.libero_env import get_suite, parse_tasks
+    from wp_data.sim.envs.libero_experts import expert_tasks
+    from wp_data.sim.recording.libero_record import record_libero
     fmt = args.format or "libero-hdf5"
-    from wp_data.sim.libero_record import LIBERO_FORMATS
+    from wp_data.sim.recording.libero_record import LIBERO_FORMATS
     if fmt not in LIBERO_FORMATS:
         raise UserError(f"--suite records --format {', '.join(LIBERO_FORMATS)}, not {fmt}")
     n_tasks = get_suite(args.suite).get_num_tasks()
@@ -66,7 +66,7 @@ def _record(args: argparse.Namespace) -> int:
         return _record_libero(args)
     if args.format == "libero-hdf5":
         raise UserError("--format libero-hdf5 needs --suite (a LIBERO suite, e.g. libero_object)")
-    from wp_data.sim.recorder import Knobs, record
+    from wp_data.sim.recording.recorder import Knobs, record
     args.format = args.format or "mcap"
     knobs = Knobs(camera_jitter_ms=args.camera_jitter_ms, camera_lag_ms=_lags(args.camera_lag_ms),
                   drop_rate=args.drop_rate, clock_offset_ms=args.clock_offset_ms,
@@ -84,7 +84,7 @@ def _record(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     _quiet_robosuite()
     _check_priors(args.policy, args.wam, args.no_priors)
-    from wp_data.sim.evaluate import evaluate
+    from wp_data.sim.evaluation.evaluate import evaluate
     result = evaluate(args.policy, args.out, tasks=_split(args.tasks) if args.tasks else None, axes=_split(args.axes),
                       levels=args.levels, episodes=args.episodes, workers=args.workers, videos=args.video,
                       wam=args.wam, image_size=args.image_size, replan=args.replan, render_all=args.render_all,
@@ -104,7 +104,7 @@ def _check_priors(policy: str, wam: str | None, no_priors: bool) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from wp_data.sim.policy_server import serve_policy
+    from wp_data.serving.policy_server import serve_policy
     _check_priors(args.checkpoint, args.wam, args.no_priors)
     serve_policy(args.checkpoint, host=args.host, port=args.port, wam=args.wam, max_examples=args.max_examples,
                  max_bytes=int(args.max_mb * 1e6), timeout_s=args.timeout)

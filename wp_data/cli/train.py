@@ -35,7 +35,7 @@ def register(cli) -> None:
 
 
 def _shards_build(args: argparse.Namespace) -> int:
-    from wp_data.train.recipe import NormSpec
+    from wp_data.shards.normalization import NormSpec
     from wp_data.shards import build_shards
     m = build_shards(args.dataset, args.out, cache=args.cache, image_size=args.image_size, horizon=args.horizon,
                      views=args.views.split(",") if args.views else None, norm=NormSpec(mode=args.norm),

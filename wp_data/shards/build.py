@@ -1,6 +1,6 @@
 """`wp-data shards build`: decode a dataset once into training shards.
 
-Reads the LeRobot dataset through `wp_data.dataset_reader` (episode by episode, frames
+Reads the LeRobot dataset through `wp_data.lerobot.reader` (episode by episode, frames
 decoded front to back), resizes images to the training resolution, cuts the K x A action
 chunk of every frame (padded past the episode end by repeating the last action, with a pad
 mask), normalises actions and state with the dataset's meta/stats.json, and joins the WAM
@@ -21,13 +21,12 @@ import numpy as np
 from tqdm import tqdm
 
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
-from wp_data.dataset_reader import DatasetReader
+from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError
 from wp_data.outputs import claim_output, publish_dir, require_finite, sha256_file, write_text
 from wp_data.shards.instructions import embed_instruction
 from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
-from wp_data.shards.normalization import Normalization
-from wp_data.train.recipe import NormSpec
+from wp_data.shards.normalization import NormSpec, Normalization
 
 IMAGE_PREFIX = "observation.images."
 STATE = "observation.state"

@@ -1,10 +1,18 @@
 """Action and state normalisation of the training shards, from the dataset's meta/stats.json."""
 from __future__ import annotations
 
-import numpy as np
-from pydantic import BaseModel, ConfigDict
+from typing import Literal
 
-from wp_data.train.recipe import NormSpec
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class NormSpec(BaseModel):
+    """How actions and state are scaled; the reference: min-max to [-1, 1] except the gripper."""
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["minmax", "meanstd", "none"] = "minmax"
+    action_skip: list[int] = Field(default_factory=lambda: [6])   # gripper already in {-1, +1}
+    state_skip: list[int] = Field(default_factory=list)
 
 
 class Normalization(BaseModel):

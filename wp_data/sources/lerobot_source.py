@@ -1,6 +1,6 @@
 """LeRobot datasets of codebase v2.0, v2.1 and v3.0 as a source, from a folder or the local HF cache.
 
-Reading is `wp_data.dataset_reader` (one reader for both layouts); this module maps the
+Reading is `wp_data.lerobot.reader` (one reader for both layouts); this module maps the
 dataset's features through the profile's `features` map (rename/select, optional 180
 degree flip). Without one every feature passes through (a plain v2.x -> v3.0 upgrade).
 """
@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.dataset_reader import DEFAULT_KEYS, DatasetReader, column_array, is_dataset
+from wp_data.lerobot.reader import DEFAULT_KEYS, DatasetReader, column_array, is_dataset
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
-from wp_data.sources.lerobot_truth import fps_lie, read_fingerprints, video_lie
+from wp_data.lerobot.fingerprints import fps_lie, read_fingerprints, video_lie
 
 REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*")
 

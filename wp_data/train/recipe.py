@@ -16,18 +16,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from wp_data import shipped
 from wp_data.errors import UserError
+from wp_data.shards.normalization import NormSpec
 from wp_data.yaml_files import read_mapping
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
-
-
-class NormSpec(_Model):
-    """How actions and state are scaled; the reference: min-max to [-1, 1] except the gripper."""
-    mode: Literal["minmax", "meanstd", "none"] = "minmax"
-    action_skip: list[int] = Field(default_factory=lambda: [6])   # gripper already in {-1, +1}
-    state_skip: list[int] = Field(default_factory=list)
 
 
 class DataSpec(_Model):

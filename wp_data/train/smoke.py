@@ -78,7 +78,7 @@ def _backbone(state: dict) -> str:
 
 
 def _dataset(state: dict) -> str:
-    from wp_data.dataset_reader import DatasetReader
+    from wp_data.lerobot.reader import DatasetReader
     if state["recipe"].data.dataset is None:
         return "no dataset named (data.shards carries the rows)"
     r = DatasetReader(state["recipe"].data.dataset)

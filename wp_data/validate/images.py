@@ -187,7 +187,7 @@ def stats_mismatch(running: dict[str, RunningStats], stats: dict | None,
 def video_mismatch(ep: AlignedEpisode, keys: list[str], fingerprints: dict | None, episode_stats: dict,
                    cfg: Config, episode: str) -> list[Finding]:
     """Each video's decoded frames against the fingerprints / stats the dataset carries."""
-    from wp_data.sources.lerobot_truth import video_lie
+    from wp_data.lerobot.fingerprints import video_lie
     out = []
     for key in keys:
         frames = ep.features.get(key)

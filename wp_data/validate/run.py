@@ -18,10 +18,10 @@ from tqdm import tqdm
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
-from wp_data.sources.lerobot_truth import episode_image_stats, read_fingerprints
+from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
 from wp_data.validate import camera_sync, chunks, consistency, container, episodes, gripper, images, quality
 from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
-from wp_data.validate.dataset_reader import LeRobotReader, is_lerobot_dataset
+from wp_data.lerobot.episodes import LeRobotReader, is_lerobot_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, Finding
 from wp_data.validate.report import Report, Sample, build_report

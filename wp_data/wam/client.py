@@ -16,7 +16,7 @@ from collections import deque
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.protocol import Client
+from wp_data.serving.protocol import Client
 from wp_data.wam.interface import VIEWS, WamBackend, WamBatch, WamOutput, WamSpec, check_output
 
 log = logging.getLogger(__name__)

@@ -6,7 +6,7 @@ each episode's video range front to back (one seek per episode and camera at mos
 """
 from __future__ import annotations
 
-from wp_data.dataset_reader import DatasetReader
+from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError
 
 # Dataset keys tried for each WAM view when none is given (LIBERO sim / IPEC LeRobot names).

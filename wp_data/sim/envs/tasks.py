@@ -19,7 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.sim.robosuite_compat import reset_gripper
+from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -122,7 +122,7 @@ def quiet_robosuite() -> None:
         logger.addFilter(lambda record: record.levelno >= logging.ERROR)
     logger.propagate = False
     import robosuite  # noqa: F401
-    from wp_data.sim import robosuite_compat
+    from wp_data.sim.envs import robosuite_compat
     robosuite_compat.apply()
 
 

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.protocol import error_response, serve
+from wp_data.serving.protocol import error_response, serve
 from wp_data.wam.interface import WamBatch
 
 log = logging.getLogger(__name__)

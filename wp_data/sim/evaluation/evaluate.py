@@ -34,7 +34,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.outputs import claim_output, mark_output, write_text
-from wp_data.sim.perturb import Perturbation
+from wp_data.sim.envs.perturb import Perturbation
 
 RESULTS_VERSION = 1
 
@@ -66,7 +66,7 @@ def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: 
     """Every (task, axis, level, episode); axis `none` runs once at level 0.
 
     With a LIBERO `suite`, `tasks` are task ids (strings) and episode e is init state e."""
-    from wp_data.sim.tasks import task_spec
+    from wp_data.sim.envs.tasks import task_spec
     names = tasks if suite else [task_spec(t).name for t in tasks]
     trials = []
     for ti, task in enumerate(names):
@@ -83,7 +83,7 @@ class Runner:
     """Holds one process's policy and environments (built lazily, reused across trials)."""
 
     def __init__(self, cfg: EvalConfig):
-        from wp_data.sim.policies import ALL_CAMERAS, make_policy
+        from wp_data.sim.evaluation.policies import ALL_CAMERAS, make_policy
         self.cfg = cfg
         self.policy = make_policy(cfg.policy, cfg.wam, seed=cfg.seed)
         needed = set(getattr(self.policy, "cameras", ALL_CAMERAS))
@@ -94,10 +94,10 @@ class Runner:
         key = (task, distractors)
         if key not in self.envs:
             if self.cfg.suite:
-                from wp_data.sim.libero_env import LiberoTask
+                from wp_data.sim.envs.libero_env import LiberoTask
                 self.envs[key] = LiberoTask(self.cfg.suite, int(task), self.cfg.image_size, cameras)
             else:
-                from wp_data.sim.tasks import SimTask
+                from wp_data.sim.envs.tasks import SimTask
                 self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
         self.envs[key].cameras = cameras
         return self.envs[key]
@@ -106,7 +106,7 @@ class Runner:
         """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
         if not self.cfg.suite:
             return env.reset(trial.seed, pert), self.cfg.horizon or env.spec.horizon, 0
-        from wp_data.sim.libero_env import WAIT_STEPS, max_steps
+        from wp_data.sim.envs.libero_env import WAIT_STEPS, max_steps
         env.reset(trial.episode, pert, render=False)
         return env.wait(WAIT_STEPS), self.cfg.horizon or max_steps(self.cfg.suite), WAIT_STEPS
 
@@ -342,13 +342,13 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     LIBERO or LIBERO-PRO suite), `tasks` are task ids (text like `0-9`, default all) and
     LIBERO's protocol applies; otherwise robosuite tasks (default lift). `out` follows the
     output rule (`wp_data.outputs`)."""
-    from wp_data.sim.perturb import AXES, parse_levels
+    from wp_data.sim.envs.perturb import AXES, parse_levels
     if unknown := [a for a in axes if a not in AXES and a != "none"]:
         raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
     if episodes < 1 or workers < 1:
         raise UserError("--episodes and --workers must be at least 1")
     if suite:
-        from wp_data.sim.libero_env import get_suite, parse_tasks, suites_with_init_states
+        from wp_data.sim.envs.libero_env import get_suite, parse_tasks, suites_with_init_states
         if suite not in suites_with_init_states():
             get_suite(suite)   # an unknown name: its own error
             raise UserError(f"--suite {suite}: the package ships no init states for it; suites "

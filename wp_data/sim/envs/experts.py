@@ -103,7 +103,7 @@ class Expert:
     """A seeded phase controller for one SimTask episode: `act(obs) -> 7-D action`."""
 
     def __init__(self, task, seed: int):
-        from wp_data.sim.tasks import task_spec
+        from wp_data.sim.envs.tasks import task_spec
         self.task = task
         self.name = task_spec(task.spec.name).name
         self.rng = np.random.default_rng(seed)

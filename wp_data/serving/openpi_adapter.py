@@ -2,7 +2,7 @@
 
 openpi's `WebsocketClientPolicy(host, port)` reads the metadata map sent on connect, then
 `infer(obs)` sends the bare observation map (msgpack with the same numpy convention as
-wp_data.protocol) and returns the bare reply map; a text frame is raised on the client as a
+wp_data.serving.protocol) and returns the bare reply map; a text frame is raised on the client as a
 server error. Its LIBERO example sends
 
     {"observation/image": HxWx3 uint8, "observation/wrist_image": HxWx3 uint8,

@@ -25,8 +25,8 @@ import os
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.sim.libero_config import configure
-from wp_data.sim.robosuite_compat import reset_gripper
+from wp_data.sim.envs.libero_config import configure
+from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -47,7 +47,7 @@ STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper
 def benchmark():
     """LIBERO's `benchmark` module, imported after `configure()`, its chatter silenced."""
     configure()
-    from wp_data.sim.tasks import quiet_robosuite
+    from wp_data.sim.envs.tasks import quiet_robosuite
     quiet_robosuite()
     with contextlib.redirect_stdout(io.StringIO()):
         from libero.libero import benchmark as bench
@@ -137,7 +137,7 @@ class LiberoTask:
             if cam not in CAMERAS:
                 raise UserError(f"unknown camera {cam!r}; known: {', '.join(CAMERAS)}")
         from libero.libero.envs import OffScreenRenderEnv
-        from wp_data.sim.tasks import scene_snapshot
+        from wp_data.sim.envs.tasks import scene_snapshot
         self.env_args = {"bddl_file_name": self.bddl_file, "camera_heights": self.image_size,
                          "camera_widths": self.image_size}
         # cameras are rendered by hand, only at the steps that need them
@@ -168,7 +168,7 @@ class LiberoTask:
 
     def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
         """Load the suite's init state `init_index` (modulo their number), then perturb it."""
-        from wp_data.sim.tasks import scene_restore
+        from wp_data.sim.envs.tasks import scene_restore
         scene_restore(self.env.sim.model, self._nominal)
         self.instruction, self.image_hooks = self.language, []
         self.env.reset()   # clears controller state and the env's step counter

@@ -52,9 +52,9 @@ def _errors(wam, now: dict, future: dict, instruction: str) -> tuple[float, floa
 
 def _task_sums(job: tuple) -> dict[str, list]:
     """Per axis for one task: model SSE, copy SSE, elements, frames."""
-    from wp_data.sim.libero_env import LiberoTask
-    from wp_data.sim.libero_record import rollout, task_goal
-    from wp_data.sim.perturb import Perturbation
+    from wp_data.sim.envs.libero_env import LiberoTask
+    from wp_data.sim.recording.libero_record import rollout, task_goal
+    from wp_data.sim.envs.perturb import Perturbation
     from wp_data.wam.tiny import TinyWam
     wam, suite, task_id, axes, level, episodes, first_init, stride, image_size = job
     model = TinyWam.load(wam)
@@ -88,9 +88,9 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
     latent, and their ratio. Episodes use init states `first_init`, `first_init + 1`, ...
     of each task (default all tasks the expert covers), which the demos should not use.
     `workers` tasks run at a time; the sums add up in task order whatever `workers` is."""
-    from wp_data.sim.libero_env import get_suite, parse_tasks
-    from wp_data.sim.libero_experts import expert_tasks
-    from wp_data.sim.libero_record import by_task
+    from wp_data.sim.envs.libero_env import get_suite, parse_tasks
+    from wp_data.sim.envs.libero_experts import expert_tasks
+    from wp_data.sim.recording.libero_record import by_task
     from wp_data.wam.tiny import TinyWam
     if stride < 1 or episodes < 1:
         raise UserError("wam_error_by_axis: stride and episodes must be at least 1")

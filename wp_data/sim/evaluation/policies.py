@@ -1,7 +1,7 @@
 """What the evaluator can run: a policy is `reset()` + `act(obs) -> [n, 7]` action chunk.
 
 SPEC strings: a trained run folder (wp_data.train.runtime.load_policy), `ws://host:port`
-(a policy server speaking the protocol of wp_data.protocol), `openpi://host:port` (a
+(a policy server speaking the protocol of wp_data.serving.protocol), `openpi://host:port` (a
 server speaking openpi's, e.g. openpi's own serve_policy.py), `expert` (the scripted
 expert; it reads privileged state, so it checks the harness, not vision), `zero`, `random`.
 `cameras` says which images a policy needs rendered (rendering is most of the cost).
@@ -42,7 +42,7 @@ class RandomPolicy(ZeroPolicy):
 
 class ExpertPolicy:
     """The scripted expert as a policy; `bind` gives it the episode's task (a SimTask, or a
-    LiberoTask for `wp_data.sim.libero_experts.LiberoExpert(task, seed)`) and seed."""
+    LiberoTask for `wp_data.sim.envs.libero_experts.LiberoExpert(task, seed)`) and seed."""
 
     cameras: tuple[str, ...] = ()
 
@@ -52,13 +52,13 @@ class ExpertPolicy:
     def bind(self, task, seed: int) -> None:
         if getattr(task, "fixed_init_states", False):   # a LiberoTask: the LIBERO experts
             try:
-                from wp_data.sim.libero_experts import LiberoExpert
+                from wp_data.sim.envs.libero_experts import LiberoExpert
             except ImportError:
-                raise UserError("--policy expert on LIBERO needs wp_data.sim.libero_experts, "
+                raise UserError("--policy expert on LIBERO needs wp_data.sim.envs.libero_experts, "
                                 "which this build does not have") from None
             self.expert = LiberoExpert(task, seed)
             return
-        from wp_data.sim.experts import Expert
+        from wp_data.sim.envs.experts import Expert
         self.expert = Expert(task, seed)
 
     def reset(self) -> None:
@@ -74,7 +74,7 @@ class WebsocketPolicy:
     cameras = ALL_CAMERAS
 
     def __init__(self, url: str):
-        from wp_data.protocol import Client
+        from wp_data.serving.protocol import Client
         self.client = Client(url)
         self.metadata = self.client.metadata
 
@@ -105,7 +105,7 @@ class OpenpiPolicy:
     cameras = ALL_CAMERAS
 
     def __init__(self, url: str):
-        from wp_data.protocol import Client
+        from wp_data.serving.protocol import Client
         self.client = Client("ws://" + url.removeprefix("openpi://"))
         self.metadata = self.client.metadata
 
@@ -113,8 +113,8 @@ class OpenpiPolicy:
         pass   # openpi's servers keep no episode state
 
     def act(self, obs: dict) -> np.ndarray:
-        from wp_data.protocol import unpackb
-        from wp_data.sim import openpi_adapter as openpi
+        from wp_data.serving.protocol import unpackb
+        from wp_data.serving import openpi_adapter as openpi
         self.client.send({openpi.IMAGE: np.asarray(obs["agentview"], np.uint8),
                           openpi.WRIST: np.asarray(obs["wrist"], np.uint8),
                           openpi.STATE: np.asarray(obs["state"], np.float64), openpi.PROMPT: obs["instruction"]})

@@ -150,7 +150,7 @@ class SubstepSampler:
 
 def simulate(task, seed: int, perturbation=None) -> EpisodeLog:
     """Run the seeded expert for one episode, sampling the arm at 100 Hz from the physics."""
-    from wp_data.sim.experts import Expert
+    from wp_data.sim.envs.experts import Expert
     obs = task.reset(seed, perturbation)
     expert = Expert(task, seed)
     images = {c: [] for c in task.cameras}
@@ -255,7 +255,7 @@ RANDOMIZABLE = ("camera", "robot", "language", "light", "background", "noise")  
 
 def randomization(seed: int, axes: tuple[str, ...], max_level: int):
     """The perturbation a randomised recording gets for `seed`: one of `axes` at level 1..max."""
-    from wp_data.sim.perturb import Perturbation
+    from wp_data.sim.envs.perturb import Perturbation
     if not axes:
         return None
     rng = np.random.default_rng([seed, 7])
@@ -265,7 +265,7 @@ def randomization(seed: int, axes: tuple[str, ...], max_level: int):
 def _worker_init(task: str, image_size: int, fps: int) -> None:
     global _TASK
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from wp_data.sim.tasks import SimTask
+    from wp_data.sim.envs.tasks import SimTask
     _TASK = SimTask(task, image_size, control_hz=fps)
 
 
@@ -282,7 +282,7 @@ def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
         return rec
     msgs, truth = rig_messages(log, _TASK.instruction, knobs, EPOCH_NS + seed * 100 * 10**9)
     path = Path(staging) / f"attempt_{seed:06d}{'.bag' if fmt == 'rosbag1' else '.mcap' if fmt == 'mcap' else ''}"
-    from wp_data.sim.bag_writers import write_mcap, write_rosbag
+    from wp_data.sim.recording.bag_writers import write_mcap, write_rosbag
     if fmt == "mcap":
         write_mcap(path, msgs)
     else:
@@ -308,7 +308,7 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
     Tries seeds seed, seed+1, ... (at most 3x + 5 attempts). Everything is written into a
     staging folder and renamed into place at the end; truth.json is written last.
     """
-    from wp_data.sim.tasks import IMAGE_CONVENTION, physics_timestep, task_spec
+    from wp_data.sim.envs.tasks import IMAGE_CONVENTION, physics_timestep, task_spec
     spec, knobs = task_spec(task), knobs or Knobs()
     knobs.check()
     physics_timestep(fps)     # refuses a rate the physics cannot step evenly
@@ -324,7 +324,7 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
         kept, discarded = _run_attempts(spec.name, episodes, fmt, seed, workers, image_size, fps, knobs,
                                         keep_failed, staging)
         if fmt == "lerobot":
-            from wp_data.dataset_writer import write_dataset
+            from wp_data.lerobot.writer import write_dataset
             write_dataset((_aligned(r.pop("log"), spec) for r in kept), staging / "dataset",
                           repo_id=f"local/sim_{spec.name}", robot_type="panda")
         truth = {"version": 1, "task": spec.name, "instruction": spec.instruction, "format": fmt, "fps": fps,
@@ -400,7 +400,7 @@ def _discard(rec: dict, staging: Path) -> None:
 
 def _aligned(log: EpisodeLog, spec):
     from wp_data.model import AlignedEpisode
-    from wp_data.sim.tasks import ACTION_NAMES, IMAGE_CONVENTION, STATE_NAMES
+    from wp_data.sim.envs.tasks import ACTION_NAMES, IMAGE_CONVENTION, STATE_NAMES
     features = {f"observation.images.{c}": v for c, v in log.images.items()}
     features.update({"observation.state": log.states, "action": log.actions})
     return AlignedEpisode(fps=float(log.fps), features=features, task=spec.instruction, source=f"sim:{spec.name}",

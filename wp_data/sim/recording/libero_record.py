@@ -33,9 +33,9 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
-from wp_data.sim.libero_experts import Goal, PickPlaceExpert, parse_goal
-from wp_data.sim.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
-from wp_data.sim.recorder import EpisodeLog, staged_recording
+from wp_data.sim.envs.libero_experts import Goal, PickPlaceExpert, parse_goal
+from wp_data.sim.recording.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
+from wp_data.sim.recording.recorder import EpisodeLog, staged_recording
 
 RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}   # robosuite's names
 HDF5_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "wrist"}                 # LiberoTask's
@@ -64,13 +64,13 @@ def task_goal(task) -> Goal:
 def rollout(task, init_index: int, goal: Goal | None = None, max_steps: int | None = None,
             perturbation=None) -> Rollout:
     """Run the expert from init state `init_index` (perturbed by `perturbation`, a
-    `wp_data.sim.perturb.Perturbation`) until success or the suite's max steps.
+    `wp_data.sim.envs.perturb.Perturbation`) until success or the suite's max steps.
 
     Steps count LIBERO's settling steps, as the public evaluations do; the episode ends at
     the first step after which the env's own predicate holds.
     """
-    from wp_data.sim.libero_env import WAIT_ACTION, WAIT_STEPS
-    from wp_data.sim.libero_env import max_steps as suite_max_steps
+    from wp_data.sim.envs.libero_env import WAIT_ACTION, WAIT_STEPS
+    from wp_data.sim.envs.libero_env import max_steps as suite_max_steps
     goal = goal or task_goal(task)
     limit = max_steps or suite_max_steps(task.suite_name)
     task.reset(init_index, perturbation, render=False)
@@ -149,8 +149,8 @@ def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128, r
     (file facts, demos, summary of the tries)."""
     from tqdm import tqdm
 
-    from wp_data.sim.libero_env import LiberoTask
-    from wp_data.sim.recorder import randomization
+    from wp_data.sim.envs.libero_env import LiberoTask
+    from wp_data.sim.recording.recorder import randomization
     task = LiberoTask(suite, task_id, image_size=image_size, cameras=())
     try:
         goal = task_goal(task)
@@ -191,8 +191,8 @@ def by_task(fn, jobs: list, workers: int = 1):
 
 def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> AlignedEpisode:
     """A demo as the LeRobot LIBERO layout has it: upright images, 8-D state, 7-D action, the task."""
-    from wp_data.sim.libero_env import STATE_NAMES
-    from wp_data.sim.tasks import ACTION_NAMES
+    from wp_data.sim.envs.libero_env import STATE_NAMES
+    from wp_data.sim.envs.tasks import ACTION_NAMES
     upright = {k: np.ascontiguousarray(demo.obs[k][:, ::-1, ::-1]) for k in RAW_CAMERAS}   # raw render turned 180
     features = {"observation.images.image": upright["agentview_rgb"],
                 "observation.images.wrist_image": upright["eye_in_hand_rgb"],
@@ -218,8 +218,8 @@ def episode_log(demo: LiberoDemo, index: int) -> EpisodeLog:
 
 def write_rig_recording(path: Path, fmt: str, demo: LiberoDemo, index: int, instruction: str) -> dict:
     """One demo as a rig recording at `path`; returns the recorder's truth for it."""
-    from wp_data.sim.bag_writers import write_mcap, write_rosbag
-    from wp_data.sim.recorder import EPOCH_NS, Knobs, rig_messages
+    from wp_data.sim.recording.bag_writers import write_mcap, write_rosbag
+    from wp_data.sim.recording.recorder import EPOCH_NS, Knobs, rig_messages
     msgs, truth = rig_messages(episode_log(demo, index), instruction, Knobs(), EPOCH_NS + index * 1000 * 10**9)
     if fmt == "mcap":
         write_mcap(path, msgs)
@@ -260,7 +260,7 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
                 if demos:
                     write_demo_file(staging / info.file_name, info, demos)
             elif fmt in RIG_FORMATS:
-                from wp_data.sim.recorder import episode_name
+                from wp_data.sim.recording.recorder import episode_name
                 summary["files"] = []
                 for d in demos:
                     index = sum(len(t.get("files", [])) for t in tasks)    # numbered across tasks
@@ -271,7 +271,7 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
 
     with staged_recording(out) as staging:
         if fmt == "lerobot":
-            from wp_data.dataset_writer import write_dataset
+            from wp_data.lerobot.writer import write_dataset
             write_dataset(recorded(), staging / "dataset", repo_id=f"local/{suite}", robot_type="panda")
         else:
             for _ in recorded():

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.sim.perturb import AXES, LEVELS, Perturbation
+from wp_data.sim.envs.perturb import AXES, LEVELS, Perturbation
 
 
 def perturbation_images(task: str, size: int = 64, seed: int = 0, axes: list[str] | None = None,
                         levels=LEVELS) -> dict[tuple[str, int], dict]:
     """{(axis, level): observation} after a reset with that perturbation, same seed for all."""
-    from wp_data.sim.tasks import SimTask
+    from wp_data.sim.envs.tasks import SimTask
     envs: dict[int, SimTask] = {}
     out = {}
     for axis in axes or AXES:

@@ -1,6 +1,6 @@
 """A LeRobot dataset (v3.0, v2.0/v2.1) episode by episode, as the validation checks see it.
 
-Reading is `wp_data.dataset_reader` (the one reader, and its frame-boundary rule). Here,
+Reading is `wp_data.lerobot.reader` (the one reader, and its frame-boundary rule). Here,
 problems in an episode's data or videos become data for the checks (`decode_errors`,
 `video_frames`) instead of exceptions: one bad file must not hide the rest of the report.
 Metadata that cannot be read is an error (exit 2). Memory stays bounded by one episode
@@ -15,7 +15,7 @@ from typing import Iterator
 import numpy as np
 import pyarrow as pa
 
-from wp_data.dataset_reader import DEFAULT_KEYS, DatasetReader, column_array, image_cells, is_dataset
+from wp_data.lerobot.reader import DEFAULT_KEYS, DatasetReader, column_array, image_cells, is_dataset
 from wp_data.model import AlignedEpisode, SourceError
 
 

@@ -10,7 +10,7 @@ orientation, the per-request limits). Requests:
   [-1, 1], gripper -1 open / +1 close), i.e. what the robot executes.
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
 - openpi's bare observation map (`observation/image`, ..., `prompt`) -> `{"actions": (K, 7)}`,
-  so openpi's LIBERO client works unchanged (wp_data.sim.openpi_adapter).
+  so openpi's LIBERO client works unchanged (wp_data.serving.openpi_adapter).
 
 Bad requests get an error response naming what was wrong; the connection stays usable.
 One client cannot hold the policy for others: a request carries at most `max_examples`
@@ -30,9 +30,9 @@ from typing import Any, Callable
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.protocol import error_response
-from wp_data.sim import openpi_adapter
-from wp_data.sim.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
+from wp_data.serving.protocol import error_response
+from wp_data.serving import openpi_adapter
+from wp_data.sim.evaluation.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
 
 
 MAX_EXAMPLES = 16                      # a closed loop sends 1; a batched evaluator a few envs
@@ -167,7 +167,7 @@ def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam
         if ready:
             ready(bound)
 
-    from wp_data.protocol import serve
+    from wp_data.serving.protocol import serve
     try:
         asyncio.run(serve(policy_handler(policy, max_examples, max_bytes, timeout_s),
                           metadata_for(policy, checkpoint, max_examples, max_bytes, timeout_s), host, port,

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from wp_data import outputs
-from wp_data.dataset_stats import rewrite_exact_stats
+from wp_data.lerobot.stats import rewrite_exact_stats
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
-from wp_data.sources.lerobot_truth import write_fingerprints
+from wp_data.lerobot.fingerprints import write_fingerprints
 from wp_data.offline import local_only
 
 log = logging.getLogger(__name__)
@@ -268,7 +268,7 @@ def aggregate(staged: list[Path], out: Path, extra_files: dict[str, str] | None 
 
     The caller has claimed `out` (`outputs.claim_output`); the temp folder is removed on error.
     """
-    from wp_data.dataset_merge import merge_segments
+    from wp_data.lerobot.merge import merge_segments
 
     if not staged:
         raise UserError(f"{out}: no episodes to write (all quarantined or filtered out)")

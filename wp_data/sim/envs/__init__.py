@@ -1,0 +1,1 @@
+"""Simulated environments and their scripted experts: robosuite tasks, LIBERO, perturbations."""

@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: policies, the evaluator, the WAM's held-out error."""

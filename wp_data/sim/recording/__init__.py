@@ -1,0 +1,1 @@
+"""Recording sim demos like a rig: MCAP / ROS bags, LIBERO HDF5."""
