@@ -1,7 +1,46 @@
 import os
+import subprocess
+from pathlib import Path
+
+import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+# hypothesis keeps its example database in the working folder; the checkout is not a scratch space
+from hypothesis import settings  # noqa: E402
+
+settings.register_profile("wp", database=None)
+settings.load_profile("wp")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _checkout_state() -> str | None:
+    """What git sees as changed or new in the checkout (None outside a git checkout)."""
+    try:
+        out = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--ignored", "--untracked-files=all"],
+                             capture_output=True, text=True, timeout=60, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    # the environment and Python's bytecode caches are not the tests' writing
+    return "\n".join(line for line in out.splitlines()
+                     if "__pycache__" not in line and not line[3:].startswith((".venv/", "uv.lock")))
+
+
+def pytest_sessionstart(session):
+    session.config._wp_checkout = _checkout_state()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Tests never write into the checkout: a run that did fails, naming the files."""
+    before, after = getattr(session.config, "_wp_checkout", None), _checkout_state()
+    if before is not None and after is not None and after != before:
+        new = sorted(set(after.splitlines()) - set(before.splitlines()))
+        if new:
+            session.config.get_terminal_writer().line(
+                "tests wrote into the checkout:\n  " + "\n  ".join(new), red=True)
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED

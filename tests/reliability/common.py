@@ -1,12 +1,16 @@
 """Shared pieces of the reliability suite: paths, tree hashing."""
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))          # the real-writer factories live there
-RESULTS = REPO / "benchmarks" / "results"
+# Tests never write into the checkout: their figures go to a temp folder unless a run asks
+# for them, e.g. `WP_RESULTS_DIR=benchmarks/results ./wp test tests/reliability` (docs/reliability.md)
+RESULTS = Path(os.environ.get("WP_RESULTS_DIR") or Path(tempfile.gettempdir()) / "wp_data_results")
 
 from wp_data.outputs import sha256_file as sha256  # noqa: E402  (one file-hash helper)
 

@@ -1,0 +1,119 @@
+"""The house plan, checked on the import graph (every module, package `__init__`s included).
+
+Layers, lowest first; a module may import its own layer and the ones below, never above:
+the core (errors, the data model, the output rule, the executor, profiles, the wire
+protocol), the LeRobot format, reading and aligning sources, the data stages (validate,
+ingest, inspect), the WAM, the prior cache, training shards, training, the simulator
+(environments < recording < evaluation), serving and the Hub, pipelines and the demo, the CLI.
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
+
+LAYERS = [
+    ["wp_data", "wp_data.errors", "wp_data.model", "wp_data.offline", "wp_data.outputs", "wp_data.yaml_files",
+     "wp_data.shipped", "wp_data.malloc", "wp_data.executor", "wp_data.profile", "wp_data.serving.protocol",
+     "wp_data.serving.openpi_adapter"],
+    ["wp_data.lerobot"],
+    ["wp_data.sources", "wp_data.align", "wp_data.filters"],
+    ["wp_data.validate", "wp_data.ingest", "wp_data.inspect"],
+    ["wp_data.wam"],
+    ["wp_data.cache"],
+    ["wp_data.shards"],
+    ["wp_data.train"],
+    ["wp_data.sim", "wp_data.sim.envs"],
+    ["wp_data.sim.recording"],
+    ["wp_data.sim.evaluation"],
+    ["wp_data.serving", "wp_data.hub"],
+    ["wp_data.pipeline", "wp_data.demo", "wp_data.demo_report", "wp_data.schemas"],
+    ["wp_data.cli"],
+]
+DATA_STAGES = ("wp_data.lerobot", "wp_data.sources", "wp_data.align", "wp_data.filters", "wp_data.validate",
+               "wp_data.ingest", "wp_data.inspect", "wp_data.wam", "wp_data.cache", "wp_data.shards")
+# only the executor starts processes or Ray
+PROCESS_MODULES = {"multiprocessing", "ray", "concurrent.futures.ProcessPoolExecutor"}
+
+
+def module_name(f: Path) -> str:
+    parts = f.relative_to(PACKAGE).with_suffix("").parts
+    return ".".join(("wp_data",) + (parts[:-1] if parts[-1] == "__init__" else parts))
+
+
+def imports(path: Path) -> set[str]:
+    """Every module `path` imports, at any depth (a function-level import still ties modules)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+    return out
+
+
+MODULES = {module_name(f): f for f in PACKAGE.rglob("*.py") if "share" not in f.relative_to(PACKAGE).parts}
+GRAPH = {m: imports(f) & set(MODULES) for m, f in MODULES.items()}
+
+
+def layer(mod: str) -> int:
+    """The layer of the longest prefix that names `mod` or a package above it."""
+    best = (-1, -1)
+    for i, names in enumerate(LAYERS):
+        for name in names:
+            if (mod == name or mod.startswith(name + ".")) and len(name) > best[0]:
+                best = (len(name), i)
+    assert best[1] >= 0, f"{mod} is in no layer of tests/test_structure.py: give it one"
+    return best[1]
+
+
+def in_package(mod: str, packages: tuple[str, ...]) -> bool:
+    return any(mod == p or mod.startswith(p + ".") for p in packages)
+
+
+def test_the_graph_sees_every_module_and_package():
+    assert {"wp_data.validate", "wp_data.lerobot.reader", "wp_data.sim.envs.libero_env", "wp_data.executor"} <= set(GRAPH)
+    assert "wp_data.validate.run" in GRAPH["wp_data.validate"]   # an __init__'s own imports count
+
+
+def test_no_import_cycles():
+    def reaches(start: str, target: str, seen: set[str]) -> bool:
+        return any(n == target or (n not in seen and not seen.add(n) and reaches(n, target, seen))
+                   for n in GRAPH[start])
+
+    cycles = sorted(m for m in GRAPH if reaches(m, m, set()))
+    assert cycles == [], f"modules on an import cycle: {cycles}"
+
+
+def test_no_module_imports_a_higher_layer():
+    upward = sorted(f"{m} (layer {layer(m)}) imports {n} (layer {layer(n)})"
+                    for m, deps in GRAPH.items() for n in deps if layer(n) > layer(m))
+    assert upward == [], "\n".join(upward)
+
+
+def test_data_stages_import_no_sim_train_or_serving():
+    bad = sorted(f"{m} imports {n}" for m, deps in GRAPH.items() if in_package(m, DATA_STAGES)
+                 for n in deps if in_package(n, ("wp_data.sim", "wp_data.train", "wp_data.serving"))
+                 and n != "wp_data.serving.protocol")
+    assert bad == [], bad
+
+
+def test_the_format_package_imports_no_stage():
+    core = set(LAYERS[0])
+    bad = sorted(f"{m} imports {n}" for m, deps in GRAPH.items() if in_package(m, ("wp_data.lerobot",))
+                 for n in deps if not in_package(n, ("wp_data.lerobot",)) and n not in core)
+    assert bad == [], bad
+
+
+def test_only_the_executor_starts_processes_or_ray():
+    bad = sorted(f"{m} imports {sorted(imports(f) & PROCESS_MODULES)}" for m, f in MODULES.items()
+                 if m != "wp_data.executor" and imports(f) & PROCESS_MODULES)
+    assert bad == [], bad
+
+
+def test_the_library_never_imports_the_cli():
+    bad = sorted(f"{m} imports {n}" for m, deps in GRAPH.items() if not in_package(m, ("wp_data.cli",))
+                 for n in deps if in_package(n, ("wp_data.cli",)))
+    assert bad == [], bad
