@@ -63,16 +63,17 @@ def test_frames_equal_lerobots_and_actions_round_trip(shards, demo):
     assert set(np.unique(actions[..., 6])) <= {-1.0, 1.0}       # the gripper is not rescaled
 
 
-def test_dataset_reads_without_the_videos(shards, demo, tmp_path):
-    """No decode in __getitem__: with the dataset's videos gone, the shards serve every sample."""
-    videos = demo[0] / "videos"
-    shutil.move(videos, tmp_path / "videos")
-    try:
-        loader = torch.utils.data.DataLoader(ShardDataset(shards), batch_size=16, shuffle=True, num_workers=2,
-                                             collate_fn=ShardDataset.collate)
-        assert sum(len(b["state"]) for b in loader) == 300
-    finally:
-        shutil.move(tmp_path / "videos", videos)
+def test_dataset_reads_without_the_videos(tmp_path):
+    """No decode in __getitem__: with the dataset's videos gone, the shards serve every sample.
+    (A dataset of its own: the module's shared one is never moved.)"""
+    ds = write_demo_dataset(tmp_path / "ds", episodes=2, length=12, use_videos=True)
+    out = tmp_path / "s"
+    assert main(["shards", "build", str(ds), "--out", str(out), "--image-size", "16", "--horizon", "4",
+                 "--rows-per-shard", "10"]) == 0
+    shutil.rmtree(ds / "videos")
+    loader = torch.utils.data.DataLoader(ShardDataset(out), batch_size=4, shuffle=True, num_workers=2,
+                                         collate_fn=ShardDataset.collate)
+    assert sum(len(b["state"]) for b in loader) == 24
 
 
 def test_batched_reads_equal_per_sample_reads(shards):

@@ -108,6 +108,16 @@ def test_recipes_load_and_build(name):
     with torch.device("meta"):                       # shapes only: the reference size needs no memory
         model = WorldPilotPolicy(cfg)
     assert sum(p.numel() for p in model.parameters()) > 0
+    # every value the file writes is the value the loaded recipe holds (nothing dropped or defaulted)
+    import yaml
+    written = yaml.safe_load((Path(__file__).resolve().parents[1] / "train" / f"{name}.yaml").read_text())
+    def held(value, got, where):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                held(v, got[k], f"{where}.{k}")
+        else:
+            assert (list(got) if isinstance(got, tuple) else got) == value, where
+    held(written, r.model_dump(mode="json"), name)
     if name == "libero_worldpilot":
         t = r.train
         assert (r.data.horizon, r.data.image_size, t.batch_size, t.steps, t.lr, t.min_lr, t.betas, t.grad_clip) == \
