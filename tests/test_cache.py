@@ -53,10 +53,10 @@ def test_precompute_verify_export_import_round_trip(setup, tmp_path, capsys):
     assert c.trajectory.shape == (240, 16, 7) and c.value.shape == (240,)
 
     # a row holds what the WAM says about that very frame (decoded from the dataset's video)
-    from wp_data.wam.episode_frames import EpisodeReader
+    from wp_data.lerobot.reader import DatasetReader
     from wp_data.wam.interface import WamBatch
     from wp_data.wam.tiny import TinyWam
-    reader, tiny = EpisodeReader(dataset), TinyWam.load(wam)
+    reader, tiny = DatasetReader(dataset), TinyWam.load(wam)
     frames = {"primary": reader.frames(3, "observation.images.agentview")[8:16],
               "wrist": reader.frames(3, "observation.images.wrist")[8:16]}
     out = tiny.predict(WamBatch(frames, [reader.task(3)] * 8, reader.vectors(3, "observation.state")[8:16]))

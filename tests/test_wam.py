@@ -37,8 +37,8 @@ def trained(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def frames(trained):
-    from wp_data.wam.episode_frames import EpisodeReader
-    reader = EpisodeReader(trained[0])
+    from wp_data.lerobot.reader import DatasetReader
+    reader = DatasetReader(trained[0])
     images = {"primary": reader.frames(1, "observation.images.agentview"),
               "wrist": reader.frames(1, "observation.images.wrist")}
     return WamBatch(images, [reader.task(1)] * 40, reader.vectors(1, "observation.state"))

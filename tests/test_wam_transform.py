@@ -21,7 +21,7 @@ from blob_episodes import shared_blob_dataset  # noqa: E402
 from wp_data.cache.precompute import PrecomputeOptions, precompute  # noqa: E402
 from wp_data.cache.prior_cache import PriorCache  # noqa: E402
 from wp_data.errors import UserError  # noqa: E402
-from wp_data.wam.episode_frames import EpisodeReader  # noqa: E402
+from wp_data.lerobot.reader import DatasetReader  # noqa: E402
 from wp_data.wam.interface import WamBatch  # noqa: E402
 from wp_data.wam.live import LivePriors, live_cameras  # noqa: E402
 from wp_data.wam.source import open_wam  # noqa: E402
@@ -86,7 +86,7 @@ def dataset(tmp_path_factory):
 
 def live_episode(dataset, ep: int) -> list[dict]:
     """The episode as the live observations a policy gets: upright cameras by name, 8-D state."""
-    reader = EpisodeReader(dataset)
+    reader = DatasetReader(dataset)
     agent, wrist = reader.frames(ep, "observation.images.agentview"), reader.frames(ep, "observation.images.wrist")
     state = reader.vectors(ep, "observation.state")
     return [{"agentview": agent[t], "wrist": wrist[t], "state": state[t], "instruction": reader.task(ep)}

@@ -13,7 +13,7 @@ import numpy as np
 
 from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
 from wp_data.errors import UserError
-from wp_data.wam.episode_frames import EpisodeReader
+from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_output
 from wp_data.wam.source import open_wam
 from wp_data.wam.transform import WamInputTransform, input_transform
@@ -37,7 +37,7 @@ class PrecomputeOptions:
         return open_wam(source, batch_size=self.batch_size, in_flight=self.in_flight, retries=self.retries)
 
 
-def dataset_transform(reader: EpisodeReader, spec: WamSpec, opts: PrecomputeOptions) -> WamInputTransform:
+def dataset_transform(reader: DatasetReader, spec: WamSpec, opts: PrecomputeOptions) -> WamInputTransform:
     """The WAM input transform from this dataset's frames and state to `spec`'s WAM."""
     keys = reader.view_keys(opts.views, spec.views)
     state_dim = None
@@ -53,8 +53,8 @@ class EpisodeWorker:
     """Loads (decodes) and infers whole episodes: one reader and one WAM or server connection."""
 
     def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam: Wam | None = None,
-                 reader: EpisodeReader | None = None):
-        self.reader = reader or EpisodeReader(dataset)
+                 reader: DatasetReader | None = None):
+        self.reader = reader or DatasetReader(dataset)
         if opts.threads:
             import torch
             torch.set_num_threads(opts.threads)
@@ -62,7 +62,7 @@ class EpisodeWorker:
         self.wam = wam if wam is not None else opts.open_wam(wam_source)
         self.transform = dataset_transform(self.reader, self.wam.spec, opts)
 
-    def load(self, ep: int, reader: EpisodeReader | None = None) -> WamBatch:
+    def load(self, ep: int, reader: DatasetReader | None = None) -> WamBatch:
         """Everything the WAM sees of one episode: all frames of every view, decoded once."""
         reader = reader or self.reader
         images = {key: reader.frames(ep, key) for key in self.transform.views.values()}

@@ -30,7 +30,7 @@ from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preproc
 from wp_data.cache.ray_engine import run_ray
 from wp_data.errors import UserError
 from wp_data.outputs import MARKER, check_writable, claim_output, mark_output, remove_output, require_finite
-from wp_data.wam.episode_frames import EpisodeReader
+from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import Wam, WamOutput, WamSpec
 from wp_data.wam.source import is_server
 from wp_data.wam.transform import WamInputTransform
@@ -45,7 +45,7 @@ COMMAND = "precompute"
 # ----------------------------------------------------------------------------- engines
 
 def run_local(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions,
-              wam: Wam | None = None, reader: EpisodeReader | None = None) -> Iterator[tuple[int, WamOutput]]:
+              wam: Wam | None = None, reader: DatasetReader | None = None) -> Iterator[tuple[int, WamOutput]]:
     """Episodes in order. `workers` threads decode ahead (PyAV releases the GIL) while this
     thread feeds the WAM, one episode after another, so inference never waits on video; at
     most workers + 1 decoded episodes wait (the window below is the bounded queue)."""
@@ -60,7 +60,7 @@ def run_local(dataset: str, wam_source: str, episodes: list[int], opts: Precompu
         if mine is None:   # parquet/video readers are not shared between threads
             with lock:
                 mine = spare.pop() if spare else None
-            mine = local.reader = mine or EpisodeReader(dataset)
+            mine = local.reader = mine or DatasetReader(dataset)
         return worker.load(ep, mine)
 
     ahead = max(1, opts.workers) + 1
@@ -78,7 +78,7 @@ def run_local(dataset: str, wam_source: str, episodes: list[int], opts: Precompu
 
 # ----------------------------------------------------------------------------- the stage
 
-def plan_index(reader: EpisodeReader, episodes: list[int]) -> np.ndarray:
+def plan_index(reader: DatasetReader, episodes: list[int]) -> np.ndarray:
     index, start = [], 0
     for ep in episodes:
         n = reader.length(ep)
@@ -137,7 +137,7 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
     """
     opts = opts or PrecomputeOptions()
     dataset, out = str(dataset), Path(out)
-    reader = EpisodeReader(dataset)
+    reader = DatasetReader(dataset)
     episodes = sorted(opts.episodes) if opts.episodes else reader.episodes
     for ep in episodes:
         reader.meta(ep)   # unknown episode -> clear error before any work
@@ -150,7 +150,7 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
             return _build(reader, wam_source, out, episodes, opts, opened, overwrite)
 
 
-def _build(reader: EpisodeReader, wam_source: str, out: Path, episodes: list[int], opts: PrecomputeOptions,
+def _build(reader: DatasetReader, wam_source: str, out: Path, episodes: list[int], opts: PrecomputeOptions,
            wam: Wam, overwrite: bool) -> dict:
     dataset = str(reader.root)
     spec = wam.spec

@@ -15,7 +15,7 @@ import numpy as np
 from wp_data.cache.episode_worker import EpisodeWorker, PrecomputeOptions
 from wp_data.errors import UserError
 from wp_data.ray_engine import ray_session
-from wp_data.wam.episode_frames import EpisodeReader
+from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import WamOutput
 
 
@@ -50,7 +50,7 @@ def _run(ray, dataset: str, wam_source: str, episodes: list[int], opts: Precompu
     ds = ds.map_batches(RayEpisodeActor, fn_constructor_args=(dataset, wam_source, actor_opts),
                         batch_size=1, batch_format="numpy", num_gpus=1 if gpus else 0, num_cpus=1,
                         compute=ray.data.ActorPoolStrategy(size=min(size, gpus) if gpus else size))
-    reader = EpisodeReader(dataset)
+    reader = DatasetReader(dataset)
     lengths = {ep: reader.length(ep) for ep in episodes}
     yield from _in_order(ds.iter_batches(batch_size=None, batch_format="numpy"), episodes, lengths)
 

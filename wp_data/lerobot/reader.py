@@ -1,9 +1,10 @@
 """Read a LeRobot dataset (codebase v3.0, and v2.0/v2.1), the twin of dataset_writer.py.
 
 `DatasetReader(root)` serves the episodes' metadata, tasks, stats, per-episode tables and
-vectors, and camera frames by episode, key and frame range. Every stage that reads a
-dataset (ingest from LeRobot, validate, the WAM stages, the prior cache, shards) reads it
-here, so they all see the same frames.
+vectors, camera frames by episode, key and frame range, whole episodes as validation sees
+them (`episode`, problems as data) and which camera feeds which WAM view (`view_keys`).
+Every stage that reads a dataset (ingest from LeRobot, validate, the WAM stages, the prior
+cache, shards) reads it here, so they all see the same frames.
 
 The two versions differ only in where things are: v3.0 rows in `meta/episodes/*.parquet`
 locate each episode inside shared data parquet and mp4 files (`from_timestamp` /
@@ -30,12 +31,14 @@ import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from wp_data.model import SourceError
+from wp_data.errors import UserError
+from wp_data.model import AlignedEpisode, SourceError
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -43,6 +46,12 @@ DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_inde
 _NO_SEEK_GAP_S = 1.0
 # Videos kept open: a few per camera is plenty; v2.x has one file per episode and camera.
 _OPEN_VIDEOS = 8
+# Dataset keys tried for each WAM view when none is given (LIBERO sim / IPEC LeRobot names).
+VIEW_KEYS = {
+    "primary": ["observation.images.agentview", "observation.images.image", "observation.images.primary",
+                "observation.images.front"],
+    "wrist": ["observation.images.wrist", "observation.images.wrist_image", "observation.images.eye_in_hand"],
+}
 
 
 @dataclass
@@ -53,6 +62,17 @@ class EpisodeMeta:
     tasks: list[str]
     data_file: Path
     videos: dict[str, tuple[Path, float, float | None]] = field(default_factory=dict)
+
+
+@dataclass
+class DatasetEpisode:
+    """One whole episode as the validation checks see it: what could be read, and what not."""
+    index: int
+    length: int                  # from the episode metadata
+    episode: AlignedEpisode
+    timestamps: np.ndarray
+    video_frames: dict[str, int] = field(default_factory=dict)      # camera -> frames decoded
+    decode_errors: dict[str, str] = field(default_factory=dict)     # column or camera -> error
 
 
 class DatasetReader:
@@ -264,6 +284,71 @@ class DatasetReader:
         if strict and len(out) != stop - start:
             raise SourceError(f"video holds {len(out)} frames for frames {start}..{stop - 1} of this episode, "
                               f"metadata says {stop - start}", **where)
+        return out
+
+    # ------------------------------------------------------------------ whole episodes
+
+    def episode(self, ep: int) -> DatasetEpisode:
+        """Every column and camera of one episode, read leniently: a problem in its data or
+        videos becomes `decode_errors` / `video_frames` (validation reports them as findings,
+        one bad file must not hide the rest); unreadable metadata still raises."""
+        meta = self.meta(ep)
+        features: dict[str, np.ndarray] = {}
+        errors: dict[str, str] = {}
+        timestamps = np.arange(meta.length) / self.fps
+        try:
+            table = self.table(ep, strict=False)
+        except SourceError as e:
+            table, errors["data"] = None, str(e)
+        if table is not None and table.num_rows == 0:
+            table, errors["data"] = None, f"{meta.data_file}: no rows for episode {ep}"
+        for name in table.column_names if table is not None else []:
+            if name in DEFAULT_KEYS and name != "timestamp":
+                continue
+            try:
+                if self.features.get(name, {}).get("dtype") == "image":
+                    arr = image_cells(table.column(name).to_pylist(), name, meta.data_file, str(ep))
+                else:
+                    arr = column_array(table.column(name))
+                    arr = arr.astype(np.float32) if arr.ndim == 2 else arr
+            except (ValueError, OSError, SourceError, pa.ArrowException) as e:
+                errors[name] = f"{meta.data_file}: column {name}: {e}"
+                continue
+            if name == "timestamp":
+                timestamps = arr.reshape(-1).astype(np.float64)
+            else:
+                features[name] = arr
+        frames = {}
+        for key in self.video_keys:
+            try:
+                features[key] = self.frames(ep, key, strict=False)
+                frames[key] = len(features[key])
+            except SourceError as e:
+                errors[key] = str(e)
+        episode = AlignedEpisode(fps=self.fps, features=features, task=meta.tasks[0] if meta.tasks else "",
+                                 source=str(self.root), source_episode=str(ep),
+                                 names={k: f["names"] for k, f in self.features.items()
+                                        if isinstance(f.get("names"), list) and k in features})
+        return DatasetEpisode(ep, meta.length, episode, timestamps, frames, errors)
+
+    def read_episodes(self, indices: Iterable[int] | None = None) -> Iterator[DatasetEpisode]:
+        """`episode(i)` for each of `indices` (default: all), in order; closes the files after."""
+        try:
+            for ep in self.episodes if indices is None else indices:
+                yield self.episode(ep)
+        finally:
+            self.close()
+
+    def view_keys(self, mapping: dict[str, str] | None, views: list[str]) -> dict[str, str]:
+        """WAM view -> dataset image key, from `mapping` or the usual names (VIEW_KEYS)."""
+        images = self.video_keys + self.image_keys
+        out = {}
+        for view in views:
+            key = (mapping or {}).get(view) or next((k for k in VIEW_KEYS.get(view, []) if k in images), None)
+            if key not in images:
+                raise UserError(f"{self.root}: no image feature for WAM view {view!r} (have {images}); "
+                                f"pass --view {view}=KEY")
+            out[view] = key
         return out
 
     def close(self) -> None:

@@ -21,7 +21,7 @@ from wp_data.profile import Profile
 from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
 from wp_data.validate import camera_sync, chunks, consistency, container, episodes, gripper, images, quality
 from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
-from wp_data.lerobot.episodes import LeRobotReader, is_lerobot_dataset
+from wp_data.lerobot.reader import DatasetReader, is_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, Finding
 from wp_data.validate.report import Report, Sample, build_report
@@ -83,7 +83,7 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
     opts = options or RunOptions()
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
-    if is_lerobot_dataset(path):
+    if is_dataset(path):
         return validate_dataset(path, profile, horizon, progress, opts)
     from wp_data.sources.rosbag_reader import is_rosbag2
     if path.is_dir() and not is_rosbag2(path):   # a folder of recordings
@@ -165,7 +165,7 @@ def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
     return {c.id for c in CHECKS.values() if c.scope in scopes} | set(extra)
 
 
-def episode_findings(item, reader: LeRobotReader, cfg: Config, fingerprints: dict, episode_stats: dict,
+def episode_findings(item, reader: DatasetReader, cfg: Config, fingerprints: dict, episode_stats: dict,
                      evidence: Evidence) -> list[Finding]:
     """Every per-episode check on one dataset episode (`--engine ray` runs it on workers)."""
     label = str(item.index)
@@ -181,8 +181,8 @@ def episode_findings(item, reader: LeRobotReader, cfg: Config, fingerprints: dic
 def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                      progress: bool = True, options: RunOptions | None = None) -> Validation:
     opts = options or RunOptions()
-    reader = LeRobotReader(path)
-    reader.plans, sample = opts.choose(reader.plans)
+    reader = DatasetReader(path)
+    plans, sample = opts.choose([reader.meta(e) for e in reader.episodes])
     cfg = Config.from_profile(profile or Profile(), horizon)
     cfg.fps = cfg.fps or reader.fps
     evidence = Evidence()
@@ -211,11 +211,11 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     if opts.engine == "ray":      # per-episode checks on Ray workers, merged here in episode order
         from wp_data.ray_engine import map_ordered
         parts = map_ordered(_ray_episode, [(str(path), m.index, cfg, fingerprints, episode_stats)
-                                               for m in reader.plans])
+                                               for m in plans])
     else:
         parts = ((episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence), item, None)
-                 for item in reader.episodes())
-    bar = tqdm(parts, total=len(reader.plans), unit="ep", desc="validate", file=sys.stderr,
+                 for item in reader.read_episodes(m.index for m in plans))
+    bar = tqdm(parts, total=len(plans), unit="ep", desc="validate", file=sys.stderr,
                disable=not progress)
     for ep_found, item, ep_evidence in bar:
         eps.keep(item.episode, str(item.index))
@@ -397,12 +397,12 @@ def _without_frames(ep):
 
 def _ray_episode(root: str, index: int, cfg, fingerprints: dict, episode_stats: dict):
     """One dataset episode: its findings, itself without frames, the evidence it added."""
-    reader = LeRobotReader(root)
+    reader = DatasetReader(root)
     try:
         item, evidence = reader.episode(index), _AllTraces()
         found = episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence)
     finally:
-        reader.reader.close()
+        reader.close()
     item.episode = _without_frames(item.episode)
     return found, item, evidence
 

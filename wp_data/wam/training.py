@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from wp_data import outputs
 from wp_data.errors import UserError
-from wp_data.wam.episode_frames import EpisodeReader
+from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import WamBatch, normalise_actions
 from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet, preprocess
 
@@ -60,7 +60,7 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
                   opts: TrainOptions) -> Episodes:
     images, texts, proprio, actions, episode, future, chunk, value = [], [], [], [], [], [], [], []
     row, ep_no = 0, 0
-    readers = [EpisodeReader(d) for d in datasets]
+    readers = [DatasetReader(d) for d in datasets]
     total = sum(len(r.episodes) for r in readers)
     with tqdm(total=total, desc="decode episodes", unit="ep", file=sys.stderr) as bar:
         for reader in readers:
