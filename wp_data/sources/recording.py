@@ -12,11 +12,11 @@ from __future__ import annotations
 import difflib
 
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -32,19 +32,46 @@ from wp_data.sources.rosbag_reader import (McapBagRecording, RosbagRecording, is
 MARGIN_NS = 5 * 10**8   # read this much around an episode's markers: header clocks lag log time
 
 
+class Recording(Protocol):
+    """An open recording, whatever its container: what `open_recording` yields.
+
+    McapRecording (an MCAP file), RosbagRecording (a ROS 1 bag, a ROS 2 bag folder) and
+    McapBagRecording (a ROS 2 bag of MCAP files read one by one) are the three kinds.
+    """
+    path: Path
+    problems: list[integrity.ReadProblem]   # what was read past (salvage), reported as findings
+    cut_ns: int | None                      # truncated: the last log time read; None when whole
+
+    def topics(self) -> list[m.TopicInfo]: ...
+
+    def declared_counts(self) -> dict[str, dict[str, int]]:
+        """Messages per topic as the container's own indexes declare them, by index."""
+        ...
+
+    def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
+                 end_ns: int | None = None, check_types: bool = True
+                 ) -> Iterator[tuple[str, str, int, bytes, Callable[[bytes], Any]]]:
+        """(topic, msgtype, log_time_ns, payload, decode), each topic read once."""
+        ...
+
+    def __enter__(self) -> Recording: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
+
 def detect(path: str | Path) -> bool:
     path = Path(path)
     return (path.is_file() and is_mcap(path)) or is_rosbag1(path) or is_rosbag2(path)
 
 
 @contextmanager
-def open_recording(path: str | Path, profile: Profile | None = None
-                   ) -> Iterator[McapRecording | RosbagRecording | McapBagRecording]:
+def open_recording(path: str | Path, profile: Profile | None = None) -> Iterator[Recording]:
+    """The recording at `path`, open for the `with` block; SourceError when it is none."""
     path = Path(path)
     if not path.exists():
         raise SourceError("no such file or folder", file=str(path))
     if path.is_file() and is_mcap(path):
-        rec = McapRecording(path)
+        rec: Recording = McapRecording(path)
     elif is_rosbag1(path) or is_rosbag2(path):
         rec = open_rosbag(path, profile.messages if profile else None)
     else:
@@ -187,7 +214,7 @@ def _stack(values: list[np.ndarray], ts: np.ndarray, file: str, topic: str) -> n
     return arr
 
 
-def _discover_roles(rec: McapRecording | RosbagRecording) -> list[tuple[StreamRole, str]]:
+def _discover_roles(rec: Recording) -> list[tuple[StreamRole, str]]:
     """With no profile: every decodable image, vector and text topic, by message type."""
     roles, refused = [], []
     for t in rec.topics():
@@ -323,10 +350,10 @@ def list_episodes(path: str | Path, profile: Profile) -> list[str]:
         return [str(i) for i in range(len(_spans(rec, profile)))]
 
 
-def _refuse_cut(rec, profile: Profile, end_ns: int | None = None, whole: bool = False) -> None:
+def _refuse_cut(rec: Recording, profile: Profile, end_ns: int | None = None, whole: bool = False) -> None:
     """A truncated recording is refused, unless the profile says `salvage: true`; then an
     episode is read only when it ended (stop marker) before the cut (`whole`)."""
-    cut = getattr(rec, "cut_ns", None)
+    cut = rec.cut_ns
     if cut is None:
         return
     reason = next(p.message for p in rec.problems if p.time_ns == cut)

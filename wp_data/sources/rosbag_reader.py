@@ -145,6 +145,7 @@ def custom_types(messages: dict[str, str]) -> dict:
 
 class RosbagRecording:
     """An open ROS 1 bag or ROS 2 bag folder. Use as a context manager."""
+    cut_ns: int | None = None      # never cut: rosbags refuses a cut file (open_rosbag reads those another way)
 
     def __init__(self, path: str | Path, messages: dict[str, str] | None = None):
         self.path = Path(path)

@@ -113,7 +113,7 @@ class LiberoTask:
     `set_init_state`), lets the perturbation change it and returns the observation:
     `agentview`, `wrist` (uint8 HxWx3, upright), `state` (8-D float32), `instruction`.
     `step(action, render)` applies one 7-D action; with render=False the images are left
-    out (the cost of a step is almost all rendering).
+    out (the cost of a step is almost all rendering). A `SimEnv`.
     """
 
     fixed_init_states = True   # perturbations act after the init state is loaded

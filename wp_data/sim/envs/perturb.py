@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.sim.envs import SimEnv
 
 AXES = ["camera", "robot", "language", "light", "background", "noise", "layout"]
 LEVELS = range(0, 6)
@@ -72,18 +73,18 @@ class Perturbation:
     def rng(self, salt: int = 0) -> np.random.Generator:
         return np.random.default_rng([self.seed, AXES.index(self.axis) if self.active else 99, self.level, salt])
 
-    def before_reset(self, task) -> None:
-        if not self.active or getattr(task, "fixed_init_states", False):
+    def before_reset(self, task: SimEnv) -> None:
+        if not self.active or task.fixed_init_states:
             return
         if self.axis == "robot":
             task.robot.init_qpos = np.asarray(task.robot.init_qpos, float) + self._arm_offsets()
         elif self.axis == "layout":
             _shift_layout(task, self.rng(), self.level)
 
-    def after_reset(self, task) -> None:
+    def after_reset(self, task: SimEnv) -> None:
         if not self.active:
             return
-        fixed = getattr(task, "fixed_init_states", False)
+        fixed = task.fixed_init_states
         if fixed and self.axis == "robot":
             task.offset_arm(self._arm_offsets())
         elif fixed and self.axis == "layout":
@@ -112,7 +113,7 @@ def _rotate(axis: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
     return mat.reshape(3, 3), quat
 
 
-def _move_camera(task, rng: np.random.Generator, level: int) -> None:
+def _move_camera(task: SimEnv, rng: np.random.Generator, level: int) -> None:
     """Orbit agentview about the point its optical axis hits on the table."""
     import mujoco
     m = task.env.sim.model
@@ -122,8 +123,7 @@ def _move_camera(task, rng: np.random.Generator, level: int) -> None:
     mujoco.mju_quat2Mat(mat, quat)
     mat = mat.reshape(3, 3)
     forward, right = -mat[:, 2], mat[:, 0]
-    table_z = getattr(task, "table_z", 0.8)   # robosuite's tables (and bins) sit at z = 0.8 m
-    pivot = pos + forward * (pos[2] - table_z) / max(-forward[2], 0.2)
+    pivot = pos + forward * (pos[2] - task.table_z) / max(-forward[2], 0.2)
     sign = rng.choice([-1, 1], 3)
     azimuth = np.deg2rad(6.0 * level) * rng.uniform(0.8, 1.0) * sign[0]
     elevation = np.deg2rad(3.5 * level) * rng.uniform(0.8, 1.0) * sign[1]
@@ -155,7 +155,7 @@ def paraphrase(instruction: str, level: int) -> str:
     return _FRAMES[min(max(level, 1), 5) - 1].format(text.strip())
 
 
-def _change_light(task, rng: np.random.Generator, level: int) -> None:
+def _change_light(task: SimEnv, rng: np.random.Generator, level: int) -> None:
     m = task.env.sim.model
     for i in range(m.nlight):
         axis = np.r_[rng.normal(size=2), 0.0]
@@ -169,7 +169,7 @@ def _change_light(task, rng: np.random.Generator, level: int) -> None:
     m.vis.headlight.diffuse[:] = np.clip(m.vis.headlight.diffuse * (1 + rng.choice([-1, 1]) * 0.12 * level), 0, 1)
 
 
-def _change_background(task, rng: np.random.Generator, level: int) -> None:
+def _change_background(task: SimEnv, rng: np.random.Generator, level: int) -> None:
     """Tint table/floor/wall materials toward random colours; from level 3 swap their textures."""
     m = task.env.sim.model
     mats = [i for i in range(m.nmat) if m.material(i).name in BACKGROUND_MATERIALS]

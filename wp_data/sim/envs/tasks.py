@@ -149,8 +149,11 @@ class SimTask:
     `reset(seed, perturbation)` restores the nominal scene, lets the perturbation change it,
     and returns the observation dict: `agentview`, `wrist` (uint8 HxWx3, upright),
     `state` (8-D float32), `instruction`. Images are rendered only for `cameras` (a
-    tuple the caller may change between episodes).
+    tuple the caller may change between episodes). A `SimEnv`.
     """
+
+    fixed_init_states = False   # every episode is drawn from its seed
+    table_z = 0.8               # robosuite's tables (and bins) sit at z = 0.8 m
 
     def __init__(self, task: str, image_size: int = 64, cameras: tuple[str, ...] = ("agentview", "wrist"),
                  distractors: int = 0, control_hz: int = CONTROL_HZ):

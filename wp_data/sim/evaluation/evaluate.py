@@ -34,7 +34,9 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.outputs import claim_output, mark_output, write_text
+from wp_data.sim.envs import SimEnv
 from wp_data.sim.envs.perturb import Perturbation
+from wp_data.sim.evaluation.policies import EvalPolicy
 
 RESULTS_VERSION = 1
 
@@ -85,12 +87,11 @@ class Runner:
     def __init__(self, cfg: EvalConfig):
         from wp_data.sim.evaluation.policies import ALL_CAMERAS, make_policy
         self.cfg = cfg
-        self.policy = make_policy(cfg.policy, cfg.wam, seed=cfg.seed)
-        needed = set(getattr(self.policy, "cameras", ALL_CAMERAS))
-        self.cameras = ALL_CAMERAS if cfg.render_all else tuple(c for c in ALL_CAMERAS if c in needed)
-        self.envs: dict = {}
+        self.policy: EvalPolicy = make_policy(cfg.policy, cfg.wam, seed=cfg.seed)
+        self.cameras = ALL_CAMERAS if cfg.render_all else tuple(c for c in ALL_CAMERAS if c in self.policy.cameras)
+        self.envs: dict[tuple[str, int], SimEnv] = {}
 
-    def env(self, task: str, distractors: int, cameras: tuple[str, ...]):
+    def env(self, task: str, distractors: int, cameras: tuple[str, ...]) -> SimEnv:
         key = (task, distractors)
         if key not in self.envs:
             if self.cfg.suite:
@@ -102,7 +103,7 @@ class Runner:
         self.envs[key].cameras = cameras
         return self.envs[key]
 
-    def _start(self, env, trial: Trial, pert: Perturbation) -> tuple[dict, int, int]:
+    def _start(self, env: SimEnv, trial: Trial, pert: Perturbation) -> tuple[dict, int, int]:
         """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
         if not self.cfg.suite:
             return env.reset(trial.seed, pert), self.cfg.horizon or env.spec.horizon, 0
@@ -116,8 +117,7 @@ class Runner:
         env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
         obs, horizon, waited = self._start(env, trial, pert)
-        if hasattr(self.policy, "bind"):
-            self.policy.bind(env, trial.seed)
+        self.policy.bind(env, trial.seed)
         self.policy.reset()
         frames = [_frame(obs)] if trial.video else None
         steps = queries = 0

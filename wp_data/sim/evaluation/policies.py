@@ -1,4 +1,4 @@
-"""What the evaluator can run: a policy is `reset()` + `act(obs) -> [n, 7]` action chunk.
+"""What the evaluator can run: an `EvalPolicy`, `reset()` + `act(obs) -> [n, 7]` action chunk.
 
 SPEC strings: a trained run folder (wp_data.train.runtime.load_policy), `ws://host:port`
 (a policy server speaking the protocol of wp_data.serving.protocol), `openpi://host:port` (a
@@ -9,13 +9,32 @@ expert; it reads privileged state, so it checks the harness, not vision), `zero`
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.sim.envs import SimEnv
 
 VIEWS = ["wrist", "agentview"]     # WAM / Cosmos order: [wrist, primary]
 ALL_CAMERAS = ("agentview", "wrist")
+
+
+class EvalPolicy(Protocol):
+    """A policy the evaluator runs, one episode at a time."""
+    cameras: tuple[str, ...]     # the images it looks at (only these are rendered)
+
+    def bind(self, env: SimEnv, seed: int) -> None:
+        """The env and seed of the episode about to start (only the scripted expert reads them)."""
+        ...
+
+    def reset(self) -> None:
+        """A new episode starts: forget the last one."""
+        ...
+
+    def act(self, obs: dict) -> np.ndarray:
+        """The next action chunk for `obs` (SimEnv's observation dict): [n, 7], n >= 1."""
+        ...
 
 
 class ZeroPolicy:
@@ -23,6 +42,9 @@ class ZeroPolicy:
 
     def __init__(self, chunk: int = 8):
         self.chunk = chunk
+
+    def bind(self, env: SimEnv, seed: int) -> None:
+        pass
 
     def reset(self) -> None:
         pass
@@ -49,8 +71,8 @@ class ExpertPolicy:
     def __init__(self):
         self.expert = None
 
-    def bind(self, task, seed: int) -> None:
-        if getattr(task, "fixed_init_states", False):   # a LiberoTask: the LIBERO experts
+    def bind(self, task: SimEnv, seed: int) -> None:
+        if task.fixed_init_states:   # a LiberoTask: the LIBERO experts
             try:
                 from wp_data.sim.envs.libero_experts import LiberoExpert
             except ImportError:
@@ -77,6 +99,9 @@ class WebsocketPolicy:
         from wp_data.serving.protocol import Client
         self.client = Client(url)
         self.metadata = self.client.metadata
+
+    def bind(self, env: SimEnv, seed: int) -> None:
+        pass
 
     def reset(self) -> None:
         self.client.call({"type": "reset"})   # servers that do not know it answer an error: fine
@@ -109,6 +134,9 @@ class OpenpiPolicy:
         self.client = Client("ws://" + url.removeprefix("openpi://"))
         self.metadata = self.client.metadata
 
+    def bind(self, env: SimEnv, seed: int) -> None:
+        pass
+
     def reset(self) -> None:
         pass   # openpi's servers keep no episode state
 
@@ -139,6 +167,9 @@ class CheckpointPolicy:
             raise UserError(f"policy {run_dir}: loading trained runs needs {e.name}, which is not installed") from None
         self.policy = load_policy(run_dir, wam=wam)
 
+    def bind(self, env: SimEnv, seed: int) -> None:
+        pass
+
     def reset(self) -> None:
         self.policy.reset()
 
@@ -146,7 +177,7 @@ class CheckpointPolicy:
         return np.asarray(self.policy.act(obs), np.float64).reshape(-1, 7)
 
 
-def make_policy(spec: str, wam: str | None = None, seed: int = 0):
+def make_policy(spec: str, wam: str | None = None, seed: int = 0) -> EvalPolicy:
     """A policy object for SPEC (see the module docstring)."""
     if spec == "zero":
         return ZeroPolicy()
