@@ -10,7 +10,7 @@ import numpy as np
 from wp_data.model import AlignedEpisode, RawStream
 from wp_data.lerobot.fingerprints import fps_drift, fps_lie
 from wp_data.validate.evidence import Evidence
-from wp_data.validate.findings import Config, Finding, capped, frame_runs, register
+from wp_data.validate.findings import Config, Finding, capped, frame_runs, register, register_check, registered
 
 CAMERA_SKEW = register("CAMERA_SKEW", "warning", "raw",
                        "Pairwise skew between cameras beyond tolerance", tolerance_ms=20.0)
@@ -35,33 +35,32 @@ SAMPLE_AGE = register("SAMPLE_AGE", "warning", "episode",
 
 def check_streams(streams: list[RawStream], cfg: Config, evidence: Evidence | None = None,
                   episode: str | None = None) -> list[Finding]:
-    """All raw-stream checks over one recording (or one episode of it)."""
+    """Every registered raw-stream check over one recording (or one episode of it): those
+    per stream, stream by stream, then those over all streams."""
     evidence = evidence or Evidence()
     t0 = min((int(s.timestamps[0]) for s in streams if len(s)), default=0)
-    images = [s for s in streams if s.kind == "image" and len(s)]
+    checks = [c for c in registered("raw") if c.check is None or cfg.enabled(c.check)]
     found: list[Finding] = []
     for s in streams:
-        # text/events are irregular by nature; depth gets the timing checks (its pixels are not uint8)
-        if len(s) < 2 or s.kind not in ("image", "vector", "depth"):
-            continue
-        run = [(NON_MONOTONIC, non_monotonic), (FRAME_DROP, frame_drop),
-               (FRAME_DUPLICATE, frame_duplicate)]
-        if s.kind == "image":
-            run.append((FROZEN_CAMERA, frozen_camera))
-        for check, fn in run:
-            if cfg.enabled(check):
-                found += capped(fn(s, cfg, t0, episode, evidence))
-    for check, fn in [(FPS_MISMATCH, fps_mismatch), (CAMERA_SKEW, camera_skew),
-                      (CLOCK_OFFSET, clock_offset)]:
-        if cfg.enabled(check):
-            found += fn(images if check != CLOCK_OFFSET else streams, cfg, t0, episode, evidence)
+        if len(s) >= 2:
+            found += [f for c in checks if c.each_stream and s.kind in c.kinds
+                      for f in capped(c.run(s, cfg, t0, episode, evidence))]
+    for c in checks:
+        if not c.each_stream:
+            seen = streams if c.kinds is None else [s for s in streams if s.kind in c.kinds and len(s)]
+            found += c.run(seen, cfg, t0, episode, evidence)
     return found
+
+
+# text/events are irregular by nature; depth gets the timing checks (its pixels are not uint8)
+_TIMED = ("image", "vector", "depth")
 
 
 def _rel_s(t_ns, t0: int) -> float:
     return round((int(t_ns) - t0) / 1e9, 6)
 
 
+@register_check("raw", order=10, check=NON_MONOTONIC, each_stream=True, kinds=_TIMED)
 def non_monotonic(s: RawStream, cfg: Config, t0: int, episode, evidence) -> list[Finding]:
     dt = np.diff(s.timestamps)
     return [cfg.finding(NON_MONOTONIC, f"{s.clock} time goes back {-dt[i - 1] / 1e6:.3f} ms at message {i}: "
@@ -79,6 +78,7 @@ def _period_ns(s: RawStream) -> float | None:
     return float(np.median(dt)) if len(dt) else None
 
 
+@register_check("raw", order=20, check=FRAME_DROP, each_stream=True, kinds=_TIMED)
 def frame_drop(s: RawStream, cfg: Config, t0: int, episode, evidence: Evidence) -> list[Finding]:
     p = cfg.params(FRAME_DROP)
     period = _period_ns(s)             # the stream's own rate: a camera may run above the grid fps
@@ -125,6 +125,7 @@ def _image_diffs(s: RawStream) -> np.ndarray:
     return out
 
 
+@register_check("raw", order=30, check=FRAME_DUPLICATE, each_stream=True, kinds=_TIMED)
 def frame_duplicate(s: RawStream, cfg: Config, t0: int, episode, evidence) -> list[Finding]:
     p = cfg.params(FRAME_DUPLICATE)
     dt = np.diff(s.timestamps)
@@ -151,6 +152,7 @@ def _frozen_min_frames(s: RawStream, cfg: Config) -> int:
     return max(3, int(np.ceil(cfg.params(FROZEN_CAMERA)["min_seconds"] * 1e9 / period)))
 
 
+@register_check("raw", order=40, check=FROZEN_CAMERA, each_stream=True, kinds=("image",))
 def frozen_camera(s: RawStream, cfg: Config, t0: int, episode, evidence: Evidence) -> list[Finding]:
     p = cfg.params(FROZEN_CAMERA)
     min_frames = _frozen_min_frames(s, cfg)
@@ -169,6 +171,7 @@ def frozen_camera(s: RawStream, cfg: Config, t0: int, episode, evidence: Evidenc
     return out
 
 
+@register_check("raw", order=50, check=FPS_MISMATCH, kinds=("image",))
 def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidence) -> list[Finding]:
     """Declared camera rate: the check's `fps` setting, else the other cameras' rate.
 
@@ -194,6 +197,7 @@ def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidenc
     return out
 
 
+@register_check("raw", order=60, check=CAMERA_SKEW, kinds=("image",))
 def camera_skew(images: list[RawStream], cfg: Config, t0: int, episode,
                 evidence: Evidence) -> list[Finding]:
     tol = cfg.params(CAMERA_SKEW)["tolerance_ms"]
@@ -223,6 +227,7 @@ def camera_skew(images: list[RawStream], cfg: Config, t0: int, episode,
     return out
 
 
+@register_check("raw", order=70, check=CLOCK_OFFSET)
 def clock_offset(streams: list[RawStream], cfg: Config, t0: int, episode, evidence) -> list[Finding]:
     """Header-minus-log delay per header-clocked stream, and camera vs state delay."""
     lim = cfg.params(CLOCK_OFFSET)["max_offset_ms"]
@@ -254,7 +259,8 @@ def clock_offset(streams: list[RawStream], cfg: Config, t0: int, episode, eviden
     return out
 
 
-def sample_age(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
+@register_check("episode", order=60, check=SAMPLE_AGE)
+def sample_age(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -> list[Finding]:
     """Frames whose aligned sample (from provenance) is older than the tolerance."""
     fixed = cfg.params(SAMPLE_AGE)["tolerance_ms"]      # 0: the profile's align tolerances
     out = []

@@ -9,7 +9,7 @@ import numpy as np
 
 from wp_data.model import AlignedEpisode
 from wp_data.validate.findings import (Config, Finding, capped, frame_runs, frames_at, index_list,
-                                      register)
+                                      register, register_check)
 
 SHORT = register("CHUNK_SHORT_EPISODE", "error", "episode", "Episode shorter than the horizon K")
 PADDING = register("CHUNK_PADDING", "warning", "dataset", "Share of chunks that need padding",
@@ -29,7 +29,8 @@ DELTA_ABS = register("ACTION_DELTA_ABSOLUTE", "warning", "episode",
                      action_dims="0,1,2", state_dims="0,1,2", ratio=0.5)
 
 
-def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
+@register_check("episode", order=20)
+def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -> list[Finding]:
     act = ep.features.get("action")
     state = ep.features.get("observation.state")
     found: list[Finding] = []

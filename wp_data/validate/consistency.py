@@ -26,7 +26,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
-from wp_data.validate.findings import Config, Finding, register
+from wp_data.validate.findings import Config, DatasetCheck, DatasetRun, Finding, register, register_check
 
 TRAJECTORY = register("TRAJECTORY_INCONSISTENT", "warning", "dataset",
                       "Episode path far from its task's median path (robust z)",
@@ -81,7 +81,8 @@ def _robust_outliers(dist: np.ndarray, max_z: float, min_distance: float,
     return [(i, int(worst[i]), float(z[i, worst[i]])) for i in np.flatnonzero(z.max(axis=1) > max_z)]
 
 
-class Consistency:
+@register_check("dataset", order=20)
+class Consistency(DatasetCheck):
     def __init__(self, cfg: Config):
         self.cfg = cfg
         self.episodes: dict[str, _Summary] = {}
@@ -101,7 +102,7 @@ class Consistency:
                                           None if a is None else resample(a), s[-1], s.mean(0),
                                           s.min(0), s.max(0))
 
-    def finish(self) -> list[Finding]:
+    def finish(self, run: DatasetRun | None = None) -> list[Finding]:
         dims = {s.state_path.shape[1] for s in self.episodes.values()}
         if len(dims) != 1:
             return []                               # mixed state widths: ACTION_DIM_MISMATCH territory
@@ -199,6 +200,14 @@ class Consistency:
         return [self.cfg.finding(LOW_DIVERSITY, f"episodes' state centroids are {spread:.1%} of the state "
                                  f"range apart on average ({len(labels)} episodes): near-identical demos",
                                  stream="observation.state", value=round(spread, 5), threshold=p["min_spread"])]
+
+
+@register_check("dataset", order=30, check=DRIFT)
+class Drift(DatasetCheck):
+    def finish(self, run: DatasetRun | None = None) -> list[Finding]:
+        if run.baseline is None:
+            return []
+        return drift(run.stats, run.baseline, self.cfg, run.baseline_name)
 
 
 def drift(current: dict, baseline: dict, cfg: Config, baseline_name: str) -> list[Finding]:

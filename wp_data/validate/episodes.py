@@ -11,7 +11,8 @@ import numpy as np
 
 from wp_data.model import AlignedEpisode
 from wp_data.validate import chunks
-from wp_data.validate.findings import Config, Finding, frame_runs, frames_at, register
+from wp_data.validate.findings import (Config, DatasetCheck, DatasetRun, Finding, frame_runs, frames_at, register,
+                                       register_check)
 
 SHORT = register("SHORT_EPISODE", "warning", "episode", "Episode shorter than a minimum duration",
                  min_seconds=1.0)
@@ -30,7 +31,8 @@ RESET = register("RESET_STATE_SPREAD", "warning", "dataset",
                  min_scale=0.1)
 
 
-def check_episode_labels(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
+@register_check("episode", order=10)
+def check_episode_labels(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -> list[Finding]:
     found: list[Finding] = []
     T = ep.length
     if cfg.enabled(SHORT):
@@ -88,7 +90,8 @@ def idle_head_tail(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Findin
     return out
 
 
-class DatasetChecks:
+@register_check("dataset", order=10)
+class DatasetChecks(DatasetCheck):
     """Cross-episode checks; memory is a few numbers per episode."""
 
     def __init__(self, cfg: Config):
@@ -117,7 +120,7 @@ class DatasetChecks:
             self.state_sq = self.state_sq + (s ** 2).sum(0)
             self.state_n += len(s)
 
-    def finish(self) -> list[Finding]:
+    def finish(self, run: DatasetRun | None = None) -> list[Finding]:
         found: list[Finding] = []
         for check, fn in [(OUTLIER, self._outliers), (IMBALANCE, self._imbalance),
                           (RESET, self._reset), (chunks.PADDING, self._padding)]:

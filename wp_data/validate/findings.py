@@ -11,11 +11,15 @@ section overrides them per check ID, e.g.::
 
 A finding names where the problem is (episode, stream or feature, time or frame range),
 what was measured and the threshold it was held to.
+
+The functions that report findings register too (`register_check`, with their scope); the
+runner (wp_data.validate.run, camera_sync.check_streams) calls every registered one, so a
+new check is its IDs, its function and the decorator, nothing in the runner.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Callable, Literal, TypeVar
 
 import numpy as np
 
@@ -42,6 +46,65 @@ def register(id: str, severity: Severity, scope: Scope, title: str, **defaults: 
     """Declare a check once, at import of the module that runs it; returns the ID."""
     CHECKS[id] = CheckSpec(id, severity, scope, title, defaults)
     return id
+
+
+@dataclass(frozen=True)
+class CheckFunction:
+    """A registered check function; see `register_check`."""
+    run: Callable[..., Any]
+    scope: Scope
+    order: int                              # its findings' place among its scope's (ascending)
+    check: str | None = None                # skipped when this ID is disabled (None: it asks per ID)
+    each_stream: bool = False               # raw: called on each stream, its findings capped
+    kinds: tuple[str, ...] | None = None    # raw: the stream kinds it sees (None: every stream)
+
+
+FUNCTIONS: list[CheckFunction] = []
+_F = TypeVar("_F")
+
+
+def register_check(scope: Scope, order: int, check: str | None = None, each_stream: bool = False,
+                   kinds: tuple[str, ...] | None = None) -> Callable[[_F], _F]:
+    """Decorator: the runner calls this check function for every target of `scope`.
+
+    raw      fn(stream, cfg, t0_ns, episode, evidence) with each_stream (streams of `kinds`
+             with 2 or more messages), else fn(streams, cfg, t0_ns, episode, evidence)
+             (the non-empty streams of `kinds`, or every stream) -> findings
+    episode  fn(ep, cfg, label, evidence) -> findings, on each aligned episode
+    dataset  a `DatasetCheck` class: cls(cfg), `add(ep, label)` per episode, then `finish(run)`
+    """
+    def add(fn: _F) -> _F:
+        FUNCTIONS.append(CheckFunction(fn, scope, order, check, each_stream, kinds))
+        return fn
+    return add
+
+
+def registered(scope: Scope) -> list[CheckFunction]:
+    """The check functions of `scope`, in report order."""
+    return sorted((f for f in FUNCTIONS if f.scope == scope), key=lambda f: f.order)
+
+
+@dataclass
+class DatasetRun:
+    """What a dataset-wide check reads at the end, beside the episodes it was given."""
+    running: dict                    # feature -> images.RunningStats over every frame
+    stats: dict                      # this run's statistics (report.json's `stats`)
+    declared: dict | None = None     # the dataset's meta/stats.json (None: none, or a sample)
+    baseline: dict | None = None     # a previous report's `stats` (--baseline)
+    baseline_name: str | None = None
+
+
+class DatasetCheck:
+    """A dataset-wide check: sees every episode (`add`), reports once at the end (`finish`)."""
+
+    def __init__(self, cfg: "Config"):
+        self.cfg = cfg
+
+    def add(self, ep, episode: str) -> None:
+        pass
+
+    def finish(self, run: DatasetRun | None = None) -> list["Finding"]:
+        raise NotImplementedError
 
 
 @dataclass

@@ -11,7 +11,7 @@ import numpy as np
 
 from wp_data.model import AlignedEpisode
 from wp_data.validate.evidence import Evidence
-from wp_data.validate.findings import Config, Finding, capped, frame_runs, frames_at, register
+from wp_data.validate.findings import Config, Finding, capped, frame_runs, frames_at, register, register_check
 
 _AXES = dict(action_dim=-1, state_dim=-2, open=0.04, closed=0.0)
 RANGE = register("GRIPPER_RANGE", "warning", "episode",
@@ -48,6 +48,7 @@ def _axes(cfg: Config, check: str, ep: AlignedEpisode):
     return np.clip(k, 0, 1), c, cmd, s, (opened, closed)
 
 
+@register_check("episode", order=30)
 def check_gripper(ep: AlignedEpisode, cfg: Config, episode: str,
                   evidence: Evidence | None = None) -> list[Finding]:
     found: list[Finding] = []

@@ -12,7 +12,8 @@ import numpy as np
 from wp_data.model import AlignedEpisode
 from wp_data.validate.camera_sync import FROZEN_CAMERA
 from wp_data.validate.evidence import Evidence
-from wp_data.validate.findings import Config, Finding, capped, frame_runs, frames_at, register
+from wp_data.validate.findings import (Config, DatasetCheck, DatasetRun, Finding, capped, frame_runs, frames_at,
+                                       register, register_check)
 
 DEGENERATE = register("DEGENERATE_IMAGE", "warning", "episode",
                       "Black, saturated or constant images", black=8.0, saturated=247.0,
@@ -28,6 +29,7 @@ STATS = register("STATS_MISMATCH", "error", "dataset", "stats.json disagrees wit
                  rel_tol=0.01)
 
 
+@register_check("episode", order=40)
 def check_images(ep: AlignedEpisode, cfg: Config, episode: str,
                  evidence: Evidence | None = None) -> list[Finding]:
     found: list[Finding] = []
@@ -145,6 +147,18 @@ def constant_dims(running: dict[str, RunningStats], cfg: Config) -> list[Finding
                                    f"{rs.n} frames", stream=f"{key}[{d}]",
                                    value=float(rs.std[d]), threshold=p["min_std"]))
     return out
+
+
+@register_check("dataset", order=40, check=CONSTANT)
+class ConstantDims(DatasetCheck):
+    def finish(self, run: DatasetRun | None = None) -> list[Finding]:
+        return constant_dims(run.running, self.cfg)
+
+
+@register_check("dataset", order=50, check=STATS)
+class StatsMismatch(DatasetCheck):
+    def finish(self, run: DatasetRun | None = None) -> list[Finding]:
+        return stats_mismatch(run.running, run.declared, self.cfg)
 
 
 def stats_mismatch(running: dict[str, RunningStats], stats: dict | None,

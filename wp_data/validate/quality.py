@@ -16,7 +16,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
-from wp_data.validate.findings import Config, Finding, frame_runs, frames_at, index_list, register
+from wp_data.validate.findings import Config, Finding, frame_runs, frames_at, index_list, register, register_check
 
 SMOOTHNESS = register("SMOOTHNESS_LOW", "warning", "episode",
                       "State moves jerkily (log dimensionless jerk below a threshold)",
@@ -70,7 +70,8 @@ def not_run(cfg: Config) -> dict[str, str]:
     return {}
 
 
-def check_quality(ep: AlignedEpisode, cfg: Config, episode: str) -> list[Finding]:
+@register_check("episode", order=50)
+def check_quality(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -> list[Finding]:
     state = _state(ep)
     if state is None:
         return []

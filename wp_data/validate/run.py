@@ -19,11 +19,13 @@ from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
-from wp_data.validate import camera_sync, chunks, consistency, container, episodes, gripper, images, quality
+# importing a check module registers its checks; the runner calls what is registered
+from wp_data.validate import (camera_sync, chunks, consistency, container, episodes, gripper,  # noqa: F401
+                              images, quality)
 from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
 from wp_data.lerobot.reader import DatasetReader, is_dataset
 from wp_data.validate.evidence import Evidence
-from wp_data.validate.findings import CHECKS, Config, Finding
+from wp_data.validate.findings import CHECKS, Config, DatasetRun, Finding, registered
 from wp_data.validate.report import Report, Sample, build_report
 
 # Raw-stream checks that also run on a dataset's timestamp column / decoded frames.
@@ -94,14 +96,11 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
 
 
 def check_episode(ep: AlignedEpisode, label: str, cfg: Config, evidence: Evidence) -> list[Finding]:
-    """Every per-episode check on one aligned episode."""
-    found = episodes.check_episode_labels(ep, cfg, label)
-    found += chunks.check_chunks(ep, cfg, label)
-    found += gripper.check_gripper(ep, cfg, label, evidence)
-    found += images.check_images(ep, cfg, label, evidence)
-    found += quality.check_quality(ep, cfg, label)
-    if cfg.enabled(camera_sync.SAMPLE_AGE):
-        found += camera_sync.sample_age(ep, cfg, label)
+    """Every registered per-episode check on one aligned episode."""
+    found: list[Finding] = []
+    for c in registered("episode"):
+        if c.check is None or cfg.enabled(c.check):
+            found += c.run(ep, cfg, label, evidence)
     return found
 
 
@@ -110,8 +109,7 @@ class _Episodes:
 
     def __init__(self, cfg: Config, evidence: Evidence):
         self.cfg, self.evidence = cfg, evidence
-        self.dataset = episodes.DatasetChecks(cfg)
-        self.consistency = consistency.Consistency(cfg)
+        self.wide = [(c, c.run(cfg)) for c in registered("dataset")]   # the dataset-wide checks
         self.running = {k: images.RunningStats() for k in _NUMERIC}
         self.count = self.frames = 0
 
@@ -123,8 +121,8 @@ class _Episodes:
         """What the dataset-wide checks and the plots need from one episode."""
         self.count += 1
         self.frames += ep.length
-        self.dataset.add(ep, label)
-        self.consistency.add(ep, label)
+        for _, check in self.wide:
+            check.add(ep, label)
         for key, rs in self.running.items():
             if key in ep.features and ep.features[key].ndim == 2:
                 rs.add(ep.features[key])
@@ -134,13 +132,12 @@ class _Episodes:
             self.evidence.action_names = ep.names.get("action")
 
     def finish(self, stats: dict | None, opts: "RunOptions") -> list[Finding]:
-        found = self.dataset.finish() + self.consistency.finish()
-        if opts.baseline is not None and self.cfg.enabled(consistency.DRIFT):
-            found += consistency.drift(self.stats(), opts.baseline, self.cfg, opts.baseline_name)
-        if self.cfg.enabled(images.CONSTANT):
-            found += images.constant_dims(self.running, self.cfg)
-        if self.cfg.enabled(images.STATS):
-            found += images.stats_mismatch(self.running, stats, self.cfg)
+        """Every dataset-wide check's findings; `stats`: the dataset's stats.json, if any."""
+        run = DatasetRun(self.running, self.stats(), stats, opts.baseline, opts.baseline_name)
+        found: list[Finding] = []
+        for c, check in self.wide:
+            if c.check is None or self.cfg.enabled(c.check):
+                found += check.finish(run)
         return found
 
     def stats(self) -> dict:
