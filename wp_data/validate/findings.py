@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Literal, TypeVar
 
 import numpy as np
+from pydantic import ConfigDict
 
 from wp_data.errors import UserError
 
@@ -109,6 +110,9 @@ class DatasetCheck:
 
 @dataclass
 class Finding:
+    """One problem a check found: where (episode, stream, time or frames), what was measured, the threshold."""
+    __pydantic_config__ = ConfigDict(revalidate_instances="always")   # numpy scalars -> int / float
+
     check: str
     severity: Severity
     message: str

@@ -21,20 +21,6 @@ from wp_data.validate.findings import CHECKS, SEVERITY_RANK, Finding, Severity
 FORMAT = "wp_data.validate.report/1"
 
 
-class FindingModel(BaseModel):
-    check: str
-    severity: Severity
-    message: str
-    episode: str | None = None
-    stream: str | None = None
-    t_start_s: float | None = None
-    t_end_s: float | None = None
-    frame_start: int | None = None
-    frame_end: int | None = None
-    value: float | None = None
-    threshold: float | None = None
-
-
 class CheckSummary(BaseModel):
     id: str
     title: str
@@ -73,7 +59,7 @@ class Report(BaseModel):
     score: float = Field(description="0-100, see the report module docstring")
     counts: dict[Severity, int]
     checks: list[CheckSummary]
-    findings: list[FindingModel]
+    findings: list[Finding]
     notes: list[str] = Field(default_factory=list, description="checks skipped and why")
     complete: bool = Field(True, description="false while the run is going (or when it died): "
                            "the findings so far; dataset-wide checks have not run yet")
@@ -125,7 +111,7 @@ def build_report(*, target: str, kind: str, version: str, fps: float | None, epi
     return Report(target=target, kind=kind, version=version, fps=fps, episodes=episodes,
                   frames=frames, horizon=cfg.horizon, score=score(findings, episodes),
                   counts={s: counts.get(s, 0) for s in ("error", "warning", "info")},
-                  checks=checks, findings=[FindingModel(**f.to_dict()) for f in findings],
+                  checks=checks, findings=list(findings),
                   notes=notes, complete=complete, stats=stats or {}, sample=sample, baseline=baseline)
 
 
