@@ -47,6 +47,6 @@ def test_engines_share_the_worker_and_the_library_imports_no_cli():
     assert "wp_data.cache.precompute" not in g["wp_data.cache.ray_engine"]
     assert not imports(PACKAGE / "wam" / "interface.py") & {"wp_data.wam.client", "wp_data.wam.tiny"}
     for f in [*(PACKAGE / "wam").glob("*.py"), *(PACKAGE / "cache").glob("*.py"), PACKAGE / "train" / "runtime.py",
-              PACKAGE / "sim" / "policy_server.py"]:
+              PACKAGE / "serving" / "policy_server.py"]:
         if f.stem != "cli":
             assert not {m for m in imports(f) if m.endswith(".cli") or m == "wp_data.cli"}, f
