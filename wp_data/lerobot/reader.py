@@ -115,6 +115,7 @@ class DatasetReader:
                                   f"gives {have}", file=str(info_path))
         self._table: tuple[Path, pa.Table, np.ndarray] | None = None    # the last data file read
         self._rows: tuple[int, pa.Table] | None = None                  # the last episode's rows
+        self._bad_shape: tuple[str, str] | None = None   # the last data file's: (feature, message)
         self._videos: dict[Path, _VideoFile] = {}
 
     # ------------------------------------------------------------------ metadata
@@ -201,9 +202,10 @@ class DatasetReader:
     def table(self, ep: int, strict: bool = True) -> pa.Table:
         """The episode's data rows, in file order (the order LeRobotDataset indexes them).
 
-        strict: the rows must match the metadata (every non-video feature a column, `length`
-        rows, timestamps non-negative and increasing); otherwise SourceError. Validation reads
-        with strict=False, because it reports those problems as findings.
+        strict: the rows must match the metadata (every non-video feature a column of the
+        width its info.json shape declares, `length` rows, timestamps non-negative and
+        increasing); otherwise SourceError. Validation reads with strict=False, because it
+        reports those problems as findings.
         """
         f = self.meta(ep)
         if self._table is None or self._table[0] != f.data_file:
@@ -212,6 +214,7 @@ class DatasetReader:
                 raise SourceError("no episode_index column", file=str(f.data_file), episode=str(ep))
             self._table = (f.data_file, table, table.column("episode_index").to_numpy())
             self._rows = None
+            self._bad_shape = self._shape_problem(table)
         if self._rows is None or self._rows[0] != f.index:     # vectors() of one episode reuse it
             _, table, episode_of_row = self._table
             self._rows = (f.index, table.filter(pa.array(episode_of_row == f.index)))
@@ -225,6 +228,9 @@ class DatasetReader:
         missing = [k for k, s in self.features.items() if s.get("dtype") != "video" and k not in table.column_names]
         if missing:
             raise SourceError(f"columns {missing} listed in meta/info.json are missing", **where)
+        if self._bad_shape is not None:      # a stage sized by info.json would crash on these rows
+            key, message = self._bad_shape
+            raise SourceError(message, topic=key, **where)
         if table.num_rows != f.length:
             raise SourceError(f"metadata says {f.length} frames but the data file holds {table.num_rows}", **where)
         ts = table.column("timestamp").to_numpy() if "timestamp" in table.column_names else np.zeros(0)
@@ -232,6 +238,22 @@ class DatasetReader:
             k = 0 if ts[0] < 0 else int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
             raise SourceError(f"timestamps negative or not increasing at frame {k} ({ts[k]:.6f}s)",
                               topic="timestamp", **where)
+
+    def _shape_problem(self, table: pa.Table) -> tuple[str, str] | None:
+        """(feature, message) for the first numeric feature of a data file whose values per
+        row differ from its info.json shape, else None."""
+        for key, spec in self.features.items():
+            shape = spec.get("shape")
+            if (spec.get("dtype") in ("video", "image", "string") or not shape or not table.num_rows
+                    or key not in table.column_names):
+                continue
+            want = int(np.prod(shape))
+            have = _row_widths(table.column(key))
+            if have != {want}:
+                got = " or ".join(f"[{w}]" for w in sorted(have))
+                return key, (f"meta/info.json declares shape {list(shape)} ({want} values per frame) "
+                             f"but the data file holds {got} per frame")
+        return None
 
     def vectors(self, ep: int, key: str) -> np.ndarray:
         """A numeric feature of one episode as float32 [T, D]."""
@@ -424,6 +446,20 @@ def column_array(col: pa.ChunkedArray) -> np.ndarray:
         flat = col.flatten().to_numpy(zero_copy_only=False)
         return flat.reshape(len(col), -1)
     return col.to_numpy(zero_copy_only=False)
+
+
+def _row_widths(col: pa.ChunkedArray) -> set[int]:
+    """The distinct numbers of values per row of a column (scalars: 1; nested lists multiply)."""
+    t = col.type
+    if pa.types.is_fixed_size_list(t):
+        inner = _row_widths(pa.chunked_array([c.flatten() for c in col.chunks], t.value_type))
+        return {t.list_size * w for w in inner} if len(inner) == 1 else inner
+    if pa.types.is_list(t) or pa.types.is_large_list(t):
+        import pyarrow.compute as pc
+        lengths = {int(n) for n in pc.unique(pc.list_value_length(col)).to_pylist() if n is not None}
+        inner = _row_widths(pa.chunked_array([c.flatten() for c in col.chunks], t.value_type))
+        return {n * w for n in lengths for w in inner} if len(inner) == 1 else inner
+    return {1}
 
 
 def image_cells(cells: list, key: str, path: Path, episode: str) -> np.ndarray:
