@@ -1,9 +1,10 @@
 """Read a LeRobot dataset (codebase v3.0, and v2.0/v2.1), the twin of dataset_writer.py.
 
 `DatasetReader(root)` serves the episodes' metadata, tasks, stats, per-episode tables and
-vectors, and camera frames by episode, key and frame range. Every stage that reads a
-dataset (ingest from LeRobot, validate, the WAM stages, the prior cache, shards) reads it
-here, so they all see the same frames.
+vectors, camera frames by episode, key and frame range, whole episodes as validation sees
+them (`episode`, problems as data) and which camera feeds which WAM view (`view_keys`).
+Every stage that reads a dataset (ingest from LeRobot, validate, the WAM stages, the prior
+cache, shards) reads it here, so they all see the same frames.
 
 The two versions differ only in where things are: v3.0 rows in `meta/episodes/*.parquet`
 locate each episode inside shared data parquet and mp4 files (`from_timestamp` /
@@ -30,12 +31,14 @@ import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from wp_data.model import SourceError
+from wp_data.errors import UserError
+from wp_data.model import AlignedEpisode, SourceError
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -43,6 +46,12 @@ DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_inde
 _NO_SEEK_GAP_S = 1.0
 # Videos kept open: a few per camera is plenty; v2.x has one file per episode and camera.
 _OPEN_VIDEOS = 8
+# Dataset keys tried for each WAM view when none is given (LIBERO sim / IPEC LeRobot names).
+VIEW_KEYS = {
+    "primary": ["observation.images.agentview", "observation.images.image", "observation.images.primary",
+                "observation.images.front"],
+    "wrist": ["observation.images.wrist", "observation.images.wrist_image", "observation.images.eye_in_hand"],
+}
 
 
 @dataclass
@@ -53,6 +62,17 @@ class EpisodeMeta:
     tasks: list[str]
     data_file: Path
     videos: dict[str, tuple[Path, float, float | None]] = field(default_factory=dict)
+
+
+@dataclass
+class DatasetEpisode:
+    """One whole episode as the validation checks see it: what could be read, and what not."""
+    index: int
+    length: int                  # from the episode metadata
+    episode: AlignedEpisode
+    timestamps: np.ndarray
+    video_frames: dict[str, int] = field(default_factory=dict)      # camera -> frames decoded
+    decode_errors: dict[str, str] = field(default_factory=dict)     # column or camera -> error
 
 
 class DatasetReader:
@@ -95,6 +115,7 @@ class DatasetReader:
                                   f"gives {have}", file=str(info_path))
         self._table: tuple[Path, pa.Table, np.ndarray] | None = None    # the last data file read
         self._rows: tuple[int, pa.Table] | None = None                  # the last episode's rows
+        self._bad_shape: tuple[str, str] | None = None   # the last data file's: (feature, message)
         self._videos: dict[Path, _VideoFile] = {}
 
     # ------------------------------------------------------------------ metadata
@@ -181,9 +202,10 @@ class DatasetReader:
     def table(self, ep: int, strict: bool = True) -> pa.Table:
         """The episode's data rows, in file order (the order LeRobotDataset indexes them).
 
-        strict: the rows must match the metadata (every non-video feature a column, `length`
-        rows, timestamps non-negative and increasing); otherwise SourceError. Validation reads
-        with strict=False, because it reports those problems as findings.
+        strict: the rows must match the metadata (every non-video feature a column of the
+        width its info.json shape declares, `length` rows, timestamps non-negative and
+        increasing); otherwise SourceError. Validation reads with strict=False, because it
+        reports those problems as findings.
         """
         f = self.meta(ep)
         if self._table is None or self._table[0] != f.data_file:
@@ -192,6 +214,7 @@ class DatasetReader:
                 raise SourceError("no episode_index column", file=str(f.data_file), episode=str(ep))
             self._table = (f.data_file, table, table.column("episode_index").to_numpy())
             self._rows = None
+            self._bad_shape = self._shape_problem(table)
         if self._rows is None or self._rows[0] != f.index:     # vectors() of one episode reuse it
             _, table, episode_of_row = self._table
             self._rows = (f.index, table.filter(pa.array(episode_of_row == f.index)))
@@ -205,6 +228,9 @@ class DatasetReader:
         missing = [k for k, s in self.features.items() if s.get("dtype") != "video" and k not in table.column_names]
         if missing:
             raise SourceError(f"columns {missing} listed in meta/info.json are missing", **where)
+        if self._bad_shape is not None:      # a stage sized by info.json would crash on these rows
+            key, message = self._bad_shape
+            raise SourceError(message, topic=key, **where)
         if table.num_rows != f.length:
             raise SourceError(f"metadata says {f.length} frames but the data file holds {table.num_rows}", **where)
         ts = table.column("timestamp").to_numpy() if "timestamp" in table.column_names else np.zeros(0)
@@ -212,6 +238,22 @@ class DatasetReader:
             k = 0 if ts[0] < 0 else int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
             raise SourceError(f"timestamps negative or not increasing at frame {k} ({ts[k]:.6f}s)",
                               topic="timestamp", **where)
+
+    def _shape_problem(self, table: pa.Table) -> tuple[str, str] | None:
+        """(feature, message) for the first numeric feature of a data file whose values per
+        row differ from its info.json shape, else None."""
+        for key, spec in self.features.items():
+            shape = spec.get("shape")
+            if (spec.get("dtype") in ("video", "image", "string") or not shape or not table.num_rows
+                    or key not in table.column_names):
+                continue
+            want = int(np.prod(shape))
+            have = _row_widths(table.column(key))
+            if have != {want}:
+                got = " or ".join(f"[{w}]" for w in sorted(have))
+                return key, (f"meta/info.json declares shape {list(shape)} ({want} values per frame) "
+                             f"but the data file holds {got} per frame")
+        return None
 
     def vectors(self, ep: int, key: str) -> np.ndarray:
         """A numeric feature of one episode as float32 [T, D]."""
@@ -264,6 +306,71 @@ class DatasetReader:
         if strict and len(out) != stop - start:
             raise SourceError(f"video holds {len(out)} frames for frames {start}..{stop - 1} of this episode, "
                               f"metadata says {stop - start}", **where)
+        return out
+
+    # ------------------------------------------------------------------ whole episodes
+
+    def episode(self, ep: int) -> DatasetEpisode:
+        """Every column and camera of one episode, read leniently: a problem in its data or
+        videos becomes `decode_errors` / `video_frames` (validation reports them as findings,
+        one bad file must not hide the rest); unreadable metadata still raises."""
+        meta = self.meta(ep)
+        features: dict[str, np.ndarray] = {}
+        errors: dict[str, str] = {}
+        timestamps = np.arange(meta.length) / self.fps
+        try:
+            table = self.table(ep, strict=False)
+        except SourceError as e:
+            table, errors["data"] = None, str(e)
+        if table is not None and table.num_rows == 0:
+            table, errors["data"] = None, f"{meta.data_file}: no rows for episode {ep}"
+        for name in table.column_names if table is not None else []:
+            if name in DEFAULT_KEYS and name != "timestamp":
+                continue
+            try:
+                if self.features.get(name, {}).get("dtype") == "image":
+                    arr = image_cells(table.column(name).to_pylist(), name, meta.data_file, str(ep))
+                else:
+                    arr = column_array(table.column(name))
+                    arr = arr.astype(np.float32) if arr.ndim == 2 else arr
+            except (ValueError, OSError, SourceError, pa.ArrowException) as e:
+                errors[name] = f"{meta.data_file}: column {name}: {e}"
+                continue
+            if name == "timestamp":
+                timestamps = arr.reshape(-1).astype(np.float64)
+            else:
+                features[name] = arr
+        frames = {}
+        for key in self.video_keys:
+            try:
+                features[key] = self.frames(ep, key, strict=False)
+                frames[key] = len(features[key])
+            except SourceError as e:
+                errors[key] = str(e)
+        episode = AlignedEpisode(fps=self.fps, features=features, task=meta.tasks[0] if meta.tasks else "",
+                                 source=str(self.root), source_episode=str(ep),
+                                 names={k: f["names"] for k, f in self.features.items()
+                                        if isinstance(f.get("names"), list) and k in features})
+        return DatasetEpisode(ep, meta.length, episode, timestamps, frames, errors)
+
+    def read_episodes(self, indices: Iterable[int] | None = None) -> Iterator[DatasetEpisode]:
+        """`episode(i)` for each of `indices` (default: all), in order; closes the files after."""
+        try:
+            for ep in self.episodes if indices is None else indices:
+                yield self.episode(ep)
+        finally:
+            self.close()
+
+    def view_keys(self, mapping: dict[str, str] | None, views: list[str]) -> dict[str, str]:
+        """WAM view -> dataset image key, from `mapping` or the usual names (VIEW_KEYS)."""
+        images = self.video_keys + self.image_keys
+        out = {}
+        for view in views:
+            key = (mapping or {}).get(view) or next((k for k in VIEW_KEYS.get(view, []) if k in images), None)
+            if key not in images:
+                raise UserError(f"{self.root}: no image feature for WAM view {view!r} (have {images}); "
+                                f"pass --view {view}=KEY")
+            out[view] = key
         return out
 
     def close(self) -> None:
@@ -339,6 +446,20 @@ def column_array(col: pa.ChunkedArray) -> np.ndarray:
         flat = col.flatten().to_numpy(zero_copy_only=False)
         return flat.reshape(len(col), -1)
     return col.to_numpy(zero_copy_only=False)
+
+
+def _row_widths(col: pa.ChunkedArray) -> set[int]:
+    """The distinct numbers of values per row of a column (scalars: 1; nested lists multiply)."""
+    t = col.type
+    if pa.types.is_fixed_size_list(t):
+        inner = _row_widths(pa.chunked_array([c.flatten() for c in col.chunks], t.value_type))
+        return {t.list_size * w for w in inner} if len(inner) == 1 else inner
+    if pa.types.is_list(t) or pa.types.is_large_list(t):
+        import pyarrow.compute as pc
+        lengths = {int(n) for n in pc.unique(pc.list_value_length(col)).to_pylist() if n is not None}
+        inner = _row_widths(pa.chunked_array([c.flatten() for c in col.chunks], t.value_type))
+        return {n * w for n in lengths for w in inner} if len(inner) == 1 else inner
+    return {1}
 
 
 def image_cells(cells: list, key: str, path: Path, episode: str) -> np.ndarray:

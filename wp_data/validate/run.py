@@ -19,11 +19,13 @@ from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
-from wp_data.validate import camera_sync, chunks, consistency, container, episodes, gripper, images, quality
+# importing a check module registers its checks; the runner calls what is registered
+from wp_data.validate import (camera_sync, chunks, consistency, container, episodes, gripper,  # noqa: F401
+                              images, quality)
 from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
-from wp_data.lerobot.episodes import LeRobotReader, is_lerobot_dataset
+from wp_data.lerobot.reader import DatasetReader, is_dataset
 from wp_data.validate.evidence import Evidence
-from wp_data.validate.findings import CHECKS, Config, Finding
+from wp_data.validate.findings import CHECKS, Config, DatasetRun, Finding, registered
 from wp_data.validate.report import Report, Sample, build_report
 
 # Raw-stream checks that also run on a dataset's timestamp column / decoded frames.
@@ -83,7 +85,7 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
     opts = options or RunOptions()
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
-    if is_lerobot_dataset(path):
+    if is_dataset(path):
         return validate_dataset(path, profile, horizon, progress, opts)
     from wp_data.sources.rosbag_reader import is_rosbag2
     if path.is_dir() and not is_rosbag2(path):   # a folder of recordings
@@ -94,14 +96,11 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
 
 
 def check_episode(ep: AlignedEpisode, label: str, cfg: Config, evidence: Evidence) -> list[Finding]:
-    """Every per-episode check on one aligned episode."""
-    found = episodes.check_episode_labels(ep, cfg, label)
-    found += chunks.check_chunks(ep, cfg, label)
-    found += gripper.check_gripper(ep, cfg, label, evidence)
-    found += images.check_images(ep, cfg, label, evidence)
-    found += quality.check_quality(ep, cfg, label)
-    if cfg.enabled(camera_sync.SAMPLE_AGE):
-        found += camera_sync.sample_age(ep, cfg, label)
+    """Every registered per-episode check on one aligned episode."""
+    found: list[Finding] = []
+    for c in registered("episode"):
+        if c.check is None or cfg.enabled(c.check):
+            found += c.run(ep, cfg, label, evidence)
     return found
 
 
@@ -110,8 +109,7 @@ class _Episodes:
 
     def __init__(self, cfg: Config, evidence: Evidence):
         self.cfg, self.evidence = cfg, evidence
-        self.dataset = episodes.DatasetChecks(cfg)
-        self.consistency = consistency.Consistency(cfg)
+        self.wide = [(c, c.run(cfg)) for c in registered("dataset")]   # the dataset-wide checks
         self.running = {k: images.RunningStats() for k in _NUMERIC}
         self.count = self.frames = 0
 
@@ -123,8 +121,8 @@ class _Episodes:
         """What the dataset-wide checks and the plots need from one episode."""
         self.count += 1
         self.frames += ep.length
-        self.dataset.add(ep, label)
-        self.consistency.add(ep, label)
+        for _, check in self.wide:
+            check.add(ep, label)
         for key, rs in self.running.items():
             if key in ep.features and ep.features[key].ndim == 2:
                 rs.add(ep.features[key])
@@ -134,13 +132,12 @@ class _Episodes:
             self.evidence.action_names = ep.names.get("action")
 
     def finish(self, stats: dict | None, opts: "RunOptions") -> list[Finding]:
-        found = self.dataset.finish() + self.consistency.finish()
-        if opts.baseline is not None and self.cfg.enabled(consistency.DRIFT):
-            found += consistency.drift(self.stats(), opts.baseline, self.cfg, opts.baseline_name)
-        if self.cfg.enabled(images.CONSTANT):
-            found += images.constant_dims(self.running, self.cfg)
-        if self.cfg.enabled(images.STATS):
-            found += images.stats_mismatch(self.running, stats, self.cfg)
+        """Every dataset-wide check's findings; `stats`: the dataset's stats.json, if any."""
+        run = DatasetRun(self.running, self.stats(), stats, opts.baseline, opts.baseline_name)
+        found: list[Finding] = []
+        for c, check in self.wide:
+            if c.check is None or self.cfg.enabled(c.check):
+                found += check.finish(run)
         return found
 
     def stats(self) -> dict:
@@ -165,7 +162,7 @@ def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
     return {c.id for c in CHECKS.values() if c.scope in scopes} | set(extra)
 
 
-def episode_findings(item, reader: LeRobotReader, cfg: Config, fingerprints: dict, episode_stats: dict,
+def episode_findings(item, reader: DatasetReader, cfg: Config, fingerprints: dict, episode_stats: dict,
                      evidence: Evidence) -> list[Finding]:
     """Every per-episode check on one dataset episode (`--engine ray` runs it on workers)."""
     label = str(item.index)
@@ -181,8 +178,8 @@ def episode_findings(item, reader: LeRobotReader, cfg: Config, fingerprints: dic
 def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                      progress: bool = True, options: RunOptions | None = None) -> Validation:
     opts = options or RunOptions()
-    reader = LeRobotReader(path)
-    reader.plans, sample = opts.choose(reader.plans)
+    reader = DatasetReader(path)
+    plans, sample = opts.choose([reader.meta(e) for e in reader.episodes])
     cfg = Config.from_profile(profile or Profile(), horizon)
     cfg.fps = cfg.fps or reader.fps
     evidence = Evidence()
@@ -211,11 +208,11 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     if opts.engine == "ray":      # per-episode checks on Ray workers, merged here in episode order
         from wp_data.ray_engine import map_ordered
         parts = map_ordered(_ray_episode, [(str(path), m.index, cfg, fingerprints, episode_stats)
-                                               for m in reader.plans])
+                                               for m in plans])
     else:
         parts = ((episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence), item, None)
-                 for item in reader.episodes())
-    bar = tqdm(parts, total=len(reader.plans), unit="ep", desc="validate", file=sys.stderr,
+                 for item in reader.read_episodes(m.index for m in plans))
+    bar = tqdm(parts, total=len(plans), unit="ep", desc="validate", file=sys.stderr,
                disable=not progress)
     for ep_found, item, ep_evidence in bar:
         eps.keep(item.episode, str(item.index))
@@ -397,12 +394,12 @@ def _without_frames(ep):
 
 def _ray_episode(root: str, index: int, cfg, fingerprints: dict, episode_stats: dict):
     """One dataset episode: its findings, itself without frames, the evidence it added."""
-    reader = LeRobotReader(root)
+    reader = DatasetReader(root)
     try:
         item, evidence = reader.episode(index), _AllTraces()
         found = episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence)
     finally:
-        reader.reader.close()
+        reader.close()
     item.episode = _without_frames(item.episode)
     return found, item, evidence
 
