@@ -42,9 +42,8 @@ def test_no_import_cycles_in_the_library():
 
 def test_engines_share_the_worker_and_the_library_imports_no_cli():
     g = graph(["wam", "cache"])
-    for engine in ("wp_data.cache.precompute", "wp_data.cache.ray_engine"):
-        assert "wp_data.cache.episode_worker" in g[engine]
-    assert "wp_data.cache.precompute" not in g["wp_data.cache.ray_engine"]
+    assert "wp_data.cache.episode_worker" in g["wp_data.cache.precompute"]
+    assert not {m for m in g["wp_data.cache.episode_worker"] if m.startswith("wp_data.cache.precompute")}
     assert not imports(PACKAGE / "wam" / "interface.py") & {"wp_data.wam.client", "wp_data.wam.tiny"}
     for f in [*(PACKAGE / "wam").glob("*.py"), *(PACKAGE / "cache").glob("*.py"), PACKAGE / "train" / "runtime.py",
               PACKAGE / "sim" / "policy_server.py"]:

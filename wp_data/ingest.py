@@ -16,17 +16,16 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing
 import re
 import shutil
 import sys
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 from wp_data import outputs
 from wp_data.lerobot import writer as dataset_writer
 from wp_data.errors import UserError
+from wp_data.executor import Executor, prefetch
 from wp_data.filters import apply_filters, task_selected
 from wp_data.profile import Profile, load_profile
 from wp_data.sources import expand_sources, source_for
@@ -80,14 +79,10 @@ def run_segment(name: str, jobs: list[Job], profile: Profile, staging: Path, use
     records = []
     # one episode read ahead in a thread while this one is written: JPEG decoding and video
     # encoding both release the GIL, so reading hides behind the encoder
-    with ThreadPoolExecutor(1) as reader:
-        ahead = reader.submit(read_job, jobs[0], profile) if jobs else None
-        for i in range(len(jobs)):
-            ep, record = ahead.result()
-            ahead = reader.submit(read_job, jobs[i + 1], profile) if i + 1 < len(jobs) else None
-            _write(writer, ep, record, name)
-            records.append(record)
-            del ep   # two episodes in memory at most
+    for ep, record in prefetch(lambda job: read_job(job, profile), jobs, ahead=1):
+        _write(writer, ep, record, name)
+        records.append(record)
+        del ep   # two episodes in memory at most
     written = writer.close()
     outputs.write_json(staging / f"{name}.json", {"records": records, "features": writer.features if written else None})
     return records
@@ -154,6 +149,7 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     `out` follows the output rule (`wp_data.outputs`): absent, empty, or an earlier ingest's
     output (replaced on success), and never an input or a folder holding one.
     """
+    ex = Executor(engine, workers)
     profile = load_profile(profile_path)
     use_videos = profile.video if use_videos is None else use_videos
     paths = expand_sources(sources)
@@ -164,8 +160,8 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     with outputs.claim_output(out, COMMAND, inputs=paths, overwrite=overwrite, need_bytes=need) as out:
         staging = dataset_writer.staging_dir(out)
         try:
-            return _ingest(paths, out, staging, profile, profile_path, repo_id, workers, strict, use_videos,
-                           progress, segment_size, encoder, engine)
+            return _ingest(paths, out, staging, profile, profile_path, repo_id, ex, strict, use_videos,
+                           progress, segment_size, encoder)
         except OSError as e:   # disk full, read-only: the staging is useless, the output untouched
             shutil.rmtree(staging, ignore_errors=True)
             raise UserError(f"{out}: {e.strerror or e}: {e.filename or ''}".rstrip(": ")) from None
@@ -175,9 +171,8 @@ def _size(path: Path) -> int:
     return path.stat().st_size if path.is_file() else sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profile_path, repo_id: str, workers: int,
-            strict: bool, use_videos: bool, progress: bool, segment_size: int | None, encoder: dict,
-            engine: str = "local") -> dict:
+def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profile_path, repo_id: str, ex: Executor,
+            strict: bool, use_videos: bool, progress: bool, segment_size: int | None, encoder: dict) -> dict:
     from tqdm import tqdm
 
     jobs, broken = _list_jobs(paths, profile)
@@ -207,32 +202,12 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     todo = [n for n in segments if n not in done]
     bar = tqdm(total=len(jobs), initial=sum(len(segments[n]) for n in done), desc="ingest", unit="ep",
                disable=not progress, file=sys.stderr)
-    if engine == "ray":     # the same segments, on Ray workers (see wp_data.ray_engine)
-        from wp_data.ray_engine import map_ordered
-        tasks = [(n, segments[n], profile, staging, use_videos, encoder) for n in todo]
-        for n, _ in zip(todo, map_ordered(run_segment, tasks)):
-            bar.update(len(segments[n]))
-    elif workers > 1 and len(todo) > 1:
-        # The parent is one of the workers: it starts writing at once, while the pool's
-        # processes start (seconds: forkserver, no fork of a threaded parent, preloads lerobot
-        # once for all). The pool takes segments from the front, the parent from the back,
-        # each one the pool has not started yet (a queued future can still be cancelled).
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["lerobot.datasets.lerobot_dataset", "wp_data.ingest"])
-        with ProcessPoolExecutor(workers - 1, mp_context=ctx) as pool:
-            futures = {pool.submit(run_segment, n, segments[n], profile, staging, use_videos, encoder): n
-                       for n in todo}
-            for fut in reversed(list(futures)):
-                if fut.cancel():
-                    run_segment(futures[fut], segments[futures[fut]], profile, staging, use_videos, encoder)
-                    bar.update(len(segments[futures[fut]]))
-            for fut in as_completed([f for f in futures if not f.cancelled()]):
-                fut.result()
-                bar.update(len(segments[futures[fut]]))
-    else:
-        for n in todo:
-            run_segment(n, segments[n], profile, staging, use_videos, encoder)
-            bar.update(len(segments[n]))
+    # The parent is one of the workers: it starts writing at once, while the pool's processes
+    # start (seconds: forkserver, no fork of a threaded parent, preloads lerobot once for all)
+    tasks = [(n, segments[n], profile, staging, use_videos, encoder) for n in todo]
+    for n, _ in zip(todo, ex.map(run_segment, tasks, start="forkserver", parent_works=True,
+                                 preload=["lerobot.datasets.lerobot_dataset", "wp_data.ingest"]), strict=True):
+        bar.update(len(segments[n]))
     bar.close()
     staged = [(n, json.loads((staging / f"{n}.json").read_text())) for n in segments]
     ordered = [r for _, seg in staged for r in seg["records"]]

@@ -1,9 +1,10 @@
-"""The per-episode work of `precompute`, shared by its engines (the local pool and Ray).
+"""The per-episode work of `precompute`, the same wherever `wp_data.executor` runs it.
 
 An `EpisodeWorker` holds one dataset reader and one WAM (embedded, or a server connection)
 and turns an episode into its priors: decode every frame once, feed the WAM through the
-WAM input transform, check the answer's shapes (the driver checks the values). Both
-engines import this module; it imports neither.
+WAM input transform, check the answer's shapes (the driver checks the values). A worker
+away from the driver (a Ray actor) opens its own with `open_worker` and computes episodes
+with `episode_priors`.
 """
 from __future__ import annotations
 
@@ -83,3 +84,16 @@ class EpisodeWorker:
     def close(self) -> None:
         if self._owned:
             self.wam.close()
+
+
+_WORKER: EpisodeWorker | None = None   # this process's own, opened by open_worker
+
+
+def open_worker(dataset: str, wam_source: str, opts: PrecomputeOptions) -> None:
+    """Executor setup: this process's EpisodeWorker (its own reader and WAM)."""
+    global _WORKER
+    _WORKER = EpisodeWorker(dataset, wam_source, opts)
+
+
+def episode_priors(ep: int) -> tuple[int, WamOutput]:
+    return _WORKER(ep)

@@ -18,17 +18,16 @@ import os
 import sys
 import threading
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from wp_data.cache.episode_worker import EpisodeWorker, PrecomputeOptions, dataset_transform
+from wp_data.cache.episode_worker import EpisodeWorker, PrecomputeOptions, dataset_transform, episode_priors, open_worker
 from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preprocessing, WamIdentity,
                                        complete_shards, dataset_identity, read_manifest, row_dtype)
-from wp_data.cache.ray_engine import run_ray
 from wp_data.errors import UserError
+from wp_data.executor import Executor, prefetch
 from wp_data.outputs import MARKER, check_writable, claim_output, mark_output, remove_output, require_finite
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import Wam, WamOutput, WamSpec
@@ -63,15 +62,10 @@ def run_local(dataset: str, wam_source: str, episodes: list[int], opts: Precompu
             mine = local.reader = mine or EpisodeReader(dataset)
         return worker.load(ep, mine)
 
-    ahead = max(1, opts.workers) + 1
+    threads = max(1, opts.workers)
     try:
-        with ThreadPoolExecutor(max(1, opts.workers)) as pool:
-            window = [pool.submit(load, ep) for ep in episodes[:ahead]]
-            for i, ep in enumerate(episodes):
-                batch = window.pop(0).result()
-                if i + ahead < len(episodes):
-                    window.append(pool.submit(load, episodes[i + ahead]))
-                yield ep, worker.infer(ep, batch)
+        for ep, batch in zip(episodes, prefetch(load, episodes, ahead=threads + 1, threads=threads)):
+            yield ep, worker.infer(ep, batch)
     finally:
         worker.close()
 
@@ -136,6 +130,7 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
     this run's own cache (in progress or finished) is refused unless `overwrite`.
     """
     opts = opts or PrecomputeOptions()
+    Executor(opts.engine, opts.workers)   # a bad --engine or --workers is refused before any work
     dataset, out = str(dataset), Path(out)
     reader = EpisodeReader(dataset)
     episodes = sorted(opts.episodes) if opts.episodes else reader.episodes
@@ -180,12 +175,13 @@ def _build(reader: EpisodeReader, wam_source: str, out: Path, episodes: list[int
     todo = [(int(ep), int(s), int(n)) for ep, s, n in index if s + n > start_row]
     with tqdm(total=total, initial=start_row, desc=f"precompute {Path(dataset).name}", unit="frame",
               file=sys.stderr, dynamic_ncols=True) as bar:
-        if not todo:
-            results = iter(())
-        elif opts.engine == "ray":   # Ray actors open their own WAMs
-            results = run_ray(dataset, wam_source, [ep for ep, _, _ in todo], opts)
-        else:
-            results = run_local(dataset, wam_source, [ep for ep, _, _ in todo], opts, wam=wam, reader=reader)
+        eps = [ep for ep, _, _ in todo]
+        # here: one WAM, `workers` threads decoding ahead; elsewhere (Ray actors) each worker
+        # opens its own WAM, with threads=1 as the workers already run side by side
+        worker_opts = PrecomputeOptions(**{**opts.__dict__, "threads": opts.threads or 1})
+        results = Executor(opts.engine, opts.workers).map(
+            episode_priors, [(ep,) for ep in eps], setup=open_worker, setup_args=(dataset, wam_source, worker_opts),
+            in_process=lambda: run_local(dataset, wam_source, eps, opts, wam=wam, reader=reader))
         for (ep, first, n), (got_ep, priors) in zip(todo, results):
             assert got_ep == ep
             with np.errstate(over="ignore"):   # past float16's range becomes inf, which the gate names

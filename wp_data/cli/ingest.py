@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 import sys
 
+from wp_data.executor import ENGINES
+
 
 def _ingest(args) -> int:
     from pathlib import Path
@@ -66,7 +68,7 @@ def register(cli) -> None:
     p.add_argument("--segment-size", type=int, default=None,
                    help="episodes per staged segment, the unit of parallelism and resume "
                         "(default: about an eighth of the episodes, at most 16)")
-    p.add_argument("--engine", choices=["local", "ray"], default="local",
+    p.add_argument("--engine", choices=ENGINES, default="local",
                    help="ray: segments in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
     v = p.add_argument_group("video encoder (defaults: LeRobot's, libsvtav1 preset 12 crf 30 gop 2)")
     v.add_argument("--vcodec", choices=["libsvtav1", "h264", "hevc"], help="video codec")

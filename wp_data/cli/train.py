@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from wp_data.executor import ENGINES
+
 
 def register(cli) -> None:
     p = cli.add("build", _shards_build, "decode a dataset (+ prior cache) once into training shards",
@@ -17,7 +19,7 @@ def register(cli) -> None:
     p.add_argument("--rows-per-shard", type=int, default=1024)
     p.add_argument("--norm", choices=["minmax", "meanstd", "none"], default="minmax")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier shards build")
-    p.add_argument("--engine", choices=["local", "ray"], default="local",
+    p.add_argument("--engine", choices=ENGINES, default="local",
                    help="ray: episodes decoded in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
 
     p = cli.add("verify", _shards_verify, "recompute the sha256 of every shard file", group="shards")

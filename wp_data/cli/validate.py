@@ -1,6 +1,8 @@
 """`wp-data validate TARGET`: the thin shell over `wp_data.validate.run.validate_to_files`."""
 from __future__ import annotations
 
+from wp_data.executor import ENGINES
+
 
 def register(cli) -> None:
     p = cli.add("validate", handle, "Check a LeRobot dataset or raw recordings; write "
@@ -21,7 +23,7 @@ def register(cli) -> None:
                    help="validate a seeded random subset of N episodes (recording files for a folder)")
     p.add_argument("--seed", type=int, default=0, help="the --sample seed (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--engine", choices=["local", "ray"], default="local",
+    p.add_argument("--engine", choices=ENGINES, default="local",
                    help="ray: a dataset's episodes checked in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
 
 

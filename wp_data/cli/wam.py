@@ -1,6 +1,8 @@
 """CLI for the WAM stages: `wam train`, `serve wam`, `precompute`."""
 from __future__ import annotations
 
+from wp_data.executor import ENGINES
+
 
 def register(cli) -> None:
     p = cli.add("train", _train, "train the embedded tiny WAM on LeRobot datasets", group="wam")
@@ -32,7 +34,7 @@ def register(cli) -> None:
     p.add_argument("--out", required=True, metavar="CACHE")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--engine", choices=["local", "ray"], default="local")
+    p.add_argument("--engine", choices=ENGINES, default="local")
     p.add_argument("--episodes", metavar="LIST", help="e.g. 0-9,12 (default: all)")
     p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
     p.add_argument("--image-orientation", choices=["upright", "rotated_180"], default="upright",

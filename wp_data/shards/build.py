@@ -23,6 +23,7 @@ from tqdm import tqdm
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError
+from wp_data.executor import Executor
 from wp_data.outputs import claim_output, publish_dir, require_finite, sha256_file, write_text
 from wp_data.shards.instructions import embed_instruction
 from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
@@ -169,14 +170,11 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
         try:
             writer = _ShardWriter(tmp, rows_per_shard)
             ep_rows, row = [], 0
-            if engine == "ray":   # episode blocks from Ray workers, in episode order
-                from wp_data.ray_engine import map_ordered
-                where = (str(dataset.resolve()), str(Path(cache).resolve()) if cache else None)
-                blocks = map_ordered(_ray_block, [(*where, ep, views, image_size, horizon, normalization)
-                                                   for ep in reader.episodes])
-            else:
-                blocks = (_episode_block(reader, ep, views, image_size, horizon, normalization, pc)
-                          for ep in reader.episodes)
+            where = (str(dataset.resolve()), str(Path(cache).resolve()) if cache else None)
+            blocks = Executor(engine).map(   # episode blocks, in episode order, wherever they are made
+                _ray_block, [(*where, ep, views, image_size, horizon, normalization) for ep in reader.episodes],
+                in_process=lambda: (_episode_block(reader, ep, views, image_size, horizon, normalization, pc)
+                                    for ep in reader.episodes))
             for ep, block in zip(reader.episodes, tqdm(blocks, total=len(reader.episodes), desc="shards", unit="ep")):
                 writer.add(block)
                 ep_rows.append(EpisodeRows(episode_index=ep, start_row=row, length=reader.length(ep)))

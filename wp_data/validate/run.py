@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wp_data.errors import UserError
+from wp_data.executor import Executor
 from wp_data.model import AlignedEpisode, SourceError
 from wp_data.profile import Profile
 from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
@@ -208,13 +209,11 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                             stats=eps.stats(), sample=sample, baseline=opts.baseline_name)
 
     opts.tick(snapshot, first=True)
-    if opts.engine == "ray":      # per-episode checks on Ray workers, merged here in episode order
-        from wp_data.ray_engine import map_ordered
-        parts = map_ordered(_ray_episode, [(str(path), m.index, cfg, fingerprints, episode_stats)
-                                               for m in reader.plans])
-    else:
-        parts = ((episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence), item, None)
-                 for item in reader.episodes())
+    # per-episode checks wherever the executor runs them, merged here in episode order
+    parts = Executor(opts.engine).map(
+        _ray_episode, [(str(path), m.index, cfg, fingerprints, episode_stats) for m in reader.plans],
+        in_process=lambda: ((episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence), item, None)
+                            for item in reader.episodes()))
     bar = tqdm(parts, total=len(reader.plans), unit="ep", desc="validate", file=sys.stderr,
                disable=not progress)
     for ep_found, item, ep_evidence in bar:
@@ -301,12 +300,11 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
 
     opts.tick(snapshot, first=True)
     latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
-    if opts.engine == "ray":      # one file per Ray task, merged here in file order
-        from wp_data.ray_engine import map_ordered
-        parts = map_ordered(_ray_file, [(p, profile, cfg, many) for p in paths])
-    else:
-        parts = ((recording_findings(p, profile, cfg, evidence, many, eps.keep, latency), [], None, None)
-                 for p in paths)
+    # one file per item wherever the executor runs it, merged here in file order
+    parts = Executor(opts.engine).map(
+        _ray_file, [(p, profile, cfg, many) for p in paths],
+        in_process=lambda: ((recording_findings(p, profile, cfg, evidence, many, eps.keep, latency), [], None, None)
+                            for p in paths))
     bar = tqdm(parts, total=len(paths), unit="file", desc="validate", file=sys.stderr,
                disable=not progress or not many)
     for file_found, kept, file_evidence, file_latency in bar:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time
@@ -33,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.executor import Executor
 from wp_data.outputs import claim_output, mark_output, write_text
 from wp_data.sim.envs.perturb import Perturbation
 
@@ -165,26 +165,16 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
     from tqdm import tqdm
     bar = tqdm(total=len(trials), desc="eval", unit="ep", file=sys.stderr, disable=not progress)
     start = time.perf_counter()
-    records, ok, pool = [], 0, None
+    records, ok = [], 0
+    # this process runs trials too, and loads the policy first: one that cannot load fails once, clearly
+    results = Executor(workers=workers).map(_worker_run, [(t,) for t in trials], setup=_worker_init,
+                                            setup_args=(cfg,), parent_works=True)
     try:
-        _worker_init(cfg)   # here first: a policy that cannot load fails once, clearly
-        if workers <= 1:
-            results = map(_worker_run, trials)
-        else:
-            pool = multiprocessing.get_context("spawn").Pool(workers, _worker_init, (cfg,))
-            results = pool.imap(_worker_run, trials)
         for rec in results:
             records.append(rec)
             ok += rec["success"]
             bar.set_postfix(success=f"{ok}/{len(records)}", refresh=False)
             bar.update(1)
-        if pool is not None:
-            pool.close()
-            pool.join()
-    except BaseException:
-        if pool is not None:
-            pool.terminate()
-        raise
     finally:
         bar.close()
     return records, time.perf_counter() - start

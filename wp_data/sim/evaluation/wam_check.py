@@ -88,9 +88,9 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
     latent, and their ratio. Episodes use init states `first_init`, `first_init + 1`, ...
     of each task (default all tasks the expert covers), which the demos should not use.
     `workers` tasks run at a time; the sums add up in task order whatever `workers` is."""
+    from wp_data.executor import Executor
     from wp_data.sim.envs.libero_env import get_suite, parse_tasks
     from wp_data.sim.envs.libero_experts import expert_tasks
-    from wp_data.sim.recording.libero_record import by_task
     from wp_data.wam.tiny import TinyWam
     if stride < 1 or episodes < 1:
         raise UserError("wam_error_by_axis: stride and episodes must be at least 1")
@@ -100,8 +100,8 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
     jobs = [(str(wam), suite, t, tuple(axes), level, episodes, first_init, stride, image_size) for t in ids]
     sums = {a: [0.0, 0.0, 0, 0] for a in axes}
     from tqdm import tqdm
-    for task_sums in tqdm(by_task(_task_sums, jobs, workers), total=len(jobs), desc="WAM error per axis",
-                          unit="task", file=sys.stderr):
+    per_task = Executor(workers=workers).map(_task_sums, [(j,) for j in jobs])   # in task order
+    for task_sums in tqdm(per_task, total=len(jobs), desc="WAM error per axis", unit="task", file=sys.stderr):
         for a, (m, cp, c, f) in task_sums.items():
             s = sums[a]
             s[0], s[1], s[2], s[3] = s[0] + m, s[1] + cp, s[2] + c, s[3] + f

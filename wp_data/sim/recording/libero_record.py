@@ -23,7 +23,6 @@ two recordings of a task can use different ones.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import sys
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.executor import Executor
 from wp_data.model import AlignedEpisode
 from wp_data.sim.envs.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.recording.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
@@ -174,21 +174,6 @@ def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128, r
         task.close()
 
 
-def _task_demos(job: tuple) -> tuple[TaskInfo, list, dict]:
-    return task_demos(*job)
-
-
-def by_task(fn, jobs: list, workers: int = 1):
-    """`fn` over `jobs` (one per task), results in order, in up to `workers` spawned
-    processes: each builds its own LIBERO env (about 16 s), so tasks, not episodes, are
-    what parallelises."""
-    if workers <= 1 or len(jobs) <= 1:
-        yield from map(fn, jobs)
-        return
-    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-        yield from pool.imap(fn, jobs)
-
-
 def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> AlignedEpisode:
     """A demo as the LeRobot LIBERO layout has it: upright images, 8-D state, 7-D action, the task."""
     from wp_data.sim.envs.libero_env import STATE_NAMES
@@ -253,7 +238,9 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
     jobs = [(suite, t, episodes, image_size, tuple(randomize), randomize_max_level, first_init) for t in task_ids]
 
     def recorded():   # a task's demos are in memory from its end until they are written
-        for info, demos, summary in by_task(_task_demos, jobs, workers):
+        # one task per process: each builds its own LIBERO env (about 16 s), so tasks, not
+        # episodes, are what parallelises; results in task order whatever `workers` is
+        for info, demos, summary in Executor(workers=workers).map(task_demos, jobs):
             tasks.append(summary)
             if fmt == "libero-hdf5":
                 summary["file"] = info.file_name if demos else None

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import io
 import json
-import multiprocessing
 import os
 import shutil
 import sys
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.executor import Executor
 from wp_data.outputs import output_lock
 
 FORMATS = ("mcap", "rosbag1", "rosbag2", "lerobot")
@@ -293,12 +293,9 @@ def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
 
 
 def _attempts(task: str, image_size: int, fps: int, jobs: list, workers: int):
-    if workers <= 1:
-        _worker_init(task, image_size, fps)
-        yield from map(_attempt, jobs)
-        return
-    with multiprocessing.get_context("spawn").Pool(workers, _worker_init, (task, image_size, fps)) as pool:
-        yield from pool.imap(_attempt, jobs)
+    """Attempts in seed order, in up to `workers` spawned processes, each with its own SimTask."""
+    return Executor(workers=workers).map(_attempt, [(job,) for job in jobs], setup=_worker_init,
+                                         setup_args=(task, image_size, fps))
 
 
 def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0, workers: int = 1,
@@ -367,7 +364,9 @@ def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, i
     next_seed, limit = seed, seed + 3 * episodes + 5
     with tqdm(total=episodes, desc=f"record {task}", unit="ep", file=sys.stderr) as bar:
         while len(kept) < episodes and next_seed < limit:
-            batch = list(range(next_seed, min(limit, next_seed + max(workers, episodes - len(kept)))))
+            # a few seeds beyond the need while workers are free, never more workers than episodes
+            spare = min(workers, episodes)
+            batch = list(range(next_seed, min(limit, next_seed + max(spare, episodes - len(kept)))))
             next_seed = batch[-1] + 1
             for rec in _attempts(task, image_size, fps, [(s, fmt, knobs, str(staging)) for s in batch], workers):
                 if len(kept) < episodes and (rec["success"] or keep_failed):
