@@ -46,6 +46,6 @@ def test_engines_share_the_worker_and_the_library_imports_no_cli():
     assert not {m for m in g["wp_data.cache.episode_worker"] if m.startswith("wp_data.cache.precompute")}
     assert not imports(PACKAGE / "wam" / "interface.py") & {"wp_data.wam.client", "wp_data.wam.tiny"}
     for f in [*(PACKAGE / "wam").glob("*.py"), *(PACKAGE / "cache").glob("*.py"), PACKAGE / "train" / "runtime.py",
-              PACKAGE / "sim" / "policy_server.py"]:
+              PACKAGE / "serving" / "policy_server.py"]:
         if f.stem != "cli":
             assert not {m for m in imports(f) if m.endswith(".cli") or m == "wp_data.cli"}, f
