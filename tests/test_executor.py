@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from wp_data.errors import UserError
+from wp_data import executor
 from wp_data.executor import Executor, prefetch
 
 PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
@@ -79,12 +80,14 @@ def test_the_parent_works_too_and_sets_up_first(tmp_path):
 
 def test_workers_are_capped_by_the_work_and_the_machine(tmp_path, caplog):
     caplog.set_level(logging.INFO, logger="wp_data.executor")
+    executor._CAPPED.clear()
     one = tmp_path / "one"
     one.mkdir()
     # eval --workers 6 --episodes 1: no pool at all, the item runs here
     got = list(Executor(workers=6).map(_tagged, [(0,)], setup=_mark_setup, setup_args=(str(one), "sim")))
     assert got == [(0, "sim", os.getpid())] and _started(one) == {os.getpid()}
-    assert sum("capped to 1" in r.message for r in caplog.records) == 1
+    list(Executor(workers=6).map(_tagged, [(1,)], setup=_mark_setup, setup_args=(str(one), "sim")))
+    assert sum("capped to 1" in r.message for r in caplog.records) == 1   # once, however many batches
     two = tmp_path / "two"
     two.mkdir()
     list(Executor(workers=6).map(_tagged, [(0,), (1,)], setup=_mark_setup, setup_args=(str(two), "sim")))

@@ -47,6 +47,7 @@ from wp_data.errors import UserError
 
 log = logging.getLogger(__name__)
 ENGINES = ("local", "ray")
+_CAPPED: set[tuple[int, int]] = set()   # (asked, given) already logged
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,8 @@ class Executor:
     def processes(self, n_items: int) -> int:
         """Processes for `n_items` items: min(workers, items, CPUs), logged when capped."""
         n = min(self.workers, n_items, os.cpu_count() or 1)
-        if n < self.workers:
+        if n < self.workers and (self.workers, n) not in _CAPPED:   # a stage may map batch after batch
+            _CAPPED.add((self.workers, n))
             log.info("--workers %d capped to %d (%d item(s), %d CPU(s))", self.workers, n, n_items,
                      os.cpu_count() or 1)
         return max(1, n)
