@@ -35,12 +35,22 @@ class EpisodeSplit(_Model):
     stop: str = "stop"
 
 
+MAX_RESIZE = 4096   # pixels a side: a larger stored frame is a typo, not a camera
+
+
 class CameraSpec(_Model):
     name: str
     topic: str
     clock: Literal["header", "log"] = "header"
     resize: tuple[int, int] | None = None   # (height, width)
     flip: bool = False                      # rotate 180 degrees to make the image upright
+
+    @model_validator(mode="after")
+    def _resize_range(self) -> CameraSpec:
+        if self.resize is not None and not all(0 < n <= MAX_RESIZE for n in self.resize):
+            raise ValueError(f"camera {self.name}: resize {list(self.resize)} must be [height, width], "
+                             f"each in 1..{MAX_RESIZE}")
+        return self
 
 
 class DepthSpec(_Model):
@@ -75,6 +85,13 @@ class GripperSpec(VectorSpec):
     closed: float = 0.0
     normalize: Literal["unit", "signed", "none"] = "unit"   # unit: 0 open .. 1 closed
 
+    @model_validator(mode="after")
+    def _span(self) -> GripperSpec:
+        if self.open == self.closed:
+            raise ValueError(f"gripper: open ({self.open}) and closed ({self.closed}) must differ "
+                             f"(they scale the gripper to 0..1)")
+        return self
+
 
 class ActionSpec(_Model):
     source: Literal["command", "state_delta", "next_state"] = Field("command", alias="from")
@@ -89,13 +106,13 @@ class ActionSpec(_Model):
 
 class StreamAlign(_Model):
     policy: Literal["hold", "nearest", "drop"] | None = None
-    tolerance_ms: float | None = None
+    tolerance_ms: float | None = Field(None, ge=0)
 
 
 class AlignSpec(_Model):
     reference: str | None = None        # a camera name; default the first camera
     policy: Literal["hold", "nearest", "drop"] = "nearest"
-    tolerance_ms: float = 50.0
+    tolerance_ms: float = Field(50.0, ge=0)
     overrides: dict[str, StreamAlign] = {}
 
 
@@ -149,7 +166,7 @@ class TimestampPolicy(_Model):
 class Profile(_Model):
     """A source description. Sections that do not apply to a format are ignored by it."""
     format: Literal["auto", "hdf5", "lerobot", "mcap", "rosbag1", "rosbag2"] = "auto"
-    fps: float | None = None            # None: the source's own rate (HDF5 needs one)
+    fps: float | None = Field(None, gt=0)   # None: the source's own rate (HDF5 needs one)
     robot_type: str | None = None
     task: TaskSpec = TaskSpec()
     episodes: EpisodeSplit = EpisodeSplit()

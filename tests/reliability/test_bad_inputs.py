@@ -474,6 +474,11 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "profile_python_tag": lambda t, b: profile_case(t, b, "!!python/object/apply:os.system ['echo pwned']\n", ["cannot read"]),
     "profile_not_utf8": lambda t, b: profile_case(t, b, b"format: hdf5\nfps: \xff\xfe\x00\x81\n", ["cannot read"]),
     "profile_a_list": lambda t, b: profile_case(t, b, "- format: hdf5\n", ["mapping"]),
+    "profile_negative_fps": lambda t, b: profile_case(t, b, GOOD_PROFILE.replace("fps: 20", "fps: -20"), ["fps", "greater than 0"]),
+    "profile_negative_tolerance": lambda t, b: profile_case(t, b, GOOD_PROFILE + "\nalign: {tolerance_ms: -50}\n", ["tolerance_ms", "greater than or equal to 0"]),
+    "profile_huge_resize": lambda t, b: profile_case(t, b, GOOD_PROFILE + "\ncameras: [{name: front, topic: /c, resize: [100000, 100000]}]\n", ["resize", "1..4096", "front"]),
+    "profile_zero_resize": lambda t, b: profile_case(t, b, GOOD_PROFILE + "\ncameras: [{name: front, topic: /c, resize: [0, 64]}]\n", ["resize", "1..4096"]),
+    "profile_gripper_open_is_closed": lambda t, b: profile_case(t, b, GOOD_PROFILE + "\ngripper: {topic: /g, open: 0.04, closed: 0.04}\n", ["gripper", "open", "closed", "must differ"]),
     # pipeline files
     "pipeline_not_yaml": lambda t, b: pipeline_case(t, b, "name: x\nstages: [\n", ["cannot read"]),
     "pipeline_no_stages": lambda t, b: pipeline_case(t, b, "name: x\n", ["stages"]),
