@@ -26,7 +26,7 @@ from pathlib import Path
 
 from wp_data import outputs
 from wp_data.lerobot import writer as dataset_writer
-from wp_data.errors import UserError
+from wp_data.errors import UserError, check_range
 from wp_data.filters import apply_filters, task_selected
 from wp_data.profile import Profile, load_profile
 from wp_data.sources import expand_sources, source_for
@@ -154,6 +154,8 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     `out` follows the output rule (`wp_data.outputs`): absent, empty, or an earlier ingest's
     output (replaced on success), and never an input or a folder holding one.
     """
+    if segment_size is not None:
+        check_range("segment size", segment_size, 1)
     profile = load_profile(profile_path)
     use_videos = profile.video if use_videos is None else use_videos
     paths = expand_sources(sources)

@@ -403,6 +403,33 @@ def recipe_case(tmp: Path, base: dict, text, words: list[str], *overrides: str) 
     return Case(["train", "--recipe", str(p), "--out", str(run), *overrides], run, words)
 
 
+def wam_train_case(tmp: Path, base: dict, edit: Callable[[Path], None], words: list[str]) -> Case:
+    """`wam train` on a copy of the dataset after `edit`: refused, the copy untouched, no WAM written."""
+    src = v30_copy_with(tmp, base, edit)
+    out = tmp / "wam_out"
+    return Case(["wam", "train", str(src), "--out", str(out), "--steps", "1", "--batch-size", "2", "--width", "8"],
+                src, words, absent=out)
+
+
+def _v30_cell(root: Path, column: str, row: int, value: float | None = None, all_rows: bool = False) -> None:
+    """One row's (or every row's) `column` of the first data file set to `value` (NaN by default)."""
+    value = float("nan") if value is None else value
+    p = sorted((root / "data").rglob("*.parquet"))[0]
+    _parquet_edit(p, lambda t: _set_column(t, column, [[value] * len(v) if all_rows or i == row else v
+                                                       for i, v in enumerate(t.column(column).to_pylist())]))
+
+
+def argument_case(tmp: Path, base: dict, argv: list[str], words: list[str]) -> Case:
+    """A command with one argument out of range: refused where it is parsed, its input untouched."""
+    out = tmp / "new_out"
+    return Case([a.format(ds=base["ds"], cache=base["cache"], wam=base["wam"], hdf5=base["hdf5"], out=out)
+                 for a in argv], base["ds"], words, absent=out)
+
+
+SHARDS = ["shards", "build", "{ds}", "--cache", "{cache}", "--out", "{out}"]
+PRECOMPUTE = ["precompute", "{ds}", "--wam", "{wam}", "--out", "{out}"]
+WAM_TRAIN = ["wam", "train", "{ds}", "--out", "{out}", "--steps", "1"]
+
 GOOD_PROFILE = LIBERO.read_text()
 
 CASES: dict[str, Callable[[Path, dict], Case]] = {
@@ -467,6 +494,19 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "shards_checksum_mismatch": bad_shard_checksum,
     "shards_file_truncated": shard_truncated,
     "shards_manifest_lies_about_rows": shard_manifest_lies,
+    # World Pilot WAM training data
+    "wam_train_all_nan_actions": lambda t, b: wam_train_case(t, b, lambda r: _v30_cell(r, "action", 0, all_rows=True), ["action", "non-finite", "episode 0", "frame 0"]),
+    "wam_train_nan_state": lambda t, b: wam_train_case(t, b, lambda r: _v30_cell(r, "observation.state", 3), ["observation.state", "non-finite", "episode 0", "frame 3"]),
+    "wam_train_inf_action": lambda t, b: wam_train_case(t, b, lambda r: _v30_cell(r, "action", 5, float("inf")), ["action", "non-finite", "episode 0", "frame 5"]),
+    # arguments out of range
+    "arg_rows_per_shard_0": lambda t, b: argument_case(t, b, [*SHARDS, "--rows-per-shard", "0"], ["--rows-per-shard", "0 is out of range", ">= 1"]),
+    "arg_horizon_0": lambda t, b: argument_case(t, b, [*SHARDS, "--horizon", "0"], ["--horizon", "0 is out of range", ">= 1"]),
+    "arg_horizon_negative": lambda t, b: argument_case(t, b, [*SHARDS, "--horizon", "-2"], ["--horizon", "-2 is out of range", ">= 1"]),
+    "arg_image_size_4096": lambda t, b: argument_case(t, b, [*SHARDS, "--image-size", "4096"], ["--image-size", "4096 is out of range", "8..1024"]),
+    "arg_precompute_shard_rows_0": lambda t, b: argument_case(t, b, [*PRECOMPUTE, "--shard-rows", "0"], ["--shard-rows", ">= 1"]),
+    "arg_wam_batch_size_0": lambda t, b: argument_case(t, b, [*WAM_TRAIN, "--batch-size", "0"], ["--batch-size", ">= 1"]),
+    "arg_wam_horizon_0": lambda t, b: argument_case(t, b, [*WAM_TRAIN, "--horizon", "0"], ["--horizon", ">= 1"]),
+    "arg_ingest_segment_size_negative": lambda t, b: argument_case(t, b, ["ingest", "{hdf5}", "--profile", str(LIBERO), "--out", "{out}", "--segment-size", "-1"], ["--segment-size", "-1 is out of range", ">= 1"]),
     # profiles
     "profile_not_yaml": lambda t, b: profile_case(t, b, "format: hdf5\nfps: [20\n", ["cannot read"]),
     "profile_unknown_field": lambda t, b: profile_case(t, b, GOOD_PROFILE + "\nframerate: 20\n", ["framerate"]),
@@ -487,6 +527,10 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     # train recipes
     "recipe_unknown_key": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text() + "\nextra: 1\n", ["extra"]),
     "recipe_bad_override": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text(), ["train.steps"], "train.steps=many"),
+    "recipe_batch_size_0": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text(), ["train.batch_size", "greater than 0"], "train.batch_size=0"),
+    "recipe_steps_0": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text(), ["train.steps", "greater than 0"], "train.steps=0"),
+    "recipe_horizon_0": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text(), ["data.horizon", "greater than 0"], "data.horizon=0"),
+    "recipe_image_size_4096": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text(), ["data.image_size", "less than or equal to 1024"], "data.image_size=4096"),
     "recipe_a_list": lambda t, b: recipe_case(t, b, "- 1\n- 2\n", ["recipe.yaml"], "train.steps=3"),
 }
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
-from wp_data.errors import UserError
+from wp_data.errors import UserError, check_range
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_output
 from wp_data.wam.source import open_wam
@@ -32,6 +32,10 @@ class PrecomputeOptions:
     in_flight: int = 4
     retries: int = 3
     threads: int | None = 1               # torch threads for a local WAM (more oversubscribes a shared box)
+
+    def __post_init__(self) -> None:
+        check_range("precompute batch size", self.batch_size, 1)
+        check_range("precompute shard rows", self.shard_rows, 1)
 
     def open_wam(self, source: str) -> Wam:
         return open_wam(source, batch_size=self.batch_size, in_flight=self.in_flight, retries=self.retries)

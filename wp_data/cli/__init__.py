@@ -78,7 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     from wp_data.malloc import limit_arenas
     limit_arenas()     # before any thread starts: hours of frames must not fragment the heap
     parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
+    try:
+        args, extra = parser.parse_known_args(argv)
+    except SystemExit as e:   # a refused argument (rc 2, argparse's message) or --help (rc 0)
+        return int(e.code or 0)
     # key=value overrides may follow options (`train --recipe R --out RUN train.steps=9`)
     if extra and isinstance(getattr(args, "overrides", None), list) and all(
             "=" in e and not e.startswith("-") for e in extra):

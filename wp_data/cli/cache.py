@@ -1,6 +1,8 @@
 """CLI for prior caches: `cache verify|export|import|info|schema`."""
 from __future__ import annotations
 
+from wp_data.cli.ranges import positive_int
+
 
 def register(cli) -> None:
     p = cli.add("verify", _verify, "check a prior cache: checksums, shapes, coverage of its dataset", group="cache")
@@ -15,7 +17,7 @@ def register(cli) -> None:
     p.add_argument("--out", required=True, metavar="CACHE")
     p.add_argument("--split")
     p.add_argument("--dataset", metavar="DATASET", help="bind to this dataset (checks episode lengths)")
-    p.add_argument("--shard-rows", type=int, default=1024)
+    p.add_argument("--shard-rows", type=positive_int, default=1024)
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     p = cli.add("info", _info, "summarise a prior cache", group="cache")
     p.add_argument("cache", metavar="CACHE")

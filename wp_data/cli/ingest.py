@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 import sys
 
+from wp_data.cli.ranges import positive_int
+
 
 def _ingest(args) -> int:
     from pathlib import Path
@@ -63,7 +65,7 @@ def register(cli) -> None:
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
     p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
     p.add_argument("--images", action="store_true", help="store image features as images, not video")
-    p.add_argument("--segment-size", type=int, default=None,
+    p.add_argument("--segment-size", type=positive_int, default=None,
                    help="episodes per staged segment, the unit of parallelism and resume "
                         "(default: about an eighth of the episodes, at most 16)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from wp_data.cli.ranges import MAX_IMAGE_SIZE, int_in, positive_int
+
 
 def register(cli) -> None:
     p = cli.add("build", _shards_build, "decode a dataset (+ prior cache) once into training shards",
@@ -11,10 +13,10 @@ def register(cli) -> None:
     p.add_argument("dataset", type=Path, help="LeRobot v3.0 dataset folder")
     p.add_argument("--cache", type=Path, help="WAM prior cache (wp-data precompute); omit for priors=none")
     p.add_argument("--out", type=Path, required=True, help="shard folder to create")
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--horizon", type=int, default=10, help="action chunk length K")
+    p.add_argument("--image-size", type=int_in(8, MAX_IMAGE_SIZE), default=64)
+    p.add_argument("--horizon", type=positive_int, default=10, help="action chunk length K")
     p.add_argument("--views", help="comma-separated camera names (default: all)")
-    p.add_argument("--rows-per-shard", type=int, default=1024)
+    p.add_argument("--rows-per-shard", type=positive_int, default=1024)
     p.add_argument("--norm", choices=["minmax", "meanstd", "none"], default="minmax")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier shards build")
     p.add_argument("--engine", choices=["local", "ray"], default="local",

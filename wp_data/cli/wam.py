@@ -1,17 +1,19 @@
 """CLI for the WAM stages: `wam train`, `serve wam`, `precompute`."""
 from __future__ import annotations
 
+from wp_data.cli.ranges import positive_int
+
 
 def register(cli) -> None:
     p = cli.add("train", _train, "train the embedded tiny WAM on LeRobot datasets", group="wam")
     p.add_argument("datasets", nargs="+", metavar="DATASET")
     p.add_argument("--out", required=True, metavar="WAM_DIR")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier `wam train`'s")
-    p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--steps", type=positive_int, default=1500)
+    p.add_argument("--batch-size", type=positive_int, default=64)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--image-size", type=int, default=32, help="side the WAM sees (px, multiple of 8)")
-    p.add_argument("--horizon", type=int, default=16, help="steps ahead the latent and chunk cover")
+    p.add_argument("--horizon", type=positive_int, default=16, help="steps ahead the latent and chunk cover")
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--no-proprio", action="store_true", help="condition on the instruction only")
     p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
@@ -30,14 +32,14 @@ def register(cli) -> None:
     p.add_argument("dataset", metavar="DATASET")
     p.add_argument("--wam", required=True, metavar="WAM_DIR|ws://host:port")
     p.add_argument("--out", required=True, metavar="CACHE")
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batch-size", type=positive_int, default=32)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--engine", choices=["local", "ray"], default="local")
     p.add_argument("--episodes", metavar="LIST", help="e.g. 0-9,12 (default: all)")
     p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
     p.add_argument("--image-orientation", choices=["upright", "rotated_180"], default="upright",
                    help="how the dataset stores its frames (flipped for the WAM when it expects otherwise)")
-    p.add_argument("--shard-rows", type=int, default=1024)
+    p.add_argument("--shard-rows", type=positive_int, default=1024)
     p.add_argument("--in-flight", type=int, default=4, help="requests kept on the wire to a server")
     p.add_argument("--retries", type=int, default=3)
     p.add_argument("--overwrite", action="store_true",

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
 from wp_data.lerobot.reader import DatasetReader
-from wp_data.errors import UserError
+from wp_data.errors import UserError, check_range
 from wp_data.outputs import claim_output, publish_dir, require_finite, sha256_file, write_text
 from wp_data.shards.instructions import embed_instruction
 from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
@@ -142,6 +142,9 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     an input, and any existing `out` other than an earlier `shards build` output (unless
     `overwrite`); non-finite values in the dataset or the cache stop it (UserError).
     """
+    check_range("image size", image_size, 8, 1024)
+    check_range("horizon", horizon, 1)
+    check_range("rows per shard", rows_per_shard, 1)
     dataset = Path(dataset)
     reader = DatasetReader(dataset)
     cams = [k for k in reader.video_keys + reader.image_keys if k.startswith(IMAGE_PREFIX)]

@@ -28,11 +28,11 @@ class DataSpec(_Model):
     dataset: Path | None = None        # LeRobot v3.0 folder; a recipe leaves it to data.dataset=
     cache: Path | None = None          # WAM prior cache (wp-data precompute); None: no priors
     shards: Path | None = None         # default: <dataset>.shards-<size>px-k<horizon>
-    image_size: int = 64
-    horizon: int = 10                  # K, the policy's action chunk
+    image_size: int = Field(64, ge=8, le=1024)   # px a side (larger is a typo: 4096 px is ~8 GB of shards)
+    horizon: int = Field(10, gt=0)     # K, the policy's action chunk
     views: list[str] | None = None     # camera names (observation.images.<name>); None: all
-    rows_per_shard: int = 1024
-    val_episodes: int = 0              # the last N episodes are held out for action MSE
+    rows_per_shard: int = Field(1024, gt=0)
+    val_episodes: int = Field(0, ge=0) # the last N episodes are held out for action MSE
     verify_checksums: bool = True      # sha256 of every shard file before training starts
     normalization: NormSpec = Field(default_factory=NormSpec)
 
@@ -63,8 +63,8 @@ class ModelSpec(_Model):
 
 
 class TrainSpec(_Model):
-    steps: int = 1000
-    batch_size: int = 32               # per device
+    steps: int = Field(1000, gt=0)
+    batch_size: int = Field(32, gt=0)  # per device
     lr: float = 1e-4
     min_lr: float = 1e-6
     warmup_steps: int = 100

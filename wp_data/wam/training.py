@@ -21,7 +21,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from wp_data import outputs
-from wp_data.errors import UserError
+from wp_data.errors import UserError, check_range
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import WamBatch, normalise_actions
 from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet, preprocess
@@ -41,6 +41,10 @@ class TrainOptions:
     threads: int = 1
     state_key: str = "observation.state"
     action_key: str = "action"
+
+    def __post_init__(self) -> None:
+        check_range("wam train steps", self.steps, 1)
+        check_range("wam train batch size", self.batch_size, 1)
 
 
 @dataclass
@@ -71,8 +75,8 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
                                            for v in cfg.views], dim=1))
                 texts += [reader.task(ep)] * n
                 if cfg.proprio_dim:
-                    proprio.append(reader.vectors(ep, opts.state_key))
-                actions.append(reader.vectors(ep, opts.action_key))
+                    proprio.append(finite_vectors(reader, ep, opts.state_key))
+                actions.append(finite_vectors(reader, ep, opts.action_key))
                 t = np.arange(n)
                 episode.append(np.full(n, ep_no))
                 future.append(row + np.minimum(t + cfg.horizon, n - 1))
@@ -90,6 +94,18 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
         raise UserError(f"{datasets[0]}: {opts.state_key} has {prop.shape[1]} dims, expected {cfg.proprio_dim}")
     return Episodes(torch.cat(images), texts, prop, acts, np.concatenate(episode), np.concatenate(future),
                     np.concatenate(chunk), np.concatenate(value).astype(np.float32))
+
+
+def finite_vectors(reader: EpisodeReader, ep: int, key: str) -> np.ndarray:
+    """`key` of episode `ep`; NaN or Inf refused, naming episode and frame (it would poison
+    the WAM's normalisation and every latent it later writes)."""
+    v = reader.vectors(ep, key)
+    bad = ~np.isfinite(v)
+    if bad.any():
+        frames = np.flatnonzero(bad.any(axis=tuple(range(1, v.ndim))))
+        raise UserError(f"{reader.root}: episode {ep} {key}: {int(bad.sum())} non-finite values (NaN/Inf) in "
+                        f"{len(frames)} frames, first at frame {int(frames[0])} ({v[frames[0]].tolist()})")
+    return v
 
 
 def action_normalisation(actions: np.ndarray) -> dict:
@@ -161,6 +177,7 @@ def train(datasets: list[str], out: str | Path, cfg: TinyWamConfig | None = None
 
 
 def _fit(datasets: list[str], cfg: TinyWamConfig, opts: TrainOptions, views: dict[str, str] | None):
+    check_range("wam train horizon", cfg.horizon, 1)
     torch.manual_seed(opts.seed)
     torch.set_num_threads(opts.threads)
     data = load_episodes(datasets, cfg, views, opts)
