@@ -27,6 +27,8 @@ def register(cli) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--timeout", type=float, default=30.0,
                    help="compute seconds per request, at most (then an error answer; the server stays up)")
+    p.add_argument("--max-mb", type=float, default=32.0,
+                   help="MB of arrays per request, at most (a bigger frame is refused before it is read)")
 
     p = cli.add("precompute", _precompute, "run a frozen WAM over a dataset into a sharded prior cache")
     p.add_argument("dataset", metavar="DATASET")
@@ -76,7 +78,7 @@ def _train(args) -> int:
 
 def _serve(args) -> int:
     from wp_data.serving.wam_server import serve_wam
-    serve_wam(args.wam_dir, args.host, args.port, args.threads, timeout_s=args.timeout,
+    serve_wam(args.wam_dir, args.host, args.port, args.threads, timeout_s=args.timeout, max_bytes=int(args.max_mb * 1e6),
               ready=lambda port: print(f"serving WAM {args.wam_dir} on ws://{args.host}:{port}", flush=True))
     return 0
 

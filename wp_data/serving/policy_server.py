@@ -30,7 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.serving.protocol import error_response
+from wp_data.serving.protocol import error_response, frame_limit
 from wp_data.serving import openpi_adapter
 from wp_data.sim.evaluation.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
 
@@ -88,6 +88,10 @@ def _request_bytes(observations: list[dict]) -> int:
     return sum(v.nbytes for o in observations for v in o.values() if isinstance(v, np.ndarray))
 
 
+def too_big(size: int, max_bytes: int) -> str:
+    return f"request carries {size / 1e6:.1f} MB of arrays; this server takes at most {max_bytes / 1e6:.1f} MB per request"
+
+
 def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MAX_REQUEST_BYTES,
                    timeout_s: float = COMPUTE_TIMEOUT_S) -> Callable[[dict], dict]:
     """The request -> response function (serialised: a policy holds per-episode state).
@@ -117,6 +121,9 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
     def handle(request: dict) -> dict | str:
         deadline = time.monotonic() + timeout_s
         if openpi_adapter.is_openpi_request(request):
+            size = _request_bytes([request])
+            if size > max_bytes:
+                return f"wp_data policy server: {too_big(size, max_bytes)}"
             return openpi_adapter.answer(policy, request, lambda: acquire(deadline), lock.release)
         rid = request.get("request_id")
         kind = request.get("type", "infer")
@@ -144,8 +151,7 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
                 raise UserError(f"examples: a field has the wrong type: {e}") from None
             size = _request_bytes(observations)
             if size > max_bytes:
-                raise UserError(f"request carries {size / 1e6:.1f} MB of arrays; this server takes at most "
-                                f"{max_bytes / 1e6:.1f} MB per request")
+                raise UserError(too_big(size, max_bytes))
             chunks = act_all(observations, deadline)
         except UserError as e:
             return error_response(str(e), rid)
@@ -171,6 +177,6 @@ def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam
     try:
         asyncio.run(serve(policy_handler(policy, max_examples, max_bytes, timeout_s),
                           metadata_for(policy, checkpoint, max_examples, max_bytes, timeout_s), host, port,
-                          ready=announce, compute_timeout_s=timeout_s + GRACE_S))
+                          max_size=frame_limit(max_bytes), ready=announce, compute_timeout_s=timeout_s + GRACE_S))
     except OSError as e:
         raise UserError(f"cannot listen on {host}:{port}: {e}") from None

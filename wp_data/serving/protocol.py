@@ -20,6 +20,7 @@ from wp_data.errors import UserError
 log = logging.getLogger(__name__)
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024   # a 2-view 224 px batch of 64 frames fits easily
+FRAMING_BYTES = 1_000_000              # msgpack keys, strings and lists around a request's arrays
 _REFUSED_KINDS = "OVc"                 # object, void, complex
 
 
@@ -78,6 +79,11 @@ def unpackb(data: bytes) -> Any:
         raise ProtocolError(f"malformed msgpack message: {type(e).__name__}: {e}") from None
 
 
+def frame_limit(max_array_bytes: int) -> int:
+    """The websocket frame limit (`serve`'s max_size) for requests of `max_array_bytes` of arrays."""
+    return max_array_bytes + FRAMING_BYTES
+
+
 def error_response(message: str, request_id: Any = None) -> dict:
     return {"status": "error", "ok": False, "type": "error", "request_id": request_id, "error": message}
 
@@ -115,7 +121,8 @@ async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "12
                 ready: Callable[[int], None] | None = None, compute_timeout_s: float | None = None) -> None:
     """Serve `handler(request) -> response` until cancelled.
 
-    A malformed or oversized request gets an error response and the connection is closed;
+    A malformed request gets an error response and the connection is closed; a frame over
+    `max_size` bytes is refused from its header, unread (close code 1009, message too big);
     a handler exception gets an error response and the connection stays open. Never crashes
     the server. `ready(port)` is called once listening (port 0 picks a free one).
 
@@ -132,8 +139,8 @@ async def serve(handler: Callable[[dict], dict], metadata: dict, host: str = "12
                 raw = await asyncio.wait_for(ws.recv(), timeout=idle_timeout_s)
             except (asyncio.TimeoutError, websockets.ConnectionClosed):
                 return
-            try:
-                request = decode_request(raw)
+            try:   # off the event loop: a big request must not stall the other connections
+                request = await asyncio.get_running_loop().run_in_executor(None, decode_request, raw)
             except ProtocolError as e:
                 try:
                     await ws.send(packb(error_response(str(e))))

@@ -21,13 +21,14 @@ from typing import Any
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.serving.protocol import error_response, serve
+from wp_data.serving.protocol import error_response, frame_limit, serve
 from wp_data.wam.interface import WamBatch
 
 log = logging.getLogger(__name__)
 
 BATCH_REQUEST = "infer_batch"
 COMPUTE_TIMEOUT_S = 30.0
+MAX_REQUEST_BYTES = 32_000_000   # a batch of 64 frames of two 224 px views is 19 MB
 
 
 class Busy:
@@ -45,13 +46,14 @@ class Busy:
             self.lock.release()
 
 
-def wam_metadata(wam, timeout_s: float = COMPUTE_TIMEOUT_S) -> dict:
+def wam_metadata(wam, timeout_s: float = COMPUTE_TIMEOUT_S, max_bytes: int = MAX_REQUEST_BYTES) -> dict:
     s = wam.spec
     return {"env": "wp_data_tiny_wam", "name": s.name, "chunk_size": s.horizon, "action_dim": s.action_dim,
             "views": s.views, "latent_shape": s.latent_shape, "proprio_dim": s.proprio_dim,
             "weights_sha256": s.weights_sha256, "preprocessing": s.preprocessing,
             "trajectory_normalisation": s.trajectory_normalisation,
-            "batch_request": BATCH_REQUEST, "max_batch": s.max_batch, "timeout_s": timeout_s}
+            "batch_request": BATCH_REQUEST, "max_batch": s.max_batch, "timeout_s": timeout_s,
+            "max_request_bytes": max_bytes}
 
 
 def _image(request: dict, key: str, batched: bool) -> np.ndarray:
@@ -85,6 +87,10 @@ def parse_request(request: dict, wam) -> tuple[WamBatch, bool]:
             proprio = np.asarray(proprio, np.float32).reshape(n, -1)
         except (TypeError, ValueError) as e:
             raise UserError(f"'proprio' must be {n} rows of floats: {e}") from None
+        bad = np.argwhere(~np.isfinite(proprio))
+        if len(bad):
+            raise UserError(f"'proprio' must be finite: {len(bad)} NaN/Inf values, first at row {bad[0][0]} "
+                            f"column {bad[0][1]}")
     return WamBatch(images, langs, proprio), batched
 
 
@@ -112,8 +118,9 @@ def handle(wam, request: dict, busy: Busy | None = None) -> dict:
 
 
 def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: int | None = None,
-              ready=None, timeout_s: float = COMPUTE_TIMEOUT_S, wam=None) -> None:
-    """Load the tiny WAM (or serve `wam`, a loaded one) and serve it until interrupted."""
+              ready=None, timeout_s: float = COMPUTE_TIMEOUT_S, wam=None, max_bytes: int = MAX_REQUEST_BYTES) -> None:
+    """Load the tiny WAM (or serve `wam`, a loaded one) and serve it until interrupted; a
+    request frame over `max_bytes` is refused (close 1009) before it is read."""
     import torch
     from wp_data.wam.tiny import TinyWam
 
@@ -122,5 +129,5 @@ def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: 
     if wam is None:
         wam = TinyWam.load(wam_dir, batch_size=TinyWam.max_batch)   # one request, one forward pass
     busy = Busy(timeout_s)
-    asyncio.run(serve(lambda req: handle(wam, req, busy), wam_metadata(wam, timeout_s), host, port,
-                      ready=ready, compute_timeout_s=timeout_s))
+    asyncio.run(serve(lambda req: handle(wam, req, busy), wam_metadata(wam, timeout_s, max_bytes), host, port,
+                      max_size=frame_limit(max_bytes), ready=ready, compute_timeout_s=timeout_s))
