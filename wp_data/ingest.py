@@ -115,6 +115,24 @@ def _list_jobs(sources: list[Path], profile: Profile) -> tuple[list[Job], list[d
     return jobs, broken
 
 
+def container_warnings(sources: list[Path], profile: Profile) -> list[str]:
+    """What a ROS 2 bag's metadata.yaml declares against what it holds (message counts per
+    topic), as validate's RECORDING_COUNT_MISMATCH: the episodes are read from the storage,
+    so a lying index is a warning, not a quarantine."""
+    from wp_data.sources import integrity, recording
+    from wp_data.sources.rosbag_reader import is_rosbag2
+    out = []
+    for src in sources:
+        if not is_rosbag2(src):
+            continue
+        try:
+            _, problems = recording.scan_counts(src, profile)
+        except UserError:    # an unreadable bag is quarantined by its episodes
+            continue
+        out += [f"{src}: {p.topic}: {p.message} ({p.check})" for p in problems if p.check == integrity.COUNT_MISMATCH]
+    return out
+
+
 def _check_segments(segments: list[tuple[str, dict]], records: list[dict]) -> None:
     """Segments written in parallel must share the first segment's features."""
     reference = next((seg["features"] for _, seg in segments if seg["features"]), None)
@@ -183,6 +201,7 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     from tqdm import tqdm
 
     jobs, broken = _list_jobs(paths, profile)
+    warnings = container_warnings(paths, profile)
     selected = profile.filters.select.episodes
     skipped = [{"source": j.source, "source_episode": j.episode, "status": "filtered",
                 "reason": "episode index not selected"} for j in jobs if selected is not None and j.index not in selected]
@@ -248,6 +267,7 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
         "episodes": [dict(episode_index=i, **{k: v for k, v in r.items() if k != "segment"})
                      for i, r in enumerate(written)],
         "quarantined": quarantined,
+        "warnings": warnings,
         "filtered": skipped + [r for r in ordered if r["status"] == "filtered"],
         "totals": {"episodes_written": len(written), "episodes_quarantined": len(quarantined),
                    "frames_written": sum(r["frames_kept"] for r in written)},

@@ -23,6 +23,8 @@ def _ingest(args) -> int:
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
     for line in grouped_reasons(report["quarantined"]):
         print(f"  quarantined: {line}", file=sys.stderr)
+    for line in report.get("warnings", []):
+        print(f"  warning: {line}", file=sys.stderr)
     for ep in report["episodes"]:
         for line in ep.get("repairs", []):
             print(f"  repaired {ep['source']}#{ep['source_episode']}: {line}", file=sys.stderr)

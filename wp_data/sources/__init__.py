@@ -44,8 +44,10 @@ def expand_sources(specs: list[str]) -> list[Path]:
     """Files, folders (a dataset / ROS 2 bag folder, or a folder to search) and globs."""
     found: list[Path] = []
     for spec in specs:
-        matches = [Path(p) for p in sorted(glob.glob(spec))] if glob.has_magic(spec) else [Path(spec)]
-        if not glob.has_magic(spec) and (cached := _hub_dataset(spec)):
+        # a path that exists is itself, even when its name looks like a glob (a folder `ds[1]`)
+        pattern = glob.has_magic(spec) and not Path(spec).exists()
+        matches = [Path(p) for p in sorted(glob.glob(spec))] if pattern else [Path(spec)]
+        if not pattern and not Path(spec).exists() and (cached := _hub_dataset(spec)):
             matches = [cached]                     # a Hub repo id, from the local HF cache
         if not matches or not all(m.exists() for m in matches):
             raise UserError(f"source {spec}: no such file or folder")
