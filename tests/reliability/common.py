@@ -74,3 +74,29 @@ def mcap_with_corrupt_jpeg(src: Path, dst: Path, topic: str, frames: int = 3, ju
         return m.log_time, m.data[:soi - 4] + struct.pack("<I", len(jpeg)) + jpeg
     rewrite_mcap(src, dst, edit)
     return sorted(bad)
+
+
+def jpeg_bomb(jpeg: bytes, side: int = 30000) -> bytes:
+    """`jpeg` with its start-of-frame header claiming side x side pixels (a decompression bomb)."""
+    b, i = bytearray(jpeg), 2
+    while not (0xC0 <= b[i + 1] <= 0xCF and b[i + 1] not in (0xC4, 0xC8, 0xCC)):
+        i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+    b[i + 5:i + 9] = side.to_bytes(2, "big") * 2
+    return bytes(b)
+
+
+def mcap_with_jpeg(src: Path, dst: Path, topic: str, edit_jpeg) -> int:
+    """`topic`'s middle CompressedImage message with its JPEG replaced by `edit_jpeg(jpeg)`.
+    Returns its log time."""
+    import struct
+    mine = topic_messages(src, topic)
+    target = mine[len(mine) // 2].log_time
+
+    def edit(i, c, m):
+        if c.topic != topic or m.log_time != target:
+            return m.log_time, m.data
+        soi = m.data.index(b"\xff\xd8")                 # CDR: ..., uint32 length, the JPEG (last field)
+        jpeg = edit_jpeg(m.data[soi:])
+        return m.log_time, m.data[:soi - 4] + struct.pack("<I", len(jpeg)) + jpeg
+    rewrite_mcap(src, dst, edit)
+    return target

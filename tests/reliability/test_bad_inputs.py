@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import yaml
 
-from reliability.common import REPO, mcap_with_backwards_log_time, mcap_with_corrupt_jpeg, tree_hashes
+from reliability.common import (REPO, jpeg_bomb, mcap_with_backwards_log_time, mcap_with_corrupt_jpeg, mcap_with_jpeg,
+                                tree_hashes)
 from wp_data.cli import main
 
 PANDA = REPO / "pipelines" / "teleop_ros2_panda.yaml"
@@ -108,6 +109,16 @@ def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
                  "--strict"], tmp / "out", ["Corrupt JPEG data", "extraneous bytes", "camera agentview",
                                              TOPICS["front"], path.name, "t=1700000000.5"])
+
+
+def mcap_bad_jpeg_payload(tmp: Path, base: dict, edit_jpeg, words: list[str]) -> Case:
+    """One frame of the front camera replaced inside an episode (an empty payload, a bomb header)."""
+    from recording_factory import TOPICS, write_teleop_recording
+    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    path = tmp / "bad_payload.mcap"
+    t = mcap_with_jpeg(tmp / "good.mcap", path, TOPICS["front"], edit_jpeg)
+    return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
+                 "--strict"], tmp / "out", [*words, "camera agentview", TOPICS["front"], path.name, f"t={t / 1e9:.6f}s"])
 
 
 def raw_file(tmp: Path, base: dict, name: str, data: bytes, words: list[str]) -> Case:
@@ -442,6 +453,8 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "mcap_image_size_changes": lambda t, b: recording(t, b, "mcap", {"size_change": "wrist"}, ["image size changes"], "wrist"),
     "mcap_log_time_backwards": mcap_log_backwards,
     "mcap_corrupt_jpeg": mcap_corrupt_jpeg,
+    "mcap_empty_jpeg_payload": lambda t, b: mcap_bad_jpeg_payload(t, b, lambda j: b"", ["empty jpeg payload (0 bytes)"]),
+    "mcap_jpeg_decompression_bomb": lambda t, b: mcap_bad_jpeg_payload(t, b, jpeg_bomb, ["30000x30000", "over the limit", "not decoded"]),
     "mcap_empty": lambda t, b: recording(t, b, "mcap", {"empty": True}, ["empty"]),
     "mcap_not_mcap": lambda t, b: raw_file(t, b, "garbage.mcap", b"\x89MCAP0\r\n" + bytes(range(256)) * 8, ["not a complete mcap"]),
     "mcap_zero_bytes": lambda t, b: raw_file(t, b, "zero.mcap", b"", ["not a recognised source"]),

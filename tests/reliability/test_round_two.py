@@ -236,3 +236,29 @@ def test_ingest_warns_about_a_ros2_bag_whose_metadata_counts_lie(tmp_path, capsy
     assert f"warning: {bag}: {want}" in err, err
     report = json.loads((tmp_path / "out" / "ingest_report.json").read_text())
     assert report["warnings"] == [f"{bag}: {want}"]
+
+
+# ---------------------------------------------------------------- item 5: image payloads checked before decode
+
+@pytest.mark.parametrize("payload", ["empty", "bomb"])
+def test_a_bad_jpeg_payload_is_a_finding_and_a_quarantine_not_a_traceback(payload, tmp_path, capfd):
+    import json
+
+    from recording_factory import TOPICS, write_teleop_recording
+    from reliability.common import jpeg_bomb, mcap_with_jpeg
+    from reliability.test_lying_inputs import panda_profile
+    from wp_data.cli import main
+    write_teleop_recording(tmp_path / "good.mcap", "mcap", seconds=1.0)
+    bad = tmp_path / "bad.mcap"
+    t = mcap_with_jpeg(tmp_path / "good.mcap", bad, TOPICS["front"], (lambda j: b"") if payload == "empty" else jpeg_bomb)
+    words = "empty jpeg payload" if payload == "empty" else "declares 30000x30000"
+    profile = panda_profile(tmp_path)
+    capfd.readouterr()
+    assert main(["validate", str(bad), "--profile", str(profile), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
+    found = [f for f in json.loads((tmp_path / "r.json").read_text())["findings"] if f["check"] == "DECODE_ERROR"]
+    assert len(found) == 1 and words in found[0]["message"] and found[0]["episode"] == "0", found
+    assert main(["ingest", str(bad), "--profile", str(profile), "--out", str(tmp_path / "ds")]) == 2
+    err = capfd.readouterr().err
+    assert "Traceback" not in err
+    assert "quarantined" in err and words in err and TOPICS["front"] in err and f"t={t / 1e9:.6f}s" in err, err
+    assert not (tmp_path / "ds").exists()

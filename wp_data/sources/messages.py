@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from wp_data.model import SourceError
+from wp_data.profile import MAX_RESIZE
 
 IMAGE_TYPES = {"sensor_msgs/Image", "sensor_msgs/CompressedImage"}
 RAW_ENCODINGS = {"rgb8", "bgr8", "rgba8", "bgra8", "mono8", "16UC1", "32FC1"}
@@ -255,9 +256,61 @@ def decode_image(p: ImagePayload, reduce: int = 1) -> np.ndarray:
     return img
 
 
+# The largest frame a payload may declare: twice the profile's largest camera resize a side
+# (8192 x 8192, 192 MB as RGB). A 700-byte JPEG can declare 30000 x 30000 (2.7 GB to decode).
+MAX_IMAGE_PIXELS = (2 * MAX_RESIZE) ** 2
+
+
+def declared_size(data: bytes | memoryview, encoding: str) -> tuple[int, int] | None:
+    """(height, width) from a JPEG SOF or PNG IHDR header, without decoding; None if not found."""
+    b = bytes(data[:65536]) if encoding == "jpeg" else bytes(data[:24])
+    if encoding == "png":
+        if len(b) >= 24 and b[:8] == b"\x89PNG\r\n\x1a\n" and b[12:16] == b"IHDR":
+            return int.from_bytes(b[20:24], "big"), int.from_bytes(b[16:20], "big")
+        return None
+    i = 2 if b[:2] == b"\xff\xd8" else len(b)
+    while i + 4 <= len(b):
+        if b[i] != 0xFF:
+            return None
+        marker = b[i + 1]
+        if marker == 0xFF:                       # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:   # markers without a length
+            i += 2
+            continue
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):   # a start of frame
+            if i + 9 > len(b):
+                return None
+            return int.from_bytes(b[i + 5:i + 7], "big"), int.from_bytes(b[i + 7:i + 9], "big")
+        i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+    return None
+
+
+def check_payload(p: ImagePayload, max_pixels: int = MAX_IMAGE_PIXELS) -> None:
+    """Refuse, before any decode, an empty payload or one whose header declares an image
+    larger than `max_pixels` (a decompression bomb) or of zero size (ValueError)."""
+    n = len(memoryview(p.data).cast("B"))
+    if n == 0:
+        raise ValueError(f"empty {p.encoding} payload (0 bytes)")
+    size = declared_size(p.data, p.encoding)
+    if size is None:
+        return                                   # no header found: the decoder says why
+    h, w = size
+    if h * w == 0 or h * w > max_pixels:
+        side = int(max_pixels ** 0.5)
+        raise ValueError(f"{p.encoding} header declares {w}x{h} in {n} bytes: over the limit of "
+                         f"{max_pixels / 1e6:.0f} megapixels ({side}x{side}), not decoded (a decompression bomb?)"
+                         if h * w else f"{p.encoding} header declares an empty {w}x{h} image")
+
+
 def _decode(p: ImagePayload, reduce: int = 1) -> np.ndarray:
     if p.encoding in ("jpeg", "png"):
-        img = cv2.imdecode(np.frombuffer(p.data, np.uint8), REDUCED[reduce])
+        check_payload(p)
+        try:
+            img = cv2.imdecode(np.frombuffer(p.data, np.uint8), REDUCED[reduce])
+        except cv2.error as e:                   # e.g. an empty buffer: an assertion, not None
+            raise ValueError(f"cannot decode {p.encoding} image ({len(p.data)} bytes): {e.err}") from None
         if img is None:
             raise ValueError(f"cannot decode {p.encoding} image ({len(p.data)} bytes)")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -444,6 +497,9 @@ def payload_size(p: ImagePayload) -> tuple[int, int]:
     """(height, width) of an image without decoding its pixels."""
     if p.encoding not in ("jpeg", "png"):
         return p.height, p.width
+    check_payload(p)
+    if size := declared_size(p.data, p.encoding):
+        return size
     from PIL import Image
     try:
         with Image.open(io.BytesIO(bytes(p.data))) as im:
