@@ -47,7 +47,7 @@ def expand_sources(specs: list[str]) -> list[Path]:
         # a path that exists is itself, even when its name looks like a glob (a folder `ds[1]`)
         pattern = glob.has_magic(spec) and not Path(spec).exists()
         matches = [Path(p) for p in sorted(glob.glob(spec))] if pattern else [Path(spec)]
-        if not pattern and not Path(spec).exists() and (cached := _hub_dataset(spec)):
+        if not pattern and (cached := _hub_dataset(spec)):
             matches = [cached]                     # a Hub repo id, from the local HF cache
         if not matches or not all(m.exists() for m in matches):
             raise UserError(f"source {spec}: no such file or folder")
