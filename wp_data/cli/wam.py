@@ -78,7 +78,8 @@ def _train(args) -> int:
 
 def _serve(args) -> int:
     from wp_data.serving.wam_server import serve_wam
-    serve_wam(args.wam_dir, args.host, args.port, args.threads, timeout_s=args.timeout, max_bytes=int(args.max_mb * 1e6),
+    serve_wam(args.wam_dir, args.host, args.port, args.threads, timeout_s=args.timeout,
+              max_bytes=int(args.max_mb * 1e6),
               ready=lambda port: print(f"serving WAM {args.wam_dir} on ws://{args.host}:{port}", flush=True))
     return 0
 

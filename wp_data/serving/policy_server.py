@@ -89,7 +89,8 @@ def _request_bytes(observations: list[dict]) -> int:
 
 
 def too_big(size: int, max_bytes: int) -> str:
-    return f"request carries {size / 1e6:.1f} MB of arrays; this server takes at most {max_bytes / 1e6:.1f} MB per request"
+    return (f"request carries {size / 1e6:.1f} MB of arrays; this server takes at most {max_bytes / 1e6:.1f} MB "
+            "per request")
 
 
 def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MAX_REQUEST_BYTES,
