@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import sys
 
+from wp_data.cli.ranges import positive_int
 from wp_data.executor import ENGINES
 
 
@@ -23,6 +24,8 @@ def _ingest(args) -> int:
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
     for line in grouped_reasons(report["quarantined"]):
         print(f"  quarantined: {line}", file=sys.stderr)
+    for line in report.get("warnings", []):
+        print(f"  warning: {line}", file=sys.stderr)
     for ep in report["episodes"]:
         for line in ep.get("repairs", []):
             print(f"  repaired {ep['source']}#{ep['source_episode']}: {line}", file=sys.stderr)
@@ -65,7 +68,7 @@ def register(cli) -> None:
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
     p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
     p.add_argument("--images", action="store_true", help="store image features as images, not video")
-    p.add_argument("--segment-size", type=int, default=None,
+    p.add_argument("--segment-size", type=positive_int, default=None,
                    help="episodes per staged segment, the unit of parallelism and resume "
                         "(default: about an eighth of the episodes, at most 16)")
     p.add_argument("--engine", choices=ENGINES, default="local",

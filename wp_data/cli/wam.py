@@ -1,6 +1,7 @@
 """CLI for the WAM stages: `wam train`, `serve wam`, `precompute`."""
 from __future__ import annotations
 
+from wp_data.cli.ranges import positive_int
 from wp_data.executor import ENGINES
 
 
@@ -9,11 +10,11 @@ def register(cli) -> None:
     p.add_argument("datasets", nargs="+", metavar="DATASET")
     p.add_argument("--out", required=True, metavar="WAM_DIR")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier `wam train`'s")
-    p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--steps", type=positive_int, default=1500)
+    p.add_argument("--batch-size", type=positive_int, default=64)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--image-size", type=int, default=32, help="side the WAM sees (px, multiple of 8)")
-    p.add_argument("--horizon", type=int, default=16, help="steps ahead the latent and chunk cover")
+    p.add_argument("--horizon", type=positive_int, default=16, help="steps ahead the latent and chunk cover")
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--no-proprio", action="store_true", help="condition on the instruction only")
     p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
@@ -27,19 +28,21 @@ def register(cli) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--timeout", type=float, default=30.0,
                    help="compute seconds per request, at most (then an error answer; the server stays up)")
+    p.add_argument("--max-mb", type=float, default=32.0,
+                   help="MB of arrays per request, at most (a bigger frame is refused before it is read)")
 
     p = cli.add("precompute", _precompute, "run a frozen WAM over a dataset into a sharded prior cache")
     p.add_argument("dataset", metavar="DATASET")
     p.add_argument("--wam", required=True, metavar="WAM_DIR|ws://host:port")
     p.add_argument("--out", required=True, metavar="CACHE")
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batch-size", type=positive_int, default=32)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--engine", choices=ENGINES, default="local")
     p.add_argument("--episodes", metavar="LIST", help="e.g. 0-9,12 (default: all)")
     p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
     p.add_argument("--image-orientation", choices=["upright", "rotated_180"], default="upright",
                    help="how the dataset stores its frames (flipped for the WAM when it expects otherwise)")
-    p.add_argument("--shard-rows", type=int, default=1024)
+    p.add_argument("--shard-rows", type=positive_int, default=1024)
     p.add_argument("--in-flight", type=int, default=4, help="requests kept on the wire to a server")
     p.add_argument("--retries", type=int, default=3)
     p.add_argument("--overwrite", action="store_true",
@@ -77,6 +80,7 @@ def _train(args) -> int:
 def _serve(args) -> int:
     from wp_data.serving.wam_server import serve_wam
     serve_wam(args.wam_dir, args.host, args.port, args.threads, timeout_s=args.timeout,
+              max_bytes=int(args.max_mb * 1e6),
               ready=lambda port: print(f"serving WAM {args.wam_dir} on ws://{args.host}:{port}", flush=True))
     return 0
 
