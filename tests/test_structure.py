@@ -42,12 +42,15 @@ def module_name(f: Path) -> str:
     return ".".join(("wp_data",) + (parts[:-1] if parts[-1] == "__init__" else parts))
 
 
-def imports(path: Path) -> set[str]:
-    """Every module `path` imports, at any depth (a function-level import still ties modules)."""
+def imports(path: Path, importer: str = "") -> set[str]:
+    """Every module `path` imports, at any depth (a function-level import still ties modules).
+    `from pkg import mod` inside `pkg` ties only `mod`: the package an importer lives in is
+    already initialised before the importer runs, so that edge closes no cycle."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom) and node.module:
-            out.add(node.module)
+            if not (importer + ".").startswith(node.module + "."):
+                out.add(node.module)
             out |= {f"{node.module}.{a.name}" for a in node.names}
         elif isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
@@ -55,7 +58,7 @@ def imports(path: Path) -> set[str]:
 
 
 MODULES = {module_name(f): f for f in PACKAGE.rglob("*.py") if "share" not in f.relative_to(PACKAGE).parts}
-GRAPH = {m: imports(f) & set(MODULES) for m, f in MODULES.items()}
+GRAPH = {m: imports(f, m) & set(MODULES) for m, f in MODULES.items()}
 
 
 def layer(mod: str) -> int:

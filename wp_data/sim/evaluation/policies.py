@@ -142,10 +142,9 @@ class OpenpiPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         from wp_data.serving.protocol import unpackb
-        from wp_data.serving import openpi_adapter as openpi
-        self.client.send({openpi.IMAGE: np.asarray(obs["agentview"], np.uint8),
-                          openpi.WRIST: np.asarray(obs["wrist"], np.uint8),
-                          openpi.STATE: np.asarray(obs["state"], np.float64), openpi.PROMPT: obs["instruction"]})
+        from wp_data.serving.openpi_adapter import IMAGE, PROMPT, STATE, WRIST
+        self.client.send({IMAGE: np.asarray(obs["agentview"], np.uint8), WRIST: np.asarray(obs["wrist"], np.uint8),
+                          STATE: np.asarray(obs["state"], np.float64), PROMPT: obs["instruction"]})
         raw = self.client._recv()
         if isinstance(raw, str):
             raise UserError(f"openpi server {self.client.url}: {raw}")
