@@ -13,7 +13,8 @@ from safetensors.torch import load_file
 
 from train_synthetic import cached_demo
 from wp_data.cli import main
-from wp_data.train.loop import train
+from wp_data.errors import UserError
+from wp_data.train.loop import build_recipe_shards, train
 from wp_data.train.recipe import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,11 +27,14 @@ def demo(tmp_path_factory):
 
 
 def small(demo, shards: Path, *extra: str):
+    """A tiny recipe over the demo, its shards built (the shards stage, as `wp-data train` runs it)."""
     ds, cache = demo
-    return load_recipe(TINY, [f"data.dataset={ds}", f"data.cache={cache}", f"data.shards={shards}",
+    recipe = load_recipe(TINY, [f"data.dataset={ds}", f"data.cache={cache}", f"data.shards={shards}",
                               "data.image_size=32", "model.d_model=32", "model.n_heads=2", "model.backbone_layers=1",
                               "model.head_layers=1", "model.conv_channels=[8,16]", "model.prior_hidden=64",
                               "train.batch_size=4", "train.warmup_steps=2", "train.log_every=1", *extra])
+    build_recipe_shards(recipe)
+    return recipe
 
 
 def weights(run: Path) -> dict:
@@ -68,7 +72,7 @@ def test_ddp_two_processes_match_one_at_equal_global_batch(demo, tmp_path):
     steps = ["train.steps=4", "train.ckpt_every=4", "model.dropout_mode=batch"]
     one = small(demo, tmp_path / "shards", "train.batch_size=4", *steps)
     two = small(demo, tmp_path / "shards", "train.batch_size=2", *steps)
-    train(one, tmp_path / "one", progress=False)                     # also builds the shards
+    train(one, tmp_path / "one", progress=False)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -118,7 +122,6 @@ def test_tiny_recipe_beats_the_mean_action_baseline(demo, tmp_path, capsys):
 def test_a_nan_prior_stops_training_naming_the_step_and_the_episodes(demo, tmp_path, capsys):
     from wp_data.outputs import sha256_file
     recipe = small(demo, tmp_path / "shards", "train.steps=1")
-    train(recipe, tmp_path / "first", progress=False)             # builds the shards
     shards = tmp_path / "shards"
     m = json.loads((shards / "manifest.json").read_text())
     shard = m["shards"][0]
@@ -160,17 +163,13 @@ def test_a_batch_too_big_for_the_data_names_the_fix_and_leaves_no_run_folder(dem
     ds, cache = demo                                      # 10 episodes x 30 frames; the recipe holds out 2
     args = ["train", "--recipe", str(TINY), "--out", str(tmp_path / "runs" / "small"), f"data.dataset={ds}",
             f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32", "train.batch_size=4096"]
-    for shards_before in (False, True):
+    for _shards_built_before in (False, True):
         assert main(args) == 2
         err = capsys.readouterr().err
         assert "cannot fill one global batch of 4096" in err
         assert "train.batch_size=128" in err and "data.val_episodes=0" in err
-        assert (tmp_path / "shards" / "manifest.json").exists() and not (tmp_path / "runs" / "small").exists()
-        if shards_before:
-            assert not (tmp_path / "runs").exists()    # refused before anything at all is written
-        else:
-            (tmp_path / "runs").rmdir()                # the lock's parent folder, empty
-
+        assert (tmp_path / "shards" / "manifest.json").exists()    # the shards stage ran first
+        assert not (tmp_path / "runs").exists()          # refused before anything of the run is written
 
 
 def test_the_recipe_names_no_data_of_another_run(tmp_path, capsys):
@@ -206,3 +205,49 @@ def test_a_policy_trained_with_priors_is_not_served_without_its_wam(demo, tmp_pa
     from wp_data.serving.policy_server import load_served_policy, metadata_for
     meta = metadata_for(load_served_policy(str(tmp_path / "run")), "run")    # what a probe of the server sees
     assert meta["priors"] == "both" and meta["wam"] is False
+
+
+def test_train_reads_the_shards_it_is_given_and_names_the_build_line(demo, tmp_path):
+    ds, cache = demo
+    recipe = load_recipe(TINY, [f"data.dataset={ds}", f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}",
+                                "data.image_size=32", "data.horizon=8"])
+    with pytest.raises(UserError, match="wp-data shards build") as e:
+        train(recipe, tmp_path / "run", progress=False)
+    assert f"--cache {cache} --out {tmp_path / 'shards'} --image-size 32 --horizon 8" in str(e.value)
+    assert not (tmp_path / "shards").exists() and not (tmp_path / "run").exists()
+
+
+def _files(run: Path) -> dict:
+    return {p.relative_to(run): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file() and "tb" not in p.parts}
+
+
+def test_resume_with_a_changed_recipe_is_refused_before_anything_is_written(demo, tmp_path, capsys):
+    from wp_data.train.runtime import load_policy
+    recipe = small(demo, tmp_path / "shards", "train.steps=4", "train.ckpt_every=2")
+    train(recipe, tmp_path / "run", progress=False, stop_after=2)
+    before = _files(tmp_path / "run")
+    ds, cache = demo
+    args = ["train", "--recipe", str(TINY), "--out", str(tmp_path / "run"), "--resume", f"data.dataset={ds}",
+            f"data.cache={cache}", f"data.shards={tmp_path / 'shards'}", "data.image_size=32", "model.d_model=32",
+            "model.n_heads=2", "model.backbone_layers=1", "model.head_layers=1", "model.conv_channels=[8,16]",
+            "model.prior_hidden=64", "train.batch_size=4", "train.warmup_steps=2", "train.log_every=1",
+            "train.steps=4", "train.ckpt_every=2"]
+    for change, key in ((["model.priors=none"], "model.priors"), (["model.d_model=64"], "model.d_model"),
+                        (["train.lr=0.5"], "train.lr")):
+        assert main([*args, *change]) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err and "differs from the one it was trained with" in err and key in err, err
+        assert _files(tmp_path / "run") == before                     # nothing rewritten
+    assert "--allow-change train.lr" in err
+    load_policy(tmp_path / "run")                                     # the run still loads
+    assert main([*args, "model.priors=none", "--allow-change", "model.priors"]) == 2
+    assert "can change only" in capsys.readouterr().err
+
+    assert main([*args, "train.lr=0.5", "--allow-change", "train.lr"]) == 0
+    run = tmp_path / "run"
+    assert load_recipe(run / "recipe.yaml").train.lr == 0.5
+    [row] = [json.loads(l) for l in (run / "recipe_changes.jsonl").read_text().splitlines()]
+    assert row == {"step": 2, "changes": {"train.lr": {"old": recipe.train.lr, "new": 0.5}}}
+    lrs = {json.loads(l)["step"]: json.loads(l)["lr"] for l in (run / "metrics.jsonl").read_text().splitlines()}
+    assert lrs[3] > 100 * lrs[2]                                      # applied from the resumed step on
+    assert json.loads((run / "checkpoints" / "latest.json").read_text())["step"] == 4

@@ -23,11 +23,16 @@ def register(cli) -> None:
     p = cli.add("verify", _shards_verify, "recompute the sha256 of every shard file", group="shards")
     p.add_argument("shards", type=Path)
 
-    p = cli.add("train", _train, "train the World Pilot policy from shards (a recipe + overrides)")
+    p = cli.add("train", _train, "train the World Pilot policy from shards (a recipe + overrides; "
+                                     "builds the recipe's shards first when they are missing)")
     p.add_argument("--recipe", type=Path, required=True, help="e.g. train/tiny_cpu.yaml")
     p.add_argument("--out", type=Path, help="run folder (required, except with --smoke: then its loss check "
                                             "runs in OUT/smoke, or in a temporary folder when --out is left out)")
-    p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint; the recipe "
+                                                         "must match the run's, but for --allow-change keys")
+    p.add_argument("--allow-change", action="append", default=[], metavar="KEY",
+                   help="with --resume: a recipe key that may differ from the run's (train.lr, train.steps, "
+                        "logging...), applied and recorded in RUN/recipe_changes.jsonl; repeatable")
     p.add_argument("--overwrite", action="store_true", help="write into an --out that is not an earlier run")
     p.add_argument("--smoke", action="store_true", help="run the pre-flight checklist instead")
     p.add_argument("--smoke-steps", type=int, default=200)
@@ -62,6 +67,7 @@ def _train(args: argparse.Namespace) -> int:
         from wp_data.errors import UserError
         raise UserError("--out RUN is required: the run folder to write (e.g. --out runs/panda)")
     from wp_data.train.loop import train_recipe
-    result = train_recipe(args.recipe, args.out, args.overrides, resume=args.resume, overwrite=args.overwrite)
+    result = train_recipe(args.recipe, args.out, args.overrides, resume=args.resume, overwrite=args.overwrite,
+                          allow_change=args.allow_change)
     print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
     return 0

@@ -8,8 +8,10 @@ batch as one process. Run folder:
     RUN/recipe.yaml  policy_config.json  shards_manifest.json  normalization.json
     RUN/checkpoints/step_0000100/{model,ema}.safetensors optimizer.pt trainer.pt
     RUN/checkpoints/latest.json   RUN/metrics.jsonl   RUN/tb/   RUN/eval.json
+    RUN/recipe_changes.jsonl      (keys a `--resume --allow-change KEY` changed, at which step)
 
-Launch: `wp-data train --recipe R --out RUN` (one process) or
+The shards are the shards stage's output (`wp-data shards build`); `wp-data train` runs it
+first when they are missing. Launch: `wp-data train --recipe R --out RUN` (one process) or
 `torchrun --nproc_per_node N -m wp_data.train.loop --recipe R --out RUN` (DDP: gloo on
 CPU, nccl on GPU).
 """
@@ -27,13 +29,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from wp_data import outputs
 from wp_data.errors import UserError
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
-from wp_data.train.recipe import Recipe, dump_recipe
+from wp_data.train.checkpoints import latest_checkpoint, load_checkpoint, save_checkpoint
+from wp_data.train.recipe import CHANGEABLE, Recipe, dump_recipe, load_recipe, recipe_changes
 from wp_data.shards import ShardDataset, build_shards, verify_shards
 
 RUN_COMMAND = "train"
@@ -136,14 +138,39 @@ def policy_config(recipe: Recipe, ds: ShardDataset) -> PolicyConfig:
                         latent_shape=m.latent_shape, trajectory_shape=m.trajectory_shape)
 
 
-def open_shards(recipe: Recipe, dist: Dist) -> ShardDataset:
-    """The recipe's shards, built first (by rank 0) when missing."""
+def shards_build_line(recipe: Recipe) -> str:
+    """The `wp-data shards build` command that makes the recipe's shards."""
+    d = recipe.data
+    line = f"wp-data shards build {d.dataset or 'DATASET'}"
+    if d.cache is not None:
+        line += f" --cache {d.cache}"
+    line += f" --out {d.shards_path()} --image-size {d.image_size} --horizon {d.horizon}"
+    if d.views:
+        line += f" --views {','.join(d.views)}"
+    if d.rows_per_shard != 1024:
+        line += f" --rows-per-shard {d.rows_per_shard}"
+    if d.normalization.mode != "minmax":
+        line += f" --norm {d.normalization.mode}"
+    return line
+
+
+def build_recipe_shards(recipe: Recipe) -> Path:
+    """The shards stage for a recipe, run by `wp-data train` and the pipelines before training
+    when the recipe's shards folder has no manifest yet; training itself only reads shards."""
     d = recipe.data
     path = d.shards_path()
-    if not (path / "manifest.json").exists() and dist.main:
+    if not (path / "manifest.json").exists():
         build_shards(d.dataset, path, cache=d.cache, image_size=d.image_size, horizon=d.horizon,
                      views=d.views, norm=d.normalization, rows_per_shard=d.rows_per_shard)
-    dist.barrier()
+    return path
+
+
+def open_shards(recipe: Recipe) -> ShardDataset:
+    """The recipe's shards, checked against what the recipe wants; missing shards are refused."""
+    d = recipe.data
+    path = d.shards_path()
+    if not (path / "manifest.json").exists():
+        raise UserError(f"shards {path}: not built (no manifest.json); build them first: {shards_build_line(recipe)}")
     ds = ShardDataset(path)
     if d.verify_checksums and (bad := verify_shards(path)):
         raise UserError(f"shards {path}: sha256 mismatch in {', '.join(bad[:3])}"
@@ -178,48 +205,6 @@ def split_rows(ds: ShardDataset, val_episodes: int) -> tuple[np.ndarray, np.ndar
 
 def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-
-
-# ---------------------------------------------------------------- checkpoints
-
-def save_checkpoint(out: Path, step: int, model, ema, opt, sched, counters: dict) -> Path:
-    final = out / "checkpoints" / f"step_{step:07d}"
-    tmp = final.with_name(final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
-    if ema is not None:
-        save_file({k: v.contiguous() for k, v in ema.state_dict().items()}, tmp / "ema.safetensors")
-    torch.save(opt.state_dict(), tmp / "optimizer.pt")
-    rng = {"torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        rng["cuda"] = torch.cuda.get_rng_state_all()
-    torch.save({"step": step, "scheduler": sched.state_dict(), "sampler": {"step": step},
-                "counters": counters, "rng": rng}, tmp / "trainer.pt")
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    latest = out / "checkpoints" / "latest.json"
-    (out / "checkpoints" / ".latest.tmp").write_text(json.dumps({"step": step, "path": final.name}))
-    os.replace(out / "checkpoints" / ".latest.tmp", latest)
-    return final
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    latest = out / "checkpoints" / "latest.json"
-    return out / "checkpoints" / json.loads(latest.read_text())["path"] if latest.exists() else None
-
-
-def load_checkpoint(path: Path, model, ema, opt, sched) -> tuple[int, dict]:
-    model.load_state_dict(load_file(path / "model.safetensors"))
-    if ema is not None and (path / "ema.safetensors").exists():
-        ema.load_state_dict(load_file(path / "ema.safetensors"))
-    opt.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True))
-    state = torch.load(path / "trainer.pt", weights_only=True)
-    sched.load_state_dict(state["scheduler"])
-    torch.set_rng_state(state["rng"]["torch"])
-    if "cuda" in state["rng"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-    return int(state["sampler"]["step"]), dict(state["counters"])
 
 
 # ---------------------------------------------------------------- evaluation
@@ -258,6 +243,27 @@ def mean_chunk(ds: ShardDataset, rows: np.ndarray) -> torch.Tensor:
 
 # ---------------------------------------------------------------- the loop
 
+def check_resume(out: Path, recipe: Recipe, allow_change: list[str]) -> dict[str, tuple[object, object]]:
+    """Before anything is written: the resumed run's recipe must equal the one it was trained
+    with, except for the keys the user allows to change (from CHANGEABLE). Returns those changes."""
+    try:
+        trained = load_recipe(out / "recipe.yaml")
+    except UserError as e:
+        raise UserError(f"run {out}: cannot resume, its recipe.yaml does not load ({e})") from None
+    if bad := sorted(set(allow_change) - set(CHANGEABLE)):
+        raise UserError(f"--allow-change {', '.join(bad)}: a resumed run can change only {', '.join(CHANGEABLE)}")
+    changes = recipe_changes(trained, recipe)
+    if refused := {k: v for k, v in changes.items() if k not in allow_change}:
+        listed = "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in refused.items())
+        allowed = [k for k in refused if k in CHANGEABLE]
+        hint = (f"; to apply them pass --allow-change {' --allow-change '.join(allowed)}" if allowed else "")
+        fixed = [k for k in refused if k not in CHANGEABLE]
+        raise UserError(f"run {out}: the recipe differs from the one it was trained with ({listed})"
+                        + (f"; {', '.join(fixed)} cannot change in a resumed run: train a new --out" if fixed else "")
+                        + hint)
+    return changes
+
+
 def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, resume: bool) -> None:
     if out.exists() and latest_checkpoint(out) and not resume:
         raise UserError(f"run {out}: already has checkpoints; pass --resume or choose another --out")
@@ -269,32 +275,43 @@ def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, 
     (out / "normalization.json").write_text(ds.manifest.normalization.model_dump_json(indent=1))
 
 
+def record_changes(out: Path, step: int, changes: dict[str, tuple[object, object]]) -> None:
+    """Append the recipe keys a resume changed to RUN/recipe_changes.jsonl (recipe.yaml holds the new values)."""
+    if changes:
+        with open(out / "recipe_changes.jsonl", "a") as f:
+            f.write(json.dumps({"step": step, "changes": {k: {"old": o, "new": n} for k, (o, n) in changes.items()}})
+                    + "\n")
+
+
 def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True,
-          stop_after: int | None = None, overwrite: bool = False) -> dict:
-    """Train the policy; returns the last logged metrics plus the held-out evaluation.
-    `stop_after` ends the process early at that step (checkpointed), as an interruption would.
-    The run folder follows the output rule (`wp_data.outputs`); rank 0 holds its lock."""
+          stop_after: int | None = None, overwrite: bool = False, allow_change: list[str] = ()) -> dict:
+    """Train the policy on the recipe's shards (built already: `build_recipe_shards`); returns the
+    last logged metrics plus the held-out evaluation. `stop_after` ends the process early at that
+    step (checkpointed), as an interruption would. `resume` continues the run's latest checkpoint
+    when the recipe matches the run's, but for the `allow_change` keys, which are applied and
+    recorded. The run folder follows the output rule (`wp_data.outputs`); rank 0 holds its lock."""
     recipe.check_inputs()
-    shards = recipe.data.shards_path()
-    if (shards / "manifest.json").exists():     # built already: check the batch before anything is written
-        ds = ShardDataset(shards)
-        check_batch(ds, split_rows(ds, recipe.data.val_episodes)[0], recipe, int(os.environ.get("WORLD_SIZE", "1")))
+    ds = open_shards(recipe)                    # check the data before anything is written
+    check_batch(ds, split_rows(ds, recipe.data.val_episodes)[0], recipe, int(os.environ.get("WORLD_SIZE", "1")))
+    out = Path(out)
+    changes = {}
+    if resume and latest_checkpoint(out) is not None:
+        changes = check_resume(out, recipe, list(allow_change))
     if int(os.environ.get("RANK", "0")) != 0:
-        return _train(recipe, Path(out), resume, progress, stop_after)
+        return _train(recipe, out, ds, resume, progress, stop_after, changes)
     inputs = [p for p in (recipe.data.dataset, recipe.data.cache, recipe.data.shards) if p]
     with outputs.claim_output(out, RUN_COMMAND, inputs=inputs, overwrite=overwrite) as out:
-        return _train(recipe, out, resume, progress, stop_after)
+        return _train(recipe, out, ds, resume, progress, stop_after, changes)
 
 
-def _train(recipe: Recipe, out: Path, resume: bool, progress: bool, stop_after: int | None) -> dict:
+def _train(recipe: Recipe, out: Path, ds: ShardDataset, resume: bool, progress: bool, stop_after: int | None,
+           changes: dict) -> dict:
     t = recipe.train
     dist = Dist.from_env()
     if dist.device.type == "cpu" and t.threads:
         torch.set_num_threads(t.threads)
     torch.manual_seed(t.seed)
-    ds = open_shards(recipe, dist)
     train_rows, val_rows = split_rows(ds, recipe.data.val_episodes)
-    check_batch(ds, train_rows, recipe, dist.world)
     cfg = policy_config(recipe, ds)
     model = WorldPilotPolicy(cfg).to(dist.device)
     ema = WorldPilotPolicy(cfg).to(dist.device).requires_grad_(False) if t.ema_decay else None
@@ -302,13 +319,15 @@ def _train(recipe: Recipe, out: Path, resume: bool, progress: bool, stop_after: 
         ema.load_state_dict(model.state_dict())
     opt = optimizer(model, recipe)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, recipe))
-    if dist.main:
-        prepare_run(out, recipe, cfg, ds, resume)
-    dist.barrier()
     start, counters = 0, {"dropped": 0.0, "seen": 0.0}
     ckpt = latest_checkpoint(out) if resume else None
-    if ckpt is not None:
+    if ckpt is not None:                        # loaded before the run folder is rewritten
         start, counters = load_checkpoint(ckpt, model, ema, opt, sched)
+        apply_changes(opt, sched, recipe, start)
+    if dist.main:
+        prepare_run(out, recipe, cfg, ds, resume)
+        record_changes(out, start, changes)
+    dist.barrier()
     net = model
     if dist.world > 1:
         unused = recipe.model.dropout_mode == "batch" and recipe.model.condition_dropout > 0
@@ -374,6 +393,16 @@ def _train(recipe: Recipe, out: Path, resume: bool, progress: bool, stop_after: 
         (out / "eval.json").write_text(json.dumps(result, indent=1))
     logs.close()
     return result
+
+
+def apply_changes(opt: torch.optim.Optimizer, sched, recipe: Recipe, step: int) -> None:
+    """After loading a checkpoint: the recipe's hyperparameters win over the saved ones (they
+    equal them unless `--allow-change` let one change)."""
+    t = recipe.train
+    sched.base_lrs = [t.lr for _ in opt.param_groups]
+    for group, lr in zip(opt.param_groups, sched.base_lrs):
+        group["lr"] = lr * lr_factor(step, recipe)
+    opt.param_groups[0]["weight_decay"] = t.weight_decay
 
 
 def check_finite(loss: torch.Tensor, grad_norm: torch.Tensor, batch: dict, step: int, dist: Dist) -> None:
@@ -442,24 +471,27 @@ class MetricsLog:
 
 
 def train_recipe(recipe: str | Path, out: str | Path, overrides: list[str] = (), resume: bool = False,
-                 overwrite: bool = False) -> dict:
-    """What `wp-data train` does: `train` on the recipe file with its `key=value` overrides."""
-    from wp_data.train.recipe import load_recipe
-    return train(load_recipe(recipe, list(overrides)), Path(out), resume=resume, overwrite=overwrite)
+                 overwrite: bool = False, allow_change: list[str] = ()) -> dict:
+    """What `wp-data train` does: the shards stage when the recipe's shards are missing, then
+    `train` on the recipe file with its `key=value` overrides."""
+    r = load_recipe(recipe, list(overrides))
+    r.check_inputs()
+    build_recipe_shards(r)
+    return train(r, Path(out), resume=resume, overwrite=overwrite, allow_change=list(allow_change))
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point for torchrun: `python -m wp_data.train.loop --recipe R --out RUN [k=v ...]`."""
     import argparse
-    from wp_data.train.recipe import load_recipe
     p = argparse.ArgumentParser(prog="wp_data.train.loop")
     p.add_argument("--recipe", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--allow-change", action="append", default=[], metavar="KEY")
     p.add_argument("overrides", nargs="*")
     a = p.parse_args(argv)
     try:
-        train(load_recipe(a.recipe, a.overrides), Path(a.out), resume=a.resume)
+        train(load_recipe(a.recipe, a.overrides), Path(a.out), resume=a.resume, allow_change=a.allow_change)
     except UserError as e:
         print(f"train: error: {e}", file=sys.stderr)
         return e.exit_code

@@ -130,5 +130,30 @@ def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
         raise UserError(f"recipe {path}: {where}: {first['msg']}") from None
 
 
+# Keys a resumed run may change (`--resume --allow-change KEY`): how long and how fast it
+# learns from here, and what it logs. Everything else decides the weights' shapes, the data
+# or the random draws, so a change there is a different run.
+CHANGEABLE = ("train.steps", "train.lr", "train.min_lr", "train.warmup_steps", "train.grad_clip",
+              "train.weight_decay", "train.log_every", "train.ckpt_every", "train.eval_every",
+              "train.num_workers", "train.threads", "train.amp", "data.verify_checksums")
+
+
+def flat(recipe: Recipe) -> dict[str, object]:
+    """The recipe as dotted keys (`train.lr`) to plain values."""
+    out: dict[str, object] = {}
+    for section, values in json.loads(recipe.model_dump_json()).items():
+        if isinstance(values, dict):
+            out.update({f"{section}.{k}": v for k, v in values.items()})
+        else:
+            out[section] = values
+    return out
+
+
+def recipe_changes(old: Recipe, new: Recipe) -> dict[str, tuple[object, object]]:
+    """Dotted keys whose value differs between two recipes: key -> (old, new)."""
+    a, b = flat(old), flat(new)
+    return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k)}
+
+
 def dump_recipe(recipe: Recipe, path: Path) -> None:
     path.write_text(yaml.safe_dump(json.loads(recipe.model_dump_json()), sort_keys=False))

@@ -24,7 +24,7 @@ import torch
 from safetensors.torch import load_file
 
 from wp_data.errors import UserError
-from wp_data.train.loop import latest_checkpoint
+from wp_data.train.checkpoints import latest_checkpoint
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
 from wp_data.shards import ShardManifest, embed_instruction, resize_image
 from wp_data.wam.interface import Wam

@@ -101,9 +101,10 @@ def _cache(state: dict) -> str:
 
 
 def _shards(state: dict) -> str:
-    from wp_data.train.loop import Dist, open_shards
+    from wp_data.train.loop import build_recipe_shards, open_shards
     from wp_data.shards import verify_shards
-    ds = open_shards(state["recipe"], Dist())
+    build_recipe_shards(state["recipe"])
+    ds = open_shards(state["recipe"])
     bad = verify_shards(ds.path)
     if bad:
         raise UserError(f"{len(bad)} shard files fail their sha256, e.g. {bad[0]}")
