@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from wp_data.images import resize_area_linear
 from wp_data.model import AlignedEpisode, RawStream, SourceError
 from wp_data.profile import Profile
 
@@ -249,8 +250,7 @@ def _source_size(s: RawStream, i: int, decoded) -> tuple[int, int]:
 
 def _resize_flip(img: np.ndarray, resize, flip: bool) -> np.ndarray:
     if resize is not None and img.shape[:2] != tuple(resize):
-        from wp_data.sources.messages import resize_image
-        img = resize_image(img, resize, nearest=img.dtype != np.uint8)
+        img = resize_area_linear(img, resize, nearest=img.dtype != np.uint8)
     return np.ascontiguousarray(img[::-1, ::-1]) if flip else img
 
 

@@ -32,7 +32,7 @@ IMAGE_PREFIX = "observation.images."
 STATE = "observation.state"
 
 
-def resize_image(img: np.ndarray, size: int) -> np.ndarray:
+def resize_square_bilinear(img: np.ndarray, size: int) -> np.ndarray:
     """HxWx3 uint8 -> size x size x 3 (PIL bilinear); the runtime uses the same function."""
     if img.shape[0] == size and img.shape[1] == size:
         return np.ascontiguousarray(img)
@@ -106,7 +106,7 @@ def _episode_block(reader: DatasetReader, ep: int, views: list[str], size: int, 
     state, action = reader.vectors(ep, STATE), reader.vectors(ep, "action")
     _finite(state, f"{where}: {STATE}", frames)
     _finite(action, f"{where}: action", frames)
-    images = [np.stack([resize_image(img, size) for img in reader.frames(ep, IMAGE_PREFIX + v)]) for v in views]
+    images = [np.stack([resize_square_bilinear(img, size) for img in reader.frames(ep, IMAGE_PREFIX + v)]) for v in views]
     chunks, pad = action_chunks(normalization.actions(action), horizon)
     block = {
         "images": np.stack(images, axis=1),

@@ -29,6 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from wp_data.images import resize_area_linear
 from wp_data.model import SourceError
 
 IMAGE_TYPES = {"sensor_msgs/Image", "sensor_msgs/CompressedImage"}
@@ -383,7 +384,7 @@ class ImageFrames(Sequence):
                 raise FrameDecodeError(j, str(e)) from None
             decoded[j] = img.shape[:2]
             if resize is not None and img.shape[:2] != tuple(resize):
-                img = resize_image(img, resize, nearest=img.dtype != np.uint8)
+                img = resize_area_linear(img, resize, nearest=img.dtype != np.uint8)
             return img[::-1, ::-1] if flip else img
 
         with decoder_warnings() as warned:    # one capture for the batch; the bad frame is found below
@@ -428,16 +429,6 @@ class ImageFrames(Sequence):
             if h // r >= resize[0] and w // r >= resize[1]:
                 return r
         return 1
-
-
-def resize_image(img: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
-    """Resize to (height, width): area averaging for large shrinks, bilinear otherwise (as
-    good below 2x and several times faster); `nearest` for depth."""
-    h, w = size
-    if nearest:
-        return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST)
-    big_shrink = img.shape[0] >= 2 * h or img.shape[1] >= 2 * w
-    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if big_shrink else cv2.INTER_LINEAR)
 
 
 def payload_size(p: ImagePayload) -> tuple[int, int]:

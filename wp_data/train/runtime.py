@@ -26,7 +26,7 @@ from safetensors.torch import load_file
 from wp_data.errors import UserError
 from wp_data.train.checkpoints import latest_checkpoint
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
-from wp_data.shards import ShardManifest, embed_instruction, resize_image
+from wp_data.shards import ShardManifest, embed_instruction, resize_square_bilinear
 from wp_data.wam.interface import Wam
 from wp_data.wam.live import LivePriors, live_cameras
 from wp_data.wam.source import open_wam
@@ -77,7 +77,7 @@ class Policy:
         if missing:
             raise UserError(f"policy observation lacks {missing} (has {sorted(obs)})")
         size = self.manifest.image_size
-        images = np.stack([resize_image(np.asarray(obs[v], np.uint8), size) for v in self.manifest.views])
+        images = np.stack([resize_square_bilinear(np.asarray(obs[v], np.uint8), size) for v in self.manifest.views])
         state = self.norm.state(np.asarray(obs["state"], np.float32).reshape(-1))
         if state.shape != (self.cfg.state_dim,):
             raise UserError(f"policy observation state has {state.shape[0]} dims, trained on {self.cfg.state_dim}")
