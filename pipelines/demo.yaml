@@ -165,7 +165,7 @@ stages:
       image_size: "{image_size}"
     outputs: ["{out}/eval/no_priors/results.json"]
   - name: summary
-    call: wp_data.demo:summarize
+    call: wp_data.demo_report:write_summary
     args:
       out: "{out}"
       stages: "{out}/.pipeline/last_run.json"

@@ -164,7 +164,7 @@ stages:
     outputs: ["{out}/eval_pro/no_priors"]
     clean: ["{out}/eval_pro/no_priors"]
   - name: summary
-    call: wp_data.demo:summarize
+    call: wp_data.demo_report:write_summary
     args:
       out: "{out}"
       title: LIBERO demo summary

@@ -1,5 +1,6 @@
 """Test inputs made with the real writers: h5py in the LIBERO layout, LeRobot v2.1 folders
-(pyarrow parquet + PyAV mp4, in the layout of REFERENCE.md), v3.0 through lerobot itself."""
+(pyarrow parquet + PyAV mp4, in the layout of huggingface/lerobot v2.1,
+`lerobot/common/datasets/lerobot_dataset.py`), v3.0 through lerobot itself."""
 from __future__ import annotations
 
 import json

@@ -199,7 +199,7 @@ def test_a_policy_trained_with_priors_is_not_served_without_its_wam(demo, tmp_pa
     assert main(["serve", "policy", str(tmp_path / "run"), "--port", "0"]) == 2
     err = capsys.readouterr().err
     assert "model.priors=both" in err and "--wam" in err and "--no-priors" in err
-    from wp_data.demo import probe
+    from wp_data.serving.probe import probe
     [row] = probe(policy=str(tmp_path / "run"))
     assert not row["ok"] and "--no-priors" in row["detail"]
     from wp_data.serving.policy_server import load_served_policy, metadata_for

@@ -146,7 +146,7 @@ def test_the_transform_is_data_and_refuses_what_it_cannot_feed(flip_wam):
 
 def test_probe_feeds_the_live_observation_through_the_transform(flip_wam, served, tmp_path):
     import torch
-    from wp_data.demo import probe
+    from wp_data.serving.probe import probe
     from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet
 
     rows = probe(wam=str(flip_wam)) + probe(wam=served)

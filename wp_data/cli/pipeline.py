@@ -34,7 +34,7 @@ def _summarize(args) -> int:
 
 
 def _probe(args) -> int:
-    from wp_data.demo import probe
+    from wp_data.serving.probe import probe
     from wp_data.errors import UserError
     if not (args.wam or args.policy or args.sim):
         raise UserError("probe: give at least one of --wam, --policy, --sim")

@@ -23,14 +23,13 @@ grace later) while the connection and the server stay up. Bound to 127.0.0.1 unl
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 from typing import Any, Callable
 
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.serving.protocol import error_response
+from wp_data.serving.protocol import ComputeLock, error_response, ok_response
 from wp_data.serving import openpi_adapter
 from wp_data.sim.evaluation.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
 
@@ -95,15 +94,10 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
     A request over `max_examples` examples or `max_bytes` of arrays is refused before any
     compute; one whose compute, waiting for the policy included, passes `timeout_s` gets an
     error answer instead of its actions (checked between examples)."""
-    lock = threading.Lock()
-
-    def acquire(deadline: float) -> None:
-        if not lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
-            raise UserError(f"compute timeout: the policy stayed busy with other requests for {timeout_s:g} s")
+    lock = ComputeLock("policy", timeout_s)
 
     def act_all(observations: list[dict], deadline: float) -> list[np.ndarray]:
-        acquire(deadline)
-        try:
+        with lock.held(deadline):
             chunks = []
             for o in observations:
                 if time.monotonic() > deadline:
@@ -111,25 +105,20 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
                                     f"{timeout_s:g} s; send fewer examples per request")
                 chunks.append(np.asarray(policy.act(o), np.float32).reshape(-1, 7))
             return chunks
-        finally:
-            lock.release()
 
     def handle(request: dict) -> dict | str:
-        deadline = time.monotonic() + timeout_s
+        deadline = lock.deadline()
         if openpi_adapter.is_openpi_request(request):
-            return openpi_adapter.answer(policy, request, lambda: acquire(deadline), lock.release)
+            return openpi_adapter.answer(policy, request, lambda: lock.acquire(deadline), lock.release)
         rid = request.get("request_id")
         kind = request.get("type", "infer")
         try:
             if not isinstance(kind, str):
                 raise UserError(f"'type' must be a string (infer, reset), got {type(kind).__name__}")
             if kind == "reset":
-                acquire(deadline)
-                try:
+                with lock.held(deadline):
                     policy.reset()
-                finally:
-                    lock.release()
-                return {"status": "ok", "ok": True, "type": "reset", "request_id": rid}
+                return ok_response("reset", rid)
             if kind != "infer":
                 raise UserError(f"unknown request type {kind!r} (infer, reset)")
             examples = request.get("examples")
@@ -149,8 +138,7 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
             chunks = act_all(observations, deadline)
         except UserError as e:
             return error_response(str(e), rid)
-        return {"status": "ok", "ok": True, "type": "inference_result", "request_id": rid,
-                "data": {"normalized_actions": np.stack(chunks)}}
+        return ok_response("inference_result", rid, {"normalized_actions": np.stack(chunks)})
 
     return handle
 

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from typing import Any, Callable
+import threading
+import time
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator
 
 import msgpack
 import numpy as np
@@ -80,6 +83,42 @@ def unpackb(data: bytes) -> Any:
 
 def error_response(message: str, request_id: Any = None) -> dict:
     return {"status": "error", "ok": False, "type": "error", "request_id": request_id, "error": message}
+
+
+def ok_response(kind: str, request_id: Any = None, data: dict | None = None) -> dict:
+    """The success envelope both servers answer with: `type` says what was done."""
+    reply = {"status": "ok", "ok": True, "type": kind, "request_id": request_id}
+    if data is not None:
+        reply["data"] = data
+    return reply
+
+
+class ComputeLock:
+    """One compute at a time (a model, or a policy with per-episode state); a request that
+    cannot get it before its deadline is refused with a "compute timeout" UserError."""
+
+    def __init__(self, what: str, timeout_s: float):
+        self.what, self.timeout_s, self._lock = what, timeout_s, threading.Lock()
+
+    def deadline(self) -> float:
+        """When a request arriving now must be done, waiting for the lock included."""
+        return time.monotonic() + self.timeout_s
+
+    def acquire(self, deadline: float) -> None:
+        if not self._lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
+            raise UserError(f"compute timeout: the {self.what} stayed busy with other requests for "
+                            f"{self.timeout_s:g} s")
+
+    def release(self) -> None:
+        self._lock.release()
+
+    @contextmanager
+    def held(self, deadline: float) -> Iterator[None]:
+        self.acquire(deadline)
+        try:
+            yield
+        finally:
+            self.release()
 
 
 def decode_request(raw: bytes | str) -> dict:

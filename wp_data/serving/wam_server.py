@@ -1,6 +1,7 @@
 """`wp-data serve wam WAM_DIR --port P`: the tiny WAM behind the Cosmos / World Pilot protocol.
 
-Request and response are exactly REFERENCE.md's Cosmos protocol (`type: infer`, one frame:
+Request and response are exactly Cosmos Policy's protocol (NVlabs/cosmos-policy,
+`cosmos_policy/experiments/robot/`: `type: infer`, one frame:
 primary, wrist, lang, proprio, flip_images -> action_chunk, future_image_latents,
 future_primary, future_wrist, value), so a client written for a Cosmos Policy server works
 here and ours works there. On top, the metadata advertises `batch_request: infer_batch`
@@ -14,35 +15,18 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import threading
-import time
 from typing import Any
 
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.serving.protocol import error_response, serve
+from wp_data.serving.protocol import ComputeLock, error_response, ok_response, serve
 from wp_data.wam.interface import WamBatch
 
 log = logging.getLogger(__name__)
 
 BATCH_REQUEST = "infer_batch"
 COMPUTE_TIMEOUT_S = 30.0
-
-
-class Busy:
-    """One forward pass at a time; a request that cannot get the model in time is refused."""
-
-    def __init__(self, timeout_s: float = COMPUTE_TIMEOUT_S):
-        self.timeout_s, self.lock = timeout_s, threading.Lock()
-
-    def run(self, fn, deadline: float):
-        if not self.lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
-            raise UserError(f"compute timeout: the WAM stayed busy with other requests for {self.timeout_s:g} s")
-        try:
-            return fn()
-        finally:
-            self.lock.release()
 
 
 def wam_metadata(wam, timeout_s: float = COMPUTE_TIMEOUT_S) -> dict:
@@ -88,16 +72,19 @@ def parse_request(request: dict, wam) -> tuple[WamBatch, bool]:
     return WamBatch(images, langs, proprio), batched
 
 
-def handle(wam, request: dict, busy: Busy | None = None) -> dict:
+def compute_lock(timeout_s: float = COMPUTE_TIMEOUT_S) -> ComputeLock:
+    return ComputeLock("WAM", timeout_s)
+
+
+def handle(wam, request: dict, lock: ComputeLock | None = None) -> dict:
     rid = request.get("request_id")
-    deadline = time.monotonic() + (busy.timeout_s if busy else 0.0)
+    lock = lock or compute_lock()
+    deadline = lock.deadline()
     try:
         batch, batched = parse_request(request, wam)
         want_images = not batched or bool(request.get("return_images"))
-
-        def compute():
-            return wam.predict_with_images(batch) if want_images else (wam.predict(batch), None)
-        out, future = busy.run(compute, deadline) if busy else compute()
+        with lock.held(deadline):
+            out, future = wam.predict_with_images(batch) if want_images else (wam.predict(batch), None)
     except UserError as e:
         return error_response(str(e), rid)
     data: dict[str, Any] = {"action_chunk": out.trajectory.astype(np.float32),
@@ -108,7 +95,7 @@ def handle(wam, request: dict, busy: Busy | None = None) -> dict:
     if not batched:
         data = {k: v[0] for k, v in data.items()}
         data["value"] = float(data["value"])
-    return {"status": "ok", "ok": True, "type": "inference_result", "request_id": rid, "data": data}
+    return ok_response("inference_result", rid, data)
 
 
 def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: int | None = None,
@@ -121,6 +108,6 @@ def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: 
         torch.set_num_threads(threads)
     if wam is None:
         wam = TinyWam.load(wam_dir, batch_size=TinyWam.max_batch)   # one request, one forward pass
-    busy = Busy(timeout_s)
-    asyncio.run(serve(lambda req: handle(wam, req, busy), wam_metadata(wam, timeout_s), host, port,
+    lock = compute_lock(timeout_s)
+    asyncio.run(serve(lambda req: handle(wam, req, lock), wam_metadata(wam, timeout_s), host, port,
                       ready=ready, compute_timeout_s=timeout_s))

@@ -21,7 +21,7 @@ from wp_data.wam.interface import VIEWS, WamBackend, WamBatch, WamOutput, WamSpe
 
 log = logging.getLogger(__name__)
 
-# What a Cosmos Policy server does not say in its metadata (REFERENCE.md).
+# What a Cosmos Policy server (NVlabs/cosmos-policy, LIBERO settings) does not say in its metadata.
 COSMOS_DEFAULTS = {"latent_shape": [2, 16, 28, 28], "proprio_dim": 9,
                    "preprocessing": {"size": 224, "crop": 0.9, "flip": False, "image_orientation": "upright"}}
 
