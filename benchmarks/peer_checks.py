@@ -66,7 +66,7 @@ def make_defects(data: Path) -> Path:
     if not (out / "meta" / "info.json").exists():
         sys.path.insert(0, str(REPO / "tests"))
         import numpy as np
-        from test_validate_common import clean_episode
+        from validate_episodes import clean_episode
         from wp_data.lerobot.writer import write_dataset
         eps = [clean_episode(s) for s in range(12)]
         s = eps[1].features["observation.state"]

@@ -54,7 +54,7 @@ def blob_dataset(out, episodes: int = 6, length: int = 40, size: int = 32, seed:
                  use_videos: bool = True):
     from wp_data.lerobot.writer import write_dataset
     return write_dataset((blob_episode(seed + i, length, size) for i in range(episodes)), out,
-                         repo_id="test/blob", use_videos=use_videos)
+                         use_videos=use_videos)
 
 
 _SHARED: dict = {}

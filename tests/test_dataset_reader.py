@@ -34,7 +34,7 @@ def _segments(root, episodes, per_segment):
 def datasets(tmp_path_factory):
     root = tmp_path_factory.mktemp("reader")
     eps = [blob_episode(s, length=17 + 3 * s, size=32) for s in range(5)]
-    one = write_dataset(eps, root / "one", repo_id="local/one")
+    one = write_dataset(eps, root / "one")
     from lerobot.datasets.aggregate import aggregate_datasets
     staged = _segments(root, eps, per_segment=2)
     aggregate_datasets(["local/s"] * len(staged), "local/lerobot_agg", roots=staged, aggr_root=root / "lerobot_agg")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from test_validate_common import (FPS, camera, clean_episode, keyed, reintegrate,
+from validate_episodes import (FPS, camera, clean_episode, keyed, reintegrate,
                                   set_gripper_state, vector)
 from wp_data.errors import UserError
 from wp_data.profile import Profile

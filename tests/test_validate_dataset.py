@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from test_validate_common import clean_episode, keyed, reintegrate
+from validate_episodes import clean_episode, keyed, reintegrate
 from wp_data.cli import main
 from wp_data.lerobot.writer import write_dataset
 from wp_data.validate import validate

@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from recording_factory import write_teleop_recording
-from test_validate_common import clean_episode, reintegrate
+from validate_episodes import clean_episode, reintegrate
 from wp_data.cli import main
 from wp_data.lerobot.writer import write_dataset
 from wp_data.profile import load_profile

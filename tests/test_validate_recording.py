@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from recording_factory import TOPICS, write_teleop_recording
-from test_validate_common import keyed
+from validate_episodes import keyed
 from wp_data.cli import main
 from wp_data.profile import load_profile
 from wp_data.validate import validate

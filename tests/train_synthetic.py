@@ -58,7 +58,7 @@ def write_demo_dataset(out: Path, episodes: int = 8, size: int = 32, length: int
         from wp_data.lerobot.writer import write_dataset
     except ModuleNotFoundError:
         return _write_with_lerobot(eps, out, use_videos)
-    return write_dataset(eps, out, repo_id="local/synthetic", use_videos=use_videos)
+    return write_dataset(eps, out, use_videos=use_videos)
 
 
 def _write_with_lerobot(eps: list[AlignedEpisode], out: Path, use_videos: bool) -> Path:

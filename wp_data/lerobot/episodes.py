@@ -15,7 +15,7 @@ from typing import Iterator
 import numpy as np
 import pyarrow as pa
 
-from wp_data.lerobot.reader import DEFAULT_KEYS, DatasetReader, column_array, image_cells, is_dataset
+from wp_data.lerobot.reader import DEFAULT_KEYS, DatasetReader, column_array, image_cells
 from wp_data.model import AlignedEpisode, SourceError
 
 
@@ -27,10 +27,6 @@ class DatasetEpisode:
     timestamps: np.ndarray
     video_frames: dict[str, int] = field(default_factory=dict)
     decode_errors: dict[str, str] = field(default_factory=dict)
-
-
-def is_lerobot_dataset(path: Path) -> bool:
-    return is_dataset(path)
 
 
 class LeRobotReader:

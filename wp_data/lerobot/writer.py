@@ -294,8 +294,8 @@ def staging_dir(out: Path) -> Path:
     return out.with_name(f".{out.name[:100]}.wp_staging")
 
 
-def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, repo_id: str = "local/dataset",
-                  use_videos: bool = True, robot_type: str | None = None, overwrite: bool = False) -> Path:
+def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, use_videos: bool = True,
+                  robot_type: str | None = None, overwrite: bool = False) -> Path:
     """Write episodes (in order) as a LeRobot v3.0 dataset at `out`; returns `out`.
 
     The simple library entry point (no filters, no resume); `wp-data ingest` adds those.

@@ -201,10 +201,6 @@ class SpilledPayloads(Sequence):
         """(height, width) of each raw image as its message declares it ((0, 0): compressed)."""
         return [self._heads[h][1:3] for h in self._head_of]
 
-    @property
-    def resident_bytes(self) -> int:
-        """What this index holds in memory (the payloads themselves are on disk)."""
-        return sum(a.itemsize * len(a) for a in (self._offsets, self._lengths, self._head_of))
 
 
 REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,

@@ -21,7 +21,7 @@ projected to d_model; `ConvBackbone` is the small embedded default.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
@@ -42,7 +42,6 @@ class PolicyConfig:
     instruction_dim: int
     latent_shape: list[int] | None = None       # [V, C, h, w] per row
     trajectory_shape: list[int] | None = None   # [H, A_w]
-    action_dim_mask: list[bool] = field(default_factory=list)   # real dims (all, unless padded)
 
     @property
     def uses_latent(self) -> bool:
@@ -59,7 +58,9 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
-        return cls(**{**d, "spec": ModelSpec.model_validate(d["spec"])})
+        d = {k: v for k, v in d.items() if k != "action_dim_mask"}        # written by runs before 2026-12
+        spec = {k: v for k, v in d["spec"].items() if k != "backbone"}   # likewise
+        return cls(**{**d, "spec": ModelSpec.model_validate(spec)})
 
 
 # ---------------------------------------------------------------- backbone
@@ -241,8 +242,6 @@ class WorldPilotPolicy(nn.Module):
         self.latent_steering = LatentSteering(cfg) if cfg.uses_latent else None
         self.action_steering = ActionSteering(cfg) if cfg.uses_action else None
         self.head = FlowHead(cfg)
-        mask = cfg.action_dim_mask or [True] * cfg.action_dim
-        self.register_buffer("dim_mask", torch.tensor(mask, dtype=torch.bool), persistent=False)
 
     def encode(self, batch: dict, drop: torch.Tensor | str | None):
         """Backbone -> latent steering -> action steering. drop: None (keep priors), a bool
@@ -269,7 +268,7 @@ class WorldPilotPolicy(nn.Module):
         A_hat = self.head(x_tau, tau, rep(batch["state"]), rep(prior), rep(H))
         w = 1.0 / (1 - t).clamp(min=0.05)
         err = ((A_hat.float() - x_tau) * w - (A - x_tau) * w) ** 2
-        mask = ((~rep(batch["action_pad"]))[..., None] & self.dim_mask).expand_as(err).float()
+        mask = (~rep(batch["action_pad"]))[..., None].expand_as(err).float()
         # per-sample mean, then the batch mean: every sample weighs the same, so rank means
         # average to the global-batch mean under DDP
         return ((err * mask).sum((1, 2)) / mask.sum((1, 2)).clamp(min=1)).mean()

@@ -58,7 +58,6 @@ class ModelSpec(_Model):
     priors: Literal["both", "latent", "action", "none"] = "both"
     condition_dropout: float = Field(0.3, ge=0.0, le=1.0)
     dropout_mode: Literal["sample", "batch"] = "sample"
-    backbone: Literal["conv"] = "conv"  # extension point: a Hugging Face VLM backbone
     inference_steps: int = 4
 
 

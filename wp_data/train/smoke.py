@@ -74,7 +74,7 @@ def _backbone(state: dict) -> str:
                        state_dim=8, action_dim=7,
                        horizon=r.data.horizon, instruction_dim=64)
     n = sum(p.numel() for p in ConvBackbone(cfg).parameters())
-    return f"torch {torch.__version__}, {r.model.backbone} backbone {n / 1e6:.2f}M params"
+    return f"torch {torch.__version__}, conv backbone {n / 1e6:.2f}M params"
 
 
 def _dataset(state: dict) -> str:

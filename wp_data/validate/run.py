@@ -21,7 +21,8 @@ from wp_data.profile import Profile
 from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
 from wp_data.validate import camera_sync, chunks, consistency, container, episodes, gripper, images, quality
 from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
-from wp_data.lerobot.episodes import LeRobotReader, is_lerobot_dataset
+from wp_data.lerobot.episodes import LeRobotReader
+from wp_data.lerobot.reader import is_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, Finding
 from wp_data.validate.report import Report, Sample, build_report
@@ -83,7 +84,7 @@ def validate(target: str | Path, profile: Profile | None = None, horizon: int | 
     opts = options or RunOptions()
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
-    if is_lerobot_dataset(path):
+    if is_dataset(path):
         return validate_dataset(path, profile, horizon, progress, opts)
     from wp_data.sources.rosbag_reader import is_rosbag2
     if path.is_dir() and not is_rosbag2(path):   # a folder of recordings

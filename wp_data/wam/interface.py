@@ -120,11 +120,3 @@ def normalise_actions(actions: np.ndarray, norm: dict) -> np.ndarray:
     keep = list(norm.get("unscaled", []))
     scaled[..., keep] = actions[..., keep]
     return np.clip(scaled, -1, 1).astype(np.float32)
-
-
-def denormalise_actions(normalised: np.ndarray, norm: dict) -> np.ndarray:
-    lo, hi = np.asarray(norm["min"], np.float32), np.asarray(norm["max"], np.float32)
-    out = (normalised + 1) / 2 * (hi - lo) + lo
-    keep = list(norm.get("unscaled", []))
-    out[..., keep] = normalised[..., keep]
-    return out.astype(np.float32)

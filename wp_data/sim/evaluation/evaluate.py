@@ -27,7 +27,7 @@ import multiprocessing
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -310,27 +310,6 @@ def _write_video(folder: Path, rec: dict) -> Path:
     return path
 
 
-@dataclass
-class EvalRun:
-    """Everything `wp-data eval` needs; `run()` evaluates and writes OUT."""
-    cfg: EvalConfig
-    tasks: list[str]
-    axes: list[str]
-    levels: list[int]
-    episodes: int
-    out: Path
-    workers: int = 1
-    videos: int = 0
-    result: dict = field(default_factory=dict)
-
-    def run(self) -> dict:
-        trials = plan_trials(self.tasks, self.axes, self.levels, self.episodes, self.cfg.seed, self.videos,
-                             self.cfg.suite)
-        records, wall = run_trials(self.cfg, trials, self.workers)
-        self.result = write_results(self.out, self.cfg, records, wall, self.workers)
-        return self.result
-
-
 def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes: list[str] = ("none",),
              levels: list[int] | str = "1-5", episodes: int = 10, workers: int = 1, videos: int = 0,
              wam: str | None = None, image_size: int | None = None, replan: int | None = None,
@@ -362,7 +341,9 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
     inputs = [p for p in (policy, wam) if p and Path(p).exists()]
     with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
-        result = EvalRun(cfg, tasks, list(axes), levels, episodes, out, workers, videos).run()
+        trials = plan_trials(tasks, list(axes), levels, episodes, cfg.seed, videos, cfg.suite)
+        records, wall = run_trials(cfg, trials, workers)
+        result = write_results(out, cfg, records, wall, workers)
         mark_output(out, "eval")
         return result
 

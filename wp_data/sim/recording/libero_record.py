@@ -272,7 +272,7 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
     with staged_recording(out) as staging:
         if fmt == "lerobot":
             from wp_data.lerobot.writer import write_dataset
-            write_dataset(recorded(), staging / "dataset", repo_id=f"local/{suite}", robot_type="panda")
+            write_dataset(recorded(), staging / "dataset", robot_type="panda")
         else:
             for _ in recorded():
                 pass

@@ -326,7 +326,7 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
         if fmt == "lerobot":
             from wp_data.lerobot.writer import write_dataset
             write_dataset((_aligned(r.pop("log"), spec) for r in kept), staging / "dataset",
-                          repo_id=f"local/sim_{spec.name}", robot_type="panda")
+                          robot_type="panda")
         truth = {"version": 1, "task": spec.name, "instruction": spec.instruction, "format": fmt, "fps": fps,
                  "image_size": image_size, "image_orientation": IMAGE_CONVENTION, "topics": TOPICS,
                  "gripper_command": {"open": GRIPPER_OPEN_WIDTH, "closed": GRIPPER_CLOSED_WIDTH},

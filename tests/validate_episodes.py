@@ -4,7 +4,7 @@ A clean episode is what a good teleop demo looks like to the checks: smooth delt
 actions inside [-1, 1], a state that integrates them (eef xyz, axis-angle, two finger
 qpos), a gripper that closes one frame after the command, images that change every
 frame. Each defect helper breaks exactly one thing at known frames.
-(No tests here; the other test_validate_* modules import it.)
+(The test_validate_* modules import it; it holds no tests.)
 """
 from __future__ import annotations
 
