@@ -30,10 +30,7 @@ def source_for(path: Path, fmt: str = "auto") -> ModuleType:
     if fmt != "auto":
         return importlib.import_module(SOURCE_MODULES[fmt])
     for name in dict.fromkeys(SOURCE_MODULES.values()):
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError:
-            continue
+        module = importlib.import_module(name)
         if module.detect(path):
             return module
     raise UserError(f"{path}: not a recognised source (HDF5 demo file, LeRobot dataset folder, "

@@ -20,6 +20,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import zstandard
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.exceptions import McapError
 from mcap.data_stream import ReadDataStream
@@ -39,11 +40,7 @@ SUPPORTED = "cdr with ros2msg schemas, ros1 with ros1msg schemas, json with json
 # What a corrupt file can raise from inside the mcap library and its decompressors.
 CONTAINER_ERRORS = (McapError, struct.error, zlib.error, ValueError, KeyError, EOFError,
                     IndexError, RuntimeError, OSError, TypesysError)
-try:  # zstd / lz4 chunk errors are their own classes
-    import zstandard
-    CONTAINER_ERRORS += (zstandard.ZstdError,)
-except ImportError:  # pragma: no cover
-    pass
+CONTAINER_ERRORS += (zstandard.ZstdError,)   # zstd chunk errors are their own class
 
 
 class JsonDecoderFactory(McapDecoderFactory):

@@ -268,11 +268,6 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                        options: RunOptions | None = None) -> Validation:
     """Raw-stream checks per recording file, then (with a profile) the aligned checks on
     every episode; dataset-wide checks span all files. Episodes are labelled by file."""
-    try:
-        from wp_data.sources import recording  # noqa: F401  (the readers' optional dependencies)
-    except ModuleNotFoundError as e:
-        raise UserError(f"{paths[0]}: not a LeRobot dataset (no meta/info.json), and the "
-                        f"recording reader is not available ({e.name})") from None
     opts = options or RunOptions()
     cfg = Config.from_profile(profile or Profile(), horizon)
     evidence = Evidence()

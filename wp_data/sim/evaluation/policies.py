@@ -51,11 +51,7 @@ class ExpertPolicy:
 
     def bind(self, task, seed: int) -> None:
         if getattr(task, "fixed_init_states", False):   # a LiberoTask: the LIBERO experts
-            try:
-                from wp_data.sim.envs.libero_experts import LiberoExpert
-            except ImportError:
-                raise UserError("--policy expert on LIBERO needs wp_data.sim.envs.libero_experts, "
-                                "which this build does not have") from None
+            from wp_data.sim.envs.libero_experts import LiberoExpert
             self.expert = LiberoExpert(task, seed)
             return
         from wp_data.sim.envs.experts import Expert
@@ -133,10 +129,7 @@ class CheckpointPolicy:
     cameras = ALL_CAMERAS
 
     def __init__(self, run_dir: str, wam: str | None = None):
-        try:
-            from wp_data.train.runtime import load_policy
-        except ModuleNotFoundError as e:
-            raise UserError(f"policy {run_dir}: loading trained runs needs {e.name}, which is not installed") from None
+        from wp_data.train.runtime import load_policy
         self.policy = load_policy(run_dir, wam=wam)
 
     def reset(self) -> None:
