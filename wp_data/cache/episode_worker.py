@@ -14,7 +14,7 @@ import numpy as np
 from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
 from wp_data.errors import UserError
 from wp_data.wam.episode_frames import EpisodeReader
-from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_output
+from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_wam_output
 from wp_data.wam.source import open_wam
 from wp_data.wam.transform import WamInputTransform, input_transform
 
@@ -75,7 +75,7 @@ class EpisodeWorker:
             out = self.wam.predict(batch)
         except UserError as e:
             raise UserError(f"{where}: {e}") from None
-        return check_output(self.wam.spec, out, len(batch), where)
+        return check_wam_output(self.wam.spec, out, len(batch), where)
 
     def __call__(self, ep: int) -> tuple[int, WamOutput]:
         return ep, self.infer(ep, self.load(ep))

@@ -31,7 +31,7 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.serving.protocol import ComputeLock, error_response, ok_response
 from wp_data.serving import openpi_adapter
-from wp_data.sim.evaluation.policies import VIEWS, CheckpointPolicy, RandomPolicy, ZeroPolicy
+from wp_data.sim.evaluation.policies import REQUEST_CAMERAS, CheckpointPolicy, RandomPolicy, ZeroPolicy
 
 
 MAX_EXAMPLES = 16                      # a closed loop sends 1; a batched evaluator a few envs
@@ -55,7 +55,7 @@ def metadata_for(policy, checkpoint: str, max_examples: int = MAX_EXAMPLES, max_
     meta = dict(getattr(inner, "metadata", {}) or {})
     return {"env": "wp_data_policy", "policy": checkpoint,
             "chunk_size": int(meta.get("horizon", getattr(policy, "chunk", 0)) or 0),
-            "action_dim": 7, "state_dim": 8, "views": VIEWS, "image_orientation": "upright",
+            "action_dim": 7, "state_dim": 8, "views": REQUEST_CAMERAS, "image_orientation": "upright",
             "action_space": "osc_delta_normalized",
             "max_examples": max_examples, "max_request_bytes": max_bytes, "timeout_s": timeout_s,
             "priors": meta.get("priors"), "wam": bool(meta.get("wam"))}
@@ -65,10 +65,10 @@ def _example_obs(example: Any, i: int) -> dict:
     if not isinstance(example, dict):
         raise UserError(f"examples[{i}] must be a map, got {type(example).__name__}")
     images = example.get("image")
-    if not isinstance(images, (list, tuple)) or len(images) != len(VIEWS):
-        raise UserError(f"examples[{i}].image must be a list of {len(VIEWS)} views {VIEWS}")
+    if not isinstance(images, (list, tuple)) or len(images) != len(REQUEST_CAMERAS):
+        raise UserError(f"examples[{i}].image must be a list of {len(REQUEST_CAMERAS)} views {REQUEST_CAMERAS}")
     obs = {}
-    for view, img in zip(VIEWS, images):
+    for view, img in zip(REQUEST_CAMERAS, images):
         img = np.asarray(img)
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
             raise UserError(f"examples[{i}].image[{view}] must be HxWx3 uint8, got {img.dtype} {img.shape}")

@@ -17,7 +17,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.serving.protocol import Client
-from wp_data.wam.interface import VIEWS, WamBackend, WamBatch, WamOutput, WamSpec, check_output
+from wp_data.wam.interface import WAM_VIEWS, WamBackend, WamBatch, WamOutput, WamSpec, check_wam_output
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +35,7 @@ def spec_from_metadata(meta: dict, url: str) -> WamSpec:
         return WamSpec(name=str(meta.get("name") or meta.get("env") or url), horizon=int(meta["chunk_size"]),
                        action_dim=int(meta["action_dim"]),
                        latent_shape=list(meta.get("latent_shape") or COSMOS_DEFAULTS["latent_shape"]),
-                       views=list(meta.get("views") or VIEWS),
+                       views=list(meta.get("views") or WAM_VIEWS),
                        proprio_dim=meta.get("proprio_dim", COSMOS_DEFAULTS["proprio_dim"]),
                        weights_sha256=meta.get("weights_sha256"),
                        preprocessing=dict(meta.get("preprocessing") or COSMOS_DEFAULTS["preprocessing"]),
@@ -106,7 +106,7 @@ class RemoteWam(WamBackend):
             raise UserError(f"malformed response data: {e!r}") from None
         if not self.batched:
             arrays = [a[None] for a in arrays[:2]] + [arrays[2].reshape(1)]
-        return check_output(self.spec, WamOutput(*arrays), n, self.url)
+        return check_wam_output(self.spec, WamOutput(*arrays), n, self.url)
 
     def predict(self, batch: WamBatch) -> WamOutput:
         """Every frame of `batch`, in requests of `batch_size`, `in_flight` at a time, retried."""

@@ -18,7 +18,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 
-VIEWS = ["wrist", "primary"]   # Cosmos order; "primary" is the agent view
+WAM_VIEWS = ["wrist", "primary"]   # Cosmos order; "primary" is the agent view
 
 
 @dataclass
@@ -27,7 +27,7 @@ class WamSpec:
     horizon: int
     action_dim: int
     latent_shape: list[int]                      # [V, C, h, w]
-    views: list[str] = field(default_factory=lambda: list(VIEWS))
+    views: list[str] = field(default_factory=lambda: list(WAM_VIEWS))
     proprio_dim: int | None = None              # None: the WAM takes no proprio
     weights_sha256: str | None = None
     # size: side the WAM sees; crop: centre-crop area fraction; flip: rotate 180 first;
@@ -100,7 +100,7 @@ class WamBackend:
         self.close()
 
 
-def check_output(spec: WamSpec, out: WamOutput, n: int, where: str) -> WamOutput:
+def check_wam_output(spec: WamSpec, out: WamOutput, n: int, where: str) -> WamOutput:
     """Shapes of a backend's answer; a malformed one is a clear error."""
     want = {"latents": (n, *spec.latent_shape), "trajectory": (n, spec.horizon, spec.action_dim), "value": (n,)}
     for key, shape in want.items():

@@ -11,7 +11,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.outputs import require_finite
-from wp_data.wam.interface import Wam, WamOutput, check_output
+from wp_data.wam.interface import Wam, WamOutput, check_wam_output
 from wp_data.wam.transform import input_transform
 
 # the WAM's view names -> our camera names, when the cache does not record its dataset keys
@@ -45,7 +45,7 @@ class LivePriors:
         state = np.asarray(obs["state"], np.float32).reshape(1, -1) if t.proprio else None
         batch = t.apply({k: np.asarray(obs[k], np.uint8)[None] for k in t.views.values()}, state,
                         [obs["instruction"]])
-        out = check_output(spec, self.wam.predict(batch), 1, f"WAM {spec.name}")
+        out = check_wam_output(spec, self.wam.predict(batch), 1, f"WAM {spec.name}")
         for key in ("latents", "trajectory", "value"):
             require_finite(getattr(out, key), f"WAM {spec.name}: online {key}")
         return out

@@ -22,7 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from wp_data.errors import UserError
-from wp_data.wam.interface import VIEWS, WamBackend, WamBatch, WamOutput, WamSpec
+from wp_data.wam.interface import WAM_VIEWS, WamBackend, WamBatch, WamOutput, WamSpec
 
 WEIGHTS, CONFIG = "weights.safetensors", "config.json"
 
@@ -35,7 +35,7 @@ class TinyWamConfig:
     horizon: int = 16
     action_dim: int = 7
     proprio_dim: int | None = 8
-    views: list[str] = field(default_factory=lambda: list(VIEWS))
+    views: list[str] = field(default_factory=lambda: list(WAM_VIEWS))
     vocab_buckets: int = 512
     cond_dim: int = 64
     hidden: int = 256

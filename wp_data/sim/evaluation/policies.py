@@ -14,7 +14,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 
-VIEWS = ["wrist", "agentview"]     # WAM / Cosmos order: [wrist, primary]
+REQUEST_CAMERAS = ["wrist", "agentview"]   # the sim cameras in a policy request's order (WAM order: wrist, primary)
 ALL_CAMERAS = ("agentview", "wrist")
 
 
@@ -79,7 +79,7 @@ class WebsocketPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         request = {"type": "infer", "examples": [{
-            "image": [np.asarray(obs[v], np.uint8) for v in VIEWS],
+            "image": [np.asarray(obs[v], np.uint8) for v in REQUEST_CAMERAS],
             "lang": obs["instruction"], "state": np.asarray(obs["state"], np.float32)}]}
         response = self.client.call(request)
         if not response.get("ok", response.get("status") == "ok"):
