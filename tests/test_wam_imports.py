@@ -47,6 +47,18 @@ def test_engines_share_the_worker_and_the_library_imports_no_cli():
     assert "wp_data.cache.precompute" not in g["wp_data.cache.ray_engine"]
     assert not imports(PACKAGE / "wam" / "interface.py") & {"wp_data.wam.client", "wp_data.wam.tiny"}
     for f in [*(PACKAGE / "wam").glob("*.py"), *(PACKAGE / "cache").glob("*.py"), PACKAGE / "train" / "runtime.py",
-              PACKAGE / "sim" / "policy_server.py"]:
+              PACKAGE / "serving" / "policy_server.py"]:
         if f.stem != "cli":
             assert not {m for m in imports(f) if m.endswith(".cli") or m == "wp_data.cli"}, f
+
+
+def test_lower_layers_do_not_reach_up():
+    """train.runtime finds checkpoints without the loop; align resizes without the sources;
+    the shards import no train; both servers share the protocol's lock and envelope."""
+    assert "wp_data.train.loop" not in imports(PACKAGE / "train" / "runtime.py")
+    assert not {m for m in imports(PACKAGE / "align.py") if m.startswith("wp_data.sources")}
+    for f in (PACKAGE / "shards").glob("*.py"):
+        assert not {m for m in imports(f) if m.startswith("wp_data.train")}, f
+    for f in ("wam_server.py", "policy_server.py"):
+        text = (PACKAGE / "serving" / f).read_text()
+        assert "import threading" not in text and 'return {"status": "ok"' not in text, f
