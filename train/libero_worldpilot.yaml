@@ -1,8 +1,9 @@
 # The reference's settings (World Pilot on LIBERO): K=10, 224 px, per-device batch 8,
 # 50k steps, AdamW (0.9, 0.95), lr 1e-4 cosine to 1e-6, grad clip 1.0, dropout 0.3.
-# Launch on 8 GPUs:
+# Launch on 8 GPUs, once the shards are built
+# (wp-data shards build DATASET --cache CACHE --out SHARDS --image-size 224 --horizon 10):
 #   torchrun --nproc_per_node 8 -m wp_data.train.loop --recipe train/libero_worldpilot.yaml \
-#       --out runs/libero data.dataset=... data.cache=...
+#       --out runs/libero data.shards=SHARDS data.dataset=... data.cache=...
 # The reference uses a VLM backbone; ours is the small conv backbone (see wp_data/train/policy.py
 # for the extension point). The reference flips one dropout coin per batch: dropout_mode: batch.
 version: 1
