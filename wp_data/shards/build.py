@@ -106,7 +106,8 @@ def _episode_block(reader: DatasetReader, ep: int, views: list[str], size: int, 
     state, action = reader.vectors(ep, STATE), reader.vectors(ep, "action")
     _finite(state, f"{where}: {STATE}", frames)
     _finite(action, f"{where}: action", frames)
-    images = [np.stack([resize_square_bilinear(img, size) for img in reader.frames(ep, IMAGE_PREFIX + v)]) for v in views]
+    images = [np.stack([resize_square_bilinear(img, size) for img in reader.frames(ep, IMAGE_PREFIX + v)])
+              for v in views]
     chunks, pad = action_chunks(normalization.actions(action), horizon)
     block = {
         "images": np.stack(images, axis=1),
