@@ -120,3 +120,10 @@ def test_the_library_never_imports_the_cli():
     bad = sorted(f"{m} imports {n}" for m, deps in GRAPH.items() if not in_package(m, ("wp_data.cli",))
                  for n in deps if in_package(n, ("wp_data.cli",)))
     assert bad == [], bad
+
+
+def test_both_servers_share_the_protocols_lock_and_envelope():
+    for f in ("wam_server.py", "policy_server.py"):
+        text = (PACKAGE / "serving" / f).read_text()
+        assert "import threading" not in text and '"status": "ok"' not in text, f
+        assert "ComputeLock" in text and "ok_response" in text, f

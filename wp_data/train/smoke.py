@@ -74,7 +74,7 @@ def _backbone(state: dict) -> str:
                        state_dim=8, action_dim=7,
                        horizon=r.data.horizon, instruction_dim=64)
     n = sum(p.numel() for p in ConvBackbone(cfg).parameters())
-    return f"torch {torch.__version__}, {r.model.backbone} backbone {n / 1e6:.2f}M params"
+    return f"torch {torch.__version__}, conv backbone {n / 1e6:.2f}M params"
 
 
 def _dataset(state: dict) -> str:
@@ -101,9 +101,10 @@ def _cache(state: dict) -> str:
 
 
 def _shards(state: dict) -> str:
-    from wp_data.train.loop import Dist, open_shards
+    from wp_data.train.loop import build_recipe_shards, open_shards
     from wp_data.shards import verify_shards
-    ds = open_shards(state["recipe"], Dist())
+    build_recipe_shards(state["recipe"])
+    ds = open_shards(state["recipe"])
     bad = verify_shards(ds.path)
     if bad:
         raise UserError(f"{len(bad)} shard files fail their sha256, e.g. {bad[0]}")

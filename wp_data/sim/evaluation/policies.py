@@ -16,7 +16,7 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.sim.envs import SimEnv
 
-VIEWS = ["wrist", "agentview"]     # WAM / Cosmos order: [wrist, primary]
+REQUEST_CAMERAS = ["wrist", "agentview"]   # the sim cameras in a policy request's order (WAM order: wrist, primary)
 ALL_CAMERAS = ("agentview", "wrist")
 
 
@@ -73,11 +73,7 @@ class ExpertPolicy:
 
     def bind(self, task: SimEnv, seed: int) -> None:
         if task.fixed_init_states:   # a LiberoTask: the LIBERO experts
-            try:
-                from wp_data.sim.envs.libero_experts import LiberoExpert
-            except ImportError:
-                raise UserError("--policy expert on LIBERO needs wp_data.sim.envs.libero_experts, "
-                                "which this build does not have") from None
+            from wp_data.sim.envs.libero_experts import LiberoExpert
             self.expert = LiberoExpert(task, seed)
             return
         from wp_data.sim.envs.experts import Expert
@@ -108,7 +104,7 @@ class WebsocketPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         request = {"type": "infer", "examples": [{
-            "image": [np.asarray(obs[v], np.uint8) for v in VIEWS],
+            "image": [np.asarray(obs[v], np.uint8) for v in REQUEST_CAMERAS],
             "lang": obs["instruction"], "state": np.asarray(obs["state"], np.float32)}]}
         response = self.client.call(request)
         if not response.get("ok", response.get("status") == "ok"):
@@ -160,10 +156,7 @@ class CheckpointPolicy:
     cameras = ALL_CAMERAS
 
     def __init__(self, run_dir: str, wam: str | None = None):
-        try:
-            from wp_data.train.runtime import load_policy
-        except ModuleNotFoundError as e:
-            raise UserError(f"policy {run_dir}: loading trained runs needs {e.name}, which is not installed") from None
+        from wp_data.train.runtime import load_policy
         self.policy = load_policy(run_dir, wam=wam)
 
     def bind(self, env: SimEnv, seed: int) -> None:
