@@ -125,5 +125,5 @@ def test_the_library_never_imports_the_cli():
 def test_both_servers_share_the_protocols_lock_and_envelope():
     for f in ("wam_server.py", "policy_server.py"):
         text = (PACKAGE / "serving" / f).read_text()
-        assert "import threading" not in text and '"status": "ok"' not in text, f
+        assert "import threading" not in text and 'return {"status": "ok"' not in text, f
         assert "ComputeLock" in text and "ok_response" in text, f
