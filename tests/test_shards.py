@@ -92,7 +92,7 @@ def test_refuses_a_cache_from_another_dataset(demo, tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "different dataset" in err and "Traceback" not in err
-    assert not (tmp_path / "s").exists() and not list(tmp_path.glob(".s.tmp-*"))
+    assert not (tmp_path / "s").exists() and not list(tmp_path.glob(".s.*"))
 
 
 def test_checksums_catch_a_corrupted_shard(shards, tmp_path):

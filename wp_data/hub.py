@@ -15,6 +15,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from wp_data import outputs
 from wp_data.errors import UserError
 
 CARD = "README.md"
@@ -158,36 +159,28 @@ def push(path: str | Path, repo_id: str, dry_run: bool = False, private: bool = 
     return plan
 
 
-def pull(repo_id: str, out: str | Path, revision: str | None = None, cache_dir: str | Path | None = None) -> Path:
-    """Download a dataset or cache repo to `out` (checked, then renamed into place)."""
+def pull(repo_id: str, out: str | Path, revision: str | None = None, cache_dir: str | Path | None = None,
+         overwrite: bool = False) -> Path:
+    """Download a dataset or cache repo to `out` (checked, then renamed into place).
+
+    `out` follows the output rule (`wp_data.outputs`): absent, empty or an earlier pull's."""
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
     check_repo_id(repo_id)
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise UserError(f"{out}: exists and is not empty")
-    try:
-        snap = Path(snapshot_download(repo_id, repo_type="dataset", revision=revision, cache_dir=cache_dir))
-    except LocalEntryNotFoundError:
-        raise UserError(f"{repo_id}: not in the local Hugging Face cache and the Hub is unreachable "
-                        f"(HF_HUB_OFFLINE={os.environ.get('HF_HUB_OFFLINE', '0')})") from None
-    except (HfHubHTTPError, OSError, ValueError) as e:
-        raise UserError(f"pull {repo_id} failed: {str(e).splitlines()[0]}") from None
-    tmp = out.with_name(f".{out.name}.pull_tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(snap, tmp, symlinks=False)   # resolve the cache's blob links into real files
-    try:
-        kind = kind_of(tmp)
-        if kind == "cache":
-            from wp_data.cache.worldpilot_npz import verify
-            findings = verify(tmp)
-            if findings:
-                raise UserError(f"{repo_id}: the pulled cache fails verify: {findings[0]}")
-    except UserError:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        out.rmdir()
-    os.replace(tmp, out)
+    with outputs.claim_output(out, "hub pull", overwrite=overwrite) as out:
+        try:
+            snap = Path(snapshot_download(repo_id, repo_type="dataset", revision=revision, cache_dir=cache_dir))
+        except LocalEntryNotFoundError:
+            raise UserError(f"{repo_id}: not in the local Hugging Face cache and the Hub is unreachable "
+                            f"(HF_HUB_OFFLINE={os.environ.get('HF_HUB_OFFLINE', '0')})") from None
+        except (HfHubHTTPError, OSError, ValueError) as e:
+            raise UserError(f"pull {repo_id} failed: {str(e).splitlines()[0]}") from None
+        with outputs.staged_dir(out, "hub pull", repo_id=repo_id, revision=revision) as tmp:
+            shutil.copytree(snap, tmp, symlinks=False)   # resolve the cache's blob links into real files
+            if kind_of(tmp) == "cache":
+                from wp_data.cache.worldpilot_npz import verify
+                findings = verify(tmp)
+                if findings:
+                    raise UserError(f"{repo_id}: the pulled cache fails verify: {findings[0]}")
     return out

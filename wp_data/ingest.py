@@ -161,14 +161,18 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     dataset_writer.video_encoder(encoder)   # bad settings fail here, not in a worker
     # AV1 video is a small fraction of raw frames; a tenth of the sources is a generous floor
     need = sum(_size(p) for p in paths) // 10
-    with outputs.claim_output(out, COMMAND, inputs=paths, overwrite=overwrite, need_bytes=need) as out:
+    # a folder named as a source is an input as a whole: an --out inside it would be ingested next time
+    folders = [Path(s) for s in sources if Path(s).is_dir()]
+    with outputs.claim_output(out, COMMAND, inputs=[*paths, *folders], overwrite=overwrite, need_bytes=need) as out:
         staging = dataset_writer.staging_dir(out)
-        try:
-            return _ingest(paths, out, staging, profile, profile_path, repo_id, workers, strict, use_videos,
-                           progress, segment_size, encoder, engine)
-        except OSError as e:   # disk full, read-only: the staging is useless, the output untouched
-            shutil.rmtree(staging, ignore_errors=True)
-            raise UserError(f"{out}: {e.strerror or e}: {e.filename or ''}".rstrip(": ")) from None
+        # a refusal removes the staging (the rerun must change something); a crash or an
+        # interrupt keeps it, and says so, since the same command resumes from it
+        with outputs.scratch(staging, resumable=True):
+            try:
+                return _ingest(paths, out, staging, profile, profile_path, repo_id, workers, strict, use_videos,
+                               progress, segment_size, encoder, engine)
+            except OSError as e:   # disk full, read-only: the staging is useless, the output untouched
+                raise UserError(f"{out}: {e.strerror or e}: {e.filename or ''}".rstrip(": ")) from None
 
 
 def _size(path: Path) -> int:

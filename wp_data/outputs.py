@@ -6,8 +6,13 @@
   holder. The kernel drops the lock when its process dies, so a stale lock (kill -9) is
   simply taken over.
 - An existing output is replaced only when it is this command's own output, recognised by
-  the marker file it wrote (`.wp_output.json`), and never when it is or contains an input.
-  Anything else is refused (exit 2) unless the user passes --overwrite; inputs never.
+  the marker file it wrote (`.wp_output.json`, with the list of files it wrote), and never
+  when it is, contains or lies inside an input. Only the listed files are replaced: anything
+  a user added inside (notes, another command's folder) is carried over into the new output.
+  Anything else is refused (exit 2), naming what the folder is, unless --overwrite; inputs never.
+- A folder is published whole (`staged_dir`): built in a staging folder beside the output,
+  fsynced, renamed into place; a failed run removes its staging, unless it can resume from it
+  (and then it says so).
 - Before the work starts: the output's folder must be writable, have the space the stage
   expects, and the output must not be a mount point (it could not be renamed into place).
 """
@@ -69,6 +74,11 @@ def _write_atomically(path: str | Path, write: Callable[[BinaryIO], object]) -> 
     return path
 
 
+def write_stream(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
+    """`write(file)` into `path` atomically (temp beside it, fsync, rename); returns `path`."""
+    return _write_atomically(path, write)
+
+
 def write_bytes(path: str | Path, data: bytes) -> Path:
     """Write `data` to `path` atomically (temp beside it, fsync, rename)."""
     return _write_atomically(path, lambda f: f.write(data))
@@ -107,17 +117,70 @@ def _overlaps(out: Path, inp: Path) -> bool:
     return out == inp or out in inp.parents or (inp.is_dir() and inp in out.parents)
 
 
+def read_marker(out: str | Path) -> dict | None:
+    """The marker of the command that wrote `out`; None when there is none (or it is unreadable)."""
+    try:
+        doc = json.loads((Path(out) / MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
 def own_output(out: Path, command: str) -> bool:
     """True when `out` carries this command's marker."""
-    try:
-        return json.loads((Path(out) / MARKER).read_text()).get("command") == command
-    except (OSError, ValueError, AttributeError):
-        return False
+    return (read_marker(out) or {}).get("command") == command
 
 
-def mark_output(folder: str | Path, command: str, **extra) -> None:
-    """Record that `folder` is `command`'s output, so a rerun may replace it."""
-    write_json(Path(folder) / MARKER, {"command": command, **extra})
+def what_is(folder: str | Path) -> str | None:
+    """What a folder is, in a user's words, from its marker or its layout; None for a plain folder."""
+    folder = Path(folder)
+    command = (read_marker(folder) or {}).get("command")
+    if command:
+        return f"the output of `wp-data {command}`"
+    if (folder / "meta" / "info.json").is_file():
+        return "a LeRobot dataset"
+    return None
+
+
+def listed_files(folder: Path) -> list[str]:
+    """Every file under `folder` (relative, sorted), the marker excepted."""
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
+                  if (p.is_file() or p.is_symlink()) and p.name != MARKER)
+
+
+def mark_output(folder: str | Path, command: str, files: list[str] | None = None, **extra) -> None:
+    """Record that `folder` is `command`'s output, so a rerun may replace it; `files`: the
+    files it wrote (a rerun replaces only those and keeps whatever else it finds)."""
+    doc = {"command": command, **extra}
+    if files is not None:
+        doc["files"] = files
+    write_json(Path(folder) / MARKER, doc)
+
+
+def foreign_entries(out: Path) -> list[Path]:
+    """What inside our own output `out` its marker does not list (a user's notes, another
+    command's folder), as the topmost such paths. A marker without a file list: none."""
+    marker = read_marker(out) or {}
+    if not isinstance(marker.get("files"), list):
+        return []
+    ours = set(marker["files"])
+    ancestors = {str(p) for f in ours for p in Path(f).parents}
+    found: list[Path] = []
+
+    def walk(folder: Path) -> None:
+        for p in sorted(folder.iterdir()):
+            rel = str(p.relative_to(out))
+            if p.name == MARKER and folder == out:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                if rel in ancestors:
+                    walk(p)
+                else:
+                    found.append(p)
+            elif rel not in ours:
+                found.append(p)
+    walk(out)
+    return found
 
 
 def check_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (), overwrite: bool = False,
@@ -140,8 +203,9 @@ def check_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (
         elif os.path.ismount(out):
             raise UserError(f"{out}: is a mount point and cannot be replaced; write into a folder inside it")
         elif any(out.iterdir()) and not (own_output(out, command) or recognised or overwrite):
-            raise UserError(f"{out}: exists and is not an output of `wp-data {command}`; choose another --out "
-                            "(or pass --overwrite to replace it)")
+            what = what_is(out)
+            raise UserError(f"{out}: exists and is {what + ', ' if what else ''}not an output of `wp-data {command}`;"
+                            " choose another --out (or pass --overwrite to replace it)")
     check_writable(out.parent, need_bytes)
     return out
 
@@ -167,21 +231,123 @@ def remove_output(path: Path) -> None:
         shutil.rmtree(path)
 
 
-def publish_dir(tmp: str | Path, out: str | Path, command: str) -> Path:
-    """Mark the finished folder `tmp` as `command`'s output and rename it onto `out`.
+def _fsync_tree(folder: Path) -> None:
+    """Flush every file under `folder` and the folders themselves: after the rename a power
+    cut must not leave a published output of empty files."""
+    for p in [*folder.rglob("*"), folder]:
+        if p.is_symlink():
+            continue
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
-    `out` was checked by `check_output` when the stage started; whatever is there now is
-    moved aside first and removed only after the new output is in place.
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _carry_over(out: Path, tmp: Path) -> None:
+    """Move what a user added inside our old output `out` into the new one `tmp`; refuse when
+    the new output writes a file of the same name."""
+    for p in foreign_entries(out):
+        dest = tmp / p.relative_to(out)
+        if dest.exists() or dest.is_symlink():
+            raise UserError(f"{p}: is not a file this command wrote, and the new output writes {dest.name} there; "
+                            f"move it out of {out} and rerun")
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(p, dest)
+
+
+def publish_dir(tmp: str | Path, out: str | Path, command: str, fsync: bool = True, **extra) -> Path:
+    """Mark the finished folder `tmp` as `command`'s output (with its file list) and rename it onto `out`.
+
+    `out` was checked by `check_output` when the stage started. When it is this command's
+    own earlier output, what a user added inside it is carried over first; whatever is there
+    then is moved aside and removed only after the new output is in place.
     """
     tmp, out = Path(tmp), Path(out)
-    mark_output(tmp, command)
+    files = listed_files(tmp)
+    if own_output(out, command):
+        _carry_over(out, tmp)
+    mark_output(tmp, command, files=files, **extra)
+    if fsync:
+        _fsync_tree(tmp)
     old = out.with_name(f".{out.name[:100]}.wp_old")
     remove_output(old)
     if out.exists() or out.is_symlink():
         os.replace(out, old)
     os.replace(tmp, out)
+    if fsync:
+        _fsync_dir(out.parent)
     remove_output(old)
     return out
+
+
+def staging_name(out: Path, kind: str = "wp_tmp") -> Path:
+    """A hidden folder beside `out` (same file system, so the final rename never copies)."""
+    return out.with_name(f".{out.name[:100]}.{kind}")
+
+
+@contextmanager
+def scratch(path: str | Path, resumable: bool = False, keep: bool = False) -> Iterator[Path]:
+    """A staging folder that a failure removes. `resumable`: a crash or an interrupt keeps it
+    (a rerun of the same command resumes from it) and says so on stderr; a refusal (UserError)
+    still removes it, since the rerun must change something anyway. `keep`: left on success."""
+    path = Path(path)
+    try:
+        yield path
+    except BaseException as e:
+        if resumable and not isinstance(e, UserError) and path.exists():
+            import sys
+            print(f"{path}: kept the staging of this run; rerun the same command to resume from it "
+                  f"(or remove it to start over)", file=sys.stderr)
+        else:
+            remove_output(path)
+        raise
+    if not keep:
+        remove_output(path)
+
+
+@contextmanager
+def staged_dir(out: str | Path, command: str, resumable: bool = False, staging: str | Path | None = None,
+               fsync: bool = True, **extra) -> Iterator[Path]:
+    """Stage a folder beside `out`, publish it onto `out` by rename when the block succeeds.
+
+    Yields the staging path (not created: the caller or the library it calls makes it). On
+    success it is marked as `command`'s output with the list of its files, fsynced and renamed
+    onto `out` (see `publish_dir`); on failure it is removed, unless `resumable` (see `scratch`).
+    `staging`: the caller's own staging path (it may hold work already); by default
+    `.<out>.wp_tmp`, where a stale one of a killed run is removed first.
+    """
+    out = Path(out)
+    tmp = Path(staging) if staging is not None else staging_name(out)
+    if staging is None:
+        remove_output(tmp)
+    with scratch(tmp, resumable, keep=True):
+        yield tmp
+        publish_dir(tmp, out, command, fsync=fsync, **extra)
+
+
+def _lock_holder(lock: Path, wait_s: float = 2.0) -> dict:
+    """The holder's pid/host/command. The holder writes them just after taking the lock, so
+    an empty (or half-written) file means "being written": read again for up to `wait_s`."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            holder = json.loads(lock.read_text())
+            if isinstance(holder, dict) and holder:
+                return holder
+        except (OSError, ValueError):
+            pass
+        if time.monotonic() > deadline:
+            return {}
+        time.sleep(0.02)
 
 
 @contextmanager
@@ -198,10 +364,7 @@ def output_lock(out: str | Path, command: str) -> Iterator[Path]:
             os.close(fd)
             if e.errno not in (errno.EAGAIN, errno.EACCES):
                 raise
-            try:
-                holder = json.loads(lock.read_text())
-            except (OSError, ValueError):
-                holder = {}
+            holder = _lock_holder(lock)
             raise UserError(f"{out}: in use by `wp-data {holder.get('command', '?')}` (pid {holder.get('pid', '?')} "
                             f"on {holder.get('host', '?')}, since {holder.get('since', '?')}); wait for it to finish"
                             ) from None

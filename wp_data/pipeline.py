@@ -33,7 +33,7 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from wp_data import shipped
+from wp_data import outputs as output_rule, shipped
 from wp_data.errors import UserError
 from wp_data.yaml_files import read_mapping, validated
 
@@ -181,9 +181,9 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
                                        _files_stamp([expand(p, env) for p in stage.inputs])]).encode()).hexdigest()
         record_path = state / f"{stage.name}.json"
         # this run so far, so a stage like `summary` reports the stages before it
-        (state / "last_run.json").write_text(json.dumps(records, indent=2))
+        output_rule.write_json(state / "last_run.json", records)
         outputs = [Path(expand(p, env)) for p in stage.outputs]
-        old = json.loads(record_path.read_text()) if record_path.exists() else {}
+        old = read_record(record_path)
         selected = only is None or stage.name in only
         if not selected or (not force and old.get("key") == key and all(p.exists() for p in outputs)):
             records.append(dict(old, stage=stage.name, status="skipped" if selected else "not selected"))
@@ -204,10 +204,28 @@ def run_pipeline(path: str | Path, out: str | None = None, preset: str | None = 
         previous_key = hashlib.sha256(f"{key}|{stamp}".encode()).hexdigest()
         record = {"stage": stage.name, "call": described, "key": key, "outputs": [str(p) for p in outputs],
                   "outputs_stamp": stamp, "seconds": round(time.perf_counter() - start, 2), "status": "ran"}
-        record_path.write_text(json.dumps(record, indent=2))
+        output_rule.write_json(record_path, record)   # whole or not at all: a kill never leaves half a record
         records.append(record)
-    (state / "last_run.json").write_text(json.dumps(records, indent=2))
+    output_rule.write_json(state / "last_run.json", records)
     return records
+
+
+def read_record(path: Path) -> dict:
+    """A stage's record of success; {} (not done) when absent or damaged.
+
+    A damaged record (cut by a full disk, edited by hand) says nothing reliable about the
+    stage, and rerunning a stage is always safe (its output rule replaces or resumes its own
+    output), so the stage reruns with a warning naming the file instead of stopping the run."""
+    if not path.exists():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+        if not isinstance(doc, dict):
+            raise ValueError("not a JSON object")
+        return doc
+    except (OSError, ValueError) as e:
+        print(f"warning: {path}: damaged pipeline record ({e}); running the stage again", file=sys.stderr)
+        return {}
 
 
 def run_stage(path: str | Path, name: str, out: str | None = None, preset: str | None = None,

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import threading
 from collections.abc import Iterator
@@ -29,7 +28,8 @@ from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preproc
                                        complete_shards, dataset_identity, read_manifest, row_dtype)
 from wp_data.cache.ray_engine import run_ray
 from wp_data.errors import UserError
-from wp_data.outputs import MARKER, check_writable, claim_output, mark_output, remove_output, require_finite
+from wp_data.outputs import (MARKER, check_writable, claim_output, mark_output, read_marker, remove_output,
+                             require_finite, write_text)
 from wp_data.wam.episode_frames import EpisodeReader
 from wp_data.wam.interface import Wam, WamOutput, WamSpec
 from wp_data.wam.source import is_server
@@ -121,9 +121,7 @@ def _start(out: Path, plan: dict, total: int, dtype: np.dtype, shard_rows: int) 
         stale.unlink()
     out.mkdir(parents=True, exist_ok=True)
     mark_output(out, COMMAND)
-    tmp = out / f".{PLAN}.tmp"
-    tmp.write_text(json.dumps(plan, indent=2))
-    os.replace(tmp, plan_file)
+    write_text(plan_file, json.dumps(plan, indent=2))   # atomic: a kill leaves no half plan
     return 0
 
 
@@ -142,7 +140,10 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
     for ep in episodes:
         reader.meta(ep)   # unknown episode -> clear error before any work
     inputs = [dataset] + ([wam_source] if wam_source and not is_server(wam_source) else [])
-    ours = (out / PLAN).exists() or (out / MANIFEST).exists()   # a prior cache: the identity check decides
+    # a prior cache (in progress or finished): the identity check decides; another command's
+    # output with a manifest.json (training shards) is not one, and check_output names it
+    ours = ((out / PLAN).exists() or (out / MANIFEST).exists()) and \
+        (read_marker(out) or {}).get("command", COMMAND) == COMMAND
     with claim_output(out, COMMAND, inputs, overwrite, recognised=ours) as out:
         if wam is not None:
             return _build(reader, wam_source, out, episodes, opts, wam, overwrite)

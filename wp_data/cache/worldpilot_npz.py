@@ -8,7 +8,6 @@ round-trip exactly: float16 stays float16. Nothing is loaded with pickle.
 """
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import sys
@@ -21,7 +20,8 @@ from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, CacheError, CacheWrit
                                        PriorCache, WamIdentity, check_lengths, dataset_identity,
                                        episode_lengths, sha256_file)
 from wp_data.errors import UserError
-from wp_data.outputs import check_output, claim_output, output_lock, remove_output
+from wp_data.outputs import (MARKER, check_output, claim_output, mark_output, output_lock, own_output,
+                             read_marker, remove_output, what_is, write_stream)
 
 KEYS = {"future_image_latents": np.float16, "action_chunk": np.float16, "value": np.float32}
 EPISODE_FILE = re.compile(r"episode_(\d{6})\.npz")
@@ -38,29 +38,71 @@ def check_split_name(split: str) -> str:
     return split
 
 
+EXPORT = "cache export"
+
+
 def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path]:
-    """Write one World Pilot .npz per cached episode under `<out>/<split>/`."""
+    """Write one World Pilot .npz per cached episode under `<out>/<split>/`.
+
+    The split folder's marker lists the files written, with their sha256 and the cache's WAM:
+    a rerun replaces only those, never a file it did not write, and `cache import` refuses an
+    .npz that is not one of them (another WAM's priors left in the split)."""
     folder = Path(out) / check_split_name(split)
     if folder.is_symlink():   # writing through it would put files wherever the link points
         raise UserError(f"{folder}: the split folder is a symlink (to {folder.resolve()}); export into a real folder")
-    check_output(folder, "cache export", inputs=[cache_path], overwrite=True)   # the layout's files are ours
-    with output_lock(folder, "cache export"):
-        return _export(PriorCache.open(cache_path), folder)
+    for where in (Path(out), folder):
+        what = what_is(where)
+        if what and not (where == folder and own_output(folder, EXPORT)):
+            raise UserError(f"{where}: is {what}; export into a folder of its own")
+    check_output(folder, EXPORT, inputs=[cache_path], overwrite=True)   # the layout's files are ours
+    with output_lock(folder, EXPORT):
+        cache = PriorCache.open(cache_path)
+        _check_not_users(folder, [f"episode_{ep:06d}.npz" for ep in cache.episodes])
+        return _export(cache, folder)
+
+
+def _check_not_users(folder: Path, names: list[str]) -> None:
+    """Refuse to write over a file in the split that an earlier export of ours did not write."""
+    ours = set((read_marker(folder) or {}).get("files") or []) if own_output(folder, EXPORT) else set()
+    theirs = [n for n in names if (folder / n).exists() and n not in ours]
+    if theirs:
+        raise UserError(f"{folder / theirs[0]}: exists and was not written by `wp-data {EXPORT}`"
+                        f"{f' ({len(theirs)} such files)' if len(theirs) > 1 else ''}; move it away or export "
+                        f"into another split")
 
 
 def _export(cache: PriorCache, folder: Path) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
+    old = set((read_marker(folder) or {}).get("files") or []) if own_output(folder, EXPORT) else set()
     written = []
     for ep in tqdm(cache.episodes, desc="export npz", unit="ep", file=sys.stderr):
         rows = cache.rows_for_episode(ep)
-        dest = folder / f"episode_{ep:06d}.npz"
-        tmp = folder / f".{dest.name}.tmp"
-        with open(tmp, "wb") as f:   # a file object, so savez does not append another ".npz"
-            np.savez_compressed(f, future_image_latents=cache.latents[rows], action_chunk=cache.trajectory[rows],
-                                value=cache.value[rows])
-        os.replace(tmp, dest)
-        written.append(dest)
+        # a file object, so savez does not append another ".npz"; atomic and fsynced
+        written.append(write_stream(folder / f"episode_{ep:06d}.npz", lambda f: np.savez_compressed(
+            f, future_image_latents=cache.latents[rows], action_chunk=cache.trajectory[rows], value=cache.value[rows])))
+    names = [p.name for p in written]
+    for stale in old - set(names):   # an earlier export's episode this cache does not have
+        (folder / stale).unlink(missing_ok=True)
+    mark_output(folder, EXPORT, files=names, wam=cache.manifest.get("wam"),
+                sha256={p.name: sha256_file(p) for p in written})
     return written
+
+
+def check_exported(folder: Path, files: list[tuple[int, Path]]) -> None:
+    """An exported split holds only what its export wrote: refuse an .npz it did not (another
+    WAM's priors, a hand-edited file), which would mix priors silently."""
+    marker = read_marker(folder) or {}
+    sums = marker.get("sha256")
+    if marker.get("command") != EXPORT or not isinstance(sums, dict):
+        return   # a split from World Pilot itself: nothing to check against
+    wam = (marker.get("wam") or {}).get("name", "?")
+    for _, f in files:
+        if f.name not in sums:
+            raise UserError(f"{f}: not written by the export in {folder / MARKER} (WAM {wam}); an .npz of another "
+                            "WAM or run: remove it from the split")
+        if sha256_file(f) != sums[f.name]:
+            raise UserError(f"{f}: differs from the one exported with WAM {wam} (sha256, see {folder / MARKER}); "
+                            "another WAM's priors or an edited file: export again")
 
 
 def _split_dir(src: Path, split: str | None) -> Path:
@@ -146,6 +188,7 @@ def _import_rows(files: list[tuple[int, Path]], writer: CacheWriter, lengths: di
     index, start = [], 0
     for ep, f in tqdm(files, desc="import npz", unit="ep", file=sys.stderr):
         arrays = read_episode_npz(f)
+        check_exported(f.parent, [(ep, f)])   # after the content checks, which name the bad frames
         n = len(arrays["value"])
         if arrays["future_image_latents"].shape[1:] != latent_shape or arrays["action_chunk"].shape[1:] != traj_shape:
             raise UserError(f"{f}: shapes {arrays['future_image_latents'].shape[1:]} / {arrays['action_chunk'].shape[1:]}"

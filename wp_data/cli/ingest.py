@@ -8,8 +8,8 @@ import sys
 def _ingest(args) -> int:
     from pathlib import Path
     from wp_data.ingest import grouped_reasons, ingest
-    from wp_data.outputs import MARKER
-    if (Path(args.out) / MARKER).exists():
+    from wp_data.outputs import own_output
+    if own_output(Path(args.out), "ingest"):
         print(f"{args.out}: replacing the dataset an earlier ingest wrote there", file=sys.stderr)
     report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
                     strict=args.strict, use_videos=False if args.images else None,

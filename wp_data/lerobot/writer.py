@@ -239,10 +239,9 @@ class SegmentWriter:
             return False
         with _quiet_lerobot():
             self._ds.finalize()
-        _check_video_lengths(self.tmp)
-        if self.dest.exists():
-            shutil.rmtree(self.dest)
-        os.replace(self.tmp, self.dest)
+        # a segment lives in the ingest's staging: published whole, fsynced later with the dataset
+        with outputs.staged_dir(self.dest, "ingest segment", staging=self.tmp, fsync=False):
+            _check_video_lengths(self.tmp)
         return True
 
 
@@ -266,15 +265,13 @@ def aggregate(staged: list[Path], out: Path, extra_files: dict[str, str] | None 
               command: str = "ingest") -> Path:
     """Merge staged datasets (in this order) into a temp folder and publish it at `out`.
 
-    The caller has claimed `out` (`outputs.claim_output`); the temp folder is removed on error.
+    The caller has claimed `out` (`outputs.claim_output`); the staging is removed on error.
     """
     from wp_data.lerobot.merge import merge_segments
 
     if not staged:
         raise UserError(f"{out}: no episodes to write (all quarantined or filtered out)")
-    tmp = out.with_name(f".{out.name[:100]}.wp_tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with outputs.staged_dir(out, command) as tmp:
         if len(staged) == 1:  # already a complete dataset
             os.replace(staged[0], tmp)
         else:
@@ -283,15 +280,12 @@ def aggregate(staged: list[Path], out: Path, extra_files: dict[str, str] | None 
         write_fingerprints(tmp)    # first/last frame per episode: a swapped video is caught
         for name, text in (extra_files or {}).items():
             outputs.write_text(tmp / name, text)
-        return outputs.publish_dir(tmp, out, command)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return out
 
 
 def staging_dir(out: Path) -> Path:
     """Where staged episodes live: beside the output, so the final rename never crosses it."""
-    return out.with_name(f".{out.name[:100]}.wp_staging")
+    return outputs.staging_name(out, "wp_staging")
 
 
 def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, repo_id: str = "local/dataset",
@@ -305,11 +299,9 @@ def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, repo_id: 
         staging = staging_dir(out)
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir(parents=True)
-        try:
+        with outputs.scratch(staging):
             writer = SegmentWriter(staging / "segment_000000", use_videos, robot_type)
             for ep in episodes:
                 writer.add(ep)
             aggregate([writer.dest] if writer.close() else [], out)
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
     return out

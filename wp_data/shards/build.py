@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
-import tempfile
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,7 @@ from tqdm import tqdm
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError
-from wp_data.outputs import claim_output, publish_dir, require_finite, sha256_file, write_text
+from wp_data.outputs import claim_output, require_finite, sha256_file, staged_dir, write_text
 from wp_data.shards.instructions import embed_instruction
 from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
 from wp_data.shards.normalization import NormSpec, Normalization
@@ -165,8 +165,8 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     with claim_output(out, COMMAND, inputs=inputs, overwrite=overwrite, need_bytes=need) as out:
         for stale in out.parent.glob(f".{out.name}.tmp-*"):      # left by a killed build
             shutil.rmtree(stale, ignore_errors=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-        try:
+        with closing(reader), staged_dir(out, COMMAND) as tmp:
+            tmp.mkdir()
             writer = _ShardWriter(tmp, rows_per_shard)
             ep_rows, row = [], 0
             if engine == "ray":   # episode blocks from Ray workers, in episode order
@@ -197,12 +197,6 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
                 rows=row, rows_per_shard=rows_per_shard, tasks=tasks, episodes=ep_rows,
                 normalization=normalization, instructions=instr, shards=shards)
             write_text(tmp / "manifest.json", manifest.model_dump_json(indent=1))   # last
-            publish_dir(tmp, out, COMMAND)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        finally:
-            reader.close()
     return manifest
 
 

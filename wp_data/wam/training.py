@@ -146,17 +146,11 @@ def train(datasets: list[str], out: str | Path, cfg: TinyWamConfig | None = None
     `out` follows the output rule (`wp_data.outputs`) and appears whole, by rename, at the end."""
     with outputs.claim_output(out, COMMAND, inputs=datasets, overwrite=overwrite) as out:
         wam, figures = _fit(datasets, cfg or TinyWamConfig(), opts or TrainOptions(), views)
-        tmp = out.with_name(f".{out.name[:100]}.wp_tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        try:
+        with outputs.staged_dir(out, COMMAND) as tmp:
             wam.save(tmp, {"training": {"datasets": figures["datasets"], "steps": figures["steps"],
                                         "seed": figures["seed"], "views": views or {}}})
             outputs.write_json(tmp / "heldout.json", figures)
             plot_heldout(figures["heldout"], tmp / "heldout.png")
-            outputs.publish_dir(tmp, out, COMMAND)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
     return figures
 
 

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.outputs import claim_output, mark_output, write_text
+from wp_data.outputs import claim_output, staged_dir, write_text
 from wp_data.sim.envs.perturb import Perturbation
 
 RESULTS_VERSION = 1
@@ -362,9 +362,13 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
     inputs = [p for p in (policy, wam) if p and Path(p).exists()]
     with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
-        result = EvalRun(cfg, tasks, list(axes), levels, episodes, out, workers, videos).run()
-        mark_output(out, "eval")
-        return result
+        # staged: a failed run (a full disk) leaves nothing, and a rerun replaces the old
+        # run's files, videos included, keeping only what a user added
+        try:
+            with staged_dir(out, "eval") as tmp:
+                return EvalRun(cfg, tasks, list(axes), levels, episodes, tmp, workers, videos).run()
+        except OSError as e:
+            raise UserError(f"{out}: cannot write the results ({e.strerror or e}); nothing was left behind") from None
 
 
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.outputs import output_lock
+from wp_data.outputs import output_lock, staged_dir
 
 FORMATS = ("mcap", "rosbag1", "rosbag2", "lerobot")
 TOPICS = {
@@ -347,16 +347,10 @@ def staged_recording(out: Path) -> Iterator[Path]:
         raise UserError(f"--out {out}: folder exists and is not empty")
     with output_lock(out, "sim record"):
         staging = out.with_name(f".{out.name}.partial")
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir(parents=True)
-        try:
+        shutil.rmtree(staging, ignore_errors=True)   # a killed recorder's
+        with staged_dir(out, "sim record", staging=staging) as staging:   # never half a recording
+            staging.mkdir(parents=True)
             yield staging
-            if out.exists():
-                out.rmdir()
-            os.replace(staging, out)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)   # never leave half a recording behind
-            raise
 
 
 def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, image_size: int, fps: int,
