@@ -50,11 +50,11 @@ def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path
     folder = Path(out) / check_split_name(split)
     if folder.is_symlink():   # writing through it would put files wherever the link points
         raise UserError(f"{folder}: the split folder is a symlink (to {folder.resolve()}); export into a real folder")
+    check_output(folder, EXPORT, inputs=[cache_path], overwrite=True)   # the layout's files are ours
     for where in (Path(out), folder):
         what = what_is(where)
         if what and not (where == folder and own_output(folder, EXPORT)):
             raise UserError(f"{where}: is {what}; export into a folder of its own")
-    check_output(folder, EXPORT, inputs=[cache_path], overwrite=True)   # the layout's files are ours
     with output_lock(folder, EXPORT):
         cache = PriorCache.open(cache_path)
         _check_not_users(folder, [f"episode_{ep:06d}.npz" for ep in cache.episodes])
