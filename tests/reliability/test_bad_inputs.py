@@ -375,6 +375,41 @@ def _npz_edit(folder: Path, episode: int, key: str, value: float) -> None:
         np.savez_compressed(fh, **arrays)
 
 
+# ---------------------------------------------------------------- outputs in the wrong place (issue 25)
+
+def out_inside_input_folder(tmp: Path, base: dict) -> Case:
+    """`ingest rec --out rec/sub`: the next `ingest rec` would ingest the dataset's files."""
+    rec = tmp / "rec"
+    rec.mkdir()
+    shutil.copy(base["hdf5"], rec / "libero.hdf5")
+    return Case(["ingest", str(rec), "--profile", str(LIBERO), "--out", str(rec / "sub")], rec,
+                ["lies inside the input", "rec"], absent=rec / "sub")
+
+
+def export_over_users_file(tmp: Path, base: dict) -> Case:
+    split = tmp / "npz" / "split"
+    split.mkdir(parents=True)
+    (split / "episode_000000.npz").write_bytes(b"the user's own file")
+    return Case(["cache", "export", str(base["cache"]), "--out", str(tmp / "npz"), "--split", "split"], tmp / "npz",
+                ["episode_000000.npz", "not written by `wp-data cache export`"])
+
+
+def export_into_dataset(tmp: Path, base: dict) -> Case:
+    ds = existing_output(tmp, base, "ds_copy")
+    return Case(["cache", "export", str(base["cache"]), "--out", str(ds), "--split", "split"], ds,
+                ["ds_copy", "is the output of `wp-data ingest`", "folder of its own"])
+
+
+def npz_of_another_wam(folder: Path) -> None:
+    """A second .npz left in the split (here: a copy under a new name, as another WAM's export would be)."""
+    shutil.copy(folder / "episode_000000.npz", folder / "episode_000002.npz")
+
+
+def onto_shards(tmp: Path, base: dict, command: list[str], words: list[str]) -> Case:
+    shards = copy_of(tmp, base, "shards")
+    return Case([*command, "--out", str(shards)], shards, ["is the output of `wp-data shards build`", *words])
+
+
 # ---------------------------------------------------------------- profiles, pipelines, recipes
 
 def yaml_file(tmp: Path, name: str, text: str | bytes) -> Path:
@@ -467,6 +502,13 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     "shards_checksum_mismatch": bad_shard_checksum,
     "shards_file_truncated": shard_truncated,
     "shards_manifest_lies_about_rows": shard_manifest_lies,
+    "npz_of_another_wam": lambda t, b: npz_case(t, b, npz_of_another_wam, ["episode_000002.npz", "not written by the export", "another wam"]),
+    # outputs in the wrong place
+    "out_inside_input_folder": out_inside_input_folder,
+    "cache_export_over_a_users_file": export_over_users_file,
+    "cache_export_into_a_dataset": export_into_dataset,
+    "precompute_onto_shards": lambda t, b: onto_shards(t, b, ["precompute", str(b["ds"]), "--wam", str(b["wam"]), "--batch-size", "8", *b["views"]], ["not an output of `wp-data precompute`"]),
+    "ingest_onto_shards": lambda t, b: onto_shards(t, b, ["ingest", str(b["hdf5"]), "--profile", str(LIBERO)], ["not an output of `wp-data ingest`"]),
     # profiles
     "profile_not_yaml": lambda t, b: profile_case(t, b, "format: hdf5\nfps: [20\n", ["cannot read"]),
     "profile_unknown_field": lambda t, b: profile_case(t, b, GOOD_PROFILE + "\nframerate: 20\n", ["framerate"]),
