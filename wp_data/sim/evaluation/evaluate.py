@@ -33,7 +33,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.executor import Executor
-from wp_data.outputs import claim_output, mark_output, write_text
+from wp_data.outputs import claim_output, staged_dir, write_text
 from wp_data.sim.envs import SimEnv
 from wp_data.sim.envs.perturb import Perturbation
 from wp_data.sim.evaluation.policies import EvalPolicy
@@ -331,11 +331,15 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
     inputs = [p for p in (policy, wam) if p and Path(p).exists()]
     with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
+        # staged: a failed run (a full disk) leaves nothing, and a rerun replaces the old
+        # run's files, videos included, keeping only what a user added
         trials = plan_trials(tasks, list(axes), levels, episodes, cfg.seed, videos, cfg.suite)
-        records, wall = run_trials(cfg, trials, workers)
-        result = write_results(out, cfg, records, wall, workers)
-        mark_output(out, "eval")
-        return result
+        try:
+            with staged_dir(out, "eval") as tmp:
+                records, wall = run_trials(cfg, trials, workers)
+                return write_results(tmp, cfg, records, wall, workers)
+        except OSError as e:
+            raise UserError(f"{out}: cannot write the results ({e.strerror or e}); nothing was left behind") from None
 
 
 
