@@ -4,7 +4,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from wp_data.cli import main
+
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
 
 AXES = {"none", "camera", "robot", "language", "light", "background", "noise", "layout"}
 

@@ -92,6 +92,7 @@ def test_action_chunks_pad_at_episode_end(libero):
     np.testing.assert_array_equal(sample["action"][3:].numpy(), np.repeat(sample["action"][2:3].numpy(), K - 3, 0))
 
 
+@pytest.mark.slow
 def test_bad_demo_is_quarantined_and_strict_exits_2(tmp_path):
     src = tmp_path / "src"
     src.mkdir()
@@ -180,6 +181,7 @@ def test_selection_by_index_and_task(tmp_path):
                                                         "task 'open the top drawer' not selected"}
 
 
+@pytest.mark.slow
 def test_killed_ingest_resumes_to_the_same_dataset(tmp_path):
     src = tmp_path / "src"
     src.mkdir()

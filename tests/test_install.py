@@ -13,6 +13,9 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
+
 REPO = Path(__file__).resolve().parents[1]
 
 TINY = """

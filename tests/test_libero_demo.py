@@ -7,6 +7,9 @@ import pytest
 
 from wp_data.cli import main
 
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
+
 AXES = {"none", "camera", "robot", "language", "light", "background", "noise", "layout"}
 
 

@@ -13,6 +13,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from wp_data.cli import main
 from wp_data.sim.envs.libero_experts import Goal, expert_tasks, parse_goal
 
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
+
 SUITES = ("libero_object", "libero_spatial")
 
 

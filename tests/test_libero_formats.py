@@ -57,6 +57,7 @@ def _check(ds, demo) -> None:
     assert frames[0]["observation.images.wrist"].shape == (3, SIZE, SIZE)
 
 
+@pytest.mark.slow
 def test_suite_records_mcap_that_ingests_into_the_libero_layout(expected, tmp_path):
     rec = tmp_path / "rec"
     assert main(["sim", "record", "--suite", SUITE, "--tasks", str(TASK), "--episodes", "1", "--format", "mcap",

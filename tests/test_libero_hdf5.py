@@ -17,6 +17,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from wp_data.cli import main
 
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
+
 ROOT = Path(__file__).resolve().parents[1]
 LIBERO_PROFILE = ROOT / "pipelines" / "libero_hdf5.yaml"
 SIZE = 64

@@ -113,6 +113,7 @@ def test_a_lock_left_by_a_killed_writer_is_taken_over(tmp_path):
         assert json.loads(lock.read_text())["pid"] == os.getpid()
 
 
+@pytest.mark.slow
 def test_two_concurrent_ingests_one_refuses_one_writes(tmp_path):
     # both start at once; each takes seconds to write, far longer than the two start-ups differ
     src = tmp_path / "rec"

@@ -19,6 +19,9 @@ from wp_data.profile import load_profile
 from wp_data.validate.run import RunOptions, validate
 
 ray = pytest.importorskip("ray")
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
+
 ROOT = Path(__file__).resolve().parents[1]
 LIBERO_PROFILE = ROOT / "pipelines" / "libero_hdf5.yaml"
 

@@ -23,6 +23,9 @@ import pytest
 from factories import write_lerobot_v21, write_libero_hdf5
 from recording_factory import write_teleop_recording
 
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
+
 ROOT = Path(__file__).resolve().parents[1]
 HUB_REPO = "IPEC-COMMUNITY/libero_10_no_noops_1.0.0_lerobot"
 MODEL = ["model.d_model=32", "model.n_heads=2", "model.conv_channels=[8,16]", "model.prior_hidden=64",

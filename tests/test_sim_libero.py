@@ -129,6 +129,7 @@ def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
     assert (trial["steps"], trial["queries"]) == (8, 2)
 
 
+@pytest.mark.slow
 def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
     from wp_data.sim.envs.perturb import Perturbation
     task = libero_env.LiberoTask("libero_object", 0, image_size=32)

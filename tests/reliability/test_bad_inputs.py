@@ -621,6 +621,7 @@ def test_bad_input_is_refused_clearly_and_leaves_outputs_alone(name, base, tmp_p
         assert not case.absent.exists(), f"a partial output {case.absent} was left"
 
 
+@pytest.mark.slow
 def test_a_real_process_exits_2_with_the_message_last_and_no_traceback(tmp_path):
     """The same contract seen from outside: `wp-data` as a process, stderr as the user sees it."""
     import os

@@ -26,6 +26,9 @@ import pytest
 
 from reliability.common import REPO, RESULTS, tree_hashes
 
+pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+
+
 SEED = 20261213
 KILLS_PER_STAGE = 3
 LIBERO_PROFILE = REPO / "pipelines" / "libero_hdf5.yaml"

@@ -11,6 +11,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from reliability.common import REPO
 
 SCRIPT = r"""
@@ -37,6 +39,7 @@ except UserError as e:
 """
 
 
+@pytest.mark.slow
 def test_an_incomplete_local_dataset_never_asks_the_hub(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE",
                                                                "TRANSFORMERS_OFFLINE")}
