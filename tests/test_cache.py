@@ -71,7 +71,9 @@ def test_precompute_verify_export_import_round_trip(setup, tmp_path, capsys):
     assert main(["cache", "verify", str(cache), "--dataset", str(dataset)]) == 0
     exported = tmp_path / "wp"
     assert main(["cache", "export", str(cache), "--out", str(exported), "--split", "blob_lerobot"]) == 0
-    assert sorted(p.name for p in (exported / "blob_lerobot").iterdir()) == [f"episode_{i:06d}.npz" for i in range(6)]
+    # the export's marker (.wp_output.json: which files, their sha256, the WAM) sits beside the episodes
+    assert sorted(p.name for p in (exported / "blob_lerobot").iterdir() if not p.name.startswith(".")) == \
+        [f"episode_{i:06d}.npz" for i in range(6)]
     with np.load(exported / "blob_lerobot" / "episode_000002.npz", allow_pickle=False) as z:
         assert sorted(z.files) == ["action_chunk", "future_image_latents", "value"]
         assert z["future_image_latents"].dtype == np.float16 and z["future_image_latents"].shape == (40, 2, 8, 8, 8)
