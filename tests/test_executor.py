@@ -202,3 +202,11 @@ def test_only_the_executor_starts_processes_or_ray():
             if f.relative_to(PACKAGE).as_posix() == "sources/messages.py":
                 hit -= {"concurrent.futures"}   # its decode threads are no stage's executor (see there)
             assert not hit, f"{f}: imports {hit}"
+
+
+def test_on_done_reports_each_item_as_it_ends_in_any_engine_path(tmp_path):
+    """A progress bar moves as items finish, not only when their turn in the output comes."""
+    for ex, kw in [(Executor(), {}), (Executor(workers=2), {"parent_works": True}), (Executor(workers=2), {})]:
+        seen = []
+        assert list(ex.map(_slow_square, [(i, 0.01) for i in range(5)], on_done=seen.append, **kw)) == [i * i for i in range(5)]
+        assert sorted(seen) == list(range(5))

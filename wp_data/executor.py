@@ -66,7 +66,8 @@ class Executor:
 
     def map(self, fn: Callable, items: Iterable[tuple], *, setup: Callable | None = None,
             setup_args: tuple = (), start: str = "spawn", preload: Sequence[str] = (),
-            parent_works: bool = False, in_process: Callable[[], Iterator] | None = None) -> Iterator:
+            parent_works: bool = False, in_process: Callable[[], Iterator] | None = None,
+            on_done: Callable[[int], None] | None = None) -> Iterator:
         """`fn(*item)` for every item, yielded in item order.
 
         `start`, `preload`: how pool children start (spawn, or forkserver with modules imported
@@ -74,16 +75,20 @@ class Executor:
         starts (it takes them from the back; the pool from the front). `in_process`: the
         stage's own form of the whole loop for the local engine, which then always uses it
         (validate and shards share one reader with the caller, precompute one WAM).
+        `on_done(i)`: called here as soon as item i is done, in whatever order items finish
+        (a progress bar that moves while results still wait for their turn).
         """
         items = list(items)
         if not items:
             return iter(())
-        if self.engine == "ray":
-            return _ray_map(fn, items, setup, setup_args, self.workers)
         n = self.processes(len(items))
-        if n <= 1 or in_process is not None:
-            return in_process() if in_process is not None else _here(fn, items, setup, setup_args)
-        return _pool_map(fn, items, setup, setup_args, n, start, preload, parent_works)
+        if self.engine == "local" and n > 1 and in_process is None:
+            return _pool_map(fn, items, setup, setup_args, n, start, preload, parent_works, on_done)
+        if self.engine == "ray":
+            results = _ray_map(fn, items, setup, setup_args, self.workers)
+        else:
+            results = in_process() if in_process is not None else _here(fn, items, setup, setup_args)
+        return results if on_done is None else _reporting(results, on_done)
 
     def processes(self, n_items: int) -> int:
         """Processes for `n_items` items: min(workers, items, CPUs), logged when capped."""
@@ -113,6 +118,12 @@ def _value(out: tuple[str, object]):
     return value
 
 
+def _reporting(results: Iterator, on_done: Callable[[int], None]) -> Iterator:
+    for i, value in enumerate(results):
+        on_done(i)
+        yield value
+
+
 def _here(fn: Callable, items: list, setup: Callable | None, setup_args: tuple) -> Iterator:
     if setup is not None:
         setup(*setup_args)
@@ -123,7 +134,7 @@ def _here(fn: Callable, items: list, setup: Callable | None, setup_args: tuple) 
 # ----------------------------------------------------------------------------- process pool
 
 def _pool_map(fn, items: list, setup, setup_args: tuple, n: int, start: str, preload: Sequence[str],
-              parent_works: bool) -> Iterator:
+              parent_works: bool, on_done: Callable[[int], None] | None = None) -> Iterator:
     ctx = multiprocessing.get_context(start)
     if start == "forkserver":
         # this module too: the forkserver imports it first and so dies with this process
@@ -135,7 +146,10 @@ def _pool_map(fn, items: list, setup, setup_args: tuple, n: int, start: str, pre
                                initargs=(alive_r, setup, setup_args))
     try:
         futures = [pool.submit(_call, fn, item) for item in items]
-        done = _work_from_back(fn, items, futures) if parent_works else {}
+        if on_done is not None:   # runs on the pool's result thread, as each child's item ends
+            for i, fut in enumerate(futures):
+                fut.add_done_callback(lambda f, i=i: f.cancelled() or on_done(i))
+        done = _work_from_back(fn, items, futures, on_done) if parent_works else {}
         for i, fut in enumerate(futures):
             yield _value(done.pop(i) if i in done else fut.result())
         pool.shutdown(wait=True)
@@ -145,10 +159,17 @@ def _pool_map(fn, items: list, setup, setup_args: tuple, n: int, start: str, pre
         alive_r.close()
 
 
-def _work_from_back(fn, items: list, futures: list) -> dict[int, tuple]:
+def _work_from_back(fn, items: list, futures: list, on_done: Callable[[int], None] | None = None
+                    ) -> dict[int, tuple]:
     """This process as one more worker: items the pool has not started yet, from the back
     (a queued future can still be cancelled), while the pool's children start (seconds)."""
-    return {i: _call(fn, items[i]) for i in reversed(range(len(items))) if futures[i].cancel()}
+    done = {}
+    for i in reversed(range(len(items))):
+        if futures[i].cancel():
+            done[i] = _call(fn, items[i])
+            if on_done is not None:
+                on_done(i)
+    return done
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:

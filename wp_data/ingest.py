@@ -230,9 +230,11 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     # The parent is one of the workers: it starts writing at once, while the pool's processes
     # start (seconds: forkserver, no fork of a threaded parent, preloads lerobot once for all)
     tasks = [(n, segments[n], profile, staging, use_videos, encoder) for n in todo]
-    for n, _ in zip(todo, ex.map(run_segment, tasks, start="forkserver", parent_works=True,
-                                 preload=["lerobot.datasets.lerobot_dataset", "wp_data.ingest"]), strict=True):
-        bar.update(len(segments[n]))
+    # the bar moves as each segment ends, wherever it ran; results are taken in order
+    for _ in ex.map(run_segment, tasks, start="forkserver", parent_works=True,
+                    preload=["lerobot.datasets.lerobot_dataset", "wp_data.ingest"],
+                    on_done=lambda i: bar.update(len(segments[todo[i]]))):
+        pass
     bar.close()
     staged = [(n, json.loads((staging / f"{n}.json").read_text())) for n in segments]
     ordered = [r for _, seg in staged for r in seg["records"]]
