@@ -16,7 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
 LAYERS = [
     ["wp_data", "wp_data.errors", "wp_data.model", "wp_data.offline", "wp_data.outputs", "wp_data.yaml_files",
      "wp_data.shipped", "wp_data.malloc", "wp_data.executor", "wp_data.profile", "wp_data.serving.protocol",
-     "wp_data.serving.openpi_adapter"],
+     "wp_data.serving.openpi_adapter", "wp_data.images"],
     ["wp_data.lerobot"],
     ["wp_data.sources", "wp_data.align", "wp_data.filters"],
     ["wp_data.validate", "wp_data.ingest", "wp_data.inspect"],
@@ -66,7 +66,8 @@ def layer(mod: str) -> int:
     best = (-1, -1)
     for i, names in enumerate(LAYERS):
         for name in names:
-            if (mod == name or mod.startswith(name + ".")) and len(name) > best[0]:
+            prefix = name != "wp_data"   # the root package is itself, not everything under it
+            if (mod == name or (prefix and mod.startswith(name + "."))) and len(name) > best[0]:
                 best = (len(name), i)
     assert best[1] >= 0, f"{mod} is in no layer of tests/test_structure.py: give it one"
     return best[1]
