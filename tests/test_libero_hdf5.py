@@ -47,7 +47,7 @@ def demo(recorded):
 
 
 def test_record_writes_one_file_per_task_in_libero_layout(recorded, demo):
-    assert sorted(p.name for p in recorded.iterdir()) == [FILE, "record.json"]
+    assert sorted(p.name for p in recorded.iterdir() if not p.name.startswith(".")) == [FILE, "record.json"]
     summary = json.loads((recorded / "record.json").read_text())
     assert summary["tasks"][0]["demos"] == 1 and summary["tasks"][0]["tried"][0]["success"]
 

@@ -74,6 +74,26 @@ def _write_atomically(path: str | Path, write: Callable[[BinaryIO], object]) -> 
     return path
 
 
+@contextmanager
+def staged_file(path: str | Path) -> Iterator[Path]:
+    """A temp name beside `path`, with its suffix, for writers that want a file name (h5py,
+    PyAV, matplotlib, PIL): fsynced and renamed onto `path` when the block ends, removed if
+    it fails."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:100]}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        _shared_mode(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def write_stream(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
     """`write(file)` into `path` atomically (temp beside it, fsync, rename); returns `path`."""
     return _write_atomically(path, write)

@@ -1,12 +1,12 @@
 """A strip of agentview images per perturbation axis (rows) and level (columns 0-5)."""
 from __future__ import annotations
 
-import os
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
+from wp_data.outputs import staged_file
 from wp_data.sim.envs.perturb import AXES, LEVELS, Perturbation
 
 
@@ -57,9 +57,6 @@ def perturbation_strip(task: str, out: Path, size: int = 96, seed: int = 0,
             obs = images[axis, level]
             tile = _text_tile(obs["instruction"], size) if axis == "language" else obs["agentview"]
             canvas.paste(Image.fromarray(tile), (label_w + j * (size + gap), y))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp.png")
-    canvas.save(tmp)
-    os.replace(tmp, out)
-    return out
+    with staged_file(out) as tmp:
+        canvas.save(tmp)
+    return Path(out)

@@ -33,7 +33,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.executor import Executor
-from wp_data.outputs import claim_output, staged_dir, write_text
+from wp_data.outputs import claim_output, staged_dir, staged_file, write_text
 from wp_data.sim.envs import SimEnv
 from wp_data.sim.envs.perturb import Perturbation
 from wp_data.sim.evaluation.policies import EvalPolicy
@@ -275,19 +275,17 @@ def plot_results(summary: dict, path: Path) -> None:
     panels[0][0].set_ylabel("success rate")
     panels[0][-1].legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    with staged_file(path) as tmp:
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _write_video(folder: Path, rec: dict) -> Path:
     import av
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{rec['task']}_{rec['axis']}_L{rec['level']}_ep{rec['episode']}_{'ok' if rec['success'] else 'fail'}.mp4"
-    tmp = path.with_name(path.stem + ".tmp.mp4")
     frames = rec["frames"]
-    with av.open(str(tmp), "w") as container:
+    with staged_file(path) as tmp, av.open(str(tmp), "w") as container:
         stream = container.add_stream("libx264", rate=20)
         stream.height, stream.width = frames.shape[1], frames.shape[2]
         stream.pix_fmt = "yuv420p"
@@ -296,7 +294,6 @@ def _write_video(folder: Path, rec: dict) -> Path:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-    os.replace(tmp, path)
     return path
 
 

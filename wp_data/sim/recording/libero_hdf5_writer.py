@@ -22,11 +22,12 @@ first five steps), so `states[t]` re-renders `obs/*_rgb[t]` exactly.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from wp_data.outputs import staged_file
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_states", "ee_pos", "ee_ori")
 
@@ -72,10 +73,8 @@ def write_demo_file(path: Path, info: TaskInfo, demos: list[LiberoDemo]) -> Path
     for d in demos:
         d.check()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
     # libver v110: the per-demo model XML is larger than HDF5's 64 kB compact-attribute limit
-    with h5py.File(tmp, "w", libver=("v110", "latest")) as f:
+    with staged_file(path) as tmp, h5py.File(tmp, "w", libver=("v110", "latest")) as f:
         data = f.create_group("data")
         data.attrs["env_name"] = info.problem_name
         data.attrs["problem_info"] = json.dumps({"problem_name": info.problem_name,
@@ -104,5 +103,4 @@ def write_demo_file(path: Path, info: TaskInfo, demos: list[LiberoDemo]) -> Path
             total += len(d.actions)
         data.attrs["num_demos"] = len(demos)
         data.attrs["total"] = total
-    os.replace(tmp, path)
     return path
