@@ -42,46 +42,47 @@ class LatencyCheck:
 
     def add(self, streams: list[RawStream], label: str | None = None) -> None:
         """One recording's cameras; what cannot be measured is said in the evidence."""
-        arm, grip = motion_reference(streams)
+        refs = motion_reference(streams)
         for cam in (s for s in streams if s.kind == "image" and len(s) > 2):
             key = f"{label}: {cam.name}" if label else cam.name
-            if arm is None:
+            if not refs:
                 self.evidence.latency[key] = {"reason": "no arm state stream at twice the camera rate"}
                 continue
             if cam.clock == "header":
                 self.header.setdefault(cam.name, []).append(float(np.median(cam.timestamps - cam.log_times)) / 1e6)
-            terms = latency_terms(cam, arm, grip, self.lags, self.p["min_motion"])
+            terms = latency_terms(cam, refs, self.lags, self.p["min_motion"])
             if isinstance(terms, str):
                 self.evidence.latency[key] = {"reason": terms}
                 continue
-            curve, n = fit_curve(*terms), len(terms[0])
-            if not np.isfinite(curve).any():
+            (residual, total), n = fit_curve(*terms), len(terms[0])
+            if total <= 0:
                 self.evidence.latency[key] = {"reason": "no image motion to fit"}
                 continue
-            lag, fit, edge = peak(self.lags, curve)
+            lag, fit, edge = peak(self.lags, 1 - residual / total)
             self.evidence.latency[key] = {"latency_ms": lag, "fit": fit, "frames": n, "at_edge": edge}
-            # each recording keeps its own weights (lighting, scene); the curves add up, by frames
-            pool = self.pooled.setdefault(cam.name, [np.zeros(len(self.lags)), 0, 0])
-            pool[0] += np.nan_to_num(curve) * n
-            pool[1] += n
-            pool[2] += 1
-            self.reference[cam.name] = " + ".join(s.name for s in (arm, grip) if s is not None)
+            # recordings pool by their image motion: residual and total sums of squares add up,
+            # so an episode that barely moves weighs little and one that moves much weighs more
+            pool = self.pooled.setdefault(cam.name, [np.zeros(len(self.lags)), 0.0, 0, 0])
+            pool[0] += residual
+            pool[1] += total
+            pool[2] += n
+            pool[3] += 1
+            self.reference[cam.name] = " + ".join(r.name for r in refs)
 
     def merge(self, part: "LatencyCheck") -> None:
         """Pool another LatencyCheck's recordings (one checked on a Ray worker) into this one."""
-        for name, (curve, frames, episodes) in part.pooled.items():
-            pool = self.pooled.setdefault(name, [np.zeros(len(self.lags)), 0, 0])
-            pool[0] += curve
-            pool[1] += frames
-            pool[2] += episodes
+        for name, theirs in part.pooled.items():
+            pool = self.pooled.setdefault(name, [np.zeros(len(self.lags)), 0.0, 0, 0])
+            for i, v in enumerate(theirs):
+                pool[i] += v
         for name, offsets in part.header.items():
             self.header.setdefault(name, []).extend(offsets)
         self.reference.update(part.reference)
 
     def finish(self) -> list[Finding]:
         out, p = [], self.p
-        for name, (curve, frames, episodes) in self.pooled.items():
-            lag, fit, edge = peak(self.lags, curve / frames)
+        for name, (residual, total, frames, episodes) in self.pooled.items():
+            lag, fit, edge = peak(self.lags, 1 - residual / total)
             offset = np.median(self.header[name]) if self.header.get(name) else None
             m = {"latency_ms": lag, "fit": fit, "frames": frames, "episodes": episodes, "at_edge": edge,
                  "header_minus_log_ms": None if offset is None else round(float(offset), 3),
@@ -104,14 +105,13 @@ class LatencyCheck:
         return out
 
 
-def fit_curve(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """R^2 per lag of y [N] on x [lags, N, 2] plus an intercept (least squares)."""
+def fit_curve(y: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, float]:
+    """(residual sum of squares per lag, total sum of squares) of y [N] fitted by x
+    [lags, N, K] plus an intercept (least squares); R^2 = 1 - residual / total."""
     total = float(((y - y.mean()) ** 2).sum())
-    if total <= 0:
-        return np.full(len(x), np.nan)
     x = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=2)
     res = [y - xi @ np.linalg.lstsq(xi, y, rcond=None)[0] for xi in x]
-    return np.array([1 - float(r @ r) / total for r in res])
+    return np.array([float(r @ r) for r in res]), total
 
 
 def peak(lags: np.ndarray, fit: np.ndarray) -> tuple[float, float, bool]:
@@ -124,17 +124,28 @@ def peak(lags: np.ndarray, fit: np.ndarray) -> tuple[float, float, bool]:
     return round(lag, 2), round(float(fit[i]), 3), i in (0, len(lags) - 1)
 
 
-def motion_reference(streams: list[RawStream]) -> tuple[RawStream | None, RawStream | None]:
-    """(arm, gripper) state streams to measure against, each sampled at least twice as
-    fast as the fastest camera (so the lag resolves below a frame). The arm: joint states
-    first, else the fastest state stream that is not an action or the gripper."""
+def motion_reference(streams: list[RawStream]) -> list[RawStream]:
+    """Every motion signal to measure against: the arm (joint states first, else the
+    fastest state stream that is not an action or the gripper), sampled at least twice as
+    fast as the fastest camera (so the lag resolves below a frame), then every other
+    measured vector stream at least as fast as the cameras (gripper, a second arm); with no
+    measured arm, the commanded velocity. Empty when there is none."""
     cam_rate = max((_rate(s) for s in streams if s.kind == "image" and len(s) > 2), default=0.0)
-    fast = [s for s in streams if s.kind == "vector" and len(s) > 3 and np.ndim(s.values) == 2
-            and not s.name.startswith("action") and _rate(s) >= 2 * cam_rate]
-    grip = [s for s in fast if "gripper" in f"{s.name} {s.source}"]
-    arm = [s for s in fast if s not in grip]
-    pick = (lambda ss: max(ss, key=lambda s: ("JointState" in s.msgtype, _rate(s))) if ss else None)
-    return pick(arm), pick(grip)
+    vectors = [s for s in streams if s.kind == "vector" and len(s) > 3 and np.ndim(s.values) == 2
+               and np.asarray(s.values).shape[1] > 0 and not s.name.startswith("action")
+               and _rate(s) >= cam_rate]
+    arms = [s for s in vectors if "gripper" not in f"{s.name} {s.source}" and not _is_velocity(s)
+            and _rate(s) >= 2 * cam_rate]
+    if not arms:   # no measured arm: the commanded velocity (its lag includes the control delay)
+        return [s for s in vectors if _is_velocity(s)][:1]
+    arm = max(arms, key=lambda s: ("JointState" in s.msgtype, _rate(s)))
+    # a command leads the motion by the control delay: beside a measured arm it would pull
+    # the fit off the camera's lag, so it is used only when nothing measured moves
+    return [arm] + [s for s in vectors if s is not arm and not _is_velocity(s)]
+
+
+def _is_velocity(s: RawStream) -> bool:
+    return "Twist" in s.msgtype or any(w in s.name.lower() for w in ("cmd_vel", "velocity", "twist"))
 
 
 def _rate(s: RawStream) -> float:
@@ -157,35 +168,35 @@ def frame_motion(s: RawStream) -> np.ndarray:
                      else np.nan for a, b in zip(frames, frames[1:])], dtype=float)
 
 
-def latency_terms(cam: RawStream, arm: RawStream, grip: RawStream | None, lags_ms: np.ndarray,
+def latency_terms(cam: RawStream, refs: list[RawStream], lags_ms: np.ndarray,
                   min_motion: float) -> tuple[np.ndarray, np.ndarray] | str:
-    """(image motion [N], travel [lags, N, 2]) of the frames whose interval stays inside
-    the state streams for every lag; a str says why there is nothing to fit."""
+    """(image motion [N], motion columns [lags, N, K]) of the frames whose interval stays
+    inside the motion streams for every lag; a str says why there is nothing to fit."""
     a, b = cam.timestamps[:-1].astype(np.float64), cam.timestamps[1:].astype(np.float64)
     motion = frame_motion(cam)
-    refs = [arm] + ([grip] if grip is not None else [])
     lo = max(float(r.timestamps[0]) for r in refs)
     hi = min(float(r.timestamps[-1]) for r in refs)
     inside = (a - lags_ms[-1] * 1e6 >= lo) & (b - lags_ms[0] * 1e6 <= hi) & np.isfinite(motion) & (b > a)
     if not inside.any():
-        return f"no frame overlaps {arm.name} within +-{lags_ms[-1]:g} ms"
+        return f"no frame overlaps {refs[0].name} within +-{lags_ms[-1]:g} ms"
     motion, a, b = motion[inside], a[inside], b[inside]
     if np.percentile(motion, 90) < min_motion:
         return (f"too little image motion (90th percentile {np.percentile(motion, 90):.2f} < {min_motion} "
                 "grey levels per frame)")
     shift = lags_ms[:, None] * 1e6
-    # joint states move as a whole; another state stream is taken as a pose, whose first
-    # three values are the position (rotation adds little image motion and much noise)
-    cols = [_travel(r, a, b, shift, None if "JointState" in r.msgtype or r is grip else 3) for r in refs]
-    if grip is None:
-        cols.append(np.zeros_like(cols[0]))
-    return motion, np.stack(cols, axis=2)
+    # each joint (or coordinate) moves its own part of the image: one column per dimension,
+    # the travel of a position, or speed x interval for a commanded velocity
+    cols = [_travel(r, a, b, shift) for r in refs]
+    return motion, np.concatenate(cols, axis=2)
 
 
-def _travel(ref: RawStream, a: np.ndarray, b: np.ndarray, shift: np.ndarray, dims: int | None) -> np.ndarray:
-    """[lags, N] norm of the stream's change (its first `dims` values) between a - shift
-    and b - shift, interpolated."""
+def _travel(ref: RawStream, a: np.ndarray, b: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """[lags, N, dims] how far each of the stream's values moved between a - shift and
+    b - shift (interpolated); for a velocity, its size at the interval's middle x the interval."""
     t = ref.timestamps.astype(np.float64)
-    v = np.nan_to_num(np.asarray(ref.values, dtype=np.float64))[:, :dims]
-    d = np.stack([np.interp(b - shift, t, c) - np.interp(a - shift, t, c) for c in v.T], axis=-1)
-    return np.linalg.norm(d, axis=-1)
+    v = np.nan_to_num(np.asarray(ref.values, dtype=np.float64))
+    v = v[:, np.ptp(v, axis=0) > 0] if np.ptp(v, axis=0).any() else v[:, :1]
+    if _is_velocity(ref):
+        mid = (a + b) / 2 - shift
+        return np.stack([np.abs(np.interp(mid, t, c)) * (b - a) / 1e9 for c in v.T], axis=-1)
+    return np.stack([np.abs(np.interp(b - shift, t, c) - np.interp(a - shift, t, c)) for c in v.T], axis=-1)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from wp_data.model import AlignedEpisode
-from wp_data.validate.findings import (Config, Finding, capped, frame_runs, frames_at, index_list,
+from wp_data.validate.findings import (Config, Finding, capped, frame_runs, frames_at, index_list, indices,
                                       register, register_check)
 
 SHORT = register("CHUNK_SHORT_EPISODE", "error", "episode", "Episode shorter than the horizon K")
@@ -83,7 +83,7 @@ def action_range(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding
         seg = act[a:b + 1]
         worst = seg.flat[np.argmax(np.maximum(seg - p["high"], p["low"] - seg))]
         dims = sorted(set(np.flatnonzero(((seg < p["low"]) | (seg > p["high"])).any(axis=0))))
-        out.append(cfg.finding(RANGE, f"action dim(s) {dims} reach {worst:.3f}, outside "
+        out.append(cfg.finding(RANGE, f"action dim(s) {indices(dims)} reach {worst:.3f}, outside "
                                f"[{p['low']}, {p['high']}]", episode=episode, stream="action",
                                value=round(float(worst), 6),
                                threshold=p["high"] if worst > p["high"] else p["low"],

@@ -216,6 +216,11 @@ def index_list(text: str) -> list[int]:
     return [int(p) for p in str(text).split(",") if p.strip()]
 
 
+def indices(values) -> str:
+    """Indices (numpy ints or not) as a message shows them: "[0, 3]", never "[np.int64(0), ...]"."""
+    return "[" + ", ".join(str(int(v)) for v in values) + "]"
+
+
 def capped(found: list[Finding], limit: int = 20) -> list[Finding]:
     """Keep the first `limit` findings of one check on one stream, then one that counts the rest."""
     if len(found) <= limit:
