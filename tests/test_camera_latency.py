@@ -95,3 +95,46 @@ def test_no_motion_is_not_judged(tmp_path):
     check = LatencyCheck(Config(), evidence)
     check.add([cam, arm])
     assert check.finish() == [] and "too little image motion" in evidence.latency["cam"]["reason"]
+
+
+# --- a 6-joint rig recorded one ROS 2 bag per 15 s episode, cameras that see the arm ---
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    from latency_rig import write_rig
+    return write_rig(tmp_path_factory.mktemp("rig") / "bags", episodes=4, lags_ms={"side": 40.0})
+
+
+def test_40ms_camera_found_on_per_episode_bags_with_defaults(rig, tmp_path, capsys):
+    """The issue's rig: 30/30/15 Hz cameras, the side one stamped 40 ms after exposure."""
+    report = tmp_path / "report.json"
+    main(["validate", str(rig), "--json", str(report), "--html", str(tmp_path / "r.html"), "--no-progress"])
+    r = json.loads(report.read_text())
+    latency = [f for f in r["findings"] if f["check"] == "CAMERA_LATENCY"]
+    assert [f["stream"] for f in latency] == ["/side/image_raw"], latency
+    assert latency[0]["value"] == pytest.approx(40.0, abs=8.0)
+    assert "cameras./side/image_raw.latency_ms:" in latency[0]["message"]
+    out = capsys.readouterr().out
+    assert "/side/image_raw: camera /side/image_raw: images older than their stamps by" in out
+    # mixed rates are normal: no camera against the average rate, no 15-vs-30 Hz pairing as skew
+    assert not [f for f in r["findings"] if f["check"] in ("FPS_MISMATCH", "CAMERA_SKEW")]
+
+
+def test_camera_not_judged_is_shown_not_passed(rig, tmp_path, capsys, monkeypatch):
+    """A fit under min_fit: status 'not judged' with the reason, in the terminal and the HTML."""
+    from wp_data.validate.findings import CHECKS
+    monkeypatch.setitem(CHECKS["CAMERA_LATENCY"].defaults, "min_fit", 0.99)
+    report, html = tmp_path / "report.json", tmp_path / "report.html"
+    main(["validate", str(rig), "--json", str(report), "--html", str(html), "--no-progress"])
+    check = next(c for c in json.loads(report.read_text())["checks"] if c["id"] == "CAMERA_LATENCY")
+    assert check["status"] == "not judged" and len(check["not_judged"]) == 3
+    assert all("latency not judged" in why for why in check["not_judged"].values())
+    out = capsys.readouterr().out
+    assert "not judged CAMERA_LATENCY" in out and "/side/image_raw: image motion follows" in out
+    page = html.read_text()
+    assert ">not judged<" in page and "/wrist/image_raw: not judged (image motion follows" in page
+
+
+def test_action_range_message_prints_plain_numbers():
+    from wp_data.validate.findings import indices
+    assert indices([np.int64(4), np.int64(0)]) == "[4, 0]" and indices([]) == "[]"

@@ -52,12 +52,15 @@ def summary_table(report) -> str:
     if report.sample:
         rows[0] += f" (sample of {report.sample.episodes}/{report.sample.of}, seed {report.sample.seed})"
     for c in report.checks:
+        for stream, why in c.not_judged.items():     # never a silent pass
+            rows.append(f"  not judged {c.id:<21} {stream}: {why}")
         if c.findings:
             eps = ", ".join(c.episodes[:8]) + (" ..." if len(c.episodes) > 8 else "")
             rows.append(f"  {c.severity:<7} {c.id:<24} {c.findings:>5}  {eps}")
             mine = [f for f in report.findings if f.check == c.id]
             for f in mine[:SHOWN_PER_CHECK]:
-                rows.append(f"      {f.episode + ': ' if f.episode else ''}{f.message}")
+                where = f.episode or (f.stream if c.scope == "raw" else None)
+                rows.append(f"      {where + ': ' if where else ''}{f.message}")
             if len(mine) > SHOWN_PER_CHECK:
                 rows.append(f"      ... and {len(mine) - SHOWN_PER_CHECK} more (report.json)")
     return "\n".join(rows)

@@ -83,6 +83,7 @@ class LatencyCheck:
         out, p = [], self.p
         for name, (residual, total, frames, episodes) in self.pooled.items():
             lag, fit, edge = peak(self.lags, 1 - residual / total)
+            lag, fit = float(lag), float(fit)
             offset = np.median(self.header[name]) if self.header.get(name) else None
             m = {"latency_ms": lag, "fit": fit, "frames": frames, "episodes": episodes, "at_edge": edge,
                  "header_minus_log_ms": None if offset is None else round(float(offset), 3),
@@ -98,10 +99,13 @@ class LatencyCheck:
                          if offset is not None else "")
                 what = "older than" if lag > 0 else "newer than"
                 size = f"at least {abs(lag):.0f} ms (the search's edge)" if edge else f"{abs(lag):.1f} ms"
+                fix = "" if edge else (f"; if the rig is right, correct the stamps in the profile: "
+                                       f"cameras.{name}.latency_ms: {round(lag):g}")
                 out.append(self.cfg.finding(
-                    CAMERA_LATENCY, f"images {what} their stamps by {size} vs "
+                    CAMERA_LATENCY, f"camera {name}: images {what} their stamps by {size} vs "
                     f"{m['reference']} (R^2 {fit:.2f} over {frames} frames, {episodes} recording(s)"
-                    f"{clock})", stream=name, value=lag, threshold=p["max_latency_ms"]))
+                    f"{clock}){fix}", stream=name, value=lag, threshold=p["max_latency_ms"]))
+                m["suggest"] = None if edge else {f"cameras.{name}.latency_ms": round(lag)}
         return out
 
 

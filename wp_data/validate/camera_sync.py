@@ -173,7 +173,9 @@ def frozen_camera(s: RawStream, cfg: Config, t0: int, episode, evidence: Evidenc
 
 @register_check("raw", order=50, check=FPS_MISMATCH, kinds=("image",))
 def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidence) -> list[Finding]:
-    """Declared camera rate: the check's `fps` setting, else the other cameras' rate.
+    """Each camera against its own nominal rate: the check's `fps` setting when declared,
+    else the standard camera rate nearest its measured one (mixed-rate rigs are normal:
+    a 15 Hz wrist camera beside 30 Hz ones is no defect).
 
     The profile's fps is the dataset grid, not a camera rate: a camera may run faster, but
     one slower than the grid makes aligned frames repeat, so that is flagged too.
@@ -182,9 +184,7 @@ def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidenc
     rates = {s.name: 1e9 / per for s in images if len(s) > 2 and (per := _period_ns(s))}
     out = []
     for name, rate in rates.items():
-        others = [r for n, r in rates.items() if n != name]
-        want, src = (p["fps"], "declared") if p["fps"] else (
-            (float(np.median(others)), "other cameras") if others else (None, ""))
+        want, src = (p["fps"], "declared") if p["fps"] else (_nominal(rate), "its nominal")
         if want and abs(rate - want) > p["rel_tol"] * want:
             out.append(cfg.finding(
                 FPS_MISMATCH, f"measured {rate:.2f} Hz vs {src} {want:.2f} Hz", episode=episode,
@@ -197,13 +197,25 @@ def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidenc
     return out
 
 
+# rates cameras run at; a camera's nominal rate is the nearest one
+NOMINAL_HZ = (1, 2, 5, 6, 7.5, 10, 12, 15, 20, 24, 25, 30, 40, 45, 50, 60, 90, 100, 120, 144, 200, 240)
+
+
+def _nominal(rate: float) -> float:
+    return float(min(NOMINAL_HZ, key=lambda r: abs(np.log(rate / r))))
+
+
 @register_check("raw", order=60, check=CAMERA_SKEW, kinds=("image",))
 def camera_skew(images: list[RawStream], cfg: Config, t0: int, episode,
                 evidence: Evidence) -> list[Finding]:
+    """Each frame of the slower camera vs the nearest frame of the other: a faster camera's
+    in-between frames have no partner, so pairing them would read the slower period as skew."""
     tol = cfg.params(CAMERA_SKEW)["tolerance_ms"]
     out = []
-    for i, a in enumerate(images):
-        for b in images[i + 1:]:
+    for i, first in enumerate(images):
+        for second in images[i + 1:]:
+            pa, pb = _period_ns(first), _period_ns(second)
+            a, b = (second, first) if pa and pb and pa < pb * 0.9 else (first, second)
             tb = np.sort(b.timestamps)
             j = np.clip(np.searchsorted(tb, a.timestamps), 1, len(tb) - 1)
             near = np.where(np.abs(a.timestamps - tb[j - 1]) <= np.abs(tb[j] - a.timestamps),

@@ -23,7 +23,7 @@ h1{font-size:22px;margin-bottom:4px} h2{font-size:18px;margin-top:28px;border-bo
 h3{font-size:15px;margin:16px 0 6px} .meta{color:#555;margin-bottom:12px}
 table{border-collapse:collapse;font-size:13px;margin:6px 0} td,th{border:1px solid #ddd;padding:3px 7px}
 th{background:#f3f3f3;text-align:left} .error{color:#b00020;font-weight:600}
-.warning{color:#a66300;font-weight:600} .info{color:#555} .pass{color:#1b7f2a} .skipped{color:#999}
+.warning{color:#a66300;font-weight:600} .info{color:#555} .pass{color:#1b7f2a} .skipped{color:#999} .not-judged{color:#a66300}
 .score{font-size:28px;font-weight:700} img.plot{max-width:100%;border:1px solid #eee;margin:4px 0}
 .thumbs{display:flex;flex-wrap:wrap;gap:10px} .thumbs figure{margin:0;font-size:11px;width:160px}
 .thumbs img{width:150px;image-rendering:pixelated;border:1px solid #ccc}
@@ -132,7 +132,13 @@ def _findings_table(findings) -> str:
             f"<th>threshold</th><th>message</th></tr>{rows}</table>{more}")
 
 
-_ORDER = {"fail": 0, "pass": 1, "skipped": 2}
+_ORDER = {"fail": 0, "not judged": 1, "pass": 2, "skipped": 3}
+
+
+def _not_judged(c) -> str:
+    """The streams a check could not judge, with the reason, under its summary row."""
+    return "".join(f"<div class='not-judged'>{escape(s)}: not judged ({escape(why)})</div>"
+                   for s, why in c.not_judged.items())
 
 
 def render(result) -> str:
@@ -140,9 +146,9 @@ def render(result) -> str:
     checks = sorted(r.checks, key=lambda c: _ORDER[c.status])        # failing checks first
     summary = "".join(
         f"<tr><td><a href='#{c.id}'>{c.id}</a></td><td>{escape(c.title)}</td>"
-        f"<td class='{c.severity}'>{c.severity}</td><td class='{c.status}'>{c.status}</td>"
+        f"<td class='{c.severity}'>{c.severity}</td><td class='{c.status.replace(" ", "-")}'>{c.status}</td>"
         f"<td>{c.findings}</td><td>{escape(', '.join(c.episodes[:10]))}"
-        f"{' ...' if len(c.episodes) > 10 else ''}</td></tr>" for c in checks)
+        f"{' ...' if len(c.episodes) > 10 else ''}{_not_judged(c)}</td></tr>" for c in checks)
     body = [f"<h1>Validation report: {escape(Path(r.target).name)}</h1>",
             f"<div class='meta'>{escape(r.target)} &middot; {r.kind} {escape(r.version)} &middot; "
             f"{r.episodes} episodes, {r.frames} frames &middot; fps {r.fps} &middot; horizon {r.horizon}</div>",

@@ -26,8 +26,10 @@ class CheckSummary(BaseModel):
     title: str
     scope: Literal["raw", "episode", "dataset"]
     severity: Severity
-    status: Literal["pass", "fail", "skipped"]
+    status: Literal["pass", "fail", "skipped", "not judged"]
     findings: int = 0
+    not_judged: dict[str, str] = Field(default_factory=dict, description=(
+        "streams the check could not judge, and why (status 'not judged' when none failed)"))
     episodes: list[str] = Field(default_factory=list, description="episodes with findings")
     thresholds: dict[str, float | int | str | bool] = Field(default_factory=dict)
 
@@ -92,19 +94,23 @@ def score(findings: list[Finding], episodes: int) -> float:
 def build_report(*, target: str, kind: str, version: str, fps: float | None, episodes: int,
                  frames: int, findings: list[Finding], cfg, ran: set[str],
                  notes: list[str], complete: bool = True, stats: dict | None = None,
-                 sample: Sample | None = None, baseline: str | None = None) -> Report:
+                 sample: Sample | None = None, baseline: str | None = None,
+                 not_judged: dict[str, dict[str, str]] | None = None) -> Report:
+    """`not_judged`: check -> {stream: why it could not be judged}."""
     by_check: dict[str, list[Finding]] = {}
     for f in findings:
         by_check.setdefault(f.check, []).append(f)
     checks = []
     for spec in CHECKS.values():
         mine = by_check.get(spec.id, [])
+        unjudged = dict((not_judged or {}).get(spec.id, {}))
         status = "fail" if any(SEVERITY_RANK[f.severity] >= 1 for f in mine) else (
+            "not judged" if unjudged else
             "pass" if spec.id in ran and cfg.enabled(spec.id) and (complete or spec.scope != "dataset")
             else "skipped")
         checks.append(CheckSummary(
             id=spec.id, title=spec.title, scope=spec.scope, severity=cfg.severity(spec.id),
-            status=status, findings=len(mine),
+            status=status, findings=len(mine), not_judged=unjudged,
             episodes=sorted({f.episode for f in mine if f.episode is not None}, key=_natural),
             thresholds={k: v for k, v in cfg.params(spec.id).items() if k != "severity"}))
     counts = Counter(f.severity for f in findings)

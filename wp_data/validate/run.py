@@ -273,6 +273,7 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     first = paths[0]
     paths, sample = opts.choose(list(paths))
     notes, ran = [], _ran({"raw"}) - {camera_sync.SAMPLE_AGE, camera_sync.TIMESTAMP_FPS}
+    not_judged: dict[str, dict[str, str]] = {}
     if sample:
         notes.append(f"--sample: {sample.episodes} of {sample.of} recording files (seed {sample.seed})")
     if aligned:
@@ -288,7 +289,7 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                             version=first.suffix or "ros2 bag", fps=cfg.fps, episodes=eps.count,
                             frames=eps.frames, findings=found, cfg=cfg, ran=ran, notes=notes,
                             complete=complete, stats=eps.stats(), sample=sample,
-                            baseline=opts.baseline_name)
+                            baseline=opts.baseline_name, not_judged=not_judged)
 
     opts.tick(snapshot, first=True)
     latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
@@ -310,8 +311,11 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
         opts.tick(snapshot)
     if latency:
         found += latency.finish()
-        notes += [f"CAMERA_LATENCY {cam}: {m['reason']}" for cam, m in evidence.latency.items()
-                  if "reason" in m and (cam in latency.pooled or not many)]
+        unjudged = {cam: m["reason"] for cam, m in evidence.latency.items()
+                    if "reason" in m and (cam in latency.pooled or not many)}
+        notes += [f"CAMERA_LATENCY {cam}: {why}" for cam, why in unjudged.items()]
+        if unjudged:
+            not_judged[CAMERA_LATENCY] = unjudged
     if aligned:
         found += eps.finish(None, opts)
     return Validation(snapshot(complete=True), evidence)
