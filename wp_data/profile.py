@@ -7,7 +7,7 @@ generated from `Profile` (see `wp_data.schemas`).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -19,31 +19,53 @@ from wp_data.yaml_files import read_mapping, validated
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data: Any) -> Any:
+        # every section refuses a key it does not have, naming the ones it does
+        if isinstance(data, dict):
+            valid = {f.alias or name for name, f in cls.model_fields.items()}
+            if cls.model_config.get("populate_by_name"):
+                valid |= set(cls.model_fields)
+            unknown = sorted(str(k) for k in data if k not in valid)
+            if unknown:
+                shown = sorted(f.alias or name for name, f in cls.model_fields.items())
+                raise ValueError(f"unknown key(s) {', '.join(unknown)}; valid keys: {', '.join(shown)} "
+                                 f"(see docs/profile.md)")
+        return data
+
 
 class TaskSpec(_Model):
     """Where the language instruction comes from (first that applies wins)."""
-    text: str | None = None
-    topic: str | None = None            # a std_msgs/String topic in a recording
-    from_filename: str | None = None    # regex with one group over the file's stem
-    from_attrs: bool = True             # HDF5 problem_info / LeRobot tasks
+    text: str | None = Field(None, description="One instruction for every episode")
+    topic: str | None = Field(None, description="A std_msgs/String topic in a recording that carries the instruction")
+    from_filename: str | None = Field(None, description="A regex with one group over the file's stem; the group is the instruction")
+    from_attrs: bool = Field(True, description="Take the instruction from the source's own metadata "
+                             "(HDF5 problem_info, LeRobot tasks)")
 
 
 class EpisodeSplit(_Model):
-    split: Literal["per_file", "marker"] = "per_file"
-    topic: str | None = None            # marker topic (std_msgs/String "start"/"stop")
-    start: str = "start"
-    stop: str = "stop"
+    """Where one episode ends and the next begins in a recording."""
+    split: Literal["per_file", "marker"] = Field(
+        "per_file", description="per_file: each recording file is one episode; marker: a String topic "
+        "marks start/stop inside a session recording")
+    topic: str | None = Field(None, description="The marker topic (std_msgs/String), with split: marker")
+    start: str = Field("start", description="The marker text that starts an episode")
+    stop: str = Field("stop", description="The marker text that ends an episode")
 
 
 MAX_RESIZE = 4096   # pixels a side: a larger stored frame is a typo, not a camera
 
 
 class CameraSpec(_Model):
-    name: str
-    topic: str
-    clock: Literal["header", "log"] = "header"
-    resize: tuple[int, int] | None = None   # (height, width)
-    flip: bool = False                      # rotate 180 degrees to make the image upright
+    """One camera: an image topic that becomes `observation.images.<name>`."""
+    name: str = Field(description="The camera's role name in the dataset (recipes use agentview and wrist)")
+    topic: str = Field(description="An Image or CompressedImage topic")
+    clock: Literal["header", "log"] = Field(
+        "header", description="Which stamp places a frame in time: the message header (exposure) or the "
+        "time the recorder logged it")
+    resize: tuple[int, int] | None = Field(None, description="[height, width] stored; default the camera's own size")
+    flip: bool = Field(False, description="Rotate 180 degrees to make the image upright")
 
     @model_validator(mode="after")
     def _resize_range(self) -> CameraSpec:
@@ -60,10 +82,10 @@ class DepthSpec(_Model):
     (metres; linear, or logarithmic with `log`) in lossless HEVC Main 12: depth outside the
     range is clipped, and the round trip is good to (max - min) / 4095 when linear. One
     range for every depth camera of a dataset (lerobot has one depth encoder)."""
-    min: float = Field(0.1, gt=0)
-    max: float = 4.0
-    log: bool = False
-    cameras: list[CameraSpec] = []
+    min: float = Field(0.1, gt=0, description="Nearest depth stored, metres")
+    max: float = Field(4.0, description="Farthest depth stored, metres")
+    log: bool = Field(False, description="Quantise depth logarithmically (finer near the camera)")
+    cameras: list[CameraSpec] = Field([], description="Depth image topics (16UC1 mm or 32FC1 m)")
 
     @model_validator(mode="after")
     def _range(self) -> DepthSpec:
@@ -73,17 +95,22 @@ class DepthSpec(_Model):
 
 
 class VectorSpec(_Model):
-    topic: str
-    field: str = "position"             # field path into the message, e.g. "twist.linear"
-    names: list[str] | None = None      # select JointState entries by name
-    index: list[int] | int | None = None
-    clock: Literal["header", "log"] = "header"
+    """One numeric topic read into `observation.state`."""
+    topic: str = Field(description="The topic (JointState, Float32/64, a numeric array, a pose, ...)")
+    field: str = Field("position", description='Field path into the message, e.g. "position", "data", '
+                       '"twist.linear"')
+    names: list[str] | None = Field(None, description="Select JointState entries by joint name, in this order")
+    index: list[int] | int | None = Field(None, description="Select entries of the field by position")
+    clock: Literal["header", "log"] = Field(
+        "header", description="header: the message's stamp; log: the recorder's time (messages with no header)")
 
 
 class GripperSpec(VectorSpec):
-    open: float = 0.04
-    closed: float = 0.0
-    normalize: Literal["unit", "signed", "none"] = "unit"   # unit: 0 open .. 1 closed
+    """The gripper state: one topic, scaled from [open, closed] and appended to the state as `gripper`."""
+    open: float = Field(0.04, description="The raw value when the gripper is fully open (the Panda's 0.04 m)")
+    closed: float = Field(0.0, description="The raw value when the gripper is fully closed")
+    normalize: Literal["unit", "signed", "none"] = Field(
+        "unit", description="unit: 0 open .. 1 closed; signed: -1 open .. +1 closed; none: the raw value")
 
     @model_validator(mode="after")
     def _span(self) -> GripperSpec:
@@ -94,97 +121,135 @@ class GripperSpec(VectorSpec):
 
 
 class ActionSpec(_Model):
-    source: Literal["command", "state_delta", "next_state"] = Field("command", alias="from")
-    topic: str | None = None
-    type: Literal["twist", "array", "joy", "pose"] = "twist"
-    field: str | None = None
-    gripper_topic: str | None = None
-    gripper_field: str = "data"
-    clock: Literal["header", "log"] = "log"
+    source: Literal["command", "state_delta", "next_state"] = Field(
+        "command", alias="from", description="command: a recorded command topic; state_delta: the change "
+        "of the state to the next frame; next_state: the next frame's state")
+    topic: str | None = Field(None, description="The command topic, with from: command")
+    type: Literal["twist", "array", "joy", "pose"] = Field("twist", description="How the command message is read")
+    field: str | None = Field(None, description="Field path into the command message; default by type")
+    gripper_topic: str | None = Field(None, description="A gripper command topic appended to the action as "
+                                      "`gripper` (scaled by the gripper section's open/closed)")
+    gripper_field: str = Field("data", description="Field of the gripper command message")
+    clock: Literal["header", "log"] = Field("log", description="Which stamp places a command in time")
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
 
 class StreamAlign(_Model):
-    policy: Literal["hold", "nearest", "drop"] | None = None
-    tolerance_ms: float | None = Field(None, ge=0)
+    """Alignment settings for one stream, replacing the `align` defaults."""
+    policy: Literal["hold", "nearest", "drop"] | None = Field(None, description="As align.policy, for this stream")
+    tolerance_ms: float | None = Field(None, ge=0, description="As align.tolerance_ms, for this stream")
 
 
 class AlignSpec(_Model):
-    reference: str | None = None        # a camera name; default the first camera
+    """How every stream is sampled at each frame time of the reference camera."""
+    reference: str | None = Field(None, description="The camera whose frames set the frame times; default the "
+                                  "first camera")
     policy: Literal["hold", "nearest", "drop"] = "nearest"
-    tolerance_ms: float = Field(50.0, ge=0)
-    overrides: dict[str, StreamAlign] = {}
+    tolerance_ms: float = Field(50.0, ge=0, description="The farthest a sample may be from a frame's time, ms")
+    overrides: dict[str, StreamAlign] = Field(
+        {}, description="Per stream (a camera name, a state topic, gripper, action, action.gripper): its own "
+        "policy / tolerance")
 
 
 class FeatureSource(_Model):
     """One output feature taken from a source key (HDF5 path under a demo, LeRobot key)."""
-    key: str | list[str]                # several keys are concatenated along the last axis
-    kind: Literal["image", "vector"] = "vector"
-    flip: bool | Literal["auto"] = "auto"   # rotate 180 deg; auto: by the file's image convention
-    names: list[str] | None = None
+    key: str | list[str] = Field(description="The source key; several keys are concatenated along the last axis")
+    kind: Literal["image", "vector"] = Field("vector", description="An image feature or a numeric vector")
+    flip: bool | Literal["auto"] = Field("auto", description="Rotate images 180 degrees; auto: by the file's "
+                                         "image convention")
+    names: list[str] | None = Field(None, description="Names of the vector's entries")
 
 
 class NoopFilter(_Model):
     """LIBERO "no_noops": drop steps whose arm action is ~0 and whose gripper did not change."""
-    enabled: bool = False
-    threshold: float = 1e-4
-    arm_dims: int = 6                   # the first arm_dims of the action are the arm
-    gripper_dim: int = -1
+    enabled: bool = Field(False, description="Drop no-op steps")
+    threshold: float = Field(1e-4, description="Largest |arm action| of a no-op")
+    arm_dims: int = Field(6, description="The first arm_dims of the action are the arm")
+    gripper_dim: int = Field(-1, description="The action dimension of the gripper")
 
 
 class IdleTrim(_Model):
     """Trim head/tail frames where the state barely moves (operator not yet started)."""
-    enabled: bool = False
-    threshold: float = 1e-3             # per-step max |delta state|
-    keep: int = 1                       # frames kept at each idle end
+    enabled: bool = Field(False, description="Trim idle frames at the start and end")
+    threshold: float = Field(1e-3, description="Per-step max |delta state| that counts as idle")
+    keep: int = Field(1, description="Frames kept at each idle end")
 
 
 class Selection(_Model):
-    episodes: list[int] | None = None   # source-order episode indices to keep
-    tasks: list[str] | None = None      # keep episodes whose task matches one (substring)
+    episodes: list[int] | None = Field(None, description="Source-order episode indices to keep")
+    tasks: list[str] | None = Field(None, description="Keep episodes whose task contains one of these")
 
 
 class Filters(_Model):
-    noops: NoopFilter = NoopFilter()
-    idle_trim: IdleTrim = IdleTrim()
-    select: Selection = Selection()
+    """Steps and episodes left out at ingest."""
+    noops: NoopFilter = Field(NoopFilter(), description="Drop steps where nothing is commanded")
+    idle_trim: IdleTrim = Field(IdleTrim(), description="Trim idle head and tail frames")
+    select: Selection = Field(Selection(), description="Keep only some episodes")
 
 
 class Conventions(_Model):
-    action: Literal["delta", "absolute"] = "delta"
-    gripper_action: Literal["signed", "unit"] = "signed"   # signed: -1 open, +1 close
-    image_orientation: Literal["upright", "rotated_180"] = "upright"
+    """What the dataset's numbers mean (recorded in its metadata and used by the checks)."""
+    action: Literal["delta", "absolute"] = Field("delta", description="Actions are deltas or absolute targets")
+    gripper_action: Literal["signed", "unit"] = Field(
+        "signed", description="The gripper command: signed -1 open, +1 close; unit 0 open .. 1 close")
+    image_orientation: Literal["upright", "rotated_180"] = Field("upright", description="How images are stored")
 
 
 class TimestampPolicy(_Model):
     """What ingest does with a stream whose timestamps go backwards (TIMESTAMP_NON_MONOTONIC):
     quarantine the episode, sort the messages into stamp order, or drop each message stamped
     before one already seen. The ingest report lists what was done."""
-    non_monotonic: Literal["quarantine", "sort", "drop"] = "quarantine"
+    non_monotonic: Literal["quarantine", "sort", "drop"] = Field(
+        "quarantine", description="quarantine the episode, sort the messages, or drop the ones out of order")
 
 
 class Profile(_Model):
     """A source description. Sections that do not apply to a format are ignored by it."""
-    format: Literal["auto", "hdf5", "lerobot", "mcap", "rosbag1", "rosbag2"] = "auto"
-    fps: float | None = Field(None, gt=0)   # None: the source's own rate (HDF5 needs one)
-    robot_type: str | None = None
-    task: TaskSpec = TaskSpec()
-    episodes: EpisodeSplit = EpisodeSplit()
-    cameras: list[CameraSpec] = []
-    depth: DepthSpec = DepthSpec()
-    state: list[VectorSpec] = []
-    gripper: GripperSpec | None = None
-    action: ActionSpec | None = None
-    align: AlignSpec = AlignSpec()
-    features: dict[str, FeatureSource] = {}   # HDF5 / LeRobot: output key -> source
-    filters: Filters = Filters()
-    video: bool = True                  # image features as video (lerobot's codec defaults)
-    conventions: Conventions = Conventions()
-    messages: dict[str, str] = {}       # custom ROS message definitions: type -> .msg text
-    timestamps: TimestampPolicy = TimestampPolicy()
-    salvage: bool = False               # a truncated recording: keep the episodes that ended before the cut
-    validate_: dict[str, dict[str, float | int | str | bool]] = Field({}, alias="validate")
+    format: Literal["auto", "hdf5", "lerobot", "mcap", "rosbag1", "rosbag2"] = Field(
+        "auto", description="The source format; auto: by the file")
+    fps: float | None = Field(None, gt=0, description="Frames per second of the dataset; default the source's "
+                              "own rate (HDF5 needs one)")
+    robot_type: str | None = Field(None, description="LeRobot's robot_type in the dataset's info.json")
+    task: TaskSpec = Field(TaskSpec(), description="Where the language instruction comes from")
+    episodes: EpisodeSplit = Field(EpisodeSplit(), description="How recordings split into episodes")
+    cameras: list[CameraSpec] = Field([], description="Image topics -> observation.images.<name>")
+    depth: DepthSpec = Field(DepthSpec(), description="Depth cameras -> depth features")
+    state: list[VectorSpec] = Field([], description="Topics concatenated into observation.state (the arm)")
+    gripper: GripperSpec | None = Field(None, description="The gripper state topic, appended to the state; "
+                                        "none: the rig has no gripper and the GRIPPER_* checks are not judged")
+    action: ActionSpec | None = Field(None, description="Where the action comes from")
+    align: AlignSpec = Field(AlignSpec(), description="How streams are sampled at the frame times")
+    features: dict[str, FeatureSource] = Field({}, description="HDF5 / LeRobot sources: output key -> source key")
+    filters: Filters = Field(Filters(), description="Steps and episodes left out at ingest")
+    video: bool = Field(True, description="Store image features as video (lerobot's codec defaults)")
+    conventions: Conventions = Field(Conventions(), description="What the action and gripper numbers mean")
+    messages: dict[str, str] = Field({}, description="Custom ROS message definitions: type -> .msg text")
+    timestamps: TimestampPolicy = Field(TimestampPolicy(), description="What to do with stamps that go backwards")
+    salvage: bool = Field(False, description="A truncated recording: keep the episodes that ended before the cut")
+    validate_: dict[str, dict[str, float | int | str | bool]] = Field(
+        {}, alias="validate", description="Per check ID (e.g. GRIPPER_LAG): its thresholds, `enabled`, "
+        "`severity` (docs/validation.md lists the checks)")
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    def stream_names(self) -> list[str]:
+        """The names `align.overrides` and the ingest report use for this profile's streams."""
+        topics = [s.topic for s in self.state]
+        names = [c.name for c in [*self.cameras, *self.depth.cameras]]
+        names += [s.topic if topics.count(s.topic) == 1 else f"{s.topic}:{s.field}" for s in self.state]
+        names += ["gripper"] if self.gripper is not None else []
+        if self.action is not None and self.action.source == "command":
+            names += ["action"] + (["action.gripper"] if self.action.gripper_topic else [])
+        return names
+
+    @model_validator(mode="after")
+    def _overrides_name_streams(self) -> Profile:
+        # a misspelt stream under align.overrides would silently keep the defaults
+        if self.cameras or self.state:
+            unknown = sorted(set(self.align.overrides) - set(self.stream_names()))
+            if unknown:
+                raise ValueError(f"align.overrides: unknown stream(s) {', '.join(unknown)}; "
+                                 f"valid: {', '.join(self.stream_names())}")
+        return self
 
 
 class ProfileError(UserError):
