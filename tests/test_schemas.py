@@ -63,3 +63,13 @@ def test_shipped_pipeline_stages_name_library_functions_and_their_arguments(path
             assert stage.call.startswith("wp_data."), f"{path.name}: {stage.name}"
             bind_stage(stage, expand(stage.args, env))   # raises on an argument the function does not take
 
+
+
+def test_committed_profile_reference_is_current(tmp_path):
+    from wp_data.schemas import profile_reference, write_profile_reference
+    assert (REPO / "docs" / "profile.md").read_text() == profile_reference(), \
+        "docs/profile.md is stale: run `.venv/bin/python -m wp_data.schemas`"
+    text = write_profile_reference(tmp_path / "profile.md").read_text()
+    for field in ("`gripper`", "`open`", "`closed`", "`overrides`", "`tolerance_ms`", "## GripperSpec"):
+        assert field in text
+    assert "```yaml" in text      # a whole profile as the example

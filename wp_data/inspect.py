@@ -4,10 +4,13 @@ Prints every topic with its type, encoding, message count, rate, time span and
 header-minus-log offset (from the first messages of each topic), the findings of the
 read (counts that disagree with metadata.yaml or the MCAP statistics, missing split files,
 a truncated file: `wp_data.sources.integrity`), and can write a starter
-recording profile: image topics as cameras, JointState topics as state (a topic named
-like a gripper as the gripper), actions from state deltas unless a command topic is
-chosen, the task from a String topic, a marker split when an episode-event topic says
-start/stop.
+recording profile: image topics as cameras, JointState topics as state, the gripper
+state from a topic whose name or type says so (named gripper/finger/hand/claw, a Float32 or
+finger joints; open/closed from the values seen), the recorded teleop command as the action
+with a gripper command beside it, the task from a String topic, a marker split when an
+episode-event topic says start/stop. Each guess, and what it could not decide, is written as
+a comment above its section; with no gripper found the profile says so and the GRIPPER_*
+checks are not judged. docs/profile.md is the reference of every field.
 """
 from __future__ import annotations
 
@@ -24,7 +27,13 @@ from wp_data.model import SourceError
 # The readers (cv2, mcap, rosbags) load inside the functions, so `wp-data --help` stays fast.
 
 HEADER_SAMPLE = 200      # messages per topic decoded for header offsets and first values
-GRIPPER_WORDS = re.compile(r"gripper|finger|hand", re.I)
+GRIPPER_WORDS = re.compile(r"gripper|finger|hand|claw", re.I)
+# a gripper topic is a command when its name says so, else a state when its name or type says so
+COMMAND_WORDS = re.compile(r"cmd|command|goal|target|setpoint|desired|teleop|action", re.I)
+STATE_WORDS = re.compile(r"state|status|position|feedback|width|joint|measured", re.I)
+SCALAR_TYPES = {"std_msgs/Float32", "std_msgs/Float64", "std_msgs/Float32MultiArray", "std_msgs/Float64MultiArray"}
+RANGE_SAMPLE = 50_000    # messages per gripper-like topic read for its value range
+DOCS = "docs/profile.md"
 WRIST_WORDS = re.compile(r"wrist|hand|eye_in_hand", re.I)
 COMMAND_TYPES = {"geometry_msgs/TwistStamped": "twist", "geometry_msgs/Twist": "twist", "sensor_msgs/Joy": "joy",
                  "geometry_msgs/PoseStamped": "pose"}
@@ -46,6 +55,7 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
         offsets: dict[str, list[float]] = {t: [] for t in infos}
         times: dict[str, list[int]] = {t: [] for t in infos}
         notes: dict[str, str] = {}
+        ranges: dict[str, list[float]] = {}     # topic -> [min, max] of its gripper-like values
         # delay: a recording read in under a second shows no bar at all
         bar = tqdm(desc="inspect", unit="msg", disable=not progress, file=sys.stderr, mininterval=0.5, delay=1.0)
         n = 0
@@ -64,6 +74,12 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
                 samples[topic].append(msg)
                 if m.has_header(msg):
                     offsets[topic].append((m.header_stamp_ns(msg) - log_ns) / 1e6)
+                _track_range(ranges, topic, t.msgtype, msg)
+            elif topic in ranges and t.count <= RANGE_SAMPLE:
+                try:   # the gripper may move only late: its open/closed guess needs the whole span
+                    _track_range(ranges, topic, t.msgtype, decode(data))
+                except Exception:  # noqa: BLE001 - the first messages decoded; a bad one later is ingest's to report
+                    pass
             n += 1
             if n % 2000 == 0:
                 bar.update(2000)
@@ -72,8 +88,40 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
         # what the indexes declare against what was read, plus missing files and a cut
         problems = list(rec.problems) + count_problems(rec.declared_counts(), {k: t.count for k, t in infos.items()})
     report = _report(path, infos, samples, offsets, notes, times)
+    for entry in report["topics"]:
+        if entry["topic"] in ranges:
+            entry["value_range"] = ranges[entry["topic"]]
     report["findings"] = [p.to_dict() for p in problems]
     return report
+
+
+def _gripper_values(msgtype: str, msg: Any, topic: str) -> np.ndarray | None:
+    """The values a gripper guess reads: a scalar's data, a JointState's finger joints (all its
+    joints when the topic is named like a gripper); None for other topics."""
+    from wp_data.sources import messages as m
+    t = m.canonical_type(msgtype)
+    if t in SCALAR_TYPES and GRIPPER_WORDS.search(topic):
+        return np.atleast_1d(np.asarray(m.get_field(msg, "data"), float))[:1]
+    if t == "sensor_msgs/JointState":
+        names = list(msg.name)
+        fingers = [i for i, n in enumerate(names) if GRIPPER_WORDS.search(n)]
+        pos = np.asarray(msg.position, float)
+        if fingers and len(pos) == len(names):
+            return pos[fingers[:1]]
+        if GRIPPER_WORDS.search(topic) and len(pos):
+            return pos[:1]
+    return None
+
+
+def _track_range(ranges: dict, topic: str, msgtype: str, msg: Any) -> None:
+    try:
+        v = _gripper_values(msgtype, msg, topic)
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return
+    if v is None or not len(v) or not np.isfinite(v).all():
+        return
+    lo, hi = ranges.get(topic, [float(v.min()), float(v.max())])
+    ranges[topic] = [min(lo, float(v.min())), max(hi, float(v.max()))]
 
 
 def _report(path: Path, infos: dict, samples, offsets, notes, times) -> dict:
@@ -149,44 +197,55 @@ def _camera_name(topic: str, taken: set[str], guesses: list[str]) -> str:
 
 
 def starter_profile(report: dict, action_topic: str | None = None, gripper_topic: str | None = None,
-                    guesses: list[str] | None = None) -> dict:
+                    guesses: list[str] | None = None, undecided: list[str] | None = None) -> dict:
     """A profile dict a user edits: see the module docstring for what goes where. What was
-    guessed, and why, is appended to `guesses`."""
+    guessed, and why, is appended to `guesses`; what could not be decided to `undecided`
+    (each starts with the section it is about)."""
     from wp_data.sources import messages as m
     guesses = [] if guesses is None else guesses
+    undecided = [] if undecided is None else undecided
     by_topic = {t["topic"]: t for t in report["topics"]}
-    clock = lambda t: "header" if t["header_minus_log_ms"] is not None else "log"  # noqa: E731
     usable = [t for t in report["topics"] if not t["note"] and t["count"]]
     taken: set[str] = set()
     # the wrist camera first, so "agentview" goes to the first camera that is not on the wrist
     images = sorted((t for t in usable if t["kind"] == "image"), key=lambda t: not WRIST_WORDS.search(t["topic"]))
     named = {t["topic"]: _camera_name(t["topic"], taken, guesses) for t in images}
-    cameras = [{"name": named[t["topic"]], "topic": t["topic"], "clock": clock(t)}
+    cameras = [{"name": named[t["topic"]], "topic": t["topic"], "clock": _clock(t)}
                for t in usable if t["kind"] == "image"]
     joints = [t for t in usable if m.canonical_type(t["type"]) == "sensor_msgs/JointState"]
-    grippers = [t for t in joints if GRIPPER_WORDS.search(t["topic"])]
+    gripper, arm_names = _gripper_state(usable, guesses, undecided)
     profile: dict[str, Any] = {"format": "auto"}
     if cameras:
         rate = by_topic[cameras[0]["topic"]]["rate_hz"]
         profile["fps"] = max(1, round(rate)) if rate else 20
-    state = [{"topic": t["topic"], "field": "position", "names": t.get("joint_names") or None, "clock": clock(t)}
-             for t in joints if t not in grippers]
+        guesses.append(f"fps -> {profile['fps']} (the rate of {cameras[0]['topic']}, the reference camera)")
+    state = []
+    for t in joints:
+        if gripper and t["topic"] == gripper["topic"] and t["topic"] not in arm_names:
+            continue
+        names = arm_names.get(t["topic"], t.get("joint_names") or None)
+        state.append({"topic": t["topic"], "field": "position", "names": names, "clock": _clock(t)})
+        guesses.append(f"state -> {t['topic']} ({len(names or [])} joints: {', '.join(names or [])})")
+    if not joints:
+        undecided.append("state: no JointState topic; list the state topics by hand")
     texts = [t for t in usable if t["kind"] == "text"]
     events = [t for t in texts if EVENT_WORDS.search(t["topic"]) and {"start", "stop"} <= set(t.get("texts", []))]
     if events:
         profile["episodes"] = {"split": "marker", "topic": events[0]["topic"]}
+        guesses.append(f"episodes -> marker split on {events[0]['topic']} (it says start/stop)")
     tasks = [t for t in texts if t not in events]
     if tasks:
         profile["task"] = {"topic": tasks[0]["topic"]}
+        guesses.append(f"task -> {tasks[0]['topic']} (a String topic)")
     profile["cameras"] = cameras
     profile["state"] = state
-    if grippers:
-        g = grippers[0]
-        profile["gripper"] = {"topic": g["topic"], "field": "position", "index": 0, "open": 0.04,
-                              "closed": 0.0, "normalize": "unit", "clock": clock(g)}
+    profile["gripper"] = gripper
     if not action_topic:
-        action_topic, gripper_topic = _command_topics(usable, guesses)
+        action_topic, gripper_topic = _command_topics(usable, gripper, guesses, undecided)
     profile["action"] = _action_section(by_topic, action_topic, gripper_topic)
+    if profile["action"].get("from") == "command" and not gripper_topic and gripper:
+        undecided.append("action: no gripper command topic; the action has no gripper, so GRIPPER_POLARITY, "
+                         "GRIPPER_LAG and the command checks are not judged (set action.gripper_topic)")
     profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "policy": "nearest",
                         "tolerance_ms": 50.0}
     from wp_data.profile import Profile
@@ -194,22 +253,126 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     return profile
 
 
-def _command_topics(usable: list[dict], guesses: list[str]) -> tuple[str | None, str | None]:
+def _clock(t: dict) -> str:
+    return "header" if t["header_minus_log_ms"] is not None else "log"
+
+
+def _gripper_role(t: dict) -> str | None:
+    """"state", "command" or None (the name and type do not say)."""
+    from wp_data.sources import messages as m
+    if m.canonical_type(t["type"]) == "sensor_msgs/JointState":
+        return "state"
+    if COMMAND_WORDS.search(t["topic"]):
+        return "command"
+    return "state" if STATE_WORDS.search(t["topic"]) else None
+
+
+def _gripper_candidates(usable: list[dict]) -> list[dict]:
+    """Topics a gripper may be on: named like one, or a JointState with finger joints."""
+    from wp_data.sources import messages as m
+    out = []
+    for t in usable:
+        ctype = m.canonical_type(t["type"])
+        if t["kind"] in ("image", "text") or ctype in COMMAND_TYPES:
+            continue
+        fingers = [n for n in t.get("joint_names") or [] if GRIPPER_WORDS.search(n)]
+        if GRIPPER_WORDS.search(t["topic"]) or fingers:
+            out.append(t)
+    return out
+
+
+def _gripper_state(usable: list[dict], guesses: list[str], undecided: list[str]) -> tuple[dict | None, dict]:
+    """The gripper section (or None: no gripper found) and, for a JointState that holds arm and
+    finger joints together, the arm's joint names by topic."""
+    from wp_data.sources import messages as m
+    cands = _gripper_candidates(usable)
+    states = [t for t in cands if _gripper_role(t) == "state"]
+    # a topic of its own before finger joints inside the arm's joint states
+    states.sort(key=lambda t: not GRIPPER_WORDS.search(t["topic"]))
+    unsure = [t for t in cands if _gripper_role(t) is None]
+    why = "named like a gripper"
+    if not states and unsure:
+        states = unsure[:1]
+        undecided.append(f"gripper: {unsure[0]['topic']} is named like a gripper but not like a state or a "
+                         "command; taken as the gripper state")
+        why = "named like a gripper; state or command not said"
+    if not states:
+        undecided.append("gripper: no gripper found (no topic named gripper/finger/hand/claw, no finger "
+                         f"joints); the GRIPPER_* checks are not judged. A gripper? add a gripper: section ({DOCS})")
+        return None, {}
+    t = states[0]
+    ctype = m.canonical_type(t["type"])
+    spec: dict[str, Any] = {"topic": t["topic"]}
+    arm: dict[str, list[str]] = {}
+    if ctype == "sensor_msgs/JointState":
+        names = t.get("joint_names") or []
+        fingers = [n for n in names if GRIPPER_WORDS.search(n)]
+        spec["field"] = "position"
+        if fingers:
+            spec["names"] = fingers[:1]
+            why = f"JointState with finger joint {fingers[0]}"
+            if len(fingers) < len(names) and not GRIPPER_WORDS.search(t["topic"]):
+                arm[t["topic"]] = [n for n in names if n not in fingers]
+                why += f", beside the arm joints of {t['topic']}"
+        else:
+            spec["index"] = 0
+            why = "a JointState named like a gripper (its first joint)"
+    elif ctype in SCALAR_TYPES:
+        spec["field"] = "data"
+        if ctype.endswith("MultiArray"):
+            spec["index"] = 0
+        why = f"{ctype} named like a gripper state"
+    else:
+        undecided.append(f"gripper: {t['topic']} ({t['type']}) is named like a gripper; set gripper.field to "
+                         "the message field that holds the opening")
+        spec["field"] = "position"
+    spec["clock"] = _clock(t)
+    lo, hi = t.get("value_range") or (None, None)
+    if lo is not None and hi - lo > 1e-9:
+        spec["open"], spec["closed"] = round(hi, 6), round(lo, 6)
+        guesses.append(f"gripper open {spec['open']:g}, closed {spec['closed']:g} (the widest and narrowest "
+                       f"values seen on {t['topic']})")
+        undecided.append("gripper: which end is open is not known from the data (taken: the larger value, as "
+                         "for a finger width); `validate` says GRIPPER_POLARITY if it is the other way")
+    else:
+        spec["open"], spec["closed"] = 0.04, 0.0
+        undecided.append(f"gripper: {t['topic']} never moved in this recording; open/closed are the Panda's "
+                         "0.04 / 0.0 m, set them")
+    spec["normalize"] = "unit"
+    guesses.insert(len(guesses), f"gripper state -> {t['topic']} ({why}; "
+                   f"{'no header: log clock' if spec['clock'] == 'log' else 'header clock'})")
+    others = [x["topic"] for x in states[1:]]
+    if others:
+        undecided.append(f"gripper: also gripper-like: {', '.join(others)}")
+    return spec, arm
+
+
+def _command_topics(usable: list[dict], gripper: dict | None, guesses: list[str],
+                    undecided: list[str]) -> tuple[str | None, str | None]:
     """The recorded teleop command (twist, joy or pose) and a gripper command beside it, if any."""
     from wp_data.sources import messages as m
     commands = [t for t in usable if m.canonical_type(t["type"]) in COMMAND_TYPES]
     if not commands:
-        guesses.append("action -> state_delta (no twist/joy/pose command topic is recorded)")
+        guesses.append("action -> state_delta (no twist/joy/pose command topic is recorded)"
+                       + ("; its gripper from the gripper state" if gripper else ""))
         return None, None
     c = commands[0]
     guesses.append(f"action -> command {c['topic']} ({m.canonical_type(c['type'])}, the recorded teleop command"
                    f"{'; also ' + ', '.join(t['topic'] for t in commands[1:]) if commands[1:] else ''})")
-    grippers = [t for t in usable if GRIPPER_WORDS.search(t["topic"]) and m.kind_of(t["type"]) != "image"
-                and m.canonical_type(t["type"]) not in ("sensor_msgs/JointState", *COMMAND_TYPES)
-                and t["kind"] != "text"]
-    if grippers:
-        guesses.append(f"gripper command -> {grippers[0]['topic']} (named like a gripper, not a joint state)")
-    return c["topic"], grippers[0]["topic"] if grippers else None
+    state_topic = gripper["topic"] if gripper else None
+    cands = [t for t in _gripper_candidates(usable) if t["topic"] != state_topic
+             and m.canonical_type(t["type"]) in SCALAR_TYPES]
+    grippers = [t for t in cands if _gripper_role(t) == "command"] or [t for t in cands if _gripper_role(t) is None]
+    if not grippers:
+        return c["topic"], None
+    g = grippers[0]
+    guesses.append(f"action gripper command -> {g['topic']} ({m.canonical_type(g['type'])}, "
+                   f"{'named like a gripper command' if _gripper_role(g) else 'named like a gripper, not a state'})")
+    if gripper and (r := g.get("value_range")) and not (
+            min(gripper["open"], gripper["closed"]) - 1e-6 <= r[0] and r[1] <= max(gripper["open"], gripper["closed"]) + 1e-6):
+        undecided.append(f"action: the gripper command's values [{r[0]:g}, {r[1]:g}] are outside the gripper "
+                         "state's open..closed; ingest scales the command by gripper open/closed")
+    return c["topic"], g["topic"]
 
 
 def _action_section(by_topic: dict, action_topic: str | None, gripper_topic: str | None) -> dict:
@@ -253,19 +416,44 @@ def print_report(report: dict, out=None) -> None:
         print(f"finding: {f['check']}: {f['topic'] or report['file']}: {f['message']}", file=out)
 
 
+# which top-level section a guess or an open question is about (by its first word)
+SECTION_OF = {"camera": "cameras", "fps": "fps", "state": "state", "gripper": "gripper", "action": "action",
+              "task": "task", "episodes": "episodes"}
+
+
+def starter_yaml(report: dict, profile: dict, guesses: list[str], undecided: list[str]) -> str:
+    """The starter profile as YAML, each section headed by the guesses behind it and what is
+    left to decide, as comments."""
+    import yaml
+    notes: dict[str, list[str]] = {}
+    for kind, items in (("guessed", guesses), ("undecided", undecided)):
+        for g in items:
+            section = SECTION_OF.get(re.split(r"\W", g, maxsplit=1)[0], "format")
+            notes.setdefault(section, []).append(f"# {kind}: {g}")
+    head = [f"# starter recording profile written by wp-data inspect {report['file']}",
+            f"# every field, its type, default and an example: {DOCS}",
+            "# check the lines marked undecided; then: wp-data validate REC --profile THIS_FILE"]
+    body = []
+    for key, value in profile.items():
+        body += notes.get(key, [])
+        body.append(yaml.safe_dump({key: value}, sort_keys=False).rstrip("\n"))
+    return "\n".join(head + body) + "\n"
+
+
 def write_starter_profile(report: dict, path: str | Path, action_topic: str | None = None,
                           gripper_topic: str | None = None, overwrite: bool = False) -> Path:
-    """Write `starter_profile(report, ...)` as YAML to `path` (atomically), headed by what to check.
-    An existing file (perhaps the profile the user edited since) is kept unless `overwrite`."""
-    import yaml
+    """Write `starter_profile(report, ...)` as YAML to `path` (atomically), each section headed
+    by what was guessed and what is left to decide; the same lines go to stderr. An existing
+    file (perhaps the profile the user edited since) is kept unless `overwrite`."""
     from wp_data.outputs import write_text
     if Path(path).exists() and not overwrite:
         raise UserError(f"{path}: exists (a profile you may have edited); choose another file or pass --overwrite")
     guesses: list[str] = []
-    profile = starter_profile(report, action_topic, gripper_topic, guesses)
+    undecided: list[str] = []
+    profile = starter_profile(report, action_topic, gripper_topic, guesses, undecided)
     for g in guesses:
         print(f"guessed: {g}", file=sys.stderr)
-    return write_text(path, f"# starter recording profile written by wp-data inspect {report['file']}\n"
-                            f"# check gripper open/closed, joint names, clocks and the action section\n"
-                            + "".join(f"# guessed: {g}\n" for g in guesses)
-                            + yaml.safe_dump(profile, sort_keys=False))
+    for u in undecided:
+        print(f"undecided: {u}", file=sys.stderr)
+    print(f"profile reference: {DOCS}", file=sys.stderr)
+    return write_text(path, starter_yaml(report, profile, guesses, undecided))

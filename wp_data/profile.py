@@ -121,6 +121,7 @@ class GripperSpec(VectorSpec):
 
 
 class ActionSpec(_Model):
+    """Where `action` comes from: a recorded command topic (plus a gripper command), or the state."""
     source: Literal["command", "state_delta", "next_state"] = Field(
         "command", alias="from", description="command: a recorded command topic; state_delta: the change "
         "of the state to the next frame; next_state: the next frame's state")

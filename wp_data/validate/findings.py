@@ -154,6 +154,9 @@ class Config:
         self.gripper_convention = gripper_convention
         self.sample_age_ms = sample_age_ms
         self.sample_age_per_stream = dict(sample_age_per_stream or {})
+        # gripper roles the profile maps ("state", "command"); None: not known (no profile
+        # that maps topics), so the gripper checks use their registered dims
+        self.gripper_roles: set[str] | None = None
 
     @classmethod
     def from_profile(cls, profile, horizon: int | None = None) -> "Config":
@@ -169,12 +172,18 @@ class Config:
                     o.setdefault("closed", closed)
                     o.setdefault("state_dim", -1)
         aligned = bool(profile.cameras or profile.state)
-        return cls(overrides, horizon=horizon or 10, fps=profile.fps,
+        cfg = cls(overrides, horizon=horizon or 10, fps=profile.fps,
                    action_convention=profile.conventions.action,
                    gripper_convention=profile.conventions.gripper_action,
                    sample_age_ms=profile.align.tolerance_ms if aligned else None,
                    sample_age_per_stream={k: o.tolerance_ms for k, o in profile.align.overrides.items()
                                           if o.tolerance_ms is not None})
+        if profile.state:   # topics -> state: the gripper is where the profile puts it, or nowhere
+            a = profile.action
+            cfg.gripper_roles = ({"state"} if g is not None else set()) | (
+                {"command"} if a is not None and (a.source != "command" and g is not None or a.gripper_topic)
+                else set())
+        return cfg
 
     def params(self, check: str) -> dict[str, Any]:
         spec = CHECKS[check]

@@ -31,6 +31,27 @@ NOT_NORMALIZED = register("GRIPPER_NOT_NORMALIZED", "warning", "episode",
                           "Gripper command not in the declared convention", tol=0.05, **_AXES)
 
 
+# which gripper signals each check reads
+NEEDS = {RANGE: {"state"}, NOT_NORMALIZED: {"command"}, CHATTER: {"command"},
+         INERT: {"state", "command"}, POLARITY: {"state", "command"}, LAG: {"state", "command"}}
+
+
+def not_run(cfg: Config) -> dict[str, str]:
+    """Gripper checks not judged: the profile maps no gripper state / command for them to read
+    (and no `validate:` setting names the dims), so they do not run on an arm joint."""
+    if cfg.gripper_roles is None:
+        return {}
+    out = {}
+    for check, needs in NEEDS.items():
+        missing = needs - cfg.gripper_roles
+        told = {"state_dim", "action_dim"} & set(cfg.overrides.get(check, {}))
+        if missing and not told and cfg.enabled(check):
+            what = " and ".join(f"gripper {m}" for m in sorted(missing, reverse=True))
+            out[check] = (f"{check}: not judged: the profile maps no {what} (no `gripper:` section"
+                          f"{'' if 'command' not in missing else ' / action.gripper_topic'}; see docs/profile.md)")
+    return out
+
+
 def _axes(cfg: Config, check: str, ep: AlignedEpisode):
     """(command closedness, state closedness, raw command) or None when the episode lacks them."""
     p = cfg.params(check)
@@ -52,13 +73,14 @@ def _axes(cfg: Config, check: str, ep: AlignedEpisode):
 def check_gripper(ep: AlignedEpisode, cfg: Config, episode: str,
                   evidence: Evidence | None = None) -> list[Finding]:
     found: list[Finding] = []
+    skipped = not_run(cfg)
     for check, fn in [(RANGE, gripper_range), (NOT_NORMALIZED, not_normalized),
                       (INERT, inert), (POLARITY, polarity), (CHATTER, chatter), (LAG, lag)]:
         axes = _axes(cfg, check, ep)
-        if axes is not None and cfg.enabled(check):
+        if axes is not None and cfg.enabled(check) and check not in skipped:
             found += capped(fn(axes, ep, cfg, episode))
     axes = _axes(cfg, LAG, ep)
-    if evidence is not None and axes is not None:
+    if evidence is not None and axes is not None and LAG not in skipped:
         evidence.add_gripper(episode, ep.fps, axes[0], axes[1],
                              flagged=any(f.check.startswith("GRIPPER") for f in found))
     return found

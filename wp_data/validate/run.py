@@ -153,7 +153,7 @@ class _Episodes:
 
     def not_run(self, opts: "RunOptions") -> dict[str, str]:
         """Checks that cannot run with this configuration, and why (for the report's notes)."""
-        out = quality.not_run(self.cfg)
+        out = quality.not_run(self.cfg) | gripper.not_run(self.cfg)
         if opts.baseline is None:
             out[consistency.DRIFT] = "DRIFT: no --baseline report to compare with"
         return out
