@@ -1,4 +1,4 @@
-"""The README's "One example per command" block, run as a newcomer runs it.
+"""The README's "One example per command" and "A custom rig" blocks, run as a newcomer runs them.
 
 Every line of the block, in order, from a folder that is not the checkout, with the
 README's relative paths, on data this test makes (teleop recordings, LIBERO HDF5 files,
@@ -22,6 +22,7 @@ import pytest
 
 from factories import write_lerobot_v21, write_libero_hdf5
 from recording_factory import write_teleop_recording
+from rigs import write_episode_bags
 
 pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
 
@@ -45,11 +46,11 @@ NOT_HERE = {
 }
 
 
-def readme_block() -> list[str]:
-    """The command lines of the README's "One example per command" block."""
+def readme_block(section: str = "One example per command") -> list[str]:
+    """The command lines of the first code block under a README section."""
     text = (ROOT / "README.md").read_text()
-    block = re.search(r"## One example per command\n.*?```\n(.*?)```", text, re.S)
-    assert block, "README.md: no 'One example per command' block"
+    block = re.search(rf"## {re.escape(section)}\n.*?```\n(.*?)```", text, re.S)
+    assert block, f"README.md: no '{section}' block"
     return [line for line in block.group(1).splitlines() if line.strip() and not line.startswith("#")]
 
 
@@ -99,15 +100,13 @@ def test_help_shows_defaults():
     assert "default: 64" in " ".join(out.split()) and "(default: 10)" in out
 
 
-def test_every_readme_example_runs_as_written(tmp_path):
-    here = tmp_path / "newcomer"                     # not the checkout: relative paths start here
-    here.mkdir()
-    env = {**os.environ, **make_newcomer_data(here)}
-    ports = {"8100": str(free_port()), "8200": str(free_port())}
-    servers: list[subprocess.Popen] = []
+def run_block(lines: list[str], here: Path, env: dict, ports: dict[str, str]) -> list[str]:
+    """Every line in order from `here`: tiny sizes appended (TINY), ports swapped, servers
+    left running until the block is done; returns the lines run."""
+    servers: list[tuple[str, subprocess.Popen]] = []
     ran = []
     try:
-        for line in readme_block():
+        for line in lines:
             words = line.removeprefix("wp-data ")
             if any(re.match(p, words) for p in NOT_HERE):
                 continue
@@ -118,8 +117,9 @@ def test_every_readme_example_runs_as_written(tmp_path):
             if argv[1] == "serve":
                 log = here / f"serve_{argv[2]}.log"
                 with open(log, "w") as f:
-                    servers.append(subprocess.Popen(argv, cwd=here, env=env, stdout=f, stderr=subprocess.STDOUT))
-                wait_for_port(int(argv[argv.index("--port") + 1]), servers[-1], log)
+                    servers.append((argv[2], subprocess.Popen(argv, cwd=here, env=env, stdout=f,
+                                                              stderr=subprocess.STDOUT)))
+                wait_for_port(int(argv[argv.index("--port") + 1]), servers[-1][1], log)
                 ran.append(line)
                 continue
             p = subprocess.run(argv, cwd=here, env=env, capture_output=True, text=True, timeout=300)
@@ -128,11 +128,36 @@ def test_every_readme_example_runs_as_written(tmp_path):
             assert "Traceback" not in output and "non-writable" not in output, f"{line}\n{output[-3000:]}"
             ran.append(line)
     finally:
-        for s in servers:
+        for _, s in servers:
             s.terminate()
             s.wait(timeout=30)
-    for s, name in zip(servers, ("wam", "policy")):
+    for name, _ in servers:
         text = (here / f"serve_{name}.log").read_text()
         assert "Traceback" not in text and "non-writable" not in text, text[-3000:]
+    return ran
+
+
+def test_every_readme_example_runs_as_written(tmp_path):
+    here = tmp_path / "newcomer"                     # not the checkout: relative paths start here
+    here.mkdir()
+    env = {**os.environ, **make_newcomer_data(here)}
+    ports = {"8100": str(free_port()), "8200": str(free_port())}
+    ran = run_block(readme_block(), here, env, ports)
     assert len(ran) == len(readme_block()) - len(NOT_HERE)
     assert (here / "pipelines" / "my_rig.yaml").exists() and (here / "runs" / "panda" / "eval.json").exists()
+
+
+def test_the_custom_rig_walkthrough_runs_as_written(tmp_path):
+    """"A custom rig, start to finish", on tests/rigs.py's arm6: two ROS 2 bags, one per
+    episode, and the starter profile as inspect writes it (the walk-through says no edit is
+    needed for this rig)."""
+    here = tmp_path / "newcomer"
+    here.mkdir()
+    (here / "pipelines").mkdir()
+    write_episode_bags(here / "rec", "arm6", n=2, seconds=3.0)
+    env = {**os.environ, "HF_LEROBOT_HOME": str(here / "hf_cache" / "lerobot"), "HF_HUB_OFFLINE": "1",
+           "OMP_NUM_THREADS": "1", "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    lines = readme_block("A custom rig, start to finish")
+    ran = run_block(lines, here, env, {"8300": str(free_port())})
+    assert len(ran) == len(lines)
+    assert (here / "pipelines" / "arm6.yaml").exists() and (here / "runs" / "arm6").is_dir()

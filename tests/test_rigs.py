@@ -31,9 +31,10 @@ pytestmark = pytest.mark.slow   # minutes on 2 cores
 MODEL = ["model.d_model=32", "model.n_heads=2", "model.conv_channels=[8,16]", "model.prior_hidden=64",
          "train.batch_size=8", "train.log_every=1", "train.warmup_steps=2"]
 WAM_TINY = ["--steps", "20", "--batch-size", "8", "--width", "8"]
-STEPS = ["inspect", "validate", "ingest", "load", "wam_train", "precompute", "shards", "smoke", "train",
-         "serve", "hub"]
-NEEDS = {"validate": "inspect", "ingest": "inspect", "load": "ingest", "wam_train": "ingest",
+STEPS = ["inspect", "starter_profile", "validate", "ingest", "causal", "load", "wam_train", "precompute",
+         "repo_id", "shards", "smoke", "train", "serve", "hub"]
+NEEDS = {"starter_profile": "inspect", "validate": "inspect", "ingest": "inspect", "causal": "ingest",
+         "repo_id": "precompute", "load": "ingest", "wam_train": "ingest",
          "precompute": "wam_train", "shards": "precompute", "smoke": "shards", "train": "shards",
          "serve": "train", "hub": "ingest"}
 
@@ -127,8 +128,14 @@ def ages(report: dict) -> dict[str, dict]:
 # ---- the user's path, one step a test ----
 
 def step_inspect(p: Path_) -> None:
-    out = ok(wp(["inspect", str(p.first), "--write-profile", "prof.yaml"], p.here), "inspect")
+    ok(wp(["inspect", str(p.first), "--write-profile", "prof.yaml"], p.here), "inspect")
+    assert p.profile(), "no starter profile"
+
+
+def step_starter_profile(p: Path_) -> None:
+    """What the starter profile should have guessed (issue 23, 2): no step depends on it."""
     prof = p.profile()
+    out = (p.here / "prof.yaml").read_text()
     topics = set(camera_names(prof))
     assert topics == {c["topic"] for c in p.dims["cameras"].values()}, (topics, out)
     if p.rig == "arm6":
@@ -159,6 +166,11 @@ def step_validate(p: Path_) -> None:
 def step_ingest(p: Path_) -> None:
     ok(wp(["ingest", "rec/", "--profile", "prof.yaml", "--out", f"data/{p.rig}", "--repo-id", f"me/{p.rig}",
            "--workers", "2"], p.here), "ingest")
+    assert (p.here / "data" / p.rig / "meta" / "info.json").exists()
+
+
+def step_causal(p: Path_) -> None:
+    """No default alignment uses a future sample (issue 23, 3)."""
     report = json.loads((p.here / "data" / p.rig / "ingest_report.json").read_text())
     found = ages(report)
     assert found, "ingest_report.json gives no age_ms per stream (issue 23, 3)"
@@ -194,6 +206,9 @@ def step_wam_train(p: Path_) -> None:
 def step_precompute(p: Path_) -> None:
     ok(wp(["precompute", f"data/{p.rig}", "--wam", "wam/tiny", "--out", f"cache/{p.rig}", "--batch-size", "8"],
           p.here), "precompute")
+
+
+def step_repo_id(p: Path_) -> None:
     manifest = json.loads((p.here / "cache" / p.rig / "manifest.json").read_text())
     assert f"me/{p.rig}" in json.dumps(manifest), "the cache manifest does not record --repo-id (issue 23, 7)"
 
