@@ -5,21 +5,43 @@ earliest last sample (the window where every required stream is valid), one fram
 1/fps s. Each stream is sampled on its own clock (header stamp or log time, chosen in the
 profile) by its policy:
 
-- `hold`: the latest sample at or before the frame time;
+- `hold` (the default): the latest sample at or before the frame time;
 - `nearest`: the closest sample (ties go to the earlier one);
 - `drop`: like nearest, but frames where this stream has no sample within tolerance
   are dropped from the episode instead of refusing it.
 
-With `hold` and `nearest` a frame whose sample is older/farther than `tolerance_ms`
-refuses the episode (SourceError naming the stream and time): a stalled camera must not
-pass silently.
+Observations are causal by default. Cameras, depth, state and gripper take `hold`, so a
+frame never shows a sample stamped after its time: a policy trained on it sees only what
+it could see at deployment. `nearest` looks up to half a sample interval ahead; it stays
+available, and ingest warns (report and stderr) for each observation stream where it did.
+A camera's `latency_ms` (profile) is subtracted from its stamps when it is read
+(`corrected_for_latency`): the image stamped t shows the scene at t - latency.
+
+Actions (a recorded command topic) take `nearest` unless the profile sets `align.policy`
+or a per-stream override. An action is the label, not an input, so a command stamped just
+after the frame leaks nothing: LeRobot's convention is that action[t] is what was commanded
+at step t, after observation t was taken (its record loop observes, then commands). Such a
+command is stamped at or a little after the frame time, or a little before when clocks
+jitter; nearest takes it either way, where hold would take the previous step's command
+whenever it is stamped even 1 ns late. A slow or on-change command (a gripper width at 10
+Hz) is the command in effect: give it `hold` in `align.overrides`. Actions derived from the
+state (`state_delta`, `next_state`) use the held state of the next frame. Sources already
+on a grid (LIBERO HDF5, LeRobot) are not aligned here.
+
+Tolerance: with `nearest` and `drop`, a frame whose sample is more than `tolerance_ms` away
+has none. With `hold` a sample is by design up to one of its stream's intervals old (66.7 ms
+for a 15 Hz camera), so the tolerance counts beyond the stream's median interval. With
+`hold` and `nearest` a frame without a sample refuses the episode (SourceError naming the
+stream and time): a stalled camera must not pass silently.
 
 `AlignedEpisode.provenance` holds, by stream name (camera name, state topic, "gripper",
-"action", "action.gripper"): `sample_age_ms` [T] (frame time minus sample time),
-`sample_index` [T] (into the RawStream), `header_minus_log_ms` {median, p95, max} for
-header-clock streams, `clock`, `topics`, `dropped_frames` (drop policy); and
-`frame_times_ns` [T], `fps`, `image_orientation` {camera: "upright" | "rotated_180"} as
-stored, `image_flipped` {camera: bool}.
+"action", "action.gripper"): `sample_age_ms` [T] (frame time minus sample time, negative
+for a sample from the future), `sample_index` [T] (into the RawStream), `role`, `policy`,
+`tolerance_ms` (the age allowed, interval included), `header_minus_log_ms` {median, p95,
+max} for header-clock streams, `clock`, `topics`, `dropped_frames` (drop policy),
+`latency_ms` {camera: ms subtracted}; and `frame_times_ns` [T], `fps`,
+`image_orientation` {camera: "upright" | "rotated_180"} as stored, `image_flipped`
+{camera: bool}. `alignment_report` summarises it for the ingest report.
 """
 from __future__ import annotations
 
@@ -33,6 +55,7 @@ from wp_data.model import AlignedEpisode, RawStream, SourceError
 from wp_data.profile import Profile
 
 NS = 1_000_000_000
+OBSERVATION_ROLES = ("camera", "depth", "state", "gripper")
 
 
 @dataclass
@@ -75,6 +98,32 @@ def sample(ts: np.ndarray, grid: np.ndarray, policy: str) -> np.ndarray:
     return np.where(np.abs(ts[hi] - grid) < np.abs(grid - ts[lo]), hi, lo)
 
 
+def corrected_for_latency(s: RawStream, latency_ms: float) -> RawStream:
+    """The stream with `latency_ms` taken off its stamps (both clocks: the delay between
+    them is the transport's and stays as measured)."""
+    if not latency_ms:
+        return s
+    shift = int(round(latency_ms * 1e6))
+    return RawStream(name=s.name, kind=s.kind, timestamps=s.timestamps - shift, values=s.values, clock=s.clock,
+                     log_times=s.log_times - shift, msgtype=s.msgtype, source=s.source, names=s.names)
+
+
+def stream_policy(profile: Profile, r: StreamRole) -> tuple[str, float]:
+    """(policy, tolerance_ms as written) for one stream: its override, else the profile's,
+    else hold for observations and nearest for commands (see the module docstring)."""
+    over = profile.align.overrides.get(r.name)
+    policy = over.policy if over and over.policy else profile.align.policy
+    if (r.role in ("action", "action_gripper") and not (over and over.policy)
+            and "policy" not in profile.align.model_fields_set):
+        policy = "nearest"
+    tol_ms = over.tolerance_ms if over and over.tolerance_ms is not None else profile.align.tolerance_ms
+    return policy, tol_ms
+
+
+def median_interval_ms(ts: np.ndarray) -> float:
+    return float(np.median(np.diff(ts))) / 1e6 if len(ts) > 1 else 0.0
+
+
 def reference_fps(stream: RawStream) -> float:
     """The stream's own rate, rounded to an integer fps (LeRobot needs one)."""
     ts = stream.timestamps
@@ -115,7 +164,7 @@ def align_episode(streams: dict[str, RawStream], profile: Profile, *, task: str,
         raise SourceError(f"align reference {ref_name!r} is not a camera or stream of the profile", file=source)
     fps = float(profile.fps or reference_fps(streams[ref_name]))
     grid = _grid(streams, roles, fps, source)
-    picks, keep, dropped = _pick(streams, roles, profile, grid, source, episode)
+    picks, keep, dropped, used = _pick(streams, roles, profile, grid, source, episode)
     grid = grid[keep]
     picks = {k: v[keep] for k, v in picks.items()}
     features, names = {}, {}
@@ -135,19 +184,20 @@ def align_episode(streams: dict[str, RawStream], profile: Profile, *, task: str,
         picks = {k: v[:-1] for k, v in picks.items()}
     if len(grid) < 1:
         raise SourceError("episode has no frames after alignment", file=source, episode=episode)
-    provenance = _provenance(streams, roles, profile, fps, grid, picks, dropped)
+    provenance = _provenance(streams, roles, profile, fps, grid, picks, dropped, used)
     return AlignedEpisode(fps=fps, features=features, task=task, source=source, source_episode=episode,
                           names=names, provenance=provenance, raw_streams=list(streams.values()))
 
 
 def _pick(streams, roles, profile, grid, source, episode):
-    """Per stream the sample index of each frame; frames kept (drop policy); drops per stream."""
-    picks, keep, dropped = {}, np.ones(len(grid), bool), {}
+    """Per stream the sample index of each frame; frames kept (drop policy); drops per stream;
+    the policy and tolerance each stream was sampled with."""
+    picks, keep, dropped, used = {}, np.ones(len(grid), bool), {}, {}
     for r in roles:
         s = streams[r.name]
-        over = profile.align.overrides.get(r.name)
-        policy = (over and over.policy) or profile.align.policy
-        tol_ms = over.tolerance_ms if over and over.tolerance_ms is not None else profile.align.tolerance_ms
+        policy, tol_ms = stream_policy(profile, r)
+        if policy == "hold":   # a held sample is up to one interval old by design
+            tol_ms += median_interval_ms(s.timestamps)
         idx = sample(s.timestamps, grid, policy)
         age = (grid - s.timestamps[idx]) / 1e6
         ok = np.abs(age) <= tol_ms
@@ -161,12 +211,13 @@ def _pick(streams, roles, profile, grid, source, episode):
                               f"recording - raise tolerance_ms or use policy drop",
                               file=source, topic=r.topic, episode=episode, time_ns=int(grid[k]))
         picks[r.name] = idx
+        used[r.name] = (r.role, policy, round(tol_ms, 3))
     if not keep.any():
         raise SourceError("no frame has every stream within tolerance", file=source, episode=episode)
-    return picks, keep, dropped
+    return picks, keep, dropped, used
 
 
-def _provenance(streams, roles, profile, fps, grid, picks, dropped) -> dict:
+def _provenance(streams, roles, profile, fps, grid, picks, dropped, used) -> dict:
     """What validation needs after alignment (see the module docstring)."""
     flipped = {c.name: c.flip for c in profile.cameras}
     orientation = profile.conventions.image_orientation
@@ -181,10 +232,54 @@ def _provenance(streams, roles, profile, fps, grid, picks, dropped) -> dict:
         "image_flipped": flipped,
         "dropped_frames": dropped,
         "topics": {r.name: r.topic for r in roles},
+        "role": {k: u[0] for k, u in used.items()},
+        "policy": {k: u[1] for k, u in used.items()},
+        "tolerance_ms": {k: u[2] for k, u in used.items()},
+        "latency_ms": {c.name: c.latency_ms for c in [*profile.cameras, *profile.depth.cameras] if c.latency_ms},
         # how the writer quantises each depth feature (lerobot's DepthEncoderConfig)
         "depth": {f"observation.images.{c.name}": {"min_m": profile.depth.min, "max_m": profile.depth.max,
                                                    "log": profile.depth.log} for c in profile.depth.cameras},
     }
+
+
+def alignment_report(ep: AlignedEpisode) -> dict[str, dict]:
+    """Per stream: role, policy, the sample age in ms {min, median, max} (negative: a sample
+    stamped after its frame), `future_frames` (how many), `repeated_frames` (frames that
+    reuse the previous frame's sample: a slower stream or a gap held over) and the camera's
+    `latency_ms` where one was subtracted."""
+    p = ep.provenance
+    out = {}
+    for name, age in (p.get("sample_age_ms") or {}).items():
+        age = np.asarray(age, dtype=float)
+        if not len(age):
+            continue
+        idx = np.asarray(p["sample_index"][name])
+        rec = {"role": p.get("role", {}).get(name), "policy": p.get("policy", {}).get(name),
+               "age_ms": {"min": round(float(age.min()), 3), "median": round(float(np.median(age)), 3),
+                          "max": round(float(age.max()), 3)},
+               "future_frames": int((age < 0).sum()),
+               "repeated_frames": int((idx[1:] == idx[:-1]).sum())}
+        if lat := p.get("latency_ms", {}).get(name):
+            rec["latency_ms"] = lat
+        out[name] = rec
+    return out
+
+
+def lookahead_warnings(episodes: list[dict]) -> list[str]:
+    """One line per observation stream that used samples stamped after their frame, over
+    the ingest report's episode records (their `alignment`)."""
+    seen: dict[str, dict] = {}
+    for e in episodes:
+        for name, a in (e.get("alignment") or {}).items():
+            if a["role"] in OBSERVATION_ROLES and a["future_frames"]:
+                w = seen.setdefault(name, {"frames": 0, "episodes": 0, "ahead": 0.0, "policy": a["policy"]})
+                w["frames"] += a["future_frames"]
+                w["episodes"] += 1
+                w["ahead"] = max(w["ahead"], -a["age_ms"]["min"])
+    return [f"align: {name} (policy {w['policy']}) uses a sample stamped after the frame time in "
+            f"{w['frames']} frame(s) of {w['episodes']} episode(s), up to {w['ahead']:.1f} ms ahead: "
+            f"the observation shows the future; policy hold (the default) never does"
+            for name, w in seen.items()]
 
 
 def _stored_orientation(source: str, flipped: bool) -> str:

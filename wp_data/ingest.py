@@ -9,7 +9,9 @@ source) with a message naming file, key/topic, episode and time; timestamps goin
 and truncated recordings follow the profile's `timestamps.non_monotonic` and `salvage`
 (what was repaired is in each episode's `repairs`); `--strict` turns any
 quarantine into exit 2 without touching the output. The output appears only at the end,
-by rename, with `ingest_report.json` inside.
+by rename, with `ingest_report.json` inside: per episode and stream the alignment's sample
+ages (`alignment`, see `wp_data.align.alignment_report`), and a warning for each observation
+stream that used a sample stamped after its frame.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from wp_data import outputs
+from wp_data.align import alignment_report, lookahead_warnings
 from wp_data.lerobot import writer as dataset_writer
 from wp_data.errors import UserError, check_range
 from wp_data.executor import Executor, prefetch
@@ -57,6 +60,8 @@ def read_job(job: Job, profile: Profile):
     try:
         ep = source_for(Path(job.source), profile.format).read_episode(Path(job.source), job.episode, profile)
         record.update(task=ep.task, frames_in=ep.length)
+        if alignment := alignment_report(ep):   # per stream: policy, sample age, repeated frames
+            record["alignment"] = alignment
         if repairs := ep.provenance.get("repairs"):   # the profile's timestamps policy acted
             record["repairs"] = repairs
         if not task_selected(ep.task, profile.filters):
@@ -239,6 +244,9 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     _check_segments(staged, ordered)
     written = [r for r in ordered if r["status"] == "written"]
     quarantined = broken + [r for r in ordered if r["status"] == "quarantined"]
+    for w in lookahead_warnings(written):
+        print(f"warning: {w}", file=sys.stderr)
+        warnings.append(w)
     report = {
         "report_version": REPORT_VERSION, "out": str(out), "repo_id": repo_id,
         "sources": [str(p) for p in paths],

@@ -44,6 +44,9 @@ class CameraSpec(_Model):
     clock: Literal["header", "log"] = "header"
     resize: tuple[int, int] | None = None   # (height, width)
     flip: bool = False                      # rotate 180 degrees to make the image upright
+    # ms between the scene and the stamp: the image stamped t shows the scene at t - latency_ms;
+    # ingest and validate subtract it from this camera's stamps before anything else
+    latency_ms: float = 0.0
 
     @model_validator(mode="after")
     def _resize_range(self) -> CameraSpec:
@@ -111,7 +114,7 @@ class StreamAlign(_Model):
 
 class AlignSpec(_Model):
     reference: str | None = None        # a camera name; default the first camera
-    policy: Literal["hold", "nearest", "drop"] = "nearest"
+    policy: Literal["hold", "nearest", "drop"] = "hold"   # causal; commands: see wp_data.align
     tolerance_ms: float = Field(50.0, ge=0)
     overrides: dict[str, StreamAlign] = {}
 

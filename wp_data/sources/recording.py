@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from wp_data.align import StreamRole, align_episode, stream_roles
+from wp_data.align import StreamRole, align_episode, corrected_for_latency, stream_roles
 from wp_data.model import AlignedEpisode, RawStream, SourceError
 from wp_data.profile import Profile
 from wp_data.sources import integrity
@@ -277,7 +277,13 @@ def _read(rec, roles: list[tuple[StreamRole, str]], start_ns: int | None = None,
                               topic=topic, time_ns=log_ns) from None
         for c in by_topic[topic]:
             c.add(msg, msgtype, log_ns, file)
-    return {c.role.name: c.stream(file, order, repairs) for cs in by_topic.values() for c in cs}
+    # a camera's declared latency comes off its stamps before any check or alignment sees them
+    return {c.role.name: _latency_corrected(c.role, c.stream(file, order, repairs))
+            for cs in by_topic.values() for c in cs}
+
+
+def _latency_corrected(r: StreamRole, s: RawStream) -> RawStream:
+    return corrected_for_latency(s, getattr(r.spec, "latency_ms", 0.0)) if r.role in ("camera", "depth") else s
 
 
 @dataclass
