@@ -118,7 +118,8 @@ class _Plan:
 
     def __init__(self, seconds: float, episodes: int, joint_hz: float, size: tuple[int, int],
                  defects: dict, rng: np.random.Generator, texture: bool, jpeg_quality: int,
-                 wrist_jpeg: bool = False, unique_frames: int | None = None):
+                 wrist_jpeg: bool = False, unique_frames: int | None = None,
+                 camera_hz: dict[str, float] | None = None):
         self.seconds, self.size, self.defects, self.rng = seconds, size, defects, rng
         self.jpeg_quality, self.unique_frames = jpeg_quality, unique_frames
         self.types = dict(TYPES)
@@ -137,7 +138,7 @@ class _Plan:
         # the rig publishes continuously; episodes are spans of it
         first, last = self.spans[0][0], self.spans[-1][1]
         for cam in ("front", "wrist"):
-            header = self._ticks(first, last, 30.0, jitter_ns=2e6)
+            header = self._ticks(first, last, (camera_hz or {}).get(cam, 30.0), jitter_ns=2e6)
             keep = rng.random(len(header)) >= defects.get("drop_frames", 0.03)
             keep[:2] = True
             frames = np.flatnonzero(keep)
@@ -321,14 +322,15 @@ def write_teleop_recording(path: str | Path, fmt: str = "mcap", seconds: float =
                            task: str = "pick up the red block", seed: int = 0,
                            defects: dict | None = None, texture: bool = False,
                            jpeg_quality: int = 90, wrist_jpeg: bool = False,
-                           unique_frames: int | None = None) -> dict:
+                           unique_frames: int | None = None, camera_hz: dict[str, float] | None = None) -> dict:
     """Write a teleop recording; returns the truth (see the module docstring).
 
     `path`: a .mcap / .bag file or a ROS 2 bag folder (must not exist). Each of
     `episodes` lasts `seconds` (0.5 s apart, /episode_event marks them when > 1).
     `texture` fills the lower frame with moving noise (realistic JPEG sizes),
     `wrist_jpeg` publishes the wrist camera as JPEG too, `unique_frames` reuses that many
-    distinct (pre-encoded) frames so long recordings are quick to write.
+    distinct (pre-encoded) frames so long recordings are quick to write. `camera_hz` sets
+    a camera's rate ({"wrist": 15.0}; 30 Hz otherwise).
     Returns {"path", "fmt", "topics": {topic: {"type", "header_ns", "log_ns", "values" |
     "frame_ids"}}, "episodes": [(start_ns, stop_ns)], "task", "size", "joint_names"}.
     """
@@ -337,7 +339,7 @@ def write_teleop_recording(path: str | Path, fmt: str = "mcap", seconds: float =
     defects = dict(defects or {})
     path = Path(path)
     plan = _Plan(seconds, episodes, joint_hz, tuple(size), defects, np.random.default_rng(seed),
-                 texture, jpeg_quality, wrist_jpeg, unique_frames)
+                 texture, jpeg_quality, wrist_jpeg, unique_frames, camera_hz)
     if fmt == "mcap":
         _write_mcap(path, plan, task, compress=not defects.get("bad_crc"))
     else:
