@@ -187,8 +187,8 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     if not action_topic:
         action_topic, gripper_topic = _command_topics(usable, guesses)
     profile["action"] = _action_section(by_topic, action_topic, gripper_topic)
-    profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "policy": "nearest",
-                        "tolerance_ms": 50.0}
+    # no policy: the default (hold for observations, nearest for commands) is causal
+    profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "tolerance_ms": 50.0}
     from wp_data.profile import Profile
     Profile.model_validate(profile)   # what we write must load
     return profile

@@ -265,7 +265,9 @@ def sample_age(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -> 
     fixed = cfg.params(SAMPLE_AGE)["tolerance_ms"]      # 0: the profile's align tolerances
     out = []
     for stream, age in (ep.provenance.get("sample_age_ms") or {}).items():
-        tol = fixed or cfg.sample_age_per_stream.get(stream) or cfg.sample_age_ms or 50.0
+        # the aligner's own allowance first: under hold it includes one interval of the stream
+        tol = (fixed or (ep.provenance.get("tolerance_ms") or {}).get(stream)
+               or cfg.sample_age_per_stream.get(stream) or cfg.sample_age_ms or 50.0)
         age = np.abs(np.asarray(age, dtype=float))
         for a, b in frame_runs(age > tol):
             out.append(cfg.finding(
