@@ -246,8 +246,8 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     if profile["action"].get("from") == "command" and not gripper_topic and gripper:
         undecided.append("action: no gripper command topic; the action has no gripper, so GRIPPER_POLARITY, "
                          "GRIPPER_LAG and the command checks are not judged (set action.gripper_topic)")
-    profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "policy": "nearest",
-                        "tolerance_ms": 50.0}
+    # no policy: the default (hold for observations, nearest for commands) is causal
+    profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "tolerance_ms": 50.0}
     from wp_data.profile import Profile
     Profile.model_validate(profile)   # what we write must load
     return profile

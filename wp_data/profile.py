@@ -66,6 +66,10 @@ class CameraSpec(_Model):
         "time the recorder logged it")
     resize: tuple[int, int] | None = Field(None, description="[height, width] stored; default the camera's own size")
     flip: bool = Field(False, description="Rotate 180 degrees to make the image upright")
+    latency_ms: float = Field(
+        0.0, description="ms between the scene and the stamp: the image stamped t shows the scene at "
+        "t - latency_ms; ingest and validate subtract it from this camera's stamps before anything else "
+        "(validate's CAMERA_LATENCY suggests it)")
 
     @model_validator(mode="after")
     def _resize_range(self) -> CameraSpec:
@@ -145,7 +149,10 @@ class AlignSpec(_Model):
     """How every stream is sampled at each frame time of the reference camera."""
     reference: str | None = Field(None, description="The camera whose frames set the frame times; default the "
                                   "first camera")
-    policy: Literal["hold", "nearest", "drop"] = "nearest"
+    policy: Literal["hold", "nearest", "drop"] = Field(
+        "hold", description="hold: the latest sample at or before the frame time (causal, the default for "
+        "observations; commands keep nearest unless this is set, see wp_data.align); nearest: the closest, "
+        "which may be a later sample (ingest warns); drop: refuse a frame with no sample within the tolerance")
     tolerance_ms: float = Field(50.0, ge=0, description="The farthest a sample may be from a frame's time, ms")
     overrides: dict[str, StreamAlign] = Field(
         {}, description="Per stream (a camera name, a state topic, gripper, action, action.gripper): its own "
