@@ -94,7 +94,7 @@ def cache_card(root: Path, repo_id: str) -> str:
 
 
 def dataset_card(root: Path, repo_id: str) -> str:
-    from wp_data.cache.prior_cache import dataset_fingerprint
+    from wp_data.cache.prior_cache import dataset_fingerprint, dataset_repo_id
 
     info = json.loads((root / "meta" / "info.json").read_text())
     feats = [f"- `{k}`: {v.get('dtype')} {v.get('shape')}" for k, v in info.get("features", {}).items()]
@@ -102,7 +102,8 @@ def dataset_card(root: Path, repo_id: str) -> str:
              f"# {repo_id}", "",
              f"A LeRobot {info.get('codebase_version')} dataset written by wp_data: {info.get('total_episodes')} "
              f"episodes, {info.get('total_frames')} frames at {info.get('fps')} fps, robot {info.get('robot_type')}.",
-             "", "## Provenance", "", f"- fingerprint (wp_data.cache.prior_cache.dataset_fingerprint): "
+             "", "## Provenance", "", f"- dataset: `{dataset_repo_id(root, info)}`",
+             f"- fingerprint (wp_data.cache.prior_cache.dataset_fingerprint): "
              f"`{dataset_fingerprint(root)}`"]
     report = root / "ingest_report.json"
     if report.exists():

@@ -148,10 +148,26 @@ def dataset_fingerprint(dataset_root: str | Path) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
+INGEST_DEFAULT_REPO_ID = "local/dataset"     # `ingest` without --repo-id
+
+
+def dataset_repo_id(root: str | Path, info: dict | None = None) -> str:
+    """The repo id a dataset was ingested with (`ingest --repo-id`, kept in its
+    ingest_report.json), else info.json's, else the folder name."""
+    root = Path(root)
+    try:
+        repo = json.loads((root / "ingest_report.json").read_text()).get("repo_id")
+    except (OSError, ValueError, AttributeError):
+        repo = None
+    if isinstance(repo, str) and repo and repo != INGEST_DEFAULT_REPO_ID:
+        return repo
+    return (info or {}).get("repo_id") or root.resolve().name
+
+
 def dataset_identity(dataset_root: str | Path) -> DatasetIdentity:
     root = Path(dataset_root)
     info = DatasetReader(root).info
-    repo = info.get("repo_id") or root.name
+    repo = dataset_repo_id(root, info)
     return DatasetIdentity(root=str(root.resolve()), repo_id=repo, fingerprint=dataset_fingerprint(root),
                            total_frames=info.get("total_frames"), total_episodes=info.get("total_episodes"))
 

@@ -68,9 +68,9 @@ def _train(args) -> int:
     from wp_data.wam.tiny import TinyWamConfig
     from wp_data.wam.training import TrainOptions, format_figures, train
 
-    cfg = TinyWamConfig(image_size=args.image_size, horizon=args.horizon, width=args.width,
-                        proprio_dim=None if args.no_proprio else 8)
-    opts = TrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads)
+    cfg = TinyWamConfig(image_size=args.image_size, horizon=args.horizon, width=args.width)
+    opts = TrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
+                        proprio=not args.no_proprio)
     figures = train(args.datasets, args.out, cfg, opts, parse_views(args.view), overwrite=args.overwrite)
     print(format_figures(figures))
     print(f"saved {args.out}/weights.safetensors, config.json, heldout.json, heldout.png")

@@ -33,8 +33,8 @@ class TinyWamConfig:
     latent_channels: int = 8
     width: int = 32
     horizon: int = 16
-    action_dim: int = 7
-    proprio_dim: int | None = 8
+    action_dim: int | None = None      # the dataset's action size (`wam train` fills it in)
+    proprio_dim: int | None = None     # the dataset's state size; None: no proprio
     views: list[str] = field(default_factory=lambda: list(WAM_VIEWS))
     vocab_buckets: int = 512
     cond_dim: int = 64

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from wp_data import outputs
 from wp_data.errors import UserError, check_range
+from wp_data.lerobot.features import gripper_dims, vector_dim
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import WamBatch, normalise_actions
 from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet, preprocess
@@ -41,6 +42,7 @@ class TrainOptions:
     threads: int = 1
     state_key: str = "observation.state"
     action_key: str = "action"
+    proprio: bool = True           # condition on the state (of whatever size the dataset has)
 
     def __post_init__(self) -> None:
         check_range("wam train steps", self.steps, 1)
@@ -65,6 +67,7 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
     images, texts, proprio, actions, episode, future, chunk, value = [], [], [], [], [], [], [], []
     row, ep_no = 0, 0
     readers = [DatasetReader(d) for d in datasets]
+    fit_embodiment(cfg, readers, opts)
     total = sum(len(r.episodes) for r in readers)
     with tqdm(total=total, desc="decode episodes", unit="ep", file=sys.stderr) as bar:
         for reader in readers:
@@ -96,6 +99,23 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
                     np.concatenate(chunk), np.concatenate(value).astype(np.float32))
 
 
+def fit_embodiment(cfg: TinyWamConfig, readers: list[DatasetReader], opts: TrainOptions) -> None:
+    """The WAM's action and proprio sizes, from the datasets' features (set ones must match):
+    a 7-D arm, a 14-D bimanual rig or a mobile base train the same way."""
+    if not opts.proprio:
+        cfg.proprio_dim = None
+    for reader in readers:
+        for field, key in (("action_dim", opts.action_key), ("proprio_dim", opts.state_key)):
+            if field == "proprio_dim" and not opts.proprio:
+                continue
+            dim = vector_dim(reader.features, key)
+            if getattr(cfg, field) is None:
+                setattr(cfg, field, dim)
+            elif getattr(cfg, field) != dim:
+                raise UserError(f"{reader.root}: {key} has {dim} dims, the WAM is set to {getattr(cfg, field)} "
+                                f"(from {readers[0].root} or its config); train on datasets of one embodiment")
+
+
 def finite_vectors(reader: DatasetReader, ep: int, key: str) -> np.ndarray:
     """`key` of episode `ep`; NaN or Inf refused, naming episode and frame (it would poison
     the WAM's normalisation and every latent it later writes)."""
@@ -108,11 +128,21 @@ def finite_vectors(reader: DatasetReader, ep: int, key: str) -> np.ndarray:
     return v
 
 
-def action_normalisation(actions: np.ndarray) -> dict:
-    """Min-max per dim; dims that only take values in {-1, 0, 1} (grippers) stay unscaled."""
-    unscaled = [i for i in range(actions.shape[1])
-                if np.isin(np.unique(actions[:, i]), [-1.0, 0.0, 1.0]).all() and np.ptp(actions[:, i]) > 0]
-    return {"kind": "minmax", "min": actions.min(0).tolist(), "max": actions.max(0).tolist(), "unscaled": unscaled}
+def action_normalisation(actions: np.ndarray, gripper: list[int] | None = None) -> dict:
+    """Min-max per dim; gripper dims stay unscaled: those the dataset's feature names call
+    gripper (when already within [-1, 1]), else (no name says so) dims that only take
+    values in {-1, 0, 1}."""
+    if gripper:
+        unscaled = [i for i in sorted(gripper) if np.abs(actions[:, i]).max() <= 1.0]
+        why = "feature names say gripper" + ("" if len(unscaled) == len(gripper) else
+                                             " (those outside [-1, 1] are scaled)")
+    else:
+        unscaled = [i for i in range(actions.shape[1])
+                    if np.isin(np.unique(actions[:, i]), [-1.0, 0.0, 1.0]).all() and np.ptp(actions[:, i]) > 0]
+        why = ("no action name says gripper; dims taking only -1/0/1" if unscaled
+               else "no action name says gripper and no dim takes only -1/0/1: every dim scaled")
+    return {"kind": "minmax", "min": actions.min(0).tolist(), "max": actions.max(0).tolist(), "unscaled": unscaled,
+            "unscaled_from": why}
 
 
 def _batch_inputs(wam: TinyWam, data: Episodes, rows: np.ndarray):
@@ -175,7 +205,9 @@ def _fit(datasets: list[str], cfg: TinyWamConfig, opts: TrainOptions, views: dic
     torch.manual_seed(opts.seed)
     torch.set_num_threads(opts.threads)
     data = load_episodes(datasets, cfg, views, opts)
-    cfg.trajectory_normalisation = action_normalisation(data.actions)
+    with DatasetReader(datasets[0]) as reader:
+        gripper = gripper_dims(reader.features, opts.action_key)
+    cfg.trajectory_normalisation = action_normalisation(data.actions, gripper)
     chunks = normalise_actions(data.actions[data.chunk_rows], cfg.trajectory_normalisation)
     rng = np.random.default_rng(opts.seed)
     n_eps = int(data.episode.max()) + 1
