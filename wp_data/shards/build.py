@@ -21,6 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
+from wp_data.lerobot.features import vector_dim
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError, check_range
 from wp_data.executor import Executor
@@ -128,8 +129,10 @@ def _episode_block(reader: DatasetReader, ep: int, views: list[str], size: int, 
 
 
 def _row_bytes(reader: DatasetReader, views: list[str], size: int, horizon: int, pc: PriorCache | None) -> int:
-    dims = [int(np.prod(reader.features[k]["shape"])) for k in (STATE, "action")]
-    row = len(views) * size * size * 3 + 4 * dims[0] + horizon * (4 * dims[1] + 1) + 3 * 8
+    state, action = (vector_dim(reader.features, k) for k in (STATE, "action"))
+    f32, i64 = np.dtype(np.float32).itemsize, np.dtype(np.int64).itemsize
+    # images, state, action chunk + pad mask, task/episode/frame index
+    row = len(views) * size * size * 3 + f32 * state + horizon * (f32 * action + 1) + 3 * i64
     if pc is not None:
         row += 2 * (int(np.prod(pc.latents.shape[1:])) + int(np.prod(pc.trajectory.shape[1:])))
     return row
@@ -158,7 +161,7 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     if stats is None:
         raise UserError(f"dataset {dataset}: no meta/stats.json (needed to normalise actions and state)")
     try:
-        normalization = Normalization.from_stats(stats, norm or NormSpec())
+        normalization = Normalization.from_stats(stats, norm or NormSpec(), STATE, reader.features)
     except KeyError as e:
         raise UserError(f"dataset {dataset}: meta/stats.json has no stats for {e}") from None
     for name in ("action_offset", "action_scale", "state_offset", "state_scale"):
@@ -192,8 +195,7 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
                 cache_manifest_sha256=hashlib.sha256((Path(cache) / "manifest.json").read_bytes()).hexdigest()
                 if cache else None,
                 wam=dict(pc.manifest["wam"]) if pc else None, image_size=image_size, horizon=horizon, views=views,
-                state_dim=int(np.prod(reader.features[STATE]["shape"])),
-                action_dim=int(np.prod(reader.features["action"]["shape"])),
+                state_dim=vector_dim(reader.features, STATE), action_dim=vector_dim(reader.features, "action"),
                 latent_shape=list(pc.latents.shape[1:]) if pc else None,
                 trajectory_shape=list(pc.trajectory.shape[1:]) if pc else None,
                 rows=row, rows_per_shard=rows_per_shard, tasks=tasks, episodes=ep_rows,

@@ -13,16 +13,26 @@ from wp_data.shards.manifest import load_manifest
 class ShardDataset:
     """Map-style torch Dataset over shards: `ds[i]` is a dict of tensors, no decoding.
 
-    Arrays are memory-mapped lazily, per process (safe with DataLoader workers).
+    Arrays are memory-mapped lazily, per process (safe with DataLoader workers). `views`: the
+    cameras a sample carries, in that order, any of the shards' views (None: all of them);
+    `manifest.views` then names those.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, views: list[str] | None = None):
         self.path = Path(path)
         self.manifest = load_manifest(self.path)
         self.instructions = np.load(self.path / "instructions.npy")
         self._maps: list[dict | None] = [None] * len(self.manifest.shards)
         self._pid = os.getpid()
         self._check_layout()
+        self._views = None         # image indices of the chosen views, None: all, in their order
+        if views is not None and list(views) != self.manifest.views:
+            missing = [v for v in views if v not in self.manifest.views]
+            if missing or not views:
+                raise UserError(f"recipe views {list(views)} are not in the shards' views {self.manifest.views} "
+                                f"({self.path}); name some of those, or leave data.views out to take them all")
+            self._views = [self.manifest.views.index(v) for v in views]
+            self.manifest = self.manifest.model_copy(update={"views": list(views)})
 
     def _check_layout(self) -> None:
         """Cheap, at open: every file's header matches the manifest and rows add up, so a
@@ -60,7 +70,8 @@ class ShardDataset:
             raise IndexError(index)
         s, r = divmod(int(index), self.manifest.rows_per_shard)
         a = self._shard(s)
-        sample = {k: torch.from_numpy(np.array(v[r])) for k, v in a.items()}
+        sample = {k: torch.from_numpy(np.array(v[r] if k != "images" or self._views is None else v[r][self._views]))
+                  for k, v in a.items()}
         sample["instruction"] = torch.from_numpy(self.instructions[int(a["task_index"][r])])
         return sample
 
@@ -73,12 +84,14 @@ class ShardDataset:
             raise IndexError(f"row out of range [0, {len(self)})")
         shard, row = np.divmod(idx, self.manifest.rows_per_shard)
         first = self._shard(int(shard[0])) if idx.size else {}
-        out = {k: np.empty((len(idx), *v.shape[1:]), v.dtype) for k, v in first.items()}
+        views = self._views
+        out = {k: np.empty((len(idx), *(v.shape[1:] if k != "images" or views is None
+                                        else (len(views), *v.shape[2:]))), v.dtype) for k, v in first.items()}
         for s in np.unique(shard):
             pos = np.nonzero(shard == s)[0]
             order = pos[np.argsort(row[pos])]          # ascending rows: sequential page reads
             for k, arr in self._shard(int(s)).items():
-                out[k][order] = arr[row[order]]
+                out[k][order] = arr[row[order]] if k != "images" or views is None else arr[row[order]][:, views]
         batch = {k: torch.from_numpy(v) for k, v in out.items()}
         batch["instruction"] = torch.from_numpy(self.instructions[out["task_index"]])
         return batch

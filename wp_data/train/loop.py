@@ -171,12 +171,10 @@ def open_shards(recipe: Recipe) -> ShardDataset:
     path = d.shards_path()
     if not (path / "manifest.json").exists():
         raise UserError(f"shards {path}: not built (no manifest.json); build them first: {shards_build_line(recipe)}")
-    ds = ShardDataset(path)
+    ds = ShardDataset(path, views=d.views)    # the recipe's views, any of the shards' (None: all)
     if d.verify_checksums and (bad := verify_shards(path)):
         raise UserError(f"shards {path}: sha256 mismatch in {', '.join(bad[:3])}"
                         f"{' and more' if len(bad) > 3 else ''}; rebuild them (wp-data shards build)")
-    if d.views and list(d.views) != ds.manifest.views:
-        raise UserError(f"shards {path}: views {ds.manifest.views}, the recipe wants {d.views}")
     if ds.manifest.horizon != d.horizon or ds.manifest.image_size != d.image_size:
         raise UserError(f"shards {path}: built for K={ds.manifest.horizon}, {ds.manifest.image_size}px; the recipe "
                         f"wants K={d.horizon}, {d.image_size}px (point data.shards elsewhere)")
@@ -271,7 +269,8 @@ def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, 
     outputs.mark_output(out, RUN_COMMAND)
     dump_recipe(recipe, out / "recipe.yaml")
     (out / "policy_config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
-    shutil.copyfile(ds.path / "manifest.json", out / "shards_manifest.json")
+    # the manifest with the views the policy takes (the recipe's, when it names some of the shards')
+    (out / "shards_manifest.json").write_text(ds.manifest.model_dump_json(indent=1))
     (out / "normalization.json").write_text(ds.manifest.normalization.model_dump_json(indent=1))
 
 
