@@ -74,7 +74,7 @@ def untrained_wam_dir(out, image_size: int = 32, seed: int = 0):
     from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet
 
     torch.manual_seed(seed)
-    cfg = TinyWamConfig(image_size=image_size, trajectory_normalisation={
+    cfg = TinyWamConfig(image_size=image_size, action_dim=7, proprio_dim=8, trajectory_normalisation={
         "kind": "minmax", "min": [-0.03] * 6 + [-1.0], "max": [0.03] * 6 + [1.0], "unscaled": [6]})
     TinyWam(TinyWamNet(cfg)).save(out)
     return out

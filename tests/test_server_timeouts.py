@@ -68,7 +68,7 @@ def wam_dir(tmp_path_factory):
     from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("wam") / "wam"
-    TinyWam(TinyWamNet(TinyWamConfig(image_size=32, width=16))).save(out)
+    TinyWam(TinyWamNet(TinyWamConfig(image_size=32, width=16, action_dim=7, proprio_dim=8))).save(out)
     return out
 
 

@@ -39,7 +39,7 @@ def flip_wam(tmp_path_factory):
 
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("flip_wam") / "wam"
-    cfg = TinyWamConfig(image_size=32, width=16, proprio_dim=9)
+    cfg = TinyWamConfig(image_size=32, width=16, action_dim=7, proprio_dim=9)
     TinyWam(TinyWamNet(cfg), preprocessing={"size": 32, "crop": 1.0, "flip": False,
                                             "image_orientation": "rotated_180"}).save(out)
     return out
@@ -154,6 +154,6 @@ def test_probe_feeds_the_live_observation_through_the_transform(flip_wam, served
     assert rows[1]["detail"]["latents"] == [1, 2, 8, 8, 8]
     # a WAM that the live 8-D state cannot feed fails the probe, as it would fail eval
     torch.manual_seed(0)
-    TinyWam(TinyWamNet(TinyWamConfig(width=16, proprio_dim=7))).save(tmp_path / "wam7")
+    TinyWam(TinyWamNet(TinyWamConfig(width=16, action_dim=7, proprio_dim=7))).save(tmp_path / "wam7")
     [row] = probe(wam=str(tmp_path / "wam7"))
     assert row["ok"] is False and "takes proprio of 7 floats; no mapping from a state of 8" in row["detail"]

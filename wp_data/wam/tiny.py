@@ -68,6 +68,8 @@ class FiLMBlock(nn.Module):
 class TinyWamNet(nn.Module):
     def __init__(self, cfg: TinyWamConfig):
         super().__init__()
+        if not cfg.action_dim:
+            raise UserError("tiny WAM: action_dim is not set (`wam train` takes it from the dataset's action feature)")
         self.cfg = cfg
         w, c, v = cfg.width, cfg.latent_channels, len(cfg.views)
         self.encoders = nn.ModuleList(nn.Sequential(
