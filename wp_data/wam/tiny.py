@@ -33,8 +33,8 @@ class TinyWamConfig:
     latent_channels: int = 8
     width: int = 32
     horizon: int = 16
-    action_dim: int = 7
-    proprio_dim: int | None = 8
+    action_dim: int | None = None      # the dataset's action size (`wam train` fills it in)
+    proprio_dim: int | None = None     # the dataset's state size; None: no proprio
     views: list[str] = field(default_factory=lambda: list(WAM_VIEWS))
     vocab_buckets: int = 512
     cond_dim: int = 64
@@ -68,6 +68,8 @@ class FiLMBlock(nn.Module):
 class TinyWamNet(nn.Module):
     def __init__(self, cfg: TinyWamConfig):
         super().__init__()
+        if not cfg.action_dim:
+            raise UserError("tiny WAM: action_dim is not set (`wam train` takes it from the dataset's action feature)")
         self.cfg = cfg
         w, c, v = cfg.width, cfg.latent_channels, len(cfg.views)
         self.encoders = nn.ModuleList(nn.Sequential(
