@@ -1,18 +1,44 @@
 """Simulated environments and their scripted experts: robosuite tasks, LIBERO, perturbations."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class Embodiment:
+    """What a simulated robot takes and gives, declared by its adapter: the action and state
+    it uses (by name) and the cameras an observation can carry; `aliases` are further names
+    under which a rendered camera appears (LIBERO's dataset layout)."""
+    action_names: tuple[str, ...]
+    state_names: tuple[str, ...]
+    cameras: tuple[str, ...]
+    aliases: tuple[tuple[str, str], ...] = ()      # (name, rendered camera)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    def rendered(self, camera: str) -> str | None:
+        """The rendered camera behind `camera` (itself, or an alias's), None when there is none."""
+        return camera if camera in self.cameras else dict(self.aliases).get(camera)
 
 
 class SimEnv(Protocol):
     """A simulated environment the evaluator, the recorders and the perturbations drive:
     `SimTask` (robosuite, wp_data.sim.envs.tasks) and `LiberoTask` (wp_data.sim.envs.libero_env).
 
-    Observations are dicts: `agentview`, `wrist` (uint8 HxWx3, upright; only the `cameras`
-    rendered), `state` (8-D float32), `instruction`. Actions are 7-D OSC_POSE deltas.
+    Observations are dicts: each camera by name (uint8 HxWx3, upright; only the `cameras`
+    rendered), `state` (float32), `instruction`; `embodiment` declares their names and sizes
+    and the action's (the robosuite and LIBERO Panda: 7-D OSC_POSE deltas, 8-D state).
     """
+    embodiment: Embodiment      # action, state and camera names the adapter declares
     fixed_init_states: bool     # episodes start from a suite's recorded states, not a seed:
     #                             perturbations then act after the state is loaded
     table_z: float              # table height (m), the camera axis' pivot
@@ -28,7 +54,7 @@ class SimEnv(Protocol):
         ...
 
     def step(self, action: np.ndarray, render: bool = True) -> dict:
-        """One 7-D action; with render=False the images are left out of the observation."""
+        """One action (`embodiment.action_dim`); with render=False the images are left out of the observation."""
         ...
 
     def success(self) -> bool: ...

@@ -25,6 +25,7 @@ import os
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.sim.envs import Embodiment
 from wp_data.sim.envs.libero_config import configure
 from wp_data.sim.envs.robosuite_compat import reset_gripper
 
@@ -42,6 +43,9 @@ CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 DATASET_CAMERAS = {"image": "agentview", "wrist_image": "wrist"}
 IMAGE_CONVENTION = "upright"   # raw render rotated 180 deg: the public LeRobot LIBERO layout
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+LIBERO_PANDA = Embodiment(tuple(ACTION_NAMES), tuple(STATE_NAMES), ("wrist", "agentview"),
+                          tuple(DATASET_CAMERAS.items()))
 
 
 def benchmark():
@@ -116,6 +120,7 @@ class LiberoTask:
     out (the cost of a step is almost all rendering). A `SimEnv`.
     """
 
+    embodiment = LIBERO_PANDA
     fixed_init_states = True   # perturbations act after the init state is loaded
 
     def __init__(self, suite: str, task_id: int, image_size: int = 128,

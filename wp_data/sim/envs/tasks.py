@@ -19,6 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.sim.envs import Embodiment
 from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -29,6 +30,8 @@ CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 IMAGE_CONVENTION = "upright"   # rows flipped from MuJoCo's OpenGL order (robosuite "opencv")
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+# the Panda under OSC_POSE as a policy sees it; cameras in World Pilot's request order (wrist first)
+PANDA = Embodiment(tuple(ACTION_NAMES), tuple(STATE_NAMES), ("wrist", "agentview"))
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,7 @@ class SimTask:
     tuple the caller may change between episodes). A `SimEnv`.
     """
 
+    embodiment = PANDA
     fixed_init_states = False   # every episode is drawn from its seed
     table_z = 0.8               # robosuite's tables (and bins) sit at z = 0.8 m
 
