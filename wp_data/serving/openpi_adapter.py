@@ -11,6 +11,10 @@ server error. Its LIBERO example sends
 with both images upright (the raw render rotated 180 degrees: our LIBERO convention, see
 libero_env) and reads `reply["actions"]`, a (K, 7) chunk of OSC deltas + gripper. So
 openpi's LIBERO client runs against our policies unchanged.
+
+Which request key feeds which camera is data (`OPENPI_KEYS`: LIBERO's two keys for the
+Panda's camera names, `observation/images/<camera>` for any other); the state and action
+dims are the policy's (`PolicyIO`), so a Panda/LIBERO run answers (K, 7) to an (8,) state.
 """
 from __future__ import annotations
 
@@ -19,26 +23,33 @@ from typing import Callable
 import numpy as np
 
 from wp_data.errors import UserError
+from wp_data.train.policy_io import ActionChunk, CheckState, PolicyIO
 
 IMAGE, WRIST, STATE, PROMPT = "observation/image", "observation/wrist_image", "observation/state", "prompt"
+# camera name -> openpi request key: LIBERO's keys under our sim names and the LeRobot LIBERO names
+OPENPI_KEYS = {"agentview": IMAGE, "image": IMAGE, "wrist": WRIST, "wrist_image": WRIST}
+
+
+def image_key(camera: str) -> str:
+    """The openpi request key that carries `camera`."""
+    return OPENPI_KEYS.get(camera, f"observation/images/{camera}")
 
 
 def is_openpi_request(request: dict) -> bool:
-    """An openpi observation map (it has no "type" and carries openpi's image key)."""
-    return IMAGE in request and "type" not in request
+    """An openpi observation map (it has no "type" and carries openpi's `observation/...` keys)."""
+    return "type" not in request and any(isinstance(k, str) and k.startswith("observation/") for k in request)
 
 
-def observation(request: dict) -> dict:
-    """The policy observation (agentview, wrist, state, instruction) of an openpi request."""
+def observation(request: dict, io: PolicyIO) -> dict:
+    """The policy observation (each camera by name, state, instruction) of an openpi request."""
     obs = {}
-    for key, view in ((IMAGE, "agentview"), (WRIST, "wrist")):
+    for view in io.cameras:
+        key = image_key(view)
         img = np.asarray(request.get(key))
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
             raise UserError(f"{key} must be HxWx3 uint8, got {img.dtype} {img.shape}")
         obs[view] = img
-    state = np.asarray(request.get(STATE, np.zeros(8)), np.float32).reshape(-1)
-    if state.shape != (8,) or not np.isfinite(state).all():
-        raise UserError(f"{STATE} must be 8 finite floats, got shape {state.shape}")
+    state = CheckState(io.state_dim, STATE)({"state": request[STATE]} if STATE in request else {})["state"]
     prompt = request.get(PROMPT)
     if not isinstance(prompt, str):
         raise UserError(f"{PROMPT} must be a string")
@@ -46,14 +57,15 @@ def observation(request: dict) -> dict:
     return obs
 
 
-def answer(policy, request: dict, acquire: Callable[[], None], release: Callable[[], None]) -> dict | str:
-    """`{"actions": (K, 7) float32}`, or a text frame naming what was wrong (openpi's errors).
-    `acquire` takes the policy (raising UserError past the request's deadline), `release` frees it."""
+def answer(policy, io: PolicyIO, request: dict, acquire: Callable[[], None],
+           release: Callable[[], None]) -> dict | str:
+    """`{"actions": (K, action_dim) float32}`, or a text frame naming what was wrong (openpi's
+    errors). `acquire` takes the policy (raising UserError past the request's deadline), `release` frees it."""
     try:
-        obs = observation(request)
+        obs = observation(request, io)
         acquire()
         try:
-            actions = np.asarray(policy.act(obs), np.float32).reshape(-1, 7)
+            actions = ActionChunk(io.action_dim)({"actions": policy.act(obs)})["actions"]
         finally:
             release()
     except (UserError, TypeError, ValueError) as e:

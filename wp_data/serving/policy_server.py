@@ -1,15 +1,19 @@
 """`wp-data serve policy`: a trained policy behind the Cosmos / World Pilot websocket protocol.
 
-On connect the server sends metadata (chunk_size, action_dim, views order, image
-orientation, the per-request limits). Requests:
+The request schema is the dataset's: the policy's `io` (wp_data.train.policy_io.PolicyIO,
+built from the run's shard manifest; `zero` / `random` speak the robosuite Panda's) names
+the cameras and the state and action dims. On connect the server sends metadata (chunk_size,
+views in request order, state_dim / action_dim and their names, image orientation, the
+per-request limits). Requests:
 
-- `{"type": "infer", "examples": [{"image": [wrist, agentview] HxWx3 uint8 (upright),
-  "lang": str, "state": 8 floats}], "request_id": any}` -> `{"status": "ok", "ok": True,
-  "type": "inference_result", "request_id", "data": {"normalized_actions": (B, K, 7) f32}}`.
-  The actions are in the controller's own units (the OSC_POSE controller's input range
-  [-1, 1], gripper -1 open / +1 close), i.e. what the robot executes.
+- `{"type": "infer", "examples": [{"image": one HxWx3 uint8 (upright) per camera, a list in
+  `views` order or a map by camera name, "lang": str, "state": state_dim floats}],
+  "request_id": any}` -> `{"status": "ok", "ok": True, "type": "inference_result",
+  "request_id", "data": {"normalized_actions": (B, K, action_dim) f32}}`. The actions are in
+  the robot's own units, i.e. what it executes (for the Panda runs: the OSC_POSE controller's
+  input range [-1, 1], gripper -1 open / +1 close).
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
-- openpi's bare observation map (`observation/image`, ..., `prompt`) -> `{"actions": (K, 7)}`,
+- openpi's bare observation map (`observation/image`, ..., `prompt`) -> `{"actions": (K, action_dim)}`,
   so openpi's LIBERO client works unchanged (wp_data.serving.openpi_adapter).
 
 Bad requests get an error response naming what was wrong; the connection stays usable.
@@ -31,7 +35,8 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.serving.protocol import ComputeLock, error_response, frame_limit, ok_response
 from wp_data.serving import openpi_adapter
-from wp_data.sim.evaluation.policies import REQUEST_CAMERAS, CheckpointPolicy, RandomPolicy, ZeroPolicy
+from wp_data.sim.evaluation.policies import CheckpointPolicy, RandomPolicy, ZeroPolicy
+from wp_data.train.policy_io import ActionChunk, CheckState, PolicyIO
 
 
 MAX_EXAMPLES = 16                      # a closed loop sends 1; a batched evaluator a few envs
@@ -41,7 +46,8 @@ GRACE_S = 0.5                          # the handler's own, more precise timeout
 
 
 def load_served_policy(checkpoint: str, wam: str | None = None):
-    """A run folder through the trainer's runtime; `zero` / `random` for protocol checks."""
+    """A run folder through the trainer's runtime; `zero` / `random` (the robosuite Panda's
+    interface) for protocol checks."""
     if checkpoint == "zero":
         return ZeroPolicy()
     if checkpoint == "random":
@@ -51,35 +57,44 @@ def load_served_policy(checkpoint: str, wam: str | None = None):
 
 def metadata_for(policy, checkpoint: str, max_examples: int = MAX_EXAMPLES, max_bytes: int = MAX_REQUEST_BYTES,
                  timeout_s: float = COMPUTE_TIMEOUT_S) -> dict:
-    inner = getattr(policy, "policy", None)
-    meta = dict(getattr(inner, "metadata", {}) or {})
-    return {"env": "wp_data_policy", "policy": checkpoint,
-            "chunk_size": int(meta.get("horizon", getattr(policy, "chunk", 0)) or 0),
-            "action_dim": 7, "state_dim": 8, "views": REQUEST_CAMERAS, "image_orientation": "upright",
-            "action_space": "osc_delta_normalized",
+    io: PolicyIO = policy.io
+    inner = getattr(policy, "policy", None)    # a run folder's runtime Policy
+    meta = dict(inner.metadata) if inner is not None else {}
+    return {"env": "wp_data_policy", "policy": checkpoint, **io.describe(),
+            "chunk_size": int(meta.get("horizon", io.chunk) or 0), "image_orientation": "upright",
+            "action_space": "robot_units",
             "max_examples": max_examples, "max_request_bytes": max_bytes, "timeout_s": timeout_s,
             "priors": meta.get("priors"), "wam": bool(meta.get("wam"))}
 
 
-def _example_obs(example: Any, i: int) -> dict:
-    if not isinstance(example, dict):
-        raise UserError(f"examples[{i}] must be a map, got {type(example).__name__}")
-    images = example.get("image")
-    if not isinstance(images, (list, tuple)) or len(images) != len(REQUEST_CAMERAS):
-        raise UserError(f"examples[{i}].image must be a list of {len(REQUEST_CAMERAS)} views {REQUEST_CAMERAS}")
+def _example_images(images: Any, i: int, cameras: tuple[str, ...]) -> dict:
+    """One image per camera: a list in `cameras` order, or a map by camera name."""
+    if isinstance(images, dict):
+        missing = [c for c in cameras if c not in images]
+        if missing:
+            raise UserError(f"examples[{i}].image lacks cameras {missing} (the policy's views: {list(cameras)})")
+        images = [images[c] for c in cameras]
+    if not isinstance(images, (list, tuple)) or len(images) != len(cameras):
+        raise UserError(f"examples[{i}].image must be a list of {len(cameras)} views {list(cameras)} "
+                        "or a map by camera name")
     obs = {}
-    for view, img in zip(REQUEST_CAMERAS, images):
+    for view, img in zip(cameras, images):
         img = np.asarray(img)
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
             raise UserError(f"examples[{i}].image[{view}] must be HxWx3 uint8, got {img.dtype} {img.shape}")
         obs[view] = img
+    return obs
+
+
+def _example_obs(example: Any, i: int, io: PolicyIO) -> dict:
+    if not isinstance(example, dict):
+        raise UserError(f"examples[{i}] must be a map, got {type(example).__name__}")
+    obs = _example_images(example.get("image"), i, io.cameras)
     lang = example.get("lang")
     if not isinstance(lang, str):
         raise UserError(f"examples[{i}].lang must be a string")
-    state = np.asarray(example.get("state", np.zeros(8)), np.float32).reshape(-1)
-    if state.shape != (8,) or not np.isfinite(state).all():
-        raise UserError(f"examples[{i}].state must be 8 finite floats, got shape {state.shape}")
-    obs.update(state=state, instruction=lang)
+    obs.update(CheckState(io.state_dim, f"examples[{i}].state")({k: v for k, v in example.items() if k == "state"}),
+               instruction=lang)
     return obs
 
 
@@ -100,6 +115,8 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
     compute; one whose compute, waiting for the policy included, passes `timeout_s` gets an
     error answer instead of its actions (checked between examples)."""
     lock = ComputeLock("policy", timeout_s)
+    io: PolicyIO = policy.io
+    chunk = ActionChunk(io.action_dim)
 
     def act_all(observations: list[dict], deadline: float) -> list[np.ndarray]:
         with lock.held(deadline):
@@ -108,7 +125,7 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
                 if time.monotonic() > deadline:
                     raise UserError(f"compute timeout: {len(chunks)} of {len(observations)} examples done in "
                                     f"{timeout_s:g} s; send fewer examples per request")
-                chunks.append(np.asarray(policy.act(o), np.float32).reshape(-1, 7))
+                chunks.append(chunk({"actions": policy.act(o)})["actions"])
             return chunks
 
     def handle(request: dict) -> dict | str:
@@ -117,7 +134,7 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
             size = _request_bytes([request])
             if size > max_bytes:
                 return f"wp_data policy server: {too_big(size, max_bytes)}"
-            return openpi_adapter.answer(policy, request, lambda: lock.acquire(deadline), lock.release)
+            return openpi_adapter.answer(policy, io, request, lambda: lock.acquire(deadline), lock.release)
         rid = request.get("request_id")
         kind = request.get("type", "infer")
         try:
@@ -136,7 +153,7 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
                 raise UserError(f"request holds {len(examples)} examples; this server takes at most {max_examples} "
                                 "per request (send several requests)")
             try:
-                observations = [_example_obs(e, i) for i, e in enumerate(examples)]
+                observations = [_example_obs(e, i, io) for i, e in enumerate(examples)]
             except (TypeError, ValueError) as e:   # numpy could not convert a field
                 raise UserError(f"examples: a field has the wrong type: {e}") from None
             size = _request_bytes(observations)

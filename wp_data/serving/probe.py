@@ -13,6 +13,13 @@ def _timed(fn):
     return value, 1000 * (time.perf_counter() - start)
 
 
+def blank_observation(cameras, state_dim: int, image_size: int) -> dict:
+    """Black frames for `cameras`, a zero state of `state_dim` and an instruction."""
+    import numpy as np
+    return {**{c: np.zeros((image_size, image_size, 3), np.uint8) for c in cameras},
+            "state": np.zeros(state_dim, np.float32), "instruction": "lift the red cube"}
+
+
 def probe(wam: str | None = None, policy: str | None = None, sim: str | None = None,
           image_size: int = 64) -> list[dict]:
     """Check the serving layers one at a time: WAM, policy, simulator. Returns result rows."""
@@ -26,9 +33,8 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
         except Exception as e:  # a probe reports, it does not crash
             rows.append({"layer": layer, "ok": False, "ms": None, "detail": f"{type(e).__name__}: {e}"})
 
-    obs = {"agentview": np.zeros((image_size, image_size, 3), np.uint8),
-           "wrist": np.zeros((image_size, image_size, 3), np.uint8),
-           "state": np.zeros(8, np.float32), "instruction": "lift the red cube"}
+    from wp_data.sim.envs.tasks import PANDA
+    obs = blank_observation(PANDA.cameras, PANDA.state_dim, image_size)   # the sim's, until one answers
     if sim:
         def sim_check():
             from wp_data.sim.envs.tasks import SimTask
@@ -62,8 +68,14 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
             if meta.get("priors") not in (None, "none") and not meta.get("wam"):
                 raise UserError(f"policy server {policy}: serves a policy trained with WAM priors "
                                 f"({meta['priors']}) without a WAM: its priors are dropped")
+            o = obs
+            if p.io is not None and not sim:   # no simulator: an observation of the policy's own shape
+                o = blank_observation(p.io.cameras, p.io.state_dim, image_size)
+            elif p.io is not None:
+                from wp_data.sim.envs.tasks import SimTask
+                p.io.check_env(SimTask.embodiment, policy, sim)
             p.reset()
-            chunk = np.asarray(p.act(obs))
+            chunk = np.asarray(p.act(o))
             if chunk.ndim != 2 or not np.isfinite(chunk).all():
                 raise UserError(f"policy answered {chunk.shape} (expected [K, A], finite)")
             return {"chunk": list(chunk.shape)}

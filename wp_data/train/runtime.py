@@ -9,9 +9,12 @@ views by their camera names, flipped when live frames are stored otherwise than 
 expects, the state mapped to the WAM's proprio. Without a WAM the priors are dropped the
 way training dropped them (null tokens in `sample` mode, skipped in `batch` mode).
 
-    obs = {"agentview": HxWx3 uint8 (upright), "wrist": HxWx3 uint8, "state": 8 floats,
-           "instruction": "put the bowl on the plate"}
-    policy.act(obs) -> np.ndarray [K, 7] un-normalised actions
+    obs = {CAMERA: HxWx3 uint8 (upright) for each camera of the dataset, "state": the dataset's
+           state (its dim), "instruction": "put the bowl on the plate"}
+    policy.act(obs) -> np.ndarray [K, action dim] un-normalised actions
+
+What the policy takes and gives is declared by `policy.io` (wp_data.train.policy_io), built
+from the shard manifest: the cameras, the state and action names and dims, the normalisation.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from safetensors.torch import load_file
 from wp_data.errors import UserError
 from wp_data.train.checkpoints import latest_checkpoint
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
+from wp_data.train.policy_io import PolicyIO
 from wp_data.shards import ShardManifest, embed_instruction, resize_square_bilinear
 from wp_data.wam.interface import Wam
 from wp_data.wam.live import LivePriors, live_cameras
@@ -43,7 +47,7 @@ class Policy:
                  image_orientation: str = "upright"):
         self.model, self.manifest, self.wam, self.seed = model.eval(), manifest, wam, seed
         self.cfg: PolicyConfig = model.cfg
-        self.norm = manifest.normalization
+        self.io = PolicyIO.from_manifest(manifest)
         self.device = next(model.parameters()).device
         self.priors = None if wam is None else LivePriors(wam, live_cameras(manifest.wam), self.cfg.state_dim,
                                                           image_orientation)
@@ -51,8 +55,8 @@ class Policy:
 
     @property
     def metadata(self) -> dict:
-        return {"horizon": self.cfg.horizon, "action_dim": self.cfg.action_dim, "views": self.manifest.views,
-                "priors": self.cfg.spec.priors, "wam": bool(self.wam)}
+        return {"horizon": self.cfg.horizon, **self.io.describe(), "priors": self.cfg.spec.priors,
+                "wam": bool(self.wam)}
 
     def reset(self) -> None:
         self._noise = torch.Generator().manual_seed(self.seed)
@@ -70,17 +74,13 @@ class Policy:
             out = self.model.sample({k: v.to(self.device) for k, v in batch.items()},
                                     drop=drop if not torch.is_tensor(drop) else drop.to(self.device),
                                     noise=noise.to(self.device))
-        return self.norm.unactions(out[0].float().cpu().numpy())
+        return self.io.actions(out[0].float().cpu().numpy())
 
     def _batch(self, obs: dict) -> dict:
-        missing = [k for k in [*self.manifest.views, "state", "instruction"] if k not in obs]
-        if missing:
-            raise UserError(f"policy observation lacks {missing} (has {sorted(obs)})")
+        obs = self.io.observation(obs)
         size = self.manifest.image_size
-        images = np.stack([resize_square_bilinear(np.asarray(obs[v], np.uint8), size) for v in self.manifest.views])
-        state = self.norm.state(np.asarray(obs["state"], np.float32).reshape(-1))
-        if state.shape != (self.cfg.state_dim,):
-            raise UserError(f"policy observation state has {state.shape[0]} dims, trained on {self.cfg.state_dim}")
+        images = np.stack([resize_square_bilinear(np.asarray(obs[v], np.uint8), size) for v in self.io.cameras])
+        state = obs["state"]
         return {"images": torch.from_numpy(images)[None], "state": torch.from_numpy(state)[None],
                 "instruction": torch.from_numpy(embed_instruction(obs["instruction"]))[None]}
 

@@ -118,12 +118,15 @@ class Runner:
         start = time.perf_counter()   # scene building is not part of the episode
         obs, horizon, waited = self._start(env, trial, pert)
         self.policy.bind(env, trial.seed)
+        if self.policy.io is not None:   # the policy's declared dims against the env's
+            self.policy.io.check_env(env.embodiment, self.cfg.policy, self.cfg.suite or trial.task)
         self.policy.reset()
+        action_dim = env.embodiment.action_dim
         frames = [_frame(obs)] if trial.video else None
         steps = queries = 0
         success = False
         while steps < horizon and not success:
-            chunk = np.asarray(self.policy.act(obs), np.float64).reshape(-1, 7)
+            chunk = np.asarray(self.policy.act(obs), np.float64).reshape(-1, action_dim)
             queries += 1
             if not len(chunk) or not np.isfinite(chunk).all():
                 raise UserError(f"policy {self.cfg.policy}: empty or non-finite action chunk at step {steps} "

@@ -1,4 +1,9 @@
-"""What the evaluator can run: an `EvalPolicy`, `reset()` + `act(obs) -> [n, 7]` action chunk.
+"""What the evaluator can run: an `EvalPolicy`, `reset()` + `act(obs) -> [n, A]` action chunk.
+
+A policy declares what it takes and gives (`io`, a wp_data.train.policy_io.PolicyIO: cameras,
+state and action dims and names) when it knows them: a run folder from its shard manifest, a
+server from its metadata; `zero` / `random` take the env's they are bound to (the robosuite
+Panda's before). The evaluator checks them against the env's declared embodiment.
 
 SPEC strings: a trained run folder (wp_data.train.runtime.load_policy), `ws://host:port`
 (a policy server speaking the protocol of wp_data.serving.protocol), `openpi://host:port` (a
@@ -14,15 +19,17 @@ from typing import Protocol
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.sim.envs import SimEnv
+from wp_data.sim.envs import Embodiment, SimEnv
+from wp_data.sim.envs.tasks import PANDA
+from wp_data.train.policy_io import ActionChunk, PolicyIO
 
-REQUEST_CAMERAS = ["wrist", "agentview"]   # the sim cameras in a policy request's order (WAM order: wrist, primary)
-ALL_CAMERAS = ("agentview", "wrist")
+ALL_CAMERAS = ("agentview", "wrist")      # what the simulators render
 
 
 class EvalPolicy(Protocol):
     """A policy the evaluator runs, one episode at a time."""
     cameras: tuple[str, ...]     # the images it looks at (only these are rendered)
+    io: PolicyIO | None          # what it takes and gives, when it declares it
 
     def bind(self, env: SimEnv, seed: int) -> None:
         """The env and seed of the episode about to start (only the scripted expert reads them)."""
@@ -33,33 +40,35 @@ class EvalPolicy(Protocol):
         ...
 
     def act(self, obs: dict) -> np.ndarray:
-        """The next action chunk for `obs` (SimEnv's observation dict): [n, 7], n >= 1."""
+        """The next action chunk for `obs` (SimEnv's observation dict): [n, action dim], n >= 1."""
         ...
 
 
 class ZeroPolicy:
+    """Zero actions of the bound env's action dim (`embodiment` until bound: the robosuite Panda)."""
     cameras: tuple[str, ...] = ()
 
-    def __init__(self, chunk: int = 8):
+    def __init__(self, chunk: int = 8, embodiment: Embodiment = PANDA):
         self.chunk = chunk
+        self.io = PolicyIO.from_embodiment(embodiment, chunk)
 
     def bind(self, env: SimEnv, seed: int) -> None:
-        pass
+        self.io = PolicyIO.from_embodiment(env.embodiment, self.chunk)
 
     def reset(self) -> None:
         pass
 
     def act(self, obs: dict) -> np.ndarray:
-        return np.zeros((self.chunk, 7))
+        return np.zeros((self.chunk, self.io.action_dim))
 
 
 class RandomPolicy(ZeroPolicy):
-    def __init__(self, chunk: int = 8, seed: int = 0):
-        super().__init__(chunk)
+    def __init__(self, chunk: int = 8, seed: int = 0, embodiment: Embodiment = PANDA):
+        super().__init__(chunk, embodiment)
         self.rng = np.random.default_rng(seed)
 
     def act(self, obs: dict) -> np.ndarray:
-        return self.rng.uniform(-1, 1, (self.chunk, 7))
+        return self.rng.uniform(-1, 1, (self.chunk, self.io.action_dim))
 
 
 class ExpertPolicy:
@@ -67,6 +76,7 @@ class ExpertPolicy:
     LiberoTask for `wp_data.sim.envs.libero_experts.LiberoExpert(task, seed)`) and seed."""
 
     cameras: tuple[str, ...] = ()
+    io = None   # acts in whatever env it is bound to
 
     def __init__(self):
         self.expert = None
@@ -86,8 +96,18 @@ class ExpertPolicy:
         return self.expert.act(obs)[None]
 
 
+def _served_io(metadata: dict, chunk: int = 0) -> PolicyIO | None:
+    """The interface a server declares in its metadata (views, state and action dims), if it does."""
+    views, sd, ad = metadata.get("views"), metadata.get("state_dim"), metadata.get("action_dim")
+    if not (isinstance(views, list) and isinstance(sd, int) and isinstance(ad, int)):
+        return None
+    names = lambda key, n, p: metadata.get(key) if len(metadata.get(key) or ()) == n else [f"{p}_{i}" for i in range(n)]
+    return PolicyIO(tuple(views), tuple(names("state_names", sd, "state")), tuple(names("action_names", ad, "action")),
+                    int(metadata.get("chunk_size") or chunk))
+
+
 class WebsocketPolicy:
-    """A remote policy: sends {"examples": [{"image": [wrist, agentview], "lang", "state"}]}."""
+    """A remote policy: sends {"examples": [{"image": [one per metadata `views`], "lang", "state"}]}."""
 
     cameras = ALL_CAMERAS
 
@@ -95,6 +115,9 @@ class WebsocketPolicy:
         from wp_data.serving.protocol import Client
         self.client = Client(url)
         self.metadata = self.client.metadata
+        self.io = _served_io(self.metadata)
+        self.views = list(self.io.cameras) if self.io else list(PANDA.cameras)
+        self.chunk = ActionChunk(self.io.action_dim if self.io else PANDA.action_dim, f"policy server {url}")
 
     def bind(self, env: SimEnv, seed: int) -> None:
         pass
@@ -104,7 +127,7 @@ class WebsocketPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         request = {"type": "infer", "examples": [{
-            "image": [np.asarray(obs[v], np.uint8) for v in REQUEST_CAMERAS],
+            "image": [np.asarray(obs[v], np.uint8) for v in self.views],
             "lang": obs["instruction"], "state": np.asarray(obs["state"], np.float32)}]}
         response = self.client.call(request)
         if not response.get("ok", response.get("status") == "ok"):
@@ -113,10 +136,10 @@ class WebsocketPolicy:
             actions = np.asarray(response["data"]["normalized_actions"], np.float64)
         except (KeyError, TypeError):
             raise UserError(f"policy server {self.client.url}: response has no data.normalized_actions") from None
-        if actions.ndim != 3 or actions.shape[0] != 1 or actions.shape[2] < 7:
+        if actions.ndim != 3 or actions.shape[0] != 1:
             raise UserError(f"policy server {self.client.url}: normalized_actions shape {actions.shape}, "
-                            f"expected (1, K, >=7)")
-        return actions[0, :, :7]
+                            f"expected (1, K, {self.chunk.dim})")
+        return self.chunk({"actions": actions[0]})["actions"].astype(np.float64)
 
 
 class OpenpiPolicy:
@@ -129,6 +152,8 @@ class OpenpiPolicy:
         from wp_data.serving.protocol import Client
         self.client = Client("ws://" + url.removeprefix("openpi://"))
         self.metadata = self.client.metadata
+        self.io = _served_io(self.metadata)   # openpi's own servers declare none
+        self.chunk = ActionChunk(self.io.action_dim if self.io else PANDA.action_dim, f"openpi server {url}")
 
     def bind(self, env: SimEnv, seed: int) -> None:
         pass
@@ -145,9 +170,10 @@ class OpenpiPolicy:
         if isinstance(raw, str):
             raise UserError(f"openpi server {self.client.url}: {raw}")
         actions = np.asarray(unpackb(raw).get("actions"), np.float64)
-        if actions.ndim != 2 or actions.shape[1] < 7:
-            raise UserError(f"openpi server {self.client.url}: actions shape {actions.shape}, expected (K, >=7)")
-        return actions[:, :7]
+        if actions.ndim != 2:
+            raise UserError(f"openpi server {self.client.url}: actions shape {actions.shape}, "
+                            f"expected (K, {self.chunk.dim})")
+        return self.chunk({"actions": actions})["actions"].astype(np.float64)
 
 
 class CheckpointPolicy:
@@ -158,6 +184,7 @@ class CheckpointPolicy:
     def __init__(self, run_dir: str, wam: str | None = None):
         from wp_data.train.runtime import load_policy
         self.policy = load_policy(run_dir, wam=wam)
+        self.io = self.policy.io
 
     def bind(self, env: SimEnv, seed: int) -> None:
         pass
@@ -166,7 +193,7 @@ class CheckpointPolicy:
         self.policy.reset()
 
     def act(self, obs: dict) -> np.ndarray:
-        return np.asarray(self.policy.act(obs), np.float64).reshape(-1, 7)
+        return np.asarray(self.policy.act(obs), np.float64).reshape(-1, self.io.action_dim)
 
 
 def make_policy(spec: str, wam: str | None = None, seed: int = 0) -> EvalPolicy:
