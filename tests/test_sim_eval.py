@@ -86,9 +86,10 @@ def test_plan_pairs_seeds_across_axes_and_spreads_videos():
     assert sum(t.video for t in trials) == 3
 
 
-def test_bad_arguments_are_one_line_errors(capsys):
-    assert main(["eval", "--policy", "nonsense", "--out", "/tmp/x"]) == 2
+def test_bad_arguments_are_one_line_errors(capsys, tmp_path):
+    x = str(tmp_path / "x")
+    assert main(["eval", "--policy", "nonsense", "--out", x]) == 2
     assert "--policy 'nonsense'" in capsys.readouterr().err
-    assert main(["eval", "--policy", "zero", "--axes", "weather", "--out", "/tmp/x"]) == 2
-    assert main(["eval", "--policy", "zero", "--levels", "2-9", "--out", "/tmp/x"]) == 2
-    assert main(["eval", "--policy", "zero", "--tasks", "juggle", "--out", "/tmp/x"]) == 2
+    assert main(["eval", "--policy", "zero", "--axes", "weather", "--out", x]) == 2
+    assert main(["eval", "--policy", "zero", "--levels", "2-9", "--out", x]) == 2
+    assert main(["eval", "--policy", "zero", "--tasks", "juggle", "--out", x]) == 2
