@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
-from wp_data.lerobot.features import vector_dim
+from wp_data.lerobot.features import vector_dim, vector_names
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError, check_range
 from wp_data.executor import Executor
@@ -196,6 +196,7 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
                 if cache else None,
                 wam=dict(pc.manifest["wam"]) if pc else None, image_size=image_size, horizon=horizon, views=views,
                 state_dim=vector_dim(reader.features, STATE), action_dim=vector_dim(reader.features, "action"),
+                state_names=vector_names(reader.features, STATE), action_names=vector_names(reader.features, "action"),
                 latent_shape=list(pc.latents.shape[1:]) if pc else None,
                 trajectory_shape=list(pc.trajectory.shape[1:]) if pc else None,
                 rows=row, rows_per_shard=rows_per_shard, tasks=tasks, episodes=ep_rows,

@@ -49,6 +49,8 @@ class ShardManifest(BaseModel):
     views: list[str]
     state_dim: int
     action_dim: int
+    state_names: list[str] | None = None     # the dataset's per-dim names, where it has them
+    action_names: list[str] | None = None
     latent_shape: list[int] | None = None
     trajectory_shape: list[int] | None = None
     rows: int
