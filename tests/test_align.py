@@ -153,7 +153,7 @@ def test_gap_beyond_tolerance_refuses_the_episode(tmp_path):
 
 
 def test_actions_from_state_delta_and_next_state(rec):
-    base = dict(action=None)
+    base = dict(action=None, align={"policy": "nearest", "tolerance_ms": 50})   # no command: no action.gripper
     for source in ("state_delta", "next_state"):
         p = profile(**base)
         p.action = Profile.model_validate({"action": {"from": source}}).action

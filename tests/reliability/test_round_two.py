@@ -235,7 +235,8 @@ def test_ingest_warns_about_a_ros2_bag_whose_metadata_counts_lie(tmp_path, capsy
     want = f"{joints}: {n} message(s) read; metadata.yaml: {n + 5} (RECORDING_COUNT_MISMATCH)"
     assert f"warning: {bag}: {want}" in err, err
     report = json.loads((tmp_path / "out" / "ingest_report.json").read_text())
-    assert report["warnings"] == [f"{bag}: {want}"]
+    # (the shipped Panda profile aligns with nearest, so the report also warns about look-ahead)
+    assert [w for w in report["warnings"] if "metadata.yaml" in w] == [f"{bag}: {want}"]
 
 
 # ---------------------------------------------------------------- item 5: image payloads checked before decode
