@@ -35,7 +35,7 @@ for a 15 Hz camera), so the tolerance counts beyond the stream's median interval
 stream and time): a stalled camera must not pass silently.
 
 `AlignedEpisode.provenance` holds, by stream name (camera name, state topic, "gripper",
-"action", "action.gripper"): `sample_age_ms` [T] (frame time minus sample time, negative
+"action", "action:<topic>" for each of action.also, "action.gripper"): `sample_age_ms` [T] (frame time minus sample time, negative
 for a sample from the future), `sample_index` [T] (into the RawStream), `role`, `policy`,
 `tolerance_ms` (the age allowed, interval included), `header_minus_log_ms` {median, p95,
 max} for header-clock streams, `clock`, `topics`, `dropped_frames` (drop policy),
@@ -45,6 +45,7 @@ max} for header-clock streams, `clock`, `topics`, `dropped_frames` (drop policy)
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,13 +57,15 @@ from wp_data.profile import Profile
 
 NS = 1_000_000_000
 OBSERVATION_ROLES = ("camera", "depth", "state", "gripper")
+ACTION_ROLES = ("action", "action_extra", "action_gripper")
+TWIST_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz"]
 
 
 @dataclass
 class StreamRole:
     """One stream the profile asks for: its name in RawStream/provenance and its role."""
     name: str
-    role: str          # camera | depth | state | gripper | action | action_gripper
+    role: str          # camera | depth | state | gripper | action | action_extra | action_gripper
     topic: str
     spec: Any
     clock: str
@@ -84,6 +87,7 @@ def stream_roles(profile: Profile) -> list[StreamRole]:
         if not a.topic:
             raise SourceError("profile action: from 'command' needs a topic")
         roles.append(StreamRole("action", "action", a.topic, a, a.clock))
+        roles += [StreamRole(f"action:{c.topic}", "action_extra", c.topic, c, c.clock) for c in a.also]
         if a.gripper_topic:
             roles.append(StreamRole("action.gripper", "action_gripper", a.gripper_topic, a, a.clock))
     return roles
@@ -113,7 +117,7 @@ def stream_policy(profile: Profile, r: StreamRole) -> tuple[str, float]:
     else hold for observations and nearest for commands (see the module docstring)."""
     over = profile.align.overrides.get(r.name)
     policy = over.policy if over and over.policy else profile.align.policy
-    if (r.role in ("action", "action_gripper") and not (over and over.policy)
+    if (r.role in ACTION_ROLES and not (over and over.policy)
             and "policy" not in profile.align.model_fields_set):
         policy = "nearest"
     tol_ms = over.tolerance_ms if over and over.tolerance_ms is not None else profile.align.tolerance_ms
@@ -379,6 +383,17 @@ def gripper_action(unit: np.ndarray, convention: str) -> np.ndarray:
     return np.where(unit > 0.5, 1.0, -1.0) if convention == "signed" else unit
 
 
+def command_names(c, width: int) -> list[str]:
+    """Names of one `action.also` command's entries: its `name` (else its topic's last part)
+    as prefix, then the twist component (vx .. wz, after `index`) or the entry's number."""
+    prefix = c.name or re.sub(r"\W", "_", c.topic.strip("/").split("/")[-1] or "command")
+    full = TWIST_NAMES if c.type == "twist" else None
+    picked = c.index if c.index is not None else range(width)
+    if full is not None and all(i < len(full) for i in picked) and len(picked) == width:
+        return [f"{prefix}_{full[i]}" for i in picked]
+    return [f"{prefix}_{i}" for i in range(width)]
+
+
 def _action(streams, picks, roles, profile, state, grip, state_names):
     """(action [T, D] float32, names, trim_last_frame) per the profile's action section."""
     a = profile.action
@@ -387,9 +402,13 @@ def _action(streams, picks, roles, profile, state, grip, state_names):
     conv = profile.conventions.gripper_action
     if a.source == "command":
         cmd = streams["action"].values[picks["action"]]
-        names = (["vx", "vy", "vz", "wx", "wy", "wz"] if a.type == "twist" and cmd.shape[1] == 6
+        names = (list(TWIST_NAMES) if a.type == "twist" and cmd.shape[1] == 6
                  else [f"action_{i}" for i in range(cmd.shape[1])])
         parts = [cmd]
+        for c in a.also:   # more command topics (a mobile base's velocity), in the profile's order
+            extra = streams[f"action:{c.topic}"].values[picks[f"action:{c.topic}"]]
+            parts.append(extra)
+            names += command_names(c, extra.shape[1])
         if a.gripper_topic:
             g = profile.gripper
             raw = streams["action.gripper"].values[picks["action.gripper"]][:, :1]

@@ -102,7 +102,8 @@ class VectorSpec(_Model):
     """One numeric topic read into `observation.state`."""
     topic: str = Field(description="The topic (JointState, Float32/64, a numeric array, a pose, ...)")
     field: str = Field("position", description='Field path into the message, e.g. "position", "data", '
-                       '"twist.linear"')
+                       '"twist.linear"; on a nav_msgs/Odometry "planar" gives base_x, base_y, base_yaw, '
+                       'base_vx, base_vy, base_wz (pose.pose and twist.twist)')
     names: list[str] | None = Field(None, description="Select JointState entries by joint name, in this order")
     index: list[int] | int | None = Field(None, description="Select entries of the field by position")
     clock: Literal["header", "log"] = Field(
@@ -124,8 +125,24 @@ class GripperSpec(VectorSpec):
         return self
 
 
+class CommandSpec(_Model):
+    """One more command topic of the action, read like the main one and appended after it."""
+    topic: str = Field(description="The command topic, e.g. a base's /cmd_vel")
+    type: Literal["twist", "array", "joy", "pose"] = Field("twist", description="How the command message is read")
+    field: str | None = Field(None, description="Field path into the command message; default by type")
+    index: list[int] | None = Field(None, description="Keep these entries of the command (e.g. [0, 1, 5]: a "
+                                    "planar base's linear.x, linear.y, angular.z of a Twist)")
+    name: str | None = Field(None, description="Prefix of its entries' names in the action (base: base_vx, ...); "
+                             "default from the topic")
+    clock: Literal["header", "log"] = Field("log", description="Which stamp places a command in time "
+                                            "(log for a Twist, which has no header)")
+
+
 class ActionSpec(_Model):
-    """Where `action` comes from: a recorded command topic (plus a gripper command), or the state."""
+    """Where `action` comes from: recorded command topics (plus a gripper command), or the state.
+
+    With from: command the action is `topic`, then each of `also` in order, then the gripper
+    command: e.g. an arm's delta twist, a mobile base's velocity command, the gripper."""
     source: Literal["command", "state_delta", "next_state"] = Field(
         "command", alias="from", description="command: a recorded command topic; state_delta: the change "
         "of the state to the next frame; next_state: the next frame's state")
@@ -136,6 +153,10 @@ class ActionSpec(_Model):
                                       "`gripper` (scaled by the gripper section's open/closed)")
     gripper_field: str = Field("data", description="Field of the gripper command message")
     clock: Literal["header", "log"] = Field("log", description="Which stamp places a command in time")
+    also: list[CommandSpec] = Field(
+        [], description="More command topics appended to the action after `topic`, in order (e.g. "
+        "[{topic: /cmd_vel, type: twist, index: [0, 1, 5], name: base}]); each is its own stream "
+        "`action:<topic>`, aligned like the main command")
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
 
@@ -246,7 +267,8 @@ class Profile(_Model):
         names += [s.topic if topics.count(s.topic) == 1 else f"{s.topic}:{s.field}" for s in self.state]
         names += ["gripper"] if self.gripper is not None else []
         if self.action is not None and self.action.source == "command":
-            names += ["action"] + (["action.gripper"] if self.action.gripper_topic else [])
+            names += ["action"] + [f"action:{c.topic}" for c in self.action.also]
+            names += ["action.gripper"] if self.action.gripper_topic else []
         return names
 
     @model_validator(mode="after")

@@ -50,8 +50,13 @@ DEFAULT_FIELD = {
     "std_msgs/Float32": "data",
     "std_msgs/Float64": "data",
     "sensor_msgs/Joy": "axes",
+    "nav_msgs/Odometry": "pose.pose",      # a path like "position" is tried under pose.pose
 }
 VECTOR_TYPES = set(DEFAULT_FIELD)
+# nav_msgs/Odometry's default reading ("planar"): a mobile base on the floor, its pose as
+# x, y, yaw (from the quaternion) and its velocity in the base frame as linear.x, .y, angular.z
+ODOMETRY = "nav_msgs/Odometry"
+PLANAR_NAMES = ["base_x", "base_y", "base_yaw", "base_vx", "base_vy", "base_wz"]
 
 
 def canonical_type(msgtype: str) -> str:
@@ -364,6 +369,9 @@ def vector_from(msg: Any, msgtype: str, field: str | None, names: list[str] | No
     Raises KeyError/AttributeError/ValueError; callers add topic and time.
     """
     t = canonical_type(msgtype)
+    if t == ODOMETRY and field in (None, "planar"):
+        vec = planar_odometry(msg)
+        return vec[[index] if isinstance(index, int) else list(index)] if index is not None else vec
     field = DEFAULT_FIELD.get(t, "") if field is None else field
     try:
         value = resolve_field(msg, field)
@@ -382,6 +390,26 @@ def vector_from(msg: Any, msgtype: str, field: str | None, names: list[str] | No
     if index is not None:
         vec = vec[[index] if isinstance(index, int) else list(index)]
     return vec
+
+
+def planar_odometry(msg: Any) -> np.ndarray:
+    """[x, y, yaw, vx, vy, wz] of a nav_msgs/Odometry (names: PLANAR_NAMES)."""
+    pose, twist = resolve_field(msg, "pose.pose"), resolve_field(msg, "twist.twist")
+    p, q = get_field(pose, "position"), get_field(pose, "orientation")
+    qx, qy, qz, qw = (float(get_field(q, k)) for k in ("x", "y", "z", "w"))
+    yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    lin, ang = get_field(twist, "linear"), get_field(twist, "angular")
+    return np.array([float(get_field(p, "x")), float(get_field(p, "y")), yaw, float(get_field(lin, "x")),
+                     float(get_field(lin, "y")), float(get_field(ang, "z"))])
+
+
+def vector_names(msgtype: str, field: str | None, index: list[int] | int | None = None) -> list[str] | None:
+    """Names a type's reading gives its entries where the type says them (Odometry's planar
+    reading); None elsewhere (JointState names come from the message)."""
+    if canonical_type(msgtype) == ODOMETRY and field in (None, "planar"):
+        return (PLANAR_NAMES if index is None
+                else [PLANAR_NAMES[i] for i in ([index] if isinstance(index, int) else index)])
+    return None
 
 
 def text_from(msg: Any) -> str:

@@ -115,6 +115,8 @@ class _Collector:
                 value = m.vector_from(msg, msgtype, fld, getattr(spec, "names", None), getattr(spec, "index", None))
                 if self.names is None and m.canonical_type(msgtype) == "sensor_msgs/JointState":
                     self.names = list(getattr(spec, "names", None) or m.get_field(msg, "name"))
+                elif self.names is None:
+                    self.names = m.vector_names(msgtype, fld, getattr(spec, "index", None))
         except SourceError as e:   # raised naming the topic only: add file and time
             raise SourceError(str(e).removeprefix(f"topic/key {r.topic}: "), file=file, topic=r.topic,
                               time_ns=log_ns) from None
