@@ -16,6 +16,9 @@ FPS = 20.0
 STEP = 0.01          # state moves STEP * action per frame
 
 
+ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]   # LIBERO's
+
+
 def clean_episode(seed: int, T: int = 60, size: int = 32, task: str = "lift the cube",
                   close_at: int | None = None) -> AlignedEpisode:
     rng = np.random.default_rng(seed)
@@ -37,8 +40,9 @@ def clean_episode(seed: int, T: int = 60, size: int = 32, task: str = "lift the 
     features = {"observation.state": state, "action": act}
     for cam in ("agentview", "wrist"):
         features[f"observation.images.{cam}"] = rng.integers(30, 220, (T, size, size, 3), dtype=np.uint8)
+    # the names say which dims are rotations (ROTATION_WRAP) and the declared width (ACTION_DIM_MISMATCH)
     return AlignedEpisode(fps=FPS, features=features, task=task, source="test",
-                          source_episode=str(seed))
+                          source_episode=str(seed), names={"action": list(ACTION_NAMES)})
 
 
 def set_gripper_state(ep: AlignedEpisode, closedness: np.ndarray) -> None:

@@ -6,8 +6,10 @@ read (counts that disagree with metadata.yaml or the MCAP statistics, missing sp
 a truncated file: `wp_data.sources.integrity`), and can write a starter
 recording profile: image topics as cameras, JointState topics as state, the gripper
 state from a topic whose name or type says so (named gripper/finger/hand/claw, a Float32 or
-finger joints; open/closed from the values seen), the recorded teleop command as the action
-with a gripper command beside it, the task from a String topic, a marker split when an
+finger joints; open/closed from the values seen; undecided when several arms each carry a
+finger), nav_msgs/Odometry as the base's planar state, the recorded teleop command (a twist,
+joy or pose; else an array named like a command) as the action with a base's velocity
+command (a Twist on cmd_vel) in `action.also` and a gripper command beside it, the task from a String topic, a marker split when an
 episode-event topic says start/stop. Each guess, and what it could not decide, is written as
 a comment above its section; with no gripper found the profile says so and the GRIPPER_*
 checks are not judged. docs/profile.md is the reference of every field.
@@ -38,6 +40,9 @@ WRIST_WORDS = re.compile(r"wrist|hand|eye_in_hand", re.I)
 COMMAND_TYPES = {"geometry_msgs/TwistStamped": "twist", "geometry_msgs/Twist": "twist", "sensor_msgs/Joy": "joy",
                  "geometry_msgs/PoseStamped": "pose"}
 EVENT_WORDS = re.compile(r"episode|event|marker", re.I)
+# a velocity command for a mobile base (geometry_msgs/Twist on cmd_vel, /base/...): appended to the action
+BASE_WORDS = re.compile(r"cmd_vel|base|mobile|wheel|nav", re.I)
+PLANAR_TWIST = [0, 1, 5]     # linear.x, linear.y, angular.z: what a base on the floor is commanded
 GENERIC_PARTS = {"image_raw", "compressed", "image", "image_rect", "image_color", "color", "rgb", "raw", "camera"}
 
 
@@ -169,6 +174,8 @@ def _first_values(t, msgs: list[Any]) -> dict:
                     "first_range": [float(pos.min()), float(pos.max())] if len(pos) else None}
         if kind == "text":
             return {"texts": sorted({m.text_from(x) for x in msgs})[:10]}
+        if ctype in SCALAR_TYPES and ctype.endswith("MultiArray"):
+            return {"width": len(m.get_field(msgs[0], "data"))}
     except (SourceError, ValueError, AttributeError, KeyError) as e:
         return {"note": str(e)}
     return {}
@@ -213,7 +220,18 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     cameras = [{"name": named[t["topic"]], "topic": t["topic"], "clock": _clock(t)}
                for t in usable if t["kind"] == "image"]
     joints = [t for t in usable if m.canonical_type(t["type"]) == "sensor_msgs/JointState"]
-    gripper, arm_names = _gripper_state(usable, guesses, undecided)
+    # two arms: left before right, as a bimanual command array usually has them
+    joints.sort(key=lambda t: 0 if re.search(r"left", t["topic"], re.I) else 1 if re.search(r"right", t["topic"], re.I) else 2)
+    with_fingers = [t for t in joints if any(GRIPPER_WORDS.search(n) for n in t.get("joint_names") or [])
+                    and not GRIPPER_WORDS.search(t["topic"])]
+    if len(with_fingers) > 1:   # two arms (bimanual), each with its finger: the gripper section takes one
+        gripper, arm_names = None, {}
+        undecided.append(f"gripper: {len(with_fingers)} arms carry a finger joint ("
+                         + ", ".join(f"{t['topic']}: {_finger(t)}" for t in with_fingers)
+                         + "); the gripper section takes one gripper, so each finger stays in the state as a "
+                         "joint and the GRIPPER_* checks are not judged")
+    else:
+        gripper, arm_names = _gripper_state(usable, guesses, undecided)
     profile: dict[str, Any] = {"format": "auto"}
     if cameras:
         rate = by_topic[cameras[0]["topic"]]["rate_hz"]
@@ -226,6 +244,11 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
         names = arm_names.get(t["topic"], t.get("joint_names") or None)
         state.append({"topic": t["topic"], "field": "position", "names": names, "clock": _clock(t)})
         guesses.append(f"state -> {t['topic']} ({len(names or [])} joints: {', '.join(names or [])})")
+    for t in usable:
+        if m.canonical_type(t["type"]) == m.ODOMETRY:
+            state.append({"topic": t["topic"], "field": "planar", "clock": _clock(t)})
+            guesses.append(f"state -> {t['topic']} (nav_msgs/Odometry: the base's x, y, yaw and its velocity "
+                           "vx, vy, wz; field planar)")
     if not joints:
         undecided.append("state: no JointState topic; list the state topics by hand")
     texts = [t for t in usable if t["kind"] == "text"]
@@ -240,9 +263,16 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     profile["cameras"] = cameras
     profile["state"] = state
     profile["gripper"] = gripper
+    also: list[dict] = []
     if not action_topic:
-        action_topic, gripper_topic = _command_topics(usable, gripper, guesses, undecided)
+        action_topic, gripper_topic, also = _command_topics(usable, gripper, guesses, undecided)
     profile["action"] = _action_section(by_topic, action_topic, gripper_topic)
+    if also and profile["action"].get("from") == "command":   # written before the gripper, as it is appended
+        a = profile["action"]
+        grip = a.pop("gripper_topic", None)
+        a["also"] = also
+        if grip:
+            a["gripper_topic"] = grip
     if profile["action"].get("from") == "command" and not gripper_topic and gripper:
         undecided.append("action: no gripper command topic; the action has no gripper, so GRIPPER_POLARITY, "
                          "GRIPPER_LAG and the command checks are not judged (set action.gripper_topic)")
@@ -255,6 +285,10 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
 
 def _clock(t: dict) -> str:
     return "header" if t["header_minus_log_ms"] is not None else "log"
+
+
+def _finger(t: dict) -> str:
+    return next(n for n in t.get("joint_names") or [] if GRIPPER_WORDS.search(n))
 
 
 def _gripper_role(t: dict) -> str | None:
@@ -348,23 +382,47 @@ def _gripper_state(usable: list[dict], guesses: list[str], undecided: list[str])
 
 
 def _command_topics(usable: list[dict], gripper: dict | None, guesses: list[str],
-                    undecided: list[str]) -> tuple[str | None, str | None]:
-    """The recorded teleop command (twist, joy or pose) and a gripper command beside it, if any."""
+                    undecided: list[str]) -> tuple[str | None, str | None, list[dict]]:
+    """The recorded teleop command (twist, joy or pose; else an array named like a command),
+    a gripper command beside it, if any, and a base's velocity command for `action.also`."""
     from wp_data.sources import messages as m
     commands = [t for t in usable if m.canonical_type(t["type"]) in COMMAND_TYPES]
-    if not commands:
+    # a base's velocity command goes after the arm's command; the arm's leads the action
+    bases = [t for t in commands if m.canonical_type(t["type"]) == "geometry_msgs/Twist"
+             and BASE_WORDS.search(t["topic"])]
+    arms = [t for t in commands if t not in bases]
+    arrays = [t for t in usable if m.canonical_type(t["type"]).endswith("MultiArray")
+              and COMMAND_WORDS.search(t["topic"]) and not GRIPPER_WORDS.search(t["topic"])]
+    if not arms and arrays:    # joint targets (e.g. both arms' joints and fingers) as one array
+        arms = arrays[:1]
+        guesses.append(f"action -> command {arrays[0]['topic']} ({m.canonical_type(arrays[0]['type'])}"
+                       f"{', %d-D' % arrays[0]['width'] if arrays[0].get('width') else ''}, named like a command: "
+                       "taken as the commanded joint targets, type array)")
+        undecided.append(f"action: {arrays[0]['topic']} is read as a whole array; which entries are which joint "
+                         "(and whether they are absolute targets: conventions.action) the recording does not say")
+    elif not arms and bases:
+        arms, bases = bases[:1], bases[1:]
+    if not arms:
         guesses.append("action -> state_delta (no twist/joy/pose command topic is recorded)"
                        + ("; its gripper from the gripper state" if gripper else ""))
-        return None, None
-    c = commands[0]
-    guesses.append(f"action -> command {c['topic']} ({m.canonical_type(c['type'])}, the recorded teleop command"
-                   f"{'; also ' + ', '.join(t['topic'] for t in commands[1:]) if commands[1:] else ''})")
+        return None, None, []
+    c = arms[0]
+    if c not in arrays:
+        guesses.append(f"action -> command {c['topic']} ({m.canonical_type(c['type'])}, the recorded teleop "
+                       f"command{'; also ' + ', '.join(t['topic'] for t in arms[1:]) if arms[1:] else ''})")
+    also = [{"topic": b["topic"], "type": "twist", "index": PLANAR_TWIST, "name": "base", "clock": _clock(b)}
+            for b in bases[:1]]
+    for b in bases[:1]:
+        guesses.append(f"action also -> {b['topic']} (geometry_msgs/Twist named like a base velocity command: "
+                       "its linear.x, linear.y, angular.z as base_vx, base_vy, base_wz after the arm's command)")
+    if bases[1:]:
+        undecided.append(f"action: also base-like velocity commands: {', '.join(t['topic'] for t in bases[1:])}")
     state_topic = gripper["topic"] if gripper else None
     cands = [t for t in _gripper_candidates(usable) if t["topic"] != state_topic
              and m.canonical_type(t["type"]) in SCALAR_TYPES]
     grippers = [t for t in cands if _gripper_role(t) == "command"] or [t for t in cands if _gripper_role(t) is None]
     if not grippers:
-        return c["topic"], None
+        return c["topic"], None, also
     g = grippers[0]
     guesses.append(f"action gripper command -> {g['topic']} ({m.canonical_type(g['type'])}, "
                    f"{'named like a gripper command' if _gripper_role(g) else 'named like a gripper, not a state'})")
@@ -372,7 +430,7 @@ def _command_topics(usable: list[dict], gripper: dict | None, guesses: list[str]
             min(gripper["open"], gripper["closed"]) - 1e-6 <= r[0] and r[1] <= max(gripper["open"], gripper["closed"]) + 1e-6):
         undecided.append(f"action: the gripper command's values [{r[0]:g}, {r[1]:g}] are outside the gripper "
                          "state's open..closed; ingest scales the command by gripper open/closed")
-    return c["topic"], g["topic"]
+    return c["topic"], g["topic"], also
 
 
 def _action_section(by_topic: dict, action_topic: str | None, gripper_topic: str | None) -> dict:

@@ -1,9 +1,16 @@
 """Chunk-format checks for a policy that predicts K-step action chunks (horizon K).
 
-The World Pilot recipe: 7-D actions (delta xyz, delta rpy, gripper), normalised to
-[-1, 1], chunks of K frames from every start frame, padded past the episode end.
+The World Pilot recipe: actions normalised to [-1, 1], chunks of K frames from every start
+frame, padded past the episode end. The action's width and which dims are rotations come from
+the data, not from a robot: ACTION_DIM_MISMATCH holds each episode to `dim` when a profile
+sets it, else to the width the dataset declares (its action feature), else to the width of
+the first episode checked; ROTATION_WRAP judges the dims `rot_dims` names, by default those
+whose feature names say a rotation (roll/pitch/yaw, rx/ry/rz, wx/wy/wz, axis_angle), and none
+when the action has no names.
 """
 from __future__ import annotations
+
+import re
 
 import numpy as np
 
@@ -15,12 +22,13 @@ SHORT = register("CHUNK_SHORT_EPISODE", "error", "episode", "Episode shorter tha
 PADDING = register("CHUNK_PADDING", "warning", "dataset", "Share of chunks that need padding",
                    max_share=0.2)
 DIM = register("ACTION_DIM_MISMATCH", "error", "episode",
-               "Action dimension differs from the recipe's", dim=7)
+               "Action dimension differs from the dataset's", dim=0)
 NAN = register("ACTION_NAN", "error", "episode", "NaN or infinite action/state values")
 RANGE = register("ACTION_RANGE", "warning", "episode",
                  "Actions outside the normalisation range the recipe uses", low=-1.0, high=1.0)
 WRAP = register("ROTATION_WRAP", "error", "episode",
-                "Rotation delta jumps across +-pi", rot_dims="3,4,5", threshold=float(np.pi))
+                "Rotation delta jumps across +-pi", rot_dims="auto", threshold=float(np.pi))
+ROTATION_NAME = re.compile(r"(^|[_.])(d_)?(roll|pitch|yaw|r[xyz]|w[xyz]|axis_angle\d?)($|[_.])", re.I)
 DIVERGENCE = register("ACTION_STATE_DIVERGENCE", "warning", "episode",
                       "Integrated delta actions disagree with the state trajectory",
                       action_dims="0,1,2", state_dims="0,1,2", min_corr=0.3, max_lag=2)
@@ -41,9 +49,9 @@ def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -
                                  **frames_at(ep, 0, max(T - 1, 0))))
     if act is None or act.ndim != 2:
         return found
-    want = cfg.params(DIM)["dim"]
+    want, whose = expected_action_dim(ep, act, cfg, episode)
     if cfg.enabled(DIM) and act.shape[1] != want:
-        found.append(cfg.finding(DIM, f"action has {act.shape[1]} dims, the recipe expects {want}",
+        found.append(cfg.finding(DIM, f"action has {act.shape[1]} dims, {whose} {want}",
                                  episode=episode, stream="action", value=float(act.shape[1]),
                                  threshold=float(want)))
     if cfg.enabled(NAN):
@@ -63,6 +71,28 @@ def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -
             if cfg.enabled(check):
                 found += fn(a, s, ep, cfg, episode)
     return found
+
+
+def expected_action_dim(ep: AlignedEpisode, act: np.ndarray, cfg: Config, episode: str) -> tuple[int, str]:
+    """(width, who expects it): the profile's `dim`, the width the action's feature names
+    declare, the dataset's declared width (cfg.action_dim), or the first episode's, kept."""
+    if dim := int(cfg.params(DIM)["dim"]):
+        return dim, "the profile expects"
+    names = ep.names.get("action")
+    if names and len(names) != act.shape[1]:
+        return len(names), "its feature names declare"
+    if cfg.action_dim is None:
+        cfg.action_dim, cfg.action_dim_from = act.shape[1], f"the first episode ({episode}) has"
+    return cfg.action_dim, cfg.action_dim_from
+
+
+def rotation_dims(ep: AlignedEpisode, width: int, cfg: Config) -> list[int]:
+    """The action dims ROTATION_WRAP judges: `rot_dims` as set, or those whose names say a rotation."""
+    p = cfg.params(WRAP)
+    if str(p["rot_dims"]).strip().lower() != "auto":
+        return [d for d in index_list(p["rot_dims"]) if d < width]
+    names = ep.names.get("action") or []
+    return [i for i, n in enumerate(names) if ROTATION_NAME.search(str(n))] if len(names) == width else []
 
 
 def _hold(x: np.ndarray) -> np.ndarray:
@@ -93,7 +123,7 @@ def action_range(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding
 
 def rotation_wrap(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding]:
     p = cfg.params(WRAP)
-    dims = [d for d in index_list(p["rot_dims"]) if d < act.shape[1]]
+    dims = rotation_dims(ep, act.shape[1], cfg)
     if not dims:
         return []
     rot = act[:, dims]

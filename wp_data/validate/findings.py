@@ -157,6 +157,10 @@ class Config:
         # gripper roles the profile maps ("state", "command"); None: not known (no profile
         # that maps topics), so the gripper checks use their registered dims
         self.gripper_roles: set[str] | None = None
+        # the action width every episode is held to (ACTION_DIM_MISMATCH): the dataset's
+        # declared one, else the first episode's; and who says it, for the message
+        self.action_dim: int | None = None
+        self.action_dim_from = "the dataset declares"
 
     @classmethod
     def from_profile(cls, profile, horizon: int | None = None) -> "Config":

@@ -183,6 +183,8 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     plans, sample = opts.choose([reader.meta(e) for e in reader.episodes])
     cfg = Config.from_profile(profile or Profile(), horizon)
     cfg.fps = cfg.fps or reader.fps
+    if shape := (reader.info.get("features", {}).get("action") or {}).get("shape"):
+        cfg.action_dim = int(shape[0])                  # ACTION_DIM_MISMATCH: what the dataset declares
     evidence = Evidence()
     eps = _Episodes(cfg, evidence)
     found: list[Finding] = []
