@@ -178,7 +178,8 @@ def step_causal(p: Path_) -> None:
     streams = [c["name"] for c in prof["cameras"]] + [s["topic"] for s in prof["state"]]
     for name in streams:
         assert any(name in where for where in found), (name, list(found))
-    future = {where: a for where, a in found.items() if a["min"] < 0}
+    # per camera and state stream (issue 23, done when): commands keep nearest by design (wp_data.align)
+    future = {where: a for where, a in found.items() if a["min"] < 0 and "/alignment/action" not in where}
     assert not future, f"default alignment used future samples: {future}"
 
 
