@@ -22,10 +22,10 @@ start/stop markers on /episode_event. The rigs (RIGS):
   (`/gripper/joint_states`), two cameras (`front` on the base, `wrist`, 30 Hz).
 
 Every image is rendered from the rig's pose at exposure time (header stamp minus the
-camera's latency): a textured blob per end effector (planar kinematics of the joints) over
-a textured background that moves with the camera (the wrist cameras with their arm, the
-base cameras with the base), so image motion follows the arm and motion-based latency
-checks have signal. The task is on /task, latched before each episode.
+camera's latency): each arm drawn as a two-link chain of its joints 1-3 with its gripper's
+opening at the hand, over a fixed texture per camera (plus sensor noise), so image motion follows the arm and
+motion-based latency checks have signal. The arms move like teleop: eased moves between
+random poses, with pauses. The task is on /task, latched before each episode.
 
 Each writer returns the truth: {"rig", "path", "fmt", "topics": {topic: {"type", "hz",
 "header_ns", "log_ns", "values" | "frame_ids"}}, "cameras": {name: {"topic", "type", "hz",
@@ -60,7 +60,7 @@ class Camera:
     jpeg: bool = True
     latency_ms: float = 0.0       # the image shows the scene this long before its header stamp
     driver_ms: float = 8.0        # log time minus header stamp
-    mount: str = "world"          # world | base | wrist[:arm]
+    mount: str = "world"          # world | base | wrist[:arm]: where it sits (every view is drawn alike)
 
 
 @dataclass(frozen=True)
@@ -107,13 +107,36 @@ RIGS = {
 
 # ---- the rig's motion: smooth, non-periodic within an episode, speed that varies ----
 
+_KNOTS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _knots(arm: int, until: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arm `arm`'s teleop-like plan (knot times from -10 s, poses [K, 6]): moves of 0.8-1.6 s
+    between random poses within 0.5 rad of home (joint rates up to ~1.9 rad/s), a quarter of them pauses (the pose is held); one plan
+    per arm for the whole clock, extended as far as asked, the same whatever was asked first."""
+    times, poses = _KNOTS.get(arm, (np.array([-10.0]), ARM6_HOME[None].copy()))
+    while times[-1] < until + 2:         # in chunks of 64 knots, each seeded by its index
+        rng = np.random.default_rng([arm, len(times) // 64])
+        new_t = times[-1] + np.cumsum(rng.uniform(0.8, 1.6, 64))
+        new_p = ARM6_HOME + rng.uniform(-0.5, 0.5, (64, 6))
+        hold = rng.random(64) < 0.25
+        for i in range(64):
+            if hold[i]:
+                new_p[i] = new_p[i - 1] if i else poses[-1]
+        times, poses = np.concatenate([times, new_t]), np.concatenate([poses, new_p])
+    _KNOTS[arm] = (times, poses)
+    return times, poses
+
+
 def joint_positions(t_s: np.ndarray, arm: int = 0) -> np.ndarray:
-    """[N, 6] joint angles (rad) at t: two sines per joint at unrelated frequencies, so the
-    speed rises and falls (a frame-difference fit needs varying motion)."""
-    j = np.arange(6)
-    f1, f2 = 0.23 + 0.07 * j + 0.05 * arm, 0.61 + 0.11 * j
-    return (ARM6_HOME + 0.45 * np.sin(2 * np.pi * f1 * t_s[:, None] + j + arm)
-            + 0.2 * np.sin(2 * np.pi * f2 * t_s[:, None] + 2 * j))
+    """[N, 6] joint angles (rad) at t: eased moves between the plan's poses, with pauses,
+    so the speed rises, falls and stops (a frame-difference fit needs varying motion)."""
+    t_s = np.asarray(t_s, dtype=float)
+    knots, poses = _knots(arm, float(t_s.max()) if t_s.size else 0.0)
+    i = np.clip(np.searchsorted(knots, t_s, side="right") - 1, 0, len(knots) - 2)
+    u = np.clip((t_s - knots[i]) / (knots[i + 1] - knots[i]), 0, 1)
+    ease = (3 * u ** 2 - 2 * u ** 3)[:, None]
+    return poses[i] * (1 - ease) + poses[i + 1] * ease
 
 
 def finger_position(t_s: np.ndarray, seconds: float, arm: int = 0) -> np.ndarray:
@@ -153,47 +176,41 @@ def twist_of(t_s: np.ndarray, arm: int = 0) -> np.ndarray:
 # ---- images ----
 
 class Scene:
-    """Renders a camera's view of the rig at given times (seconds since T0)."""
+    """Renders a camera's view of the rig at given times (seconds since T0): each arm as a
+    two-link planar chain from its joints 1-3 (a thick link, a thinner one) with its
+    gripper's opening as a bar at the hand, over a fixed random texture per camera, with sensor noise; each
+    camera sees the rig from its own place (the arms' bases shift with the view)."""
 
     def __init__(self, rig: Rig, size: tuple[int, int], rng: np.random.Generator):
-        self.rig, self.size = rig, size
-        h, w = size
-        noise = rng.integers(0, 256, (h // 4 + 2, w // 4 + 2, 3)).astype(np.uint8)
-        self.world = cv2.resize(noise, (3 * w, 3 * h), interpolation=cv2.INTER_CUBIC)   # room to pan
-        blob = rng.integers(0, 256, (6, 6, 3)).astype(np.uint8)
-        self.blob = cv2.resize(blob, (w // 3, w // 3), interpolation=cv2.INTER_CUBIC)
-        yy, xx = np.mgrid[: w // 3, : w // 3] - (w // 3 - 1) / 2
-        self.mask = np.clip(1.2 - np.hypot(yy, xx) / (w // 6), 0, 1)[..., None]
+        self.rig, self.size, self.rng = rig, size, np.random.default_rng(rng.integers(2**32))
+        self.textures = {c.name: rng.integers(40, 120, tuple(size) + (3,), dtype=np.uint8) for c in rig.cameras}
+        self.view = {c.name: i for i, c in enumerate(rig.cameras)}
+        self.seconds = None           # set by the plan: the gripper's open/close phase
 
     def render(self, cam: Camera, t_s: float) -> np.ndarray:
         h, w = self.size
+        img = self.textures[cam.name].copy()
         t = np.array([t_s])
         arms = list(self.rig.arms)
-        ee = {a: end_effector(joint_positions(t, i))[0] for i, a in enumerate(arms)}
-        px = w / 1.2                                     # pixels per metre
-        pan = np.zeros(2)
-        if cam.mount == "base" or self.rig.base:
-            b = base_pose(t)[0]
-            pan += np.array([b[0] * px * 0.5 + b[2] * w * 0.5, b[1] * px * 0.5])
-        if cam.mount.startswith("wrist"):
-            arm = cam.mount.split(":")[1]
-            pan += ee[arm] * px * 0.8
-        m = np.float32([[1, 0, -w - pan[0] % w], [0, 1, -h - pan[1] % h]])
-        img = cv2.warpAffine(self.world, m, (w, h), flags=cv2.INTER_LINEAR).astype(np.float32)
-        if not cam.mount.startswith("wrist"):
-            for i, a in enumerate(arms):
-                cx = w / 2 + (ee[a][0] - 0.4) * px + (i - (len(arms) - 1) / 2) * w / 3
-                cy = h / 2 - ee[a][1] * px * 0.6
-                self._blob(img, cx, cy)
-        return np.clip(img, 0, 255).astype(np.uint8)
-
-    def _blob(self, img: np.ndarray, cx: float, cy: float) -> None:
-        h, w = img.shape[:2]
-        s = self.blob.shape[0]
-        m = np.float32([[1, 0, cx - s / 2], [0, 1, cy - s / 2]])
-        blob = cv2.warpAffine(self.blob, m, (w, h), flags=cv2.INTER_LINEAR).astype(np.float32)
-        mask = cv2.warpAffine(self.mask.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR)[..., None]
-        img[:] = img * (1 - mask) + blob * mask
+        view = self.view[cam.name] % 3
+        scale = h / 48
+        for i in range(len(arms)):
+            q = joint_positions(t, i)[0] - ARM6_HOME
+            g = (finger_position(t, self.seconds, i)[0] - GRIP_CLOSED) / (GRIP_OPEN - GRIP_CLOSED)
+            x0 = 0.3 + 0.2 * view if len(arms) == 1 else 0.2 + 0.6 * i + 0.05 * (view - 1)
+            base = np.array([w * x0, h * 0.9])
+            a1, a2 = -np.pi / 2 + 1.6 * q[0], 1.8 * q[1] + 0.6 * q[2]
+            elbow = base + 22 * scale * np.array([np.cos(a1), np.sin(a1)])
+            hand = elbow + 18 * scale * np.array([np.cos(a1 + a2), np.sin(a1 + a2)])
+            pts = [tuple(int(round(v)) for v in x) for x in (base, elbow, hand)]
+            cv2.line(img, pts[0], pts[1], (230, 200, 40), max(1, round(4 * scale)))
+            cv2.line(img, pts[1], pts[2], (40, 200, 230), max(1, round(3 * scale)))
+            half = int(2 + 6 * g)
+            cv2.rectangle(img, (pts[2][0] - half, pts[2][1] - 2), (pts[2][0] + half, pts[2][1] + 2),
+                          (250, 250, 250), -1)
+        # sensor noise: no two images are identical, even while the arm pauses
+        noise = self.rng.normal(0, 2.0, img.shape)
+        return np.clip(img + noise, 0, 255).astype(np.uint8)
 
 
 # ---- the plan: every message's times and values ----
@@ -230,6 +247,7 @@ class _Plan:
         self.rng = np.random.default_rng(seed)
         self.jpeg_quality = jpeg_quality
         self.scene = Scene(rig, size, self.rng)
+        self.scene.seconds = seconds
         # seed offsets the clock so different episodes show different motion
         t0 = T0_NS + int(seed * 97.3e9)
         self.t0 = t0

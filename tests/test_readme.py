@@ -148,13 +148,13 @@ def test_every_readme_example_runs_as_written(tmp_path):
 
 
 def test_the_custom_rig_walkthrough_runs_as_written(tmp_path):
-    """"A custom rig, start to finish", on tests/rigs.py's arm6: two ROS 2 bags, one per
+    """"A custom rig, start to finish", on tests/rigs.py's arm6: three ROS 2 bags, one per
     episode, and the starter profile as inspect writes it (the walk-through says no edit is
     needed for this rig)."""
     here = tmp_path / "newcomer"
     here.mkdir()
     (here / "pipelines").mkdir()
-    write_episode_bags(here / "rec", "arm6", n=2, seconds=3.0)
+    write_episode_bags(here / "rec", "arm6", n=3, seconds=3.0)
     env = {**os.environ, "HF_LEROBOT_HOME": str(here / "hf_cache" / "lerobot"), "HF_HUB_OFFLINE": "1",
            "OMP_NUM_THREADS": "1", "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     lines = readme_block("A custom rig, start to finish")

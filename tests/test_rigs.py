@@ -62,11 +62,11 @@ def make_recordings(rig: str, rec: Path, seconds: float = 3.0) -> list[dict]:
     """arm6: ROS 2 bag folders, one per episode; bimanual: MCAP files (mcap_ros2);
     mobile: ROS 2 bags with mcap storage."""
     if rig == "arm6":
-        return write_episode_bags(rec, "arm6", n=2, seconds=seconds)
+        return write_episode_bags(rec, "arm6", n=3, seconds=seconds)
     rec.mkdir(parents=True)
     if rig == "bimanual":
-        return [write_rig(rec / f"take_{i}.mcap", rig, "mcap", seconds, seed=i) for i in range(2)]
-    return [write_rig(rec / f"take_{i}", rig, "rosbag2_mcap", seconds, seed=i) for i in range(2)]
+        return [write_rig(rec / f"take_{i}.mcap", rig, "mcap", seconds, seed=i) for i in range(3)]
+    return [write_rig(rec / f"take_{i}", rig, "rosbag2_mcap", seconds, seed=i) for i in range(3)]
 
 
 class Path_:
@@ -221,7 +221,7 @@ def step_shards(p: Path_) -> None:
 
 def _recipe(p: Path_) -> list[str]:
     return ["--recipe", "train/tiny_cpu.yaml", f"data.dataset=data/{p.rig}", f"data.cache=cache/{p.rig}",
-            f"data.shards=shards/{p.rig}"]
+            f"data.shards=shards/{p.rig}", "data.val_episodes=1"]
 
 
 def step_smoke(p: Path_) -> None:

@@ -233,10 +233,19 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     else:
         gripper, arm_names = _gripper_state(usable, guesses, undecided)
     profile: dict[str, Any] = {"format": "auto"}
+    reference = None
     if cameras:
-        rate = by_topic[cameras[0]["topic"]]["rate_hz"]
+        # the reference is the fastest camera (ties: the first listed), so aligning onto it
+        # drops no frame of any camera; a slower reference would keep only every other frame
+        # of a 30 Hz camera beside a 15 Hz one
+        rates = [by_topic[c["topic"]]["rate_hz"] or 0.0 for c in cameras]
+        reference = cameras[max(range(len(cameras)), key=lambda i: (round(rates[i]), -i))]
+        rate = by_topic[reference["topic"]]["rate_hz"]
         profile["fps"] = max(1, round(rate)) if rate else 20
-        guesses.append(f"fps -> {profile['fps']} (the rate of {cameras[0]['topic']}, the reference camera)")
+        why = (f"the fastest of {len(cameras)} cameras" if len(set(round(r) for r in rates)) > 1
+               else "the first camera; all run at one rate")
+        guesses.append(f"fps -> {profile['fps']} (the rate of {reference['topic']}, the reference camera: {why})")
+        guesses.append(f"align.reference -> {reference['name']} ({why}; frames are timed on it)")
     state = []
     for t in joints:
         if gripper and t["topic"] == gripper["topic"] and t["topic"] not in arm_names:
@@ -277,7 +286,7 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
         undecided.append("action: no gripper command topic; the action has no gripper, so GRIPPER_POLARITY, "
                          "GRIPPER_LAG and the command checks are not judged (set action.gripper_topic)")
     # no policy: the default (hold for observations, nearest for commands) is causal
-    profile["align"] = {"reference": cameras[0]["name"] if cameras else None, "tolerance_ms": 50.0}
+    profile["align"] = {"reference": reference["name"] if reference else None, "tolerance_ms": 50.0}
     from wp_data.profile import Profile
     Profile.model_validate(profile)   # what we write must load
     return profile
