@@ -97,25 +97,41 @@ def test_no_motion_is_not_judged(tmp_path):
     assert check.finish() == [] and "too little image motion" in evidence.latency["cam"]["reason"]
 
 
-# --- a 6-joint rig recorded one ROS 2 bag per 15 s episode, cameras that see the arm ---
+# --- tests/rigs.py's arm6 recorded one ROS 2 bag per 15 s episode, cameras that see the arm ---
+
+SIDE = "/cam_side/image_raw"
+
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    from latency_rig import write_rig
-    return write_rig(tmp_path_factory.mktemp("rig") / "bags", episodes=4, lags_ms={"side": 40.0})
+    """Four arm6 episodes and the starter profile inspect writes for them."""
+    from rigs import write_episode_bags
+    root = tmp_path_factory.mktemp("rig")
+    write_episode_bags(root / "bags", "arm6", n=4, seconds=15.0)
+    assert main(["inspect", str(root / "bags" / "episode_000"), "--write-profile", str(root / "p.yaml")]) == 0
+    return root / "bags", root / "p.yaml"
+
+
+def _side_name(profile: Path) -> str:
+    import yaml
+    return next(c["name"] for c in yaml.safe_load(profile.read_text())["cameras"] if c["topic"] == SIDE)
 
 
 def test_40ms_camera_found_on_per_episode_bags_with_defaults(rig, tmp_path, capsys):
     """The issue's rig: 30/30/15 Hz cameras, the side one stamped 40 ms after exposure."""
+    from rigs import LATENCY_MS
+    bags, profile = rig
+    side = _side_name(profile)
     report = tmp_path / "report.json"
-    main(["validate", str(rig), "--json", str(report), "--html", str(tmp_path / "r.html"), "--no-progress"])
+    main(["validate", str(bags), "--profile", str(profile), "--json", str(report), "--html",
+          str(tmp_path / "r.html"), "--no-progress"])
     r = json.loads(report.read_text())
     latency = [f for f in r["findings"] if f["check"] == "CAMERA_LATENCY"]
-    assert [f["stream"] for f in latency] == ["/side/image_raw"], latency
-    assert latency[0]["value"] == pytest.approx(40.0, abs=8.0)
-    assert "cameras./side/image_raw.latency_ms:" in latency[0]["message"]
+    assert [f["stream"] for f in latency] == [side], latency
+    assert latency[0]["value"] == pytest.approx(LATENCY_MS, abs=8.0)
+    assert f"cameras.{side}.latency_ms:" in latency[0]["message"]
     out = capsys.readouterr().out
-    assert "/side/image_raw: camera /side/image_raw: images older than their stamps by" in out
+    assert f"{side}: camera {side}: images older than their stamps by" in out
     # mixed rates are normal: no camera against the average rate, no 15-vs-30 Hz pairing as skew
     assert not [f for f in r["findings"] if f["check"] in ("FPS_MISMATCH", "CAMERA_SKEW")]
 
@@ -123,16 +139,19 @@ def test_40ms_camera_found_on_per_episode_bags_with_defaults(rig, tmp_path, caps
 def test_camera_not_judged_is_shown_not_passed(rig, tmp_path, capsys, monkeypatch):
     """A fit under min_fit: status 'not judged' with the reason, in the terminal and the HTML."""
     from wp_data.validate.findings import CHECKS
+    bags, profile = rig
     monkeypatch.setitem(CHECKS["CAMERA_LATENCY"].defaults, "min_fit", 0.99)
     report, html = tmp_path / "report.json", tmp_path / "report.html"
-    main(["validate", str(rig), "--json", str(report), "--html", str(html), "--no-progress"])
+    main(["validate", str(bags), "--profile", str(profile), "--json", str(report), "--html", str(html),
+          "--no-progress"])
     check = next(c for c in json.loads(report.read_text())["checks"] if c["id"] == "CAMERA_LATENCY")
     assert check["status"] == "not judged" and len(check["not_judged"]) == 3
     assert all("latency not judged" in why for why in check["not_judged"].values())
     out = capsys.readouterr().out
-    assert "not judged CAMERA_LATENCY" in out and "/side/image_raw: image motion follows" in out
+    side = _side_name(profile)
+    assert "not judged CAMERA_LATENCY" in out and f"{side}: image motion follows" in out
     page = html.read_text()
-    assert ">not judged<" in page and "/wrist/image_raw: not judged (image motion follows" in page
+    assert ">not judged<" in page and "wrist: not judged (image motion follows" in page
 
 
 def test_action_range_message_prints_plain_numbers():

@@ -114,6 +114,9 @@ def test_fps_mismatch_against_declared_rate():
     alone = check_streams([a, b, j], Config(fps=20.0), Evidence())
     assert [(f.stream, f.value) for f in alone if f.check == "FPS_MISMATCH"] == [("b", 15.0)]
     assert "dataset fps" in next(f for f in alone if f.check == "FPS_MISMATCH").message
+    # a 30 Hz grid holds each 15 Hz frame twice: a mixed-rate rig's slower camera, no defect
+    assert not [f for f in check_streams([a, b, j], Config(fps=30.0), Evidence())
+                if f.check == "FPS_MISMATCH" and f.stream == "b"]
     only_grid = check_streams([b, j], Config(fps=20.0), Evidence())
     assert [(f.stream, f.threshold) for f in only_grid] == [("b", 20.0)]
 

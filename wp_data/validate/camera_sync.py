@@ -178,7 +178,9 @@ def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidenc
     a 15 Hz wrist camera beside 30 Hz ones is no defect).
 
     The profile's fps is the dataset grid, not a camera rate: a camera may run faster, but
-    one slower than the grid makes aligned frames repeat, so that is flagged too.
+    one slower than the grid makes aligned frames repeat unevenly (15 Hz on a 20 Hz grid), so
+    that is flagged too; a grid a whole multiple of its rate (15 Hz on 30) holds each of its
+    frames the same number of times, which is what a mixed-rate rig's slower camera does.
     """
     p = cfg.params(FPS_MISMATCH)
     rates = {s.name: 1e9 / per for s in images if len(s) > 2 and (per := _period_ns(s))}
@@ -189,7 +191,8 @@ def fps_mismatch(images: list[RawStream], cfg: Config, t0: int, episode, evidenc
             out.append(cfg.finding(
                 FPS_MISMATCH, f"measured {rate:.2f} Hz vs {src} {want:.2f} Hz", episode=episode,
                 stream=name, value=round(rate, 3), threshold=round(want, 3)))
-        elif cfg.fps and rate < cfg.fps * (1 - p["rel_tol"]):
+        elif (cfg.fps and rate < cfg.fps * (1 - p["rel_tol"])
+              and abs(cfg.fps / rate - round(cfg.fps / rate)) > p["rel_tol"] * cfg.fps / rate):
             out.append(cfg.finding(
                 FPS_MISMATCH, f"measured {rate:.2f} Hz is below the dataset fps {cfg.fps:g}: "
                 "aligned frames will repeat", episode=episode, stream=name,
