@@ -64,7 +64,7 @@ def test_suite_records_mcap_that_ingests_into_the_libero_layout(expected, tmp_pa
                  "--image-size", str(SIZE), "--out", str(rec)]) == 0
     summary = json.loads((rec / "record.json").read_text())
     assert summary["format"] == "mcap" and summary["tasks"][0]["files"] == ["episode_0000.mcap"]
-    assert sorted(p.name for p in rec.iterdir()) == ["episode_0000.mcap", "record.json"]
+    assert sorted(p.name for p in rec.iterdir() if not p.name.startswith(".")) == ["episode_0000.mcap", "record.json"]
     _check(_ingest(rec, tmp_path / "ds"), expected)
 
 

@@ -16,7 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
 LAYERS = [
     ["wp_data", "wp_data.errors", "wp_data.model", "wp_data.offline", "wp_data.outputs", "wp_data.yaml_files",
      "wp_data.shipped", "wp_data.malloc", "wp_data.executor", "wp_data.profile", "wp_data.serving.protocol",
-     "wp_data.serving.openpi_adapter", "wp_data.images"],
+     "wp_data.serving.openpi_adapter", "wp_data.images", "wp_data.policy_io"],
     ["wp_data.lerobot"],
     ["wp_data.sources", "wp_data.align", "wp_data.filters"],
     ["wp_data.validate", "wp_data.ingest", "wp_data.inspect"],

@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.train.policy_io import ActionChunk, CheckState, PolicyIO
+from wp_data.policy_io import ActionChunk, CheckState, PolicyIO
 
 IMAGE, WRIST, STATE, PROMPT = "observation/image", "observation/wrist_image", "observation/state", "prompt"
 # camera name -> openpi request key: LIBERO's keys under our sim names and the LeRobot LIBERO names

@@ -1,6 +1,6 @@
 """`wp-data serve policy`: a trained policy behind the Cosmos / World Pilot websocket protocol.
 
-The request schema is the dataset's: the policy's `io` (wp_data.train.policy_io.PolicyIO,
+The request schema is the dataset's: the policy's `io` (wp_data.policy_io.PolicyIO,
 built from the run's shard manifest; `zero` / `random` speak the robosuite Panda's) names
 the cameras and the state and action dims. On connect the server sends metadata (chunk_size,
 views in request order, state_dim / action_dim and their names, image orientation, the
@@ -36,7 +36,7 @@ from wp_data.errors import UserError
 from wp_data.serving.protocol import ComputeLock, error_response, frame_limit, ok_response
 from wp_data.serving import openpi_adapter
 from wp_data.sim.evaluation.policies import CheckpointPolicy, RandomPolicy, ZeroPolicy
-from wp_data.train.policy_io import ActionChunk, CheckState, PolicyIO
+from wp_data.policy_io import ActionChunk, CheckState, PolicyIO
 
 
 MAX_EXAMPLES = 16                      # a closed loop sends 1; a batched evaluator a few envs

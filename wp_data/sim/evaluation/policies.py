@@ -1,6 +1,6 @@
 """What the evaluator can run: an `EvalPolicy`, `reset()` + `act(obs) -> [n, A]` action chunk.
 
-A policy declares what it takes and gives (`io`, a wp_data.train.policy_io.PolicyIO: cameras,
+A policy declares what it takes and gives (`io`, a wp_data.policy_io.PolicyIO: cameras,
 state and action dims and names) when it knows them: a run folder from its shard manifest, a
 server from its metadata; `zero` / `random` take the env's they are bound to (the robosuite
 Panda's before). The evaluator checks them against the env's declared embodiment.
@@ -21,7 +21,7 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.sim.envs import Embodiment, SimEnv
 from wp_data.sim.envs.tasks import PANDA
-from wp_data.train.policy_io import ActionChunk, PolicyIO
+from wp_data.policy_io import ActionChunk, PolicyIO
 
 ALL_CAMERAS = ("agentview", "wrist")      # what the simulators render
 
