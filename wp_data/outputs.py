@@ -56,32 +56,12 @@ def _shared_mode(path: str) -> None:
     os.chmod(path, 0o666 & ~umask)
 
 
-def _write_atomically(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
-    """`write(file)` into a temp file beside `path`, fsync, rename onto `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name[:100]}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        _shared_mode(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 @contextmanager
-def staged_file(path: str | Path) -> Iterator[Path]:
-    """A temp name beside `path`, with its suffix, for writers that want a file name (h5py,
-    PyAV, matplotlib, PIL): fsynced and renamed onto `path` when the block ends, removed if
-    it fails."""
-    path = Path(path)
+def _temp_beside(path: Path, suffix: str) -> Iterator[Path]:
+    """A temp file beside `path` (`.<name>.XXXX<suffix>`): fsynced and renamed onto `path`
+    when the block ends, removed if it fails."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:100]}.", suffix=f".tmp{path.suffix}")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name[:100]}.", suffix=suffix)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -92,6 +72,25 @@ def staged_file(path: str | Path) -> Iterator[Path]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _write_atomically(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
+    """`write(file)` into a temp file beside `path`, fsync, rename onto `path`."""
+    path = Path(path)
+    # the `.tmp` suffix is what a resumed precompute sweeps up after a kill
+    with _temp_beside(path, ".tmp") as tmp, open(tmp, "wb") as f:
+        write(f)
+    return path
+
+
+@contextmanager
+def staged_file(path: str | Path) -> Iterator[Path]:
+    """A temp name beside `path`, ending in its suffix, for writers that want a file name
+    (h5py, PyAV, matplotlib, PIL): fsynced and renamed onto `path` when the block ends,
+    removed if it fails."""
+    path = Path(path)
+    with _temp_beside(path, f".tmp{path.suffix}") as tmp:
+        yield tmp
 
 
 def write_stream(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
