@@ -1,5 +1,6 @@
 import os
 import subprocess
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -10,9 +11,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
-# hypothesis keeps its example database in the working folder; the checkout is not a scratch space
+# hypothesis keeps its example database and a cache of the constants it mines from our modules
+# in ./.hypothesis; the checkout is not a scratch space, so both go to a temp folder
 from hypothesis import settings  # noqa: E402
+from hypothesis.configuration import set_hypothesis_home_dir  # noqa: E402
 
+set_hypothesis_home_dir(os.environ.get("HYPOTHESIS_STORAGE_DIRECTORY")
+                        or tempfile.mkdtemp(prefix="wp_hypothesis_"))
 settings.register_profile("wp", database=None)
 settings.load_profile("wp")
 
