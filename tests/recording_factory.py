@@ -296,7 +296,9 @@ def _key(topic: str) -> str:
     return next(k for k, t in TOPICS.items() if t == topic)
 
 
-def _write_rosbag(path: Path, plan: _Plan, task: str, fmt: str) -> None:
+def write_rosbag(path: Path, stream, fmt: str) -> None:
+    """Write (log_ns, topic, msgtype, msg-dict) tuples as a ROS 1 bag or a ROS 2 bag folder
+    (fmt rosbag1 / rosbag2_sqlite3 / rosbag2_mcap) with rosbags' own writers."""
     if fmt == "rosbag1":
         from rosbags.rosbag1 import Writer
         ts = get_typestore(Stores.ROS1_NOETIC)
@@ -308,8 +310,8 @@ def _write_rosbag(path: Path, plan: _Plan, task: str, fmt: str) -> None:
         writer, serialize = Writer(path, version=9, storage_plugin=plugin), ts.serialize_cdr
     with writer:
         conns = {}
-        for log_ns, topic, msgtype, msg in plan.stream(task):
-            if (topic, msgtype) not in conns:
+        for log_ns, topic, msgtype, msg in stream:
+            if (topic, msgtype) not in conns:   # a topic whose type changes gets a second connection
                 conns[topic, msgtype] = writer.add_connection(topic, msgtype, typestore=ts)
             writer.write(conns[topic, msgtype], log_ns, serialize(ros_message(ts, msgtype, msg), msgtype))
 
@@ -343,7 +345,7 @@ def write_teleop_recording(path: str | Path, fmt: str = "mcap", seconds: float =
     if fmt == "mcap":
         _write_mcap(path, plan, task, compress=not defects.get("bad_crc"))
     else:
-        _write_rosbag(path, plan, task, fmt)
+        write_rosbag(path, plan.stream(task), fmt)
     if defects.get("bad_crc"):
         _flip_chunk_byte(path)
     if frac := defects.get("truncate"):

@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
-from recording_factory import T0_NS, ros_message
+from recording_factory import T0_NS, write_rosbag
 
 ARM6_JOINTS = [f"joint_{i}" for i in range(1, 7)]
 ARM6_HOME = np.array([0.0, -0.9, 1.2, 0.0, 0.8, 0.0])
@@ -413,24 +413,6 @@ def _write_mcap(path: Path, plan: _Plan) -> None:
         w.finish()
 
 
-def _write_rosbag(path: Path, plan: _Plan, fmt: str) -> None:
-    if fmt == "rosbag1":
-        from rosbags.rosbag1 import Writer
-        ts = get_typestore(Stores.ROS1_NOETIC)
-        writer, serialize = Writer(path), ts.serialize_ros1
-    else:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        ts = get_typestore(Stores.ROS2_HUMBLE)
-        plugin = StoragePlugin.MCAP if fmt == "rosbag2_mcap" else StoragePlugin.SQLITE3
-        writer, serialize = Writer(path, version=9, storage_plugin=plugin), ts.serialize_cdr
-    with writer:
-        conns = {}
-        for log_ns, topic, msgtype, msg in plan.stream():
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
-            writer.write(conns[topic], log_ns, serialize(ros_message(ts, msgtype, msg), msgtype))
-
-
 FORMATS = ("mcap", "rosbag1", "rosbag2_sqlite3", "rosbag2_mcap")
 
 
@@ -450,7 +432,7 @@ def write_rig(path: str | Path, rig: str = "arm6", fmt: str = "rosbag2_sqlite3",
     if fmt == "mcap":
         _write_mcap(path, plan)
     else:
-        _write_rosbag(path, plan, fmt)
+        write_rosbag(path, plan.stream(), fmt)
     return {"rig": rig, "path": str(path), "fmt": fmt, "episodes": plan.spans, "task": task,
             "size": tuple(size), "seconds": seconds, **rig_dims(rig),
             "topics": {t: {"type": s.msgtype, "hz": s.hz, "header_ns": s.header_ns, "log_ns": s.log_ns,
