@@ -35,7 +35,9 @@ def test_quick_demo_runs_every_stage_finds_the_defects_and_evaluates_both_polici
     for run in ("priors", "no_priors"):
         res = json.loads((out / "eval" / run / "results.json").read_text())
         assert set(res["by_axis"]) == AXES and res["total"]["trials"] == len(AXES)
-    assert json.loads((out / "eval" / "priors" / "results.json").read_text())["config"]["wam"]
+    priors = json.loads((out / "eval" / "priors" / "results.json").read_text())
+    assert priors["config"]["wam"] and priors["profile"]["seconds"]["wam"] > 0   # the WAM's share, measured
+    assert json.loads((out / "eval" / "no_priors" / "results.json").read_text())["profile"]["seconds"]["wam"] == 0
 
     summary = (out / "summary.md").read_text()
     assert "| ID (none) |" in summary and "NOT FOUND" not in summary

@@ -75,6 +75,12 @@ def test_libero_episode_through_serve_policy(tmp_path):
     (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert (trial["task"], trial["episode"], trial["steps"], trial["queries"]) == ("0", 0, 18, 2)
     assert trial["instruction"] == "pick up the alphabet soup and place it in the basket"
+    # where the episode's time went: each part measured, the shares adding up to the episode
+    prof = res["profile"]
+    assert set(prof["share"]) == {"reset", "physics", "render", "wam", "policy", "ipc", "other"}
+    assert all(prof["seconds"][k] > 0 for k in ("reset", "physics", "render", "ipc"))
+    assert prof["seconds"]["wam"] == 0 and abs(sum(prof["share"].values()) - 1) < 0.01
+    assert trial["profile"]["server"] > 0   # the server's own compute, from its answers
 
 
 # -- openpi's client, as openpi_client 0.1.2 speaks it (its package pins numpy < 2, so the
@@ -110,7 +116,8 @@ def test_openpi_client_gets_bare_actions_and_text_errors():
         packer = msgpack.Packer(default=_pack_array)
         ws.send(packer.pack(_openpi_obs()))
         reply = msgpack.unpackb(ws.recv(), object_hook=_unpack_array)
-        assert list(reply) == ["actions"]
+        assert sorted(reply) == ["actions", "server_timing"]   # as openpi's own server answers
+        assert reply["server_timing"]["infer_ms"] > 0
         assert reply["actions"].shape == (8, 7) and reply["actions"].dtype == np.float32
         ws.send(packer.pack(_openpi_obs(image=np.zeros((4, 4), np.float32))))
         error = ws.recv()

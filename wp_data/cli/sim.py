@@ -94,6 +94,8 @@ def _eval(args: argparse.Namespace) -> int:
     print(Path(args.out, "results.md").read_text())
     print(f"total {t['successes']}/{t['trials']} = {t['rate']:.2f}; "
           f"{result['env_steps_per_s']} env steps/s with {args.workers} worker(s); results in {args.out}")
+    share = result["profile"]["share"]
+    print("episode time: " + ", ".join(f"{part} {100 * v:.0f}%" for part, v in share.items() if v >= 0.005))
     return 0
 
 

@@ -18,6 +18,7 @@ dims are the policy's (`PolicyIO`), so a Panda/LIBERO run answers (K, 7) to an (
 """
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import numpy as np
@@ -65,9 +66,11 @@ def answer(policy, io: PolicyIO, request: dict, acquire: Callable[[], None],
         obs = observation(request, io)
         acquire()
         try:
+            start = time.perf_counter()
             actions = ActionChunk(io.action_dim)({"actions": policy.act(obs)})["actions"]
+            infer_ms = 1000 * (time.perf_counter() - start)
         finally:
             release()
     except (UserError, TypeError, ValueError) as e:
         return f"wp_data policy server: {e}"
-    return {"actions": actions}
+    return {"actions": actions, "server_timing": {"infer_ms": infer_ms}}   # as openpi's server reports it

@@ -9,7 +9,8 @@ per-request limits). Requests:
 - `{"type": "infer", "examples": [{"image": one HxWx3 uint8 (upright) per camera, a list in
   `views` order or a map by camera name, "lang": str, "state": state_dim floats}],
   "request_id": any}` -> `{"status": "ok", "ok": True, "type": "inference_result",
-  "request_id", "data": {"normalized_actions": (B, K, action_dim) f32}}`. The actions are in
+  "request_id", "data": {"normalized_actions": (B, K, action_dim) f32, "server_timing":
+  {"infer_ms", "wam_ms"}}}` (what the answer cost here, for the client's profile). The actions are in
   the robot's own units, i.e. what it executes (for the Panda runs: the OSC_POSE controller's
   input range [-1, 1], gripper -1 open / +1 close).
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
@@ -159,12 +160,20 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
             size = _request_bytes(observations)
             if size > max_bytes:
                 raise UserError(too_big(size, max_bytes))
+            start, wam_before = time.perf_counter(), _wam_seconds(policy)
             chunks = act_all(observations, deadline)
+            # what the answer cost here, so a client can tell its transport from our compute
+            timing = {"infer_ms": 1000 * (time.perf_counter() - start),
+                      "wam_ms": 1000 * (_wam_seconds(policy) - wam_before)}
         except UserError as e:
             return error_response(str(e), rid)
-        return ok_response("inference_result", rid, {"normalized_actions": np.stack(chunks)})
+        return ok_response("inference_result", rid, {"normalized_actions": np.stack(chunks), "server_timing": timing})
 
     return handle
+
+
+def _wam_seconds(policy) -> float:
+    return float(policy.seconds.get("wam", 0.0))
 
 
 def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam: str | None = None,

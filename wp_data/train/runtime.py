@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +52,7 @@ class Policy:
         self.device = next(model.parameters()).device
         self.priors = None if wam is None else LivePriors(wam, live_cameras(manifest.wam), self.cfg.state_dim,
                                                           image_orientation)
+        self.seconds = {"wam": 0.0}   # time in WAM calls so far (the evaluator's profile)
         self.reset()
 
     @property
@@ -68,7 +70,9 @@ class Policy:
             if self.wam is None:
                 drop = "skip" if self.cfg.spec.dropout_mode == "batch" else torch.ones(1, dtype=torch.bool)
             else:
+                start = time.perf_counter()
                 batch.update(self._priors(obs))
+                self.seconds["wam"] += time.perf_counter() - start
         noise = torch.randn(1, self.cfg.horizon, self.cfg.action_dim, generator=self._noise)
         with torch.no_grad():
             out = self.model.sample({k: v.to(self.device) for k, v in batch.items()},

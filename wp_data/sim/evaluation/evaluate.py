@@ -117,6 +117,8 @@ class Runner:
         env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
         obs, horizon, waited = self._start(env, trial, pert)
+        spent = {"reset": time.perf_counter() - start, "physics": 0.0, "render": 0.0, "policy": 0.0}
+        before = dict(self.policy.seconds)
         self.policy.bind(env, trial.seed)
         if self.policy.io is not None:   # the policy's declared dims against the env's
             self.policy.io.check_env(env.embodiment, self.cfg.policy, self.cfg.suite or trial.task)
@@ -126,23 +128,33 @@ class Runner:
         steps = queries = 0
         success = False
         while steps < horizon and not success:
+            t0 = time.perf_counter()
             chunk = np.asarray(self.policy.act(obs), np.float64).reshape(-1, action_dim)
+            spent["policy"] += time.perf_counter() - t0
             queries += 1
             if not len(chunk) or not np.isfinite(chunk).all():
                 raise UserError(f"policy {self.cfg.policy}: empty or non-finite action chunk at step {steps} "
                                 f"of {trial.task}/{trial.axis}/L{trial.level} episode {trial.episode}")
             todo = chunk[: self.cfg.replan or len(chunk)]
             for i, action in enumerate(todo):
+                t0 = time.perf_counter()
+                obs = env.step(action, render=False)
+                t1 = time.perf_counter()
                 # the frames inside an open-loop chunk are never looked at: render before a query
-                obs = env.step(action, render=frames is not None or i == len(todo) - 1)
+                if frames is not None or i == len(todo) - 1:
+                    obs = env.observation(render=True)
+                spent["physics"] += t1 - t0
+                spent["render"] += time.perf_counter() - t1
                 steps += 1
                 if frames is not None:
                     frames.append(_frame(obs))
                 success = env.success()
                 if success or steps >= horizon:
                     break
+        spent.update({part: t - before.get(part, 0.0) for part, t in self.policy.seconds.items()})
         return {**asdict(trial), "success": bool(success), "steps": steps + waited, "queries": queries,
                 "instruction": obs["instruction"], "seconds": time.perf_counter() - start,
+                "profile": {k: round(v, 4) for k, v in spent.items()},
                 "frames": np.stack(frames) if frames is not None else None}
 
 
@@ -236,11 +248,29 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
               # wall: everything incl. starting workers and building scenes; per worker: inside episodes
               "env_steps_per_s": round(steps / wall_s, 2) if wall_s else None,
               "env_steps_per_s_per_worker": round(steps / busy, 2) if busy else None,
+              "profile": profile(records),
               # each task's own instruction (the language axis rewords it per trial)
               "instructions": {r["task"]: r["instruction"] for r in reversed(records) if r["axis"] != "language"},
               **summary, "videos": [str(v.relative_to(out)) for v in videos]}
     write_text(out / "results.json", json.dumps(result, indent=2))
     return result
+
+
+def profile(records: list[dict]) -> dict:
+    """Where the episodes' time went, summed over trials, and each part's share of it: reset
+    (with LIBERO's wait steps), physics (stepping and the controller), render, the WAM, the
+    policy's own compute and, for a remote policy, the transport (its round trips less the
+    compute its server reports)."""
+    total = {k: sum(r["profile"].get(k, 0.0) for r in records) for k in
+             ("reset", "physics", "render", "policy", "wam", "server")}
+    episodes = sum(r["seconds"] for r in records)
+    remote = any("server" in r["profile"] for r in records)
+    ipc = max(total["policy"] - total["server"], 0.0) if remote else 0.0
+    parts = {"reset": total["reset"], "physics": total["physics"], "render": total["render"],
+             "wam": total["wam"], "policy": max(total["policy"] - total["wam"] - ipc, 0.0), "ipc": ipc}
+    parts["other"] = max(episodes - sum(parts.values()), 0.0)
+    return {"seconds": {k: round(v, 3) for k, v in parts.items()},
+            "share": {k: round(v / episodes, 4) if episodes else 0.0 for k, v in parts.items()}}
 
 
 def results_table(summary: dict) -> str:

@@ -30,6 +30,8 @@ class EvalPolicy(Protocol):
     """A policy the evaluator runs, one episode at a time."""
     cameras: tuple[str, ...]     # the images it looks at (only these are rendered)
     io: PolicyIO | None          # what it takes and gives, when it declares it
+    seconds: dict[str, float]    # time so far in the parts it can tell apart, for the evaluator's
+    #                              profile: "wam" (WAM calls), "server" (a remote's own compute)
 
     def bind(self, env: SimEnv, seed: int) -> None:
         """The env and seed of the episode about to start (only the scripted expert reads them)."""
@@ -51,6 +53,7 @@ class ZeroPolicy:
     def __init__(self, chunk: int = 8, embodiment: Embodiment = PANDA):
         self.chunk = chunk
         self.io = PolicyIO.from_embodiment(embodiment, chunk)
+        self.seconds = {}
 
     def bind(self, env: SimEnv, seed: int) -> None:
         self.io = PolicyIO.from_embodiment(env.embodiment, self.chunk)
@@ -80,6 +83,7 @@ class ExpertPolicy:
 
     def __init__(self):
         self.expert = None
+        self.seconds = {}
 
     def bind(self, task: SimEnv, seed: int) -> None:
         if task.fixed_init_states:   # a LiberoTask: the LIBERO experts
@@ -118,6 +122,7 @@ class WebsocketPolicy:
         self.io = _served_io(self.metadata)
         self.views = list(self.io.cameras) if self.io else list(PANDA.cameras)
         self.chunk = ActionChunk(self.io.action_dim if self.io else PANDA.action_dim, f"policy server {url}")
+        self.seconds = {"server": 0.0, "wam": 0.0}
 
     def bind(self, env: SimEnv, seed: int) -> None:
         pass
@@ -132,6 +137,9 @@ class WebsocketPolicy:
         response = self.client.call(request)
         if not response.get("ok", response.get("status") == "ok"):
             raise UserError(f"policy server {self.client.url}: {response.get('error', response)}")
+        timing = (response.get("data") or {}).get("server_timing") or {}   # our servers report it
+        self.seconds["server"] += float(timing.get("infer_ms", 0.0)) / 1000
+        self.seconds["wam"] += float(timing.get("wam_ms", 0.0)) / 1000
         try:
             actions = np.asarray(response["data"]["normalized_actions"], np.float64)
         except (KeyError, TypeError):
@@ -154,6 +162,7 @@ class OpenpiPolicy:
         self.metadata = self.client.metadata
         self.io = _served_io(self.metadata)   # openpi's own servers declare none
         self.chunk = ActionChunk(self.io.action_dim if self.io else PANDA.action_dim, f"openpi server {url}")
+        self.seconds = {"server": 0.0}
 
     def bind(self, env: SimEnv, seed: int) -> None:
         pass
@@ -169,7 +178,10 @@ class OpenpiPolicy:
         raw = self.client._recv()
         if isinstance(raw, str):
             raise UserError(f"openpi server {self.client.url}: {raw}")
-        actions = np.asarray(unpackb(raw).get("actions"), np.float64)
+        reply = unpackb(raw)
+        actions = np.asarray(reply.get("actions"), np.float64)
+        # openpi's servers report their own compute as server_timing.infer_ms
+        self.seconds["server"] += float((reply.get("server_timing") or {}).get("infer_ms", 0.0)) / 1000
         if actions.ndim != 2:
             raise UserError(f"openpi server {self.client.url}: actions shape {actions.shape}, "
                             f"expected (K, {self.chunk.dim})")
@@ -185,6 +197,7 @@ class CheckpointPolicy:
         from wp_data.train.runtime import load_policy
         self.policy = load_policy(run_dir, wam=wam)
         self.io = self.policy.io
+        self.seconds = self.policy.seconds
 
     def bind(self, env: SimEnv, seed: int) -> None:
         pass
