@@ -1,13 +1,19 @@
-"""LIBERO evaluator throughput: env steps per second with 1 and 2 worker processes.
+"""LIBERO evaluator throughput: env steps per second against the physics alone, and where the time goes.
 
     .venv/bin/python benchmarks/eval_libero.py [--suite libero_object] [--episodes N] [--horizon H]
+        [--policy RUN --wam WAM]
 
 Same trials in every row: task 0 of the suite, init states 0..N-1, LIBERO's 10 waiting
-steps, the `random` policy (8-step chunks) with both cameras rendered at 128 px as a vision
-policy needs them. The anchor is 1 worker rendering only before each query (what `wp-data
-eval` does); one more row renders at every step, to show what that saves. `wall` counts
-everything (spawning workers, building the scene: ~15 s per worker); `in-episode` only the
-stepping. Writes benchmarks/results/eval_libero.json.
+steps. The anchor is the same scene stepped with no policy and no rendering (`zero`, no
+camera), in the same run. Then the `random` policy (8-step chunks) with both cameras
+rendered at 128 px before each query, as a vision policy needs them (what `wp-data eval`
+does), with 1 and 2 worker processes; then rendering at every step, to show what that
+saves; and with --policy, that trained run with its WAM in the loop (e.g. a LIBERO demo's
+`libero_demo_out/policy_priors` and `libero_demo_out/wam`). Each row gives its share of the
+physics-only rate and the profile of its episodes' time (reset, physics, render, WAM,
+policy, transport; see `wp_data.sim.evaluation.evaluate.profile`). `wall` counts everything
+(spawning workers, building the scene: ~15 s per worker); `in-episode` only the stepping.
+Writes benchmarks/results/eval_libero.json.
 """
 from __future__ import annotations
 
@@ -21,17 +27,20 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int) -> dict:
-    from wp_data.sim.evaluation.evaluate import EvalConfig, plan_trials, run_trials
-    cfg = EvalConfig(policy="random", horizon=horizon, render_all=True, image_size=128, replan=replan,
+def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int | None, policy: str = "random",
+            wam: str | None = None, render_all: bool = True) -> dict:
+    from wp_data.sim.evaluation.evaluate import EvalConfig, plan_trials, profile, run_trials
+    cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, render_all=render_all, image_size=128, replan=replan,
                      suite=suite)
     trials = plan_trials(["0"], ["none"], [0], episodes, suite=suite)
     records, wall = run_trials(cfg, trials, workers, progress=False)
     steps = sum(r["steps"] for r in records)
     busy = sum(r["seconds"] for r in records)
-    return {"suite": suite, "workers": workers, "render": "every step" if replan == 1 else f"every {replan} steps",
+    render = "none" if not render_all and policy == "zero" else "every step" if replan == 1 else "before each query"
+    return {"suite": suite, "policy": Path(policy).name, "wam": bool(wam), "workers": workers, "render": render,
             "episodes": episodes, "env_steps": steps, "wall_s": round(wall, 2),
-            "steps_per_s_wall": round(steps / wall, 2), "steps_per_s_in_episode": round(steps / busy * workers, 2)}
+            "steps_per_s_wall": round(steps / wall, 2), "steps_per_s_in_episode": round(steps / busy * workers, 2),
+            "profile_share": profile(records)["share"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,19 +49,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--horizon", type=int, default=100, help="policy steps per episode (after the wait)")
     ap.add_argument("--workers-only", action="store_true", help="skip the render-every-step row")
+    ap.add_argument("--policy", default=None, help="a trained run folder to profile in the loop")
+    ap.add_argument("--wam", default=None, help="its WAM (folder or ws:// URL)")
     ap.add_argument("--out", default="benchmarks/results/eval_libero.json")
     args = ap.parse_args(argv)
-    rows = [measure(args.suite, 1, args.episodes, args.horizon, 8),
+    rows = [measure(args.suite, 1, args.episodes, args.horizon, None, "zero", render_all=False),   # the anchor
+            measure(args.suite, 1, args.episodes, args.horizon, 8),
             measure(args.suite, 2, args.episodes, args.horizon, 8)]
     if not args.workers_only:
         rows.append(measure(args.suite, 1, args.episodes, args.horizon, 1))
+    if args.policy:
+        rows.append(measure(args.suite, 1, args.episodes, args.horizon, None, args.policy, args.wam, render_all=False))
     anchor = rows[0]["steps_per_s_in_episode"]
-    print("| workers | render | env steps | wall s | steps/s wall | steps/s in-episode | ratio |")
-    print("|---|---|---|---|---|---|---|")
+    print("| policy | WAM | workers | render | env steps | steps/s wall | steps/s in-episode | of physics only | "
+          "physics | render | WAM | policy | ipc | reset |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        r["ratio_in_episode"] = round(r["steps_per_s_in_episode"] / anchor, 2)
-        print(f"| {r['workers']} | {r['render']} | {r['env_steps']} | {r['wall_s']} | {r['steps_per_s_wall']} | "
-              f"{r['steps_per_s_in_episode']} | {r['ratio_in_episode']} |")
+        r["share_of_physics_only"] = round(r["steps_per_s_in_episode"] / anchor, 3)
+        p = r["profile_share"]
+        print(f"| {r['policy']} | {'yes' if r['wam'] else 'no'} | {r['workers']} | {r['render']} | {r['env_steps']} | "
+              f"{r['steps_per_s_wall']} | {r['steps_per_s_in_episode']} | {100 * r['share_of_physics_only']:.0f}% | "
+              + " | ".join(f"{100 * p[k]:.0f}%" for k in ("physics", "render", "wam", "policy", "ipc", "reset")) + " |")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"rows": rows, "cpus": os.cpu_count(), "load_avg": os.getloadavg()}, indent=2))

@@ -137,6 +137,34 @@ def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_kept_scene_replays_a_rebuilt_one_exactly():
+    """An episode on the kept scene (soft reset) equals the same episode after robosuite's
+    hard reset rebuilt it: every state over 30 random steps and both cameras' frames, also
+    right after a perturbed episode (the scene snapshot undoes its edits)."""
+    from wp_data.sim.envs.perturb import Perturbation
+    task = libero_env.LiberoTask("libero_object", 3, image_size=32)
+
+    def episode(init: int, hard: bool, perturbation=None):
+        task.robosuite_env.hard_reset = hard
+        obs = task.reset(init, perturbation)
+        rng, states, frames = np.random.default_rng(init), [task.sim_state()], [obs["agentview"], obs["wrist"]]
+        for k in range(30):
+            obs = task.step(rng.uniform(-1, 1, 7), render=k % 10 == 9)
+            states.append(task.sim_state())
+            frames += [obs["agentview"], obs["wrist"]] if k % 10 == 9 else []
+        return np.stack(states), np.stack(frames)
+    try:
+        for init, before in ((0, None), (1, Perturbation("camera", 5, seed=1)), (2, Perturbation("light", 5, seed=2))):
+            if before is not None:
+                episode(init, False, before)
+            soft, hard = episode(init, False), episode(init, True)
+            np.testing.assert_array_equal(soft[0], hard[0])
+            np.testing.assert_array_equal(soft[1], hard[1])
+    finally:
+        task.close()
+
+
+@pytest.mark.slow
 def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
     from wp_data.sim.envs.perturb import Perturbation
     task = libero_env.LiberoTask("libero_object", 0, image_size=32)

@@ -154,12 +154,16 @@ class LiberoTask:
                             f"{e.filename}, which the installed LIBERO assets do not have") from None
         self.env.seed(0)
         self.env.reset()
+        # Later resets keep the built scene: robosuite's hard reset re-parses the XML and
+        # rebuilds the sim (~4 s, more than a short episode), and set_init_state then
+        # overwrites the whole state anyway. States and frames equal a rebuilt scene's
+        # (tests/test_sim_libero.py); the perturbations' model edits are undone by the snapshot.
+        self.robosuite_env.hard_reset = False
         # LIBERO's protocol prompts with the task's language. A LIBERO-PRO suite changes the
         # instruction (lan) or the goal (task) in its BDDL file, so there the BDDL's own counts.
         derived = self.suite_name != base_suite(self.suite_name)
         self.language = self.env.language_instruction if derived else self.task.language
         self.instruction = self.language
-        self.robot = self.robosuite_env.robots[0]
         self.table_z = float(self.robosuite_env.workspace_offset[2])   # for the camera axis' pivot
         self.image_hooks: list = []
         self.perturbation = None
@@ -170,6 +174,11 @@ class LiberoTask:
     def robosuite_env(self):
         """The underlying robosuite env (sim, robots, objects)."""
         return self.env.env
+
+    @property
+    def robot(self):
+        """The live robot: a hard reset builds new robot objects, so none is kept across resets."""
+        return self.robosuite_env.robots[0]
 
     def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
         """Load the suite's init state `init_index` (modulo their number), then perturb it."""
