@@ -2,10 +2,12 @@
 # The whole loop on libero_object: scripted demos as LIBERO HDF5 -> ingest (the shipped
 # LIBERO profile) -> validate -> a broader, randomised WAM corpus -> tiny WAM -> its held-out
 # error per perturbation axis -> prior cache -> shards -> the multi-task, language-conditioned
-# policy with and without priors -> eval on the nominal suite, our axes at one level and the
-# LIBERO-PRO suites -> summary.md. Same runner and conventions as pipelines/demo.yaml.
+# policy four times, the paper's pathway ablation (model.priors none, latent, action, both:
+# same shards, same seed) -> each evaluated on the same trials: the nominal suite, our axes at
+# one level and the LIBERO-PRO suites -> summary.md with the four side by side. Same runner
+# and conventions as pipelines/demo.yaml.
 name: libero_demo
-description: libero_object demos as LIBERO HDF5 -> ingest -> validate -> tiny WAM on a randomised corpus -> prior cache -> shards -> policy with/without priors -> LIBERO, LIBERO-PRO and perturbation-axis eval
+description: libero_object demos as LIBERO HDF5 -> ingest -> validate -> tiny WAM on a randomised corpus -> prior cache -> shards -> policy x4 (priors none/latent/action/both) -> LIBERO, LIBERO-PRO and perturbation-axis eval
 out: libero_demo_out
 vars:
   suite: libero_object
@@ -23,7 +25,8 @@ vars:
   val_episodes: 2
   # evaluation is most of the full run: an episode that fails runs all 290 env steps at ~8-10
   # steps/s on 2 CPU cores (each camera frame renders through Mesa on both), so the full run
-  # takes every setting on tasks 0-4, one episode each, to stay near 2 hours
+  # takes every setting on tasks 0-4, one episode each (near 2 hours with two policies; four
+  # policies double the eval stages, not measured yet)
   eval_tasks: ["0-4"]
   eval_episodes: 1         # per (task, axis): init states 0..N-1 (N <= 10), LIBERO's order
   eval_level: "3"
@@ -53,6 +56,9 @@ presets:
     eval_tasks: ["0"]
     eval_episodes: 1
     eval_horizon: 40
+    # four policies to evaluate instead of two: the nominal suite and two axes, not seven
+    # (the WAM's error per axis follows eval_axes, so it shrinks too)
+    eval_axes: [none, camera, noise]
     pro_suites: [libero_object_swap]
     pro_tasks: ["0"]
     check_tasks: [0]
@@ -119,50 +125,94 @@ stages:
       image_size: "{image_size}"
       horizon: "{horizon}"
     outputs: ["{out}/shards/manifest.json"]
-  - name: train_priors
+  - name: train_none   # the pathway ablation: one recipe, one seed, the same shards; only model.priors differs
     call: wp_data.train.loop:train_recipe
     args:
       recipe: "{here}/../train/libero_tiny_cpu.yaml"
-      out: "{out}/runs/priors"
-      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
-                  "data.horizon={horizon}", "data.image_size={image_size}", "data.val_episodes={val_episodes}",
-                  "train.steps={train_steps}", "model.priors=both"]
-    outputs: ["{out}/runs/priors/checkpoints/latest.json"]
-  - name: train_no_priors
-    call: wp_data.train.loop:train_recipe
-    args:
-      recipe: "{here}/../train/libero_tiny_cpu.yaml"
-      out: "{out}/runs/no_priors"
+      out: "{out}/runs/none"
       overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
                   "data.horizon={horizon}", "data.image_size={image_size}", "data.val_episodes={val_episodes}",
                   "train.steps={train_steps}", "model.priors=none"]
-    outputs: ["{out}/runs/no_priors/checkpoints/latest.json"]
-  - name: eval_priors             # the nominal suite (axis none) and our axes on its scenes
+    outputs: ["{out}/runs/none/checkpoints/latest.json"]
+  - name: train_latent
+    call: wp_data.train.loop:train_recipe
+    args:
+      recipe: "{here}/../train/libero_tiny_cpu.yaml"
+      out: "{out}/runs/latent"
+      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
+                  "data.horizon={horizon}", "data.image_size={image_size}", "data.val_episodes={val_episodes}",
+                  "train.steps={train_steps}", "model.priors=latent"]
+    outputs: ["{out}/runs/latent/checkpoints/latest.json"]
+  - name: train_action
+    call: wp_data.train.loop:train_recipe
+    args:
+      recipe: "{here}/../train/libero_tiny_cpu.yaml"
+      out: "{out}/runs/action"
+      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
+                  "data.horizon={horizon}", "data.image_size={image_size}", "data.val_episodes={val_episodes}",
+                  "train.steps={train_steps}", "model.priors=action"]
+    outputs: ["{out}/runs/action/checkpoints/latest.json"]
+  - name: train_both
+    call: wp_data.train.loop:train_recipe
+    args:
+      recipe: "{here}/../train/libero_tiny_cpu.yaml"
+      out: "{out}/runs/both"
+      overrides: ["data.dataset={out}/dataset", "data.cache={out}/prior_cache", "data.shards={out}/shards",
+                  "data.horizon={horizon}", "data.image_size={image_size}", "data.val_episodes={val_episodes}",
+                  "train.steps={train_steps}", "model.priors=both"]
+    outputs: ["{out}/runs/both/checkpoints/latest.json"]
+  - name: eval_none    # the nominal suite (axis none) and our axes on its scenes; the same trials for all four
     call: wp_data.sim.evaluation.evaluate:evaluate
-    args: {policy: "{out}/runs/priors", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
+    args: {policy: "{out}/runs/none", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
-           out: "{out}/eval/priors/{suite}", workers: "{workers}", image_size: "{image_size}"}
-    outputs: ["{out}/eval/priors/{suite}/results.json"]
-  - name: eval_no_priors
+           out: "{out}/eval/none/{suite}", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval/none/{suite}/results.json"]
+  - name: eval_latent
     call: wp_data.sim.evaluation.evaluate:evaluate
-    args: {policy: "{out}/runs/no_priors", suite: "{suite}", tasks: "{eval_tasks}",
+    args: {policy: "{out}/runs/latent", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
-           out: "{out}/eval/no_priors/{suite}", workers: "{workers}", image_size: "{image_size}"}
-    outputs: ["{out}/eval/no_priors/{suite}/results.json"]
-  - name: eval_pro_priors         # LIBERO-PRO: the same tasks with changed objects, positions, language
+           out: "{out}/eval/latent/{suite}", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval/latent/{suite}/results.json"]
+  - name: eval_action
+    call: wp_data.sim.evaluation.evaluate:evaluate
+    args: {policy: "{out}/runs/action", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
+           axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
+           out: "{out}/eval/action/{suite}", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval/action/{suite}/results.json"]
+  - name: eval_both
+    call: wp_data.sim.evaluation.evaluate:evaluate
+    args: {policy: "{out}/runs/both", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
+           axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
+           out: "{out}/eval/both/{suite}", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval/both/{suite}/results.json"]
+  - name: eval_pro_none   # LIBERO-PRO: the same tasks with changed objects, positions, language
     call: wp_data.sim.evaluation.evaluate:evaluate_suites
-    args: {policy: "{out}/runs/priors", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
-           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/priors",
+    args: {policy: "{out}/runs/none", suites: "{pro_suites}", tasks: "{pro_tasks}",
+           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/none",
            workers: "{workers}", image_size: "{image_size}"}
-    outputs: ["{out}/eval_pro/priors"]
-    clean: ["{out}/eval_pro/priors"]
-  - name: eval_pro_no_priors
+    outputs: ["{out}/eval_pro/none"]
+    clean: ["{out}/eval_pro/none"]
+  - name: eval_pro_latent
     call: wp_data.sim.evaluation.evaluate:evaluate_suites
-    args: {policy: "{out}/runs/no_priors", suites: "{pro_suites}", tasks: "{pro_tasks}",
-           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/no_priors",
+    args: {policy: "{out}/runs/latent", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
+           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/latent",
            workers: "{workers}", image_size: "{image_size}"}
-    outputs: ["{out}/eval_pro/no_priors"]
-    clean: ["{out}/eval_pro/no_priors"]
+    outputs: ["{out}/eval_pro/latent"]
+    clean: ["{out}/eval_pro/latent"]
+  - name: eval_pro_action
+    call: wp_data.sim.evaluation.evaluate:evaluate_suites
+    args: {policy: "{out}/runs/action", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
+           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/action",
+           workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_pro/action"]
+    clean: ["{out}/eval_pro/action"]
+  - name: eval_pro_both
+    call: wp_data.sim.evaluation.evaluate:evaluate_suites
+    args: {policy: "{out}/runs/both", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
+           episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/both",
+           workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_pro/both"]
+    clean: ["{out}/eval_pro/both"]
   - name: summary
     call: wp_data.demo_report:write_summary
     args:
@@ -174,7 +224,8 @@ stages:
       dataset_report: "{out}/validation/dataset.json"
       wam: "{out}/wam"
       wam_axes: "{out}/wam_by_axis.json"
-      runs: {priors: "{out}/runs/priors", no_priors: "{out}/runs/no_priors"}
-      evals: {"with priors": ["{out}/eval/priors", "{out}/eval_pro/priors"],
-              "without priors": ["{out}/eval/no_priors", "{out}/eval_pro/no_priors"]}
+      runs: {none: "{out}/runs/none", latent: "{out}/runs/latent", action: "{out}/runs/action", both: "{out}/runs/both"}
+      # per policy, its evaluation folders; a benchmark added later (LIBERO-Plus) is one more folder each
+      ablation: {none: ["{out}/eval/none", "{out}/eval_pro/none"], latent: ["{out}/eval/latent", "{out}/eval_pro/latent"],
+                 action: ["{out}/eval/action", "{out}/eval_pro/action"], both: ["{out}/eval/both", "{out}/eval_pro/both"]}
     outputs: ["{out}/summary.md"]

@@ -50,6 +50,22 @@ def test_prior_ablations_build_and_sample(priors):
     assert out.shape == (B, K, A) and torch.isfinite(out).all()
 
 
+def test_the_four_ablation_variants_start_from_the_same_weights_where_their_shapes_agree():
+    models = {p: make(p) for p in ("none", "latent", "action", "both")}
+    weights = {p: m.state_dict() for p, m in models.items()}
+    for name, w in weights["none"].items():          # backbone and flow head
+        assert all(torch.equal(w, weights[p][name]) for p in ("latent", "action", "both")), name
+    for pathway, variant in (("latent_steering", "latent"), ("action_steering", "action")):
+        shared = [k for k in weights[variant] if k.startswith(pathway)]
+        assert shared and all(torch.equal(weights[variant][k], weights["both"][k]) for k in shared)
+    # and the RNG after building is where training's dropout and noise expect it, in every variant
+    draws = []
+    for p in models:
+        make(p)
+        draws.append(torch.rand(3))
+    assert all(torch.equal(draws[0], d) for d in draws)
+
+
 def test_priors_steer_the_actions_and_dropped_samples_ignore_them():
     model, b = make(), batch()
     noise = torch.randn(B, K, A)

@@ -94,6 +94,97 @@ def _ood_drop(res: dict | None) -> str:
     return f"{100 * (id_rate - ood_rate):.0f} points ({100 * id_rate:.0f}% ID, {100 * ood_rate:.0f}% OOD)"
 
 
+# ---------------------------------------------------------------- the pathway ablation
+
+PAPER_ABLATION = {"none": 80.5, "latent": 83.7, "action": 83.1, "both": 84.7}   # World Pilot, LIBERO-Plus total %
+
+
+def ablation_rows(folders: dict[str, list[Path]], wam_axes: dict | None = None) -> list[dict]:
+    """One row per setting (the first suite's axes, then the other suites, then the total):
+    each policy's cell (successes, trials, rate, ci95) and the WAM's error ratio on that axis
+    (WAM / copy-current, from `wam_error_by_axis`; None where it was not measured)."""
+    rows, results = _eval_rows(folders)
+    wam_suite, wam_by_axis = (wam_axes or {}).get("suite"), (wam_axes or {}).get("by_axis", {})
+    first = next((r["first_suite"] for r in results.values() if r), None)
+    out = []
+    for row in rows:
+        setting = row.pop("axis")
+        # the WAM was checked per axis on one suite; a row of that suite names its axis
+        axis = "none" if setting == "ID (none)" else setting
+        ratio = wam_by_axis.get(axis, {}).get("ratio") if first == wam_suite and setting != "total" else None
+        out.append({"setting": setting, "cells": row, "wam_ratio": ratio})
+    return out
+
+
+def _apart(a: dict, b: dict) -> bool:
+    """Whether two cells' Wilson 95% intervals do not overlap."""
+    return a["ci95"][0] > b["ci95"][1] or b["ci95"][0] > a["ci95"][1]
+
+
+def smallest_clear_gap(trials: int) -> int | None:
+    """The fewest successes k for which k/n's interval clears 0/n's; None when none does."""
+    from wp_data.sim.evaluation.evaluate import wilson
+    zero_hi = wilson(0, trials)[1]
+    return next((k for k in range(1, trials + 1) if wilson(k, trials)[0] > zero_hi), None)
+
+
+def ablation_reading(rows: list[dict], baseline: str = "none") -> list[str]:
+    """Markdown lines reading `ablation_rows` honestly, computed from the numbers: for each
+    pathway against `baseline`, the total and each setting's difference in points, and whether
+    it is beyond the intervals (Wilson 95% intervals do not overlap) or within noise."""
+    policies = [p for p in (rows[0]["cells"] if rows else {}) if p != baseline]
+    lines = []
+    trials = sorted({r["cells"][baseline]["trials"] for r in rows if r["setting"] != "total" and r["cells"].get(baseline)})
+    if trials:
+        clears = [f"at {n}, 0/{n} against {k}/{n} is the smallest gap beyond the intervals" if k else
+                  f"at {n}, no result separates from another" for n, k in zip(trials, map(smallest_clear_gap, trials))]
+        lines.append(f"- Trials per setting: {', '.join(map(str, trials))}; " + "; ".join(clears) + ".")
+
+    def gap(cell: dict, base: dict) -> str:
+        return f"{100 * (cell['rate'] - base['rate']):+.0f} points ({cell['successes']}/{cell['trials']} vs " \
+               f"{base['successes']}/{base['trials']})"
+
+    for policy in policies:
+        pairs = [(r["setting"], r["cells"].get(policy), r["cells"].get(baseline)) for r in rows]
+        pairs = [(name, c, b) for name, c, b in pairs if c and b]
+        total = next(((c, b) for name, c, b in pairs if name == "total"), None)
+        settings = [(name, c, b) for name, c, b in pairs if name != "total"]
+        if not total:
+            lines.append(f"- **{policy}** vs {baseline}: no results to compare.")
+            continue
+        c, b = total
+        text = f"- **{policy}** vs {baseline}: total {gap(c, b)}, " + \
+            ("beyond the intervals" if _apart(c, b) else "within noise") + ". "
+        beyond = [f"{name} {gap(c, b)}" for name, c, b in settings if _apart(c, b)]
+        moved = [f"{name} {100 * (c['rate'] - b['rate']):+.0f}" for name, c, b in settings
+                 if not _apart(c, b) and c["rate"] != b["rate"]]
+        same = [name for name, c, b in settings if c["rate"] == b["rate"]]
+        text += ("Beyond the intervals: " + "; ".join(beyond) + ". ") if beyond else "No setting beyond the intervals. "
+        if moved:
+            text += "Within noise: " + ", ".join(moved) + " points. "
+        if same:
+            text += "Unchanged: " + ", ".join(same) + "."
+        lines.append(text.rstrip())
+    return lines
+
+
+def _ablation_markdown(rows: list[dict], results: dict[str, dict | None], sim: str) -> list[str]:
+    policies = list(rows[0]["cells"]) if rows else []
+    md = [f"## Pathway ablation: closed-loop success ({sim}, WAM online), priors " + " / ".join(policies), "",
+          "The same shards, seed and trials for every policy; only `model.priors` differs. The paper "
+          "(LIBERO-Plus total): " + ", ".join(f"{k} {v}" for k, v in PAPER_ABLATION.items()) + ".", "",
+          "| setting | " + " | ".join(policies) + " | WAM / copy |", "|---" * (len(policies) + 2) + "|"]
+    for r in rows:
+        ratio = "-" if r["wam_ratio"] is None else f"{r['wam_ratio']:.2f}"
+        md.append(f"| {r['setting']} | " + " | ".join(_fmt(r["cells"][p]) for p in policies) + f" | {ratio} |")
+    md += ["", "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials. "
+           "WAM / copy: the WAM's held-out future-latent error on that axis over copying the current "
+           "latent (below 1: it predicts something), from the table under Models.",
+           "ID-to-OOD drop: " + ", ".join(f"{p} {_ood_drop(res)}" for p, res in results.items()) + ".", "",
+           "Read from the numbers:", ""]
+    return md + ablation_reading(rows) + [""]
+
+
 def _curves_png(out: Path, runs: dict[str, Path]) -> str | None:
     import matplotlib
     matplotlib.use("Agg")
@@ -127,14 +218,16 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
                   dataset_report: str | Path | None = None, wam: str | Path | None = None,
                   runs: dict[str, Path] | None = None, evals: dict[str, Path | list[Path]] | None = None,
                   wam_axes: str | Path | None = None, title: str = "wp_data demo summary",
-                  sim: str = "MuJoCo") -> dict:
+                  sim: str = "MuJoCo", ablation: dict[str, list[Path]] | None = None) -> dict:
     """Write `summary.md`, `summary.html` (and `training_curves.png`) into `out` from the
     files named: the pipeline's stage records, the recorder's truth.json, the validation
     reports of the recordings and the dataset, ingest_report.json, a tiny WAM folder,
     policy run folders by name, evaluation folders by column label (one folder, or one per
     suite: the first suite's rows are its axes, the others' are named by suite) and the
-    WAM's held-out error per perturbation axis (`wp_data.sim.evaluation.wam_check`). Missing files
-    leave their part out; returns the table rows, defects and stages."""
+    WAM's held-out error per perturbation axis (`wp_data.sim.evaluation.wam_check`), and the
+    pathway ablation: evaluation folders by `model.priors` (`none` first, the baseline), read
+    side by side with the WAM's error per axis. Missing files leave their part out; returns
+    the table rows, the ablation's rows and reading, defects and stages."""
     out, runs, evals = Path(out), runs or {}, evals or {}
     if not out.is_dir():
         raise UserError(f"{out}: no such output folder")
@@ -145,13 +238,18 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
     stages = _load(stages) or []
     rows, results = _eval_rows(evals)
     defects = _defects_found(truth, raw)
+    by_axis = _load(wam_axes)
     md = [f"# {title}", "",
           f"Output folder: `{out}`. Stages: " + ", ".join(f"{s['stage']} ({s['status']})" for s in stages), ""]
-    md += [f"## Closed-loop success ({sim}, WAM online)", "",
-           "| axis | " + " | ".join(evals) + " |", "|---" * (len(evals) + 1) + "|"]
-    md += [f"| {r['axis']} | " + " | ".join(_fmt(r[label]) for label in evals) + " |" for r in rows]
-    md += ["", "ID-to-OOD drop: " + ", ".join(f"{label} {_ood_drop(res)}" for label, res in results.items()) + ".",
-           "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials.", ""]
+    if evals:
+        md += [f"## Closed-loop success ({sim}, WAM online)", "",
+               "| axis | " + " | ".join(evals) + " |", "|---" * (len(evals) + 1) + "|"]
+        md += [f"| {r['axis']} | " + " | ".join(_fmt(r[label]) for label in evals) + " |" for r in rows]
+        md += ["", "ID-to-OOD drop: " + ", ".join(f"{label} {_ood_drop(res)}" for label, res in results.items()) + ".",
+               "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials.", ""]
+    ablated = ablation_rows(ablation, by_axis) if ablation else []
+    if ablated:
+        md += _ablation_markdown(ablated, _eval_rows(ablation)[1], sim)
     md += ["## Validation", ""]
     for name, rep in (("raw recordings", raw), ("dataset", ds_report)):
         if rep:
@@ -173,7 +271,6 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
                   f"held-out {h.get('frames')} frames: future-latent MSE {h['future_latent_mse']:.4g} vs "
                   f"{h['future_latent_mse_copy_current']:.4g} copying the current latent; trajectory MSE "
                   f"{h['trajectory_mse']:.4g} vs {h['trajectory_mse_mean_chunk']:.4g} for the mean chunk")
-    by_axis = _load(wam_axes)
     if by_axis:
         from wp_data.sim.evaluation.wam_check import format_table
         md += ["", f"WAM held-out error per perturbation axis ({by_axis['suite']}, expert episodes from init states "
@@ -195,7 +292,8 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
                                       f"<style>body{{font-family:sans-serif;max-width:960px;margin:2em auto}}"
                                       f"table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px}}"
                                       f"</style>{body}")
-    return {"rows": rows, "defects": defects, "stages": stages, "markdown": out / "summary.md",
+    return {"rows": rows, "ablation": ablated, "reading": ablation_reading(ablated) if ablated else [],
+            "defects": defects, "stages": stages, "markdown": out / "summary.md",
             "validation": {"raw": raw, "dataset": ds_report}}
 
 

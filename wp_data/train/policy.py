@@ -234,14 +234,23 @@ def sample_tau(u: torch.Tensor) -> torch.Tensor:
     return (0.999 - u.pow(1 / 1.5)) / 0.999
 
 
+def _forked(module: type[nn.Module], cfg: PolicyConfig) -> nn.Module:
+    """`module(cfg)` initialised without moving the caller's RNG on."""
+    with torch.random.fork_rng(devices=[]):
+        return module(cfg)
+
+
 class WorldPilotPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.cfg = cfg
         self.backbone = ConvBackbone(cfg)
-        self.latent_steering = LatentSteering(cfg) if cfg.uses_latent else None
-        self.action_steering = ActionSteering(cfg) if cfg.uses_action else None
         self.head = FlowHead(cfg)
+        # each pathway draws its init from a fork of the RNG, so under one seed the four
+        # `priors` variants start from the same backbone and head (and a pathway two variants
+        # share from the same weights): the ablation compares pathways, not initialisations
+        self.latent_steering = _forked(LatentSteering, cfg) if cfg.uses_latent else None
+        self.action_steering = _forked(ActionSteering, cfg) if cfg.uses_action else None
 
     def encode(self, batch: dict, drop: torch.Tensor | str | None):
         """Backbone -> latent steering -> action steering. drop: None (keep priors), a bool

@@ -1,0 +1,71 @@
+"""The pathway ablation's summary: four policies side by side, read from the numbers alone."""
+from __future__ import annotations
+
+import json
+
+from wp_data.demo_report import ablation_reading, ablation_rows, smallest_clear_gap, write_summary
+from wp_data.sim.evaluation.evaluate import _cell
+
+POLICIES = ("none", "latent", "action", "both")
+
+
+def write_eval(folder, suite: str, by_axis: dict[str, tuple[int, int]]) -> None:
+    """A results.json as `evaluate` writes it, reduced to what the summary reads."""
+    folder.mkdir(parents=True)
+    s, n = sum(v[0] for v in by_axis.values()), sum(v[1] for v in by_axis.values())
+    (folder / "results.json").write_text(json.dumps({
+        "suite": suite, "by_axis": {a: _cell(*v) for a, v in by_axis.items()}, "total": _cell(s, n)}))
+
+
+def ablation_run(tmp_path, nominal: dict[str, tuple[int, int]], camera: dict[str, tuple[int, int]]) -> dict:
+    folders = {}
+    for p in POLICIES:
+        write_eval(tmp_path / "eval" / p / "libero_object", "libero_object", {"none": nominal[p], "camera": camera[p]})
+        write_eval(tmp_path / "eval_pro" / p / "libero_object_swap", "libero_object_swap", {"none": (0, 2)})
+        folders[p] = [tmp_path / "eval" / p, tmp_path / "eval_pro" / p]
+    return folders
+
+
+WAM = {"suite": "libero_object", "level": 3, "first_init": 40, "stride": 8, "horizon": 8,
+       "by_axis": {a: {"frames": 9, "future_latent_mse": r, "future_latent_mse_copy_current": 1.0, "ratio": r}
+                   for a, r in (("none", 0.62), ("camera", 0.9))}}
+
+
+def test_a_clear_win_is_read_as_beyond_the_intervals_and_names_the_setting(tmp_path):
+    folders = ablation_run(tmp_path, nominal={p: (10, 20) for p in POLICIES},
+                           camera={"none": (0, 20), "latent": (15, 20), "action": (2, 20), "both": (16, 20)})
+    rows = ablation_rows(folders, WAM)
+    assert [r["setting"] for r in rows] == ["ID (none)", "camera", "libero_object_swap", "total"]
+    assert [r["wam_ratio"] for r in rows] == [0.62, 0.9, None, None]
+    reading = {line.split("**")[1]: line for line in ablation_reading(rows) if "**" in line}
+    assert "Beyond the intervals: camera +75 points (15/20 vs 0/20)" in reading["latent"]
+    assert "Unchanged: ID (none), libero_object_swap" in reading["latent"]
+    assert "No setting beyond the intervals" in reading["action"] and "camera +10" in reading["action"]
+    assert "total +38 points (26/42 vs 10/42), beyond the intervals" in reading["both"]
+
+
+def test_small_differences_at_few_trials_are_read_as_within_noise(tmp_path):
+    folders = ablation_run(tmp_path, nominal={"none": (2, 5), "latent": (3, 5), "action": (2, 5), "both": (4, 5)},
+                           camera={"none": (0, 5), "latent": (1, 5), "action": (0, 5), "both": (2, 5)})
+    lines = ablation_reading(ablation_rows(folders, WAM))
+    assert lines[0] == ("- Trials per setting: 2, 5; at 2, no result separates from another; "
+                        "at 5, 0/5 against 5/5 is the smallest gap beyond the intervals.")
+    assert not any("Beyond the intervals" in line for line in lines)
+    both = next(line for line in lines if line.startswith("- **both**"))
+    assert "within noise" in both and "ID (none) +40, camera +40 points" in both
+    assert "Unchanged: ID (none), camera, libero_object_swap" in next(l for l in lines if "**action**" in l)
+    # at 5 trials only 5/5 against 0/5 clears the intervals; at 20, 7/20 does
+    assert (smallest_clear_gap(1), smallest_clear_gap(5), smallest_clear_gap(20)) == (None, 5, 7)
+
+
+def test_the_summary_has_the_four_policies_side_by_side_with_the_wams_error(tmp_path):
+    folders = ablation_run(tmp_path, nominal={p: (1, 2) for p in POLICIES}, camera={p: (0, 2) for p in POLICIES})
+    (tmp_path / "wam_by_axis.json").write_text(json.dumps(WAM))
+    result = write_summary(tmp_path, ablation=folders, wam_axes=tmp_path / "wam_by_axis.json", sim="libero_object")
+    md = (tmp_path / "summary.md").read_text()
+    table = md.split("## Pathway ablation")[1].split("##")[0]
+    assert "| setting | none | latent | action | both | WAM / copy |" in table
+    assert "| camera | 0% [0-66] (0/2) | 0% [0-66] (0/2) | 0% [0-66] (0/2) | 0% [0-66] (0/2) | 0.90 |" in table
+    assert "| total | 17% [3-56] (1/6) |" in table
+    assert "## Closed-loop success" not in md     # no `evals`: the ablation is the only table
+    assert len(result["reading"]) == 4 and all(line in md for line in result["reading"])
