@@ -10,18 +10,19 @@ from wp_data.cli import main
 pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
 
 
-AXES = {"none", "camera", "robot", "language", "light", "background", "noise", "layout"}
+AXES = {"none", "camera", "noise"}   # the quick preset's; the full run evaluates all seven
+POLICIES = ("none", "latent", "action", "both")
 
 
 @pytest.mark.timeout(1800)   # about 8 minutes on 2 quiet cores; CI boxes are shared
-def test_quick_libero_demo_runs_every_stage_and_reports_both_policies_and_the_wam_per_axis(tmp_path, capsys):
+def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_the_wam_per_axis(tmp_path, capsys):
     out = tmp_path / "libero_demo"
     assert main(["run", "pipelines/libero_demo.yaml", "--preset", "quick", "--out", str(out)]) == 0
     stages = json.loads((out / ".pipeline" / "last_run.json").read_text())
     assert [s["stage"] for s in stages if s["status"] != "ran"] == []
     assert {"record", "ingest", "validate_dataset", "record_wam_corpus", "wam_train", "wam_error_by_axis",
-            "precompute", "shards", "train_priors", "train_no_priors", "eval_priors", "eval_no_priors",
-            "eval_pro_priors", "eval_pro_no_priors", "summary"} == {s["stage"] for s in stages}
+            "precompute", "shards", "summary"} | {f"{stage}_{p}" for stage in ("train", "eval", "eval_pro")
+                                                   for p in POLICIES} == {s["stage"] for s in stages}
 
     # the recorded LIBERO HDF5 demos ingest into a dataset LeRobot itself loads
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -40,20 +41,33 @@ def test_quick_libero_demo_runs_every_stage_and_reports_both_policies_and_the_wa
     assert min(r["init_state"] for r in tried) >= 20
     assert {r["perturbation"]["axis"] for r in tried} <= {"camera", "light", "background"}
 
-    # both policies on the nominal suite (every axis at level 3) and on the LIBERO-PRO suite
-    for run in ("priors", "no_priors"):
+    # the four policies: one seed, and each pathway's own weights; each on the same trials of
+    # the nominal suite (the axes at level 3) and the LIBERO-PRO suite, the WAM in the loop of three
+    from wp_data.train.recipe import load_recipe
+    runs = {p: load_recipe(out / "runs" / p / "recipe.yaml") for p in POLICIES}
+    assert {r.train.seed for r in runs.values()} == {0} and {p: r.model.priors for p, r in runs.items()} == {
+        p: p for p in POLICIES}
+    assert len({r.model_copy(update={"model": r.model.model_copy(update={"priors": "both"})}).model_dump_json()
+                for r in runs.values()}) == 1   # nothing else differs
+    trials = {}
+    for run in POLICIES:
         res = json.loads((out / "eval" / run / "libero_object" / "results.json").read_text())
         assert res["suite"] == "libero_object" and set(res["by_axis"]) == AXES
         assert {c["level"] for c in res["cells"] if c["axis"] != "none"} == {3}
+        assert bool(res["config"]["wam"]) == (run != "none")
+        trials[run] = [(t["task"], t["axis"], t["level"], t["episode"], t["seed"])
+                       for t in map(json.loads, (out / "eval" / run / "libero_object" / "trials.jsonl").open())]
         pro = json.loads((out / "eval_pro" / run / "libero_object_swap" / "results.json").read_text())
         assert pro["suite"] == "libero_object_swap" and pro["total"]["trials"] == 1
-    assert json.loads((out / "eval" / "priors" / "libero_object" / "results.json").read_text())["config"]["wam"]
+    assert all(t == trials["none"] for t in trials.values()) and len(trials["none"]) == 3
 
     summary = (out / "summary.md").read_text()
-    table = summary.split("## Closed-loop success")[1].split("##")[0]
-    assert "| axis | with priors | without priors |" in table
-    for row in ["ID (none)", "camera", "layout", "libero_object_swap", "total"]:
+    table = summary.split("## Pathway ablation")[1].split("##")[0]
+    assert "| setting | none | latent | action | both | WAM / copy |" in table
+    for row in ["ID (none)", "camera", "noise", "libero_object_swap", "total"]:
         assert f"| {row} |" in table, row
+    for p in ("latent", "action", "both"):
+        assert f"- **{p}** vs none: total" in table
     # the WAM's held-out error per axis, against copying the current latent
     by_axis = json.loads((out / "wam_by_axis.json").read_text())["by_axis"]
     assert set(by_axis) == AXES and all(r["frames"] > 0 and r["future_latent_mse_copy_current"] > 0

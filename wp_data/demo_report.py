@@ -75,7 +75,8 @@ def _eval_rows(evals: dict[str, Path | list[Path]]) -> tuple[list[dict], dict]:
     return rows, runs
 
 
-def _fmt(cell: dict | None) -> str:
+def format_cell(cell: dict | None) -> str:
+    """A cell as "rate% [Wilson 95% interval] (successes/trials)", "-" when absent."""
     if not cell:
         return "-"
     lo, hi = cell["ci95"]
@@ -176,7 +177,7 @@ def _ablation_markdown(rows: list[dict], results: dict[str, dict | None], sim: s
           "| setting | " + " | ".join(policies) + " | WAM / copy |", "|---" * (len(policies) + 2) + "|"]
     for r in rows:
         ratio = "-" if r["wam_ratio"] is None else f"{r['wam_ratio']:.2f}"
-        md.append(f"| {r['setting']} | " + " | ".join(_fmt(r["cells"][p]) for p in policies) + f" | {ratio} |")
+        md.append(f"| {r['setting']} | " + " | ".join(format_cell(r["cells"][p]) for p in policies) + f" | {ratio} |")
     md += ["", "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials. "
            "WAM / copy: the WAM's held-out future-latent error on that axis over copying the current "
            "latent (below 1: it predicts something), from the table under Models.",
@@ -244,7 +245,7 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
     if evals:
         md += [f"## Closed-loop success ({sim}, WAM online)", "",
                "| axis | " + " | ".join(evals) + " |", "|---" * (len(evals) + 1) + "|"]
-        md += [f"| {r['axis']} | " + " | ".join(_fmt(r[label]) for label in evals) + " |" for r in rows]
+        md += [f"| {r['axis']} | " + " | ".join(format_cell(r[label]) for label in evals) + " |" for r in rows]
         md += ["", "ID-to-OOD drop: " + ", ".join(f"{label} {_ood_drop(res)}" for label, res in results.items()) + ".",
                "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials.", ""]
     ablated = ablation_rows(ablation, by_axis) if ablation else []
