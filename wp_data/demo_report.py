@@ -171,8 +171,9 @@ def ablation_reading(rows: list[dict], baseline: str = "none") -> list[str]:
 
 def _ablation_markdown(rows: list[dict], results: dict[str, dict | None], sim: str) -> list[str]:
     policies = list(rows[0]["cells"]) if rows else []
-    md = [f"## Pathway ablation: closed-loop success ({sim}, WAM online), priors " + " / ".join(policies), "",
-          "The same shards, seed and trials for every policy; only `model.priors` differs. The paper "
+    md = [f"## Pathway ablation: closed-loop success ({sim}), priors " + " / ".join(policies), "",
+          "The same shards, seed and trials for every policy; only `model.priors` differs; the WAM runs "
+          "online for the three with priors. The paper "
           "(LIBERO-Plus total): " + ", ".join(f"{k} {v}" for k, v in PAPER_ABLATION.items()) + ".", "",
           "| setting | " + " | ".join(policies) + " | WAM / copy |", "|---" * (len(policies) + 2) + "|"]
     for r in rows:
