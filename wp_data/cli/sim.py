@@ -81,8 +81,40 @@ def _record(args: argparse.Namespace) -> int:
     return 0 if kept == args.episodes else 1
 
 
+def _eval_plus(args: argparse.Namespace) -> int:
+    from wp_data.sim.evaluation import libero_plus_eval as plus
+    if not args.suite:
+        raise UserError("--benchmark libero-plus needs --suite (libero_spatial, libero_object, libero_goal, libero_10)")
+    if args.list:
+        print(plus.list_text(args.suite, plus.list_suite(args.suite)))
+        return 0
+    if not args.policy or not args.out:
+        raise UserError("--benchmark libero-plus runs need --policy and --out (or --list)")
+    if args.all and args.tasks_per_category is not None:
+        raise UserError("--all and --tasks-per-category exclude each other")
+    if args.axes != "none" or args.tasks or args.episodes != 10:
+        raise UserError("--benchmark libero-plus picks tasks with --categories/--levels/--tasks-per-category "
+                        "and runs one trial each: --axes, --tasks and --episodes do not apply")
+    _check_priors(args.policy, args.wam, args.no_priors)
+    result = plus.evaluate_plus(args.policy, args.out, args.suite, categories=args.categories, levels=args.levels,
+                                per_category=None if args.all else (args.tasks_per_category or 10), seed=args.seed,
+                                workers=args.workers, wam=args.wam, image_size=args.image_size, replan=args.replan,
+                                horizon=args.horizon, render_all=args.render_all, overwrite=args.overwrite)
+    t = result["total"]
+    print(plus.plus_table(result))
+    print(f"total {t['successes']}/{t['trials']} = {t['rate']:.2f}; {len(result['skipped'])} task(s) skipped "
+          f"(cannot be built here); results in {args.out}")
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     _quiet_robosuite()
+    if args.benchmark == "libero-plus":
+        return _eval_plus(args)
+    if args.list or args.categories or args.all or args.tasks_per_category is not None:
+        raise UserError("--list, --categories, --all and --tasks-per-category go with --benchmark libero-plus")
+    if not args.policy or not args.out:
+        raise UserError("eval needs --policy and --out")
     _check_priors(args.policy, args.wam, args.no_priors)
     from wp_data.sim.evaluation.evaluate import evaluate
     result = evaluate(args.policy, args.out, tasks=_split(args.tasks) if args.tasks else None, axes=_split(args.axes),
@@ -143,7 +175,7 @@ def register(cli) -> None:
     p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert failed")
 
     p = cli.add("eval", _eval, "closed-loop evaluation in MuJoCo with LIBERO-Plus-like perturbations")
-    p.add_argument("--policy", required=True,
+    p.add_argument("--policy", default=None,
                    help="run folder, ws://host:port (World Pilot protocol), openpi://host:port (openpi's), "
                         "expert, zero or random")
     p.add_argument("--suite", default=None,
@@ -156,7 +188,17 @@ def register(cli) -> None:
     p.add_argument("--levels", default="1-5", help="e.g. 1-5 or 1,3,5 (axis none always runs level 0)")
     p.add_argument("--episodes", type=int, default=10,
                    help="episodes per (task, axis, level); with --suite, init states 0..N-1")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", default=None, help="output folder (required for a run)")
+    p.add_argument("--benchmark", default=None, choices=["libero-plus"],
+                   help="libero-plus: the official LIBERO-Plus tasks of --suite, one trial per task, "
+                        "reported per category and level (docs/libero_plus.md)")
+    p.add_argument("--list", action="store_true",
+                   help="with --benchmark libero-plus: per category, tasks, how many can be built here, and why not")
+    p.add_argument("--categories", default=None,
+                   help="with --benchmark libero-plus: camera,robot,language,light,background,noise,layout (default all)")
+    p.add_argument("--tasks-per-category", type=int, default=None, metavar="N",
+                   help="with --benchmark libero-plus: N buildable tasks per category drawn with --seed (default 10)")
+    p.add_argument("--all", action="store_true", help="with --benchmark libero-plus: every buildable task")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--video", type=int, default=0, metavar="K", help="save K rollout videos")
     p.add_argument("--replan", type=int, default=None, metavar="N",

@@ -49,6 +49,7 @@ class Trial:
     episode: int
     seed: int
     video: bool = False
+    name: str = ""      # a LIBERO-Plus task's official name (its `task` is the index)
 
 
 @dataclass
@@ -61,6 +62,8 @@ class EvalConfig:
     horizon: int | None = None       # override every task's horizon (short smoke runs)
     seed: int = 0
     suite: str | None = None         # a LIBERO (or LIBERO-PRO) suite; None: the robosuite tasks
+    benchmark: str | None = None     # "libero-plus": tasks are LIBERO-Plus task indexes of `suite`,
+    #                                  axis and level their category and level (the scene carries them)
 
 
 def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: int,
@@ -94,7 +97,12 @@ class Runner:
     def env(self, task: str, distractors: int, cameras: tuple[str, ...]) -> SimEnv:
         key = (task, distractors)
         if key not in self.envs:
-            if self.cfg.suite:
+            if self.cfg.benchmark == "libero-plus":
+                from wp_data.sim.envs.libero_plus import LiberoPlusTask
+                for old in [k for k in self.envs if k != key]:   # one trial per task: keep one scene alive
+                    self.envs.pop(old).close()
+                self.envs[key] = LiberoPlusTask(self.cfg.suite, int(task), self.cfg.image_size, cameras)
+            elif self.cfg.suite:
                 from wp_data.sim.envs.libero_env import LiberoTask
                 self.envs[key] = LiberoTask(self.cfg.suite, int(task), self.cfg.image_size, cameras)
             else:
@@ -103,7 +111,7 @@ class Runner:
         self.envs[key].cameras = cameras
         return self.envs[key]
 
-    def _start(self, env: SimEnv, trial: Trial, pert: Perturbation) -> tuple[dict, int, int]:
+    def _start(self, env: SimEnv, trial: Trial, pert: Perturbation | None) -> tuple[dict, int, int]:
         """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
         if not self.cfg.suite:
             return env.reset(trial.seed, pert), self.cfg.horizon or env.spec.horizon, 0
@@ -112,7 +120,8 @@ class Runner:
         return env.wait(WAIT_STEPS), self.cfg.horizon or max_steps(self.cfg.suite), WAIT_STEPS
 
     def run(self, trial: Trial) -> dict:
-        pert = Perturbation(trial.axis, trial.level, trial.seed)
+        # a LIBERO-Plus scene carries its own perturbation
+        pert = None if self.cfg.benchmark else Perturbation(trial.axis, trial.level, trial.seed)
         cameras = ("agentview", "wrist") if trial.video else self.cameras
         env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
@@ -219,8 +228,10 @@ def summarize(records: list[dict]) -> dict:
     }
 
 
-def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float, workers: int) -> dict:
-    """results.json (last), results.md, results.png, trials.jsonl and the videos."""
+def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float, workers: int,
+                  extra: dict | None = None) -> dict:
+    """results.json (last), results.md, results.png, trials.jsonl and the videos; `extra` adds
+    keys to results.json (a benchmark's own tables)."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(records)
     steps = sum(r["steps"] for r in records)
@@ -238,7 +249,7 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
               "env_steps_per_s_per_worker": round(steps / busy, 2) if busy else None,
               # each task's own instruction (the language axis rewords it per trial)
               "instructions": {r["task"]: r["instruction"] for r in reversed(records) if r["axis"] != "language"},
-              **summary, "videos": [str(v.relative_to(out)) for v in videos]}
+              **summary, "videos": [str(v.relative_to(out)) for v in videos], **(extra or {})}
     write_text(out / "results.json", json.dumps(result, indent=2))
     return result
 
