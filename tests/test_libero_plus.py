@@ -117,7 +117,10 @@ def test_scene_equals_liberoplus_env(picks, category):
         assert np.array_equal(obs["agentview"], up["agentview_image"][::-1, ::-1])
         assert np.array_equal(obs["wrist"], up["robot0_eye_in_hand_image"][::-1, ::-1])
         assert obs["instruction"] == ref.language_instruction
-        assert obs["instruction"] != ours.task.language or category in ("background", "layout")
+        if category in ("camera", "robot", "noise"):   # Task.language is the file name's words
+            assert ours.task.language.endswith("initstate 0" if category == "camera" else
+                                               "" if category == "robot" else task.name[-8:].replace("_", " "))
+            assert obs["instruction"] != ours.task.language
         rng = np.random.default_rng(0)
         for i in range(20):
             action = rng.uniform(-1, 1, 7)

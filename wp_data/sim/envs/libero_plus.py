@@ -520,10 +520,11 @@ class LiberoPlusTask:
         self.task = bench.get_task(self.task_id)
         self.bddl_file = str(bench.get_task_bddl_file_path(self.task_id))
         self.init_states = np.asarray(bench.get_task_init_states(self.task_id))
-        self.env = make_env(self.bddl_file, self.image_size, use_camera_obs=False)
+        # built once: a reset then restores the sim in place rather than rebuilding the scene
+        # (robosuite's hard reset, as long again as the build); tests show the same states
+        self.env = make_env(self.bddl_file, self.image_size, use_camera_obs=False, hard_reset=False)
         self.env.noise = 0   # applied here, to the frames rendered (its step would look for camera obs)
-        self.env.seed(0)
-        self.env.reset()
+        self.env.seed(0)     # no reset here: each `reset` starts with one (a hard reset rebuilds the scene)
         # the bddl the env read: for camera/robot/noise tasks the base task's, whose goal the expert reads
         self.bddl_file = str(Path(self.bddl_file).with_name(base_bddl(self.name) + ".bddl"))
         self.language = self.instruction = self.env.language_instruction
@@ -602,15 +603,16 @@ class LiberoPlusTask:
         self.env.close()
 
 
-def make_env(bddl_file: str, image_size: int, use_camera_obs: bool = True):
+def make_env(bddl_file: str, image_size: int, use_camera_obs: bool = True, hard_reset: bool = True):
     """liberoplus's OffScreenRenderEnv for a task's (encoded) BDDL path, as upstream's evaluation
-    makes it; use_camera_obs=False leaves the cameras to the caller."""
+    makes it; use_camera_obs=False leaves the cameras to the caller, hard_reset=False keeps the
+    built scene across resets."""
     setup()
     from liberoplus.liberoplus.envs import OffScreenRenderEnv
     with contextlib.redirect_stdout(io.StringIO()):
         return OffScreenRenderEnv(bddl_file_name=str(bddl_file), camera_heights=image_size,
                                   camera_widths=image_size, use_camera_obs=use_camera_obs,
-                                  ignore_done=True, horizon=10_000)
+                                  ignore_done=True, horizon=10_000, hard_reset=hard_reset)
 
 
 def load_init_state(env, state: np.ndarray, keep_arm_pose: bool) -> dict:
