@@ -67,7 +67,8 @@ def test_list_counts_what_the_base_assets_can_build(capsys):
         assert line in text
     built = {s: sum(not m for m in lp.buildable(s).values()) for s in lp.SUITES}
     assert sum(built.values()) == 7045   # REFERENCE.md: all four suites with the base LIBERO assets
-    layout = [t for t in lp.tasks(SUITE) if t.category == "layout" and not lp.buildable(SUITE)[t.index]]
+    missing = lp.buildable(SUITE)
+    layout = [t for t in lp.tasks(SUITE) if t.category == "layout" and not missing[t.index]]
     assert all("_level" in t.name for t in layout)   # the `_add_` ones need upstream's new objects
 
 
@@ -95,6 +96,13 @@ def _upstream_env(task: lp.PlusTask):
     return env, np.asarray(bench.get_task_init_states(task.index))
 
 
+def _current(env) -> None:
+    """Make `env`'s GL context current: robosuite 1.4 renders into whichever one is (our adapter
+    makes its own current before it renders)."""
+    if (ctx := env.sim._render_context_offscreen) is not None:
+        ctx.gl_ctx.make_current()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("category", ["camera", "robot", "language", "background", "noise", "layout"])
 def test_scene_equals_liberoplus_env(picks, category):
@@ -103,6 +111,7 @@ def test_scene_equals_liberoplus_env(picks, category):
     ref, init_states = _upstream_env(task)
     try:
         obs = ours.reset(0)
+        _current(ref)
         up = ref.set_init_state(init_states[0])
         if category == "robot":   # upstream's state file holds the base arm pose; the task's is init_qpos
             robot = ref.env.robots[0]
@@ -125,6 +134,7 @@ def test_scene_equals_liberoplus_env(picks, category):
         for i in range(20):
             action = rng.uniform(-1, 1, 7)
             obs = ours.step(action, render=category == "noise" and i == 0)
+            _current(ref)
             ref.step(action)
             assert np.array_equal(ours.sim_state(), ref.get_sim_state()), f"state differs at step {i}"
             if category == "noise" and i == 0:   # noised agentview from the first step, wrist untouched
@@ -140,13 +150,15 @@ def test_scene_equals_liberoplus_env(picks, category):
 @pytest.mark.slow
 def test_corruptions_are_upstreams_at_its_frame_size(monkeypatch):
     """Gaussian and zoom are upstream's own functions; fog and glass equal upstream's at the
-    224 px upstream assumed (fog with NumPy 1's float_) and run at other sizes."""
+    sizes the wheel assumed (fog with NumPy 1's float_) and run at other sizes."""
     lp.setup()
     from PIL import Image
     from liberoplus.liberoplus.envs import env_wrapper as up
-    frame = np.random.default_rng(1).integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    rng = np.random.default_rng(1)
     monkeypatch.setattr(np, "float_", np.float64, raising=False)
-    for noise, fn in ((33, up.fog), (44, up.glass_blur)):
+    # the wheel's fog works on 256 px frames only, its glass blur loops over 224 px
+    for noise, fn, size in ((33, up.fog, 256), (44, up.glass_blur, 224)):
+        frame = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
         np.random.seed(3)
         want = fn(Image.fromarray(frame), severity=noise % 10).astype(np.uint8)
         np.random.seed(3)
@@ -198,3 +210,45 @@ def test_expert_one_task_per_category_through_the_cli(tmp_path, suite, capsys):
     assert result["total"]["trials"] == len(result["tasks"])
     assert sum(r["success"] for r in result["tasks"]) >= len(result["tasks"]) - 1
     assert "| camera |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_one_built_scene_serves_its_camera_robot_language_and_noise_tasks(picks):
+    """Scenes built once: a scene built for one task of a base task, retargeted to its camera,
+    robot, noise and language tasks in turn, equals a fresh build of each (frames, states)."""
+    import time
+    base = lp.scene_key(picks["camera"])
+    same: dict[str, list[lp.PlusTask]] = {}
+    for t in lp.tasks(SUITE):
+        if t.category in lp.SHARED_SCENE and lp.scene_key(t) == base:
+            same.setdefault(t.category, []).append(t)
+    shared = lp.LiberoPlusTask(SUITE, same["language"][0].index, 128, ("agentview", "wrist"))
+    overhead = []
+    try:
+        for task in [same["robot"][0], same["camera"][-1], same["noise"][0], same["language"][1]]:
+            start = time.perf_counter()
+            shared.retarget(task.index)
+            obs = shared.reset(0)
+            overhead.append(time.perf_counter() - start)
+            fresh = lp.LiberoPlusTask(SUITE, task.index, 128, ("agentview", "wrist"))
+            try:
+                want = fresh.reset(0)
+                for key in ("agentview", "wrist", "state"):
+                    assert np.array_equal(obs[key], want[key]), (task.category, key)
+                assert obs["instruction"] == want["instruction"]
+                rng = np.random.default_rng(0)
+                for i in range(20):
+                    action = rng.uniform(-1, 1, 7)
+                    np.random.seed(i)
+                    obs = shared.step(action, render=i == 0)
+                    np.random.seed(i)
+                    want = fresh.step(action, render=i == 0)
+                    assert np.array_equal(shared.sim_state(), fresh.sim_state()), (task.category, i)
+                    if i == 0:
+                        assert np.array_equal(obs["agentview"], want["agentview"]), task.category
+            finally:
+                fresh.close()
+    finally:
+        shared.close()
+    print(f"retarget + reset per task: {', '.join(f'{s:.2f}' for s in overhead)} s")
+    assert max(overhead) < 10

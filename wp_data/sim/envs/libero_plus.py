@@ -408,9 +408,32 @@ def benchmark_suite(suite: str):
 
 
 # -- sensor noise (agentview only) -------------------------------------------------------
+def _view_params_init(name: str) -> str:
+    m = _VIEW.search(name)
+    return m.group(6) if m else "0"
+
+
 def noise_of(name: str) -> int:
     m = _VIEW.search(name)
     return int(m.group(7)) if m and m.group(7) else 0
+
+
+# categories whose scene is their base task's: only the camera, the arm's init pose, the
+# instruction or the image differ, so one built scene serves them all (`LiberoPlusTask.retarget`)
+SHARED_SCENE = ("camera", "robot", "language", "noise")
+
+
+def scene_key(task: PlusTask) -> str:
+    """The built scene a task can reuse: its base task's for SHARED_SCENE categories, else its own."""
+    if task.category not in SHARED_SCENE:
+        return task.name
+    return re.sub(r"_language_\d+$", "", task.name.split("_view_")[0])
+
+
+def _view_params(name: str) -> tuple[str, ...]:
+    """(horizontal, vertical, scale %, end rotation, end vertical) of a name, as ControlEnv splits it."""
+    m = _VIEW.search(name)
+    return m.groups()[:5] if m else ("0", "0", "100", "0", "0")
 
 
 def _plasma(mapsize: int, wibbledecay: float) -> np.ndarray:
@@ -529,6 +552,7 @@ class LiberoPlusTask:
         self.bddl_file = str(Path(self.bddl_file).with_name(base_bddl(self.name) + ".bddl"))
         self.language = self.instruction = self.env.language_instruction
         self.robot = self.robosuite_env.robots[0]
+        self.scene = scene_key(self.plus)
         self.table_z = float(self.robosuite_env.workspace_offset[2])
         self.image_hooks: list = []
         self.perturbation = None
@@ -538,6 +562,65 @@ class LiberoPlusTask:
     @property
     def robosuite_env(self):
         return self.env.env
+
+    def retarget(self, index: int) -> None:
+        """Make this built scene task `index`'s, which must share it (`scene_key`): move the
+        agentview camera where the task's problem class puts it, give the arm the task's init
+        pose (robot class PandaN's `init_qpos`), take its instruction, noise and init states."""
+        task = tasks(self.suite_name)[int(index)]
+        if scene_key(task) != self.scene:
+            raise UserError(f"LIBERO-Plus task {task.name} does not share the scene of {self.scene}")
+        bench = benchmark_suite(self.suite_name)
+        self.plus, self.task_id, self.name = task, task.index, task.name
+        self.task = bench.get_task(task.index)
+        self.init_states = np.asarray(bench.get_task_init_states(task.index))
+        self.bddl_file = str(package_dir() / "bddl_files" / self.suite_name / f"{base_bddl(task.name)}.bddl")
+        from liberoplus.liberoplus.envs import bddl_utils
+        self.language = self.instruction = bddl_utils.get_problem_info(self.bddl_file)["language_instruction"]
+        self.noise = noise_of(task.name)
+        if 1 <= self.noise <= 10 and not wand_available():
+            raise UserError(f"LIBERO-Plus {self.suite_name} task {index} ({task.name}): motion blur needs "
+                            f"ImageMagick's MagickWand: apt-get install {MAGICKWAND_APT}")
+        self._set_agentview(_view_params(task.name))
+        self.robot.init_qpos = self._arm_pose(task)
+
+    def _arm_pose(self, task: PlusTask) -> np.ndarray:
+        """The init pose of the robot class the task's name asks for (`PandaN` for initstate N)."""
+        from robosuite.models.robots.robot_model import REGISTERED_ROBOTS
+        n = int(_view_params_init(task.name))
+        base = re.sub(r"\d+$", "", type(self.robot.robot_model).__name__)   # OnTheGroundPanda206 -> OnTheGroundPanda
+        return np.array(REGISTERED_ROBOTS[f"{base}{n or ''}"]().init_qpos)
+
+    def _set_agentview(self, params: tuple[str, ...]) -> None:
+        """The agentview pose liberoplus's problem class computes for these view parameters
+        (its own `_setup_camera`, recorded), written into the built model as MuJoCo compiles it."""
+        import mujoco
+        problem = self.robosuite_env
+        h, v, scale, rot, vert = params
+
+        class View:   # the problem, seen with the task's view parameters
+            horizon_view, vertical_view, scale_factor = h, v, float(int(scale) / 100)
+            end_point_rot, end_point_vertical = rot, vert
+
+            def __getattr__(self, name):
+                return getattr(problem, name)
+
+        poses = {}
+
+        class Recorder:
+            def set_camera(self, camera_name, pos, quat, **_):
+                poses[camera_name] = (pos, quat)
+
+        type(problem)._setup_camera(View(), Recorder())
+        pos, quat = poses["agentview"]
+        # the worldbody camera compiled on its own: MuJoCo's normalisation and reference frames
+        one = mujoco.MjModel.from_xml_string(
+            f'<mujoco><worldbody><camera name="c" pos="{" ".join(map(repr, map(float, pos)))}" '
+            f'quat="{" ".join(map(repr, map(float, quat)))}"/></worldbody></mujoco>')
+        model = self.env.sim.model
+        cam = model.camera_name2id("agentview")
+        model.cam_pos[cam], model.cam_quat[cam] = one.cam_pos[0], one.cam_quat[0]
+        mujoco.mj_setConst(model._model, self.env.sim.data._data)   # the camera's qpos0 frames, as compiled
 
     def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
         """Load init state `init_index`; a robot-init task's arm goes back to its perturbed pose."""
@@ -578,6 +661,10 @@ class LiberoPlusTask:
 
     def render_raw(self, camera: str) -> np.ndarray:
         """The frame as robosuite renders it (OpenGL rows), with the task's sensor noise on agentview."""
+        # robosuite 1.4 renders into whichever GL context is current: with two envs alive (a
+        # retargeted scene beside a fresh one) this one's must be made current first
+        if (ctx := getattr(self.env.sim, "_render_context_offscreen", None)) is not None:
+            ctx.gl_ctx.make_current()
         img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
         if self.noise and camera == "agentview" and self._stepped:
             img = corrupt(img, self.noise)

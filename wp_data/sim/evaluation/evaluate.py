@@ -95,19 +95,31 @@ class Runner:
         self.envs: dict[tuple[str, int], SimEnv] = {}
 
     def env(self, task: str, distractors: int, cameras: tuple[str, ...]) -> SimEnv:
+        if self.cfg.benchmark == "libero-plus":
+            return self._plus_env(int(task), cameras)
         key = (task, distractors)
         if key not in self.envs:
-            if self.cfg.benchmark == "libero-plus":
-                from wp_data.sim.envs.libero_plus import LiberoPlusTask
-                for old in [k for k in self.envs if k != key]:   # one trial per task: keep one scene alive
-                    self.envs.pop(old).close()
-                self.envs[key] = LiberoPlusTask(self.cfg.suite, int(task), self.cfg.image_size, cameras)
-            elif self.cfg.suite:
+            if self.cfg.suite:
                 from wp_data.sim.envs.libero_env import LiberoTask
                 self.envs[key] = LiberoTask(self.cfg.suite, int(task), self.cfg.image_size, cameras)
             else:
                 from wp_data.sim.envs.tasks import SimTask
                 self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
+        self.envs[key].cameras = cameras
+        return self.envs[key]
+
+    def _plus_env(self, index: int, cameras: tuple[str, ...]) -> SimEnv:
+        """A LIBERO-Plus task's env: the built scene it shares with the last task (camera, robot,
+        language and noise tasks of one base task) retargeted, else a new build (the old one closed)."""
+        from wp_data.sim.envs.libero_plus import LiberoPlusTask, scene_key, tasks
+        key = (scene_key(tasks(self.cfg.suite)[index]), 0)
+        if key in self.envs:
+            if self.envs[key].task_id != index:
+                self.envs[key].retarget(index)
+        else:
+            for old in list(self.envs):   # one trial per task: keep one scene alive
+                self.envs.pop(old).close()
+            self.envs[key] = LiberoPlusTask(self.cfg.suite, index, self.cfg.image_size, cameras)
         self.envs[key].cameras = cameras
         return self.envs[key]
 

@@ -70,7 +70,8 @@ def plan(suite: str, categories: list[str], levels: list[int], per_category: int
             rng = np.random.default_rng([seed, list(lp.CATEGORIES).index(cat)])
             ok = [ok[i] for i in sorted(rng.choice(len(ok), per_category, replace=False))]
         chosen += ok
-    return chosen, skipped
+    # tasks sharing a built scene run back to back (the Runner retargets it)
+    return sorted(chosen, key=lambda t: (lp.scene_key(t), t.index)), skipped
 
 
 def tables(records: list[dict]) -> dict:
