@@ -43,8 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.sim.envs.libero_env import (CAMERAS, DATASET_CAMERAS, LIBERO_PANDA, WAIT_ACTION, WAIT_STEPS,
-                                         max_steps)
+from wp_data.sim.envs.libero_env import CAMERAS, DATASET_CAMERAS, LIBERO_PANDA, WAIT_ACTION, WAIT_STEPS
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -135,10 +134,6 @@ def base_bddl(name: str) -> str:
     """The BDDL file a task's scene comes from: camera, robot and noise tasks reuse the base
     task's (the env decodes the perturbation from the name, as liberoplus's ControlEnv does)."""
     return name.split("_view_")[0] if _VIEW.search(name) else name
-
-
-def bddl_path(task: PlusTask) -> Path:
-    return package_dir() / "bddl_files" / task.suite / f"{task.name}.bddl"
 
 
 _SCENE_KEYS = ("scene_xml", "floor_style", "wall_style")
@@ -713,8 +708,3 @@ def load_init_state(env, state: np.ndarray, keep_arm_pose: bool) -> dict:
         env.sim.forward()
         obs = env.regenerate_obs_from_state(env.get_sim_state())
     return obs
-
-
-def horizon(suite: str) -> int:
-    """Policy steps after the wait: LIBERO's per-suite maximum."""
-    return max_steps(suite)
