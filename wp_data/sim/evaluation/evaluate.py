@@ -49,6 +49,7 @@ class Trial:
     episode: int
     seed: int
     video: bool = False
+    name: str = ""      # a LIBERO-Plus task's official name (its `task` is the index)
 
 
 @dataclass
@@ -61,6 +62,8 @@ class EvalConfig:
     horizon: int | None = None       # override every task's horizon (short smoke runs)
     seed: int = 0
     suite: str | None = None         # a LIBERO (or LIBERO-PRO) suite; None: the robosuite tasks
+    benchmark: str | None = None     # "libero-plus": tasks are LIBERO-Plus task indexes of `suite`,
+    #                                  axis and level their category and level (the scene carries them)
 
 
 def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: int,
@@ -92,6 +95,8 @@ class Runner:
         self.envs: dict[tuple[str, int], SimEnv] = {}
 
     def env(self, task: str, distractors: int, cameras: tuple[str, ...]) -> SimEnv:
+        if self.cfg.benchmark == "libero-plus":
+            return self._plus_env(int(task), cameras)
         key = (task, distractors)
         if key not in self.envs:
             if self.cfg.suite:
@@ -103,7 +108,22 @@ class Runner:
         self.envs[key].cameras = cameras
         return self.envs[key]
 
-    def _start(self, env: SimEnv, trial: Trial, pert: Perturbation) -> tuple[dict, int, int]:
+    def _plus_env(self, index: int, cameras: tuple[str, ...]) -> SimEnv:
+        """A LIBERO-Plus task's env: the built scene it shares with the last task (camera, robot,
+        language and noise tasks of one base task) retargeted, else a new build (the old one closed)."""
+        from wp_data.sim.envs.libero_plus import LiberoPlusTask, scene_key, tasks
+        key = (scene_key(tasks(self.cfg.suite)[index]), 0)
+        if key in self.envs:
+            if self.envs[key].task_id != index:
+                self.envs[key].retarget(index)
+        else:
+            for old in list(self.envs):   # one trial per task: keep one scene alive
+                self.envs.pop(old).close()
+            self.envs[key] = LiberoPlusTask(self.cfg.suite, index, self.cfg.image_size, cameras)
+        self.envs[key].cameras = cameras
+        return self.envs[key]
+
+    def _start(self, env: SimEnv, trial: Trial, pert: Perturbation | None) -> tuple[dict, int, int]:
         """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
         if not self.cfg.suite:
             return env.reset(trial.seed, pert), self.cfg.horizon or env.spec.horizon, 0
@@ -112,7 +132,8 @@ class Runner:
         return env.wait(WAIT_STEPS), self.cfg.horizon or max_steps(self.cfg.suite), WAIT_STEPS
 
     def run(self, trial: Trial) -> dict:
-        pert = Perturbation(trial.axis, trial.level, trial.seed)
+        # a LIBERO-Plus scene carries its own perturbation
+        pert = None if self.cfg.benchmark else Perturbation(trial.axis, trial.level, trial.seed)
         cameras = ("agentview", "wrist") if trial.video else self.cameras
         env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
@@ -231,8 +252,10 @@ def summarize(records: list[dict]) -> dict:
     }
 
 
-def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float, workers: int) -> dict:
-    """results.json (last), results.md, results.png, trials.jsonl and the videos."""
+def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float, workers: int,
+                  extra: dict | None = None) -> dict:
+    """results.json (last), results.md, results.png, trials.jsonl and the videos; `extra` adds
+    keys to results.json (a benchmark's own tables)."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(records)
     steps = sum(r["steps"] for r in records)
@@ -251,7 +274,7 @@ def write_results(out: Path, cfg: EvalConfig, records: list[dict], wall_s: float
               "profile": profile(records),
               # each task's own instruction (the language axis rewords it per trial)
               "instructions": {r["task"]: r["instruction"] for r in reversed(records) if r["axis"] != "language"},
-              **summary, "videos": [str(v.relative_to(out)) for v in videos]}
+              **summary, "videos": [str(v.relative_to(out)) for v in videos], **(extra or {})}
     write_text(out / "results.json", json.dumps(result, indent=2))
     return result
 
