@@ -140,7 +140,8 @@ def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
 def test_a_kept_scene_replays_a_rebuilt_one_exactly():
     """An episode on the kept scene (soft reset) equals the same episode after robosuite's
     hard reset rebuilt it: every state over 30 random steps and both cameras' frames, also
-    right after a perturbed episode (the scene snapshot undoes its edits)."""
+    right after a perturbed episode (the scene snapshot undoes its edits); and its frames stay
+    its own with a second env built beside it (each renders in its own GL context)."""
     from wp_data.sim.envs.perturb import Perturbation
     task = libero_env.LiberoTask("libero_object", 3, image_size=32)
 
@@ -154,12 +155,20 @@ def test_a_kept_scene_replays_a_rebuilt_one_exactly():
             frames += [obs["agentview"], obs["wrist"]] if k % 10 == 9 else []
         return np.stack(states), np.stack(frames)
     try:
+        soft_0 = episode(0, False)[1]
         for init, before in ((0, None), (1, Perturbation("camera", 5, seed=1)), (2, Perturbation("light", 5, seed=2))):
             if before is not None:
                 episode(init, False, before)
             soft, hard = episode(init, False), episode(init, True)
             np.testing.assert_array_equal(soft[0], hard[0])
             np.testing.assert_array_equal(soft[1], hard[1])
+        # a second env alive in the process (an evaluator worker's next task) leaves this one's frames alone
+        other = libero_env.LiberoTask("libero_object", 5, image_size=32)
+        try:
+            other.reset(0)
+            np.testing.assert_array_equal(episode(0, False)[1], soft_0)
+        finally:
+            other.close()
     finally:
         task.close()
 

@@ -27,7 +27,7 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.sim.envs import Embodiment
 from wp_data.sim.envs.libero_config import configure
-from wp_data.sim.envs.robosuite_compat import reset_gripper
+from wp_data.sim.envs.robosuite_compat import render_frame, reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -225,7 +225,7 @@ class LiberoTask:
     def render_raw(self, camera: str) -> np.ndarray:
         """The frame as robosuite renders it (OpenGL rows): what LIBERO's HDF5 files hold
         under `macros_image_convention: opengl`; no perturbation hooks."""
-        return self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
+        return render_frame(self.env.sim, self.image_size, CAMERAS[camera])
 
     def render(self, camera: str) -> np.ndarray:
         """The frame upright (raw rotated 180 degrees), after the perturbation hooks."""

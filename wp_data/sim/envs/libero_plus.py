@@ -44,6 +44,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.sim.envs.libero_env import CAMERAS, DATASET_CAMERAS, LIBERO_PANDA, WAIT_ACTION, WAIT_STEPS
+from wp_data.sim.envs.robosuite_compat import render_frame, reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -619,7 +620,6 @@ class LiberoPlusTask:
 
     def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
         """Load init state `init_index`; a robot-init task's arm goes back to its perturbed pose."""
-        from wp_data.sim.envs.robosuite_compat import reset_gripper
         if perturbation is not None and getattr(perturbation, "active", False):
             raise UserError("LIBERO-Plus tasks carry their own perturbation; run them with axis none")
         self.env.reset()
@@ -656,11 +656,7 @@ class LiberoPlusTask:
 
     def render_raw(self, camera: str) -> np.ndarray:
         """The frame as robosuite renders it (OpenGL rows), with the task's sensor noise on agentview."""
-        # robosuite 1.4 renders into whichever GL context is current: with two envs alive (a
-        # retargeted scene beside a fresh one) this one's must be made current first
-        if (ctx := getattr(self.env.sim, "_render_context_offscreen", None)) is not None:
-            ctx.gl_ctx.make_current()
-        img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
+        img = render_frame(self.env.sim, self.image_size, CAMERAS[camera])
         if self.noise and camera == "agentview" and self._stepped:
             img = corrupt(img, self.noise)
         return img

@@ -81,3 +81,15 @@ def reset_gripper(robot) -> None:
     gripper = robot.gripper
     if hasattr(gripper, "current_action"):
         gripper.current_action = np.zeros(gripper.dof)
+
+
+def render_frame(sim, size: int, camera: str) -> np.ndarray:
+    """`sim.render` in this sim's own GL context. robosuite 1.4 draws into whichever context
+    is current, and each env makes its own current when it is built: with two envs alive in
+    one process (an evaluator worker's tasks), the older one's frames came out of the newer
+    one's context, with the wrong textures."""
+    ctx = sim._render_context_offscreen
+    if ctx is not None:
+        ctx.gl_ctx.make_current()
+    return sim.render(size, size, camera_name=camera)
+

@@ -20,7 +20,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.sim.envs import Embodiment
-from wp_data.sim.envs.robosuite_compat import reset_gripper
+from wp_data.sim.envs.robosuite_compat import render_frame, reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -272,7 +272,7 @@ class SimTask:
         return d.qpos[r._ref_joint_pos_indexes].copy(), d.qvel[r._ref_joint_vel_indexes].copy()
 
     def render(self, camera: str) -> np.ndarray:
-        img = self.env.sim.render(self.image_size, self.image_size, camera_name=CAMERAS[camera])
+        img = render_frame(self.env.sim, self.image_size, CAMERAS[camera])
         img = np.ascontiguousarray(img[::-1])   # OpenGL rows -> upright
         for hook in self.image_hooks:
             img = hook(camera, img)
