@@ -22,10 +22,9 @@ SUITE = "libero_object"
 
 
 def _shared_classification() -> Path:
-    """Upstream's task_classification.json in the project's shared test data (beside the checkout)."""
-    for root in (os.environ.get("WP_SHARED"), REPO.parent / "shared", REPO.parents[1] / "shared",
-                 REPO.parents[2] / "shared"):
-        if root and (path := Path(root) / "testdata" / "liberoplus" / "task_classification.json").is_file():
+    """Upstream's task_classification.json in the project's shared test data (../shared beside the checkout)."""
+    for root in (REPO.parent / "shared", Path("/work/shared")):
+        if (path := root / "testdata" / "liberoplus" / "task_classification.json").is_file():
             return path
     pytest.skip("shared testdata/liberoplus/task_classification.json not found beside the checkout")
 
