@@ -9,7 +9,7 @@ camera), in the same run. Then the `random` policy (8-step chunks) with both cam
 rendered at 128 px before each query, as a vision policy needs them (what `wp-data eval`
 does), with 1 and 2 worker processes; then rendering at every step, to show what that
 saves; and with --policy, that trained run with its WAM in the loop (e.g. a LIBERO demo's
-`libero_demo_out/policy_priors` and `libero_demo_out/wam`). Each row gives its share of the
+`libero_demo_out/runs/both` and `libero_demo_out/wam`). Each row gives its share of the
 physics-only rate and the profile of its episodes' time (reset, physics, render, WAM,
 policy, transport; see `wp_data.sim.evaluation.evaluate.profile`). `wall` counts everything
 (spawning workers, building the scene: ~15 s per worker); `in-episode` only the stepping.
