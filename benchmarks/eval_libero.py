@@ -9,7 +9,9 @@ camera), in the same run. Then the `random` policy (8-step chunks) with both cam
 rendered at 128 px before each query, as a vision policy needs them (what `wp-data eval`
 does), with 1 and 2 worker processes; then rendering at every step, to show what that
 saves; and with --policy, that trained run with its WAM in the loop (e.g. a LIBERO demo's
-`libero_demo_out/runs/both` and `libero_demo_out/wam`). Each row gives its share of the
+`libero_demo_out/runs/both` and `libero_demo_out/wam`); then LIBERO-Plus's scene reuse: the
+seconds to retarget one built scene to a base task's camera, robot, language and noise tasks
+and reset it, against a fresh build (`--no-plus` skips it). Each row gives its share of the
 physics-only rate and the profile of its episodes' time (reset, physics, render, WAM,
 policy, transport; see `wp_data.sim.evaluation.evaluate.profile`). `wall` counts everything
 (spawning workers, building the scene: ~15 s per worker); `in-episode` only the stepping.
@@ -43,6 +45,31 @@ def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int |
             "profile_share": profile(records)["share"]}
 
 
+def scene_reuse(suite: str, tasks_per_category: int = 2) -> dict:
+    """LIBERO-Plus scenes built once: seconds to retarget one built scene to each of a base
+    task's camera, robot, language and noise tasks and reset it, against building one fresh."""
+    import time
+    from wp_data.sim.envs import libero_plus as lp
+    first = next(t for t in lp.tasks(suite) if t.category == "camera" and not lp.missing_files(t))
+    same = [t for t in lp.tasks(suite) if t.category in lp.SHARED_SCENE and lp.scene_key(t) == lp.scene_key(first)]
+    picks = [t for cat in lp.SHARED_SCENE for t in [u for u in same if u.category == cat][:tasks_per_category]]
+    start = time.perf_counter()
+    env = lp.LiberoPlusTask(suite, first.index, 128, ("agentview", "wrist"))
+    env.reset(0)
+    build = time.perf_counter() - start
+    reuse = []
+    try:
+        for t in picks:
+            start = time.perf_counter()
+            env.retarget(t.index)
+            env.reset(0)
+            reuse.append(time.perf_counter() - start)
+    finally:
+        env.close()
+    return {"suite": suite, "base_task": lp.scene_key(first), "fresh_build_and_reset_s": round(build, 2),
+            "reuse_s": {"tasks": len(reuse), "mean": round(sum(reuse) / len(reuse), 3), "max": round(max(reuse), 3)}}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="libero_object")
@@ -51,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers-only", action="store_true", help="skip the render-every-step row")
     ap.add_argument("--policy", default=None, help="a trained run folder to profile in the loop")
     ap.add_argument("--wam", default=None, help="its WAM (folder or ws:// URL)")
+    ap.add_argument("--no-plus", action="store_true", help="skip the LIBERO-Plus scene-reuse timing")
     ap.add_argument("--out", default="benchmarks/results/eval_libero.json")
     args = ap.parse_args(argv)
     rows = [measure(args.suite, 1, args.episodes, args.horizon, None, "zero", render_all=False),   # the anchor
@@ -70,9 +98,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['policy']} | {'yes' if r['wam'] else 'no'} | {r['workers']} | {r['render']} | {r['env_steps']} | "
               f"{r['steps_per_s_wall']} | {r['steps_per_s_in_episode']} | {100 * r['share_of_physics_only']:.0f}% | "
               + " | ".join(f"{100 * p[k]:.0f}%" for k in ("physics", "render", "wam", "policy", "ipc", "reset")) + " |")
+    reuse = None if args.no_plus else scene_reuse(args.suite)
+    if reuse:
+        print(f"\nLIBERO-Plus scene reuse ({reuse['base_task']}): {reuse['reuse_s']['tasks']} camera/robot/language/"
+              f"noise tasks at {reuse['reuse_s']['mean']} s each (max {reuse['reuse_s']['max']}), against "
+              f"{reuse['fresh_build_and_reset_s']} s for a fresh build")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"rows": rows, "cpus": os.cpu_count(), "load_avg": os.getloadavg()}, indent=2))
+    out.write_text(json.dumps({"rows": rows, "libero_plus_scene_reuse": reuse, "cpus": os.cpu_count(),
+                               "load_avg": os.getloadavg()}, indent=2))
     return 0
 
 

@@ -40,6 +40,12 @@ vars:
                libero_object_two_normal_episodes, libero_object_with_mug, libero_object_with_yellow_book]
   pro_tasks: ["0"]         # each suite builds one env per task and worker (~16 s each): 15 suites x 1 task
   pro_episodes: 1
+  # LIBERO-Plus (the official perturbed tasks of the suite, one trial each): the categories
+  # whose assets install offline for libero_object (light needs a download; see
+  # `wp-data eval --benchmark libero-plus --suite libero_object --list`), a seeded sample each
+  plus_categories: [camera, robot, language, noise, layout, background]
+  plus_per_category: 20
+  plus_levels: "1-5"
   check_tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # WAM error per axis: expert episodes from init state 40 on
   check_episodes: 1
   check_stride: 8          # score every 8th frame (each scored frame renders two)
@@ -61,6 +67,8 @@ presets:
     eval_axes: [none, camera, noise]
     pro_suites: [libero_object_swap]
     pro_tasks: ["0"]
+    plus_categories: [camera]
+    plus_per_category: 1
     check_tasks: [0]
     check_stride: 16
     workers: 1
@@ -213,19 +221,45 @@ stages:
            workers: "{workers}", image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/both"]
     clean: ["{out}/eval_pro/both"]
+  - name: eval_plus_none   # LIBERO-Plus: one trial per sampled task, per category and level
+    call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
+    args: {policy: "{out}/runs/none", suite: "{suite}", categories: "{plus_categories}",
+           levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
+           out: "{out}/eval_plus/none", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_plus/none/results.json"]
+  - name: eval_plus_latent
+    call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
+    args: {policy: "{out}/runs/latent", wam: "{out}/wam", suite: "{suite}", categories: "{plus_categories}",
+           levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
+           out: "{out}/eval_plus/latent", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_plus/latent/results.json"]
+  - name: eval_plus_action
+    call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
+    args: {policy: "{out}/runs/action", wam: "{out}/wam", suite: "{suite}", categories: "{plus_categories}",
+           levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
+           out: "{out}/eval_plus/action", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_plus/action/results.json"]
+  - name: eval_plus_both
+    call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
+    args: {policy: "{out}/runs/both", wam: "{out}/wam", suite: "{suite}", categories: "{plus_categories}",
+           levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
+           out: "{out}/eval_plus/both", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_plus/both/results.json"]
   - name: summary
     call: wp_data.demo_report:write_summary
     args:
       out: "{out}"
       title: LIBERO demo summary
-      sim: "{suite} and LIBERO-PRO"
+      sim: "{suite}, LIBERO-PRO and LIBERO-Plus"
       stages: "{out}/.pipeline/last_run.json"
       ingest_report: "{out}/dataset/ingest_report.json"
       dataset_report: "{out}/validation/dataset.json"
       wam: "{out}/wam"
       wam_axes: "{out}/wam_by_axis.json"
       runs: {none: "{out}/runs/none", latent: "{out}/runs/latent", action: "{out}/runs/action", both: "{out}/runs/both"}
-      # per policy, its evaluation folders; a benchmark added later (LIBERO-Plus) is one more folder each
-      ablation: {none: ["{out}/eval/none", "{out}/eval_pro/none"], latent: ["{out}/eval/latent", "{out}/eval_pro/latent"],
-                 action: ["{out}/eval/action", "{out}/eval_pro/action"], both: ["{out}/eval/both", "{out}/eval_pro/both"]}
+      # per policy, its evaluation folders: the suite and our axes, LIBERO-PRO, LIBERO-Plus
+      ablation: {none: ["{out}/eval/none", "{out}/eval_pro/none", "{out}/eval_plus/none"],
+                 latent: ["{out}/eval/latent", "{out}/eval_pro/latent", "{out}/eval_plus/latent"],
+                 action: ["{out}/eval/action", "{out}/eval_pro/action", "{out}/eval_plus/action"],
+                 both: ["{out}/eval/both", "{out}/eval_pro/both", "{out}/eval_plus/both"]}
     outputs: ["{out}/summary.md"]

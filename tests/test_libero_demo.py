@@ -21,7 +21,7 @@ def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_th
     stages = json.loads((out / ".pipeline" / "last_run.json").read_text())
     assert [s["stage"] for s in stages if s["status"] != "ran"] == []
     assert {"record", "ingest", "validate_dataset", "record_wam_corpus", "wam_train", "wam_error_by_axis",
-            "precompute", "shards", "summary"} | {f"{stage}_{p}" for stage in ("train", "eval", "eval_pro")
+            "precompute", "shards", "summary"} | {f"{stage}_{p}" for stage in ("train", "eval", "eval_pro", "eval_plus")
                                                    for p in POLICIES} == {s["stage"] for s in stages}
 
     # the recorded LIBERO HDF5 demos ingest into a dataset LeRobot itself loads
@@ -59,12 +59,17 @@ def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_th
                        for t in map(json.loads, (out / "eval" / run / "libero_object" / "trials.jsonl").open())]
         pro = json.loads((out / "eval_pro" / run / "libero_object_swap" / "results.json").read_text())
         assert pro["suite"] == "libero_object_swap" and pro["total"]["trials"] == 1
-    assert all(t == trials["none"] for t in trials.values()) and len(trials["none"]) == 3
+        plus = json.loads((out / "eval_plus" / run / "results.json").read_text())   # one official camera task
+        assert plus["benchmark"] == "libero-plus" and set(plus["by_category"]) == {"camera"}
+        (task,) = plus["tasks"]
+        assert "_view_" in task["name"] and task["category"] == "camera"
+        trials[run].append(task["name"])
+    assert all(t == trials["none"] for t in trials.values()) and len(trials["none"]) == 4
 
     summary = (out / "summary.md").read_text()
     table = summary.split("## Pathway ablation")[1].split("##")[0]
     assert "| setting | none | latent | action | both | WAM / copy |" in table
-    for row in ["ID (none)", "camera", "noise", "libero_object_swap", "total"]:
+    for row in ["ID (none)", "camera", "noise", "libero_object_swap", "LIBERO-Plus libero_object camera", "total"]:
         assert f"| {row} |" in table, row
     for p in ("latent", "action", "both"):
         assert f"- **{p}** vs none: total" in table

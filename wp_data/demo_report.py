@@ -46,10 +46,16 @@ def _merged(folders: list[Path]) -> dict | None:
     found = [r for r in map(_load, files) if r]
     if not found:
         return None
-    cells = {(r.get("suite", "robosuite"), a): c for r in found for a, c in r["by_axis"].items()}
+    # a LIBERO-Plus run's axes are its categories, on its own scenes: rows of their own
+    cells = {(_suite_label(r), a): c for r in found for a, c in r["by_axis"].items()}
     s, n = sum(r["total"]["successes"] for r in found), sum(r["total"]["trials"] for r in found)
     total = {"successes": s, "trials": n, "rate": s / n if n else 0.0, "ci95": [round(v, 4) for v in wilson(s, n)]}
     return {"first_suite": found[0].get("suite", "robosuite"), "cells": cells, "total": total}
+
+
+def _suite_label(result: dict) -> str:
+    suite = result.get("suite", "robosuite")
+    return f"LIBERO-Plus {suite}" if result.get("benchmark") == "libero-plus" else suite
 
 
 def _setting(first_suite: str, suite: str, axis: str) -> str:
