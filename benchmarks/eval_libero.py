@@ -32,15 +32,17 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int | None, policy: str = "random",
             wam: str | None = None, render_all: bool = True) -> dict:
     from wp_data.sim.evaluation.evaluate import EvalConfig, plan_trials, profile, run_trials
-    cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, render_all=render_all, image_size=128, replan=replan,
-                     suite=suite)
+    from wp_data.sim.evaluation.policies import render_size
+    # 128 px, LIBERO's demos; a trained policy at the size it consumes, as `wp-data eval` renders it
+    cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, render_all=render_all,
+                     image_size=render_size(policy, 128), replan=replan, suite=suite)
     trials = plan_trials(["0"], ["none"], [0], episodes, suite=suite)
     records, wall = run_trials(cfg, trials, workers, progress=False)
     steps = sum(r["steps"] for r in records)
     busy = sum(r["seconds"] for r in records)
     render = "none" if not render_all and policy == "zero" else "every step" if replan == 1 else "before each query"
     return {"suite": suite, "policy": Path(policy).name, "wam": bool(wam), "workers": workers, "render": render,
-            "episodes": episodes, "env_steps": steps, "wall_s": round(wall, 2),
+            "image_size": cfg.image_size, "episodes": episodes, "env_steps": steps, "wall_s": round(wall, 2),
             "steps_per_s_wall": round(steps / wall, 2), "steps_per_s_in_episode": round(steps / busy * workers, 2),
             "profile_share": profile(records)["share"]}
 

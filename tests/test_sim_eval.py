@@ -93,3 +93,11 @@ def test_bad_arguments_are_one_line_errors(capsys, tmp_path):
     assert main(["eval", "--policy", "zero", "--axes", "weather", "--out", x]) == 2
     assert main(["eval", "--policy", "zero", "--levels", "2-9", "--out", x]) == 2
     assert main(["eval", "--policy", "zero", "--tasks", "juggle", "--out", x]) == 2
+
+
+def test_frames_render_at_the_size_a_run_folders_policy_consumes(tmp_path):
+    from wp_data.sim.evaluation.policies import render_size
+    (tmp_path / "policy_config.json").write_text(json.dumps({"image_size": 48}))
+    assert render_size(str(tmp_path), 128) == 48
+    assert render_size("ws://127.0.0.1:1", 128) == 128 and render_size("expert", 64) == 64
+

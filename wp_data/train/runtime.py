@@ -116,6 +116,15 @@ def trained_priors(run_dir: str | Path) -> str:
         raise UserError(f"run {run_dir}: not a training run folder (missing policy_config.json)") from None
 
 
+def trained_image_size(run_dir: str | Path) -> int | None:
+    """The frame size a run's policy consumes (its shards' image size); None when `run_dir`
+    is not a training run folder."""
+    try:
+        return int(json.loads((Path(run_dir) / "policy_config.json").read_text())["image_size"])
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+
+
 def check_priors(run_dir: str | Path, wam, no_priors: bool) -> None:
     """Refuse to run a policy trained with WAM priors without a WAM, unless the user says so."""
     priors = trained_priors(run_dir)

@@ -36,7 +36,7 @@ from wp_data.executor import Executor
 from wp_data.outputs import claim_output, staged_dir, staged_file, write_text
 from wp_data.sim.envs import SimEnv
 from wp_data.sim.envs.perturb import Perturbation
-from wp_data.sim.evaluation.policies import EvalPolicy
+from wp_data.sim.evaluation.policies import EvalPolicy, render_size
 
 RESULTS_VERSION = 1
 
@@ -376,9 +376,9 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
             raise UserError(f"--suite {suite}: the package ships no init states for it; suites "
                             f"that have them: {', '.join(suites_with_init_states())}")
         tasks = [str(i) for i in parse_tasks(",".join(tasks) if tasks else None, get_suite(suite).get_num_tasks())]
-        image_size = image_size or 128   # LIBERO's own demos are 128 px
+        image_size = image_size or render_size(policy, 128)   # else LIBERO's own demos' 128 px
     else:
-        tasks, image_size = list(tasks or ["lift"]), image_size or 64
+        tasks, image_size = list(tasks or ["lift"]), image_size or render_size(policy, 64)
     cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size, replan=replan, render_all=render_all,
                      horizon=horizon, seed=seed, suite=suite)
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))

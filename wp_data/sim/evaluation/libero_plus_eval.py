@@ -20,6 +20,7 @@ from wp_data.errors import UserError
 from wp_data.outputs import claim_output, staged_dir
 from wp_data.sim.envs import libero_plus as lp
 from wp_data.sim.evaluation.evaluate import EvalConfig, Trial, _cell, run_trials, write_results
+from wp_data.sim.evaluation.policies import render_size
 
 
 def asset_group(path: str) -> str:
@@ -109,7 +110,7 @@ def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | li
     if not chosen:
         raise UserError(f"LIBERO-Plus {suite}: no buildable task in categories {','.join(cats)} at levels "
                         f"{levels} ({len(skipped)} skipped for missing assets; see --list)")
-    cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size or 128, replan=replan, render_all=render_all,
+    cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size or render_size(policy, 128), replan=replan, render_all=render_all,
                      horizon=horizon, seed=seed, suite=suite, benchmark="libero-plus")
     trials = [Trial(str(t.index), t.category, t.level, 0, seed + t.index, name=t.name) for t in chosen]
     inputs = [p for p in (policy, wam) if p and Path(p).exists()]

@@ -209,6 +209,15 @@ class CheckpointPolicy:
         return np.asarray(self.policy.act(obs), np.float64).reshape(-1, self.io.action_dim)
 
 
+def render_size(spec: str, default: int) -> int:
+    """The size to render frames at for SPEC: what a run folder's policy consumes (rendering
+    more only to resize it down costs render time, most of an episode's), else `default`."""
+    if Path(spec).is_dir():
+        from wp_data.train.runtime import trained_image_size
+        return trained_image_size(spec) or default
+    return default
+
+
 def make_policy(spec: str, wam: str | None = None, seed: int = 0) -> EvalPolicy:
     """A policy object for SPEC (see the module docstring)."""
     if spec == "zero":
