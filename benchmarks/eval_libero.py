@@ -51,12 +51,12 @@ def scene_reuse(suite: str, tasks_per_category: int = 2) -> dict:
     """LIBERO-Plus scenes built once: seconds to retarget one built scene to each of a base
     task's camera, robot, language and noise tasks and reset it, against building one fresh."""
     import time
-    from wp_data.sim.envs import libero_plus as lp
+    from wp_data.sim.envs import libero_plus as lp, libero_plus_env as lpe
     first = next(t for t in lp.tasks(suite) if t.category == "camera" and not lp.missing_files(t))
     same = [t for t in lp.tasks(suite) if t.category in lp.SHARED_SCENE and lp.scene_key(t) == lp.scene_key(first)]
     picks = [t for cat in lp.SHARED_SCENE for t in [u for u in same if u.category == cat][:tasks_per_category]]
     start = time.perf_counter()
-    env = lp.LiberoPlusTask(suite, first.index, 128, ("agentview", "wrist"))
+    env = lpe.LiberoPlusTask(suite, first.index, 128, ("agentview", "wrist"))
     env.reset(0)
     build = time.perf_counter() - start
     reuse = []

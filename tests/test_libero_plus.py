@@ -16,6 +16,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from wp_data.cli import main
 from wp_data.sim.envs import libero_plus as lp
+from wp_data.sim.envs import libero_plus_env as lpe
 
 REPO = Path(__file__).resolve().parents[1]
 SUITE = "libero_object"
@@ -106,7 +107,7 @@ def _current(env) -> None:
 @pytest.mark.parametrize("category", ["camera", "robot", "language", "background", "noise", "layout"])
 def test_scene_equals_liberoplus_env(picks, category):
     task = picks[category]
-    ours = lp.LiberoPlusTask(SUITE, task.index, 128, ("agentview", "wrist"))
+    ours = lpe.LiberoPlusTask(SUITE, task.index, 128, ("agentview", "wrist"))
     ref, init_states = _upstream_env(task)
     try:
         obs = ours.reset(0)
@@ -161,10 +162,10 @@ def test_corruptions_are_upstreams_at_its_frame_size(monkeypatch):
         np.random.seed(3)
         want = fn(Image.fromarray(frame), severity=noise % 10).astype(np.uint8)
         np.random.seed(3)
-        assert np.array_equal(lp.corrupt(frame, noise), want)
-    assert np.array_equal(lp.corrupt(frame, 12), up.gaussian_blur(Image.fromarray(frame), 2).astype(np.uint8))
+        assert np.array_equal(lpe.corrupt(frame, noise), want)
+    assert np.array_equal(lpe.corrupt(frame, 12), up.gaussian_blur(Image.fromarray(frame), 2).astype(np.uint8))
     for noise in (5, 15, 25, 35, 45):
-        assert lp.corrupt(frame[:128, :128], noise).shape == (128, 128, 3)
+        assert lpe.corrupt(frame[:128, :128], noise).shape == (128, 128, 3)
 
 
 @pytest.mark.slow
@@ -173,12 +174,12 @@ def test_without_magickwand_only_motion_blur_refuses():
         "import sys; sys.modules['wand.api'] = None\n"   # as if ImageMagick's library were missing
         "import numpy as np\n"
         "from wp_data.errors import UserError\n"
-        "from wp_data.sim.envs import libero_plus as lp\n"
+        "from wp_data.sim.envs import libero_plus as lp, libero_plus_env as lpe\n"
         "lp.setup()\n"
         "assert not lp.wand_available()\n"
         "frame = np.zeros((64, 64, 3), np.uint8)\n"
-        "assert lp.corrupt(frame, 15).shape == (64, 64, 3)\n"
-        "try:\n    lp.corrupt(frame, 3)\nexcept UserError as e:\n    print('refused:', e)\n")
+        "assert lpe.corrupt(frame, 15).shape == (64, 64, 3)\n"
+        "try:\n    lpe.corrupt(frame, 3)\nexcept UserError as e:\n    print('refused:', e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert f"refused: LIBERO-Plus motion blur (noise 1-10) needs ImageMagick's MagickWand: apt-get install " \
@@ -221,7 +222,7 @@ def test_one_built_scene_serves_its_camera_robot_language_and_noise_tasks(picks)
     for t in lp.tasks(SUITE):
         if t.category in lp.SHARED_SCENE and lp.scene_key(t) == base:
             same.setdefault(t.category, []).append(t)
-    shared = lp.LiberoPlusTask(SUITE, same["language"][0].index, 128, ("agentview", "wrist"))
+    shared = lpe.LiberoPlusTask(SUITE, same["language"][0].index, 128, ("agentview", "wrist"))
     overhead = []
     try:
         for task in [same["robot"][0], same["camera"][-1], same["noise"][0], same["language"][1]]:
@@ -229,7 +230,7 @@ def test_one_built_scene_serves_its_camera_robot_language_and_noise_tasks(picks)
             shared.retarget(task.index)
             obs = shared.reset(0)
             overhead.append(time.perf_counter() - start)
-            fresh = lp.LiberoPlusTask(SUITE, task.index, 128, ("agentview", "wrist"))
+            fresh = lpe.LiberoPlusTask(SUITE, task.index, 128, ("agentview", "wrist"))
             try:
                 want = fresh.reset(0)
                 for key in ("agentview", "wrist", "state"):

@@ -111,7 +111,8 @@ class Runner:
     def _plus_env(self, index: int, cameras: tuple[str, ...]) -> SimEnv:
         """A LIBERO-Plus task's env: the built scene it shares with the last task (camera, robot,
         language and noise tasks of one base task) retargeted, else a new build (the old one closed)."""
-        from wp_data.sim.envs.libero_plus import LiberoPlusTask, scene_key, tasks
+        from wp_data.sim.envs.libero_plus import scene_key, tasks
+        from wp_data.sim.envs.libero_plus_env import LiberoPlusTask
         key = (scene_key(tasks(self.cfg.suite)[index]), 0)
         if key in self.envs:
             if self.envs[key].task_id != index:
