@@ -161,7 +161,7 @@ def register(cli) -> None:
                    help="default mcap (libero-hdf5 with --suite)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--image-size", type=int, default=None, help="frame size rendered (default: what a run folder's policy consumes, else 64, 128 with --suite)")
+    p.add_argument("--image-size", type=int, default=None, help="default 64 (128 with --suite)")
     p.add_argument("--fps", type=int, default=None,
                    help="control and camera rate: 10, 20 (default) or 30; joint states stay at 100 Hz")
     p.add_argument("--camera-jitter-ms", type=float, default=0.0, help="std of camera stamp jitter")
