@@ -36,7 +36,7 @@ MODEL = ["model.d_model=32", "model.n_heads=2", "model.conv_channels=[8,16]", "m
 TINY = {
     r"wam train ": ["--steps", "20", "--batch-size", "8", "--width", "8"],
     r"train (?!.*--smoke)": ["train.steps=4", *MODEL],
-    r"train .*--smoke": ["--smoke-steps", "30", *MODEL],
+    r"train .*--smoke": ["--smoke-steps", "60", *MODEL],
     r"sim record ": ["--episodes", "1"],
     r"eval ": ["--episodes", "1", "--levels", "1", "--horizon", "4"],
 }
