@@ -14,6 +14,7 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from servers import serve_policy_in_thread
 from wp_data.cli import main
 from wp_data.sim.envs import libero_plus as lp
 from wp_data.sim.envs import libero_plus_env as lpe
@@ -210,6 +211,27 @@ def test_expert_one_task_per_category_through_the_cli(tmp_path, suite, capsys):
     assert result["total"]["trials"] == len(result["tasks"])
     assert sum(r["success"] for r in result["tasks"]) >= len(result["tasks"]) - 1
     assert "| camera |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme,category", [("ws", "camera"), ("openpi", "noise")])
+def test_served_policies_run_libero_plus_tasks(tmp_path, scheme, category):
+    """Any policy: a `wp-data serve policy` server, over World Pilot's protocol (ws://) and
+    openpi's (openpi://), drives a LIBERO-Plus task through the evaluator's one Runner."""
+    url = serve_policy_in_thread("random").replace("ws://", f"{scheme}://")
+    out = tmp_path / scheme
+    assert main(["eval", "--benchmark", "libero-plus", "--suite", SUITE, "--policy", url, "--categories", category,
+                 "--tasks-per-category", "1", "--seed", "0", "--horizon", "8", "--replan", "4",
+                 "--image-size", "64", "--out", str(out)]) == 0
+    result = json.loads((out / "results.json").read_text())
+    (row,) = result["tasks"]
+    task = lp.tasks(SUITE)[row["task"]]
+    assert (row["name"], row["category"], row["steps"]) == (task.name, category, 18)   # 10 settling + 8
+    from liberoplus.liberoplus.envs import bddl_utils   # imported (set up) by the run above
+    bddl = lp.package_dir() / "bddl_files" / SUITE / f"{lp.base_bddl(task.name)}.bddl"
+    assert row["instruction"] == bddl_utils.get_problem_info(str(bddl))["language_instruction"]   # the BDDL's
+    (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert trial["queries"] == 2 and trial["profile"]["server"] > 0   # the server answered, and timed itself
 
 
 @pytest.mark.slow

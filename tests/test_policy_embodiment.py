@@ -4,7 +4,6 @@ request schema, and refused by an evaluation in the Panda simulator by name."""
 from __future__ import annotations
 
 import re
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
+from servers import serve_policy_in_thread
 from wp_data.serving.protocol import Client
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,12 +47,7 @@ def rig_run(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def url(rig_run):
-    from wp_data.serving.policy_server import serve_policy
-    ready, port = threading.Event(), {}
-    threading.Thread(target=serve_policy, args=(str(rig_run),), daemon=True,
-                     kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
-    assert ready.wait(60)
-    return f"ws://127.0.0.1:{port['p']}"
+    return serve_policy_in_thread(str(rig_run), timeout=60)
 
 
 def _example(state_dim: int = 7, by_name: bool = False) -> dict:

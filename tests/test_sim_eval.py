@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from servers import serve_policy_in_thread
 from wp_data.cli import main
 from wp_data.sim.evaluation.evaluate import plan_trials, summarize, wilson
 from wp_data.sim.envs.tasks import TASKS
@@ -51,13 +51,8 @@ def test_zero_policy_fails_with_two_workers_and_a_video(tmp_path):
 
 
 def test_websocket_policy_server_drives_the_loop(tmp_path):
-    from wp_data.serving.policy_server import serve_policy
-    ready, port = threading.Event(), {}
-    threading.Thread(target=serve_policy, args=("zero",), daemon=True,
-                     kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
-    assert ready.wait(20)
     out = tmp_path / "ws"
-    assert main(["eval", "--policy", f"ws://127.0.0.1:{port['p']}", "--tasks", "lift", "--axes", "language",
+    assert main(["eval", "--policy", serve_policy_in_thread("zero"), "--tasks", "lift", "--axes", "language",
                  "--levels", "3", "--episodes", "1", "--horizon", "10", "--replan", "4", "--out", str(out)]) == 0
     (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert trial["steps"] == 10 and trial["queries"] == 3      # 4 + 4 + 2 steps of 8-step chunks

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import threading
 from pathlib import Path
 
 import msgpack
@@ -15,19 +14,11 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from servers import serve_policy_in_thread
 from wp_data.cli import main
 from wp_data.errors import UserError
 from wp_data.sim.envs import libero_env
 from wp_data.sim.envs.perturb import paraphrase
-from wp_data.serving.policy_server import serve_policy
-
-
-def _serve(policy: str) -> str:
-    ready, port = threading.Event(), {}
-    threading.Thread(target=serve_policy, args=(policy,), daemon=True,
-                     kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
-    assert ready.wait(20)
-    return f"ws://127.0.0.1:{port['p']}"
 
 
 def test_libero_config_is_the_projects_own():
@@ -64,7 +55,7 @@ def test_language_axis_rewords_libero_instructions():
 def test_libero_episode_through_serve_policy(tmp_path):
     """A served policy drives a real libero_object episode: init state 0, 10 waiting steps,
     then 8 policy steps in chunks re-queried every 4; 64 px to stay quick."""
-    url = _serve("zero")
+    url = serve_policy_in_thread("zero")
     out = tmp_path / "libero"
     assert main(["eval", "--policy", url, "--suite", "libero_object", "--tasks", "0", "--episodes", "1",
                  "--horizon", "8", "--replan", "4", "--image-size", "64", "--out", str(out)]) == 0
@@ -110,7 +101,7 @@ def _openpi_obs(image=None) -> dict:
 
 def test_openpi_client_gets_bare_actions_and_text_errors():
     from websockets.sync.client import connect
-    with connect(_serve("random"), compression=None, max_size=None) as ws:
+    with connect(serve_policy_in_thread("random"), compression=None, max_size=None) as ws:
         metadata = msgpack.unpackb(ws.recv(), object_hook=_unpack_array)
         assert metadata["action_dim"] == 7
         packer = msgpack.Packer(default=_pack_array)
@@ -128,7 +119,7 @@ def test_openpi_client_gets_bare_actions_and_text_errors():
 
 def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
     """`--policy openpi://` speaks openpi's protocol (here to our own server's openpi side)."""
-    url = _serve("zero").replace("ws://", "openpi://")
+    url = serve_policy_in_thread("zero").replace("ws://", "openpi://")
     out = tmp_path / "openpi"
     assert main(["eval", "--policy", url, "--tasks", "lift", "--episodes", "1", "--horizon", "8",
                  "--replan", "4", "--image-size", "32", "--out", str(out)]) == 0

@@ -7,19 +7,16 @@ import threading
 import numpy as np
 import pytest
 
+from servers import in_thread, serve_policy_in_thread
 from wp_data.cli import build_parser
 from wp_data.serving.protocol import Client
-from wp_data.serving.policy_server import policy_handler, serve_policy
+from wp_data.serving.policy_server import policy_handler
 from wp_data.sim.evaluation.policies import RandomPolicy
 
 
 @pytest.fixture(scope="module")
 def url():
-    ready, port = threading.Event(), {}
-    threading.Thread(target=serve_policy, args=("random",), daemon=True,
-                     kwargs={"port": 0, "ready": lambda p: (port.setdefault("p", p), ready.set())}).start()
-    assert ready.wait(20)
-    return f"ws://127.0.0.1:{port['p']}"
+    return serve_policy_in_thread("random")
 
 
 def _example(size: int = 24) -> dict:
@@ -83,12 +80,8 @@ class SlowPolicy(RandomPolicy):
 def _serve_in_thread(policy, **limits) -> str:
     import asyncio
     from wp_data.serving.protocol import serve
-    ready, port = threading.Event(), {}
     handler = policy_handler(policy, **limits)
-    threading.Thread(target=lambda: asyncio.run(serve(handler, {"env": "test"}, port=0, ready=lambda p: (
-        port.setdefault("p", p), ready.set()))), daemon=True).start()
-    assert ready.wait(20)
-    return f"ws://127.0.0.1:{port['p']}"
+    return in_thread(lambda ready: asyncio.run(serve(handler, {"env": "test"}, port=0, ready=ready)))
 
 
 def test_a_1000_example_request_is_refused_at_once_and_others_are_served():

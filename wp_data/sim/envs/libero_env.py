@@ -110,7 +110,80 @@ def parse_tasks(spec: str | None, n_tasks: int) -> list[int]:
     return ids
 
 
-class LiberoTask:
+class LiberoFamilyEnv:
+    """What every LIBERO-family env shares (LIBERO and LIBERO-PRO here, LIBERO-Plus in
+    libero_plus_env): the Panda's embodiment, the step, LIBERO's settling steps and success
+    check, and the observation (images upright, 8-D state, the instruction). A subclass builds
+    `self.env` (a LIBERO `OffScreenRenderEnv`) and sets `image_size`, `cameras`, `instruction`,
+    `image_hooks` and `_raw`, and defines `reset`."""
+
+    embodiment = LIBERO_PANDA
+    fixed_init_states = True   # perturbations act after the init state is loaded
+
+    @property
+    def robosuite_env(self):
+        """The underlying robosuite env (sim, robots, objects)."""
+        return self.env.env
+
+    @property
+    def robot(self):
+        """The live robot: a hard reset builds new robot objects, so none is kept across resets."""
+        return self.robosuite_env.robots[0]
+
+    def step(self, action: np.ndarray, render: bool = True) -> dict:
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
+        self._raw, _, _, _ = self.env.step(action)
+        return self.observation(render)
+
+    def wait(self, steps: int = WAIT_STEPS) -> dict:
+        """LIBERO's settling steps (no motion, gripper open); renders after the last."""
+        obs = self.observation(render=steps == 0)
+        for i in range(steps):
+            obs = self.step(WAIT_ACTION, render=i == steps - 1)
+        return obs
+
+    def success(self) -> bool:
+        return bool(self.env.check_success())
+
+    @property
+    def raw(self) -> dict:
+        """robosuite's observation dict: object poses (`NAME_1_pos` ...), privileged."""
+        return self._raw
+
+    def state(self) -> np.ndarray:
+        from robosuite.utils.transform_utils import quat2axisangle
+        r = self._raw
+        return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
+                               r["robot0_gripper_qpos"]]).astype(np.float32)
+
+    def render_raw(self, camera: str) -> np.ndarray:
+        """The frame as robosuite renders it (OpenGL rows): what LIBERO's HDF5 files hold
+        under `macros_image_convention: opengl`; no perturbation hooks."""
+        return render_frame(self.env.sim, self.image_size, CAMERAS[camera])
+
+    def render(self, camera: str) -> np.ndarray:
+        """The frame upright (raw rotated 180 degrees), after the perturbation hooks."""
+        img = np.ascontiguousarray(self.render_raw(camera)[::-1, ::-1])   # -> the LeRobot LIBERO layout
+        for hook in self.image_hooks:
+            img = hook(camera, img)
+        return img
+
+    def observation(self, render: bool = True) -> dict:
+        obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
+        obs.update({name: obs[cam] for name, cam in DATASET_CAMERAS.items() if cam in obs})
+        obs["state"] = self.state()
+        obs["instruction"] = self.instruction
+        return obs
+
+    def sim_state(self) -> np.ndarray:
+        """The flattened MuJoCo state (what LIBERO's HDF5 `states` hold)."""
+        return self.env.get_sim_state()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class LiberoTask(LiberoFamilyEnv):
     """One LIBERO task's env, built once and reset to the suite's fixed init states.
 
     `reset(i, perturbation)` restores the nominal scene, loads init state i (LIBERO's
@@ -119,9 +192,6 @@ class LiberoTask:
     `step(action, render)` applies one 7-D action; with render=False the images are left
     out (the cost of a step is almost all rendering). A `SimEnv`.
     """
-
-    embodiment = LIBERO_PANDA
-    fixed_init_states = True   # perturbations act after the init state is loaded
 
     def __init__(self, suite: str, task_id: int, image_size: int = 128,
                  cameras: tuple[str, ...] = ("agentview", "wrist")):
@@ -170,16 +240,6 @@ class LiberoTask:
         self._nominal = scene_snapshot(self.env.sim.model)
         self._raw: dict = {}
 
-    @property
-    def robosuite_env(self):
-        """The underlying robosuite env (sim, robots, objects)."""
-        return self.env.env
-
-    @property
-    def robot(self):
-        """The live robot: a hard reset builds new robot objects, so none is kept across resets."""
-        return self.robosuite_env.robots[0]
-
     def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
         """Load the suite's init state `init_index` (modulo their number), then perturb it."""
         from wp_data.sim.envs.tasks import scene_restore
@@ -195,51 +255,6 @@ class LiberoTask:
             self.env.sim.forward()
             self._raw = self.robosuite_env._get_observations(force_update=True)
         return self.observation(render)
-
-    def step(self, action: np.ndarray, render: bool = True) -> dict:
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
-        self._raw, _, _, _ = self.env.step(action)
-        return self.observation(render)
-
-    def wait(self, steps: int = WAIT_STEPS) -> dict:
-        """LIBERO's settling steps (no motion, gripper open); renders after the last."""
-        obs = self.observation(render=steps == 0)
-        for i in range(steps):
-            obs = self.step(WAIT_ACTION, render=i == steps - 1)
-        return obs
-
-    def success(self) -> bool:
-        return bool(self.env.check_success())
-
-    @property
-    def raw(self) -> dict:
-        """robosuite's observation dict: object poses (`NAME_1_pos` ...), privileged."""
-        return self._raw
-
-    def state(self) -> np.ndarray:
-        from robosuite.utils.transform_utils import quat2axisangle
-        r = self._raw
-        return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
-                               r["robot0_gripper_qpos"]]).astype(np.float32)
-
-    def render_raw(self, camera: str) -> np.ndarray:
-        """The frame as robosuite renders it (OpenGL rows): what LIBERO's HDF5 files hold
-        under `macros_image_convention: opengl`; no perturbation hooks."""
-        return render_frame(self.env.sim, self.image_size, CAMERAS[camera])
-
-    def render(self, camera: str) -> np.ndarray:
-        """The frame upright (raw rotated 180 degrees), after the perturbation hooks."""
-        img = np.ascontiguousarray(self.render_raw(camera)[::-1, ::-1])   # -> the LeRobot LIBERO layout
-        for hook in self.image_hooks:
-            img = hook(camera, img)
-        return img
-
-    def observation(self, render: bool = True) -> dict:
-        obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
-        obs.update({name: obs[cam] for name, cam in DATASET_CAMERAS.items() if cam in obs})
-        obs["state"] = self.state()
-        obs["instruction"] = self.instruction
-        return obs
 
     # -- what the perturbation axes change after the init state is loaded ------------------
     def offset_arm(self, offsets: np.ndarray) -> None:
@@ -257,10 +272,3 @@ class LiberoTask:
         qpos = env.sim.data.get_joint_qpos(obj.joints[-1]).copy()
         qpos[:2] += [dx, dy]
         env.sim.data.set_joint_qpos(obj.joints[-1], qpos)
-
-    def sim_state(self) -> np.ndarray:
-        """The flattened MuJoCo state (what LIBERO's HDF5 `states` hold)."""
-        return self.env.get_sim_state()
-
-    def close(self) -> None:
-        self.env.close()

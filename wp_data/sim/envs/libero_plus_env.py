@@ -14,7 +14,8 @@ upstream's by construction; the tasks, categories and setup are in
   before it is turned upright, with upstream's corruption functions; fog and glass use the
   frame's size (as upstream later fixed) and fog `np.float64` (the wheel's `np.float_` is gone
   in NumPy 2).
-- Images, state, embodiment and the 10 settling steps are LIBERO's (wp_data.sim.envs.libero_env).
+- Images, state, embodiment, step and the 10 settling steps are LIBERO's
+  (`LiberoFamilyEnv` in wp_data.sim.envs.libero_env).
 """
 from __future__ import annotations
 
@@ -26,11 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.errors import UserError
-from wp_data.sim.envs.libero_env import CAMERAS, DATASET_CAMERAS, LIBERO_PANDA, WAIT_ACTION, WAIT_STEPS
+from wp_data.sim.envs.libero_env import CAMERAS, LiberoFamilyEnv
 from wp_data.sim.envs.libero_plus import (MAGICKWAND_APT, PlusTask, view_params, init_variant, base_bddl,
                                           benchmark_suite, missing_files, noise_of, package_dir, scene_key, setup,
                                           tasks, wand_available)
-from wp_data.sim.envs.robosuite_compat import render_frame, reset_gripper
+from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 
 # -- sensor noise (agentview only) -------------------------------------------------------
@@ -107,7 +108,7 @@ def corrupt(frame: np.ndarray, noise: int) -> np.ndarray:
 
 
 # -- one task's env ----------------------------------------------------------------------
-class LiberoPlusTask:
+class LiberoPlusTask(LiberoFamilyEnv):
     """One LIBERO-Plus task's env, built by liberoplus's `OffScreenRenderEnv` and reset to the
     task's init states (`LiberoTask`'s interface: a `SimEnv`).
 
@@ -115,9 +116,6 @@ class LiberoPlusTask:
     robot-init task's perturbed arm pose, and returns the observation: `agentview`, `wrist`
     (uint8 HxWx3 upright; only `cameras`), `state` (8-D), `instruction` (the BDDL's).
     """
-
-    embodiment = LIBERO_PANDA
-    fixed_init_states = True
 
     def __init__(self, suite: str, index: int, image_size: int = 128,
                  cameras: tuple[str, ...] = ("agentview", "wrist")):
@@ -149,17 +147,12 @@ class LiberoPlusTask:
         # the bddl the env read: for camera/robot/noise tasks the base task's, whose goal the expert reads
         self.bddl_file = str(Path(self.bddl_file).with_name(base_bddl(self.name) + ".bddl"))
         self.language = self.instruction = self.env.language_instruction
-        self.robot = self.robosuite_env.robots[0]
         self.scene = scene_key(self.plus)
         self.table_z = float(self.robosuite_env.workspace_offset[2])
         self.image_hooks: list = []
         self.perturbation = None
         self._stepped = False
         self._raw: dict = {}
-
-    @property
-    def robosuite_env(self):
-        return self.env.env
 
     def retarget(self, index: int) -> None:
         """Make this built scene task `index`'s, which must share it (`scene_key`): move the
@@ -232,55 +225,15 @@ class LiberoPlusTask:
         return self.observation(render)
 
     def step(self, action: np.ndarray, render: bool = True) -> dict:
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
-        self._raw, _, _, _ = self.env.step(action)
-        self._stepped = True
-        return self.observation(render)
-
-    def wait(self, steps: int = WAIT_STEPS) -> dict:
-        obs = self.observation(render=steps == 0)
-        for i in range(steps):
-            obs = self.step(WAIT_ACTION, render=i == steps - 1)
-        return obs
-
-    def success(self) -> bool:
-        return bool(self.env.check_success())
-
-    @property
-    def raw(self) -> dict:
-        return self._raw
-
-    def state(self) -> np.ndarray:
-        from robosuite.utils.transform_utils import quat2axisangle
-        r = self._raw
-        return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
-                               r["robot0_gripper_qpos"]]).astype(np.float32)
+        self._stepped = True   # noise starts with the first step's frames
+        return super().step(action, render)
 
     def render_raw(self, camera: str) -> np.ndarray:
         """The frame as robosuite renders it (OpenGL rows), with the task's sensor noise on agentview."""
-        img = render_frame(self.env.sim, self.image_size, CAMERAS[camera])
+        img = super().render_raw(camera)
         if self.noise and camera == "agentview" and self._stepped:
             img = corrupt(img, self.noise)
         return img
-
-    def render(self, camera: str) -> np.ndarray:
-        img = np.ascontiguousarray(self.render_raw(camera)[::-1, ::-1])
-        for hook in self.image_hooks:
-            img = hook(camera, img)
-        return img
-
-    def observation(self, render: bool = True) -> dict:
-        obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
-        obs.update({name: obs[cam] for name, cam in DATASET_CAMERAS.items() if cam in obs})
-        obs["state"] = self.state()
-        obs["instruction"] = self.instruction
-        return obs
-
-    def sim_state(self) -> np.ndarray:
-        return self.env.get_sim_state()
-
-    def close(self) -> None:
-        self.env.close()
 
 
 def make_env(bddl_file: str, image_size: int, use_camera_obs: bool = True, hard_reset: bool = True):
