@@ -115,18 +115,29 @@ def test_a_lock_left_by_a_killed_writer_is_taken_over(tmp_path):
 
 @pytest.mark.slow
 def test_two_concurrent_ingests_one_refuses_one_writes(tmp_path):
-    # both start at once; each takes seconds to write, far longer than the two start-ups differ
+    """Two real ingests into one folder: the second, started while the first holds the
+    output, refuses naming it; the first finishes. The first is paused (SIGSTOP) while it
+    holds the lock, so the overlap does not hang on how fast either starts up."""
     src = tmp_path / "rec"
     src.mkdir()
     write_libero_hdf5(src / "LIVING_ROOM_SCENE2_put_the_box_in_the_basket_demo.hdf5", 16, T=100, seed=3)
     out = tmp_path / "ds"
     args = [sys.executable, "-m", "wp_data.cli", "ingest", str(src), "--profile", str(PROFILE), "--out", str(out)]
-    runs = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    errs = [p.communicate(timeout=300)[1] for p in runs]
-    done = [(p.returncode, e) for p, e in zip(runs, errs)]
-    (ok, ok_err), (refused, refused_err) = sorted(done, key=lambda d: d[0])
-    assert (ok, refused) == (0, 2), done
-    assert "in use by `wp-data ingest`" in refused_err and "Traceback" not in refused_err
+    first = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lock, deadline = tmp_path / ".ds.wp_lock", time.monotonic() + 240
+    while not (lock.is_file() and f'"pid": {first.pid}' in lock.read_text()):
+        assert first.poll() is None and time.monotonic() < deadline, "the first ingest never held its output"
+        time.sleep(0.05)
+    first.send_signal(signal.SIGSTOP)
+    try:
+        second = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    finally:
+        first.send_signal(signal.SIGCONT)
+    _, first_err = first.communicate(timeout=300)
+    assert first.returncode == 0, first_err[-2000:]
+    assert second.returncode == 2, second.stderr[-2000:]
+    assert "in use by `wp-data ingest`" in second.stderr and f"pid {first.pid}" in second.stderr
+    assert "Traceback" not in second.stderr
     assert outputs.own_output(out, "ingest")
 
 

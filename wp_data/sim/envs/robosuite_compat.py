@@ -84,12 +84,67 @@ def reset_gripper(robot) -> None:
 
 
 def render_frame(sim, size: int, camera: str) -> np.ndarray:
-    """`sim.render` in this sim's own GL context. robosuite 1.4 draws into whichever context
-    is current, and each env makes its own current when it is built: with two envs alive in
-    one process (an evaluator worker's tasks), the older one's frames came out of the newer
-    one's context, with the wrong textures."""
-    ctx = sim._render_context_offscreen
-    if ctx is not None:
-        ctx.gl_ctx.make_current()
-    return sim.render(size, size, camera_name=camera)
+    """What `sim.render(size, size, camera_name=camera)` gives, bit for bit, in less time:
 
+    - in this sim's own GL context: robosuite 1.4 draws into whichever context is current, and
+      each env makes its own current when it is built; with two envs alive in one process (an
+      evaluator worker's tasks), the older one's frames came out of the newer one's context,
+      with the wrong textures;
+    - without the meshes that lie wholly outside the camera's view. On Mesa's CPU renderer a
+      frame's cost is the vertex work of every mesh drawn (a LIBERO scene holds ~300k
+      triangles), whatever the frame's size; a mesh outside the view frustum adds no pixel,
+      unless a light casts its shadow or a mirror (a reflective plane or box) shows it, and
+      then nothing is left out.
+    """
+    import mujoco
+    ctx = sim._render_context_offscreen
+    if ctx is None or size > ctx.con.offWidth or size > ctx.con.offHeight:
+        return sim.render(size, size, camera_name=camera)   # robosuite grows its buffer first
+    ctx.gl_ctx.make_current()
+    model = sim.model._model
+    ctx.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+    ctx.cam.fixedcamid = sim.model.camera_name2id(camera)
+    mujoco.mjv_updateScene(model, sim.data._data, ctx.vopt, ctx.pert, ctx.cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn)
+    _skip_meshes_out_of_view(model, ctx.scn)
+    viewport = mujoco.MjrRect(0, 0, size, size)
+    mujoco.mjr_render(viewport, ctx.scn, ctx.con)
+    rgb = np.empty((size, size, 3), np.uint8)
+    mujoco.mjr_readPixels(rgb=rgb, depth=None, viewport=viewport, con=ctx.con)
+    return rgb
+
+
+def _skip_meshes_out_of_view(model, scn) -> None:
+    """Mark the scene's mesh geoms whose bounding sphere lies wholly outside the (square)
+    view frustum as drawing nothing (`mjGEOM_NONE`); the scene is rebuilt for every frame."""
+    import mujoco
+    flags = scn.flags
+    if flags[mujoco.mjtRndFlag.mjRND_SHADOW] and any(scn.lights[i].castshadow for i in range(scn.nlight)):
+        return   # a mesh out of view can cast a shadow into it
+    geoms = [scn.geoms[i] for i in range(scn.ngeom)]
+    mirrors = (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_BOX)   # what MuJoCo renders reflecting
+    if flags[mujoco.mjtRndFlag.mjRND_REFLECTION] and any(g.type in mirrors and g.reflectance > 0 for g in geoms):
+        return   # or be seen in a mirror
+    cam = scn.camera[0]
+    if cam.orthographic or cam.frustum_width:
+        return
+    forward, up, eye = np.asarray(cam.forward), np.asarray(cam.up), np.asarray(cam.pos)
+    # side planes through the eye: (normal in camera axes right, up, forward)
+    near, top, bottom = cam.frustum_near, cam.frustum_top, cam.frustum_bottom
+    half = 0.5 * (top - bottom)   # a square frame: as wide as high, about frustum_center
+    right = np.cross(forward, up)
+    normals = []
+    for axis, lo, hi in ((right, cam.frustum_center - half, cam.frustum_center + half), (up, bottom, top)):
+        for slope, sign in ((hi / near, 1.0), (lo / near, -1.0)):
+            n = sign * (axis - slope * forward)
+            normals.append(n / np.linalg.norm(n))
+    normals = np.array(normals + [-forward])   # the last: behind the near plane
+    offsets = np.array([0.0] * 4 + [-near])
+    mesh = [g for g in geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH and g.objtype == mujoco.mjtObj.mjOBJ_GEOM]
+    if not mesh:
+        return
+    centres = np.array([g.pos for g in mesh]) - eye
+    radii = model.geom_rbound[[g.objid for g in mesh]] * 1.01 + 1e-3   # a margin for rounding
+    outside = (centres @ normals.T - offsets > radii[:, None]).any(axis=1)
+    for geom, out in zip(mesh, outside):
+        if out:
+            geom.type = mujoco.mjtGeom.mjGEOM_NONE
