@@ -181,3 +181,33 @@ def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
         np.testing.assert_array_equal(again["agentview"], nominal["agentview"])   # the scene is restored
     finally:
         task.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("suite,task", [("libero_object", 0), ("libero_spatial", 3)])
+def test_frames_leave_out_only_meshes_out_of_view(suite, task, monkeypatch):
+    """render_frame equals robosuite's own sim.render bit for bit, over random steps, both
+    cameras and three sizes; in libero_object's scene it leaves meshes out (the wrist camera
+    sees little of the arm), in this libero_spatial one a reflective box (the stove) could
+    show any of them, so it leaves none out."""
+    from wp_data.sim.envs import robosuite_compat
+    skipped = []
+    real = robosuite_compat._skip_meshes_out_of_view
+
+    def counting(model, scn):
+        real(model, scn)
+        skipped.append(sum(scn.geoms[i].type == 1001 for i in range(scn.ngeom)))   # mjGEOM_NONE
+    monkeypatch.setattr(robosuite_compat, "_skip_meshes_out_of_view", counting)
+    env = libero_env.LiberoTask(suite, task, 128, ("agentview", "wrist"))
+    try:
+        env.reset(0, render=False)
+        sim, rng = env.env.sim, np.random.default_rng(0)
+        for _ in range(12):
+            for camera in libero_env.CAMERAS.values():
+                for size in (64, 128, 224):
+                    assert np.array_equal(robosuite_compat.render_frame(sim, size, camera),
+                                          sim.render(size, size, camera_name=camera)), (camera, size)
+            env.step(rng.uniform(-1, 1, 7), render=False)
+    finally:
+        env.close()
+    assert (max(skipped) > 10) if suite == "libero_object" else (max(skipped) == 0)
