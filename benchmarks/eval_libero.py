@@ -9,7 +9,11 @@ camera), in the same run. Then the `random` policy (8-step chunks) with both cam
 rendered at 128 px before each query, as a vision policy needs them (what `wp-data eval`
 does), with 1 and 2 worker processes; then rendering at every step, to show what that
 saves; and with --policy, that trained run with its WAM in the loop (e.g. a LIBERO demo's
-`libero_demo_out/runs/both` and `libero_demo_out/wam`); then LIBERO-Plus's scene reuse: the
+`libero_demo_out/runs/both` and `libero_demo_out/wam`), against its own anchor: the actions it
+chose, replayed on the same scenes with no policy, no WAM and no rendering, in the same
+process (the same trajectories, so the same contacts: physics time depends on what the arm
+does, and zero actions touch nothing), and with 2 workers (its share against the 1-worker
+anchor, as the random 2-worker row's); then LIBERO-Plus's scene reuse: the
 seconds to retarget one built scene to a base task's camera, robot, language and noise tasks
 and reset it, against a fresh build (`--no-plus` skips it). Each row gives its share of the
 physics-only rate and the profile of its episodes' time (reset, physics, render, WAM,
@@ -45,6 +49,70 @@ def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int |
             "image_size": cfg.image_size, "episodes": episodes, "env_steps": steps, "wall_s": round(wall, 2),
             "steps_per_s_wall": round(steps / wall, 2), "steps_per_s_in_episode": round(steps / busy * workers, 2),
             "profile_share": profile(records)["share"]}
+
+
+class Recorded:
+    """A policy whose chunks are kept per episode, for `Replayed`."""
+
+    def __init__(self, policy):
+        self.policy, self.cameras, self.io, self.seconds = policy, policy.cameras, policy.io, policy.seconds
+        self.episodes: list[list] = []
+
+    def bind(self, env, seed: int) -> None:
+        self.policy.bind(env, seed)
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.episodes.append([])
+
+    def act(self, obs: dict):
+        chunk = self.policy.act(obs)
+        self.episodes[-1].append(chunk)
+        return chunk
+
+
+class Replayed:
+    """The recorded chunks again, episode by episode: no policy, no WAM, no image."""
+    cameras: tuple[str, ...] = ()
+
+    def __init__(self, recorded: Recorded):
+        self.io, self.seconds, self.left = recorded.io, {}, list(recorded.episodes)
+
+    def bind(self, env, seed: int) -> None:
+        pass
+
+    def reset(self) -> None:
+        self.chunks = iter(self.left.pop(0))
+
+    def act(self, obs: dict):
+        return next(self.chunks)
+
+
+def measure_replayed(suite: str, episodes: int, horizon: int, policy: str, wam: str | None) -> list[dict]:
+    """`policy` in the loop, then the same actions replayed (its anchor), one process."""
+    import time
+    from wp_data.sim.evaluation.evaluate import EvalConfig, Runner, plan_trials, profile
+    from wp_data.sim.evaluation.policies import render_size
+    cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, image_size=render_size(policy, 128), suite=suite)
+    trials = plan_trials(["0"], ["none"], [0], episodes, suite=suite)
+    runner = Runner(cfg)
+    runner.policy = Recorded(runner.policy)
+    rows = []
+    for render in ("before each query", "none (its actions replayed)"):
+        start = time.perf_counter()
+        records = [runner.run(t) for t in trials]
+        wall = time.perf_counter() - start
+        steps, busy = sum(r["steps"] for r in records), sum(r["seconds"] for r in records)
+        rows.append({"suite": suite, "policy": Path(policy).name, "wam": bool(wam) and not rows, "workers": 1,
+                     "render": render, "image_size": cfg.image_size, "episodes": episodes, "env_steps": steps,
+                     "wall_s": round(wall, 2), "steps_per_s_wall": round(steps / wall, 2),
+                     "steps_per_s_in_episode": round(steps / busy, 2), "profile_share": profile(records)["share"],
+                     "steps_per_episode": [r["steps"] for r in records]})
+        if isinstance(runner.policy, Recorded):
+            runner.policy, runner.cameras = Replayed(runner.policy), ()
+    if rows[0]["steps_per_episode"] != rows[1]["steps_per_episode"]:
+        raise SystemExit("the replay left the recorded trajectories: the anchor would not be the same scenes")
+    return rows
 
 
 def scene_reuse(suite: str, tasks_per_category: int = 2) -> dict:
@@ -83,19 +151,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-plus", action="store_true", help="skip the LIBERO-Plus scene-reuse timing")
     ap.add_argument("--out", default="benchmarks/results/eval_libero.json")
     args = ap.parse_args(argv)
+    # the 1-worker rows first: a 2-worker row's pool is still winding down as the next row starts
     rows = [measure(args.suite, 1, args.episodes, args.horizon, None, "zero", render_all=False),   # the anchor
-            measure(args.suite, 1, args.episodes, args.horizon, 8),
-            measure(args.suite, 2, args.episodes, args.horizon, 8)]
+            measure(args.suite, 1, args.episodes, args.horizon, 8)]
     if not args.workers_only:
         rows.append(measure(args.suite, 1, args.episodes, args.horizon, 1))
-    if args.policy:
-        rows.append(measure(args.suite, 1, args.episodes, args.horizon, None, args.policy, args.wam, render_all=False))
     anchor = rows[0]["steps_per_s_in_episode"]
+    if args.policy:
+        looped, replayed = measure_replayed(args.suite, args.episodes, args.horizon, args.policy, args.wam)
+        looped["share_of_physics_only"] = round(looped["steps_per_s_in_episode"] / replayed["steps_per_s_in_episode"], 3)
+        replayed["share_of_physics_only"] = 1.0
+        rows += [looped, replayed]
+    rows.append(measure(args.suite, 2, args.episodes, args.horizon, 8))
+    if args.policy:   # as `wp-data eval --workers 2` runs it: each worker with its core's share of torch threads
+        rows.append(measure(args.suite, 2, args.episodes, args.horizon, None, args.policy, args.wam, render_all=False))
+    for r in rows:
+        r.setdefault("share_of_physics_only", round(r["steps_per_s_in_episode"] / anchor, 3))
     print("| policy | WAM | workers | render | env steps | steps/s wall | steps/s in-episode | of physics only | "
           "physics | render | WAM | policy | ipc | reset |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        r["share_of_physics_only"] = round(r["steps_per_s_in_episode"] / anchor, 3)
         p = r["profile_share"]
         print(f"| {r['policy']} | {'yes' if r['wam'] else 'no'} | {r['workers']} | {r['render']} | {r['env_steps']} | "
               f"{r['steps_per_s_wall']} | {r['steps_per_s_in_episode']} | {100 * r['share_of_physics_only']:.0f}% | "

@@ -124,6 +124,11 @@ class Runner:
         self.envs[key].cameras = cameras
         return self.envs[key]
 
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
     def _start(self, env: SimEnv, trial: Trial, pert: Perturbation | None) -> tuple[dict, int, int]:
         """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
         if not self.cfg.suite:
@@ -187,9 +192,14 @@ def _frame(obs: dict) -> np.ndarray:
 _RUNNER: Runner | None = None
 
 
-def _worker_init(cfg: EvalConfig) -> None:
+def _worker_init(cfg: EvalConfig, torch_threads: int) -> None:
     global _RUNNER
     os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+    # one process per core's share: with 2 workers on 2 cores, each worker's default 2 torch
+    # threads spun against the other's physics and rendering (measured: policy and WAM 17-34%
+    # of an episode instead of 6%, docs/sim.md)
+    torch.set_num_threads(torch_threads)
     _RUNNER = Runner(cfg)
 
 
@@ -203,9 +213,12 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
     bar = tqdm(total=len(trials), desc="eval", unit="ep", file=sys.stderr, disable=not progress)
     start = time.perf_counter()
     records, ok = [], 0
+    import torch
+    threads = torch.get_num_threads()   # this process's, given back when the trials are done
     # this process runs trials too, and loads the policy first: one that cannot load fails once, clearly
     results = Executor(workers=workers).map(_worker_run, [(t,) for t in trials], setup=_worker_init,
-                                            setup_args=(cfg,), parent_works=True)
+                                            setup_args=(cfg, max(1, (os.cpu_count() or 1) // workers)),
+                                            parent_works=True)
     try:
         for rec in results:
             records.append(rec)
@@ -214,6 +227,11 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
             bar.update(1)
     finally:
         bar.close()
+        torch.set_num_threads(threads)
+        global _RUNNER
+        if _RUNNER is not None:   # this process's envs (GL contexts, ~1 GB a LIBERO scene) go now
+            _RUNNER.close()
+            _RUNNER = None
     return records, time.perf_counter() - start
 
 
