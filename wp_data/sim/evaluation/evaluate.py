@@ -118,8 +118,7 @@ class Runner:
             if self.envs[key].task_id != index:
                 self.envs[key].retarget(index)
         else:
-            for old in list(self.envs):   # one trial per task: keep one scene alive
-                self.envs.pop(old).close()
+            self.close()   # one trial per task: keep one scene alive
             self.envs[key] = LiberoPlusTask(self.cfg.suite, index, self.cfg.image_size, cameras)
         self.envs[key].cameras = cameras
         return self.envs[key]
@@ -209,6 +208,7 @@ def _worker_run(trial: Trial) -> dict:
 
 def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress: bool = True) -> tuple[list[dict], float]:
     """Run every trial (in `workers` processes); returns (records in trial order, wall seconds)."""
+    global _RUNNER
     from tqdm import tqdm
     bar = tqdm(total=len(trials), desc="eval", unit="ep", file=sys.stderr, disable=not progress)
     start = time.perf_counter()
@@ -228,7 +228,6 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
     finally:
         bar.close()
         torch.set_num_threads(threads)
-        global _RUNNER
         if _RUNNER is not None:   # this process's envs (GL contexts, ~1 GB a LIBERO scene) go now
             _RUNNER.close()
             _RUNNER = None
