@@ -49,3 +49,18 @@ def pytest_sessionfinish(session, exitstatus):
             session.config.get_terminal_writer().line(
                 "tests wrote into the checkout:\n  " + "\n  ".join(new), red=True)
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+@pytest.fixture(autouse=True)
+def normal_scheduling():
+    """No test leaves its thread real-time (see scheduling.py): the rest of the suite, and
+    everything this worker starts, would inherit SCHED_FIFO 99. The policy is put back either
+    way, so one offender fails alone."""
+    from scheduling import policy, restore
+    before = policy()
+    yield
+    after = policy()
+    if after != before:
+        restore(before)
+        pytest.fail(f"the test left its thread on scheduling policy {after} (was {before}): an AV1 "
+                    "encoder opened on this thread as root (SVT-AV1 makes it SCHED_FIFO 99)?", pytrace=False)

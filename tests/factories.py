@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from scheduling import kept_scheduling
+
 INSTRUCTIONS = ["put the bowl on the plate", "open the top drawer"]
 
 
@@ -80,7 +82,7 @@ def write_libero_hdf5(path: Path, n_demos: int = 3, T: int = 24, seed: int = 0, 
 def _encode_mp4(path: Path, frames: np.ndarray, fps: int, codec: str = "libsvtav1") -> None:
     import av
     path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as c:
+    with kept_scheduling(), av.open(str(path), "w") as c:   # SVT-AV1 as root: see scheduling.py
         s = c.add_stream(codec, rate=fps)
         s.width, s.height, s.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
         if codec == "libsvtav1":
@@ -156,13 +158,14 @@ def write_lerobot_v30(root: Path, n_episodes: int = 3, T: int = 20, fps: int = 2
                 "action": {"dtype": "float32", "shape": (7,), "names": None}}
     ds = LeRobotDataset.create("test/v30", fps=fps, features=features, root=root, use_videos=True)
     truth = []
-    for e in range(n_episodes):
-        d = synthetic_demo(T + e, rng, size)
-        state = np.concatenate([d["ee_states"], d["gripper_states"]], 1)
-        for t in range(len(state)):
-            ds.add_frame({"observation.images.image": d["agentview"][t], "observation.state": state[t],
-                          "action": d["actions"][t], "task": INSTRUCTIONS[e % 2]})
-        ds.save_episode()
-        truth.append(dict(d, state=state, task=INSTRUCTIONS[e % 2]))
-    ds.finalize()
+    with kept_scheduling():   # lerobot encodes AV1 on this thread here (see scheduling.py)
+        for e in range(n_episodes):
+            d = synthetic_demo(T + e, rng, size)
+            state = np.concatenate([d["ee_states"], d["gripper_states"]], 1)
+            for t in range(len(state)):
+                ds.add_frame({"observation.images.image": d["agentview"][t], "observation.state": state[t],
+                              "action": d["actions"][t], "task": INSTRUCTIONS[e % 2]})
+            ds.save_episode()
+            truth.append(dict(d, state=state, task=INSTRUCTIONS[e % 2]))
+        ds.finalize()
     return truth

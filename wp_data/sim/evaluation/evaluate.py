@@ -118,15 +118,22 @@ class Runner:
             if self.envs[key].task_id != index:
                 self.envs[key].retarget(index)
         else:
-            self.close()   # one trial per task: keep one scene alive
+            self.close_envs()   # one trial per task: keep one scene alive
             self.envs[key] = LiberoPlusTask(self.cfg.suite, index, self.cfg.image_size, cameras)
         self.envs[key].cameras = cameras
         return self.envs[key]
 
-    def close(self) -> None:
+    def close_envs(self) -> None:
         for env in self.envs.values():
             env.close()
         self.envs.clear()
+
+    def close(self) -> None:
+        """The envs, and the policy's connections (a remote policy's or WAM's websocket)."""
+        self.close_envs()
+        close = getattr(self.policy, "close", None)
+        if close is not None:
+            close()
 
     def _start(self, env: SimEnv, trial: Trial, pert: Perturbation | None) -> tuple[dict, int, int]:
         """Reset for the trial: (first observation, policy steps allowed, wait steps run)."""
@@ -228,7 +235,7 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
     finally:
         bar.close()
         torch.set_num_threads(threads)
-        if _RUNNER is not None:   # this process's envs (GL contexts, ~1 GB a LIBERO scene) go now
+        if _RUNNER is not None:   # this process's envs (GL contexts, ~1 GB a LIBERO scene) and sockets go now
             _RUNNER.close()
             _RUNNER = None
     return records, time.perf_counter() - start

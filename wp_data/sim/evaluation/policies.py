@@ -45,6 +45,8 @@ class EvalPolicy(Protocol):
         """The next action chunk for `obs` (SimEnv's observation dict): [n, action dim], n >= 1."""
         ...
 
+    # optional: close() ends what the policy holds open (a server's websocket, a WAM)
+
 
 class ZeroPolicy:
     """Zero actions of the bound env's action dim (`embodiment` until bound: the robosuite Panda)."""
@@ -149,6 +151,9 @@ class WebsocketPolicy:
                             f"expected (1, K, {self.chunk.dim})")
         return self.chunk({"actions": actions[0]})["actions"].astype(np.float64)
 
+    def close(self) -> None:
+        self.client.close()
+
 
 class OpenpiPolicy:
     """A remote policy on openpi's protocol: sends the bare observation map openpi's LIBERO
@@ -187,6 +192,9 @@ class OpenpiPolicy:
                             f"expected (K, {self.chunk.dim})")
         return self.chunk({"actions": actions})["actions"].astype(np.float64)
 
+    def close(self) -> None:
+        self.client.close()
+
 
 class CheckpointPolicy:
     """A trained run folder, loaded through the trainer's runtime."""
@@ -207,6 +215,10 @@ class CheckpointPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         return np.asarray(self.policy.act(obs), np.float64).reshape(-1, self.io.action_dim)
+
+    def close(self) -> None:
+        if self.policy.wam is not None:   # opened here from --wam (a folder or a ws:// server)
+            self.policy.wam.close()
 
 
 def render_size(spec: str, default: int) -> int:
