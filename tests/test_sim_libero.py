@@ -125,6 +125,9 @@ def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
                  "--replan", "4", "--image-size", "32", "--out", str(out)]) == 0
     (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert (trial["steps"], trial["queries"]) == (8, 2)
+    # the eval closed its connection: no websocket thread of it outlives the command
+    import threading
+    assert not [t.name for t in threading.enumerate() if "recv_events" in t.name or "keepalive" in t.name]
 
 
 @pytest.mark.slow
