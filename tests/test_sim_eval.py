@@ -96,3 +96,33 @@ def test_frames_render_at_the_size_a_run_folders_policy_consumes(tmp_path):
     assert render_size(str(tmp_path), 128) == 48
     assert render_size("ws://127.0.0.1:1", 128) == 128 and render_size("expert", 64) == 64
 
+
+
+def test_progress_moves_as_trials_end(monkeypatch):
+    """With workers, records come back in trial order and this process's own trials (taken
+    from the back) all at the end; the bar still counts each trial as it ends, not only when
+    its record's turn comes (a 120-trial LIBERO-Plus run showed 0/120 for minutes)."""
+    import tqdm
+    from wp_data.sim.evaluation.evaluate import EvalConfig, run_trials
+    calls = []
+
+    class Bar:
+        def __init__(self, *a, **k):
+            pass
+
+        def update(self, n=1):
+            calls.append("update")
+
+        def set_postfix(self, **k):
+            calls.append("postfix")
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(tqdm, "tqdm", Bar)
+    trials = plan_trials(["lift"], ["none"], [0], 3)
+    records, _ = run_trials(EvalConfig(policy="zero", horizon=3), trials, workers=2)
+    assert [r["episode"] for r in records] == [0, 1, 2]
+    assert calls.count("update") == 3
+    # the parent's trial (the last) ends before any record is handed on in order
+    assert calls[0] == "update", calls

@@ -222,16 +222,17 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
     records, ok = [], 0
     import torch
     threads = torch.get_num_threads()   # this process's, given back when the trials are done
-    # this process runs trials too, and loads the policy first: one that cannot load fails once, clearly
+    # this process runs trials too, and loads the policy first: one that cannot load fails once, clearly.
+    # The bar moves as each trial ends (records come back in trial order, and this process's own
+    # trials, taken from the back, all come back at the end)
     results = Executor(workers=workers).map(_worker_run, [(t,) for t in trials], setup=_worker_init,
                                             setup_args=(cfg, max(1, (os.cpu_count() or 1) // workers)),
-                                            parent_works=True)
+                                            parent_works=True, on_done=lambda i: bar.update(1))
     try:
         for rec in results:
             records.append(rec)
             ok += rec["success"]
-            bar.set_postfix(success=f"{ok}/{len(records)}", refresh=False)
-            bar.update(1)
+            bar.set_postfix(success=f"{ok}/{len(records)}")
     finally:
         bar.close()
         torch.set_num_threads(threads)
