@@ -97,7 +97,6 @@ def test_frames_render_at_the_size_a_run_folders_policy_consumes(tmp_path):
     assert render_size("ws://127.0.0.1:1", 128) == 128 and render_size("expert", 64) == 64
 
 
-
 def test_progress_moves_as_trials_end(monkeypatch):
     """With workers, records come back in trial order and this process's own trials (taken
     from the back) all at the end; the bar still counts each trial as it ends, not only when
