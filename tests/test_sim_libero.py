@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import threading
 from pathlib import Path
 
 import msgpack
@@ -189,28 +190,34 @@ def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
 @pytest.mark.slow
 @pytest.mark.parametrize("suite,task", [("libero_object", 0), ("libero_spatial", 3)])
 def test_frames_leave_out_only_meshes_out_of_view(suite, task, monkeypatch):
-    """render_frame equals robosuite's own sim.render bit for bit, over random steps, both
-    cameras and three sizes; in libero_object's scene it leaves meshes out (the wrist camera
+    """render_frame, and CameraThreads drawing both cameras at once, equal robosuite's own
+    sim.render bit for bit, over random steps, both cameras and three sizes; in libero_object's scene it leaves meshes out (the wrist camera
     sees little of the arm), in this libero_spatial one a reflective box (the stove) could
     show any of them, so it leaves none out."""
-    from wp_data.sim.envs import robosuite_compat
+    from wp_data.sim.envs import rendering
     skipped = []
-    real = robosuite_compat._skip_meshes_out_of_view
+    real = rendering._skip_meshes_out_of_view
 
     def counting(model, scn):
         real(model, scn)
         skipped.append(sum(scn.geoms[i].type == 1001 for i in range(scn.ngeom)))   # mjGEOM_NONE
-    monkeypatch.setattr(robosuite_compat, "_skip_meshes_out_of_view", counting)
+    monkeypatch.setattr(rendering, "_skip_meshes_out_of_view", counting)
     env = libero_env.LiberoTask(suite, task, 128, ("agentview", "wrist"))
+    cameras, at_once = list(libero_env.CAMERAS.values()), rendering.CameraThreads()
     try:
         env.reset(0, render=False)
         sim, rng = env.env.sim, np.random.default_rng(0)
         for _ in range(12):
-            for camera in libero_env.CAMERAS.values():
-                for size in (64, 128, 224):
-                    assert np.array_equal(robosuite_compat.render_frame(sim, size, camera),
-                                          sim.render(size, size, camera_name=camera)), (camera, size)
+            for size in (64, 128, 224):
+                robosuites = [sim.render(size, size, camera_name=camera) for camera in cameras]
+                for camera, frame in zip(cameras, robosuites):
+                    assert np.array_equal(rendering.render_frame(sim, size, camera), frame), (camera, size)
+                for camera, frame, drawn in zip(cameras, robosuites, at_once.render(sim, size, cameras)):
+                    assert np.array_equal(drawn, frame), ("at once", camera, size)
             env.step(rng.uniform(-1, 1, 7), render=False)
+        assert any(t.name.startswith("camera") for t in threading.enumerate())   # drawn on a thread of its own
     finally:
+        at_once.close()
         env.close()
+    assert not any(t.name.startswith("camera") for t in threading.enumerate())
     assert (max(skipped) > 10) if suite == "libero_object" else (max(skipped) == 0)

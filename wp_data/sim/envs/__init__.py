@@ -70,4 +70,9 @@ class SimEnv(Protocol):
 
     def observation(self, render: bool = True) -> dict: ...
 
+    def open_cameras(self) -> None:
+        """Get ready to draw `cameras` (GL contexts, made by the first frame otherwise): the
+        evaluator calls it as it builds the scene, so an episode's time holds no set-up."""
+        ...
+
     def close(self) -> None: ...

@@ -27,7 +27,8 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.sim.envs import Embodiment
 from wp_data.sim.envs.libero_config import configure
-from wp_data.sim.envs.robosuite_compat import render_frame, reset_gripper
+from wp_data.sim.envs.rendering import CameraThreads
+from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -119,6 +120,7 @@ class LiberoFamilyEnv:
 
     embodiment = LIBERO_PANDA
     fixed_init_states = True   # perturbations act after the init state is loaded
+    _drawing: CameraThreads | None = None   # made on the first frame, freed by close
 
     @property
     def robosuite_env(self):
@@ -159,17 +161,36 @@ class LiberoFamilyEnv:
     def render_raw(self, camera: str) -> np.ndarray:
         """The frame as robosuite renders it (OpenGL rows): what LIBERO's HDF5 files hold
         under `macros_image_convention: opengl`; no perturbation hooks."""
-        return render_frame(self.env.sim, self.image_size, CAMERAS[camera])
+        return self.raw_frames([camera])[0]
+
+    def open_cameras(self) -> None:
+        self.drawing().open(self.env.sim, [CAMERAS[c] for c in self.cameras])
+
+    def drawing(self) -> CameraThreads:
+        if self._drawing is None:
+            self._drawing = CameraThreads()
+        return self._drawing
+
+    def raw_frames(self, cameras: list[str]) -> list[np.ndarray]:
+        """`render_raw` of each camera, drawn at once (`CameraThreads`)."""
+        return self.drawing().render(self.env.sim, self.image_size, [CAMERAS[c] for c in cameras])
+
+    def frames(self, cameras: list[str]) -> dict[str, np.ndarray]:
+        """Each camera's frame upright (raw rotated 180 degrees), after the perturbation hooks."""
+        out = {}
+        for camera, raw in zip(cameras, self.raw_frames(cameras)):
+            img = np.ascontiguousarray(raw[::-1, ::-1])   # -> the LeRobot LIBERO layout
+            for hook in self.image_hooks:
+                img = hook(camera, img)
+            out[camera] = img
+        return out
 
     def render(self, camera: str) -> np.ndarray:
         """The frame upright (raw rotated 180 degrees), after the perturbation hooks."""
-        img = np.ascontiguousarray(self.render_raw(camera)[::-1, ::-1])   # -> the LeRobot LIBERO layout
-        for hook in self.image_hooks:
-            img = hook(camera, img)
-        return img
+        return self.frames([camera])[camera]
 
     def observation(self, render: bool = True) -> dict:
-        obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
+        obs = self.frames(list(self.cameras)) if render else {}
         obs.update({name: obs[cam] for name, cam in DATASET_CAMERAS.items() if cam in obs})
         obs["state"] = self.state()
         obs["instruction"] = self.instruction
@@ -180,6 +201,8 @@ class LiberoFamilyEnv:
         return self.env.get_sim_state()
 
     def close(self) -> None:
+        if self._drawing is not None:
+            self._drawing.close()
         self.env.close()
 
 

@@ -228,12 +228,13 @@ class LiberoPlusTask(LiberoFamilyEnv):
         self._stepped = True   # noise starts with the first step's frames
         return super().step(action, render)
 
-    def render_raw(self, camera: str) -> np.ndarray:
-        """The frame as robosuite renders it (OpenGL rows), with the task's sensor noise on agentview."""
-        img = super().render_raw(camera)
-        if self.noise and camera == "agentview" and self._stepped:
-            img = corrupt(img, self.noise)
-        return img
+    def raw_frames(self, cameras: list[str]) -> list[np.ndarray]:
+        """The frames as robosuite renders them (OpenGL rows), with the task's sensor noise on agentview."""
+        frames = super().raw_frames(cameras)
+        if self.noise and self._stepped:
+            frames = [corrupt(img, self.noise) if camera == "agentview" else img
+                      for camera, img in zip(cameras, frames)]
+        return frames
 
 
 def make_env(bddl_file: str, image_size: int, use_camera_obs: bool = True, hard_reset: bool = True):

@@ -20,7 +20,8 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.sim.envs import Embodiment
-from wp_data.sim.envs.robosuite_compat import render_frame, reset_gripper
+from wp_data.sim.envs.rendering import CameraThreads
+from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -194,6 +195,7 @@ class SimTask:
         self.image_hooks: list[Callable[[str, np.ndarray], np.ndarray]] = []
         self._nominal = self._snapshot()
         self._raw: dict[str, Any] = {}
+        self._drawing = CameraThreads()
 
     def steps(self, steps_at_20hz: int) -> int:
         """A step count tuned at 20 Hz (horizons, expert holds), for this task's control rate."""
@@ -271,18 +273,29 @@ class SimTask:
         d, r = self.env.sim.data, self.robot
         return d.qpos[r._ref_joint_pos_indexes].copy(), d.qvel[r._ref_joint_vel_indexes].copy()
 
+    def open_cameras(self) -> None:
+        self._drawing.open(self.env.sim, [CAMERAS[c] for c in self.cameras])
+
+    def frames(self, cameras: list[str]) -> dict[str, np.ndarray]:
+        """Each camera's frame upright, after the perturbation hooks; drawn at once (`CameraThreads`)."""
+        out = {}
+        raw = self._drawing.render(self.env.sim, self.image_size, [CAMERAS[c] for c in cameras])
+        for camera, img in zip(cameras, raw):
+            img = np.ascontiguousarray(img[::-1])   # OpenGL rows -> upright
+            for hook in self.image_hooks:
+                img = hook(camera, img)
+            out[camera] = img
+        return out
+
     def render(self, camera: str) -> np.ndarray:
-        img = render_frame(self.env.sim, self.image_size, CAMERAS[camera])
-        img = np.ascontiguousarray(img[::-1])   # OpenGL rows -> upright
-        for hook in self.image_hooks:
-            img = hook(camera, img)
-        return img
+        return self.frames([camera])[camera]
 
     def observation(self, render: bool = True) -> dict:
-        obs = {cam: self.render(cam) for cam in self.cameras} if render else {}
+        obs = self.frames(list(self.cameras)) if render else {}
         obs["state"] = self.state()
         obs["instruction"] = self.instruction
         return obs
 
     def close(self) -> None:
+        self._drawing.close()
         self.env.close()

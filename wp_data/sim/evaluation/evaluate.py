@@ -106,6 +106,7 @@ class Runner:
                 from wp_data.sim.envs.tasks import SimTask
                 self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
         self.envs[key].cameras = cameras
+        self.envs[key].open_cameras()
         return self.envs[key]
 
     def _plus_env(self, index: int, cameras: tuple[str, ...]) -> SimEnv:
@@ -121,6 +122,7 @@ class Runner:
             self.close_envs()   # one trial per task: keep one scene alive
             self.envs[key] = LiberoPlusTask(self.cfg.suite, index, self.cfg.image_size, cameras)
         self.envs[key].cameras = cameras
+        self.envs[key].open_cameras()
         return self.envs[key]
 
     def close_envs(self) -> None:
@@ -173,16 +175,19 @@ class Runner:
                 t0 = time.perf_counter()
                 obs = env.step(action, render=False)
                 t1 = time.perf_counter()
-                # the frames inside an open-loop chunk are never looked at: render before a query
-                if frames is not None or i == len(todo) - 1:
-                    obs = env.observation(render=True)
                 spent["physics"] += t1 - t0
-                spent["render"] += time.perf_counter() - t1
                 steps += 1
+                success = env.success()
+                done = success or steps >= horizon
+                # the frames inside an open-loop chunk are never looked at: render before a
+                # query, and none after the episode's last step
+                if frames is not None or (i == len(todo) - 1 and not done):
+                    t1 = time.perf_counter()
+                    obs = env.observation(render=True)
+                    spent["render"] += time.perf_counter() - t1
                 if frames is not None:
                     frames.append(_frame(obs))
-                success = env.success()
-                if success or steps >= horizon:
+                if done:
                     break
         spent.update({part: t - before.get(part, 0.0) for part, t in self.policy.seconds.items()})
         return {**asdict(trial), "success": bool(success), "steps": steps + waited, "queries": queries,

@@ -27,8 +27,8 @@ def _frames(task, run, rows: list[int]) -> dict[str, np.ndarray]:
     for t in rows:
         sim.set_state_from_flattened(run.states[t])
         sim.forward()
-        for cam in images:
-            images[cam].append(task.render(cam))
+        for cam, img in task.frames(list(images)).items():
+            images[cam].append(img)
         o = run.obs[t]
         states.append(np.concatenate([o["robot0_eef_pos"], quat2axisangle(o["robot0_eef_quat"]),
                                       o["robot0_gripper_qpos"]]))

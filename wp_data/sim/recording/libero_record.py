@@ -98,8 +98,8 @@ def _render(task, state: np.ndarray) -> dict[str, np.ndarray]:
     sim.set_state_from_flattened(state)
     sim.forward()
     frames = {}
-    for key, camera in HDF5_CAMERAS.items():
-        img = task.render_raw(camera)
+    cameras = list(HDF5_CAMERAS.values())
+    for (key, camera), img in zip(HDF5_CAMERAS.items(), task.raw_frames(cameras)):
         for hook in task.image_hooks:   # hooks see frames upright, as in evaluation
             img = hook(camera, np.ascontiguousarray(img[::-1, ::-1]))[::-1, ::-1]
         frames[key] = np.ascontiguousarray(img)
