@@ -8,7 +8,8 @@ With `--preset`, `wp-data run pipelines/libero_demo.yaml` runs into `--run` firs
 defaults, hours on 2 cores; `quick`: the CI smoke run, minutes; a finished stage is
 skipped, so rerunning only reads). Then, from the run folder: each policy's results on the
 same trials (`eval*/<priors>/`, so an evaluation folder added per policy later joins the
-table), the WAM's error per axis (`wam_by_axis.json`) and the stage times. Prints the table
+table), the WAM's error per axis and per LIBERO-Plus category (`wam_by_axis.json`,
+`wam_by_category.json`) and the stage times. Prints the table
 and its reading (`wp_data.demo_report.ablation_reading`); writes
 benchmarks/results/ablation_libero.json (or `--out`).
 """
@@ -38,8 +39,9 @@ def read_ablation(run: Path) -> dict:
     folders = {p: sorted(f for f in run.glob(f"eval*/{p}") if f.is_dir()) for p in POLICIES}
     if missing := [p for p, f in folders.items() if not f]:
         sys.exit(f"{run}: no evaluation of priors={missing} (eval*/<priors>/); run with --preset first")
-    wam_path = run / "wam_by_axis.json"
-    rows = ablation_rows(folders, json.loads(wam_path.read_text()) if wam_path.exists() else None)
+    wam_errors = [json.loads(p.read_text()) for p in (run / "wam_by_axis.json", run / "wam_by_category.json")
+                  if p.exists()]
+    rows = ablation_rows(folders, wam_errors)
     stages_path = run / ".pipeline" / "last_run.json"
     stages = json.loads(stages_path.read_text()) if stages_path.exists() else []
     return {"run": str(run), "policies": list(POLICIES), "folders": {p: list(map(str, f)) for p, f in folders.items()},

@@ -1,7 +1,7 @@
 # The LIBERO demo: `wp-data run pipelines/libero_demo.yaml [--preset quick] [--set name=value]`.
 # The whole loop on libero_object: scripted demos as LIBERO HDF5 -> ingest (the shipped
 # LIBERO profile) -> validate -> a broader, randomised WAM corpus -> tiny WAM -> its held-out
-# error per perturbation axis -> prior cache -> shards -> the multi-task, language-conditioned
+# error per perturbation axis and per LIBERO-Plus category -> prior cache -> shards -> the multi-task, language-conditioned
 # policy four times, the paper's pathway ablation (model.priors none, latent, action, both:
 # same shards, same seed) -> each evaluated on the same trials: the nominal suite, our axes at
 # one level and the LIBERO-PRO suites -> summary.md with the four side by side. Same runner
@@ -125,6 +125,12 @@ stages:
            stride: "{check_stride}", image_size: "{image_size}",
            workers: "{workers}"}
     outputs: ["{out}/wam_by_axis.json"]
+  - name: wam_error_plus          # the same on LIBERO-Plus's categories: the eval's tasks, init state 40
+    call: wp_data.sim.evaluation.wam_check:wam_error_by_category
+    args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_category.json", categories: "{plus_categories}",
+           levels: "{plus_levels}", per_category: "{plus_per_category}", first_init: 40,
+           stride: "{check_stride}", image_size: "{image_size}", workers: "{workers}"}
+    outputs: ["{out}/wam_by_category.json"]
   - name: precompute
     call: wp_data.cache.precompute:precompute
     args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache", opts: {workers: 1}}
@@ -260,7 +266,7 @@ stages:
       ingest_report: "{out}/dataset/ingest_report.json"
       dataset_report: "{out}/validation/dataset.json"
       wam: "{out}/wam"
-      wam_axes: "{out}/wam_by_axis.json"
+      wam_axes: ["{out}/wam_by_axis.json", "{out}/wam_by_category.json"]
       runs: {none: "{out}/runs/none", latent: "{out}/runs/latent", action: "{out}/runs/action", both: "{out}/runs/both"}
       # per policy, its evaluation folders: the suite and our axes, LIBERO-PRO, LIBERO-Plus
       ablation: {none: ["{out}/eval/none", "{out}/eval_pro/none", "{out}/eval_plus/none"],

@@ -69,3 +69,26 @@ def test_the_summary_has_the_four_policies_side_by_side_with_the_wams_error(tmp_
     assert "| total | 17% [3-56] (1/6) |" in table
     assert "## Closed-loop success" not in md     # no `evals`: the ablation is the only table
     assert len(result["reading"]) == 4 and all(line in md for line in result["reading"])
+
+
+def test_libero_plus_rows_take_the_wams_error_per_category_not_per_axis(tmp_path):
+    folders = ablation_run(tmp_path, nominal={p: (1, 2) for p in POLICIES}, camera={p: (0, 2) for p in POLICIES})
+    for p in POLICIES:
+        plus = tmp_path / "eval_plus" / p
+        write_eval(plus, "libero_object", {"camera": (1, 20), "noise": (0, 20)})
+        results = json.loads((plus / "results.json").read_text())
+        (plus / "results.json").write_text(json.dumps({**results, "benchmark": "libero-plus"}))
+        folders[p].append(plus)
+    by_category = {**WAM, "benchmark": "libero-plus", "per_category": 20,
+                   "by_axis": {"camera": {"frames": 9, "future_latent_mse": 0.6, "future_latent_mse_copy_current": 1.0,
+                                          "ratio": 0.6}}}
+    rows = {r["setting"]: r["wam_ratio"] for r in ablation_rows(folders, [WAM, by_category])}
+    assert rows == {"ID (none)": 0.62, "camera": 0.9, "LIBERO-Plus libero_object camera": 0.6,
+                    "LIBERO-Plus libero_object noise": None, "libero_object_swap": None, "total": None}
+    (tmp_path / "wam_by_axis.json").write_text(json.dumps(WAM))
+    (tmp_path / "wam_by_category.json").write_text(json.dumps(by_category))
+    write_summary(tmp_path, ablation=folders, sim="libero_object",
+                  wam_axes=[tmp_path / "wam_by_axis.json", tmp_path / "wam_by_category.json"])
+    md = (tmp_path / "summary.md").read_text()
+    assert "| LIBERO-Plus libero_object camera | 5% [1-24] (1/20) |" in md and md.count("WAM held-out error per") == 2
+    assert "WAM held-out error per LIBERO-Plus category (libero_object, 20 tasks each" in md

@@ -21,7 +21,7 @@ def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_th
     stages = json.loads((out / ".pipeline" / "last_run.json").read_text())
     assert [s["stage"] for s in stages if s["status"] != "ran"] == []
     assert {"record", "ingest", "validate_dataset", "record_wam_corpus", "wam_train", "wam_error_by_axis",
-            "precompute", "shards", "summary"} | {f"{stage}_{p}" for stage in ("train", "eval", "eval_pro", "eval_plus")
+            "wam_error_plus", "precompute", "shards", "summary"} | {f"{stage}_{p}" for stage in ("train", "eval", "eval_pro", "eval_plus")
                                                    for p in POLICIES} == {s["stage"] for s in stages}
 
     # the recorded LIBERO HDF5 demos ingest into a dataset LeRobot itself loads
@@ -79,6 +79,11 @@ def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_th
                                         for r in by_axis.values())
     for row in ["nominal (none)", "camera L3", "noise L3"]:
         assert f"| {row} |" in summary, row
+    # and per LIBERO-Plus category, on the task the eval ran (another init state), beside its row
+    by_category = json.loads((out / "wam_by_category.json").read_text())
+    assert [t["name"] for t in by_category["tasks"]] == [task["name"]] and set(by_category["by_axis"]) == {"camera"}
+    plus_row = next(line for line in table.splitlines() if line.startswith("| LIBERO-Plus libero_object camera |"))
+    assert plus_row.endswith(f"| {by_category['by_axis']['camera']['ratio']:.2f} |"), plus_row
 
     # a rerun has nothing to do
     capsys.readouterr()

@@ -74,7 +74,7 @@ def _eval_rows(evals: dict[str, Path | list[Path]]) -> tuple[list[dict], dict]:
     keys.sort(key=lambda k: (k[0] != first, k[0], k[1] != "none", k[1]))
     rows = []
     for key in keys + ["total"]:
-        row = {"axis": "total" if key == "total" else _setting(first, *key)}
+        row = {"axis": "total" if key == "total" else _setting(first, *key), "key": key}
         for name, res in runs.items():
             row[name] = None if res is None else (res["total"] if key == "total" else res["cells"].get(key))
         rows.append(row)
@@ -106,20 +106,23 @@ def _ood_drop(res: dict | None) -> str:
 PAPER_ABLATION = {"none": 80.5, "latent": 83.7, "action": 83.1, "both": 84.7}   # World Pilot, LIBERO-Plus total %
 
 
-def ablation_rows(folders: dict[str, list[Path]], wam_axes: dict | None = None) -> list[dict]:
+def _wam_ratios(wam_errors: dict | list[dict] | None) -> dict[tuple[str, str], float | None]:
+    """WAM / copy by (suite label, axis) from `wam_error_by_axis` / `wam_error_by_category` results."""
+    found = [wam_errors] if isinstance(wam_errors, dict) else [w for w in wam_errors or [] if w]
+    return {(_suite_label(w), axis): r.get("ratio") for w in found for axis, r in w.get("by_axis", {}).items()}
+
+
+def ablation_rows(folders: dict[str, list[Path]], wam_axes: dict | list[dict] | None = None) -> list[dict]:
     """One row per setting (the first suite's axes, then the other suites, then the total):
-    each policy's cell (successes, trials, rate, ci95) and the WAM's error ratio on that axis
-    (WAM / copy-current, from `wam_error_by_axis`; None where it was not measured)."""
-    rows, results = _eval_rows(folders)
-    wam_suite, wam_by_axis = (wam_axes or {}).get("suite"), (wam_axes or {}).get("by_axis", {})
-    first = next((r["first_suite"] for r in results.values() if r), None)
+    each policy's cell (successes, trials, rate, ci95) and the WAM's error ratio there
+    (WAM / copy-current, from `wam_error_by_axis` on our axes and `wam_error_by_category` on
+    LIBERO-Plus's categories, matched by suite and axis; None where it was not measured)."""
+    rows, _ = _eval_rows(folders)
+    ratios = _wam_ratios(wam_axes)
     out = []
     for row in rows:
-        setting = row.pop("axis")
-        # the WAM was checked per axis on one suite; a row of that suite names its axis
-        axis = "none" if setting == "ID (none)" else setting
-        ratio = wam_by_axis.get(axis, {}).get("ratio") if first == wam_suite and setting != "total" else None
-        out.append({"setting": setting, "cells": row, "wam_ratio": ratio})
+        setting, key = row.pop("axis"), row.pop("key")
+        out.append({"setting": setting, "cells": row, "wam_ratio": None if key == "total" else ratios.get(key)})
     return out
 
 
@@ -225,7 +228,7 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
                   recordings_report: str | Path | None = None, ingest_report: str | Path | None = None,
                   dataset_report: str | Path | None = None, wam: str | Path | None = None,
                   runs: dict[str, Path] | None = None, evals: dict[str, Path | list[Path]] | None = None,
-                  wam_axes: str | Path | None = None, title: str = "wp_data demo summary",
+                  wam_axes: str | Path | list[str | Path] | None = None, title: str = "wp_data demo summary",
                   sim: str = "MuJoCo", ablation: dict[str, list[Path]] | None = None) -> dict:
     """Write `summary.md`, `summary.html` (and `training_curves.png`) into `out` from the
     files named: the pipeline's stage records, the recorder's truth.json, the validation
@@ -246,7 +249,7 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
     stages = _load(stages) or []
     rows, results = _eval_rows(evals)
     defects = _defects_found(truth, raw)
-    by_axis = _load(wam_axes)
+    wam_errors = [w for w in map(_load, wam_axes if isinstance(wam_axes, list) else [wam_axes]) if w]
     md = [f"# {title}", "",
           f"Output folder: `{out}`. Stages: " + ", ".join(f"{s['stage']} ({s['status']})" for s in stages), ""]
     if evals:
@@ -255,7 +258,7 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
         md += [f"| {r['axis']} | " + " | ".join(format_cell(r[label]) for label in evals) + " |" for r in rows]
         md += ["", "ID-to-OOD drop: " + ", ".join(f"{label} {_ood_drop(res)}" for label, res in results.items()) + ".",
                "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials.", ""]
-    ablated = ablation_rows(ablation, by_axis) if ablation else []
+    ablated = ablation_rows(ablation, wam_errors) if ablation else []
     if ablated:
         md += _ablation_markdown(ablated, _eval_rows(ablation)[1], sim)
     md += ["## Validation", ""]
@@ -279,9 +282,11 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
                   f"held-out {h.get('frames')} frames: future-latent MSE {h['future_latent_mse']:.4g} vs "
                   f"{h['future_latent_mse_copy_current']:.4g} copying the current latent; trajectory MSE "
                   f"{h['trajectory_mse']:.4g} vs {h['trajectory_mse_mean_chunk']:.4g} for the mean chunk")
-    if by_axis:
+    for by_axis in wam_errors:
         from wp_data.sim.evaluation.wam_check import format_table
-        md += ["", f"WAM held-out error per perturbation axis ({by_axis['suite']}, expert episodes from init states "
+        where = (f"LIBERO-Plus category ({by_axis['suite']}, {by_axis['per_category']} tasks each"
+                 if by_axis.get("benchmark") == "libero-plus" else f"perturbation axis ({by_axis['suite']}")
+        md += ["", f"WAM held-out error per {where}, expert episodes from init states "
                    f"{by_axis['first_init']}+, every {by_axis['stride']}th frame vs the frame "
                    f"{by_axis['horizon']} steps on; WAM / copy near 1: it predicts no better than \"nothing "
                    f"changes\", so its priors carry little there):", ""]

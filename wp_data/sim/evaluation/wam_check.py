@@ -7,6 +7,9 @@ as in `wam train`), and the WAM's predicted future latent is scored against the 
 that future frame, next to the trivial baseline of copying the current latent. A ratio
 near 1 means the WAM predicts no better than "nothing changes" on that axis: priors from
 it carry little there, which helps explain a closed-loop result.
+
+`wam_error_by_category` scores it the same way on LIBERO-Plus's own perturbed tasks, per
+category (the expert on each task's scene, its sensor noise on the frames).
 """
 from __future__ import annotations
 
@@ -50,6 +53,21 @@ def _errors(wam, now: dict, future: dict, instruction: str) -> tuple[float, floa
     return float(((pred - z_future) ** 2).sum()), float(((z - z_future) ** 2).sum()), z.numel()
 
 
+def _score(model, task, run, stride: int) -> tuple[float, float, int, int]:
+    """One rollout's model SSE, copy SSE, elements and frames scored (every `stride`-th)."""
+    n = len(run.actions)
+    rows = list(range(0, n, stride))
+    future = [min(t + model.spec.horizon, n - 1) for t in rows]
+    model_sse, copy_sse, count = _errors(model, _frames(task, run, rows), _frames(task, run, future), task.instruction)
+    return model_sse, copy_sse, count, len(rows)
+
+
+def _add(sums: dict[str, list], key: str, part: tuple) -> None:
+    s = sums.setdefault(key, [0.0, 0.0, 0, 0])
+    for i, v in enumerate(part):
+        s[i] += v
+
+
 def _task_sums(job: tuple) -> dict[str, list]:
     """Per axis for one task: model SSE, copy SSE, elements, frames."""
     from wp_data.sim.envs.libero_env import LiberoTask
@@ -66,17 +84,48 @@ def _task_sums(job: tuple) -> dict[str, list]:
             for e in range(episodes):
                 init = first_init + e
                 pert = Perturbation(axis, 0 if axis == "none" else level, 1000 * task_id + init)
-                run = rollout(task, init, goal, perturbation=pert)
-                n = len(run.actions)
-                rows = list(range(0, n, stride))
-                future = [min(t + model.spec.horizon, n - 1) for t in rows]
-                model_sse, copy_sse, count = _errors(model, _frames(task, run, rows), _frames(task, run, future),
-                                                     task.instruction)
-                s = sums[axis]
-                s[0], s[1], s[2], s[3] = s[0] + model_sse, s[1] + copy_sse, s[2] + count, s[3] + len(rows)
+                _add(sums, axis, _score(model, task, rollout(task, init, goal, perturbation=pert), stride))
     finally:
         task.close()
     return sums
+
+
+def _plus_sums(job: tuple) -> dict[str, list]:
+    """Per category for LIBERO-Plus tasks that share one built scene (retargeted in turn)."""
+    from wp_data.sim.envs.libero_plus_env import LiberoPlusTask
+    from wp_data.sim.recording.libero_record import rollout, task_goal
+    from wp_data.wam.tiny import TinyWam
+    wam, suite, indexes, first_init, stride, image_size = job
+    model = TinyWam.load(wam)
+    sums: dict[str, list] = {}
+    task = None
+    try:
+        for index in indexes:
+            if task is None:
+                task = LiberoPlusTask(suite, index, image_size, cameras=("agentview", "wrist"))
+            else:
+                task.retarget(index)
+            run = rollout(task, first_init % len(task.init_states), task_goal(task))
+            _add(sums, task.plus.category, _score(model, task, run, stride))
+    finally:
+        if task is not None:
+            task.close()
+    return sums
+
+
+def _summed(per_job, jobs: int, desc: str, unit: str) -> dict[str, list]:
+    """The jobs' sums added up in job order, with a progress bar."""
+    from tqdm import tqdm
+    sums: dict[str, list] = {}
+    for job_sums in tqdm(per_job, total=jobs, desc=desc, unit=unit, file=sys.stderr):
+        for key, part in job_sums.items():
+            _add(sums, key, part)
+    return sums
+
+
+def _by_key(sums: dict[str, list]) -> dict[str, dict]:
+    return {k: {"frames": f, "future_latent_mse": m / c, "future_latent_mse_copy_current": cp / c,
+                "ratio": m / cp if cp else None} for k, (m, cp, c, f) in sums.items()}
 
 
 def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[int] | None = None,
@@ -98,23 +147,58 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
     ids = expert_tasks(suite, parse_tasks(",".join(map(str, tasks)), get_suite(suite).get_num_tasks())
                        if tasks is not None else None)
     jobs = [(str(wam), suite, t, tuple(axes), level, episodes, first_init, stride, image_size) for t in ids]
-    sums = {a: [0.0, 0.0, 0, 0] for a in axes}
-    from tqdm import tqdm
     per_task = Executor(workers=workers).map(_task_sums, [(j,) for j in jobs])   # in task order
-    for task_sums in tqdm(per_task, total=len(jobs), desc="WAM error per axis", unit="task", file=sys.stderr):
-        for a, (m, cp, c, f) in task_sums.items():
-            s = sums[a]
-            s[0], s[1], s[2], s[3] = s[0] + m, s[1] + cp, s[2] + c, s[3] + f
-    by_axis = {a: {"frames": f, "future_latent_mse": m / c, "future_latent_mse_copy_current": cp / c,
-                   "ratio": m / cp if cp else None}
-               for a, (m, cp, c, f) in sums.items()}
+    sums = _summed(per_task, len(jobs), "WAM error per axis", "task")
+    by_axis = _by_key({a: sums[a] for a in axes})
     result = {"version": 1, "wam": str(Path(wam).resolve()), "suite": suite, "tasks": ids, "level": level,
               "episodes_per_task": episodes, "first_init": first_init, "stride": stride,
               "horizon": model.spec.horizon, "by_axis": by_axis}
+    _write(out, result)
+    return result
+
+
+def wam_error_by_category(wam: str | Path, suite: str, out: str | Path, categories: list[str] | str | None = None,
+                          levels: str = "1-5", per_category: int = 5, seed: int = 0, first_init: int = 40,
+                          stride: int = 8, image_size: int = 64, workers: int = 1) -> dict:
+    """The same score on LIBERO-Plus scenes: per category, the expert's episodes on
+    `per_category` buildable tasks drawn with `seed` at `levels` (the eval's way of drawing),
+    from init state `first_init` (modulo the task's init states); `out` (JSON) has the shape
+    of `wam_error_by_axis`'s, its `by_axis` keyed by category, and `benchmark: libero-plus`.
+    Tasks sharing a built scene run in one job, which retargets it."""
+    from wp_data.executor import Executor
+    from wp_data.sim.envs import libero_plus as lp
+    from wp_data.sim.evaluation.libero_plus_eval import plan
+    from wp_data.sim.envs.perturb import parse_levels
+    from wp_data.wam.tiny import TinyWam
+    if stride < 1 or per_category < 1:
+        raise UserError("wam_error_by_category: stride and per_category must be at least 1")
+    model = TinyWam.load(wam)   # fails here, not in a worker, on a bad path
+    lp.check_suite(suite)
+    cats = categories if isinstance(categories, list) else lp.parse_categories(categories)
+    if unknown := [c for c in cats if c not in lp.CATEGORIES]:
+        raise UserError(f"wam_error_by_category: unknown categories {unknown}; known: {', '.join(lp.CATEGORIES)}")
+    chosen, skipped = plan(suite, cats, parse_levels(levels), per_category, seed)
+    if not chosen:
+        raise UserError(f"LIBERO-Plus {suite}: no buildable task in categories {','.join(cats)} at levels {levels}")
+    scenes: dict[str, list[int]] = {}
+    for t in chosen:   # `plan` keeps a scene's tasks together
+        scenes.setdefault(lp.scene_key(t), []).append(t.index)
+    jobs = [(str(wam), suite, tuple(ix), first_init, stride, image_size) for ix in scenes.values()]
+    per_scene = Executor(workers=workers).map(_plus_sums, [(j,) for j in jobs])
+    sums = _summed(per_scene, len(jobs), "WAM error per LIBERO-Plus category", "scene")
+    result = {"version": 1, "benchmark": "libero-plus", "wam": str(Path(wam).resolve()), "suite": suite,
+              "tasks": [{"task": t.index, "name": t.name, "category": t.category, "level": t.level} for t in chosen],
+              "levels": levels, "per_category": per_category, "seed": seed, "first_init": first_init,
+              "stride": stride, "horizon": model.spec.horizon,
+              "by_axis": _by_key({c: sums[c] for c in cats if c in sums})}
+    _write(out, result)
+    return result
+
+
+def _write(out: str | Path, result: dict) -> None:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     outputs.write_json(out, result)
-    return result
 
 
 def format_table(result: dict) -> list[str]:
