@@ -222,9 +222,14 @@ def test_served_policies_run_libero_plus_tasks(tmp_path, scheme, category):
     out = tmp_path / scheme
     assert main(["eval", "--benchmark", "libero-plus", "--suite", SUITE, "--policy", url, "--categories", category,
                  "--tasks-per-category", "1", "--seed", "0", "--horizon", "8", "--replan", "4",
-                 "--image-size", "64", "--out", str(out)]) == 0
+                 "--image-size", "64", "--video", "1", "--out", str(out)]) == 0
     result = json.loads((out / "results.json").read_text())
     (row,) = result["tasks"]
+    (video,) = result["videos"]   # the rollout as the policy saw it: both cameras side by side
+    assert video == f"videos/{row['task']}_{category}_L{row['level']}_ep0_fail.mp4"
+    import av
+    with av.open(str(out / video)) as c:
+        assert [f.to_ndarray(format="rgb24").shape for f in c.decode(video=0)] == [(64, 128, 3)] * 9   # + 8 steps
     task = lp.tasks(SUITE)[row["task"]]
     assert (row["name"], row["category"], row["steps"]) == (task.name, category, 18)   # 10 settling + 8
     from liberoplus.liberoplus.envs import bddl_utils   # imported (set up) by the run above

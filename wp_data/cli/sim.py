@@ -92,14 +92,15 @@ def _eval_plus(args: argparse.Namespace) -> int:
         raise UserError("--benchmark libero-plus runs need --policy and --out (or --list)")
     if args.all and args.tasks_per_category is not None:
         raise UserError("--all and --tasks-per-category exclude each other")
-    if args.axes != "none" or args.tasks or args.episodes != 10 or args.video:
+    if args.axes != "none" or args.tasks or args.episodes != 10:
         raise UserError("--benchmark libero-plus picks tasks with --categories/--levels/--tasks-per-category "
-                        "and runs one trial each: --axes, --tasks, --episodes and --video do not apply")
+                        "and runs one trial each: --axes, --tasks and --episodes do not apply")
     _check_priors(args.policy, args.wam, args.no_priors)
     result = plus.evaluate_plus(args.policy, args.out, args.suite, categories=args.categories, levels=args.levels,
                                 per_category=None if args.all else (args.tasks_per_category or 10), seed=args.seed,
                                 workers=args.workers, wam=args.wam, image_size=args.image_size, replan=args.replan,
-                                horizon=args.horizon, render_all=args.render_all, overwrite=args.overwrite)
+                                horizon=args.horizon, render_all=args.render_all, overwrite=args.overwrite,
+                                videos=args.video)
     t = result["total"]
     print(plus.plus_table(result))
     print(f"total {t['successes']}/{t['trials']} = {t['rate']:.2f}; {len(result['skipped'])} task(s) skipped "

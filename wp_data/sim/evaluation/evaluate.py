@@ -78,10 +78,15 @@ def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: 
         for axis in axes:
             for level in ([0] if axis == "none" else levels):
                 trials += [Trial(task, axis, level, e, seed + 1000 * ti + e) for e in range(episodes)]
-    if videos:
-        picks = set(np.linspace(0, len(trials) - 1, min(videos, len(trials))).round().astype(int).tolist())
-        trials = [Trial(**{**asdict(t), "video": i in picks}) for i, t in enumerate(trials)]
-    return trials
+    return with_videos(trials, videos)
+
+
+def with_videos(trials: list[Trial], videos: int) -> list[Trial]:
+    """The trials, `videos` of them spread evenly over the list marked for a rollout video."""
+    if not videos:
+        return trials
+    picks = set(np.linspace(0, len(trials) - 1, min(videos, len(trials))).round().astype(int).tolist())
+    return [Trial(**{**asdict(t), "video": i in picks}) for i, t in enumerate(trials)]
 
 
 class Runner:

@@ -19,7 +19,7 @@ import numpy as np
 from wp_data.errors import UserError
 from wp_data.outputs import claim_output, staged_dir
 from wp_data.sim.envs import libero_plus as lp
-from wp_data.sim.evaluation.evaluate import EvalConfig, Trial, _cell, run_trials, write_results
+from wp_data.sim.evaluation.evaluate import EvalConfig, Trial, _cell, run_trials, with_videos, write_results
 from wp_data.sim.evaluation.policies import render_size
 
 
@@ -92,10 +92,12 @@ def tables(records: list[dict]) -> dict:
 def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | list[str] | None = None,
                   levels: str = "1-5", per_category: int | None = 10, seed: int = 0, workers: int = 1,
                   wam: str | None = None, image_size: int | None = None, replan: int | None = None,
-                  horizon: int | None = None, render_all: bool = False, overwrite: bool = False) -> dict:
+                  horizon: int | None = None, render_all: bool = False, overwrite: bool = False,
+                  videos: int = 0) -> dict:
     """Run `policy` once on each chosen LIBERO-Plus task of `suite` (per_category None: all
     buildable ones) and write `out` (results.json with the per-task rows, per-category and
-    per-level tables and the skipped tasks); returns the results."""
+    per-level tables and the skipped tasks; `videos` rollouts spread over the tasks, as the
+    policy saw them, under videos/, named by task index and category); returns the results."""
     from wp_data.sim.envs.perturb import parse_levels
     lp.check_suite(suite)
     cats = categories if isinstance(categories, list) else lp.parse_categories(categories)
@@ -112,7 +114,8 @@ def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | li
                         f"{levels} ({len(skipped)} skipped for missing assets; see --list)")
     cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size or render_size(policy, 128), replan=replan, render_all=render_all,
                      horizon=horizon, seed=seed, suite=suite, benchmark="libero-plus")
-    trials = [Trial(str(t.index), t.category, t.level, 0, seed + t.index, name=t.name) for t in chosen]
+    trials = with_videos([Trial(str(t.index), t.category, t.level, 0, seed + t.index, name=t.name) for t in chosen],
+                         videos)
     inputs = [p for p in (policy, wam) if p and Path(p).exists()]
     with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
         try:

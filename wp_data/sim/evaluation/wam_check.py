@@ -113,13 +113,16 @@ def _plus_sums(job: tuple) -> dict[str, list]:
     return sums
 
 
-def _summed(per_job, jobs: int, desc: str, unit: str) -> dict[str, list]:
-    """The jobs' sums added up in job order, with a progress bar."""
+def _summed(fn, jobs: list[tuple], workers: int, desc: str, tasks: list[int]) -> dict[str, list]:
+    """`fn` over the jobs (`workers` at a time), their sums added up in job order; the bar
+    counts tasks (`tasks[i]` in job i) as each job ends, in whatever order they end."""
     from tqdm import tqdm
+    from wp_data.executor import Executor
     sums: dict[str, list] = {}
-    for job_sums in tqdm(per_job, total=jobs, desc=desc, unit=unit, file=sys.stderr):
-        for key, part in job_sums.items():
-            _add(sums, key, part)
+    with tqdm(total=sum(tasks), desc=desc, unit="task", file=sys.stderr) as bar:
+        for job_sums in Executor(workers=workers).map(fn, [(j,) for j in jobs], on_done=lambda i: bar.update(tasks[i])):
+            for key, part in job_sums.items():
+                _add(sums, key, part)
     return sums
 
 
@@ -137,7 +140,6 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
     latent, and their ratio. Episodes use init states `first_init`, `first_init + 1`, ...
     of each task (default all tasks the expert covers), which the demos should not use.
     `workers` tasks run at a time; the sums add up in task order whatever `workers` is."""
-    from wp_data.executor import Executor
     from wp_data.sim.envs.libero_env import get_suite, parse_tasks
     from wp_data.sim.envs.libero_experts import expert_tasks
     from wp_data.wam.tiny import TinyWam
@@ -147,8 +149,7 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
     ids = expert_tasks(suite, parse_tasks(",".join(map(str, tasks)), get_suite(suite).get_num_tasks())
                        if tasks is not None else None)
     jobs = [(str(wam), suite, t, tuple(axes), level, episodes, first_init, stride, image_size) for t in ids]
-    per_task = Executor(workers=workers).map(_task_sums, [(j,) for j in jobs])   # in task order
-    sums = _summed(per_task, len(jobs), "WAM error per axis", "task")
+    sums = _summed(_task_sums, jobs, workers, "WAM error per axis", [1] * len(jobs))
     by_axis = _by_key({a: sums[a] for a in axes})
     result = {"version": 1, "wam": str(Path(wam).resolve()), "suite": suite, "tasks": ids, "level": level,
               "episodes_per_task": episodes, "first_init": first_init, "stride": stride,
@@ -165,7 +166,6 @@ def wam_error_by_category(wam: str | Path, suite: str, out: str | Path, categori
     from init state `first_init` (modulo the task's init states); `out` (JSON) has the shape
     of `wam_error_by_axis`'s, its `by_axis` keyed by category, and `benchmark: libero-plus`.
     Tasks sharing a built scene run in one job, which retargets it."""
-    from wp_data.executor import Executor
     from wp_data.sim.envs import libero_plus as lp
     from wp_data.sim.evaluation.libero_plus_eval import plan
     from wp_data.sim.envs.perturb import parse_levels
@@ -184,8 +184,7 @@ def wam_error_by_category(wam: str | Path, suite: str, out: str | Path, categori
     for t in chosen:   # `plan` keeps a scene's tasks together
         scenes.setdefault(lp.scene_key(t), []).append(t.index)
     jobs = [(str(wam), suite, tuple(ix), first_init, stride, image_size) for ix in scenes.values()]
-    per_scene = Executor(workers=workers).map(_plus_sums, [(j,) for j in jobs])
-    sums = _summed(per_scene, len(jobs), "WAM error per LIBERO-Plus category", "scene")
+    sums = _summed(_plus_sums, jobs, workers, "WAM error per LIBERO-Plus category", [len(ix) for ix in scenes.values()])
     result = {"version": 1, "benchmark": "libero-plus", "wam": str(Path(wam).resolve()), "suite": suite,
               "tasks": [{"task": t.index, "name": t.name, "category": t.category, "level": t.level} for t in chosen],
               "levels": levels, "per_category": per_category, "seed": seed, "first_init": first_init,
