@@ -163,9 +163,9 @@ def wam_error_by_category(wam: str | Path, suite: str, out: str | Path, categori
                           stride: int = 8, image_size: int = 64, workers: int = 1) -> dict:
     """The same score on LIBERO-Plus scenes: per category, the expert's episodes on
     `per_category` buildable tasks drawn with `seed` at `levels` (the eval's way of drawing),
-    from init state `first_init` (modulo the task's init states); `out` (JSON) has the shape
-    of `wam_error_by_axis`'s, its `by_axis` keyed by category, and `benchmark: libero-plus`.
-    Tasks sharing a built scene run in one job, which retargets it."""
+    from init state `first_init` (modulo the task's init states: layout tasks ship one);
+    `out` (JSON) has the shape of `wam_error_by_axis`'s, its `by_axis` keyed by category, and
+    `benchmark: libero-plus`. Tasks sharing a built scene run in one job, which retargets it."""
     from wp_data.sim.envs import libero_plus as lp
     from wp_data.sim.evaluation.libero_plus_eval import plan
     from wp_data.sim.envs.perturb import parse_levels
