@@ -125,12 +125,6 @@ stages:
            stride: "{check_stride}", image_size: "{image_size}",
            workers: "{workers}"}
     outputs: ["{out}/wam_by_axis.json"]
-  - name: wam_error_plus          # the same on LIBERO-Plus's categories: the eval's tasks, init state 40
-    call: wp_data.sim.evaluation.wam_check:wam_error_by_category
-    args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_category.json", categories: "{plus_categories}",
-           levels: "{plus_levels}", per_category: "{plus_per_category}", first_init: 40,
-           stride: "{check_stride}", image_size: "{image_size}", workers: "{workers}"}
-    outputs: ["{out}/wam_by_category.json"]
   - name: precompute
     call: wp_data.cache.precompute:precompute
     args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache", opts: {workers: 1}}
@@ -256,6 +250,14 @@ stages:
            levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
            out: "{out}/eval_plus/both", workers: "{workers}", image_size: "{image_size}"}
     outputs: ["{out}/eval_plus/both/results.json"]
+  # last but the summary: a stage's key chains on the one before, so a stage added here
+  # leaves a finished run's stages up to date
+  - name: wam_error_plus   # the WAM's error on LIBERO-Plus's categories: the eval's tasks, init state 40
+    call: wp_data.sim.evaluation.wam_check:wam_error_by_category
+    args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_category.json", categories: "{plus_categories}",
+           levels: "{plus_levels}", per_category: "{plus_per_category}", first_init: 40,
+           stride: "{check_stride}", image_size: "{image_size}", workers: "{workers}"}
+    outputs: ["{out}/wam_by_category.json"]
   - name: summary
     call: wp_data.demo_report:write_summary
     args:

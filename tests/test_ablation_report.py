@@ -79,7 +79,8 @@ def test_libero_plus_rows_take_the_wams_error_per_category_not_per_axis(tmp_path
         results = json.loads((plus / "results.json").read_text())
         (plus / "results.json").write_text(json.dumps({**results, "benchmark": "libero-plus"}))
         folders[p].append(plus)
-    by_category = {**WAM, "benchmark": "libero-plus", "per_category": 20,
+    by_category = {"benchmark": "libero-plus", "suite": "libero_object", "levels": "1-5", "per_category": 20,
+                   "first_init": 40, "stride": 8, "horizon": 8,
                    "by_axis": {"camera": {"frames": 9, "future_latent_mse": 0.6, "future_latent_mse_copy_current": 1.0,
                                           "ratio": 0.6}}}
     rows = {r["setting"]: r["wam_ratio"] for r in ablation_rows(folders, [WAM, by_category])}
@@ -92,3 +93,4 @@ def test_libero_plus_rows_take_the_wams_error_per_category_not_per_axis(tmp_path
     md = (tmp_path / "summary.md").read_text()
     assert "| LIBERO-Plus libero_object camera | 5% [1-24] (1/20) |" in md and md.count("WAM held-out error per") == 2
     assert "WAM held-out error per LIBERO-Plus category (libero_object, 20 tasks each" in md
+    assert "| category | frames |" in md and "| camera | 9 | 0.6 | 1 | 0.60 |" in md

@@ -201,10 +201,12 @@ def _write(out: str | Path, result: dict) -> None:
 
 
 def format_table(result: dict) -> list[str]:
-    """Markdown rows of a `wam_error_by_axis` result."""
-    lines = ["| axis | frames | WAM future-latent MSE | copy current latent | WAM / copy |", "|---|---|---|---|---|"]
+    """Markdown rows of a `wam_error_by_axis` or `wam_error_by_category` result."""
+    plus = result.get("benchmark") == "libero-plus"   # its keys are categories, over levels
+    lines = [f"| {'category' if plus else 'axis'} | frames | WAM future-latent MSE | copy current latent | WAM / copy |",
+             "|---|---|---|---|---|"]
     for axis, r in sorted(result["by_axis"].items(), key=lambda kv: (kv[0] != "none", kv[0])):
-        name = "nominal (none)" if axis == "none" else f"{axis} L{result['level']}"
+        name = axis if plus else "nominal (none)" if axis == "none" else f"{axis} L{result['level']}"
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
         lines.append(f"| {name} | {r['frames']} | {r['future_latent_mse']:.4g} | "
                      f"{r['future_latent_mse_copy_current']:.4g} | {ratio} |")
