@@ -125,3 +125,22 @@ def test_progress_moves_as_trials_end(monkeypatch):
     assert calls.count("update") == 3
     # the parent's trial (the last) ends before any record is handed on in order
     assert calls[0] == "update", calls
+
+
+def test_cameras_are_drawn_at_once_only_where_a_core_is_spare():
+    """With a process per core (the evaluator's workers) the camera threads gain nothing: the
+    Runner opens them only when its process has two cores or more to itself."""
+    import threading
+    from wp_data.sim.evaluation.evaluate import EvalConfig, Runner
+
+    def camera_threads() -> int:
+        return sum(t.name.startswith("camera") for t in threading.enumerate())
+    (trial,) = plan_trials(["lift"], ["none"], [0], 1)
+    for cores, opened in ((1, 0), (2, 1)):
+        runner = Runner(EvalConfig(policy="random", render_all=True, horizon=4), cores=cores)
+        try:
+            assert runner.run(trial)["steps"] == 4
+            assert camera_threads() == opened, cores
+        finally:
+            runner.close()
+        assert camera_threads() == 0

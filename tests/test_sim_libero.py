@@ -207,6 +207,10 @@ def test_frames_leave_out_only_meshes_out_of_view(suite, task, monkeypatch):
     try:
         env.reset(0, render=False)
         sim, rng = env.env.sim, np.random.default_rng(0)
+        first = at_once.render(sim, 64, cameras)   # not opened: one after another, on this thread
+        assert not any(t.name.startswith("camera") for t in threading.enumerate())
+        assert all(np.array_equal(f, sim.render(64, 64, camera_name=c)) for f, c in zip(first, cameras))
+        at_once.open(sim, cameras)
         for _ in range(12):
             for size in (64, 128, 224):
                 robosuites = [sim.render(size, size, camera_name=camera) for camera in cameras]

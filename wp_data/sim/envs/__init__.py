@@ -71,8 +71,9 @@ class SimEnv(Protocol):
     def observation(self, render: bool = True) -> dict: ...
 
     def open_cameras(self) -> None:
-        """Get ready to draw `cameras` (GL contexts, made by the first frame otherwise): the
-        evaluator calls it as it builds the scene, so an episode's time holds no set-up."""
+        """Draw `cameras` at once from now on, each on a thread of its own (GL contexts,
+        `wp_data.sim.envs.rendering.CameraThreads`); without it they are drawn one after
+        another. The evaluator calls it as it builds a scene, where its process has a core to spare."""
         ...
 
     def close(self) -> None: ...

@@ -120,7 +120,7 @@ class LiberoFamilyEnv:
 
     embodiment = LIBERO_PANDA
     fixed_init_states = True   # perturbations act after the init state is loaded
-    _drawing: CameraThreads | None = None   # made on the first frame, freed by close
+    _drawing: CameraThreads | None = None   # made on the first frame, closed with the env
 
     @property
     def robosuite_env(self):

@@ -34,13 +34,15 @@ class CameraThreads:
     """`render_frame` for several cameras of one sim at once, the same frames bit for bit.
 
     The first camera is drawn in robosuite's context on the calling thread, each other one in
-    a GL context of its own on a thread of its own (made on first use; an EGL context is
-    current in one thread only). The scenes are built on the calling thread, one after
+    a GL context of its own on a thread of its own, once `open` has made them (an EGL context
+    is current in one thread only); before that, or for a camera not opened, one after
+    another. Open them only where a core would otherwise idle: with a process per core (the
+    evaluator's 2 workers on 2 cores) the threads gain nothing and each context costs a
+    re-upload of the scene. The scenes are built on the calling thread, one after
     another: `mjv_updateScene` uses the MjData's scratch stack, which two threads must not
     share; only the drawing, which reads nothing but its scene, runs in parallel. Measured on
     a libero_object scene at 64 px: both cameras in 80-88 ms against 115-118 one after the
-    other (2 cores, tests/test_sim_libero.py checks the frames). `open` makes the contexts
-    ahead of the first frame, `close` frees them.
+    other (2 cores, tests/test_sim_libero.py checks the frames). `close` frees the contexts.
     """
 
     def __init__(self):
@@ -59,8 +61,8 @@ class CameraThreads:
         ctx = sim._render_context_offscreen
         if len(cameras) < 2 or not _fits(ctx, size):
             return [render_frame(sim, size, c) for c in cameras]
-        own = self.open(sim, cameras)
-        if not all(o.fits(size) for o in own):
+        own = [self._own.get(c) for c in cameras[1:]] if sim is self._sim else [None]
+        if not all(o is not None and o.fits(size) for o in own):
             return [render_frame(sim, size, c) for c in cameras]
         _update_scene(sim, cameras[0], ctx.scn, ctx.cam, ctx)
         for o, camera in zip(own, cameras[1:]):

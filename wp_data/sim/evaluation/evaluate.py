@@ -92,9 +92,13 @@ def with_videos(trials: list[Trial], videos: int) -> list[Trial]:
 class Runner:
     """Holds one process's policy and environments (built lazily, reused across trials)."""
 
-    def __init__(self, cfg: EvalConfig):
+    def __init__(self, cfg: EvalConfig, cores: int | None = None):
         from wp_data.sim.evaluation.policies import ALL_CAMERAS, make_policy
         self.cfg = cfg
+        # cores this process has to itself: with two or more, the cameras are drawn at once
+        # (each on a thread; with 2 workers on 2 cores measured no faster, and each built
+        # scene then uploads itself again, ~1.4 s)
+        self.cores = (os.cpu_count() or 1) if cores is None else cores
         self.policy: EvalPolicy = make_policy(cfg.policy, cfg.wam, seed=cfg.seed)
         self.cameras = ALL_CAMERAS if cfg.render_all else tuple(c for c in ALL_CAMERAS if c in self.policy.cameras)
         self.envs: dict[tuple[str, int], SimEnv] = {}
@@ -111,7 +115,8 @@ class Runner:
                 from wp_data.sim.envs.tasks import SimTask
                 self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
         self.envs[key].cameras = cameras
-        self.envs[key].open_cameras()
+        if self.cores > 1:
+            self.envs[key].open_cameras()
         return self.envs[key]
 
     def _plus_env(self, index: int, cameras: tuple[str, ...]) -> SimEnv:
@@ -127,7 +132,8 @@ class Runner:
             self.close_envs()   # one trial per task: keep one scene alive
             self.envs[key] = LiberoPlusTask(self.cfg.suite, index, self.cfg.image_size, cameras)
         self.envs[key].cameras = cameras
-        self.envs[key].open_cameras()
+        if self.cores > 1:
+            self.envs[key].open_cameras()
         return self.envs[key]
 
     def close_envs(self) -> None:
@@ -216,7 +222,7 @@ def _worker_init(cfg: EvalConfig, torch_threads: int) -> None:
     # threads spun against the other's physics and rendering (measured: policy and WAM 17-34%
     # of an episode instead of 6%, docs/sim.md)
     torch.set_num_threads(torch_threads)
-    _RUNNER = Runner(cfg)
+    _RUNNER = Runner(cfg, cores=torch_threads)
 
 
 def _worker_run(trial: Trial) -> dict:
