@@ -105,9 +105,9 @@ def test_zero_and_random_take_their_action_dim_from_the_env():
         assert policy.act({}).shape == (3, 6)
 
 
-def test_no_robot_sizes_are_written_in_serving_sim_evaluation_or_the_runtime():
+def test_no_robot_sizes_are_written_in_serving_sim_evaluation_the_runtime_or_the_smoke_checks():
     files = [*(ROOT / "wp_data" / "serving").glob("*.py"), *(ROOT / "wp_data" / "sim" / "evaluation").glob("*.py"),
-             ROOT / "wp_data" / "train" / "runtime.py"]
+             ROOT / "wp_data" / "train" / "runtime.py", ROOT / "wp_data" / "train" / "smoke.py"]
     literal = re.compile(r"reshape\(-1, [78]\)|np\.zeros\([78]\b|np\.zeros\(\(\w+, [78]\)\)|[\"']?(action|state)_dim[\"']?"
                          r"\s*[:=]\s*[78]\b|:[78]\]|>=\s*[78]\b")
     hits = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}" for p in files

@@ -68,13 +68,12 @@ def _recipe(state: dict, path: Path, overrides: list[str]) -> str:
 
 
 def _backbone(state: dict) -> str:
-    from wp_data.train.policy import ConvBackbone, PolicyConfig
+    # the image encoder only: the rest of the policy takes its sizes from the shards (checked
+    # by the forward pass), so nothing here assumes a robot
+    from wp_data.train.policy import ConvEncoder
     r = state["recipe"]
-    cfg = PolicyConfig(spec=r.model, image_size=r.data.image_size, n_views=len(r.data.views or [0, 0]),
-                       state_dim=8, action_dim=7,
-                       horizon=r.data.horizon, instruction_dim=64)
-    n = sum(p.numel() for p in ConvBackbone(cfg).parameters())
-    return f"torch {torch.__version__}, conv backbone {n / 1e6:.2f}M params"
+    n = sum(p.numel() for p in ConvEncoder(r.data.image_size, r.model.conv_channels, r.model.d_model).parameters())
+    return f"torch {torch.__version__}, conv image encoder {n / 1e6:.2f}M params per view"
 
 
 def _dataset(state: dict) -> str:
@@ -143,7 +142,8 @@ def _forward(state: dict) -> str:
     actions = model.sample(batch)
     if not torch.isfinite(actions).all():
         raise UserError("sampled actions are not finite")
-    return f"loss {float(loss):.4f}, sampled actions {list(actions.shape)} finite"
+    params = sum(p.numel() for p in model.parameters())
+    return f"{params / 1e6:.2f}M params, loss {float(loss):.4f}, sampled actions {list(actions.shape)} finite"
 
 
 def _loss_falls(state: dict, out: Path, steps: int) -> str:
