@@ -27,7 +27,7 @@ vars:
   # steps, at ~50 steps/s with 2 workers on 2 CPU cores (camera frames render through Mesa on
   # the CPU). So the full run evaluates the nominal suite (all ten tasks, one episode each),
   # the official LIBERO-Plus categories (below) and one LIBERO-PRO suite: 1 h 50 min in all,
-  # measured (README). Our own axes (on all ten tasks) and the other PRO suites would add
+  # measured (README), and 10 min more for the WAM's error per LIBERO-Plus category. Our own axes (on all ten tasks) and the other PRO suites would add
   # about 7 and 2 min per policy at the rates measured there:
   # --set 'eval_axes=[none, camera, robot, language, light, background, noise, layout]'
   # --set 'pro_suites=[...]' (the seven named at pro_suites below)
