@@ -2,7 +2,8 @@
 in less time. On Mesa's CPU renderer (llvmpipe, the headless default here) a frame's cost is
 the vertex work of every mesh drawn, whatever the frame's size (a LIBERO scene holds ~300k
 triangles), and that work runs on the thread that draws. So a frame leaves out the meshes
-that cannot show in it, and several cameras are drawn at once, each on a thread of its own.
+that cannot show in it, and where a core is spare several cameras are drawn at once, each on
+a thread of its own.
 """
 from __future__ import annotations
 
@@ -90,7 +91,11 @@ class _OwnContext:
         self.scn = mujoco.MjvScene(self.model, maxgeom=sim._render_context_offscreen.scn.maxgeom)
         self.cam = mujoco.MjvCamera()
         self.thread = ThreadPoolExecutor(1, thread_name_prefix="camera")
-        self.gl, self.con = self.thread.submit(self._open, type(sim._render_context_offscreen.gl_ctx)).result()
+        try:
+            self.gl, self.con = self.thread.submit(self._open, type(sim._render_context_offscreen.gl_ctx)).result()
+        except BaseException:
+            self.thread.shutdown()
+            raise
 
     def _open(self, gl_kind):
         import mujoco
