@@ -164,16 +164,16 @@ class LiberoFamilyEnv:
         return self.raw_frames([camera])[0]
 
     def open_cameras(self) -> None:
-        self.drawing().open(self.env.sim, [CAMERAS[c] for c in self.cameras])
+        self._camera_threads().open(self.env.sim, [CAMERAS[c] for c in self.cameras])
 
-    def drawing(self) -> CameraThreads:
+    def _camera_threads(self) -> CameraThreads:
         if self._drawing is None:
             self._drawing = CameraThreads()
         return self._drawing
 
     def raw_frames(self, cameras: list[str]) -> list[np.ndarray]:
         """`render_raw` of each camera, drawn at once (`CameraThreads`)."""
-        return self.drawing().render(self.env.sim, self.image_size, [CAMERAS[c] for c in cameras])
+        return self._camera_threads().render(self.env.sim, self.image_size, [CAMERAS[c] for c in cameras])
 
     def frames(self, cameras: list[str]) -> dict[str, np.ndarray]:
         """Each camera's frame upright (raw rotated 180 degrees), after the perturbation hooks."""

@@ -104,8 +104,17 @@ class Runner:
         self.envs: dict[tuple[str, int], SimEnv] = {}
 
     def env(self, task: str, distractors: int, cameras: tuple[str, ...]) -> SimEnv:
+        """The trial's env, built or kept, rendering `cameras` (drawn at once where a core is spare)."""
         if self.cfg.benchmark == "libero-plus":
-            return self._plus_env(int(task), cameras)
+            env = self._plus_env(int(task), cameras)
+        else:
+            env = self._task_env(task, distractors, cameras)
+        env.cameras = cameras
+        if self.cores > 1:
+            env.open_cameras()
+        return env
+
+    def _task_env(self, task: str, distractors: int, cameras: tuple[str, ...]) -> SimEnv:
         key = (task, distractors)
         if key not in self.envs:
             if self.cfg.suite:
@@ -114,9 +123,6 @@ class Runner:
             else:
                 from wp_data.sim.envs.tasks import SimTask
                 self.envs[key] = SimTask(task, self.cfg.image_size, cameras=cameras, distractors=distractors)
-        self.envs[key].cameras = cameras
-        if self.cores > 1:
-            self.envs[key].open_cameras()
         return self.envs[key]
 
     def _plus_env(self, index: int, cameras: tuple[str, ...]) -> SimEnv:
@@ -131,9 +137,6 @@ class Runner:
         else:
             self.close_envs()   # one trial per task: keep one scene alive
             self.envs[key] = LiberoPlusTask(self.cfg.suite, index, self.cfg.image_size, cameras)
-        self.envs[key].cameras = cameras
-        if self.cores > 1:
-            self.envs[key].open_cameras()
         return self.envs[key]
 
     def close_envs(self) -> None:
