@@ -94,3 +94,4 @@ def test_libero_plus_rows_take_the_wams_error_per_category_not_per_axis(tmp_path
     assert "| LIBERO-Plus libero_object camera | 5% [1-24] (1/20) |" in md and md.count("WAM held-out error per") == 2
     assert "WAM held-out error per LIBERO-Plus category (libero_object, 20 tasks each" in md
     assert "| category | frames |" in md and "| camera | 9 | 0.6 | 1 | 0.60 |" in md
+

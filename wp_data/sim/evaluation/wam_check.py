@@ -59,6 +59,8 @@ def _score(model, task, run, stride: int) -> tuple[float, float, int, int]:
     rows = list(range(0, n, stride))
     future = [min(t + model.spec.horizon, n - 1) for t in rows]
     model_sse, copy_sse, count = _errors(model, _frames(task, run, rows), _frames(task, run, future), task.instruction)
+    outputs.require_finite(np.array([model_sse, copy_sse]),
+                           f"WAM error on {task.suite_name} task {task.task_id} ({task.name}), init state {run.init_index}")
     return model_sse, copy_sse, count, len(rows)
 
 
