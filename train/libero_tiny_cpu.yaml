@@ -8,9 +8,8 @@ data:
   cache: libero_demo_out/prior_cache
   image_size: 64
   horizon: 8
-  views: [image, wrist_image]
   val_episodes: 2
-  normalization: {mode: minmax, action_skip: [6]}
+  normalization: {mode: minmax}
 model:
   d_model: 64
   n_heads: 4

@@ -10,10 +10,9 @@ version: 1
 data:
   image_size: 224
   horizon: 10
-  views: null
   rows_per_shard: 1024
   val_episodes: 0
-  normalization: {mode: minmax, action_skip: [6]}
+  normalization: {mode: minmax}
 model:
   d_model: 512
   n_heads: 8

@@ -9,9 +9,8 @@ version: 1
 data:
   image_size: 64
   horizon: 8
-  views: [agentview, wrist]
   val_episodes: 2
-  normalization: {mode: minmax, action_skip: [6]}
+  normalization: {mode: minmax}
 model:
   d_model: 64
   n_heads: 4

@@ -16,6 +16,7 @@ from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
 from wp_data.errors import UserError, check_range
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_wam_output
+from wp_data.wam.live import IMAGE_PREFIX
 from wp_data.wam.source import open_wam
 from wp_data.wam.transform import WamInputTransform, input_transform
 
@@ -42,9 +43,31 @@ class PrecomputeOptions:
         return open_wam(source, batch_size=self.batch_size, in_flight=self.in_flight, retries=self.retries)
 
 
+def dataset_views(reader: DatasetReader, spec: WamSpec, given: dict[str, str] | None) -> dict[str, str]:
+    """WAM view -> dataset image key: the keys the WAM recorded in `wam train`, reused. `given`
+    (--view) maps views the WAM recorded nothing for (a server), or names the cameras of a
+    dataset that lacks the recorded ones; a different mapping on a dataset that has them (a swap
+    included) is refused, naming both."""
+    given = dict(given or {})
+    reader.view_keys(given, list(given))                 # each named key exists, or a clear error
+    recorded = dict(spec.view_keys or {})
+    images = reader.video_keys + reader.image_keys
+    if recorded and set(recorded.values()) <= set(images):
+        if {**recorded, **given} != recorded:
+            raise UserError(f"{reader.root}: --view {_listed(given)} differs from the views WAM {spec.name} was "
+                            f"trained with {_listed(recorded)}; leave --view out to reuse them")
+        return reader.view_keys(recorded, spec.views)
+    by_name = {v: IMAGE_PREFIX + v for v in spec.views if IMAGE_PREFIX + v in images}   # a camera named as the view
+    return reader.view_keys({**by_name, **given}, spec.views)
+
+
+def _listed(views: dict[str, str]) -> str:
+    return "[" + ", ".join(f"{v}={k}" for v, k in views.items()) + "]"
+
+
 def dataset_transform(reader: DatasetReader, spec: WamSpec, opts: PrecomputeOptions) -> WamInputTransform:
     """The WAM input transform from this dataset's frames and state to `spec`'s WAM."""
-    keys = reader.view_keys(opts.views, spec.views)
+    keys = dataset_views(reader, spec, opts.views)
     state_dim = None
     if spec.proprio_dim:
         feature = reader.features.get(opts.state_key)

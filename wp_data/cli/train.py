@@ -20,8 +20,8 @@ def register(cli) -> None:
     p.add_argument("--rows-per-shard", type=positive_int, default=1024)
     p.add_argument("--norm", choices=["minmax", "meanstd", "none"], default="minmax")
     p.add_argument("--action-skip", type=_dim_list, metavar="DIMS",
-                   help="action dims left unscaled, e.g. 6 or 6,13; 'none' for none (default: the dims whose "
-                        "feature name says gripper)")
+                   help="action dims left unscaled, each already within [-1, 1], e.g. 6 or 6,13; 'none' for none "
+                        "(default: the dims whose feature name says gripper, when within [-1, 1])")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier shards build")
     p.add_argument("--engine", choices=ENGINES, default="local",
                    help="ray: episodes decoded in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
@@ -49,11 +49,13 @@ def _shards_build(args: argparse.Namespace) -> int:
     from wp_data.shards.normalization import NormSpec
     from wp_data.shards import build_shards
     m = build_shards(args.dataset, args.out, cache=args.cache, image_size=args.image_size, horizon=args.horizon,
-                     views=args.views.split(",") if args.views else None, norm=NormSpec(mode=args.norm, action_skip=args.action_skip),
+                     views=args.views.split(",") if args.views else None,
+                     norm=NormSpec(mode=args.norm, action_skip=args.action_skip),
                      rows_per_shard=args.rows_per_shard, overwrite=args.overwrite, engine=args.engine)
     print(f"{args.out}: {m.rows} rows, {len(m.shards)} shards, views {m.views}, K={m.horizon}, "
           f"{m.image_size}px, priors {'yes' if m.latent_shape else 'no'}")
     print(f"unscaled action dims {m.normalization.action_skip} ({m.normalization.skip_from})")
+    print(f"statistics {m.normalization.stats_from}")
     return 0
 
 

@@ -17,7 +17,9 @@ def register(cli) -> None:
     p.add_argument("--horizon", type=positive_int, default=16, help="steps ahead the latent and chunk cover")
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--no-proprio", action="store_true", help="condition on the instruction only")
-    p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
+    p.add_argument("--view", action="append", metavar="VIEW=KEY",
+                   help="dataset image key of a WAM view, repeatable (default: every camera of the dataset, "
+                        "in its order; recorded in the WAM for precompute)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads")
 
@@ -39,7 +41,9 @@ def register(cli) -> None:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--engine", choices=ENGINES, default="local")
     p.add_argument("--episodes", metavar="LIST", help="e.g. 0-9,12 (default: all)")
-    p.add_argument("--view", action="append", metavar="VIEW=KEY", help="dataset image key of a WAM view")
+    p.add_argument("--view", action="append", metavar="VIEW=KEY",
+                   help="dataset image key of a WAM view (default: the keys the WAM was trained with; another "
+                        "mapping of those is refused)")
     p.add_argument("--image-orientation", choices=["upright", "rotated_180"], default="upright",
                    help="how the dataset stores its frames (flipped for the WAM when it expects otherwise)")
     p.add_argument("--shard-rows", type=positive_int, default=1024)

@@ -3,7 +3,8 @@
 Reads the LeRobot dataset through `wp_data.lerobot.reader` (episode by episode, frames
 decoded front to back), resizes images to the training resolution, cuts the K x A action
 chunk of every frame (padded past the episode end by repeating the last action, with a pad
-mask), normalises actions and state with the dataset's meta/stats.json, and joins the WAM
+mask), normalises actions and state with statistics it computes from every row (the
+dataset's meta/stats.json is only compared with them, and the manifest says so), and joins the WAM
 prior cache rows (latent + anticipated trajectory) by (episode_index, frame_index). Rows go
 into fixed-size shards (`shard-00000/<array>.npy`), each file with its sha256;
 `manifest.json` is written last and the folder is published by one rename under the output
@@ -28,7 +29,7 @@ from wp_data.executor import Executor
 from wp_data.outputs import claim_output, require_finite, sha256_file, staged_dir, write_text
 from wp_data.shards.instructions import embed_instruction
 from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
-from wp_data.shards.normalization import NormSpec, Normalization
+from wp_data.shards.normalization import NormSpec, Normalization, VectorStats, stats_note
 
 IMAGE_PREFIX = "observation.images."
 STATE = "observation.state"
@@ -128,6 +129,24 @@ def _episode_block(reader: DatasetReader, ep: int, views: list[str], size: int, 
     return block
 
 
+def data_normalization(reader: DatasetReader, spec: NormSpec) -> Normalization:
+    """The shards' normalisation from the data itself: one pass over every episode's state and
+    action (parquet only, no video), not meta/stats.json, which may be stale or edited."""
+    acc = {STATE: VectorStats(), "action": VectorStats()}
+    for ep in reader.episodes:
+        frames = reader.table(ep).column("frame_index").to_numpy()
+        for key, s in acc.items():
+            v = reader.vectors(ep, key)
+            _finite(v, f"dataset {reader.root}: episode {ep}: {key}", frames)
+            s.add(v)
+    stats = {key: s.as_dict() for key, s in acc.items()}
+    note = stats_note(stats, reader.stats, reader.total_frames)
+    norm = Normalization.from_stats(stats, spec, STATE, reader.features, f"dataset {reader.root}", note)
+    for name in ("action_offset", "action_scale", "state_offset", "state_scale"):
+        require_finite(np.asarray(getattr(norm, name)), f"dataset {reader.root}: statistics ({name})")
+    return norm
+
+
 def _row_bytes(reader: DatasetReader, views: list[str], size: int, horizon: int, pc: PriorCache | None) -> int:
     state, action = (vector_dim(reader.features, k) for k in (STATE, "action"))
     f32, i64 = np.dtype(np.float32).itemsize, np.dtype(np.int64).itemsize
@@ -157,15 +176,7 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     for v in views:
         if IMAGE_PREFIX + v not in cams:
             raise UserError(f"dataset {dataset}: no camera {IMAGE_PREFIX + v} (has {', '.join(cams)})")
-    stats = reader.stats
-    if stats is None:
-        raise UserError(f"dataset {dataset}: no meta/stats.json (needed to normalise actions and state)")
-    try:
-        normalization = Normalization.from_stats(stats, norm or NormSpec(), STATE, reader.features)
-    except KeyError as e:
-        raise UserError(f"dataset {dataset}: meta/stats.json has no stats for {e}") from None
-    for name in ("action_offset", "action_scale", "state_offset", "state_scale"):
-        require_finite(np.asarray(getattr(normalization, name)), f"dataset {dataset}: meta/stats.json ({name})")
+    normalization = data_normalization(reader, norm or NormSpec())
     fingerprint = dataset_fingerprint(dataset)
     pc = _open_cache(cache, dataset) if cache else None
     inputs = [dataset, *([cache] if cache else [])]

@@ -178,7 +178,24 @@ def open_shards(recipe: Recipe) -> ShardDataset:
     if ds.manifest.horizon != d.horizon or ds.manifest.image_size != d.image_size:
         raise UserError(f"shards {path}: built for K={ds.manifest.horizon}, {ds.manifest.image_size}px; the recipe "
                         f"wants K={d.horizon}, {d.image_size}px (point data.shards elsewhere)")
+    check_normalization(ds, recipe)
     return ds
+
+
+def check_normalization(ds: ShardDataset, recipe: Recipe) -> None:
+    """Built shards carry their normalisation; a recipe asking for another one (a mode, or an
+    action_skip the shards lack or that names a dim out of range) is refused, never ignored."""
+    want, m = recipe.data.normalization, ds.manifest
+    have = m.normalization
+    if bad := [i for i in want.action_skip or [] if not 0 <= i < m.action_dim]:
+        raise UserError(f"recipe data.normalization.action_skip {bad} out of range: the shards' action has "
+                        f"{m.action_dim} dims ({', '.join(m.action_names or [])}) ({ds.path})")
+    skip_differs = want.action_skip is not None and have.action_skip is not None and \
+        sorted(want.action_skip) != sorted(have.action_skip)
+    if want.mode != have.mode or skip_differs:
+        raise UserError(f"shards {ds.path}: normalised {have.mode} with action dims {have.action_skip} unscaled; "
+                        f"the recipe wants {want.mode} with {want.action_skip} (rebuild the shards, or leave "
+                        "data.normalization at the shards')")
 
 
 def check_batch(ds: ShardDataset, train_rows: np.ndarray, recipe: Recipe, world: int) -> None:

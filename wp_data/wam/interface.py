@@ -28,6 +28,7 @@ class WamSpec:
     action_dim: int
     latent_shape: list[int]                      # [V, C, h, w]
     views: list[str] = field(default_factory=lambda: list(WAM_VIEWS))
+    view_keys: dict[str, str] = field(default_factory=dict)   # view -> dataset image key it was trained on
     proprio_dim: int | None = None              # None: the WAM takes no proprio
     weights_sha256: str | None = None
     # size: side the WAM sees; crop: centre-crop area fraction; flip: rotate 180 first;

@@ -36,6 +36,9 @@ class TinyWamConfig:
     action_dim: int | None = None      # the dataset's action size (`wam train` fills it in)
     proprio_dim: int | None = None     # the dataset's state size; None: no proprio
     views: list[str] = field(default_factory=lambda: list(WAM_VIEWS))
+    # view -> the dataset image key it was trained on: `wam train` records it once, precompute
+    # reuses it (and refuses another); empty in configs from before it was kept
+    view_keys: dict[str, str] = field(default_factory=dict)
     vocab_buckets: int = 512
     cond_dim: int = 64
     hidden: int = 256
@@ -145,7 +148,7 @@ class TinyWam(WamBackend):
         self.spec = WamSpec(
             name=self.name, horizon=cfg.horizon, action_dim=cfg.action_dim,
             latent_shape=[len(cfg.views), cfg.latent_channels, cfg.latent_size, cfg.latent_size],
-            views=list(cfg.views), proprio_dim=cfg.proprio_dim, weights_sha256=weights_sha256,
+            views=list(cfg.views), view_keys=dict(cfg.view_keys), proprio_dim=cfg.proprio_dim, weights_sha256=weights_sha256,
             preprocessing=self.preprocessing, trajectory_normalisation=cfg.trajectory_normalisation,
             max_batch=self.max_batch)
 

@@ -24,7 +24,8 @@ from wp_data import outputs
 from wp_data.errors import UserError, check_range
 from wp_data.lerobot.features import gripper_dims, vector_dim
 from wp_data.lerobot.reader import DatasetReader
-from wp_data.wam.interface import WamBatch, normalise_actions
+from wp_data.wam.interface import WAM_VIEWS, WamBatch, normalise_actions
+from wp_data.wam.live import IMAGE_PREFIX
 from wp_data.wam.tiny import TinyWam, TinyWamConfig, TinyWamNet, preprocess
 
 COMMAND = "wam train"
@@ -68,10 +69,12 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
     row, ep_no = 0, 0
     readers = [DatasetReader(d) for d in datasets]
     fit_embodiment(cfg, readers, opts)
+    cfg.view_keys = wam_views(readers[0], views)
+    cfg.views = list(cfg.view_keys)
     total = sum(len(r.episodes) for r in readers)
     with tqdm(total=total, desc="decode episodes", unit="ep", file=sys.stderr) as bar:
         for reader in readers:
-            keys = reader.view_keys(views, cfg.views)
+            keys = reader.view_keys(cfg.view_keys, cfg.views)   # every dataset has the first one's cameras
             for ep in reader.episodes:
                 n = reader.length(ep)
                 images.append(torch.stack([preprocess(reader.frames(ep, keys[v]), cfg.image_size)
@@ -97,6 +100,27 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
         raise UserError(f"{datasets[0]}: {opts.state_key} has {prop.shape[1]} dims, expected {cfg.proprio_dim}")
     return Episodes(torch.cat(images), texts, prop, acts, np.concatenate(episode), np.concatenate(future),
                     np.concatenate(chunk), np.concatenate(value).astype(np.float32))
+
+
+def wam_views(reader: DatasetReader, mapping: dict[str, str] | None) -> dict[str, str]:
+    """WAM view -> dataset image key, in the WAM's view order. Given (--view): those views,
+    each named key checked (only Cosmos views named: both Cosmos views, the other by its usual
+    name). Else every camera of the dataset, in its order, named by camera; a dataset whose
+    cameras are exactly the Cosmos pair (agentview/image + wrist) keeps the Cosmos names and
+    order, which `serve wam` speaks."""
+    if mapping:
+        views = WAM_VIEWS if set(mapping) <= set(WAM_VIEWS) else list(mapping)
+        return reader.view_keys(mapping, views)
+    cams = [k for k in reader.video_keys + reader.image_keys if k.startswith(IMAGE_PREFIX)]
+    if not cams:
+        raise UserError(f"{reader.root}: no camera feature ({IMAGE_PREFIX}<name>) for the WAM to see")
+    try:
+        cosmos = reader.view_keys(None, WAM_VIEWS)
+    except UserError:
+        cosmos = {}
+    if sorted(cosmos.values()) == sorted(cams):
+        return cosmos
+    return {k[len(IMAGE_PREFIX):]: k for k in cams}
 
 
 def fit_embodiment(cfg: TinyWamConfig, readers: list[DatasetReader], opts: TrainOptions) -> None:
@@ -194,7 +218,7 @@ def train(datasets: list[str], out: str | Path, cfg: TinyWamConfig | None = None
         wam, figures = _fit(datasets, cfg or TinyWamConfig(), opts or TrainOptions(), views)
         with outputs.staged_dir(out, COMMAND) as tmp:
             wam.save(tmp, {"training": {"datasets": figures["datasets"], "steps": figures["steps"],
-                                        "seed": figures["seed"], "views": views or {}}})
+                                        "seed": figures["seed"], "views": wam.spec.view_keys}})
             outputs.write_json(tmp / "heldout.json", figures)
             plot_heldout(figures["heldout"], tmp / "heldout.png")
     return figures
