@@ -77,6 +77,28 @@ class Rig:
     array_cmd_topic: str | None = None            # Float64MultiArray joint targets (bimanual)
     base: bool = False                            # /odom + /cmd_vel
     extra: dict = field(default_factory=dict)
+    # the gripper's raw values fully open / closed, in the rig's own units (a finger width in
+    # metres by default; 0..100, 0..255, radians, or inverted, for drawn rigs)
+    gripper_open: float = 0.085
+    gripper_closed: float = 0.0
+    # the gripper command's own open / closed values; None: the same as the state's
+    cmd_open: float | None = None
+    cmd_closed: float | None = None
+    finger_names: dict[str, str] | None = None    # arm -> its finger joint's name (finger_in_joints)
+    task_topic: str = "/task"
+
+    def closing_to_state(self, c: np.ndarray) -> np.ndarray:
+        return self.gripper_open + (self.gripper_closed - self.gripper_open) * c
+
+    def closing_to_command(self, c: np.ndarray) -> np.ndarray:
+        o = self.gripper_open if self.cmd_open is None else self.cmd_open
+        k = self.gripper_closed if self.cmd_closed is None else self.cmd_closed
+        return o + (k - o) * c
+
+    def finger_name(self, arm: str) -> str:
+        if self.finger_names and arm in self.finger_names:
+            return self.finger_names[arm]
+        return f"{arm}_finger_joint"
 
 
 RIGS = {
@@ -128,9 +150,13 @@ def _knots(arm: int, until: float) -> tuple[np.ndarray, np.ndarray]:
     return times, poses
 
 
-def joint_positions(t_s: np.ndarray, arm: int = 0) -> np.ndarray:
-    """[N, 6] joint angles (rad) at t: eased moves between the plan's poses, with pauses,
-    so the speed rises, falls and stops (a frame-difference fit needs varying motion)."""
+def joint_positions(t_s: np.ndarray, arm: int = 0, n: int = 6) -> np.ndarray:
+    """[N, n] joint angles (rad) at t: eased moves between the plan's poses, with pauses,
+    so the speed rises, falls and stops (a frame-difference fit needs varying motion).
+    Joints past the sixth come from a plan of their own (the first six stay as they are)."""
+    if n != 6:
+        q = joint_positions(t_s, arm)
+        return q[:, :n] if n < 6 else np.concatenate([q, joint_positions(t_s, arm + 50)[:, :n - 6]], 1)
     t_s = np.asarray(t_s, dtype=float)
     knots, poses = _knots(arm, float(t_s.max()) if t_s.size else 0.0)
     i = np.clip(np.searchsorted(knots, t_s, side="right") - 1, 0, len(knots) - 2)
@@ -139,12 +165,17 @@ def joint_positions(t_s: np.ndarray, arm: int = 0) -> np.ndarray:
     return poses[i] * (1 - ease) + poses[i + 1] * ease
 
 
-def finger_position(t_s: np.ndarray, seconds: float, arm: int = 0) -> np.ndarray:
-    """[N] gripper width: open, closes over 0.3 s at 40% of each episode, opens at 80%."""
+def closing(t_s: np.ndarray, seconds: float, arm: int = 0) -> np.ndarray:
+    """[N] how closed the gripper is, 0 open .. 1 closed: closes over 0.3 s at 40% of each
+    episode, opens at 80%."""
     phase = (t_s % (seconds + EPISODE_GAP_S)) / seconds - 0.05 * arm
     ramp = 0.3 / seconds
-    closing = np.clip((phase - 0.4) / ramp, 0, 1) * (1 - np.clip((phase - 0.8) / ramp, 0, 1))
-    return GRIP_OPEN + (GRIP_CLOSED - GRIP_OPEN) * closing
+    return np.clip((phase - 0.4) / ramp, 0, 1) * (1 - np.clip((phase - 0.8) / ramp, 0, 1))
+
+
+def finger_position(t_s: np.ndarray, seconds: float, arm: int = 0) -> np.ndarray:
+    """[N] gripper width (m) of the shipped rigs."""
+    return GRIP_OPEN + (GRIP_CLOSED - GRIP_OPEN) * closing(t_s, seconds, arm)
 
 
 def base_pose(t_s: np.ndarray) -> np.ndarray:
@@ -196,7 +227,7 @@ class Scene:
         scale = h / 48
         for i in range(len(arms)):
             q = joint_positions(t, i)[0] - ARM6_HOME
-            g = (finger_position(t, self.seconds, i)[0] - GRIP_CLOSED) / (GRIP_OPEN - GRIP_CLOSED)
+            g = 1 - closing(t, self.seconds, i)[0]
             x0 = 0.3 + 0.2 * view if len(arms) == 1 else 0.2 + 0.6 * i + 0.05 * (view - 1)
             base = np.array([w * x0, h * 0.9])
             a1, a2 = -np.pi / 2 + 1.6 * q[0], 1.8 * q[1] + 0.6 * q[2]
@@ -271,7 +302,7 @@ class _Plan:
         if rig.base:
             self._base(first - pad, last + pad)
         task_ns = np.array([a - int(0.2e9) for a, _ in self.spans], np.int64)
-        self.streams["/task"] = _Stream("/task", "std_msgs/msg/String", 0.0, task_ns, task_ns, None,
+        self.streams[rig.task_topic] = _Stream(rig.task_topic, "std_msgs/msg/String", 0.0, task_ns, task_ns, None,
                                         lambda k: {"data": task})
         if episodes > 1:
             marks = np.array([t for span in self.spans for t in span], np.int64)
@@ -311,11 +342,12 @@ class _Plan:
     def _joints(self, topic: str, names: list[str], arm: int, a: int, b: int, hz: float) -> None:
         header = self._ticks(a, b, hz)
         t = self._s(header)
-        values = joint_positions(t, arm)
+        values = joint_positions(t, arm, len(names))
         names = list(names)
         if self.rig.finger_in_joints:
-            values = np.concatenate([values, finger_position(t, self.seconds, arm)[:, None]], 1)
-            names = names + [names[0].rsplit("_joint", 1)[0] + "_finger_joint"]
+            g = self.rig.closing_to_state(closing(t, self.seconds, arm))
+            values = np.concatenate([values, g[:, None]], 1)
+            names = names + [self.rig.finger_name(list(self.rig.arms)[arm])]
         n = len(names)
         self.streams[topic] = _Stream(topic, "sensor_msgs/msg/JointState", hz, header, self._log(header, 0.5), values,
                                       lambda k: {"header": _header(header[k]), "name": names,
@@ -326,12 +358,12 @@ class _Plan:
         topic, msgtype = self.rig.gripper_topic, self.rig.gripper_type
         if msgtype == "std_msgs/msg/Float32":         # no header: its log time is all there is
             log = self._ticks(a, b, 50.0) + 1_000_000
-            values = finger_position(self._s(log), self.seconds)[:, None]
+            values = self.rig.closing_to_state(closing(self._s(log), self.seconds))[:, None]
             self.streams[topic] = _Stream(topic, msgtype, 50.0, log, log, values,
                                           lambda k: {"data": float(values[k, 0])})
             return
         header = self._ticks(a, b, 100.0)
-        values = finger_position(self._s(header), self.seconds)[:, None]
+        values = self.rig.closing_to_state(closing(self._s(header), self.seconds))[:, None]
         self.streams[topic] = _Stream(topic, msgtype, 100.0, header, self._log(header, 0.8), values,
                                       lambda k: {"header": _header(header[k]), "name": ["gripper_finger_joint"],
                                                  "position": [float(values[k, 0])], "velocity": [0.0],
@@ -349,7 +381,7 @@ class _Plan:
     def _gripper_cmd(self, a: int, b: int) -> None:
         topic = self.rig.gripper_cmd_topic
         log = self._ticks(a, b, 10.0) + 1_000_000
-        values = finger_position(self._s(log) + 0.2, self.seconds)[:, None]   # leads the fingers
+        values = self.rig.closing_to_command(closing(self._s(log) + 0.2, self.seconds))[:, None]   # leads the fingers
         self.streams[topic] = _Stream(topic, "std_msgs/msg/Float64", 10.0, log, log, values,
                                       lambda k: {"data": float(values[k, 0])})
 
@@ -357,8 +389,9 @@ class _Plan:
         topic = self.rig.array_cmd_topic
         log = self._ticks(a, b, 50.0) + 1_500_000
         t = self._s(log) + 0.05                           # joint targets 50 ms ahead
-        values = np.concatenate([np.concatenate([joint_positions(t, i), finger_position(t, self.seconds, i)[:, None]], 1)
-                                 for i in range(len(self.rig.arms))], 1)
+        values = np.concatenate([np.concatenate([joint_positions(t, i, len(names)),
+                                                 self.rig.closing_to_command(closing(t, self.seconds, i))[:, None]], 1)
+                                 for i, names in enumerate(self.rig.arms.values())], 1)
         self.streams[topic] = _Stream(topic, "std_msgs/msg/Float64MultiArray", 50.0, log, log, values,
                                       lambda k: {"layout": {"dim": [], "data_offset": 0},
                                                  "data": [float(x) for x in values[k]]})
@@ -413,41 +446,46 @@ def _write_mcap(path: Path, plan: _Plan) -> None:
         w.finish()
 
 
-FORMATS = ("mcap", "rosbag1", "rosbag2_sqlite3", "rosbag2_mcap")
+FORMATS = ("mcap", "rosbag1", "rosbag2_sqlite3", "rosbag2_mcap", "foxglove_protobuf", "foxglove_json")
 
 
-def write_rig(path: str | Path, rig: str = "arm6", fmt: str = "rosbag2_sqlite3", seconds: float = 3.0, *,
+def write_rig(path: str | Path, rig: str | Rig = "arm6", fmt: str = "rosbag2_sqlite3", seconds: float = 3.0, *,
               episodes: int = 1, size: tuple[int, int] = (48, 64), seed: int = 0,
               task: str = "put the part in the bin", joint_hz: float = 100.0, jpeg_quality: int = 90) -> dict:
-    """Write one recording of `rig` (RIGS) and return its truth (see the module docstring).
+    """Write one recording of `rig` (a name in RIGS, or a drawn `Rig`) and return its truth
+    (see the module docstring).
 
     `path`: a .mcap / .bag file or a ROS 2 bag folder (must not exist); `size` (h, w) of
-    every camera; `episodes` > 1 adds start/stop markers on /episode_event.
+    every camera; `episodes` > 1 adds start/stop markers on /episode_event. The foxglove_*
+    formats write the same messages as Foxglove-schema MCAP (tests/foxglove_writer.py).
     """
     if fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {FORMATS}")
-    spec = RIGS[rig]
+    spec = RIGS[rig] if isinstance(rig, str) else rig
     path = Path(path)
     plan = _Plan(spec, seconds, episodes, tuple(size), seed, task, joint_hz, jpeg_quality)
     if fmt == "mcap":
         _write_mcap(path, plan)
+    elif fmt.startswith("foxglove_"):
+        from foxglove_writer import write_foxglove_mcap
+        write_foxglove_mcap(path, plan.stream(), fmt.split("_", 1)[1])
     else:
         write_rosbag(path, plan.stream(), fmt)
-    return {"rig": rig, "path": str(path), "fmt": fmt, "episodes": plan.spans, "task": task,
+    return {"rig": spec.name, "path": str(path), "fmt": fmt, "episodes": plan.spans, "task": task,
             "size": tuple(size), "seconds": seconds, **rig_dims(rig),
             "topics": {t: {"type": s.msgtype, "hz": s.hz, "header_ns": s.header_ns, "log_ns": s.log_ns,
                            **({"frame_ids": s.frame_ids} if s.frame_ids is not None else {"values": s.values})}
                        for t, s in plan.streams.items()}}
 
 
-def rig_dims(rig: str) -> dict:
+def rig_dims(rig: str | Rig) -> dict:
     """What a correct ingest of the rig gives: state/action dims and names, the cameras."""
-    spec = RIGS[rig]
+    spec = RIGS[rig] if isinstance(rig, str) else rig
     joints = [n for names in spec.arms.values() for n in names]
     if spec.finger_in_joints:
-        state = [n for arm, names in spec.arms.items() for n in [*names, f"{arm}_finger_joint"]]
+        state = [n for arm, names in spec.arms.items() for n in [*names, spec.finger_name(arm)]]
     else:
-        state = [*joints, "gripper"]
+        state = [*joints, *(["gripper"] if spec.gripper_topic else [])]
     if spec.base:
         state += ["base_x", "base_y", "base_yaw", "base_vx", "base_vy", "base_wz"]
     if spec.array_cmd_topic:

@@ -1,0 +1,107 @@
+"""The rig zoo: drawn rigs with known truth (tests/zoo.py) through the user's path.
+
+For every draw: `inspect` -> starter profile -> `validate` the raw recordings; the profile and
+the report must get the truth right (gripper topic, range and way round, the command's own
+range, every camera, each camera's latency within +-8 ms) or say in a line what they could not
+decide. A few draws go on through `ingest`, `wam train`, `precompute`, `shards build`,
+`train --smoke` and `serve policy`. Four draws are in the fast tier; the sweep of 200 is `slow`.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+import zoo
+from wp_data.cli import main
+
+FAST_DRAWS = [0, 1, 2, 3]
+SWEEP = range(100, 300)
+FULL_PATH_FAST = 5
+FULL_PATH_SLOW = [6, 7, 8, 9]
+
+
+def run(args: list[str]) -> int:
+    return main([str(a) for a in args])
+
+
+def raw_path(d: zoo.Draw, here: Path, seconds: float = 5.0, n: int = 2) -> tuple[dict, str, dict]:
+    """Write the draw, inspect it, write the starter profile and validate the raw recordings."""
+    truths = zoo.write(d, here / "rec", n=n, seconds=seconds)
+    assert run(["inspect", truths[0]["path"], "--write-profile", here / "prof.yaml"]) == 0, d
+    text = (here / "prof.yaml").read_text()
+    profile = yaml.safe_load(text)
+    rc = run(["validate", here / "rec", "--profile", here / "prof.yaml", "--json", here / "raw.json",
+              "--no-progress"])
+    assert rc in (0, 1), f"{d}: validate exit {rc}"
+    return profile, text, json.loads((here / "raw.json").read_text())
+
+
+def judged(d: zoo.Draw, here: Path) -> list[str]:
+    profile, text, report = raw_path(d, here)
+    return zoo.judge_profile(d, profile, text) + zoo.judge_report(d, profile, report)
+
+
+@pytest.mark.parametrize("seed", FAST_DRAWS)
+def test_a_drawn_rig_is_read_right_or_says_what_it_could_not_decide(seed, tmp_path):
+    d = zoo.draw(seed)
+    wrong = judged(d, tmp_path)
+    assert not wrong, f"{d}:\n" + "\n".join(wrong)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SWEEP)
+def test_the_sweep_is_never_silently_wrong(seed, tmp_path):
+    d = zoo.draw(seed)
+    wrong = judged(d, tmp_path)
+    assert not wrong, f"{d}:\n" + "\n".join(wrong)
+
+
+MODEL = ["model.d_model=32", "model.n_heads=2", "model.conv_channels=[8,16]", "model.prior_hidden=64",
+         "train.batch_size=8", "train.log_every=1", "train.warmup_steps=2"]
+
+
+def full_path(d: zoo.Draw, here: Path) -> None:
+    """From the raw recordings to a served policy, with the starter profile as written and the
+    shipped recipe; the dataset's state width and cameras must be the rig's."""
+    profile, _, _ = raw_path(d, here, seconds=4.0, n=3)
+    data, wam, cache, shards = here / "data", here / "wam", here / "cache", here / "shards"
+    assert run(["ingest", here / "rec", "--profile", here / "prof.yaml", "--out", data]) == 0, d
+    info = json.loads((data / "meta" / "info.json").read_text())
+    images = sorted(k.split(".")[-1] for k, f in info["features"].items() if f["dtype"] in ("video", "image"))
+    assert images == sorted(c["name"] for c in profile["cameras"]), d
+    if profile.get("gripper") is not None and d.truth["gripper"] is not None:
+        assert info["features"]["observation.state"]["shape"] == [d.truth["state_dim"]], d
+    assert run(["wam", "train", data, "--out", wam, "--steps", "10", "--batch-size", "8", "--width", "8"]) == 0, d
+    assert run(["precompute", data, "--wam", wam, "--out", cache, "--batch-size", "8"]) == 0, d
+    assert run(["shards", "build", data, "--cache", cache, "--out", shards, "--horizon", "8"]) == 0, d
+    recipe = ["--recipe", "train/tiny_cpu.yaml", f"data.dataset={data}", f"data.cache={cache}",
+              f"data.shards={shards}", "data.val_episodes=1"]
+    assert run(["train", *recipe, "--smoke", "--smoke-steps", "10", *MODEL]) == 0, d
+    assert run(["train", *recipe, "--out", here / "run", "train.steps=2", *MODEL]) == 0, d
+    from servers import serve_policy_in_thread
+    from wp_data.serving.protocol import Client
+    with Client(serve_policy_in_thread(str(here / "run"))) as c:
+        meta = c.metadata
+        assert set(meta["views"]) <= {c["name"] for c in profile["cameras"]}, (d, meta["views"])
+        state_dim, action_dim = meta["state_dim"], meta["action_dim"]
+        assert state_dim == info["features"]["observation.state"]["shape"][0], d
+        image = [np.zeros((24, 32, 3), np.uint8) for _ in meta["views"]]
+        reply = c.call({"type": "infer", "request_id": 1, "examples": [
+            {"image": image, "lang": "put the part in the bin", "state": np.zeros(state_dim, np.float32)}]})
+        assert reply.get("ok"), (d, reply)
+        assert np.asarray(reply["data"]["normalized_actions"]).shape[2] == action_dim, d
+
+
+@pytest.mark.parametrize("seed", [FULL_PATH_FAST])
+def test_a_drawn_rig_goes_from_recordings_to_a_trained_policy(seed, tmp_path):
+    full_path(zoo.draw(seed), tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", FULL_PATH_SLOW)
+def test_drawn_rigs_go_from_recordings_to_a_trained_policy(seed, tmp_path):
+    full_path(zoo.draw(seed), tmp_path)
