@@ -1,6 +1,6 @@
 """Any rig, WAM and shards side: a 7-D arm with a 6-D action and a 14-D bimanual rig with four
 cameras go through `wam train` (with proprio), precompute, shards build (all cameras) and the
-tiny recipe (which names two of them) with no --views and no dims written anywhere."""
+tiny recipe (which names none of them) with no --views and no dims written anywhere."""
 from __future__ import annotations
 
 import json
@@ -94,7 +94,7 @@ def test_wam_precompute_shards_and_tiny_recipe_take_the_rigs_dims(rig, capsys):
     assert main(["train", "--recipe", str(TINY), "--out", str(run), *small, "train.steps=5",
                  "train.log_every=1", "train.ckpt_every=5"]) == 0
     trained = json.loads((run / "shards_manifest.json").read_text())
-    assert trained["views"] == ["agentview", "wrist"]            # the recipe's, out of the shards' four
+    assert trained["views"] == spec["cameras"]            # the shards' cameras: the recipe names none
 
 
 def test_a_recipe_view_the_shards_lack_names_both_lists(rig, capsys):
