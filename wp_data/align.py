@@ -410,9 +410,9 @@ def _action(streams, picks, roles, profile, state, grip, state_names):
             parts.append(extra)
             names += command_names(c, extra.shape[1])
         if a.gripper_topic:
-            g = profile.gripper
             raw = streams["action.gripper"].values[picks["action.gripper"]][:, :1]
-            unit = gripper_unit(raw, g.open, g.closed) if g else np.clip(raw, 0, 1)
+            # the command's own range (a 0..1 command beside a state in metres), else the state's
+            unit = gripper_unit(raw, *a.gripper_range(profile.gripper))
             parts.append(gripper_action(unit, conv))
             names.append("gripper")
         return np.concatenate(parts, axis=1).astype(np.float32), names, False

@@ -150,14 +150,34 @@ class ActionSpec(_Model):
     type: Literal["twist", "array", "joy", "pose"] = Field("twist", description="How the command message is read")
     field: str | None = Field(None, description="Field path into the command message; default by type")
     gripper_topic: str | None = Field(None, description="A gripper command topic appended to the action as "
-                                      "`gripper` (scaled by the gripper section's open/closed)")
+                                      "`gripper`, scaled from [gripper_open, gripper_closed] to the "
+                                      "dataset's gripper convention")
     gripper_field: str = Field("data", description="Field of the gripper command message")
+    gripper_open: float | None = Field(None, description="The gripper command's raw value for fully open "
+                                       "(e.g. 0 for a 0..1 command); default the gripper section's open "
+                                       "(a command in the state's units), else 0")
+    gripper_closed: float | None = Field(None, description="The gripper command's raw value for fully "
+                                         "closed; default the gripper section's closed, else 1")
     clock: Literal["header", "log"] = Field("log", description="Which stamp places a command in time")
     also: list[CommandSpec] = Field(
         [], description="More command topics appended to the action after `topic`, in order (e.g. "
         "[{topic: /cmd_vel, type: twist, index: [0, 1, 5], name: base}]); each is its own stream "
         "`action:<topic>`, aligned like the main command")
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    @model_validator(mode="after")
+    def _gripper_span(self) -> ActionSpec:
+        if (self.gripper_open is None) != (self.gripper_closed is None):
+            raise ValueError("action: set gripper_open and gripper_closed together (the command's own range)")
+        if self.gripper_open is not None and self.gripper_open == self.gripper_closed:
+            raise ValueError(f"action: gripper_open and gripper_closed ({self.gripper_open}) must differ")
+        return self
+
+    def gripper_range(self, gripper: GripperSpec | None) -> tuple[float, float]:
+        """The gripper command's raw (open, closed): its own, else the gripper state's, else 0..1."""
+        if self.gripper_open is not None:
+            return self.gripper_open, self.gripper_closed
+        return (gripper.open, gripper.closed) if gripper is not None else (0.0, 1.0)
 
 
 class StreamAlign(_Model):

@@ -6,8 +6,10 @@ and a lag both cameras share as nothing. This check measures against what does n
 the arm's motion. Each frame difference (mean absolute pixel change between consecutive
 images) is fitted by how far the arm and the gripper moved between the two frames' stamps
 shifted by a candidate lag, on a 1 ms grid; the best-fitting lag is the camera-to-state
-latency. A lag L means the image stamped t shows the scene at t - L. The camera's
-header-minus-log offset is reported beside it (CLOCK_OFFSET judges that one).
+latency. A lag L means the image stamped t shows the scene at t - L. A lag below
+-max_latency_ms means the reference is stamped late (an image cannot show the future), so
+that camera is not judged. The camera's header-minus-log offset is reported beside it
+(CLOCK_OFFSET judges that one).
 """
 from __future__ import annotations
 
@@ -94,15 +96,20 @@ class LatencyCheck:
             elif fit < p["min_fit"]:
                 m["reason"] = (f"image motion follows the arm at R^2 {fit:.2f} only (< {p['min_fit']}): "
                                "latency not judged")
-            elif abs(lag) > p["max_latency_ms"]:
+            elif lag < -p["max_latency_ms"]:
+                # an image cannot show the scene before its stamp: the reference is stamped late
+                # (a lagging sensor or driver), so a negative latency would be a wrong fix
+                m["reason"] = (f"images lead {m['reference']} by {-lag:.0f} ms (R^2 {fit:.2f}): the "
+                               "reference is stamped late, not the camera early; latency not judged, "
+                               "nothing suggested")
+            elif lag > p["max_latency_ms"]:
                 clock = (f"; header stamps {offset:+.1f} ms vs log time (CLOCK_OFFSET)"
                          if offset is not None else "")
-                what = "older than" if lag > 0 else "newer than"
-                size = f"at least {abs(lag):.0f} ms (the search's edge)" if edge else f"{abs(lag):.1f} ms"
+                size = f"at least {lag:.0f} ms (the search's edge)" if edge else f"{lag:.1f} ms"
                 fix = "" if edge else (f"; if the rig is right, correct the stamps in the profile: "
                                        f"cameras.{name}.latency_ms: {round(lag):g}")
                 out.append(self.cfg.finding(
-                    CAMERA_LATENCY, f"camera {name}: images {what} their stamps by {size} vs "
+                    CAMERA_LATENCY, f"camera {name}: images older than their stamps by {size} vs "
                     f"{m['reference']} (R^2 {fit:.2f} over {frames} frames, {episodes} recording(s)"
                     f"{clock}){fix}", stream=name, value=lag, threshold=p["max_latency_ms"]))
                 m["suggest"] = None if edge else {f"cameras.{name}.latency_ms": round(lag)}

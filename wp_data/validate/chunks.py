@@ -4,9 +4,10 @@ The World Pilot recipe: actions normalised to [-1, 1], chunks of K frames from e
 frame, padded past the episode end. The action's width and which dims are rotations come from
 the data, not from a robot: ACTION_DIM_MISMATCH holds each episode to `dim` when a profile
 sets it, else to the width the dataset declares (its action feature), else to the width of
-the first episode checked; ROTATION_WRAP judges the dims `rot_dims` names, by default those
-whose feature names say a rotation (roll/pitch/yaw, rx/ry/rz, wx/wy/wz, axis_angle), and none
-when the action has no names.
+the first episode checked; ROTATION_WRAP judges the dims `rot_dims` names (radians), by default
+those whose feature names say a rotation (roll/pitch/yaw, rx/ry/rz, wx/wy/wz, axis_angle), each in
+the unit its range shows: radians up to 2.5 pi, degrees from 4 pi (a joint in degrees); a range
+in between, or an action without names, is not judged, and the report says why.
 """
 from __future__ import annotations
 
@@ -62,9 +63,13 @@ def check_chunks(ep: AlignedEpisode, cfg: Config, episode: str, evidence=None) -
                                              stream=key, value=float(b - a + 1), threshold=0.0,
                                              **frames_at(ep, a, b)) for a, b in frame_runs(bad)])
     finite = np.nan_to_num(act.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    for check, fn in [(RANGE, action_range), (WRAP, rotation_wrap)]:
-        if cfg.enabled(check):
-            found += capped(fn(finite, ep, cfg, episode))
+    if cfg.enabled(RANGE):
+        found += capped(action_range(finite, ep, cfg, episode))
+    if cfg.enabled(WRAP):
+        wraps, why = rotation_wrap(finite, ep, cfg, episode)
+        found += capped(wraps)
+        if why and evidence is not None:
+            evidence.add_not_judged(WRAP, episode, why)
     if state is not None and state.ndim == 2 and T > 3:
         a, s = _hold(act), _hold(state)
         for check, fn in [(DIVERGENCE, divergence), (DELTA_ABS, delta_absolute)]:
@@ -121,20 +126,53 @@ def action_range(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding
     return out
 
 
-def rotation_wrap(act: np.ndarray, ep, cfg: Config, episode: str) -> list[Finding]:
+# |values| of a rotation dim: up to RADIANS_MAX it is radians (an angle, or a delta across a
+# wrap: about 2 pi); from DEGREES_MIN ("well over 2 pi") degrees; in between it cannot tell
+RADIANS_MAX, DEGREES_MIN = 2.5 * np.pi, 4 * np.pi
+
+
+def rotation_units(act: np.ndarray, dims: list[int], names: list[str], explicit: bool):
+    """(dims judged, their units "rad" / "deg", why the others are not judged or None)."""
+    if explicit:                                  # `rot_dims` set: the user says radians
+        return dims, ["rad"] * len(dims), None
+    judged, units, unsure = [], [], []
+    for d in dims:
+        peak = float(np.abs(act[:, d]).max()) if len(act) else 0.0
+        if peak <= RADIANS_MAX or peak >= DEGREES_MIN:
+            judged.append(d)
+            units.append("rad" if peak <= RADIANS_MAX else "deg")
+        else:
+            unsure.append(f"{names[d]} reaches {peak:.2f}")
+    why = (f"{', '.join(unsure)}: neither radians (<= 2.5 pi) nor clearly degrees (>= 4 pi); "
+           "rot_dims names the radian dims") if unsure else None
+    return judged, units, why
+
+
+def rotation_wrap(act: np.ndarray, ep, cfg: Config, episode: str) -> tuple[list[Finding], str | None]:
+    """(findings, why some rotation dims were not judged or None)."""
     p = cfg.params(WRAP)
-    dims = rotation_dims(ep, act.shape[1], cfg)
+    explicit = str(p["rot_dims"]).strip().lower() != "auto"
+    names = ep.names.get("action") or []
+    if not explicit and len(names) != act.shape[1]:
+        return [], "the action has no names to tell its rotation dims by; rot_dims names them"
+    names = names if len(names) == act.shape[1] else [f"dim {i}" for i in range(act.shape[1])]
+    dims, units, why = rotation_units(act, rotation_dims(ep, act.shape[1], cfg), names, explicit)
     if not dims:
-        return []
+        return [], why
     rot = act[:, dims]
     if cfg.action_convention == "absolute":     # absolute angles: the jump is between frames
         rot = np.vstack([np.zeros((1, len(dims))), np.diff(rot, axis=0)])
-    bad = np.abs(rot) > p["threshold"]
-    return [cfg.finding(WRAP, f"rotation step of {rot[a:b + 1][bad[a:b + 1]][0]:.3f} rad "
-                        "(a +-pi wrap, not a motion)", episode=episode, stream="action",
-                        value=round(float(np.abs(rot[a:b + 1]).max()), 6),
-                        threshold=round(p["threshold"], 6), **frames_at(ep, a, b))
-            for a, b in frame_runs(bad.any(axis=1))]
+    limit = np.array([p["threshold"] * (1 if u == "rad" else 180 / np.pi) for u in units])
+    over = np.abs(rot) / limit
+    out = []
+    for a, b in frame_runs((over > 1).any(axis=1)):
+        i, j = np.unravel_index(np.argmax(over[a:b + 1]), (b - a + 1, len(dims)))
+        step = rot[a + i, j]
+        out.append(cfg.finding(WRAP, f"{names[dims[j]]}: rotation step of {step:.3f} {units[j]} "
+                               f"(a +-{'pi' if units[j] == 'rad' else '180 deg'} wrap, not a motion)",
+                               episode=episode, stream="action", value=round(float(abs(step)), 6),
+                               threshold=round(float(limit[j]), 6), **frames_at(ep, a, b)))
+    return out, why
 
 
 def _corr(x: np.ndarray, y: np.ndarray) -> float | None:

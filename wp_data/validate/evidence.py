@@ -14,6 +14,7 @@ MAX_POINTS = 20_000      # per plotted series
 MAX_TRACES = 4           # gripper traces
 MAX_THUMBS = 12
 MAX_ACTION_ROWS = 20_000
+MAX_NOT_JUDGED = 20      # episodes named per check that could not judge them (the rest counted)
 
 
 def _sample(a: np.ndarray, n: int = MAX_POINTS) -> np.ndarray:
@@ -30,6 +31,8 @@ class Evidence:
     lengths: list[int] = field(default_factory=list)
     thumbs: list[tuple[str, bytes]] = field(default_factory=list)
     latency: dict[str, dict] = field(default_factory=dict)                 # CAMERA_LATENCY per camera
+    not_judged: dict[str, dict[str, str]] = field(default_factory=dict)    # check -> {episode: why}
+    not_judged_more: dict[str, int] = field(default_factory=dict)          # check -> episodes not named
     _action_rows: int = 0
     _action_seen: int = 0
 
@@ -51,6 +54,14 @@ class Evidence:
                 if not old[4]:
                     self.gripper[i] = item
                     break
+
+    def add_not_judged(self, check: str, episode: str, why: str) -> None:
+        """An episode check that could not judge this episode says why (never a silent pass)."""
+        mine = self.not_judged.setdefault(check, {})
+        if episode in mine or len(mine) < MAX_NOT_JUDGED:
+            mine[episode] = why
+        else:
+            self.not_judged_more[check] = self.not_judged_more.get(check, 0) + 1
 
     def add_actions(self, action: np.ndarray) -> None:
         """Stride-sample rows so the kept set covers the whole dataset, not its head."""
@@ -86,4 +97,9 @@ class Evidence:
         self.gaps.update(part.gaps)
         for item in part.gripper:
             self.add_gripper(*item)
+        for check, episodes in part.not_judged.items():
+            for episode, why in episodes.items():
+                self.add_not_judged(check, episode, why)
+        for check, n in part.not_judged_more.items():
+            self.not_judged_more[check] = self.not_judged_more.get(check, 0) + n
         self.thumbs += part.thumbs[:max(0, MAX_THUMBS - len(self.thumbs))]

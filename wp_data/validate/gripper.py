@@ -1,9 +1,12 @@
 """Gripper checks over one aligned episode: range, polarity, inert, chatter, lag, convention.
 
-The gripper command is one action dimension (`action_dim`, default the last), in the
-dataset's declared convention (signed: -1 open, +1 close; unit: 0 open, 1 close). The
-gripper state is one state dimension (`state_dim`, default -2: LIBERO's left finger
-qpos) between `open` and `closed`. Both are mapped to "closedness" in [0, 1] to compare.
+The gripper command is one action dimension (`action_dim`, default the last) between
+`command_open` and `command_closed` (auto: the dataset's declared convention, signed: -1
+open, +1 close; unit: 0 open, 1 close). The gripper state is one state dimension
+(`state_dim`, default -2: LIBERO's left finger qpos) between `open` and `closed`. Both are
+mapped to "closedness" (0 open, 1 closed) to compare. A check that cannot judge an episode
+(a command that never toggles, a state that never moves, too few frames) says why in the
+evidence's `not_judged`, which the report lists: it is never a silent pass.
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ from wp_data.model import AlignedEpisode
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import Config, Finding, capped, frame_runs, frames_at, register, register_check
 
-_AXES = dict(action_dim=-1, state_dim=-2, open=0.04, closed=0.0)
+_AXES = dict(action_dim=-1, state_dim=-2, open=0.04, closed=0.0, command_open="auto", command_closed="auto")
 RANGE = register("GRIPPER_RANGE", "warning", "episode",
                  "Gripper state outside the declared open/closed range", tol=0.1, **_AXES)
 POLARITY = register("GRIPPER_POLARITY", "error", "episode",
@@ -52,35 +55,59 @@ def not_run(cfg: Config) -> dict[str, str]:
     return out
 
 
+def command_range(cfg: Config, check: str) -> tuple[float, float]:
+    """The gripper command's (open, closed): as set, else the declared convention's."""
+    p = cfg.params(check)
+    auto = (-1.0, 1.0) if cfg.gripper_convention == "signed" else (0.0, 1.0)
+    return tuple(a if str(v).strip().lower() == "auto" else float(v)
+                 for a, v in zip(auto, (p["command_open"], p["command_closed"])))
+
+
 def _axes(cfg: Config, check: str, ep: AlignedEpisode):
-    """(command closedness, state closedness, raw command) or None when the episode lacks them."""
+    """(command closedness, state closedness, raw command, raw state, (open, closed)), or a
+    str saying why the episode has no gripper to judge."""
     p = cfg.params(check)
     act, state = ep.features.get("action"), ep.features.get("observation.state")
-    if act is None or state is None or act.ndim != 2 or state.ndim != 2 or not len(act):
-        return None
+    if state is None or state.ndim != 2 or not len(state):
+        return "the episode has no observation.state vector"
+    if act is None or act.ndim != 2 or len(act) != len(state):
+        if "command" in NEEDS[check]:
+            return "the episode has no action vector"
+        act = np.zeros((len(state), 1))               # GRIPPER_RANGE reads the state alone
     try:
         cmd = np.nan_to_num(act[:, p["action_dim"]].astype(float))   # NaNs: ACTION_NAN says so
         s = np.nan_to_num(state[:, p["state_dim"]].astype(float))
     except IndexError:
-        return None
+        return (f"action_dim {p['action_dim']} / state_dim {p['state_dim']} outside the episode's "
+                f"{act.shape[1]}-D action / {state.shape[1]}-D state")
     opened, closed = p["open"], p["closed"]
-    k = (cmd + 1) / 2 if cfg.gripper_convention == "signed" else cmd
+    c_open, c_closed = command_range(cfg, check)
+    # not clipped: a 0..100 command clipped to [0, 1] reads as constant, and judges nothing
+    k = (cmd - c_open) / ((c_closed - c_open) or 1.0)
     c = (s - opened) / ((closed - opened) or 1.0)
-    return np.clip(k, 0, 1), c, cmd, s, (opened, closed)
+    return k, c, cmd, s, (opened, closed)
 
 
 @register_check("episode", order=30)
 def check_gripper(ep: AlignedEpisode, cfg: Config, episode: str,
                   evidence: Evidence | None = None) -> list[Finding]:
+    """Each gripper check's findings; a check that cannot judge the episode (its function
+    returns a str) says why in `evidence.not_judged`."""
     found: list[Finding] = []
     skipped = not_run(cfg)
     for check, fn in [(RANGE, gripper_range), (NOT_NORMALIZED, not_normalized),
                       (INERT, inert), (POLARITY, polarity), (CHATTER, chatter), (LAG, lag)]:
+        if not cfg.enabled(check) or check in skipped:
+            continue
         axes = _axes(cfg, check, ep)
-        if axes is not None and cfg.enabled(check) and check not in skipped:
-            found += capped(fn(axes, ep, cfg, episode))
+        out = axes if isinstance(axes, str) else fn(axes, ep, cfg, episode)
+        if isinstance(out, str):
+            if evidence is not None:
+                evidence.add_not_judged(check, episode, out)
+        else:
+            found += capped(out)
     axes = _axes(cfg, LAG, ep)
-    if evidence is not None and axes is not None and LAG not in skipped:
+    if evidence is not None and not isinstance(axes, str) and LAG not in skipped:
         evidence.add_gripper(episode, ep.fps, axes[0], axes[1],
                              flagged=any(f.check.startswith("GRIPPER") for f in found))
     return found
@@ -102,9 +129,17 @@ def gripper_range(axes, ep, cfg: Config, episode: str) -> list[Finding]:
 
 def not_normalized(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     cmd = axes[2]
-    tol = cfg.params(NOT_NORMALIZED)["tol"]
-    lo, hi = (-1.0, 1.0) if cfg.gripper_convention == "signed" else (0.0, 1.0)
+    p = cfg.params(NOT_NORMALIZED)
+    tol = p["tol"]
     where = dict(episode=episode, stream="action", **frames_at(ep, 0, len(cmd) - 1))
+    if "auto" not in {str(p["command_open"]).strip().lower(), str(p["command_closed"]).strip().lower()}:
+        # a declared command range (a raw 0..100 command): held to it, tol a share of its span
+        lo, hi = sorted(command_range(cfg, NOT_NORMALIZED))
+        bad = cmd[(cmd < lo - tol * (hi - lo)) | (cmd > hi + tol * (hi - lo))]
+        return [cfg.finding(NOT_NORMALIZED, f"gripper command {bad[0]:.3f} outside the declared "
+                            f"command range [{lo:g}, {hi:g}]", value=round(float(bad[0]), 6),
+                            threshold=hi if bad[0] > hi else lo, **where)] if len(bad) else []
+    lo, hi = (-1.0, 1.0) if cfg.gripper_convention == "signed" else (0.0, 1.0)
     if cmd.min() < lo - tol or cmd.max() > hi + tol:
         bad = cmd[(cmd < lo - tol) | (cmd > hi + tol)]
         return [cfg.finding(NOT_NORMALIZED, f"gripper command {bad[0]:.3f} outside the "
@@ -123,11 +158,13 @@ def not_normalized(axes, ep, cfg: Config, episode: str) -> list[Finding]:
     return []
 
 
-def inert(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+def inert(axes, ep, cfg: Config, episode: str) -> list[Finding] | str:
     k, c = axes[0], axes[1]
     p = cfg.params(INERT)
     commanded = np.ptp(k) > 0.5
-    if np.ptp(c) >= p["min_change"] or not (commanded or p["expect_grasp"]):
+    if not (commanded or p["expect_grasp"]):
+        return "the command never toggles and expect_grasp is off: nothing says the gripper should move"
+    if np.ptp(c) >= p["min_change"]:
         return []
     why = "the command toggles" if commanded else "the episode should grasp"
     return [cfg.finding(INERT, f"gripper state never changes (spread {np.ptp(c):.3f} of the "
@@ -142,11 +179,29 @@ def _corr(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(x, y)[0, 1])
 
 
-def polarity(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+def _unjudgeable(axes, cfg: Config, check: str, min_state: float) -> str | None:
+    """Why command and state cannot be compared (None: they can)."""
+    k, c, cmd = axes[0], axes[1], axes[2]
+    if len(k) < 3:
+        return f"{len(k)} frame(s): too few to compare command and state"
+    if k.min() < -0.5 or k.max() > 1.5:     # read against the wrong range, a toggle means nothing
+        lo, hi = command_range(cfg, check)
+        return (f"the command spans {cmd.min():.4g}..{cmd.max():.4g}, far outside its open-closed range "
+                f"{lo:g}..{hi:g} (command_open / command_closed set it)")
+    if np.ptp(k) <= 0.5:
+        return (f"the command never toggles (it spans {np.ptp(k):.2f} of its open-closed range; "
+                "command_open / command_closed set that range)")
+    if np.ptp(c) < min_state:
+        return (f"the state never moves (it spans {np.ptp(c):.3f} of its open-closed range; "
+                "open / closed set that range)")
+    return None
+
+
+def polarity(axes, ep, cfg: Config, episode: str) -> list[Finding] | str:
     k, c = axes[0], axes[1]
     p = cfg.params(POLARITY)
-    if np.ptp(k) <= 0.5 or np.ptp(c) < 0.05:
-        return []
+    if why := _unjudgeable(axes, cfg, POLARITY, 0.05):
+        return why
     lags = range(0, max(0, min(int(p["max_lag_s"] * ep.fps), len(k) - 3)) + 1)
     corr = max((_corr(k[:len(k) - L], c[L:]) for L in lags), key=abs)
     if corr >= -p["min_corr"]:
@@ -162,8 +217,10 @@ def _toggles(k: np.ndarray) -> np.ndarray:
     return np.flatnonzero(closed[1:] != closed[:-1]) + 1
 
 
-def chatter(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+def chatter(axes, ep, cfg: Config, episode: str) -> list[Finding] | str:
     p = cfg.params(CHATTER)
+    if axes[0].min() < -0.5 or axes[0].max() > 1.5:
+        return _unjudgeable(axes, cfg, CHATTER, 0.0)
     t = _toggles(axes[0])
     win = max(1, int(round(p["window_s"] * ep.fps)))
     dense = np.zeros(len(axes[0]), dtype=bool)
@@ -179,9 +236,11 @@ def chatter(axes, ep, cfg: Config, episode: str) -> list[Finding]:
             for a, b in frame_runs(dense)]
 
 
-def lag(axes, ep, cfg: Config, episode: str) -> list[Finding]:
+def lag(axes, ep, cfg: Config, episode: str) -> list[Finding] | str:
     k, c = axes[0], axes[1]
     p = cfg.params(LAG)
+    if why := _unjudgeable(axes, cfg, LAG, p["move"]):
+        return why
     lags, first = [], None
     for i in _toggles(k):
         d = 1.0 if k[i] > k[i - 1] else -1.0

@@ -52,6 +52,19 @@ def _png(fig) -> str:
     return f'<img class="plot" src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}">'
 
 
+def _hist(ax, values, bins: int, color: str) -> None:
+    """A histogram that a constant series cannot break: float32 values a few ulps apart (two
+    cameras at a constant skew) leave numpy no room for `bins` finite bins, so such a series
+    gets one bin around its value."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) and np.ptp(v) <= 1e-6 * max(1.0, float(np.abs(v).max())):
+        mid = float(np.median(v))
+        ax.hist(v, bins=1, range=(mid - 0.5, mid + 0.5), color=color)
+    else:
+        ax.hist(v, bins=bins, color=color)
+
+
 def _plots(family: str, ev) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
@@ -61,7 +74,7 @@ def _plots(family: str, ev) -> list[str]:
         fig, axes = plt.subplots(1, len(ev.skew_ms), figsize=(5 * len(ev.skew_ms), 3), squeeze=False,
                                  constrained_layout=True)
         for ax, (pair, skew) in zip(axes[0], ev.skew_ms.items()):
-            ax.hist(skew, bins=50, color="#4477aa")
+            _hist(ax, skew, 50, "#4477aa")
             ax.set_title(f"skew {pair}", fontsize=9)
             ax.set_xlabel("ms")
         out.append(_png(fig))
@@ -94,13 +107,13 @@ def _plots(family: str, ev) -> list[str]:
         names = ev.action_names if ev.action_names and len(ev.action_names) == n else [
             f"dim {i}" for i in range(n)]
         for i, ax in enumerate(axes[0]):
-            ax.hist(act[:, i], bins=40, color="#228833")
+            _hist(ax, act[:, i], 40, "#228833")
             ax.set_title(str(names[i]), fontsize=8)
             ax.tick_params(labelsize=6)
         out.append(_png(fig))
     if family.startswith("Episodes") and ev.lengths:
         fig, ax = plt.subplots(figsize=(6, 2.6), constrained_layout=True)
-        ax.hist(ev.lengths, bins=min(40, max(5, len(ev.lengths))), color="#aa3377")
+        _hist(ax, ev.lengths, min(40, max(5, len(ev.lengths))), "#aa3377")
         ax.set_xlabel("episode length (frames)")
         ax.set_ylabel("episodes")
         out.append(_png(fig))

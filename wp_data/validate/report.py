@@ -29,7 +29,8 @@ class CheckSummary(BaseModel):
     status: Literal["pass", "fail", "skipped", "not judged"]
     findings: int = 0
     not_judged: dict[str, str] = Field(default_factory=dict, description=(
-        "streams the check could not judge, and why (status 'not judged' when none failed)"))
+        "streams (raw checks) or episodes (episode checks) the check could not judge, and why; "
+        "'more' counts the episodes not named (status 'not judged' when none failed)"))
     episodes: list[str] = Field(default_factory=list, description="episodes with findings")
     thresholds: dict[str, float | int | str | bool] = Field(default_factory=dict)
 

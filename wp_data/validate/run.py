@@ -159,6 +159,18 @@ class _Episodes:
         return out
 
 
+def _not_judged(evidence: Evidence, *more: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
+    """check -> {episode or stream: why it could not be judged}: what the episode checks said
+    (the episodes past the evidence's cap counted under "more"), then `more`."""
+    out = {c: dict(v) for c, v in evidence.not_judged.items()}
+    for c, n in evidence.not_judged_more.items():
+        out.setdefault(c, {})["more"] = f"{n} more episode(s) not judged (not named)"
+    for m in more:
+        for c, v in m.items():
+            out.setdefault(c, {}).update(v)
+    return out
+
+
 def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
     return {c.id for c in CHECKS.values() if c.scope in scopes} | set(extra)
 
@@ -205,7 +217,8 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
         return build_report(target=str(path), kind="lerobot", version=reader.version,
                             fps=reader.fps, episodes=eps.count, frames=eps.frames, findings=found,
                             cfg=cfg, ran=ran if eps.count else set(), notes=notes, complete=complete,
-                            stats=eps.stats(), sample=sample, baseline=opts.baseline_name)
+                            stats=eps.stats(), sample=sample, baseline=opts.baseline_name,
+                            not_judged=_not_judged(evidence))
 
     opts.tick(snapshot, first=True)
     # per-episode checks wherever the executor runs them, merged here in episode order
@@ -226,6 +239,13 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     return Validation(snapshot(complete=True), evidence)
 
 
+UNREADABLE = "cannot read recording: "     # a batch's file that could not be read at all
+
+
+def _unreadable(found: list[Finding]) -> bool:
+    return len(found) == 1 and found[0].check == images.DECODE and found[0].message.startswith(UNREADABLE)
+
+
 def recording_findings(path: Path, profile: Profile | None, cfg: Config, evidence: Evidence, many: bool,
                        keep, latency: LatencyCheck | None) -> list[Finding]:
     """Raw-stream checks on one recording file, then the per-episode checks on each of its
@@ -242,7 +262,7 @@ def recording_findings(path: Path, profile: Profile | None, cfg: Config, evidenc
         if not many:
             raise
         # in a batch, one unreadable file is a finding; the others are still checked
-        return [cfg.finding(images.DECODE, f"cannot read recording: {e}", episode=path.name)]
+        return [cfg.finding(images.DECODE, f"{UNREADABLE}{e}", episode=path.name)]
     found = camera_sync.check_streams(streams, cfg, evidence, episode=path.name if many else None)
     t0 = min((int(s.timestamps[0]) for s in streams if len(s)), default=None)
     found += container.check_container(path, profile, cfg, episode=path.name if many else None, t0_ns=t0)
@@ -291,7 +311,7 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                             version=first.suffix or "ros2 bag", fps=cfg.fps, episodes=eps.count,
                             frames=eps.frames, findings=found, cfg=cfg, ran=ran, notes=notes,
                             complete=complete, stats=eps.stats(), sample=sample,
-                            baseline=opts.baseline_name, not_judged=not_judged)
+                            baseline=opts.baseline_name, not_judged=_not_judged(evidence, not_judged))
 
     opts.tick(snapshot, first=True)
     latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
@@ -302,7 +322,10 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
                             for p in paths))
     bar = tqdm(parts, total=len(paths), unit="file", desc="validate", file=sys.stderr,
                disable=not progress or not many)
+    unreadable = []
     for file_found, kept, file_evidence, file_latency in bar:
+        if _unreadable(file_found):
+            unreadable.append(file_found[0])
         for ep, label in kept:
             eps.keep(ep, label)
         if file_evidence is not None:
@@ -311,6 +334,10 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
             latency.merge(file_latency)
         found += file_found
         opts.tick(snapshot)
+    if paths and len(unreadable) == len(paths):   # bad input (exit 2), not a finding (exit 1)
+        raise UserError(f"{target or first}: no recording could be read: " + "; ".join(
+            f"{f.episode}: {f.message[len(UNREADABLE):]}" for f in unreadable[:3])
+            + (f"; and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""))
     if latency:
         found += latency.finish()
         unjudged = {cam: m["reason"] for cam, m in evidence.latency.items()
