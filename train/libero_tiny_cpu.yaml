@@ -1,6 +1,6 @@
 # The LIBERO demo recipe (pipelines/libero_demo.yaml): the multi-task, language-conditioned
-# policy on scripted libero_object demos, tiny for 2 CPU cores: 64 px, K=8, both cameras
-# under their LeRobot LIBERO names. threads: 1 as in tiny_cpu.yaml (a shared 2-core box).
+# policy on scripted libero_object demos, tiny for 2 CPU cores: 64 px, K=8, the dataset's
+# cameras (both of LIBERO's). threads: 1 as in tiny_cpu.yaml (a shared 2-core box).
 # Paths are overridden by the pipeline (data.dataset=..., data.cache=..., data.shards=...).
 version: 1
 data:

@@ -5,6 +5,8 @@
 # `wp-data train`, e.g.
 #   wp-data train --recipe train/tiny_cpu.yaml data.dataset=out/ds data.cache=out/cache data.shards=out/shards --out runs/tiny
 # (data.cache is not needed with model.priors=none; data.shards, when built, carries everything).
+# It names no robot: the views are the shards' cameras (data.views: [a, b] picks some), the
+# dims and which of them stay unscaled come from the data (docs/train.md, Shards).
 version: 1
 data:
   image_size: 64

@@ -5,6 +5,8 @@ and as targets the latent of the frame at t + horizon (clamped at the episode's 
 the action chunk a[t : t + horizon] (padded with the last action) in the WAM's [-1, 1]
 space, and the episode progress t / (T - 1) as value. Held-out episodes measure the model
 against the trivial baselines: copying the current latent, and the mean training chunk.
+The WAM's views are the dataset's cameras unless --view names them (`wam_views`); the dataset
+key of each is recorded in the WAM's config, and precompute reuses it.
 """
 from __future__ import annotations
 
