@@ -133,6 +133,33 @@ def container_warnings(sources: list[Path], profile: Profile) -> list[str]:
     return out
 
 
+def camera_warnings(sources: list[Path], profile: Profile) -> list[str]:
+    """A profile without cameras over recordings that hold image topics: a dataset with no
+    images is rarely what was meant (a starter profile leaves out the cameras it cannot
+    read, saying so), so each such recording is named with its image topics."""
+    if profile.cameras or profile.depth.cameras:
+        return []
+    from wp_data.sources import messages, recording
+    topics: dict[str, None] = {}
+    files = []
+    for src in sources:
+        if not recording.detect(src):
+            continue
+        try:
+            with recording.open_recording(src, profile) as rec:
+                images = [t.topic for t in rec.topics() if messages.image_like(t.msgtype, t.topic)]
+        except UserError:    # an unreadable recording is quarantined by its episodes
+            continue
+        if images:
+            topics.update(dict.fromkeys(images))
+            files.append(str(src))
+    if not files:
+        return []
+    named = ", ".join(files[:3]) + (f" and {len(files) - 3} more" if len(files) > 3 else "")
+    return [f"the profile has no cameras, but {len(files)} recording(s) have image topics ({', '.join(topics)}): "
+            f"{named}; the dataset has no images (list them under cameras:)"]
+
+
 def _check_segments(segments: list[tuple[str, dict]], records: list[dict]) -> None:
     """Segments written in parallel must share the first segment's features."""
     reference = next((seg["features"] for _, seg in segments if seg["features"]), None)
@@ -205,7 +232,7 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     from tqdm import tqdm
 
     jobs, broken = _list_jobs(paths, profile)
-    warnings = container_warnings(paths, profile)
+    warnings = container_warnings(paths, profile) + camera_warnings(paths, profile)
     selected = profile.filters.select.episodes
     skipped = [{"source": j.source, "source_episode": j.episode, "status": "filtered",
                 "reason": "episode index not selected"} for j in jobs if selected is not None and j.index not in selected]

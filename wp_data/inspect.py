@@ -108,9 +108,9 @@ def _gripper_values(msgtype: str, msg: Any, topic: str) -> np.ndarray | None:
     if t in SCALAR_TYPES and GRIPPER_WORDS.search(topic):
         return np.atleast_1d(np.asarray(m.get_field(msg, "data"), float))[:1]
     if t == "sensor_msgs/JointState":
-        names = list(msg.name)
+        names = list(m.get_field(msg, "name"))
         fingers = [i for i, n in enumerate(names) if GRIPPER_WORDS.search(n)]
-        pos = np.asarray(msg.position, float)
+        pos = np.asarray(m.get_field(msg, "position"), float)
         if fingers and len(pos) == len(names):
             return pos[fingers[:1]]
         if GRIPPER_WORDS.search(topic) and len(pos):
@@ -169,8 +169,10 @@ def _first_values(t, msgs: list[Any]) -> dict:
             return {"image": {"height": img.shape[0], "width": img.shape[1],
                               "encoding": m.image_payload(msgs[0], t.msgtype, t.topic).encoding}}
         if ctype == "sensor_msgs/JointState":
-            pos = np.array([m.vector_from(x, t.msgtype, "position")[:1] for x in msgs if len(x.position)])
-            return {"joint_names": list(msgs[0].name),
+            # get_field: JSON and Foxglove joint states are dicts, ROS ones objects
+            pos = np.array([m.vector_from(x, t.msgtype, "position")[:1] for x in msgs
+                            if len(m.get_field(x, "position"))])
+            return {"joint_names": list(m.get_field(msgs[0], "name")),
                     "first_range": [float(pos.min()), float(pos.max())] if len(pos) else None}
         if kind == "text":
             return {"texts": sorted({m.text_from(x) for x in msgs})[:10]}
@@ -219,6 +221,7 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     named = {t["topic"]: _camera_name(t["topic"], taken, guesses) for t in images}
     cameras = [{"name": named[t["topic"]], "topic": t["topic"], "clock": _clock(t)}
                for t in usable if t["kind"] == "image"]
+    _unread_cameras(report, {c["topic"] for c in cameras}, undecided)
     joints = [t for t in usable if m.canonical_type(t["type"]) == "sensor_msgs/JointState"]
     # two arms: left before right, as a bimanual command array usually has them
     joints.sort(key=lambda t: 0 if re.search(r"left", t["topic"], re.I) else 1 if re.search(r"right", t["topic"], re.I) else 2)
@@ -290,6 +293,20 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     from wp_data.profile import Profile
     Profile.model_validate(profile)   # what we write must load
     return profile
+
+
+def _unread_cameras(report: dict, cameras: set[str], undecided: list[str]) -> None:
+    """Each topic that looks like a camera but is not read as one is said, never left out
+    silently: a dataset without its images still ingests."""
+    from wp_data.sources import messages as m
+    for t in report["topics"]:
+        if t["topic"] in cameras or not m.image_like(t["type"], t["topic"]):
+            continue
+        why = t["note"] or ("no messages" if not t["count"] else
+                            f"type {t['type'] or 'unknown'} is not an image type that is read")
+        undecided.append(f"camera {t['topic']} ({t['type'] or 'no schema, ' + t['message_encoding']}) looks like a "
+                         f"camera but is not in cameras: {why}. Readable: sensor_msgs Image/CompressedImage, "
+                         "foxglove.CompressedImage/RawImage (JPEG, PNG, raw); docs/recordings.md")
 
 
 def _clock(t: dict) -> str:

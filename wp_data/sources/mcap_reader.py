@@ -1,4 +1,7 @@
-"""MCAP files: ROS 2 (`cdr` + `ros2msg`), ROS 1 (`ros1` + `ros1msg`) and JSON channels.
+"""MCAP files: ROS 2 (`cdr` + `ros2msg`), ROS 1 (`ros1` + `ros1msg`), JSON and protobuf channels.
+
+Protobuf and JSON channels of Foxglove schemas (and other ROS-like shapes) are read as the
+ROS type of their shape: `wp_data.sources.foxglove`.
 
 Reads through the `mcap` library's seeking reader: by topic and log-time range through
 the summary's chunk indexes, and a linear scan when a file has no summary or no chunk
@@ -27,16 +30,19 @@ from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 
 from wp_data.model import SourceError
+from wp_data.sources import foxglove
 from wp_data.sources.integrity import TRUNCATED, ReadProblem
 from wp_data.sources.messages import TopicInfo
 
 MAGIC = b"\x89MCAP0\r\n"
-SUPPORTED = "cdr with ros2msg schemas, ros1 with ros1msg schemas, json with jsonschema (or no) schemas"
+SUPPORTED = ("cdr with ros2msg schemas, ros1 with ros1msg schemas, json with jsonschema (or no) schemas, "
+             "protobuf with protobuf (FileDescriptorSet) schemas")
 # What a corrupt file can raise from inside the mcap library and its decompressors.
 CONTAINER_ERRORS = (McapError, struct.error, zlib.error, ValueError, KeyError, EOFError,
                     IndexError, RuntimeError, OSError, TypesysError)
@@ -101,6 +107,8 @@ def _unsupported(channel: Channel, schema: Schema | None) -> str | None:
         return None
     if enc == "ros1" and senc == "ros1msg":
         return None
+    if enc == "protobuf" and senc == "protobuf":
+        return None
     return (f"message encoding {enc!r} with schema encoding {senc or 'none'!r} "
             f"(schema {schema.name if schema else 'none'!r}) is not supported; supported: {SUPPORTED}")
 
@@ -127,8 +135,10 @@ class McapRecording:
         except SourceError:
             self._file.close()
             raise
-        self._factories = [Ros2DecoderFactory(), Ros1DecoderFactory(), JsonDecoderFactory()]
+        self._factories = [Ros2DecoderFactory(), Ros1DecoderFactory(), JsonDecoderFactory(),
+                           ProtobufDecoderFactory()]
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
+        self._readings: dict[int, foxglove.Reading | None] = {}
 
     def __enter__(self) -> McapRecording:
         return self
@@ -215,12 +225,24 @@ class McapRecording:
     def _schema(self, channel: Channel) -> Schema | None:
         return self._schemas.get(channel.schema_id) if channel.schema_id else None
 
+    def _reading(self, channel: Channel) -> foxglove.Reading | None:
+        """The ROS reading of a Foxglove-style protobuf / JSON channel (None for the others)."""
+        if channel.id not in self._readings:
+            self._readings[channel.id] = foxglove.reading_for(channel.message_encoding, self._schema(channel))
+        return self._readings[channel.id]
+
+    def _msgtype(self, channel: Channel) -> str:
+        if reading := self._reading(channel):
+            return reading.msgtype
+        schema = self._schema(channel)
+        return schema.name if schema else ""
+
     def topics(self) -> list[TopicInfo]:
         """Topics with their type and encodings (counts and times are filled by `scan`)."""
         out: dict[str, TopicInfo] = {}
         for ch in sorted(self._channels.values(), key=lambda c: c.id):
             schema = self._schema(ch)
-            msgtype = schema.name if schema else ""
+            msgtype = self._msgtype(ch)
             info = out.get(ch.topic)
             if info is None:
                 out[ch.topic] = TopicInfo(ch.topic, msgtype, ch.message_encoding,
@@ -248,7 +270,8 @@ class McapRecording:
                     error = f"schema {schema.name if schema else ''!r} cannot be parsed: {e}"
                     break
                 if dec is not None:
-                    return dec
+                    reading = self._reading(channel)
+                    return dec if reading is None else lambda data: reading.convert(dec(data))
         error = error or f"cannot decode: {why}"
 
         def refuse(data: bytes) -> Any:
@@ -301,9 +324,9 @@ class McapRecording:
         try:
             records = (self._salvaged_messages(topics, start_ns, end_ns) if self._reader is None else
                        self._in_file_order(topics, start_ns, end_ns))
-            for schema, channel, message in records:
+            for _, channel, message in records:
                 log_ns = message.log_time
-                msgtype = schema.name if schema else ""
+                msgtype = self._msgtype(channel)
                 first = types.setdefault(channel.topic, msgtype)
                 if first != msgtype and check_types:
                     raise SourceError(f"message type changes from {first} to {msgtype}",

@@ -1,9 +1,10 @@
 """ROS messages -> numpy: images, vectors, text and header stamps, without ROS.
 
 Works on decoded messages from any of our readers: mcap_ros2 dynamic classes, rosbags
-dataclasses (ROS 1 and ROS 2) and JSON messages (attribute views over dicts). Type names
-are compared in their ROS 1 spelling (`sensor_msgs/Image`), so `sensor_msgs/msg/Image`
-and `sensor_msgs/Image` are the same type.
+dataclasses (ROS 1 and ROS 2) and JSON messages (dicts, read by `get_field`); Foxglove /
+protobuf messages arrive converted to their ROS type's fields (sources/foxglove.py). Type
+names are compared in their ROS 1 spelling (`sensor_msgs/Image`), so `sensor_msgs/msg/Image`
+and `sensor_msgs/Image` are the same type, and so is `foxglove.RawImage as sensor_msgs/Image`.
 
 Images are kept as `ImagePayload` (still encoded) until alignment has chosen which frames
 it needs, then decoded once by `decode_image`. A reader spills them to disk as they go by
@@ -16,6 +17,7 @@ from __future__ import annotations
 import base64
 import io
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -60,7 +62,9 @@ PLANAR_NAMES = ["base_x", "base_y", "base_yaw", "base_vx", "base_vy", "base_wz"]
 
 
 def canonical_type(msgtype: str) -> str:
-    """`pkg/msg/Name` and `pkg/Name` -> `pkg/Name`."""
+    """`pkg/msg/Name` and `pkg/Name` -> `pkg/Name`; `<schema> as pkg/Name` (a Foxglove or
+    JSON schema read as a ROS type) -> `pkg/Name`."""
+    msgtype = msgtype.rpartition(" as ")[2]
     parts = msgtype.split("/")
     return f"{parts[0]}/{parts[-1]}" if len(parts) == 3 and parts[1] == "msg" else msgtype
 
@@ -75,6 +79,19 @@ def kind_of(msgtype: str) -> str | None:
     if t in TEXT_TYPES:
         return "text"
     return None
+
+
+IMAGE_WORDS = re.compile(r"image|video", re.I)
+NOT_IMAGE_WORDS = re.compile(r"camera_?info|calibration|annotation", re.I)
+
+
+def image_like(msgtype: str, topic: str) -> bool:
+    """A topic that looks like a camera by its type or name, readable or not (an unsupported
+    image type must be said, not silently left out of a profile)."""
+    if kind_of(msgtype) == "image":
+        return True
+    said = f"{msgtype} {topic}"
+    return bool(IMAGE_WORDS.search(said)) and not NOT_IMAGE_WORDS.search(said)
 
 
 @dataclass
@@ -263,29 +280,25 @@ def decode_image(p: ImagePayload, reduce: int = 1) -> np.ndarray:
 MAX_IMAGE_PIXELS = (2 * MAX_RESIZE) ** 2
 
 
+HEADER_BYTES = (4096, 1 << 20)   # a header is read from this prefix, then (EXIF, APP blocks) a longer one
+
+
 def declared_size(data: bytes | memoryview, encoding: str) -> tuple[int, int] | None:
-    """(height, width) from a JPEG SOF or PNG IHDR header, without decoding; None if not found."""
-    b = bytes(data[:65536]) if encoding == "jpeg" else bytes(data[:24])
-    if encoding == "png":
-        if len(b) >= 24 and b[:8] == b"\x89PNG\r\n\x1a\n" and b[12:16] == b"IHDR":
-            return int.from_bytes(b[20:24], "big"), int.from_bytes(b[16:20], "big")
-        return None
-    i = 2 if b[:2] == b"\xff\xd8" else len(b)
-    while i + 4 <= len(b):
-        if b[i] != 0xFF:
-            return None
-        marker = b[i + 1]
-        if marker == 0xFF:                       # fill byte
-            i += 1
-            continue
-        if marker == 0x01 or 0xD0 <= marker <= 0xD7:   # markers without a length
-            i += 2
-            continue
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):   # a start of frame
-            if i + 9 > len(b):
+    """(height, width) a JPEG or PNG header declares, read by PIL's parser without decoding
+    pixels; None when no header can be read in the first megabyte (the caller refuses it).
+    PIL, not a hand scanner: stray bytes before the frame header or long APP segments first
+    must not hide the size from the bomb check. The format's image class is opened directly:
+    `Image.open` would apply PIL's own, larger, bomb limit first."""
+    from PIL import JpegImagePlugin, PngImagePlugin
+    image_class = {"jpeg": JpegImagePlugin.JpegImageFile, "png": PngImagePlugin.PngImageFile}[encoding]
+    view = memoryview(data).cast("B")
+    for n in HEADER_BYTES:
+        try:
+            with image_class(io.BytesIO(view[:n])) as im:
+                return im.height, im.width
+        except Exception:                  # PIL raises several types for a header it cannot read
+            if n >= len(view):
                 return None
-            return int.from_bytes(b[i + 5:i + 7], "big"), int.from_bytes(b[i + 7:i + 9], "big")
-        i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
     return None
 
 
@@ -296,8 +309,8 @@ def check_payload(p: ImagePayload, max_pixels: int = MAX_IMAGE_PIXELS) -> None:
     if n == 0:
         raise ValueError(f"empty {p.encoding} payload (0 bytes)")
     size = declared_size(p.data, p.encoding)
-    if size is None:
-        return                                   # no header found: the decoder says why
+    if size is None:                             # never decode what declares no size: it may be a bomb
+        raise ValueError(f"cannot read the {p.encoding} header ({n} bytes): not decoded")
     h, w = size
     if h * w == 0 or h * w > max_pixels:
         side = int(max_pixels ** 0.5)
@@ -513,11 +526,4 @@ def payload_size(p: ImagePayload) -> tuple[int, int]:
     if p.encoding not in ("jpeg", "png"):
         return p.height, p.width
     check_payload(p)
-    if size := declared_size(p.data, p.encoding):
-        return size
-    from PIL import Image
-    try:
-        with Image.open(io.BytesIO(bytes(p.data))) as im:
-            return im.height, im.width
-    except Exception as e:  # PIL raises several types for a corrupt header
-        raise ValueError(f"cannot read the {p.encoding} header: {e}") from None
+    return declared_size(p.data, p.encoding)
