@@ -77,10 +77,33 @@ def read_job(job: Job, profile: Profile):
         return None, record
 
 
+def declared_conventions(profile: Profile, profile_path) -> dict | None:
+    """The `wp_data` block (see `wp_data.lerobot.conventions`) the profile declares: a recording
+    profile all its conventions (defaults are its meaning) and its gripper, where the aligner puts
+    it (`gripper` in state and action, scaled); another profile the conventions it sets. None
+    without a profile: a pass-through keeps the source's block (or its robot_type's)."""
+    if profile_path is None:
+        return None
+    recording = bool(profile.cameras or profile.state)
+    conv = profile.conventions.model_dump() if recording else {
+        k: getattr(profile.conventions, k) for k in profile.conventions.model_fields_set}
+    block: dict = {"conventions": conv, "from": f"profile {profile_path}"}
+    if recording:
+        g, a, block["gripper"] = profile.gripper, profile.action, {}
+        if g is not None:
+            opened, closed = {"unit": (0.0, 1.0), "signed": (-1.0, 1.0)}.get(g.normalize, (g.open, g.closed))
+            block["gripper"]["state"] = dict(feature="observation.state", index=-1, name="gripper",
+                                             open=opened, closed=closed)
+        if a is not None and (a.gripper_topic or (a.source != "command" and g is not None)):
+            opened, closed = {"unit": (0.0, 1.0), "signed": (-1.0, 1.0)}[conv["gripper_action"]]
+            block["gripper"]["command"] = dict(feature="action", index=-1, name="gripper", open=opened, closed=closed)
+    return block
+
+
 def run_segment(name: str, jobs: list[Job], profile: Profile, staging: Path, use_videos: bool,
-                encoder: dict | None = None) -> list[dict]:
+                encoder: dict | None = None, conventions: dict | None = None) -> list[dict]:
     """Read, filter and write a run of consecutive jobs as one staged segment, then record it."""
-    writer = dataset_writer.SegmentWriter(staging / name, use_videos, profile.robot_type, encoder)
+    writer = dataset_writer.SegmentWriter(staging / name, use_videos, profile.robot_type, encoder, conventions)
     records = []
     # one episode read ahead in a thread while this one is written: JPEG decoding and video
     # encoding both release the GIL, so reading hides behind the encoder
@@ -261,7 +284,8 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
                disable=not progress, file=sys.stderr)
     # The parent is one of the workers: it starts writing at once, while the pool's processes
     # start (seconds: forkserver, no fork of a threaded parent, preloads lerobot once for all)
-    tasks = [(n, segments[n], profile, staging, use_videos, encoder) for n in todo]
+    conventions = declared_conventions(profile, profile_path)   # written into the dataset's meta/info.json
+    tasks = [(n, segments[n], profile, staging, use_videos, encoder, conventions) for n in todo]
     # the bar moves as each segment ends, wherever it ran; results are taken in order
     for _ in ex.map(run_segment, tasks, start="forkserver", parent_works=True,
                     preload=["lerobot.datasets.lerobot_dataset", "wp_data.ingest"],

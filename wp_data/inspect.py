@@ -47,7 +47,11 @@ GENERIC_PARTS = {"image_raw", "compressed", "image", "image_rect", "image_color"
 
 
 def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, progress: bool = True) -> dict:
-    """Topics with counts, log-time spans, rates and header-minus-log offsets (ms)."""
+    """Topics with counts, log-time spans, rates and header-minus-log offsets (ms); for a
+    LeRobot dataset folder, its features and conventions (`wp_data.inspect_lerobot`)."""
+    from wp_data import inspect_lerobot
+    if inspect_lerobot.is_dataset_folder(path):   # also refuses, as a folder, one that is no bag
+        return inspect_lerobot.inspect_dataset(path)
     from tqdm import tqdm
 
     from wp_data.sources import messages as m
@@ -480,6 +484,9 @@ def _fmt_time(ns: int | None) -> str:
 
 
 def print_report(report: dict, out=None) -> None:
+    if report.get("kind") == "lerobot":
+        from wp_data import inspect_lerobot
+        return inspect_lerobot.print_report(report, out)
     out = out or sys.stdout
     print(f"{report['file']}: {len(report['topics'])} topics, {report['messages']} messages, "
           f"{report['duration_s']:.3f} s ({_fmt_time(report['start_ns'])} .. {_fmt_time(report['end_ns'])})",
@@ -529,6 +536,9 @@ def write_starter_profile(report: dict, path: str | Path, action_topic: str | No
     """Write `starter_profile(report, ...)` as YAML to `path` (atomically), each section headed
     by what was guessed and what is left to decide; the same lines go to stderr. An existing
     file (perhaps the profile the user edited since) is kept unless `overwrite`."""
+    if report.get("kind") == "lerobot":
+        from wp_data import inspect_lerobot
+        return inspect_lerobot.write_starter_profile(report, path, action_topic, gripper_topic, overwrite)
     from wp_data.outputs import write_text
     if Path(path).exists() and not overwrite:
         raise UserError(f"{path}: exists (a profile you may have edited); choose another file or pass --overwrite")

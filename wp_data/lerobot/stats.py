@@ -7,11 +7,13 @@ its spread: a roll angle near pi with std 5e-3 comes out 6-12% off, and our own 
 then reports STATS_MISMATCH on a fresh ingest. The stats were wrong, not the check: we
 recompute min / max / mean / std of every numeric feature in float64 from the data files
 (same definition), keep lerobot's counts, quantiles and image stats, and write the file
-with sorted keys, so two identical runs give the same bytes.
+with sorted keys, so two identical runs give the same bytes. The quantiles of the columns a
+merge renumbers (index, episode_index, task_index) are recomputed from the data too.
 """
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,8 @@ import numpy as np
 from wp_data import outputs
 
 EXACT = ("min", "max", "mean", "std")
+RENUMBERED = ("index", "episode_index", "task_index")
+QUANTILE = re.compile(r"q\d\d")
 
 
 def feature_columns(root: Path, keys: list[str]) -> dict[str, np.ndarray]:
@@ -48,4 +52,9 @@ def rewrite_exact_stats(root: str | Path) -> None:
         for name, value in zip(EXACT, (x.min(0), x.max(0), x.mean(0), x.std(0))):
             if name in stats[k]:
                 stats[k][name] = value.reshape(np.shape(stats[k][name])).tolist()
+        # a merge renumbers these, but lerobot's aggregate averages each segment's own quantiles
+        # (episode_index q99 ~0 in a merge of one-episode segments): taken from the merged data
+        for name in (q for q in stats[k] if k in RENUMBERED and QUANTILE.fullmatch(q)):
+            value = np.quantile(x, int(name[1:]) / 100, axis=0)
+            stats[k][name] = value.reshape(np.shape(stats[k][name])).tolist()
     outputs.write_json(path, stats, indent=4)

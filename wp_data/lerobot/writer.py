@@ -11,6 +11,7 @@ renamed onto the output last, so the output never holds a half-written episode.
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import os
 import shutil
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data import outputs
+from wp_data.lerobot import conventions
 from wp_data.lerobot.stats import rewrite_exact_stats
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode
@@ -158,9 +160,11 @@ class SegmentWriter:
     """
 
     def __init__(self, dest: Path, use_videos: bool = True, robot_type: str | None = None,
-                 encoder: dict | None = None):
+                 encoder: dict | None = None, conventions: dict | None = None):
         self.dest, self.use_videos, self.robot_type = Path(dest), use_videos, robot_type
         self.encoder = encoder   # video encoder settings (see `video_encoder`); a plain dict crosses processes
+        # a profile's `wp_data` block (partial, see lerobot.conventions), over the source's own
+        self.conventions, self._source_conventions = conventions, None
         self.tmp = self.dest.with_name(self.dest.name + ".tmp")
         self.features: dict | None = None
         self.episodes = 0
@@ -174,6 +178,9 @@ class SegmentWriter:
         self.features = lerobot_features(ep, self.use_videos)
         has_video = any(f["dtype"] == "video" for f in self.features.values())
         self.fps = lerobot_fps(ep.fps)
+        # a LeRobot source's robot_type and conventions carry over when the profile names none
+        self.robot_type = self.robot_type or ep.provenance.get("robot_type")
+        self._source_conventions = ep.provenance.get("conventions")
         depth_encoder = _depth_encoder(ep)
         self._depth = ep.provenance.get("depth") or {}
         with _quiet_lerobot():
@@ -239,6 +246,9 @@ class SegmentWriter:
             return False
         with _quiet_lerobot():
             self._ds.finalize()
+        info = json.loads((self.tmp / "meta" / "info.json").read_text())
+        if declared := conventions.for_written(info, self.conventions, self._source_conventions):
+            conventions.write(self.tmp, declared)   # the merge keeps the first segment's info.json
         # a segment lives in the ingest's staging: published whole, fsynced later with the dataset
         with outputs.staged_dir(self.dest, "ingest segment", staging=self.tmp, fsync=False):
             _check_video_lengths(self.tmp)

@@ -2,7 +2,8 @@
 
 Reading is `wp_data.lerobot.reader` (one reader for both layouts); this module maps the
 dataset's features through the profile's `features` map (rename/select, optional 180
-degree flip). Without one every feature passes through (a plain v2.x -> v3.0 upgrade).
+degree flip). Without one every feature passes through (a plain v2.x -> v3.0 upgrade); the
+dataset's robot_type and its `wp_data` conventions block travel with each episode.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wp_data.lerobot import conventions
 from wp_data.lerobot.reader import DEFAULT_KEYS, DatasetReader, column_array, is_dataset
 from wp_data.errors import UserError
 from wp_data.model import AlignedEpisode, SourceError
@@ -134,4 +136,7 @@ def _episode(reader: DatasetReader, ep: int, episode: str, profile: Profile) -> 
                           source=str(reader.root), source_episode=episode, names=names,
                           provenance={"image_orientation": "upright" if not profile.features else
                                       profile.conventions.image_orientation,
-                                      "codebase_version": reader.version})
+                                      "codebase_version": reader.version,
+                                      # kept by a pass-through ingest (see lerobot.writer)
+                                      "robot_type": reader.info.get("robot_type"),
+                                      "conventions": reader.info.get(conventions.KEY)})

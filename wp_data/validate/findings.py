@@ -161,6 +161,11 @@ class Config:
         # declared one, else the first episode's; and who says it, for the message
         self.action_dim: int | None = None
         self.action_dim_from = "the dataset declares"
+        # checks that cannot be judged with what the profile and the dataset say -> why
+        self.not_judged: dict[str, str] = {}
+        self.notes: list[str] = []
+        # the gripper command's (open, closed) when the dataset declares it (for the report)
+        self.gripper_command_range: tuple[float, float] | None = None
 
     @classmethod
     def from_profile(cls, profile, horizon: int | None = None) -> "Config":
@@ -188,6 +193,88 @@ class Config:
                 {"command"} if a is not None and (a.source != "command" and g is not None or a.gripper_topic)
                 else set())
         return cfg
+
+    @classmethod
+    def for_dataset(cls, info: dict, profile=None, horizon: int | None = None,
+                    needs: dict[str, set[str]] | None = None) -> "Config":
+        """The config of a LeRobot dataset (`info`: its meta/info.json): the profile where it
+        speaks; where not, the dataset's own conventions (its `wp_data` block, else its
+        robot_type's embodiment, else its feature names, see `wp_data.lerobot.conventions`).
+        What neither says is not judged, with the reason: a gripper check never reads an arm
+        joint because of where LIBERO keeps its finger. `needs`: the gripper signals each
+        check reads (`gripper.NEEDS`, passed in: that module imports this one)."""
+        from wp_data.lerobot import conventions
+        from wp_data.profile import Profile
+        cfg = cls.from_profile(profile or Profile(), horizon)
+        if profile is not None and profile.gripper is not None:
+            return cfg      # a recording profile: the aligner put the gripper where from_profile says
+        conv = conventions.resolve(info)
+        said = profile.conventions.model_fields_set if profile is not None else set()
+        if "action" not in said and conv.action:
+            cfg.action_convention = conv.action
+        if "gripper_action" not in said and conv.gripper_action:
+            cfg.gripper_convention = conv.gripper_action
+        cfg.notes += [f"{what}: {why}" for what, why in conv.undecided.items() if what.endswith("others")]
+        if (conventions.read(info) is None and not info.get("robot_type")
+                and not conventions.names_dims(info, conventions.STATE)):
+            # nothing to go by (no robot_type, unnamed state): the registered LIBERO layout, as before
+            cfg.notes.append("gripper: the dataset declares no robot_type, conventions or state names; the "
+                             "gripper checks read LIBERO's layout (state dim -2, 0.04 open .. 0 closed)")
+            if conv.command is not None:
+                for check in cfg._gripper_checks():
+                    cfg.overrides.setdefault(check, {}).setdefault("action_dim", conv.command.index)
+            return cfg
+        if "action" not in said and conv.action is None and cfg.enabled("ACTION_DELTA_ABSOLUTE"):
+            cfg.overrides.setdefault("ACTION_DELTA_ABSOLUTE", {})["enabled"] = False
+            cfg.not_judged["ACTION_DELTA_ABSOLUTE"] = ("ACTION_DELTA_ABSOLUTE: not judged: whether actions are "
+                                                       f"delta or absolute is not known ({conv.undecided['conventions']})")
+        cfg._gripper_from(conv, said, needs or {})
+        return cfg
+
+    def _gripper_checks(self) -> list[str]:
+        return [c for c, spec in CHECKS.items() if "open" in spec.defaults]
+
+    def _gripper_from(self, conv, said: set[str], needs: dict[str, set[str]]) -> None:
+        """Gripper dims and range from the dataset's conventions; each check that lacks a signal
+        it reads is not judged (`gripper_roles`), with the reason."""
+        why: dict[str, str] = {}
+        s, c = conv.state, conv.command
+        if s is None:
+            why["state"] = conv.undecided.get("gripper state", "no gripper state column")
+        elif s.open is None:
+            why["state"] = (f"open/closed of {s.name} not known: "
+                            f"{conv.undecided.get('conventions', 'the dataset does not say')}")
+        # a command in its own range (a 0..100 target) is read where the checks take one
+        ranged = c is not None and c.open is not None and "command_open" in CHECKS["GRIPPER_POLARITY"].defaults
+        if c is None:
+            why["command"] = conv.undecided.get("gripper command", "no gripper command column")
+        elif "gripper_action" not in said and conv.gripper_action not in ("signed", "unit") and not ranged:
+            why["command"] = (f"{c.name} is a position target in {c.open:g}..{c.closed:g} (gripper_action "
+                              "absolute); the gripper checks read signed or unit commands only"
+                              if conv.gripper_action == "absolute" else
+                              f"the convention of {c.name} is not known: "
+                              f"{conv.undecided.get('conventions', 'the dataset does not say')}")
+        if c is not None and c.open is not None:
+            self.gripper_command_range = (c.open, c.closed)
+        self.gripper_roles = {"state", "command"} - set(why)
+        for check in self._gripper_checks():
+            o = self.overrides.setdefault(check, {})
+            told = {"state"} if "state_dim" in o else set()
+            told |= {"command"} if "action_dim" in o else set()
+            missing = needs.get(check, {"state", "command"}) - self.gripper_roles - told
+            if missing and self.enabled(check):
+                self.not_judged[check] = f"{check}: not judged: " + "; ".join(
+                    f"gripper {m}: {why[m]}" for m in sorted(missing, reverse=True))
+                continue
+            if s is not None and "state" not in why:
+                o.setdefault("state_dim", s.index)
+                o.setdefault("open", s.open)
+                o.setdefault("closed", s.closed)
+            if c is not None and "command" not in why:
+                o.setdefault("action_dim", c.index)
+                if ranged and conv.gripper_action == "absolute" and "gripper_action" not in said:
+                    o.setdefault("command_open", c.open)
+                    o.setdefault("command_closed", c.closed)
 
     def params(self, check: str) -> dict[str, Any]:
         spec = CHECKS[check]

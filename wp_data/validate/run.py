@@ -193,7 +193,8 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     opts = options or RunOptions()
     reader = DatasetReader(path)
     plans, sample = opts.choose([reader.meta(e) for e in reader.episodes])
-    cfg = Config.from_profile(profile or Profile(), horizon)
+    # the dataset's own conventions where the profile is silent
+    cfg = Config.for_dataset(reader.info, profile, horizon, needs=gripper.NEEDS)
     cfg.fps = cfg.fps or reader.fps
     if shape := (reader.info.get("features", {}).get("action") or {}).get("shape"):
         cfg.action_dim = int(shape[0])                  # ACTION_DIM_MISMATCH: what the dataset declares
@@ -205,7 +206,8 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
              "need recordings: a LeRobot dataset keeps no per-stream stamps"]
     if reader.stats is None:
         notes.append("STATS_MISMATCH: the dataset has no meta/stats.json")
-    skipped = eps.not_run(opts)
+    skipped = eps.not_run(opts) | cfg.not_judged
+    notes += cfg.notes
     if sample:
         notes.append(f"--sample: {sample.episodes} of {sample.of} episodes (seed {sample.seed}); "
                      "dataset-wide checks see only those")
@@ -218,7 +220,8 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                             fps=reader.fps, episodes=eps.count, frames=eps.frames, findings=found,
                             cfg=cfg, ran=ran if eps.count else set(), notes=notes, complete=complete,
                             stats=eps.stats(), sample=sample, baseline=opts.baseline_name,
-                            not_judged=_not_judged(evidence))
+                            not_judged=_not_judged(evidence, {c: {"dataset": why}
+                                                              for c, why in cfg.not_judged.items()}))
 
     opts.tick(snapshot, first=True)
     # per-episode checks wherever the executor runs them, merged here in episode order
