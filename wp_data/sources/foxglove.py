@@ -85,20 +85,39 @@ def _json_fields(schema: Schema) -> dict[str, str] | None:
     return out
 
 
-def _proto_fields(schema: Schema) -> dict[str, str] | None:
-    """Field name -> kind of the schema's message in its FileDescriptorSet."""
+def schema_problem(message_encoding: str, schema: Schema | None) -> str | None:
+    """Why a protobuf channel's schema cannot be read, None when it can: said for the topic
+    (inspect's note, ingest's refusal) rather than offering it no reading."""
+    if message_encoding == "protobuf" and schema is not None and schema.encoding == "protobuf":
+        try:
+            _proto_message(schema)
+        except ValueError as e:
+            return str(e)
+    return None
+
+
+def _proto_message(schema: Schema):
+    """The DescriptorProto of the schema's message, from its FileDescriptorSet (ValueError: none)."""
     from google.protobuf.descriptor_pb2 import FileDescriptorSet
     from google.protobuf.message import DecodeError
     try:
         fds = FileDescriptorSet.FromString(schema.data)
-    except DecodeError:
-        return None          # the decoder factory refuses it, naming the schema
+    except DecodeError as e:
+        raise ValueError(f"protobuf schema {schema.name!r}: its FileDescriptorSet cannot be parsed ({e})") from None
     for f in fds.file:
         for msg in f.message_type:
             if f"{f.package}.{msg.name}".lstrip(".") == schema.name:
-                return {x.name: "array" if x.label == _PROTO_REPEATED else _PROTO_KINDS.get(x.type, "")
-                        for x in msg.field}
-    return None
+                return msg
+    raise ValueError(f"protobuf schema {schema.name!r}: its FileDescriptorSet does not define {schema.name}")
+
+
+def _proto_fields(schema: Schema) -> dict[str, str] | None:
+    """Field name -> kind of the schema's message; None when the schema cannot be read."""
+    try:
+        msg = _proto_message(schema)
+    except ValueError:
+        return None          # said for the topic by schema_problem
+    return {x.name: "array" if x.label == _PROTO_REPEATED else _PROTO_KINDS.get(x.type, "") for x in msg.field}
 
 
 def _ros_type(name: str, f: dict[str, str]) -> str | None:

@@ -108,7 +108,7 @@ def _unsupported(channel: Channel, schema: Schema | None) -> str | None:
     if enc == "ros1" and senc == "ros1msg":
         return None
     if enc == "protobuf" and senc == "protobuf":
-        return None
+        return foxglove.schema_problem(enc, schema)
     return (f"message encoding {enc!r} with schema encoding {senc or 'none'!r} "
             f"(schema {schema.name if schema else 'none'!r}) is not supported; supported: {SUPPORTED}")
 
