@@ -15,6 +15,10 @@
   (and then it says so).
 - Before the work starts: the output's folder must be writable, have the space the stage
   expects, and the output must not be a mount point (it could not be renamed into place).
+- A single file a command writes (a report, a starter profile: `check_file_output`) follows the same
+  rule: never an input or inside one, never a folder, and an existing file only when it is this
+  command's own earlier output (recognised by a mark in its first bytes), else with --overwrite.
+  A refusal leaves the file as it was.
 """
 from __future__ import annotations
 
@@ -229,6 +233,33 @@ def check_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (
     return out
 
 
+def check_file_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (), overwrite: bool = False,
+                      need_bytes: int = 0, mark: bytes = b"", can_overwrite: bool = True) -> Path:
+    """`check_output` for a single file; returns it resolved. An existing file passes when its
+    first 4 kB hold `mark` (this command's own earlier output) or with `overwrite`; an input,
+    a file inside an input folder, or a folder never. `can_overwrite`: the command has --overwrite."""
+    out = Path(out).resolve()
+    for inp in inputs:
+        inp = Path(inp).resolve()
+        if _overlaps(out, inp):
+            raise UserError(f"{out}: is or lies inside the input {inp}; write it somewhere else")
+    if out.is_dir():
+        raise UserError(f"{out}: is a folder; name a file to write")
+    if out.exists() and not overwrite and not (mark and mark in _head(out)):
+        raise UserError(f"{out}: exists and is not an earlier output of `wp-data {command}`; choose another file"
+                        + (" (or pass --overwrite to replace it)" if can_overwrite else " or remove it first"))
+    check_writable(out.parent, need_bytes)
+    return out
+
+
+def _head(path: Path, size: int = 4096) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read(size)
+    except OSError:
+        return b""
+
+
 def check_writable(folder: Path, need_bytes: int = 0) -> None:
     """The folder exists (or can be made), takes a file, and has `need_bytes` free."""
     try:
@@ -301,10 +332,17 @@ def publish_dir(tmp: str | Path, out: str | Path, command: str, fsync: bool = Tr
     remove_output(old)
     if out.exists() or out.is_symlink():
         os.replace(out, old)
-    os.replace(tmp, out)
-    if fsync:
-        _fsync_dir(out.parent)
-    remove_output(old)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        if old.exists() or old.is_symlink():   # the earlier output goes back: nothing lost
+            os.replace(old, out)
+        raise
+    try:
+        if fsync:
+            _fsync_dir(out.parent)
+    finally:
+        remove_output(old)
     return out
 
 
@@ -323,14 +361,26 @@ def scratch(path: str | Path, resumable: bool = False, keep: bool = False) -> It
         yield path
     except BaseException as e:
         if resumable and not isinstance(e, UserError) and path.exists():
-            import sys
-            print(f"{path}: kept the staging of this run; rerun the same command to resume from it "
-                  f"(or remove it to start over)", file=sys.stderr)
+            _say(f"{path}: kept the staging of this run; rerun the same command to resume from it "
+                 f"(or remove it to start over)")
         else:
-            remove_output(path)
+            _remove_staging(path)
         raise
     if not keep:
         remove_output(path)
+
+
+def _say(line: str) -> None:
+    import sys
+    print(line, file=sys.stderr)
+
+
+def _remove_staging(path: Path) -> None:
+    """Remove a failed run's staging; if that fails too, say what is left (the run's own error follows)."""
+    try:
+        remove_output(path)
+    except OSError as e:
+        _say(f"{path}: could not remove the staging of this failed run ({e.strerror or e}); remove it by hand")
 
 
 @contextmanager
@@ -342,9 +392,13 @@ def staged_dir(out: str | Path, command: str, resumable: bool = False, staging: 
     success it is marked as `command`'s output with the list of its files, fsynced and renamed
     onto `out` (see `publish_dir`); on failure it is removed, unless `resumable` (see `scratch`).
     `staging`: the caller's own staging path (it may hold work already); by default
-    `.<out>.wp_tmp`, where a stale one of a killed run is removed first.
+    `.<out>.wp_tmp`, where a stale one of a killed run is removed first. `resumable` needs the
+    caller's own `staging`: only the caller knows how to resume from it, and the default one is
+    removed by the rerun, so keeping it would promise a resume that never comes.
     """
     out = Path(out)
+    if resumable and staging is None:
+        raise ValueError("staged_dir(resumable=True) needs the caller's own staging path")
     tmp = Path(staging) if staging is not None else staging_name(out)
     if staging is None:
         remove_output(tmp)
@@ -412,3 +466,4 @@ def claim_output(out: str | Path, command: str, inputs: Iterable[str | Path] = (
     check_output(out, command, inputs, overwrite, need_bytes, recognised)   # fail fast, before waiting
     with output_lock(out, command):
         yield check_output(out, command, inputs, overwrite, need_bytes, recognised)
+

@@ -14,6 +14,7 @@ import importlib
 import logging
 import os
 import sys
+from pathlib import Path
 
 # The modules of this package that add commands, in help order.
 COMMAND_MODULES = [
@@ -26,6 +27,16 @@ COMMAND_MODULES = [
     "wp_data.cli.train",       # shards build, train
     "wp_data.cli.pipeline",    # run, demo, summarize, probe, schemas
 ]
+
+
+def output_path(text: str) -> Path:
+    """The argparse type of every argument that names a file or folder the command writes
+    (--out, --json, --html, --write-profile). It is the declaration: a test walks every command
+    and fails on an output-looking argument without it. The command itself applies the output
+    rule (`wp_data.outputs`: never an input, never a user's file)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path: name the file or folder to write")
+    return Path(text)
 
 
 class DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):

@@ -1,6 +1,7 @@
 """CLI for prior caches: `cache verify|export|import|info|schema`."""
 from __future__ import annotations
 
+from wp_data.cli import output_path
 from wp_data.cli.ranges import positive_int
 
 
@@ -10,11 +11,11 @@ def register(cli) -> None:
     p.add_argument("--dataset", metavar="DATASET")
     p = cli.add("export", _export, "write the World Pilot <out>/<split>/episode_XXXXXX.npz layout", group="cache")
     p.add_argument("cache", metavar="CACHE")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, type=output_path)
     p.add_argument("--split", required=True, help="e.g. libero_10_no_noops_1.0.0_lerobot")
     p = cli.add("import", _import, "read a World Pilot .npz cache into prior-cache shards", group="cache")
     p.add_argument("src", metavar="NPZ_DIR")
-    p.add_argument("--out", required=True, metavar="CACHE")
+    p.add_argument("--out", required=True, metavar="CACHE", type=output_path)
     p.add_argument("--split")
     p.add_argument("--dataset", metavar="DATASET", help="bind to this dataset (checks episode lengths)")
     p.add_argument("--shard-rows", type=positive_int, default=1024)

@@ -1,6 +1,8 @@
 """CLI for the Hugging Face Hub: `hub push`, `hub pull`."""
 from __future__ import annotations
 
+from wp_data.cli import output_path
+
 
 def register(cli) -> None:
     p = cli.add("push", _push, "upload a dataset or prior cache to the Hugging Face Hub", group="hub")
@@ -10,7 +12,7 @@ def register(cli) -> None:
     p.add_argument("--private", action="store_true")
     p = cli.add("pull", _pull, "download a dataset or prior cache from the Hugging Face Hub", group="hub")
     p.add_argument("repo_id", metavar="ID")
-    p.add_argument("--out", required=True, metavar="PATH")
+    p.add_argument("--out", required=True, metavar="PATH", type=output_path)
     p.add_argument("--revision")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import sys
 
+from wp_data.cli import output_path
 from wp_data.cli.ranges import positive_int
 from wp_data.executor import ENGINES
 
@@ -43,6 +44,9 @@ def _number(text: str) -> int | float:
 
 def _inspect(args) -> int:
     from wp_data.inspect import inspect_recording, print_report, write_starter_profile
+    from wp_data.outputs import check_file_output
+    if args.write_profile:   # never the recording itself or inside it; a user's file only with --overwrite
+        check_file_output(args.write_profile, "inspect", inputs=[args.src], overwrite=args.overwrite)
     report = inspect_recording(args.src, progress=not args.json)
     if args.json:
         print(json.dumps(report, indent=2))
@@ -61,7 +65,7 @@ def register(cli) -> None:
     p = cli.add("ingest", _ingest, "ingest recordings, LIBERO HDF5 or LeRobot datasets into LeRobot v3.0")
     p.add_argument("sources", nargs="+", metavar="SRC", help="files, folders or globs")
     p.add_argument("--profile", help="profile YAML (optional for LeRobot sources: pass-through)")
-    p.add_argument("--out", required=True, help="output dataset folder")
+    p.add_argument("--out", required=True, type=output_path, help="output dataset folder")
     p.add_argument("--repo-id", default="local/dataset")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that is not an earlier ingest's output (never an input)")
@@ -81,7 +85,7 @@ def register(cli) -> None:
 
     p = cli.add("inspect", _inspect, "show a recording's topics, types, rates, time span and clock offsets")
     p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")
-    p.add_argument("--write-profile", metavar="FILE", help="also write a starter recording profile (YAML)")
+    p.add_argument("--write-profile", metavar="FILE", type=output_path, help="also write a starter recording profile (YAML)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --write-profile file")
     p.add_argument("--action-topic", help="take actions from this command topic (default: state deltas)")
     p.add_argument("--gripper-topic", help="with --action-topic: the gripper command topic")

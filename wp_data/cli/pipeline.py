@@ -4,6 +4,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from wp_data.cli import output_path
+
 
 def _run(args) -> int:
     from wp_data.pipeline import parse_sets, run_pipeline
@@ -49,7 +51,7 @@ def _probe(args) -> int:
 def register(cli) -> None:
     p = cli.add("run", _run, "run a pipeline file (stages skipped when their inputs did not change)")
     p.add_argument("pipeline", help="a pipeline file, or a shipped one by name: demo, libero")
-    p.add_argument("--out", help="output folder (the {out} variable)")
+    p.add_argument("--out", type=output_path, help="output folder (the {out} variable)")
     p.add_argument("--preset", help="a named preset of variables from the pipeline file")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a variable (a list as [a,b])")
@@ -58,12 +60,12 @@ def register(cli) -> None:
 
     p = cli.add("demo", _demo, "the main job end to end on embedded data (MuJoCo demos -> eval table)")
     p.add_argument("--quick", action="store_true", help="a smoke run for CI (minutes)")
-    p.add_argument("--out", default="demo_out")
+    p.add_argument("--out", default="demo_out", type=output_path)
     p.add_argument("--force", action="store_true", help="rerun every stage")
 
     p = cli.add("summarize", _summarize, "write summary.md/.html for a demo or pipeline output folder "
                 "(the pipeline file's `summary` stage)")
-    p.add_argument("out")
+    p.add_argument("out", type=output_path)
     p.add_argument("--pipeline", default="demo", help="the pipeline file that wrote OUT")
 
     p = cli.add("probe", _probe, "check the WAM server, the policy server and the simulator one at a time")

@@ -5,6 +5,7 @@ import argparse
 import os
 from pathlib import Path
 
+from wp_data.cli import output_path
 from wp_data.errors import UserError
 
 
@@ -155,7 +156,7 @@ def register(cli) -> None:
                         "libero_goal (tasks 1, 2, 4, 6, 8, 9), by scripted experts")
     p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default: all the expert covers)")
     p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (per task with --suite)")
-    p.add_argument("--out", required=True, help="output folder (one recording per episode + truth.json; "
+    p.add_argument("--out", required=True, type=output_path, help="output folder (one recording per episode + truth.json; "
                                                  "with --suite one <task>_demo.hdf5 per task, or one recording "
                                                  "per demo, + record.json)")
     p.add_argument("--format", default=None, choices=["mcap", "rosbag1", "rosbag2", "lerobot", "libero-hdf5"],
@@ -191,7 +192,7 @@ def register(cli) -> None:
     p.add_argument("--levels", default="1-5", help="e.g. 1-5 or 1,3,5 (axis none always runs level 0)")
     p.add_argument("--episodes", type=int, default=10,
                    help="episodes per (task, axis, level); with --suite, init states 0..N-1")
-    p.add_argument("--out", default=None, help="output folder (required for a run)")
+    p.add_argument("--out", default=None, type=output_path, help="output folder (required for a run)")
     p.add_argument("--benchmark", default=None, choices=["libero-plus"],
                    help="libero-plus: the official LIBERO-Plus tasks of --suite, one trial per task, "
                         "reported per category and level (docs/libero_plus.md)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from wp_data.cli import output_path
 from wp_data.cli.ranges import MAX_IMAGE_SIZE, int_in, positive_int
 from wp_data.executor import ENGINES
 
@@ -13,7 +14,7 @@ def register(cli) -> None:
                 group="shards")
     p.add_argument("dataset", type=Path, help="LeRobot v3.0 dataset folder")
     p.add_argument("--cache", type=Path, help="WAM prior cache (wp-data precompute); omit for priors=none")
-    p.add_argument("--out", type=Path, required=True, help="shard folder to create")
+    p.add_argument("--out", type=output_path, required=True, help="shard folder to create")
     p.add_argument("--image-size", type=int_in(8, MAX_IMAGE_SIZE), default=64)
     p.add_argument("--horizon", type=positive_int, default=10, help="action chunk length K")
     p.add_argument("--views", help="comma-separated camera names (default: all)")
@@ -32,7 +33,7 @@ def register(cli) -> None:
     p = cli.add("train", _train, "train the World Pilot policy from shards (a recipe + overrides; "
                                      "builds the recipe's shards first when they are missing)")
     p.add_argument("--recipe", type=Path, required=True, help="e.g. train/tiny_cpu.yaml")
-    p.add_argument("--out", type=Path, help="run folder (required, except with --smoke: then its loss check "
+    p.add_argument("--out", type=output_path, help="run folder (required, except with --smoke: then its loss check "
                                             "runs in OUT/smoke, or in a temporary folder when --out is left out)")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint; the recipe "
                                                          "must match the run's, but for --allow-change keys")

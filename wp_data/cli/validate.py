@@ -1,6 +1,7 @@
 """`wp-data validate TARGET`: the thin shell over `wp_data.validate.run.validate_to_files`."""
 from __future__ import annotations
 
+from wp_data.cli import output_path
 from wp_data.executor import ENGINES
 
 
@@ -10,8 +11,8 @@ def register(cli) -> None:
     p.add_argument("target", help="LeRobot dataset folder, .mcap, .bag or ROS 2 bag folder")
     p.add_argument("--profile", help="recording profile YAML (topics, conventions, validate: "
                    "thresholds per check ID)")
-    p.add_argument("--json", dest="json_out", help="write report.json here")
-    p.add_argument("--html", dest="html_out", help="write the self-contained report.html here")
+    p.add_argument("--json", dest="json_out", type=output_path, help="write report.json here")
+    p.add_argument("--html", dest="html_out", type=output_path, help="write the self-contained report.html here")
     p.add_argument("--fail-on", choices=["error", "warning"], default="error",
                    help="exit 1 when a finding reaches this severity (default error)")
     p.add_argument("--horizon", type=int, default=None,

@@ -1,6 +1,7 @@
 """CLI for the WAM stages: `wam train`, `serve wam`, `precompute`."""
 from __future__ import annotations
 
+from wp_data.cli import output_path
 from wp_data.cli.ranges import positive_int
 from wp_data.executor import ENGINES
 
@@ -8,7 +9,7 @@ from wp_data.executor import ENGINES
 def register(cli) -> None:
     p = cli.add("train", _train, "train the embedded tiny WAM on LeRobot datasets", group="wam")
     p.add_argument("datasets", nargs="+", metavar="DATASET")
-    p.add_argument("--out", required=True, metavar="WAM_DIR")
+    p.add_argument("--out", required=True, metavar="WAM_DIR", type=output_path)
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier `wam train`'s")
     p.add_argument("--steps", type=positive_int, default=1500)
     p.add_argument("--batch-size", type=positive_int, default=64)
@@ -36,7 +37,7 @@ def register(cli) -> None:
     p = cli.add("precompute", _precompute, "run a frozen WAM over a dataset into a sharded prior cache")
     p.add_argument("dataset", metavar="DATASET")
     p.add_argument("--wam", required=True, metavar="WAM_DIR|ws://host:port")
-    p.add_argument("--out", required=True, metavar="CACHE")
+    p.add_argument("--out", required=True, metavar="CACHE", type=output_path)
     p.add_argument("--batch-size", type=positive_int, default=32)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--engine", choices=ENGINES, default="local")

@@ -355,6 +355,8 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
 
 # about what a report needs on disk (report.html embeds plots and thumbnails)
 REPORT_BYTES = {"json": 2 << 20, "html": 16 << 20}
+# what our own earlier reports start with: a rerun replaces those, never a user's file
+REPORT_MARKS = {"json": b'"format": "wp_data.validate.report/1"', "html": b"<title>wp-data validate: "}
 
 
 def validate_to_files(target: str | Path, profile: str | Path | None = None, json: str | Path | None = None,
@@ -370,17 +372,23 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
     from wp_data.profile import load_profile
     from wp_data.validate.findings import SEVERITY_RANK
     from wp_data.validate.report import reaches, write_json
-    from wp_data.outputs import check_writable
+    from wp_data.outputs import check_file_output
     if horizon is not None and horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {horizon}")
-    for path, need in ((json, REPORT_BYTES["json"]), (html, REPORT_BYTES["html"])):
-        if path:   # a read-only or full disk fails now, not after the work
-            check_writable(Path(path).resolve().parent, need)
+    inputs = [p for p in (target, profile, baseline) if p]
+    if json and html and Path(json).resolve() == Path(html).resolve():
+        raise UserError(f"{json}: named by both --json and --html; give each report its own file")
+    for path, need, mark in ((json, REPORT_BYTES["json"], REPORT_MARKS["json"]),
+                             (html, REPORT_BYTES["html"], REPORT_MARKS["html"])):
+        if path:   # never an input or a user's file; a read-only or full disk fails now, not after the work
+            check_file_output(path, "validate", inputs, need_bytes=need, mark=mark, can_overwrite=False)
+    fresh = bool(json) and not Path(json).exists()
     written = []
 
     def partial(report: Report) -> None:
-        write_json(report, json)
-        written.append(report.episodes)
+        if report.episodes or fresh:   # an earlier report is replaced once there is something to say
+            write_json(report, json)
+            written.append(report.episodes)
 
     opts = RunOptions(sample=sample, seed=seed,
                       baseline=consistency.read_baseline(baseline) if baseline else None,
@@ -390,8 +398,8 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
         result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress,
                           options=opts)
     except UserError:
-        if written and not any(written):     # refused before any episode: no report, the error says it
-            Path(json).unlink(missing_ok=True)
+        if fresh and written and not any(written):   # refused before any episode: no report, the error says it
+            Path(json).unlink(missing_ok=True)       # (only the file this run made)
         raise
     if json:
         write_json(result.report, json)
