@@ -21,6 +21,9 @@ from wp_data.sim.envs import libero_plus_env as lpe
 
 REPO = Path(__file__).resolve().parents[1]
 SUITE = "libero_object"
+# motion blur (noise 1-10) is Wand's, which needs ImageMagick's library (.ci/run installs it)
+needs_wand = pytest.mark.skipif(not lp.wand_available(), reason=(
+    f"LIBERO-Plus motion blur needs ImageMagick's MagickWand: apt-get install {lp.MAGICKWAND_APT}"))
 
 
 def _shared_classification() -> Path:
@@ -105,7 +108,8 @@ def _current(env) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("category", ["camera", "robot", "language", "background", "noise", "layout"])
+@pytest.mark.parametrize("category", ["camera", "robot", "language", "background",
+                                      pytest.param("noise", marks=needs_wand), "layout"])
 def test_scene_equals_liberoplus_env(picks, category):
     task = picks[category]
     ours = lpe.LiberoPlusTask(SUITE, task.index, 128, ("agentview", "wrist"))
@@ -165,8 +169,16 @@ def test_corruptions_are_upstreams_at_its_frame_size(monkeypatch):
         np.random.seed(3)
         assert np.array_equal(lpe.corrupt(frame, noise), want)
     assert np.array_equal(lpe.corrupt(frame, 12), up.gaussian_blur(Image.fromarray(frame), 2).astype(np.uint8))
-    for noise in (5, 15, 25, 35, 45):
+    for noise in (15, 25, 35, 45):
         assert lpe.corrupt(frame[:128, :128], noise).shape == (128, 128, 3)
+
+
+@pytest.mark.slow
+@needs_wand
+def test_motion_blur_runs_at_other_sizes():
+    lp.setup()
+    frame = np.random.default_rng(1).integers(0, 255, (128, 128, 3), dtype=np.uint8)
+    assert lpe.corrupt(frame, 5).shape == (128, 128, 3)
 
 
 @pytest.mark.slow
@@ -187,8 +199,8 @@ def test_without_magickwand_only_motion_blur_refuses():
            f"{lp.MAGICKWAND_APT}" in out.stdout
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("suite", ["libero_object", "libero_spatial"])
+@pytest.mark.slow   # libero_spatial's noise task drawn with seed 0 is a motion blur one
+@pytest.mark.parametrize("suite", ["libero_object", pytest.param("libero_spatial", marks=needs_wand)])
 def test_expert_one_task_per_category_through_the_cli(tmp_path, suite, capsys):
     out = tmp_path / "plus"
     assert main(["eval", "--benchmark", "libero-plus", "--suite", suite, "--policy", "expert",
@@ -240,6 +252,7 @@ def test_served_policies_run_libero_plus_tasks(tmp_path, scheme, category):
 
 
 @pytest.mark.slow
+@needs_wand
 def test_one_built_scene_serves_its_camera_robot_language_and_noise_tasks(picks):
     """Scenes built once: a scene built for one task of a base task, retargeted to its camera,
     robot, noise and language tasks in turn, equals a fresh build of each (frames, states)."""

@@ -58,6 +58,12 @@ def export_npz(cache_path: str | Path, out: str | Path, split: str) -> list[Path
     with output_lock(folder, EXPORT):
         cache = PriorCache.open(cache_path)
         _check_not_users(folder, [f"episode_{ep:06d}.npz" for ep in cache.episodes])
+        # the checks `cache verify` makes (checksums against the manifest, finite values), before
+        # anything is written: a corrupted or NaN prior never reaches World Pilot's trainer
+        if findings := verify(cache_path):
+            raise UserError(f"cache {cache_path}: {findings[0]}"
+                            f"{f' (and {len(findings) - 1} more)' if len(findings) > 1 else ''}; nothing exported "
+                            "(see wp-data cache verify)")
         return _export(cache, folder)
 
 
@@ -135,11 +141,16 @@ def read_episode_npz(f: Path) -> dict[str, np.ndarray]:
             or arrays["value"].ndim != 1:
         raise UserError(f"{f}: inconsistent shapes {({k: a.shape for k, a in arrays.items()})}")
     for k, a in arrays.items():   # a NaN prior trains a NaN policy: refuse it here
-        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
-        if bad.any():
-            raise UserError(f"{f}: {k} has non-finite values (NaN/Inf) at frames {np.flatnonzero(bad)[:5].tolist()}"
-                            f"{' ...' if bad.sum() > 5 else ''}")
+        bad = non_finite_rows(a)
+        if len(bad):
+            raise UserError(f"{f}: {k} has non-finite values (NaN/Inf) at frames {bad[:5].tolist()}"
+                            f"{' ...' if len(bad) > 5 else ''}")
     return arrays
+
+
+def non_finite_rows(a: np.ndarray) -> np.ndarray:
+    """The rows (frames) of `a` holding a NaN or Inf: the one finite check of import, export and verify."""
+    return np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(axis=1))
 
 
 def import_npz(src: str | Path, out: str | Path, split: str | None = None, dataset: str | Path | None = None,
@@ -217,9 +228,8 @@ def verify(cache_path: str | Path, dataset: str | Path | None = None) -> list[st
             continue
         data = np.load(path / s["file"], mmap_mode="r", allow_pickle=False)
         for field in ("latents", "trajectory", "value"):
-            bad = ~np.isfinite(data[field].reshape(len(data), -1)).all(axis=1)
-            if bad.any():
-                findings.append(f"{s['file']} ({rows}): {field} not finite at rows {s['row_start'] + np.flatnonzero(bad)[:5]}")
+            if len(bad := non_finite_rows(data[field])):
+                findings.append(f"{s['file']} ({rows}): {field} not finite at rows {(s['row_start'] + bad[:5]).tolist()}")
     starts = cache.index[:, 1]
     if len(starts) and (starts[0] != 0 or (np.diff(starts) != cache.index[:-1, 2]).any()):
         findings.append(f"{m['index']['file']}: episode row ranges are not contiguous")

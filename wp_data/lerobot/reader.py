@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -128,14 +129,13 @@ class DatasetReader:
         metas = []
         for p in paths:
             for row in _parquet(p, without_prefix="stats/").to_pylist():
-                videos = {k: (self.root / self.info["video_path"].format(
-                    video_key=k, chunk_index=row[f"videos/{k}/chunk_index"], file_index=row[f"videos/{k}/file_index"]),
-                    float(row[f"videos/{k}/from_timestamp"]), float(row[f"videos/{k}/to_timestamp"]))
-                    for k in self.video_keys}
-                data = self.info["data_path"].format(chunk_index=row["data/chunk_index"],
-                                                     file_index=row["data/file_index"])
+                videos = {k: (self._path("video_path", video_key=k, chunk_index=row[f"videos/{k}/chunk_index"],
+                                         file_index=row[f"videos/{k}/file_index"]),
+                              float(row[f"videos/{k}/from_timestamp"]), float(row[f"videos/{k}/to_timestamp"]))
+                          for k in self.video_keys}
+                data = self._path("data_path", chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
                 metas.append(EpisodeMeta(int(row["episode_index"]), int(row["length"]),
-                                         [str(t) for t in row.get("tasks") or []], self.root / data, videos))
+                                         [str(t) for t in row.get("tasks") or []], data, videos))
         table = _parquet(meta / "tasks.parquet").to_pandas()
         tasks = {int(i): str(t) for t, i in zip(table.index, table["task_index"])}
         return metas, tasks
@@ -146,12 +146,21 @@ class DatasetReader:
         for row in _jsonl(self.root / "meta" / "episodes.jsonl"):
             i = int(row["episode_index"])
             where = dict(episode_chunk=i // size, episode_index=i)
-            videos = {k: (self.root / self.info["video_path"].format(video_key=k, **where), 0.0, None)
-                      for k in self.video_keys}
+            videos = {k: (self._path("video_path", video_key=k, **where), 0.0, None) for k in self.video_keys}
             metas.append(EpisodeMeta(i, int(row["length"]), [str(t) for t in row.get("tasks") or []],
-                                     self.root / self.info["data_path"].format(**where), videos))
+                                     self._path("data_path", **where), videos))
         tasks = {int(r["task_index"]): str(r["task"]) for r in _jsonl(self.root / "meta" / "tasks.jsonl")}
         return metas, tasks
+
+    def _path(self, key: str, **fields) -> Path:
+        """info.json's `key` template filled in: a path inside the dataset, or a SourceError (an
+        absolute or `../` template would read another dataset's files as this one's)."""
+        rel = os.path.normpath(str(self.info[key]).format(**fields))
+        if os.path.isabs(rel) or rel == ".." or rel.startswith(".." + os.sep):
+            raise SourceError(f"{key} {self.info[key]!r} leads outside the dataset ({rel}); "
+                              "paths in info.json are relative to the dataset folder",
+                              file=str(self.root / "meta" / "info.json"))
+        return self.root / rel
 
     @property
     def episodes(self) -> list[int]:
@@ -324,6 +333,9 @@ class DatasetReader:
             table, errors["data"] = None, str(e)
         if table is not None and table.num_rows == 0:
             table, errors["data"] = None, f"{meta.data_file}: no rows for episode {ep}"
+        if table is not None and self._bad_shape is not None:   # what the strict readers refuse
+            key, message = self._bad_shape
+            errors[key] = f"{meta.data_file}: {key}: {message}"
         for name in table.column_names if table is not None else []:
             if name in DEFAULT_KEYS and name != "timestamp":
                 continue

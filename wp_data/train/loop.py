@@ -284,11 +284,14 @@ def prepare_run(out: Path, recipe: Recipe, cfg: PolicyConfig, ds: ShardDataset, 
         raise UserError(f"run {out}: already has checkpoints; pass --resume or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     outputs.mark_output(out, RUN_COMMAND)
-    dump_recipe(recipe, out / "recipe.yaml")
-    (out / "policy_config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
+    # each file whole or not at all: a kill while recipe.yaml was rewritten left half of it,
+    # which loads with defaults for the rest, and --resume then refused the run's own recipe
+    with outputs.staged_file(out / "recipe.yaml") as tmp:
+        dump_recipe(recipe, tmp)
+    outputs.write_text(out / "policy_config.json", json.dumps(cfg.to_dict(), indent=1, default=str))
     # the manifest with the views the policy takes (the recipe's, when it names some of the shards')
-    (out / "shards_manifest.json").write_text(ds.manifest.model_dump_json(indent=1))
-    (out / "normalization.json").write_text(ds.manifest.normalization.model_dump_json(indent=1))
+    outputs.write_text(out / "shards_manifest.json", ds.manifest.model_dump_json(indent=1))
+    outputs.write_text(out / "normalization.json", ds.manifest.normalization.model_dump_json(indent=1))
 
 
 def record_changes(out: Path, step: int, changes: dict[str, tuple[object, object]]) -> None:
@@ -340,9 +343,9 @@ def _train(recipe: Recipe, out: Path, ds: ShardDataset, resume: bool, progress: 
     if ckpt is not None:                        # loaded before the run folder is rewritten
         start, counters = load_checkpoint(ckpt, model, ema, opt, sched)
         apply_changes(opt, sched, recipe, start)
-    if dist.main:
-        prepare_run(out, recipe, cfg, ds, resume)
+    if dist.main:   # the changes first: a kill between the two writes repeats the record, never loses it
         record_changes(out, start, changes)
+        prepare_run(out, recipe, cfg, ds, resume)
     dist.barrier()
     net = model
     if dist.world > 1:
