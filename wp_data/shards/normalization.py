@@ -70,27 +70,27 @@ def _unscaled(kind: str, key: str, chosen: list[int] | None, names: list[str] | 
     `chosen`: the recipe's list (None: the dims whose name says gripper)."""
     n = len(s["min"])
     names = names or [f"{key}[{i}]" for i in range(n)]
-    if chosen is not None:
-        if bad := [i for i in chosen if not 0 <= i < n]:
-            raise UserError(f"{where}: {kind}_skip {bad} out of range: {key} has {n} dims ({', '.join(names)})")
-        reason = f"{kind}_skip names it"
-    else:
-        chosen, reason = [i for i, name in enumerate(names) if "gripper" in name.lower()], "its name says gripper"
+    by_name = chosen is None
+    if by_name:
+        chosen = [i for i, name in enumerate(names) if "gripper" in name.lower()]
+    elif bad := [i for i in chosen if not 0 <= i < n]:
+        raise UserError(f"{where}: {kind}_skip {bad} out of range: {key} has {n} dims ({', '.join(names)})")
+    reason = "its name says gripper" if by_name else f"{kind}_skip names it"
     skip, why, scaled = [], {}, []
     for i in chosen:
         lo, hi = float(s["min"][i]), float(s["max"][i])
-        if lo < -1 or hi > 1:
-            if reason != "its name says gripper":
-                raise UserError(f"{where}: {kind}_skip names {key} dim {i} ({names[i]}), which spans "
-                                f"{lo:g}..{hi:g}, outside [-1, 1]: it must be scaled (leave it out of {kind}_skip)")
+        if lo >= -1 and hi <= 1:
+            skip.append(i)
+            why[f"{key}[{i}] {names[i]}"] = f"{reason} and it already lies in [-1, 1] ({lo:g}..{hi:g})"
+        elif by_name:     # a 0..100 gripper is scaled like any other dim
             scaled.append(f"{names[i]} spans {lo:g}..{hi:g}, outside [-1, 1]: scaled")
-            continue
-        skip.append(i)
-        why[f"{key}[{i}] {names[i]}"] = f"{reason} and it already lies in [-1, 1] ({lo:g}..{hi:g})"
-    if chosen and reason == "its name says gripper":
-        summary = f"{kind} feature names say gripper: {', '.join(names[i] for i in chosen)}"
+        else:
+            raise UserError(f"{where}: {kind}_skip names {key} dim {i} ({names[i]}), which spans "
+                            f"{lo:g}..{hi:g}, outside [-1, 1]: it must be scaled (leave it out of {kind}_skip)")
+    if not by_name:
+        summary = f"{kind}_skip of the recipe or flag" + ("" if chosen else f": none, every {kind} dim is scaled")
     elif chosen:
-        summary = f"{kind}_skip of the recipe or flag"
+        summary = f"{kind} feature names say gripper: {', '.join(names[i] for i in chosen)}"
     else:
         summary = f"no {kind} feature name says gripper: every {kind} dim is scaled"
     return skip, why, "; ".join([summary, *scaled])
