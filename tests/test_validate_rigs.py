@@ -84,7 +84,7 @@ def test_inverted_0_100_gripper_is_caught_or_not_judged_never_passed():
     assert not {c for c in evidence.not_judged if c.startswith("GRIPPER")}
 
 
-def test_gripper_check_that_cannot_judge_is_listed_not_judged(tmp_path):
+def test_gripper_check_that_cannot_judge_is_listed_not_judged(tmp_path, capsys):
     """An arm6 recording whose gripper command never changes: POLARITY and LAG say why in the
     report and the terminal, status 'not judged', not 'pass'."""
     rig = replace(RIGS["arm6"], cmd_open=0.085, cmd_closed=0.085)     # the command stuck at open
@@ -100,6 +100,7 @@ def test_gripper_check_that_cannot_judge_is_listed_not_judged(tmp_path):
         (why,) = checks[check]["not_judged"].values()
         assert why.startswith("the command never toggles"), why
     assert checks["GRIPPER_RANGE"]["status"] == "pass"
+    assert "not judged GRIPPER_POLARITY" in capsys.readouterr().out
 
 
 # ---- an MCAP rig: gripper width in metres, a 0..1 gripper command ----

@@ -53,8 +53,11 @@ def summary_table(report) -> str:
     if report.sample:
         rows[0] += f" (sample of {report.sample.episodes}/{report.sample.of}, seed {report.sample.seed})"
     for c in report.checks:
-        for stream, why in c.not_judged.items():     # never a silent pass
+        unjudged = list(c.not_judged.items())
+        for stream, why in unjudged[:SHOWN_PER_CHECK]:     # never a silent pass
             rows.append(f"  not judged {c.id:<21} {stream}: {why}")
+        if len(unjudged) > SHOWN_PER_CHECK:
+            rows.append(f"      ... and {len(unjudged) - SHOWN_PER_CHECK} more not judged (report.json)")
         if c.findings:
             eps = ", ".join(c.episodes[:8]) + (" ..." if len(c.episodes) > 8 else "")
             rows.append(f"  {c.severity:<7} {c.id:<24} {c.findings:>5}  {eps}")

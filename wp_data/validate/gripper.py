@@ -72,14 +72,14 @@ def _axes(cfg: Config, check: str, ep: AlignedEpisode):
         return "the episode has no observation.state vector"
     if act is None or act.ndim != 2 or len(act) != len(state):
         if "command" in NEEDS[check]:
-            return "the episode has no action vector"
-        act = np.zeros((len(state), 1))               # GRIPPER_RANGE reads the state alone
+            return "the episode has no action vector beside its state"
+        act = None                                    # GRIPPER_RANGE reads the state alone
     try:
-        cmd = np.nan_to_num(act[:, p["action_dim"]].astype(float))   # NaNs: ACTION_NAN says so
-        s = np.nan_to_num(state[:, p["state_dim"]].astype(float))
+        s = np.nan_to_num(state[:, p["state_dim"]].astype(float))     # NaNs: ACTION_NAN says so
+        cmd = np.zeros(len(s)) if act is None else np.nan_to_num(act[:, p["action_dim"]].astype(float))
     except IndexError:
         return (f"action_dim {p['action_dim']} / state_dim {p['state_dim']} outside the episode's "
-                f"{act.shape[1]}-D action / {state.shape[1]}-D state")
+                f"{'no' if act is None else act.shape[1]}-D action / {state.shape[1]}-D state")
     opened, closed = p["open"], p["closed"]
     c_open, c_closed = command_range(cfg, check)
     # not clipped: a 0..100 command clipped to [0, 1] reads as constant, and judges nothing
