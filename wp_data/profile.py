@@ -7,7 +7,7 @@ generated from `Profile` (see `wp_data.schemas`).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -16,8 +16,19 @@ from wp_data.errors import UserError
 from wp_data.yaml_files import read_mapping, validated
 
 
+MAX_FPS = 1000.0        # frames a second: a dataset faster than this is a typo (fps 1e9 asked for 14 GiB)
+MAX_LATENCY_MS = 10_000.0
+MAX_STRING = 4096       # characters in any profile string (a topic, a name, a regex, a task)
+MAX_DIMS = 65536        # entries of a vector: an index past this is a typo
+MAX_VALUE = 1e9         # a gripper's raw reading, a threshold: finite and of a size a sensor gives
+Index = Annotated[int, Field(ge=-MAX_DIMS, lt=MAX_DIMS)]
+Value = Annotated[float, Field(ge=-MAX_VALUE, le=MAX_VALUE)]
+
+
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # every number a profile holds is finite (a NaN `open` wrote NaN state; an inf fps crashed)
+    # and every string bounded: one rule for every section, kept by tests/test_typed_numbers.py
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=MAX_STRING)
 
     @model_validator(mode="before")
     @classmethod
@@ -67,7 +78,7 @@ class CameraSpec(_Model):
     resize: tuple[int, int] | None = Field(None, description="[height, width] stored; default the camera's own size")
     flip: bool = Field(False, description="Rotate 180 degrees to make the image upright")
     latency_ms: float = Field(
-        0.0, description="ms between the scene and the stamp: the image stamped t shows the scene at "
+        0.0, ge=-MAX_LATENCY_MS, le=MAX_LATENCY_MS, description="ms between the scene and the stamp: the image stamped t shows the scene at "
         "t - latency_ms; ingest and validate subtract it from this camera's stamps before anything else "
         "(validate's CAMERA_LATENCY suggests it)")
 
@@ -86,8 +97,8 @@ class DepthSpec(_Model):
     (metres; linear, or logarithmic with `log`) in lossless HEVC Main 12: depth outside the
     range is clipped, and the round trip is good to (max - min) / 4095 when linear. One
     range for every depth camera of a dataset (lerobot has one depth encoder)."""
-    min: float = Field(0.1, gt=0, description="Nearest depth stored, metres")
-    max: float = Field(4.0, description="Farthest depth stored, metres")
+    min: float = Field(0.1, gt=0, le=1000, description="Nearest depth stored, metres")
+    max: float = Field(4.0, gt=0, le=1000, description="Farthest depth stored, metres")
     log: bool = Field(False, description="Quantise depth logarithmically (finer near the camera)")
     cameras: list[CameraSpec] = Field([], description="Depth image topics (16UC1 mm or 32FC1 m)")
 
@@ -105,15 +116,15 @@ class VectorSpec(_Model):
                        '"twist.linear"; on a nav_msgs/Odometry "planar" gives base_x, base_y, base_yaw, '
                        'base_vx, base_vy, base_wz (pose.pose and twist.twist)')
     names: list[str] | None = Field(None, description="Select JointState entries by joint name, in this order")
-    index: list[int] | int | None = Field(None, description="Select entries of the field by position")
+    index: list[Index] | Index | None = Field(None, description="Select entries of the field by position")
     clock: Literal["header", "log"] = Field(
         "header", description="header: the message's stamp; log: the recorder's time (messages with no header)")
 
 
 class GripperSpec(VectorSpec):
     """The gripper state: one topic, scaled from [open, closed] and appended to the state as `gripper`."""
-    open: float = Field(0.04, description="The raw value when the gripper is fully open (the Panda's 0.04 m)")
-    closed: float = Field(0.0, description="The raw value when the gripper is fully closed")
+    open: Value = Field(0.04, description="The raw value when the gripper is fully open (the Panda's 0.04 m)")
+    closed: Value = Field(0.0, description="The raw value when the gripper is fully closed")
     normalize: Literal["unit", "signed", "none"] = Field(
         "unit", description="unit: 0 open .. 1 closed; signed: -1 open .. +1 closed; none: the raw value")
 
@@ -130,7 +141,7 @@ class CommandSpec(_Model):
     topic: str = Field(description="The command topic, e.g. a base's /cmd_vel")
     type: Literal["twist", "array", "joy", "pose"] = Field("twist", description="How the command message is read")
     field: str | None = Field(None, description="Field path into the command message; default by type")
-    index: list[int] | None = Field(None, description="Keep these entries of the command (e.g. [0, 1, 5]: a "
+    index: list[Index] | None = Field(None, description="Keep these entries of the command (e.g. [0, 1, 5]: a "
                                     "planar base's linear.x, linear.y, angular.z of a Twist)")
     name: str | None = Field(None, description="Prefix of its entries' names in the action (base: base_vx, ...); "
                              "default from the topic")
@@ -153,10 +164,10 @@ class ActionSpec(_Model):
                                       "`gripper`, scaled from [gripper_open, gripper_closed] to the "
                                       "dataset's gripper convention")
     gripper_field: str = Field("data", description="Field of the gripper command message")
-    gripper_open: float | None = Field(None, description="The gripper command's raw value for fully open "
+    gripper_open: Value | None = Field(None, description="The gripper command's raw value for fully open "
                                        "(e.g. 0 for a 0..1 command); default the gripper section's open "
                                        "(a command in the state's units), else 0")
-    gripper_closed: float | None = Field(None, description="The gripper command's raw value for fully "
+    gripper_closed: Value | None = Field(None, description="The gripper command's raw value for fully "
                                          "closed; default the gripper section's closed, else 1")
     clock: Literal["header", "log"] = Field("log", description="Which stamp places a command in time")
     also: list[CommandSpec] = Field(
@@ -183,7 +194,7 @@ class ActionSpec(_Model):
 class StreamAlign(_Model):
     """Alignment settings for one stream, replacing the `align` defaults."""
     policy: Literal["hold", "nearest", "drop"] | None = Field(None, description="As align.policy, for this stream")
-    tolerance_ms: float | None = Field(None, ge=0, description="As align.tolerance_ms, for this stream")
+    tolerance_ms: float | None = Field(None, ge=0, le=MAX_LATENCY_MS, description="As align.tolerance_ms, for this stream")
 
 
 class AlignSpec(_Model):
@@ -194,7 +205,7 @@ class AlignSpec(_Model):
         "hold", description="hold: the latest sample at or before the frame time (causal, the default for "
         "observations; commands keep nearest unless this is set, see wp_data.align); nearest: the closest, "
         "which may be a later sample (ingest warns); drop: refuse a frame with no sample within the tolerance")
-    tolerance_ms: float = Field(50.0, ge=0, description="The farthest a sample may be from a frame's time, ms")
+    tolerance_ms: float = Field(50.0, ge=0, le=MAX_LATENCY_MS, description="The farthest a sample may be from a frame's time, ms")
     overrides: dict[str, StreamAlign] = Field(
         {}, description="Per stream (a camera name, a state topic, gripper, action, action.gripper): its own "
         "policy / tolerance")
@@ -212,20 +223,20 @@ class FeatureSource(_Model):
 class NoopFilter(_Model):
     """LIBERO "no_noops": drop steps whose arm action is ~0 and whose gripper did not change."""
     enabled: bool = Field(False, description="Drop no-op steps")
-    threshold: float = Field(1e-4, description="Largest |arm action| of a no-op")
-    arm_dims: int = Field(6, description="The first arm_dims of the action are the arm")
-    gripper_dim: int = Field(-1, description="The action dimension of the gripper")
+    threshold: float = Field(1e-4, ge=0, le=MAX_VALUE, description="Largest |arm action| of a no-op")
+    arm_dims: int = Field(6, ge=0, lt=MAX_DIMS, description="The first arm_dims of the action are the arm")
+    gripper_dim: Index = Field(-1, description="The action dimension of the gripper")
 
 
 class IdleTrim(_Model):
     """Trim head/tail frames where the state barely moves (operator not yet started)."""
     enabled: bool = Field(False, description="Trim idle frames at the start and end")
-    threshold: float = Field(1e-3, description="Per-step max |delta state| that counts as idle")
-    keep: int = Field(1, description="Frames kept at each idle end")
+    threshold: float = Field(1e-3, ge=0, le=MAX_VALUE, description="Per-step max |delta state| that counts as idle")
+    keep: int = Field(1, ge=0, le=1_000_000, description="Frames kept at each idle end")
 
 
 class Selection(_Model):
-    episodes: list[int] | None = Field(None, description="Source-order episode indices to keep")
+    episodes: list[Annotated[int, Field(ge=0, le=10**9)]] | None = Field(None, description="Source-order episode indices to keep")
     tasks: list[str] | None = Field(None, description="Keep episodes whose task contains one of these")
 
 
@@ -256,7 +267,7 @@ class Profile(_Model):
     """A source description. Sections that do not apply to a format are ignored by it."""
     format: Literal["auto", "hdf5", "lerobot", "mcap", "rosbag1", "rosbag2"] = Field(
         "auto", description="The source format; auto: by the file")
-    fps: float | None = Field(None, gt=0, description="Frames per second of the dataset; default the source's "
+    fps: float | None = Field(None, gt=0, le=MAX_FPS, description="Frames per second of the dataset; default the source's "
                               "own rate (HDF5 needs one)")
     robot_type: str | None = Field(None, description="LeRobot's robot_type in the dataset's info.json")
     task: TaskSpec = Field(TaskSpec(), description="Where the language instruction comes from")
@@ -290,6 +301,15 @@ class Profile(_Model):
             names += ["action"] + [f"action:{c.topic}" for c in self.action.also]
             names += ["action.gripper"] if self.action.gripper_topic else []
         return names
+
+    @model_validator(mode="after")
+    def _unique_camera_names(self) -> Profile:
+        # two cameras of one name would write one feature: one of them silently dropped
+        names = [c.name for c in [*self.cameras, *self.depth.cameras]]
+        if dup := sorted({n for n in names if names.count(n) > 1}):
+            raise ValueError(f"cameras: the name(s) {', '.join(dup)} are given to more than one camera; "
+                             "each camera needs a name of its own")
+        return self
 
     @model_validator(mode="after")
     def _overrides_name_streams(self) -> Profile:

@@ -10,9 +10,16 @@ from pydantic import BaseModel, ValidationError
 from wp_data.errors import UserError
 
 
+MAX_YAML_BYTES = 1 << 20   # a profile, recipe or pipeline file is a page or two, never megabytes
+
+
 def read_mapping(path: Path, what: str, error: type[UserError] = UserError) -> dict:
-    """The file's top-level mapping (an empty file is {})."""
+    """The file's top-level mapping (an empty file is {}); a file over MAX_YAML_BYTES is refused
+    before it is parsed."""
     try:
+        if (size := Path(path).stat().st_size) > MAX_YAML_BYTES:
+            raise error(f"{what} {path}: {size / 1e6:.1f} MB, over the {MAX_YAML_BYTES >> 20} MB a {what} "
+                        "may be: not read")
         data = yaml.safe_load(Path(path).read_text()) or {}
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise error(f"{what} {path}: cannot read: {e}") from None
