@@ -16,10 +16,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
 LAYERS = [
     ["wp_data", "wp_data.errors", "wp_data.model", "wp_data.offline", "wp_data.outputs", "wp_data.yaml_files",
      "wp_data.shipped", "wp_data.malloc", "wp_data.executor", "wp_data.profile", "wp_data.serving.protocol",
-     "wp_data.serving.openpi_adapter", "wp_data.images", "wp_data.policy_io"],
+     "wp_data.serving.openpi_adapter", "wp_data.images", "wp_data.policy_io", "wp_data.embodiments"],
     ["wp_data.lerobot"],
     ["wp_data.sources", "wp_data.align", "wp_data.filters"],
-    ["wp_data.validate", "wp_data.ingest", "wp_data.inspect"],
+    ["wp_data.validate", "wp_data.ingest", "wp_data.inspect", "wp_data.inspect_lerobot"],
     ["wp_data.wam"],
     ["wp_data.cache"],
     ["wp_data.shards"],
@@ -32,7 +32,7 @@ LAYERS = [
     ["wp_data.cli"],
 ]
 DATA_STAGES = ("wp_data.lerobot", "wp_data.sources", "wp_data.align", "wp_data.filters", "wp_data.validate",
-               "wp_data.ingest", "wp_data.inspect", "wp_data.wam", "wp_data.cache", "wp_data.shards")
+               "wp_data.ingest", "wp_data.inspect", "wp_data.inspect_lerobot", "wp_data.wam", "wp_data.cache", "wp_data.shards")
 # only the executor starts processes or Ray
 PROCESS_MODULES = {"multiprocessing", "ray", "concurrent.futures.ProcessPoolExecutor"}
 
