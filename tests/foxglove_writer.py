@@ -142,7 +142,8 @@ def rig_b():
                [Camera("front", "/front/image", 30.0, latency_ms=RIG_B_LATENCY_MS),
                 Camera("wrist", "/wrist/image", 15.0, mount="wrist:arm")],
                {"arm": "/arm/joint_states"}, gripper_topic="/gripper/width", gripper_type="std_msgs/msg/Float32",
-               gripper_cmd_topic="/gripper/command", array_cmd_topic="/arm/joint_command")
+               gripper_cmd_topic="/gripper/command", array_cmd_topic="/arm/joint_command",
+               cmd_open=0.0, cmd_closed=1.0)      # a 0..1 command beside a width in metres
 
 
 def write_rig_b(path: str | Path, seconds: float = 3.0, encoding: str = "protobuf", *, size: tuple[int, int] = (48, 64),

@@ -442,17 +442,17 @@ def test_mcap_with_ros1_channels(tmp_path):
     np.testing.assert_allclose(s.values[:, 0], np.arange(20) * 0.5)
 
 
-def test_the_starter_profile_uses_the_recipes_camera_roles_and_the_recorded_command(four, tmp_path, capsys):
+def test_the_starter_profile_names_cameras_after_their_topics_and_takes_the_recorded_command(four, tmp_path, capsys):
     truth = four["mcap"]
     out = tmp_path / "my_rig.yaml"
     assert cli.main(["inspect", truth["path"], "--write-profile", str(out)]) == 0
     err = capsys.readouterr().err
     starter = load_profile(out)
     names = {c.topic: c.name for c in starter.cameras}
-    assert names == {TOPICS["front"]: "agentview", TOPICS["wrist"]: "wrist"}
+    assert names == {TOPICS["front"]: "cam_front", TOPICS["wrist"]: "cam_wrist"}   # the rig's names, no robot's roles
     assert starter.action.source == "command"
     assert starter.action.topic == TOPICS["twist"] and starter.action.gripper_topic == TOPICS["gripper_cmd"]
-    assert f"guessed: action -> command {TOPICS['twist']}" in err and "agentview (the first camera" in err
+    assert f"guessed: action -> command {TOPICS['twist']}" in err and "cam_front (after its topic)" in err
     assert "0msg" not in err                                  # no empty progress bar for a short read
     assert "# guessed: camera" in out.read_text()
     out.write_text("# my edits\n")                              # a second inspect keeps the edited profile

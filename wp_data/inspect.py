@@ -36,7 +36,6 @@ STATE_WORDS = re.compile(r"state|status|position|feedback|width|joint|measured",
 SCALAR_TYPES = {"std_msgs/Float32", "std_msgs/Float64", "std_msgs/Float32MultiArray", "std_msgs/Float64MultiArray"}
 RANGE_SAMPLE = 50_000    # messages per gripper-like topic read for its value range
 DOCS = "docs/profile.md"
-WRIST_WORDS = re.compile(r"wrist|hand|eye_in_hand", re.I)
 COMMAND_TYPES = {"geometry_msgs/TwistStamped": "twist", "geometry_msgs/Twist": "twist", "sensor_msgs/Joy": "joy",
                  "geometry_msgs/PoseStamped": "pose"}
 EVENT_WORDS = re.compile(r"episode|event|marker", re.I)
@@ -188,23 +187,16 @@ def _first_values(t, msgs: list[Any]) -> dict:
 
 
 def _camera_name(topic: str, taken: set[str], guesses: list[str]) -> str:
-    """The role name the recipes and the simulator use: `wrist` for a topic that says wrist or
-    hand, `agentview` for the first other camera; further cameras are named after their topic."""
+    """The camera's name in the dataset: its topic's first telling part (`/cam_front/image_raw`
+    -> `cam_front`). Names come from the rig, never a role of another robot's: the WAM, the
+    shards and the recipes take whatever cameras the dataset has."""
     parts = [p for p in topic.strip("/").split("/") if p and p.lower() not in GENERIC_PARTS]
     name = re.sub(r"\W", "_", parts[0] if parts else "camera")
-    if WRIST_WORDS.search(topic) and "wrist" not in taken:
-        name = "wrist"
-        guesses.append(f"camera {topic} -> wrist (the topic names a wrist/hand camera)")
-    elif "agentview" not in taken and not WRIST_WORDS.search(topic):
-        name = "agentview"
-        guesses.append(f"camera {topic} -> agentview (the first camera not on the wrist; the recipes "
-                       "want agentview + wrist)")
-    else:
-        guesses.append(f"camera {topic} -> {name} (after its topic; not a role the recipes use)")
     base, k = name, 1
     while name in taken:
         k += 1
         name = f"{base}{k}"
+    guesses.append(f"camera {topic} -> {name} (after its topic)")
     taken.add(name)
     return name
 
@@ -220,9 +212,7 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     by_topic = {t["topic"]: t for t in report["topics"]}
     usable = [t for t in report["topics"] if not t["note"] and t["count"]]
     taken: set[str] = set()
-    # the wrist camera first, so "agentview" goes to the first camera that is not on the wrist
-    images = sorted((t for t in usable if t["kind"] == "image"), key=lambda t: not WRIST_WORDS.search(t["topic"]))
-    named = {t["topic"]: _camera_name(t["topic"], taken, guesses) for t in images}
+    named = {t["topic"]: _camera_name(t["topic"], taken, guesses) for t in usable if t["kind"] == "image"}
     cameras = [{"name": named[t["topic"]], "topic": t["topic"], "clock": _clock(t)}
                for t in usable if t["kind"] == "image"]
     _unread_cameras(report, {c["topic"] for c in cameras}, undecided)
@@ -283,6 +273,9 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
     if not action_topic:
         action_topic, gripper_topic, also = _command_topics(usable, gripper, guesses, undecided)
     profile["action"] = _action_section(by_topic, action_topic, gripper_topic)
+    own = gripper.pop("command_range", None) if gripper else None
+    if own and profile["action"].get("gripper_topic"):
+        profile["action"]["gripper_open"], profile["action"]["gripper_closed"] = own
     if also and profile["action"].get("from") == "command":   # written before the gripper, as it is appended
         a = profile["action"]
         grip = a.pop("gripper_topic", None)
@@ -456,11 +449,28 @@ def _command_topics(usable: list[dict], gripper: dict | None, guesses: list[str]
     g = grippers[0]
     guesses.append(f"action gripper command -> {g['topic']} ({m.canonical_type(g['type'])}, "
                    f"{'named like a gripper command' if _gripper_role(g) else 'named like a gripper, not a state'})")
-    if gripper and (r := g.get("value_range")) and not (
-            min(gripper["open"], gripper["closed"]) - 1e-6 <= r[0] and r[1] <= max(gripper["open"], gripper["closed"]) + 1e-6):
-        undecided.append(f"action: the gripper command's values [{r[0]:g}, {r[1]:g}] are outside the gripper "
-                         "state's open..closed; ingest scales the command by gripper open/closed")
+    if gripper and (r := g.get("value_range")) and (own := _command_range(gripper, r)):
+        gripper["command_range"] = own
+        undecided.append(f"action: the gripper command's values [{r[0]:g}, {r[1]:g}] are not in the gripper state's "
+                         f"units ({gripper['open']:g}..{gripper['closed']:g}): taken as its own range, open "
+                         f"{own[0]:g}, closed {own[1]:g} (gripper_open / gripper_closed); which end is open is a "
+                         "guess, and `validate` says GRIPPER_POLARITY if it is the other way")
     return c["topic"], g["topic"], also
+
+
+def _command_range(gripper: dict, r: tuple[float, float]) -> tuple[float, float] | None:
+    """The gripper command's own (open, closed), or None when it reads in the state's units (its
+    values span at least half the state's range, inside it). A command within [-1, 1] is taken
+    as closedness (low open: the signed and unit conventions), any other the state's way round."""
+    lo, hi = sorted((gripper["open"], gripper["closed"]))
+    span = hi - lo
+    if lo - 0.05 * span <= r[0] and r[1] <= hi + 0.05 * span and r[1] - r[0] >= 0.5 * span:
+        return None
+    if r[1] - r[0] <= 1e-9:
+        return None                        # never moved: nothing to take a range from
+    if -1 - 1e-6 <= r[0] and r[1] <= 1 + 1e-6:
+        return round(r[0], 6), round(r[1], 6)
+    return (round(r[1], 6), round(r[0], 6)) if gripper["open"] > gripper["closed"] else (round(r[0], 6), round(r[1], 6))
 
 
 def _action_section(by_topic: dict, action_topic: str | None, gripper_topic: str | None) -> dict:

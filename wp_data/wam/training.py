@@ -11,6 +11,7 @@ key of each is recorded in the WAM's config, and precompute reuses it.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import sys
 import time
@@ -25,6 +26,7 @@ from tqdm import tqdm
 from wp_data import outputs
 from wp_data.errors import UserError, check_range
 from wp_data.lerobot.features import gripper_dims, vector_dim
+from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import WAM_VIEWS, WamBatch, normalise_actions
 from wp_data.wam.live import IMAGE_PREFIX
@@ -50,6 +52,8 @@ class TrainOptions:
     def __post_init__(self) -> None:
         check_range("wam train steps", self.steps, 1)
         check_range("wam train batch size", self.batch_size, 1)
+        # more torch threads than CPUs only thrash (10000 threads on 2 cores: load 29, no progress)
+        check_range("wam train threads", self.threads, 1, os.cpu_count() or 1)
 
 
 @dataclass
@@ -69,7 +73,7 @@ def load_episodes(datasets: list[str], cfg: TinyWamConfig, views: dict[str, str]
                   opts: TrainOptions) -> Episodes:
     images, texts, proprio, actions, episode, future, chunk, value = [], [], [], [], [], [], [], []
     row, ep_no = 0, 0
-    readers = [DatasetReader(d) for d in datasets]
+    readers = [open_dataset(d) for d in datasets]     # verified: swapped cameras, NaN rows refused
     fit_embodiment(cfg, readers, opts)
     cfg.view_keys = wam_views(readers[0], views)
     cfg.views = list(cfg.view_keys)
@@ -231,7 +235,7 @@ def _fit(datasets: list[str], cfg: TinyWamConfig, opts: TrainOptions, views: dic
     torch.manual_seed(opts.seed)
     torch.set_num_threads(opts.threads)
     data = load_episodes(datasets, cfg, views, opts)
-    with DatasetReader(datasets[0]) as reader:
+    with open_dataset(datasets[0], verify=False) as reader:    # verified by load_episodes
         gripper = gripper_dims(reader.features, opts.action_key)
     cfg.trajectory_normalisation = action_normalisation(data.actions, gripper)
     chunks = normalise_actions(data.actions[data.chunk_rows], cfg.trajectory_normalisation)
@@ -245,7 +249,11 @@ def _fit(datasets: list[str], cfg: TinyWamConfig, opts: TrainOptions, views: dic
     wam = TinyWam(TinyWamNet(cfg))
     wam.net.train()
     optim = torch.optim.AdamW(wam.net.parameters(), lr=opts.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=opts.lr, total_steps=opts.steps, pct_start=0.1)
+    # one-cycle needs a warm-up of at least two steps (fewer divides by zero inside torch): a
+    # short run warms up over a larger share, a run of under four steps keeps the lr constant
+    sched = (torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=opts.lr, total_steps=opts.steps,
+                                                 pct_start=max(0.1, 2.5 / opts.steps))
+             if opts.steps >= 4 else torch.optim.lr_scheduler.LambdaLR(optim, lambda _: 1.0))
     start = time.time()
     with tqdm(range(opts.steps), desc="train tiny WAM", unit="step", file=sys.stderr) as bar:
         for step in bar:
