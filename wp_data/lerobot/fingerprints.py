@@ -6,10 +6,14 @@ video replaced by another recording's with fitting frame counts. So:
 - timestamps against fps: frame i must sit at from + i/fps; a drift beyond one frame
   period means fps (or the timestamps) lie, and every video seek would land elsewhere;
 - frame fingerprints: our writer records, per episode and video key, a 16x16 thumbnail of
-  the first and the last decoded frame (`meta/wp_frames.json`); a reader compares the
-  frames it decodes with them. A dataset written elsewhere has no fingerprints: then the
-  decoded frames' per-channel mean is compared with the episode's own image stats, which
-  catches a replacement whose colours differ, not one of the same scene.
+  up to STORED_FRAMES evenly spaced decoded frames (`meta/wp_frames.json`: "first" and
+  "last", the frames between under "frames" by frame index; files written before that
+  hold first and last only). Readers compare the frames they decode with them:
+  `video_lie` the first and the last, `wp_data.lerobot.open` a seeded sample, against its
+  own camera's thumbnails and the other cameras' (a swap). A dataset written elsewhere has
+  no fingerprints: then the decoded frames' per-channel mean is compared with the
+  episode's own image stats, which catches a replacement whose colours differ, not one of
+  the same scene.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ import numpy as np
 FINGERPRINTS = "meta/wp_frames.json"
 THUMB = 16
 THUMB_TOL = 4.0        # mean |difference| of two thumbnails, 0..255 (the same video: 0)
+STORED_FRAMES = 6      # thumbnails per episode and video key, first and last among them
 MEAN_TOL = 0.1         # per-channel mean, 0..1 scale: lerobot samples frames for image stats
 
 
@@ -62,6 +67,27 @@ def fingerprints_of(frames: np.ndarray) -> dict[str, str]:
 
 def _thumb(text: str) -> np.ndarray:
     return np.frombuffer(base64.b64decode(text), np.uint8).reshape(THUMB, THUMB, 3)
+
+
+def thumb_difference(frame: np.ndarray, thumb: np.ndarray) -> float:
+    """Mean |difference| (0..255) of a decoded frame's thumbnail and a stored one."""
+    return float(np.abs(thumbnail(frame).astype(np.int16) - thumb.astype(np.int16)).mean())
+
+
+def stored_frames(length: int) -> list[int]:
+    """The frame indices whose thumbnails the writer keeps for an episode of `length` frames."""
+    return sorted({int(round(x)) for x in np.linspace(0, length - 1, min(STORED_FRAMES, length))})
+
+
+def thumbnails(entry: dict, length: int) -> dict[int, np.ndarray]:
+    """frame index -> stored thumbnail of one episode's entry in meta/wp_frames.json.
+    ValueError when the entry cannot be read."""
+    try:
+        texts = {0: entry["first"], length - 1: entry["last"],
+                 **{int(k): v for k, v in (entry.get("frames") or {}).items()}}
+        return {k: _thumb(v) for k, v in texts.items()}
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
+        raise ValueError(f"unreadable fingerprint entry: {type(e).__name__}: {e}") from None
 
 
 def read_fingerprints(root: str | Path) -> dict | None:
@@ -132,38 +158,21 @@ def episode_image_stats(root: str | Path, info: dict) -> dict[int, dict[str, dic
     return out
 
 
-def _frame_at(container, stream, t: float) -> np.ndarray:
-    """The decoded frame whose timestamp is `t` (seek to the keyframe before it, decode on)."""
-    container.seek(int(t / stream.time_base), stream=stream, backward=True)
-    for frame in container.decode(stream):
-        if float(frame.pts * stream.time_base) >= t - 1e-4:
-            return frame.to_ndarray(format="rgb24")
-    raise ValueError(f"no frame at {t:.6f}s")
-
-
 def write_fingerprints(root: str | Path) -> None:
-    """Decode each episode's first and last frame of every video; write meta/wp_frames.json."""
-    import av
-    import pyarrow.parquet as pq
+    """Thumbnail each episode's `stored_frames` of every video, decoded by the dataset reader
+    (the frames every stage sees); write meta/wp_frames.json."""
     from wp_data import outputs
+    from wp_data.lerobot.reader import DatasetReader
     root = Path(root)
-    info = json.loads((root / "meta" / "info.json").read_text())
-    keys = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
-    if not keys:
-        return
-    columns = ["episode_index", "length", *[f"videos/{k}/{c}" for k in keys
-                                            for c in ("chunk_index", "file_index", "from_timestamp")]]
-    rows = [r for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-            for r in pq.read_table(f, columns=columns).to_pylist()]
     out: dict[str, dict] = {}
-    for key in keys:
-        for r in rows:
-            rel = info["video_path"].format(video_key=key, chunk_index=r[f"videos/{key}/chunk_index"],
-                                            file_index=r[f"videos/{key}/file_index"])
-            t0 = float(r[f"videos/{key}/from_timestamp"])
-            with av.open(str(root / rel)) as c:
-                s = c.streams.video[0]
-                first = _frame_at(c, s, t0)
-                last = _frame_at(c, s, t0 + (int(r["length"]) - 1) / float(info["fps"]))
-            out.setdefault(key, {})[str(r["episode_index"])] = fingerprints_of(np.stack([first, last]))
-    outputs.write_json(root / FINGERPRINTS, out, indent=None)
+    with DatasetReader(root) as reader:
+        for key in reader.video_keys:
+            for ep in reader.episodes:
+                frames = {k: reader.frames(ep, key, k, k + 1)[0] for k in stored_frames(reader.length(ep))}
+                last = max(frames)
+                entry = fingerprints_of(np.stack([frames[0], frames[last]]))
+                entry["frames"] = {str(k): base64.b64encode(thumbnail(f).tobytes()).decode()
+                                   for k, f in frames.items() if k not in (0, last)}
+                out.setdefault(key, {})[str(ep)] = entry
+    if out:
+        outputs.write_json(root / FINGERPRINTS, out, indent=None)
