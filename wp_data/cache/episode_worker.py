@@ -14,6 +14,7 @@ import numpy as np
 
 from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
 from wp_data.errors import UserError, check_range
+from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_wam_output
 from wp_data.wam.live import IMAGE_PREFIX
@@ -82,7 +83,7 @@ class EpisodeWorker:
 
     def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam: Wam | None = None,
                  reader: DatasetReader | None = None):
-        self.reader = reader or DatasetReader(dataset)
+        self.reader = reader or open_dataset(dataset, verify=False)   # precompute() verified it
         if opts.threads:
             import torch
             torch.set_num_threads(opts.threads)

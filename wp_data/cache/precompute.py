@@ -27,6 +27,7 @@ from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preproc
                                        complete_shards, dataset_identity, read_manifest, row_dtype)
 from wp_data.errors import UserError
 from wp_data.executor import Executor, prefetch
+from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.outputs import (MARKER, check_writable, claim_output, mark_output, read_marker, remove_output,
                              require_finite, write_text)
@@ -59,7 +60,7 @@ def run_local(dataset: str, wam_source: str, episodes: list[int], opts: Precompu
         if mine is None:   # parquet/video readers are not shared between threads
             with lock:
                 mine = spare.pop() if spare else None
-            mine = local.reader = mine or DatasetReader(dataset)
+            mine = local.reader = mine or open_dataset(dataset, verify=False)   # precompute() verified it
         return worker.load(ep, mine)
 
     threads = max(1, opts.workers)
@@ -130,10 +131,9 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
     opts = opts or PrecomputeOptions()
     Executor(opts.engine, opts.workers)   # a bad --engine or --workers is refused before any work
     dataset, out = str(dataset), Path(out)
-    reader = DatasetReader(dataset)
+    # verified (swapped cameras, NaN rows, lying shapes refused); an unknown episode is a clear error
+    reader = open_dataset(dataset, episodes=sorted(opts.episodes) if opts.episodes else None)
     episodes = sorted(opts.episodes) if opts.episodes else reader.episodes
-    for ep in episodes:
-        reader.meta(ep)   # unknown episode -> clear error before any work
     inputs = [dataset] + ([wam_source] if wam_source and not is_server(wam_source) else [])
     # a prior cache (in progress or finished): the identity check decides; another command's
     # output with a manifest.json (training shards) is not one, and check_output names it

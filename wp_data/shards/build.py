@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
 from wp_data.lerobot.features import vector_dim, vector_names
+from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.errors import UserError, check_range
 from wp_data.executor import Executor
@@ -170,7 +171,7 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     check_range("horizon", horizon, 1)
     check_range("rows per shard", rows_per_shard, 1)
     dataset = Path(dataset)
-    reader = DatasetReader(dataset)
+    reader = open_dataset(dataset)     # verified: swapped cameras, NaN rows, lying shapes refused
     cams = [k for k in reader.video_keys + reader.image_keys if k.startswith(IMAGE_PREFIX)]
     views = views or [k[len(IMAGE_PREFIX):] for k in cams]
     for v in views:
@@ -220,7 +221,7 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
 
 def _ray_block(dataset: str, cache: str | None, ep: int, views: list[str], size: int, horizon: int,
                normalization):
-    reader = DatasetReader(Path(dataset))
+    reader = open_dataset(Path(dataset), verify=False)    # the driver verified it
     try:   # the driver has checked the cache's provenance and checksums
         pc = PriorCache.open(Path(cache)) if cache else None
         return _episode_block(reader, ep, views, size, horizon, normalization, pc)

@@ -24,6 +24,7 @@ from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
 from wp_data.validate import (camera_sync, chunks, consistency, container, episodes, gripper,  # noqa: F401
                               images, quality)
 from wp_data.validate.camera_latency import CAMERA_LATENCY, LatencyCheck
+from wp_data.lerobot.open import Verification, open_dataset, verify_dataset
 from wp_data.lerobot.reader import DatasetReader, is_dataset
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import CHECKS, Config, DatasetRun, Finding, registered
@@ -191,8 +192,9 @@ def episode_findings(item, reader: DatasetReader, cfg: Config, fingerprints: dic
 def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                      progress: bool = True, options: RunOptions | None = None) -> Validation:
     opts = options or RunOptions()
-    reader = DatasetReader(path)
+    reader = open_dataset(path, verify=False)      # verified below, on the episodes validated: findings
     plans, sample = opts.choose([reader.meta(e) for e in reader.episodes])
+    verified = verify_dataset(reader, [m.index for m in plans])
     # the dataset's own conventions where the profile is silent
     cfg = Config.for_dataset(reader.info, profile, horizon, needs=gripper.NEEDS)
     cfg.fps = cfg.fps or reader.fps
@@ -207,7 +209,7 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
     if reader.stats is None:
         notes.append("STATS_MISMATCH: the dataset has no meta/stats.json")
     skipped = eps.not_run(opts) | cfg.not_judged
-    notes += cfg.notes
+    notes += cfg.notes + [f"open_dataset {line}" for line in verified.summary()]
     if sample:
         notes.append(f"--sample: {sample.episodes} of {sample.of} episodes (seed {sample.seed}); "
                      "dataset-wide checks see only those")
@@ -237,9 +239,24 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
             evidence.merge(ep_evidence)
         found += ep_found
         opts.tick(snapshot)
+    found = with_verified(found, verified, cfg)
     # STATS_MISMATCH holds the dataset's stats.json to all its episodes, not a sample
     found += eps.finish(None if sample else reader.stats, opts)
     return Validation(snapshot(complete=True), evidence)
+
+
+def with_verified(found: list[Finding], verified: Verification, cfg: Config) -> list[Finding]:
+    """open_dataset's fingerprint problems (a swap names the camera whose frames a video holds)
+    as VIDEO_MISMATCH, in place of the first/last-frame check's finding of that video. Its
+    other checks are validate's own: shapes DECODE_ERROR, finite ACTION_NAN, STATS_MISMATCH."""
+    if not cfg.enabled(images.VIDEO_MISMATCH):
+        return found
+    mine = [cfg.finding(images.VIDEO_MISMATCH, f"frame {p.frame}: {p.message}" if p.frame is not None else p.message,
+                        episode=str(p.episode), stream=p.feature,
+                        **({} if p.frame is None else dict(frame_start=p.frame, frame_end=p.frame)))
+            for p in verified.problems if p.check == "fingerprints"]
+    said = {(f.episode, f.stream) for f in mine}
+    return [f for f in found if not (f.check == images.VIDEO_MISMATCH and (f.episode, f.stream) in said)] + mine
 
 
 UNREADABLE = "cannot read recording: "     # a batch's file that could not be read at all
@@ -431,7 +448,7 @@ def _without_frames(ep):
 
 def _ray_episode(root: str, index: int, cfg, fingerprints: dict, episode_stats: dict):
     """One dataset episode: its findings, itself without frames, the evidence it added."""
-    reader = DatasetReader(root)
+    reader = open_dataset(root, verify=False)      # the driver verified it
     try:
         item, evidence = reader.episode(index), _AllTraces()
         found = episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence)
