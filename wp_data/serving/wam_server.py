@@ -4,7 +4,12 @@ Request and response are exactly Cosmos Policy's protocol (NVlabs/cosmos-policy,
 `cosmos_policy/experiments/robot/`: `type: infer`, one frame:
 primary, wrist, lang, proprio, flip_images -> action_chunk, future_image_latents,
 future_primary, future_wrist, value), so a client written for a Cosmos Policy server works
-here and ours works there. On top, the metadata advertises `batch_request: infer_batch`
+here and ours works there. That is the two-view Panda case; a WAM trained on another rig's
+cameras takes each of its views the same way, a uint8 image under the view's name (e.g.
+`laptop`, `phone`), and answers `future_<view>`. The metadata says the views (`views`, in
+the WAM's order; `view_keys`, the dataset camera each was trained on; `view_sizes`, the side
+the WAM resizes each to), so a client can map its cameras by name; a request that lacks one
+is refused, naming both lists. On top, the metadata advertises `batch_request: infer_batch`
 and `max_batch`: the same fields with a leading batch axis (lang: one string or a list),
 answered with batched arrays and, unless `return_images` is set, no decoded images.
 
@@ -28,16 +33,28 @@ log = logging.getLogger(__name__)
 BATCH_REQUEST = "infer_batch"
 COMPUTE_TIMEOUT_S = 30.0
 MAX_REQUEST_BYTES = 32_000_000   # a batch of 64 frames of two 224 px views is 19 MB
+# request fields that are not views; a view of one of these names could not be sent
+FIELDS = ("type", "lang", "proprio", "flip_images", "request_id", "return_images")
 
 
 def wam_metadata(wam, timeout_s: float = COMPUTE_TIMEOUT_S, max_bytes: int = MAX_REQUEST_BYTES) -> dict:
     s = wam.spec
     return {"env": "wp_data_tiny_wam", "name": s.name, "chunk_size": s.horizon, "action_dim": s.action_dim,
-            "views": s.views, "latent_shape": s.latent_shape, "proprio_dim": s.proprio_dim,
+            "views": s.views, "view_keys": s.view_keys,
+            "view_sizes": {v: [s.preprocessing.get("size")] * 2 for v in s.views},   # after the WAM's own resize
+            "latent_shape": s.latent_shape, "proprio_dim": s.proprio_dim,
             "weights_sha256": s.weights_sha256, "preprocessing": s.preprocessing,
             "trajectory_normalisation": s.trajectory_normalisation,
             "batch_request": BATCH_REQUEST, "max_batch": s.max_batch, "timeout_s": timeout_s,
             "max_request_bytes": max_bytes}
+
+
+def check_view_names(spec) -> None:
+    """Each view travels as a request field `<view>` and an answer field `future_<view>`."""
+    bad = [v for v in spec.views if v in FIELDS or v == "image_latents"]
+    if bad:
+        raise UserError(f"WAM views {bad} cannot be served: the protocol's fields {list(FIELDS)} and "
+                        "'future_image_latents' take those names")
 
 
 def _image(request: dict, key: str, batched: bool) -> np.ndarray:
@@ -55,10 +72,17 @@ def parse_request(request: dict, wam) -> tuple[WamBatch, bool]:
     if kind not in ("infer", BATCH_REQUEST):
         raise UserError(f"unknown request type {kind!r} (use 'infer' or '{BATCH_REQUEST}')")
     batched = kind == BATCH_REQUEST
-    images = {"primary": _image(request, "primary", batched), "wrist": _image(request, "wrist", batched)}
-    n = len(images["primary"])
-    if len(images["wrist"]) != n or n == 0 or n > wam.spec.max_batch:
-        raise UserError(f"batch of {n} primary / {len(images['wrist'])} wrist frames (1..{wam.spec.max_batch})")
+    views = wam.spec.views
+    missing = [v for v in views if v not in request]
+    if missing:
+        sent = [k for k, x in request.items() if k not in FIELDS and isinstance(x, np.ndarray)]
+        raise UserError(f"request views {sent} differ from the WAM's views {views} (lacks {missing}; "
+                        "send each view as a uint8 image under its name)")
+    images = {v: _image(request, v, batched) for v in views}
+    n = len(images[views[0]])
+    if any(len(x) != n for x in images.values()) or n == 0 or n > wam.spec.max_batch:
+        counts = " / ".join(f"{len(x)} {v}" for v, x in images.items())
+        raise UserError(f"batch of {counts} frames (1..{wam.spec.max_batch})")
     if request.get("flip_images"):
         images = {k: np.ascontiguousarray(v[:, ::-1, ::-1]) for k, v in images.items()}
     lang = request.get("lang", "")
@@ -97,7 +121,7 @@ def handle(wam, request: dict, lock: ComputeLock | None = None) -> dict:
                             "future_image_latents": out.latents.astype(np.float32),
                             "value": out.value.astype(np.float32)}
     if future is not None:
-        data["future_primary"], data["future_wrist"] = future["primary"], future["wrist"]
+        data.update({f"future_{v}": future[v] for v in wam.spec.views})
     if not batched:
         data = {k: v[0] for k, v in data.items()}
         data["value"] = float(data["value"])
@@ -115,6 +139,7 @@ def serve_wam(wam_dir: str, host: str = "127.0.0.1", port: int = 8000, threads: 
         torch.set_num_threads(threads)
     if wam is None:
         wam = TinyWam.load(wam_dir, batch_size=TinyWam.max_batch)   # one request, one forward pass
+    check_view_names(wam.spec)
     lock = compute_lock(timeout_s)
     asyncio.run(serve(lambda req: handle(wam, req, lock), wam_metadata(wam, timeout_s, max_bytes), host, port,
                       max_size=frame_limit(max_bytes), ready=ready, compute_timeout_s=timeout_s))

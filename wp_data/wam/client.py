@@ -7,6 +7,11 @@ the server never waits for a round trip. A disconnect, timeout, malformed answer
 reply reconnects and resends what is unanswered, at most `retries` times per call; then
 the call fails with one clear line naming the server (the caller adds the episode).
 Images go as given: orientation is the input transform's job, so `flip_images` is False.
+Each of the WAM's views (the metadata's `views`; a Cosmos server that names none has
+wrist and primary) travels under its own name, so a WAM trained on any rig's cameras
+is served the same way; the metadata's `view_keys` (the dataset cameras it was trained on)
+go into the spec, where precompute maps the dataset's cameras by them. A request never
+passes the server's `max_request_bytes`: large frames go in fewer per request.
 """
 from __future__ import annotations
 
@@ -36,6 +41,7 @@ def spec_from_metadata(meta: dict, url: str) -> WamSpec:
                        action_dim=int(meta["action_dim"]),
                        latent_shape=list(meta.get("latent_shape") or COSMOS_DEFAULTS["latent_shape"]),
                        views=list(meta.get("views") or WAM_VIEWS),
+                       view_keys={str(v): str(k) for v, k in (meta.get("view_keys") or {}).items()},
                        proprio_dim=meta.get("proprio_dim", COSMOS_DEFAULTS["proprio_dim"]),
                        weights_sha256=meta.get("weights_sha256"),
                        preprocessing=dict(meta.get("preprocessing") or COSMOS_DEFAULTS["preprocessing"]),
@@ -82,17 +88,33 @@ class RemoteWam(WamBackend):
             self._client = None
 
     def request(self, batch: WamBatch, start: int, stop: int) -> dict:
-        """The protocol request for frames [start, stop) of `batch`."""
+        """The protocol request for frames [start, stop) of `batch`: each view under its name."""
         self._next_id += 1
         if not self.batched:
-            return {"type": "infer", "primary": batch.images["primary"][start],
-                    "wrist": batch.images["wrist"][start], "lang": batch.instructions[start],
+            return {"type": "infer", **{v: batch.images[v][start] for v in self.spec.views},
+                    "lang": batch.instructions[start],
                     "proprio": None if batch.proprio is None else [float(x) for x in batch.proprio[start]],
                     "flip_images": False, "request_id": self._next_id}
-        return {"type": self.metadata["batch_request"], "primary": batch.images["primary"][start:stop],
-                "wrist": batch.images["wrist"][start:stop], "lang": batch.instructions[start:stop],
+        return {"type": self.metadata["batch_request"], **{v: batch.images[v][start:stop] for v in self.spec.views},
+                "lang": batch.instructions[start:stop],
                 "proprio": None if batch.proprio is None else np.ascontiguousarray(batch.proprio[start:stop]),
                 "flip_images": False, "request_id": self._next_id}
+
+    def frames_per_request(self, batch: WamBatch) -> int:
+        """`batch_size`, or fewer where the frames are large: a request over the server's
+        `max_request_bytes` would be refused unread (close 1009) on every retry."""
+        missing = [v for v in self.spec.views if v not in batch.images]
+        if missing:
+            raise UserError(f"{self.url}: the WAM takes views {self.spec.views}, the batch has {list(batch.images)}")
+        limit = self.metadata.get("max_request_bytes")
+        if not self.batched or not isinstance(limit, int) or len(batch) == 0:
+            return self.batch_size
+        frame = sum(batch.images[v][0].nbytes for v in self.spec.views)
+        frame += 0 if batch.proprio is None else batch.proprio[0].nbytes
+        if frame > limit:
+            raise UserError(f"{self.url}: one frame of views {self.spec.views} is {frame} bytes, over the server's "
+                            f"max_request_bytes {limit} (serve it with a larger --max-mb)")
+        return max(1, min(self.batch_size, limit // frame))
 
     def _parse(self, response: dict, n: int) -> WamOutput:
         if not response.get("ok", response.get("status") == "ok"):
@@ -109,8 +131,9 @@ class RemoteWam(WamBackend):
         return check_wam_output(self.spec, WamOutput(*arrays), n, self.url)
 
     def predict(self, batch: WamBatch) -> WamOutput:
-        """Every frame of `batch`, in requests of `batch_size`, `in_flight` at a time, retried."""
-        spans = [(s, min(s + self.batch_size, len(batch))) for s in range(0, len(batch), self.batch_size)]
+        """Every frame of `batch`, in requests of `frames_per_request`, `in_flight` at a time, retried."""
+        step = self.frames_per_request(batch)
+        spans = [(s, min(s + step, len(batch))) for s in range(0, len(batch), step)]
         results: dict[int, WamOutput] = {}
         failures = 0
         while len(results) < len(spans):

@@ -11,7 +11,7 @@ import numpy as np
 
 from wp_data.errors import UserError
 from wp_data.outputs import require_finite
-from wp_data.wam.interface import Wam, WamOutput, check_wam_output
+from wp_data.wam.interface import Wam, WamOutput, WamSpec, check_wam_output
 from wp_data.wam.transform import input_transform
 
 # the WAM's view names -> our camera names, when the cache does not record its dataset keys
@@ -24,7 +24,19 @@ def live_cameras(trained_wam: dict | None) -> dict[str, str]:
     views = ((trained_wam or {}).get("preprocessing") or {}).get("views")
     if not views:
         return dict(LIVE_CAMERA)
-    return {v: key[len(IMAGE_PREFIX):] if key.startswith(IMAGE_PREFIX) else key for v, key in views.items()}
+    return {v: _camera(key) for v, key in views.items()}
+
+
+def spec_cameras(spec: WamSpec) -> dict[str, str]:
+    """WAM view -> live camera for a WAM on its own (`probe`, no cache): the simulator's camera
+    for a Cosmos view, else the camera the WAM was trained on (its `view_keys`), else the view's
+    own name (a WAM trained on `laptop` sees the live `laptop`)."""
+    keys = spec.view_keys or {}
+    return {v: LIVE_CAMERA.get(v) or _camera(keys.get(v, v)) for v in spec.views}
+
+
+def _camera(key: str) -> str:
+    return key[len(IMAGE_PREFIX):] if key.startswith(IMAGE_PREFIX) else key
 
 
 class LivePriors:
@@ -34,7 +46,7 @@ class LivePriors:
     def __init__(self, wam: Wam, cameras: dict[str, str] | None = None, state_dim: int | None = None,
                  image_orientation: str = "upright"):
         self.wam = wam
-        self.transform = input_transform(wam.spec, cameras or LIVE_CAMERA, image_orientation,
+        self.transform = input_transform(wam.spec, cameras or spec_cameras(wam.spec), image_orientation,
                                          state_dim if wam.spec.proprio_dim else None, "state")
 
     def __call__(self, obs: dict) -> WamOutput:
