@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from wp_data.cache.episode_worker import EpisodeWorker, PrecomputeOptions, dataset_transform, episode_priors, open_worker
+from wp_data.cache.episode_worker import (EpisodeWorker, PrecomputeOptions, dataset_transform, dataset_views,
+                                          episode_priors, open_worker)
 from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preprocessing, WamIdentity,
                                        complete_shards, dataset_identity, read_manifest, row_dtype)
 from wp_data.errors import UserError
@@ -143,7 +144,18 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
         if wam is not None:
             return _build(reader, wam_source, out, episodes, opts, wam, overwrite)
         with opts.open_wam(wam_source) as opened:
+            _require_views(reader, opened.spec, opts.views, wam_source)
             return _build(reader, wam_source, out, episodes, opts, opened, overwrite)
+
+
+def _require_views(reader: DatasetReader, spec: WamSpec, given: dict[str, str], wam_source: str) -> None:
+    """The dataset has a camera for each of the WAM's views (a server's views come from its
+    metadata, a WAM directory's from its config): else one line naming both lists."""
+    try:
+        dataset_views(reader, spec, given)
+    except UserError as e:
+        trained = ", ".join(f"{v}={k}" for v, k in spec.view_keys.items()) or ", ".join(spec.views)
+        raise UserError(f"{e}; the WAM at {wam_source} takes views [{trained}]") from None
 
 
 def _build(reader: DatasetReader, wam_source: str, out: Path, episodes: list[int], opts: PrecomputeOptions,
