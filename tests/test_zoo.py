@@ -30,7 +30,7 @@ def run(args: list[str]) -> int:
 
 def raw_path(d: zoo.Draw, here: Path, seconds: float = 5.0, n: int = 2) -> tuple[dict, str, dict]:
     """Write the draw, inspect it, write the starter profile and validate the raw recordings."""
-    truths = zoo.write(d, here / "rec", n=n, seconds=seconds)
+    truths = zoo.write(d, here / "rec", n=n, seconds=seconds if d.container != "lerobot" else 2.0)
     assert run(["inspect", truths[0]["path"], "--write-profile", here / "prof.yaml"]) == 0, d
     text = (here / "prof.yaml").read_text()
     profile = yaml.safe_load(text)
@@ -42,6 +42,8 @@ def raw_path(d: zoo.Draw, here: Path, seconds: float = 5.0, n: int = 2) -> tuple
 
 def judged(d: zoo.Draw, here: Path) -> list[str]:
     profile, text, report = raw_path(d, here)
+    if d.container == "lerobot":
+        return zoo.judge_lerobot_profile(d, profile, text) + zoo.judge_lerobot_report(d, report)
     return zoo.judge_profile(d, profile, text) + zoo.judge_report(d, profile, report)
 
 

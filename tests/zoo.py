@@ -16,7 +16,7 @@ what it could not decide; never a silently wrong result.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,7 @@ COMMAND_RANGES = {"state": None, "unit": (0.0, 1.0), "signed": (-1.0, 1.0), "inv
 CAMERA_NAMES = ["front", "side", "top", "wrist", "cam_high", "cam_low", "overhead", "left_view", "zed", "d405",
                 "scene", "table"]
 RATES = [10.0, 15.0, 20.0, 30.0, 60.0]
-CONTAINERS = ("rosbag2_sqlite3", "rosbag2_mcap", "rosbag1", "mcap", "foxglove_protobuf", "foxglove_json")
+CONTAINERS = ("rosbag2_sqlite3", "rosbag2_mcap", "rosbag1", "mcap", "foxglove_protobuf", "foxglove_json", "lerobot")
 JOINT_STYLES = ("joint_{i}", "j{i}", "{arm}_joint{i}", "axis_{i}")
 
 
@@ -103,6 +103,8 @@ def draw(seed: int, containers: tuple[str, ...] = CONTAINERS) -> Draw:
               cmd_closed=None if cmd_range is None else cmd_range[1],
               finger_names=finger_names)
     container = containers[int(rng.integers(len(containers)))]
+    if container == "lerobot":       # frames on one clock: no per-camera stamps, so no latency to find
+        rig = replace(rig, cameras=[replace(c, latency_ms=0.0, hz=30.0) for c in rig.cameras])
     return Draw(seed, rig, container, units, placement, command, _truth(rig, placement, lo_hi, cmd_range))
 
 
@@ -129,7 +131,10 @@ def suffix(container: str) -> str:
 
 
 def write(d: Draw, folder: Path, n: int = 2, seconds: float = 3.0, size: tuple[int, int] = (24, 32)) -> list[dict]:
-    """`n` one-episode recordings of the draw in `folder` (made), one file or bag folder each."""
+    """`n` one-episode recordings of the draw in `folder` (made), one file or bag folder each;
+    a LeRobot draw is one dataset of `n` episodes at `folder`."""
+    if d.container == "lerobot":
+        return [write_lerobot(d, folder, n, seconds, size)]
     folder.mkdir(parents=True, exist_ok=True)
     return [write_rig(folder / f"take_{i}{suffix(d.container)}", d.rig, d.container, seconds, seed=i,
                       size=size) for i in range(n)]
@@ -236,4 +241,84 @@ def judge_report(d: Draw, profile: dict, report: dict) -> list[str]:
             limit = lat["thresholds"]["max_latency_ms"] + LATENCY_TOL_MS
             if cam["latency_ms"] > limit:
                 wrong.append(f"CAMERA_LATENCY passes {name}, {cam['latency_ms']:g} ms late")
+    return wrong
+
+
+def lerobot_names(d: Draw) -> list[str]:
+    """The state's feature names as a LeRobot recorder writes them: the joints, then the gripper
+    (named `gripper` unless it is a finger joint of the arm)."""
+    names = [n for arm, joints in d.rig.arms.items() for n in
+             [*joints, *([d.rig.finger_name(arm)] if d.rig.finger_in_joints else [])]]
+    return names + (["gripper"] if d.rig.gripper_topic else [])
+
+
+def write_lerobot(d: Draw, root: Path, n: int, seconds: float, size: tuple[int, int]) -> dict:
+    """The draw as a LeRobot v3.0 dataset written by lerobot itself (tests/lerobot_rig.py): every
+    camera at 30 fps, the state the joints and the gripper's raw reading in its units, the action
+    the next frame's state (absolute targets, as a leader arm gives)."""
+    from lerobot_rig import write_lerobot_dataset
+    from rigs import T0_NS, _Plan, closing, joint_positions
+    rig, fps, episodes = d.rig, 30, []
+    for e in range(n):
+        plan = _Plan(rig, seconds, 1, tuple(size), e, "put the part in the bin", 100.0, 90)
+        t = (plan.spans[0][0] - T0_NS) / 1e9 + np.arange(int(seconds * fps) + 1) / fps
+        cols = []
+        for i, (arm, joints) in enumerate(rig.arms.items()):
+            cols.append(joint_positions(t, i, len(joints)))
+            if rig.finger_in_joints:
+                cols.append(rig.closing_to_state(closing(t, seconds, i))[:, None])
+        if rig.gripper_topic:
+            cols.append(rig.closing_to_state(closing(t, seconds))[:, None])
+        state = np.concatenate(cols, 1)
+        images = {c.name: np.stack([plan.scene.render(c, float(x)) for x in t]) for c in rig.cameras}
+        episodes.append({"state": state[:-1], "action": state[1:], "images": {k: v[:-1] for k, v in images.items()},
+                         "task": "put the part in the bin"})
+    names = lerobot_names(d)
+    write_lerobot_dataset(root, fps, episodes, names, names, None, [c.name for c in rig.cameras])
+    return {"path": str(root), "fmt": "lerobot", "state_names": names}
+
+
+def judge_lerobot_profile(d: Draw, profile: dict, text: str) -> list[str]:
+    """What inspect's starter profile of a LeRobot draw got silently wrong: the gripper is the
+    state column the names say, with the rig's range, or it is said undecided."""
+    wrong, said = [], " ".join(undecided(text))
+    g = d.truth["gripper"]
+    settings = (profile.get("validate") or {}).get("GRIPPER_RANGE", {})
+    names = lerobot_names(d)
+    if g is None:
+        if settings.get("state_dim") is not None and "gripper" not in said:
+            wrong.append(f"a gripper at state dim {settings['state_dim']} in a rig with none, and nothing said")
+        return wrong
+    if d.rig.finger_in_joints and len(d.rig.arms) > 1:
+        return wrong                    # two fingers: one gripper section cannot hold them (said or not judged)
+    want = len(names) - 1 if d.rig.gripper_topic else names.index(d.rig.finger_name(next(iter(d.rig.arms))))
+    dim = settings.get("state_dim")
+    if dim is None:
+        if "gripper" not in said:
+            wrong.append(f"the gripper ({names[want]}) not found, and nothing said")
+        return wrong
+    if dim % len(names) != want:
+        wrong.append(f"gripper taken from state dim {dim} ({names[dim]}), truth {want} ({names[want]})")
+    span = abs(g["open"] - g["closed"])
+    got = sorted([settings.get("open", 0.0), settings.get("closed", 0.0)])
+    if not (_close(got[0], min(g["open"], g["closed"]), span) and _close(got[1], max(g["open"], g["closed"]), span)) \
+            and "gripper" not in said:
+        wrong.append(f"gripper range {got}, the rig's {g['open']}..{g['closed']}, and nothing said")
+    return wrong
+
+
+def judge_lerobot_report(d: Draw, report: dict) -> list[str]:
+    """What `validate` of a LeRobot draw got silently wrong: its action is the next state, so a
+    gripper is never inverted against its command and never out of its range; with no gripper
+    no gripper check may pass."""
+    wrong, checks = [], {c["id"]: c for c in report["checks"]}
+    g = d.truth["gripper"]
+    two_fingers = d.rig.finger_in_joints and len(d.rig.arms) > 1
+    for cid, c in checks.items():
+        if not cid.startswith("GRIPPER_"):
+            continue
+        if (g is None or two_fingers) and c["status"] == "pass":
+            wrong.append(f"{cid} passes on a rig with {'no gripper' if g is None else 'two grippers'}")
+        if g is not None and not two_fingers and cid in ("GRIPPER_POLARITY", "GRIPPER_RANGE") and c["findings"]:
+            wrong.append(f"{cid} flags a gripper read the right way ({c['findings']} finding(s))")
     return wrong

@@ -97,6 +97,17 @@ def _range_guess(report: dict, col: dict, guesses: list[str], undecided: list[st
     return hi, lo
 
 
+def _same_units(report: dict, state: dict, command: dict) -> bool:
+    """The command column spans at least half the state's gripper range, inside it (meta/stats.json)."""
+    rs, rc = report["ranges"].get(state["feature"]), report["ranges"].get(command["feature"])
+    if rs is None or rc is None:
+        return False
+    slo, shi = float(rs["min"][state["index"]]), float(rs["max"][state["index"]])
+    clo, chi = float(rc["min"][command["index"]]), float(rc["max"][command["index"]])
+    span = shi - slo
+    return span > 0 and slo - 0.05 * span <= clo and chi <= shi + 0.05 * span and chi - clo >= 0.5 * span
+
+
 def _command_guess(report: dict, col: dict, guesses: list[str], undecided: list[str]) -> str | None:
     """signed / unit from the command column's range in meta/stats.json, else None."""
     r = report["ranges"].get(col["feature"])
@@ -152,7 +163,15 @@ def starter_profile(report: dict, guesses: list[str] | None = None, undecided: l
         span = _range_guess(report, state, guesses, undecided)
         state = dict(state, open=span[0], closed=span[1]) if span else None
     roles = {"state"} if state is not None else set()
-    if command is not None and not said and "gripper_action" not in conv:
+    if command is not None and state is not None and not said and "gripper_action" not in conv \
+            and _same_units(report, state, command):
+        # a leader arm's gripper target beside the follower's reading: one scale for both, or a
+        # 0..1 state would be read open-high while its 0..1 command is read close-high
+        conv["gripper_action"] = "absolute"
+        command = dict(command, open=state["open"], closed=state["closed"])
+        guesses.append(f"gripper command -> {command['name']} is a position target in the state's units (its "
+                       f"range lies within {state['name']}'s): read with the state's open / closed")
+    elif command is not None and not said and "gripper_action" not in conv:
         if guess := _command_guess(report, command, guesses, undecided):
             conv["gripper_action"] = guess
     # a command in its own range (a 0..100 target): the checks take it as command_open / _closed
