@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from wp_data.cli import output_path
-from wp_data.cli.ranges import positive_int
+from wp_data.cli import ranges
 
 
 def register(cli) -> None:
@@ -18,7 +18,7 @@ def register(cli) -> None:
     p.add_argument("--out", required=True, metavar="CACHE", type=output_path)
     p.add_argument("--split")
     p.add_argument("--dataset", metavar="DATASET", help="bind to this dataset (checks episode lengths)")
-    p.add_argument("--shard-rows", type=positive_int, default=1024)
+    p.add_argument("--shard-rows", type=ranges.positive_int, default=1024)
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     p = cli.add("info", _info, "summarise a prior cache", group="cache")
     p.add_argument("cache", metavar="CACHE")

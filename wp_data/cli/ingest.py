@@ -5,7 +5,7 @@ import json
 import sys
 
 from wp_data.cli import output_path
-from wp_data.cli.ranges import positive_int
+from wp_data.cli import ranges
 from wp_data.executor import ENGINES
 
 
@@ -31,15 +31,6 @@ def _ingest(args) -> int:
         for line in ep.get("repairs", []):
             print(f"  repaired {ep['source']}#{ep['source_episode']}: {line}", file=sys.stderr)
     return 0
-
-
-def _preset(text: str) -> int | str:
-    return int(text) if text.isdigit() else text
-
-
-def _number(text: str) -> int | float:
-    value = float(text)   # an integral crf stays an int: libsvtav1 takes no "30.0"
-    return int(value) if value.is_integer() else value
 
 
 def _inspect(args) -> int:
@@ -69,19 +60,19 @@ def register(cli) -> None:
     p.add_argument("--repo-id", default="local/dataset")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that is not an earlier ingest's output (never an input)")
-    p.add_argument("--workers", type=int, default=1, help="episodes in parallel (processes)")
+    p.add_argument("--workers", type=ranges.workers, default=1, help="episodes in parallel (processes)")
     p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
     p.add_argument("--images", action="store_true", help="store image features as images, not video")
-    p.add_argument("--segment-size", type=positive_int, default=None,
+    p.add_argument("--segment-size", type=ranges.positive_int, default=None,
                    help="episodes per staged segment, the unit of parallelism and resume "
                         "(default: about an eighth of the episodes, at most 16)")
     p.add_argument("--engine", choices=ENGINES, default="local",
                    help="ray: segments in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
     v = p.add_argument_group("video encoder (defaults: LeRobot's, libsvtav1 preset 12 crf 30 gop 2)")
     v.add_argument("--vcodec", choices=["libsvtav1", "h264", "hevc"], help="video codec")
-    v.add_argument("--preset", type=_preset, help="speed preset: 0-13 for libsvtav1, ultrafast..veryslow for h264/hevc")
-    v.add_argument("--crf", type=_number, help="quality: lower is better and larger")
-    v.add_argument("--gop", type=int, help="keyframe interval in frames (small: fast random access)")
+    v.add_argument("--preset", type=ranges.encoder_preset, help="speed preset: 0-13 for libsvtav1, ultrafast..veryslow for h264/hevc")
+    v.add_argument("--crf", type=ranges.crf, help="quality: lower is better and larger")
+    v.add_argument("--gop", type=ranges.gop, help="keyframe interval in frames (small: fast random access)")
 
     p = cli.add("inspect", _inspect, "show a recording's topics, types, rates, time span and clock offsets")
     p.add_argument("src", help="an .mcap file, a ROS 1 .bag or a ROS 2 bag folder")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from wp_data.cli import output_path
+from wp_data.cli import output_path, ranges
 
 
 def _run(args) -> int:
@@ -72,4 +72,4 @@ def register(cli) -> None:
     p.add_argument("--wam", help="WAM_DIR or ws://host:port")
     p.add_argument("--policy", help="run folder, ws://host:port, expert, zero or random")
     p.add_argument("--sim", help="task name, e.g. lift")
-    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--image-size", type=ranges.image_size, default=64)

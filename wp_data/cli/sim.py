@@ -5,7 +5,7 @@ import argparse
 import os
 from pathlib import Path
 
-from wp_data.cli import output_path
+from wp_data.cli import output_path, ranges
 from wp_data.errors import UserError
 
 
@@ -155,27 +155,27 @@ def register(cli) -> None:
                    help="a LIBERO suite instead of --task: libero_object, libero_spatial (all tasks) or "
                         "libero_goal (tasks 1, 2, 4, 6, 8, 9), by scripted experts")
     p.add_argument("--tasks", default=None, help="with --suite: task ids, e.g. 0-9 or 0,3 (default: all the expert covers)")
-    p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (per task with --suite)")
+    p.add_argument("--episodes", type=ranges.positive_int, default=10, help="successful episodes to keep (per task with --suite)")
     p.add_argument("--out", required=True, type=output_path, help="output folder (one recording per episode + truth.json; "
                                                  "with --suite one <task>_demo.hdf5 per task, or one recording "
                                                  "per demo, + record.json)")
     p.add_argument("--format", default=None, choices=["mcap", "rosbag1", "rosbag2", "lerobot", "libero-hdf5"],
                    help="default mcap (libero-hdf5 with --suite)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--image-size", type=int, default=None, help="default 64 (128 with --suite)")
-    p.add_argument("--fps", type=int, default=None,
+    p.add_argument("--seed", type=ranges.seed, default=0)
+    p.add_argument("--workers", type=ranges.workers, default=1)
+    p.add_argument("--image-size", type=ranges.image_size, default=None, help="default 64 (128 with --suite)")
+    p.add_argument("--fps", type=ranges.int_in(1, 1000), default=None,
                    help="control and camera rate: 10, 20 (default) or 30; joint states stay at 100 Hz")
-    p.add_argument("--camera-jitter-ms", type=float, default=0.0, help="std of camera stamp jitter")
-    p.add_argument("--camera-lag-ms", default=None, help="constant lag: 35, or agentview=35,wrist=5")
-    p.add_argument("--drop-rate", type=float, default=0.0, help="probability a camera frame is dropped")
-    p.add_argument("--clock-offset-ms", type=float, default=0.0, help="camera header clock minus log clock")
+    p.add_argument("--camera-jitter-ms", type=ranges.milliseconds, default=0.0, help="std of camera stamp jitter")
+    p.add_argument("--camera-lag-ms", type=ranges.camera_ms, default=None, help="constant lag: 35, or agentview=35,wrist=5")
+    p.add_argument("--drop-rate", type=ranges.probability, default=0.0, help="probability a camera frame is dropped")
+    p.add_argument("--clock-offset-ms", type=ranges.signed_milliseconds, default=0.0, help="camera header clock minus log clock")
     p.add_argument("--invert-gripper", action="store_true", help="publish the gripper command inverted")
     p.add_argument("--randomize", metavar="AXES",
                    help="scene randomisation: each episode gets one of these perturbation axes "
                         "(camera,robot,language,light,background,noise; with --suite not language) "
                         "at a random level")
-    p.add_argument("--randomize-max-level", type=int, default=3)
+    p.add_argument("--randomize-max-level", type=ranges.int_in(1, 5), default=3)
     p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert failed")
 
     p = cli.add("eval", _eval, "closed-loop evaluation in MuJoCo with LIBERO-Plus-like perturbations")
@@ -190,7 +190,7 @@ def register(cli) -> None:
                         "task ids like 0-9 or 0,3 (default all)")
     p.add_argument("--axes", default="none", help="none,camera,robot,language,light,background,noise,layout")
     p.add_argument("--levels", default="1-5", help="e.g. 1-5 or 1,3,5 (axis none always runs level 0)")
-    p.add_argument("--episodes", type=int, default=10,
+    p.add_argument("--episodes", type=ranges.positive_int, default=10,
                    help="episodes per (task, axis, level); with --suite, init states 0..N-1")
     p.add_argument("--out", default=None, type=output_path, help="output folder (required for a run)")
     p.add_argument("--benchmark", default=None, choices=["libero-plus"],
@@ -200,31 +200,31 @@ def register(cli) -> None:
                    help="with --benchmark libero-plus: per category, tasks, how many can be built here, and why not")
     p.add_argument("--categories", default=None,
                    help="with --benchmark libero-plus: camera,robot,language,light,background,noise,layout (default all)")
-    p.add_argument("--tasks-per-category", type=int, default=None, metavar="N",
+    p.add_argument("--tasks-per-category", type=ranges.positive_int, default=None, metavar="N",
                    help="with --benchmark libero-plus: N buildable tasks per category drawn with --seed (default 10)")
     p.add_argument("--all", action="store_true", help="with --benchmark libero-plus: every buildable task")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--video", type=int, default=0, metavar="K", help="save K rollout videos")
-    p.add_argument("--replan", type=int, default=None, metavar="N",
+    p.add_argument("--workers", type=ranges.workers, default=1)
+    p.add_argument("--video", type=ranges.count(0, 1000), default=0, metavar="K", help="save K rollout videos")
+    p.add_argument("--replan", type=ranges.horizon, default=None, metavar="N",
                    help="execute N actions of each chunk before re-querying (default: the whole chunk)")
     p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")
     p.add_argument("--no-priors", action="store_true",
                    help="run a policy trained with WAM priors without a WAM (priors dropped)")
-    p.add_argument("--image-size", type=int, default=None, help="frame size rendered (default: what a run folder's policy consumes, else 64, 128 with --suite)")
-    p.add_argument("--horizon", type=int, default=None,
+    p.add_argument("--image-size", type=ranges.image_size, default=None, help="frame size rendered (default: what a run folder's policy consumes, else 64, 128 with --suite)")
+    p.add_argument("--horizon", type=ranges.positive_int, default=None,
                    help="override the tasks' horizons (with --suite: the policy steps after the wait)")
     p.add_argument("--render-all", action="store_true", help="render both cameras for every policy")
     p.add_argument("--overwrite", action="store_true", help="write into an --out that is not an earlier eval's")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=ranges.seed, default=0)
 
     p = cli.add("policy", _serve, "serve a trained policy over websocket+msgpack (Cosmos/World Pilot protocol)",
                 group="serve")
     p.add_argument("checkpoint", help="a training run folder (or zero / random for protocol tests)")
-    p.add_argument("--port", type=int, default=8001)
+    p.add_argument("--port", type=ranges.port, default=8001)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--wam", default=None, help="WAM for policies with priors (dir or ws:// URL)")
     p.add_argument("--no-priors", action="store_true",
                    help="serve a policy trained with WAM priors without a WAM (priors dropped)")
-    p.add_argument("--max-examples", type=int, default=16, help="examples per request, at most")
-    p.add_argument("--max-mb", type=float, default=16.0, help="MB of arrays per request, at most")
-    p.add_argument("--timeout", type=float, default=10.0, help="compute seconds per request, at most")
+    p.add_argument("--max-examples", type=ranges.int_in(1, 4096), default=16, help="examples per request, at most")
+    p.add_argument("--max-mb", type=ranges.megabytes, default=16.0, help="MB of arrays per request, at most")
+    p.add_argument("--timeout", type=ranges.seconds, default=10.0, help="compute seconds per request, at most")

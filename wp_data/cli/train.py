@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from wp_data.cli import output_path
-from wp_data.cli.ranges import MAX_IMAGE_SIZE, int_in, positive_int
+from wp_data.cli import ranges
 from wp_data.executor import ENGINES
 
 
@@ -15,12 +15,13 @@ def register(cli) -> None:
     p.add_argument("dataset", type=Path, help="LeRobot v3.0 dataset folder")
     p.add_argument("--cache", type=Path, help="WAM prior cache (wp-data precompute); omit for priors=none")
     p.add_argument("--out", type=output_path, required=True, help="shard folder to create")
-    p.add_argument("--image-size", type=int_in(8, MAX_IMAGE_SIZE), default=64)
-    p.add_argument("--horizon", type=positive_int, default=10, help="action chunk length K")
+    p.add_argument("--image-size", type=ranges.image_size, default=64)
+    p.add_argument("--horizon", type=ranges.horizon, default=10,
+                   help="action chunk length K, at most the longest episode")
     p.add_argument("--views", help="comma-separated camera names (default: all)")
-    p.add_argument("--rows-per-shard", type=positive_int, default=1024)
+    p.add_argument("--rows-per-shard", type=ranges.positive_int, default=1024)
     p.add_argument("--norm", choices=["minmax", "meanstd", "none"], default="minmax")
-    p.add_argument("--action-skip", type=_dim_list, metavar="DIMS",
+    p.add_argument("--action-skip", type=ranges.dim_list, metavar="DIMS",
                    help="action dims left unscaled, each already within [-1, 1], e.g. 6 or 6,13; 'none' for none "
                         "(default: the dims whose feature name says gripper, when within [-1, 1])")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier shards build")
@@ -42,7 +43,7 @@ def register(cli) -> None:
                         "logging...), applied and recorded in RUN/recipe_changes.jsonl; repeatable")
     p.add_argument("--overwrite", action="store_true", help="write into an --out that is not an earlier run")
     p.add_argument("--smoke", action="store_true", help="run the pre-flight checklist instead")
-    p.add_argument("--smoke-steps", type=int, default=200)
+    p.add_argument("--smoke-steps", type=ranges.positive_int, default=200)
     p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. train.steps=200 model.priors=none")
 
 
@@ -58,15 +59,6 @@ def _shards_build(args: argparse.Namespace) -> int:
     print(f"unscaled action dims {m.normalization.action_skip} ({m.normalization.skip_from})")
     print(f"statistics {m.normalization.stats_from}")
     return 0
-
-
-def _dim_list(text: str) -> list[int]:
-    if text.strip().lower() == "none":
-        return []
-    try:
-        return [int(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected dims like 6 or 6,13, or 'none'") from None
 
 
 def _shards_verify(args: argparse.Namespace) -> int:

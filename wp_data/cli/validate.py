@@ -1,7 +1,7 @@
 """`wp-data validate TARGET`: the thin shell over `wp_data.validate.run.validate_to_files`."""
 from __future__ import annotations
 
-from wp_data.cli import output_path
+from wp_data.cli import output_path, ranges
 from wp_data.executor import ENGINES
 
 
@@ -15,14 +15,14 @@ def register(cli) -> None:
     p.add_argument("--html", dest="html_out", type=output_path, help="write the self-contained report.html here")
     p.add_argument("--fail-on", choices=["error", "warning"], default="error",
                    help="exit 1 when a finding reaches this severity (default error)")
-    p.add_argument("--horizon", type=int, default=None,
+    p.add_argument("--horizon", type=ranges.horizon, default=None,
                    help="action chunk horizon K for the chunk checks (default: --recipe's data.horizon, else 10)")
     p.add_argument("--recipe", help="take K from this training recipe (e.g. train/tiny_cpu.yaml: K=8)")
     p.add_argument("--baseline", metavar="OLD_REPORT_JSON",
                    help="a previous run's report.json: DRIFT names the features whose statistics moved")
-    p.add_argument("--sample", type=int, metavar="N",
+    p.add_argument("--sample", type=ranges.positive_int, metavar="N",
                    help="validate a seeded random subset of N episodes (recording files for a folder)")
-    p.add_argument("--seed", type=int, default=0, help="the --sample seed (default 0)")
+    p.add_argument("--seed", type=ranges.seed, default=0, help="the --sample seed (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--engine", choices=ENGINES, default="local",
                    help="ray: a dataset's episodes checked in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from wp_data.cli import output_path
-from wp_data.cli.ranges import positive_int
+from wp_data.cli import ranges
 from wp_data.executor import ENGINES
 
 
@@ -11,45 +11,45 @@ def register(cli) -> None:
     p.add_argument("datasets", nargs="+", metavar="DATASET")
     p.add_argument("--out", required=True, metavar="WAM_DIR", type=output_path)
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier `wam train`'s")
-    p.add_argument("--steps", type=positive_int, default=1500)
-    p.add_argument("--batch-size", type=positive_int, default=64)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--image-size", type=int, default=32, help="side the WAM sees (px, multiple of 8)")
-    p.add_argument("--horizon", type=positive_int, default=16, help="steps ahead the latent and chunk cover")
-    p.add_argument("--width", type=int, default=32)
+    p.add_argument("--steps", type=ranges.positive_int, default=1500)
+    p.add_argument("--batch-size", type=ranges.batch_size, default=64)
+    p.add_argument("--lr", type=ranges.learning_rate, default=2e-3)
+    p.add_argument("--image-size", type=ranges.wam_image_size, default=32, help="side the WAM sees (px, multiple of 8)")
+    p.add_argument("--horizon", type=ranges.horizon, default=16, help="steps ahead the latent and chunk cover")
+    p.add_argument("--width", type=ranges.int_in(1, 1024), default=32, help="channels of the WAM's convolutions")
     p.add_argument("--no-proprio", action="store_true", help="condition on the instruction only")
     p.add_argument("--view", action="append", metavar="VIEW=KEY",
                    help="dataset image key of a WAM view, repeatable (default: every camera of the dataset, "
                         "in its order; recorded in the WAM for precompute)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--seed", type=ranges.seed, default=0)
+    p.add_argument("--threads", type=ranges.threads, default=1, help="torch threads, at most the CPUs")
 
     p = cli.add("wam", _serve, "serve a tiny WAM over the Cosmos websocket protocol", group="serve")
     p.add_argument("wam_dir", metavar="WAM_DIR")
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--timeout", type=float, default=30.0,
+    p.add_argument("--port", type=ranges.port, default=8000)
+    p.add_argument("--threads", type=ranges.threads, default=1, help="torch threads, at most the CPUs")
+    p.add_argument("--timeout", type=ranges.seconds, default=30.0,
                    help="compute seconds per request, at most (then an error answer; the server stays up)")
-    p.add_argument("--max-mb", type=float, default=32.0,
+    p.add_argument("--max-mb", type=ranges.megabytes, default=32.0,
                    help="MB of arrays per request, at most (a bigger frame is refused before it is read)")
 
     p = cli.add("precompute", _precompute, "run a frozen WAM over a dataset into a sharded prior cache")
     p.add_argument("dataset", metavar="DATASET")
     p.add_argument("--wam", required=True, metavar="WAM_DIR|ws://host:port")
     p.add_argument("--out", required=True, metavar="CACHE", type=output_path)
-    p.add_argument("--batch-size", type=positive_int, default=32)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--batch-size", type=ranges.batch_size, default=32)
+    p.add_argument("--workers", type=ranges.workers, default=1)
     p.add_argument("--engine", choices=ENGINES, default="local")
-    p.add_argument("--episodes", metavar="LIST", help="e.g. 0-9,12 (default: all)")
+    p.add_argument("--episodes", type=ranges.episode_list, metavar="LIST", help="e.g. 0-9,12 (default: all)")
     p.add_argument("--view", action="append", metavar="VIEW=KEY",
                    help="dataset image key of a WAM view (default: the keys the WAM was trained with; another "
                         "mapping of those is refused)")
     p.add_argument("--image-orientation", choices=["upright", "rotated_180"], default="upright",
                    help="how the dataset stores its frames (flipped for the WAM when it expects otherwise)")
-    p.add_argument("--shard-rows", type=positive_int, default=1024)
-    p.add_argument("--in-flight", type=int, default=4, help="requests kept on the wire to a server")
-    p.add_argument("--retries", type=int, default=3)
+    p.add_argument("--shard-rows", type=ranges.positive_int, default=1024)
+    p.add_argument("--in-flight", type=ranges.int_in(1, 256), default=4, help="requests kept on the wire to a server")
+    p.add_argument("--retries", type=ranges.count(0, 100), default=3)
     p.add_argument("--overwrite", action="store_true",
                    help="replace what is at --out (never an input), e.g. a finished cache of another dataset")
 

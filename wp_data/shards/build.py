@@ -177,6 +177,10 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     for v in views:
         if IMAGE_PREFIX + v not in cams:
             raise UserError(f"dataset {dataset}: no camera {IMAGE_PREFIX + v} (has {', '.join(cams)})")
+    longest = max(reader.lengths().values(), default=0)
+    if horizon > longest:     # every chunk would be mostly padding, and the shards K times the frames
+        raise UserError(f"dataset {dataset}: horizon {horizon} is longer than its longest episode "
+                        f"({longest} frames): expected 1..{longest}")
     normalization = data_normalization(reader, norm or NormSpec())
     fingerprint = dataset_fingerprint(dataset)
     pc = _open_cache(cache, dataset) if cache else None

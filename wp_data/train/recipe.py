@@ -8,11 +8,12 @@ Command-line overrides use dotted keys, e.g. `train.steps=200 model.priors=none`
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
 from wp_data import shipped
 from wp_data.errors import UserError
@@ -20,8 +21,31 @@ from wp_data.shards.normalization import NormSpec
 from wp_data.yaml_files import read_mapping
 
 
+# Bounds of every number a recipe holds (tests/test_typed_numbers.py walks them): NaN and inf
+# are refused everywhere, and no count is larger than any run here makes.
+MAX_STEPS = 10_000_000
+MAX_BATCH = 65_536
+MAX_HORIZON = 10_000          # shards build also checks it against the longest episode
+MAX_ROWS = 10_000_000
+MAX_WIDTH = 8192              # d_model, hidden sizes, channels
+MAX_LAYERS = 64
+MAX_HEADS = 64
+MAX_DIM = 255                 # an action / state dim index (normalization.action_skip, state_skip)
+MAX_SEED = 2**32 - 1
+
+Channels = Annotated[int, Field(ge=1, le=MAX_WIDTH)]
+Beta = Annotated[float, Field(ge=0.0, lt=1.0)]
+
+
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _groups(name: str, value: int) -> int:
+    # the conv backbone's GroupNorm(min(8, c), c) needs each channel count below 8 or a multiple of 8
+    if value >= 8 and value % 8:
+        raise ValueError(f"{name} {value} must be below 8 or a multiple of 8 (GroupNorm of 8 groups)")
+    return value
 
 
 class DataSpec(_Model):
@@ -29,12 +53,20 @@ class DataSpec(_Model):
     cache: Path | None = None          # WAM prior cache (wp-data precompute); None: no priors
     shards: Path | None = None         # default: <dataset>.shards-<size>px-k<horizon>
     image_size: int = Field(64, ge=8, le=1024)   # px a side (larger is a typo: 4096 px is ~8 GB of shards)
-    horizon: int = Field(10, gt=0)     # K, the policy's action chunk
+    horizon: int = Field(10, gt=0, le=MAX_HORIZON)   # K, the policy's action chunk
     views: list[str] | None = None     # camera names (observation.images.<name>); None: all
-    rows_per_shard: int = Field(1024, gt=0)
-    val_episodes: int = Field(0, ge=0) # the last N episodes are held out for action MSE
+    rows_per_shard: int = Field(1024, gt=0, le=MAX_ROWS)
+    val_episodes: int = Field(0, ge=0, le=MAX_ROWS)  # the last N episodes are held out for action MSE
     verify_checksums: bool = True      # sha256 of every shard file before training starts
     normalization: NormSpec = Field(default_factory=NormSpec)
+
+    @field_validator("normalization")
+    @classmethod
+    def _dims_in_range(cls, spec: NormSpec) -> NormSpec:
+        for name in ("action_skip", "state_skip"):   # the data's own size is checked where it is read
+            if bad := [i for i in getattr(spec, name) or [] if not 0 <= i <= MAX_DIM]:
+                raise ValueError(f"{name} {bad} out of range: expected dims 0..{MAX_DIM}")
+        return spec
 
     def shards_path(self) -> Path:
         if self.shards is not None:
@@ -47,38 +79,65 @@ class DataSpec(_Model):
 
 class ModelSpec(_Model):
     """The policy's sizes and switches; shapes of data come from the shard manifest."""
-    d_model: int = 128
-    n_heads: int = 4
-    backbone_layers: int = 2
-    head_layers: int = 2
-    conv_channels: list[int] = Field(default_factory=lambda: [32, 64, 128])
-    future_queries: int = 4            # learned future tokens in the action head's sequence
-    prior_hidden: int = 512            # action steering MLP: K*A -> 512 -> ReLU -> d_model
+    d_model: int = Field(128, ge=1, le=MAX_WIDTH)
+    n_heads: int = Field(4, ge=1, le=MAX_HEADS)   # divides d_model
+    backbone_layers: int = Field(2, ge=1, le=MAX_LAYERS)
+    head_layers: int = Field(2, ge=1, le=MAX_LAYERS)
+    conv_channels: list[Channels] = Field(default_factory=lambda: [32, 64, 128], min_length=1, max_length=8)
+    future_queries: int = Field(4, ge=1, le=1024)   # learned future tokens in the action head's sequence
+    prior_hidden: int = Field(512, ge=1, le=MAX_WIDTH)   # action steering MLP: K*A -> 512 -> ReLU -> d_model
     trajectory_align: Literal["truncate", "resample"] = "truncate"
     priors: Literal["both", "latent", "action", "none"] = "both"
     condition_dropout: float = Field(0.3, ge=0.0, le=1.0)
     dropout_mode: Literal["sample", "batch"] = "sample"
-    inference_steps: int = 4
+    inference_steps: int = Field(4, ge=1, le=1000)
+
+    @field_validator("d_model")
+    @classmethod
+    def _d_model_groups(cls, value: int) -> int:
+        return _groups("d_model", value)
+
+    @field_validator("conv_channels")
+    @classmethod
+    def _channel_groups(cls, value: list[int]) -> list[int]:
+        return [_groups("conv_channels", c) for c in value]
+
+    @field_validator("n_heads")
+    @classmethod
+    def _heads_divide_d_model(cls, value: int, info: ValidationInfo) -> int:
+        d_model = info.data.get("d_model")     # absent when d_model itself was refused
+        if d_model is not None and d_model % value:
+            raise ValueError(f"n_heads {value} must divide d_model {d_model} (attention splits d_model "
+                             f"into n_heads heads)")
+        return value
 
 
 class TrainSpec(_Model):
-    steps: int = Field(1000, gt=0)
-    batch_size: int = Field(32, gt=0)  # per device
-    lr: float = 1e-4
-    min_lr: float = 1e-6
-    warmup_steps: int = 100
-    betas: tuple[float, float] = (0.9, 0.95)
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
-    ema_decay: float | None = None
+    steps: int = Field(1000, gt=0, le=MAX_STEPS)
+    batch_size: int = Field(32, gt=0, le=MAX_BATCH)  # per device
+    lr: float = Field(1e-4, gt=0.0, le=1.0)
+    min_lr: float = Field(1e-6, ge=0.0, le=1.0)
+    warmup_steps: int = Field(100, ge=0, le=MAX_STEPS)
+    betas: tuple[Beta, Beta] = (0.9, 0.95)
+    weight_decay: float = Field(0.01, ge=0.0, le=10.0)
+    grad_clip: float = Field(1.0, gt=0.0, le=1e6)
+    ema_decay: float | None = Field(None, ge=0.0, lt=1.0)
     amp: bool = True                   # bf16 autocast, used only on GPU
-    seed: int = 0
-    noise_draws: int = 4               # noise samples per example in the flow loss
-    log_every: int = 10
-    ckpt_every: int = 500
-    eval_every: int = 0                # held-out action MSE every N steps (0: at the end only)
-    num_workers: int = 0
-    threads: int | None = None         # torch.set_num_threads on CPU
+    seed: int = Field(0, ge=0, le=MAX_SEED)
+    noise_draws: int = Field(4, ge=1, le=256)   # noise samples per example in the flow loss
+    log_every: int = Field(10, ge=1, le=MAX_STEPS)
+    ckpt_every: int = Field(500, ge=1, le=MAX_STEPS)
+    eval_every: int = Field(0, ge=0, le=MAX_STEPS)   # held-out action MSE every N steps (0: at the end only)
+    num_workers: int = Field(0, ge=0, le=256)        # data loader processes
+    threads: int | None = Field(None, ge=1)   # torch.set_num_threads on CPU; at most os.cpu_count() (below)
+
+    @field_validator("threads")
+    @classmethod
+    def _threads_fit_the_machine(cls, value: int | None, info: ValidationInfo) -> int | None:
+        cpus = os.cpu_count() or 1     # checked here, not in the schema: the limit is this machine's
+        if value is not None and value > cpus and (info.context or {}).get("this_machine", True):
+            raise ValueError(f"threads {value} is more than this machine's {cpus} CPUs: expected 1..{cpus}")
+        return value
 
 
 class Recipe(_Model):
@@ -116,13 +175,15 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
     return raw
 
 
-def load_recipe(path: Path | str, overrides: list[str] = ()) -> Recipe:
+def load_recipe(path: Path | str, overrides: list[str] = (), this_machine: bool = True) -> Recipe:
     """Read a recipe YAML, apply overrides; relative data paths resolve against the CWD. A
-    path that does not exist may name a shipped recipe (`train/tiny_cpu.yaml`, `tiny_cpu`)."""
+    path that does not exist may name a shipped recipe (`train/tiny_cpu.yaml`, `tiny_cpu`).
+    `this_machine`: limits of this machine apply (train.threads <= os.cpu_count()); off to read
+    a run's stored recipe that another machine trained."""
     path = shipped.find(path, "train")
     raw = apply_overrides(read_mapping(path, "recipe"), list(overrides))
     try:
-        return Recipe.model_validate(raw)
+        return Recipe.model_validate(raw, context={"this_machine": this_machine})
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
