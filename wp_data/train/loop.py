@@ -262,7 +262,7 @@ def check_resume(out: Path, recipe: Recipe, allow_change: list[str]) -> dict[str
     """Before anything is written: the resumed run's recipe must equal the one it was trained
     with, except for the keys the user allows to change (from CHANGEABLE). Returns those changes."""
     try:
-        trained = load_recipe(out / "recipe.yaml")
+        trained = load_recipe(out / "recipe.yaml", this_machine=False)   # it may have trained elsewhere
     except UserError as e:
         raise UserError(f"run {out}: cannot resume, its recipe.yaml does not load ({e})") from None
     if bad := sorted(set(allow_change) - set(CHANGEABLE)):
