@@ -66,8 +66,8 @@ def test_swapped_cameras_are_refused_by_every_stage_and_reported_by_validate(ing
 
     for name, argv in stages(ds, ingested, tmp_path).items():
         out = Path(argv[argv.index("--out") + 1])
-        line = refused(argv, capsys, out, f"dataset {ds}", "episode 0", "frame ", "cameras swapped")
-        assert f"{IMAGE}, episode 0" in line or f"{WRIST}, episode 0" in line, (name, line)
+        line = refused(argv, capsys, out, f"dataset {ds}: episode 0: ", ", frame ", "cameras swapped")
+        assert f"episode 0: {IMAGE}, frame" in line or f"episode 0: {WRIST}, frame" in line, (name, line)
 
     assert main(["validate", str(ds), "--no-progress", "--json", str(tmp_path / "r.json")]) == 1
     found = [f for f in json.loads((tmp_path / "r.json").read_text())["findings"] if f["check"] == "VIDEO_MISMATCH"]
@@ -90,7 +90,7 @@ def test_a_nan_in_a_state_row_is_refused_naming_its_episode_and_frame(ingested, 
 
     for name, argv in stages(ds, ingested, tmp_path).items():
         out = Path(argv[argv.index("--out") + 1])
-        refused(argv, capsys, out, f"dataset {ds}: observation.state, episode 1, frame 3:", "nan at [2]",
+        refused(argv, capsys, out, f"dataset {ds}: episode 1: observation.state, frame 3:", "nan at [2]",
                 "non-finite")
 
 

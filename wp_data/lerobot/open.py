@@ -59,9 +59,10 @@ class Problem:
     other: str | None = None     # fingerprints: the camera whose frames these are (a swap)
 
     def line(self, root: Path) -> str:
-        where = ", ".join(p for p in (self.feature, f"episode {self.episode}" if self.episode is not None else "",
-                                      f"frame {self.frame}" if self.frame is not None else "") if p)
-        return f"dataset {root}: {where}: {self.message}"
+        """`dataset ROOT: episode E: FEATURE, frame F: message` (the form shards build used)."""
+        episode = f"episode {self.episode}: " if self.episode is not None else ""
+        frame = f", frame {self.frame}" if self.frame is not None else ""
+        return f"dataset {root}: {episode}{self.feature}{frame}: {self.message}"
 
 
 @dataclass
