@@ -103,15 +103,27 @@ def open_dataset(path: str | Path, verify: bool = True, episodes: list[int] | No
     return reader
 
 
+# episodes whose frames are decoded against their fingerprints when a stage opens a whole
+# dataset: a swap of camera folders shows in every episode, and 16 x 3 frames a camera keep the
+# open of a 1,700-episode LIBERO suite at seconds, not minutes (validate checks all it validates)
+FINGERPRINT_EPISODES = 16
+
+
 def verify_dataset(reader: DatasetReader, episodes: list[int] | None = None, seed: int = 0) -> Verification:
-    """Every check of the module docstring on `episodes` (default: all); problems as data
-    (validate reports them as findings). SourceError only where the reader cannot go on."""
+    """Every check of the module docstring on `episodes` (default: all; the fingerprints then
+    on a seeded sample of FINGERPRINT_EPISODES of them); problems as data (validate reports them
+    as findings). SourceError only where the reader cannot go on."""
     eps = reader.episodes if episodes is None else [reader.meta(e).index for e in episodes]
     out = Verification(reader.root)
     _files(reader, eps, out)
     columns = _rows(reader, eps, out)
     _stats(reader, columns, eps, out)
-    _fingerprints(reader, eps, seed, out)
+    sample = eps
+    if episodes is None and len(eps) > FINGERPRINT_EPISODES:
+        sample = sorted(np.random.default_rng(seed).choice(eps, FINGERPRINT_EPISODES, replace=False).tolist())
+    _fingerprints(reader, sample, seed, out)
+    if sample is not eps:
+        out.checked["fingerprints sample"] = f"{len(sample)} of {len(eps)} episodes (seeded)"
     return out
 
 
