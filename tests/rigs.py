@@ -210,11 +210,15 @@ class Scene:
     """Renders a camera's view of the rig at given times (seconds since T0): each arm as a
     two-link planar chain from its joints 1-3 (a thick link, a thinner one) with its
     gripper's opening as a bar at the hand, over a fixed random texture per camera, with sensor noise; each
-    camera sees the rig from its own place (the arms' bases shift with the view)."""
+    camera sees the rig from its own place (the arms' bases shift with the view). A camera on a
+    mobile base sees the texture slide by the base pose."""
 
     def __init__(self, rig: Rig, size: tuple[int, int], rng: np.random.Generator):
         self.rig, self.size, self.rng = rig, size, np.random.default_rng(rng.integers(2**32))
         self.textures = {c.name: rng.integers(40, 120, tuple(size) + (3,), dtype=np.uint8) for c in rig.cameras}
+        for c in rig.cameras:       # a world that slides past at sub-pixel steps: smooth, as a lens sees it
+            if rig.base and c.mount == "base":
+                self.textures[c.name] = cv2.GaussianBlur(self.textures[c.name], (0, 0), 1.0)
         self.view = {c.name: i for i, c in enumerate(rig.cameras)}
         self.seconds = None           # set by the plan: the gripper's open/close phase
 
@@ -225,6 +229,13 @@ class Scene:
         arms = list(self.rig.arms)
         view = self.view[cam.name] % 3
         scale = h / 48
+        if self.rig.base and cam.mount == "base":
+            # a camera on a mobile base sees the world slide past as the base moves (the
+            # texture shifts by the base pose, wrapping round); the arm rides with the camera
+            x, y, yaw = base_pose(t)[0]
+            dx, dy = scale * (20 * x + 30 * yaw) % w, scale * 20 * y % h
+            img = cv2.warpAffine(img, np.float32([[1, 0, -dx], [0, 1, -dy]]), (w, h), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_WRAP)
         for i in range(len(arms)):
             q = joint_positions(t, i)[0] - ARM6_HOME
             g = 1 - closing(t, self.seconds, i)[0]

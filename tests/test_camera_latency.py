@@ -157,3 +157,77 @@ def test_camera_not_judged_is_shown_not_passed(rig, tmp_path, capsys, monkeypatc
 def test_action_range_message_prints_plain_numbers():
     from wp_data.validate.findings import indices
     assert indices([np.int64(4), np.int64(0)]) == "[4, 0]" and indices([]) == "[]"
+
+
+# --- every camera ends judged or 'not judged' with the reason; never a confident wrong number ---
+
+FAST = "/cam_fast/image_raw/compressed"
+
+
+@pytest.fixture(scope="module")
+def fast_rig(tmp_path_factory):
+    """arm6 (100 Hz joint states) with a 60 Hz camera beside its 40 ms side camera: two 15 s bags."""
+    from dataclasses import replace
+    from rigs import RIGS, Camera, write_episode_bags
+    rig = replace(RIGS["arm6"], name="arm6_fast", cameras=[*RIGS["arm6"].cameras, Camera("fast", FAST, 60.0)])
+    root = tmp_path_factory.mktemp("fast")
+    write_episode_bags(root / "bags", rig, n=2, seconds=15.0)
+    return root / "bags"
+
+
+def _check(report: Path) -> tuple[dict, list[dict]]:
+    r = json.loads(report.read_text())
+    return (next(c for c in r["checks"] if c["id"] == "CAMERA_LATENCY"),
+            [f for f in r["findings"] if f["check"] == "CAMERA_LATENCY"])
+
+
+def test_a_60hz_camera_does_not_take_the_reference_from_the_others(fast_rig, tmp_path):
+    """Cause 1a: the 60 Hz camera has no arm state at twice its rate; the 30 Hz side camera
+    still has one (100 Hz joint states) and its 40 ms is found."""
+    main(["validate", str(fast_rig), "--json", str(tmp_path / "r.json"), "--no-progress"])
+    check, found = _check(tmp_path / "r.json")
+    assert [f["stream"] for f in found] == [SIDE], found
+    assert found[0]["value"] == pytest.approx(40.0, abs=8.0)
+    assert "twice the camera's rate (60 Hz)" in check["not_judged"][FAST]
+
+
+def test_a_camera_no_recording_could_fit_is_not_judged_across_files(fast_rig, tmp_path):
+    """Cause 1b: with several files, the 60 Hz camera's reason is per file only; it must still
+    end in not_judged (naming the files), never pass."""
+    main(["validate", str(fast_rig), "--json", str(tmp_path / "r.json"), "--no-progress"])
+    check, _ = _check(tmp_path / "r.json")
+    why = check["not_judged"][FAST]      # the check fails (side is 40 ms late) and says this one
+    assert "episode_000:" in why and "episode_001:" in why, why
+
+
+def test_a_camera_without_motion_in_every_file_is_not_judged():
+    """Cause 1b at the check: two recordings, neither with image motion: not judged, both named."""
+    from wp_data.model import RawStream
+    from wp_data.validate.camera_latency import LatencyCheck
+    from wp_data.validate.evidence import Evidence
+    from wp_data.validate.findings import Config
+    t_cam = np.arange(40) * 50_000_000
+    t_arm = np.arange(200) * 10_000_000
+    check = LatencyCheck(Config(), Evidence())
+    for label in ("a.mcap", "b.mcap"):
+        cam = RawStream("cam", "image", t_cam, [np.full((16, 16, 3), 90, np.uint8)] * 40, clock="header")
+        arm = RawStream("/joint_states", "vector", t_arm, np.sin(t_arm / 3e8)[:, None] * np.ones(7),
+                        msgtype="sensor_msgs/msg/JointState")
+        check.add([cam, arm], label)
+    assert check.finish() == []
+    assert "a.mcap: too little image motion" in check.not_judged["cam"] and "b.mcap:" in check.not_judged["cam"]
+
+
+def test_a_slow_camera_is_right_or_not_judged(tmp_path):
+    """A 10 Hz camera with no latency on two 5 s recordings of small images (zoo draw 14): its
+    fit curve is flat over tens of ms, so the old pooled peak read 43 ms. It must not be
+    flagged; it is judged within 8 ms of 0 or said not judged."""
+    import zoo
+    d = zoo.draw(14)
+    zoo.write(d, tmp_path / "rec", n=2, seconds=5.0)
+    main(["validate", str(tmp_path / "rec"), "--json", str(tmp_path / "r.json"), "--no-progress"])
+    check, found = _check(tmp_path / "r.json")
+    slow = "/left_view/image_raw/compressed"
+    assert d.truth["cameras"]["left_view"] == {"topic": slow, "hz": 10.0, "latency_ms": 0.0}
+    assert not [f for f in found if f["stream"] == slow], found
+    assert slow in check["not_judged"], check

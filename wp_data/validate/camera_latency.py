@@ -23,6 +23,12 @@ CAMERA_LATENCY = register(
     "Camera images older than their stamps, vs the arm's motion (frame differences against joint travel)",
     max_latency_ms=20.0, search_ms=150.0, min_frames=20, min_fit=0.5, min_motion=0.5)
 LAG_STEP_MS = 1.0
+# a latency is judged only when its jackknife standard error over the recordings' quarters
+# is at most MAX_SPREAD_MS (two of them within the zoo's +-8 ms): a flat or bumpy fit curve
+# (slow cameras, little motion, quantised images) moves its peak when part of the data is
+# left out, and its pooled peak would be a confident-looking wrong number
+MAX_SPREAD_MS = 6.0
+PARTS = 4            # per recording
 
 
 class LatencyCheck:
@@ -41,61 +47,82 @@ class LatencyCheck:
         self.pooled: dict[str, list] = {}        # camera -> [sum of fit curves x frames, frames, recordings]
         self.header: dict[str, list[float]] = {}
         self.reference: dict[str, str] = {}
+        self.unfitted: dict[str, list[str]] = {}     # camera -> why each recording could not fit it
+        self.not_judged: dict[str, str] = {}        # camera -> why (set by finish)
 
     def add(self, streams: list[RawStream], label: str | None = None) -> None:
         """One recording's cameras; what cannot be measured is said in the evidence."""
-        refs = motion_reference(streams)
         for cam in (s for s in streams if s.kind == "image" and len(s) > 2):
             key = f"{label}: {cam.name}" if label else cam.name
-            if not refs:
-                self.evidence.latency[key] = {"reason": "no arm state stream at twice the camera rate"}
-                continue
-            if cam.clock == "header":
-                self.header.setdefault(cam.name, []).append(float(np.median(cam.timestamps - cam.log_times)) / 1e6)
-            terms = latency_terms(cam, refs, self.lags, self.p["min_motion"])
-            if isinstance(terms, str):
-                self.evidence.latency[key] = {"reason": terms}
-                continue
-            (residual, total), n = fit_curve(*terms), len(terms[0])
-            if total <= 0:
-                self.evidence.latency[key] = {"reason": "no image motion to fit"}
-                continue
-            lag, fit, edge = peak(self.lags, 1 - residual / total)
-            self.evidence.latency[key] = {"latency_ms": lag, "fit": fit, "frames": n, "at_edge": edge}
-            # recordings pool by their image motion: residual and total sums of squares add up,
-            # so an episode that barely moves weighs little and one that moves much weighs more
-            pool = self.pooled.setdefault(cam.name, [np.zeros(len(self.lags)), 0.0, 0, 0])
-            pool[0] += residual
-            pool[1] += total
-            pool[2] += n
-            pool[3] += 1
-            self.reference[cam.name] = " + ".join(r.name for r in refs)
+            why = self._fit(cam, streams, key)
+            if why:
+                self.evidence.latency[key] = {"reason": why}
+                self.unfitted.setdefault(cam.name, []).append(f"{label}: {why}" if label else why)
+
+    def _fit(self, cam: RawStream, streams: list[RawStream], key: str) -> str | None:
+        """Fit one camera of one recording into the pool; a str says why it cannot be fitted."""
+        refs = motion_reference(streams, _rate(cam))
+        if not refs:
+            return f"no arm state stream at twice the camera's rate ({_rate(cam):.0f} Hz)"
+        if cam.clock == "header":
+            self.header.setdefault(cam.name, []).append(float(np.median(cam.timestamps - cam.log_times)) / 1e6)
+        terms = latency_terms(cam, refs, self.lags, self.p["min_motion"])
+        if isinstance(terms, str):
+            return terms
+        (squares, total), n = fit_curve(*terms), len(terms[0])
+        if total <= 0:
+            return "no image motion to fit"
+        residual = squares.sum(axis=1)
+        lag, fit, edge = peak(self.lags, 1 - residual / total)
+        # each quarter of the recording's frames (in time), under the recording's fit: the jackknife's parts
+        parts = [squares[:, part].sum(axis=1) for part in np.array_split(np.arange(n), PARTS)]
+        self.evidence.latency[key] = {"latency_ms": lag, "fit": fit, "frames": n, "at_edge": edge}
+        # recordings pool by their image motion: residual and total sums of squares add up,
+        # so an episode that barely moves weighs little and one that moves much weighs more
+        pool = self.pooled.setdefault(cam.name, [np.zeros(len(self.lags)), 0.0, 0, 0, []])
+        pool[0] += residual
+        pool[1] += total
+        pool[2] += n
+        pool[3] += 1
+        pool[4] += parts
+        self.reference[cam.name] = " + ".join(r.name for r in refs)
+        return None
 
     def merge(self, part: "LatencyCheck") -> None:
         """Pool another LatencyCheck's recordings (one checked on a Ray worker) into this one."""
         for name, theirs in part.pooled.items():
-            pool = self.pooled.setdefault(name, [np.zeros(len(self.lags)), 0.0, 0, 0])
+            pool = self.pooled.setdefault(name, [np.zeros(len(self.lags)), 0.0, 0, 0, []])
             for i, v in enumerate(theirs):
                 pool[i] += v
         for name, offsets in part.header.items():
             self.header.setdefault(name, []).extend(offsets)
         self.reference.update(part.reference)
+        for name, why in part.unfitted.items():
+            self.unfitted.setdefault(name, []).extend(why)
 
     def finish(self) -> list[Finding]:
+        """The findings; every camera seen ends judged or in `not_judged` with the reason."""
         out, p = [], self.p
-        for name, (residual, total, frames, episodes) in self.pooled.items():
+        # a camera no recording could fit is not judged, never silently passed
+        self.not_judged = {name: "; ".join(dict.fromkeys(why)) for name, why in self.unfitted.items()
+                           if name not in self.pooled}
+        for name, (residual, total, frames, episodes, parts) in self.pooled.items():
             lag, fit, edge = peak(self.lags, 1 - residual / total)
             lag, fit = float(lag), float(fit)
+            spread = jackknife_ms(self.lags, parts, total)
             offset = np.median(self.header[name]) if self.header.get(name) else None
             m = {"latency_ms": lag, "fit": fit, "frames": frames, "episodes": episodes, "at_edge": edge,
                  "header_minus_log_ms": None if offset is None else round(float(offset), 3),
-                 "reference": self.reference[name]}
+                 "reference": self.reference[name], "jackknife_ms": round(spread, 2) if np.isfinite(spread) else None}
             self.evidence.latency[name] = m
             if frames < p["min_frames"]:
                 m["reason"] = f"{frames} frames with motion (< {p['min_frames']}): latency not judged"
             elif fit < p["min_fit"]:
                 m["reason"] = (f"image motion follows the arm at R^2 {fit:.2f} only (< {p['min_fit']}): "
                                "latency not judged")
+            elif not spread <= MAX_SPREAD_MS:
+                m["reason"] = (f"the fit does not pin the latency: {lag:.0f} ms +- {spread:.0f} ms (jackknife "
+                               f"over {len(parts)} recording parts; over {MAX_SPREAD_MS:g} ms); latency not judged")
             elif lag < -p["max_latency_ms"]:
                 # an image cannot show the scene before its stamp: the reference is stamped late
                 # (a lagging sensor or driver), so a negative latency would be a wrong fix
@@ -113,16 +140,27 @@ class LatencyCheck:
                     f"{m['reference']} (R^2 {fit:.2f} over {frames} frames, {episodes} recording(s)"
                     f"{clock}){fix}", stream=name, value=lag, threshold=p["max_latency_ms"]))
                 m["suggest"] = None if edge else {f"cameras.{name}.latency_ms": round(lag)}
+            if "reason" in m:
+                self.not_judged[name] = m["reason"]
         return out
 
 
 def fit_curve(y: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, float]:
-    """(residual sum of squares per lag, total sum of squares) of y [N] fitted by x
-    [lags, N, K] plus an intercept (least squares); R^2 = 1 - residual / total."""
+    """(squared residual per lag and frame [lags, N], total sum of squares) of y [N] fitted
+    by x [lags, N, K] plus an intercept (least squares); R^2 = 1 - residual sum / total."""
     total = float(((y - y.mean()) ** 2).sum())
     x = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=2)
-    res = [y - xi @ np.linalg.lstsq(xi, y, rcond=None)[0] for xi in x]
-    return np.array([float(r @ r) for r in res]), total
+    return np.array([(y - xi @ np.linalg.lstsq(xi, y, rcond=None)[0]) ** 2 for xi in x]), total
+
+
+def jackknife_ms(lags: np.ndarray, parts: list[np.ndarray], total: float) -> float:
+    """Jackknife standard error (ms) of the best-fitting lag over parts' residual curves;
+    inf with fewer than 2 parts."""
+    if len(parts) < 2:
+        return float("inf")
+    whole = np.sum(parts, axis=0)
+    out = np.array([peak(lags, 1 - (whole - part) / total)[0] for part in parts])
+    return float(np.sqrt((len(out) - 1) / len(out) * ((out - out.mean()) ** 2).sum()))
 
 
 def peak(lags: np.ndarray, fit: np.ndarray) -> tuple[float, float, bool]:
@@ -135,13 +173,12 @@ def peak(lags: np.ndarray, fit: np.ndarray) -> tuple[float, float, bool]:
     return round(lag, 2), round(float(fit[i]), 3), i in (0, len(lags) - 1)
 
 
-def motion_reference(streams: list[RawStream]) -> list[RawStream]:
-    """Every motion signal to measure against: the arm (joint states first, else the
-    fastest state stream that is not an action or the gripper), sampled at least twice as
-    fast as the fastest camera (so the lag resolves below a frame), then every other
-    measured vector stream at least as fast as the cameras (gripper, a second arm); with no
-    measured arm, the commanded velocity. Empty when there is none."""
-    cam_rate = max((_rate(s) for s in streams if s.kind == "image" and len(s) > 2), default=0.0)
+def motion_reference(streams: list[RawStream], cam_rate: float) -> list[RawStream]:
+    """Every motion signal to measure a camera of `cam_rate` Hz against: the arm (joint
+    states first, else the fastest state stream that is not an action or the gripper),
+    sampled at least twice as fast as the camera (so the lag resolves below a frame), then
+    every other measured vector stream at least as fast as the camera (gripper, a second
+    arm); with no measured arm, the commanded velocity. Empty when there is none."""
     vectors = [s for s in streams if s.kind == "vector" and len(s) > 3 and np.ndim(s.values) == 2
                and np.asarray(s.values).shape[1] > 0 and not s.name.startswith("action")
                and _rate(s) >= cam_rate]

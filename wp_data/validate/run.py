@@ -360,11 +360,9 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
             + (f"; and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""))
     if latency:
         found += latency.finish()
-        unjudged = {cam: m["reason"] for cam, m in evidence.latency.items()
-                    if "reason" in m and (cam in latency.pooled or not many)}
-        notes += [f"CAMERA_LATENCY {cam}: {why}" for cam, why in unjudged.items()]
-        if unjudged:
-            not_judged[CAMERA_LATENCY] = unjudged
+        notes += [f"CAMERA_LATENCY {cam}: {why}" for cam, why in latency.not_judged.items()]
+        if latency.not_judged:
+            not_judged[CAMERA_LATENCY] = dict(latency.not_judged)
     if aligned:
         found += eps.finish(None, opts)
     return Validation(snapshot(complete=True), evidence)
