@@ -148,3 +148,13 @@ def test_ingest_keeps_robot_type_and_conventions_that_validate_reads_back(rig, c
 def test_the_starter_profile_is_plain_yaml(rig, capsys):
     data = yaml.safe_load(open(_starter(rig, capsys)).read())
     assert list(data)[:3] == ["format", "robot_type", "conventions"]
+
+
+@pytest.mark.parametrize("entry", [{"feature": "observation.state", "index": 1, "bogus": 2},
+                                   {"feature": "observation.state", "index": "1"},
+                                   {"feature": "observation.state", "index": 1, "open": float("nan")}])
+def test_a_hand_edited_conventions_block_fails_in_a_line_naming_it(entry):
+    from wp_data.errors import UserError
+    from wp_data.lerobot.conventions import read
+    with pytest.raises(UserError, match=r"meta/info.json wp_data.gripper.state"):
+        read({"wp_data": {"gripper": {"state": entry}}})

@@ -18,6 +18,7 @@ is left undecided, with the reason.
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -65,10 +66,24 @@ def from_block(block: dict, where: str = "meta/info.json") -> DatasetConventions
                              source=f"{where} ({block.get('from') or 'wp_data'})")
     for role in ("state", "command"):
         if isinstance(grip.get(role), dict):
-            setattr(out, role, GripperColumn(**grip[role]))
+            setattr(out, role, _gripper_column(grip[role], f"{where} {KEY}.gripper.{role}"))
         else:
             out.undecided[f"gripper {role}"] = f"{where} declares no gripper {role} column"
     return out
+
+
+def _gripper_column(d: dict, where: str) -> GripperColumn:
+    """A block's gripper entry, checked: metadata is input, and a hand-edited one must fail in a line."""
+    from wp_data.errors import UserError
+    try:
+        col = GripperColumn(**d)
+    except TypeError as e:
+        raise UserError(f"{where}: {e}".replace("GripperColumn.__init__()", "entry")) from None
+    numbers = [col.open, col.closed]
+    if not isinstance(col.feature, str) or not isinstance(col.index, int) or not all(
+            v is None or isinstance(v, (int, float)) and math.isfinite(v) for v in numbers):
+        raise UserError(f"{where}: feature must be a string, index an integer, open/closed finite numbers")
+    return col
 
 
 def read(info: dict) -> DatasetConventions | None:
