@@ -185,13 +185,13 @@ def test_html_draws_a_constant_skew(tmp_path):
 # ---- CAMERA_LATENCY against a reference that lags the images ----
 
 def test_camera_latency_refuses_a_reference_that_is_stamped_late(tmp_path):
-    """arm6's joint and gripper sensors stamped 110 ms after the motion: the on-time wrist camera
+    """arm6's joint and gripper sensors stamped 110 ms after the motion: the on-time front camera
     seems to lead them. Not judged, nothing suggested (it suggested latency_ms: -112)."""
     from wp_data.sources import recording
     from wp_data.validate.camera_latency import LatencyCheck
-    write_rig(tmp_path / "take.mcap", "arm6", "mcap", 8.0)
+    write_rig(tmp_path / "take.mcap", "arm6", "mcap", 16.0)
     prof = Profile.model_validate({**arm6_profile(), "action": None, "cameras": [
-        {"name": "wrist", "topic": "/cam_wrist/image_raw/compressed"}]})
+        {"name": "wrist", "topic": "/cam_front/image_raw/compressed"}]})
     streams = recording.read_streams(tmp_path / "take.mcap", prof)
     late = [replace(s, timestamps=s.timestamps + 110_000_000) if s.kind == "vector" else s for s in streams]
     for given, lags in ((streams, False), (late, True)):
@@ -201,10 +201,13 @@ def test_camera_latency_refuses_a_reference_that_is_stamped_late(tmp_path):
         assert check.finish() == []
         m = evidence.latency["wrist"]
         assert "suggest" not in m
-        if lags:
+        # the on-time camera reads about 0 ms, or (a 15 Hz camera on one 8 s take) is not pinned
+        # well enough to judge; either way nothing is suggested (checked above)
+        unpinned = "does not pin" in m.get("reason", "")
+        if lags:   # -112 +- 7 ms: the lag is not pinned to 6 ms, but the reference is plainly late
             assert m["latency_ms"] < -90 and "reference is stamped late" in m["reason"], m
         else:
-            assert abs(m["latency_ms"]) < 20 and "reason" not in m, m
+            assert unpinned or (abs(m["latency_ms"]) < 20 and "reason" not in m), m
 
 
 # ---- exit codes: 2 when no recording can be read ----

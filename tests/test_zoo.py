@@ -9,6 +9,10 @@ decide. A few draws go on through `ingest`, `wam train`, `precompute`, `shards b
 from __future__ import annotations
 
 import json
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -74,7 +78,8 @@ def full_path(d: zoo.Draw, here: Path) -> None:
     assert run(["ingest", here / "rec", "--profile", here / "prof.yaml", "--out", data]) == 0, d
     info = json.loads((data / "meta" / "info.json").read_text())
     images = sorted(k.split(".")[-1] for k, f in info["features"].items() if f["dtype"] in ("video", "image"))
-    assert images == sorted(c["name"] for c in profile["cameras"]), d
+    cameras = [c["name"] for c in profile.get("cameras") or []] or [c.name for c in d.rig.cameras]  # LeRobot: its own
+    assert images == sorted(cameras), d
     if profile.get("gripper") is not None and d.truth["gripper"] is not None:
         assert info["features"]["observation.state"]["shape"] == [d.truth["state_dim"]], d
     assert run(["wam", "train", data, "--out", wam, "--steps", "10", "--batch-size", "8", "--width", "8"]) == 0, d
@@ -82,20 +87,48 @@ def full_path(d: zoo.Draw, here: Path) -> None:
     assert run(["shards", "build", data, "--cache", cache, "--out", shards, "--horizon", "8"]) == 0, d
     recipe = ["--recipe", "train/tiny_cpu.yaml", f"data.dataset={data}", f"data.cache={cache}",
               f"data.shards={shards}", "data.val_episodes=1"]
-    assert run(["train", *recipe, "--smoke", "--smoke-steps", "10", *MODEL]) == 0, d
+    assert run(["train", *recipe, "--smoke", "--smoke-steps", "30", *MODEL]) == 0, d
     assert run(["train", *recipe, "--out", here / "run", "train.steps=2", *MODEL]) == 0, d
-    from servers import serve_policy_in_thread
+    # served from a process of its own: a server thread left in this one would be inherited
+    # half-locked by the next test's forked workers (validate, ingest pools)
     from wp_data.serving.protocol import Client
-    with Client(serve_policy_in_thread(str(here / "run"))) as c:
-        meta = c.metadata
-        assert set(meta["views"]) <= {c["name"] for c in profile["cameras"]}, (d, meta["views"])
-        state_dim, action_dim = meta["state_dim"], meta["action_dim"]
-        assert state_dim == info["features"]["observation.state"]["shape"][0], d
-        image = [np.zeros((24, 32, 3), np.uint8) for _ in meta["views"]]
-        reply = c.call({"type": "infer", "request_id": 1, "examples": [
-            {"image": image, "lang": "put the part in the bin", "state": np.zeros(state_dim, np.float32)}]})
-        assert reply.get("ok"), (d, reply)
-        assert np.asarray(reply["data"]["normalized_actions"]).shape[2] == action_dim, d
+    port = free_port()
+    log = open(here / "serve.log", "w")
+    server = subprocess.Popen([sys.executable, "-m", "wp_data.cli", "serve", "policy", str(here / "run"),
+                               "--wam", str(here / "wam"), "--port", str(port)], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        wait_for(server, port, here / "serve.log")
+        with Client(f"ws://127.0.0.1:{port}") as c:
+            meta = c.metadata
+            assert set(meta["views"]) <= set(cameras), (d, meta["views"])
+            state_dim, action_dim = meta["state_dim"], meta["action_dim"]
+            assert state_dim == info["features"]["observation.state"]["shape"][0], d
+            image = [np.zeros((24, 32, 3), np.uint8) for _ in meta["views"]]
+            reply = c.call({"type": "infer", "request_id": 1, "examples": [
+                {"image": image, "lang": "put the part in the bin", "state": np.zeros(state_dim, np.float32)}]})
+            assert reply.get("ok"), (d, reply)
+            assert np.asarray(reply["data"]["normalized_actions"]).shape[2] == action_dim, d
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+        log.close()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(server: subprocess.Popen, port: int, log: Path, timeout: float = 120) -> None:
+    end = time.time() + timeout
+    while True:
+        assert server.poll() is None, f"serve policy exited {server.returncode}: {log.read_text()[-3000:]}"
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        assert time.time() < end, log.read_text()[-3000:]
+        time.sleep(0.3)
 
 
 @pytest.mark.parametrize("seed", [FULL_PATH_FAST])

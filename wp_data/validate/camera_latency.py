@@ -120,7 +120,9 @@ class LatencyCheck:
             elif fit < p["min_fit"]:
                 m["reason"] = (f"image motion follows the arm at R^2 {fit:.2f} only (< {p['min_fit']}): "
                                "latency not judged")
-            elif not spread <= MAX_SPREAD_MS:
+            # images leading the reference by far more than the fit's spread say the reference is
+            # late, even where the exact lag is not pinned; said before "not pinned", not instead of it
+            elif not spread <= MAX_SPREAD_MS and not lag < -p["max_latency_ms"] - 2 * spread:
                 m["reason"] = (f"the fit does not pin the latency: {lag:.0f} ms +- {spread:.0f} ms (jackknife "
                                f"over {len(parts)} recording parts; over {MAX_SPREAD_MS:g} ms); latency not judged")
             elif lag < -p["max_latency_ms"]:
