@@ -428,6 +428,13 @@ def _command_topics(usable: list[dict], gripper: dict | None, guesses: list[str]
     if not arms:
         guesses.append("action -> state_delta (no twist/joy/pose command topic is recorded)"
                        + ("; its gripper from the gripper state" if gripper else ""))
+        state_topic = gripper["topic"] if gripper else None
+        unused = [t["topic"] for t in _gripper_candidates(usable) if t["topic"] != state_topic
+                  and m.canonical_type(t["type"]) in SCALAR_TYPES and _gripper_role(t) == "command"]
+        if unused:
+            undecided.append(f"action: the gripper command {unused[0]} is recorded, but with no arm command the "
+                             "action is the state's change, its gripper the gripper state's: the command is "
+                             "not used, and GRIPPER_POLARITY / GRIPPER_LAG are not judged")
         return None, None, []
     c = arms[0]
     if c not in arrays:

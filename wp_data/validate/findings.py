@@ -157,6 +157,9 @@ class Config:
         # gripper roles the profile maps ("state", "command"); None: not known (no profile
         # that maps topics), so the gripper checks use their registered dims
         self.gripper_roles: set[str] | None = None
+        # the action's gripper is made from the gripper state (action from state_delta /
+        # next_state): a check comparing the two would compare the state with itself
+        self.command_from_state = False
         # the action width every episode is held to (ACTION_DIM_MISMATCH): the dataset's
         # declared one, else the first episode's; and who says it, for the message
         self.action_dim: int | None = None
@@ -192,6 +195,7 @@ class Config:
             cfg.gripper_roles = ({"state"} if g is not None else set()) | (
                 {"command"} if a is not None and (a.source != "command" and g is not None or a.gripper_topic)
                 else set())
+            cfg.command_from_state = a is not None and a.source != "command" and g is not None
         return cfg
 
     @classmethod

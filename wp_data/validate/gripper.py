@@ -52,6 +52,12 @@ def not_run(cfg: Config) -> dict[str, str]:
             what = " and ".join(f"gripper {m}" for m in sorted(missing, reverse=True))
             out[check] = (f"{check}: not judged: the profile maps no {what} (no `gripper:` section"
                           f"{'' if 'command' not in missing else ' / action.gripper_topic'}; see docs/profile.md)")
+    if cfg.command_from_state:   # the action's gripper is the state's own change: it always agrees
+        for check in (POLARITY, LAG):
+            if check not in out and cfg.enabled(check):
+                out[check] = (f"{check}: not judged: the action's gripper is derived from the gripper state "
+                              "(action from state_delta / next_state), so it cannot disagree with it; map a "
+                              "recorded gripper command (action.gripper_topic) to judge it")
     return out
 
 
