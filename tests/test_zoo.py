@@ -4,7 +4,7 @@ For every draw: `inspect` -> starter profile -> `validate` the raw recordings; t
 the report must get the truth right (gripper topic, range and way round, the command's own
 range, every camera, each camera's latency within +-8 ms) or say in a line what they could not
 decide. A few draws go on through `ingest`, `wam train`, `precompute`, `shards build`,
-`train --smoke` and `serve policy`. Four draws are in the fast tier; the sweep of 200 is `slow`.
+`train --smoke` and `serve policy`. Five draws are in the fast tier; the sweep of 200 is `slow`.
 """
 from __future__ import annotations
 
@@ -22,8 +22,8 @@ import yaml
 import zoo
 from wp_data.cli import main
 
-FAST_DRAWS = [0, 1, 2, 3]
-SWEEP = range(100, 300)
+FAST_DRAWS = [0, 1, 2, 3, 11]      # 11: a gripper command beside no arm command (POLARITY passed on itself)
+SWEEP = [s for s in range(205) if s not in FAST_DRAWS]
 FULL_PATH_FAST = 5
 FULL_PATH_SLOW = [6, 7, 8, 9]
 
