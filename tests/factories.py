@@ -165,7 +165,7 @@ def write_lerobot_v30(root: Path, n_episodes: int = 3, T: int = 20, fps: int = 2
             for t in range(len(state)):
                 ds.add_frame({"observation.images.image": d["agentview"][t], "observation.state": state[t],
                               "action": d["actions"][t], "task": INSTRUCTIONS[e % 2]})
-            ds.save_episode()
+            ds.save_episode(parallel_encoding=False)   # no process pool: forked beside a test's threads (Ray) it can hang
             truth.append(dict(d, state=state, task=INSTRUCTIONS[e % 2]))
         ds.finalize()
     return truth

@@ -33,7 +33,7 @@ def write_lerobot_dataset(root: Path, fps: int, episodes: list[dict], state_name
                          "action": ep["action"][t].astype(np.float32), "task": ep["task"]}
                 frame.update({f"observation.images.{cam}": ep["images"][cam][t] for cam in cameras})
                 ds.add_frame(frame)
-            ds.save_episode()
+            ds.save_episode(parallel_encoding=False)   # no process pool: forked beside a test's threads (Ray) it can hang
         ds.finalize()
     return Path(root)
 

@@ -115,9 +115,13 @@ def test_rig_b_goes_from_its_starter_profile_through_validate_and_ingest_to_lero
     front, wrist = names[truth["cameras"]["front"]["topic"]], names[truth["cameras"]["wrist"]["topic"]]
     report = tmp_path / "raw.json"
     assert cli.main(["validate", truth["path"], "--profile", str(prof), "--json", str(report), "--no-progress"]) in (0, 1)
-    latency = [f for f in json.loads(report.read_text())["findings"] if f["check"] == "CAMERA_LATENCY"]
-    assert [f["stream"] for f in latency] == [front], latency     # the wrist camera is on time
-    assert abs(latency[0]["value"] - RIG_B_LATENCY_MS) <= 8, latency
+    r = json.loads(report.read_text())
+    latency = [f for f in r["findings"] if f["check"] == "CAMERA_LATENCY"]
+    unjudged = next(c["not_judged"] for c in r["checks"] if c["id"] == "CAMERA_LATENCY")
+    assert wrist not in [f["stream"] for f in latency], latency     # the wrist camera is on time
+    # the front camera's 40 ms: found within +-8 ms, or (one 12 s take) not pinned and said so
+    assert [f["stream"] for f in latency] == [front] or front in unjudged, (latency, unjudged)
+    assert all(abs(f["value"] - RIG_B_LATENCY_MS) <= 8 for f in latency), latency
     out = tmp_path / "ds"
     assert cli.main(["ingest", truth["path"], "--profile", str(prof), "--out", str(out), "--repo-id", "me/rig_b"]) == 0
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -259,10 +259,9 @@ def step_serve(p: Path_) -> None:
             assert meta["state_dim"] == state_dim and meta["action_dim"] == action_dim, meta
             views = meta["views"]
             keys = [k.removeprefix("observation.images.") for k, f in feats.items() if f["dtype"] in ("video", "image")]
-            # the views the run trained on: the recipe's (tiny_cpu names agentview and wrist), all of
-            # them cameras of this dataset, named as the dataset names them
-            recipe_views = yaml.safe_load((Path(__file__).resolve().parents[1] / "train" / "tiny_cpu.yaml").read_text())["data"]["views"]
-            assert sorted(views) == sorted(recipe_views) and set(views) <= set(keys), (views, keys)
+            # the views the run trained on: the recipe names none, so every camera of this dataset,
+            # named as the dataset names them
+            assert sorted(views) == sorted(keys), (views, keys)
             h, w = p.truth[0]["size"]
             image = [np.zeros((h, w, 3), np.uint8) for _ in views]
             reply = c.call({"type": "infer", "request_id": 1, "examples": [

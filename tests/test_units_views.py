@@ -50,7 +50,7 @@ def write_rig(root: Path, cameras: list[str], gripper: tuple[float, float], epis
                     img[8 + 4 * c:14 + 4 * c, u:u + 6] = 255
                     frame[f"observation.images.{cam}"] = img
                 ds.add_frame({**frame, "observation.state": state[k], "action": action[k], "task": "pick the cube"})
-            ds.save_episode()
+            ds.save_episode(parallel_encoding=False)   # no process pool: forked beside a test's threads (Ray) it can hang
         ds.finalize()
     return root
 

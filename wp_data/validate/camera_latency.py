@@ -47,6 +47,7 @@ class LatencyCheck:
         self.pooled: dict[str, list] = {}        # camera -> [sum of fit curves x frames, frames, recordings]
         self.header: dict[str, list[float]] = {}
         self.reference: dict[str, str] = {}
+        self.rate: dict[str, float] = {}          # camera -> frames a second
         self.unfitted: dict[str, list[str]] = {}     # camera -> why each recording could not fit it
         self.not_judged: dict[str, str] = {}        # camera -> why (set by finish)
 
@@ -86,6 +87,7 @@ class LatencyCheck:
         pool[3] += 1
         pool[4] += parts
         self.reference[cam.name] = " + ".join(r.name for r in refs)
+        self.rate[cam.name] = _rate(cam)
         return None
 
     def merge(self, part: "LatencyCheck") -> None:
@@ -97,6 +99,7 @@ class LatencyCheck:
         for name, offsets in part.header.items():
             self.header.setdefault(name, []).extend(offsets)
         self.reference.update(part.reference)
+        self.rate.update(part.rate)
         for name, why in part.unfitted.items():
             self.unfitted.setdefault(name, []).extend(why)
 
@@ -110,6 +113,10 @@ class LatencyCheck:
             lag, fit, edge = peak(self.lags, 1 - residual / total)
             lag, fit = float(lag), float(fit)
             spread = jackknife_ms(self.lags, parts, total)
+            # a slow camera's frame difference spans a longer interval (67 ms at 15 Hz) and its
+            # fit is biased in ways the jackknife does not see (the sweep read 0 ms as 28 ms at
+            # 15 Hz, 70 ms as 44 ms at 10 Hz): it must pin its lag tighter, in proportion
+            limit = MAX_SPREAD_MS * min(1.0, self.rate.get(name, 30.0) / 30.0)
             offset = np.median(self.header[name]) if self.header.get(name) else None
             m = {"latency_ms": lag, "fit": fit, "frames": frames, "episodes": episodes, "at_edge": edge,
                  "header_minus_log_ms": None if offset is None else round(float(offset), 3),
@@ -122,9 +129,10 @@ class LatencyCheck:
                                "latency not judged")
             # images leading the reference by far more than the fit's spread say the reference is
             # late, even where the exact lag is not pinned; said before "not pinned", not instead of it
-            elif not spread <= MAX_SPREAD_MS and not lag < -p["max_latency_ms"] - 2 * spread:
-                m["reason"] = (f"the fit does not pin the latency: {lag:.0f} ms +- {spread:.0f} ms (jackknife "
-                               f"over {len(parts)} recording parts; over {MAX_SPREAD_MS:g} ms); latency not judged")
+            elif not spread <= limit and not lag < -p["max_latency_ms"] - 2 * spread:
+                m["reason"] = (f"the fit does not pin the latency: {lag:.0f} ms +- {spread:.1f} ms (jackknife "
+                               f"over {len(parts)} recording parts; over {limit:.1f} ms at "
+                               f"{self.rate.get(name, 30.0):.0f} Hz); latency not judged")
             elif lag < -p["max_latency_ms"]:
                 # an image cannot show the scene before its stamp: the reference is stamped late
                 # (a lagging sensor or driver), so a negative latency would be a wrong fix
