@@ -24,6 +24,9 @@ from wp_data.cli import main
 
 FAST_DRAWS = [0, 1, 2, 3, 11]      # 11: a gripper command beside no arm command (POLARITY passed on itself)
 SWEEP = [s for s in range(205) if s not in FAST_DRAWS]
+# the sweep in two files, so the suite's two workers (a file each) share it: here the first half,
+# tests/test_zoo_sweep.py the second
+SWEEP_HERE, SWEEP_THERE = SWEEP[:100], SWEEP[100:]
 FULL_PATH_FAST = 5
 FULL_PATH_SLOW = [6, 7, 8, 9]
 
@@ -59,7 +62,7 @@ def test_a_drawn_rig_is_read_right_or_says_what_it_could_not_decide(seed, tmp_pa
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", SWEEP)
+@pytest.mark.parametrize("seed", SWEEP_HERE)
 def test_the_sweep_is_never_silently_wrong(seed, tmp_path):
     d = zoo.draw(seed)
     wrong = judged(d, tmp_path)
