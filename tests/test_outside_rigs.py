@@ -43,7 +43,7 @@ def downstream(data: Path, here: Path) -> dict:
     assert run("precompute", data, "--wam", wam, "--out", cache, "--batch-size", "8") == 0
     assert run("shards", "build", data, "--cache", cache, "--out", shards, "--horizon", "8") == 0
     assert run("train", "--recipe", "train/tiny_cpu.yaml", f"data.dataset={data}", f"data.cache={cache}",
-               f"data.shards={shards}", "data.val_episodes=1", "--smoke", "--smoke-steps", "30", *MODEL) == 0
+               f"data.shards={shards}", "data.val_episodes=1", "--smoke", "--smoke-steps", "80", *MODEL) == 0
     return json.loads((shards / "manifest.json").read_text())
 
 

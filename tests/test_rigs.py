@@ -225,7 +225,7 @@ def _recipe(p: Path_) -> list[str]:
 
 
 def step_smoke(p: Path_) -> None:
-    ok(wp(["train", *_recipe(p), "--smoke", "--smoke-steps", "30", *MODEL], p.here), "train --smoke")
+    ok(wp(["train", *_recipe(p), "--smoke", "--smoke-steps", "80", *MODEL], p.here), "train --smoke")
 
 
 def step_train(p: Path_) -> None:

@@ -90,7 +90,7 @@ def full_path(d: zoo.Draw, here: Path) -> None:
     assert run(["shards", "build", data, "--cache", cache, "--out", shards, "--horizon", "8"]) == 0, d
     recipe = ["--recipe", "train/tiny_cpu.yaml", f"data.dataset={data}", f"data.cache={cache}",
               f"data.shards={shards}", "data.val_episodes=1"]
-    assert run(["train", *recipe, "--smoke", "--smoke-steps", "30", *MODEL]) == 0, d
+    assert run(["train", *recipe, "--smoke", "--smoke-steps", "80", *MODEL]) == 0, d
     assert run(["train", *recipe, "--out", here / "run", "train.steps=2", *MODEL]) == 0, d
     # served from a process of its own: a server thread left in this one would be inherited
     # half-locked by the next test's forked workers (validate, ingest pools)

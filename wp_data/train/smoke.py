@@ -155,9 +155,7 @@ def _loss_falls(state: dict, out: Path, steps: int) -> str:
     shutil.rmtree(run, ignore_errors=True)
     train(r, run, progress=True)
     losses = [json.loads(l)["loss"] for l in (run / "metrics.jsonl").read_text().splitlines()]
-    # flow matching draws its noise and time afresh each step, so a step's loss is noisy
-    # (1.2 .. 9.7 within 30 steps): compare the first and last quarters, not tenths
-    n = max(1, len(losses) // 4)
+    n = max(1, len(losses) // 10)
     first, last = sum(losses[:n]) / n, sum(losses[-n:]) / n
     if not last < first:
         raise UserError(f"loss did not fall: first {n} steps {first:.4f}, last {n} {last:.4f}")
