@@ -553,18 +553,25 @@ def write_starter_profile(report: dict, path: str | Path, action_topic: str | No
     """Write `starter_profile(report, ...)` as YAML to `path` (atomically), each section headed
     by what was guessed and what is left to decide; the same lines go to stderr. An existing
     file (perhaps the profile the user edited since) is kept unless `overwrite`."""
-    if report.get("kind") == "lerobot":
-        from wp_data import inspect_lerobot
-        return inspect_lerobot.write_starter_profile(report, path, action_topic, gripper_topic, overwrite)
     from wp_data.outputs import write_text
+    lerobot = report.get("kind") == "lerobot"
+    if lerobot and (action_topic or gripper_topic):
+        raise UserError(f"{report['file']}: --action-topic / --gripper-topic name recording topics; a LeRobot "
+                        "dataset's action is its `action` feature")
     if Path(path).exists() and not overwrite:
         raise UserError(f"{path}: exists (a profile you may have edited); choose another file or pass --overwrite")
     guesses: list[str] = []
     undecided: list[str] = []
-    profile = starter_profile(report, action_topic, gripper_topic, guesses, undecided)
+    if lerobot:   # a dataset's own starter profile and YAML; the rest is the same for both
+        from wp_data import inspect_lerobot
+        profile = inspect_lerobot.starter_profile(report, guesses, undecided)
+        text = inspect_lerobot.starter_yaml(report, profile, guesses, undecided)
+    else:
+        profile = starter_profile(report, action_topic, gripper_topic, guesses, undecided)
+        text = starter_yaml(report, profile, guesses, undecided)
     for g in guesses:
         print(f"guessed: {g}", file=sys.stderr)
     for u in undecided:
         print(f"undecided: {u}", file=sys.stderr)
     print(f"profile reference: {DOCS}", file=sys.stderr)
-    return write_text(path, starter_yaml(report, profile, guesses, undecided))
+    return write_text(path, text)

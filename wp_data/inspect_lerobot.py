@@ -229,24 +229,3 @@ def starter_yaml(report: dict, profile: dict, guesses: list[str], undecided: lis
             lines.append(yaml.safe_dump({key: profile[key]}, sort_keys=False, width=120,
                                         default_flow_style=flow).rstrip("\n"))
     return "\n".join(lines) + "\n"
-
-
-def write_starter_profile(report: dict, path: str | Path, action_topic: str | None = None,
-                          gripper_topic: str | None = None, overwrite: bool = False) -> Path:
-    """Write `starter_profile(report)` as YAML to `path` (atomically); the guesses and open
-    questions also go to stderr. An existing file is kept unless `overwrite`."""
-    from wp_data.outputs import write_text
-    if action_topic or gripper_topic:
-        raise UserError(f"{report['file']}: --action-topic / --gripper-topic name recording topics; a LeRobot "
-                        "dataset's action is its `action` feature")
-    if Path(path).exists() and not overwrite:
-        raise UserError(f"{path}: exists (a profile you may have edited); choose another file or pass --overwrite")
-    guesses: list[str] = []
-    undecided: list[str] = []
-    profile = starter_profile(report, guesses, undecided)
-    for g in guesses:
-        print(f"guessed: {g}", file=sys.stderr)
-    for u in undecided:
-        print(f"undecided: {u}", file=sys.stderr)
-    print(f"profile reference: {DOCS}", file=sys.stderr)
-    return write_text(path, starter_yaml(report, profile, guesses, undecided))
