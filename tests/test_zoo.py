@@ -47,6 +47,12 @@ def raw_path(d: zoo.Draw, here: Path, seconds: float = 5.0, n: int = 2) -> tuple
     return profile, text, json.loads((here / "raw.json").read_text())
 
 
+def assert_right_or_said(seed: int, here: Path) -> None:
+    d = zoo.draw(seed)
+    wrong = judged(d, here)
+    assert not wrong, f"{d}:\n" + "\n".join(wrong)
+
+
 def judged(d: zoo.Draw, here: Path) -> list[str]:
     profile, text, report = raw_path(d, here)
     if d.container == "lerobot":
@@ -56,17 +62,13 @@ def judged(d: zoo.Draw, here: Path) -> list[str]:
 
 @pytest.mark.parametrize("seed", FAST_DRAWS)
 def test_a_drawn_rig_is_read_right_or_says_what_it_could_not_decide(seed, tmp_path):
-    d = zoo.draw(seed)
-    wrong = judged(d, tmp_path)
-    assert not wrong, f"{d}:\n" + "\n".join(wrong)
+    assert_right_or_said(seed, tmp_path)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", SWEEP_HERE)
 def test_the_sweep_is_never_silently_wrong(seed, tmp_path):
-    d = zoo.draw(seed)
-    wrong = judged(d, tmp_path)
-    assert not wrong, f"{d}:\n" + "\n".join(wrong)
+    assert_right_or_said(seed, tmp_path)
 
 
 MODEL = ["model.d_model=32", "model.n_heads=2", "model.conv_channels=[8,16]", "model.prior_hidden=64",
