@@ -10,7 +10,7 @@ skipped, so rerunning only reads). Then, from the run folder: each policy's resu
 same trials (`eval*/<priors>/`, so an evaluation folder added per policy later joins the
 table), the WAM's error per axis and per LIBERO-Plus category (`wam_by_axis.json`,
 `wam_by_category.json`) and the stage times. Prints the table
-and its reading (`wp_data.demo_report.ablation_reading`); writes
+and its reading (`wp_data.examples.demo_report.ablation_reading`); writes
 benchmarks/results/ablation_libero.json (or `--out`).
 """
 from __future__ import annotations
@@ -29,13 +29,13 @@ POLICIES = ("none", "latent", "action", "both")
 
 
 def run_demo(run: Path, preset: str) -> None:
-    from wp_data.pipeline import run_pipeline
+    from wp_data.pipeline.run import run_pipeline
     run_pipeline(ROOT / "pipelines" / "libero_demo.yaml", out=str(run), preset=None if preset == "full" else preset)
 
 
 def read_ablation(run: Path) -> dict:
     """The ablation's rows and reading from a demo run folder, and its stage times."""
-    from wp_data.demo_report import ablation_reading, ablation_rows, format_cell
+    from wp_data.examples.demo_report import ablation_reading, ablation_rows, format_cell
     folders = {p: sorted(f for f in run.glob(f"eval*/{p}") if f.is_dir()) for p in POLICIES}
     if missing := [p for p, f in folders.items() if not f]:
         sys.exit(f"{run}: no evaluation of priors={missing} (eval*/<priors>/); run with --preset first")

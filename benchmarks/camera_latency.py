@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def measure(fps: int, lags: list[float], episodes: int, work: Path) -> list[dict]:
-    from wp_data.profile import load_profile
+    from wp_data.core.profile import load_profile
     from wp_data.sim.recording.bag_writers import write_mcap
     from wp_data.sim.recording.recorder import EPOCH_NS, Knobs, rig_messages, simulate
     from wp_data.sim.envs.tasks import SimTask
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
               "profile": "pipelines/sim_mcap.yaml", "rows": rows,
               "max_abs_error_ms": round(max(errors), 2) if errors else None,
               "wrong_verdicts": [r for r in rows if r["flagged"] != (r["truth_ms"] > 20.0)]}
-    from wp_data.outputs import write_bytes
+    from wp_data.core.outputs import write_bytes
     write_bytes(Path(args.out), (json.dumps(result, indent=2) + "\n").encode())
     print("| fps | camera | truth ms | measured ms | error ms | flagged | nearest-frame skew ms |")
     print("|---|---|---|---|---|---|---|")

@@ -89,8 +89,8 @@ def pure_encode(sources: list[Path], profile_path: Path, out: Path, settings: di
     """The anchor: (wall s, CPU s, frames) to encode every camera of every episode ingest
     writes from `sources`, read first with ingest's own reader and filters (untimed)."""
     from wp_data.lerobot.writer import lerobot_fps
-    from wp_data.ingest import _list_jobs, read_job
-    from wp_data.profile import load_profile
+    from wp_data.ingest.run import _list_jobs, read_job
+    from wp_data.core.profile import load_profile
     from wp_data.sources import expand_sources
     profile = load_profile(profile_path)
     jobs, _ = _list_jobs(expand_sources([str(s) for s in sources]), profile)
@@ -117,7 +117,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=1.0, help="length of the MCAP benchmark recording")
     args = ap.parse_args()
     from ingest_mcap import EPISODE_S, FPS, make_recording
-    from wp_data.profile import load_profile
+    from wp_data.core.profile import load_profile
     from wp_data.sources import recording
 
     with tempfile.TemporaryDirectory(prefix="wp_bench_enc_") as work:

@@ -36,7 +36,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int | None, policy: str = "random",
             wam: str | None = None, render_all: bool = True) -> dict:
     from wp_data.sim.evaluation.evaluate import EvalConfig, plan_trials, profile, run_trials
-    from wp_data.sim.evaluation.policies import render_size
+    from wp_data.policies.adapters import render_size
     # 128 px, LIBERO's demos; a trained policy at the size it consumes, as `wp-data eval` renders it
     cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, render_all=render_all,
                      image_size=render_size(policy, 128), replan=replan, suite=suite)
@@ -92,7 +92,7 @@ def measure_replayed(suite: str, episodes: int, horizon: int, policy: str, wam: 
     """`policy` in the loop, then the same actions replayed (its anchor), one process."""
     import time
     from wp_data.sim.evaluation.evaluate import EvalConfig, Runner, plan_trials, profile
-    from wp_data.sim.evaluation.policies import render_size
+    from wp_data.policies.adapters import render_size
     cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, image_size=render_size(policy, 128), suite=suite)
     trials = plan_trials(["0"], ["none"], [0], episodes, suite=suite)
     runner = Runner(cfg)

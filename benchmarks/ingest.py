@@ -64,7 +64,7 @@ def main() -> None:
     from factories import write_libero_hdf5
     from encoders import pure_encode
     from ingest_mcap import cpu_seconds
-    from wp_data.ingest import ingest
+    from wp_data.ingest.run import ingest
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import time is not part of either path)
 
     work = Path(tempfile.mkdtemp(prefix="wp_bench_ingest_"))

@@ -9,7 +9,7 @@ between start/stop markers. Both paths go from the .mcap file to a finished data
   iterator over the file per episode, every JPEG decoded with PIL, the latest sample of
   each topic held at each 20 fps tick, LeRobotDataset.create (defaults) -> add_frame ->
   save_episode -> finalize;
-- ours: `wp_data.ingest.ingest` with the shipped Panda profile (resize 224x224), with 1 and
+- ours: `wp_data.ingest.run.ingest` with the shipped Panda profile (resize 224x224), with 1 and
   with 2 workers;
 - pure encode (the anchor that counts, video encoding being most of ingest's CPU): the same
   frames (read before the clock starts), the same encoder settings, PyAV alone
@@ -127,9 +127,9 @@ def main() -> None:
                                   "g": args.gop}.items() if v is not None}
 
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import time is not part of either path)
-    from wp_data.ingest import ingest
+    from wp_data.ingest.run import ingest
     from encoders import pure_encode
-    from wp_data.profile import load_profile
+    from wp_data.core.profile import load_profile
     from wp_data.sources import recording
 
     work = Path(tempfile.mkdtemp(prefix="wp_bench_mcap_"))

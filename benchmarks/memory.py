@@ -4,7 +4,7 @@ The recording is the teleop rig of benchmarks/ingest_mcap.py (tests/recording_fa
 mcap_ros2 Writer): 2 cameras at 30 Hz, 480x640 JPEG with texture, 7 joints at 200 Hz,
 gripper, twist commands, 30 s episodes between start/stop markers. Each length runs
 `wp_data.validate.validate` (raw-stream checks over the whole file, then the aligned
-checks per episode) and `wp_data.ingest.ingest` (--workers, default 1 as the CLI's) with the shipped Panda
+checks per episode) and `wp_data.ingest.run.ingest` (--workers, default 1 as the CLI's) with the shipped Panda
 profile, each in a fresh interpreter, with the memory of its whole process tree (workers
 included; PSS, so pages the workers share are counted once) sampled every 0.1 s: the
 highest seen by 25/50/75/100% of the run (the form of benchmarks/validate.py), and the
@@ -121,14 +121,14 @@ def measured(stage: str, path: Path, workers: int = 1) -> dict:
 
 
 def run_stage(stage: str, path: Path, workers: int = 1) -> dict:
-    from wp_data.malloc import limit_arenas
-    from wp_data.profile import load_profile
+    from wp_data.core.malloc import limit_arenas
+    from wp_data.core.profile import load_profile
     limit_arenas()      # as `wp-data` does at start
     if stage == "validate":
         report = __import__("wp_data.validate", fromlist=["validate"]).validate(
             path, load_profile(PROFILE), progress=False).report
         return {"episodes": report.episodes, "frames": report.frames, "findings": report.counts}
-    from wp_data.ingest import ingest
+    from wp_data.ingest.run import ingest
     out = Path(tempfile.mkdtemp(prefix="wp_bench_mem_")) / "ds"
     try:
         report = ingest([str(path)], out, PROFILE, workers=workers, progress=False)

@@ -42,7 +42,7 @@ def start_server(wam_dir: Path) -> tuple[subprocess.Popen, str]:
 
 
 def per_frame_reference(url: str, batches) -> int:
-    from wp_data.serving.protocol import Client
+    from wp_data.wire.protocol import Client
     n = 0
     with Client(url) as c:
         for b in batches:
@@ -55,7 +55,7 @@ def per_frame_reference(url: str, batches) -> int:
 
 
 def ours_client(url: str, batches, batch_size: int) -> int:
-    from wp_data.wam.source import open_wam
+    from wp_data.wam.open import open_wam
     with open_wam(url, batch_size=batch_size, in_flight=4) as wam:
         return sum(len(wam.predict(b).value) for b in batches)
 

@@ -49,7 +49,7 @@ stages:
     outputs: ["{out}/recordings_corrupt/truth.json"]
     clean: ["{out}/recordings_corrupt"]
   - name: corrupt
-    call: wp_data.demo:truncate
+    call: wp_data.examples.demo:truncate
     args: {file: "{out}/recordings_corrupt/episode_0000.mcap", keep_fraction: 0.5}
   - name: validate_recordings     # raw-stream checks: sync, drops, clock offsets
     call: wp_data.validate.run:validate_to_files
@@ -62,7 +62,7 @@ stages:
       progress: false
     outputs: ["{out}/validation/recordings.json"]
   - name: ingest
-    call: wp_data.ingest:ingest
+    call: wp_data.ingest.run:ingest
     args:
       sources: ["{out}/recordings", "{out}/recordings_corrupt"]
       profile_path: "{here}/sim_mcap.yaml"
@@ -93,7 +93,7 @@ stages:
     outputs: ["{out}/wam_recordings/truth.json"]
     clean: ["{out}/wam_recordings"]
   - name: ingest_wam_corpus
-    call: wp_data.ingest:ingest
+    call: wp_data.ingest.run:ingest
     args: {sources: ["{out}/wam_recordings"], profile_path: "{here}/sim_mcap.yaml", out: "{out}/wam_dataset", workers: "{workers}"}
     outputs: ["{out}/wam_dataset/meta/info.json"]
   - name: wam_train
@@ -165,7 +165,7 @@ stages:
       image_size: "{image_size}"
     outputs: ["{out}/eval/no_priors/results.json"]
   - name: summary
-    call: wp_data.demo_report:write_summary
+    call: wp_data.examples.demo_report:write_summary
     args:
       out: "{out}"
       stages: "{out}/.pipeline/last_run.json"

@@ -14,7 +14,7 @@ vars:
   workers: 2
 stages:
   - name: ingest
-    call: wp_data.ingest:ingest
+    call: wp_data.ingest.run:ingest
     args: {sources: ["{source}"], profile_path: "{profile}", out: "{out}/dataset", workers: "{workers}"}
     outputs: ["{out}/dataset/meta/info.json"]
   - name: validate

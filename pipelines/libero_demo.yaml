@@ -86,7 +86,7 @@ stages:
     outputs: ["{out}/recordings/record.json"]
     clean: ["{out}/recordings"]
   - name: ingest
-    call: wp_data.ingest:ingest
+    call: wp_data.ingest.run:ingest
     args:
       sources: ["{out}/recordings/*.hdf5"]
       profile_path: "{here}/libero_hdf5.yaml"
@@ -259,7 +259,7 @@ stages:
            stride: "{check_stride}", image_size: "{image_size}", workers: "{workers}"}
     outputs: ["{out}/wam_by_category.json"]
   - name: summary
-    call: wp_data.demo_report:write_summary
+    call: wp_data.examples.demo_report:write_summary
     args:
       out: "{out}"
       title: LIBERO demo summary

@@ -27,7 +27,7 @@ stages:
     inputs: ["{recordings}"]
     outputs: ["{out}/validation/recordings.json"]
   - name: ingest
-    call: wp_data.ingest:ingest
+    call: wp_data.ingest.run:ingest
     args: {sources: ["{recordings}"], profile_path: "{profile}", out: "{out}/dataset", workers: "{workers}"}
     inputs: ["{recordings}"]
     outputs: ["{out}/dataset/meta/info.json"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode
+from wp_data.core.episode import AlignedEpisode
 
 TASKS = {
     "push the blob to the left corner": (0.15, 0.15),

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from wp_data.demo_report import ablation_reading, ablation_rows, smallest_clear_gap, write_summary
+from wp_data.examples.demo_report import ablation_reading, ablation_rows, smallest_clear_gap, write_summary
 from wp_data.sim.evaluation.evaluate import _cell
 
 POLICIES = ("none", "latent", "action", "both")

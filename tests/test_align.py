@@ -2,7 +2,7 @@
 
 Each test writes a recording with the real writers (tests/recording_factory.py), aligns
 it, and recomputes the expected frame of every stream from the factory's truth by brute
-force (all |t_sample - t_frame| at once), independently of wp_data.align.
+force (all |t_sample - t_frame| at once), independently of wp_data.sources.align.
 """
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from recording_factory import GRIP_CLOSED, GRIP_OPEN, TOPICS, frame_id_of, write_teleop_recording
 
-from wp_data.model import SourceError
-from wp_data.profile import Profile
+from wp_data.core.episode import SourceError
+from wp_data.core.profile import Profile
 from wp_data.sources import recording
 
 FPS = 20

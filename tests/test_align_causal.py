@@ -12,8 +12,8 @@ import pytest
 import yaml
 from recording_factory import TOPICS, frame_id_of, write_teleop_recording
 
-from wp_data.ingest import ingest
-from wp_data.profile import Profile
+from wp_data.ingest.run import ingest
+from wp_data.core.profile import Profile
 from wp_data.sources import recording
 
 LATENCY_MS = 40.0

@@ -69,7 +69,7 @@ def test_camera_latency_matches_the_recorder_truth(recordings, lag, tmp_path):
 
 @pytest.mark.slow
 def test_measured_latency_and_header_offset_go_to_the_evidence(recordings):
-    from wp_data.profile import load_profile
+    from wp_data.core.profile import load_profile
     from wp_data.validate.run import validate
     fps, folders = recordings
     result = validate(folders[35.0], load_profile(PROFILE), progress=False)
@@ -82,7 +82,7 @@ def test_measured_latency_and_header_offset_go_to_the_evidence(recordings):
 
 def test_no_motion_is_not_judged(tmp_path):
     """A camera that sees nothing move gets no finding, and the report says why."""
-    from wp_data.model import RawStream
+    from wp_data.core.episode import RawStream
     from wp_data.validate.camera_latency import LatencyCheck
     from wp_data.validate.evidence import Evidence
     from wp_data.validate.findings import Config
@@ -202,7 +202,7 @@ def test_a_camera_no_recording_could_fit_is_not_judged_across_files(fast_rig, tm
 
 def test_a_camera_without_motion_in_every_file_is_not_judged():
     """Cause 1b at the check: two recordings, neither with image motion: not judged, both named."""
-    from wp_data.model import RawStream
+    from wp_data.core.episode import RawStream
     from wp_data.validate.camera_latency import LatencyCheck
     from wp_data.validate.evidence import Evidence
     from wp_data.validate.findings import Config

@@ -13,7 +13,7 @@ import pytest
 from blob_episodes import blob_episode
 from wp_data.lerobot.merge import merge_segments
 from wp_data.lerobot.writer import SegmentWriter
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 # where the two merges may differ: which file an episode lives in and its offset in it
 FILE_COLUMNS = ("data/file_index", "data/chunk_index", "meta/episodes/file_index", "meta/episodes/chunk_index")

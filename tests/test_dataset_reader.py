@@ -14,7 +14,7 @@ from blob_episodes import blob_episode
 from factories import write_lerobot_v21
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.lerobot.writer import SegmentWriter, aggregate, write_dataset
-from wp_data.model import SourceError
+from wp_data.core.episode import SourceError
 
 CAMS = ["observation.images.agentview", "observation.images.wrist"]
 

@@ -12,10 +12,10 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from recording_factory import T0_NS
-from wp_data.errors import UserError
-from wp_data.ingest import ingest
-from wp_data.model import SourceError
-from wp_data.profile import load_profile
+from wp_data.core.errors import UserError
+from wp_data.ingest.run import ingest
+from wp_data.core.episode import SourceError
+from wp_data.core.profile import load_profile
 from wp_data.sources import recording
 
 H, W, HZ, FRAMES = 48, 64, 10, 12
@@ -135,7 +135,7 @@ def test_32fc1_depth_in_metres_with_nan_holes(tmp_path):
 
 
 def test_depth_profile_refuses_a_colour_topic_and_a_bad_range(tmp_path):
-    from wp_data.profile import ProfileError
+    from wp_data.core.profile import ProfileError
     path = tmp_path / "rec.mcap"
     write_depth_recording(path, "16UC1")
     prof = tmp_path / "p.yaml"

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from wp_data.errors import UserError
-from wp_data import executor
-from wp_data.executor import Executor, prefetch
+from wp_data.core.errors import UserError
+from wp_data.core import executor
+from wp_data.core.executor import Executor, prefetch
 
 PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
 _SETUP: dict = {}
@@ -79,7 +79,7 @@ def test_the_parent_works_too_and_sets_up_first(tmp_path):
 
 
 def test_workers_are_capped_by_the_work_and_the_machine(tmp_path, caplog):
-    caplog.set_level(logging.INFO, logger="wp_data.executor")
+    caplog.set_level(logging.INFO, logger="wp_data.core.executor")
     executor._CAPPED.clear()
     one = tmp_path / "one"
     one.mkdir()
@@ -150,7 +150,7 @@ def _alive(pid: int) -> bool:
 DRIVER = textwrap.dedent("""
     import os, sys, time
     from pathlib import Path
-    from wp_data.executor import Executor
+    from wp_data.core.executor import Executor
 
     def setup(folder):
         Path(folder, f"child_{os.getpid()}").touch()

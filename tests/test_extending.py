@@ -52,7 +52,7 @@ def registries():
 
 
 def test_the_added_check_reports_in_validate_and_a_profile_tunes_it(tmp_path, registries):
-    from wp_data.profile import Profile
+    from wp_data.core.profile import Profile
     from wp_data.validate import validate
     load_example("check", "wp_data.validate.state_range")
     root = tmp_path / "ds"
@@ -80,7 +80,7 @@ def write_npz_episode(path: Path, T: int, seed: int) -> None:
 
 def test_the_added_source_ingests_npz_episodes_into_a_dataset(tmp_path, registries):
     from wp_data import sources
-    from wp_data.ingest import ingest
+    from wp_data.ingest.run import ingest
     from wp_data.lerobot.reader import DatasetReader
     load_example("source", "wp_data.sources.npz_episodes")
     sources.SOURCE_MODULES["npz"] = "wp_data.sources.npz_episodes"    # the one line the page says to add

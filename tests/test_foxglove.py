@@ -14,7 +14,7 @@ import yaml
 from foxglove_writer import RIG_B_LATENCY_MS, write_foxglove_mcap, write_rig_b
 
 from wp_data import cli
-from wp_data.profile import load_profile
+from wp_data.core.profile import load_profile
 from wp_data.sources import recording
 
 T0 = 1_700_000_000 * 10**9

@@ -13,8 +13,8 @@ from blob_episodes import shared_blob_dataset, untrained_wam_dir  # noqa: E402
 
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint  # noqa: E402
 from wp_data.cli import main  # noqa: E402
-from wp_data.errors import UserError  # noqa: E402
-from wp_data.hub import plan_push, pull  # noqa: E402
+from wp_data.core.errors import UserError  # noqa: E402
+from wp_data.hub.transfer import plan_push, pull  # noqa: E402
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 

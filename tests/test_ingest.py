@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from factories import write_lerobot_v21, write_lerobot_v30, write_libero_hdf5
-from wp_data.errors import UserError
-from wp_data.ingest import ingest
+from wp_data.core.errors import UserError
+from wp_data.ingest.run import ingest
 
 ROOT = Path(__file__).resolve().parents[1]
 LIBERO_PROFILE = ROOT / "pipelines" / "libero_hdf5.yaml"

@@ -12,8 +12,8 @@ import pytest
 from factories import write_libero_hdf5
 from test_ingest import CODEC_TOL, LIBERO_PROFILE, as_hwc_uint8, frames_of, load
 from wp_data.cli import main
-from wp_data.errors import UserError
-from wp_data.ingest import ingest
+from wp_data.core.errors import UserError
+from wp_data.ingest.run import ingest
 
 
 @pytest.fixture(scope="module")

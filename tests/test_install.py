@@ -27,7 +27,7 @@ stages:
     args: {task: lift, episodes: 1, out: "{out}/rec", image_size: 32}
     outputs: ["{out}/rec/truth.json"]
   - name: ingest
-    call: wp_data.ingest:ingest
+    call: wp_data.ingest.run:ingest
     args: {sources: ["{out}/rec"], profile_path: pipelines/sim_mcap.yaml, out: "{out}/ds", progress: false}
     outputs: ["{out}/ds/meta/info.json"]
   - name: validate
@@ -93,7 +93,7 @@ def test_wp_keeps_the_callers_working_directory(tmp_path):
 name: cut
 stages:
   - name: cut
-    call: wp_data.demo:truncate
+    call: wp_data.examples.demo:truncate
     args: {file: recording.bin, keep_fraction: 0.25}
 """)
     r = _run([REPO / "wp", "run", "cut.yaml", "--out", "out"], cwd=tmp_path)

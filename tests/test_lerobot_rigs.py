@@ -21,8 +21,8 @@ import yaml
 from lerobot_rig import SO100_NAMES, so100_episode, write_lerobot_dataset, write_so100
 
 from wp_data.cli import main
-from wp_data.ingest import ingest
-from wp_data.profile import load_profile
+from wp_data.ingest.run import ingest
+from wp_data.core.profile import load_profile
 from wp_data.validate import validate
 
 GRIPPER_CHECKS = ("GRIPPER_RANGE", "GRIPPER_POLARITY", "GRIPPER_INERT", "GRIPPER_CHATTER", "GRIPPER_LAG",
@@ -154,7 +154,7 @@ def test_the_starter_profile_is_plain_yaml(rig, capsys):
                                    {"feature": "observation.state", "index": "1"},
                                    {"feature": "observation.state", "index": 1, "open": float("nan")}])
 def test_a_hand_edited_conventions_block_fails_in_a_line_naming_it(entry):
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     from wp_data.lerobot.conventions import read
     with pytest.raises(UserError, match=r"meta/info.json wp_data.gripper.state"):
         read({"wp_data": {"gripper": {"state": entry}}})

@@ -92,7 +92,7 @@ def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_th
 
 
 def test_a_randomised_libero_recording_refuses_axes_a_libero_file_cannot_hold(tmp_path):
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     from wp_data.sim.recording.libero_record import record_libero
     # language would change the instruction that a LIBERO file holds once per task
     with pytest.raises(UserError, match="cannot randomise \\['language'\\]"):

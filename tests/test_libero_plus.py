@@ -186,7 +186,7 @@ def test_without_magickwand_only_motion_blur_refuses():
     code = (
         "import sys; sys.modules['wand.api'] = None\n"   # as if ImageMagick's library were missing
         "import numpy as np\n"
-        "from wp_data.errors import UserError\n"
+        "from wp_data.core.errors import UserError\n"
         "from wp_data.sim.envs import libero_plus as lp, libero_plus_env as lpe\n"
         "lp.setup()\n"
         "assert not lp.wand_available()\n"

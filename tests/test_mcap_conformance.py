@@ -25,8 +25,8 @@ from mcap.records import Attachment
 from mcap.writer import CompressionType, IndexType, Writer
 
 from wp_data import cli
-from wp_data.model import SourceError
-from wp_data.profile import Profile
+from wp_data.core.episode import SourceError
+from wp_data.core.profile import Profile
 from wp_data.sources import recording
 
 CORPUS = Path(__file__).resolve().parents[1].parent / "shared" / "testdata" / "mcap-conformance"

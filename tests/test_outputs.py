@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from factories import write_libero_hdf5
-from wp_data import outputs
-from wp_data.errors import UserError
-from wp_data.ingest import ingest
+from wp_data.core import outputs
+from wp_data.core.errors import UserError
+from wp_data.ingest.run import ingest
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILE = ROOT / "pipelines" / "libero_hdf5.yaml"
@@ -99,7 +99,7 @@ def test_a_second_writer_refuses_at_once_naming_the_holder(tmp_path):
 def test_a_lock_left_by_a_killed_writer_is_taken_over(tmp_path):
     out = tmp_path / "ds"
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from wp_data.outputs import output_lock\n"
+        "import sys, time; from wp_data.core.outputs import output_lock\n"
         f"with output_lock({str(out)!r}, 'ingest'):\n    print('held', flush=True); time.sleep(60)")],
         stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
@@ -480,10 +480,10 @@ def test_precompute_or_ingest_onto_a_shards_folder_is_one_clear_refusal(demo, tm
 
 def test_a_damaged_pipeline_record_reruns_the_stage_with_a_warning(tmp_path, capsys):
     """Issue 22 item 6: a truncated .pipeline/*.json is no traceback."""
-    from wp_data.pipeline import run_pipeline
+    from wp_data.pipeline.run import run_pipeline
     out = tmp_path / "run"
     pipe = tmp_path / "pipe.yaml"
-    pipe.write_text(f"name: toy\nout: {out}\nstages:\n  - name: note\n    call: wp_data.outputs:write_text\n"
+    pipe.write_text(f"name: toy\nout: {out}\nstages:\n  - name: note\n    call: wp_data.core.outputs:write_text\n"
                     f"    args: {{path: '{{out}}/note.txt', text: hello}}\n    outputs: ['{{out}}/note.txt']\n")
     assert [r["status"] for r in run_pipeline(pipe)] == ["ran"]
     assert [r["status"] for r in run_pipeline(pipe)] == ["skipped"]

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from wp_data.cli import main
-from wp_data.errors import UserError
-from wp_data.pipeline import parse_sets, run_pipeline, run_stage
+from wp_data.core.errors import UserError
+from wp_data.pipeline.run import parse_sets, run_pipeline, run_stage
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,7 +39,7 @@ def count(src: Path, out: Path) -> int:
     return n
 
 def fail(reason: str) -> None:
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     raise UserError(reason)
 '''
 

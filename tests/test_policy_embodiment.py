@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wp_data.errors import UserError
-from wp_data.model import AlignedEpisode
+from wp_data.core.errors import UserError
+from wp_data.core.episode import AlignedEpisode
 from servers import serve_policy_in_thread
-from wp_data.serving.protocol import Client
+from wp_data.wire.protocol import Client
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERAS = ["front", "side", "wrist"]
@@ -57,7 +57,7 @@ def _example(state_dim: int = 7, by_name: bool = False) -> dict:
 
 
 def test_policy_io_is_the_datasets(rig_run):
-    from wp_data.train.runtime import load_policy
+    from wp_data.policies.checkpoint import load_policy
     io = load_policy(rig_run).io
     assert (io.cameras, io.state_dim, io.action_dim) == (tuple(CAMERAS), 7, 6)
 
@@ -76,16 +76,16 @@ def test_serve_policy_speaks_the_rigs_schema(url):
         assert panda["ok"] is False and "must be 7 finite floats" in panda["error"]
         two = c.call({"type": "infer", "examples": [{**_example(), "image": [np.zeros((16, 16, 3), np.uint8)] * 2}]})
         assert two["ok"] is False and "list of 3 views ['front', 'side', 'wrist']" in two["error"]
-        from wp_data.serving.openpi_adapter import image_key   # front -> observation/images/front, wrist -> LIBERO's
+        from wp_data.wire.openpi import image_key   # front -> observation/images/front, wrist -> LIBERO's
         openpi = {image_key(cam): np.zeros((16, 16, 3), np.uint8) for cam in CAMERAS}
         c.send({**openpi, "observation/state": np.zeros(7), "prompt": "move the part"})
-        from wp_data.serving.protocol import unpackb
+        from wp_data.wire.protocol import unpackb
         assert unpackb(c._recv())["actions"].shape[1] == 6
 
 
 def test_an_eval_in_the_panda_sim_names_both_embodiments(rig_run):
     from wp_data.sim.envs.tasks import PANDA
-    from wp_data.sim.evaluation.policies import CheckpointPolicy
+    from wp_data.policies.adapters import CheckpointPolicy
     policy = CheckpointPolicy(str(rig_run))
     with pytest.raises(UserError, match=r"takes a 7-D state and gives 6-D actions; env lift gives a 8-D state "
                                         r"and takes 7-D actions"):
@@ -94,7 +94,7 @@ def test_an_eval_in_the_panda_sim_names_both_embodiments(rig_run):
 
 def test_zero_and_random_take_their_action_dim_from_the_env():
     from wp_data.sim.envs import Embodiment
-    from wp_data.sim.evaluation.policies import RandomPolicy, ZeroPolicy
+    from wp_data.policies.adapters import RandomPolicy, ZeroPolicy
 
     class Env:
         embodiment = Embodiment(tuple("abcdef"), tuple("0123456"), ("front",))
@@ -105,9 +105,9 @@ def test_zero_and_random_take_their_action_dim_from_the_env():
         assert policy.act({}).shape == (3, 6)
 
 
-def test_no_robot_sizes_are_written_in_serving_sim_evaluation_the_runtime_or_the_smoke_checks():
+def test_no_robot_sizes_are_written_in_serving_sim_evaluation_the_policies_or_the_smoke_checks():
     files = [*(ROOT / "wp_data" / "serving").glob("*.py"), *(ROOT / "wp_data" / "sim" / "evaluation").glob("*.py"),
-             ROOT / "wp_data" / "train" / "runtime.py", ROOT / "wp_data" / "train" / "smoke.py"]
+             *(ROOT / "wp_data" / "policies").glob("*.py"), ROOT / "wp_data" / "train" / "smoke.py"]
     literal = re.compile(r"reshape\(-1, [78]\)|np\.zeros\([78]\b|np\.zeros\(\(\w+, [78]\)\)|[\"']?(action|state)_dim[\"']?"
                          r"\s*[:=]\s*[78]\b|:[78]\]|>=\s*[78]\b")
     hits = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}" for p in files

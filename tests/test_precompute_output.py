@@ -15,9 +15,9 @@ from blob_episodes import shared_blob_dataset, untrained_wam_dir  # noqa: E402
 from wp_data.cache.precompute import PrecomputeOptions, precompute  # noqa: E402
 from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint  # noqa: E402
 from wp_data.cli import main  # noqa: E402
-from wp_data.errors import UserError  # noqa: E402
+from wp_data.core.errors import UserError  # noqa: E402
 from wp_data.wam.interface import WamBackend, WamBatch, WamOutput  # noqa: E402
-from wp_data.wam.source import open_wam  # noqa: E402
+from wp_data.wam.open import open_wam  # noqa: E402
 
 ONE = ["--episodes", "0", "--batch-size", "8"]
 

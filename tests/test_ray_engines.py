@@ -14,8 +14,8 @@ from factories import write_libero_hdf5
 from recording_factory import write_teleop_recording
 from train_synthetic import cached_demo
 from wp_data.cli import main
-from wp_data.ingest import ingest
-from wp_data.profile import load_profile
+from wp_data.ingest.run import ingest
+from wp_data.core.profile import load_profile
 from wp_data.validate.run import RunOptions, validate
 
 ray = pytest.importorskip("ray")

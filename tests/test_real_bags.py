@@ -14,8 +14,8 @@ import yaml
 
 from recording_factory import TOPICS, write_teleop_recording
 from wp_data.cli import main
-from wp_data.inspect import inspect_recording
-from wp_data.profile import Profile
+from wp_data.ingest.inspect import inspect_recording
+from wp_data.core.profile import Profile
 from wp_data.sources import recording
 
 PANDA = Path(__file__).resolve().parents[1] / "pipelines" / "teleop_ros2_panda.yaml"

@@ -15,8 +15,8 @@ from recording_factory import FORMATS, JOINTS, TOPICS, frame_id_of, ros_message,
 from rosbags.typesys import Stores, get_typestore
 
 from wp_data import cli
-from wp_data.model import SourceError
-from wp_data.profile import Profile, load_profile
+from wp_data.core.episode import SourceError
+from wp_data.core.profile import Profile, load_profile
 from wp_data.sources import messages as m
 from wp_data.sources import recording
 
@@ -84,7 +84,7 @@ def test_read_streams_without_profile_finds_topics_by_type(four):
 def test_ingest_writes_a_dataset_lerobot_loads_and_quarantines_bad_files(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from wp_data.ingest import ingest
+    from wp_data.ingest.run import ingest
     good = write(tmp_path, "mcap", "good", seconds=1.0, episodes=2, seed=2)
     bad = write(tmp_path, "rosbag1", "bad", seconds=1.0, episodes=2, seed=2, defects={"nan": "joints"})
     prof = tmp_path / "profile.yaml"

@@ -178,7 +178,7 @@ def step_causal(p: Path_) -> None:
     streams = [c["name"] for c in prof["cameras"]] + [s["topic"] for s in prof["state"]]
     for name in streams:
         assert any(name in where for where in found), (name, list(found))
-    # per camera and state stream (issue 23, done when): commands keep nearest by design (wp_data.align)
+    # per camera and state stream (issue 23, done when): commands keep nearest by design (wp_data.sources.align)
     future = {where: a for where, a in found.items() if a["min"] < 0 and "/alignment/action" not in where}
     assert not future, f"default alignment used future samples: {future}"
 
@@ -235,7 +235,7 @@ def step_train(p: Path_) -> None:
 def step_serve(p: Path_) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from wp_data.serving.protocol import Client
+    from wp_data.wire.protocol import Client
     ds = LeRobotDataset(f"me/{p.rig}", root=p.here / "data" / p.rig)
     feats = ds.meta.features
     state_dim, action_dim = feats["observation.state"]["shape"][0], feats["action"]["shape"][0]

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from wp_data import shipped
-from wp_data.schemas import SCHEMAS, render, write_schemas
+from wp_data.core import shipped
+from wp_data.pipeline.schemas import SCHEMAS, render, write_schemas
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize("file", sorted(SCHEMAS))
 def test_committed_schema_is_current(file):
     assert (REPO / "schemas" / file).read_text() == render(file), \
-        f"schemas/{file} is stale: run `.venv/bin/python -m wp_data.schemas`"
+        f"schemas/{file} is stale: run `.venv/bin/python -m wp_data.pipeline.schemas`"
 
 
 def test_registry_covers_every_committed_schema_and_writes_them(tmp_path):
@@ -27,7 +27,7 @@ def test_registry_covers_every_committed_schema_and_writes_them(tmp_path):
 
 
 def test_no_other_module_generates_schemas():
-    # one registry: nothing in the library but wp_data/schemas.py renders a model's schema
+    # one registry: nothing in the library but wp_data/pipeline/schemas.py renders a model's schema
     hits = [p for p in (REPO / "wp_data").rglob("*.py")
             if "model_json_schema" in p.read_text() and p.name != "schemas.py"]
     assert hits == []
@@ -46,7 +46,7 @@ def _pipeline_files():
 
 
 def test_shipped_profiles_validate():
-    from wp_data.profile import load_profile
+    from wp_data.core.profile import load_profile
     profiles = [p for p in sorted((REPO / "pipelines").glob("*.yaml")) if p not in _pipeline_files()]
     assert profiles
     for path in profiles:
@@ -55,7 +55,7 @@ def test_shipped_profiles_validate():
 
 @pytest.mark.parametrize("path", _pipeline_files(), ids=lambda p: p.name)
 def test_shipped_pipeline_stages_name_library_functions_and_their_arguments(path):
-    from wp_data.pipeline import bind_stage, expand, load_pipeline, variables
+    from wp_data.pipeline.run import bind_stage, expand, load_pipeline, variables
     spec = load_pipeline(path)
     for preset in [None, *spec.presets]:
         env = variables(spec, path, None, preset, None)
@@ -66,9 +66,9 @@ def test_shipped_pipeline_stages_name_library_functions_and_their_arguments(path
 
 
 def test_committed_profile_reference_is_current(tmp_path):
-    from wp_data.schemas import profile_reference, write_profile_reference
+    from wp_data.pipeline.schemas import profile_reference, write_profile_reference
     assert (REPO / "docs" / "profile.md").read_text() == profile_reference(), \
-        "docs/profile.md is stale: run `.venv/bin/python -m wp_data.schemas`"
+        "docs/profile.md is stale: run `.venv/bin/python -m wp_data.pipeline.schemas`"
     text = write_profile_reference(tmp_path / "profile.md").read_text()
     for field in ("`gripper`", "`open`", "`closed`", "`overrides`", "`tolerance_ms`", "## GripperSpec"):
         assert field in text

@@ -1,7 +1,7 @@
 """`serve policy` and `serve wam` with a request whose compute hangs: the client gets a
 "compute timeout" error answer in about the timeout, other clients still connect, and the
 next request is served once the model is free again. Real servers (websockets + msgpack
-through wp_data.serving.protocol) in threads of this process; the models are real ones whose
+through wp_data.wire.protocol) in threads of this process; the models are real ones whose
 forward pass blocks on an event the test controls (a stuck GPU call, a deadlocked driver)."""
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from wp_data.serving.protocol import Client
-from wp_data.sim.evaluation.policies import RandomPolicy
+from wp_data.wire.protocol import Client
+from wp_data.policies.adapters import RandomPolicy
 
 
 def _start(target, **kwargs) -> str:

@@ -135,7 +135,7 @@ def test_rebuild_replaces_its_own_output_and_refuses_anything_else(tmp_path, cap
 def _cache_with_nan(cache, dst, episode, frame):
     """A copy of `cache` with one NaN latent at (episode, frame), its checksums made to agree."""
     import json
-    from wp_data.outputs import sha256_file
+    from wp_data.core.outputs import sha256_file
     shutil.copytree(cache, dst)
     m = json.loads((dst / "manifest.json").read_text())
     index = np.load(dst / "index.npy")

@@ -91,7 +91,7 @@ def test_bad_arguments_are_one_line_errors(capsys, tmp_path):
 
 
 def test_frames_render_at_the_size_a_run_folders_policy_consumes(tmp_path):
-    from wp_data.sim.evaluation.policies import render_size
+    from wp_data.policies.adapters import render_size
     (tmp_path / "policy_config.json").write_text(json.dumps({"image_size": 48}))
     assert render_size(str(tmp_path), 128) == 48
     assert render_size("ws://127.0.0.1:1", 128) == 128 and render_size("expert", 64) == 64

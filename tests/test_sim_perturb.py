@@ -10,7 +10,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.sim.envs.perturb import AXES, Perturbation, parse_levels
 from wp_data.sim.envs.strip import perturbation_images, perturbation_strip
 

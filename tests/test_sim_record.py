@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from wp_data.cli import main
-from wp_data.profile import load_profile
+from wp_data.core.profile import load_profile
 from wp_data.sources import recording
 
 PROFILE = Path(__file__).resolve().parents[1] / "pipelines" / "sim_mcap.yaml"
@@ -141,7 +141,7 @@ def test_bad_record_arguments(tmp_path, capsys):
 
 
 def test_scene_randomisation_is_seeded_and_limited_to_scene_axes():
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     from wp_data.sim.recording.recorder import Knobs, randomization
     picks = [randomization(s, ("camera", "light", "background"), 3) for s in range(60)]
     assert picks == [randomization(s, ("camera", "light", "background"), 3) for s in range(60)]

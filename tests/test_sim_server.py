@@ -9,9 +9,9 @@ import pytest
 
 from servers import in_thread, serve_policy_in_thread
 from wp_data.cli import build_parser
-from wp_data.serving.protocol import Client
+from wp_data.wire.protocol import Client
 from wp_data.serving.policy_server import policy_handler
-from wp_data.sim.evaluation.policies import RandomPolicy
+from wp_data.policies.adapters import RandomPolicy
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,7 @@ class SlowPolicy(RandomPolicy):
 
 def _serve_in_thread(policy, **limits) -> str:
     import asyncio
-    from wp_data.serving.protocol import serve
+    from wp_data.wire.protocol import serve
     handler = policy_handler(policy, **limits)
     return in_thread(lambda ready: asyncio.run(serve(handler, {"env": "test"}, port=0, ready=ready)))
 

@@ -14,7 +14,7 @@ from recording_factory import T0_NS, ros_message
 from rosbags.typesys import Stores, get_typestore
 
 from wp_data import cli
-from wp_data.profile import Profile, load_profile
+from wp_data.core.profile import Profile, load_profile
 
 ARM = [f"joint_{i}" for i in range(1, 7)]
 OPEN_M = 0.085          # a parallel gripper's width, metres
@@ -130,7 +130,7 @@ def test_no_gripper_found_is_said_and_the_gripper_checks_are_not_judged(tmp_path
 
 
 def test_finger_joints_inside_the_arm_joint_states_are_the_gripper():
-    from wp_data.inspect import starter_profile
+    from wp_data.ingest.inspect import starter_profile
     names = ARM + ["finger_joint"]
     report = {"file": "x", "topics": [{
         "topic": "/joint_states", "type": "sensor_msgs/msg/JointState", "kind": "vector", "count": 10,
@@ -151,7 +151,7 @@ def test_finger_joints_inside_the_arm_joint_states_are_the_gripper():
     ("filters", {"noops": {"enable": True}}),
 ])
 def test_every_section_refuses_unknown_keys_naming_the_valid_ones(tmp_path, section, text):
-    from wp_data.profile import ProfileError
+    from wp_data.core.profile import ProfileError
     spec = {"cameras": [{"name": "front", "topic": "/cam"}], section: text}
     path = tmp_path / "p.yaml"
     path.write_text(yaml.safe_dump(spec))

@@ -1,10 +1,12 @@
 """The house plan, checked on the import graph (every module, package `__init__`s included).
 
-Layers, lowest first; a module may import its own layer and the ones below, never above:
-the core (errors, the data model, the output rule, the executor, profiles, the wire
-protocol), the LeRobot format, reading and aligning sources, the data stages (validate,
-ingest, inspect), the WAM, the prior cache, training shards, training, the simulator
-(environments < recording < evaluation), serving and the Hub, pipelines and the demo, the CLI.
+Rooms in layers, lowest first; a module may import its own layer and the ones below, never
+above, and no two folders import each other even through modules that each point down: the
+core (errors, the episode model, the output rule, the executor, profiles), the wire and the
+robots as data; the LeRobot format; reading and aligning sources; the data stages (validate,
+ingest and inspect); the WAM; the prior cache; training shards; training; the simulator's
+environments; policies (what the evaluator and the servers run); recording; evaluation;
+serving and the Hub; pipelines and the examples; the CLI. The package root holds only rooms.
 """
 from __future__ import annotations
 
@@ -14,25 +16,26 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
 
 LAYERS = [
-    ["wp_data", "wp_data.errors", "wp_data.model", "wp_data.offline", "wp_data.outputs", "wp_data.yaml_files",
-     "wp_data.shipped", "wp_data.malloc", "wp_data.executor", "wp_data.profile", "wp_data.serving.protocol",
-     "wp_data.serving.openpi_adapter", "wp_data.images", "wp_data.policy_io", "wp_data.embodiments"],
+    ["wp_data", "wp_data.core", "wp_data.wire", "wp_data.embodiments"],
     ["wp_data.lerobot"],
-    ["wp_data.sources", "wp_data.align", "wp_data.filters"],
-    ["wp_data.validate", "wp_data.ingest", "wp_data.inspect", "wp_data.inspect_lerobot"],
+    ["wp_data.sources"],
+    ["wp_data.validate", "wp_data.ingest"],
     ["wp_data.wam"],
     ["wp_data.cache"],
     ["wp_data.shards"],
     ["wp_data.train"],
     ["wp_data.sim", "wp_data.sim.envs"],
+    ["wp_data.policies"],
     ["wp_data.sim.recording"],
     ["wp_data.sim.evaluation"],
     ["wp_data.serving", "wp_data.hub"],
-    ["wp_data.pipeline", "wp_data.demo", "wp_data.demo_report", "wp_data.schemas"],
+    ["wp_data.pipeline", "wp_data.examples"],
     ["wp_data.cli"],
 ]
-DATA_STAGES = ("wp_data.lerobot", "wp_data.sources", "wp_data.align", "wp_data.filters", "wp_data.validate",
-               "wp_data.ingest", "wp_data.inspect", "wp_data.inspect_lerobot", "wp_data.wam", "wp_data.cache", "wp_data.shards")
+DATA_STAGES = ("wp_data.lerobot", "wp_data.sources", "wp_data.validate", "wp_data.ingest", "wp_data.wam", "wp_data.cache",
+               "wp_data.shards")
+# the package root holds only these; everything else lives in a room named for one idea
+ROOT_ENTRIES = {"__init__.py", "__main__.py", "cli", "share"}
 # only the executor starts processes or Ray
 PROCESS_MODULES = {"multiprocessing", "ray", "concurrent.futures.ProcessPoolExecutor"}
 
@@ -78,7 +81,7 @@ def in_package(mod: str, packages: tuple[str, ...]) -> bool:
 
 
 def test_the_graph_sees_every_module_and_package():
-    assert {"wp_data.validate", "wp_data.lerobot.reader", "wp_data.sim.envs.libero_env", "wp_data.executor"} <= set(GRAPH)
+    assert {"wp_data.validate", "wp_data.lerobot.reader", "wp_data.sim.envs.libero_env", "wp_data.core.executor"} <= set(GRAPH)
     assert "wp_data.validate.run" in GRAPH["wp_data.validate"]   # an __init__'s own imports count
 
 
@@ -91,6 +94,33 @@ def test_no_import_cycles():
     assert cycles == [], f"modules on an import cycle: {cycles}"
 
 
+def folder(mod: str) -> str:
+    """The package a module's file sits in (a package's `__init__` is its own folder)."""
+    return mod if (PACKAGE.parent / mod.replace(".", "/")).is_dir() else mod.rsplit(".", 1)[0]
+
+
+def test_no_folder_loop():
+    """Folders (packages) import each other without a loop, even where every module-level edge
+    points down: serving -> sim -> serving was one."""
+    edges = {}
+    for m, deps in GRAPH.items():
+        edges.setdefault(folder(m), set()).update(folder(n) for n in deps if folder(n) != folder(m))
+    def below(start: str, seen: set[str]) -> set[str]:
+        for n in edges.get(start, ()):
+            if n not in seen:
+                seen.add(n)
+                below(n, seen)
+        return seen
+    loops = sorted(f for f in edges if f in below(f, set()))
+    assert loops == [], f"folders on an import loop: {loops}"
+
+
+def test_the_package_root_holds_only_rooms():
+    loose = sorted(p.name for p in PACKAGE.iterdir() if p.name not in ROOT_ENTRIES and p.name != "__pycache__"
+                   and not (p.is_dir() and (p / "__init__.py").exists()))
+    assert loose == [], f"loose at the package root (give each a room): {loose}"
+
+
 def test_no_module_imports_a_higher_layer():
     upward = sorted(f"{m} (layer {layer(m)}) imports {n} (layer {layer(n)})"
                     for m, deps in GRAPH.items() for n in deps if layer(n) > layer(m))
@@ -100,20 +130,20 @@ def test_no_module_imports_a_higher_layer():
 def test_data_stages_import_no_sim_train_or_serving():
     bad = sorted(f"{m} imports {n}" for m, deps in GRAPH.items() if in_package(m, DATA_STAGES)
                  for n in deps if in_package(n, ("wp_data.sim", "wp_data.train", "wp_data.serving"))
-                 and n != "wp_data.serving.protocol")
+                 )
     assert bad == [], bad
 
 
 def test_the_format_package_imports_no_stage():
-    core = set(LAYERS[0])
+    core = tuple(p for p in LAYERS[0] if p != "wp_data")
     bad = sorted(f"{m} imports {n}" for m, deps in GRAPH.items() if in_package(m, ("wp_data.lerobot",))
-                 for n in deps if not in_package(n, ("wp_data.lerobot",)) and n not in core)
+                 for n in deps if not in_package(n, ("wp_data.lerobot", *core)))
     assert bad == [], bad
 
 
 def test_only_the_executor_starts_processes_or_ray():
     bad = sorted(f"{m} imports {sorted(imports(f) & PROCESS_MODULES)}" for m, f in MODULES.items()
-                 if m != "wp_data.executor" and imports(f) & PROCESS_MODULES)
+                 if m != "wp_data.core.executor" and imports(f) & PROCESS_MODULES)
     assert bad == [], bad
 
 

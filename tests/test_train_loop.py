@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from train_synthetic import cached_demo
 from wp_data.cli import main
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.train.loop import build_recipe_shards, train
 from wp_data.train.recipe import load_recipe
 
@@ -102,7 +102,7 @@ def test_tiny_recipe_beats_the_mean_action_baseline(demo, tmp_path, capsys):
     assert 0.2 < metrics[-1]["drop_rate_realised"] < 0.4         # sample mode, 0.3 over 200 x 16 draws
     assert (tmp_path / "run" / "tb").is_dir()
 
-    from wp_data.train.runtime import load_policy
+    from wp_data.policies.checkpoint import load_policy
     policy = load_policy(tmp_path / "run")                        # no WAM: the learned null tokens
     policy.reset()
     rng = np.random.default_rng(0)
@@ -120,7 +120,7 @@ def test_tiny_recipe_beats_the_mean_action_baseline(demo, tmp_path, capsys):
 
 
 def test_a_nan_prior_stops_training_naming_the_step_and_the_episodes(demo, tmp_path, capsys):
-    from wp_data.outputs import sha256_file
+    from wp_data.core.outputs import sha256_file
     recipe = small(demo, tmp_path / "shards", "train.steps=1")
     shards = tmp_path / "shards"
     m = json.loads((shards / "manifest.json").read_text())
@@ -222,7 +222,7 @@ def _files(run: Path) -> dict:
 
 
 def test_resume_with_a_changed_recipe_is_refused_before_anything_is_written(demo, tmp_path, capsys):
-    from wp_data.train.runtime import load_policy
+    from wp_data.policies.checkpoint import load_policy
     recipe = small(demo, tmp_path / "shards", "train.steps=4", "train.ckpt_every=2")
     train(recipe, tmp_path / "run", progress=False, stop_after=2)
     before = _files(tmp_path / "run")

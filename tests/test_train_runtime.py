@@ -9,8 +9,8 @@ import pytest
 from blob_episodes import untrained_wam_dir
 from train_synthetic import cached_demo
 from wp_data.cli import main
-from wp_data.errors import UserError
-from wp_data.train.runtime import load_policy
+from wp_data.core.errors import UserError
+from wp_data.policies.checkpoint import load_policy
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """Every number a user types is bounded in one place, and a test enumerates them.
 
-Profile fields: every numeric field of every section of `wp_data.profile.Profile`, found by
+Profile fields: every numeric field of every section of `wp_data.core.profile.Profile`, found by
 walking the pydantic models (a new field is enumerated without a line here), is fed NaN, inf,
 1e12 and a string longer than any profile string may be; each must be refused by `load_profile`
 as a `ProfileError` that names the field, never accepted and never a traceback. A 10 MB profile
@@ -25,7 +25,7 @@ import pytest
 import yaml
 from pydantic import BaseModel
 
-from wp_data.profile import MAX_STRING, Profile, ProfileError, load_profile
+from wp_data.core.profile import MAX_STRING, Profile, ProfileError, load_profile
 
 BAD = {"nan": ".nan", "inf": ".inf", "huge": "1.0e12", "string": None}
 
@@ -147,7 +147,7 @@ import time  # noqa: E402
 import annotated_types  # noqa: E402
 
 from wp_data.cli import build_parser, main, ranges  # noqa: E402
-from wp_data.errors import UserError  # noqa: E402
+from wp_data.core.errors import UserError  # noqa: E402
 
 RANGES_TYPES = (ranges.Number, ranges.Checked)
 TEN_MB = "9" * 10_000_000

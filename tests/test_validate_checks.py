@@ -10,8 +10,8 @@ import pytest
 
 from validate_episodes import (FPS, camera, clean_episode, keyed, reintegrate,
                                   set_gripper_state, vector)
-from wp_data.errors import UserError
-from wp_data.profile import Profile
+from wp_data.core.errors import UserError
+from wp_data.core.profile import Profile
 from wp_data.validate import Config, check_episode
 from wp_data.validate.camera_sync import check_streams, check_timestamps
 from wp_data.validate.evidence import Evidence

@@ -21,7 +21,7 @@ from recording_factory import write_teleop_recording
 from validate_episodes import clean_episode, reintegrate
 from wp_data.cli import main
 from wp_data.lerobot.writer import write_dataset
-from wp_data.profile import load_profile
+from wp_data.core.profile import load_profile
 from wp_data.validate import validate
 
 NEW = {"SMOOTHNESS_LOW", "JOINT_LIMIT_SATURATION", "TRAJECTORY_INCONSISTENT", "ENDPOINT_DISAGREEMENT",

@@ -15,7 +15,7 @@ import yaml
 from recording_factory import TOPICS, write_teleop_recording
 from validate_episodes import keyed
 from wp_data.cli import main
-from wp_data.profile import load_profile
+from wp_data.core.profile import load_profile
 from wp_data.validate import validate
 
 PROFILE = "pipelines/teleop_ros2_panda.yaml"

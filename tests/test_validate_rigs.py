@@ -16,8 +16,8 @@ import yaml
 from rigs import RIGS, write_rig
 from validate_episodes import camera
 from wp_data.cli import main
-from wp_data.model import AlignedEpisode
-from wp_data.profile import Profile
+from wp_data.core.episode import AlignedEpisode
+from wp_data.core.profile import Profile
 from wp_data.validate import Config, check_episode
 from wp_data.validate.camera_sync import check_streams
 from wp_data.validate.evidence import Evidence

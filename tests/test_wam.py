@@ -16,11 +16,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from blob_episodes import shared_blob_dataset  # noqa: E402
 
 from wp_data.cli import main  # noqa: E402
-from wp_data.errors import UserError  # noqa: E402
-from wp_data.serving.protocol import Client, serve  # noqa: E402
+from wp_data.core.errors import UserError  # noqa: E402
+from wp_data.wire.protocol import Client, serve  # noqa: E402
 from wp_data.wam.interface import WamBatch  # noqa: E402
 from wp_data.serving.wam_server import handle, wam_metadata  # noqa: E402
-from wp_data.wam.source import open_wam  # noqa: E402
+from wp_data.wam.open import open_wam  # noqa: E402
 from wp_data.wam.tiny import TinyWam  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

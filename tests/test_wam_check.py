@@ -7,7 +7,7 @@ import types
 import numpy as np
 import pytest
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.sim.evaluation import wam_check
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from wp_data.cli import main
-from wp_data.model import AlignedEpisode
+from wp_data.core.episode import AlignedEpisode
 from wp_data.shards import load_manifest
 from wp_data.wam.tiny import TinyWam
 
@@ -124,7 +124,7 @@ def test_no_panda_dims_are_written_in_the_wam_shards_and_cache_code():
 def test_ingest_repo_id_reaches_the_cache_identity_and_the_hub_card(rig, tmp_path):
     import shutil
     from wp_data.cache.prior_cache import dataset_identity
-    from wp_data.hub import dataset_card
+    from wp_data.hub.transfer import dataset_card
     _, ds, _ = rig
     copy = tmp_path / "ds"
     shutil.copytree(ds, copy)

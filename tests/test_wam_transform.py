@@ -20,11 +20,11 @@ from blob_episodes import shared_blob_dataset  # noqa: E402
 
 from wp_data.cache.precompute import PrecomputeOptions, precompute  # noqa: E402
 from wp_data.cache.prior_cache import PriorCache  # noqa: E402
-from wp_data.errors import UserError  # noqa: E402
+from wp_data.core.errors import UserError  # noqa: E402
 from wp_data.lerobot.reader import DatasetReader  # noqa: E402
 from wp_data.wam.interface import WamBatch  # noqa: E402
 from wp_data.wam.live import LivePriors, live_cameras  # noqa: E402
-from wp_data.wam.source import open_wam  # noqa: E402
+from wp_data.wam.open import open_wam  # noqa: E402
 from wp_data.wam.transform import input_transform, libero_proprio  # noqa: E402
 
 EPISODE = 2
@@ -60,7 +60,7 @@ def served(flip_wam):
 def cosmos_served(flip_wam):
     """The same WAM as a plain Cosmos Policy server: no batched form, one `infer` per frame."""
     import asyncio
-    from wp_data.serving.protocol import serve
+    from wp_data.wire.protocol import serve
     from wp_data.serving.wam_server import handle, wam_metadata
     from wp_data.wam.tiny import TinyWam
 

@@ -14,7 +14,7 @@ import pytest
 from lerobot_rig import SO100_NAMES, so100_episode, write_lerobot_dataset, write_so100
 from servers import in_thread
 from wp_data.cli import main
-from wp_data.serving.protocol import Client
+from wp_data.wire.protocol import Client
 from wp_data.wam.tiny import TinyWam
 
 WAM_SMALL = ["--steps", "10", "--batch-size", "8", "--width", "8"]
@@ -111,7 +111,7 @@ def test_frames_too_large_for_one_request_go_in_fewer_per_request(rigs, tmp_path
     a frame, so 32 of them would be refused unread on every retry. Here 48x64 frames, 40 kB."""
     from wp_data.serving.wam_server import serve_wam
     from wp_data.wam.interface import WamBatch
-    from wp_data.wam.source import open_wam
+    from wp_data.wam.open import open_wam
     data, wam, _ = rigs["so100"]
     url = in_thread(lambda ready: serve_wam(str(wam), port=0, ready=ready, max_bytes=40_000))
     img = np.zeros((8, 48, 64, 3), np.uint8)
@@ -127,7 +127,7 @@ def test_frames_too_large_for_one_request_go_in_fewer_per_request(rigs, tmp_path
 
 def test_live_priors_through_the_server_are_the_local_ones(rigs):
     from wp_data.wam.live import LivePriors
-    from wp_data.wam.source import open_wam
+    from wp_data.wam.open import open_wam
     data, wam, url = rigs["so100"]
     rng = np.random.default_rng(0)
     obs = {"laptop": rng.integers(0, 255, (48, 64, 3), np.uint8), "phone": rng.integers(0, 255, (48, 64, 3), np.uint8),
@@ -141,7 +141,7 @@ def test_live_priors_through_the_server_are_the_local_ones(rigs):
 def test_a_view_named_like_a_protocol_field_cannot_be_served():
     from types import SimpleNamespace
 
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     from wp_data.serving.wam_server import check_view_names
     with pytest.raises(UserError, match="'lang'"):
         check_view_names(SimpleNamespace(views=["lang", "phone"]))

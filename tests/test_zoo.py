@@ -96,7 +96,7 @@ def full_path(d: zoo.Draw, here: Path) -> None:
     assert run(["train", *recipe, "--out", here / "run", "train.steps=2", *MODEL]) == 0, d
     # served from a process of its own: a server thread left in this one would be inherited
     # half-locked by the next test's forked workers (validate, ingest pools)
-    from wp_data.serving.protocol import Client
+    from wp_data.wire.protocol import Client
     port = free_port()
     log = open(here / "serve.log", "w")
     server = subprocess.Popen([sys.executable, "-m", "wp_data.cli", "serve", "policy", str(here / "run"),

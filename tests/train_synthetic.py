@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode
+from wp_data.core.episode import AlignedEpisode
 
 TASKS = ["reach the red target", "reach the blue target"]
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode, RawStream
+from wp_data.core.episode import AlignedEpisode, RawStream
 
 FPS = 20.0
 STEP = 0.01          # state moves STEP * action per frame

@@ -12,7 +12,7 @@ sys.path.insert(0, str(REPO / "tests"))          # the real-writer factories liv
 # for them, e.g. `WP_RESULTS_DIR=benchmarks/results ./wp test tests/reliability` (docs/reliability.md)
 RESULTS = Path(os.environ.get("WP_RESULTS_DIR") or Path(tempfile.gettempdir()) / "wp_data_results")
 
-from wp_data.outputs import sha256_file as sha256  # noqa: E402  (one file-hash helper)
+from wp_data.core.outputs import sha256_file as sha256  # noqa: E402  (one file-hash helper)
 
 
 def tree_hashes(root: Path) -> dict[str, str]:

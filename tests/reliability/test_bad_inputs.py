@@ -289,7 +289,7 @@ def bad_cache_shard(tmp: Path, base: dict) -> Case:
 
 def cache_wrong_shape(tmp: Path, base: dict) -> Case:
     """A shard rewritten with latents of another shape; its sha256 updated, so only the shape tells."""
-    from wp_data.outputs import sha256_file
+    from wp_data.core.outputs import sha256_file
     cache = copy_of(tmp, base, "cache")
     shard = cache / "shards" / "shard-00000.npy"
     rows = np.load(shard, allow_pickle=False)
@@ -333,7 +333,7 @@ def train_case(tmp: Path, base: dict, shards: Path, words: list[str], *extra: st
     run = tmp / "run"
     run.mkdir()
     (run / "keep.txt").write_text("an earlier run's file")
-    from wp_data.outputs import mark_output
+    from wp_data.core.outputs import mark_output
     mark_output(run, "train")   # an earlier run: the output rule lets train proceed to its input checks
     return Case(["train", "--recipe", str(TRAIN_RECIPE), "--out", str(run), f"data.dataset={base['ds']}",
                  f"data.cache={base['cache']}", f"data.shards={shards}", "data.image_size=32", "data.horizon=4",
@@ -577,7 +577,7 @@ CASES: dict[str, Callable[[Path, dict], Case]] = {
     # pipeline files
     "pipeline_not_yaml": lambda t, b: pipeline_case(t, b, "name: x\nstages: [\n", ["cannot read"]),
     "pipeline_no_stages": lambda t, b: pipeline_case(t, b, "name: x\n", ["stages"]),
-    "pipeline_unknown_variable": lambda t, b: pipeline_case(t, b, f"name: x\nout: {t / 'pipe_out'}\nstages:\n  - name: a\n    call: wp_data.ingest:ingest\n    args: {{sources: ['{{nope}}'], out: '{t / 'out'}'}}\n", ["unknown variable", "nope"], named=False),
+    "pipeline_unknown_variable": lambda t, b: pipeline_case(t, b, f"name: x\nout: {t / 'pipe_out'}\nstages:\n  - name: a\n    call: wp_data.ingest.run:ingest\n    args: {{sources: ['{{nope}}'], out: '{t / 'out'}'}}\n", ["unknown variable", "nope"], named=False),
     "pipeline_not_utf8": lambda t, b: pipeline_case(t, b, b"name: \xff\xfe\n", ["cannot read"]),
     # train recipes
     "recipe_unknown_key": lambda t, b: recipe_case(t, b, TRAIN_RECIPE.read_text() + "\nextra: 1\n", ["extra"]),

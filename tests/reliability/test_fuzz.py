@@ -20,8 +20,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from reliability.common import REPO, RESULTS
-from wp_data.errors import UserError
-from wp_data.serving.protocol import ProtocolError, packb, unpackb
+from wp_data.core.errors import UserError
+from wp_data.wire.protocol import ProtocolError, packb, unpackb
 
 RUNS: Counter = Counter()
 FAST = dict(deadline=None, derandomize=True, database=None,
@@ -52,7 +52,7 @@ def recordings():
 
 
 def _profile():
-    from wp_data.profile import load_profile
+    from wp_data.core.profile import load_profile
     p = load_profile(REPO / "pipelines" / "teleop_ros2_panda.yaml")
     p.episodes.split = "per_file"
     return p
@@ -156,7 +156,7 @@ def _answered(handler, request: dict, specific: bool) -> None:
     """The server's path: the request crosses the wire (msgpack), `protocol.respond` answers.
     With `specific`, the handler itself must answer (a UserError message naming the field),
     not fall through to the generic 'SomeError: ...' answer of the protocol layer."""
-    from wp_data.serving.protocol import decode_request, respond
+    from wp_data.wire.protocol import decode_request, respond
     req = decode_request(packb(request))
     if specific:
         response = handler(req)
@@ -186,7 +186,7 @@ def _wam_fuzz(tiny_wam, specific: bool, n: int) -> None:
 
 
 def _policy_fuzz(specific: bool, n: int) -> None:
-    from wp_data.sim.evaluation.policies import RandomPolicy
+    from wp_data.policies.adapters import RandomPolicy
     from wp_data.serving.policy_server import policy_handler
     handle = policy_handler(RandomPolicy())
     example = st.fixed_dictionaries({}, optional={"image": st.lists(arrays | values, max_size=3) | values,
@@ -220,8 +220,8 @@ def test_serve_policy_bad_fields_get_specific_messages():
 # ---------------------------------------------------------------- YAML loaders
 
 def _loaders():
-    from wp_data.pipeline import load_pipeline
-    from wp_data.profile import load_profile
+    from wp_data.pipeline.run import load_pipeline
+    from wp_data.core.profile import load_profile
     from wp_data.train.recipe import load_recipe
     return {"profile": (load_profile, REPO / "pipelines" / "libero_hdf5.yaml"),
             "pipeline": (load_pipeline, REPO / "pipelines" / "demo.yaml"),

@@ -126,7 +126,7 @@ def test_a_jpeg_the_decoder_warns_about_quarantines_its_episode(tmp_path, capfd)
 def roll_near_pi_episode(T: int = 150):
     """A state dimension whose mean is large against its spread (a roll angle near pi)."""
     import numpy as np
-    from wp_data.model import AlignedEpisode
+    from wp_data.core.episode import AlignedEpisode
     rng = np.random.default_rng(0)
     state = np.c_[rng.normal(0, 0.3, (T, 3)), 3.1 + 0.005 * rng.standard_normal(T),
                   rng.normal(0, 0.01, (T, 4))].astype(np.float32)

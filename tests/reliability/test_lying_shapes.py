@@ -12,7 +12,7 @@ import pytest
 from reliability.common import REPO  # noqa: F401  (puts tests/ on the path for the factories)
 from wp_data.cli import main
 from wp_data.lerobot.reader import DatasetReader
-from wp_data.model import SourceError
+from wp_data.core.episode import SourceError
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """A local dataset never touches the network, whatever the environment says (issue 14 item 4).
 
 Run as a real process with HF_HUB_OFFLINE unset and HF_ENDPOINT pointing at a closed port.
-Segments are written through lerobot (inside `wp_data.offline.local_only`), and merging a
+Segments are written through lerobot (inside `wp_data.core.offline.local_only`), and merging a
 staged segment with a missing meta file is refused with the file's name: lerobot's
 metadata load would instead ask the Hub which versions exist (`get_safe_version` ->
 `list_repo_refs`); the merge (`wp_data.lerobot.merge`) reads the files itself."""
@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, "tests")
 from train_synthetic import make_episode
 from wp_data.lerobot.writer import SegmentWriter, aggregate
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 import huggingface_hub.constants as c
 assert not c.HF_HUB_OFFLINE, "the environment must leave the Hub online for this test"
 root = Path(sys.argv[1])

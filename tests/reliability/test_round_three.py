@@ -18,7 +18,7 @@ import pytest
 
 from reliability.common import sha256
 from wp_data.cli import build_parser, main, output_path
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 @pytest.fixture(scope="module")
@@ -257,7 +257,7 @@ def test_validate_reports_an_info_shape_the_data_does_not_have(base, tmp_path):
 # ---------------------------------------------------------------- item 5: a crash leaves nothing it cannot resume
 
 def test_a_crashed_stage_leaves_no_staging_and_its_earlier_output_in_place(tmp_path, monkeypatch, capsys):
-    from wp_data import outputs
+    from wp_data.core import outputs
     out = tmp_path / "out"
     with outputs.staged_dir(out, "toy") as tmp:
         tmp.mkdir()

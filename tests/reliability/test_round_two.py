@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import pytest
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 # ---------------------------------------------------------------- item 10: library arguments
 
 def test_library_functions_range_check_what_a_caller_passes(tmp_path):
     from wp_data.cache.episode_worker import PrecomputeOptions
-    from wp_data.ingest import ingest
+    from wp_data.ingest.run import ingest
     from wp_data.shards import build_shards
     from wp_data.wam.training import TrainOptions
     with pytest.raises(UserError, match=r"shard rows 0 is out of range: expected >= 1"):
@@ -93,7 +93,7 @@ def test_a_frame_over_the_cap_is_refused_from_its_header(which, tmp_path):
     were ever sent, so the server never waited to read it whole; then it keeps serving."""
     import numpy as np
     from reliability.test_servers import policy_request, start_server, stop, wam_request
-    from wp_data.serving.protocol import Client
+    from wp_data.wire.protocol import Client
     if which == "wam":
         from blob_episodes import untrained_wam_dir
         proc, url = start_server(["serve", "wam", str(untrained_wam_dir(tmp_path / "wam")), "--max-mb", "2"],
@@ -113,7 +113,7 @@ def test_a_frame_over_the_cap_is_refused_from_its_header(which, tmp_path):
 def test_serve_policy_caps_the_openpi_path_too():
     import numpy as np
     from wp_data.serving.policy_server import policy_handler
-    from wp_data.sim.evaluation.policies import RandomPolicy
+    from wp_data.policies.adapters import RandomPolicy
     handle = policy_handler(RandomPolicy(), max_bytes=1_000_000)
     obs = {"observation/wrist_image": np.zeros((32, 32, 3), np.uint8), "observation/state": np.zeros(8, np.float32),
            "prompt": "lift"}
@@ -127,7 +127,7 @@ import sys, time
 import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
-from wp_data.serving.protocol import packb
+from wp_data.wire.protocol import packb
 url, seconds = sys.argv[1], float(sys.argv[2])
 side = 2830                                            # 2 views of 2830x2830x3: 48 MB
 big = packb({"type": "infer", "primary": np.zeros((side, side, 3), np.uint8),
@@ -158,7 +158,7 @@ def test_big_clients_do_not_slow_a_small_one(tmp_path):
     from blob_episodes import untrained_wam_dir
     from reliability.common import REPO
     from reliability.test_servers import start_server, stop, wam_request
-    from wp_data.serving.protocol import Client
+    from wp_data.wire.protocol import Client
     proc, url = start_server(["serve", "wam", str(untrained_wam_dir(tmp_path / "wam"))], "serving WAM")
     try:
         with Client(url) as small:

@@ -106,9 +106,9 @@ def test_no_unsafe_loading_in_wp_data():
 
 def test_yaml_loaders_refuse_python_tags(tmp_path):
     """The loaders really are safe: a python/object tag is an error, not code run."""
-    from wp_data.errors import UserError
-    from wp_data.pipeline import load_pipeline
-    from wp_data.profile import load_profile
+    from wp_data.core.errors import UserError
+    from wp_data.pipeline.run import load_pipeline
+    from wp_data.core.profile import load_profile
     from wp_data.train.recipe import load_recipe
     marker = tmp_path / "pwned"
     bad = tmp_path / "bad.yaml"
@@ -127,7 +127,7 @@ BAD_NAMES = ["../escape", "a/../../b", "/abs/path", "..", "x/y", "a\\..\\b", "",
 @pytest.mark.parametrize("split", BAD_NAMES)
 def test_export_refuses_split_names_that_leave_the_folder(split, tmp_path):
     from wp_data.cache.worldpilot_npz import export_npz
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     out = tmp_path / "a" / "b" / "out"
     out.mkdir(parents=True)
     with pytest.raises(UserError, match="split"):
@@ -138,7 +138,7 @@ def test_export_refuses_split_names_that_leave_the_folder(split, tmp_path):
 @pytest.mark.parametrize("split", BAD_NAMES)
 def test_import_refuses_split_names_that_leave_the_folder(split, tmp_path):
     from wp_data.cache.worldpilot_npz import import_npz
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     with pytest.raises(UserError, match="split"):
         import_npz(tmp_path, tmp_path / "cache", split)
     assert not (tmp_path / "cache").exists()
@@ -147,8 +147,8 @@ def test_import_refuses_split_names_that_leave_the_folder(split, tmp_path):
 @pytest.mark.parametrize("repo_id", ["../../etc", "owner/../../x", "/abs/x", "owner/name/extra", "a b/c",
                                      "owner/", "owner/na..me"])
 def test_hub_refuses_bad_repo_ids_before_any_path(repo_id, tmp_path):
-    from wp_data.errors import UserError
-    from wp_data.hub import plan_push, pull
+    from wp_data.core.errors import UserError
+    from wp_data.hub.transfer import plan_push, pull
     with pytest.raises(UserError, match="repo"):
         plan_push(tmp_path, repo_id)
     out = tmp_path / "pulled"
@@ -159,7 +159,7 @@ def test_hub_refuses_bad_repo_ids_before_any_path(repo_id, tmp_path):
 
 def test_good_names_pass():
     from wp_data.cache.worldpilot_npz import check_split_name
-    from wp_data.hub import check_repo_id
+    from wp_data.hub.transfer import check_repo_id
     for s in ("libero_10_no_noops_1.0.0_lerobot", "train", "val-2"):
         assert check_split_name(s) == s
     for r in ("IPEC-COMMUNITY/libero_10_no_noops_1.0.0_lerobot", "me/cache.v2"):
@@ -178,7 +178,7 @@ def test_a_300_character_split_is_a_clear_error_not_an_os_error(tmp_path, capsys
 
 def test_export_refuses_to_write_through_a_symlinked_split_folder(tmp_path):
     from wp_data.cache.worldpilot_npz import export_npz
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     elsewhere = tmp_path / "someone_elses"
     elsewhere.mkdir()
     (tmp_path / "out").mkdir()

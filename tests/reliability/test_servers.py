@@ -23,7 +23,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from reliability.common import REPO, RESULTS
-from wp_data.serving.protocol import MAX_MESSAGE_BYTES, Client, packb, serve, unpackb
+from wp_data.wire.protocol import MAX_MESSAGE_BYTES, Client, packb, serve, unpackb
 
 CLIENTS, REQUESTS = 8, 200
 
@@ -216,7 +216,7 @@ def test_load_8_clients_x_200_requests_without_errors(wam_server):
 def test_respond_turns_handler_failures_into_error_answers():
     """The protocol layer's last line: a raising handler, or an answer that cannot be packed
     (an object array), still produces an error map on the wire."""
-    from wp_data.serving.protocol import respond
+    from wp_data.wire.protocol import respond
 
     def boom(request):
         raise RuntimeError("model fell over")
@@ -252,7 +252,7 @@ class ThreadServer:
 
 
 def test_client_times_out_on_a_silent_server_and_names_a_closed_connection():
-    from wp_data.serving.protocol import ProtocolError
+    from wp_data.wire.protocol import ProtocolError
 
     def slow(request):
         time.sleep(float(request.get("sleep", 0)))

@@ -16,7 +16,7 @@ import torch
 
 import wp_data.cache.precompute  # noqa: F401
 import wp_data.cli
-import wp_data.ingest  # noqa: F401
+import wp_data.ingest.run  # noqa: F401
 import wp_data.train.loop  # noqa: F401
 import wp_data.shards  # noqa: F401
 

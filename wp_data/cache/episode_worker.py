@@ -1,4 +1,4 @@
-"""The per-episode work of `precompute`, the same wherever `wp_data.executor` runs it.
+"""The per-episode work of `precompute`, the same wherever `wp_data.core.executor` runs it.
 
 An `EpisodeWorker` holds one dataset reader and one WAM (embedded, or a server connection)
 and turns an episode into its priors: decode every frame once, feed the WAM through the
@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
-from wp_data.errors import UserError, check_range
+from wp_data.core.errors import UserError, check_range
 from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_wam_output
 from wp_data.wam.live import IMAGE_PREFIX
-from wp_data.wam.source import open_wam
+from wp_data.wam.open import open_wam
 from wp_data.wam.transform import WamInputTransform, input_transform
 
 

@@ -7,7 +7,7 @@ resumed run, feed the model the very same batches and get the same bytes). Rows 
 into fixed-size shards in global order; each shard appears by an atomic rename, the index
 and manifest last. A plan file pins what is being built: a rerun after kill -9 keeps the
 intact leading shards and recomputes from the episode that straddles the first missing
-one. The output follows `wp_data.outputs`: one writer at a time (a lock), never over an
+one. The output follows `wp_data.core.outputs`: one writer at a time (a lock), never over an
 input or a folder precompute did not write unless --overwrite, non-finite priors stop it.
 """
 from __future__ import annotations
@@ -26,14 +26,14 @@ from wp_data.cache.episode_worker import (EpisodeWorker, PrecomputeOptions, data
                                           episode_priors, open_worker)
 from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preprocessing, WamIdentity,
                                        complete_shards, dataset_identity, read_manifest, row_dtype)
-from wp_data.errors import UserError
-from wp_data.executor import Executor, prefetch
+from wp_data.core.errors import UserError
+from wp_data.core.executor import Executor, prefetch
 from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
-from wp_data.outputs import (MARKER, check_writable, claim_output, mark_output, read_marker, remove_output,
+from wp_data.core.outputs import (MARKER, check_writable, claim_output, mark_output, read_marker, remove_output,
                              require_finite, write_text)
 from wp_data.wam.interface import Wam, WamOutput, WamSpec
-from wp_data.wam.source import is_server
+from wp_data.wam.open import is_server
 from wp_data.wam.transform import WamInputTransform
 
 __all__ = ["PrecomputeOptions", "precompute", "parse_views"]

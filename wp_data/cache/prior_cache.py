@@ -29,8 +29,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from wp_data.lerobot.reader import DatasetReader
-from wp_data.errors import UserError
-from wp_data.outputs import save_npy, sha256_file, write_json
+from wp_data.core.errors import UserError
+from wp_data.core.outputs import save_npy, sha256_file, write_json
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"

@@ -19,8 +19,8 @@ from tqdm import tqdm
 from wp_data.cache.prior_cache import (DEFAULT_SHARD_ROWS, CacheError, CacheWriter, DatasetIdentity,
                                        PriorCache, WamIdentity, check_lengths, dataset_identity,
                                        episode_lengths, sha256_file)
-from wp_data.errors import UserError
-from wp_data.outputs import (MARKER, check_output, claim_output, mark_output, output_lock, own_output,
+from wp_data.core.errors import UserError
+from wp_data.core.outputs import (MARKER, check_output, claim_output, mark_output, output_lock, own_output,
                              read_marker, remove_output, what_is, write_stream)
 
 KEYS = {"future_image_latents": np.float16, "action_chunk": np.float16, "value": np.float32}
@@ -157,7 +157,7 @@ def import_npz(src: str | Path, out: str | Path, split: str | None = None, datas
                shard_rows: int = DEFAULT_SHARD_ROWS, wam_name: str | None = None, overwrite: bool = False) -> dict:
     """Read a World Pilot cache split into a prior cache at `out`; returns its manifest.
 
-    `out` follows the output rule (`wp_data.outputs`): new or empty, or replaced with `overwrite`."""
+    `out` follows the output rule (`wp_data.core.outputs`): new or empty, or replaced with `overwrite`."""
     folder = _split_dir(Path(src), split)
     files = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := EPISODE_FILE.fullmatch(p.name)))
     if not files:

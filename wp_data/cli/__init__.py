@@ -33,7 +33,7 @@ def output_path(text: str) -> Path:
     """The argparse type of every argument that names a file or folder the command writes
     (--out, --json, --html, --write-profile). It is the declaration: a test walks every command
     and fails on an output-looking argument without it. The command itself applies the output
-    rule (`wp_data.outputs`: never an input, never a user's file)."""
+    rule (`wp_data.core.outputs`: never an input, never a user's file)."""
     if not text.strip():
         raise argparse.ArgumentTypeError("an empty path: name the file or folder to write")
     return Path(text)
@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
-    from wp_data.malloc import limit_arenas
+    from wp_data.core.malloc import limit_arenas
     limit_arenas()     # before any thread starts: hours of frames must not fragment the heap
     parser = build_parser()
     try:
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "handler", None):
         parser.print_help()
         return 0
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     try:
         return int(args.handler(args) or 0)
     except UserError as e:

@@ -61,6 +61,6 @@ def _info(args) -> int:
 
 
 def _schema(args) -> int:
-    from wp_data.schemas import render
+    from wp_data.pipeline.schemas import render
     print(render("cache_manifest.schema.json"), end="")
     return 0

@@ -17,7 +17,7 @@ def register(cli) -> None:
 
 
 def _push(args) -> int:
-    from wp_data.hub import push
+    from wp_data.hub.transfer import push
     plan = push(args.path, args.repo_id, args.dry_run, args.private)
     print(plan.summary())
     if args.dry_run:
@@ -27,6 +27,6 @@ def _push(args) -> int:
 
 
 def _pull(args) -> int:
-    from wp_data.hub import pull
+    from wp_data.hub.transfer import pull
     print(f"pulled {args.repo_id} to {pull(args.repo_id, args.out, args.revision)}")
     return 0

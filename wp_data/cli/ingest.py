@@ -6,13 +6,13 @@ import sys
 
 from wp_data.cli import output_path
 from wp_data.cli import ranges
-from wp_data.executor import ENGINES
+from wp_data.core.executor import ENGINES
 
 
 def _ingest(args) -> int:
     from pathlib import Path
-    from wp_data.ingest import grouped_reasons, ingest
-    from wp_data.outputs import own_output
+    from wp_data.ingest.run import grouped_reasons, ingest
+    from wp_data.core.outputs import own_output
     if own_output(Path(args.out), "ingest"):
         print(f"{args.out}: replacing the dataset an earlier ingest wrote there", file=sys.stderr)
     report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
@@ -34,8 +34,8 @@ def _ingest(args) -> int:
 
 
 def _inspect(args) -> int:
-    from wp_data.inspect import inspect_recording, print_report, write_starter_profile
-    from wp_data.outputs import check_file_output
+    from wp_data.ingest.inspect import inspect_recording, print_report, write_starter_profile
+    from wp_data.core.outputs import check_file_output
     if args.write_profile:   # never the recording itself or inside it; a user's file only with --overwrite
         check_file_output(args.write_profile, "inspect", inputs=[args.src], overwrite=args.overwrite)
     report = inspect_recording(args.src, progress=not args.json)

@@ -8,7 +8,7 @@ from wp_data.cli import output_path, ranges
 
 
 def _run(args) -> int:
-    from wp_data.pipeline import parse_sets, run_pipeline
+    from wp_data.pipeline.run import parse_sets, run_pipeline
     records = run_pipeline(args.pipeline, out=args.out, preset=args.preset, overrides=parse_sets(args.set),
                            only=args.only.split(",") if args.only else None, force=args.force)
     ran = sum(r["status"] == "ran" for r in records)
@@ -17,7 +17,7 @@ def _run(args) -> int:
 
 
 def _demo(args) -> int:
-    from wp_data.demo import demo
+    from wp_data.examples.demo import demo
     start = time.perf_counter()
     records = demo(args.out, quick=args.quick, force=args.force)
     # the last stage is the summary; its outputs say where it wrote
@@ -29,7 +29,7 @@ def _demo(args) -> int:
 
 
 def _summarize(args) -> int:
-    from wp_data.pipeline import run_stage
+    from wp_data.pipeline.run import run_stage
     summary = run_stage(args.pipeline, "summary", out=args.out)
     print(f"wrote {summary['markdown']} and {summary['markdown'].with_suffix('.html')}")
     return 0
@@ -37,7 +37,7 @@ def _summarize(args) -> int:
 
 def _probe(args) -> int:
     from wp_data.serving.probe import probe
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     if not (args.wam or args.policy or args.sim):
         raise UserError("probe: give at least one of --wam, --policy, --sim")
     rows = probe(args.wam, args.policy, args.sim, args.image_size)

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 from wp_data.cli import output_path, ranges
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 def _quiet_robosuite() -> None:
@@ -135,7 +135,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _check_priors(policy: str, wam: str | None, no_priors: bool) -> None:
     if Path(policy).is_dir():
-        from wp_data.train.runtime import check_priors
+        from wp_data.policies.checkpoint import check_priors
         check_priors(policy, wam, no_priors)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from wp_data.cli import output_path
 from wp_data.cli import ranges
-from wp_data.executor import ENGINES
+from wp_data.core.executor import ENGINES
 
 
 def register(cli) -> None:
@@ -75,7 +75,7 @@ def _train(args: argparse.Namespace) -> int:
         from wp_data.train.smoke import run_smoke
         return 0 if run_smoke(args.recipe, args.overrides, args.out, steps=args.smoke_steps) else 1
     if args.out is None:
-        from wp_data.errors import UserError
+        from wp_data.core.errors import UserError
         raise UserError("--out RUN is required: the run folder to write (e.g. --out runs/panda)")
     from wp_data.train.loop import train_recipe
     result = train_recipe(args.recipe, args.out, args.overrides, resume=args.resume, overwrite=args.overwrite,

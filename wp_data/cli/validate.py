@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from wp_data.cli import output_path, ranges
-from wp_data.executor import ENGINES
+from wp_data.core.executor import ENGINES
 
 
 def register(cli) -> None:

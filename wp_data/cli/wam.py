@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from wp_data.cli import output_path
 from wp_data.cli import ranges
-from wp_data.executor import ENGINES
+from wp_data.core.executor import ENGINES
 
 
 def register(cli) -> None:
@@ -55,7 +55,7 @@ def register(cli) -> None:
 
 
 def parse_episodes(text: str | None) -> list[int] | None:
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     if not text:
         return None
     out: list[int] = []

@@ -14,7 +14,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from wp_data.yaml_files import read_mapping, validated
+from wp_data.core.yaml_files import read_mapping, validated
 
 HERE = Path(__file__).parent
 

@@ -23,7 +23,7 @@ import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from wp_data import outputs
+from wp_data.core import outputs
 from wp_data.embodiments import embodiment
 from wp_data.lerobot.features import gripper_dims, vector_dim, vector_names
 
@@ -74,7 +74,7 @@ def from_block(block: dict, where: str = "meta/info.json") -> DatasetConventions
 
 def _gripper_column(d: dict, where: str) -> GripperColumn:
     """A block's gripper entry, checked: metadata is input, and a hand-edited one must fail in a line."""
-    from wp_data.errors import UserError
+    from wp_data.core.errors import UserError
     try:
         col = GripperColumn(**d)
     except TypeError as e:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 def vector_dim(features: dict, key: str) -> int:

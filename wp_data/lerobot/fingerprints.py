@@ -161,7 +161,7 @@ def episode_image_stats(root: str | Path, info: dict) -> dict[int, dict[str, dic
 def write_fingerprints(root: str | Path) -> None:
     """Thumbnail each episode's `stored_frames` of every video, decoded by the dataset reader
     (the frames every stage sees); write meta/wp_frames.json."""
-    from wp_data import outputs
+    from wp_data.core import outputs
     from wp_data.lerobot.reader import DatasetReader
     root = Path(root)
     out: dict[str, dict] = {}

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data import outputs
-from wp_data.errors import UserError
+from wp_data.core import outputs
+from wp_data.core.errors import UserError
 
 META = Path("meta")
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}

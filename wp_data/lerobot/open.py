@@ -35,10 +35,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.lerobot import fingerprints as fp
 from wp_data.lerobot.reader import DatasetReader, column_array
-from wp_data.model import SourceError
+from wp_data.core.episode import SourceError
 
 FRAMES_PER_CAMERA = 3
 # nearer another camera's thumbnail than its own by this much (0..255) is a swap even within

@@ -38,8 +38,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from wp_data.errors import UserError
-from wp_data.model import AlignedEpisode, SourceError
+from wp_data.core.errors import UserError
+from wp_data.core.episode import AlignedEpisode, SourceError
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data import outputs
+from wp_data.core import outputs
 
 EXACT = ("min", "max", "mean", "std")
 RENUMBERED = ("index", "episode_index", "task_index")

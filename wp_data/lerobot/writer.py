@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data import outputs
+from wp_data.core import outputs
 from wp_data.lerobot import conventions
 from wp_data.lerobot.stats import rewrite_exact_stats
-from wp_data.errors import UserError
-from wp_data.model import AlignedEpisode
+from wp_data.core.errors import UserError
+from wp_data.core.episode import AlignedEpisode
 from wp_data.lerobot.fingerprints import write_fingerprints
-from wp_data.offline import local_only
+from wp_data.core.offline import local_only
 
 log = logging.getLogger(__name__)
 
@@ -303,7 +303,7 @@ def write_dataset(episodes: Iterable[AlignedEpisode], out: str | Path, use_video
     """Write episodes (in order) as a LeRobot v3.0 dataset at `out`; returns `out`.
 
     The simple library entry point (no filters, no resume); `wp-data ingest` adds those.
-    `out` follows the output rule of `wp_data.outputs`.
+    `out` follows the output rule of `wp_data.core.outputs`.
     """
     with outputs.claim_output(out, "ingest", overwrite=overwrite) as out:
         staging = staging_dir(out)

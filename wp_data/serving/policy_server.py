@@ -1,6 +1,6 @@
 """`wp-data serve policy`: a trained policy behind the Cosmos / World Pilot websocket protocol.
 
-The request schema is the dataset's: the policy's `io` (wp_data.policy_io.PolicyIO,
+The request schema is the dataset's: the policy's `io` (wp_data.policies.io.PolicyIO,
 built from the run's shard manifest; `zero` / `random` speak the robosuite Panda's) names
 the cameras and the state and action dims. On connect the server sends metadata (chunk_size,
 views in request order, state_dim / action_dim and their names, image orientation, the
@@ -15,7 +15,7 @@ per-request limits). Requests:
   input range [-1, 1], gripper -1 open / +1 close).
 - `{"type": "reset"}` starts a new episode (fresh sampling noise).
 - openpi's bare observation map (`observation/image`, ..., `prompt`) -> `{"actions": (K, action_dim)}`,
-  so openpi's LIBERO client works unchanged (wp_data.serving.openpi_adapter).
+  so openpi's LIBERO client works unchanged (wp_data.wire.openpi).
 
 Bad requests get an error response naming what was wrong; the connection stays usable.
 One client cannot hold the policy for others: a request carries at most `max_examples`
@@ -33,11 +33,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.serving.protocol import ComputeLock, error_response, frame_limit, ok_response
-from wp_data.serving import openpi_adapter
-from wp_data.sim.evaluation.policies import CheckpointPolicy, RandomPolicy, ZeroPolicy
-from wp_data.policy_io import ActionChunk, CheckState, PolicyIO
+from wp_data.core.errors import UserError
+from wp_data.wire.protocol import ComputeLock, error_response, frame_limit, ok_response
+from wp_data.wire import openpi
+from wp_data.policies.adapters import CheckpointPolicy, RandomPolicy, ZeroPolicy
+from wp_data.policies.io import ActionChunk, CheckState, PolicyIO
 
 
 MAX_EXAMPLES = 16                      # a closed loop sends 1; a batched evaluator a few envs
@@ -99,6 +99,41 @@ def _example_obs(example: Any, i: int, io: PolicyIO) -> dict:
     return obs
 
 
+def openpi_observation(request: dict, io: PolicyIO) -> dict:
+    """The policy observation (each camera by name, state, instruction) of an openpi request."""
+    obs = {}
+    for view in io.cameras:
+        key = openpi.image_key(view)
+        img = np.asarray(request.get(key))
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise UserError(f"{key} must be HxWx3 uint8, got {img.dtype} {img.shape}")
+        obs[view] = img
+    state = CheckState(io.state_dim, openpi.STATE)({"state": request[openpi.STATE]} if openpi.STATE in request else {})["state"]
+    prompt = request.get(openpi.PROMPT)
+    if not isinstance(prompt, str):
+        raise UserError(f"{openpi.PROMPT} must be a string")
+    obs.update(state=state, instruction=prompt)
+    return obs
+
+
+def openpi_answer(policy, io: PolicyIO, request: dict, acquire: Callable[[], None],
+           release: Callable[[], None]) -> dict | str:
+    """`{"actions": (K, action_dim) float32}`, or a text frame naming what was wrong (openpi's
+    errors). `acquire` takes the policy (raising UserError past the request's deadline), `release` frees it."""
+    try:
+        obs = openpi_observation(request, io)
+        acquire()
+        try:
+            start = time.perf_counter()
+            actions = ActionChunk(io.action_dim)({"actions": policy.act(obs)})["actions"]
+            infer_ms = 1000 * (time.perf_counter() - start)
+        finally:
+            release()
+    except (UserError, TypeError, ValueError) as e:
+        return f"wp_data policy server: {e}"
+    return {"actions": actions, "server_timing": {"infer_ms": infer_ms}}   # as openpi's server reports it
+
+
 def _request_bytes(observations: list[dict]) -> int:
     return sum(v.nbytes for o in observations for v in o.values() if isinstance(v, np.ndarray))
 
@@ -131,11 +166,11 @@ def policy_handler(policy, max_examples: int = MAX_EXAMPLES, max_bytes: int = MA
 
     def handle(request: dict) -> dict | str:
         deadline = lock.deadline()
-        if openpi_adapter.is_openpi_request(request):
+        if openpi.is_openpi_request(request):
             size = _request_bytes([request])
             if size > max_bytes:
                 return f"wp_data policy server: {too_big(size, max_bytes)}"
-            return openpi_adapter.answer(policy, io, request, lambda: lock.acquire(deadline), lock.release)
+            return openpi_answer(policy, io, request, lambda: lock.acquire(deadline), lock.release)
         rid = request.get("request_id")
         kind = request.get("type", "infer")
         try:
@@ -188,7 +223,7 @@ def serve_policy(checkpoint: str, host: str = "127.0.0.1", port: int = 8001, wam
         if ready:
             ready(bound)
 
-    from wp_data.serving.protocol import serve
+    from wp_data.wire.protocol import serve
     try:
         asyncio.run(serve(policy_handler(policy, max_examples, max_bytes, timeout_s),
                           metadata_for(policy, checkpoint, max_examples, max_bytes, timeout_s), host, port,

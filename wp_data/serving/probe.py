@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 def _timed(fn):
@@ -49,7 +49,7 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
     if wam:
         def wam_check():   # the live observation through the same WAM input transform as eval
             from wp_data.wam.live import LivePriors
-            from wp_data.wam.source import open_wam
+            from wp_data.wam.open import open_wam
             with open_wam(wam, batch_size=1) as model:
                 spec = model.spec
                 out = LivePriors(model, state_dim=len(obs["state"]))(obs)
@@ -59,9 +59,9 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
     if policy:
         def policy_check():
             from pathlib import Path
-            from wp_data.sim.evaluation.policies import make_policy
+            from wp_data.policies.adapters import make_policy
             if Path(policy).is_dir():
-                from wp_data.train.runtime import check_priors
+                from wp_data.policies.checkpoint import check_priors
                 check_priors(policy, wam, no_priors=False)
             p = make_policy(policy, wam=wam)
             meta = getattr(p, "metadata", None) or {}

@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.serving.protocol import ComputeLock, error_response, frame_limit, ok_response, serve
+from wp_data.core.errors import UserError
+from wp_data.wire.protocol import ComputeLock, error_response, frame_limit, ok_response, serve
 from wp_data.wam.interface import WamBatch
 
 log = logging.getLogger(__name__)

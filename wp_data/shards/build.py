@@ -8,7 +8,7 @@ dataset's meta/stats.json is only compared with them, and the manifest says so),
 prior cache rows (latent + anticipated trajectory) by (episode_index, frame_index). Rows go
 into fixed-size shards (`shard-00000/<array>.npy`), each file with its sha256;
 `manifest.json` is written last and the folder is published by one rename under the output
-rule of `wp_data.outputs`. A non-finite value from the dataset or the cache stops the build,
+rule of `wp_data.core.outputs`. A non-finite value from the dataset or the cache stops the build,
 naming the episode and frame.
 """
 from __future__ import annotations
@@ -25,9 +25,9 @@ from wp_data.cache.prior_cache import PriorCache, dataset_fingerprint
 from wp_data.lerobot.features import vector_dim, vector_names
 from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
-from wp_data.errors import UserError, check_range
-from wp_data.executor import Executor
-from wp_data.outputs import claim_output, require_finite, sha256_file, staged_dir, write_text
+from wp_data.core.errors import UserError, check_range
+from wp_data.core.executor import Executor
+from wp_data.core.outputs import claim_output, require_finite, sha256_file, staged_dir, write_text
 from wp_data.shards.instructions import embed_instruction
 from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
 from wp_data.shards.normalization import NormSpec, Normalization, VectorStats, stats_note

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.shards.manifest import load_manifest
 
 

@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from wp_data.errors import UserError
-from wp_data.outputs import save_npy, sha256_file
+from wp_data.core.errors import UserError
+from wp_data.core.outputs import save_npy, sha256_file
 from wp_data.shards.instructions import INSTRUCTION_DIM
 from wp_data.shards.normalization import Normalization
 

@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.lerobot.features import vector_names
 
 

@@ -11,7 +11,7 @@ import importlib
 from pathlib import Path
 from types import ModuleType
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 RECORDING_SUFFIXES = (".hdf5", ".h5", ".mcap", ".bag")
 

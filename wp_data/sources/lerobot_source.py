@@ -16,9 +16,9 @@ import numpy as np
 
 from wp_data.lerobot import conventions
 from wp_data.lerobot.reader import DEFAULT_KEYS, DatasetReader, column_array, is_dataset
-from wp_data.errors import UserError
-from wp_data.model import AlignedEpisode, SourceError
-from wp_data.profile import Profile
+from wp_data.core.errors import UserError
+from wp_data.core.episode import AlignedEpisode, SourceError
+from wp_data.core.profile import Profile
 from wp_data.lerobot.fingerprints import fps_lie, read_fingerprints, video_lie
 
 REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*")

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode, SourceError
-from wp_data.profile import FeatureSource, Profile
+from wp_data.core.episode import AlignedEpisode, SourceError
+from wp_data.core.profile import FeatureSource, Profile
 
 DEFAULT_FPS = 20.0  # LIBERO's control rate; HDF5 files do not store it
 

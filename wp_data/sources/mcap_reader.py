@@ -35,7 +35,7 @@ from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 
-from wp_data.model import SourceError
+from wp_data.core.episode import SourceError
 from wp_data.sources import foxglove
 from wp_data.sources.integrity import TRUNCATED, ReadProblem
 from wp_data.sources.messages import TopicInfo

@@ -31,9 +31,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from wp_data.images import resize_area_linear
-from wp_data.model import SourceError
-from wp_data.profile import MAX_RESIZE
+from wp_data.core.images import resize_area_linear
+from wp_data.core.episode import SourceError
+from wp_data.core.profile import MAX_RESIZE
 
 IMAGE_TYPES = {"sensor_msgs/Image", "sensor_msgs/CompressedImage"}
 RAW_ENCODINGS = {"rgb8", "bgr8", "rgba8", "bgra8", "mono8", "16UC1", "32FC1"}

@@ -5,7 +5,7 @@ decoded once) into RawStreams on each stream's chosen clock, refusing bad input 
 SourceError that names file, topic and time: a missing required topic, a type change,
 zero/negative or non-monotonic header stamps, NaN vectors, raw images changing size, no
 messages. `read_episode` cuts one episode out (per file, or between start/stop markers)
-and aligns it (wp_data.align).
+and aligns it (wp_data.sources.align).
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from wp_data.align import StreamRole, align_episode, corrected_for_latency, stream_roles
-from wp_data.model import AlignedEpisode, RawStream, SourceError
-from wp_data.profile import Profile
+from wp_data.sources.align import StreamRole, align_episode, corrected_for_latency, stream_roles
+from wp_data.core.episode import AlignedEpisode, RawStream, SourceError
+from wp_data.core.profile import Profile
 from wp_data.sources import integrity
 from wp_data.sources import messages as m
 from wp_data.sources.mcap_reader import McapRecording, is_mcap
@@ -388,7 +388,7 @@ def _task(rec, profile: Profile, end_ns: int | None) -> str:
 
 
 def read_episode(path: str | Path, episode_id: str, profile: Profile) -> AlignedEpisode:
-    """One episode, aligned onto the profile's fps grid (see wp_data.align)."""
+    """One episode, aligned onto the profile's fps grid (see wp_data.sources.align)."""
     with open_recording(path, profile) as rec:
         spans = _spans(rec, profile)
         try:

@@ -34,7 +34,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 
-from wp_data.model import SourceError
+from wp_data.core.episode import SourceError
 from wp_data.sources.integrity import FILE_MISSING, ReadProblem
 from wp_data.sources.mcap_reader import McapRecording, is_whole_mcap
 from wp_data.sources.messages import TopicInfo

@@ -13,8 +13,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from wp_data import outputs
-from wp_data.errors import UserError
+from wp_data.core import outputs
+from wp_data.core.errors import UserError
 
 
 def save_checkpoint(out: Path, step: int, model, ema, opt, sched, counters: dict) -> Path:

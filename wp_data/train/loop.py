@@ -31,8 +31,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from wp_data import outputs
-from wp_data.errors import UserError
+from wp_data.core import outputs
+from wp_data.core.errors import UserError
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
 from wp_data.train.checkpoints import latest_checkpoint, load_checkpoint, save_checkpoint
 from wp_data.train.recipe import CHANGEABLE, Recipe, dump_recipe, load_recipe, recipe_changes
@@ -308,7 +308,7 @@ def train(recipe: Recipe, out: Path, resume: bool = False, progress: bool = True
     last logged metrics plus the held-out evaluation. `stop_after` ends the process early at that
     step (checkpointed), as an interruption would. `resume` continues the run's latest checkpoint
     when the recipe matches the run's, but for the `allow_change` keys, which are applied and
-    recorded. The run folder follows the output rule (`wp_data.outputs`); rank 0 holds its lock."""
+    recorded. The run folder follows the output rule (`wp_data.core.outputs`); rank 0 holds its lock."""
     recipe.check_inputs()
     ds = open_shards(recipe)                    # check the data before anything is written
     check_batch(ds, split_rows(ds, recipe.data.val_episodes)[0], recipe, int(os.environ.get("WORLD_SIZE", "1")))

@@ -3,7 +3,7 @@
 A recipe is data, not code: `train/tiny_cpu.yaml` (the demo) and
 `train/libero_worldpilot.yaml` (the reference's settings) differ only in values.
 Command-line overrides use dotted keys, e.g. `train.steps=200 model.priors=none`.
-`schemas/recipe.schema.json` is generated from `Recipe` (see `wp_data.schemas`).
+`schemas/recipe.schema.json` is generated from `Recipe` (see `wp_data.pipeline.schemas`).
 """
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ from typing import Annotated, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
-from wp_data import shipped
-from wp_data.errors import UserError
+from wp_data.core import shipped
+from wp_data.core.errors import UserError
 from wp_data.shards.normalization import NormSpec
-from wp_data.yaml_files import read_mapping
+from wp_data.core.yaml_files import read_mapping
 
 
 # Bounds of every number a recipe holds (tests/test_typed_numbers.py walks them): NaN and inf

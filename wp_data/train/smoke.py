@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.train.recipe import Recipe, load_recipe
 
 

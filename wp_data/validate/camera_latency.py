@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.model import RawStream
+from wp_data.core.episode import RawStream
 from wp_data.validate.findings import Config, Finding, register
 
 CAMERA_LATENCY = register(

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode, RawStream
+from wp_data.core.episode import AlignedEpisode, RawStream
 from wp_data.lerobot.fingerprints import fps_drift, fps_lie
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import Config, Finding, capped, frame_runs, register, register_check, registered

@@ -15,7 +15,7 @@ import re
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode
+from wp_data.core.episode import AlignedEpisode
 from wp_data.validate.findings import (Config, Finding, capped, frame_runs, frames_at, index_list, indices,
                                       register, register_check)
 

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.model import AlignedEpisode
+from wp_data.core.errors import UserError
+from wp_data.core.episode import AlignedEpisode
 from wp_data.validate.findings import Config, DatasetCheck, DatasetRun, Finding, register, register_check
 
 TRAJECTORY = register("TRAJECTORY_INCONSISTENT", "warning", "dataset",

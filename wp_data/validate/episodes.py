@@ -9,7 +9,7 @@ from collections import Counter
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode
+from wp_data.core.episode import AlignedEpisode
 from wp_data.validate import chunks
 from wp_data.validate.findings import (Config, DatasetCheck, DatasetRun, Finding, frame_runs, frames_at, register,
                                        register_check)

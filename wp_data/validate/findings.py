@@ -24,7 +24,7 @@ from typing import Any, Callable, Literal, TypeVar
 import numpy as np
 from pydantic import ConfigDict
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 Severity = Literal["info", "warning", "error"]
 Scope = Literal["raw", "episode", "dataset"]
@@ -208,7 +208,7 @@ class Config:
         joint because of where LIBERO keeps its finger. `needs`: the gripper signals each
         check reads (`gripper.NEEDS`, passed in: that module imports this one)."""
         from wp_data.lerobot import conventions
-        from wp_data.profile import Profile
+        from wp_data.core.profile import Profile
         cfg = cls.from_profile(profile or Profile(), horizon)
         if profile is not None and profile.gripper is not None:
             return cfg      # a recording profile: the aligner put the gripper where from_profile says

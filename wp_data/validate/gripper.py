@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode
+from wp_data.core.episode import AlignedEpisode
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import Config, Finding, capped, frame_runs, frames_at, register, register_check
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.outputs import write_text
+from wp_data.core.outputs import write_text
 
 MAX_ROWS = 50        # findings listed per check (report.json has them all)
 

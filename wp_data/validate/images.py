@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode
+from wp_data.core.episode import AlignedEpisode
 from wp_data.validate.camera_sync import FROZEN_CAMERA
 from wp_data.validate.evidence import Evidence
 from wp_data.validate.findings import (Config, DatasetCheck, DatasetRun, Finding, capped, frame_runs, frames_at,

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.model import AlignedEpisode
+from wp_data.core.errors import UserError
+from wp_data.core.episode import AlignedEpisode
 from wp_data.validate.findings import Config, Finding, frame_runs, frames_at, index_list, register, register_check
 
 SMOOTHNESS = register("SMOOTHNESS_LOW", "warning", "episode",

@@ -1,6 +1,6 @@
 """report.json: the versioned, machine-readable result of a validation run.
 
-`schemas/report.schema.json` is generated from `Report` (see `wp_data.schemas`).
+`schemas/report.schema.json` is generated from `Report` (see `wp_data.pipeline.schemas`).
 
 Score (0-100): starts at 100; each episode with an error costs 50/N points and each
 episode with only warnings 10/N (N = episodes), so a dataset where every episode has an
@@ -15,7 +15,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from wp_data.outputs import write_text
+from wp_data.core.outputs import write_text
 from wp_data.validate.findings import CHECKS, SEVERITY_RANK, Finding, Severity
 
 FORMAT = "wp_data.validate.report/1"

@@ -15,10 +15,10 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from wp_data.errors import UserError
-from wp_data.executor import Executor
-from wp_data.model import AlignedEpisode, SourceError
-from wp_data.profile import Profile
+from wp_data.core.errors import UserError
+from wp_data.core.executor import Executor
+from wp_data.core.episode import AlignedEpisode, SourceError
+from wp_data.core.profile import Profile
 from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
 # importing a check module registers its checks; the runner calls what is registered
 from wp_data.validate import (camera_sync, chunks, consistency, container, episodes, gripper,  # noqa: F401
@@ -384,10 +384,10 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
     dies halfway leaves valid JSON with the findings so far. With
     `fail_on` (error / warning), a finding at that severity raises UserError (exit 1)
     after the reports are written: a pipeline's gate."""
-    from wp_data.profile import load_profile
+    from wp_data.core.profile import load_profile
     from wp_data.validate.findings import SEVERITY_RANK
     from wp_data.validate.report import reaches, write_json
-    from wp_data.outputs import check_file_output
+    from wp_data.core.outputs import check_file_output
     if horizon is not None and horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {horizon}")
     inputs = [p for p in (target, profile, baseline) if p]

@@ -1,6 +1,6 @@
 """A Cosmos-protocol WAM client that keeps the server busy.
 
-`RemoteWam(url)` is a `Wam` (open it with `wp_data.wam.source.open_wam`): it reads the server's metadata, batches frames
+`RemoteWam(url)` is a `Wam` (open it with `wp_data.wam.open.open_wam`): it reads the server's metadata, batches frames
 into `infer_batch` requests when the server advertises them (else one `infer` per frame,
 as a Cosmos Policy server expects), and keeps up to `in_flight` requests on the wire so
 the server never waits for a round trip. A disconnect, timeout, malformed answer or error
@@ -20,8 +20,8 @@ from collections import deque
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.serving.protocol import Client
+from wp_data.core.errors import UserError
+from wp_data.wire.protocol import Client
 from wp_data.wam.interface import WAM_VIEWS, WamBackend, WamBatch, WamOutput, WamSpec, check_wam_output
 
 log = logging.getLogger(__name__)

@@ -6,7 +6,7 @@ trajectory [B, H, A] in the WAM's declared normalisation, and a value [B] in [0,
 Each backend declares a `WamSpec`: its name and weights hash, horizon, action dim,
 views order, latent shape, proprio size and input preprocessing. Backends: the embedded
 tiny WAM (`wp_data.wam.tiny`) and any Cosmos-protocol server (`wp_data.wam.client`);
-`wp_data.wam.source.open_wam` opens either. What the WAM is fed is decided in one place,
+`wp_data.wam.open.open_wam` opens either. What the WAM is fed is decided in one place,
 `wp_data.wam.transform`.
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 WAM_VIEWS = ["wrist", "primary"]   # Cosmos order; "primary" is the agent view
 

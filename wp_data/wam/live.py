@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.outputs import require_finite
+from wp_data.core.errors import UserError
+from wp_data.core.outputs import require_finite
 from wp_data.wam.interface import Wam, WamOutput, WamSpec, check_wam_output
 from wp_data.wam.transform import input_transform
 

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.wam.interface import WAM_VIEWS, WamBackend, WamBatch, WamOutput, WamSpec
 
 WEIGHTS, CONFIG = "weights.safetensors", "config.json"
@@ -155,7 +155,7 @@ class TinyWam(WamBackend):
     @classmethod
     def load(cls, wam_dir: str | Path, batch_size: int = 32) -> "TinyWam":
         from safetensors.torch import load_file
-        from wp_data.outputs import sha256_file
+        from wp_data.core.outputs import sha256_file
 
         d = Path(wam_dir)
         if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():
@@ -171,7 +171,7 @@ class TinyWam(WamBackend):
 
     def save(self, wam_dir: str | Path, extra: dict | None = None) -> None:
         from safetensors.torch import save_file
-        from wp_data.outputs import sha256_file
+        from wp_data.core.outputs import sha256_file
 
         d = Path(wam_dir)
         d.mkdir(parents=True, exist_ok=True)

@@ -23,8 +23,8 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from wp_data import outputs
-from wp_data.errors import UserError, check_range
+from wp_data.core import outputs
+from wp_data.core.errors import UserError, check_range
 from wp_data.lerobot.features import gripper_dims, vector_dim
 from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
@@ -219,7 +219,7 @@ def train(datasets: list[str], out: str | Path, cfg: TinyWamConfig | None = None
           views: dict[str, str] | None = None, overwrite: bool = False) -> dict:
     """Train a tiny WAM, save it to `out` with its held-out figures; returns the figures.
 
-    `out` follows the output rule (`wp_data.outputs`) and appears whole, by rename, at the end."""
+    `out` follows the output rule (`wp_data.core.outputs`) and appears whole, by rename, at the end."""
     with outputs.claim_output(out, COMMAND, inputs=datasets, overwrite=overwrite) as out:
         wam, figures = _fit(datasets, cfg or TinyWamConfig(), opts or TrainOptions(), views)
         with outputs.staged_dir(out, COMMAND) as tmp:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.wam.interface import WamBatch, WamSpec
 
 ORIENTATIONS = ("upright", "rotated_180")

@@ -24,7 +24,7 @@ import os
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.sim.envs import Embodiment
 from wp_data.sim.envs.libero_config import configure
 from wp_data.sim.envs.rendering import CameraThreads

@@ -325,7 +325,7 @@ class LiberoExpert:
     """
 
     def __init__(self, task, seed: int = 0):
-        from wp_data.errors import UserError
+        from wp_data.core.errors import UserError
         try:
             goal = parse_goal(Path(task.bddl_file).read_text())
         except ValueError as e:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.sim.envs.libero_env import CAMERAS, LiberoFamilyEnv
 from wp_data.sim.envs.libero_plus import (MAGICKWAND_APT, PlusTask, view_params, init_variant, base_bddl,
                                           benchmark_suite, missing_files, noise_of, package_dir, scene_key, setup,

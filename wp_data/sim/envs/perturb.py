@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.sim.envs import SimEnv
 
 AXES = ["camera", "robot", "language", "light", "background", "noise", "layout"]

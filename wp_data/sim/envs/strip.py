@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.outputs import staged_file
+from wp_data.core.outputs import staged_file
 from wp_data.sim.envs.perturb import AXES, LEVELS, Perturbation
 
 

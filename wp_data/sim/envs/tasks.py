@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.sim.envs import Embodiment
 from wp_data.sim.envs.rendering import CameraThreads
 from wp_data.sim.envs.robosuite_compat import reset_gripper

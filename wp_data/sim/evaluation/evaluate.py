@@ -31,12 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.executor import Executor
-from wp_data.outputs import claim_output, staged_dir, staged_file, write_text
+from wp_data.core.errors import UserError
+from wp_data.core.executor import Executor
+from wp_data.core.outputs import claim_output, staged_dir, staged_file, write_text
 from wp_data.sim.envs import SimEnv
 from wp_data.sim.envs.perturb import Perturbation
-from wp_data.sim.evaluation.policies import EvalPolicy, render_size
+from wp_data.policies.adapters import EvalPolicy, render_size
 
 RESULTS_VERSION = 1
 
@@ -93,7 +93,7 @@ class Runner:
     """Holds one process's policy and environments (built lazily, reused across trials)."""
 
     def __init__(self, cfg: EvalConfig, cores: int | None = None):
-        from wp_data.sim.evaluation.policies import ALL_CAMERAS, make_policy
+        from wp_data.policies.adapters import ALL_CAMERAS, make_policy
         self.cfg = cfg
         # cores this process has to itself: with two or more, the cameras are drawn at once
         # (each on a thread; with 2 workers on 2 cores measured no faster, and each built
@@ -408,7 +408,7 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     the CLI's text form (`1-5`, `1,3,5`); axis `none` always runs level 0. With `suite` (a
     LIBERO or LIBERO-PRO suite), `tasks` are task ids (text like `0-9`, default all) and
     LIBERO's protocol applies; otherwise robosuite tasks (default lift). `out` follows the
-    output rule (`wp_data.outputs`)."""
+    output rule (`wp_data.core.outputs`)."""
     from wp_data.sim.envs.perturb import AXES, parse_levels
     if unknown := [a for a in axes if a not in AXES and a != "none"]:
         raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")

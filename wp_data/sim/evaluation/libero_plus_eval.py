@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.outputs import claim_output, staged_dir
+from wp_data.core.errors import UserError
+from wp_data.core.outputs import claim_output, staged_dir
 from wp_data.sim.envs import libero_plus as lp
 from wp_data.sim.evaluation.evaluate import EvalConfig, Trial, _cell, run_trials, with_videos, write_results
-from wp_data.sim.evaluation.policies import render_size
+from wp_data.policies.adapters import render_size
 
 
 def asset_group(path: str) -> str:

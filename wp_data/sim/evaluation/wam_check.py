@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data import outputs
-from wp_data.errors import UserError
+from wp_data.core import outputs
+from wp_data.core.errors import UserError
 
 
 def _frames(task, run, rows: list[int]) -> dict[str, np.ndarray]:
@@ -119,7 +119,7 @@ def _summed(fn, jobs: list[tuple], workers: int, desc: str, tasks: list[int]) ->
     """`fn` over the jobs (`workers` at a time), their sums added up in job order; the bar
     counts tasks (`tasks[i]` in job i) as each job ends, in whatever order they end."""
     from tqdm import tqdm
-    from wp_data.executor import Executor
+    from wp_data.core.executor import Executor
     sums: dict[str, list] = {}
     with tqdm(total=sum(tasks), desc=desc, unit="task", file=sys.stderr) as bar:
         for job_sums in Executor(workers=workers).map(fn, [(j,) for j in jobs], on_done=lambda i: bar.update(tasks[i])):

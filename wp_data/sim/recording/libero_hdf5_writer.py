@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.outputs import staged_file
+from wp_data.core.outputs import staged_file
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_states", "ee_pos", "ee_ori")
 

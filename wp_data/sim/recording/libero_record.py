@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.executor import Executor
-from wp_data.model import AlignedEpisode
+from wp_data.core.errors import UserError
+from wp_data.core.executor import Executor
+from wp_data.core.episode import AlignedEpisode
 from wp_data.sim.envs.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.recording.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
 from wp_data.sim.recording.recorder import EpisodeLog, staged_recording

@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.executor import Executor
-from wp_data.outputs import output_lock, staged_dir
+from wp_data.core.errors import UserError
+from wp_data.core.executor import Executor
+from wp_data.core.outputs import output_lock, staged_dir
 
 FORMATS = ("mcap", "rosbag1", "rosbag2", "lerobot")
 TOPICS = {
@@ -392,7 +392,7 @@ def _discard(rec: dict, staging: Path) -> None:
 
 
 def _aligned(log: EpisodeLog, spec):
-    from wp_data.model import AlignedEpisode
+    from wp_data.core.episode import AlignedEpisode
     from wp_data.sim.envs.tasks import ACTION_NAMES, IMAGE_CONVENTION, STATE_NAMES
     features = {f"observation.images.{c}": v for c, v in log.images.items()}
     features.update({"observation.state": log.states, "action": log.actions})

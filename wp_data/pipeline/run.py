@@ -1,7 +1,7 @@
 """Pipeline files: library functions called in order, skipped when nothing they depend on changed.
 
 A pipeline file (YAML, schema in `schemas/pipeline.schema.json`) names variables and
-stages; each stage names a library function (`call: wp_data.ingest:ingest`) and its
+stages; each stage names a library function (`call: wp_data.ingest.run:ingest`) and its
 keyword arguments (`args`), where strings may hold `{var}` placeholders and a string that
 is one placeholder alone (`"{episodes}"`) takes the variable's value with its type. The
 arguments are checked against the function's signature before any stage runs, and
@@ -33,9 +33,10 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from wp_data import outputs as output_rule, shipped
-from wp_data.errors import UserError
-from wp_data.yaml_files import read_mapping, validated
+from wp_data.core import outputs as output_rule
+from wp_data.core import shipped
+from wp_data.core.errors import UserError
+from wp_data.core.yaml_files import read_mapping, validated
 
 Value = str | int | float | bool | list[str | int | float | bool]
 _WHOLE = re.compile(r"^\{(\w+)\}$")
@@ -49,7 +50,7 @@ class _Model(BaseModel):
 class Stage(_Model):
     name: str
     call: str = Field(pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$",
-                      description="the library function, module:function, e.g. wp_data.ingest:ingest")
+                      description="the library function, module:function, e.g. wp_data.ingest.run:ingest")
     args: dict[str, Any] = Field({}, description="keyword arguments; strings may hold {var} placeholders")
     inputs: list[str] = []                # files/folders read besides earlier stages' outputs
     outputs: list[str] = []               # must exist for the stage to count as done

@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 StreamKind = Literal["image", "vector", "text", "event"]
 Clock = Literal["header", "log"]

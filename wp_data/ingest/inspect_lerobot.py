@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from wp_data.embodiments import embodiment
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.lerobot import conventions
 from wp_data.lerobot.reader import DEFAULT_KEYS, DatasetReader, is_dataset
 
@@ -126,7 +126,7 @@ def _command_guess(report: dict, col: dict, guesses: list[str], undecided: list[
 def starter_profile(report: dict, guesses: list[str] | None = None, undecided: list[str] | None = None) -> dict:
     """A LeRobot profile a user edits (see the module docstring); guesses and what is left to
     decide go to `guesses` / `undecided`, each starting with the section it is about."""
-    from wp_data.profile import Profile
+    from wp_data.core.profile import Profile
     from wp_data.validate.findings import CHECKS
     from wp_data.validate.gripper import NEEDS
     guesses = [] if guesses is None else guesses

@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterator
 import msgpack
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ and truncated recordings follow the profile's `timestamps.non_monotonic` and `sa
 (what was repaired is in each episode's `repairs`); `--strict` turns any
 quarantine into exit 2 without touching the output. The output appears only at the end,
 by rename, with `ingest_report.json` inside: per episode and stream the alignment's sample
-ages (`alignment`, see `wp_data.align.alignment_report`), and a warning for each observation
+ages (`alignment`, see `wp_data.sources.align.alignment_report`), and a warning for each observation
 stream that used a sample stamped after its frame.
 """
 from __future__ import annotations
@@ -24,13 +24,13 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from wp_data import outputs
-from wp_data.align import alignment_report, lookahead_warnings
+from wp_data.core import outputs
+from wp_data.sources.align import alignment_report, lookahead_warnings
 from wp_data.lerobot import writer as dataset_writer
-from wp_data.errors import UserError, check_range
-from wp_data.executor import Executor, prefetch
-from wp_data.filters import apply_filters, task_selected
-from wp_data.profile import Profile, load_profile
+from wp_data.core.errors import UserError, check_range
+from wp_data.core.executor import Executor, prefetch
+from wp_data.ingest.filters import apply_filters, task_selected
+from wp_data.core.profile import Profile, load_profile
 from wp_data.sources import expand_sources, source_for
 
 REPORT_VERSION = 1
@@ -219,7 +219,7 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     `encoder`: video encoder settings (vcodec, preset, crf, g; see `dataset_writer.video_encoder`),
     LeRobot's defaults where absent.
 
-    `out` follows the output rule (`wp_data.outputs`): absent, empty, or an earlier ingest's
+    `out` follows the output rule (`wp_data.core.outputs`): absent, empty, or an earlier ingest's
     output (replaced on success), and never an input or a folder holding one.
     """
     ex = Executor(engine, workers)
@@ -288,7 +288,7 @@ def _ingest(paths: list[Path], out: Path, staging: Path, profile: Profile, profi
     tasks = [(n, segments[n], profile, staging, use_videos, encoder, conventions) for n in todo]
     # the bar moves as each segment ends, wherever it ran; results are taken in order
     for _ in ex.map(run_segment, tasks, start="forkserver", parent_works=True,
-                    preload=["lerobot.datasets.lerobot_dataset", "wp_data.ingest"],
+                    preload=["lerobot.datasets.lerobot_dataset", "wp_data.ingest.run"],
                     on_done=lambda i: bar.update(len(segments[todo[i]]))):
         pass
     bar.close()

@@ -10,7 +10,7 @@ import io
 import json
 from pathlib import Path
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 def _load(path: str | Path | None) -> dict | list | None:

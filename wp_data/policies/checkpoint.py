@@ -13,7 +13,7 @@ way training dropped them (null tokens in `sample` mode, skipped in `batch` mode
            state (its dim), "instruction": "put the bowl on the plate"}
     policy.act(obs) -> np.ndarray [K, action dim] un-normalised actions
 
-What the policy takes and gives is declared by `policy.io` (wp_data.policy_io), built
+What the policy takes and gives is declared by `policy.io` (wp_data.policies.io), built
 from the shard manifest: the cameras, the state and action names and dims, the normalisation.
 """
 from __future__ import annotations
@@ -27,14 +27,14 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.train.checkpoints import latest_checkpoint
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy
-from wp_data.policy_io import PolicyIO
+from wp_data.policies.io import PolicyIO
 from wp_data.shards import ShardManifest, embed_instruction, resize_square_bilinear
 from wp_data.wam.interface import Wam
 from wp_data.wam.live import LivePriors, live_cameras
-from wp_data.wam.source import open_wam
+from wp_data.wam.open import open_wam
 
 log = logging.getLogger(__name__)
 

@@ -1,5 +1,5 @@
 """The demo's closed loop: `demo` runs it, `truncate` injects its corrupt recording (the
-report is `wp_data.demo_report`, the serving checks `wp_data.serving.probe`).
+report is `wp_data.examples.demo_report`, the serving checks `wp_data.serving.probe`).
 
 The demo is the shipped `pipelines/demo.yaml` run by the pipeline runner (`quick` picks its
 `quick` preset): record scripted MuJoCo demos as MCAP with known defects -> validate the
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 DEMO_PIPELINE = "demo"   # the shipped pipelines/demo.yaml
 
@@ -33,5 +33,5 @@ def truncate(file: str | Path, keep_fraction: float = 0.6) -> Path:
 def demo(out: str | Path = "demo_out", quick: bool = False, force: bool = False) -> list[dict]:
     """Run the shipped demo pipeline into `out` (`quick`: its CI-sized preset); returns the
     stage records. Its last stage writes `out/summary.md`."""
-    from wp_data.pipeline import run_pipeline
+    from wp_data.pipeline.run import run_pipeline
     return run_pipeline(DEMO_PIPELINE, out=str(out), preset="quick" if quick else None, force=force)

@@ -7,7 +7,7 @@ from pathlib import Path
 import yaml
 from pydantic import BaseModel, ValidationError
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 MAX_YAML_BYTES = 1 << 20   # a profile, recipe or pipeline file is a page or two, never megabytes

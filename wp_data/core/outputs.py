@@ -38,7 +38,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 MARKER = ".wp_output.json"
 

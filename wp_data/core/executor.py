@@ -43,7 +43,7 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 log = logging.getLogger(__name__)
 ENGINES = ("local", "ray")

@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 Transform = Callable[[dict], dict]
 

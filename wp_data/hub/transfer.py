@@ -15,8 +15,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from wp_data import outputs
-from wp_data.errors import UserError
+from wp_data.core import outputs
+from wp_data.core.errors import UserError
 
 CARD = "README.md"
 
@@ -164,7 +164,7 @@ def pull(repo_id: str, out: str | Path, revision: str | None = None, cache_dir: 
          overwrite: bool = False) -> Path:
     """Download a dataset or cache repo to `out` (checked, then renamed into place).
 
-    `out` follows the output rule (`wp_data.outputs`): absent, empty or an earlier pull's."""
+    `out` follows the output rule (`wp_data.core.outputs`): absent, empty or an earlier pull's."""
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 

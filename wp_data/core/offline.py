@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 
 
 @contextmanager

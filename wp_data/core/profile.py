@@ -2,7 +2,7 @@
 
 One profile per real setup (a ROS 2 teleop rig, LIBERO HDF5, a LeRobot layout). Per-setup
 differences live here as data, never as code branches. `schemas/profile.schema.json` is
-generated from `Profile` (see `wp_data.schemas`).
+generated from `Profile` (see `wp_data.pipeline.schemas`).
 """
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from wp_data import shipped
-from wp_data.errors import UserError
-from wp_data.yaml_files import read_mapping, validated
+from wp_data.core import shipped
+from wp_data.core.errors import UserError
+from wp_data.core.yaml_files import read_mapping, validated
 
 
 MAX_FPS = 1000.0        # frames a second: a dataset faster than this is a typo (fps 1e9 asked for 14 GiB)
@@ -203,7 +203,7 @@ class AlignSpec(_Model):
                                   "first camera")
     policy: Literal["hold", "nearest", "drop"] = Field(
         "hold", description="hold: the latest sample at or before the frame time (causal, the default for "
-        "observations; commands keep nearest unless this is set, see wp_data.align); nearest: the closest, "
+        "observations; commands keep nearest unless this is set, see wp_data.sources.align); nearest: the closest, "
         "which may be a later sample (ingest warns); drop: refuse a frame with no sample within the tolerance")
     tolerance_ms: float = Field(50.0, ge=0, le=MAX_LATENCY_MS, description="The farthest a sample may be from a frame's time, ms")
     overrides: dict[str, StreamAlign] = Field(

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from wp_data.errors import UserError
-from wp_data.model import SourceError
+from wp_data.core.errors import UserError
+from wp_data.core.episode import SourceError
 
 # The readers (cv2, mcap, rosbags) load inside the functions, so `wp-data --help` stays fast.
 
@@ -47,8 +47,8 @@ GENERIC_PARTS = {"image_raw", "compressed", "image", "image_rect", "image_color"
 
 def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, progress: bool = True) -> dict:
     """Topics with counts, log-time spans, rates and header-minus-log offsets (ms); for a
-    LeRobot dataset folder, its features and conventions (`wp_data.inspect_lerobot`)."""
-    from wp_data import inspect_lerobot
+    LeRobot dataset folder, its features and conventions (`wp_data.ingest.inspect_lerobot`)."""
+    from wp_data.ingest import inspect_lerobot
     if inspect_lerobot.is_dataset_folder(path):   # also refuses, as a folder, one that is no bag
         return inspect_lerobot.inspect_dataset(path)
     from tqdm import tqdm
@@ -287,7 +287,7 @@ def starter_profile(report: dict, action_topic: str | None = None, gripper_topic
                          "GRIPPER_LAG and the command checks are not judged (set action.gripper_topic)")
     # no policy: the default (hold for observations, nearest for commands) is causal
     profile["align"] = {"reference": reference["name"] if reference else None, "tolerance_ms": 50.0}
-    from wp_data.profile import Profile
+    from wp_data.core.profile import Profile
     Profile.model_validate(profile)   # what we write must load
     return profile
 
@@ -502,7 +502,7 @@ def _fmt_time(ns: int | None) -> str:
 
 def print_report(report: dict, out=None) -> None:
     if report.get("kind") == "lerobot":
-        from wp_data import inspect_lerobot
+        from wp_data.ingest import inspect_lerobot
         return inspect_lerobot.print_report(report, out)
     out = out or sys.stdout
     print(f"{report['file']}: {len(report['topics'])} topics, {report['messages']} messages, "
@@ -553,7 +553,7 @@ def write_starter_profile(report: dict, path: str | Path, action_topic: str | No
     """Write `starter_profile(report, ...)` as YAML to `path` (atomically), each section headed
     by what was guessed and what is left to decide; the same lines go to stderr. An existing
     file (perhaps the profile the user edited since) is kept unless `overwrite`."""
-    from wp_data.outputs import write_text
+    from wp_data.core.outputs import write_text
     lerobot = report.get("kind") == "lerobot"
     if lerobot and (action_topic or gripper_topic):
         raise UserError(f"{report['file']}: --action-topic / --gripper-topic name recording topics; a LeRobot "
@@ -563,7 +563,7 @@ def write_starter_profile(report: dict, path: str | Path, action_topic: str | No
     guesses: list[str] = []
     undecided: list[str] = []
     if lerobot:   # a dataset's own starter profile and YAML; the rest is the same for both
-        from wp_data import inspect_lerobot
+        from wp_data.ingest import inspect_lerobot
         profile = inspect_lerobot.starter_profile(report, guesses, undecided)
         text = inspect_lerobot.starter_yaml(report, profile, guesses, undecided)
     else:

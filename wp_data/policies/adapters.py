@@ -1,12 +1,12 @@
 """What the evaluator can run: an `EvalPolicy`, `reset()` + `act(obs) -> [n, A]` action chunk.
 
-A policy declares what it takes and gives (`io`, a wp_data.policy_io.PolicyIO: cameras,
+A policy declares what it takes and gives (`io`, a wp_data.policies.io.PolicyIO: cameras,
 state and action dims and names) when it knows them: a run folder from its shard manifest, a
 server from its metadata; `zero` / `random` take the env's they are bound to (the robosuite
 Panda's before). The evaluator checks them against the env's declared embodiment.
 
-SPEC strings: a trained run folder (wp_data.train.runtime.load_policy), `ws://host:port`
-(a policy server speaking the protocol of wp_data.serving.protocol), `openpi://host:port` (a
+SPEC strings: a trained run folder (wp_data.policies.checkpoint.load_policy), `ws://host:port`
+(a policy server speaking the protocol of wp_data.wire.protocol), `openpi://host:port` (a
 server speaking openpi's, e.g. openpi's own serve_policy.py), `expert` (the scripted
 expert; it reads privileged state, so it checks the harness, not vision), `zero`, `random`.
 `cameras` says which images a policy needs rendered (rendering is most of the cost).
@@ -18,10 +18,10 @@ from typing import Protocol
 
 import numpy as np
 
-from wp_data.errors import UserError
+from wp_data.core.errors import UserError
 from wp_data.sim.envs import Embodiment, SimEnv
 from wp_data.sim.envs.tasks import PANDA
-from wp_data.policy_io import ActionChunk, PolicyIO
+from wp_data.policies.io import ActionChunk, PolicyIO
 
 ALL_CAMERAS = ("agentview", "wrist")      # what the simulators render
 
@@ -118,7 +118,7 @@ class WebsocketPolicy:
     cameras = ALL_CAMERAS
 
     def __init__(self, url: str):
-        from wp_data.serving.protocol import Client
+        from wp_data.wire.protocol import Client
         self.client = Client(url)
         self.metadata = self.client.metadata
         self.io = _served_io(self.metadata)
@@ -162,7 +162,7 @@ class OpenpiPolicy:
     cameras = ALL_CAMERAS
 
     def __init__(self, url: str):
-        from wp_data.serving.protocol import Client
+        from wp_data.wire.protocol import Client
         self.client = Client("ws://" + url.removeprefix("openpi://"))
         self.metadata = self.client.metadata
         self.io = _served_io(self.metadata)   # openpi's own servers declare none
@@ -176,8 +176,8 @@ class OpenpiPolicy:
         pass   # openpi's servers keep no episode state
 
     def act(self, obs: dict) -> np.ndarray:
-        from wp_data.serving.protocol import unpackb
-        from wp_data.serving.openpi_adapter import IMAGE, PROMPT, STATE, WRIST
+        from wp_data.wire.protocol import unpackb
+        from wp_data.wire.openpi import IMAGE, PROMPT, STATE, WRIST
         self.client.send({IMAGE: np.asarray(obs["agentview"], np.uint8), WRIST: np.asarray(obs["wrist"], np.uint8),
                           STATE: np.asarray(obs["state"], np.float64), PROMPT: obs["instruction"]})
         raw = self.client._recv()
@@ -202,7 +202,7 @@ class CheckpointPolicy:
     cameras = ALL_CAMERAS
 
     def __init__(self, run_dir: str, wam: str | None = None):
-        from wp_data.train.runtime import load_policy
+        from wp_data.policies.checkpoint import load_policy
         self.policy = load_policy(run_dir, wam=wam)
         self.io = self.policy.io
         self.seconds = self.policy.seconds
@@ -225,7 +225,7 @@ def render_size(spec: str, default: int) -> int:
     """The size to render frames at for SPEC: what a run folder's policy consumes (rendering
     more only to resize it down costs render time, most of an episode's), else `default`."""
     if Path(spec).is_dir():
-        from wp_data.train.runtime import trained_image_size
+        from wp_data.policies.checkpoint import trained_image_size
         return trained_image_size(spec) or default
     return default
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from wp_data.model import AlignedEpisode
-from wp_data.profile import Filters, IdleTrim, NoopFilter
+from wp_data.core.episode import AlignedEpisode
+from wp_data.core.profile import Filters, IdleTrim, NoopFilter
 
 
 def noop_mask(action: np.ndarray, cfg: NoopFilter) -> np.ndarray:

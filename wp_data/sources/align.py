@@ -51,9 +51,9 @@ from typing import Any
 
 import numpy as np
 
-from wp_data.images import resize_area_linear
-from wp_data.model import AlignedEpisode, RawStream, SourceError
-from wp_data.profile import Profile
+from wp_data.core.images import resize_area_linear
+from wp_data.core.episode import AlignedEpisode, RawStream, SourceError
+from wp_data.core.profile import Profile
 
 NS = 1_000_000_000
 OBSERVATION_ROLES = ("camera", "depth", "state", "gripper")

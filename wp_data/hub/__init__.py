@@ -1,0 +1,1 @@
+"""Datasets and prior caches to and from the Hugging Face Hub."""

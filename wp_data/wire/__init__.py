@@ -1,0 +1,2 @@
+"""What travels between processes: the msgpack-over-websocket protocol both servers speak, and
+the openpi codec."""
