@@ -7,7 +7,8 @@ Panda's before). The evaluator checks them against the env's declared embodiment
 
 SPEC strings: a trained run folder (wp_data.policies.checkpoint.load_policy), `ws://host:port`
 (a policy server speaking the protocol of wp_data.wire.protocol), `openpi://host:port` (a
-server speaking openpi's, e.g. openpi's own serve_policy.py), `expert` (the scripted
+server speaking openpi's, e.g. openpi's own serve_policy.py), `lerobot:DIR` (a LeRobot
+pretrained-policy folder, wp_data.policies.lerobot), `expert` (the scripted
 expert; it reads privileged state, so it checks the harness, not vision), `zero`, `random`.
 `cameras` says which images a policy needs rendered (rendering is most of the cost).
 """
@@ -19,11 +20,12 @@ from typing import Protocol
 import numpy as np
 
 from wp_data.core.errors import UserError
+from wp_data.embodiments import sim_cameras
 from wp_data.sim.envs import Embodiment, SimEnv
 from wp_data.sim.envs.tasks import PANDA
 from wp_data.policies.io import ActionChunk, PolicyIO
 
-ALL_CAMERAS = ("agentview", "wrist")      # what the simulators render
+ALL_CAMERAS = sim_cameras()      # what the simulators render (wp_data/embodiments/)
 
 
 class EvalPolicy(Protocol):
@@ -177,9 +179,9 @@ class OpenpiPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         from wp_data.wire.protocol import unpackb
-        from wp_data.wire.openpi import IMAGE, PROMPT, STATE, WRIST
-        self.client.send({IMAGE: np.asarray(obs["agentview"], np.uint8), WRIST: np.asarray(obs["wrist"], np.uint8),
-                          STATE: np.asarray(obs["state"], np.float64), PROMPT: obs["instruction"]})
+        from wp_data.wire.openpi import OPENPI_KEYS, PROMPT, STATE
+        images = {key: np.asarray(obs[cam], np.uint8) for cam, key in OPENPI_KEYS.items() if cam in obs}
+        self.client.send({**images, STATE: np.asarray(obs["state"], np.float64), PROMPT: obs["instruction"]})
         raw = self.client._recv()
         if isinstance(raw, str):
             raise UserError(f"openpi server {self.client.url}: {raw}")
@@ -224,6 +226,9 @@ class CheckpointPolicy:
 def render_size(spec: str, default: int) -> int:
     """The size to render frames at for SPEC: what a run folder's policy consumes (rendering
     more only to resize it down costs render time, most of an episode's), else `default`."""
+    if spec.startswith("lerobot:"):
+        from wp_data.policies.lerobot import image_size
+        return image_size(spec.removeprefix("lerobot:")) or default
     if Path(spec).is_dir():
         from wp_data.policies.checkpoint import trained_image_size
         return trained_image_size(spec) or default
@@ -242,6 +247,12 @@ def make_policy(spec: str, wam: str | None = None, seed: int = 0) -> EvalPolicy:
         return WebsocketPolicy(spec)
     if spec.startswith("openpi://"):
         return OpenpiPolicy(spec)
+    if spec.startswith("lerobot:"):
+        from wp_data.policies.lerobot import LeRobotPolicy
+        return LeRobotPolicy(spec.removeprefix("lerobot:"))
     if Path(spec).is_dir():
+        from wp_data.policies.lerobot import is_lerobot_folder
+        if is_lerobot_folder(spec):
+            raise UserError(f"--policy {spec}: a LeRobot policy folder; run it as --policy lerobot:{spec}")
         return CheckpointPolicy(spec, wam)
-    raise UserError(f"--policy {spec!r}: not a run folder, ws:// or openpi:// URL, expert, zero or random")
+    raise UserError(f"--policy {spec!r}: not a run folder, ws:// or openpi:// URL, lerobot:DIR, expert, zero or random")
