@@ -75,7 +75,7 @@ class Policy:
                 self.seconds["wam"] += time.perf_counter() - start
         noise = torch.randn(1, self.cfg.horizon, self.cfg.action_dim, generator=self._noise)
         with torch.no_grad():
-            out = self.model.sample({k: v.to(self.device) for k, v in batch.items()},
+            out = self.model.sample({k: v.to(self.device) if torch.is_tensor(v) else v for k, v in batch.items()},
                                     drop=drop if not torch.is_tensor(drop) else drop.to(self.device),
                                     noise=noise.to(self.device))
         return self.io.actions(out[0].float().cpu().numpy())
@@ -86,7 +86,8 @@ class Policy:
         images = np.stack([resize_square_bilinear(np.asarray(obs[v], np.uint8), size) for v in self.io.cameras])
         state = obs["state"]
         return {"images": torch.from_numpy(images)[None], "state": torch.from_numpy(state)[None],
-                "instruction": torch.from_numpy(embed_instruction(obs["instruction"]))[None]}
+                "instruction": torch.from_numpy(embed_instruction(obs["instruction"]))[None],
+                "instruction_text": [str(obs["instruction"])]}      # the words, for a VLM backbone
 
     def _priors(self, obs: dict) -> dict:
         out = self.priors(obs)

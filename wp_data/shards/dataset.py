@@ -15,12 +15,14 @@ class ShardDataset:
 
     Arrays are memory-mapped lazily, per process (safe with DataLoader workers). `views`: the
     cameras a sample carries, in that order, any of the shards' views (None: all of them);
-    `manifest.views` then names those.
+    `manifest.views` then names those. `text`: samples also carry `instruction_text`, the task's
+    words (the manifest's task table), for a backbone that tokenises them (a VLM).
     """
 
-    def __init__(self, path: Path, views: list[str] | None = None):
+    def __init__(self, path: Path, views: list[str] | None = None, text: bool = False):
         self.path = Path(path)
         self.manifest = load_manifest(self.path)
+        self.text = text          # every manifest holds the task table (tasks[task_index])
         self.instructions = np.load(self.path / "instructions.npy")
         self._maps: list[dict | None] = [None] * len(self.manifest.shards)
         self._pid = os.getpid()
@@ -73,6 +75,8 @@ class ShardDataset:
         sample = {k: torch.from_numpy(np.array(v[r] if k != "images" or self._views is None else v[r][self._views]))
                   for k, v in a.items()}
         sample["instruction"] = torch.from_numpy(self.instructions[int(a["task_index"][r])])
+        if self.text:
+            sample["instruction_text"] = self.manifest.tasks[int(a["task_index"][r])]
         return sample
 
     def __getitems__(self, indices: list[int]) -> dict:
@@ -94,6 +98,8 @@ class ShardDataset:
                 out[k][order] = arr[row[order]] if k != "images" or views is None else arr[row[order]][:, views]
         batch = {k: torch.from_numpy(v) for k, v in out.items()}
         batch["instruction"] = torch.from_numpy(self.instructions[out["task_index"]])
+        if self.text:
+            batch["instruction_text"] = [self.manifest.tasks[i] for i in out["task_index"].tolist()]
         return batch
 
     @staticmethod

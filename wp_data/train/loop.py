@@ -112,8 +112,9 @@ def step_draws(recipe: Recipe, step: int, dist: Dist, shape: tuple[int, int]) ->
 def optimizer(model: torch.nn.Module, recipe: Recipe) -> torch.optim.AdamW:
     """AdamW; norms, biases and learned tokens (1-D) get no weight decay."""
     t = recipe.train
-    decay = [p for p in model.parameters() if p.ndim >= 2]
-    no_decay = [p for p in model.parameters() if p.ndim < 2]
+    params = [p for p in model.parameters() if p.requires_grad]    # a frozen VLM's weights take no step
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
     return torch.optim.AdamW([{"params": decay, "weight_decay": t.weight_decay},
                               {"params": no_decay, "weight_decay": 0.0}], lr=t.lr, betas=t.betas, fused=True)
 
@@ -133,9 +134,13 @@ def policy_config(recipe: Recipe, ds: ShardDataset) -> PolicyConfig:
     if recipe.model.priors != "none" and m.latent_shape is None:
         raise UserError(f"shards {ds.path}: built without a prior cache, but model.priors={recipe.model.priors}; "
                         "pass data.cache (wp-data precompute) or model.priors=none")
+    weights = None
+    if recipe.model.backbone != "conv":     # the commit / sha256 the run trains on, recorded with it
+        from wp_data.train.vlm import resolve_weights
+        weights = resolve_weights(recipe.model.backbone)
     return PolicyConfig(spec=recipe.model, image_size=m.image_size, n_views=len(m.views), state_dim=m.state_dim,
                         action_dim=m.action_dim, horizon=m.horizon, instruction_dim=m.instruction_dim,
-                        latent_shape=m.latent_shape, trajectory_shape=m.trajectory_shape)
+                        latent_shape=m.latent_shape, trajectory_shape=m.trajectory_shape, backbone_weights=weights)
 
 
 def shards_build_line(recipe: Recipe) -> str:
@@ -171,7 +176,8 @@ def open_shards(recipe: Recipe) -> ShardDataset:
     path = d.shards_path()
     if not (path / "manifest.json").exists():
         raise UserError(f"shards {path}: not built (no manifest.json); build them first: {shards_build_line(recipe)}")
-    ds = ShardDataset(path, views=d.views)    # the recipe's views, any of the shards' (None: all)
+    # the recipe's views, any of the shards' (None: all); the task words for a VLM backbone
+    ds = ShardDataset(path, views=d.views, text=recipe.model.backbone != "conv")
     if d.verify_checksums and (bad := verify_shards(path)):
         raise UserError(f"shards {path}: sha256 mismatch in {', '.join(bad[:3])}"
                         f"{' and more' if len(bad) > 3 else ''}; rebuild them (wp-data shards build)")
@@ -219,7 +225,7 @@ def split_rows(ds: ShardDataset, val_episodes: int) -> tuple[np.ndarray, np.ndar
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
 # ---------------------------------------------------------------- evaluation
@@ -435,7 +441,7 @@ def check_finite(loss: torch.Tensor, grad_norm: torch.Tensor, batch: dict, step:
     episodes = batch["episode_index"].cpu()
     poisoned = set()
     for k, v in batch.items():
-        if v.is_floating_point():
+        if torch.is_tensor(v) and v.is_floating_point():
             rows = ~torch.isfinite(v.reshape(len(v), -1)).all(dim=1).cpu()
             poisoned |= {f"{int(e)} ({k})" for e in episodes[rows]}
     raise UserError(f"train step {step}: loss {float(loss.detach()):.4g}, grad_norm {float(grad_norm):.4g} is not finite; "

@@ -14,9 +14,9 @@ WAM-condition dropout: `sample` mode drops both priors per sample and puts learn
 tokens in their place (so the policy also runs without a WAM); `batch` mode is the
 reference's one coin per step that skips the priors (no cross-attention, one token fewer).
 
-Backbone extension point: anything with `forward(images, instruction, state) -> H [B, L,
-d_model]` fits, e.g. a Hugging Face VLM (PaliGemma, SmolVLM) whose last hidden states are
-projected to d_model; `ConvBackbone` is the small embedded default.
+Backbone: anything with `forward(images, instruction, state) -> H [B, L, d_model]` fits;
+`ConvBackbone` is the small embedded default, `model.backbone: hf:REPO@REV` a Hugging Face VLM
+(SmolVLM, Qwen-VL, PaliGemma; wp_data/train/vlm.py) whose hidden states are projected to d_model.
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from wp_data.core.errors import UserError
 from wp_data.train.recipe import ModelSpec
 
 
@@ -42,6 +43,7 @@ class PolicyConfig:
     instruction_dim: int
     latent_shape: list[int] | None = None       # [V, C, h, w] per row
     trajectory_shape: list[int] | None = None   # [H, A_w]
+    backbone_weights: dict | None = None        # a VLM backbone's resolved weights (wp_data.train.vlm)
 
     @property
     def uses_latent(self) -> bool:
@@ -59,8 +61,7 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
         d = {k: v for k, v in d.items() if k != "action_dim_mask"}        # written by runs before 2026-12
-        spec = {k: v for k, v in d["spec"].items() if k != "backbone"}   # likewise
-        return cls(**{**d, "spec": ModelSpec.model_validate(spec)})
+        return cls(**{**d, "spec": ModelSpec.model_validate(d["spec"])})   # older runs' backbone was "conv"
 
 
 # ---------------------------------------------------------------- backbone
@@ -108,6 +109,14 @@ class ConvBackbone(nn.Module):
         tokens = [enc(images[:, v]) + self.view_tag[v] for v, enc in enumerate(self.views)]
         tokens += [self.language(instruction)[:, None], self.proprio(state)[:, None]]
         return self.norm(self.fuse(torch.cat(tokens, dim=1)))
+
+
+def backbone(cfg: PolicyConfig) -> nn.Module:
+    """The recipe's backbone: `conv`, or a Hugging Face VLM (imported only then)."""
+    if cfg.spec.backbone == "conv":
+        return ConvBackbone(cfg)
+    from wp_data.train.vlm import VlmBackbone
+    return VlmBackbone(cfg)
 
 
 # ---------------------------------------------------------------- the two WAM priors
@@ -244,7 +253,7 @@ class WorldPilotPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.cfg = cfg
-        self.backbone = ConvBackbone(cfg)
+        self.backbone = backbone(cfg)
         self.head = FlowHead(cfg)
         # each pathway draws its init from a fork of the RNG, so under one seed the four
         # `priors` variants start from the same backbone and head (and a pathway two variants
@@ -255,7 +264,14 @@ class WorldPilotPolicy(nn.Module):
     def encode(self, batch: dict, drop: torch.Tensor | str | None):
         """Backbone -> latent steering -> action steering. drop: None (keep priors), a bool
         tensor [B] (sample mode: those samples get null tokens) or "skip" (batch mode / no WAM)."""
-        H = self.backbone(batch["images"], batch["instruction"], batch["state"])
+        if getattr(self.backbone, "wants_text", False):     # a VLM reads the words themselves
+            if "instruction_text" not in batch:
+                raise UserError("the VLM backbone needs the instruction text: the batch carries none "
+                                "(open the shards with ShardDataset(..., text=True))")
+            instruction = batch["instruction_text"]
+        else:
+            instruction = batch["instruction"]
+        H = self.backbone(batch["images"], instruction, batch["state"])
         if drop == "skip":
             return H, None
         if self.latent_steering is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -91,6 +92,25 @@ class ModelSpec(_Model):
     condition_dropout: float = Field(0.3, ge=0.0, le=1.0)
     dropout_mode: Literal["sample", "batch"] = "sample"
     inference_steps: int = Field(4, ge=1, le=1000)
+    # the backbone: `conv` (the small embedded one) or a Hugging Face vision-language model,
+    # `hf:REPO` / `hf:REPO@REVISION` or a local folder (wp_data/train/vlm.py, docs/train.md)
+    backbone: str = "conv"
+    vlm_train: Literal["frozen", "full", "lora"] = "frozen"   # what of the VLM learns
+    vlm_lora_rank: int = Field(16, ge=1, le=1024)
+    vlm_dtype: Literal["float32", "bfloat16"] = "float32"     # the VLM's weights; the rest stays float32
+    vlm_layer: int = Field(-1, ge=-(MAX_LAYERS + 1), le=MAX_LAYERS)   # hidden states taken: -1 last, 0 embeddings
+    vlm_gradient_checkpointing: bool = False                   # memory for compute, full/lora only
+
+    @field_validator("backbone")
+    @classmethod
+    def _backbone_named(cls, value: str) -> str:
+        if value.startswith("hf:"):
+            repo = value[3:].split("@", 1)[0]
+            if not re.fullmatch(r"[\w.-]+/[\w.-]+", repo) or value.endswith("@"):
+                raise ValueError(f"backbone {value!r}: expected hf:OWNER/NAME or hf:OWNER/NAME@REVISION")
+        elif not value.strip():
+            raise ValueError("backbone is empty: expected conv, hf:OWNER/NAME[@REVISION] or a local folder")
+        return value
 
     @field_validator("d_model")
     @classmethod
