@@ -30,7 +30,7 @@ import numpy as np
 from wp_data.core.errors import UserError
 from wp_data.policies.adapters import ALL_CAMERAS
 from wp_data.policies.io import ActionChunk, CheckState, PolicyIO, compose
-from wp_data.sim.envs import SimEnv
+from wp_data.sim.envs import Embodiment, SimEnv
 
 SPEC_PREFIX = "lerobot:"
 FILES = ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json")
@@ -63,6 +63,41 @@ def _camera(key: str) -> str:
     return key.removeprefix("observation.images.") if key.startswith("observation.images.") else key.removeprefix("observation.")
 
 
+def load(folder: Path, device: str | None = None) -> tuple:
+    """(config, policy, preprocessor, postprocessor) of a LeRobot pretrained-policy folder, by
+    LeRobot's own loaders, on `device` (default: the config's, else the CPU where it has no CUDA)."""
+    missing = [f for f in FILES if not (folder / f).is_file()]
+    if missing:
+        raise UserError(f"LeRobot policy {folder}: not a LeRobot pretrained-policy folder, it lacks {missing} "
+                        f"(lerobot-train saves one as OUT/checkpoints/last/pretrained_model)")
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    try:
+        config = PreTrainedConfig.from_pretrained(folder)
+    except Exception as e:   # draccus names the field it could not parse
+        raise UserError(f"{folder / 'config.json'}: LeRobot cannot read it ({e})") from None
+    config.device = device or ("cpu" if config.device == "cuda" and not torch.cuda.is_available() else config.device)
+    try:
+        policy = get_policy_class(config.type).from_pretrained(folder, config=config)
+    except (ValueError, ImportError) as e:
+        raise UserError(f"LeRobot policy {folder}: LeRobot cannot build policy type {config.type!r} here ({e})") from None
+    policy.to(config.device).eval()
+    preprocessor, postprocessor = make_pre_post_processors(
+        config, pretrained_path=str(folder), preprocessor_overrides={"device_processor": {"device": config.device}},
+        postprocessor_overrides={"device_processor": {"device": "cpu"}})
+    return config, policy, preprocessor, postprocessor
+
+
+def answers_chunks(config, policy) -> bool:
+    """Whether `select_action` only hands out `predict_action_chunk`'s first `n_action_steps`
+    (no temporal ensembling, one observation step, no observation queue), so a whole chunk can
+    be asked for at once."""
+    return (getattr(config, "temporal_ensemble_coeff", None) is None and config.n_obs_steps == 1
+            and hasattr(config, "n_action_steps")
+            and set(getattr(policy, "_queues", None) or {"action": None}) <= {"action"})
+
+
 class LeRobotPolicy:
     """A LeRobot pretrained-policy folder, run with its own pre- and post-processors."""
 
@@ -73,57 +108,34 @@ class LeRobotPolicy:
     def __init__(self, folder: str | Path, device: str | None = None):
         self.folder = Path(folder)
         self.where = f"LeRobot policy {self.folder}"
-        missing = [f for f in FILES if not (self.folder / f).is_file()]
-        if missing:
-            raise UserError(f"{self.where}: not a LeRobot pretrained-policy folder, it lacks {missing} "
-                            f"(lerobot-train saves one as OUT/checkpoints/last/pretrained_model)")
-        import torch
-        from lerobot.configs.policies import PreTrainedConfig
-        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-        try:
-            config = PreTrainedConfig.from_pretrained(self.folder)
-        except Exception as e:   # draccus names the field it could not parse
-            raise UserError(f"{self.folder / 'config.json'}: LeRobot cannot read it ({e})") from None
-        self.device = torch.device(device or (config.device if config.device != "cuda" or torch.cuda.is_available()
-                                              else "cpu"))
-        config.device = str(self.device)
-        try:
-            self.policy = get_policy_class(config.type).from_pretrained(self.folder, config=config)
-        except (ValueError, ImportError) as e:
-            raise UserError(f"{self.where}: LeRobot cannot build policy type {config.type!r} here ({e})") from None
-        self.policy.to(self.device).eval()
-        self.preprocessor, self.postprocessor = make_pre_post_processors(
-            config, pretrained_path=str(self.folder),
-            preprocessor_overrides={"device_processor": {"device": str(self.device)}},
-            postprocessor_overrides={"device_processor": {"device": "cpu"}})
-        self.config = config
-        self.images = {key: _camera(key) for key in config.image_features}   # feature -> its camera name
-        self.views = {cam: cam for cam in self.images.values()}              # camera -> observation key
-        if config.env_state_feature is not None:
+        self.config, self.policy, self.preprocessor, self.postprocessor = load(self.folder, device)
+        self.device = self.config.device
+        self.images = {key: _camera(key) for key in self.config.image_features}   # feature -> its camera name
+        self.views = {cam: cam for cam in self.images.values()}                   # camera -> observation key
+        if self.config.env_state_feature is not None:
             raise UserError(f"{self.where} takes observation.environment_state, which no simulator here gives")
-        state, action = config.robot_state_feature, config.action_feature
+        state, action = self.config.robot_state_feature, self.config.action_feature
         if action is None:
             raise UserError(f"{self.folder / 'config.json'}: output_features has no `action`")
         self.state_dim = state.shape[0] if state is not None else 0
-        self.action_dim = action.shape[0]
-        self.chunked = (getattr(config, "temporal_ensemble_coeff", None) is None and config.n_obs_steps == 1
-                        and hasattr(config, "n_action_steps")
-                        and set(getattr(self.policy, "_queues", None) or {"action": None}) <= {"action"})
-        chunk = config.n_action_steps if self.chunked else 1
+        self.chunked = answers_chunks(self.config, self.policy)
         self.io = PolicyIO(tuple(self.images.values()), tuple(f"state_{i}" for i in range(self.state_dim)),
-                           tuple(f"action_{i}" for i in range(self.action_dim)), chunk,
+                           tuple(f"action_{i}" for i in range(action.shape[0])),
+                           self.config.n_action_steps if self.chunked else 1,
                            inputs=(CheckState(self.state_dim, f"{self.where}: observation state"),) if state else (),
-                           outputs=(ActionChunk(self.action_dim, self.where),))
+                           outputs=(ActionChunk(action.shape[0], self.where),))
         self.seconds: dict[str, float] = {}   # all of its time is the policy's own (the evaluator's "policy")
 
     def bind(self, env: SimEnv, seed: int) -> None:
-        """Find each camera the policy reads among the env's rendered cameras and aliases."""
-        embodiment = env.embodiment
+        self.find_cameras(env.embodiment)
+
+    def find_cameras(self, embodiment: Embodiment) -> None:
+        """Find each camera the policy reads among the env's rendered cameras and their aliases."""
         found = {cam: embodiment.rendered(cam) for cam in self.views}
         if missing := [cam for cam, rendered in found.items() if rendered is None]:
             raise UserError(f"{self.where} reads cameras {list(self.views)} (features "
                             f"{[k for k, c in self.images.items() if c in missing]}); the env renders "
-                            f"{list(embodiment.cameras)} and names them also {[a for a, _ in embodiment.aliases]} "
+                            f"{list(embodiment.cameras)}, also named {[a for a, _ in embodiment.aliases]} "
                             f"(no {missing})")
         self.views = found
 
@@ -150,10 +162,10 @@ class LeRobotPolicy:
         """The policy's input features from our observation (images at the features' size)."""
         from lerobot.utils.constants import OBS_STATE
         from wp_data.core.images import resize_area_linear
-        missing = [self.views[c] for c in self.images.values() if self.views[c] not in obs]
-        if missing or "instruction" not in obs or (self.state_dim and "state" not in obs):
+        wanted = [*self.views.values(), "instruction", *(["state"] if self.state_dim else [])]
+        if missing := [k for k in wanted if k not in obs]:
             raise UserError(f"{self.where} reads cameras {list(self.views)} (as {list(self.views.values())}), "
-                            f"state and instruction; the observation has {sorted(obs)} (no {missing or 'state'})")
+                            f"the state and the instruction; the observation has {sorted(obs)} (no {missing})")
         frame = {}
         for key, cam in self.images.items():
             img = np.asarray(obs[self.views[cam]])
