@@ -181,7 +181,7 @@ def register(cli) -> None:
     p = cli.add("eval", _eval, "closed-loop evaluation in MuJoCo with LIBERO-Plus-like perturbations")
     p.add_argument("--policy", default=None,
                    help="run folder, ws://host:port (World Pilot protocol), openpi://host:port (openpi's), "
-                        "expert, zero or random")
+                        "lerobot:DIR (a LeRobot pretrained-policy folder), expert, zero or random")
     p.add_argument("--suite", default=None,
                    help="a LIBERO suite (libero_object, libero_spatial, libero_goal, libero_10) or a "
                         "LIBERO-PRO one (e.g. libero_object_swap); LIBERO's protocol, init states in order")
