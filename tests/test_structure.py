@@ -11,6 +11,7 @@ serving and the Hub; pipelines and the examples; the CLI. The package root holds
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
@@ -158,3 +159,37 @@ def test_both_servers_share_the_protocols_lock_and_envelope():
         text = (PACKAGE / "serving" / f).read_text()
         assert "import threading" not in text and 'return {"status": "ok"' not in text, f
         assert "ComputeLock" in text and "ok_response" in text, f
+
+
+# a robot's names: its cameras, its MuJoCo names, its type, its proprio map
+ROBOT_LITERAL = re.compile(r"agentview|eye_in_hand|\bpanda|Panda\b|libero_8_to_9|^wrist$|^wrist_image$")
+# where such a name is not a robot's: Cosmos's and World Pilot's own view names (the WAM
+# contract) and openpi's LIBERO request keys (its protocol)
+NOT_A_ROBOT = {"wp_data.wam.interface": {"wrist"}, "wp_data.cache.worldpilot_npz": {"wrist"},
+               "wp_data.wire.openpi": {"observation/wrist_image"}}
+
+
+def robot_literals(path: Path) -> list[tuple[int, str]]:
+    """String constants naming a robot, but docstrings and the name given to `simulated(...)`
+    (how an env picks its robot's file)."""
+    tree = ast.parse(path.read_text())
+    skip = {id(n.body[0].value) for n in ast.walk(tree)
+            if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+            and n.body and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    skip |= {id(a) for n in ast.walk(tree) if isinstance(n, ast.Call)
+             and getattr(n.func, "id", getattr(n.func, "attr", None)) == "simulated" for a in n.args}
+    return [(n.lineno, n.value) for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+            and id(n) not in skip and ROBOT_LITERAL.search(n.value)]
+
+
+def test_no_robot_literal_outside_the_embodiments():
+    """Robots are data (wp_data/embodiments/): adding one to the simulator is a file, not a grep."""
+    hits = sorted(f"{f.relative_to(PACKAGE.parent)}:{line}: {text[:60]!r}" for m, f in MODULES.items()
+                  if not in_package(m, ("wp_data.embodiments",))
+                  for line, text in robot_literals(f) if text not in NOT_A_ROBOT.get(m, ()))
+    assert hits == [], "robot names written in code (put them in wp_data/embodiments/):\n" + "\n".join(hits)
+
+
+def test_the_robot_literal_check_sees_one():
+    probe = PACKAGE.parent / "tests" / "test_structure.py"   # this file names them, in strings
+    assert any(text == "wrist" for _, text in robot_literals(probe))

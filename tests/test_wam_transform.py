@@ -25,7 +25,9 @@ from wp_data.lerobot.reader import DatasetReader  # noqa: E402
 from wp_data.wam.interface import WamBatch  # noqa: E402
 from wp_data.wam.live import LivePriors, live_cameras  # noqa: E402
 from wp_data.wam.open import open_wam  # noqa: E402
-from wp_data.wam.transform import input_transform, libero_proprio  # noqa: E402
+from wp_data.wam.transform import PROPRIO_MAPS, input_transform  # noqa: E402
+
+libero_proprio = PROPRIO_MAPS["libero_8_to_9"][2]
 
 EPISODE = 2
 RTOL, ATOL = 2e-3, 1e-4   # the cache keeps float16 (relative step 2**-11); latents are ~0.1

@@ -53,8 +53,8 @@ class Preprocessing(BaseModel):
     flip: bool = Field(False, description="images rotated 180 degrees before the WAM sees them")
     image_orientation: str = Field("upright", description="orientation of the dataset frames fed in")
     views: dict[str, str] | None = Field(None, description="WAM view -> dataset image key fed to it")
-    proprio: str | None = Field(None, description="state -> WAM proprio mapping: identity, libero_8_to_9; "
-                                                  "null when the WAM takes none")
+    proprio: str | None = Field(None, description="state -> WAM proprio mapping: identity, or a map a simulated "
+                                                  "robot declares (wp_data/embodiments/); null when the WAM takes none")
     state_key: str | None = Field(None, description="dataset feature the proprio came from")
 
 

@@ -136,9 +136,9 @@ dim_list = Checked(int_in(0, MAX_DIM), r"[0-9]+(\s*,\s*[0-9]+)*", "dims like 6 o
                    parse=_dims, words=("none",))
 # episode indices like 0-9,12 (precompute --episodes); the command parses the text
 episode_list = Checked(int_in(0, MAX_EPISODES), r"[0-9]+(-[0-9]+)?(,[0-9]+(-[0-9]+)?)*", "a list like 0-9,12")
-# a camera lag in ms for every camera (35) or per camera (agentview=35,wrist=5)
+# a camera lag in ms for every camera (35) or per camera (CAMERA=35,OTHER=5)
 camera_ms = Checked(milliseconds, r"([0-9.]+|[A-Za-z_][\w]*=[0-9.]+(\s*,\s*[A-Za-z_][\w]*=[0-9.]+)*)",
-                    "35 or agentview=35,wrist=5 (ms, 0..10000)")
+                    "35 or CAMERA=35,OTHER=5 (ms, 0..10000)")
 
 X26X_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow")
 

@@ -9,6 +9,11 @@ from wp_data.cli import output_path, ranges
 from wp_data.core.errors import UserError
 
 
+def _lag_example(cameras) -> str:
+    """`--camera-lag-ms` per camera, over the sim robot's own camera names."""
+    return ",".join(f"{c}={ms}" for c, ms in zip(cameras, (35, 5, 10, 20)))
+
+
 def _quiet_robosuite() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -27,7 +32,7 @@ def _lags(text: str | None) -> dict[str, float]:
             return {c: float(text) for c in CAMERAS}
         out = {k.strip(): float(v) for k, v in (p.split("=", 1) for p in _split(text))}
     except ValueError:
-        raise UserError(f"--camera-lag-ms: expected 35 or agentview=35,wrist=5, got {text!r}") from None
+        raise UserError(f"--camera-lag-ms: expected 35 or {_lag_example(CAMERAS)}, got {text!r}") from None
     if unknown := set(out) - set(CAMERAS):
         raise UserError(f"--camera-lag-ms: unknown camera {sorted(unknown)}; known: {', '.join(CAMERAS)}")
     return out
@@ -167,7 +172,7 @@ def register(cli) -> None:
     p.add_argument("--fps", type=ranges.int_in(1, 1000), default=None,
                    help="control and camera rate: 10, 20 (default) or 30; joint states stay at 100 Hz")
     p.add_argument("--camera-jitter-ms", type=ranges.milliseconds, default=0.0, help="std of camera stamp jitter")
-    p.add_argument("--camera-lag-ms", type=ranges.camera_ms, default=None, help="constant lag: 35, or agentview=35,wrist=5")
+    p.add_argument("--camera-lag-ms", type=ranges.camera_ms, default=None, help="constant lag: 35, or per camera, CAMERA=MS,... (the sim's cameras)")
     p.add_argument("--drop-rate", type=ranges.probability, default=0.0, help="probability a camera frame is dropped")
     p.add_argument("--clock-offset-ms", type=ranges.signed_milliseconds, default=0.0, help="camera header clock minus log clock")
     p.add_argument("--invert-gripper", action="store_true", help="publish the gripper command inverted")

@@ -76,7 +76,7 @@ def _train(args: argparse.Namespace) -> int:
         return 0 if run_smoke(args.recipe, args.overrides, args.out, steps=args.smoke_steps) else 1
     if args.out is None:
         from wp_data.core.errors import UserError
-        raise UserError("--out RUN is required: the run folder to write (e.g. --out runs/panda)")
+        raise UserError("--out RUN is required: the run folder to write (e.g. --out runs/my_rig)")
     from wp_data.train.loop import train_recipe
     result = train_recipe(args.recipe, args.out, args.overrides, resume=args.resume, overwrite=args.overwrite,
                           allow_change=args.allow_change)

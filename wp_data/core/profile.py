@@ -70,7 +70,7 @@ MAX_RESIZE = 4096   # pixels a side: a larger stored frame is a typo, not a came
 
 class CameraSpec(_Model):
     """One camera: an image topic that becomes `observation.images.<name>`."""
-    name: str = Field(description="The camera's role name in the dataset (recipes use agentview and wrist)")
+    name: str = Field(description="The camera's role name in the dataset (every later stage names it so)")
     topic: str = Field(description="An Image or CompressedImage topic")
     clock: Literal["header", "log"] = Field(
         "header", description="Which stamp places a frame in time: the message header (exposure) or the "
@@ -123,7 +123,7 @@ class VectorSpec(_Model):
 
 class GripperSpec(VectorSpec):
     """The gripper state: one topic, scaled from [open, closed] and appended to the state as `gripper`."""
-    open: Value = Field(0.04, description="The raw value when the gripper is fully open (the Panda's 0.04 m)")
+    open: Value = Field(0.04, description="The raw value when the gripper is fully open (e.g. a finger width in metres)")
     closed: Value = Field(0.0, description="The raw value when the gripper is fully closed")
     normalize: Literal["unit", "signed", "none"] = Field(
         "unit", description="unit: 0 open .. 1 closed; signed: -1 open .. +1 closed; none: the raw value")

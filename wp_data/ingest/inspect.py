@@ -392,9 +392,9 @@ def _gripper_state(usable: list[dict], guesses: list[str], undecided: list[str])
         undecided.append("gripper: which end is open is not known from the data (taken: the larger value, as "
                          "for a finger width); `validate` says GRIPPER_POLARITY if it is the other way")
     else:
-        spec["open"], spec["closed"] = 0.04, 0.0
-        undecided.append(f"gripper: {t['topic']} never moved in this recording; open/closed are the Panda's "
-                         "0.04 / 0.0 m, set them")
+        spec["open"], spec["closed"] = 1.0, 0.0
+        undecided.append(f"gripper: {t['topic']} never moved in this recording; open/closed are placeholders "
+                         "(1 / 0), set them to the gripper's own values")
     spec["normalize"] = "unit"
     guesses.insert(len(guesses), f"gripper state -> {t['topic']} ({why}; "
                    f"{'no header: log clock' if spec['clock'] == 'log' else 'header clock'})")

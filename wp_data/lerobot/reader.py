@@ -38,6 +38,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from wp_data.embodiments import view_names
 from wp_data.core.errors import UserError
 from wp_data.core.episode import AlignedEpisode, SourceError
 
@@ -47,12 +48,10 @@ DEFAULT_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_inde
 _NO_SEEK_GAP_S = 1.0
 # Videos kept open: a few per camera is plenty; v2.x has one file per episode and camera.
 _OPEN_VIDEOS = 8
-# Dataset keys tried for each WAM view when none is given (LIBERO sim / IPEC LeRobot names).
-VIEW_KEYS = {
-    "primary": ["observation.images.agentview", "observation.images.image", "observation.images.primary",
-                "observation.images.front"],
-    "wrist": ["observation.images.wrist", "observation.images.wrist_image", "observation.images.eye_in_hand"],
-}
+# Dataset keys tried for each WAM view when none is given: the simulated robots' camera names
+# and aliases (LIBERO sim / IPEC LeRobot names, wp_data/embodiments/), then the view's own name.
+VIEW_KEYS = {view: [f"observation.images.{n}" for n in dict.fromkeys([*names, view])]
+             for view, names in view_names().items()}
 
 
 @dataclass

@@ -117,7 +117,7 @@ def profile_reference() -> str:
             continue
         out += [f"## {name}", "", (model.get("description") or "").replace("\n", " "), "", *_table(model), ""]
     example = shipped.folder("pipelines") / PROFILE_EXAMPLE
-    out += ["## Example", "", f"`pipelines/{PROFILE_EXAMPLE}`, a ROS 2 Panda teleop rig:", "", "```yaml",
+    out += ["## Example", "", f"`pipelines/{PROFILE_EXAMPLE}`, a ROS 2 teleop rig:", "", "```yaml",
             example.read_text().rstrip("\n"), "```", ""]
     return "\n".join(out)
 

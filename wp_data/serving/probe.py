@@ -43,7 +43,7 @@ def probe(wam: str | None = None, policy: str | None = None, sim: str | None = N
                 o = task.reset(seed=0)
             finally:
                 task.close()
-            obs.update({k: o[k] for k in ("agentview", "wrist", "state", "instruction") if k in o})
+            obs.update({k: o[k] for k in (*task.cameras, "state", "instruction") if k in o})
             return {k: list(np.shape(v)) if not isinstance(v, str) else v for k, v in o.items()}
         check(f"sim {sim}", sim_check)
     if wam:

@@ -14,15 +14,19 @@ from pathlib import Path
 
 import numpy as np
 
+from wp_data.embodiments import simulated
 from wp_data.core.episode import AlignedEpisode, SourceError
 from wp_data.core.profile import FeatureSource, Profile
 
 DEFAULT_FPS = 20.0  # LIBERO's control rate; HDF5 files do not store it
 
-# The IPEC / OpenVLA LIBERO layout: state = eef pos + axis-angle (ee_states) + gripper qpos.
+# The IPEC / OpenVLA LIBERO layout: state = eef pos + axis-angle (ee_states) + gripper qpos; the
+# cameras are LIBERO's Panda's (wp_data/embodiments/libero_panda.yaml), under the layout's names.
+_LIBERO = simulated("libero_panda").sim
+_LAYOUT_NAME = {cam: name for name, cam in _LIBERO.aliases.items()}
 DEFAULT_FEATURES = {
-    "observation.images.image": FeatureSource(key="obs/agentview_rgb", kind="image"),
-    "observation.images.wrist_image": FeatureSource(key="obs/eye_in_hand_rgb", kind="image"),
+    **{f"observation.images.{_LAYOUT_NAME.get(cam, cam)}": FeatureSource(key=f"obs/{key}", kind="image")
+       for key, cam in _LIBERO.hdf5_cameras.items()},
     "observation.state": FeatureSource(key=["obs/ee_states", "obs/gripper_states"],
                                        names=["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3",
                                               "gripper_left", "gripper_right"]),

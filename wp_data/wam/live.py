@@ -11,11 +11,13 @@ import numpy as np
 
 from wp_data.core.errors import UserError
 from wp_data.core.outputs import require_finite
+from wp_data.embodiments import wam_cameras
 from wp_data.wam.interface import Wam, WamOutput, WamSpec, check_wam_output
 from wp_data.wam.transform import input_transform
 
-# the WAM's view names -> our camera names, when the cache does not record its dataset keys
-LIVE_CAMERA = {"primary": "agentview", "wrist": "wrist"}
+# the WAM's view names -> our camera names, when the cache does not record its dataset keys:
+# the simulated robots' (wp_data/embodiments/)
+LIVE_CAMERA = wam_cameras()
 IMAGE_PREFIX = "observation.images."   # a dataset camera key is this + the camera name
 
 

@@ -11,7 +11,8 @@ is data (a frozen dataclass; `record()` goes into the cache manifest):
 - size, crop: the WAM's own resize and centre crop, from its spec; the WAM (or server)
   applies them itself, after this transform;
 - proprio: how the source's state becomes the WAM's proprio: None (the WAM takes none),
-  "identity", or "libero_8_to_9" (LIBERO's 8-D state -> the 9 floats Cosmos takes).
+  "identity", or a map a simulated robot declares (wp_data/embodiments/: LIBERO's Panda's
+  8-D state -> the 9 floats Cosmos takes).
 """
 from __future__ import annotations
 
@@ -21,23 +22,24 @@ from dataclasses import dataclass
 import numpy as np
 
 from wp_data.core.errors import UserError
+from wp_data.embodiments import WamProprio, proprio_maps
 from wp_data.wam.interface import WamBatch, WamSpec
 
 ORIENTATIONS = ("upright", "rotated_180")
 
 
-def libero_proprio(state: np.ndarray) -> np.ndarray:
-    """8-D sim state (eef xyz, eef axis-angle, gripper qpos 2) -> Cosmos's 9 floats for LIBERO
-    (gripper qpos 2, eef pos 3, eef quaternion xyzw 4)."""
-    aa = state[:, 3:6]
+def cosmos_proprio(state: np.ndarray, m: WamProprio) -> np.ndarray:
+    """A state [B, D] -> Cosmos's 9 floats (gripper qpos 2, eef pos 3, eef quaternion xyzw 4),
+    the slices where the robot's map puts them."""
+    aa = state[:, slice(*m.eef_axis_angle)]
     angle = np.linalg.norm(aa, axis=1, keepdims=True)
     axis = np.divide(aa, angle, out=np.zeros_like(aa), where=angle > 1e-12)
     quat = np.concatenate([axis * np.sin(angle / 2), np.cos(angle / 2)], axis=1)
-    return np.concatenate([state[:, 6:8], state[:, 0:3], quat], axis=1).astype(np.float32)
+    return np.concatenate([state[:, slice(*m.gripper)], state[:, slice(*m.eef_pos)], quat], axis=1).astype(np.float32)
 
 
 # name -> (source state dims, WAM proprio dims, function); "identity" takes any equal dims
-PROPRIO_MAPS = {"libero_8_to_9": (8, 9, libero_proprio)}
+PROPRIO_MAPS = {name: (dim, 9, lambda s, m=m: cosmos_proprio(s, m)) for name, (dim, m) in proprio_maps().items()}
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,12 @@ wp_data.policies.adapters.OpenPIPolicy.
 from __future__ import annotations
 
 
+from wp_data.embodiments import openpi_keys
+
 IMAGE, WRIST, STATE, PROMPT = "observation/image", "observation/wrist_image", "observation/state", "prompt"
-# camera name -> openpi request key: LIBERO's keys under our sim names and the LeRobot LIBERO names
-OPENPI_KEYS = {"agentview": IMAGE, "image": IMAGE, "wrist": WRIST, "wrist_image": WRIST}
+# camera name -> openpi request key: LIBERO's keys under the simulated robots' camera names and
+# the LeRobot LIBERO names (wp_data/embodiments/)
+OPENPI_KEYS = openpi_keys()
 
 
 def image_key(camera: str) -> str:

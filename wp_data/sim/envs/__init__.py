@@ -25,6 +25,14 @@ class Embodiment:
     def state_dim(self) -> int:
         return len(self.state_names)
 
+    @classmethod
+    def of(cls, robot: Any) -> Embodiment:
+        """A simulated robot's (wp_data/embodiments/, its `sim` section), cameras in the WAM's
+        view order (World Pilot's request order: wrist first)."""
+        sim = robot.sim
+        cameras = tuple(dict.fromkeys([*sim.wam_views.values(), *sim.cameras]))
+        return cls(tuple(sim.action_names), tuple(sim.state_names), cameras, tuple(sim.aliases.items()))
+
     def rendered(self, camera: str) -> str | None:
         """The rendered camera behind `camera` (itself, or an alias's), None when there is none."""
         return camera if camera in self.cameras else dict(self.aliases).get(camera)
@@ -39,6 +47,7 @@ class SimEnv(Protocol):
     and the action's (the robosuite and LIBERO Panda: 7-D OSC_POSE deltas, 8-D state).
     """
     embodiment: Embodiment      # action, state and camera names the adapter declares
+    robot_spec: Any             # the robot's file in wp_data/embodiments/ (its `sim` section)
     fixed_init_states: bool     # episodes start from a suite's recorded states, not a seed:
     #                             perturbations then act after the state is loaded
     table_z: float              # table height (m), the camera axis' pivot

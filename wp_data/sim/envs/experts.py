@@ -138,7 +138,7 @@ class Expert:
             # holds and limits are tuned in 20 Hz steps: the same seconds at any control rate
             if (reached and self.held > self.task.steps(phase.hold)) or self.steps > self.task.steps(phase.max_steps):
                 self.index, self.steps, self.held = self.index + 1, 0, 0
-        action = np.zeros(7)
+        action = np.zeros(self.task.embodiment.action_dim)
         action[:3] = np.clip(2.0 * self.gain * err / POS_SCALE, -1, 1)
         action[3:6] = np.clip(_rotation_error(self.quat0, raw["robot0_eef_quat"]) / ROT_SCALE, -0.3, 0.3)
         action[:6] += self.rng.normal(0, self.noise, 6) * [1, 1, 1, 0.2, 0.2, 0.2]

@@ -25,28 +25,27 @@ import os
 import numpy as np
 
 from wp_data.core.errors import UserError
-from wp_data.sim.envs import Embodiment
+from wp_data.embodiments import simulated
+from wp_data.sim.envs.base import RobosuiteEnv
 from wp_data.sim.envs.libero_config import configure
-from wp_data.sim.envs.rendering import CameraThreads
 from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-CONTROL_HZ = 20
+ROBOT = simulated("libero_panda")   # the robot as data: cameras, flip, names, wait action
+CONTROL_HZ = ROBOT.sim.control_hz
 WAIT_STEPS = 10            # LIBERO's protocol: let objects settle before the policy acts
-WAIT_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)   # no motion, gripper open
+WAIT_ACTION = np.array(ROBOT.sim.wait_action, dtype=np.float64)   # no motion, gripper open
 # max steps per suite, as the public evaluations use (openpi's LIBERO example)
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300,
              "libero_10": 520, "libero_90": 400}
-CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
+CAMERAS = ROBOT.sim.cameras
 # the same frames under the camera names of the public LeRobot LIBERO layout
 # (pipelines/libero_hdf5.yaml), so a policy trained on such a dataset finds its views live
-DATASET_CAMERAS = {"image": "agentview", "wrist_image": "wrist"}
+DATASET_CAMERAS = ROBOT.sim.aliases
 IMAGE_CONVENTION = "upright"   # raw render rotated 180 deg: the public LeRobot LIBERO layout
-STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
-ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
-LIBERO_PANDA = Embodiment(tuple(ACTION_NAMES), tuple(STATE_NAMES), ("wrist", "agentview"),
-                          tuple(DATASET_CAMERAS.items()))
+STATE_NAMES = list(ROBOT.sim.state_names)
+ACTION_NAMES = list(ROBOT.sim.action_names)
 
 
 def benchmark():
@@ -111,16 +110,15 @@ def parse_tasks(spec: str | None, n_tasks: int) -> list[int]:
     return ids
 
 
-class LiberoFamilyEnv:
+class LiberoFamilyEnv(RobosuiteEnv):
     """What every LIBERO-family env shares (LIBERO and LIBERO-PRO here, LIBERO-Plus in
-    libero_plus_env): the Panda's embodiment, the step, LIBERO's settling steps and success
-    check, and the observation (images upright, 8-D state, the instruction). A subclass builds
-    `self.env` (a LIBERO `OffScreenRenderEnv`) and sets `image_size`, `cameras`, `instruction`,
-    `image_hooks` and `_raw`, and defines `reset`."""
+    libero_plus_env) beyond the robosuite family's (`RobosuiteEnv`): LIBERO's Panda, its
+    settling steps and success check, the state. A subclass builds `self.env` (a LIBERO
+    `OffScreenRenderEnv`) and sets `image_size`, `cameras`, `instruction`, `image_hooks` and
+    `_raw`, and defines `reset`."""
 
-    embodiment = LIBERO_PANDA
+    robot_spec = ROBOT
     fixed_init_states = True   # perturbations act after the init state is loaded
-    _drawing: CameraThreads | None = None   # made on the first frame, closed with the env
 
     @property
     def robosuite_env(self):
@@ -132,11 +130,6 @@ class LiberoFamilyEnv:
         """The live robot: a hard reset builds new robot objects, so none is kept across resets."""
         return self.robosuite_env.robots[0]
 
-    def step(self, action: np.ndarray, render: bool = True) -> dict:
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
-        self._raw, _, _, _ = self.env.step(action)
-        return self.observation(render)
-
     def wait(self, steps: int = WAIT_STEPS) -> dict:
         """LIBERO's settling steps (no motion, gripper open); renders after the last."""
         obs = self.observation(render=steps == 0)
@@ -147,63 +140,15 @@ class LiberoFamilyEnv:
     def success(self) -> bool:
         return bool(self.env.check_success())
 
-    @property
-    def raw(self) -> dict:
-        """robosuite's observation dict: object poses (`NAME_1_pos` ...), privileged."""
-        return self._raw
-
     def state(self) -> np.ndarray:
         from robosuite.utils.transform_utils import quat2axisangle
         r = self._raw
         return np.concatenate([r["robot0_eef_pos"], quat2axisangle(r["robot0_eef_quat"]),
                                r["robot0_gripper_qpos"]]).astype(np.float32)
 
-    def render_raw(self, camera: str) -> np.ndarray:
-        """The frame as robosuite renders it (OpenGL rows): what LIBERO's HDF5 files hold
-        under `macros_image_convention: opengl`; no perturbation hooks."""
-        return self.raw_frames([camera])[0]
-
-    def open_cameras(self) -> None:
-        self._camera_threads().open(self.env.sim, [CAMERAS[c] for c in self.cameras])
-
-    def _camera_threads(self) -> CameraThreads:
-        if self._drawing is None:
-            self._drawing = CameraThreads()
-        return self._drawing
-
-    def raw_frames(self, cameras: list[str]) -> list[np.ndarray]:
-        """`render_raw` of each camera, drawn at once (`CameraThreads`)."""
-        return self._camera_threads().render(self.env.sim, self.image_size, [CAMERAS[c] for c in cameras])
-
-    def frames(self, cameras: list[str]) -> dict[str, np.ndarray]:
-        """Each camera's frame upright (raw rotated 180 degrees), after the perturbation hooks."""
-        out = {}
-        for camera, raw in zip(cameras, self.raw_frames(cameras)):
-            img = np.ascontiguousarray(raw[::-1, ::-1])   # -> the LeRobot LIBERO layout
-            for hook in self.image_hooks:
-                img = hook(camera, img)
-            out[camera] = img
-        return out
-
-    def render(self, camera: str) -> np.ndarray:
-        """The frame upright (raw rotated 180 degrees), after the perturbation hooks."""
-        return self.frames([camera])[camera]
-
-    def observation(self, render: bool = True) -> dict:
-        obs = self.frames(list(self.cameras)) if render else {}
-        obs.update({name: obs[cam] for name, cam in DATASET_CAMERAS.items() if cam in obs})
-        obs["state"] = self.state()
-        obs["instruction"] = self.instruction
-        return obs
-
     def sim_state(self) -> np.ndarray:
         """The flattened MuJoCo state (what LIBERO's HDF5 `states` hold)."""
         return self.env.get_sim_state()
-
-    def close(self) -> None:
-        if self._drawing is not None:
-            self._drawing.close()
-        self.env.close()
 
 
 class LiberoTask(LiberoFamilyEnv):
@@ -211,13 +156,12 @@ class LiberoTask(LiberoFamilyEnv):
 
     `reset(i, perturbation)` restores the nominal scene, loads init state i (LIBERO's
     `set_init_state`), lets the perturbation change it and returns the observation:
-    `agentview`, `wrist` (uint8 HxWx3, upright), `state` (8-D float32), `instruction`.
-    `step(action, render)` applies one 7-D action; with render=False the images are left
+    each camera (uint8 HxWx3, upright), `state` (float32), `instruction`.
+    `step(action, render)` applies one action; with render=False the images are left
     out (the cost of a step is almost all rendering). A `SimEnv`.
     """
 
-    def __init__(self, suite: str, task_id: int, image_size: int = 128,
-                 cameras: tuple[str, ...] = ("agentview", "wrist")):
+    def __init__(self, suite: str, task_id: int, image_size: int = 128, cameras: tuple[str, ...] | None = None):
         self.suite_name = suite
         self.suite = get_suite(suite)
         self.task_id = int(parse_tasks(str(task_id), self.suite.get_num_tasks())[0])
@@ -230,10 +174,7 @@ class LiberoTask(LiberoFamilyEnv):
             raise UserError(f"suite {suite} ships no init states for task {self.task_id}; suites that do: "
                             f"{', '.join(suites_with_init_states())}") from None
         self.image_size = int(image_size)
-        self.cameras = tuple(cameras)
-        for cam in self.cameras:
-            if cam not in CAMERAS:
-                raise UserError(f"unknown camera {cam!r}; known: {', '.join(CAMERAS)}")
+        self.cameras = self.check_cameras(tuple(CAMERAS) if cameras is None else cameras)
         from libero.libero.envs import OffScreenRenderEnv
         from wp_data.sim.envs.tasks import scene_snapshot
         self.env_args = {"bddl_file_name": self.bddl_file, "camera_heights": self.image_size,

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.core.errors import UserError
-from wp_data.sim.envs.libero_env import CAMERAS, LiberoFamilyEnv
+from wp_data.sim.envs.libero_env import LiberoFamilyEnv
 from wp_data.sim.envs.libero_plus import (MAGICKWAND_APT, PlusTask, view_params, init_variant, base_bddl,
                                           benchmark_suite, missing_files, noise_of, package_dir, scene_key, setup,
                                           tasks, wand_available)
@@ -117,8 +117,7 @@ class LiberoPlusTask(LiberoFamilyEnv):
     (uint8 HxWx3 upright; only `cameras`), `state` (8-D), `instruction` (the BDDL's).
     """
 
-    def __init__(self, suite: str, index: int, image_size: int = 128,
-                 cameras: tuple[str, ...] = ("agentview", "wrist")):
+    def __init__(self, suite: str, index: int, image_size: int = 128, cameras: tuple[str, ...] | None = None):
         all_tasks = tasks(suite)
         if not 0 <= int(index) < len(all_tasks):
             raise UserError(f"LIBERO-Plus {suite} has tasks 0-{len(all_tasks) - 1}, not {index}")
@@ -131,10 +130,8 @@ class LiberoPlusTask(LiberoFamilyEnv):
         if 1 <= self.noise <= 10 and not wand_available():
             raise UserError(f"LIBERO-Plus {suite} task {index} ({self.name}): motion blur needs ImageMagick's "
                             f"MagickWand: apt-get install {MAGICKWAND_APT}")
-        for cam in cameras:
-            if cam not in CAMERAS:
-                raise UserError(f"unknown camera {cam!r}; known: {', '.join(CAMERAS)}")
-        self.image_size, self.cameras = int(image_size), tuple(cameras)
+        self.image_size = int(image_size)
+        self.cameras = self.check_cameras(tuple(self.robot_spec.sim.cameras) if cameras is None else cameras)
         bench = benchmark_suite(suite)
         self.task = bench.get_task(self.task_id)
         self.bddl_file = str(bench.get_task_bddl_file_path(self.task_id))
@@ -203,13 +200,14 @@ class LiberoPlusTask(LiberoFamilyEnv):
                 poses[camera_name] = (pos, quat)
 
         type(problem)._setup_camera(View(), Recorder())
-        pos, quat = poses["agentview"]
+        scene = self.robot_spec.sim.scene_camera
+        pos, quat = poses[self.robot_spec.sim.cameras[scene]]
         # the worldbody camera compiled on its own: MuJoCo's normalisation and reference frames
         one = mujoco.MjModel.from_xml_string(
             f'<mujoco><worldbody><camera name="c" pos="{" ".join(map(repr, map(float, pos)))}" '
             f'quat="{" ".join(map(repr, map(float, quat)))}"/></worldbody></mujoco>')
         model = self.env.sim.model
-        cam = model.camera_name2id("agentview")
+        cam = model.camera_name2id(self.robot_spec.sim.cameras[scene])
         model.cam_pos[cam], model.cam_quat[cam] = one.cam_pos[0], one.cam_quat[0]
         mujoco.mj_setConst(model._model, self.env.sim.data._data)   # the camera's qpos0 frames, as compiled
 
@@ -232,7 +230,7 @@ class LiberoPlusTask(LiberoFamilyEnv):
         """The frames as robosuite renders them (OpenGL rows), with the task's sensor noise on agentview."""
         frames = super().raw_frames(cameras)
         if self.noise and self._stepped:
-            frames = [corrupt(img, self.noise) if camera == "agentview" else img
+            frames = [corrupt(img, self.noise) if camera == self.robot_spec.sim.scene_camera else img
                       for camera, img in zip(cameras, frames)]
         return frames
 

@@ -67,8 +67,9 @@ class Perturbation:
         """Distractor objects the scene must be built with (only the layout axis adds any)."""
         return DISTRACTORS[self.level] if self.axis == "layout" else 0
 
-    def _arm_offsets(self) -> np.ndarray:
-        return self.rng().uniform(0.5, 1.0, 7) * self.rng(1).choice([-1, 1], 7) * 0.035 * self.level
+    def _arm_offsets(self, task: SimEnv) -> np.ndarray:
+        n = len(task.robot_spec.sim.arm_joints)
+        return self.rng().uniform(0.5, 1.0, n) * self.rng(1).choice([-1, 1], n) * 0.035 * self.level
 
     def rng(self, salt: int = 0) -> np.random.Generator:
         return np.random.default_rng([self.seed, AXES.index(self.axis) if self.active else 99, self.level, salt])
@@ -77,7 +78,7 @@ class Perturbation:
         if not self.active or task.fixed_init_states:
             return
         if self.axis == "robot":
-            task.robot.init_qpos = np.asarray(task.robot.init_qpos, float) + self._arm_offsets()
+            task.robot.init_qpos = np.asarray(task.robot.init_qpos, float) + self._arm_offsets(task)
         elif self.axis == "layout":
             _shift_layout(task, self.rng(), self.level)
 
@@ -86,7 +87,7 @@ class Perturbation:
             return
         fixed = task.fixed_init_states
         if fixed and self.axis == "robot":
-            task.offset_arm(self._arm_offsets())
+            task.offset_arm(self._arm_offsets(task))
         elif fixed and self.axis == "layout":
             angle = self.rng().uniform(0, 2 * np.pi)
             task.shift_object(0.015 * self.level * np.cos(angle), 0.015 * self.level * np.sin(angle))
@@ -100,7 +101,7 @@ class Perturbation:
         elif self.axis == "background":
             _change_background(task, self.rng(), self.level)
         elif self.axis == "noise":
-            task.image_hooks.append(SensorNoise(self.rng(), self.level))
+            task.image_hooks.append(SensorNoise(self.rng(), self.level, task.robot_spec.sim.scene_camera))
 
 
 def _rotate(axis: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
@@ -114,10 +115,11 @@ def _rotate(axis: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _move_camera(task: SimEnv, rng: np.random.Generator, level: int) -> None:
-    """Orbit agentview about the point its optical axis hits on the table."""
+    """Orbit the scene camera about the point its optical axis hits on the table."""
     import mujoco
     m = task.env.sim.model
-    cam = m.camera("agentview").id
+    sim = task.robot_spec.sim
+    cam = m.camera(sim.cameras[sim.scene_camera]).id
     pos, quat = m.cam_pos[cam].copy(), m.cam_quat[cam].copy()
     mat = np.zeros(9)
     mujoco.mju_quat2Mat(mat, quat)
@@ -195,16 +197,16 @@ def _shift_layout(task, rng: np.random.Generator, level: int) -> None:
 
 
 class SensorNoise:
-    """A per-episode agentview corruption: Gaussian noise, blur, motion blur or fog."""
+    """A per-episode corruption of the scene camera: Gaussian noise, blur, motion blur or fog."""
 
     KINDS = ("gaussian", "blur", "motion_blur", "fog")
 
-    def __init__(self, rng: np.random.Generator, level: int):
-        self.rng, self.level = rng, level
+    def __init__(self, rng: np.random.Generator, level: int, camera: str):
+        self.rng, self.level, self.camera = rng, level, camera
         self.kind = self.KINDS[int(rng.integers(len(self.KINDS)))]
 
     def __call__(self, camera: str, img: np.ndarray) -> np.ndarray:
-        if camera != "agentview":
+        if camera != self.camera:
             return img
         x, lv, size = img.astype(np.float32), self.level, img.shape[0]
         if self.kind == "gaussian":

@@ -13,14 +13,14 @@ from wp_data.sim.envs.perturb import AXES, LEVELS, Perturbation
 def perturbation_images(task: str, size: int = 64, seed: int = 0, axes: list[str] | None = None,
                         levels=LEVELS) -> dict[tuple[str, int], dict]:
     """{(axis, level): observation} after a reset with that perturbation, same seed for all."""
-    from wp_data.sim.envs.tasks import SimTask
+    from wp_data.sim.envs.tasks import ROBOT, SimTask
     envs: dict[int, SimTask] = {}
     out = {}
     for axis in axes or AXES:
         for level in levels:
             p = Perturbation(axis, level, seed)
             if p.distractors not in envs:
-                envs[p.distractors] = SimTask(task, size, cameras=("agentview",), distractors=p.distractors)
+                envs[p.distractors] = SimTask(task, size, cameras=(ROBOT.sim.scene_camera,), distractors=p.distractors)
             out[axis, level] = envs[p.distractors].reset(seed, p)
     for env in envs.values():
         env.close()
@@ -42,7 +42,9 @@ def perturbation_strip(task: str, out: Path, size: int = 96, seed: int = 0,
     `images` (from `perturbation_images`) saves rendering them again."""
     from PIL import Image, ImageDraw
     images = images or perturbation_images(task, size, seed)
-    size = next(iter(images.values()))["agentview"].shape[0]
+    from wp_data.sim.envs.tasks import ROBOT
+    scene = ROBOT.sim.scene_camera
+    size = next(iter(images.values()))[scene].shape[0]
     label_w, head_h, gap = 84, 18, 2
     width = label_w + len(LEVELS) * (size + gap)
     height = head_h + len(AXES) * (size + gap)
@@ -55,7 +57,7 @@ def perturbation_strip(task: str, out: Path, size: int = 96, seed: int = 0,
         draw.text((4, y + size // 2 - 6), axis, fill=(0, 0, 0))
         for j, level in enumerate(LEVELS):
             obs = images[axis, level]
-            tile = _text_tile(obs["instruction"], size) if axis == "language" else obs["agentview"]
+            tile = _text_tile(obs["instruction"], size) if axis == "language" else obs[scene]
             canvas.paste(Image.fromarray(tile), (label_w + j * (size + gap), y))
     with staged_file(out) as tmp:
         canvas.save(tmp)

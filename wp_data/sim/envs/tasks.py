@@ -1,9 +1,10 @@
 """The embedded MuJoCo task suite: robosuite Lift, Stack, PickPlaceCan and Door with a Panda.
 
-Built to mirror LIBERO, on the same robosuite (1.4): the OSC_POSE controller (delta input)
-takes 7-D actions (dx dy dz, droll dpitch dyaw, gripper -1 open / +1 close), control at 20 Hz, two
-cameras (agentview, robot0_eye_in_hand as "wrist"), an 8-D state (eef xyz, eef axis-angle,
-gripper finger qpos 2) and one LIBERO-style instruction per task.
+Built to mirror LIBERO, on the same robosuite (1.4). The robot is data
+(wp_data/embodiments/panda.yaml, its `sim` section): the robosuite robot and controller (OSC_POSE:
+7-D delta input, gripper -1 open / +1 close), the control rate (20 Hz), the cameras (the
+agent view and the eye-in-hand camera as "wrist"), the 8-D state (eef xyz, eef axis-angle,
+gripper finger qpos 2). One LIBERO-style instruction per task.
 
 Image convention: MuJoCo renders OpenGL-style (first row = bottom of the image), which is
 why robosuite/LIBERO frames look upside down. `SimTask.render` flips the rows, so every
@@ -19,20 +20,22 @@ from typing import Any, Callable
 import numpy as np
 
 from wp_data.core.errors import UserError
+from wp_data.embodiments import simulated
 from wp_data.sim.envs import Embodiment
-from wp_data.sim.envs.rendering import CameraThreads
+from wp_data.sim.envs.base import RobosuiteEnv
 from wp_data.sim.envs.robosuite_compat import reset_gripper
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-CONTROL_HZ = 20
+ROBOT = simulated("panda")
+CONTROL_HZ = ROBOT.sim.control_hz
 FRAME_RATES = (10, 20, 30)     # control (= camera) rates `sim record --fps` offers
-CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
+CAMERAS = ROBOT.sim.cameras
 IMAGE_CONVENTION = "upright"   # rows flipped from MuJoCo's OpenGL order (robosuite "opencv")
-STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_q1", "gripper_q2"]
-ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
-# the Panda under OSC_POSE as a policy sees it; cameras in World Pilot's request order (wrist first)
-PANDA = Embodiment(tuple(ACTION_NAMES), tuple(STATE_NAMES), ("wrist", "agentview"))
+STATE_NAMES = list(ROBOT.sim.state_names)
+ACTION_NAMES = list(ROBOT.sim.action_names)
+# the Panda under its controller as a policy sees it; cameras in World Pilot's request order (wrist first)
+PANDA = Embodiment.of(ROBOT)
 
 
 @dataclass(frozen=True)
@@ -147,20 +150,21 @@ def scene_restore(model, snap: dict) -> None:
     model.vis.headlight.ambient[:], model.vis.headlight.diffuse[:] = snap["headlight"]
 
 
-class SimTask:
-    """One robosuite task, reset from a seed (and optionally a perturbation), stepped at 20 Hz.
+class SimTask(RobosuiteEnv):
+    """One robosuite task, reset from a seed (and optionally a perturbation), stepped at the
+    robot's control rate.
 
     `reset(seed, perturbation)` restores the nominal scene, lets the perturbation change it,
-    and returns the observation dict: `agentview`, `wrist` (uint8 HxWx3, upright),
-    `state` (8-D float32), `instruction`. Images are rendered only for `cameras` (a
-    tuple the caller may change between episodes). A `SimEnv`.
+    and returns the observation dict: each camera (uint8 HxWx3, upright), `state` (float32),
+    `instruction`. Images are rendered only for `cameras` (a tuple the caller may change
+    between episodes). A `SimEnv`.
     """
 
-    embodiment = PANDA
+    robot_spec = ROBOT
     fixed_init_states = False   # every episode is drawn from its seed
     table_z = 0.8               # robosuite's tables (and bins) sit at z = 0.8 m
 
-    def __init__(self, task: str, image_size: int = 64, cameras: tuple[str, ...] = ("agentview", "wrist"),
+    def __init__(self, task: str, image_size: int = 64, cameras: tuple[str, ...] | None = None,
                  distractors: int = 0, control_hz: int = CONTROL_HZ):
         quiet_robosuite()
         import robosuite.macros
@@ -169,10 +173,7 @@ class SimTask:
 
         self.spec = task_spec(task)
         self.image_size = int(image_size)
-        self.cameras = tuple(cameras)
-        for cam in self.cameras:
-            if cam not in CAMERAS:
-                raise UserError(f"unknown camera {cam!r}; known: {', '.join(CAMERAS)}")
+        self.cameras = self.check_cameras(tuple(CAMERAS) if cameras is None else cameras)
         cls = REGISTERED_ENVS[self.spec.env_name]
         np.random.seed(0)   # robosuite 1.4 draws model details (Lift's cube size) from numpy's generator
         if distractors:
@@ -182,7 +183,8 @@ class SimTask:
         robosuite.macros.SIMULATION_TIMESTEP = physics_timestep(self.control_hz)   # read while the env is built
         try:
             self.env = cls(
-                robots="Panda", controller_configs=load_controller_config(default_controller="OSC_POSE"),
+                robots=ROBOT.sim.robosuite_robot,
+                controller_configs=load_controller_config(default_controller=ROBOT.sim.controller),
                 has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
                 use_object_obs=True, control_freq=self.control_hz, horizon=self.steps(self.spec.horizon),
                 ignore_done=True, hard_reset=False, reward_shaping=False,
@@ -195,10 +197,10 @@ class SimTask:
         self.image_hooks: list[Callable[[str, np.ndarray], np.ndarray]] = []
         self._nominal = self._snapshot()
         self._raw: dict[str, Any] = {}
-        self._drawing = CameraThreads()
 
     def steps(self, steps_at_20hz: int) -> int:
-        """A step count tuned at 20 Hz (horizons, expert holds), for this task's control rate."""
+        """A step count tuned at the robot's control rate (horizons, expert holds), for this
+        task's rate."""
         return round(steps_at_20hz * self.control_hz / CONTROL_HZ)
 
     # -- nominal scene, restored before every reset -------------------------------------
@@ -240,22 +242,11 @@ class SimTask:
             self._raw = self.env._get_observations(force_update=True)
         return self.observation()
 
-    def step(self, action: np.ndarray, render: bool = True) -> dict:
-        """One 7-D action; with render=False the images are left out of the observation."""
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
-        self._raw, _, _, _ = self.env.step(action)
-        return self.observation(render)
-
     def success(self) -> bool:
         return bool(self.env._check_success())
 
-    @property
-    def raw(self) -> dict:
-        """robosuite's own observation dict (object poses: privileged, for the experts)."""
-        return self._raw
-
     def state(self) -> np.ndarray:
-        """8-D float32: eef xyz, eef axis-angle, finger qpos (2), read from the live sim data."""
+        """float32: eef xyz, eef axis-angle, finger qpos (2), read from the live sim data."""
         return self.eef_state().astype(np.float32)
 
     def eef_state(self) -> np.ndarray:
@@ -269,33 +260,6 @@ class SimTask:
         return np.concatenate([pos, quat2axisangle(quat), fingers])
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """Arm joint (positions, velocities), 7 each."""
+        """Arm joint (positions, velocities), one per arm joint."""
         d, r = self.env.sim.data, self.robot
         return d.qpos[r._ref_joint_pos_indexes].copy(), d.qvel[r._ref_joint_vel_indexes].copy()
-
-    def open_cameras(self) -> None:
-        self._drawing.open(self.env.sim, [CAMERAS[c] for c in self.cameras])
-
-    def frames(self, cameras: list[str]) -> dict[str, np.ndarray]:
-        """Each camera's frame upright, after the perturbation hooks; drawn at once (`CameraThreads`)."""
-        out = {}
-        raw = self._drawing.render(self.env.sim, self.image_size, [CAMERAS[c] for c in cameras])
-        for camera, img in zip(cameras, raw):
-            img = np.ascontiguousarray(img[::-1])   # OpenGL rows -> upright
-            for hook in self.image_hooks:
-                img = hook(camera, img)
-            out[camera] = img
-        return out
-
-    def render(self, camera: str) -> np.ndarray:
-        return self.frames([camera])[camera]
-
-    def observation(self, render: bool = True) -> dict:
-        obs = self.frames(list(self.cameras)) if render else {}
-        obs["state"] = self.state()
-        obs["instruction"] = self.instruction
-        return obs
-
-    def close(self) -> None:
-        self._drawing.close()
-        self.env.close()

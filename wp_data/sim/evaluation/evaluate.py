@@ -162,7 +162,8 @@ class Runner:
     def run(self, trial: Trial) -> dict:
         # a LIBERO-Plus scene carries its own perturbation
         pert = None if self.cfg.benchmark else Perturbation(trial.axis, trial.level, trial.seed)
-        cameras = ("agentview", "wrist") if trial.video else self.cameras
+        from wp_data.policies.adapters import ALL_CAMERAS
+        cameras = ALL_CAMERAS if trial.video else self.cameras
         env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
         obs, horizon, waited = self._start(env, trial, pert)
@@ -211,7 +212,9 @@ class Runner:
 
 
 def _frame(obs: dict) -> np.ndarray:
-    return np.concatenate([obs["agentview"], obs["wrist"]], axis=1)
+    """Every rendered camera side by side (a video frame)."""
+    from wp_data.policies.adapters import ALL_CAMERAS
+    return np.concatenate([obs[c] for c in ALL_CAMERAS if c in obs], axis=1)
 
 
 _RUNNER: Runner | None = None

@@ -26,7 +26,7 @@ def _frames(task, run, rows: list[int]) -> dict[str, np.ndarray]:
     """The observation at each row of a rollout (upright, through the perturbation's hooks)."""
     from robosuite.utils.transform_utils import quat2axisangle
     sim = task.robosuite_env.sim
-    images, states = {"agentview": [], "wrist": []}, []
+    images, states = {cam: [] for cam in task.cameras}, []
     for t in rows:
         sim.set_state_from_flattened(run.states[t])
         sim.forward()
@@ -79,7 +79,7 @@ def _task_sums(job: tuple) -> dict[str, list]:
     wam, suite, task_id, axes, level, episodes, first_init, stride, image_size = job
     model = TinyWam.load(wam)
     sums = {a: [0.0, 0.0, 0, 0] for a in axes}
-    task = LiberoTask(suite, task_id, image_size, cameras=("agentview", "wrist"))
+    task = LiberoTask(suite, task_id, image_size)   # every camera
     try:
         goal = task_goal(task)
         for axis in axes:
@@ -104,7 +104,7 @@ def _plus_sums(job: tuple) -> dict[str, list]:
     try:
         for index in indexes:
             if task is None:
-                task = LiberoPlusTask(suite, index, image_size, cameras=("agentview", "wrist"))
+                task = LiberoPlusTask(suite, index, image_size)   # every camera
             else:
                 task.retarget(index)
             run = rollout(task, first_init % len(task.init_states), task_goal(task))

@@ -28,8 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.core.outputs import staged_file
+from wp_data.embodiments import simulated
 
-OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_states", "ee_pos", "ee_ori")
+# the cameras' keys are LIBERO's Panda's (wp_data/embodiments/libero_panda.yaml)
+OBS_KEYS = (*simulated("libero_panda").sim.hdf5_cameras, "joint_states", "gripper_states", "ee_states", "ee_pos", "ee_ori")
 
 
 @dataclass

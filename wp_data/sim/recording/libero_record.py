@@ -33,12 +33,14 @@ import numpy as np
 from wp_data.core.errors import UserError
 from wp_data.core.executor import Executor
 from wp_data.core.episode import AlignedEpisode
+from wp_data.embodiments import simulated
 from wp_data.sim.envs.libero_experts import Goal, PickPlaceExpert, parse_goal
 from wp_data.sim.recording.libero_hdf5_writer import LiberoDemo, TaskInfo, write_demo_file
 from wp_data.sim.recording.recorder import EpisodeLog, staged_recording
 
-RAW_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}   # robosuite's names
-HDF5_CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "wrist"}                 # LiberoTask's
+ROBOT = simulated("libero_panda")   # LIBERO's Panda (wp_data/embodiments/libero_panda.yaml)
+HDF5_CAMERAS = ROBOT.sim.hdf5_cameras                                          # HDF5 key -> LiberoTask's camera
+RAW_CAMERAS = {key: ROBOT.sim.cameras[cam] for key, cam in HDF5_CAMERAS.items()}   # HDF5 key -> robosuite's
 RIG_FORMATS = ("mcap", "rosbag1", "rosbag2")
 LIBERO_FORMATS = ("libero-hdf5", "lerobot", *RIG_FORMATS)
 # the axes a LIBERO recording can randomise: language would change the task's instruction,
@@ -139,7 +141,8 @@ def task_info(task) -> TaskInfo:
                     env_args={"type": 1, "env_name": info["problem_name"], "problem_name": info["problem_name"],
                               "bddl_file": rel, "env_kwargs": {
                                   **{k: v for k, v in task.env_args.items() if k != "bddl_file_name"},
-                                  "robots": ["Panda"], "controller": "OSC_POSE", "control_freq": 20,
+                                  "robots": [ROBOT.sim.robosuite_robot], "controller": ROBOT.sim.controller,
+                                  "control_freq": ROBOT.sim.control_hz,
                                   "camera_names": list(RAW_CAMERAS.values())}})
 
 
@@ -176,17 +179,16 @@ def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128, r
 
 def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> AlignedEpisode:
     """A demo as the LeRobot LIBERO layout has it: upright images, 8-D state, 7-D action, the task."""
-    from wp_data.sim.envs.libero_env import STATE_NAMES
-    from wp_data.sim.envs.tasks import ACTION_NAMES
-    upright = {k: np.ascontiguousarray(demo.obs[k][:, ::-1, ::-1]) for k in RAW_CAMERAS}   # raw render turned 180
-    features = {"observation.images.image": upright["agentview_rgb"],
-                "observation.images.wrist_image": upright["eye_in_hand_rgb"],
+    sim = ROBOT.sim
+    dataset_name = {cam: name for name, cam in sim.aliases.items()}   # the LeRobot LIBERO layout's names
+    upright = {cam: np.ascontiguousarray(demo.obs[key][:, ::-1, ::-1]) for key, cam in HDF5_CAMERAS.items()}
+    features = {**{f"observation.images.{dataset_name.get(cam, cam)}": img for cam, img in upright.items()},
                 "observation.state": np.hstack([demo.obs["ee_states"], demo.obs["gripper_states"]]).astype(np.float32),
                 "action": demo.actions.astype(np.float32)}
     init = [r["init_state"] for r in summary["tried"] if r["success"]][index]
-    return AlignedEpisode(fps=20.0, features=features, task=summary["instruction"],
+    return AlignedEpisode(fps=float(ROBOT.sim.control_hz), features=features, task=summary["instruction"],
                           source=f"sim:{suite}/{summary['task_id']}", source_episode=f"init_state_{init}",
-                          names={"observation.state": STATE_NAMES, "action": ACTION_NAMES},
+                          names={"observation.state": list(sim.state_names), "action": list(sim.action_names)},
                           provenance={"image_orientation": "upright"})
 
 
@@ -195,10 +197,10 @@ def episode_log(demo: LiberoDemo, index: int) -> EpisodeLog:
     upright = {cam: np.ascontiguousarray(demo.obs[key][:, ::-1, ::-1]) for key, cam in HDF5_CAMERAS.items()}
     q = demo.obs["joint_states"].astype(np.float64)
     eef = np.hstack([demo.obs["ee_states"], demo.obs["gripper_states"]]).astype(np.float64)
-    t = np.arange(len(q), dtype=np.int64) * (10**9 // 20)
+    t = np.arange(len(q), dtype=np.int64) * (10**9 // ROBOT.sim.control_hz)
     return EpisodeLog(seed=index, success=True, images=upright, states=eef.astype(np.float32),
                       actions=demo.actions.astype(np.float32), sample_ns=t, arm_q=q,
-                      arm_dq=np.gradient(q, 1 / 20, axis=0) if len(q) > 1 else np.zeros_like(q), eef=eef, fps=20)
+                      arm_dq=np.gradient(q, 1 / ROBOT.sim.control_hz, axis=0) if len(q) > 1 else np.zeros_like(q), eef=eef, fps=ROBOT.sim.control_hz)
 
 
 def write_rig_recording(path: Path, fmt: str, demo: LiberoDemo, index: int, instruction: str) -> dict:
@@ -259,7 +261,7 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
     with staged_recording(out) as staging:
         if fmt == "lerobot":
             from wp_data.lerobot.writer import write_dataset
-            write_dataset(recorded(), staging / "dataset", robot_type="panda")
+            write_dataset(recorded(), staging / "dataset", robot_type=ROBOT.robot_type)
         else:
             for _ in recorded():
                 pass

@@ -35,13 +35,14 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.core.errors import UserError
+from wp_data.embodiments import simulated
 from wp_data.core.executor import Executor
 from wp_data.core.outputs import output_lock, staged_dir
 
 FORMATS = ("mcap", "rosbag1", "rosbag2", "lerobot")
+ROBOT = simulated("panda")    # the robosuite suite's robot (wp_data/embodiments/panda.yaml)
 TOPICS = {
-    "agentview": "/cam_agentview/image_raw/compressed",
-    "wrist": "/cam_wrist/image_raw/compressed",
+    **{cam: f"/cam_{cam}/image_raw/compressed" for cam in ROBOT.sim.cameras},
     "joint_states": "/joint_states",
     "gripper_state": "/gripper/joint_states",
     "eef_state": "/eef_state",
@@ -50,9 +51,9 @@ TOPICS = {
     "task": "/task",
 }
 JOINT_RATE_HZ = 100
-GRIPPER_OPEN_WIDTH, GRIPPER_CLOSED_WIDTH = 0.04, 0.0
-ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
-FINGER_JOINTS = ["panda_finger_joint1", "panda_finger_joint2"]
+GRIPPER_OPEN_WIDTH, GRIPPER_CLOSED_WIDTH = ROBOT.gripper.open, ROBOT.gripper.closed
+ARM_JOINTS = list(ROBOT.sim.arm_joints)
+FINGER_JOINTS = list(ROBOT.sim.finger_joints)
 EPOCH_NS = 1_767_225_600 * 10**9          # 2026-01-01T00:00:00Z: header stamps look like wall time
 TRANSPORT_MS = 1.0                        # camera driver -> logger delay (log time after capture)
 
@@ -218,10 +219,10 @@ def rig_messages(log: EpisodeLog, instruction: str, knobs: Knobs, t0_ns: int) ->
         t = t0_ns + int(t)
         log_ns = t   # logged on the robot PC itself: log time = stamp
         msgs.append((log_ns, TOPICS["joint_states"], "sensor_msgs/msg/JointState",
-                     {"header": _header(t, "panda_link0"), "name": ARM_JOINTS,
+                     {"header": _header(t, ROBOT.sim.base_frame), "name": ARM_JOINTS,
                       "position": log.arm_q[i], "velocity": log.arm_dq[i], "effort": np.zeros(0)}))
         msgs.append((log_ns, TOPICS["gripper_state"], "sensor_msgs/msg/JointState",
-                     {"header": _header(t, "panda_hand"), "name": FINGER_JOINTS,
+                     {"header": _header(t, ROBOT.sim.hand_frame), "name": FINGER_JOINTS,
                       "position": log.eef[i, 6:8], "velocity": np.zeros(0), "effort": np.zeros(0)}))
         msgs.append((log_ns, TOPICS["eef_state"], "std_msgs/msg/Float64MultiArray",
                      {"layout": {"dim": [], "data_offset": 0}, "data": log.eef[i, :6]}))
@@ -231,7 +232,7 @@ def rig_messages(log: EpisodeLog, instruction: str, knobs: Knobs, t0_ns: int) ->
         if knobs.invert_gripper:
             closing = not closing
         msgs.append((t, TOPICS["twist"], "geometry_msgs/msg/TwistStamped",
-                     {"header": _header(t, "panda_link0"),
+                     {"header": _header(t, ROBOT.sim.base_frame),
                       "twist": {"linear": dict(zip("xyz", a[:3])), "angular": dict(zip("xyz", a[3:6]))}}))
         msgs.append((t, TOPICS["gripper_command"], "std_msgs/msg/Float32",
                      {"data": GRIPPER_CLOSED_WIDTH if closing else GRIPPER_OPEN_WIDTH}))
@@ -323,7 +324,7 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
         if fmt == "lerobot":
             from wp_data.lerobot.writer import write_dataset
             write_dataset((_aligned(r.pop("log"), spec) for r in kept), staging / "dataset",
-                          robot_type="panda")
+                          robot_type=ROBOT.robot_type)
         truth = {"version": 1, "task": spec.name, "instruction": spec.instruction, "format": fmt, "fps": fps,
                  "image_size": image_size, "image_orientation": IMAGE_CONVENTION, "topics": TOPICS,
                  "gripper_command": {"open": GRIPPER_OPEN_WIDTH, "closed": GRIPPER_CLOSED_WIDTH},
