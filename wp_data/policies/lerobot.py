@@ -28,11 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.core.errors import UserError
-from wp_data.policies.adapters import ALL_CAMERAS
+from wp_data.embodiments import sim_cameras
 from wp_data.policies.io import ActionChunk, CheckState, PolicyIO, compose
 from wp_data.sim.envs import Embodiment, SimEnv
+from wp_data.sim.envs.tasks import CAMERAS as SIM_CAMERAS
 
-SPEC_PREFIX = "lerobot:"
 FILES = ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json")
 
 
@@ -103,7 +103,7 @@ class LeRobotPolicy:
 
     # the evaluator picks what to render before any env exists; which cameras the policy
     # reads, under the env's names, is known at `bind`
-    cameras = ALL_CAMERAS
+    cameras = sim_cameras()
 
     def __init__(self, folder: str | Path, device: str | None = None):
         self.folder = Path(folder)
