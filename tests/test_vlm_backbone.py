@@ -96,7 +96,7 @@ def test_training_changes_what_the_mode_trains_and_the_run_reloads_bit_for_bit(d
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         assert losses[-1] < 0.5 * losses[0], (family, mode, losses)
         changed = {k for k, v in vlm_weights(model).items() if k not in before or not torch.equal(v, before[k])}
         if mode == "frozen":
