@@ -31,7 +31,6 @@ from wp_data.core.errors import UserError
 from wp_data.embodiments import sim_cameras
 from wp_data.policies.io import ActionChunk, CheckState, PolicyIO, compose
 from wp_data.sim.envs import Embodiment, SimEnv
-from wp_data.sim.envs.tasks import CAMERAS as SIM_CAMERAS
 
 FILES = ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json")
 
@@ -101,8 +100,8 @@ def answers_chunks(config, policy) -> bool:
 class LeRobotPolicy:
     """A LeRobot pretrained-policy folder, run with its own pre- and post-processors."""
 
-    # the evaluator picks what to render before any env exists; which cameras the policy
-    # reads, under the env's names, is known at `bind`
+    # the evaluator picks what to render before any env exists: every camera the simulators
+    # render; which of them the policy reads, under the env's names, is known at `bind`
     cameras = sim_cameras()
 
     def __init__(self, folder: str | Path, device: str | None = None):
