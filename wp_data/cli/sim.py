@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from wp_data.cli import output_path, ranges
@@ -12,10 +11,6 @@ from wp_data.core.errors import UserError
 def _lag_example(cameras) -> str:
     """`--camera-lag-ms` per camera, over the sim robot's own camera names."""
     return ",".join(f"{c}={ms}" for c, ms in zip(cameras, (35, 5, 10, 20)))
-
-
-def _quiet_robosuite() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _split(text: str) -> list[str]:
@@ -65,7 +60,6 @@ def _record_libero(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    _quiet_robosuite()
     if args.suite:
         if args.fps not in (None, 20):
             raise UserError("--fps: LIBERO suites record at their own 20 Hz")
@@ -115,7 +109,6 @@ def _eval_plus(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    _quiet_robosuite()
     if args.benchmark == "libero-plus":
         return _eval_plus(args)
     if args.list or args.categories or args.all or args.tasks_per_category is not None:

@@ -30,8 +30,6 @@ from wp_data.sim.envs.base import RobosuiteEnv
 from wp_data.sim.envs.libero_config import configure
 from wp_data.sim.envs.robosuite_compat import reset_gripper
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 ROBOT = simulated("libero_panda")   # the robot as data: cameras, flip, names, wait action
 CONTROL_HZ = ROBOT.sim.control_hz
 WAIT_STEPS = 10            # LIBERO's protocol: let objects settle before the policy acts

@@ -28,8 +28,6 @@ from pathlib import Path
 
 from wp_data.core.errors import UserError
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 # our short names -> upstream's category names (task_classification.json)
 CATEGORIES = {"camera": "Camera Viewpoints", "robot": "Robot Initial States",

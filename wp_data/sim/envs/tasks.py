@@ -13,7 +13,6 @@ convention. `IMAGE_CONVENTION` records that for datasets and servers.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -24,8 +23,6 @@ from wp_data.embodiments import simulated
 from wp_data.sim.envs import Embodiment
 from wp_data.sim.envs.base import RobosuiteEnv
 from wp_data.sim.envs.robosuite_compat import reset_gripper
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 ROBOT = simulated("panda")
 CONTROL_HZ = ROBOT.sim.control_hz

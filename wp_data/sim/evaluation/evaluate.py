@@ -222,7 +222,6 @@ _RUNNER: Runner | None = None
 
 def _worker_init(cfg: EvalConfig, torch_threads: int) -> None:
     global _RUNNER
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
     # one process per core's share: with 2 workers on 2 cores, each worker's default 2 torch
     # threads spun against the other's physics and rendering (measured: policy and WAM 17-34%

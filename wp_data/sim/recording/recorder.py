@@ -265,7 +265,6 @@ def randomization(seed: int, axes: tuple[str, ...], max_level: int):
 
 def _worker_init(task: str, image_size: int, fps: int) -> None:
     global _TASK
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from wp_data.sim.envs.tasks import SimTask
     _TASK = SimTask(task, image_size, control_hz=fps)
 
