@@ -108,3 +108,18 @@ def test_the_wam_backend_answers_with_the_shapes_its_spec_declares():
             check_wam_output(wam.spec, wam.predict(batch), 3, "StillWam")
     finally:
         sys.modules.pop("wp_data_example_wam", None)
+
+
+def test_the_added_robot_is_a_valid_embodiment(tmp_path):
+    """The page's robot file validates as an embodiment, and the loader names it by its file."""
+    import yaml
+    from wp_data.core.yaml_files import read_mapping, validated
+    from wp_data.embodiments import Embodiment
+    path = tmp_path / "my_arm.yaml"
+    path.write_text(load_example("robot", "example_robot").ROBOT_YAML)
+    e = validated(Embodiment, {**read_mapping(path, "embodiment"), "name": path.stem}, path, "embodiment")
+    assert (e.robot_type, e.gripper.open, e.sim, e.source) == ("my_arm", 100, None, "wp_data/embodiments/my_arm.yaml")
+    bad = yaml.safe_load(path.read_text()) | {"conventions": {"action": "sideways", "gripper_action": "absolute"}}
+    path.write_text(yaml.safe_dump(bad))
+    with pytest.raises(Exception, match="action"):
+        validated(Embodiment, read_mapping(path, "embodiment"), path, "embodiment")
