@@ -24,8 +24,10 @@ TINY_ACT = {"dim_model": 32, "n_heads": 2, "dim_feedforward": 64, "n_encoder_lay
             "n_vae_encoder_layers": 1, "latent_dim": 8, "chunk_size": 8, "n_action_steps": 8}
 
 
-def save_random_act(folder: Path, cameras: list[str], size: int = 32, state_dim: int = 8, action_dim: int = 7) -> None:
-    """A randomly initialised ACT policy and its processors, saved as LeRobot saves a checkpoint."""
+def save_random_act(folder: Path, cameras: list[str], size: int = 32, state_dim: int = 8, action_dim: int = 7,
+                    **act) -> None:
+    """A randomly initialised ACT policy (TINY_ACT, `act` over it) and its processors, saved as
+    LeRobot saves a checkpoint."""
     import torch
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.act.configuration_act import ACTConfig
@@ -34,7 +36,7 @@ def save_random_act(folder: Path, cameras: list[str], size: int = 32, state_dim:
     inputs = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, size, size)) for c in cameras}
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
     config = ACTConfig(input_features=inputs, output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
-                       pretrained_backbone_weights=None, device="cpu", **TINY_ACT)
+                       pretrained_backbone_weights=None, device="cpu", **{**TINY_ACT, **act})
     stats = {k: {"mean": torch.zeros(f.shape[0], *([1, 1] if f.type is FeatureType.VISUAL else [])),
                  "std": torch.ones(f.shape[0], *([1, 1] if f.type is FeatureType.VISUAL else []))}
              for k, f in {**inputs, **config.output_features}.items()}
@@ -87,6 +89,12 @@ def test_a_saved_act_policy_acts_on_a_libero_observation_through_the_env_aliases
     del obs["wrist"]
     with pytest.raises(UserError, match=r"observation has .* \(no \['wrist'\]\)"):
         policy.act(obs)
+    # temporal ensembling needs select_action every step: one action a query
+    save_random_act(tmp_path / "act_ensembling", ["image", "wrist_image"], n_action_steps=1, temporal_ensemble_coeff=0.01)
+    ensembling = make_policy(f"lerobot:{tmp_path / 'act_ensembling'}")
+    ensembling.find_cameras(LiberoTask.embodiment)
+    ensembling.reset()
+    assert [ensembling.act(libero_observation()).shape for _ in range(2)] == [(1, 7), (1, 7)]
     # the robosuite Panda has no camera named like LeRobot's LIBERO views
     with pytest.raises(UserError, match=r"reads cameras \['image', 'wrist_image'\].*the env renders"):
         make_policy(spec).find_cameras(SimTask.embodiment)
