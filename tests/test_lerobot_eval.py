@@ -65,6 +65,14 @@ def test_a_folder_that_is_not_a_lerobot_checkpoint_is_refused_by_name(tmp_path):
         make_policy(str(tmp_path))
 
 
+def test_an_eval_cannot_write_into_the_lerobot_checkpoint_it_reads(tmp_path):
+    """`lerobot:DIR` is an input like a run folder: --out inside it is refused before anything runs."""
+    from wp_data.sim.evaluation.evaluate import evaluate
+    with pytest.raises(UserError, match="lies inside the input"):
+        evaluate(policy=f"lerobot:{tmp_path}", tasks=["lift"], episodes=1, out=tmp_path / "eval")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 @pytest.mark.slow   # importing lerobot's policies alone takes ~30 s on a loaded 2-core machine
 def test_a_saved_act_policy_acts_on_a_libero_observation_through_the_env_aliases(tmp_path):
     from wp_data.policies.adapters import make_policy, render_size

@@ -429,7 +429,8 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size, replan=replan, render_all=render_all,
                      horizon=horizon, seed=seed, suite=suite)
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
-    inputs = [p for p in (policy, wam) if p and Path(p).exists()]
+    # the folders it reads (a LeRobot checkpoint given as lerobot:DIR included) stay out of --out
+    inputs = [p for p in (policy and policy.removeprefix("lerobot:"), wam) if p and Path(p).exists()]
     with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
         # staged: a failed run (a full disk) leaves nothing, and a rerun replaces the old
         # run's files, videos included, keeping only what a user added

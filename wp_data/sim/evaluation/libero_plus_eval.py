@@ -116,7 +116,7 @@ def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | li
                      horizon=horizon, seed=seed, suite=suite, benchmark="libero-plus")
     trials = with_videos([Trial(str(t.index), t.category, t.level, 0, seed + t.index, name=t.name) for t in chosen],
                          videos)
-    inputs = [p for p in (policy, wam) if p and Path(p).exists()]
+    inputs = [p for p in (policy and policy.removeprefix("lerobot:"), wam) if p and Path(p).exists()]
     with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
         try:
             with staged_dir(out, "eval") as tmp:
