@@ -15,7 +15,7 @@ expert; it reads privileged state, so it checks the harness, not vision), `zero`
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -28,6 +28,7 @@ from wp_data.policies.io import ActionChunk, PolicyIO
 ALL_CAMERAS = sim_cameras()      # what the simulators render (wp_data/embodiments/)
 
 
+@runtime_checkable
 class EvalPolicy(Protocol):
     """A policy the evaluator runs, one episode at a time."""
     cameras: tuple[str, ...]     # the images it looks at (only these are rendered)

@@ -1,19 +1,37 @@
-"""Sources: each module reads one format and offers the same three functions.
-
-`detect(path) -> bool`, `list_episodes(path, profile) -> list[str]` (cheap; ids in source
-order) and `read_episode(path, episode_id, profile) -> AlignedEpisode`. Recording sources
-also offer `read_streams(path, profile) -> list[RawStream]` for raw-stream validation.
+"""Sources: each module reads one format and is a `Source` (the three functions below).
+Recording sources also offer `read_streams(path, profile) -> list[RawStream]` for raw-stream
+validation.
 """
 from __future__ import annotations
 
 import glob
 import importlib
 from pathlib import Path
-from types import ModuleType
+from typing import Protocol
 
+from wp_data.core.episode import AlignedEpisode
 from wp_data.core.errors import UserError
+from wp_data.core.profile import Profile
 
 RECORDING_SUFFIXES = (".hdf5", ".h5", ".mcap", ".bag")
+
+class Source(Protocol):
+    """What a source module offers (a module satisfies it by its functions)."""
+
+    def detect(self, path: Path) -> bool:
+        """Whether this source reads `path`."""
+        ...
+
+    def list_episodes(self, path: Path, profile: Profile) -> list[str]:
+        """The episode ids in `path`, in source order (cheap: no frame is decoded)."""
+        ...
+
+    def read_episode(self, path: Path, episode_id: str, profile: Profile) -> AlignedEpisode:
+        """One episode, aligned on the profile's fps grid."""
+        ...
+
+
+SOURCE_FUNCTIONS = ("detect", "list_episodes", "read_episode")
 
 # Tried in order; the first whose detect() accepts the path reads it.
 SOURCE_MODULES = {
@@ -25,12 +43,21 @@ SOURCE_MODULES = {
 }
 
 
-def source_for(path: Path, fmt: str = "auto") -> ModuleType:
+def load_source(name: str) -> Source:
+    """The source module `name`, refused by name when it lacks one of the `Source` functions
+    (a source added to SOURCE_MODULES, docs/extending.md)."""
+    module = importlib.import_module(name)
+    if missing := [f for f in SOURCE_FUNCTIONS if not callable(getattr(module, f, None))]:
+        raise UserError(f"source module {name} lacks {', '.join(missing)} (a Source offers {', '.join(SOURCE_FUNCTIONS)})")
+    return module
+
+
+def source_for(path: Path, fmt: str = "auto") -> Source:
     """The source module that reads `path` (by the profile's `format`, or detected)."""
     if fmt != "auto":
-        return importlib.import_module(SOURCE_MODULES[fmt])
+        return load_source(SOURCE_MODULES[fmt])
     for name in dict.fromkeys(SOURCE_MODULES.values()):
-        module = importlib.import_module(name)
+        module = load_source(name)
         if module.detect(path):
             return module
     raise UserError(f"{path}: not a recognised source (HDF5 demo file, LeRobot dataset folder, "

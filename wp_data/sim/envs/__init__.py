@@ -38,6 +38,17 @@ class Embodiment:
         return camera if camera in self.cameras else dict(self.aliases).get(camera)
 
 
+class EnvPerturbation(Protocol):
+    """What an env asks of a perturbation (wp_data.sim.envs.perturb.Perturbation): whether it
+    acts, and its hooks around a reset (before: the scene a seeded reset builds; after: the
+    loaded state, and `image_hooks` for every frame)."""
+    active: bool
+
+    def before_reset(self, env: SimEnv) -> None: ...
+
+    def after_reset(self, env: SimEnv) -> None: ...
+
+
 class SimEnv(Protocol):
     """A simulated environment the evaluator, the recorders and the perturbations drive:
     `SimTask` (robosuite, wp_data.sim.envs.tasks) and `LiberoTask` (wp_data.sim.envs.libero_env).
@@ -57,7 +68,7 @@ class SimEnv(Protocol):
     env: Any                    # the underlying robosuite / LIBERO env (its `sim`)
     robot: Any                  # its robosuite robot
 
-    def reset(self, episode: int, perturbation: Any = None, /) -> dict:
+    def reset(self, episode: int, perturbation: EnvPerturbation | None = None, /) -> dict:
         """Restore the nominal scene, start episode `episode` (a seed, or an init state's
         index when `fixed_init_states`), apply `perturbation`; the first observation."""
         ...

@@ -19,12 +19,16 @@ ROT_SCALE = 0.5       # ... and to 0.5 rad of rotation
 
 @dataclass
 class Phase:
+    """One phase of a scripted expert (both families: the robosuite tasks' here, LIBERO's in
+    libero_experts, which plan larger scenes and tune the defaults)."""
     name: str
-    target: Callable[[dict], np.ndarray]   # eef position goal from robosuite's obs
+    # eef position goal: from robosuite's obs (a function), or fixed in world coordinates
+    target: Callable[[dict], np.ndarray] | np.ndarray
     gripper: float
     tol: float = 0.012                     # reached when closer than this (m)
     hold: int = 0                          # then stay this many steps (grasp closing)
     max_steps: int = 60
+    speed: float = 1.0                     # cap on the position action
 
 
 def _lift(env, rng) -> list[Phase]:

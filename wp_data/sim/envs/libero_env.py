@@ -26,6 +26,7 @@ import numpy as np
 
 from wp_data.core.errors import UserError
 from wp_data.embodiments import simulated
+from wp_data.sim.envs import EnvPerturbation
 from wp_data.sim.envs.base import RobosuiteEnv
 from wp_data.sim.envs.libero_config import configure
 from wp_data.sim.envs.robosuite_compat import reset_gripper
@@ -202,7 +203,7 @@ class LiberoTask(LiberoFamilyEnv):
         self._nominal = scene_snapshot(self.env.sim.model)
         self._raw: dict = {}
 
-    def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
+    def reset(self, init_index: int, perturbation: EnvPerturbation | None = None, render: bool = True) -> dict:
         """Load the suite's init state `init_index` (modulo their number), then perturb it."""
         from wp_data.sim.envs.tasks import scene_restore
         scene_restore(self.env.sim.model, self._nominal)

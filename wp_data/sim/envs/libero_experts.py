@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from wp_data.sim.envs import experts
+
 OPEN, CLOSE = -1.0, 1.0
 POS_SCALE = 0.05      # OSC_POSE maps action 1.0 to a 5 cm position goal
 ROT_SCALE = 0.5       # ... and to 0.5 rad of rotation
@@ -165,14 +167,12 @@ def _footprint_gap(grasp: np.ndarray, yaw: float, other: np.ndarray) -> float:
 
 
 @dataclass
-class Phase:
-    name: str
-    target: np.ndarray        # eef position goal (world)
-    gripper: float
-    tol: float = 0.01         # reached when closer than this (m)
-    hold: int = 0             # then stay this many steps
+class Phase(experts.Phase):
+    """The robosuite experts' phase, its target fixed in world coordinates, with LIBERO's
+    defaults (its scenes are larger: a tighter tolerance, more steps)."""
+    target: np.ndarray
+    tol: float = 0.01
     max_steps: int = 80
-    speed: float = 1.0        # cap on the position action
 
 
 @dataclass

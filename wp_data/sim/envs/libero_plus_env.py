@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.core.errors import UserError
+from wp_data.sim.envs import EnvPerturbation
 from wp_data.sim.envs.libero_env import LiberoFamilyEnv
 from wp_data.sim.envs.libero_plus import (MAGICKWAND_APT, PlusTask, view_params, init_variant, base_bddl,
                                           benchmark_suite, missing_files, noise_of, package_dir, scene_key, setup,
@@ -211,7 +212,7 @@ class LiberoPlusTask(LiberoFamilyEnv):
         model.cam_pos[cam], model.cam_quat[cam] = one.cam_pos[0], one.cam_quat[0]
         mujoco.mj_setConst(model._model, self.env.sim.data._data)   # the camera's qpos0 frames, as compiled
 
-    def reset(self, init_index: int, perturbation=None, render: bool = True) -> dict:
+    def reset(self, init_index: int, perturbation: EnvPerturbation | None = None, render: bool = True) -> dict:
         """Load init state `init_index`; a robot-init task's arm goes back to its perturbed pose."""
         if perturbation is not None and getattr(perturbation, "active", False):
             raise UserError("LIBERO-Plus tasks carry their own perturbation; run them with axis none")

@@ -20,7 +20,7 @@ import numpy as np
 
 from wp_data.core.errors import UserError
 from wp_data.embodiments import simulated
-from wp_data.sim.envs import Embodiment
+from wp_data.sim.envs import Embodiment, EnvPerturbation
 from wp_data.sim.envs.base import RobosuiteEnv
 from wp_data.sim.envs.robosuite_compat import reset_gripper
 
@@ -224,7 +224,7 @@ class SimTask(RobosuiteEnv):
         return list(p.samplers.values()) if hasattr(p, "samplers") else [p]
 
     # -- episode ------------------------------------------------------------------------
-    def reset(self, seed: int, perturbation=None) -> dict:
+    def reset(self, seed: int, perturbation: EnvPerturbation | None = None) -> dict:
         self._restore()
         # robosuite 1.4 draws placements and init noise from numpy's global generator
         np.random.seed(seed)
