@@ -92,9 +92,9 @@ def _eval_plus(args: argparse.Namespace) -> int:
         raise UserError("--benchmark libero-plus runs need --policy and --out (or --list)")
     if args.all and args.tasks_per_category is not None:
         raise UserError("--all and --tasks-per-category exclude each other")
-    if args.axes != "none" or args.tasks or args.episodes != 10:
+    if args.axes != "none" or args.tasks or args.episodes != 10 or args.first_init:
         raise UserError("--benchmark libero-plus picks tasks with --categories/--levels/--tasks-per-category "
-                        "and runs one trial each: --axes, --tasks and --episodes do not apply")
+                        "and runs one trial each: --axes, --tasks, --episodes and --first-init do not apply")
     _check_priors(args.policy, args.wam, args.no_priors)
     result = plus.evaluate_plus(args.policy, args.out, args.suite, categories=args.categories, levels=args.levels,
                                 per_category=None if args.all else (args.tasks_per_category or 10), seed=args.seed,
@@ -121,7 +121,7 @@ def _eval(args: argparse.Namespace) -> int:
                       levels=args.levels, episodes=args.episodes, workers=args.workers, videos=args.video,
                       wam=args.wam, image_size=args.image_size, replan=args.replan, render_all=args.render_all,
                       horizon=args.horizon, seed=args.seed, suite=args.suite,
-                      overwrite=args.overwrite)
+                      overwrite=args.overwrite, first_init=args.first_init)
     t = result["total"]
     print(Path(args.out, "results.md").read_text())
     print(f"total {t['successes']}/{t['trials']} = {t['rate']:.2f}; "
@@ -190,6 +190,9 @@ def register(cli) -> None:
     p.add_argument("--levels", default="1-5", help="e.g. 1-5 or 1,3,5 (axis none always runs level 0)")
     p.add_argument("--episodes", type=ranges.positive_int, default=10,
                    help="episodes per (task, axis, level); with --suite, init states 0..N-1")
+    p.add_argument("--first-init", type=ranges.count(0, 10_000), default=0, metavar="I",
+                   help="with --suite: start at init state I (episodes I..I+N-1), e.g. 10 for the "
+                        "scenes the LIBERO demo's policies trained on")
     p.add_argument("--out", default=None, type=output_path, help="output folder (required for a run)")
     p.add_argument("--benchmark", default=None, choices=["libero-plus"],
                    help="libero-plus: the official LIBERO-Plus tasks of --suite, one trial per task, "

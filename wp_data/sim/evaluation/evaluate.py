@@ -67,17 +67,19 @@ class EvalConfig:
 
 
 def plan_trials(tasks: list[str], axes: list[str], levels: list[int], episodes: int,
-                seed: int = 0, videos: int = 0, suite: str | None = None) -> list[Trial]:
+                seed: int = 0, videos: int = 0, suite: str | None = None, first_init: int = 0) -> list[Trial]:
     """Every (task, axis, level, episode); axis `none` runs once at level 0.
 
-    With a LIBERO `suite`, `tasks` are task ids (strings) and episode e is init state e."""
+    With a LIBERO `suite`, `tasks` are task ids (strings) and episode e is init state e, for
+    e in first_init .. first_init + episodes - 1."""
     from wp_data.sim.envs.tasks import task_spec
     names = tasks if suite else [task_spec(t).name for t in tasks]
     trials = []
     for ti, task in enumerate(names):
         for axis in axes:
             for level in ([0] if axis == "none" else levels):
-                trials += [Trial(task, axis, level, e, seed + 1000 * ti + e) for e in range(episodes)]
+                trials += [Trial(task, axis, level, e, seed + 1000 * ti + e)
+                           for e in range(first_init, first_init + episodes)]
     return with_videos(trials, videos)
 
 
@@ -404,13 +406,15 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
              levels: list[int] | str = "1-5", episodes: int = 10, workers: int = 1, videos: int = 0,
              wam: str | None = None, image_size: int | None = None, replan: int | None = None,
              render_all: bool = False, horizon: int | None = None, seed: int = 0, suite: str | None = None,
-             overwrite: bool = False) -> dict:
+             overwrite: bool = False, first_init: int = 0) -> dict:
     """Evaluate `policy` on every (task, axis, level) `episodes` times and write `out`
     (results.json, results.md, plots, videos); returns the results. `levels` is a list or
     the CLI's text form (`1-5`, `1,3,5`); axis `none` always runs level 0. With `suite` (a
     LIBERO or LIBERO-PRO suite), `tasks` are task ids (text like `0-9`, default all) and
-    LIBERO's protocol applies; otherwise robosuite tasks (default lift). `out` follows the
-    output rule (`wp_data.core.outputs`)."""
+    LIBERO's protocol applies; otherwise robosuite tasks (default lift). `first_init` (a
+    suite only) starts the episodes at that init state instead of 0: a policy's own training
+    scenes (the LIBERO demo records from init state 10). `out` follows the output rule
+    (`wp_data.core.outputs`)."""
     from wp_data.sim.envs.perturb import AXES, parse_levels
     if unknown := [a for a in axes if a not in AXES and a != "none"]:
         raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
@@ -423,8 +427,11 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
             raise UserError(f"--suite {suite}: the package ships no init states for it; suites "
                             f"that have them: {', '.join(suites_with_init_states())}")
         tasks = [str(i) for i in parse_tasks(",".join(tasks) if tasks else None, get_suite(suite).get_num_tasks())]
+        check_init_states(suite, tasks, first_init, episodes)
         image_size = image_size or render_size(policy, 128)   # else LIBERO's own demos' 128 px
     else:
+        if first_init:
+            raise UserError("--first-init picks a LIBERO suite's init states: it needs --suite")
         tasks, image_size = list(tasks or ["lift"]), image_size or render_size(policy, 64)
     cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size, replan=replan, render_all=render_all,
                      horizon=horizon, seed=seed, suite=suite)
@@ -434,7 +441,7 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
         # staged: a failed run (a full disk) leaves nothing, and a rerun replaces the old
         # run's files, videos included, keeping only what a user added
-        trials = plan_trials(tasks, list(axes), levels, episodes, cfg.seed, videos, cfg.suite)
+        trials = plan_trials(tasks, list(axes), levels, episodes, cfg.seed, videos, cfg.suite, first_init)
         try:
             with staged_dir(out, "eval") as tmp:
                 records, wall = run_trials(cfg, trials, workers)
@@ -442,6 +449,22 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
         except OSError as e:
             raise UserError(f"{out}: cannot write the results ({e.strerror or e}); nothing was left behind") from None
 
+
+
+def check_init_states(suite: str, tasks: list[str], first_init: int, episodes: int) -> None:
+    """Refuse init states a task does not ship (LiberoTask.reset would wrap around to state 0)."""
+    from wp_data.sim.envs.libero_env import get_suite
+    if first_init < 0:
+        raise UserError(f"--first-init {first_init}: init states count from 0")
+    s = get_suite(suite)
+    for t in tasks:
+        try:
+            n = len(s.get_task_init_states(int(t)))
+        except FileNotFoundError:
+            continue   # LiberoTask names the missing file when it is built
+        if first_init + episodes > n:
+            raise UserError(f"suite {suite} task {t} ships {n} init states (0-{n - 1}); --first-init {first_init} "
+                            f"with --episodes {episodes} asks for {first_init}-{first_init + episodes - 1}")
 
 
 def evaluate_suites(policy: str, suites: list[str], out: str | Path, tasks: list[str] | None = None,
