@@ -14,7 +14,7 @@ import yaml
 
 from recording_factory import TOPICS, write_teleop_recording
 from wp_data.cli import main
-from wp_data.ingest.inspect import inspect_recording
+from wp_data.ingest.recording_report import inspect_recording
 from wp_data.core.profile import Profile
 from wp_data.sources import recording
 

@@ -130,7 +130,7 @@ def test_no_gripper_found_is_said_and_the_gripper_checks_are_not_judged(tmp_path
 
 
 def test_finger_joints_inside_the_arm_joint_states_are_the_gripper():
-    from wp_data.ingest.inspect import starter_profile
+    from wp_data.ingest.starter_profile import starter_profile
     names = ARM + ["finger_joint"]
     report = {"file": "x", "topics": [{
         "topic": "/joint_states", "type": "sensor_msgs/msg/JointState", "kind": "vector", "count": 10,

@@ -34,7 +34,8 @@ def _ingest(args) -> int:
 
 
 def _inspect(args) -> int:
-    from wp_data.ingest.inspect import inspect_recording, print_report, write_starter_profile
+    from wp_data.ingest.recording_report import inspect_recording, print_report
+    from wp_data.ingest.starter_profile import write_starter_profile
     from wp_data.core.outputs import check_file_output
     if args.write_profile:   # never the recording itself or inside it; a user's file only with --overwrite
         check_file_output(args.write_profile, "inspect", inputs=[args.src], overwrite=args.overwrite)
