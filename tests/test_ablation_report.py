@@ -95,3 +95,31 @@ def test_libero_plus_rows_take_the_wams_error_per_category_not_per_axis(tmp_path
     assert "WAM held-out error per LIBERO-Plus category (libero_object, 20 tasks each" in md
     assert "| category | frames |" in md and "| camera | 9 | 0.6 | 1 | 0.60 |" in md
 
+
+
+def test_a_lerobot_peer_is_a_fifth_column_on_the_same_settings_with_its_budget_beside_ours(tmp_path):
+    folders = ablation_run(tmp_path, nominal={p: (1, 2) for p in POLICIES}, camera={p: (0, 2) for p in POLICIES})
+    write_eval(tmp_path / "eval" / "lerobot_act" / "libero_object", "libero_object", {"none": (2, 2), "camera": (1, 2)})
+    write_eval(tmp_path / "eval_pro" / "lerobot_act" / "libero_object_swap", "libero_object_swap", {"none": (0, 2)})
+    peer = {"policy_type": "act", "batch_size": 32, "steps": 180, "steps_per_s": 0.6, "train_loop_s": 300.2,
+            "wall_s": 351.0, "ours": {"run": str(tmp_path / "runs" / "both"), "steps": 2000, "seconds": 300.0,
+                                      "steps_per_s": 6.667}}
+    (tmp_path / "peer.json").write_text(json.dumps(peer))
+    result = write_summary(tmp_path, ablation=folders, sim="libero_object",
+                           peers={"lerobot ACT": [tmp_path / "eval" / "lerobot_act", tmp_path / "eval_pro" / "lerobot_act"]},
+                           peer_runs={"lerobot ACT": tmp_path / "peer.json"})
+    md = (tmp_path / "summary.md").read_text()
+    table = md.split("## Pathway ablation")[1].split("##")[0]
+    assert "priors none / latent / action / both, and lerobot ACT" in table
+    assert "| setting | none | latent | action | both | lerobot ACT | WAM / copy |" in table
+    assert "| ID (none) | 50% [9-91] (1/2) | 50% [9-91] (1/2) | 50% [9-91] (1/2) | 50% [9-91] (1/2) | " \
+           "100% [34-100] (2/2) | - |" in table
+    assert "| total | 17% [3-56] (1/6) | 17% [3-56] (1/6) | 17% [3-56] (1/6) | 17% [3-56] (1/6) | 50% [19-81] (3/6) |" in table
+    assert ("- **lerobot ACT** (a peer, not a pathway): `lerobot-train --policy.type=act` on the same dataset, given "
+            "the same wall-clock training budget as `both` (300 s): 180 steps at batch 32, 0.6 steps/s") in table
+    assert "against ours 2000 steps at 6.67 steps/s." in table
+    # read against none like the pathways, on the same settings
+    assert any(line.startswith("- **lerobot ACT** vs none: total +33 points (3/6 vs 1/6)") for line in result["reading"])
+    # a peer evaluated but with no peer.json says so instead of inventing a budget
+    write_summary(tmp_path, ablation=folders, sim="libero_object", peers={"lerobot ACT": [tmp_path / "eval" / "lerobot_act"]})
+    assert "- **lerobot ACT** (a peer): no peer.json, its budget unknown." in (tmp_path / "summary.md").read_text()

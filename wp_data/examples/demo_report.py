@@ -178,9 +178,23 @@ def ablation_reading(rows: list[dict], baseline: str = "none") -> list[str]:
     return lines
 
 
-def _ablation_markdown(rows: list[dict], results: dict[str, dict | None], sim: str) -> list[str]:
+def peer_budget_line(label: str, peer: dict) -> str:
+    """A peer's training budget beside ours, from its peer.json (wp_data.examples.lerobot_peer)."""
+    ours = peer["ours"]
+    return (f"- **{label}** (a peer, not a pathway): `lerobot-train --policy.type={peer['policy_type']}` on the "
+            f"same dataset, given the same wall-clock training budget as `{Path(ours['run']).name}` "
+            f"({ours['seconds']:.0f} s): {peer['steps']} steps at batch {peer['batch_size']}, "
+            f"{peer['steps_per_s']:.3g} steps/s (LeRobot's own update + data seconds, {peer['train_loop_s']:.0f} s "
+            f"in its training loop; {peer['wall_s']:.0f} s with its startup), against ours {ours['steps']} "
+            f"steps at {ours['steps_per_s']:.3g} steps/s.")
+
+
+def _ablation_markdown(rows: list[dict], results: dict[str, dict | None], sim: str,
+                       peers: dict[str, dict | None] | None = None) -> list[str]:
     policies = list(rows[0]["cells"]) if rows else []
-    md = [f"## Pathway ablation: closed-loop success ({sim}), priors " + " / ".join(policies), "",
+    pathways = [p for p in policies if p not in (peers or {})]
+    md = [f"## Pathway ablation: closed-loop success ({sim}), priors " + " / ".join(pathways)
+          + (", and " + ", ".join(peers) if peers else ""), "",
           "The same shards, seed and trials for every policy; only `model.priors` differs; the WAM runs "
           "online for the three with priors. The paper "
           "(LIBERO-Plus total): " + ", ".join(f"{k} {v}" for k, v in PAPER_ABLATION.items()) + ".", "",
@@ -191,8 +205,10 @@ def _ablation_markdown(rows: list[dict], results: dict[str, dict | None], sim: s
     md += ["", "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials. "
            "WAM / copy: the WAM's held-out future-latent error on that axis over copying the current "
            "latent (below 1: it predicts something), from the table under Models.",
-           "ID-to-OOD drop: " + ", ".join(f"{p} {_ood_drop(res)}" for p, res in results.items()) + ".", "",
-           "Read from the numbers:", ""]
+           "ID-to-OOD drop: " + ", ".join(f"{p} {_ood_drop(res)}" for p, res in results.items()) + "."]
+    md += [peer_budget_line(label, peer) if peer else f"- **{label}** (a peer): no peer.json, its budget unknown."
+           for label, peer in (peers or {}).items()]
+    md += ["", "Read from the numbers:", ""]
     return md + ablation_reading(rows) + [""]
 
 
@@ -229,7 +245,8 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
                   dataset_report: str | Path | None = None, wam: str | Path | None = None,
                   runs: dict[str, Path] | None = None, evals: dict[str, Path | list[Path]] | None = None,
                   wam_axes: str | Path | list[str | Path] | None = None, title: str = "wp_data demo summary",
-                  sim: str = "MuJoCo", ablation: dict[str, list[Path]] | None = None) -> dict:
+                  sim: str = "MuJoCo", ablation: dict[str, list[Path]] | None = None,
+                  peers: dict[str, list[Path]] | None = None, peer_runs: dict[str, Path] | None = None) -> dict:
     """Write `summary.md`, `summary.html` (and `training_curves.png`) into `out` from the
     files named: the pipeline's stage records, the recorder's truth.json, the validation
     reports of the recordings and the dataset, ingest_report.json, a tiny WAM folder,
@@ -237,8 +254,10 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
     suite: the first suite's rows are its axes, the others' are named by suite) and the
     WAM's held-out error per perturbation axis (`wp_data.sim.evaluation.wam_check`), and the
     pathway ablation: evaluation folders by `model.priors` (`none` first, the baseline), read
-    side by side with the WAM's error per axis. Missing files leave their part out; returns
-    the table rows, the ablation's rows and reading, defects and stages."""
+    side by side with the WAM's error per axis, and `peers`: other policies' evaluation folders
+    by column label (a LeRobot policy on the same trials), each with its training budget from
+    `peer_runs` (LABEL: its peer.json, `wp_data.examples.lerobot_peer`). Missing files leave
+    their part out; returns the table rows, the ablation's rows and reading, defects and stages."""
     out, runs, evals = Path(out), runs or {}, evals or {}
     if not out.is_dir():
         raise UserError(f"{out}: no such output folder")
@@ -258,9 +277,11 @@ def write_summary(out: str | Path, stages: str | Path | None = None, truth: str 
         md += [f"| {r['axis']} | " + " | ".join(format_cell(r[label]) for label in evals) + " |" for r in rows]
         md += ["", "ID-to-OOD drop: " + ", ".join(f"{label} {_ood_drop(res)}" for label, res in results.items()) + ".",
                "Cells: success rate [95% Wilson interval] (successes/trials); total weighted by trials.", ""]
-    ablated = ablation_rows(ablation, wam_errors) if ablation else []
+    columns = {**(ablation or {}), **(peers or {})}
+    ablated = ablation_rows(columns, wam_errors) if ablation else []
     if ablated:
-        md += _ablation_markdown(ablated, _eval_rows(ablation)[1], sim)
+        peer_info = {label: _load((peer_runs or {}).get(label)) for label in peers or {}}
+        md += _ablation_markdown(ablated, _eval_rows(columns)[1], sim, peer_info)
     md += ["## Validation", ""]
     for name, rep in (("raw recordings", raw), ("dataset", ds_report)):
         if rep:
