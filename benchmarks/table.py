@@ -95,6 +95,26 @@ def _server_load(d: dict) -> str:
             f"p99 {lat['p99']:.0f} ms, {d['throughput_rps']} requests/s")
 
 
+def _gpu(d: dict) -> str:
+    def best(case: dict) -> str:
+        fit = [r for r in case["rows"] if not r.get("oom")]
+        if not fit:
+            return f"{case['case']}: out of memory at batch 1"
+        r = fit[-1]
+        stop = " (oom above)" if len(fit) < len(case["rows"]) else ""
+        return (f"{case['case']}: {r['samples_per_s']:,.0f} samples/s at batch {r['global_batch']}{stop}, "
+                f"peak {r['peak_memory_gb']:.1f} GB, data wait {r['data_wait_share']:.1%}")
+    if "single_gpu" not in d:
+        (case,) = d["cpu_smallest_case"]
+        r = case["rows"][0]
+        return (f"{d['gpu_figures'].split(' (')[0]} (no GPU was lent); the CPU smoke case ({case['case']}, batch "
+                f"{r['batch']}, {d['image_size']} px): {r['samples_per_s']} samples/s, data wait {r['data_wait_share']:.1%}")
+    parts = [f"{d['device']}, 1 GPU: " + "; ".join(best(c) for c in d["single_gpu"])]
+    if d["torchrun"].get("cases"):
+        parts.append(f"torchrun x {d['torchrun']['nproc']}: " + "; ".join(best(c) for c in d["torchrun"]["cases"]))
+    return ". ".join(parts)
+
+
 # (results file, what, anchor, command, result)
 ROWS = [
     ("ingest.json", "HDF5 (LIBERO layout) -> LeRobot v3.0",
@@ -118,6 +138,8 @@ ROWS = [
      "the same scenes with the policy's actions replayed", "`benchmarks/eval_libero.py`", _eval_libero),
     ("server_load.json", "`serve wam` under 8 clients x 200 requests", "-", "`tests/reliability/test_servers.py`",
      _server_load),
+    ("gpu.json", "a training step on a GPU, bf16: ConvBackbone and each VLM family, batch doubling up to memory",
+     "-", "`benchmarks/gpu.py [--nproc N]`", _gpu),
 ]
 
 
