@@ -177,7 +177,7 @@ def measure(backbone: str, data: dict, image_size: int, batch: int, workers: int
         wait, busy = wait + now - tick, busy + end - now
         if step >= warmup:
             done += 1
-            if end - start > seconds:
+            if dist.world == 1 and end - start > seconds:   # ranks must stop at the same step: steps only
                 break
     dist.barrier()
     elapsed = time.perf_counter() - start
@@ -213,8 +213,9 @@ def sweep(backbone: str, batches: list[int], a, data: dict) -> list[dict]:
             rows.append({"batch": batch, "oom": True})
             break
         r = rows[-1]
-        print(f"  batch {batch:>5}: {r['samples_per_s']:>9.1f} samples/s  peak {r['peak_memory_gb'] or 0:>7.2f} GB  "
-              f"data wait {100 * r['data_wait_share']:>5.1f}%", flush=True)
+        if int(os.environ.get("RANK", "0")) == 0:        # one line per batch under torchrun too
+                print(f"  batch {batch:>5}: {r['samples_per_s']:>9.1f} samples/s  peak {r['peak_memory_gb'] or 0:>7.2f} GB  "
+                  f"data wait {100 * r['data_wait_share']:>5.1f}%", flush=True)
     return rows
 
 
