@@ -143,6 +143,14 @@ def policy_config(recipe: Recipe, ds: ShardDataset) -> PolicyConfig:
                         latent_shape=m.latent_shape, trajectory_shape=m.trajectory_shape, backbone_weights=weights)
 
 
+def build_policy(cfg: PolicyConfig, ds: ShardDataset) -> torch.nn.Module:
+    """The recipe's policy: ours, or a LeRobot VLA under the steering (`model.vla`, train/steered_vla.py)."""
+    if cfg.spec.vla == "smolvla":
+        from wp_data.train.steered_vla import SteeredSmolVLA
+        return SteeredSmolVLA(cfg, ds.manifest.views)
+    return WorldPilotPolicy(cfg)
+
+
 def shards_build_line(recipe: Recipe) -> str:
     """The `wp-data shards build` command that makes the recipe's shards."""
     d = recipe.data
@@ -338,8 +346,8 @@ def _train(recipe: Recipe, out: Path, ds: ShardDataset, resume: bool, progress: 
     torch.manual_seed(t.seed)
     train_rows, val_rows = split_rows(ds, recipe.data.val_episodes)
     cfg = policy_config(recipe, ds)
-    model = WorldPilotPolicy(cfg).to(dist.device)
-    ema = WorldPilotPolicy(cfg).to(dist.device).requires_grad_(False) if t.ema_decay else None
+    model = build_policy(cfg, ds).to(dist.device)
+    ema = build_policy(cfg, ds).to(dist.device).requires_grad_(False) if t.ema_decay else None
     if ema is not None:
         ema.load_state_dict(model.state_dict())
     opt = optimizer(model, recipe)
@@ -408,7 +416,9 @@ def _train(recipe: Recipe, out: Path, ds: ShardDataset, resume: bool, progress: 
             logs.write({"step": done, **heldout_mse(ema if ema is not None else model, ds, val_rows,
                                                      mean_chunk(ds, train_rows), dist.device, seed=t.seed)})
         if dist.main and (done % t.ckpt_every == 0 or done == stop):
-            save_checkpoint(out, done, model, ema, opt, sched, counters)
+            ckpt_dir = save_checkpoint(out, done, model, ema, opt, sched, counters)
+            if hasattr(model, "save_lerobot"):    # a LeRobot VLA: also its pretrained-policy folder, as lerobot-train's
+                (ema if ema is not None else model).save_lerobot(ckpt_dir / "pretrained_model", ds.manifest.normalization)
     bar.close()
     dist.barrier()
     result = dict(last)

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from wp_data.core import shipped
 from wp_data.core.errors import UserError
@@ -100,6 +100,10 @@ class ModelSpec(_Model):
     vlm_dtype: Literal["float32", "bfloat16"] = "float32"     # the VLM's weights; the rest stays float32
     vlm_layer: int = Field(-1, ge=-(MAX_LAYERS + 1), le=MAX_LAYERS)   # hidden states taken: -1 last, 0 embeddings
     vlm_gradient_checkpointing: bool = False                   # memory for compute, full/lora only
+    # `smolvla`: the steering attached to LeRobot's SmolVLA (wp_data/train/steered_vla.py) instead of
+    # our head; model.backbone is SmolVLA's VLM, vlm_layer its layers used, head_layers the expert's
+    vla: Literal["none", "smolvla"] = "none"
+    vla_expert_width: float = Field(0.75, gt=0.0, le=4.0)     # SmolVLA's expert hidden size / the VLM's
 
     @field_validator("backbone")
     @classmethod
@@ -111,6 +115,13 @@ class ModelSpec(_Model):
         elif not value.strip():
             raise ValueError("backbone is empty: expected conv, hf:OWNER/NAME[@REVISION] or a local folder")
         return value
+
+    @model_validator(mode="after")
+    def _vla_has_its_vlm(self) -> ModelSpec:
+        if self.vla != "none" and self.backbone == "conv":
+            raise ValueError(f"vla {self.vla} needs its VLM as model.backbone: hf:OWNER/NAME[@REVISION] or a local "
+                             "folder (SmolVLA's: hf:HuggingFaceTB/SmolVLM2-500M-Video-Instruct)")
+        return self
 
     @field_validator("d_model")
     @classmethod
