@@ -199,7 +199,7 @@ def test_only_the_executor_starts_processes_or_ray():
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             hit = {n for n in names if n.split(".")[0] in banned or n in banned}
-            if f.relative_to(PACKAGE).as_posix() in ("sources/messages.py", "sim/envs/rendering.py"):
+            if f.relative_to(PACKAGE).as_posix() in ("sources/image_decode.py", "sim/envs/rendering.py"):
                 # decode threads, and a thread per camera holding its GL context: no stage's executor (see there)
                 hit -= {"concurrent.futures"}
             assert not hit, f"{f}: imports {hit}"

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from reliability.common import jpeg_bomb
-from wp_data.sources.messages import ImagePayload, check_payload, decode_image, declared_size
+from wp_data.sources.payloads import ImagePayload
+from wp_data.sources.image_decode import check_payload, decode_image, declared_size
 
 
 def _jpeg(h: int = 24, w: int = 32) -> bytes:

@@ -18,6 +18,7 @@ from wp_data import cli
 from wp_data.core.episode import SourceError
 from wp_data.core.profile import Profile, load_profile
 from wp_data.sources import messages as m
+from wp_data.sources import image_decode, payloads
 from wp_data.sources import recording
 
 PANDA = Path(__file__).resolve().parents[1] / "pipelines" / "teleop_ros2_panda.yaml"
@@ -273,24 +274,24 @@ def test_image_encodings_decode_to_rgb():
              "bgra8": np.concatenate([rgb[..., ::-1], alpha], 2)}
     for enc, px in cases.items():
         msg = _img_msg(ts, enc, np.ascontiguousarray(px))
-        np.testing.assert_array_equal(m.decode_image(m.image_payload(msg, "sensor_msgs/msg/Image", "/c")), rgb, enc)
+        np.testing.assert_array_equal(image_decode.decode_image(payloads.image_payload(msg, "sensor_msgs/msg/Image", "/c")), rgb, enc)
     mono = rgb[..., 0].copy()
-    got = m.decode_image(m.image_payload(_img_msg(ts, "mono8", mono), "sensor_msgs/msg/Image", "/c"))
+    got = image_decode.decode_image(payloads.image_payload(_img_msg(ts, "mono8", mono), "sensor_msgs/msg/Image", "/c"))
     np.testing.assert_array_equal(got, np.repeat(mono[..., None], 3, 2))
     depth = rng.integers(0, 5000, (6, 5), dtype=np.uint16)
-    got = m.decode_image(m.image_payload(_img_msg(ts, "16UC1", depth), "sensor_msgs/msg/Image", "/d"))
+    got = image_decode.decode_image(payloads.image_payload(_img_msg(ts, "16UC1", depth), "sensor_msgs/msg/Image", "/d"))
     assert got.dtype == np.uint16
     np.testing.assert_array_equal(got, depth)
     import cv2
     ok, png = cv2.imencode(".png", rgb[..., ::-1])
     msg = ros_message(ts, "sensor_msgs/msg/CompressedImage", {"format": "png", "data": png.tobytes()})
-    np.testing.assert_array_equal(m.decode_image(m.image_payload(msg, "sensor_msgs/msg/CompressedImage", "/c")), rgb)
+    np.testing.assert_array_equal(image_decode.decode_image(payloads.image_payload(msg, "sensor_msgs/msg/CompressedImage", "/c")), rgb)
     for bad, typ in (({"encoding": "yuv422", "height": 1, "width": 1, "step": 2, "data": b"\0\0"}, "sensor_msgs/msg/Image"),
                      ({"format": "theora", "data": b""}, "sensor_msgs/msg/CompressedImage")):
         with pytest.raises(SourceError, match=r"topic/key /cam: .*(yuv422|theora).*not supported"):
-            m.image_payload(ros_message(ts, typ, bad), typ, "/cam")
+            payloads.image_payload(ros_message(ts, typ, bad), typ, "/cam")
     with pytest.raises(SourceError, match="sensor_msgs/msg/JointState is not an image type"):
-        m.image_payload(ros_message(ts, "sensor_msgs/msg/JointState", {}), "sensor_msgs/msg/JointState", "/cam")
+        payloads.image_payload(ros_message(ts, "sensor_msgs/msg/JointState", {}), "sensor_msgs/msg/JointState", "/cam")
 
 
 def test_vectors_from_each_message_type():
@@ -384,8 +385,8 @@ def test_reduced_scale_jpeg_decode_matches_a_full_decode_and_sees_size_changes()
 
     def jpeg(k, size=(128, 160)):
         img = frame_image(k, size, texture if size == (128, 160) else None)
-        return m.ImagePayload(cv2.imencode(".jpg", img[..., ::-1])[1].tobytes(), "jpeg")
-    frames = m.ImageFrames([jpeg(k) for k in range(12)])
+        return payloads.ImagePayload(cv2.imencode(".jpg", img[..., ::-1])[1].tobytes(), "jpeg")
+    frames = image_decode.ImageFrames([jpeg(k) for k in range(12)])
     assert frames._reduction(0, (32, 40)) == 4
     out, decoded = frames.decode_many(list(range(12)), resize=(32, 40))
     assert out.shape == (12, 32, 40, 3) and (decoded == [32, 40]).all()

@@ -41,6 +41,7 @@ def inspect_recording(path: str | Path, header_sample: int = HEADER_SAMPLE, prog
     from tqdm import tqdm
 
     from wp_data.sources import messages as m
+    from wp_data.sources import image_decode, payloads
     from wp_data.sources.integrity import count_problems
     from wp_data.sources.recording import open_recording
     path = Path(path)
@@ -150,14 +151,15 @@ def _report(path: Path, infos: dict, samples, offsets, notes, times) -> dict:
 def _first_values(t, msgs: list[Any]) -> dict:
     """What a starter profile needs from the first messages: image size, joint names, texts."""
     from wp_data.sources import messages as m
+    from wp_data.sources import image_decode, payloads
     if not msgs:
         return {}
     kind, ctype = m.kind_of(t.msgtype), m.canonical_type(t.msgtype)
     try:
         if kind == "image":
-            img = m.decode_image(m.image_payload(msgs[0], t.msgtype, t.topic))
+            img = image_decode.decode_image(payloads.image_payload(msgs[0], t.msgtype, t.topic))
             return {"image": {"height": img.shape[0], "width": img.shape[1],
-                              "encoding": m.image_payload(msgs[0], t.msgtype, t.topic).encoding}}
+                              "encoding": payloads.image_payload(msgs[0], t.msgtype, t.topic).encoding}}
         if ctype == "sensor_msgs/JointState":
             # get_field: JSON and Foxglove joint states are dicts, ROS ones objects
             pos = np.array([m.vector_from(x, t.msgtype, "position")[:1] for x in msgs

@@ -50,7 +50,7 @@ CONTAINER_ERRORS += (zstandard.ZstdError,)   # zstd chunk errors are their own c
 
 
 class JsonDecoderFactory(McapDecoderFactory):
-    """JSON channels decode to plain dicts (messages.py reads fields from dicts too)."""
+    """JSON channels decode to plain dicts (sources/messages.py reads fields from dicts too)."""
 
     def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], Any] | None:
         if message_encoding != "json" or (schema is not None and schema.encoding not in ("jsonschema", "")):

@@ -25,6 +25,7 @@ from wp_data.core.episode import AlignedEpisode, RawStream, SourceError
 from wp_data.core.profile import Profile
 from wp_data.sources import integrity
 from wp_data.sources import messages as m
+from wp_data.sources import image_decode, payloads
 from wp_data.sources.mcap_reader import McapRecording, is_mcap
 from wp_data.sources.rosbag_reader import (McapBagRecording, RosbagRecording, is_rosbag1, is_rosbag2,
                                            open_rosbag)
@@ -94,7 +95,7 @@ class _Collector:
 
     def __post_init__(self) -> None:
         if self.kind in ("image", "depth"):   # payloads go to disk as they arrive: hours of images are GBs
-            self.values = m.SpilledPayloads()
+            self.values = payloads.SpilledPayloads()
 
     def add(self, msg: Any, msgtype: str, log_ns: int, file: str) -> None:
         r = self.role
@@ -103,7 +104,7 @@ class _Collector:
         try:
             stamp = m.header_stamp_ns(msg) if r.clock == "header" and self.header_ok else log_ns
             if self.kind in ("image", "depth"):
-                value = m.image_payload(msg, msgtype, r.topic)
+                value = payloads.image_payload(msg, msgtype, r.topic)
                 if self.kind == "depth" and value.encoding not in m.DEPTH_ENCODINGS:
                     raise SourceError(f"depth {r.name}: encoding {value.encoding!r} is not depth "
                                       f"({', '.join(sorted(m.DEPTH_ENCODINGS))})", topic=r.topic)
@@ -138,11 +139,11 @@ class _Collector:
         _check_times(ts, logs, clock, file, r.topic, order == "quarantine")
         if (keep := _order(ts, logs, order, clock, r.topic, repairs)) is not None:
             ts, logs = ts[keep], logs[keep]
-            self.values = (self.values.take(keep) if isinstance(self.values, m.SpilledPayloads)
+            self.values = (self.values.take(keep) if isinstance(self.values, payloads.SpilledPayloads)
                            else [self.values[i] for i in keep])
         if self.kind in ("image", "depth"):
             _check_raw_sizes(self.values, logs, file, r.topic)
-            values: Any = m.ImageFrames(self.values)
+            values: Any = image_decode.ImageFrames(self.values)
         elif self.kind == "text":
             values = self.values
         else:
@@ -195,7 +196,7 @@ def _order(ts: np.ndarray, logs: np.ndarray, order: str, clock: str, topic: str,
     return keep
 
 
-def _check_raw_sizes(payloads: m.SpilledPayloads, ts: np.ndarray, file: str, topic: str) -> None:
+def _check_raw_sizes(payloads: payloads.SpilledPayloads, ts: np.ndarray, file: str, topic: str) -> None:
     sizes = payloads.sizes()
     if sizes and sizes[0] != (0, 0):
         for k, s in enumerate(sizes):
