@@ -120,7 +120,6 @@ def test_condition_dropout_puts_the_null_tokens_in_place_of_the_priors(demo):
 
 def test_a_saved_folder_reloads_bit_for_bit_and_lerobot_loads_its_base(demo, tmp_path):
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-    from wp_data.policies.lerobot import LeRobotPolicy
     from wp_data.train.steered_vla import steered_from_lerobot
     r, ds, model = steered(demo, "model.dropout_mode=batch")
     batch = ds.__getitems__([0, 5, 40, 75])
@@ -140,12 +139,45 @@ def test_a_saved_folder_reloads_bit_for_bit_and_lerobot_loads_its_base(demo, tmp
     theirs = base.model.sample_actions(imgs, img_masks, tokens, lang_masks, state, noise=noise)
     assert torch.equal(theirs.float(), model.sample(batch, drop="skip", noise=noise))
     assert not torch.allclose(theirs.float(), model.sample(batch, noise=noise))
-    # wp-data eval's adapter runs the folder through LeRobot's pre/post-processors, in the robot's units
-    policy = LeRobotPolicy(folder)
-    obs = {v: np.asarray(batch["images"][0, i]) for i, v in enumerate(ds.manifest.views)}
-    state_raw = ds.manifest.normalization.state_offset + batch["state"][0].numpy() * ds.manifest.normalization.state_scale
-    act = policy.act({**obs, "state": state_raw.astype(np.float32), "instruction": batch["instruction_text"][0]})
+    # wp-data eval's adapter: batch mode without a WAM skips the priors, as LeRobot's own class does
+    act = adapter_act(folder, ds, batch, seed=3)
     assert act.shape == (r.data.horizon, ds.manifest.action_dim) and np.isfinite(act).all()
+    torch.manual_seed(3)
+    assert np.allclose(act, unnormalised(ds, model.sample(first(batch), drop="skip")), atol=1e-4)
+
+
+def first(batch: dict) -> dict:
+    return {k: v[:1] for k, v in batch.items() if k not in ("latents", "trajectory")}
+
+
+def unnormalised(ds, actions: torch.Tensor) -> np.ndarray:
+    return ds.manifest.normalization.unactions(actions[0].numpy())
+
+
+def adapter_act(folder: Path, ds, batch: dict, seed: int) -> np.ndarray:
+    """wp-data eval's LeRobotPolicy on the batch's first sample, in the robot's units (LeRobot's
+    pre/post-processors normalise the raw state and unnormalise the actions)."""
+    from wp_data.policies.lerobot import LeRobotPolicy
+    policy = LeRobotPolicy(folder)
+    norm = ds.manifest.normalization
+    obs = {v: np.asarray(batch["images"][0, i]) for i, v in enumerate(ds.manifest.views)}
+    state = (np.float32(norm.state_offset) + batch["state"][0].numpy() * np.float32(norm.state_scale))
+    torch.manual_seed(seed)          # SmolVLA draws its noise from torch's RNG
+    return policy.act({**obs, "state": state, "instruction": batch["instruction_text"][0]})
+
+
+def test_wp_data_eval_runs_a_sample_mode_folder_with_the_null_tokens(demo, tmp_path):
+    r, ds, model = steered(demo)
+    batch = ds.__getitems__([0, 5, 40, 75])
+    fit(model, r, batch, 3)
+    model.eval()
+    folder = model.save_lerobot(tmp_path / "pretrained_model", ds.manifest.normalization)
+    act = adapter_act(folder, ds, batch, seed=4)
+    torch.manual_seed(4)
+    nulls = unnormalised(ds, model.sample(first(batch)))         # no WAM: the null tokens
+    torch.manual_seed(4)
+    skipped = unnormalised(ds, model.sample(first(batch), drop="skip"))
+    assert np.allclose(act, nulls, atol=1e-4) and not np.allclose(act, skipped, atol=1e-3)
 
 
 def test_wp_data_train_runs_the_smolvla_recipe_and_resumes_bit_exact(demo, tmp_path):

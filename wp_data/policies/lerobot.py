@@ -78,7 +78,11 @@ def load(folder: Path, device: str | None = None) -> tuple:
         raise UserError(f"{folder / 'config.json'}: LeRobot cannot read it ({e})") from None
     config.device = device or ("cpu" if config.device == "cuda" and not torch.cuda.is_available() else config.device)
     try:
-        policy = get_policy_class(config.type).from_pretrained(folder, config=config)
+        if (folder / "steering.json").is_file():     # World Pilot's steering on it: priors dropped as trained
+            from wp_data.train.steered_vla import load_steered
+            policy = load_steered(folder, config.device)
+        else:
+            policy = get_policy_class(config.type).from_pretrained(folder, config=config)
     except (ValueError, ImportError) as e:
         raise UserError(f"LeRobot policy {folder}: LeRobot cannot build policy type {config.type!r} here ({e})") from None
     policy.to(config.device).eval()
