@@ -14,7 +14,8 @@ WAM-condition dropout: `sample` mode drops both priors per sample and puts learn
 tokens in their place (so the policy also runs without a WAM); `batch` mode is the
 reference's one coin per step that skips the priors (no cross-attention, one token fewer).
 
-Backbone: anything with `forward(images, instruction, state) -> H [B, L, d_model]` fits;
+Backbone: anything with `forward(images, instruction, state) -> H [B, L, d_model]` fits (or
+`-> (H, pad)`, pad [B, L] True where H is padding the head must not attend);
 `ConvBackbone` is the small embedded default, `model.backbone: hf:REPO@REV` a Hugging Face VLM
 (SmolVLM, Qwen-VL, PaliGemma; wp_data/train/vlm.py) whose hidden states are projected to d_model.
 """
@@ -197,11 +198,12 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, c: torch.Tensor, H: torch.Tensor,
+                pad: torch.Tensor | None = None) -> torch.Tensor:
         s1, g1, b1, s2, g2, b2 = self.ada(F.silu(c))[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + g1) + s1
         x = x + b1 * self.self_attn(h, h, h, need_weights=False)[0]
-        x = x + self.cross_attn(self.norm_x(x), H, H, need_weights=False)[0]
+        x = x + self.cross_attn(self.norm_x(x), H, H, key_padding_mask=pad, need_weights=False)[0]
         return x + b2 * self.mlp(self.norm2(x) * (1 + g2) + s2)
 
 
@@ -222,7 +224,7 @@ class FlowHead(nn.Module):
         self.action_out = nn.Linear(d, cfg.action_dim)
         self.d, self.K = d, K
 
-    def forward(self, x_tau, tau, state, prior, H) -> torch.Tensor:
+    def forward(self, x_tau, tau, state, prior, H, pad=None) -> torch.Tensor:
         B = x_tau.shape[0]
         seq = [self.state(state)[:, None]]
         if prior is not None:                              # context only, never denoised
@@ -231,7 +233,7 @@ class FlowHead(nn.Module):
         x = torch.cat(seq, dim=1)
         c = self.time(timestep_embedding(tau, self.d))
         for block in self.blocks:
-            x = block(x, c, H)
+            x = block(x, c, H, pad)
         shift, scale = self.ada(F.silu(c))[:, None].chunk(2, dim=-1)
         return self.action_out(self.norm(x[:, -self.K:]) * (1 + scale) + shift)
 
@@ -264,6 +266,11 @@ class WorldPilotPolicy(nn.Module):
     def encode(self, batch: dict, drop: torch.Tensor | str | None):
         """Backbone -> latent steering -> action steering. drop: None (keep priors), a bool
         tensor [B] (sample mode: those samples get null tokens) or "skip" (batch mode / no WAM)."""
+        H, prior, _ = self.encode_padded(batch, drop)
+        return H, prior
+
+    def encode_padded(self, batch: dict, drop: torch.Tensor | str | None):
+        """`encode`, plus H's key padding mask [B, L] (None when the backbone pads nothing)."""
         if getattr(self.backbone, "wants_text", False):     # a VLM reads the words themselves
             if "instruction_text" not in batch:
                 raise UserError("the VLM backbone needs the instruction text: the batch carries none "
@@ -272,25 +279,26 @@ class WorldPilotPolicy(nn.Module):
         else:
             instruction = batch["instruction"]
         H = self.backbone(batch["images"], instruction, batch["state"])
+        H, pad = H if isinstance(H, tuple) else (H, None)
         if drop == "skip":
-            return H, None
+            return H, None, pad
         if self.latent_steering is not None:
             H = self.latent_steering(H, batch.get("latents"), drop)
         prior = None
         if self.action_steering is not None:
             prior = self.action_steering(batch.get("trajectory"), drop, H.shape[0])
-        return H, prior
+        return H, prior, pad
 
     def loss(self, batch: dict, noise: torch.Tensor, u: torch.Tensor,
              drop: torch.Tensor | str | None = None) -> torch.Tensor:
         """Flow loss; noise [B*R, K, A] and u [B*R] come from the trainer (R noise draws)."""
-        H, prior = self.encode(batch, drop)
+        H, prior, pad = self.encode_padded(batch, drop)
         R = noise.shape[0] // H.shape[0]
         rep = lambda t: None if t is None else t.repeat_interleave(R, dim=0)
         A, tau = rep(batch["actions"]), sample_tau(u)
         t = tau[:, None, None]
         x_tau = t * A + (1 - t) * noise
-        A_hat = self.head(x_tau, tau, rep(batch["state"]), rep(prior), rep(H))
+        A_hat = self.head(x_tau, tau, rep(batch["state"]), rep(prior), rep(H), rep(pad))
         w = 1.0 / (1 - t).clamp(min=0.05)
         err = ((A_hat.float() - x_tau) * w - (A - x_tau) * w) ** 2
         mask = (~rep(batch["action_pad"]))[..., None].expand_as(err).float()
@@ -305,11 +313,11 @@ class WorldPilotPolicy(nn.Module):
                noise: torch.Tensor | None = None) -> torch.Tensor:
         """Euler integration from noise at tau=0 -> normalised actions [B, K, A]."""
         steps = steps or self.cfg.spec.inference_steps
-        H, prior = self.encode(batch, drop)
+        H, prior, pad = self.encode_padded(batch, drop)
         B = H.shape[0]
         x = noise if noise is not None else torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=H.device)
         for i in range(steps):
             tau = torch.full((B,), i / steps, device=H.device)
-            A_hat = self.head(x, tau, batch["state"], prior, H).float()
+            A_hat = self.head(x, tau, batch["state"], prior, H, pad).float()
             x = x + (A_hat - x) / max(1 - i / steps, 0.05) / steps
         return x

@@ -1,7 +1,8 @@
 """A pretrained vision-language model as the policy's backbone (`model.backbone: hf:REPO@REV`).
 
 Same contract as `ConvBackbone`: images [B, V, S, S, 3] uint8, the instruction (here its
-TEXT, one string per sample), proprio state [B, state_dim] -> H [B, L, d_model]. Each view is
+TEXT, one string per sample), proprio state [B, state_dim] -> H [B, L, d_model], with the
+key padding mask [B, L] (True at the padded positions of shorter prompts). Each view is
 one image of the prompt, the instruction follows; the VLM's hidden states at `model.vlm_layer`
 are projected to d_model and the state is appended as one token, as ConvBackbone appends it.
 
@@ -177,16 +178,20 @@ class VlmBackbone(nn.Module):
         nested = [[pics[b, v] for v in range(V)] for b in range(B)]
         prompt = image_placeholders(self.family, self.processor, V)
         kwargs = {"do_image_splitting": False} if self.family in ("smolvlm", "idefics3") else {}   # one tile a view, as SmolVLA
+        # padded on the right: a shorter prompt's positions and states are those it has alone
         inputs = self.processor(images=[p for s in nested for p in s] if self.family.startswith("qwen") else nested,
-                                text=[prompt + t for t in instruction], return_tensors="pt", padding=True, **kwargs)
+                                text=[prompt + t for t in instruction], return_tensors="pt", padding=True,
+                                padding_side="right", **kwargs)
         inputs.pop("labels", None)
         device, dtype = self.project.weight.device, next(self.vlm.parameters()).dtype
         inputs = {k: v.to(device, dtype if v.is_floating_point() else v.dtype) for k, v in inputs.items()}
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.mode != "frozen"):
             hidden = self.vlm(**inputs, output_hidden_states=True).hidden_states[self.layer]
-        # padded prompt positions stay in H (the head attends them; their states are the same for equal prompts)
         H = self.project(hidden.float())
-        return self.norm(torch.cat([H, self.proprio(state)[:, None]], dim=1))
+        H = self.norm(torch.cat([H, self.proprio(state)[:, None]], dim=1))
+        # the padded positions of shorter prompts, which the head's cross-attention leaves out
+        pad = torch.cat([inputs["attention_mask"] == 0, torch.zeros(B, 1, dtype=torch.bool, device=device)], dim=1)
+        return H, pad
 
 
 def _drop_reference_weights(module: VlmBackbone, state: dict, prefix: str, _meta) -> None:
