@@ -73,14 +73,28 @@ class Path_:
     """One rig's workspace and which steps have passed."""
 
     def __init__(self, rig: str, here: Path):
-        self.rig, self.here, self.passed = rig, here, set()
+        self.rig, self.here, self.passed, self.failed = rig, here, set(), set()
         self.truth = make_recordings(rig, here / "rec")
         self.first = Path(self.truth[0]["path"]).relative_to(here)
         self.dims = rig_dims(rig)
 
-    def need(self, step: str) -> None:
-        if (before := NEEDS.get(step)) and before not in self.passed:
-            pytest.skip(f"needs the {before} step, which failed")
+    def run(self, step: str) -> None:
+        """Run `step`, first the steps it needs that have not run (so any one step can be
+        selected on its own, in any order); a step after a failed one is skipped."""
+        if step in self.passed:
+            return
+        if step in self.failed:
+            pytest.skip(f"the {step} step failed")
+        if before := NEEDS.get(step):
+            if before in self.failed:
+                pytest.skip(f"needs the {before} step, which failed")
+            self.run(before)
+        try:
+            globals()[f"step_{step}"](self)
+        except BaseException:
+            self.failed.add(step)
+            raise
+        self.passed.add(step)
 
     def profile(self) -> dict:
         return yaml.safe_load((self.here / "prof.yaml").read_text())
@@ -283,9 +297,8 @@ def step_hub(p: Path_) -> None:
 @pytest.mark.parametrize("rig", list(RIGS))
 def test_a_new_rig_goes_from_bags_to_a_served_policy(rig, step, paths, tmp_path_factory):
     p = _path(paths, rig, tmp_path_factory)
-    p.need(step)
-    globals()[f"step_{step}"](p)
-    p.passed.add(step)
+    p.run(step)
+    assert step in p.passed
 
 
 # ---- camera latency, the ROS 1 session bag ----
