@@ -42,9 +42,12 @@ log = logging.getLogger(__name__)
 class Policy:
     """reset() at an episode start; act(obs) -> [K, A] actions in the robot's units.
 
-    `image_orientation`: how the live frames are stored (the simulator's are upright)."""
+    `model`: our WorldPilotPolicy or a steered LeRobot VLA (wp_data.train.steered_vla), each with
+    `cfg` and `sample(batch, drop, noise=)` over the same batch keys (images, state, instruction
+    embedding and text, latents, trajectory). `image_orientation`: how the live frames are stored
+    (the simulator's are upright)."""
 
-    def __init__(self, model: WorldPilotPolicy, manifest: ShardManifest, wam: Wam | None = None, seed: int = 0,
+    def __init__(self, model: WorldPilotPolicy | torch.nn.Module, manifest: ShardManifest, wam: Wam | None = None, seed: int = 0,
                  image_orientation: str = "upright"):
         self.model, self.manifest, self.wam, self.seed = model.eval(), manifest, wam, seed
         self.cfg: PolicyConfig = model.cfg
@@ -148,9 +151,13 @@ def load_policy(run_dir: str | Path, wam: str | Path | Wam | None = None, device
     ckpt = latest_checkpoint(run)
     if ckpt is None:
         raise UserError(f"run {run}: no checkpoint yet (checkpoints/latest.json)")
-    model = WorldPilotPolicy(cfg)
     weights = ckpt / "ema.safetensors" if ema and (ckpt / "ema.safetensors").exists() else ckpt / "model.safetensors"
-    model.load_state_dict(load_file(weights))
+    if cfg.spec.vla != "none":      # a LeRobot VLA under the steering, built as the trainer built it
+        from wp_data.train.steered_vla import steered_from_run
+        model = steered_from_run(cfg, manifest.views, load_file(weights))
+    else:
+        model = WorldPilotPolicy(cfg)
+        model.load_state_dict(load_file(weights))
     model.to(device)
     if cfg.spec.priors != "none" and wam is not None:
         if isinstance(wam, (str, Path)):

@@ -338,6 +338,19 @@ def load_steered(folder: str | Path, device: str = "cpu"):
     return policy.to(device).eval()
 
 
+def steered_from_run(cfg: PolicyConfig, views: list[str], weights: dict[str, torch.Tensor]) -> SteeredSmolVLA:
+    """A run checkpoint's state dict (model or EMA) as the trainer's policy interface, built as
+    loop.py's build_policy built it (the VLM's config and processor from `model.backbone`, its
+    weights from the checkpoint, at the dtype the run trained it in)."""
+    from wp_data.train.vlm import DTYPES
+    folder, _ = _vlm_name(cfg)
+    policy = _built(smolvla_config(cfg, views, folder, load_vlm_weights=False), cfg)
+    policy.model.vlm_with_expert.vlm.to(DTYPES[cfg.spec.vlm_dtype])
+    model = SteeredSmolVLA(cfg, views, policy=policy)
+    model.load_state_dict(weights)
+    return model
+
+
 def steered_from_lerobot(folder: str | Path, device: str = "cpu") -> SteeredSmolVLA:
     """A saved folder as the trainer's policy interface (the same `sample` as the run that saved it)."""
     policy = load_steered(folder, device)
