@@ -114,8 +114,10 @@ def measure(backbone: str, data: dict, image_size: int, batch: int, workers: int
     """Train steps of the recipe's policy at per-device `batch`: samples/s, peak memory, data wait."""
     import numpy as np
     import torch
-    from wp_data.train.loop import (Dist, StepSampler, dropout_for, open_shards, optimizer, policy_config,
-                                    split_rows, step_draws, to_device)
+    from wp_data.train.data import open_shards, split_rows
+    from wp_data.train.distributed import Dist, StepSampler, step_draws
+    from wp_data.train.loop import dropout_for, policy_config, to_device
+    from wp_data.train.optim import optimizer
     from wp_data.train.policy import WorldPilotPolicy
     from wp_data.train.vlm import parameter_counts
     dist = Dist.from_env()

@@ -30,7 +30,8 @@ def _rig_episode(rng: np.random.Generator, length: int = 20, size: int = 16) -> 
 @pytest.fixture(scope="module")
 def rig_run(tmp_path_factory) -> Path:
     from wp_data.lerobot.writer import write_dataset
-    from wp_data.train.loop import build_recipe_shards, train
+    from wp_data.train.data import build_recipe_shards
+    from wp_data.train.loop import train
     from wp_data.train.recipe import load_recipe
     work = tmp_path_factory.mktemp("rig")
     rng = np.random.default_rng(0)

@@ -16,7 +16,9 @@ from train_synthetic import cached_demo
 from vlm_tiny import tiny_vlm
 from wp_data.cli import main
 from wp_data.core.errors import UserError
-from wp_data.train.loop import build_recipe_shards, open_shards, optimizer, policy_config, train
+from wp_data.train.data import build_recipe_shards, open_shards
+from wp_data.train.optim import optimizer
+from wp_data.train.loop import policy_config, train
 from wp_data.train.recipe import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]

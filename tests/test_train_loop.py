@@ -14,7 +14,8 @@ from safetensors.torch import load_file
 from train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.core.errors import UserError
-from wp_data.train.loop import build_recipe_shards, train
+from wp_data.train.data import build_recipe_shards
+from wp_data.train.loop import train
 from wp_data.train.recipe import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from wp_data.train.loop import Dist, step_draws
+from wp_data.train.distributed import Dist, step_draws
 from wp_data.train.policy import PolicyConfig, WorldPilotPolicy, sample_tau
 from wp_data.train.recipe import ModelSpec, Recipe
 

@@ -18,7 +18,9 @@ from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.policies.checkpoint import Policy, load_policy
 from wp_data.train.checkpoints import save_checkpoint
-from wp_data.train.loop import build_recipe_shards, open_shards, optimizer, policy_config
+from wp_data.train.data import build_recipe_shards, open_shards
+from wp_data.train.optim import optimizer
+from wp_data.train.loop import policy_config
 from wp_data.train.policy import WorldPilotPolicy
 from wp_data.train.recipe import load_recipe
 from wp_data.train.vlm import image_placeholders, parameter_counts

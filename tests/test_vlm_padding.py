@@ -10,7 +10,8 @@ import torch
 
 from train_synthetic import cached_demo
 from vlm_tiny import tiny_vlm
-from wp_data.train.loop import build_recipe_shards, open_shards, policy_config
+from wp_data.train.data import build_recipe_shards, open_shards
+from wp_data.train.loop import policy_config
 from wp_data.train.policy import WorldPilotPolicy
 from wp_data.train.recipe import load_recipe
 

@@ -54,7 +54,7 @@ def copy_of(base: dict, key: str, tmp: Path, name: str | None = None) -> Path:
 def demo_recipe(tmp_path_factory):
     """A tiny training recipe over a small demo dataset and its oracle cache, shards built."""
     from train_synthetic import cached_demo
-    from wp_data.train.loop import build_recipe_shards
+    from wp_data.train.data import build_recipe_shards
     from wp_data.train.recipe import load_recipe
     ds, cache = cached_demo(tmp_path_factory, name="round_three", episodes=4, length=20)
     overrides = [f"data.dataset={ds}", f"data.cache={cache}", f"data.shards={ds.parent / 'shards'}",

@@ -100,7 +100,7 @@ def _cache(state: dict) -> str:
 
 
 def _shards(state: dict) -> str:
-    from wp_data.train.loop import build_recipe_shards, open_shards
+    from wp_data.train.data import build_recipe_shards, open_shards
     from wp_data.shards import verify_shards
     build_recipe_shards(state["recipe"])
     ds = open_shards(state["recipe"])
