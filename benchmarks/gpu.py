@@ -6,7 +6,7 @@ ShardDataset, StepSampler and a torch DataLoader, the loop's draws and dropout, 
 AdamW, grad clipping, the EMA where the recipe keeps one, DDP under torchrun. The recipes
 are the shipped ones: train/libero_worldpilot.yaml (conv) and train/libero_worldpilot_vlm.yaml
 (a VLM: LoRA, bf16 weights, gradient checkpointing), with `model.backbone` set per case.
-Data: a synthetic demo dataset (tests/train_synthetic.py) and its oracle prior cache, built
+Data: a synthetic demo dataset (tests/support/train_synthetic.py) and its oracle prior cache, built
 in a temp folder, then shards at the recipe's image size; the sampler's rows are the shard
 rows repeated, so a large batch draws real rows through the real loader. Per case and batch:
 
@@ -19,7 +19,7 @@ rows repeated, so a large batch draws real rows through the real loader. Per cas
 The batch doubles from 1 until CUDA runs out of memory (that batch is recorded as oom) or
 --max-batch. VLMs: a family's Hub weights where they are in the Hugging Face cache
 (HF_HUB_OFFLINE is set; nothing is downloaded), else a tiny random model of the family
-(tests/vlm_tiny.py: its figures measure the pipeline, not the VLM); or name one with
+(tests/support/vlm_tiny.py: its figures measure the pipeline, not the VLM); or name one with
 --backbone hf:REPO@REV (or a model folder). With --nproc N the cases run again under
 `torchrun --standalone --nproc_per_node N` (this script launches it), at the batch sizes that
 fit one GPU. Without CUDA only the smallest case runs, on the CPU (conv, batch 1, 64 px), and
@@ -52,7 +52,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")     # cached weights only: a benchm
 RESULTS = ROOT / "benchmarks" / "results" / "gpu.json"
 CONV_RECIPE = ROOT / "train" / "libero_worldpilot.yaml"
 VLM_RECIPE = ROOT / "train" / "libero_worldpilot_vlm.yaml"
-# each family's Hub weights (the reference's sizes), used where cached; else tests/vlm_tiny.py's
+# each family's Hub weights (the reference's sizes), used where cached; else tests/support/vlm_tiny.py's
 HUB = {"smolvlm": "hf:HuggingFaceTB/SmolVLM2-256M-Video-Instruct", "qwen2_5_vl": "hf:Qwen/Qwen2.5-VL-3B-Instruct",
        "paligemma": "hf:google/paligemma2-3b-pt-224"}
 CASES = ["conv", *HUB]
@@ -63,7 +63,7 @@ NOT_MEASURED = "GPU figures are not measured"
 
 def build_data(work: Path, image_size: int, episodes: int, length: int) -> dict[str, Path]:
     """Synthetic demos, their oracle prior cache and shards at `image_size`, in `work` (reused)."""
-    from train_synthetic import write_demo_dataset, write_oracle_cache
+    from support.train_synthetic import write_demo_dataset, write_oracle_cache
     from wp_data.shards import build_shards
     ds, cache, shards = work / "dataset", work / "cache", work / f"shards-{image_size}"
     if not (ds / "meta" / "info.json").exists():
@@ -86,11 +86,11 @@ def backbone_for(case: str, work: Path) -> tuple[str, str]:
             ref = resolve_weights(HUB[case])
             return HUB[case], f"{ref['repo']}@{ref['commit']}"
         except UserError:          # not cached: the family's tiny random model
-            from vlm_tiny import tiny_vlm
+            from support.vlm_tiny import tiny_vlm
             folder = work / "tiny" / case
             if not (folder / "config.json").exists():
                 tiny_vlm(case, folder)
-            return str(folder), f"tiny random {case} (tests/vlm_tiny.py; {HUB[case][3:]} is not cached)"
+            return str(folder), f"tiny random {case} (tests/support/vlm_tiny.py; {HUB[case][3:]} is not cached)"
     ref = resolve_weights(case)
     return case, f"{ref['repo']}@{ref['commit']}" if "repo" in ref else f"{ref['path']} (sha256 {ref['sha256'][:12]})"
 

@@ -61,7 +61,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     args = ap.parse_args()
     demos, steps, size = (6, 60, 128) if args.quick else (40, 150, 128)
-    from factories import write_libero_hdf5
+    from support.factories import write_libero_hdf5
     from encoders import pure_encode
     from ingest_mcap import cpu_seconds
     from wp_data.ingest.run import ingest

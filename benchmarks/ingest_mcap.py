@@ -1,6 +1,6 @@
 """MCAP teleop recording -> LeRobot v3.0: wp-data ingest vs the plain add_frame loop.
 
-The recording (tests/recording_factory.py, mcap_ros2 Writer): 2 cameras at 30 Hz, 480x640
+The recording (tests/support/recording_factory.py, mcap_ros2 Writer): 2 cameras at 30 Hz, 480x640
 JPEG with texture, 7-joint states at 200 Hz, gripper, twist commands, 30 s episodes
 between start/stop markers. Both paths go from the .mcap file to a finished dataset at
 20 fps with 224x224 frames, the same frames:
@@ -100,7 +100,7 @@ def cpu_seconds() -> float:
 
 def make_recording(work: Path, minutes: float):
     """The benchmark's .mcap: (path, truth, episodes)."""
-    from recording_factory import write_teleop_recording
+    from support.recording_factory import write_teleop_recording
     episodes = max(1, int(round(minutes * 60 / EPISODE_S)))
     rec = work / "teleop.mcap"
     t = time.perf_counter()

@@ -89,7 +89,7 @@ def main() -> int:
         a.episodes, a.length, a.size, a.seconds, a.train_steps = 16, 40, 64, 12.0, 40
     import torch
     torch.set_num_threads(a.threads)
-    from train_synthetic import write_demo_dataset, write_oracle_cache
+    from support.train_synthetic import write_demo_dataset, write_oracle_cache
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from wp_data.train.loop import train
     from wp_data.train.recipe import load_recipe

@@ -1,6 +1,6 @@
 """Bounded memory: validate and ingest a long MCAP recording, peak RSS as it streams.
 
-The recording is the teleop rig of benchmarks/ingest_mcap.py (tests/recording_factory.py,
+The recording is the teleop rig of benchmarks/ingest_mcap.py (tests/support/recording_factory.py,
 mcap_ros2 Writer): 2 cameras at 30 Hz, 480x640 JPEG with texture, 7 joints at 200 Hz,
 gripper, twist commands, 30 s episodes between start/stop markers. Each length runs
 `wp_data.validate.validate` (raw-stream checks over the whole file, then the aligned
@@ -44,7 +44,7 @@ def recording(data: Path, minutes: float) -> Path:
     if path.exists():
         return path
     sys.path.insert(0, str(ROOT / "tests"))
-    from recording_factory import write_teleop_recording
+    from support.recording_factory import write_teleop_recording
     data.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.mcap")
     tmp.unlink(missing_ok=True)

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def stage(root: Path, segments: int, per_segment: int = 5, length: int = 100, size: int = 128) -> list[Path]:
-    from blob_episodes import blob_episode
+    from support.blob_episodes import blob_episode
     from wp_data.lerobot.writer import SegmentWriter
     staged = []
     for s in range(segments):

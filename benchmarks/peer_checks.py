@@ -66,7 +66,7 @@ def make_defects(data: Path) -> Path:
     if not (out / "meta" / "info.json").exists():
         sys.path.insert(0, str(REPO / "tests"))
         import numpy as np
-        from validate_episodes import clean_episode
+        from support.validate_episodes import clean_episode
         from wp_data.lerobot.writer import write_dataset
         eps = [clean_episode(s) for s in range(12)]
         s = eps[1].features["observation.state"]
@@ -83,7 +83,7 @@ def make_teleop(data: Path) -> Path:
     out = data / "teleop.mcap"
     if not out.exists():
         sys.path.insert(0, str(REPO / "tests"))
-        from recording_factory import write_teleop_recording
+        from support.recording_factory import write_teleop_recording
         write_teleop_recording(out, "mcap", seconds=3.0, episodes=2, size=(48, 64), texture=True)
     return out
 

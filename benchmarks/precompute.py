@@ -81,7 +81,7 @@ def main() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
     torch.set_num_threads(1)
-    from blob_episodes import blob_dataset, untrained_wam_dir
+    from support.blob_episodes import blob_dataset, untrained_wam_dir
     from wp_data.cache.episode_worker import EpisodeWorker
     from wp_data.cache.precompute import PrecomputeOptions, precompute
     from wp_data.wam.tiny import TinyWam

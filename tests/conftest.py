@@ -56,7 +56,7 @@ def normal_scheduling():
     """No test leaves its thread real-time (see scheduling.py): the rest of the suite, and
     everything this worker starts, would inherit SCHED_FIFO 99. The policy is put back either
     way, so one offender fails alone."""
-    from scheduling import policy, restore
+    from support.scheduling import policy, restore
     before = policy()
     yield
     after = policy()

@@ -1,6 +1,6 @@
 """Alignment: the aligned values equal what the chosen policy implies.
 
-Each test writes a recording with the real writers (tests/recording_factory.py), aligns
+Each test writes a recording with the real writers (tests/support/recording_factory.py), aligns
 it, and recomputes the expected frame of every stream from the factory's truth by brute
 force (all |t_sample - t_frame| at once), independently of wp_data.sources.align.
 """
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from recording_factory import GRIP_CLOSED, GRIP_OPEN, TOPICS, frame_id_of, write_teleop_recording
+from support.recording_factory import GRIP_CLOSED, GRIP_OPEN, TOPICS, frame_id_of, write_teleop_recording
 
 from wp_data.core.episode import SourceError
 from wp_data.core.profile import Profile

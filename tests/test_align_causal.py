@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 import yaml
-from recording_factory import TOPICS, frame_id_of, write_teleop_recording
+from support.recording_factory import TOPICS, frame_id_of, write_teleop_recording
 
 from wp_data.ingest.run import ingest
 from wp_data.core.profile import Profile

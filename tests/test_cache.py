@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from blob_episodes import shared_blob_dataset, untrained_wam_dir  # noqa: E402
+from support.blob_episodes import shared_blob_dataset, untrained_wam_dir  # noqa: E402
 
 from wp_data.cache.prior_cache import CacheError, PriorCache, dataset_fingerprint  # noqa: E402
 from wp_data.cli import main  # noqa: E402

@@ -97,7 +97,7 @@ def test_no_motion_is_not_judged(tmp_path):
     assert check.finish() == [] and "too little image motion" in evidence.latency["cam"]["reason"]
 
 
-# --- tests/rigs.py's arm6 recorded one ROS 2 bag per 15 s episode, cameras that see the arm ---
+# --- tests/support/rigs.py's arm6 recorded one ROS 2 bag per 15 s episode, cameras that see the arm ---
 
 SIDE = "/cam_side/image_raw"
 
@@ -105,7 +105,7 @@ SIDE = "/cam_side/image_raw"
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     """Four arm6 episodes and the starter profile inspect writes for them."""
-    from rigs import write_episode_bags
+    from support.rigs import write_episode_bags
     root = tmp_path_factory.mktemp("rig")
     write_episode_bags(root / "bags", "arm6", n=4, seconds=15.0)
     assert main(["inspect", str(root / "bags" / "episode_000"), "--write-profile", str(root / "p.yaml")]) == 0
@@ -119,7 +119,7 @@ def _side_name(profile: Path) -> str:
 
 def test_40ms_camera_found_on_per_episode_bags_with_defaults(rig, tmp_path, capsys):
     """The issue's rig: 30/30/15 Hz cameras, the side one stamped 40 ms after exposure."""
-    from rigs import LATENCY_MS
+    from support.rigs import LATENCY_MS
     bags, profile = rig
     side = _side_name(profile)
     report = tmp_path / "report.json"
@@ -168,7 +168,7 @@ FAST = "/cam_fast/image_raw/compressed"
 def fast_rig(tmp_path_factory):
     """arm6 (100 Hz joint states) with a 60 Hz camera beside its 40 ms side camera: two 15 s bags."""
     from dataclasses import replace
-    from rigs import RIGS, Camera, write_episode_bags
+    from support.rigs import RIGS, Camera, write_episode_bags
     rig = replace(RIGS["arm6"], name="arm6_fast", cameras=[*RIGS["arm6"].cameras, Camera("fast", FAST, 60.0)])
     root = tmp_path_factory.mktemp("fast")
     write_episode_bags(root / "bags", rig, n=2, seconds=15.0)
@@ -222,7 +222,7 @@ def test_a_slow_camera_is_right_or_not_judged(tmp_path):
     """A 10 Hz camera with no latency on two 5 s recordings of small images (zoo draw 14): its
     fit curve is flat over tens of ms, so the old pooled peak read 43 ms. It must not be
     flagged; it is judged within 8 ms of 0 or said not judged."""
-    import zoo
+    from support import zoo
     d = zoo.draw(14)
     zoo.write(d, tmp_path / "rec", n=2, seconds=5.0)
     main(["validate", str(tmp_path / "rec"), "--json", str(tmp_path / "r.json"), "--no-progress"])

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from blob_episodes import blob_episode
+from support.blob_episodes import blob_episode
 from wp_data.lerobot.merge import merge_segments
 from wp_data.lerobot.writer import SegmentWriter
 from wp_data.core.errors import UserError

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blob_episodes import blob_episode
-from factories import write_lerobot_v21
+from support.blob_episodes import blob_episode
+from support.factories import write_lerobot_v21
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.lerobot.writer import SegmentWriter, aggregate, write_dataset
 from wp_data.core.episode import SourceError
@@ -130,7 +130,7 @@ def test_a_video_that_ends_early_names_file_key_and_episode(datasets, tmp_path):
 
 def test_a_v21_video_longer_than_its_episode_is_refused(tmp_path):
     """v2.x: the file is the episode, so a frame past its length is a mismatch, not ignored."""
-    from factories import _encode_mp4
+    from support.factories import _encode_mp4
     truth = write_lerobot_v21(tmp_path / "v21", n_episodes=2, T=10, size=32)
     video = tmp_path / "v21/videos/chunk-000/observation.images.image/episode_000001.mp4"
     _encode_mp4(video, np.concatenate([truth[1]["agentview"], truth[1]["agentview"][-1:]]), 20)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from recording_factory import T0_NS
+from support.recording_factory import T0_NS
 from wp_data.core.errors import UserError
 from wp_data.ingest.run import ingest
 from wp_data.core.episode import SourceError

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from factories import write_lerobot_v30
+from support.factories import write_lerobot_v30
 
 REPO = Path(__file__).resolve().parents[1]
 

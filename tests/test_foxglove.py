@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from foxglove_writer import RIG_B_LATENCY_MS, write_foxglove_mcap, write_rig_b
+from support.foxglove_writer import RIG_B_LATENCY_MS, write_foxglove_mcap, write_rig_b
 
 from wp_data import cli
 from wp_data.core.profile import load_profile

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from factories import write_lerobot_v21, write_lerobot_v30, write_libero_hdf5
+from support.factories import write_lerobot_v21, write_lerobot_v30, write_libero_hdf5
 from wp_data.core.errors import UserError
 from wp_data.ingest.run import ingest
 

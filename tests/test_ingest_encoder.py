@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from factories import write_libero_hdf5
+from support.factories import write_libero_hdf5
 from test_ingest import CODEC_TOL, LIBERO_PROFILE, as_hwc_uint8, frames_of, load
 from wp_data.cli import main
 from wp_data.core.errors import UserError

@@ -111,7 +111,7 @@ def test_a_saved_act_policy_acts_on_a_libero_observation_through_the_env_aliases
 @pytest.fixture(scope="module")
 def act_checkpoint(tmp_path_factory) -> Path:
     """ACT trained by `lerobot-train` (from this environment, offline, one step) on LIBERO demos `ingest` wrote."""
-    from factories import write_libero_hdf5
+    from support.factories import write_libero_hdf5
     tmp = tmp_path_factory.mktemp("lerobot_act")
     src = tmp / "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"
     write_libero_hdf5(src, n_demos=2, T=12, size=32)

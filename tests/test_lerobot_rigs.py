@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from lerobot_rig import SO100_NAMES, so100_episode, write_lerobot_dataset, write_so100
+from support.lerobot_rig import SO100_NAMES, so100_episode, write_lerobot_dataset, write_so100
 
 from wp_data.cli import main
 from wp_data.ingest.run import ingest

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from factories import write_libero_hdf5
+from support.factories import write_libero_hdf5
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

@@ -14,7 +14,7 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from servers import serve_policy_in_thread
+from support.servers import serve_policy_in_thread
 from wp_data.cli import main
 from wp_data.sim.envs import libero_plus as lp
 from wp_data.sim.envs import libero_plus_env as lpe

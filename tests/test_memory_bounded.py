@@ -13,7 +13,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from recording_factory import TOPICS, frame_id_of, write_teleop_recording
+from support.recording_factory import TOPICS, frame_id_of, write_teleop_recording
 from wp_data.core.profile import load_profile
 from wp_data.sources import recording
 

@@ -22,8 +22,8 @@ VIEWS = ["--view", f"primary={IMAGE}", "--view", f"wrist={WRIST}"]
 @pytest.fixture(scope="module")
 def ingested(tmp_path_factory) -> dict:
     """A LIBERO file ingested by us (so with fingerprints), and an untrained WAM for precompute."""
-    from blob_episodes import untrained_wam_dir
-    from factories import write_libero_hdf5
+    from support.blob_episodes import untrained_wam_dir
+    from support.factories import write_libero_hdf5
     root = tmp_path_factory.mktemp("open_dataset")
     write_libero_hdf5(root / "demo.hdf5", n_demos=2, T=12, size=32)
     assert main(["ingest", str(root / "demo.hdf5"), "--profile", str(REPO / "pipelines/libero_hdf5.yaml"),

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from factories import write_libero_hdf5
+from support.factories import write_libero_hdf5
 from wp_data.core import outputs
 from wp_data.core.errors import UserError
 from wp_data.ingest.run import ingest

@@ -1,10 +1,10 @@
 """Two rigs from outside, down the README's custom-rig path with the shipped recipe.
 
 Rig A: an SO-100 arm recorded by lerobot itself (LeRobot v3.0 through lerobot's own writer;
-joints in degrees, a 0..100 gripper, cameras laptop and phone; tests/lerobot_rig.py). Rig B: a
+joints in degrees, a 0..100 gripper, cameras laptop and phone; tests/support/lerobot_rig.py). Rig B: a
 rig without ROS writing MCAP with Foxglove schemas (protobuf images, JSON joint states with a
 name list and timestamps, a gripper in metres beside a 0..1 command, a camera stamped 40 ms
-late; tests/foxglove_writer.py). Each goes `inspect --write-profile` -> `validate` -> `ingest`
+late; tests/support/foxglove_writer.py). Each goes `inspect --write-profile` -> `validate` -> `ingest`
 -> `wam train` -> `precompute` -> `shards build` -> `train --smoke` with train/tiny_cpu.yaml,
 with no view flag, no transcoding and no hand edit of the starter profile, and each stage
 must get the truth: the gripper column and its scale, the cameras, the latency.
@@ -55,7 +55,7 @@ def scaled(shards: Path, manifest: dict) -> np.ndarray:
 
 
 def test_rig_a_an_so100_recorded_by_lerobot(tmp_path):
-    from lerobot_rig import write_so100
+    from support.lerobot_rig import write_so100
     truth = write_so100(tmp_path / "so100", n_episodes=3)
     prof = tmp_path / "so100.yaml"
     assert run("inspect", tmp_path / "so100", "--write-profile", prof) == 0
@@ -79,7 +79,7 @@ def test_rig_a_an_so100_recorded_by_lerobot(tmp_path):
 
 
 def test_rig_b_foxglove_mcap_without_ros(tmp_path):
-    from foxglove_writer import write_rig_b
+    from support.foxglove_writer import write_rig_b
     rec = tmp_path / "rec"
     rec.mkdir()
     truths = [write_rig_b(rec / f"take_{i}.mcap", seconds=8.0, seed=i) for i in range(3)]

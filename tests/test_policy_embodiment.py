@@ -11,7 +11,7 @@ import pytest
 
 from wp_data.core.errors import UserError
 from wp_data.core.episode import AlignedEpisode
-from servers import serve_policy_in_thread
+from support.servers import serve_policy_in_thread
 from wp_data.wire.protocol import Client
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from factories import write_libero_hdf5
-from recording_factory import write_teleop_recording
-from train_synthetic import cached_demo
+from support.factories import write_libero_hdf5
+from support.recording_factory import write_teleop_recording
+from support.train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.ingest.run import ingest
 from wp_data.core.profile import load_profile

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from factories import write_lerobot_v21, write_libero_hdf5
-from recording_factory import write_teleop_recording
-from rigs import write_episode_bags
+from support.factories import write_lerobot_v21, write_libero_hdf5
+from support.recording_factory import write_teleop_recording
+from support.rigs import write_episode_bags
 
 pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
 
@@ -148,7 +148,7 @@ def test_every_readme_example_runs_as_written(tmp_path):
 
 
 def test_the_custom_rig_walkthrough_runs_as_written(tmp_path):
-    """"A custom rig, start to finish", on tests/rigs.py's arm6: three ROS 2 bags, one per
+    """"A custom rig, start to finish", on tests/support/rigs.py's arm6: three ROS 2 bags, one per
     episode, and the starter profile as inspect writes it (the walk-through says no edit is
     needed for this rig)."""
     here = tmp_path / "newcomer"

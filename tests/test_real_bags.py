@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from recording_factory import TOPICS, write_teleop_recording
+from support.recording_factory import TOPICS, write_teleop_recording
 from wp_data.cli import main
 from wp_data.ingest.recording_report import inspect_recording
 from wp_data.core.profile import Profile

@@ -1,6 +1,6 @@
 """Recordings in (MCAP, ROS 1 bag, ROS 2 bags with sqlite3 and mcap storage), episodes out.
 
-Recordings are written by the real writers (tests/recording_factory.py); bad input must
+Recordings are written by the real writers (tests/support/recording_factory.py); bad input must
 come back as one SourceError naming file, topic and time, never a traceback.
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from recording_factory import FORMATS, JOINTS, TOPICS, frame_id_of, ros_message, write_teleop_recording
+from support.recording_factory import FORMATS, JOINTS, TOPICS, frame_id_of, ros_message, write_teleop_recording
 from rosbags.typesys import Stores, get_typestore
 
 from wp_data import cli
@@ -379,7 +379,7 @@ def test_inspect_prints_topics_and_writes_a_starter_profile(four, tmp_path, caps
 
 def test_reduced_scale_jpeg_decode_matches_a_full_decode_and_sees_size_changes():
     import cv2
-    from recording_factory import frame_image
+    from support.recording_factory import frame_image
     rng = np.random.default_rng(1)
     texture = cv2.resize(rng.integers(0, 256, (17, 21, 3)).astype(np.uint8), (160, 128))
 

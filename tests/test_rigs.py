@@ -1,6 +1,6 @@
 """Rigs the project has never seen, from their bags to a served policy, as the README says.
 
-For each rig of tests/rigs.py (a 6-joint arm with a bare Float32 gripper topic and
+For each rig of tests/support/rigs.py (a 6-joint arm with a bare Float32 gripper topic and
 mixed-rate cameras, a bimanual rig, an arm on a mobile base) the user's path, in a tmp
 folder, with the README's lines: `inspect --write-profile`, `validate` the recordings with
 that profile, `ingest`, load with lerobot, `wam train` (with proprio), `precompute`,
@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import yaml
 
-from rigs import LATENCY_MS, RIGS, rig_dims, write_episode_bags, write_rig, write_session_bag
+from support.rigs import LATENCY_MS, RIGS, rig_dims, write_episode_bags, write_rig, write_session_bag
 
 pytestmark = pytest.mark.slow   # minutes on 2 cores
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from train_synthetic import cached_demo, write_demo_dataset
+from support.train_synthetic import cached_demo, write_demo_dataset
 from wp_data.cli import main
 from wp_data.shards import ShardDataset, load_manifest, verify_shards
 

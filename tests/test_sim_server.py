@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from servers import in_thread, serve_policy_in_thread
+from support.servers import in_thread, serve_policy_in_thread
 from wp_data.cli import build_parser
 from wp_data.wire.protocol import Client
 from wp_data.serving.policy_server import policy_handler

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from recording_factory import T0_NS, ros_message
+from support.recording_factory import T0_NS, ros_message
 from rosbags.typesys import Stores, get_typestore
 
 from wp_data import cli

@@ -1,6 +1,6 @@
 """World Pilot's steering on LeRobot's SmolVLA, as a user runs it: train the SmolVLA recipe from
 shards, get a LeRobot pretrained-policy folder, load it with LeRobot and with wp-data eval's
-adapter. The VLM is a tiny random SmolVLM (tests/vlm_tiny.py) saved as a Hugging Face folder;
+adapter. The VLM is a tiny random SmolVLM (tests/support/vlm_tiny.py) saved as a Hugging Face folder;
 SmolVLA loads it through the path Hub weights take (AutoModelForImageTextToText, AutoProcessor)."""
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from train_synthetic import cached_demo
-from vlm_tiny import tiny_vlm
+from support.train_synthetic import cached_demo
+from support.vlm_tiny import tiny_vlm
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.train.data import build_recipe_shards, open_shards

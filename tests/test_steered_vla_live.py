@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from blob_episodes import untrained_wam_dir
-from servers import serve_policy_in_thread
+from support.blob_episodes import untrained_wam_dir
+from support.servers import serve_policy_in_thread
 from test_steered_vla import RECIPE, SMALL, smolvla_vlm
-from train_synthetic import cached_demo
+from support.train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.policies.checkpoint import load_policy
 from wp_data.wam.open import open_wam

@@ -11,7 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from train_synthetic import cached_demo
+from support.train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.train.data import build_recipe_shards

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from blob_episodes import untrained_wam_dir
-from train_synthetic import cached_demo
+from support.blob_episodes import untrained_wam_dir
+from support.train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.policies.checkpoint import load_policy

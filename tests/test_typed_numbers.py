@@ -407,7 +407,7 @@ def test_threads_are_at_most_this_machines_cpus():
 
 @pytest.fixture(scope="module")
 def short_dataset(tmp_path_factory):
-    from train_synthetic import write_demo_dataset
+    from support.train_synthetic import write_demo_dataset
     return write_demo_dataset(tmp_path_factory.mktemp("typed") / "ds", episodes=2, size=16, length=12,
                               use_videos=False)
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from scheduling import kept_scheduling
+from support.scheduling import kept_scheduling
 from wp_data.cli import main
 from wp_data.shards import build_shards, load_manifest
 from wp_data.wam.tiny import TinyWam

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from validate_episodes import (FPS, camera, clean_episode, keyed, reintegrate,
+from support.validate_episodes import (FPS, camera, clean_episode, keyed, reintegrate,
                                   set_gripper_state, vector)
 from wp_data.core.errors import UserError
 from wp_data.core.profile import Profile

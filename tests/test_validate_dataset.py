@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from validate_episodes import clean_episode, keyed, reintegrate
+from support.validate_episodes import clean_episode, keyed, reintegrate
 from wp_data.cli import main
 from wp_data.lerobot.writer import write_dataset
 from wp_data.validate import validate
@@ -135,7 +135,7 @@ def test_undecodable_video_is_a_finding_not_a_crash(datasets, tmp_path):
 
 
 def test_reads_lerobot_v21(tmp_path):
-    from factories import write_lerobot_v21
+    from support.factories import write_lerobot_v21
     truth = write_lerobot_v21(tmp_path / "v21", n_episodes=2, T=20)
     r = validate(tmp_path / "v21", progress=False).report
     assert (r.version, r.episodes, r.frames) == ("v2.1", 2, sum(len(t["state"]) for t in truth))

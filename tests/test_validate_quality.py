@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import yaml
 
-from recording_factory import write_teleop_recording
-from validate_episodes import clean_episode, reintegrate
+from support.recording_factory import write_teleop_recording
+from support.validate_episodes import clean_episode, reintegrate
 from wp_data.cli import main
 from wp_data.lerobot.writer import write_dataset
 from wp_data.core.profile import load_profile

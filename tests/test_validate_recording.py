@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import yaml
 
-from recording_factory import TOPICS, write_teleop_recording
-from validate_episodes import keyed
+from support.recording_factory import TOPICS, write_teleop_recording
+from support.validate_episodes import keyed
 from wp_data.cli import main
 from wp_data.core.profile import load_profile
 from wp_data.validate import validate

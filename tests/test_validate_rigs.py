@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from rigs import RIGS, write_rig
-from validate_episodes import camera
+from support.rigs import RIGS, write_rig
+from support.validate_episodes import camera
 from wp_data.cli import main
 from wp_data.core.episode import AlignedEpisode
 from wp_data.core.profile import Profile

@@ -1,5 +1,5 @@
 """A pretrained VLM under the World Pilot steering, as a user runs it: pick `model.backbone`,
-train, and serve the run. The VLMs are tiny random models of each family (tests/vlm_tiny.py),
+train, and serve the run. The VLMs are tiny random models of each family (tests/support/vlm_tiny.py),
 saved as Hugging Face folders and loaded back through the path Hub weights take."""
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from train_synthetic import TASKS, cached_demo
-from vlm_tiny import tiny_vlm
+from support.train_synthetic import TASKS, cached_demo
+from support.vlm_tiny import tiny_vlm
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.policies.checkpoint import Policy, load_policy

@@ -18,8 +18,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from train_synthetic import TASKS, cached_demo
-from vlm_tiny import tiny_vlm
+from support.train_synthetic import TASKS, cached_demo
+from support.vlm_tiny import tiny_vlm
 from wp_data.cli import main
 from wp_data.wire.protocol import Client
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from train_synthetic import cached_demo
-from vlm_tiny import tiny_vlm
+from support.train_synthetic import cached_demo
+from support.vlm_tiny import tiny_vlm
 from wp_data.train.data import build_recipe_shards, open_shards
 from wp_data.train.loop import policy_config
 from wp_data.train.policy import WorldPilotPolicy

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_rig import SO100_NAMES, so100_episode, write_lerobot_dataset, write_so100
-from servers import in_thread
+from support.lerobot_rig import SO100_NAMES, so100_episode, write_lerobot_dataset, write_so100
+from support.servers import in_thread
 from wp_data.cli import main
 from wp_data.wire.protocol import Client
 from wp_data.wam.tiny import TinyWam

@@ -1,4 +1,4 @@
-"""The rig zoo: drawn rigs with known truth (tests/zoo.py) through the user's path.
+"""The rig zoo: drawn rigs with known truth (tests/support/zoo.py) through the user's path.
 
 For every draw: `inspect` -> starter profile -> `validate` the raw recordings; the profile and
 the report must get the truth right (gripper topic, range and way round, the command's own
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
-import zoo
+from support import zoo
 from wp_data.cli import main
 
 FAST_DRAWS = [0, 1, 2, 3, 11]      # 11: a gripper command beside no arm command (POLARITY passed on itself)

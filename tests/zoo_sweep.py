@@ -2,7 +2,7 @@
 
     .venv/bin/python tests/zoo_sweep.py FIRST LAST [containers,comma,separated]
 
-prints every draw (tests/zoo.py) with the judges' complaints and a count by kind at the end;
+prints every draw (tests/support/zoo.py) with the judges' complaints and a count by kind at the end;
 the recordings go to a temporary folder. The same judges run in tests/test_zoo.py."""
 from __future__ import annotations
 

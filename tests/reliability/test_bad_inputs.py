@@ -30,8 +30,8 @@ TRAIN_RECIPE = REPO / "train" / "tiny_cpu.yaml"
 def base(tmp_path_factory):
     """Valid inputs every case starts from: a profile, a LIBERO file, a v3.0 dataset written by
     our ingest, a prior cache and training shards of it."""
-    from blob_episodes import untrained_wam_dir
-    from factories import write_libero_hdf5
+    from support.blob_episodes import untrained_wam_dir
+    from support.factories import write_libero_hdf5
     root = tmp_path_factory.mktemp("bad_inputs")
     spec = yaml.safe_load(PANDA.read_text())
     spec["episodes"] = {"split": "per_file"}
@@ -72,7 +72,7 @@ SUFFIX = {"mcap": ".mcap", "rosbag1": ".bag", "rosbag2_sqlite3": "", "rosbag2_mc
 
 
 def recording(tmp: Path, base: dict, fmt: str, defects: dict, words: list[str], topic: str | None = None) -> Case:
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     path = tmp / f"rec_{fmt}{SUFFIX[fmt]}"
     write_teleop_recording(path, fmt, seconds=1.0, defects=defects)
     words = [*words, path.name] + ([TOPICS[topic]] if topic else [])
@@ -90,7 +90,7 @@ def log_clock_profile(tmp: Path, base: dict) -> Path:
 
 def mcap_log_backwards(tmp: Path, base: dict) -> Case:
     """A log-clocked stream whose log time steps back 30 ms (was re-sorted, the sample lost)."""
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
     path = tmp / "log_back.mcap"
     t = mcap_with_backwards_log_time(tmp / "good.mcap", path, TOPICS["joints"])
@@ -102,7 +102,7 @@ def mcap_log_backwards(tmp: Path, base: dict) -> Case:
 
 def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
     """JPEG frames libjpeg decodes with a warning only ("Corrupt JPEG data: N extraneous bytes")."""
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
     path = tmp / "bad_jpeg.mcap"
     mcap_with_corrupt_jpeg(tmp / "good.mcap", path, TOPICS["front"])
@@ -113,7 +113,7 @@ def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
 
 def mcap_bad_jpeg_payload(tmp: Path, base: dict, edit_jpeg, words: list[str]) -> Case:
     """One frame of the front camera replaced inside an episode (an empty payload, a bomb header)."""
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
     path = tmp / "bad_payload.mcap"
     t = mcap_with_jpeg(tmp / "good.mcap", path, TOPICS["front"], edit_jpeg)
@@ -129,7 +129,7 @@ def raw_file(tmp: Path, base: dict, name: str, data: bytes, words: list[str]) ->
 
 
 def ros2_bad_metadata(tmp: Path, base: dict) -> Case:
-    from recording_factory import write_teleop_recording
+    from support.recording_factory import write_teleop_recording
     path = tmp / "bag2"
     write_teleop_recording(path, "rosbag2_sqlite3", seconds=1.0)
     (path / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 5, storage_identifier: [unclosed\n")
@@ -138,7 +138,7 @@ def ros2_bad_metadata(tmp: Path, base: dict) -> Case:
 
 
 def ros2_missing_storage(tmp: Path, base: dict) -> Case:
-    from recording_factory import write_teleop_recording
+    from support.recording_factory import write_teleop_recording
     path = tmp / "bag2"
     write_teleop_recording(path, "rosbag2_mcap", seconds=1.0)
     for f in path.glob("*.mcap"):
@@ -175,7 +175,7 @@ def truncated(tmp: Path, base: dict, src: Path, name: str, fraction: float, word
 # ---------------------------------------------------------------- LeRobot v2.1 / v3.0 folders
 
 def v21(tmp: Path, base: dict, edit: Callable[[Path], None], words: list[str]) -> Case:
-    from factories import write_lerobot_v21
+    from support.factories import write_lerobot_v21
     src = tmp / "v21"
     write_lerobot_v21(src, n_episodes=2, T=10, size=32)
     edit(src)
@@ -212,7 +212,7 @@ def _info_edit(root: Path, **changes) -> None:
 
 
 def _short_video(root: Path) -> None:
-    from factories import _encode_mp4
+    from support.factories import _encode_mp4
     p = root / "videos/chunk-000/observation.images.image/episode_000001.mp4"
     _encode_mp4(p, np.zeros((4, 32, 32, 3), np.uint8), 20)
 
@@ -237,7 +237,7 @@ def _v30_consistent_lie(root: Path) -> None:
 
 def _v30_video_from_another_recording(tmp: Path, base: dict):
     """Replace the camera video with another recording's that has the same frame counts."""
-    from factories import write_libero_hdf5
+    from support.factories import write_libero_hdf5
     write_libero_hdf5(tmp / "another.hdf5", n_demos=2, T=12, size=32, seed=7)
     assert main(["ingest", str(tmp / "another.hdf5"), "--profile", str(LIBERO), "--out", str(tmp / "another")]) == 0
     rel = "videos/observation.images.image/chunk-000/file-000.mp4"

@@ -194,7 +194,7 @@ def assert_same_dataset(a: Path, b: Path) -> None:
 
 @pytest.fixture(scope="module")
 def source(zygote):
-    from factories import write_libero_hdf5
+    from support.factories import write_libero_hdf5
     src = zygote.work / "src"
     src.mkdir()
     write_libero_hdf5(src / "demo.hdf5", n_demos=4, T=14, size=32)
@@ -203,7 +203,7 @@ def source(zygote):
 
 @pytest.fixture(scope="module")
 def wam(zygote):
-    from blob_episodes import untrained_wam_dir
+    from support.blob_episodes import untrained_wam_dir
     return untrained_wam_dir(zygote.work / "wam")
 
 

@@ -18,7 +18,7 @@ LIBERO = REPO / "pipelines" / "libero_hdf5.yaml"
 
 @pytest.fixture(scope="module")
 def sources(tmp_path_factory):
-    from factories import write_libero_hdf5
+    from support.factories import write_libero_hdf5
     root = tmp_path_factory.mktemp("disk")
     write_libero_hdf5(root / "demo.hdf5", n_demos=2, T=12, size=32)
     assert main(["ingest", str(root / "demo.hdf5"), "--profile", str(LIBERO), "--out", str(root / "ds")]) == 0

@@ -41,7 +41,7 @@ def record_counts():
 
 @pytest.fixture(scope="module")
 def recordings():
-    from recording_factory import write_teleop_recording
+    from support.recording_factory import write_teleop_recording
     d = SCRATCH / "recordings"
     d.mkdir()
     out = {}
@@ -147,7 +147,7 @@ def _valid_wam_request(rng_seed: int) -> dict:
 
 @pytest.fixture(scope="module")
 def tiny_wam():
-    from blob_episodes import untrained_wam_dir
+    from support.blob_episodes import untrained_wam_dir
     from wp_data.wam.tiny import TinyWam
     return TinyWam.load(untrained_wam_dir(SCRATCH / "wam"))
 

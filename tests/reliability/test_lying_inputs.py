@@ -30,7 +30,7 @@ def findings(report: Path, check: str) -> list[dict]:
 # ---------------------------------------------------------------- item 5: lying LeRobot metadata
 
 def lerobot_dataset(tmp: Path, name: str, seed: int) -> Path:
-    from factories import write_libero_hdf5
+    from support.factories import write_libero_hdf5
     write_libero_hdf5(tmp / f"{name}.hdf5", n_demos=2, T=12, size=32, seed=seed)
     assert main(["ingest", str(tmp / f"{name}.hdf5"), "--profile", str(REPO / "pipelines/libero_hdf5.yaml"),
                  "--out", str(tmp / name)]) == 0
@@ -70,7 +70,7 @@ def test_lying_fps_and_a_swapped_video_are_errors(tmp_path):
     # written elsewhere (no fingerprints): the decoded frames against the episode's image stats
     import av
     import numpy as np
-    from factories import _encode_mp4
+    from support.factories import _encode_mp4
     (swap / "meta/wp_frames.json").unlink()
     for rel in videos:
         with av.open(str(swap / rel)) as c:
@@ -83,7 +83,7 @@ def test_lying_fps_and_a_swapped_video_are_errors(tmp_path):
 # ---------------------------------------------------------------- item 7: a log clock stepping back
 
 def test_a_backwards_log_time_is_reported_with_its_time(tmp_path):
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     write_teleop_recording(tmp_path / "good.mcap", "mcap", seconds=1.0)
     bad = tmp_path / "log_back.mcap"
     t = mcap_with_backwards_log_time(tmp_path / "good.mcap", bad, TOPICS["joints"], back_ms=30.0)
@@ -102,7 +102,7 @@ def test_a_backwards_log_time_is_reported_with_its_time(tmp_path):
 # ---------------------------------------------------------------- item 6: a decoder warning is an error
 
 def test_a_jpeg_the_decoder_warns_about_quarantines_its_episode(tmp_path, capfd):
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     write_teleop_recording(tmp_path / "good.mcap", "mcap", seconds=1.0)
     bad = tmp_path / "bad_jpeg.mcap"
     times = mcap_with_corrupt_jpeg(tmp_path / "good.mcap", bad, TOPICS["front"])

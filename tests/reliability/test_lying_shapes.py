@@ -17,7 +17,7 @@ from wp_data.core.episode import SourceError
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    from factories import write_lerobot_v30
+    from support.factories import write_lerobot_v30
     root = tmp_path_factory.mktemp("honest") / "ds"
     write_lerobot_v30(root, n_episodes=2, T=12, size=32)
     return root

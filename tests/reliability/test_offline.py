@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 import numpy as np
 sys.path.insert(0, "tests")
-from train_synthetic import make_episode
+from support.train_synthetic import make_episode
 from wp_data.lerobot.writer import SegmentWriter, aggregate
 from wp_data.core.errors import UserError
 import huggingface_hub.constants as c

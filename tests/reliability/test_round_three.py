@@ -25,9 +25,9 @@ from wp_data.core.errors import UserError
 def base(tmp_path_factory):
     """A v3.0 dataset written by lerobot, an MCAP recording, a World Pilot split and the prior
     cache imported from it, an untrained WAM."""
-    from blob_episodes import untrained_wam_dir
-    from factories import write_lerobot_v30
-    from recording_factory import write_teleop_recording
+    from support.blob_episodes import untrained_wam_dir
+    from support.factories import write_lerobot_v30
+    from support.recording_factory import write_teleop_recording
     from wp_data.cache.worldpilot_npz import import_npz
     root = tmp_path_factory.mktemp("round_three")
     write_lerobot_v30(root / "ds", n_episodes=2, T=12)
@@ -53,7 +53,7 @@ def copy_of(base: dict, key: str, tmp: Path, name: str | None = None) -> Path:
 @pytest.fixture(scope="module")
 def demo_recipe(tmp_path_factory):
     """A tiny training recipe over a small demo dataset and its oracle cache, shards built."""
-    from train_synthetic import cached_demo
+    from support.train_synthetic import cached_demo
     from wp_data.train.data import build_recipe_shards
     from wp_data.train.recipe import load_recipe
     ds, cache = cached_demo(tmp_path_factory, name="round_three", episodes=4, length=20)

@@ -32,7 +32,7 @@ def test_library_functions_range_check_what_a_caller_passes(tmp_path):
 
 def test_serve_wam_answers_nan_proprio_with_an_error(tmp_path):
     import numpy as np
-    from blob_episodes import untrained_wam_dir
+    from support.blob_episodes import untrained_wam_dir
     from wp_data.serving.wam_server import handle
     from wp_data.wam.tiny import TinyWam
     wam = TinyWam.load(untrained_wam_dir(tmp_path / "wam"))
@@ -95,7 +95,7 @@ def test_a_frame_over_the_cap_is_refused_from_its_header(which, tmp_path):
     from reliability.test_servers import policy_request, start_server, stop, wam_request
     from wp_data.wire.protocol import Client
     if which == "wam":
-        from blob_episodes import untrained_wam_dir
+        from support.blob_episodes import untrained_wam_dir
         proc, url = start_server(["serve", "wam", str(untrained_wam_dir(tmp_path / "wam")), "--max-mb", "2"],
                                  "serving WAM")
     else:
@@ -155,7 +155,7 @@ def test_big_clients_do_not_slow_a_small_one(tmp_path):
     import time
 
     import numpy as np
-    from blob_episodes import untrained_wam_dir
+    from support.blob_episodes import untrained_wam_dir
     from reliability.common import REPO
     from reliability.test_servers import start_server, stop, wam_request
     from wp_data.wire.protocol import Client
@@ -194,7 +194,7 @@ def test_big_clients_do_not_slow_a_small_one(tmp_path):
 def test_a_path_that_exists_is_taken_literally_before_it_is_globbed(tmp_path):
     """`ingest 'ds[1]'` with a folder named ds[1]: that folder, not ds1 (what the glob matches)."""
     import json
-    from factories import write_libero_hdf5
+    from support.factories import write_libero_hdf5
     from reliability.common import REPO
     from wp_data.cli import main
     (tmp_path / "ds[1]").mkdir()
@@ -213,7 +213,7 @@ def test_ingest_warns_about_a_ros2_bag_whose_metadata_counts_lie(tmp_path, capsy
     import json
 
     import yaml
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     from reliability.common import REPO
     from wp_data.cli import main
     bag = tmp_path / "bag"
@@ -245,7 +245,7 @@ def test_ingest_warns_about_a_ros2_bag_whose_metadata_counts_lie(tmp_path, capsy
 def test_a_bad_jpeg_payload_is_a_finding_and_a_quarantine_not_a_traceback(payload, tmp_path, capfd):
     import json
 
-    from recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS, write_teleop_recording
     from reliability.common import jpeg_bomb, mcap_with_jpeg
     from reliability.test_lying_inputs import panda_profile
     from wp_data.cli import main

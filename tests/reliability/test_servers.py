@@ -47,7 +47,7 @@ def stop(proc) -> str:
 
 @pytest.fixture(scope="module")
 def wam_server(tmp_path_factory):
-    from blob_episodes import untrained_wam_dir
+    from support.blob_episodes import untrained_wam_dir
     wam = untrained_wam_dir(tmp_path_factory.mktemp("srv") / "wam")
     proc, url = start_server(["serve", "wam", str(wam)], "serving WAM")
     yield proc, url

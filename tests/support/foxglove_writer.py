@@ -1,6 +1,6 @@
 """MCAP as a rig without ROS writes it: Foxglove schemas, protobuf or JSON.
 
-`write_foxglove_mcap(path, messages, encoding)` takes the messages of tests/rigs.py's
+`write_foxglove_mcap(path, messages, encoding)` takes the messages of tests/support/rigs.py's
 `_Plan.stream()`, `(log_ns, topic, ros_msgtype, ros_dict)`, and writes each as a Foxglove-SDK
 rig would: header stamps become `timestamp{sec, nsec}` (messages with no header get none),
 images become `foxglove.CompressedImage` / `foxglove.RawImage`, joint states
@@ -102,7 +102,7 @@ def write_foxglove_mcap(path: str | Path, messages: Iterable[tuple[int, str, str
     path = Path(path)
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
-        w.start(profile="", library="wp_data tests/foxglove_writer.py")
+        w.start(profile="", library="wp_data tests/support/foxglove_writer.py")
         schemas: dict[str, int] = {}       # schema key -> id
         channels: dict[str, int] = {}      # topic -> id
         for log_ns, topic, msgtype, d in messages:
@@ -137,7 +137,7 @@ RIG_B_LATENCY_MS = 40.0
 def rig_b():
     """The rig: front camera 30 Hz stamped 40 ms after its exposure, wrist 15 Hz; a 6-joint
     arm, a gripper width in metres, joint and gripper commands, the task."""
-    from rigs import ARM6_JOINTS, Camera, Rig
+    from support.rigs import ARM6_JOINTS, Camera, Rig
     return Rig("rig_b", {"arm": ARM6_JOINTS},
                [Camera("front", "/front/image", 30.0, latency_ms=RIG_B_LATENCY_MS),
                 Camera("wrist", "/wrist/image", 15.0, mount="wrist:arm")],
@@ -152,7 +152,7 @@ def write_rig_b(path: str | Path, seconds: float = 3.0, encoding: str = "protobu
     without a header are stamped 1 ms before their log time, as a rig stamping at the source
     would). Returns the truth: cameras (name -> topic, hz, latency_ms), joint names, the gripper
     topic and its open/closed in metres, the task and the topics' types and times."""
-    from rigs import GRIP_CLOSED, GRIP_OPEN, _Plan
+    from support.rigs import GRIP_CLOSED, GRIP_OPEN, _Plan
     rig = rig_b()
     plan = _Plan(rig, seconds, 1, tuple(size), seed, task, 100.0, 90)
     added: set[str] = set()      # topics the plan writes without a header

@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
-from recording_factory import T0_NS, write_rosbag
+from support.recording_factory import T0_NS, write_rosbag
 
 ARM6_JOINTS = [f"joint_{i}" for i in range(1, 7)]
 ARM6_HOME = np.array([0.0, -0.9, 1.2, 0.0, 0.8, 0.0])
@@ -468,7 +468,7 @@ def write_rig(path: str | Path, rig: str | Rig = "arm6", fmt: str = "rosbag2_sql
 
     `path`: a .mcap / .bag file or a ROS 2 bag folder (must not exist); `size` (h, w) of
     every camera; `episodes` > 1 adds start/stop markers on /episode_event. The foxglove_*
-    formats write the same messages as Foxglove-schema MCAP (tests/foxglove_writer.py).
+    formats write the same messages as Foxglove-schema MCAP (tests/support/foxglove_writer.py).
     """
     if fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {FORMATS}")
@@ -478,7 +478,7 @@ def write_rig(path: str | Path, rig: str | Rig = "arm6", fmt: str = "rosbag2_sql
     if fmt == "mcap":
         _write_mcap(path, plan)
     elif fmt.startswith("foxglove_"):
-        from foxglove_writer import write_foxglove_mcap
+        from support.foxglove_writer import write_foxglove_mcap
         write_foxglove_mcap(path, plan.stream(), fmt.split("_", 1)[1])
     else:
         write_rosbag(path, plan.stream(), fmt)

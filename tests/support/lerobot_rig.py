@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scheduling import kept_scheduling
+from support.scheduling import kept_scheduling
 
 SO100_JOINTS = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos", "wrist_roll.pos"]
 SO100_NAMES = SO100_JOINTS + ["gripper.pos"]

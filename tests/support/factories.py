@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scheduling import kept_scheduling
+from support.scheduling import kept_scheduling
 
 INSTRUCTIONS = ["put the bowl on the plate", "open the top drawer"]
 

@@ -7,7 +7,7 @@ JointState), inside the arm's JointState, or absent; a gripper command with its 
 1-4 cameras with arbitrary names at 10-60 Hz, mixed, 0-80 ms latency, JPEG or raw; and a
 container (ROS 2 bag, ROS 1 bag, MCAP with ROS 2 messages, MCAP with Foxglove schemas as
 protobuf or JSON). `write(draw, folder, n)` writes `n` one-episode recordings of it with
-tests/rigs.py's generator and returns their truth.
+tests/support/rigs.py's generator and returns their truth.
 
 `Draw.truth` says what the pipeline must find: which topic (and joint name) is the gripper and
 its raw open/closed, the command's own range, each camera's name, topic and latency, the
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigs import Camera, Rig, write_rig
+from support.rigs import Camera, Rig, write_rig
 
 # the gripper's raw (open, closed) in each unit a rig may use
 UNITS = {"unit": (0.0, 1.0), "metres": (0.085, 0.0), "percent": (100.0, 0.0), "byte": (0.0, 255.0),
@@ -253,11 +253,11 @@ def lerobot_names(d: Draw) -> list[str]:
 
 
 def write_lerobot(d: Draw, root: Path, n: int, seconds: float, size: tuple[int, int]) -> dict:
-    """The draw as a LeRobot v3.0 dataset written by lerobot itself (tests/lerobot_rig.py): every
+    """The draw as a LeRobot v3.0 dataset written by lerobot itself (tests/support/lerobot_rig.py): every
     camera at 30 fps, the state the joints and the gripper's raw reading in its units, the action
     the next frame's state (absolute targets, as a leader arm gives)."""
-    from lerobot_rig import write_lerobot_dataset
-    from rigs import T0_NS, _Plan, closing, joint_positions
+    from support.lerobot_rig import write_lerobot_dataset
+    from support.rigs import T0_NS, _Plan, closing, joint_positions
     rig, fps, episodes = d.rig, 30, []
     for e in range(n):
         plan = _Plan(rig, seconds, 1, tuple(size), e, "put the part in the bin", 100.0, 90)
