@@ -117,7 +117,12 @@ def test_a_lerobot_peer_is_a_fifth_column_on_the_same_settings_with_its_budget_b
     assert "| total | 17% [3-56] (1/6) | 17% [3-56] (1/6) | 17% [3-56] (1/6) | 17% [3-56] (1/6) | 50% [19-81] (3/6) |" in table
     assert ("- **lerobot ACT** (a peer, not a pathway): `lerobot-train --policy.type=act` on the same dataset, given "
             "the same wall-clock training budget as `both` (300 s): 180 steps at batch 32, 0.6 steps/s") in table
-    assert "against ours 2000 steps at 6.67 steps/s." in table
+    assert "against ours 2000 steps at 6.67 steps/s." in table and "capped" not in table
+    # a peer whose steps were capped below what fits says so
+    (tmp_path / "peer.json").write_text(json.dumps({**peer, "capped_by_max_steps": True, "steps_that_fit": 400}))
+    write_summary(tmp_path, ablation=folders, sim="libero_object", peers={"lerobot ACT": [tmp_path / "eval" / "lerobot_act"]},
+                  peer_runs={"lerobot ACT": tmp_path / "peer.json"})
+    assert "180 steps at batch 32 (capped by max_steps: 400 would fit), 0.6 steps/s" in (tmp_path / "summary.md").read_text()
     # read against none like the pathways, on the same settings
     assert any(line.startswith("- **lerobot ACT** vs none: total +33 points (3/6 vs 1/6)") for line in result["reading"])
     # a peer evaluated but with no peer.json says so instead of inventing a budget

@@ -183,8 +183,9 @@ def peer_budget_line(label: str, peer: dict) -> str:
     ours = peer["ours"]
     return (f"- **{label}** (a peer, not a pathway): `lerobot-train --policy.type={peer['policy_type']}` on the "
             f"same dataset, given the same wall-clock training budget as `{Path(ours['run']).name}` "
-            f"({ours['seconds']:.0f} s): {peer['steps']} steps at batch {peer['batch_size']}, "
-            f"{peer['steps_per_s']:.3g} steps/s (LeRobot's own update + data seconds, {peer['train_loop_s']:.0f} s "
+            f"({ours['seconds']:.0f} s): {peer['steps']} steps at batch {peer['batch_size']}"
+            + (f" (capped by max_steps: {peer['steps_that_fit']} would fit)" if peer.get("capped_by_max_steps") else "")
+            + f", {peer['steps_per_s']:.3g} steps/s (LeRobot's own update + data seconds, {peer['train_loop_s']:.0f} s "
             f"in its training loop; {peer['wall_s']:.0f} s with its startup), against ours {ours['steps']} "
             f"steps at {ours['steps_per_s']:.3g} steps/s.")
 

@@ -2,10 +2,11 @@
 given the same wall-clock training budget as one of them.
 
 `train_lerobot_peer` runs LeRobot's own trainer (`lerobot-train`, a subprocess of this
-environment, offline: no pretrained backbone) twice: a probe of a few steps that measures
-its seconds per step as LeRobot itself logs them (`updt_s` + `data_s`, the time its
-`smp/s` comes from), then the real run with as many steps as fit the budget, the seconds
-our run's training stage took (its pipeline record) at that rate. It writes OUT/peer.json
+environment, offline: no pretrained backbone): a probe of a few steps that measures its
+seconds per step as LeRobot itself logs them (`updt_s` + `data_s`, the time its `smp/s`
+comes from), then the real run with as many steps as fit the budget, the seconds our run's
+training stage took (its pipeline record), at that rate (at most `max_steps`; when that is
+the probe's own step count, the probe is the run). It writes OUT/peer.json
 (both sides' steps, seconds and steps per second, the commands) and OUT/train, the LeRobot
 output folder whose `checkpoints/last/pretrained_model` `wp-data eval --policy lerobot:DIR`
 evaluates. The LIBERO demo's `train_lerobot` stage (pipelines/libero_demo.yaml).
@@ -120,25 +121,32 @@ def train_lerobot_peer(dataset: str | Path, out: str | Path, ours_run: str | Pat
     with claim_output(out, COMMAND, inputs=[dataset, ours_run], overwrite=overwrite) as out, \
             staged_dir(out, COMMAND) as tmp:
         tmp.mkdir()
-        probe_cmd = lerobot_train_command(dataset, tmp / "probe", policy_type, policy, probe_steps, batch_size,
-                                          seed, log_freq=1, save=False)
+        # the probe is a run of its own (its checkpoint kept): when the budget fits exactly its
+        # steps (a small max_steps), it is the peer, and lerobot-train starts only once
+        probe_cmd = lerobot_train_command(dataset, tmp / "train", policy_type, policy, probe_steps, batch_size,
+                                          seed, log_freq=1, save=True)
         log, probe_wall = _run(probe_cmd, threads, timeout, "the probe run")
         windows = window_seconds(log)
         if not windows:
             raise UserError(f"lerobot peer: the probe's log has no step timings (updt_s, data_s); its end:\n{log[-2000:]}")
         per_step = max(mean_seconds_per_step(windows, skip_first=True), 1e-3)   # logged to the millisecond
-        steps = max(1, min(max_steps, math.floor(budget / per_step)))
-        cmd = lerobot_train_command(dataset, tmp / "train", policy_type, policy, steps, batch_size, seed,
-                                    log_freq=max(1, steps // 20), save=True)
-        log, wall = _run(cmd, threads, timeout, "the training run")
+        fit = math.floor(budget / per_step)
+        steps = max(1, min(max_steps, fit))
+        cmd, wall = probe_cmd, probe_wall
+        if steps != probe_steps:
+            shutil.rmtree(tmp / "train")
+            cmd = lerobot_train_command(dataset, tmp / "train", policy_type, policy, steps, batch_size, seed,
+                                        log_freq=max(1, steps // 20), save=True)
+            log, wall = _run(cmd, threads, timeout, "the training run")
         windows = window_seconds(log)
         rate = mean_seconds_per_step(windows, skip_first=False) if windows else per_step
         (tmp / "train.log").write_text(log)
-        shutil.rmtree(tmp / "probe", ignore_errors=True)
         result = {"policy_type": policy_type, "policy": policy, "batch_size": batch_size, "dataset": str(dataset),
                   "budget_s": budget, "ours": ours,
-                  "probe": {"steps": probe_steps, "seconds_per_step": round(per_step, 4), "wall_s": round(probe_wall, 1)},
-                  "steps": steps, "seconds_per_step": round(rate, 4), "steps_per_s": round(1 / rate, 3),
+                  "probe": {"steps": probe_steps, "seconds_per_step": round(per_step, 4), "wall_s": round(probe_wall, 1),
+                            "is_the_run": cmd is probe_cmd},
+                  "steps": steps, "steps_that_fit": fit, "capped_by_max_steps": fit > max_steps,
+                  "seconds_per_step": round(rate, 4), "steps_per_s": round(1 / rate, 3),
                   "train_loop_s": round(steps * rate, 1), "wall_s": round(wall, 1),
                   "checkpoint": str(checkpoint(out)),
                   "command": ["lerobot-train", *(a.replace(str(tmp), str(out)) for a in cmd[1:])]}
