@@ -4,8 +4,9 @@
 # error per perturbation axis and per LIBERO-Plus category -> prior cache -> shards -> the multi-task, language-conditioned
 # policy four times, the paper's pathway ablation (model.priors none, latent, action, both:
 # same shards, same seed) -> each evaluated on the same trials: the nominal suite, our axes at
-# one level and the LIBERO-PRO suites -> summary.md with the four side by side. Same runner
-# and conventions as pipelines/demo.yaml.
+# one level and the LIBERO-PRO suites; a LeRobot ACT peer (lerobot-train on the same dataset,
+# the same wall-clock budget) on the same trials -> summary.md with the five side by side.
+# Same runner and conventions as pipelines/demo.yaml.
 name: libero_demo
 description: libero_object demos as LIBERO HDF5 -> ingest -> validate -> tiny WAM on a randomised corpus -> prior cache -> shards -> policy x4 (priors none/latent/action/both) -> LIBERO, LIBERO-PRO and perturbation-axis eval
 out: libero_demo_out
@@ -54,6 +55,13 @@ vars:
   check_tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # WAM error per axis: expert episodes from init state 40 on
   check_episodes: 1
   check_stride: 8          # score every 8th frame (each scored frame renders two)
+  # the LeRobot peer (train_lerobot): ACT trained by lerobot-train on the same dataset for the
+  # seconds train_both took, at the steps that fit (a probe of lerobot_probe_steps measures its
+  # rate); our chunk K and batch, LeRobot's ACT defaults otherwise, no pretrained backbone (offline)
+  lerobot_act: ["chunk_size={horizon}", "n_action_steps={horizon}"]   # --policy.KEY=VALUE options
+  lerobot_batch: 32
+  lerobot_probe_steps: 10
+  lerobot_max_steps: 100000
   workers: 2
 presets:
   quick:
@@ -76,6 +84,12 @@ presets:
     plus_per_category: 1
     check_tasks: [0]
     check_stride: 16
+    # ACT at its smallest (the ResNet-18 backbone is fixed), a few steps: the plumbing only
+    lerobot_act: [dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1, n_decoder_layers=1,
+                  n_vae_encoder_layers=1, latent_dim=8, "chunk_size={horizon}", "n_action_steps={horizon}"]
+    lerobot_batch: 8
+    lerobot_probe_steps: 5     # = max steps: the probe is the run (lerobot-train starts once)
+    lerobot_max_steps: 5
     workers: 1
 stages:
   - name: record
@@ -258,6 +272,36 @@ stages:
            levels: "{plus_levels}", per_category: "{plus_per_category}", first_init: 40,
            stride: "{check_stride}", image_size: "{image_size}", workers: "{workers}"}
     outputs: ["{out}/wam_by_category.json"]
+  # the LeRobot peer: ACT by lerobot-train on the same dataset, given the wall-clock seconds
+  # train_both took, evaluated on the same trials as the four (no WAM)
+  - name: train_lerobot
+    call: wp_data.examples.lerobot_peer:train_lerobot_peer
+    args: {dataset: "{out}/dataset", out: "{out}/runs/lerobot_act", ours_run: "{out}/runs/both",
+           ours_record: "{out}/.pipeline/train_both.json", policy_type: act, policy: "{lerobot_act}",
+           batch_size: "{lerobot_batch}", probe_steps: "{lerobot_probe_steps}", max_steps: "{lerobot_max_steps}",
+           threads: 1}
+    outputs: ["{out}/runs/lerobot_act/peer.json"]
+  - name: eval_lerobot
+    call: wp_data.sim.evaluation.evaluate:evaluate
+    args: {policy: "lerobot:{out}/runs/lerobot_act/train/checkpoints/last/pretrained_model", suite: "{suite}",
+           tasks: "{eval_tasks}", axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}",
+           horizon: "{eval_horizon}", out: "{out}/eval/lerobot_act/{suite}", workers: "{workers}",
+           image_size: "{image_size}"}
+    outputs: ["{out}/eval/lerobot_act/{suite}/results.json"]
+  - name: eval_pro_lerobot
+    call: wp_data.sim.evaluation.evaluate:evaluate_suites
+    args: {policy: "lerobot:{out}/runs/lerobot_act/train/checkpoints/last/pretrained_model", suites: "{pro_suites}",
+           tasks: "{pro_tasks}", episodes: "{pro_episodes}", horizon: "{eval_horizon}",
+           out: "{out}/eval_pro/lerobot_act", workers: "{workers}", image_size: "{image_size}"}
+    outputs: ["{out}/eval_pro/lerobot_act"]
+    clean: ["{out}/eval_pro/lerobot_act"]
+  - name: eval_plus_lerobot
+    call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
+    args: {policy: "lerobot:{out}/runs/lerobot_act/train/checkpoints/last/pretrained_model", suite: "{suite}",
+           categories: "{plus_categories}", levels: "{plus_levels}", per_category: "{plus_per_category}",
+           horizon: "{eval_horizon}", out: "{out}/eval_plus/lerobot_act", workers: "{workers}",
+           image_size: "{image_size}"}
+    outputs: ["{out}/eval_plus/lerobot_act/results.json"]
   - name: summary
     call: wp_data.examples.demo_report:write_summary
     args:
@@ -275,4 +319,7 @@ stages:
                  latent: ["{out}/eval/latent", "{out}/eval_pro/latent", "{out}/eval_plus/latent"],
                  action: ["{out}/eval/action", "{out}/eval_pro/action", "{out}/eval_plus/action"],
                  both: ["{out}/eval/both", "{out}/eval_pro/both", "{out}/eval_plus/both"]}
+      # a fifth column: the LeRobot peer on the same trials, its training budget beside ours
+      peers: {"lerobot ACT": ["{out}/eval/lerobot_act", "{out}/eval_pro/lerobot_act", "{out}/eval_plus/lerobot_act"]}
+      peer_runs: {"lerobot ACT": "{out}/runs/lerobot_act/peer.json"}
     outputs: ["{out}/summary.md"]

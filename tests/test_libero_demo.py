@@ -22,7 +22,7 @@ def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_th
     assert [s["stage"] for s in stages if s["status"] != "ran"] == []
     assert {"record", "ingest", "validate_dataset", "record_wam_corpus", "wam_train", "wam_error_by_axis",
             "wam_error_plus", "precompute", "shards", "summary"} | {f"{stage}_{p}" for stage in ("train", "eval", "eval_pro", "eval_plus")
-                                                   for p in POLICIES} == {s["stage"] for s in stages}
+                                                   for p in (*POLICIES, "lerobot")} == {s["stage"] for s in stages}
 
     # the recorded LIBERO HDF5 demos ingest into a dataset LeRobot itself loads
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -66,12 +66,33 @@ def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_th
         trials[run].append(task["name"])
     assert all(t == trials["none"] for t in trials.values()) and len(trials["none"]) == 4
 
+    # the LeRobot peer: ACT by lerobot-train on the same dataset, given train_both's seconds, on the same trials
+    peer = json.loads((out / "runs" / "lerobot_act" / "peer.json").read_text())
+    seconds = {s["stage"]: s["seconds"] for s in stages}
+    assert peer["policy_type"] == "act" and peer["ours"]["seconds"] == seconds["train_both"]
+    assert peer["ours"]["steps"] == 40 and 1 <= peer["steps"] <= 5      # quick: 40 of ours, at most 5 of ACT
+    fit = peer["budget_s"] / peer["probe"]["seconds_per_step"]          # (the rate in peer.json is rounded)
+    assert abs(peer["steps_that_fit"] - fit) <= 1 + 0.01 * fit and peer["capped_by_max_steps"] == (peer["steps_that_fit"] > 5)
+    assert peer["steps"] == min(5, max(1, peer["steps_that_fit"]))
+    assert peer["probe"]["is_the_run"] == (peer["steps"] == 5)   # then lerobot-train started once
+    act = json.loads((out / "runs" / "lerobot_act" / "train" / "checkpoints" / "last" / "pretrained_model"
+                      / "config.json").read_text())
+    assert (act["type"], act["chunk_size"], act["dim_model"]) == ("act", 8, 32)
+    peer_trials = [(t["task"], t["axis"], t["level"], t["episode"], t["seed"]) for t in
+                   map(json.loads, (out / "eval" / "lerobot_act" / "libero_object" / "trials.jsonl").open())]
+    peer_trials.append(json.loads((out / "eval_plus" / "lerobot_act" / "results.json").read_text())["tasks"][0]["name"])
+    assert peer_trials == trials["none"]
+    assert json.loads((out / "eval_pro" / "lerobot_act" / "libero_object_swap" / "results.json").read_text())[
+        "total"]["trials"] == 1
+
     summary = (out / "summary.md").read_text()
     table = summary.split("## Pathway ablation")[1].split("##")[0]
-    assert "| setting | none | latent | action | both | WAM / copy |" in table
+    assert "| setting | none | latent | action | both | lerobot ACT | WAM / copy |" in table
+    assert "- **lerobot ACT** (a peer, not a pathway): `lerobot-train --policy.type=act` on the same dataset, " \
+           "given the same wall-clock training budget as `both`" in table
     for row in ["ID (none)", "camera", "noise", "libero_object_swap", "LIBERO-Plus libero_object camera", "total"]:
         assert f"| {row} |" in table, row
-    for p in ("latent", "action", "both"):
+    for p in ("latent", "action", "both", "lerobot ACT"):
         assert f"- **{p}** vs none: total" in table
     # the WAM's held-out error per axis, against copying the current latent
     by_axis = json.loads((out / "wam_by_axis.json").read_text())["by_axis"]
