@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -108,32 +110,48 @@ def test_a_saved_act_policy_acts_on_a_libero_observation_through_the_env_aliases
         make_policy(spec).find_cameras(SimTask.embodiment)
 
 
-@pytest.fixture(scope="module")
-def act_checkpoint(tmp_path_factory) -> Path:
-    """ACT trained by `lerobot-train` (from this environment, offline, one step) on LIBERO demos `ingest` wrote."""
-    from support.factories import write_libero_hdf5
-    tmp = tmp_path_factory.mktemp("lerobot_act")
-    src = tmp / "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"
-    write_libero_hdf5(src, n_demos=2, T=12, size=32)
-    data = tmp / "libero"
-    subprocess.run([str(BIN / "wp-data"), "ingest", str(src), "--profile", str(ROOT / "pipelines" / "libero_hdf5.yaml"),
-                    "--out", str(data), "--repo-id", "local/libero_toy"], check=True, env=ENV)
-    out = tmp / "run"
-    r = subprocess.run([str(BIN / "lerobot-train"), "--policy.type=act", "--policy.device=cpu",
-                        "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
-                        *[f"--policy.{k}={v}" for k, v in TINY_ACT.items()],
-                        "--dataset.repo_id=local/libero_toy", f"--dataset.root={data}",
-                        "--dataset.video_backend=pyav", f"--output_dir={out}", "--wandb.enable=false",
-                        "--steps=1", "--batch_size=1", "--num_workers=0", "--save_checkpoint=true", "--save_freq=1"],
-                       env=ENV, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-4000:]
-    return out / "checkpoints" / "last" / "pretrained_model"
+def readme_lines() -> list[list[str]]:
+    """The README's "LeRobot policies" block, each line split as a shell would."""
+    block = re.search(r"## LeRobot policies\n.*?```\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert block, "README.md: no 'LeRobot policies' block"
+    return [shlex.split(line) for line in block.group(1).splitlines() if line.strip()]
 
 
-def eval_cli(*args: str) -> subprocess.CompletedProcess:
-    r = subprocess.run([str(BIN / "wp-data"), "eval", *args], env=ENV, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-4000:]
+# flags appended to the README's lines (the last value wins): tiny sizes, CPU, no loader processes
+TINY_TRAIN = ["--policy.device=cpu", *[f"--policy.{k}={v}" for k, v in TINY_ACT.items()], "--dataset.video_backend=pyav",
+              "--steps=1", "--batch_size=1", "--num_workers=0", "--save_checkpoint=true", "--save_freq=1"]
+TINY_EVAL = {"suite": ["--episodes", "1", "--horizon", "12"], "plus": ["--tasks-per-category", "1", "--horizon", "12"]}
+
+
+def run_readme_line(argv: list[str], here: Path) -> subprocess.CompletedProcess:
+    extra = (TINY_TRAIN if argv[0] == "lerobot-train" else [] if argv[1] != "eval"
+             else TINY_EVAL["plus" if "--benchmark" in argv else "suite"])
+    r = subprocess.run([str(BIN / argv[0]), *argv[1:], *extra], cwd=here, env=ENV, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, f"{' '.join(argv)}\n{r.stderr[-4000:]}"
     return r
+
+
+@pytest.fixture(scope="module")
+def readme_run(tmp_path_factory) -> Path:
+    """The README block's ingest and lerobot-train lines, as written (tiny flags appended), in a
+    folder holding LIBERO demo files: ACT trained offline for one step on what `ingest` wrote."""
+    from support.factories import write_libero_hdf5
+    here = tmp_path_factory.mktemp("lerobot_act")
+    (here / "pipelines").symlink_to(ROOT / "pipelines")
+    (here / "libero_10").mkdir()
+    write_libero_hdf5(here / "libero_10" / "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5", n_demos=2, T=12, size=32)
+    lines = readme_lines()
+    assert [line[:2] for line in lines] == [["wp-data", "ingest"], ["lerobot-train", "--policy.type=act"],
+                                            ["wp-data", "eval"], ["wp-data", "eval"]]
+    for argv in lines[:2]:
+        run_readme_line(argv, here)
+    return here
+
+
+@pytest.fixture(scope="module")
+def act_checkpoint(readme_run) -> Path:
+    return readme_run / "runs" / "act" / "checkpoints" / "last" / "pretrained_model"
 
 
 def assert_one_episode_ran(out: Path, checkpoint: Path, horizon: int) -> None:
@@ -141,7 +159,8 @@ def assert_one_episode_ran(out: Path, checkpoint: Path, horizon: int) -> None:
     `n_action_steps` actions a query (the Runner reshapes each answer to the env's action dim)."""
     config = json.loads((checkpoint / "config.json").read_text())
     result = json.loads((out / "results.json").read_text())
-    assert result["total"]["trials"] == 1 and result["policy"] == f"lerobot:{checkpoint}"
+    assert result["total"]["trials"] == 1 and result["policy"].startswith("lerobot:")
+    assert (out.parents[1] / result["policy"].removeprefix("lerobot:")).resolve() == checkpoint.resolve()
     assert result["config"]["image_size"] == config["input_features"]["observation.images.image"]["shape"][1]
     [trial] = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     from wp_data.sim.envs.libero_env import WAIT_STEPS, LiberoTask
@@ -151,18 +170,15 @@ def assert_one_episode_ran(out: Path, checkpoint: Path, horizon: int) -> None:
 
 
 @pytest.mark.slow
-def test_lerobot_act_checkpoint_evaluated_on_a_libero_task(act_checkpoint, tmp_path):
-    out = tmp_path / "eval"
-    eval_cli("--policy", f"lerobot:{act_checkpoint}", "--suite", "libero_object", "--tasks", "0",
-             "--episodes", "1", "--horizon", "12", "--out", str(out))
-    assert_one_episode_ran(out, act_checkpoint, 12)
+def test_lerobot_act_checkpoint_evaluated_on_a_libero_task(readme_run, act_checkpoint):
+    run_readme_line(readme_lines()[2], readme_run)
+    assert_one_episode_ran(readme_run / "eval" / "act", act_checkpoint, 12)
 
 
 @pytest.mark.slow
-def test_lerobot_act_checkpoint_evaluated_on_a_libero_plus_task(act_checkpoint, tmp_path):
-    out = tmp_path / "eval_plus"
-    r = eval_cli("--benchmark", "libero-plus", "--suite", "libero_object", "--policy", f"lerobot:{act_checkpoint}",
-                 "--categories", "camera", "--tasks-per-category", "1", "--horizon", "12", "--out", str(out))
+def test_lerobot_act_checkpoint_evaluated_on_a_libero_plus_task(readme_run, act_checkpoint):
+    r = run_readme_line(readme_lines()[3], readme_run)
+    out = readme_run / "eval" / "act_plus"
     assert_one_episode_ran(out, act_checkpoint, 12)
     assert json.loads((out / "results.json").read_text())["by_category"]["camera"]["trials"] == 1
     assert "camera" in r.stdout
