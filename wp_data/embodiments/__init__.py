@@ -73,6 +73,10 @@ class Simulated(_Model):
     openpi_keys: dict[str, str] = Field({}, description="Camera name -> openpi request key")
     hdf5_cameras: dict[str, str] = Field({}, description="LIBERO HDF5 obs key -> camera name")
 
+    def layout_name(self, camera: str) -> str:
+        """The camera's name in the dataset layout its aliases give (itself when it has none)."""
+        return next((name for name, cam in self.aliases.items() if cam == camera), camera)
+
     def model_post_init(self, _) -> None:
         unknown = sorted({self.scene_camera, *self.aliases.values(), *self.wam_views.values(),
                           *self.hdf5_cameras.values()} - set(self.cameras))
@@ -122,33 +126,36 @@ def simulated(name: str) -> Embodiment:
     return e
 
 
+def sim_sections() -> list[Simulated]:
+    """The `sim` section of every simulated robot, in file order (what the unions below read)."""
+    return [e.sim for e in table().values() if e.sim]
+
+
 def proprio_maps() -> dict[str, tuple[int, WamProprio]]:
     """Every state -> Cosmos proprio map the simulated robots declare, by name: (state dim, map)."""
-    return {e.sim.wam_proprio.name: (len(e.sim.state_names), e.sim.wam_proprio)
-            for e in table().values() if e.sim and e.sim.wam_proprio}
+    return {s.wam_proprio.name: (len(s.state_names), s.wam_proprio) for s in sim_sections() if s.wam_proprio}
 
 
 def wam_cameras() -> dict[str, str]:
     """WAM view -> camera, over every simulated robot (a WAM whose cache names no dataset keys)."""
-    return {view: cam for e in table().values() if e.sim for view, cam in e.sim.wam_views.items()}
+    return {view: cam for s in sim_sections() for view, cam in s.wam_views.items()}
 
 
 def sim_cameras() -> tuple[str, ...]:
     """Every camera a simulated robot renders, in file order."""
-    return tuple(dict.fromkeys(c for e in table().values() if e.sim for c in e.sim.cameras))
+    return tuple(dict.fromkeys(c for s in sim_sections() for c in s.cameras))
 
 
 def view_names() -> dict[str, list[str]]:
     """WAM view -> the camera names the simulated robots give it (a camera, then its aliases)."""
     out: dict[str, list[str]] = {}
-    for e in table().values():
-        if e.sim:
-            for view, cam in e.sim.wam_views.items():
-                names = [cam, *(a for a, c in e.sim.aliases.items() if c == cam)]
-                out.setdefault(view, []).extend(n for n in names if n not in out.get(view, []))
+    for s in sim_sections():
+        for view, cam in s.wam_views.items():
+            names = [cam, *(a for a, c in s.aliases.items() if c == cam)]
+            out.setdefault(view, []).extend(n for n in names if n not in out.get(view, []))
     return out
 
 
 def openpi_keys() -> dict[str, str]:
     """Camera name -> openpi request key, over every simulated robot that declares them."""
-    return {cam: key for e in table().values() if e.sim for cam, key in e.sim.openpi_keys.items()}
+    return {cam: key for s in sim_sections() for cam, key in s.openpi_keys.items()}

@@ -224,6 +224,12 @@ class CheckpointPolicy:
             self.policy.wam.close()
 
 
+def input_folders(spec: str, wam: str | None = None) -> list[str]:
+    """The folders an evaluation with SPEC (and `wam`) reads: a run folder, a LeRobot checkpoint
+    given as lerobot:DIR, a WAM folder; its --out must stay out of them."""
+    return [p for p in (spec and spec.removeprefix("lerobot:"), wam) if p and Path(p).exists()]
+
+
 def render_size(spec: str, default: int) -> int:
     """The size to render frames at for SPEC: what a run folder's policy consumes (rendering
     more only to resize it down costs render time, most of an episode's), else `default`."""

@@ -23,9 +23,8 @@ DEFAULT_FPS = 20.0  # LIBERO's control rate; HDF5 files do not store it
 # The IPEC / OpenVLA LIBERO layout: state = eef pos + axis-angle (ee_states) + gripper qpos; the
 # cameras are LIBERO's Panda's (wp_data/embodiments/libero_panda.yaml), under the layout's names.
 _LIBERO = simulated("libero_panda").sim
-_LAYOUT_NAME = {cam: name for name, cam in _LIBERO.aliases.items()}
 DEFAULT_FEATURES = {
-    **{f"observation.images.{_LAYOUT_NAME.get(cam, cam)}": FeatureSource(key=f"obs/{key}", kind="image")
+    **{f"observation.images.{_LIBERO.layout_name(cam)}": FeatureSource(key=f"obs/{key}", kind="image")
        for key, cam in _LIBERO.hdf5_cameras.items()},
     "observation.state": FeatureSource(key=["obs/ee_states", "obs/gripper_states"],
                                        names=["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3",

@@ -102,6 +102,7 @@ class Runner:
         # scene then uploads itself again, ~1.4 s)
         self.cores = (os.cpu_count() or 1) if cores is None else cores
         self.policy: EvalPolicy = make_policy(cfg.policy, cfg.wam, seed=cfg.seed)
+        self.all_cameras = ALL_CAMERAS   # what a video shows
         self.cameras = ALL_CAMERAS if cfg.render_all else tuple(c for c in ALL_CAMERAS if c in self.policy.cameras)
         self.envs: dict[tuple[str, int], SimEnv] = {}
 
@@ -164,8 +165,7 @@ class Runner:
     def run(self, trial: Trial) -> dict:
         # a LIBERO-Plus scene carries its own perturbation
         pert = None if self.cfg.benchmark else Perturbation(trial.axis, trial.level, trial.seed)
-        from wp_data.policies.adapters import ALL_CAMERAS
-        cameras = ALL_CAMERAS if trial.video else self.cameras
+        cameras = self.all_cameras if trial.video else self.cameras
         env = self.env(trial.task, 0 if self.cfg.suite else pert.distractors, cameras)
         start = time.perf_counter()   # scene building is not part of the episode
         obs, horizon, waited = self._start(env, trial, pert)
@@ -176,7 +176,7 @@ class Runner:
             self.policy.io.check_env(env.embodiment, self.cfg.policy, self.cfg.suite or trial.task)
         self.policy.reset()
         action_dim = env.embodiment.action_dim
-        frames = [_frame(obs)] if trial.video else None
+        frames = [_frame(obs, cameras)] if trial.video else None
         steps = queries = 0
         success = False
         while steps < horizon and not success:
@@ -203,7 +203,7 @@ class Runner:
                     obs = env.observation(render=True)
                     spent["render"] += time.perf_counter() - t1
                 if frames is not None:
-                    frames.append(_frame(obs))
+                    frames.append(_frame(obs, cameras))
                 if done:
                     break
         spent.update({part: t - before.get(part, 0.0) for part, t in self.policy.seconds.items()})
@@ -213,10 +213,9 @@ class Runner:
                 "frames": np.stack(frames) if frames is not None else None}
 
 
-def _frame(obs: dict) -> np.ndarray:
-    """Every rendered camera side by side (a video frame)."""
-    from wp_data.policies.adapters import ALL_CAMERAS
-    return np.concatenate([obs[c] for c in ALL_CAMERAS if c in obs], axis=1)
+def _frame(obs: dict, cameras: tuple[str, ...]) -> np.ndarray:
+    """The rendered cameras side by side (a video frame)."""
+    return np.concatenate([obs[c] for c in cameras if c in obs], axis=1)
 
 
 _RUNNER: Runner | None = None
@@ -436,9 +435,8 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
     cfg = EvalConfig(policy=policy, wam=wam, image_size=image_size, replan=replan, render_all=render_all,
                      horizon=horizon, seed=seed, suite=suite)
     levels = parse_levels(levels if isinstance(levels, str) else ",".join(map(str, levels)))
-    # the folders it reads (a LeRobot checkpoint given as lerobot:DIR included) stay out of --out
-    inputs = [p for p in (policy and policy.removeprefix("lerobot:"), wam) if p and Path(p).exists()]
-    with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
+    from wp_data.policies.adapters import input_folders
+    with claim_output(out, "eval", inputs=input_folders(policy, wam), overwrite=overwrite) as out:
         # staged: a failed run (a full disk) leaves nothing, and a rerun replaces the old
         # run's files, videos included, keeping only what a user added
         trials = plan_trials(tasks, list(axes), levels, episodes, cfg.seed, videos, cfg.suite, first_init)

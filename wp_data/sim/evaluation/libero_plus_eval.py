@@ -116,8 +116,8 @@ def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | li
                      horizon=horizon, seed=seed, suite=suite, benchmark="libero-plus")
     trials = with_videos([Trial(str(t.index), t.category, t.level, 0, seed + t.index, name=t.name) for t in chosen],
                          videos)
-    inputs = [p for p in (policy and policy.removeprefix("lerobot:"), wam) if p and Path(p).exists()]
-    with claim_output(out, "eval", inputs=inputs, overwrite=overwrite) as out:
+    from wp_data.policies.adapters import input_folders
+    with claim_output(out, "eval", inputs=input_folders(policy, wam), overwrite=overwrite) as out:
         try:
             with staged_dir(out, "eval") as tmp:
                 records, wall = run_trials(cfg, trials, workers)

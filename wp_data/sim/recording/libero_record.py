@@ -180,9 +180,8 @@ def task_demos(suite: str, task_id: int, episodes: int, image_size: int = 128, r
 def aligned_episode(suite: str, summary: dict, index: int, demo: LiberoDemo) -> AlignedEpisode:
     """A demo as the LeRobot LIBERO layout has it: upright images, 8-D state, 7-D action, the task."""
     sim = ROBOT.sim
-    dataset_name = {cam: name for name, cam in sim.aliases.items()}   # the LeRobot LIBERO layout's names
     upright = {cam: np.ascontiguousarray(demo.obs[key][:, ::-1, ::-1]) for key, cam in HDF5_CAMERAS.items()}
-    features = {**{f"observation.images.{dataset_name.get(cam, cam)}": img for cam, img in upright.items()},
+    features = {**{f"observation.images.{sim.layout_name(cam)}": img for cam, img in upright.items()},   # LeRobot LIBERO's names
                 "observation.state": np.hstack([demo.obs["ee_states"], demo.obs["gripper_states"]]).astype(np.float32),
                 "action": demo.actions.astype(np.float32)}
     init = [r["init_state"] for r in summary["tried"] if r["success"]][index]
