@@ -21,7 +21,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def measure(workers: int, episodes: int, horizon: int, render: bool) -> dict:
-    from wp_data.sim.evaluation.evaluate import EvalConfig, plan_trials, run_trials
+    from wp_data.sim.evaluation.evaluate import run_trials
+    from wp_data.sim.evaluation.plan import EvalConfig, plan_trials
     cfg = EvalConfig(policy="random", horizon=horizon, render_all=render)
     trials = plan_trials(["lift"], ["none"], [0], episodes)
     records, wall = run_trials(cfg, trials, workers, progress=False)

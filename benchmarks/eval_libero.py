@@ -17,7 +17,7 @@ anchor, as the random 2-worker row's); then LIBERO-Plus's scene reuse: the
 seconds to retarget one built scene to a base task's camera, robot, language and noise tasks
 and reset it, against a fresh build (`--no-plus` skips it). Each row gives its share of the
 physics-only rate and the profile of its episodes' time (reset, physics, render, WAM,
-policy, transport; see `wp_data.sim.evaluation.evaluate.profile`). `wall` counts everything
+policy, transport; see `wp_data.sim.evaluation.results.profile`). `wall` counts everything
 (spawning workers, building the scene: ~15 s per worker); `in-episode` only the stepping.
 Writes benchmarks/results/eval_libero.json.
 """
@@ -35,7 +35,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int | None, policy: str = "random",
             wam: str | None = None, render_all: bool = True) -> dict:
-    from wp_data.sim.evaluation.evaluate import EvalConfig, plan_trials, profile, run_trials
+    from wp_data.sim.evaluation.evaluate import run_trials
+    from wp_data.sim.evaluation.plan import EvalConfig, plan_trials
+    from wp_data.sim.evaluation.results import profile
     from wp_data.policies.adapters import render_size
     # 128 px, LIBERO's demos; a trained policy at the size it consumes, as `wp-data eval` renders it
     cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, render_all=render_all,
@@ -91,7 +93,9 @@ class Replayed:
 def measure_replayed(suite: str, episodes: int, horizon: int, policy: str, wam: str | None) -> list[dict]:
     """`policy` in the loop, then the same actions replayed (its anchor), one process."""
     import time
-    from wp_data.sim.evaluation.evaluate import EvalConfig, Runner, plan_trials, profile
+    from wp_data.sim.evaluation.plan import EvalConfig, plan_trials
+    from wp_data.sim.evaluation.results import profile
+    from wp_data.sim.evaluation.runner import Runner
     from wp_data.policies.adapters import render_size
     cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, image_size=render_size(policy, 128), suite=suite)
     trials = plan_trials(["0"], ["none"], [0], episodes, suite=suite)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 
 from wp_data.examples.demo_report import ablation_reading, ablation_rows, smallest_clear_gap, write_summary
-from wp_data.sim.evaluation.evaluate import _cell
+from wp_data.sim.evaluation.stats import rate_cell
 
 POLICIES = ("none", "latent", "action", "both")
 
@@ -14,7 +14,7 @@ def write_eval(folder, suite: str, by_axis: dict[str, tuple[int, int]]) -> None:
     folder.mkdir(parents=True)
     s, n = sum(v[0] for v in by_axis.values()), sum(v[1] for v in by_axis.values())
     (folder / "results.json").write_text(json.dumps({
-        "suite": suite, "by_axis": {a: _cell(*v) for a, v in by_axis.items()}, "total": _cell(s, n)}))
+        "suite": suite, "by_axis": {a: rate_cell(*v) for a, v in by_axis.items()}, "total": rate_cell(s, n)}))
 
 
 def ablation_run(tmp_path, nominal: dict[str, tuple[int, int]], camera: dict[str, tuple[int, int]]) -> dict:

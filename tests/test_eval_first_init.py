@@ -12,7 +12,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from wp_data.cli import main
 from wp_data.core.errors import UserError
-from wp_data.sim.evaluation.evaluate import evaluate, plan_trials
+from wp_data.sim.evaluation.evaluate import evaluate
+from wp_data.sim.evaluation.plan import plan_trials
 
 
 def test_first_init_shifts_the_episodes_to_those_init_states():

@@ -12,7 +12,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from support.servers import serve_policy_in_thread
 from wp_data.cli import main
-from wp_data.sim.evaluation.evaluate import plan_trials, summarize, wilson
+from wp_data.sim.evaluation.plan import plan_trials
+from wp_data.sim.evaluation.stats import summarize, wilson
 from wp_data.sim.envs.tasks import TASKS
 
 
@@ -102,7 +103,8 @@ def test_progress_moves_as_trials_end(monkeypatch):
     from the back) all at the end; the bar still counts each trial as it ends, not only when
     its record's turn comes (a 120-trial LIBERO-Plus run showed 0/120 for minutes)."""
     import tqdm
-    from wp_data.sim.evaluation.evaluate import EvalConfig, run_trials
+    from wp_data.sim.evaluation.evaluate import run_trials
+    from wp_data.sim.evaluation.plan import EvalConfig
     calls = []
 
     class Bar:
@@ -131,7 +133,8 @@ def test_cameras_are_drawn_at_once_only_where_a_core_is_spare():
     """With a process per core (the evaluator's workers) the camera threads gain nothing: the
     Runner opens them only when its process has two cores or more to itself."""
     import threading
-    from wp_data.sim.evaluation.evaluate import EvalConfig, Runner
+    from wp_data.sim.evaluation.plan import EvalConfig
+    from wp_data.sim.evaluation.runner import Runner
 
     def camera_threads() -> int:
         return sum(t.name.startswith("camera") for t in threading.enumerate())

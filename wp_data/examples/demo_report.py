@@ -39,7 +39,7 @@ def _defects_found(truth: dict | None, report: dict | None) -> list[dict]:
 def _merged(folders: list[Path]) -> dict | None:
     """Evaluation folders as one result: cells by (suite, axis), the total. A folder without
     results.json stands for its subfolders that have one (one per suite), in name order."""
-    from wp_data.sim.evaluation.evaluate import wilson
+    from wp_data.sim.evaluation.stats import wilson
     files = []
     for folder in map(Path, folders):
         files += [folder / "results.json"] if (folder / "results.json").exists() else sorted(folder.glob("*/results.json"))
@@ -133,7 +133,7 @@ def _apart(a: dict, b: dict) -> bool:
 
 def smallest_clear_gap(trials: int) -> int | None:
     """The fewest successes k for which k/n's interval clears 0/n's; None when none does."""
-    from wp_data.sim.evaluation.evaluate import wilson
+    from wp_data.sim.evaluation.stats import wilson
     zero_hi = wilson(0, trials)[1]
     return next((k for k in range(1, trials + 1) if wilson(k, trials)[0] > zero_hi), None)
 

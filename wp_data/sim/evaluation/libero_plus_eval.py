@@ -19,7 +19,10 @@ import numpy as np
 from wp_data.core.errors import UserError
 from wp_data.core.outputs import claim_output, staged_dir
 from wp_data.sim.envs import libero_plus as lp
-from wp_data.sim.evaluation.evaluate import EvalConfig, Trial, _cell, run_trials, with_videos, write_results
+from wp_data.sim.evaluation.evaluate import run_trials
+from wp_data.sim.evaluation.plan import EvalConfig, Trial, with_videos
+from wp_data.sim.evaluation.results import write_results
+from wp_data.sim.evaluation.stats import rate_cell
 from wp_data.policies.adapters import render_size
 
 
@@ -82,7 +85,7 @@ def tables(records: list[dict]) -> dict:
         for r in records:
             s, n = groups.get(key(r), (0, 0))
             groups[key(r)] = (s + r["success"], n + 1)
-        return {str(k): _cell(s, n) for k, (s, n) in sorted(groups.items())}
+        return {str(k): rate_cell(s, n) for k, (s, n) in sorted(groups.items())}
 
     rows = [{"task": int(r["task"]), "name": r["name"], "category": r["axis"], "level": r["level"],
              "success": r["success"], "steps": r["steps"], "instruction": r["instruction"]} for r in records]
