@@ -19,6 +19,8 @@ data:
 model:
   vla: smolvla
   backbone: hf:HuggingFaceTB/SmolVLM2-500M-Video-Instruct
+  # vla_init: hf:lerobot/smolvla_base   # start from the pretrained SmolVLA policy (hf download lerobot/smolvla_base);
+  #                                       its sizes must equal those below, else the run is refused naming them
   vlm_train: frozen           # SmolVLA's train_expert_only; `full` trains the text model too
   vlm_dtype: bfloat16
   vlm_layer: 16               # SmolVLA's num_vlm_layers

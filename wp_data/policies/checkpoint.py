@@ -76,7 +76,8 @@ class Policy:
                 start = time.perf_counter()
                 batch.update(self._priors(obs))
                 self.seconds["wam"] += time.perf_counter() - start
-        noise = torch.randn(1, self.cfg.horizon, self.cfg.action_dim, generator=self._noise)
+        noise = torch.randn(1, self.cfg.horizon, getattr(self.model, "noise_width", self.cfg.action_dim),
+                            generator=self._noise)
         with torch.no_grad():
             out = self.model.sample({k: v.to(self.device) if torch.is_tensor(v) else v for k, v in batch.items()},
                                     drop=drop if not torch.is_tensor(drop) else drop.to(self.device),

@@ -49,9 +49,14 @@ def policy_config(recipe: Recipe, ds: ShardDataset) -> PolicyConfig:
     if recipe.model.backbone != "conv":     # the commit / sha256 the run trains on, recorded with it
         from wp_data.train.vlm import resolve_weights
         weights = resolve_weights(recipe.model.backbone)
+    init = None
+    if recipe.model.vla_init is not None:   # the pretrained policy it starts from, recorded the same way
+        from wp_data.train.vlm import resolve_weights
+        init = resolve_weights(recipe.model.vla_init, what="model.vla_init")
     return PolicyConfig(spec=recipe.model, image_size=m.image_size, n_views=len(m.views), state_dim=m.state_dim,
                         action_dim=m.action_dim, horizon=m.horizon, instruction_dim=m.instruction_dim,
-                        latent_shape=m.latent_shape, trajectory_shape=m.trajectory_shape, backbone_weights=weights)
+                        latent_shape=m.latent_shape, trajectory_shape=m.trajectory_shape, backbone_weights=weights,
+                        vla_init_weights=init)
 
 
 def build_policy(cfg: PolicyConfig, ds: ShardDataset) -> torch.nn.Module:
@@ -60,6 +65,12 @@ def build_policy(cfg: PolicyConfig, ds: ShardDataset) -> torch.nn.Module:
         from wp_data.train.steered_vla import SteeredSmolVLA
         return SteeredSmolVLA(cfg, ds.manifest.views)
     return WorldPilotPolicy(cfg)
+
+
+def noise_width(model: torch.nn.Module) -> int:
+    """The width of the flow noise a policy takes: the data's action width, or a pretrained VLA's
+    padded one (its max_action_dim; the padded dims carry noise, as in LeRobot's own training)."""
+    return getattr(model, "noise_width", model.cfg.action_dim)
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -75,7 +86,7 @@ def heldout_mse(model: WorldPilotPolicy, ds: ShardDataset, rows: np.ndarray, mea
     se = base = n = 0.0
     for i in range(0, len(rows), batch):
         b = to_device(ds.__getitems__(rows[i:i + batch].tolist()), device)
-        noise = torch.randn(len(b["actions"]), *b["actions"].shape[1:], generator=g).to(device)
+        noise = torch.randn(len(b["actions"]), b["actions"].shape[1], noise_width(model), generator=g).to(device)
         pred = model.sample(b, noise=noise)
         mask = (~b["action_pad"])[..., None].expand_as(pred).float()
         se += float((((pred - b["actions"]) ** 2) * mask).sum())
@@ -156,7 +167,7 @@ def _train(recipe: Recipe, out: Path, ds: ShardDataset, resume: bool, progress: 
                                          persistent_workers=t.num_workers > 0)
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if (t.amp and dist.device.type == "cuda") else nullcontext()
     logs = MetricsLog(out, start, dist.main)
-    shape = (cfg.horizon, cfg.action_dim)
+    shape = (cfg.horizon, noise_width(model))
     bar = tqdm(total=t.steps, initial=start, desc="train", unit="step", disable=not (progress and dist.main),
                file=sys.stderr)
     last, wait_s, busy_s, tick = {}, 0.0, 0.0, time.perf_counter()

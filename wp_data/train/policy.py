@@ -45,6 +45,7 @@ class PolicyConfig:
     latent_shape: list[int] | None = None       # [V, C, h, w] per row
     trajectory_shape: list[int] | None = None   # [H, A_w]
     backbone_weights: dict | None = None        # a VLM backbone's resolved weights (wp_data.train.vlm)
+    vla_init_weights: dict | None = None        # model.vla_init's resolved pretrained policy (the same record)
 
     @property
     def uses_latent(self) -> bool:

@@ -104,16 +104,22 @@ class ModelSpec(_Model):
     # our head; model.backbone is SmolVLA's VLM, vlm_layer its layers used, head_layers the expert's
     vla: Literal["none", "smolvla"] = "none"
     vla_expert_width: float = Field(0.75, gt=0.0, le=4.0)     # SmolVLA's expert hidden size / the VLM's
+    # a pretrained LeRobot policy of that type to start from (hf:lerobot/smolvla_base@REV or a folder
+    # in LeRobot's pretrained-policy layout); None: the expert starts from scratch on the VLM
+    vla_init: str | None = None
 
-    @field_validator("backbone")
+    @field_validator("backbone", "vla_init")
     @classmethod
-    def _backbone_named(cls, value: str) -> str:
+    def _backbone_named(cls, value: str | None, info: ValidationInfo) -> str | None:
+        if value is None:
+            return value
         if value.startswith("hf:"):
             repo = value[3:].split("@", 1)[0]
             if not re.fullmatch(r"[\w.-]+/[\w.-]+", repo) or value.endswith("@"):
-                raise ValueError(f"backbone {value!r}: expected hf:OWNER/NAME or hf:OWNER/NAME@REVISION")
+                raise ValueError(f"{info.field_name} {value!r}: expected hf:OWNER/NAME or hf:OWNER/NAME@REVISION")
         elif not value.strip():
-            raise ValueError("backbone is empty: expected conv, hf:OWNER/NAME[@REVISION] or a local folder")
+            raise ValueError(f"{info.field_name} is empty: expected "
+                             f"{'conv, ' if info.field_name == 'backbone' else ''}hf:OWNER/NAME[@REVISION] or a local folder")
         return value
 
     @model_validator(mode="after")
@@ -121,6 +127,8 @@ class ModelSpec(_Model):
         if self.vla != "none" and self.backbone == "conv":
             raise ValueError(f"vla {self.vla} needs its VLM as model.backbone: hf:OWNER/NAME[@REVISION] or a local "
                              "folder (SmolVLA's: hf:HuggingFaceTB/SmolVLM2-500M-Video-Instruct)")
+        if self.vla_init is not None and self.vla == "none":
+            raise ValueError("vla_init starts a LeRobot VLA (model.vla) from a pretrained policy; model.vla is none")
         return self
 
     @field_validator("d_model")

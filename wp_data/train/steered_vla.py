@@ -24,6 +24,16 @@ its time t ~ 0.999*Beta(1.5, 1) + 0.001 is drawn here from the trainer's uniform
 stays a pure function of (seed, step). State and action widths are the data's
 (max_state_dim, max_action_dim), so no padded dim carries noise.
 
+Starting from a pretrained SmolVLA policy (`model.vla_init: hf:lerobot/smolvla_base@REV` or a
+folder in LeRobot's layout; recorded as its commit or sha256, as the VLM is): its config.json
+gives the architecture (the recipe's vlm_layer / head_layers / vla_expert_width must agree, or it is
+refused by name; max state/action dims, image and prompt sizes stay its own), LeRobot's
+`SmolVLAPolicy.from_pretrained` path loads its weights into our subclass, and only the steering
+is new. At that start latent steering adds exactly zero, so a `priors: latent` policy's first
+actions are the base policy's; the prior token is a new token the expert attends to, so a `both`
+or `action` policy starts near, not at, the base. State, actions and noise are padded to the
+pretrained widths (noise in every dim, loss on the data's dims only, as LeRobot trains).
+
 Saved as a LeRobot pretrained-policy folder (`save_lerobot`): config.json (type smolvla),
 model.safetensors (exactly SmolVLAPolicy's state dict), policy_{pre,post}processor files
 (our shards' normalisation as LeRobot MEAN_STD stats), plus steering.json (our PolicyConfig)
@@ -141,6 +151,20 @@ def _policy_class():
             with self.model.conditioned(None, None, no_wam_drop(self.steering)):
                 return super()._get_action_chunk(batch, noise, **kwargs)
 
+        @classmethod
+        def _load_as_safetensor(cls, model, model_file, map_location, strict):
+            """LeRobot's loader (strict=False), then: every key but the new steering's came from the file."""
+            from safetensors.torch import load_model
+            try:
+                missing, unexpected = load_model(model, model_file, strict=False, device=map_location)
+            except RuntimeError as e:      # a tensor of another shape: another architecture
+                raise UserError(f"model.vla_init {model_file}: not a SmolVLA of these sizes "
+                                f"({str(e).strip().splitlines()[-1].strip()[:200]})") from None
+            if unexpected or [k for k in missing if not k.startswith(STEERING)]:
+                raise UserError(f"model.vla_init {model_file}: not a SmolVLA policy's weights (missing "
+                                f"{[k for k in missing if not k.startswith(STEERING)][:3]}, unexpected {unexpected[:3]})")
+            return model
+
     return SteeredSmolVLAPolicy
 
 
@@ -168,19 +192,66 @@ def smolvla_config(cfg: PolicyConfig, views: list[str], vlm_name: str, load_vlm_
         raise UserError(f"model.vlm_layer {spec.vlm_layer} and model.head_layers {spec.head_layers}: SmolVLA uses the "
                         f"VLM's first N of its {layers} layers (N from vlm_layer, >= 1) and an expert whose layer "
                         f"count divides N")
-    return SmolVLAConfig(
-        vlm_model_name=vlm_name, load_vlm_weights=load_vlm_weights, num_vlm_layers=used,
-        num_expert_layers=spec.head_layers, expert_width_multiplier=spec.vla_expert_width,
+    ours = dict(   # what the data and the recipe decide; the rest is SmolVLA's (or the pretrained policy's)
         train_expert_only=spec.vlm_train == "frozen", freeze_vision_encoder=True,
-        chunk_size=cfg.horizon, n_action_steps=cfg.horizon, num_steps=spec.inference_steps,
-        max_state_dim=cfg.state_dim, max_action_dim=cfg.action_dim, resize_imgs_with_padding=(side, side),
-        device="cpu",
+        chunk_size=cfg.horizon, n_action_steps=cfg.horizon, num_steps=spec.inference_steps, device="cpu",
         normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
                                "ACTION": NormalizationMode.MEAN_STD},
         input_features={**{f"observation.images.{v}": PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
                            for v in views},
                         "observation.state": PolicyFeature(FeatureType.STATE, (cfg.state_dim,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))})
+    if spec.vla_init is None:
+        return SmolVLAConfig(
+            vlm_model_name=vlm_name, load_vlm_weights=load_vlm_weights, num_vlm_layers=used,
+            num_expert_layers=spec.head_layers, expert_width_multiplier=spec.vla_expert_width,
+            max_state_dim=cfg.state_dim, max_action_dim=cfg.action_dim, resize_imgs_with_padding=(side, side), **ours)
+    base = pretrained_config(cfg, "smolvla")
+    _sizes_agree(cfg, {"model.vlm_layer": (used, base.num_vlm_layers),
+                       "model.head_layers": (spec.head_layers, base.num_expert_layers if base.num_expert_layers > 0
+                                             else base.num_vlm_layers),
+                       "model.vla_expert_width": (spec.vla_expert_width, base.expert_width_multiplier)})
+    _dims_fit(cfg, base)
+    _same_vlm(cfg, base.vlm_model_name)
+    # the architecture (layers, widths, max state/action dims, image and prompt sizes) stays the pretrained one
+    return dataclasses.replace(base, vlm_model_name=vlm_name, load_vlm_weights=False, **ours)
+
+
+def pretrained_config(cfg: PolicyConfig, kind: str):
+    """model.vla_init's config.json (LeRobot's PreTrainedConfig), from its recorded, pinned folder."""
+    from lerobot.configs.policies import PreTrainedConfig
+    config = PreTrainedConfig.from_pretrained(init_folder(cfg))
+    if config.type != kind:
+        raise UserError(f"model.vla_init {cfg.spec.vla_init}: a {config.type} policy, but model.vla is {kind}")
+    return config
+
+
+def init_folder(cfg: PolicyConfig) -> Path:
+    """The folder of model.vla_init: the Hub snapshot (the commit the run recorded) or the local folder."""
+    from wp_data.train.vlm import resolve_weights, weights_folder
+    return weights_folder(cfg.vla_init_weights or resolve_weights(cfg.spec.vla_init, "model.vla_init"),
+                          "model.vla_init")
+
+
+def _sizes_agree(cfg: PolicyConfig, sizes: dict) -> None:
+    """The recipe describes the pretrained architecture it starts from, or is refused by name."""
+    if bad := [f"{k} {ours} (the pretrained policy's: {theirs})" for k, (ours, theirs) in sizes.items() if ours != theirs]:
+        raise UserError(f"model.vla_init {cfg.spec.vla_init}: the recipe's sizes differ from the pretrained "
+                        f"policy's: {', '.join(bad)}; set them to the pretrained policy's")
+
+
+def _dims_fit(cfg: PolicyConfig, base) -> None:
+    if cfg.state_dim > base.max_state_dim or cfg.action_dim > base.max_action_dim:
+        raise UserError(f"model.vla_init {cfg.spec.vla_init}: its state/action widths {base.max_state_dim}/"
+                        f"{base.max_action_dim} are narrower than the data's {cfg.state_dim}/{cfg.action_dim}")
+
+
+def _same_vlm(cfg: PolicyConfig, theirs: str) -> None:
+    """A Hub VLM named by both must be the same repo (a local folder is checked by the weights' shapes)."""
+    ours = (cfg.backbone_weights or {}).get("repo")
+    if ours and not Path(theirs).exists() and theirs != ours:
+        raise UserError(f"model.vla_init {cfg.spec.vla_init} was trained on the VLM {theirs}, but model.backbone is "
+                        f"{cfg.spec.backbone}; set model.backbone=hf:{theirs}")
 
 
 def _vlm_name(cfg: PolicyConfig) -> tuple[str, str]:
@@ -190,6 +261,17 @@ def _vlm_name(cfg: PolicyConfig) -> tuple[str, str]:
     ref = cfg.backbone_weights or resolve_weights(cfg.spec.backbone)
     folder = weights_folder(ref)
     return str(folder), ref.get("repo", str(folder))
+
+
+def _from_pretrained(config, steering: PolicyConfig):
+    """model.vla_init through LeRobot's SmolVLAPolicy.from_pretrained (our class: the steering is new)."""
+    import contextlib
+    import io
+    from wp_data.train.vlm import DTYPES, _quiet_transformers
+    with _quiet_transformers(), contextlib.redirect_stdout(io.StringIO()):    # LeRobot prints "Loading weights"
+        policy = _policy_class().from_pretrained(init_folder(steering), config=config, steering=steering)
+    policy.model.vlm_with_expert.vlm.to(DTYPES[steering.spec.vlm_dtype])
+    return policy.train()
 
 
 def _built(config, steering: PolicyConfig):
@@ -225,13 +307,22 @@ class SteeredSmolVLA(nn.Module):
         self.views = list(views or [f"view{i}" for i in range(cfg.n_views)])
         if policy is None:
             folder, _ = _vlm_name(cfg)
-            policy = _built(smolvla_config(cfg, self.views, folder, load_vlm_weights=False), cfg)
-            _load_vlm(policy, folder)
+            config = smolvla_config(cfg, self.views, folder, load_vlm_weights=False)
+            if cfg.spec.vla_init is None:
+                policy = _built(config, cfg)
+                _load_vlm(policy, folder)
+            else:
+                policy = _from_pretrained(config, cfg)
         self.policy = policy
 
     @property
     def model(self):
         return self.policy.model
+
+    @property
+    def noise_width(self) -> int:
+        """SmolVLA's action width (max_action_dim): the data's, or a pretrained policy's padded one."""
+        return self.policy.config.max_action_dim
 
     def _inputs(self, batch: dict) -> tuple:
         """Our batch -> SmolVLA's (images, img_masks, lang_tokens, lang_masks, state), as its
@@ -250,8 +341,9 @@ class SteeredSmolVLA(nn.Module):
             [t if t.endswith("\n") else t + "\n" for t in batch["instruction_text"]], max_length=c.tokenizer_max_length,
             truncation=True, padding=c.pad_language_to, padding_side="right", return_tensors="pt")
         device = images.device
-        return (imgs, img_masks, tok["input_ids"].to(device), tok["attention_mask"].bool().to(device),
-                batch["state"].float())
+        state = batch["state"].float()
+        state = torch.nn.functional.pad(state, (0, c.max_state_dim - state.shape[-1]))   # as SmolVLA's prepare_state
+        return (imgs, img_masks, tok["input_ids"].to(device), tok["attention_mask"].bool().to(device), state)
 
     def _conditions(self, batch: dict, drop, R: int = 1):
         """The batch's WAM conditions, each sample repeated for its R noise draws."""
@@ -264,9 +356,12 @@ class SteeredSmolVLA(nn.Module):
         R = noise.shape[0] // state.shape[0]
         rep = lambda t: t.repeat_interleave(R, dim=0)
         time = u.pow(1 / 1.5) * 0.999 + 0.001           # SmolVLA's Beta(1.5, 1) time, from the step's uniforms
+        actions = batch["actions"].float()
+        A = actions.shape[-1]
+        actions = torch.nn.functional.pad(actions, (0, self.noise_width - A))          # as SmolVLA's prepare_action
         with self._conditions(batch, drop, R):
             err = self.model.forward([rep(i) for i in imgs], [rep(m) for m in img_masks], rep(tokens), rep(lang_masks),
-                                     rep(state), rep(batch["actions"].float()), noise, time)
+                                     rep(state), rep(actions), noise, time)[..., :A]       # padded dims: no loss
         mask = (~rep(batch["action_pad"]))[..., None].expand_as(err).float()
         return ((err * mask).sum((1, 2)) / mask.sum((1, 2)).clamp(min=1)).mean()
 
@@ -279,7 +374,8 @@ class SteeredSmolVLA(nn.Module):
             raise UserError(f"SmolVLA integrates {self.policy.config.num_steps} steps (model.inference_steps)")
         imgs, img_masks, tokens, lang_masks, state = self._inputs(batch)
         with self._conditions(batch, drop):
-            return self.model.sample_actions(imgs, img_masks, tokens, lang_masks, state, noise=noise).float()
+            actions = self.model.sample_actions(imgs, img_masks, tokens, lang_masks, state, noise=noise)
+        return actions[..., :self.cfg.action_dim].float()
 
     # ------------------------------------------------------------ LeRobot's layout
 

@@ -47,29 +47,31 @@ def image_placeholders(family: str, processor, views: int) -> str:
 
 # ---------------------------------------------------------------- where the weights come from
 
-def resolve_weights(backbone: str) -> dict:
+def resolve_weights(backbone: str, what: str = "VLM backbone") -> dict:
     """`hf:REPO[@REV]` or a local folder -> the reference a run records: for the Hub the repo,
-    the revision asked for and the commit it resolved to; for a folder its path and sha256."""
+    the revision asked for and the commit it resolved to; for a folder its path and sha256.
+    `what` names the weights in errors (model.vla_init resolves a pretrained policy the same way)."""
     if backbone.startswith("hf:"):
         repo, _, revision = backbone[3:].partition("@")
-        folder = _snapshot(repo, revision or None)
+        folder = _snapshot(repo, revision or None, what)
         return {"backbone": backbone, "repo": repo, "revision": revision or "main", "commit": folder.name}
     folder = Path(backbone).expanduser().resolve()
     if not (folder / "config.json").is_file():
-        raise UserError(f"model.backbone {backbone}: not conv, not hf:REPO[@REV], and not a model folder "
-                        f"(no {folder / 'config.json'})")
+        expected = "not conv, not hf:REPO[@REV]" if what == "VLM backbone" else "not hf:REPO[@REV]"
+        raise UserError(f"{'model.backbone' if what == 'VLM backbone' else what} {backbone}: {expected}, and not "
+                        f"a model folder (no {folder / 'config.json'})")
     return {"backbone": backbone, "path": str(folder), "sha256": folder_sha256(folder)}
 
 
-def weights_folder(ref: dict) -> Path:
+def weights_folder(ref: dict, what: str = "VLM backbone") -> Path:
     """The folder of a recorded reference, pinned: the Hub commit, or the folder whose sha256 still matches."""
     if "repo" in ref:
-        return _snapshot(ref["repo"], ref["commit"])
+        return _snapshot(ref["repo"], ref["commit"], what)
     folder = Path(ref["path"])
     if not (folder / "config.json").is_file():
-        raise UserError(f"VLM backbone {folder}: the weights this run used are gone (no config.json)")
+        raise UserError(f"{what} {folder}: the weights this run used are gone (no config.json)")
     if (now := folder_sha256(folder)) != ref["sha256"]:
-        raise UserError(f"VLM backbone {folder}: its files changed since the run was made (sha256 {now[:12]}, "
+        raise UserError(f"{what} {folder}: its files changed since the run was made (sha256 {now[:12]}, "
                         f"recorded {ref['sha256'][:12]}); restore them, or train a new run")
     return folder
 
@@ -83,7 +85,7 @@ def folder_sha256(folder: Path) -> str:
     return h.hexdigest()
 
 
-def _snapshot(repo: str, revision: str | None) -> Path:
+def _snapshot(repo: str, revision: str | None, what: str = "VLM backbone") -> Path:
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
     at = f"@{revision}" if revision else ""
@@ -91,10 +93,10 @@ def _snapshot(repo: str, revision: str | None) -> Path:
     try:
         return Path(snapshot_download(repo, revision=revision, allow_patterns=list(WEIGHT_FILES)))
     except (LocalEntryNotFoundError, OfflineModeIsEnabled):
-        raise UserError(f"VLM backbone hf:{repo}{at}: not in the Hugging Face cache and the Hub is not reachable "
+        raise UserError(f"{what} hf:{repo}{at}: not in the Hugging Face cache and the Hub is not reachable "
                         f"(HF_HUB_OFFLINE or no network); download it first: {line}") from None
     except (HfHubHTTPError, OSError) as e:
-        raise UserError(f"VLM backbone hf:{repo}{at}: cannot fetch it ({str(e).splitlines()[0][:200]}); "
+        raise UserError(f"{what} hf:{repo}{at}: cannot fetch it ({str(e).splitlines()[0][:200]}); "
                         f"check the name, or download it first: {line}") from None
 
 
