@@ -88,10 +88,12 @@ def test_a_nan_in_a_state_row_is_refused_naming_its_episode_and_frame(ingested, 
     i = table.column_names.index("observation.state")
     pq.write_table(table.set_column(i, "observation.state", pa.array(state, table.schema.field(i).type)), path)
 
-    for name, argv in stages(ds, ingested, tmp_path).items():
-        out = Path(argv[argv.index("--out") + 1])
-        refused(argv, capsys, out, f"dataset {ds}: episode 1: observation.state, frame 3:", "nan at [2]",
-                "non-finite")
+    lines = {name: refused(argv, capsys, Path(argv[argv.index("--out") + 1]), f"dataset {ds}: ")
+             for name, argv in stages(ds, ingested, tmp_path).items()}
+    assert set(lines) == {"shards build", "wam train", "precompute"}
+    for name, line in lines.items():
+        assert "episode 1: observation.state, frame 3:" in line and "nan at [2]" in line, (name, line)
+        assert "non-finite" in line, (name, line)
 
 
 def test_a_dataset_without_fingerprints_is_accepted_and_says_it_was_not_checked(ingested, tmp_path):

@@ -47,12 +47,6 @@ def raw_path(d: zoo.Draw, here: Path, seconds: float = 5.0, n: int = 2) -> tuple
     return profile, text, json.loads((here / "raw.json").read_text())
 
 
-def assert_right_or_said(seed: int, here: Path) -> None:
-    d = zoo.draw(seed)
-    wrong = judged(d, here)
-    assert not wrong, f"{d}:\n" + "\n".join(wrong)
-
-
 def judged(d: zoo.Draw, here: Path) -> list[str]:
     profile, text, report = raw_path(d, here)
     if d.container == "lerobot":
@@ -62,22 +56,27 @@ def judged(d: zoo.Draw, here: Path) -> list[str]:
 
 @pytest.mark.parametrize("seed", FAST_DRAWS)
 def test_a_drawn_rig_is_read_right_or_says_what_it_could_not_decide(seed, tmp_path):
-    assert_right_or_said(seed, tmp_path)
+    d = zoo.draw(seed)
+    wrong = judged(d, tmp_path)
+    assert not wrong, f"{d}:\n" + "\n".join(wrong)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", SWEEP_HERE)
 def test_the_sweep_is_never_silently_wrong(seed, tmp_path):
-    assert_right_or_said(seed, tmp_path)
+    d = zoo.draw(seed)
+    wrong = judged(d, tmp_path)
+    assert not wrong, f"{d}:\n" + "\n".join(wrong)
 
 
 MODEL = ["model.d_model=32", "model.n_heads=2", "model.conv_channels=[8,16]", "model.prior_hidden=64",
          "train.batch_size=8", "train.log_every=1", "train.warmup_steps=2"]
 
 
-def full_path(d: zoo.Draw, here: Path) -> None:
+def full_path(d: zoo.Draw, here: Path) -> tuple[dict, list[str], dict, np.ndarray]:
     """From the raw recordings to a served policy, with the starter profile as written and the
-    shipped recipe; the dataset's state width and cameras must be the rig's."""
+    shipped recipe; the dataset's state width and cameras must be the rig's. Returns the
+    dataset's info.json, the cameras, the served policy's metadata and the actions it answered."""
     profile, _, _ = raw_path(d, here, seconds=4.0, n=3)
     data, wam, cache, shards = here / "data", here / "wam", here / "cache", here / "shards"
     assert run(["ingest", here / "rec", "--profile", here / "prof.yaml", "--out", data]) == 0, d
@@ -105,18 +104,15 @@ def full_path(d: zoo.Draw, here: Path) -> None:
         wait_for(server, port, here / "serve.log")
         with Client(f"ws://127.0.0.1:{port}") as c:
             meta = c.metadata
-            assert set(meta["views"]) <= set(cameras), (d, meta["views"])
-            state_dim, action_dim = meta["state_dim"], meta["action_dim"]
-            assert state_dim == info["features"]["observation.state"]["shape"][0], d
             image = [np.zeros((24, 32, 3), np.uint8) for _ in meta["views"]]
             reply = c.call({"type": "infer", "request_id": 1, "examples": [
-                {"image": image, "lang": "put the part in the bin", "state": np.zeros(state_dim, np.float32)}]})
+                {"image": image, "lang": "put the part in the bin", "state": np.zeros(meta["state_dim"], np.float32)}]})
             assert reply.get("ok"), (d, reply)
-            assert np.asarray(reply["data"]["normalized_actions"]).shape[2] == action_dim, d
     finally:
         server.terminate()
         server.wait(timeout=30)
         log.close()
+    return info, cameras, meta, np.asarray(reply["data"]["normalized_actions"])
 
 
 def free_port() -> int:
@@ -138,10 +134,18 @@ def wait_for(server: subprocess.Popen, port: int, log: Path, timeout: float = 12
 
 @pytest.mark.parametrize("seed", [FULL_PATH_FAST])
 def test_a_drawn_rig_goes_from_recordings_to_a_trained_policy(seed, tmp_path):
-    full_path(zoo.draw(seed), tmp_path)
+    d = zoo.draw(seed)
+    info, cameras, meta, actions = full_path(d, tmp_path)
+    assert set(meta["views"]) <= set(cameras), (d, meta["views"])
+    assert meta["state_dim"] == info["features"]["observation.state"]["shape"][0], d
+    assert actions.shape[2] == meta["action_dim"], d
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", FULL_PATH_SLOW)
 def test_drawn_rigs_go_from_recordings_to_a_trained_policy(seed, tmp_path):
-    full_path(zoo.draw(seed), tmp_path)
+    d = zoo.draw(seed)
+    info, cameras, meta, actions = full_path(d, tmp_path)
+    assert set(meta["views"]) <= set(cameras), (d, meta["views"])
+    assert meta["state_dim"] == info["features"]["observation.state"]["shape"][0], d
+    assert actions.shape[2] == meta["action_dim"], d

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from test_zoo import SWEEP_THERE, assert_right_or_said
+from support import zoo
+from test_zoo import SWEEP_THERE, judged
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", SWEEP_THERE)
 def test_the_sweep_is_never_silently_wrong(seed, tmp_path):
-    assert_right_or_said(seed, tmp_path)
+    d = zoo.draw(seed)
+    wrong = judged(d, tmp_path)
+    assert not wrong, f"{d}:\n" + "\n".join(wrong)

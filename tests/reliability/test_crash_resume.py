@@ -163,11 +163,15 @@ def killed_chain(z: Zygote, stage: str, argv: list[str], rerun: list[str], out: 
     return ref
 
 
-def assert_same_files(a: Path, b: Path) -> None:
+def differing_files(a: Path, b: Path) -> list[str]:
+    """The files that one tree has and the other lacks, or that differ in sha256."""
     ha, hb = tree_hashes(a), tree_hashes(b)
-    assert sorted(ha) == sorted(hb), f"file sets differ: {sorted(set(ha) ^ set(hb))}"
-    differ = [f for f in ha if ha[f] != hb[f]]
-    assert not differ, f"sha256 differs for {differ}"
+    return sorted(set(ha) ^ set(hb)) + sorted(f for f in set(ha) & set(hb) if ha[f] != hb[f])
+
+
+def assert_same_files(a: Path, b: Path) -> None:
+    differ = differing_files(a, b)
+    assert not differ, f"file sets or sha256 differ for {differ}"
 
 
 def decoded_frames(mp4: Path) -> np.ndarray:
@@ -286,7 +290,7 @@ def test_killed_precompute_reruns_to_the_same_cache(zygote, inputs, wam):
     out = own(zygote, "precompute") / "cache"
     argv = precompute_argv(inputs / "ds", wam, out)
     ref = killed_chain(zygote, "precompute", argv, argv, out, after_kill=cache_whole_once_manifest)
-    assert_same_files(ref, out)
+    assert (out / "manifest.json").exists() and not differing_files(ref, out), differing_files(ref, out)
 
 
 def test_killed_shards_build_reruns_to_the_same_shards(zygote, inputs):
@@ -294,7 +298,7 @@ def test_killed_shards_build_reruns_to_the_same_shards(zygote, inputs):
     argv = shards_argv(inputs / "ds", inputs / "cache", out)
     ref = killed_chain(zygote, "shards build", argv, argv, out, finished_if_exists=True,
                        after_kill=complete_or_absent)
-    assert_same_files(ref, out)
+    assert (out / "manifest.json").exists() and not differing_files(ref, out), differing_files(ref, out)
 
 
 def test_killed_train_resumes_to_the_same_parameters(zygote, inputs):

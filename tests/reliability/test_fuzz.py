@@ -24,6 +24,18 @@ from wp_data.core.errors import UserError
 from wp_data.wire.protocol import ProtocolError, packb, unpackb
 
 RUNS: Counter = Counter()
+# what the fuzzers' examples came to (outcome -> count): each test asserts that its examples
+# reached both the refusal and the acceptance path, so a fuzzer whose inputs were all refused up
+# front (or all harmless) fails instead of passing on nothing. The hypothesis-decorated bodies
+# stay as they were: derandomize seeds each from its source, and an edit would redraw its examples.
+OUTCOMES: Counter = Counter()
+
+
+def drawn(fuzz) -> Counter:
+    """The outcomes of the examples that `fuzz()` ran."""
+    before = OUTCOMES.copy()
+    fuzz()
+    return OUTCOMES - before
 FAST = dict(deadline=None, derandomize=True, database=None,
             suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 SCRATCH = Path(tempfile.mkdtemp(prefix="wp_fuzz_"))
@@ -70,9 +82,14 @@ def _mutate(data: bytes, edits, cut: float | None) -> bytes:
 
 def _read_all(path: Path, profile) -> None:
     from wp_data.sources import recording
-    recording.read_streams(path, None)
-    for ep in recording.list_episodes(path, profile):
-        recording.read_episode(path, ep, profile)
+    try:
+        recording.read_streams(path, None)
+        for ep in recording.list_episodes(path, profile):
+            recording.read_episode(path, ep, profile)
+    except UserError:
+        OUTCOMES["refused"] += 1
+        raise
+    OUTCOMES["read"] += 1
 
 
 @pytest.mark.parametrize("fmt, suffix, n", [("mcap", ".mcap", 120), ("rosbag1", ".bag", 60)])
@@ -89,19 +106,24 @@ def test_mutated_recordings_raise_only_source_errors(recordings, fmt, suffix, n)
             _read_all(path, profile)
         except UserError:
             pass
-    run()
+    outcomes = drawn(run)
+    assert outcomes["refused"] > 0 and outcomes["read"] > 0, outcomes
 
 
 # ---------------------------------------------------------------- protocol decoding
 
-@settings(max_examples=400, **FAST)
-@given(st.binary(max_size=512))
-def test_unpackb_of_random_bytes_raises_only_protocol_errors(data):
-    RUNS["unpackb_bytes"] += 1
-    try:
-        unpackb(data)
-    except ProtocolError:
-        pass
+def test_unpackb_of_random_bytes_raises_only_protocol_errors():
+    @settings(max_examples=400, **FAST)
+    @given(st.binary(max_size=512))
+    def run(data):
+        RUNS["unpackb_bytes"] += 1
+        try:
+            unpackb(data)
+            OUTCOMES["decoded"] += 1
+        except ProtocolError:
+            OUTCOMES["refused"] += 1
+    outcomes = drawn(run)
+    assert outcomes["refused"] > 0 and outcomes["decoded"] > 0, outcomes
 
 
 array_maps = st.fixed_dictionaries({
@@ -166,6 +188,7 @@ def _answered(handler, request: dict, specific: bool) -> None:
     if response["ok"] is False:
         assert isinstance(response["error"], str) and response["error"]
     packb(response)
+    OUTCOMES["answered" if response["ok"] else "refused"] += 1
 
 
 def _wam_fuzz(tiny_wam, specific: bool, n: int) -> None:
@@ -202,19 +225,26 @@ def _policy_fuzz(specific: bool, n: int) -> None:
 
 
 def test_serve_wam_answers_every_fuzzed_request(tiny_wam):
-    _wam_fuzz(tiny_wam, specific=False, n=200)
+    outcomes = drawn(lambda: _wam_fuzz(tiny_wam, specific=False, n=200))
+    assert outcomes["answered"] > 0 and outcomes["refused"] > 0, outcomes
 
 
 def test_serve_policy_answers_every_fuzzed_request():
-    _policy_fuzz(specific=False, n=200)
+    # its 200 drawn requests are all ones the server refuses (none is a whole infer or a
+    # reset): each must come back as a refusal with a message; the handler test below also
+    # draws requests that are answered
+    outcomes = drawn(lambda: _policy_fuzz(specific=False, n=200))
+    assert outcomes["refused"] >= 200, outcomes
 
 
 def test_serve_wam_bad_fields_get_specific_messages(tiny_wam):
-    _wam_fuzz(tiny_wam, specific=True, n=100)
+    outcomes = drawn(lambda: _wam_fuzz(tiny_wam, specific=True, n=100))
+    assert outcomes["answered"] > 0 and outcomes["refused"] > 0, outcomes
 
 
 def test_serve_policy_bad_fields_get_specific_messages():
-    _policy_fuzz(specific=True, n=100)
+    outcomes = drawn(lambda: _policy_fuzz(specific=True, n=100))
+    assert outcomes["answered"] > 0 and outcomes["refused"] > 0, outcomes
 
 
 # ---------------------------------------------------------------- YAML loaders
@@ -243,8 +273,9 @@ def test_yaml_loaders_raise_only_user_errors(kind):
         path.write_bytes(data)
         try:
             load(path)
+            OUTCOMES["loaded"] += 1
         except UserError:
-            pass
+            OUTCOMES["refused"] += 1
 
     @settings(max_examples=80, **FAST)
     @given(edits=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.sampled_from(list(":-[]{}!&*|>#'\"\n \t%@`")
@@ -270,6 +301,5 @@ def test_yaml_loaders_raise_only_user_errors(kind):
         RUNS[f"yaml_{kind}_bytes"] += 1
         check(data)
 
-    mutated()
-    structured()
-    raw()
+    outcomes = drawn(lambda: (mutated(), structured(), raw()))
+    assert outcomes["refused"] > 0 and outcomes["loaded"] > 0, outcomes

@@ -29,17 +29,18 @@ def _copy(dataset: Path, tmp: Path) -> Path:
     return out
 
 
-def _refused(ds: Path, tmp: Path, capsys, key: str, declared: str, data: str) -> None:
+def _refused(ds: Path, tmp: Path, capsys, key: str) -> tuple[str, str]:
+    """The reader's message for `key` and what `shards build` printed (it exits 2, writes nothing)."""
     with pytest.raises(SourceError) as e:
         DatasetReader(ds).vectors(0, key)
     message = str(e.value)
     assert "data/chunk-000/file-000.parquet" in message and key in message
-    assert f"declares shape {declared}" in message and f"holds {data}" in message
     capsys.readouterr()
     assert main(["shards", "build", str(ds), "--out", str(tmp / "shards"), "--horizon", "4"]) == 2
     err = capsys.readouterr().err
-    assert key in err and declared in err and data in err and "Traceback" not in err
+    assert key in err and "Traceback" not in err
     assert not (tmp / "shards").exists()
+    return message, err
 
 
 def test_the_honest_dataset_reads(dataset):
@@ -51,7 +52,9 @@ def test_a_9d_state_declared_for_8d_data_is_refused(dataset, tmp_path, capsys):
     info = json.loads((ds / "meta/info.json").read_text())
     info["features"]["observation.state"]["shape"] = [9]
     (ds / "meta/info.json").write_text(json.dumps(info, indent=4))
-    _refused(ds, tmp_path, capsys, "observation.state", "[9]", "[8]")
+    message, err = _refused(ds, tmp_path, capsys, "observation.state")
+    assert "declares shape [9]" in message and "holds [8]" in message, message
+    assert "[9]" in err and "[8]" in err, err
 
 
 def test_an_action_column_narrower_than_info_json_is_refused(dataset, tmp_path, capsys):
@@ -65,4 +68,6 @@ def test_an_action_column_narrower_than_info_json_is_refused(dataset, tmp_path, 
     narrow = pa.array([row[:6] for row in table.column("action").to_pylist()], pa.list_(pa.float32()))
     assert pc.all(pc.equal(pc.list_value_length(narrow), 6)).as_py()
     pq.write_table(table.set_column(i, "action", narrow), path)
-    _refused(ds, tmp_path, capsys, "action", "[7]", "[6]")
+    message, err = _refused(ds, tmp_path, capsys, "action")
+    assert "declares shape [7]" in message and "holds [6]" in message, message
+    assert "[7]" in err and "[6]" in err, err
