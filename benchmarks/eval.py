@@ -22,10 +22,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 def measure(workers: int, episodes: int, horizon: int, render: bool) -> dict:
     from wp_data.sim.evaluation.evaluate import run_trials
+    from wp_data.core.executor import Executor
     from wp_data.sim.evaluation.plan import EvalConfig, plan_trials
     cfg = EvalConfig(policy="random", horizon=horizon, render_all=render)
     trials = plan_trials(["lift"], ["none"], [0], episodes)
-    records, wall = run_trials(cfg, trials, workers, progress=False)
+    records, wall = run_trials(cfg, trials, Executor(workers=workers), progress=False)
     steps = sum(r["steps"] for r in records)
     busy = sum(r["seconds"] for r in records)
     return {"workers": workers, "cameras": 2 if render else 0, "episodes": episodes, "env_steps": steps,

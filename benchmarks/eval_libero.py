@@ -36,6 +36,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int | None, policy: str = "random",
             wam: str | None = None, render_all: bool = True) -> dict:
     from wp_data.sim.evaluation.evaluate import run_trials
+    from wp_data.core.executor import Executor
     from wp_data.sim.evaluation.plan import EvalConfig, plan_trials
     from wp_data.sim.evaluation.results import profile
     from wp_data.policies.adapters import render_size
@@ -43,7 +44,7 @@ def measure(suite: str, workers: int, episodes: int, horizon: int, replan: int |
     cfg = EvalConfig(policy=policy, wam=wam, horizon=horizon, render_all=render_all,
                      image_size=render_size(policy, 128), replan=replan, suite=suite)
     trials = plan_trials(["0"], ["none"], [0], episodes, suite=suite)
-    records, wall = run_trials(cfg, trials, workers, progress=False)
+    records, wall = run_trials(cfg, trials, Executor(workers=workers), progress=False)
     steps = sum(r["steps"] for r in records)
     busy = sum(r["seconds"] for r in records)
     render = "none" if not render_all and policy == "zero" else "every step" if replan == 1 else "before each query"

@@ -65,6 +65,7 @@ def main() -> None:
     from encoders import pure_encode
     from ingest_mcap import cpu_seconds
     from wp_data.ingest.run import ingest
+    from wp_data.core.executor import Executor
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import time is not part of either path)
 
     work = Path(tempfile.mkdtemp(prefix="wp_bench_ingest_"))
@@ -85,7 +86,7 @@ def main() -> None:
         runs = {}
         for w in args.workers:
             t, cpu = time.perf_counter(), cpu_seconds()
-            report = ingest([str(src)], work / f"ours{w}", profile, workers=w, progress=False)
+            report = ingest([str(src)], work / f"ours{w}", profile, executor=Executor(workers=w), progress=False)
             ours_s, ours_cpu = time.perf_counter() - t, cpu_seconds() - cpu
             assert report["totals"]["frames_written"] == frames == encode_frames, (report["totals"], frames)
             runs[f"workers{w}"] = {"s": ours_s, "fps": frames / ours_s, "x_plain": plain_s / ours_s,

@@ -128,6 +128,7 @@ def main() -> None:
 
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import time is not part of either path)
     from wp_data.ingest.run import ingest
+    from wp_data.core.executor import Executor
     from encoders import pure_encode
     from wp_data.core.profile import load_profile
     from wp_data.sources import recording
@@ -148,7 +149,7 @@ def main() -> None:
         ingest_runs = {}
         for w in args.workers:
             t, cpu = time.perf_counter(), cpu_seconds()
-            report = ingest([str(rec)], work / f"ours{w}", prof, workers=w, progress=True, encoder=settings)
+            report = ingest([str(rec)], work / f"ours{w}", prof, executor=Executor(workers=w), progress=True, encoder=settings)
             ours_s, ours_cpu = time.perf_counter() - t, cpu_seconds() - cpu
             ingest_runs[w] = {"s": ours_s, "x_realtime": recorded_s / ours_s, "x_pure_encode": ours_s / encode_s,
                               "cpu_s": ours_cpu if w == 1 else None, "cpu_x_pure_encode": ours_cpu / encode_cpu if w == 1 else None,

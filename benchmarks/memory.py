@@ -129,9 +129,10 @@ def run_stage(stage: str, path: Path, workers: int = 1) -> dict:
             path, load_profile(PROFILE), progress=False).report
         return {"episodes": report.episodes, "frames": report.frames, "findings": report.counts}
     from wp_data.ingest.run import ingest
+    from wp_data.core.executor import Executor
     out = Path(tempfile.mkdtemp(prefix="wp_bench_mem_")) / "ds"
     try:
-        report = ingest([str(path)], out, PROFILE, workers=workers, progress=False)
+        report = ingest([str(path)], out, PROFILE, executor=Executor(workers=workers), progress=False)
     finally:
         shutil.rmtree(out.parent, ignore_errors=True)
     return {"workers": workers, "episodes": report["totals"]["episodes_written"], "frames": report["totals"]["frames_written"],

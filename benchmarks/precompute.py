@@ -84,6 +84,7 @@ def main() -> None:
     from support.blob_episodes import blob_dataset, untrained_wam_dir
     from wp_data.cache.episode_worker import EpisodeWorker
     from wp_data.cache.precompute import PrecomputeOptions, precompute
+    from wp_data.core.executor import Executor
     from wp_data.wam.tiny import TinyWam
 
     episodes, length = (6, 60) if args.quick else (12, 100)
@@ -112,12 +113,12 @@ def main() -> None:
                 for workers in sorted({1, args.workers}):
                     timed(f"C_precompute_pipeline_workers{workers}", lambda: precompute(
                         dataset, str(wam_dir), tmp / f"cache{workers}_{rep}",
-                        PrecomputeOptions(batch_size=args.batch_size, workers=workers))["rows"])
+                        PrecomputeOptions(batch_size=args.batch_size), executor=Executor(workers=workers))["rows"])
                 timed("A_reference_per_frame", lambda: per_frame_reference(url, batches))
                 timed("B_our_client", lambda: ours_client(url, batches, args.batch_size))
                 timed("E_precompute_via_server", lambda: precompute(
-                    dataset, url, tmp / f"cache_ws_{rep}", PrecomputeOptions(batch_size=args.batch_size,
-                                                                             workers=args.workers))["rows"])
+                    dataset, url, tmp / f"cache_ws_{rep}", PrecomputeOptions(batch_size=args.batch_size),
+                    executor=Executor(workers=args.workers))["rows"])
         finally:
             proc.kill()
             proc.wait()

@@ -2,6 +2,7 @@
 # `wp-data run pipelines/demo.yaml [--preset quick] [--set name=value]`.
 # Every stage calls a library function with keyword arguments (`call`, `args`); a stage
 # whose call, arguments and inputs did not change is skipped.
+# `executor: {workers: N}` (or `{engine: ray}`) says where a stage's items run.
 # Variables: those below, {out} (the output folder) and {here} (this file's folder);
 # "{name}" alone keeps the variable's type (a number, a list).
 name: demo
@@ -39,7 +40,7 @@ stages:
       fmt: mcap
       seed: 0
       image_size: "{image_size}"
-      workers: "{workers}"
+      executor: {workers: "{workers}"}
       knobs: {camera_lag_ms: {agentview: 35, wrist: 5}, camera_jitter_ms: 3, drop_rate: 0.03, clock_offset_ms: 40}
     outputs: ["{out}/recordings/truth.json"]
     clean: ["{out}/recordings"]
@@ -67,7 +68,7 @@ stages:
       sources: ["{out}/recordings", "{out}/recordings_corrupt"]
       profile_path: "{here}/sim_mcap.yaml"
       out: "{out}/dataset"
-      workers: "{workers}"
+      executor: {workers: "{workers}"}
     outputs: ["{out}/dataset/meta/info.json"]
   - name: validate_dataset
     call: wp_data.validate.run:validate_to_files
@@ -88,13 +89,13 @@ stages:
       fmt: mcap
       seed: 1000
       image_size: "{image_size}"
-      workers: "{workers}"
+      executor: {workers: "{workers}"}
       knobs: {randomize: [camera, light, background]}
     outputs: ["{out}/wam_recordings/truth.json"]
     clean: ["{out}/wam_recordings"]
   - name: ingest_wam_corpus
     call: wp_data.ingest.run:ingest
-    args: {sources: ["{out}/wam_recordings"], profile_path: "{here}/sim_mcap.yaml", out: "{out}/wam_dataset", workers: "{workers}"}
+    args: {sources: ["{out}/wam_recordings"], profile_path: "{here}/sim_mcap.yaml", out: "{out}/wam_dataset", executor: {workers: "{workers}"}}
     outputs: ["{out}/wam_dataset/meta/info.json"]
   - name: wam_train
     call: wp_data.wam.training:train
@@ -106,7 +107,7 @@ stages:
     outputs: ["{out}/wam/heldout.json"]
   - name: precompute
     call: wp_data.cache.precompute:precompute
-    args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache", opts: {workers: 1}}
+    args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache"}
     outputs: ["{out}/prior_cache/manifest.json"]
   - name: shards
     call: wp_data.shards:build_shards
@@ -146,7 +147,7 @@ stages:
       episodes: "{eval_episodes}"
       horizon: "{eval_horizon}"
       out: "{out}/eval/priors"
-      workers: "{workers}"
+      executor: {workers: "{workers}"}
       videos: 1
       image_size: "{image_size}"
     outputs: ["{out}/eval/priors/results.json"]
@@ -160,7 +161,7 @@ stages:
       episodes: "{eval_episodes}"
       horizon: "{eval_horizon}"
       out: "{out}/eval/no_priors"
-      workers: "{workers}"
+      executor: {workers: "{workers}"}
       videos: 1
       image_size: "{image_size}"
     outputs: ["{out}/eval/no_priors/results.json"]

@@ -15,7 +15,7 @@ vars:
 stages:
   - name: ingest
     call: wp_data.ingest.run:ingest
-    args: {sources: ["{source}"], profile_path: "{profile}", out: "{out}/dataset", workers: "{workers}"}
+    args: {sources: ["{source}"], profile_path: "{profile}", out: "{out}/dataset", executor: {workers: "{workers}"}}
     outputs: ["{out}/dataset/meta/info.json"]
   - name: validate
     call: wp_data.validate.run:validate_to_files

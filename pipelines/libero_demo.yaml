@@ -96,7 +96,7 @@ stages:
     call: wp_data.sim.recording.libero_record:record_libero
     args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{episodes}", out: "{out}/recordings",
            image_size: "{image_size}", fmt: libero-hdf5, first_init: 10,
-           workers: "{workers}"}
+           executor: {workers: "{workers}"}}
     outputs: ["{out}/recordings/record.json"]
     clean: ["{out}/recordings"]
   - name: ingest
@@ -105,7 +105,7 @@ stages:
       sources: ["{out}/recordings/*.hdf5"]
       profile_path: "{here}/libero_hdf5.yaml"
       out: "{out}/dataset"
-      workers: "{workers}"
+      executor: {workers: "{workers}"}
     outputs: ["{out}/dataset/meta/info.json"]
   - name: validate_dataset
     call: wp_data.validate.run:validate_to_files
@@ -121,7 +121,7 @@ stages:
     call: wp_data.sim.recording.libero_record:record_libero
     args: {suite: "{suite}", task_ids: "{tasks}", episodes: "{wam_episodes}", out: "{out}/wam_recordings",
            image_size: "{image_size}", fmt: lerobot, randomize: "{wam_randomize}", randomize_max_level: 3,
-           first_init: 20, workers: "{workers}"}
+           first_init: 20, executor: {workers: "{workers}"}}
     outputs: ["{out}/wam_recordings/record.json"]
     clean: ["{out}/wam_recordings"]
   - name: wam_train
@@ -137,11 +137,11 @@ stages:
     args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_axis.json", tasks: "{check_tasks}",
            axes: "{eval_axes}", level: "{eval_level}", episodes: "{check_episodes}", first_init: 40,
            stride: "{check_stride}", image_size: "{image_size}",
-           workers: "{workers}"}
+           executor: {workers: "{workers}"}}
     outputs: ["{out}/wam_by_axis.json"]
   - name: precompute
     call: wp_data.cache.precompute:precompute
-    args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache", opts: {workers: 1}}
+    args: {dataset: "{out}/dataset", wam_source: "{out}/wam", out: "{out}/prior_cache"}
     outputs: ["{out}/prior_cache/manifest.json"]
   - name: shards
     call: wp_data.shards:build_shards
@@ -192,77 +192,77 @@ stages:
     call: wp_data.sim.evaluation.evaluate:evaluate
     args: {policy: "{out}/runs/none", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
-           out: "{out}/eval/none/{suite}", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval/none/{suite}", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval/none/{suite}/results.json"]
   - name: eval_latent
     call: wp_data.sim.evaluation.evaluate:evaluate
     args: {policy: "{out}/runs/latent", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
-           out: "{out}/eval/latent/{suite}", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval/latent/{suite}", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval/latent/{suite}/results.json"]
   - name: eval_action
     call: wp_data.sim.evaluation.evaluate:evaluate
     args: {policy: "{out}/runs/action", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
-           out: "{out}/eval/action/{suite}", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval/action/{suite}", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval/action/{suite}/results.json"]
   - name: eval_both
     call: wp_data.sim.evaluation.evaluate:evaluate
     args: {policy: "{out}/runs/both", wam: "{out}/wam", suite: "{suite}", tasks: "{eval_tasks}",
            axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}", horizon: "{eval_horizon}",
-           out: "{out}/eval/both/{suite}", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval/both/{suite}", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval/both/{suite}/results.json"]
   - name: eval_pro_none   # LIBERO-PRO: the same tasks with changed objects, positions, language
     call: wp_data.sim.evaluation.evaluate:evaluate_suites
     args: {policy: "{out}/runs/none", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/none",
-           workers: "{workers}", image_size: "{image_size}"}
+           executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/none"]
     clean: ["{out}/eval_pro/none"]
   - name: eval_pro_latent
     call: wp_data.sim.evaluation.evaluate:evaluate_suites
     args: {policy: "{out}/runs/latent", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/latent",
-           workers: "{workers}", image_size: "{image_size}"}
+           executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/latent"]
     clean: ["{out}/eval_pro/latent"]
   - name: eval_pro_action
     call: wp_data.sim.evaluation.evaluate:evaluate_suites
     args: {policy: "{out}/runs/action", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/action",
-           workers: "{workers}", image_size: "{image_size}"}
+           executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/action"]
     clean: ["{out}/eval_pro/action"]
   - name: eval_pro_both
     call: wp_data.sim.evaluation.evaluate:evaluate_suites
     args: {policy: "{out}/runs/both", wam: "{out}/wam", suites: "{pro_suites}", tasks: "{pro_tasks}",
            episodes: "{pro_episodes}", horizon: "{eval_horizon}", out: "{out}/eval_pro/both",
-           workers: "{workers}", image_size: "{image_size}"}
+           executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/both"]
     clean: ["{out}/eval_pro/both"]
   - name: eval_plus_none   # LIBERO-Plus: one trial per sampled task, per category and level
     call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
     args: {policy: "{out}/runs/none", suite: "{suite}", categories: "{plus_categories}",
            levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
-           out: "{out}/eval_plus/none", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval_plus/none", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_plus/none/results.json"]
   - name: eval_plus_latent
     call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
     args: {policy: "{out}/runs/latent", wam: "{out}/wam", suite: "{suite}", categories: "{plus_categories}",
            levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
-           out: "{out}/eval_plus/latent", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval_plus/latent", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_plus/latent/results.json"]
   - name: eval_plus_action
     call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
     args: {policy: "{out}/runs/action", wam: "{out}/wam", suite: "{suite}", categories: "{plus_categories}",
            levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
-           out: "{out}/eval_plus/action", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval_plus/action", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_plus/action/results.json"]
   - name: eval_plus_both
     call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
     args: {policy: "{out}/runs/both", wam: "{out}/wam", suite: "{suite}", categories: "{plus_categories}",
            levels: "{plus_levels}", per_category: "{plus_per_category}", horizon: "{eval_horizon}",
-           out: "{out}/eval_plus/both", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval_plus/both", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_plus/both/results.json"]
   # last but the summary: a stage's key chains on the one before, so a stage added here
   # leaves a finished run's stages up to date
@@ -270,7 +270,7 @@ stages:
     call: wp_data.sim.evaluation.wam_check:wam_error_by_category
     args: {wam: "{out}/wam", suite: "{suite}", out: "{out}/wam_by_category.json", categories: "{plus_categories}",
            levels: "{plus_levels}", per_category: "{plus_per_category}", first_init: 40,
-           stride: "{check_stride}", image_size: "{image_size}", workers: "{workers}"}
+           stride: "{check_stride}", image_size: "{image_size}", executor: {workers: "{workers}"}}
     outputs: ["{out}/wam_by_category.json"]
   # the LeRobot peer: ACT by lerobot-train on the same dataset, given the wall-clock seconds
   # train_both took, evaluated on the same trials as the four (no WAM)
@@ -285,21 +285,21 @@ stages:
     call: wp_data.sim.evaluation.evaluate:evaluate
     args: {policy: "lerobot:{out}/runs/lerobot_act/train/checkpoints/last/pretrained_model", suite: "{suite}",
            tasks: "{eval_tasks}", axes: "{eval_axes}", levels: "{eval_level}", episodes: "{eval_episodes}",
-           horizon: "{eval_horizon}", out: "{out}/eval/lerobot_act/{suite}", workers: "{workers}",
+           horizon: "{eval_horizon}", out: "{out}/eval/lerobot_act/{suite}", executor: {workers: "{workers}"},
            image_size: "{image_size}"}
     outputs: ["{out}/eval/lerobot_act/{suite}/results.json"]
   - name: eval_pro_lerobot
     call: wp_data.sim.evaluation.evaluate:evaluate_suites
     args: {policy: "lerobot:{out}/runs/lerobot_act/train/checkpoints/last/pretrained_model", suites: "{pro_suites}",
            tasks: "{pro_tasks}", episodes: "{pro_episodes}", horizon: "{eval_horizon}",
-           out: "{out}/eval_pro/lerobot_act", workers: "{workers}", image_size: "{image_size}"}
+           out: "{out}/eval_pro/lerobot_act", executor: {workers: "{workers}"}, image_size: "{image_size}"}
     outputs: ["{out}/eval_pro/lerobot_act"]
     clean: ["{out}/eval_pro/lerobot_act"]
   - name: eval_plus_lerobot
     call: wp_data.sim.evaluation.libero_plus_eval:evaluate_plus
     args: {policy: "lerobot:{out}/runs/lerobot_act/train/checkpoints/last/pretrained_model", suite: "{suite}",
            categories: "{plus_categories}", levels: "{plus_levels}", per_category: "{plus_per_category}",
-           horizon: "{eval_horizon}", out: "{out}/eval_plus/lerobot_act", workers: "{workers}",
+           horizon: "{eval_horizon}", out: "{out}/eval_plus/lerobot_act", executor: {workers: "{workers}"},
            image_size: "{image_size}"}
     outputs: ["{out}/eval_plus/lerobot_act/results.json"]
   - name: summary

@@ -28,7 +28,7 @@ stages:
     outputs: ["{out}/validation/recordings.json"]
   - name: ingest
     call: wp_data.ingest.run:ingest
-    args: {sources: ["{recordings}"], profile_path: "{profile}", out: "{out}/dataset", workers: "{workers}"}
+    args: {sources: ["{recordings}"], profile_path: "{profile}", out: "{out}/dataset", executor: {workers: "{workers}"}}
     inputs: ["{recordings}"]
     outputs: ["{out}/dataset/meta/info.json"]
   - name: validate_dataset          # the gate: an error-level finding stops the pipeline here
@@ -72,5 +72,5 @@ stages:
       levels: 1-5
       episodes: 10
       out: "{out}/eval"
-      workers: "{workers}"
+      executor: {workers: "{workers}"}
     outputs: ["{out}/eval/results.json"]

@@ -1,6 +1,7 @@
 """The executor: a stage's items run here or in a pool, come back in item order, a UserError
-keeps its message and exit code, every process runs the stage's setup once, workers are
-capped by the work and the machine, and pool children die with their parent (kill -9)."""
+keeps its message and exit code, every process opens the stage's per-worker resource once
+(the caller's own serves this process), workers are capped by the work and the machine, and
+pool children die with their parent (kill -9)."""
 from __future__ import annotations
 
 import ast
@@ -18,10 +19,9 @@ import pytest
 
 from wp_data.core.errors import UserError
 from wp_data.core import executor
-from wp_data.core.executor import Executor, prefetch
+from wp_data.core.executor import Executor, PerWorker, prefetch
 
 PACKAGE = Path(__file__).resolve().parents[1] / "wp_data"
-_SETUP: dict = {}
 
 
 def _slow_square(i: int, delay: float) -> int:
@@ -35,14 +35,25 @@ def _refuse(i: int) -> int:
     return i
 
 
-def _mark_setup(folder: str, tag: str) -> None:
-    """A stage's setup: remember `tag`, and leave one file per process that ran it."""
-    _SETUP["tag"] = tag
-    Path(folder, f"setup_{os.getpid()}").touch()
+class _Resource:
+    """A stage's per-worker resource: its `tag`, one file per process that opened one, and
+    whether it was closed."""
+
+    def __init__(self, folder: str, tag: str):
+        self.tag, self.closed = tag, False
+        Path(folder, f"setup_{os.getpid()}").touch()
+
+    def close(self) -> None:
+        self.closed = True
 
 
-def _tagged(i: int) -> tuple[int, str, int]:
-    return i, _SETUP["tag"], os.getpid()
+def _mark(folder: str, tag: str) -> PerWorker:
+    return PerWorker(_Resource, (folder, tag))
+
+
+def _tagged(resource: _Resource, i: int) -> tuple[int, str, int]:
+    assert not resource.closed
+    return i, resource.tag, os.getpid()
 
 
 def _started(folder: Path) -> set[int]:
@@ -63,17 +74,16 @@ def test_a_user_error_keeps_its_message_and_exit_code(workers):
     assert e.value.exit_code == 3
 
 
-def test_setup_runs_once_in_every_process_that_runs_items(tmp_path):
-    got = list(Executor(workers=2).map(_tagged, [(i,) for i in range(5)], setup=_mark_setup,
-                                       setup_args=(str(tmp_path), "wam")))
+def test_the_resource_opens_once_in_every_process_that_runs_items(tmp_path):
+    got = list(Executor(workers=2).map(_tagged, [(i,) for i in range(5)], worker=_mark(str(tmp_path), "wam")))
     assert [g[:2] for g in got] == [(i, "wam") for i in range(5)]
     assert {pid for _, _, pid in got} <= _started(tmp_path)
     assert os.getpid() not in _started(tmp_path)   # the pool's children, not this process
 
 
-def test_the_parent_works_too_and_sets_up_first(tmp_path):
-    got = list(Executor(workers=2).map(_tagged, [(i,) for i in range(6)], setup=_mark_setup,
-                                       setup_args=(str(tmp_path), "policy"), parent_works=True))
+def test_the_parent_works_too_and_opens_its_resource_first(tmp_path):
+    got = list(Executor(workers=2).map(_tagged, [(i,) for i in range(6)], worker=_mark(str(tmp_path), "policy"),
+                                       parent_works=True))
     assert [g[:2] for g in got] == [(i, "policy") for i in range(6)]
     assert os.getpid() in _started(tmp_path) and len(_started(tmp_path)) == 2   # here + one child
 
@@ -84,13 +94,13 @@ def test_workers_are_capped_by_the_work_and_the_machine(tmp_path, caplog):
     one = tmp_path / "one"
     one.mkdir()
     # eval --workers 6 --episodes 1: no pool at all, the item runs here
-    got = list(Executor(workers=6).map(_tagged, [(0,)], setup=_mark_setup, setup_args=(str(one), "sim")))
+    got = list(Executor(workers=6).map(_tagged, [(0,)], worker=_mark(str(one), "sim")))
     assert got == [(0, "sim", os.getpid())] and _started(one) == {os.getpid()}
-    list(Executor(workers=6).map(_tagged, [(1,)], setup=_mark_setup, setup_args=(str(one), "sim")))
+    list(Executor(workers=6).map(_tagged, [(1,)], worker=_mark(str(one), "sim")))
     assert sum("capped to 1" in r.message for r in caplog.records) == 1   # once, however many batches
     two = tmp_path / "two"
     two.mkdir()
-    list(Executor(workers=6).map(_tagged, [(0,), (1,)], setup=_mark_setup, setup_args=(str(two), "sim")))
+    list(Executor(workers=6).map(_tagged, [(0,), (1,)], worker=_mark(str(two), "sim")))
     assert 1 <= len(_started(two)) <= min(2, os.cpu_count() or 1)
     assert Executor(workers=6).processes(3) == min(3, os.cpu_count() or 1)
 
@@ -102,9 +112,33 @@ def test_bad_options_are_refused():
         Executor(engine="slurm")
 
 
-def test_in_process_form_is_the_local_engines_choice():
-    got = Executor(workers=4).map(_refuse, [(0,), (1,)], in_process=lambda: iter(["here"]))
-    assert list(got) == ["here"]
+def test_the_callers_own_resource_serves_every_item_here_and_stays_open(tmp_path):
+    mine = _Resource(str(tmp_path), "reader")
+    got = list(Executor(workers=4).map(_tagged, [(i,) for i in range(3)],
+                                       worker=PerWorker(_Resource, (str(tmp_path), "other"), here=mine)))
+    assert got == [(i, "reader", os.getpid()) for i in range(3)]
+    assert not mine.closed and _started(tmp_path) == {os.getpid()}   # no pool, nothing else opened
+
+
+def test_a_resource_opened_here_is_closed_when_its_items_are_done(tmp_path):
+    opened = []
+
+    class Kept(_Resource):
+        def __init__(self, *args):
+            super().__init__(*args)
+            opened.append(self)
+
+    assert [g[1] for g in Executor().map(_tagged, [(0,), (1,)], worker=PerWorker(Kept, (str(tmp_path), "sim")))] == ["sim"] * 2
+    assert len(opened) == 1 and opened[0].closed
+
+
+def test_a_resource_that_streams_runs_this_processs_items_itself(tmp_path):
+    class Streaming(_Resource):
+        def stream(self, items):   # e.g. decode ahead in threads while the WAM infers
+            return iter([(i, "streamed") for i, in items])
+
+    got = Executor(workers=4).map(_tagged, [(0,), (1,)], worker=PerWorker(_Resource, (), here=Streaming(str(tmp_path), "x")))
+    assert list(got) == [(0, "streamed"), (1, "streamed")]
 
 
 def test_prefetch_keeps_order_and_bounds_the_read_ahead():
@@ -150,17 +184,17 @@ def _alive(pid: int) -> bool:
 DRIVER = textwrap.dedent("""
     import os, sys, time
     from pathlib import Path
-    from wp_data.core.executor import Executor
+    from wp_data.core.executor import Executor, PerWorker
 
-    def setup(folder):
+    def opened(folder):
         Path(folder, f"child_{os.getpid()}").touch()
 
-    def slow(i):
+    def slow(resource, i):
         time.sleep(600)
 
     if __name__ == "__main__":
         folder, start = sys.argv[1], sys.argv[2]
-        for _ in Executor(workers=2).map(slow, [(0,), (1,)], setup=setup, setup_args=(folder,), start=start):
+        for _ in Executor(workers=2).map(slow, [(0,), (1,)], worker=PerWorker(opened, (folder,)), start=start):
             pass
 """)
 

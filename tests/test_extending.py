@@ -89,7 +89,7 @@ def test_the_added_source_ingests_npz_episodes_into_a_dataset(tmp_path, registri
         write_npz_episode(tmp_path / "episodes" / f"ep{i}.npz", T=12, seed=i)
     np.savez(tmp_path / "episodes" / "broken.npz", fps=10.0, task="x")  # no arrays: quarantined, named
 
-    report = ingest([str(tmp_path / "episodes" / "*.npz")], tmp_path / "data", workers=1, progress=False,
+    report = ingest([str(tmp_path / "episodes" / "*.npz")], tmp_path / "data", progress=False,
                     use_videos=False)
     assert "broken.npz" in str(report)
     reader = DatasetReader(tmp_path / "data")

@@ -14,6 +14,7 @@ import pytest
 from support.factories import write_lerobot_v21, write_lerobot_v30, write_libero_hdf5
 from wp_data.core.errors import UserError
 from wp_data.ingest.run import ingest
+from wp_data.core.executor import Executor
 
 ROOT = Path(__file__).resolve().parents[1]
 LIBERO_PROFILE = ROOT / "pipelines" / "libero_hdf5.yaml"
@@ -45,7 +46,7 @@ def libero(tmp_path_factory):
                                seed=2, instruction=None),
     }
     out = tmp_path_factory.mktemp("out") / "libero"
-    report = ingest([str(src)], out, LIBERO_PROFILE, workers=2, progress=False, segment_size=2)
+    report = ingest([str(src)], out, LIBERO_PROFILE, executor=Executor(workers=2), progress=False, segment_size=2)
     return src, out, report, truth
 
 

@@ -14,6 +14,7 @@ from test_ingest import CODEC_TOL, LIBERO_PROFILE, as_hwc_uint8, frames_of, load
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.ingest.run import ingest
+from wp_data.core.executor import Executor
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +53,8 @@ def test_parent_and_pool_write_the_same_data_as_one_worker(src, tmp_path):
     d, _ = src
     one = tmp_path / "one"
     two = tmp_path / "two"
-    ingest([str(d)], one, LIBERO_PROFILE, workers=1, progress=False, segment_size=1)
-    ingest([str(d)], two, LIBERO_PROFILE, workers=2, progress=False, segment_size=1)
+    ingest([str(d)], one, LIBERO_PROFILE, progress=False, segment_size=1)
+    ingest([str(d)], two, LIBERO_PROFILE, executor=Executor(workers=2), progress=False, segment_size=1)
     for rel in ("data/chunk-000/file-000.parquet", "meta/tasks.parquet"):
         assert pq.read_table(one / rel).equals(pq.read_table(two / rel)), rel
     assert (one / "meta" / "stats.json").read_text() == (two / "meta" / "stats.json").read_text()

@@ -17,6 +17,7 @@ from wp_data.cli import main
 from wp_data.ingest.run import ingest
 from wp_data.core.profile import load_profile
 from wp_data.validate.run import RunOptions, validate
+from wp_data.core.executor import Executor
 
 ray = pytest.importorskip("ray")
 pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
@@ -51,7 +52,7 @@ def ingested(tmp_path_factory):
     write_libero_hdf5(src / "b_demo.hdf5", 1, T=12, seed=2, noop_steps=2)
     out = tmp_path_factory.mktemp("ingest")
     reports = {engine: ingest([str(src)], out / engine, LIBERO_PROFILE, progress=False, segment_size=1,
-                              engine=engine) for engine in ("local", "ray")}
+                              executor=Executor(engine)) for engine in ("local", "ray")}
     return out / "local", out / "ray", reports
 
 
@@ -69,7 +70,7 @@ def test_ingest_equals_local_byte_for_byte(ingested):
 
 def test_validate_equals_local(ingested, tmp_path):
     dataset = ingested[0]
-    local, remote = validate(dataset, progress=False), validate(dataset, progress=False, options=RunOptions(engine="ray"))
+    local, remote = validate(dataset, progress=False), validate(dataset, progress=False, options=RunOptions(executor=Executor("ray")))
     assert local.report.model_dump() == remote.report.model_dump()
     assert local.report.episodes == 3 and local.report.findings      # the toys trip some checks
     for field in ("lengths", "thumbs", "action_names"):
@@ -88,7 +89,7 @@ def test_validate_recordings_equals_local(tmp_path):
         write_teleop_recording(tmp_path / f"teleop{i}.mcap", "mcap", seconds=2.0, episodes=2, size=(24, 32),
                                texture=True, defects=defects, seed=3 + i)
     profile = load_profile(ROOT / "pipelines" / "teleop_ros2_panda.yaml")
-    local, remote = (validate(tmp_path, profile, progress=False, options=RunOptions(engine=e)) for e in ("local", "ray"))
+    local, remote = (validate(tmp_path, profile, progress=False, options=RunOptions(executor=Executor(e))) for e in ("local", "ray"))
     assert local.report.model_dump() == remote.report.model_dump()
     assert local.report.episodes == 4 and {f.check for f in local.report.findings} >= {"FRAME_DROP"}
     assert local.evidence.skew_ms.keys() == remote.evidence.skew_ms.keys() and local.evidence.gaps.keys()

@@ -105,6 +105,7 @@ def test_progress_moves_as_trials_end(monkeypatch):
     import tqdm
     from wp_data.sim.evaluation.evaluate import run_trials
     from wp_data.sim.evaluation.plan import EvalConfig
+    from wp_data.core.executor import Executor
     calls = []
 
     class Bar:
@@ -122,7 +123,7 @@ def test_progress_moves_as_trials_end(monkeypatch):
 
     monkeypatch.setattr(tqdm, "tqdm", Bar)
     trials = plan_trials(["lift"], ["none"], [0], 3)
-    records, _ = run_trials(EvalConfig(policy="zero", horizon=3), trials, workers=2)
+    records, _ = run_trials(EvalConfig(policy="zero", horizon=3), trials, Executor(workers=2))
     assert [r["episode"] for r in records] == [0, 1, 2]
     assert calls.count("update") == 3
     # the parent's trial (the last) ends before any record is handed on in order

@@ -2,18 +2,21 @@
 
 An `EpisodeWorker` holds one dataset reader and one WAM (embedded, or a server connection)
 and turns an episode into its priors: decode every frame once, feed the WAM through the
-WAM input transform, check the answer's shapes (the driver checks the values). A worker
-away from the driver (a Ray actor) opens its own with `open_worker` and computes episodes
-with `episode_priors`.
+WAM input transform, check the answer's shapes (the driver checks the values). It is the
+executor's per-worker resource: a Ray actor opens its own; the driver's, holding the WAM
+precompute opened, streams the episodes with decoding threads ahead of the WAM.
 """
 from __future__ import annotations
 
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from wp_data.cache.prior_cache import DEFAULT_SHARD_ROWS
 from wp_data.core.errors import UserError, check_range
+from wp_data.core.executor import prefetch
 from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.wam.interface import Wam, WamBatch, WamOutput, WamSpec, check_wam_output
@@ -25,8 +28,6 @@ from wp_data.wam.transform import WamInputTransform, input_transform
 @dataclass
 class PrecomputeOptions:
     batch_size: int = 32
-    workers: int = 1
-    engine: str = "local"                 # local | ray
     episodes: list[int] | None = None
     views: dict[str, str] = field(default_factory=dict)   # WAM view -> dataset image key
     state_key: str = "observation.state"
@@ -82,7 +83,8 @@ class EpisodeWorker:
     """Loads (decodes) and infers whole episodes: one reader and one WAM or server connection."""
 
     def __init__(self, dataset: str, wam_source: str, opts: PrecomputeOptions, wam: Wam | None = None,
-                 reader: DatasetReader | None = None):
+                 reader: DatasetReader | None = None, decode_threads: int = 1):
+        self.dataset, self.decode_threads = dataset, decode_threads
         self.reader = reader or open_dataset(dataset, verify=False)   # precompute() verified it
         if opts.threads:
             import torch
@@ -109,19 +111,32 @@ class EpisodeWorker:
     def __call__(self, ep: int) -> tuple[int, WamOutput]:
         return ep, self.infer(ep, self.load(ep))
 
+    def stream(self, items: list[tuple[int]]) -> Iterator[tuple[int, WamOutput]]:
+        """Episodes in order. `decode_threads` threads decode ahead (PyAV releases the GIL)
+        while this thread feeds the WAM, one episode after another, so inference never waits
+        on video; at most threads + 1 decoded episodes wait (prefetch's window)."""
+        local = threading.local()
+        # this thread never decodes: the first decode thread takes this reader (opening one
+        # reads all episode metadata, a real share of a small dataset's run); the others open theirs
+        spare, lock = [self.reader], threading.Lock()
+
+        def load(ep: int) -> WamBatch:
+            mine = getattr(local, "reader", None)
+            if mine is None:   # parquet/video readers are not shared between threads
+                with lock:
+                    mine = spare.pop() if spare else None
+                mine = local.reader = mine or open_dataset(self.dataset, verify=False)   # precompute() verified it
+            return self.load(ep, mine)
+
+        episodes = [ep for ep, in items]
+        threads = max(1, self.decode_threads)
+        for ep, batch in zip(episodes, prefetch(load, episodes, ahead=threads + 1, threads=threads)):
+            yield ep, self.infer(ep, batch)
+
     def close(self) -> None:
         if self._owned:
             self.wam.close()
 
 
-_WORKER: EpisodeWorker | None = None   # this process's own, opened by open_worker
-
-
-def open_worker(dataset: str, wam_source: str, opts: PrecomputeOptions) -> None:
-    """Executor setup: this process's EpisodeWorker (its own reader and WAM)."""
-    global _WORKER
-    _WORKER = EpisodeWorker(dataset, wam_source, opts)
-
-
-def episode_priors(ep: int) -> tuple[int, WamOutput]:
-    return _WORKER(ep)
+def episode_priors(worker: EpisodeWorker, ep: int) -> tuple[int, WamOutput]:
+    return worker(ep)

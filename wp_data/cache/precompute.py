@@ -15,19 +15,17 @@ from __future__ import annotations
 import json
 import logging
 import sys
-import threading
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from wp_data.cache.episode_worker import (EpisodeWorker, PrecomputeOptions, dataset_transform, dataset_views,
-                                          episode_priors, open_worker)
+                                          episode_priors)
 from wp_data.cache.prior_cache import (MANIFEST, SHARD_DIR, CacheWriter, Preprocessing, WamIdentity,
                                        complete_shards, dataset_identity, read_manifest, row_dtype)
 from wp_data.core.errors import UserError
-from wp_data.core.executor import Executor, prefetch
+from wp_data.core.executor import Executor, PerWorker
 from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.core.outputs import (MARKER, check_writable, claim_output, mark_output, read_marker, remove_output,
@@ -41,35 +39,6 @@ __all__ = ["PrecomputeOptions", "precompute", "parse_views"]
 log = logging.getLogger(__name__)
 PLAN = ".precompute_plan.json"
 COMMAND = "precompute"
-
-
-# ----------------------------------------------------------------------------- engines
-
-def run_local(dataset: str, wam_source: str, episodes: list[int], opts: PrecomputeOptions,
-              wam: Wam | None = None, reader: DatasetReader | None = None) -> Iterator[tuple[int, WamOutput]]:
-    """Episodes in order. `workers` threads decode ahead (PyAV releases the GIL) while this
-    thread feeds the WAM, one episode after another, so inference never waits on video; at
-    most workers + 1 decoded episodes wait (the window below is the bounded queue)."""
-    worker = EpisodeWorker(dataset, wam_source, opts, wam=wam, reader=reader)
-    local = threading.local()
-    # this thread never decodes: the first decode thread takes its reader (opening one
-    # reads all episode metadata, a real share of a small dataset's run); the others open theirs
-    spare, lock = [worker.reader], threading.Lock()
-
-    def load(ep: int):
-        mine = getattr(local, "reader", None)
-        if mine is None:   # parquet/video readers are not shared between threads
-            with lock:
-                mine = spare.pop() if spare else None
-            mine = local.reader = mine or open_dataset(dataset, verify=False)   # precompute() verified it
-        return worker.load(ep, mine)
-
-    threads = max(1, opts.workers)
-    try:
-        for ep, batch in zip(episodes, prefetch(load, episodes, ahead=threads + 1, threads=threads)):
-            yield ep, worker.infer(ep, batch)
-    finally:
-        worker.close()
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -122,15 +91,16 @@ def _start(out: Path, plan: dict, total: int, dtype: np.dtype, shard_rows: int) 
 
 
 def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: PrecomputeOptions | None = None,
-               wam: Wam | None = None, overwrite: bool = False) -> dict:
+               wam: Wam | None = None, overwrite: bool = False, executor: Executor = Executor()) -> dict:
     """Build the prior cache of `dataset` with the WAM at `wam_source` (dir or ws:// URL); returns the manifest.
 
-    `wam`: an open WAM to use instead of opening `wam_source` (local engine). A second run
+    `executor`: the local engine runs one WAM here, with `workers` threads decoding ahead;
+    Ray runs a WAM per worker. `wam`: an open WAM to use instead of opening `wam_source`
+    (local engine). A second run
     into the same `out` refuses at once, naming the holder; an `out` holding anything but
     this run's own cache (in progress or finished) is refused unless `overwrite`.
     """
     opts = opts or PrecomputeOptions()
-    Executor(opts.engine, opts.workers)   # a bad --engine or --workers is refused before any work
     dataset, out = str(dataset), Path(out)
     # verified (swapped cameras, NaN rows, lying shapes refused); an unknown episode is a clear error
     reader = open_dataset(dataset, episodes=sorted(opts.episodes) if opts.episodes else None)
@@ -142,10 +112,10 @@ def precompute(dataset: str | Path, wam_source: str, out: str | Path, opts: Prec
         (read_marker(out) or {}).get("command", COMMAND) == COMMAND
     with claim_output(out, COMMAND, inputs, overwrite, recognised=ours) as out:
         if wam is not None:
-            return _build(reader, wam_source, out, episodes, opts, wam, overwrite)
+            return _build(reader, wam_source, out, episodes, opts, wam, overwrite, executor)
         with opts.open_wam(wam_source) as opened:
             _require_views(reader, opened.spec, opts.views, wam_source)
-            return _build(reader, wam_source, out, episodes, opts, opened, overwrite)
+            return _build(reader, wam_source, out, episodes, opts, opened, overwrite, executor)
 
 
 def _require_views(reader: DatasetReader, spec: WamSpec, given: dict[str, str], wam_source: str) -> None:
@@ -159,7 +129,7 @@ def _require_views(reader: DatasetReader, spec: WamSpec, given: dict[str, str], 
 
 
 def _build(reader: DatasetReader, wam_source: str, out: Path, episodes: list[int], opts: PrecomputeOptions,
-           wam: Wam, overwrite: bool) -> dict:
+           wam: Wam, overwrite: bool, executor: Executor) -> dict:
     dataset = str(reader.root)
     spec = wam.spec
     identity = wam_identity(spec, dataset_transform(reader, spec, opts))
@@ -192,9 +162,9 @@ def _build(reader: DatasetReader, wam_source: str, out: Path, episodes: list[int
         # here: one WAM, `workers` threads decoding ahead; elsewhere (Ray actors) each worker
         # opens its own WAM, with threads=1 as the workers already run side by side
         worker_opts = PrecomputeOptions(**{**opts.__dict__, "threads": opts.threads or 1})
-        results = Executor(opts.engine, opts.workers).map(
-            episode_priors, [(ep,) for ep in eps], setup=open_worker, setup_args=(dataset, wam_source, worker_opts),
-            in_process=lambda: run_local(dataset, wam_source, eps, opts, wam=wam, reader=reader))
+        here = EpisodeWorker(dataset, wam_source, opts, wam=wam, reader=reader, decode_threads=executor.workers)
+        results = executor.map(episode_priors, [(ep,) for ep in eps],
+                               worker=PerWorker(EpisodeWorker, (dataset, wam_source, worker_opts), here=here))
         for (ep, first, n), (got_ep, priors) in zip(todo, results):
             assert got_ep == ep
             with np.errstate(over="ignore"):   # past float16's range becomes inf, which the gate names

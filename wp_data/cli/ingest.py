@@ -5,8 +5,7 @@ import json
 import sys
 
 from wp_data.cli import output_path
-from wp_data.cli import ranges
-from wp_data.core.executor import ENGINES
+from wp_data.cli import engine, ranges
 
 
 def _ingest(args) -> int:
@@ -15,11 +14,11 @@ def _ingest(args) -> int:
     from wp_data.core.outputs import own_output
     if own_output(Path(args.out), "ingest"):
         print(f"{args.out}: replacing the dataset an earlier ingest wrote there", file=sys.stderr)
-    report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id, workers=args.workers,
+    report = ingest(args.sources, args.out, args.profile, repo_id=args.repo_id,
                     strict=args.strict, use_videos=False if args.images else None,
                     segment_size=args.segment_size, overwrite=args.overwrite,
                     encoder={"vcodec": args.vcodec, "preset": args.preset, "crf": args.crf, "g": args.gop},
-                    engine=args.engine)
+                    executor=engine.executor(args))
     t = report["totals"]
     print(f"wrote {t['episodes_written']} episodes, {t['frames_written']} frames to {report['out']}"
           f" ({t['episodes_quarantined']} quarantined; see ingest_report.json)")
@@ -61,14 +60,13 @@ def register(cli) -> None:
     p.add_argument("--repo-id", default="local/dataset")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that is not an earlier ingest's output (never an input)")
-    p.add_argument("--workers", type=ranges.workers, default=1, help="episodes in parallel (processes)")
     p.add_argument("--strict", action="store_true", help="exit 2 on any quarantined episode, write nothing")
     p.add_argument("--images", action="store_true", help="store image features as images, not video")
     p.add_argument("--segment-size", type=ranges.positive_int, default=None,
                    help="episodes per staged segment, the unit of parallelism and resume "
                         "(default: about an eighth of the episodes, at most 16)")
-    p.add_argument("--engine", choices=ENGINES, default="local",
-                   help="ray: segments in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
+    engine.add_flags(p, workers="segments of episodes in parallel (processes)",
+                     engine="ray: segments in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
     v = p.add_argument_group("video encoder (defaults: LeRobot's, libsvtav1 preset 12 crf 30 gop 2)")
     v.add_argument("--vcodec", choices=["libsvtav1", "h264", "hevc"], help="video codec")
     v.add_argument("--preset", type=ranges.encoder_preset, help="speed preset: 0-13 for libsvtav1, ultrafast..veryslow for h264/hevc")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wp_data.cli import output_path, ranges
+from wp_data.cli import engine, output_path, ranges
 from wp_data.core.errors import UserError
 
 
@@ -48,7 +48,7 @@ def _record_libero(args: argparse.Namespace) -> int:
         raise UserError(f"--suite/--tasks: {e}") from None
     summary = record_libero(args.suite, task_ids, args.episodes, Path(args.out), image_size=args.image_size or 128,
                             fmt=fmt, randomize=tuple(_split(args.randomize or "")),
-                            randomize_max_level=args.randomize_max_level, workers=args.workers)
+                            randomize_max_level=args.randomize_max_level, executor=engine.executor(args))
     short = [t for t in summary["tasks"] if t["demos"] < args.episodes]
     for t in summary["tasks"]:
         ok = sum(r["success"] for r in t["tried"])
@@ -73,8 +73,8 @@ def _record(args: argparse.Namespace) -> int:
                   invert_gripper=args.invert_gripper, randomize=tuple(_split(args.randomize or "")),
                   randomize_max_level=args.randomize_max_level)
     truth = record(args.task, args.episodes, Path(args.out), args.format, seed=args.seed,
-                   workers=args.workers, image_size=args.image_size or 64, knobs=knobs,
-                   keep_failed=args.keep_failed, fps=args.fps or 20)
+                   image_size=args.image_size or 64, knobs=knobs, keep_failed=args.keep_failed,
+                   fps=args.fps or 20, executor=engine.executor(args))
     kept = len(truth["episodes"])
     print(f"recorded {kept} {args.task} episode(s) as {args.format} in {args.out} "
           f"({len(truth['discarded'])} failed attempt(s) discarded); truth in {args.out}/truth.json")
@@ -98,7 +98,7 @@ def _eval_plus(args: argparse.Namespace) -> int:
     _check_priors(args.policy, args.wam, args.no_priors)
     result = plus.evaluate_plus(args.policy, args.out, args.suite, categories=args.categories, levels=args.levels,
                                 per_category=None if args.all else (args.tasks_per_category or 10), seed=args.seed,
-                                workers=args.workers, wam=args.wam, image_size=args.image_size, replan=args.replan,
+                                executor=engine.executor(args), wam=args.wam, image_size=args.image_size, replan=args.replan,
                                 horizon=args.horizon, render_all=args.render_all, overwrite=args.overwrite,
                                 videos=args.video)
     t = result["total"]
@@ -118,7 +118,7 @@ def _eval(args: argparse.Namespace) -> int:
     _check_priors(args.policy, args.wam, args.no_priors)
     from wp_data.sim.evaluation.evaluate import evaluate
     result = evaluate(args.policy, args.out, tasks=_split(args.tasks) if args.tasks else None, axes=_split(args.axes),
-                      levels=args.levels, episodes=args.episodes, workers=args.workers, videos=args.video,
+                      levels=args.levels, episodes=args.episodes, executor=engine.executor(args), videos=args.video,
                       wam=args.wam, image_size=args.image_size, replan=args.replan, render_all=args.render_all,
                       horizon=args.horizon, seed=args.seed, suite=args.suite,
                       overwrite=args.overwrite, first_init=args.first_init)
@@ -160,7 +160,7 @@ def register(cli) -> None:
     p.add_argument("--format", default=None, choices=["mcap", "rosbag1", "rosbag2", "lerobot", "libero-hdf5"],
                    help="default mcap (libero-hdf5 with --suite)")
     p.add_argument("--seed", type=ranges.seed, default=0)
-    p.add_argument("--workers", type=ranges.workers, default=1)
+    engine.add_flags(p, workers="episodes (with --suite: tasks) recorded in parallel (processes)")
     p.add_argument("--image-size", type=ranges.image_size, default=None, help="default 64 (128 with --suite)")
     p.add_argument("--fps", type=ranges.int_in(1, 1000), default=None,
                    help="control and camera rate: 10, 20 (default) or 30; joint states stay at 100 Hz")
@@ -204,7 +204,7 @@ def register(cli) -> None:
     p.add_argument("--tasks-per-category", type=ranges.positive_int, default=None, metavar="N",
                    help="with --benchmark libero-plus: N buildable tasks per category drawn with --seed (default 10)")
     p.add_argument("--all", action="store_true", help="with --benchmark libero-plus: every buildable task")
-    p.add_argument("--workers", type=ranges.workers, default=1)
+    engine.add_flags(p, workers="trials in parallel (processes, this one among them), each with its own envs and policy")
     p.add_argument("--video", type=ranges.count(0, 1000), default=0, metavar="K", help="save K rollout videos")
     p.add_argument("--replan", type=ranges.horizon, default=None, metavar="N",
                    help="execute N actions of each chunk before re-querying (default: the whole chunk)")

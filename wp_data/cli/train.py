@@ -5,8 +5,7 @@ import argparse
 from pathlib import Path
 
 from wp_data.cli import output_path
-from wp_data.cli import ranges
-from wp_data.core.executor import ENGINES
+from wp_data.cli import engine, ranges
 
 
 def register(cli) -> None:
@@ -25,8 +24,7 @@ def register(cli) -> None:
                    help="action dims left unscaled, each already within [-1, 1], e.g. 6 or 6,13; 'none' for none "
                         "(default: the dims whose feature name says gripper, when within [-1, 1])")
     p.add_argument("--overwrite", action="store_true", help="replace an --out that is not an earlier shards build")
-    p.add_argument("--engine", choices=ENGINES, default="local",
-                   help="ray: episodes decoded in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
+    engine.add_flags(p, engine="ray: episodes decoded in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
 
     p = cli.add("verify", _shards_verify, "recompute the sha256 of every shard file", group="shards")
     p.add_argument("shards", type=Path)
@@ -53,7 +51,8 @@ def _shards_build(args: argparse.Namespace) -> int:
     m = build_shards(args.dataset, args.out, cache=args.cache, image_size=args.image_size, horizon=args.horizon,
                      views=args.views.split(",") if args.views else None,
                      norm=NormSpec(mode=args.norm, action_skip=args.action_skip),
-                     rows_per_shard=args.rows_per_shard, overwrite=args.overwrite, engine=args.engine)
+                     rows_per_shard=args.rows_per_shard, overwrite=args.overwrite,
+                     executor=engine.executor(args))
     print(f"{args.out}: {m.rows} rows, {len(m.shards)} shards, views {m.views}, K={m.horizon}, "
           f"{m.image_size}px, priors {'yes' if m.latent_shape else 'no'}")
     print(f"unscaled action dims {m.normalization.action_skip} ({m.normalization.skip_from})")

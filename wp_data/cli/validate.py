@@ -1,8 +1,7 @@
 """`wp-data validate TARGET`: the thin shell over `wp_data.validate.run.validate_to_files`."""
 from __future__ import annotations
 
-from wp_data.cli import output_path, ranges
-from wp_data.core.executor import ENGINES
+from wp_data.cli import engine, output_path, ranges
 
 
 def register(cli) -> None:
@@ -24,8 +23,8 @@ def register(cli) -> None:
                    help="validate a seeded random subset of N episodes (recording files for a folder)")
     p.add_argument("--seed", type=ranges.seed, default=0, help="the --sample seed (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--engine", choices=ENGINES, default="local",
-                   help="ray: a dataset's episodes checked in parallel on a Ray cluster (RAY_ADDRESS), else on a local Ray")
+    engine.add_flags(p, engine="ray: episodes (recording files) checked in parallel on a Ray cluster "
+                               "(RAY_ADDRESS), else on a local Ray")
 
 
 def handle(args) -> int:
@@ -38,7 +37,7 @@ def handle(args) -> int:
         horizon = load_recipe(args.recipe).data.horizon
     result = validate_to_files(args.target, profile=args.profile, json=args.json_out, html=args.html_out,
                                horizon=horizon, progress=not args.no_progress, sample=args.sample,
-                               seed=args.seed, baseline=args.baseline, engine=args.engine)
+                               seed=args.seed, baseline=args.baseline, executor=engine.executor(args))
     print(summary_table(result.report))
     return 1 if reaches(result.report, args.fail_on) else 0
 

@@ -2,8 +2,7 @@
 from __future__ import annotations
 
 from wp_data.cli import output_path
-from wp_data.cli import ranges
-from wp_data.core.executor import ENGINES
+from wp_data.cli import engine, ranges
 
 
 def register(cli) -> None:
@@ -39,8 +38,8 @@ def register(cli) -> None:
     p.add_argument("--wam", required=True, metavar="WAM_DIR|ws://host:port")
     p.add_argument("--out", required=True, metavar="CACHE", type=output_path)
     p.add_argument("--batch-size", type=ranges.batch_size, default=32)
-    p.add_argument("--workers", type=ranges.workers, default=1)
-    p.add_argument("--engine", choices=ENGINES, default="local")
+    engine.add_flags(p, workers="local: threads decoding episodes ahead of the one WAM; ray: WAM workers",
+                     engine="ray: episodes on Ray workers, a WAM each (RAY_ADDRESS, else a local Ray)")
     p.add_argument("--episodes", type=ranges.episode_list, metavar="LIST", help="e.g. 0-9,12 (default: all)")
     p.add_argument("--view", action="append", metavar="VIEW=KEY",
                    help="dataset image key of a WAM view (default: the keys the WAM was trained with; another "
@@ -93,11 +92,11 @@ def _serve(args) -> int:
 def _precompute(args) -> int:
     from wp_data.cache.precompute import PrecomputeOptions, parse_views, precompute
 
-    opts = PrecomputeOptions(batch_size=args.batch_size, workers=args.workers, engine=args.engine,
+    opts = PrecomputeOptions(batch_size=args.batch_size,
                              episodes=parse_episodes(args.episodes), views=parse_views(args.view),
                              image_orientation=args.image_orientation, shard_rows=args.shard_rows,
                              in_flight=args.in_flight, retries=args.retries)
-    m = precompute(args.dataset, args.wam, args.out, opts, overwrite=args.overwrite)
+    m = precompute(args.dataset, args.wam, args.out, opts, overwrite=args.overwrite, executor=engine.executor(args))
     print(f"{args.out}: {m['rows']} rows, {m['index']['episodes']} episodes, {len(m['shards'])} shards "
           f"(WAM {m['wam']['name']} {str(m['wam']['weights_sha256'])[:12]})")
     return 0

@@ -1,7 +1,8 @@
 """Where a stage's per-item work runs: here, in a process pool, or on Ray.
 
 A stage states its work once, as `fn(*item)` over a list of items (segments, episodes,
-files, trials), and takes an `Executor`; the executor decides where each call runs. It
+files, trials), and takes an `Executor` from its caller (the CLI's --engine/--workers, a
+pipeline stage's `executor:` mapping); the executor decides where each call runs. It
 promises:
 
 - **Item order.** `Executor.map` yields results in item order on every engine, so a stage
@@ -9,9 +10,10 @@ promises:
   (tests/test_ray_engines.py, the resume tests).
 - **One error type.** A `UserError` raised by `fn` anywhere (a pool child, a Ray worker)
   comes back as data and is raised here with its own message and exit code.
-- **Per-process setup.** `setup(*setup_args)` runs once in each process that runs items
-  (the parent too when it runs them): it opens what the items share (a simulator, a
-  policy, a WAM) and keeps it in a module global of the stage. On Ray, setup makes the
+- **Per-worker resources.** A stage whose items share something costly (a simulator, a
+  policy, a WAM, a dataset reader) names it as a `PerWorker`: opened once in each process
+  that runs items, and passed to every item as `fn(resource, *item)`. The caller's own,
+  already open (`here`), serves the items this process runs. On Ray a resource makes the
   workers an actor pool, one GPU per actor where the cluster has GPUs.
 - **Bounded workers.** A pool never has more processes than min(workers, items, CPUs),
   logged once when capped; one item, or one worker, runs here with no pool at all.
@@ -51,11 +53,30 @@ _CAPPED: set[tuple[int, int]] = set()   # (asked, given) already logged
 
 
 @dataclass(frozen=True)
+class PerWorker:
+    """What each worker opens once and runs all its items with: `open(*args)`.
+
+    `here`: that resource already open in the caller's process (the reader it verified, the
+    WAM it loaded). With `here`, the local engine runs every item in this process with it
+    and opens nothing, whatever `workers` says (a stage's `workers` then means threads
+    inside the resource). A resource with `stream(items)` runs this process's items itself,
+    in order (precompute decodes the next episodes in threads while the WAM infers this one);
+    one with `close()` is closed when its items are done, unless it is the caller's `here`.
+    """
+
+    open: Callable[..., object]
+    args: tuple = ()
+    here: object = None
+
+
+@dataclass(frozen=True)
 class Executor:
     """How a stage runs its items: `engine` local or ray, up to `workers` at a time."""
 
     engine: str = "local"
     workers: int = 1
+    # a pipeline stage's `executor:` mapping: a misspelt key is an error, not the default
+    __pydantic_config__ = {"extra": "forbid"}
 
     def __post_init__(self):
         if self.engine not in ENGINES:
@@ -64,30 +85,28 @@ class Executor:
             raise UserError(f"--workers must be at least 1, got {self.workers}")
         object.__setattr__(self, "workers", int(self.workers))
 
-    def map(self, fn: Callable, items: Iterable[tuple], *, setup: Callable | None = None,
-            setup_args: tuple = (), start: str = "spawn", preload: Sequence[str] = (),
-            parent_works: bool = False, in_process: Callable[[], Iterator] | None = None,
+    def map(self, fn: Callable, items: Iterable[tuple], *, worker: PerWorker | None = None,
+            start: str = "spawn", preload: Sequence[str] = (), parent_works: bool = False,
             on_done: Callable[[int], None] | None = None) -> Iterator:
-        """`fn(*item)` for every item, yielded in item order.
+        """`fn(*item)`, or `fn(resource, *item)` with a `worker`, for every item, yielded in item order.
 
         `start`, `preload`: how pool children start (spawn, or forkserver with modules imported
         once for all children). `parent_works`: this process runs items too while the pool
-        starts (it takes them from the back; the pool from the front). `in_process`: the
-        stage's own form of the whole loop for the local engine, which then always uses it
-        (validate and shards share one reader with the caller, precompute one WAM).
-        `on_done(i)`: called here as soon as item i is done, in whatever order items finish
-        (a progress bar that moves while results still wait for their turn).
+        starts (it takes them from the back; the pool from the front). `on_done(i)`: called
+        here as soon as item i is done, in whatever order items finish (a progress bar that
+        moves while results still wait for their turn).
         """
         items = list(items)
         if not items:
             return iter(())
         n = self.processes(len(items))
-        if self.engine == "local" and n > 1 and in_process is None:
-            return _pool_map(fn, items, setup, setup_args, n, start, preload, parent_works, on_done)
+        here = worker is not None and worker.here is not None
+        if self.engine == "local" and n > 1 and not here:
+            return _pool_map(fn, items, worker, n, start, preload, parent_works, on_done)
         if self.engine == "ray":
-            results = _ray_map(fn, items, setup, setup_args, self.workers)
+            results = _ray_map(fn, items, worker, self.workers)
         else:
-            results = in_process() if in_process is not None else _here(fn, items, setup, setup_args)
+            results = _here(fn, items, worker)
         return results if on_done is None else _reporting(results, on_done)
 
     def processes(self, n_items: int) -> int:
@@ -124,32 +143,57 @@ def _reporting(results: Iterator, on_done: Callable[[int], None]) -> Iterator:
         yield value
 
 
-def _here(fn: Callable, items: list, setup: Callable | None, setup_args: tuple) -> Iterator:
-    if setup is not None:
-        setup(*setup_args)
-    for item in items:
-        yield fn(*item)
+class _Opened:
+    """A worker's resource in this process: the caller's `here`, or opened now (and closed by `close`)."""
+
+    def __init__(self, worker: PerWorker | None):
+        self.owned = worker is not None and worker.here is None
+        self.resource = None if worker is None else worker.here if not self.owned else worker.open(*worker.args)
+        self.worker = worker
+
+    def item(self, item: tuple) -> tuple:
+        return item if self.worker is None else (self.resource, *item)
+
+    def close(self) -> None:
+        if self.owned and hasattr(self.resource, "close"):
+            self.resource.close()
+        self.resource = None
+
+
+def _here(fn: Callable, items: list, worker: PerWorker | None) -> Iterator:
+    mine = _Opened(worker)
+    try:
+        if hasattr(mine.resource, "stream"):
+            yield from mine.resource.stream(items)
+        else:
+            for item in items:
+                yield fn(*mine.item(item))
+    finally:
+        mine.close()
 
 
 # ----------------------------------------------------------------------------- process pool
 
-def _pool_map(fn, items: list, setup, setup_args: tuple, n: int, start: str, preload: Sequence[str],
+_CHILD: _Opened | None = None   # a pool child's resource, opened by _child_start
+
+
+def _pool_map(fn, items: list, worker: PerWorker | None, n: int, start: str, preload: Sequence[str],
               parent_works: bool, on_done: Callable[[int], None] | None = None) -> Iterator:
     ctx = multiprocessing.get_context(start)
     if start == "forkserver":
         # this module too: the forkserver imports it first and so dies with this process
         ctx.set_forkserver_preload([__name__, *preload])
-    if parent_works and setup is not None:
-        setup(*setup_args)   # before the pool starts: a setup that fails (a policy that cannot load) fails once, here
+    # before the pool starts: a resource that cannot open (a policy that cannot load) fails once, here
+    mine = _Opened(worker) if parent_works else None
     alive_r, alive_w = ctx.Pipe(duplex=False)   # only this process holds alive_w
     pool = ProcessPoolExecutor(n - 1 if parent_works else n, mp_context=ctx, initializer=_child_start,
-                               initargs=(alive_r, setup, setup_args))
+                               initargs=(alive_r, worker))
     try:
-        futures = [pool.submit(_call, fn, item) for item in items]
+        futures = [pool.submit(_child_call, fn, item) for item in items]
         if on_done is not None:   # runs on the pool's result thread, as each child's item ends
             for i, fut in enumerate(futures):
                 fut.add_done_callback(lambda f, i=i: f.cancelled() or on_done(i))
-        done = _work_from_back(fn, items, futures, on_done) if parent_works else {}
+        done = _work_from_back(fn, items, futures, mine, on_done) if parent_works else {}
         for i, fut in enumerate(futures):
             yield _value(done.pop(i) if i in done else fut.result())
         pool.shutdown(wait=True)
@@ -157,16 +201,22 @@ def _pool_map(fn, items: list, setup, setup_args: tuple, n: int, start: str, pre
         _stop(pool)
         alive_w.close()
         alive_r.close()
+        if mine is not None:
+            mine.close()
 
 
-def _work_from_back(fn, items: list, futures: list, on_done: Callable[[int], None] | None = None
-                    ) -> dict[int, tuple]:
+def _child_call(fn: Callable, item: tuple) -> tuple[str, object]:
+    return _call(fn, _CHILD.item(item))
+
+
+def _work_from_back(fn, items: list, futures: list, mine: _Opened,
+                    on_done: Callable[[int], None] | None = None) -> dict[int, tuple]:
     """This process as one more worker: items the pool has not started yet, from the back
     (a queued future can still be cancelled), while the pool's children start (seconds)."""
     done = {}
     for i in reversed(range(len(items))):
         if futures[i].cancel():
-            done[i] = _call(fn, items[i])
+            done[i] = _call(fn, mine.item(items[i]))
             if on_done is not None:
                 on_done(i)
     return done
@@ -184,11 +234,12 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         p.join(timeout=5)
 
 
-def _child_start(alive, setup: Callable | None, setup_args: tuple) -> None:
-    """Pool child initializer: die with the parent, then the stage's setup."""
+def _child_start(alive, worker: PerWorker | None) -> None:
+    """Pool child initializer: die with the parent, then open this child's resource (it lives
+    as long as the child)."""
+    global _CHILD
     threading.Thread(target=_exit_on_eof, args=(alive,), daemon=True, name="parent-watch").start()
-    if setup is not None:
-        setup(*setup_args)
+    _CHILD = _Opened(worker)
 
 
 def _exit_on_eof(alive) -> None:
@@ -251,30 +302,32 @@ def _run_row(row: dict, fn: Callable) -> dict:
 
 
 class _Actor:
-    """One Ray actor: the stage's setup once, then its items (the WAM stays open between them)."""
+    """One Ray actor: its resource opened once, then its items (the WAM stays open between them)."""
 
-    def __init__(self, fn: Callable, setup: Callable, setup_args: tuple):
-        setup(*setup_args)
+    def __init__(self, fn: Callable, worker: PerWorker):
+        self.mine = _Opened(worker)
         self.fn = fn
 
     def __call__(self, row: dict) -> dict:
-        return _run_row(row, self.fn)
+        return {"i": row["i"], "out": _call(self.fn, self.mine.item(row["item"]))}
 
 
-def _ray_map(fn, items: list, setup, setup_args: tuple, workers: int) -> Iterator:
-    """Items as rows of a Ray dataset: tasks of one CPU each, or (with setup) an actor pool
-    of min(workers, items) actors, one GPU each where the cluster has GPUs."""
+def _ray_map(fn, items: list, worker: PerWorker | None, workers: int) -> Iterator:
+    """Items as rows of a Ray dataset: tasks of one CPU each, or (with a resource) an actor
+    pool of min(workers, items) actors, one GPU each where the cluster has GPUs."""
     # items and results are Python objects (paths, profiles, findings, arrays): Ray Data keeps
     # such a column as Python objects and moves it with Ray's own serializer
     rows = [{"i": i, "item": item} for i, item in enumerate(items)]
+    if worker is not None and worker.here is not None:   # the caller's own stays with the caller
+        worker = PerWorker(worker.open, worker.args)
     with ray_session() as ray:
         ds = ray.data.from_items(rows, override_num_blocks=len(rows))
-        if setup is None:
+        if worker is None:
             ds = ds.map(_run_row, fn_kwargs={"fn": fn}, num_cpus=1)
         else:
             gpus = int(ray.cluster_resources().get("GPU", 0))
             size = min(workers, len(rows), gpus) if gpus else min(workers, len(rows))
-            ds = ds.map(_Actor, fn_constructor_args=(fn, setup, setup_args), concurrency=max(1, size),
+            ds = ds.map(_Actor, fn_constructor_args=(fn, worker), concurrency=max(1, size),
                         num_cpus=1, num_gpus=1 if gpus else 0)
         yield from _in_order((int(r["i"]), r["out"]) for r in ds.iter_rows())
 

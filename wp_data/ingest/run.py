@@ -211,10 +211,12 @@ def grouped_reasons(quarantined: list[dict]) -> list[str]:
 
 
 def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None = None,
-           repo_id: str = "local/dataset", workers: int = 1, strict: bool = False,
-           use_videos: bool | None = None, progress: bool = True, segment_size: int | None = None,
-           overwrite: bool = False, encoder: dict | None = None, engine: str = "local") -> dict:
+           repo_id: str = "local/dataset", strict: bool = False, use_videos: bool | None = None,
+           progress: bool = True, segment_size: int | None = None, overwrite: bool = False,
+           encoder: dict | None = None, executor: Executor = Executor()) -> dict:
     """Ingest `sources` into a LeRobot v3.0 dataset at `out`; returns the ingest report.
+
+    `executor` runs the segments (`workers` at a time, this process one of them, or on Ray).
 
     `encoder`: video encoder settings (vcodec, preset, crf, g; see `dataset_writer.video_encoder`),
     LeRobot's defaults where absent.
@@ -222,7 +224,6 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
     `out` follows the output rule (`wp_data.core.outputs`): absent, empty, or an earlier ingest's
     output (replaced on success), and never an input or a folder holding one.
     """
-    ex = Executor(engine, workers)
     if segment_size is not None:
         check_range("segment size", segment_size, 1)
     profile = load_profile(profile_path)
@@ -240,7 +241,7 @@ def ingest(sources: list[str], out: str | Path, profile_path: str | Path | None 
         # interrupt keeps it, and says so, since the same command resumes from it
         with outputs.scratch(staging, resumable=True):
             try:
-                return _ingest(paths, out, staging, profile, profile_path, repo_id, ex, strict, use_videos,
+                return _ingest(paths, out, staging, profile, profile_path, repo_id, executor, strict, use_videos,
                                progress, segment_size, encoder)
             except OSError as e:   # disk full, read-only: the staging is useless, the output untouched
                 raise UserError(f"{out}: {e.strerror or e}: {e.filename or ''}".rstrip(": ")) from None

@@ -17,6 +17,7 @@ rerun upstream that changes its files reruns what depends on it. Records live in
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib
 import inspect
@@ -114,13 +115,21 @@ def bind_stage(stage: Stage, args: dict) -> tuple[Callable, dict]:
     typed, problems = {}, []
     for name, value in args.items():
         try:
-            typed[name] = value if name not in hints else \
-                TypeAdapter(hints[name], config=_ARGUMENTS).validate_python(value)
+            typed[name] = value if name not in hints else _adapter(hints[name]).validate_python(value)
         except ValidationError as e:
             problems += [f"  {'.'.join(map(str, (name, *err['loc'])))}: {err['msg']}" for err in e.errors()]
+        except UserError as e:   # the type's own check (an executor's workers)
+            problems.append(f"  {name}: {e}")
     if problems:
         raise UserError(f"{where}: invalid arguments:\n" + "\n".join(problems))
     return fn, typed
+
+
+def _adapter(hint) -> TypeAdapter:
+    """A converter to `hint`; a dataclass (an `Executor`) brings its own config."""
+    if dataclasses.is_dataclass(hint):
+        return TypeAdapter(hint)
+    return TypeAdapter(hint, config=_ARGUMENTS)
 
 
 def call_stage(stage: Stage, fn: Callable, typed: dict) -> Any:

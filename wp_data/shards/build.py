@@ -26,7 +26,7 @@ from wp_data.lerobot.features import vector_dim, vector_names
 from wp_data.lerobot.open import open_dataset
 from wp_data.lerobot.reader import DatasetReader
 from wp_data.core.errors import UserError, check_range
-from wp_data.core.executor import Executor
+from wp_data.core.executor import Executor, PerWorker
 from wp_data.core.outputs import claim_output, require_finite, sha256_file, staged_dir, write_text
 from wp_data.shards.instructions import embed_instruction
 from wp_data.shards.manifest import COMMAND, EpisodeRows, Shard, ShardManifest, save_array
@@ -160,8 +160,10 @@ def _row_bytes(reader: DatasetReader, views: list[str], size: int, horizon: int,
 
 def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size: int = 64,
                  horizon: int = 10, views: list[str] | None = None, norm: NormSpec | None = None,
-                 rows_per_shard: int = 1024, overwrite: bool = False, engine: str = "local") -> ShardManifest:
-    """Decode `dataset` once into training shards at `out`, published atomically.
+                 rows_per_shard: int = 1024, overwrite: bool = False,
+                 executor: Executor = Executor()) -> ShardManifest:
+    """Decode `dataset` once into training shards at `out`, published atomically; the
+    episodes are decoded here, or on `executor`'s Ray workers.
 
     Refuses a cache whose provenance does not match the dataset, an `out` that is or holds
     an input, and any existing `out` other than an earlier `shards build` output (unless
@@ -194,10 +196,9 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
             writer = _ShardWriter(tmp, rows_per_shard)
             ep_rows, row = [], 0
             where = (str(dataset.resolve()), str(Path(cache).resolve()) if cache else None)
-            blocks = Executor(engine).map(   # episode blocks, in episode order, wherever they are made
-                _ray_block, [(*where, ep, views, image_size, horizon, normalization) for ep in reader.episodes],
-                in_process=lambda: (_episode_block(reader, ep, views, image_size, horizon, normalization, pc)
-                                    for ep in reader.episodes))
+            # episode blocks, in episode order, wherever they are made; here with this reader
+            blocks = executor.map(_block, [(ep, views, image_size, horizon, normalization) for ep in reader.episodes],
+                                  worker=PerWorker(_Episodes, where, here=_Episodes(*where, reader=reader, pc=pc)))
             for ep, block in zip(reader.episodes, tqdm(blocks, total=len(reader.episodes), desc="shards", unit="ep")):
                 writer.add(block)
                 ep_rows.append(EpisodeRows(episode_index=ep, start_row=row, length=reader.length(ep)))
@@ -221,13 +222,18 @@ def build_shards(dataset: Path, out: Path, cache: Path | None = None, image_size
     return manifest
 
 
-# --engine ray: episode blocks on workers, shards written in row order by the driver
+class _Episodes:
+    """What a worker decodes episodes from: the dataset's reader and the prior cache (the
+    driver verified both, and the cache's provenance and checksums)."""
 
-def _ray_block(dataset: str, cache: str | None, ep: int, views: list[str], size: int, horizon: int,
-               normalization):
-    reader = open_dataset(Path(dataset), verify=False)    # the driver verified it
-    try:   # the driver has checked the cache's provenance and checksums
-        pc = PriorCache.open(Path(cache)) if cache else None
-        return _episode_block(reader, ep, views, size, horizon, normalization, pc)
-    finally:
-        reader.close()
+    def __init__(self, dataset: str, cache: str | None, reader: DatasetReader | None = None,
+                 pc: PriorCache | None = None):
+        self.reader = reader or open_dataset(Path(dataset), verify=False)
+        self.pc = pc if pc is not None or not cache else PriorCache.open(Path(cache))
+
+    def close(self) -> None:
+        self.reader.close()
+
+
+def _block(episodes: _Episodes, ep: int, views: list[str], size: int, horizon: int, normalization):
+    return _episode_block(episodes.reader, ep, views, size, horizon, normalization, episodes.pc)

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wp_data.core.errors import UserError
-from wp_data.core.executor import Executor
+from wp_data.core.executor import Executor, PerWorker
 from wp_data.core.episode import AlignedEpisode, SourceError
 from wp_data.core.profile import Profile
 from wp_data.lerobot.fingerprints import episode_image_stats, read_fingerprints
@@ -52,7 +52,7 @@ class RunOptions:
     partial: Callable[[Report], None] | None = None   # gets the report so far as episodes finish
     partial_every_s: float = 1.0          # after the first `partial_always` episodes
     partial_always: int = 10
-    engine: str = "local"                 # "ray": episodes (files) checked on Ray workers
+    executor: Executor = Executor()       # where episodes (files) are checked: here, or Ray workers
     _last: float = field(default=-1e9, repr=False)
     _ticks: int = field(default=0, repr=False)
 
@@ -178,7 +178,7 @@ def _ran(scopes: set[str], extra: set[str] = frozenset()) -> set[str]:
 
 def episode_findings(item, reader: DatasetReader, cfg: Config, fingerprints: dict, episode_stats: dict,
                      evidence: Evidence) -> list[Finding]:
-    """Every per-episode check on one dataset episode (`--engine ray` runs it on workers)."""
+    """Every per-episode check on one dataset episode (wherever the executor runs it)."""
     label = str(item.index)
     found = images.video_problems(label, item.length, item.video_frames, item.decode_errors, cfg)
     found += camera_sync.check_timestamps(item.timestamps, reader.fps, cfg, label)
@@ -226,19 +226,17 @@ def validate_dataset(path: Path, profile: Profile | None, horizon: int | None,
                                                               for c, why in cfg.not_judged.items()}))
 
     opts.tick(snapshot, first=True)
-    # per-episode checks wherever the executor runs them, merged here in episode order
-    parts = Executor(opts.engine).map(
-        _ray_episode, [(str(path), m.index, cfg, fingerprints, episode_stats) for m in plans],
-        in_process=lambda: ((episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence), item, None)
-                            for item in reader.read_episodes(m.index for m in plans)))
+    # per-episode checks wherever the executor runs them (here with this reader), merged here in episode order
+    parts = opts.executor.map(_episode_part, [(m.index, cfg, fingerprints, episode_stats) for m in plans],
+                              worker=PerWorker(_dataset_reader, (str(path),), here=reader))
     bar = tqdm(parts, total=len(plans), unit="ep", desc="validate", file=sys.stderr,
                disable=not progress)
     for ep_found, item, ep_evidence in bar:
         eps.keep(item.episode, str(item.index))
-        if ep_evidence is not None:
-            evidence.merge(ep_evidence)
+        evidence.merge(ep_evidence)
         found += ep_found
         opts.tick(snapshot)
+    reader.close()
     found = with_verified(found, verified, cfg)
     # STATS_MISMATCH holds the dataset's stats.json to all its episodes, not a sample
     found += eps.finish(None if sample else reader.stats, opts)
@@ -336,10 +334,7 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
     opts.tick(snapshot, first=True)
     latency = LatencyCheck(cfg, evidence) if cfg.enabled(CAMERA_LATENCY) else None
     # one file per item wherever the executor runs it, merged here in file order
-    parts = Executor(opts.engine).map(
-        _ray_file, [(p, profile, cfg, many) for p in paths],
-        in_process=lambda: ((recording_findings(p, profile, cfg, evidence, many, eps.keep, latency), [], None, None)
-                            for p in paths))
+    parts = opts.executor.map(_file_part, [(p, profile, cfg, many) for p in paths])
     bar = tqdm(parts, total=len(paths), unit="file", desc="validate", file=sys.stderr,
                disable=not progress or not many)
     unreadable = []
@@ -348,8 +343,7 @@ def validate_recording(paths: list[Path], profile: Profile | None, horizon: int 
             unreadable.append(file_found[0])
         for ep, label in kept:
             eps.keep(ep, label)
-        if file_evidence is not None:
-            evidence.merge(file_evidence)
+        evidence.merge(file_evidence)
         if latency and file_latency:
             latency.merge(file_latency)
         found += file_found
@@ -377,7 +371,7 @@ REPORT_MARKS = {"json": b'"format": "wp_data.validate.report/1"', "html": b"<tit
 def validate_to_files(target: str | Path, profile: str | Path | None = None, json: str | Path | None = None,
                       html: str | Path | None = None, horizon: int | None = None, progress: bool = True,
                       fail_on: str | None = None, sample: int | None = None, seed: int = 0,
-                      baseline: str | Path | None = None, engine: str = "local") -> Validation:
+                      baseline: str | Path | None = None, executor: Executor = Executor()) -> Validation:
     """What `wp-data validate` does: `validate` with the profile read from its YAML file,
     then report.json and the self-contained report.html written where asked. report.json
     is rewritten (atomically) as episodes finish, with `complete: false`, so a run that
@@ -408,7 +402,7 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
     opts = RunOptions(sample=sample, seed=seed,
                       baseline=consistency.read_baseline(baseline) if baseline else None,
                       baseline_name=str(baseline) if baseline else None, partial=partial if json else None,
-                      engine=engine)
+                      executor=executor)
     try:
         result = validate(target, load_profile(profile) if profile else None, horizon, progress=progress,
                           options=opts)
@@ -428,8 +422,8 @@ def validate_to_files(target: str | Path, profile: str | Path | None = None, jso
     return result
 
 
-# --engine ray: per-episode checks on workers, the dataset-wide ones on the driver, which gets
-# each episode without its frames and the plots' evidence to merge in order
+# Per-episode (per-file) checks wherever the executor runs them, the dataset-wide ones on the
+# driver, which gets each episode without its frames and the plots' evidence to merge in order
 
 class _AllTraces(Evidence):
     """A worker's evidence keeps every gripper trace: the driver's merge applies the cap, in order."""
@@ -444,19 +438,19 @@ def _without_frames(ep):
     return AlignedEpisode(ep.fps, kept, ep.task, ep.source, ep.source_episode, ep.names, ep.provenance)
 
 
-def _ray_episode(root: str, index: int, cfg, fingerprints: dict, episode_stats: dict):
+def _dataset_reader(root: str) -> DatasetReader:
+    return open_dataset(root, verify=False)      # the driver verified it
+
+
+def _episode_part(reader: DatasetReader, index: int, cfg, fingerprints: dict, episode_stats: dict):
     """One dataset episode: its findings, itself without frames, the evidence it added."""
-    reader = open_dataset(root, verify=False)      # the driver verified it
-    try:
-        item, evidence = reader.episode(index), _AllTraces()
-        found = episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence)
-    finally:
-        reader.close()
+    item, evidence = reader.episode(index), _AllTraces()
+    found = episode_findings(item, reader, cfg, fingerprints, episode_stats, evidence)
     item.episode = _without_frames(item.episode)
     return found, item, evidence
 
 
-def _ray_file(path, profile, cfg, many: bool):
+def _file_part(path, profile, cfg, many: bool):
     """One recording file: its findings, its episodes without frames, the evidence it added,
     its camera-latency fits (pooled by the driver)."""
     kept, evidence = [], _AllTraces()

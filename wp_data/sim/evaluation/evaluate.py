@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from wp_data.core.errors import UserError
-from wp_data.core.executor import Executor
+from wp_data.core.executor import Executor, PerWorker
 from wp_data.core.outputs import claim_output, staged_dir
 from wp_data.policies.adapters import render_size
 from wp_data.sim.evaluation.plan import EvalConfig, Trial, check_init_states, plan_trials
@@ -28,26 +28,23 @@ from wp_data.sim.evaluation.results import write_results
 from wp_data.sim.evaluation.runner import Runner
 
 
-_RUNNER: Runner | None = None
-
-
-def _worker_init(cfg: EvalConfig, torch_threads: int) -> None:
-    global _RUNNER
+def _open_runner(cfg: EvalConfig, torch_threads: int) -> Runner:
+    """A worker's envs and policy, built once and run for each of its trials."""
     import torch
     # one process per core's share: with 2 workers on 2 cores, each worker's default 2 torch
     # threads spun against the other's physics and rendering (measured: policy and WAM 17-34%
     # of an episode instead of 6%, docs/sim.md)
     torch.set_num_threads(torch_threads)
-    _RUNNER = Runner(cfg, cores=torch_threads)
+    return Runner(cfg, cores=torch_threads)
 
 
-def _worker_run(trial: Trial) -> dict:
-    return _RUNNER.run(trial)
+def _run_trial(runner: Runner, trial: Trial) -> dict:
+    return runner.run(trial)
 
 
-def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress: bool = True) -> tuple[list[dict], float]:
-    """Run every trial (in `workers` processes); returns (records in trial order, wall seconds)."""
-    global _RUNNER
+def run_trials(cfg: EvalConfig, trials: list[Trial], executor: Executor = Executor(),
+               progress: bool = True) -> tuple[list[dict], float]:
+    """Run every trial (in `executor`'s worker processes); returns (records in trial order, wall seconds)."""
     from tqdm import tqdm
     bar = tqdm(total=len(trials), desc="eval", unit="ep", file=sys.stderr, disable=not progress)
     start = time.perf_counter()
@@ -56,42 +53,41 @@ def run_trials(cfg: EvalConfig, trials: list[Trial], workers: int = 1, progress:
     threads = torch.get_num_threads()   # this process's, given back when the trials are done
     # this process runs trials too, and loads the policy first: one that cannot load fails once, clearly.
     # The bar moves as each trial ends (records come back in trial order, and this process's own
-    # trials, taken from the back, all come back at the end)
-    results = Executor(workers=workers).map(_worker_run, [(t,) for t in trials], setup=_worker_init,
-                                            setup_args=(cfg, max(1, (os.cpu_count() or 1) // workers)),
-                                            parent_works=True, on_done=lambda i: bar.update(1))
+    # trials, taken from the back, all come back at the end). This process's envs (GL contexts,
+    # ~1 GB a LIBERO scene) and sockets close when its trials are done.
+    runner = PerWorker(_open_runner, (cfg, max(1, (os.cpu_count() or 1) // executor.workers)))
+    results = executor.map(_run_trial, [(t,) for t in trials], worker=runner, parent_works=True,
+                           on_done=lambda i: bar.update(1))
     try:
         for rec in results:
             records.append(rec)
             ok += rec["success"]
             bar.set_postfix(success=f"{ok}/{len(records)}")
     finally:
+        results.close()
         bar.close()
         torch.set_num_threads(threads)
-        if _RUNNER is not None:   # this process's envs (GL contexts, ~1 GB a LIBERO scene) and sockets go now
-            _RUNNER.close()
-            _RUNNER = None
     return records, time.perf_counter() - start
 
 
 def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes: list[str] = ("none",),
-             levels: list[int] | str = "1-5", episodes: int = 10, workers: int = 1, videos: int = 0,
+             levels: list[int] | str = "1-5", episodes: int = 10, videos: int = 0,
              wam: str | None = None, image_size: int | None = None, replan: int | None = None,
              render_all: bool = False, horizon: int | None = None, seed: int = 0, suite: str | None = None,
-             overwrite: bool = False, first_init: int = 0) -> dict:
+             overwrite: bool = False, first_init: int = 0, executor: Executor = Executor()) -> dict:
     """Evaluate `policy` on every (task, axis, level) `episodes` times and write `out`
     (results.json, results.md, plots, videos); returns the results. `levels` is a list or
     the CLI's text form (`1-5`, `1,3,5`); axis `none` always runs level 0. With `suite` (a
     LIBERO or LIBERO-PRO suite), `tasks` are task ids (text like `0-9`, default all) and
     LIBERO's protocol applies; otherwise robosuite tasks (default lift). `first_init` (a
     suite only) starts the episodes at that init state instead of 0: a policy's own training
-    scenes (the LIBERO demo records from init state 10). `out` follows the output rule
-    (`wp_data.core.outputs`)."""
+    scenes (the LIBERO demo records from init state 10). `executor` runs the trials (`workers`
+    processes, this one among them). `out` follows the output rule (`wp_data.core.outputs`)."""
     from wp_data.sim.envs.perturb import AXES, parse_levels
     if unknown := [a for a in axes if a not in AXES and a != "none"]:
         raise UserError(f"--axes: unknown axis {unknown}; known: none, {', '.join(AXES)}")
-    if episodes < 1 or workers < 1:
-        raise UserError("--episodes and --workers must be at least 1")
+    if episodes < 1:
+        raise UserError("--episodes must be at least 1")
     if suite:
         from wp_data.sim.envs.libero_env import get_suite, parse_tasks, suites_with_init_states
         if suite not in suites_with_init_states():
@@ -115,21 +111,21 @@ def evaluate(policy: str, out: str | Path, tasks: list[str] | None = None, axes:
         trials = plan_trials(tasks, list(axes), levels, episodes, cfg.seed, videos, cfg.suite, first_init)
         try:
             with staged_dir(out, "eval") as tmp:
-                records, wall = run_trials(cfg, trials, workers)
-                return write_results(tmp, cfg, records, wall, workers)
+                records, wall = run_trials(cfg, trials, executor)
+                return write_results(tmp, cfg, records, wall, executor.workers)
         except OSError as e:
             raise UserError(f"{out}: cannot write the results ({e.strerror or e}); nothing was left behind") from None
 
 
 def evaluate_suites(policy: str, suites: list[str], out: str | Path, tasks: list[str] | None = None,
                     axes: list[str] = ("none",), levels: list[int] | str = "1-5", episodes: int = 10,
-                    workers: int = 1, wam: str | None = None, image_size: int | None = None,
-                    horizon: int | None = None, seed: int = 0, overwrite: bool = False) -> dict[str, dict]:
+                    wam: str | None = None, image_size: int | None = None, horizon: int | None = None,
+                    seed: int = 0, overwrite: bool = False, executor: Executor = Executor()) -> dict[str, dict]:
     """`evaluate` on each LIBERO (or LIBERO-PRO) suite in turn, into `out/<suite>`, with the
     same arguments; returns the results by suite."""
     if not suites:
         raise UserError("evaluate_suites: no suites given")
     return {suite: evaluate(policy, Path(out) / suite, tasks=tasks, axes=axes, levels=levels, episodes=episodes,
-                            workers=workers, wam=wam, image_size=image_size, horizon=horizon, seed=seed,
-                            suite=suite, overwrite=overwrite)
+                            wam=wam, image_size=image_size, horizon=horizon, seed=seed,
+                            suite=suite, overwrite=overwrite, executor=executor)
             for suite in suites}

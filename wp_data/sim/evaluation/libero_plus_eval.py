@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from wp_data.core.errors import UserError
+from wp_data.core.executor import Executor
 from wp_data.core.outputs import claim_output, staged_dir
 from wp_data.sim.envs import libero_plus as lp
 from wp_data.sim.evaluation.evaluate import run_trials
@@ -93,10 +94,10 @@ def tables(records: list[dict]) -> dict:
 
 
 def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | list[str] | None = None,
-                  levels: str = "1-5", per_category: int | None = 10, seed: int = 0, workers: int = 1,
+                  levels: str = "1-5", per_category: int | None = 10, seed: int = 0,
                   wam: str | None = None, image_size: int | None = None, replan: int | None = None,
                   horizon: int | None = None, render_all: bool = False, overwrite: bool = False,
-                  videos: int = 0) -> dict:
+                  videos: int = 0, executor: Executor = Executor()) -> dict:
     """Run `policy` once on each chosen LIBERO-Plus task of `suite` (per_category None: all
     buildable ones) and write `out` (results.json with the per-task rows, per-category and
     per-level tables and the skipped tasks; `videos` rollouts spread over the tasks, as the
@@ -109,8 +110,6 @@ def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | li
     level_list = parse_levels(levels)
     if per_category is not None and per_category < 1:
         raise UserError("--tasks-per-category must be at least 1")
-    if workers < 1:
-        raise UserError("--workers must be at least 1")
     chosen, skipped = plan(suite, cats, level_list, per_category, seed)
     if not chosen:
         raise UserError(f"LIBERO-Plus {suite}: no buildable task in categories {','.join(cats)} at levels "
@@ -123,11 +122,11 @@ def evaluate_plus(policy: str, out: str | Path, suite: str, categories: str | li
     with claim_output(out, "eval", inputs=input_folders(policy, wam), overwrite=overwrite) as out:
         try:
             with staged_dir(out, "eval") as tmp:
-                records, wall = run_trials(cfg, trials, workers)
+                records, wall = run_trials(cfg, trials, executor)
                 extra = {"benchmark": "libero-plus", "categories": cats, "levels": level_list,
                          "tasks_per_category": per_category, **tables(records), "skipped": skipped,
                          "skipped_by_category": dict(Counter(s["category"] for s in skipped))}
-                return write_results(tmp, cfg, records, wall, workers, extra)
+                return write_results(tmp, cfg, records, wall, executor.workers, extra)
         except OSError as e:
             raise UserError(f"{out}: cannot write the results ({e.strerror or e}); nothing was left behind") from None
 

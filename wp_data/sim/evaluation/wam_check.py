@@ -20,6 +20,7 @@ import numpy as np
 
 from wp_data.core import outputs
 from wp_data.core.errors import UserError
+from wp_data.core.executor import Executor
 
 
 def _frames(task, run, rows: list[int]) -> dict[str, np.ndarray]:
@@ -115,14 +116,13 @@ def _plus_sums(job: tuple) -> dict[str, list]:
     return sums
 
 
-def _summed(fn, jobs: list[tuple], workers: int, desc: str, tasks: list[int]) -> dict[str, list]:
-    """`fn` over the jobs (`workers` at a time), their sums added up in job order; the bar
+def _summed(fn, jobs: list[tuple], executor: Executor, desc: str, tasks: list[int]) -> dict[str, list]:
+    """`fn` over the jobs (wherever `executor` runs them), their sums added up in job order; the bar
     counts tasks (`tasks[i]` in job i) as each job ends, in whatever order they end."""
     from tqdm import tqdm
-    from wp_data.core.executor import Executor
     sums: dict[str, list] = {}
     with tqdm(total=sum(tasks), desc=desc, unit="task", file=sys.stderr) as bar:
-        for job_sums in Executor(workers=workers).map(fn, [(j,) for j in jobs], on_done=lambda i: bar.update(tasks[i])):
+        for job_sums in executor.map(fn, [(j,) for j in jobs], on_done=lambda i: bar.update(tasks[i])):
             for key, part in job_sums.items():
                 _add(sums, key, part)
     return sums
@@ -136,12 +136,12 @@ def _by_key(sums: dict[str, list]) -> dict[str, dict]:
 def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[int] | None = None,
                       axes: list[str] = ("none", "camera", "light", "background"), level: int = 3,
                       episodes: int = 1, first_init: int = 40, stride: int = 8, image_size: int = 64,
-                      workers: int = 1) -> dict:
+                      executor: Executor = Executor()) -> dict:
     """Score the tiny WAM at `wam` per axis (see the module doc) and write `out` (JSON):
     per axis the frames scored, the future-latent MSE, the MSE of copying the current
     latent, and their ratio. Episodes use init states `first_init`, `first_init + 1`, ...
     of each task (default all tasks the expert covers), which the demos should not use.
-    `workers` tasks run at a time; the sums add up in task order whatever `workers` is."""
+    The executor runs the tasks (`workers` at a time); the sums add up in task order whatever it is."""
     from wp_data.sim.envs.libero_env import get_suite, parse_tasks
     from wp_data.sim.envs.libero_experts import expert_tasks
     from wp_data.wam.tiny import TinyWam
@@ -151,7 +151,7 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
     ids = expert_tasks(suite, parse_tasks(",".join(map(str, tasks)), get_suite(suite).get_num_tasks())
                        if tasks is not None else None)
     jobs = [(str(wam), suite, t, tuple(axes), level, episodes, first_init, stride, image_size) for t in ids]
-    sums = _summed(_task_sums, jobs, workers, "WAM error per axis", [1] * len(jobs))
+    sums = _summed(_task_sums, jobs, executor, "WAM error per axis", [1] * len(jobs))
     by_axis = _by_key({a: sums[a] for a in axes})
     result = {"version": 1, "wam": str(Path(wam).resolve()), "suite": suite, "tasks": ids, "level": level,
               "episodes_per_task": episodes, "first_init": first_init, "stride": stride,
@@ -162,7 +162,7 @@ def wam_error_by_axis(wam: str | Path, suite: str, out: str | Path, tasks: list[
 
 def wam_error_by_category(wam: str | Path, suite: str, out: str | Path, categories: list[str] | str | None = None,
                           levels: str = "1-5", per_category: int = 5, seed: int = 0, first_init: int = 40,
-                          stride: int = 8, image_size: int = 64, workers: int = 1) -> dict:
+                          stride: int = 8, image_size: int = 64, executor: Executor = Executor()) -> dict:
     """The same score on LIBERO-Plus scenes: per category, the expert's episodes on
     `per_category` buildable tasks drawn with `seed` at `levels` (the eval's way of drawing),
     from init state `first_init` (modulo the task's init states: layout tasks ship one);
@@ -186,7 +186,7 @@ def wam_error_by_category(wam: str | Path, suite: str, out: str | Path, categori
     for t in chosen:   # `plan` keeps a scene's tasks together
         scenes.setdefault(lp.scene_key(t), []).append(t.index)
     jobs = [(str(wam), suite, tuple(ix), first_init, stride, image_size) for ix in scenes.values()]
-    sums = _summed(_plus_sums, jobs, workers, "WAM error per LIBERO-Plus category", [len(ix) for ix in scenes.values()])
+    sums = _summed(_plus_sums, jobs, executor, "WAM error per LIBERO-Plus category", [len(ix) for ix in scenes.values()])
     result = {"version": 1, "benchmark": "libero-plus", "wam": str(Path(wam).resolve()), "suite": suite,
               "tasks": [{"task": t.index, "name": t.name, "category": t.category, "level": t.level} for t in chosen],
               "levels": levels, "per_category": per_category, "seed": seed, "first_init": first_init,

@@ -216,10 +216,10 @@ def write_rig_recording(path: Path, fmt: str, demo: LiberoDemo, index: int, inst
 
 def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, image_size: int = 128,
                   fmt: str = "libero-hdf5", randomize: tuple[str, ...] = (), randomize_max_level: int = 3,
-                  first_init: int = 0, workers: int = 1) -> dict:
+                  first_init: int = 0, executor: Executor = Executor()) -> dict:
     """Record `episodes` expert demos per task of `suite` into `out`, from init state
     `first_init` on, each episode randomised on one of `randomize` (see the module doc),
-    `workers` tasks at a time. The output does not depend on `workers`.
+    the tasks run by `executor` (`workers` at a time). The output does not depend on it.
 
     `libero-hdf5`: one `<task>_demo.hdf5` per task; `lerobot`: one LeRobot v3.0 dataset in
     `out/dataset` (every frame, settling steps included, as the HDF5 has them); `mcap`,
@@ -240,8 +240,8 @@ def record_libero(suite: str, task_ids: list[int], episodes: int, out: Path, ima
 
     def recorded():   # a task's demos are in memory from its end until they are written
         # one task per process: each builds its own LIBERO env (about 16 s), so tasks, not
-        # episodes, are what parallelises; results in task order whatever `workers` is
-        for info, demos, summary in Executor(workers=workers).map(task_demos, jobs):
+        # episodes, are what parallelises; results in task order whatever the executor
+        for info, demos, summary in executor.map(task_demos, jobs):
             tasks.append(summary)
             if fmt == "libero-hdf5":
                 summary["file"] = info.file_name if demos else None

@@ -36,7 +36,7 @@ import numpy as np
 
 from wp_data.core.errors import UserError
 from wp_data.embodiments import simulated
-from wp_data.core.executor import Executor
+from wp_data.core.executor import Executor, PerWorker
 from wp_data.core.outputs import output_lock, staged_dir
 
 FORMATS = ("mcap", "rosbag1", "rosbag2", "lerobot")
@@ -248,9 +248,6 @@ def episode_name(index: int, fmt: str) -> str:
 
 # -- episodes in worker processes ---------------------------------------------------------
 
-_TASK = None
-
-
 RANDOMIZABLE = ("camera", "robot", "language", "light", "background", "noise")  # layout rebuilds the scene
 
 
@@ -263,24 +260,25 @@ def randomization(seed: int, axes: tuple[str, ...], max_level: int):
     return Perturbation(str(rng.choice(axes)), int(rng.integers(1, max_level + 1)), seed)
 
 
-def _worker_init(task: str, image_size: int, fps: int) -> None:
-    global _TASK
+def _open_task(task: str, image_size: int, fps: int):
+    """A worker's simulator, built once and reused for each of its seeds."""
     from wp_data.sim.envs.tasks import SimTask
-    _TASK = SimTask(task, image_size, control_hz=fps)
+    return SimTask(task, image_size, control_hz=fps)
 
 
-def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
-    """Simulate one seed; write its recording under a temporary name. Returns its record."""
+def _attempt(sim, job: tuple[int, str, Knobs, str]) -> dict:
+    """Simulate one seed on this worker's `sim`; write its recording under a temporary name.
+    Returns its record."""
     seed, fmt, knobs, staging = job
     perturbation = randomization(seed, knobs.randomize, knobs.randomize_max_level)
-    log = simulate(_TASK, seed, perturbation)
+    log = simulate(sim, seed, perturbation)
     rec = {"seed": seed, "success": log.success, "steps": log.steps}
     if perturbation is not None:
         rec["perturbation"] = {"axis": perturbation.axis, "level": perturbation.level}
     if fmt == "lerobot":
         rec["log"] = log
         return rec
-    msgs, truth = rig_messages(log, _TASK.instruction, knobs, EPOCH_NS + seed * 100 * 10**9)
+    msgs, truth = rig_messages(log, sim.instruction, knobs, EPOCH_NS + seed * 100 * 10**9)
     path = Path(staging) / f"attempt_{seed:06d}{'.bag' if fmt == 'rosbag1' else '.mcap' if fmt == 'mcap' else ''}"
     from wp_data.sim.recording.bag_writers import write_mcap, write_rosbag
     if fmt == "mcap":
@@ -292,15 +290,16 @@ def _attempt(job: tuple[int, str, Knobs, str]) -> dict:
     return rec
 
 
-def _attempts(task: str, image_size: int, fps: int, jobs: list, workers: int):
-    """Attempts in seed order, in up to `workers` spawned processes, each with its own SimTask."""
-    return Executor(workers=workers).map(_attempt, [(job,) for job in jobs], setup=_worker_init,
-                                         setup_args=(task, image_size, fps))
+def _attempts(task: str, image_size: int, fps: int, jobs: list, executor: Executor):
+    """Attempts in seed order, wherever `executor` runs them, each worker with its own SimTask."""
+    return executor.map(_attempt, [(job,) for job in jobs], worker=PerWorker(_open_task, (task, image_size, fps)))
 
 
-def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0, workers: int = 1,
-           image_size: int = 64, knobs: Knobs | None = None, keep_failed: bool = False, fps: int = 20) -> dict:
-    """Record `episodes` (successful, unless keep_failed) expert episodes into `out`.
+def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0, image_size: int = 64,
+           knobs: Knobs | None = None, keep_failed: bool = False, fps: int = 20,
+           executor: Executor = Executor()) -> dict:
+    """Record `episodes` (successful, unless keep_failed) expert episodes into `out`, the
+    attempts run by `executor` (`workers` episodes at a time).
 
     Tries seeds seed, seed+1, ... (at most 3x + 5 attempts). Everything is written into a
     staging folder and renamed into place at the end; truth.json is written last.
@@ -318,7 +317,7 @@ def record(task: str, episodes: int, out: Path, fmt: str = "mcap", seed: int = 0
         raise UserError("--episodes must be at least 1")
     with staged_recording(out) as staging:
         (staging / "truth").mkdir()
-        kept, discarded = _run_attempts(spec.name, episodes, fmt, seed, workers, image_size, fps, knobs,
+        kept, discarded = _run_attempts(spec.name, episodes, fmt, seed, executor, image_size, fps, knobs,
                                         keep_failed, staging)
         if fmt == "lerobot":
             from wp_data.lerobot.writer import write_dataset
@@ -350,7 +349,7 @@ def staged_recording(out: Path) -> Iterator[Path]:
             yield staging
 
 
-def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, image_size: int, fps: int,
+def _run_attempts(task: str, episodes: int, fmt: str, seed: int, executor: Executor, image_size: int, fps: int,
                   knobs: Knobs, keep_failed: bool, staging: Path) -> tuple[list[dict], list[int]]:
     """Try seeds in order until `episodes` are kept; returns (kept records, failed seeds)."""
     from tqdm import tqdm
@@ -359,10 +358,10 @@ def _run_attempts(task: str, episodes: int, fmt: str, seed: int, workers: int, i
     with tqdm(total=episodes, desc=f"record {task}", unit="ep", file=sys.stderr) as bar:
         while len(kept) < episodes and next_seed < limit:
             # a few seeds beyond the need while workers are free, never more workers than episodes
-            spare = min(workers, episodes)
+            spare = min(executor.workers, episodes)
             batch = list(range(next_seed, min(limit, next_seed + max(spare, episodes - len(kept)))))
             next_seed = batch[-1] + 1
-            for rec in _attempts(task, image_size, fps, [(s, fmt, knobs, str(staging)) for s in batch], workers):
+            for rec in _attempts(task, image_size, fps, [(s, fmt, knobs, str(staging)) for s in batch], executor):
                 if len(kept) < episodes and (rec["success"] or keep_failed):
                     _place(rec, len(kept), fmt, staging)
                     kept.append(rec)
