@@ -47,8 +47,10 @@ def policy_config(recipe: Recipe, ds: ShardDataset) -> PolicyConfig:
                         "pass data.cache (wp-data precompute) or model.priors=none")
     weights = None
     if recipe.model.backbone != "conv":     # the commit / sha256 the run trains on, recorded with it
-        from wp_data.train.vlm import resolve_weights
-        weights = resolve_weights(recipe.model.backbone)
+        from wp_data.train.vlm import TOKENIZER_FILES, resolve_weights
+        tokenizer = recipe.model.vla == "pi05"      # pi0.5's VLM comes with vla_init; only its tokenizer here
+        weights = resolve_weights(recipe.model.backbone, *(("model.backbone (pi0.5's tokenizer)", TOKENIZER_FILES)
+                                                           if tokenizer else ()))
     init = None
     if recipe.model.vla_init is not None:   # the pretrained policy it starts from, recorded the same way
         from wp_data.train.vlm import resolve_weights
@@ -61,9 +63,9 @@ def policy_config(recipe: Recipe, ds: ShardDataset) -> PolicyConfig:
 
 def build_policy(cfg: PolicyConfig, ds: ShardDataset) -> torch.nn.Module:
     """The recipe's policy: ours, or a LeRobot VLA under the steering (`model.vla`, train/steered_vla.py)."""
-    if cfg.spec.vla == "smolvla":
-        from wp_data.train.steered_vla import SteeredSmolVLA
-        return SteeredSmolVLA(cfg, ds.manifest.views)
+    if cfg.spec.vla != "none":
+        from wp_data.train.steered_vla import steered
+        return steered(cfg, ds.manifest.views)
     return WorldPilotPolicy(cfg)
 
 

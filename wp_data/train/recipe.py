@@ -100,9 +100,10 @@ class ModelSpec(_Model):
     vlm_dtype: Literal["float32", "bfloat16"] = "float32"     # the VLM's weights; the rest stays float32
     vlm_layer: int = Field(-1, ge=-(MAX_LAYERS + 1), le=MAX_LAYERS)   # hidden states taken: -1 last, 0 embeddings
     vlm_gradient_checkpointing: bool = False                   # memory for compute, full/lora only
-    # `smolvla`: the steering attached to LeRobot's SmolVLA (wp_data/train/steered_vla.py) instead of
-    # our head; model.backbone is SmolVLA's VLM, vlm_layer its layers used, head_layers the expert's
-    vla: Literal["none", "smolvla"] = "none"
+    # `smolvla` / `pi05`: the steering attached to LeRobot's SmolVLA / pi0.5 (wp_data/train/steered_vla.py,
+    # steered_pi05.py) instead of our head; for smolvla model.backbone is its VLM, vlm_layer its layers
+    # used, head_layers the expert's; for pi05 model.backbone is the tokenizer, the rest is vla_init's
+    vla: Literal["none", "smolvla", "pi05"] = "none"
     vla_expert_width: float = Field(0.75, gt=0.0, le=4.0)     # SmolVLA's expert hidden size / the VLM's
     # a pretrained LeRobot policy of that type to start from (hf:lerobot/smolvla_base@REV or a folder
     # in LeRobot's pretrained-policy layout); None: the expert starts from scratch on the VLM
@@ -124,9 +125,12 @@ class ModelSpec(_Model):
 
     @model_validator(mode="after")
     def _vla_has_its_vlm(self) -> ModelSpec:
-        if self.vla != "none" and self.backbone == "conv":
+        if self.vla == "smolvla" and self.backbone == "conv":
             raise ValueError(f"vla {self.vla} needs its VLM as model.backbone: hf:OWNER/NAME[@REVISION] or a local "
                              "folder (SmolVLA's: hf:HuggingFaceTB/SmolVLM2-500M-Video-Instruct)")
+        if self.vla == "pi05" and (self.backbone == "conv" or self.vla_init is None):
+            raise ValueError("vla pi05 needs model.backbone, its tokenizer (pi0.5's: hf:google/paligemma-3b-pt-224), "
+                             "and model.vla_init, the pretrained pi0.5 policy it starts from (hf:lerobot/pi05_base)")
         if self.vla_init is not None and self.vla == "none":
             raise ValueError("vla_init starts a LeRobot VLA (model.vla) from a pretrained policy; model.vla is none")
         return self

@@ -33,6 +33,8 @@ from wp_data.core.outputs import sha256_file
 WEIGHT_FILES = ("*.json", "*.safetensors", "*.model", "*.txt", "*.jinja")
 LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj"]   # attention projections, named so in every family
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+# a tokenizer alone (pi0.5's model.backbone: its VLM is inside the pretrained policy, only the words are not)
+TOKENIZER_FILES = ("tokenizer*", "special_tokens_map.json", "added_tokens.json", "*.model", "*.jinja")
 
 
 def image_placeholders(family: str, processor, views: int) -> str:
@@ -47,51 +49,58 @@ def image_placeholders(family: str, processor, views: int) -> str:
 
 # ---------------------------------------------------------------- where the weights come from
 
-def resolve_weights(backbone: str, what: str = "VLM backbone") -> dict:
+def resolve_weights(backbone: str, what: str = "VLM backbone", files: tuple[str, ...] = WEIGHT_FILES) -> dict:
     """`hf:REPO[@REV]` or a local folder -> the reference a run records: for the Hub the repo,
     the revision asked for and the commit it resolved to; for a folder its path and sha256.
-    `what` names the weights in errors (model.vla_init resolves a pretrained policy the same way)."""
+    `what` names the weights in errors (model.vla_init resolves a pretrained policy the same way);
+    `files` are the ones fetched and hashed (TOKENIZER_FILES: a tokenizer alone)."""
     if backbone.startswith("hf:"):
         repo, _, revision = backbone[3:].partition("@")
-        folder = _snapshot(repo, revision or None, what)
+        folder = _snapshot(repo, revision or None, what, files)
         return {"backbone": backbone, "repo": repo, "revision": revision or "main", "commit": folder.name}
     folder = Path(backbone).expanduser().resolve()
-    if not (folder / "config.json").is_file():
+    marker = _marker(files)
+    if not (folder / marker).is_file():
         expected = "not conv, not hf:REPO[@REV]" if what == "VLM backbone" else "not hf:REPO[@REV]"
         raise UserError(f"{'model.backbone' if what == 'VLM backbone' else what} {backbone}: {expected}, and not "
-                        f"a model folder (no {folder / 'config.json'})")
-    return {"backbone": backbone, "path": str(folder), "sha256": folder_sha256(folder)}
+                        f"a {'model' if marker == 'config.json' else 'tokenizer'} folder (no {folder / marker})")
+    return {"backbone": backbone, "path": str(folder), "sha256": folder_sha256(folder, files)}
 
 
-def weights_folder(ref: dict, what: str = "VLM backbone") -> Path:
+def _marker(files: tuple[str, ...]) -> str:
+    return "config.json" if files == WEIGHT_FILES else "tokenizer_config.json"
+
+
+def weights_folder(ref: dict, what: str = "VLM backbone", files: tuple[str, ...] = WEIGHT_FILES) -> Path:
     """The folder of a recorded reference, pinned: the Hub commit, or the folder whose sha256 still matches."""
     if "repo" in ref:
-        return _snapshot(ref["repo"], ref["commit"], what)
+        return _snapshot(ref["repo"], ref["commit"], what, files)
     folder = Path(ref["path"])
-    if not (folder / "config.json").is_file():
-        raise UserError(f"{what} {folder}: the weights this run used are gone (no config.json)")
-    if (now := folder_sha256(folder)) != ref["sha256"]:
+    if not (folder / _marker(files)).is_file():
+        raise UserError(f"{what} {folder}: the weights this run used are gone (no {_marker(files)})")
+    if (now := folder_sha256(folder, files)) != ref["sha256"]:
         raise UserError(f"{what} {folder}: its files changed since the run was made (sha256 {now[:12]}, "
                         f"recorded {ref['sha256'][:12]}); restore them, or train a new run")
     return folder
 
 
-def folder_sha256(folder: Path) -> str:
-    """One sha256 over the names and contents of a model folder's WEIGHT_FILES."""
-    files = sorted({p for pattern in WEIGHT_FILES for p in folder.rglob(pattern) if p.is_file()})
+def folder_sha256(folder: Path, patterns: tuple[str, ...] = WEIGHT_FILES) -> str:
+    """One sha256 over the names and contents of a model folder's WEIGHT_FILES (or `patterns`)."""
+    files = sorted({p for pattern in patterns for p in folder.rglob(pattern) if p.is_file()})
     h = hashlib.sha256()
     for p in files:
         h.update(f"{p.relative_to(folder).as_posix()} {sha256_file(p)}\n".encode())
     return h.hexdigest()
 
 
-def _snapshot(repo: str, revision: str | None, what: str = "VLM backbone") -> Path:
+def _snapshot(repo: str, revision: str | None, what: str = "VLM backbone", files: tuple[str, ...] = WEIGHT_FILES) -> Path:
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
     at = f"@{revision}" if revision else ""
-    line = f"hf download {repo}" + (f" --revision {revision}" if revision else "")
+    line = f"hf download {repo}" + (f" --revision {revision}" if revision else "") + (
+        "" if files == WEIGHT_FILES else " --include " + " ".join(f"'{f}'" for f in files))
     try:
-        return Path(snapshot_download(repo, revision=revision, allow_patterns=list(WEIGHT_FILES)))
+        return Path(snapshot_download(repo, revision=revision, allow_patterns=list(files)))
     except (LocalEntryNotFoundError, OfflineModeIsEnabled):
         raise UserError(f"{what} hf:{repo}{at}: not in the Hugging Face cache and the Hub is not reachable "
                         f"(HF_HUB_OFFLINE or no network); download it first: {line}") from None
