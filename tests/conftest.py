@@ -23,6 +23,9 @@ settings.load_profile("wp")
 
 REPO = Path(__file__).resolve().parents[1]
 
+# the shared inputs (tiny recording, dataset, WAMs), built once per pytest process
+from support.fixtures import demo_dataset, tiny_dataset, tiny_recording, tiny_wam, trained_tiny_wam  # noqa: E402,F401
+
 
 def _checkout_state() -> str | None:
     """What git sees as changed or new in the checkout (None outside a git checkout)."""

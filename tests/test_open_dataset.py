@@ -20,15 +20,9 @@ VIEWS = ["--view", f"primary={IMAGE}", "--view", f"wrist={WRIST}"]
 
 
 @pytest.fixture(scope="module")
-def ingested(tmp_path_factory) -> dict:
+def ingested(tiny_dataset, tiny_wam) -> dict:
     """A LIBERO file ingested by us (so with fingerprints), and an untrained WAM for precompute."""
-    from support.blob_episodes import untrained_wam_dir
-    from support.factories import write_libero_hdf5
-    root = tmp_path_factory.mktemp("open_dataset")
-    write_libero_hdf5(root / "demo.hdf5", n_demos=2, T=12, size=32)
-    assert main(["ingest", str(root / "demo.hdf5"), "--profile", str(REPO / "pipelines/libero_hdf5.yaml"),
-                 "--out", str(root / "ds")]) == 0
-    return {"ds": root / "ds", "wam": untrained_wam_dir(root / "wam")}
+    return {"ds": tiny_dataset["ds"], "wam": tiny_wam}
 
 
 def copy(ingested: dict, tmp: Path, name: str) -> Path:

@@ -11,7 +11,6 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from support.train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.train.data import build_recipe_shards
@@ -23,8 +22,8 @@ TINY = ROOT / "train" / "tiny_cpu.yaml"
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    return cached_demo(tmp_path_factory)
+def demo(demo_dataset):
+    return demo_dataset
 
 
 def small(demo, shards: Path, *extra: str):

@@ -7,16 +7,15 @@ import numpy as np
 import pytest
 
 from support.blob_episodes import untrained_wam_dir
-from support.train_synthetic import cached_demo
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.policies.checkpoint import load_policy
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, demo_dataset):
     from wp_data.cache.precompute import precompute
-    ds, _ = cached_demo(tmp_path_factory)
+    ds, _ = demo_dataset
     work = tmp_path_factory.mktemp("runtime")
     wam = untrained_wam_dir(work / "wam")
     precompute(ds, str(wam), work / "cache")                      # the WAM engineer's precompute

@@ -13,8 +13,6 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from support.blob_episodes import shared_blob_dataset  # noqa: E402
-
 from wp_data.cli import main  # noqa: E402
 from wp_data.core.errors import UserError  # noqa: E402
 from wp_data.wire.protocol import Client, serve  # noqa: E402
@@ -27,12 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    dataset = shared_blob_dataset(tmp_path_factory)
-    wam = tmp_path_factory.mktemp("wam") / "tiny"
-    assert main(["wam", "train", str(dataset), "--out", str(wam), "--width", "16", "--steps", "200",
-                 "--batch-size", "32", "--lr", "3e-3"]) == 0
-    return dataset, wam
+def trained(trained_tiny_wam):
+    return trained_tiny_wam
 
 
 @pytest.fixture(scope="module")

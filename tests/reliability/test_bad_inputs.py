@@ -27,28 +27,24 @@ TRAIN_RECIPE = REPO / "train" / "tiny_cpu.yaml"
 # ---------------------------------------------------------------- shared valid inputs
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory):
-    """Valid inputs every case starts from: a profile, a LIBERO file, a v3.0 dataset written by
-    our ingest, a prior cache and training shards of it."""
-    from support.blob_episodes import untrained_wam_dir
-    from support.factories import write_libero_hdf5
+def base(tmp_path_factory, tiny_dataset, tiny_wam, tiny_recording):
+    """Valid inputs every case starts from: a profile, a Panda recording, a LIBERO file, a v3.0
+    dataset written by our ingest (conftest's tiny_dataset), a prior cache and training shards of it."""
     root = tmp_path_factory.mktemp("bad_inputs")
     spec = yaml.safe_load(PANDA.read_text())
     spec["episodes"] = {"split": "per_file"}
     for c in spec["cameras"]:
         c["resize"] = [48, 64]
     (root / "panda.yaml").write_text(yaml.safe_dump(spec))
-    write_libero_hdf5(root / "libero.hdf5", n_demos=2, T=12, size=32)
-    ds = root / "ds"
-    assert main(["ingest", str(root / "libero.hdf5"), "--profile", str(LIBERO), "--out", str(ds)]) == 0
-    wam = untrained_wam_dir(root / "wam")
+    ds, wam = tiny_dataset["ds"], tiny_wam
     views = ["--view", "primary=observation.images.image", "--view", "wrist=observation.images.wrist_image"]
     assert main(["precompute", str(ds), "--wam", str(wam), "--out", str(root / "cache"), "--batch-size", "8",
                  "--shard-rows", "8", *views]) == 0
     assert main(["shards", "build", str(ds), "--cache", str(root / "cache"), "--out", str(root / "shards"),
                  "--image-size", "32", "--horizon", "4", "--rows-per-shard", "8"]) == 0
-    return {"root": root, "profile": root / "panda.yaml", "hdf5": root / "libero.hdf5", "ds": ds,
-            "wam": wam, "cache": root / "cache", "shards": root / "shards", "views": views}
+    return {"root": root, "profile": root / "panda.yaml", "hdf5": tiny_dataset["hdf5"], "ds": ds,
+            "wam": wam, "cache": root / "cache", "shards": root / "shards", "views": views,
+            "recording": tiny_recording}
 
 
 @dataclass
@@ -90,10 +86,9 @@ def log_clock_profile(tmp: Path, base: dict) -> Path:
 
 def mcap_log_backwards(tmp: Path, base: dict) -> Case:
     """A log-clocked stream whose log time steps back 30 ms (was re-sorted, the sample lost)."""
-    from support.recording_factory import TOPICS, write_teleop_recording
-    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    from support.recording_factory import TOPICS
     path = tmp / "log_back.mcap"
-    t = mcap_with_backwards_log_time(tmp / "good.mcap", path, TOPICS["joints"])
+    t = mcap_with_backwards_log_time(base["recording"], path, TOPICS["joints"])
     return Case(["ingest", str(path), "--profile", str(log_clock_profile(tmp, base)), "--out",
                  str(existing_output(tmp, base)), "--strict"], tmp / "out",
                 ["TIMESTAMP_NON_MONOTONIC", "log timestamps go backwards by 30.000 ms", f"{t / 1e9:.6f}s",
@@ -102,10 +97,9 @@ def mcap_log_backwards(tmp: Path, base: dict) -> Case:
 
 def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
     """JPEG frames libjpeg decodes with a warning only ("Corrupt JPEG data: N extraneous bytes")."""
-    from support.recording_factory import TOPICS, write_teleop_recording
-    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    from support.recording_factory import TOPICS
     path = tmp / "bad_jpeg.mcap"
-    mcap_with_corrupt_jpeg(tmp / "good.mcap", path, TOPICS["front"])
+    mcap_with_corrupt_jpeg(base["recording"], path, TOPICS["front"])
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
                  "--strict"], tmp / "out", ["Corrupt JPEG data", "extraneous bytes", "camera agentview",
                                              TOPICS["front"], path.name, "t=1700000000.5"])
@@ -113,10 +107,9 @@ def mcap_corrupt_jpeg(tmp: Path, base: dict) -> Case:
 
 def mcap_bad_jpeg_payload(tmp: Path, base: dict, edit_jpeg, words: list[str]) -> Case:
     """One frame of the front camera replaced inside an episode (an empty payload, a bomb header)."""
-    from support.recording_factory import TOPICS, write_teleop_recording
-    write_teleop_recording(tmp / "good.mcap", "mcap", seconds=1.0)
+    from support.recording_factory import TOPICS
     path = tmp / "bad_payload.mcap"
-    t = mcap_with_jpeg(tmp / "good.mcap", path, TOPICS["front"], edit_jpeg)
+    t = mcap_with_jpeg(base["recording"], path, TOPICS["front"], edit_jpeg)
     return Case(["ingest", str(path), "--profile", str(base["profile"]), "--out", str(existing_output(tmp, base)),
                  "--strict"], tmp / "out", [*words, "camera agentview", TOPICS["front"], path.name, f"t={t / 1e9:.6f}s"])
 

@@ -17,12 +17,8 @@ LIBERO = REPO / "pipelines" / "libero_hdf5.yaml"
 
 
 @pytest.fixture(scope="module")
-def sources(tmp_path_factory):
-    from support.factories import write_libero_hdf5
-    root = tmp_path_factory.mktemp("disk")
-    write_libero_hdf5(root / "demo.hdf5", n_demos=2, T=12, size=32)
-    assert main(["ingest", str(root / "demo.hdf5"), "--profile", str(LIBERO), "--out", str(root / "ds")]) == 0
-    return root
+def sources(tiny_dataset):
+    return tiny_dataset
 
 
 def tmpfs(path: Path, options: str):
@@ -66,7 +62,7 @@ def no_work(monkeypatch):
 @pytest.mark.parametrize("flag", ["--json", "--html"])
 def test_validate_refuses_a_read_only_report_folder_before_the_work(sources, read_only, flag, capfd, monkeypatch):
     no_work(monkeypatch)
-    assert main(["validate", str(sources / "ds"), "--no-progress", flag, str(read_only / "report")]) == 2
+    assert main(["validate", str(sources["ds"]), "--no-progress", flag, str(read_only / "report")]) == 2
     assert "cannot write here (Read-only file system)" in one_line_error(capfd)
 
 
@@ -74,13 +70,13 @@ def test_validate_refuses_a_full_disk_before_the_work(sources, tmp_path, capfd, 
     no_work(monkeypatch)
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 1000, 1000))
-    assert main(["validate", str(sources / "ds"), "--no-progress", "--html", str(tmp_path / "r.html")]) == 2
+    assert main(["validate", str(sources["ds"]), "--no-progress", "--html", str(tmp_path / "r.html")]) == 2
     assert "0 MB free, this output needs about 17 MB" in one_line_error(capfd)
     assert not list(tmp_path.glob(".*"))
 
 
 def test_ingest_into_a_read_only_folder_fails_at_once(sources, read_only, capfd):
-    argv = ["ingest", str(sources / "demo.hdf5"), "--profile", str(LIBERO), "--out", str(read_only / "ds")]
+    argv = ["ingest", str(sources["hdf5"]), "--profile", str(LIBERO), "--out", str(read_only / "ds")]
     assert main(argv) == 2
     assert "cannot write here (Read-only file system)" in one_line_error(capfd)
 
@@ -88,7 +84,7 @@ def test_ingest_into_a_read_only_folder_fails_at_once(sources, read_only, capfd)
 def test_ingest_onto_a_disk_that_fills_up_cleans_its_temp(sources, tiny, capfd):
     """The pre-check passes (the estimate fits), the disk fills mid-write: one line, exit 2,
     and the tmpfs is empty again (no staging, temp folder or lock)."""
-    argv = ["ingest", str(sources / "demo.hdf5"), "--profile", str(LIBERO), "--out", str(tiny / "ds")]
+    argv = ["ingest", str(sources["hdf5"]), "--profile", str(LIBERO), "--out", str(tiny / "ds")]
     assert main(argv) == 2
     assert "No space left on device" in one_line_error(capfd)
     assert list(tiny.iterdir()) == []

@@ -82,11 +82,10 @@ def test_lying_fps_and_a_swapped_video_are_errors(tmp_path):
 
 # ---------------------------------------------------------------- item 7: a log clock stepping back
 
-def test_a_backwards_log_time_is_reported_with_its_time(tmp_path):
-    from support.recording_factory import TOPICS, write_teleop_recording
-    write_teleop_recording(tmp_path / "good.mcap", "mcap", seconds=1.0)
+def test_a_backwards_log_time_is_reported_with_its_time(tmp_path, tiny_recording):
+    from support.recording_factory import TOPICS
     bad = tmp_path / "log_back.mcap"
-    t = mcap_with_backwards_log_time(tmp_path / "good.mcap", bad, TOPICS["joints"], back_ms=30.0)
+    t = mcap_with_backwards_log_time(tiny_recording, bad, TOPICS["joints"], back_ms=30.0)
     profile = panda_profile(tmp_path, clock="log")
     assert main(["validate", str(bad), "--profile", str(profile), "--no-progress",
                  "--json", str(tmp_path / "r.json")]) == 1
@@ -94,18 +93,17 @@ def test_a_backwards_log_time_is_reported_with_its_time(tmp_path):
     assert len(found) == 1 and found[0]["stream"] == TOPICS["joints"], found
     assert "log time goes back 30.000 ms" in found[0]["message"] and f"{t / 1e9:.6f}s" in found[0]["message"]
     # the good recording has none: the finding is the defect, not the reader's order
-    assert main(["validate", str(tmp_path / "good.mcap"), "--profile", str(profile), "--no-progress",
+    assert main(["validate", str(tiny_recording), "--profile", str(profile), "--no-progress",
                  "--json", str(tmp_path / "good.json")]) in (0, 1)
     assert not findings(tmp_path / "good.json", "TIMESTAMP_NON_MONOTONIC")
 
 
 # ---------------------------------------------------------------- item 6: a decoder warning is an error
 
-def test_a_jpeg_the_decoder_warns_about_quarantines_its_episode(tmp_path, capfd):
-    from support.recording_factory import TOPICS, write_teleop_recording
-    write_teleop_recording(tmp_path / "good.mcap", "mcap", seconds=1.0)
+def test_a_jpeg_the_decoder_warns_about_quarantines_its_episode(tmp_path, capfd, tiny_recording):
+    from support.recording_factory import TOPICS
     bad = tmp_path / "bad_jpeg.mcap"
-    times = mcap_with_corrupt_jpeg(tmp_path / "good.mcap", bad, TOPICS["front"])
+    times = mcap_with_corrupt_jpeg(tiny_recording, bad, TOPICS["front"])
     profile = panda_profile(tmp_path)
     assert main(["ingest", str(bad), "--profile", str(profile), "--out", str(tmp_path / "ds")]) == 2
     err = capfd.readouterr().err
@@ -118,7 +116,7 @@ def test_a_jpeg_the_decoder_warns_about_quarantines_its_episode(tmp_path, capfd)
     found = findings(tmp_path / "r.json", "DECODE_ERROR")
     assert len(found) == 1 and "Corrupt JPEG data" in found[0]["message"] and found[0]["episode"] == "0", found
     # the good recording decodes without a warning
-    assert main(["ingest", str(tmp_path / "good.mcap"), "--profile", str(profile), "--out", str(tmp_path / "ok")]) == 0
+    assert main(["ingest", str(tiny_recording), "--profile", str(profile), "--out", str(tmp_path / "ok")]) == 0
 
 
 # ---------------------------------------------------------------- item 8: our own stats pass our own check

@@ -242,16 +242,15 @@ def test_ingest_warns_about_a_ros2_bag_whose_metadata_counts_lie(tmp_path, capsy
 # ---------------------------------------------------------------- item 5: image payloads checked before decode
 
 @pytest.mark.parametrize("payload", ["empty", "bomb"])
-def test_a_bad_jpeg_payload_is_a_finding_and_a_quarantine_not_a_traceback(payload, tmp_path, capfd):
+def test_a_bad_jpeg_payload_is_a_finding_and_a_quarantine_not_a_traceback(payload, tmp_path, capfd, tiny_recording):
     import json
 
-    from support.recording_factory import TOPICS, write_teleop_recording
+    from support.recording_factory import TOPICS
     from reliability.common import jpeg_bomb, mcap_with_jpeg
     from reliability.test_lying_inputs import panda_profile
     from wp_data.cli import main
-    write_teleop_recording(tmp_path / "good.mcap", "mcap", seconds=1.0)
     bad = tmp_path / "bad.mcap"
-    t = mcap_with_jpeg(tmp_path / "good.mcap", bad, TOPICS["front"], (lambda j: b"") if payload == "empty" else jpeg_bomb)
+    t = mcap_with_jpeg(tiny_recording, bad, TOPICS["front"], (lambda j: b"") if payload == "empty" else jpeg_bomb)
     words = "empty jpeg payload" if payload == "empty" else "declares 30000x30000"
     profile = panda_profile(tmp_path)
     capfd.readouterr()
