@@ -62,7 +62,8 @@ def started(demo, *extra: str):
 def fit(model, r, batch, steps: int) -> list[float]:
     opt = optimizer(model, r)
     g = torch.Generator().manual_seed(0)
-    noise, u = torch.randn(len(batch["actions"]), model.cfg.horizon, model.noise_width, generator=g), torch.rand(4, generator=g)
+    noise = torch.randn(len(batch["actions"]), model.cfg.horizon, model.noise_width, generator=g)
+    u = torch.rand(len(batch["actions"]), generator=g)
     losses = []
     for _ in range(steps):
         loss = model.loss(batch, noise, u)
@@ -166,7 +167,29 @@ def test_wp_data_train_runs_the_pi05_recipe_resumes_bit_exact_and_acts(demo, tmp
     assert np.allclose(r["data"]["normalized_actions"][0], act, atol=1e-5)
 
 
-def test_pi05_recipes_it_cannot_train_are_refused_by_name(demo):
+def test_the_recipes_own_settings_train_the_vlm_in_bfloat16_with_checkpointing(demo):
+    """The recipe as written (vlm_train full, bfloat16, gradient checkpointing), tiny sizes aside."""
+    r, ds, model = started(demo, "model.vlm_train=full", "model.vlm_dtype=bfloat16",
+                           "model.vlm_gradient_checkpointing=true")
+    vlm = model.policy.model.paligemma_with_expert.paligemma.model.language_model
+    assert vlm.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16
+    assert model.policy.model.gradient_checkpointing_enabled
+    before = vlm.layers[0].self_attn.q_proj.weight.detach().clone()
+    losses = fit(model, r, ds.__getitems__([0, 5, 40, 75]), 2)
+    assert np.isfinite(losses).all() and not torch.equal(vlm.layers[0].self_attn.q_proj.weight, before)
+
+
+def test_pi05_recipes_it_cannot_train_are_refused_by_name(demo, tmp_path):
+    import shutil
+    from safetensors.torch import save_file
+    _, init = demo
+    # LeRobot's PI05Policy.from_pretrained prints a failed load and returns random weights: ours refuses
+    broken = shutil.copytree(init, tmp_path / "broken")
+    weights = load_file(broken / "model.safetensors")
+    weights["model.action_in_proj.weight"] = weights["model.action_in_proj.weight"][:, :5].contiguous()
+    save_file(weights, broken / "model.safetensors")
+    with pytest.raises(UserError, match="PI05Policy.from_pretrained loaded no weights .*size mismatch"):
+        started(demo, f"model.vla_init={broken}")
     with pytest.raises(UserError, match="vla pi05 needs model.backbone, its tokenizer"):
         load_recipe(RECIPE, ["model.vla_init=null"])
     with pytest.raises(UserError, match="model.vla_init hf:nobody/pi05-not-cached: not in the Hugging Face cache"):

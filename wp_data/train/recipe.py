@@ -119,8 +119,8 @@ class ModelSpec(_Model):
             if not re.fullmatch(r"[\w.-]+/[\w.-]+", repo) or value.endswith("@"):
                 raise ValueError(f"{info.field_name} {value!r}: expected hf:OWNER/NAME or hf:OWNER/NAME@REVISION")
         elif not value.strip():
-            raise ValueError(f"{info.field_name} is empty: expected "
-                             f"{'conv, ' if info.field_name == 'backbone' else ''}hf:OWNER/NAME[@REVISION] or a local folder")
+            conv = "conv, " if info.field_name == "backbone" else ""
+            raise ValueError(f"{info.field_name} is empty: expected {conv}hf:OWNER/NAME[@REVISION] or a local folder")
         return value
 
     @model_validator(mode="after")

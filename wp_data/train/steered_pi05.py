@@ -146,10 +146,11 @@ def _from_pretrained(config, steering: PolicyConfig):
             policy = _policy_class().from_pretrained(folder, config=config, steering=steering, strict=False)
     finally:
         logging.disable(logging.NOTSET)
-    keys, last = policy.loaded, (said.getvalue().strip().splitlines() or [""])[-1][:200]
-    if keys is None or isinstance(keys, Exception):
+    keys = policy.loaded
+    if keys is None or isinstance(keys, Exception):      # the error it printed, or its last word
+        why = (str(keys) if keys is not None else said.getvalue()).strip().splitlines() or [""]
         raise UserError(f"model.vla_init {folder}: LeRobot's PI05Policy.from_pretrained loaded no weights into a "
-                        f"pi0.5 of its config ({str(keys).strip().splitlines()[-1][:200] if keys else last})")
+                        f"pi0.5 of its config ({why[-1][:200]})")
     if keys.unexpected_keys or [k for k in keys.missing_keys if not k.startswith(STEERING)]:
         raise UserError(f"model.vla_init {folder}: not a pi0.5 policy's weights (missing "
                         f"{[k for k in keys.missing_keys if not k.startswith(STEERING)][:3]}, "

@@ -93,7 +93,8 @@ def folder_sha256(folder: Path, patterns: tuple[str, ...] = WEIGHT_FILES) -> str
     return h.hexdigest()
 
 
-def _snapshot(repo: str, revision: str | None, what: str = "VLM backbone", files: tuple[str, ...] = WEIGHT_FILES) -> Path:
+def _snapshot(repo: str, revision: str | None, what: str = "VLM backbone",
+              files: tuple[str, ...] = WEIGHT_FILES) -> Path:
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
     at = f"@{revision}" if revision else ""
