@@ -167,6 +167,22 @@ def test_wp_data_train_runs_the_pi05_recipe_resumes_bit_exact_and_acts(demo, tmp
     assert np.allclose(r["data"]["normalized_actions"][0], act, atol=1e-5)
 
 
+@pytest.mark.slow
+@pytest.mark.libero
+@pytest.mark.mujoco
+def test_wp_data_eval_drives_the_pi05_run_on_lift(demo, tmp_path):
+    """Closed loop: `wp-data eval --policy RUN` on robosuite's Lift, in this process (the shrink holds)."""
+    args, _ = demo
+    run, out = tmp_path / "run", tmp_path / "eval"
+    assert main(["train", "--recipe", str(RECIPE), "--out", str(run), *args, "train.steps=2"]) == 0
+    assert main(["eval", "--policy", str(run), "--no-priors", "--tasks", "lift", "--axes", "none",
+                 "--episodes", "1", "--horizon", "5", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["total"]["trials"] == 1 and res["cells"][0]["task"] == "lift", res["total"]
+    (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert trial["steps"] == 5 and trial["queries"] >= 2, trial      # chunks of 4: the run was asked again
+
+
 def test_the_recipes_own_settings_train_the_vlm_in_bfloat16_with_checkpointing(demo):
     """The recipe as written (vlm_train full, bfloat16, gradient checkpointing), tiny sizes aside."""
     r, ds, model = started(demo, "model.vlm_train=full", "model.vlm_dtype=bfloat16",

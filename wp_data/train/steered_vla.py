@@ -270,6 +270,7 @@ def steered(cfg: PolicyConfig, views: list[str]) -> SteeredVLA:
 def load_steered(folder: str | Path, device: str = "cpu"):
     """A folder `save_lerobot` wrote -> the steered LeRobot policy (LeRobot's API: SteeredSmolVLAPolicy
     or SteeredPI05Policy), base and steering weights loaded."""
+    import lerobot.policies  # noqa: F401  (registers every policy type's config with PreTrainedConfig)
     from lerobot.configs.policies import PreTrainedConfig
     folder = Path(folder)
     steering, _ = steering_meta(folder)

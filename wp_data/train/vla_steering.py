@@ -97,8 +97,14 @@ def no_wam_drop(cfg: PolicyConfig) -> str | None:
 
 def pretrained_config(cfg: PolicyConfig, kind: str):
     """model.vla_init's config.json (LeRobot's PreTrainedConfig), from its recorded, pinned folder."""
+    import lerobot.policies  # noqa: F401  (registers every policy type's config with PreTrainedConfig)
     from lerobot.configs.policies import PreTrainedConfig
-    config = PreTrainedConfig.from_pretrained(init_folder(cfg))
+    folder = init_folder(cfg)
+    try:
+        config = PreTrainedConfig.from_pretrained(folder)
+    except Exception as e:   # draccus names the field it could not parse (a config of another LeRobot)
+        raise UserError(f"model.vla_init {folder / 'config.json'}: LeRobot cannot read it "
+                        f"({(str(e).strip().splitlines() or [type(e).__name__])[0][:200]})") from None
     if config.type != kind:
         raise UserError(f"model.vla_init {cfg.spec.vla_init}: a {config.type} policy, but model.vla is {kind}")
     return config
