@@ -183,6 +183,23 @@ def test_wp_data_eval_drives_the_pi05_run_on_lift(demo, tmp_path):
     assert trial["steps"] == 5 and trial["queries"] >= 2, trial      # chunks of 4: the run was asked again
 
 
+@pytest.mark.slow
+def test_a_fresh_process_reads_the_pretrained_pi05_config(demo):
+    """What `wp-data train` does first in its own process, before any pi0.5 is built: read
+    model.vla_init's config.json (LeRobot registers its policy types only when its policies import)."""
+    import subprocess
+    import sys
+    _, init = demo
+    code = ("import sys; from wp_data.train.recipe import load_recipe; from wp_data.train.policy import PolicyConfig; "
+            "from wp_data.train.steered_pi05 import pi05_config; "
+            f"r = load_recipe({str(RECIPE)!r}, sys.argv[1:]); "
+            "c = PolicyConfig(spec=r.model, image_size=32, n_views=2, state_dim=8, action_dim=7, horizon=4, "
+            "instruction_dim=64); print(pi05_config(c, ['agentview', 'wrist']).max_action_dim)")
+    out = subprocess.run([sys.executable, "-c", code, f"model.vla_init={init}", "model.vlm_dtype=float32"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().splitlines()[-1] == "10", out.stderr[-2000:]
+
+
 def test_the_recipes_own_settings_train_the_vlm_in_bfloat16_with_checkpointing(demo):
     """The recipe as written (vlm_train full, bfloat16, gradient checkpointing), tiny sizes aside."""
     r, ds, model = started(demo, "model.vlm_train=full", "model.vlm_dtype=bfloat16",
