@@ -25,6 +25,16 @@ REPO = Path(__file__).resolve().parents[1]
 
 # the shared inputs (tiny recording, dataset, WAMs), built once per pytest process
 from support.fixtures import demo_dataset, tiny_dataset, tiny_recording, tiny_wam, trained_tiny_wam  # noqa: E402,F401
+# the files longest first (support/order.py)
+from support import order  # noqa: E402
+
+
+def pytest_configure(config):
+    order.configure(config)
+
+
+def pytest_collection_modifyitems(items):
+    order.longest_first(items)
 
 
 def _checkout_state() -> str | None:
