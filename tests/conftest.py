@@ -25,15 +25,23 @@ REPO = Path(__file__).resolve().parents[1]
 
 # the shared inputs (tiny recording, dataset, WAMs), built once per pytest process
 from support.fixtures import demo_dataset, tiny_dataset, tiny_recording, tiny_wam, trained_tiny_wam  # noqa: E402,F401
-# the files longest first (support/order.py)
-from support import order  # noqa: E402
+# the markers mujoco, libero and ray, checked against what each test imported (support/needs.py),
+# and the files longest first (support/order.py)
+from support import needs, order  # noqa: E402
+from support.needs import pytest_runtest_makereport  # noqa: E402,F401
 
 
 def pytest_configure(config):
+    needs.configure(config)
     order.configure(config)
 
 
+def pytest_unconfigure(config):
+    needs.unconfigure()
+
+
 def pytest_collection_modifyitems(items):
+    needs.add_implied_markers(items)
     order.longest_first(items)
 
 

@@ -160,6 +160,7 @@ def test_kill_9_then_resume_gives_the_same_bytes(setup, tmp_path):
     same_tree(cache, out)
 
 
+@pytest.mark.ray
 @pytest.mark.slow
 def test_ray_engine_equals_local(setup, tmp_path):
     root, dataset, wam, cache = setup

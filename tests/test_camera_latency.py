@@ -52,6 +52,7 @@ def _latency(folder: Path, tmp_path: Path) -> tuple[list[dict], dict]:
     return [f for f in found if f["check"] == "CAMERA_LATENCY"], [f for f in found if f["check"] == "CAMERA_SKEW"]
 
 
+@pytest.mark.mujoco
 @pytest.mark.slow
 @pytest.mark.parametrize("lag", LAGS)
 def test_camera_latency_matches_the_recorder_truth(recordings, lag, tmp_path):
@@ -67,6 +68,7 @@ def test_camera_latency_matches_the_recorder_truth(recordings, lag, tmp_path):
         assert not flagged, latency
 
 
+@pytest.mark.mujoco
 @pytest.mark.slow
 def test_measured_latency_and_header_offset_go_to_the_evidence(recordings):
     from wp_data.core.profile import load_profile

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from wp_data.cli import main
 
-pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves it out
+pytestmark = [pytest.mark.slow, pytest.mark.libero]   # minutes on 2 cores: `./wp test --fast` leaves it out
 
 
 AXES = {"none", "camera", "robot", "language", "light", "background", "noise", "layout"}

@@ -23,6 +23,7 @@ def test_first_init_shifts_the_episodes_to_those_init_states():
     assert trials[0].seed == plan_trials(["0"], ["none"], [0], 11, suite="libero_object")[10].seed
 
 
+@pytest.mark.libero
 def test_init_states_past_the_suite_and_without_a_suite_are_refused(tmp_path):
     with pytest.raises(UserError, match=r"ships 50 init states \(0-49\).*asks for 48-52"):
         evaluate("zero", tmp_path / "a", tasks=["0"], episodes=5, suite="libero_object", first_init=48)
@@ -31,6 +32,7 @@ def test_init_states_past_the_suite_and_without_a_suite_are_refused(tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+@pytest.mark.libero
 @pytest.mark.timeout(600)
 def test_eval_on_init_state_ten_runs_that_scene(tmp_path):
     out = tmp_path / "ev"

@@ -14,6 +14,7 @@ AXES = {"none", "camera", "noise"}   # the quick preset's; the full run evaluate
 POLICIES = ("none", "latent", "action", "both")
 
 
+@pytest.mark.libero
 @pytest.mark.timeout(1800)   # about 8 minutes on 2 quiet cores; CI boxes are shared
 def test_quick_libero_demo_runs_every_stage_and_reports_the_four_policies_and_the_wam_per_axis(tmp_path, capsys):
     out = tmp_path / "libero_demo"

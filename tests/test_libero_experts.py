@@ -19,6 +19,7 @@ pytestmark = pytest.mark.slow   # minutes on 2 cores: `./wp test --fast` leaves 
 SUITES = ("libero_object", "libero_spatial")
 
 
+@pytest.mark.libero
 @pytest.mark.parametrize("suite", SUITES)
 def test_every_task_goal_names_an_object_and_target_of_its_instruction(suite):
     from wp_data.sim.envs.libero_env import get_suite
@@ -38,6 +39,7 @@ def test_goal_parser_refuses_a_goal_that_is_not_one_pick_and_place():
     assert parse_goal(text.replace("(Open wooden_cabinet_1_top_region) ", "")) == Goal("On", "a_1", "b_1")
 
 
+@pytest.mark.libero
 def test_record_refuses_libero_tasks_the_expert_does_not_cover(tmp_path, capsys):
     assert expert_tasks("libero_goal") == [1, 2, 4, 6, 8, 9]
     with pytest.raises(ValueError, match=r"\[0, 7\] have no scripted expert"):
@@ -48,6 +50,7 @@ def test_record_refuses_libero_tasks_the_expert_does_not_cover(tmp_path, capsys)
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.libero
 @pytest.mark.parametrize("suite,task_id", [("libero_object", 7), ("libero_spatial", 4), ("libero_goal", 2)])
 def test_expert_solves_an_episode_from_the_suites_init_state(suite, task_id):
     # milk (a tall carton), the bowl in the cabinet drawer, the wine bottle onto the cabinet
@@ -65,6 +68,7 @@ def test_expert_solves_an_episode_from_the_suites_init_state(suite, task_id):
     assert set(run.actions[:, 6]) == {-1.0, 1.0}          # opened, closed, opened
 
 
+@pytest.mark.libero
 def test_eval_with_the_expert_policy_solves_a_libero_task(tmp_path):
     # `--policy expert` on a suite binds wp_data.sim.envs.libero_experts.LiberoExpert per episode
     out = tmp_path / "eval"

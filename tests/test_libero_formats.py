@@ -57,6 +57,7 @@ def _check(ds, demo) -> None:
     assert frames[0]["observation.images.wrist"].shape == (3, SIZE, SIZE)
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 def test_suite_records_mcap_that_ingests_into_the_libero_layout(expected, tmp_path):
     rec = tmp_path / "rec"
@@ -68,6 +69,7 @@ def test_suite_records_mcap_that_ingests_into_the_libero_layout(expected, tmp_pa
     _check(_ingest(rec, tmp_path / "ds"), expected)
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 def test_rosbag2_recording_of_a_libero_demo_ingests_the_same(expected, tmp_path):
     from wp_data.sim.recording.libero_record import write_rig_recording

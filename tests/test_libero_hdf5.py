@@ -46,6 +46,7 @@ def demo(recorded):
                 **{f"obs/{k}": d["obs"][k][()] for k in d["obs"]}}
 
 
+@pytest.mark.libero
 def test_record_writes_one_file_per_task_in_libero_layout(recorded, demo):
     assert sorted(p.name for p in recorded.iterdir() if not p.name.startswith(".")) == [FILE, "record.json"]
     summary = json.loads((recorded / "record.json").read_text())
@@ -77,6 +78,7 @@ def test_record_writes_one_file_per_task_in_libero_layout(recorded, demo):
     assert demo["demo_attrs"]["model_file"].startswith("<mujoco")
 
 
+@pytest.mark.libero
 def test_two_workers_record_the_same_demos_in_task_order(demo, tmp_path):
     out = tmp_path / "two"
     assert main(["sim", "record", "--suite", SUITE, "--tasks", "0,1", "--episodes", "1", "--image-size", "32",
@@ -89,6 +91,7 @@ def test_two_workers_record_the_same_demos_in_task_order(demo, tmp_path):
         np.testing.assert_array_equal(f["data/demo_0/states"][()], demo["states"])
 
 
+@pytest.mark.libero
 def test_replaying_states_and_actions_reproduces_the_demo(demo):
     from wp_data.sim.envs.libero_env import LiberoTask
     task = LiberoTask(SUITE, TASK, image_size=SIZE, cameras=())
@@ -111,6 +114,7 @@ def test_replaying_states_and_actions_reproduces_the_demo(demo):
         task.close()
 
 
+@pytest.mark.libero
 def test_ingest_with_the_shipped_profile_gives_the_public_lerobot_layout(recorded, demo, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     out = tmp_path / "dataset"
@@ -137,6 +141,7 @@ def test_ingest_with_the_shipped_profile_gives_the_public_lerobot_layout(recorde
     assert frames[0]["observation.images.wrist_image"].shape == (3, SIZE, SIZE)
 
 
+@pytest.mark.libero
 def test_record_lerobot_format_writes_the_same_demo_straight_to_a_dataset(demo, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     out = tmp_path / "rec"

@@ -58,6 +58,7 @@ def test_bad_names_are_refused_clearly(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 def test_list_counts_what_the_base_assets_can_build(capsys):
     assert main(["eval", "--benchmark", "libero-plus", "--suite", SUITE, "--list"]) == 0
@@ -107,6 +108,7 @@ def _current(env) -> None:
         ctx.gl_ctx.make_current()
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 @pytest.mark.parametrize("category", ["camera", "robot", "language", "background",
                                       pytest.param("noise", marks=needs_wand), "layout"])
@@ -152,6 +154,7 @@ def test_scene_equals_liberoplus_env(picks, category):
         ref.close()
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 def test_corruptions_are_upstreams_at_its_frame_size(monkeypatch):
     """Gaussian and zoom are upstream's own functions; fog and glass equal upstream's at the
@@ -173,6 +176,7 @@ def test_corruptions_are_upstreams_at_its_frame_size(monkeypatch):
         assert lpe.corrupt(frame[:128, :128], noise).shape == (128, 128, 3)
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 @needs_wand
 def test_motion_blur_runs_at_other_sizes():
@@ -181,6 +185,7 @@ def test_motion_blur_runs_at_other_sizes():
     assert lpe.corrupt(frame, 5).shape == (128, 128, 3)
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 def test_without_magickwand_only_motion_blur_refuses():
     code = (
@@ -199,6 +204,7 @@ def test_without_magickwand_only_motion_blur_refuses():
            f"{lp.MAGICKWAND_APT}" in out.stdout
 
 
+@pytest.mark.libero
 @pytest.mark.slow   # libero_spatial's noise task drawn with seed 0 is a motion blur one
 @pytest.mark.parametrize("suite", ["libero_object", pytest.param("libero_spatial", marks=needs_wand)])
 def test_expert_one_task_per_category_through_the_cli(tmp_path, suite, capsys):
@@ -225,6 +231,7 @@ def test_expert_one_task_per_category_through_the_cli(tmp_path, suite, capsys):
     assert "| camera |" in capsys.readouterr().out
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 @pytest.mark.parametrize("scheme,category", [("ws", "camera"), ("openpi", "noise")])
 def test_served_policies_run_libero_plus_tasks(tmp_path, scheme, category):
@@ -251,6 +258,7 @@ def test_served_policies_run_libero_plus_tasks(tmp_path, scheme, category):
     assert trial["queries"] == 2 and trial["profile"]["server"] > 0   # the server answered, and timed itself
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 @needs_wand
 def test_one_built_scene_serves_its_camera_robot_language_and_noise_tasks(picks):

@@ -137,6 +137,7 @@ def run_block(lines: list[str], here: Path, env: dict, ports: dict[str, str]) ->
     return ran
 
 
+@pytest.mark.libero
 def test_every_readme_example_runs_as_written(tmp_path):
     here = tmp_path / "newcomer"                     # not the checkout: relative paths start here
     here.mkdir()

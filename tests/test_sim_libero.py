@@ -22,6 +22,7 @@ from wp_data.sim.envs import libero_env
 from wp_data.sim.envs.perturb import paraphrase
 
 
+@pytest.mark.libero
 def test_libero_config_is_the_projects_own():
     bench = libero_env.benchmark()
     assert Path(os.environ["LIBERO_CONFIG_PATH"]).is_relative_to(sys.prefix)
@@ -29,6 +30,7 @@ def test_libero_config_is_the_projects_own():
     assert {"libero_object", "libero_object_swap", "libero_spatial", "libero_10"} <= set(bench.get_benchmark_dict())
 
 
+@pytest.mark.libero
 def test_protocol_limits_and_task_lists():
     assert [libero_env.max_steps(s) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] \
         == [220, 280, 300, 520]
@@ -40,6 +42,7 @@ def test_protocol_limits_and_task_lists():
         libero_env.get_suite("libero_nope")
 
 
+@pytest.mark.libero
 def test_a_libero_pro_scene_with_a_missing_asset_is_refused_by_name():
     with pytest.raises(UserError, match=r"suite libero_object_with_red_box task 0 .*red_box\.xml, which the "
                                         r"installed LIBERO assets do not have"):
@@ -53,6 +56,7 @@ def test_language_axis_rewords_libero_instructions():
     assert all("alphabet soup" in p and "basket" in p for p in levels)
 
 
+@pytest.mark.libero
 def test_libero_episode_through_serve_policy(tmp_path):
     """A served policy drives a real libero_object episode: init state 0, 10 waiting steps,
     then 8 policy steps in chunks re-queried every 4; 64 px to stay quick."""
@@ -118,6 +122,7 @@ def test_openpi_client_gets_bare_actions_and_text_errors():
         assert msgpack.unpackb(ws.recv(), object_hook=_unpack_array)["actions"].shape == (8, 7)
 
 
+@pytest.mark.mujoco
 def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
     """`--policy openpi://` speaks openpi's protocol (here to our own server's openpi side)."""
     url = serve_policy_in_thread("zero").replace("ws://", "openpi://")
@@ -131,6 +136,7 @@ def test_openpi_policy_spec_drives_the_eval_loop(tmp_path):
     assert not [t.name for t in threading.enumerate() if "recv_events" in t.name or "keepalive" in t.name]
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 def test_a_kept_scene_replays_a_rebuilt_one_exactly():
     """An episode on the kept scene (soft reset) equals the same episode after robosuite's
@@ -168,6 +174,7 @@ def test_a_kept_scene_replays_a_rebuilt_one_exactly():
         task.close()
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
     from wp_data.sim.envs.perturb import Perturbation
@@ -187,6 +194,7 @@ def test_init_states_in_order_and_every_axis_changes_a_libero_scene():
         task.close()
 
 
+@pytest.mark.libero
 @pytest.mark.slow
 @pytest.mark.parametrize("suite,task", [("libero_object", 0), ("libero_spatial", 3)])
 def test_frames_leave_out_only_meshes_out_of_view(suite, task, monkeypatch):

@@ -25,6 +25,7 @@ def _same(a: dict, b: dict) -> bool:
             and a["instruction"] == b["instruction"])
 
 
+@pytest.mark.libero
 def test_level_zero_is_nominal_and_level_five_changes_every_axis(images):
     nominal = images["camera", 0]
     for axis in AXES:
@@ -43,12 +44,14 @@ def test_level_zero_is_nominal_and_level_five_changes_every_axis(images):
         assert np.array_equal(images[axis, 5]["state"], nominal["state"]), f"{axis} should not move the robot"
 
 
+@pytest.mark.libero
 def test_levels_grow_for_the_camera_axis(images):
     nominal = images["camera", 0]["agentview"].astype(int)
     diffs = [np.abs(images["camera", lv]["agentview"].astype(int) - nominal).mean() for lv in range(6)]
     assert diffs[0] == 0 and diffs[5] > diffs[1] > 0
 
 
+@pytest.mark.mujoco
 def test_same_seed_same_scene():
     from wp_data.sim.envs.tasks import SimTask
     task = SimTask("lift", 32, cameras=("agentview",))
@@ -61,6 +64,7 @@ def test_same_seed_same_scene():
     assert np.array_equal(nominal["agentview"], task.reset(11, Perturbation("none", 0, 11))["agentview"])
 
 
+@pytest.mark.libero
 def test_strip_is_written(images, tmp_path):
     folder = Path(os.environ.get("WP_TEST_ARTIFACTS", tmp_path))
     path = perturbation_strip("lift", folder / "perturbation_strip.png", images=images)

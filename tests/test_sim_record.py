@@ -33,6 +33,7 @@ def clean_ros2(tmp_path_factory):
     return out, _record(out, "rosbag2")
 
 
+@pytest.mark.mujoco
 def test_clean_recording_reads_back_exactly(clean_ros2):
     out, truth = clean_ros2
     (ep,) = truth["episodes"]
@@ -54,12 +55,14 @@ def _validate(path: Path, report: Path, profile: Path = PROFILE) -> list[dict]:
     return json.loads(report.read_text())["findings"]
 
 
+@pytest.mark.mujoco
 def test_clean_recording_validates_without_rig_findings(clean_ros2, tmp_path):
     out, truth = clean_ros2
     found = [f["check"] for f in _validate(out / truth["episodes"][0]["file"], tmp_path / "report.json")]
     assert not [f for f in found if f.startswith(("CAMERA", "CLOCK", "FRAME", "GRIPPER", "TIMESTAMP"))], found
 
 
+@pytest.mark.mujoco
 def test_lerobot_format_matches_the_recording(clean_ros2, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     _, truth = clean_ros2
@@ -74,6 +77,7 @@ def test_lerobot_format_matches_the_recording(clean_ros2, tmp_path):
     assert ds[0]["task"] == "pick up the red cube"
 
 
+@pytest.mark.mujoco
 def test_defects_round_trip_through_ingest_with_their_truth(tmp_path):
     out = tmp_path / "defects"
     truth = _record(out, "mcap", "--camera-lag-ms", "agentview=35,wrist=5", "--camera-jitter-ms", "1.5",
@@ -152,6 +156,7 @@ def test_scene_randomisation_is_seeded_and_limited_to_scene_axes():
         Knobs(randomize=("layout",)).check()
 
 
+@pytest.mark.mujoco
 def test_fps_30_records_at_30_hz_with_joint_states_at_100(tmp_path):
     out = tmp_path / "fps30"
     truth = _record(out, "mcap", "--fps", "30", "--camera-lag-ms", "agentview=35")
