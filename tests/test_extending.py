@@ -105,7 +105,9 @@ def test_the_wam_backend_answers_with_the_shapes_its_spec_declares():
         with still.StillWam() as wam:
             batch = WamBatch({"wrist": np.zeros((3, 32, 32, 3), np.uint8), "primary": np.zeros((3, 32, 32, 3), np.uint8)},
                              ["pick up the cube"] * 3)
-            check_wam_output(wam.spec, wam.predict(batch), 3, "StillWam")
+            out = check_wam_output(wam.spec, wam.predict(batch), 3, "StillWam")
+            assert out.latents.shape == (3, *wam.spec.latent_shape)
+            assert out.trajectory.shape == (3, wam.spec.horizon, wam.spec.action_dim)
     finally:
         sys.modules.pop("wp_data_example_wam", None)
 

@@ -170,12 +170,14 @@ def assert_one_episode_ran(out: Path, checkpoint: Path, horizon: int) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.libero
 def test_lerobot_act_checkpoint_evaluated_on_a_libero_task(readme_run, act_checkpoint):
     run_readme_line(readme_lines()[2], readme_run)
     assert_one_episode_ran(readme_run / "eval" / "act", act_checkpoint, 12)
 
 
 @pytest.mark.slow
+@pytest.mark.libero
 def test_lerobot_act_checkpoint_evaluated_on_a_libero_plus_task(readme_run, act_checkpoint):
     r = run_readme_line(readme_lines()[3], readme_run)
     out = readme_run / "eval" / "act_plus"

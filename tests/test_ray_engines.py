@@ -56,6 +56,7 @@ def ingested(tmp_path_factory):
     return out / "local", out / "ray", reports
 
 
+@pytest.mark.ray
 def test_ingest_equals_local_byte_for_byte(ingested):
     local, remote, reports = ingested
     a, b = files_under(local), files_under(remote)
@@ -68,6 +69,7 @@ def test_ingest_equals_local_byte_for_byte(ingested):
     assert reports["ray"]["totals"]["episodes_written"] == 3
 
 
+@pytest.mark.ray
 def test_validate_equals_local(ingested, tmp_path):
     dataset = ingested[0]
     local, remote = validate(dataset, progress=False), validate(dataset, progress=False, options=RunOptions(executor=Executor("ray")))
@@ -83,6 +85,7 @@ def test_validate_equals_local(ingested, tmp_path):
     assert rc[0] == rc[1] and (tmp_path / "local.json").read_bytes() == (tmp_path / "ray.json").read_bytes()
 
 
+@pytest.mark.ray
 def test_validate_recordings_equals_local(tmp_path):
     """A folder of recordings: one Ray task per file, the dataset-wide checks over all of them."""
     for i, defects in enumerate([{"drop_frames": 0.05}, {}]):
@@ -99,6 +102,7 @@ def test_validate_recordings_equals_local(tmp_path):
     assert [g[0] for g in local.evidence.gripper] == [g[0] for g in remote.evidence.gripper]
 
 
+@pytest.mark.ray
 def test_shards_equal_local_byte_for_byte(tmp_path_factory, tmp_path):
     ds, cache = cached_demo(tmp_path_factory, name="ray", episodes=3, length=20)
     for e in ("local", "ray"):
@@ -108,6 +112,7 @@ def test_shards_equal_local_byte_for_byte(tmp_path_factory, tmp_path):
     assert a == b and len([k for k in a if k.startswith("shard-")]) > 2
 
 
+@pytest.mark.ray
 def test_an_error_on_a_worker_reaches_the_user_as_one_line(tmp_path_factory, tmp_path, capsys):
     from test_shards import _cache_with_nan
     ds, cache = cached_demo(tmp_path_factory, name="ray", episodes=3, length=20)
@@ -120,6 +125,7 @@ def test_an_error_on_a_worker_reaches_the_user_as_one_line(tmp_path_factory, tmp
     assert not (tmp_path / "s").exists()
 
 
+@pytest.mark.ray
 def test_the_cli_joins_the_cluster_named_by_ray_address(tmp_path_factory, tmp_path):
     """A second process with RAY_ADDRESS set joins this module's Ray (it would fail, not start
     its own, if it could not reach it) and builds the same shards."""

@@ -21,6 +21,7 @@ def _results(out) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.mujoco
 def test_expert_solves_lift_nominal(tmp_path):
     out = tmp_path / "expert"
     assert main(["eval", "--policy", "expert", "--tasks", "lift", "--axes", "none",
@@ -33,6 +34,7 @@ def test_expert_solves_lift_nominal(tmp_path):
     assert "| lift | none | 0 | " in (out / "results.md").read_text()
 
 
+@pytest.mark.libero
 def test_zero_policy_fails_with_two_workers_and_a_video(tmp_path):
     out = tmp_path / "zero"
     assert main(["eval", "--policy", "zero", "--tasks", "lift", "--axes", "none,light", "--levels", "5",
@@ -51,6 +53,7 @@ def test_zero_policy_fails_with_two_workers_and_a_video(tmp_path):
     assert (out / "results.png").stat().st_size > 1000
 
 
+@pytest.mark.mujoco
 def test_websocket_policy_server_drives_the_loop(tmp_path):
     out = tmp_path / "ws"
     assert main(["eval", "--policy", serve_policy_in_thread("zero"), "--tasks", "lift", "--axes", "language",
@@ -98,6 +101,7 @@ def test_frames_render_at_the_size_a_run_folders_policy_consumes(tmp_path):
     assert render_size("ws://127.0.0.1:1", 128) == 128 and render_size("expert", 64) == 64
 
 
+@pytest.mark.libero
 def test_progress_moves_as_trials_end(monkeypatch):
     """With workers, records come back in trial order and this process's own trials (taken
     from the back) all at the end; the bar still counts each trial as it ends, not only when
@@ -130,6 +134,7 @@ def test_progress_moves_as_trials_end(monkeypatch):
     assert calls[0] == "update", calls
 
 
+@pytest.mark.mujoco
 def test_cameras_are_drawn_at_once_only_where_a_core_is_spare():
     """With a process per core (the evaluator's workers) the camera threads gain nothing: the
     Runner opens them only when its process has two cores or more to itself."""

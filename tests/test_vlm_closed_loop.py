@@ -86,6 +86,7 @@ def test_serve_policy_answers_a_websocket_client_with_the_run_s_chunks(run, tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.mujoco
 def test_eval_runs_the_vlm_run_on_lift_and_counts_the_episode(run, tmp_path):
     out = tmp_path / "eval"
     assert main(["eval", "--policy", str(run), "--no-priors", "--tasks", "lift", "--axes", "none",

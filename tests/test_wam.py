@@ -159,3 +159,12 @@ def test_client_retries_malformed_answers_then_fails_clearly(trained, frames):
             remote.predict(frames)
     finally:
         srv.stop()
+
+
+def test_a_request_type_that_is_not_text_is_an_error_answer(trained):
+    """The fuzzer found it: `type` as an empty array raised numpy's ValueError inside the server
+    instead of coming back as an error message."""
+    wam = TinyWam.load(trained[1])
+    for bad in (np.zeros(0), np.zeros(3), 7, ["infer"]):
+        response = handle(wam, {"type": bad})
+        assert response["ok"] is False and "'type' must be a string" in response["error"], (bad, response)

@@ -78,40 +78,9 @@ def unconfigure() -> None:
         _MADE.unlink(missing_ok=True)
 
 
-# The markers of tests in files another engineer is rewriting just now, added here at collection
-# until they move into those files: file -> test function -> markers.
-ELSEWHERE: dict[str, dict[str, tuple[str, ...]]] = {
-    "tests/test_ray_engines.py": {
-        "test_ingest_equals_local_byte_for_byte": ('ray',),
-        "test_validate_equals_local": ('ray',),
-        "test_validate_recordings_equals_local": ('ray',),
-        "test_shards_equal_local_byte_for_byte": ('ray',),
-        "test_an_error_on_a_worker_reaches_the_user_as_one_line": ('ray',),
-        "test_the_cli_joins_the_cluster_named_by_ray_address": ('ray',),
-    },
-    "tests/test_lerobot_eval.py": {          # its `wp-data eval` subprocesses (an environment copied at import)
-        "test_lerobot_act_checkpoint_evaluated_on_a_libero_task": ('libero',),
-        "test_lerobot_act_checkpoint_evaluated_on_a_libero_plus_task": ('libero',),
-    },
-    "tests/test_sim_eval.py": {
-        "test_expert_solves_lift_nominal": ('mujoco',),
-        "test_zero_policy_fails_with_two_workers_and_a_video": ('libero',),
-        "test_websocket_policy_server_drives_the_loop": ('mujoco',),
-        "test_progress_moves_as_trials_end": ('libero',),
-        "test_cameras_are_drawn_at_once_only_where_a_core_is_spare": ('mujoco',),
-    },
-    "tests/test_vlm_closed_loop.py": {
-        "test_eval_runs_the_vlm_run_on_lift_and_counts_the_episode": ('mujoco',),
-    },
-}
-
-
 def add_implied_markers(items: list) -> None:
-    """ELSEWHERE's markers; and a libero test is a mujoco test too."""
+    """A libero test is a mujoco test too."""
     for item in items:
-        path, _, name = item.nodeid.partition("::")
-        for marker in ELSEWHERE.get(path, {}).get(name.partition("[")[0], ()):
-            item.add_marker(marker)
         if item.get_closest_marker("libero") and not item.get_closest_marker("mujoco"):
             item.add_marker("mujoco")
 

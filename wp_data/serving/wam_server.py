@@ -69,6 +69,8 @@ def _image(request: dict, key: str, batched: bool) -> np.ndarray:
 def parse_request(request: dict, wam) -> tuple[WamBatch, bool]:
     """A protocol request -> (batch, batched?); bad fields raise UserError naming the field."""
     kind = request.get("type", "infer")
+    if not isinstance(kind, str):   # an array here would make `not in` ambiguous, not an answer
+        raise UserError(f"'type' must be a string ('infer' or '{BATCH_REQUEST}'), got {type(kind).__name__}")
     if kind not in ("infer", BATCH_REQUEST):
         raise UserError(f"unknown request type {kind!r} (use 'infer' or '{BATCH_REQUEST}')")
     batched = kind == BATCH_REQUEST
