@@ -22,11 +22,11 @@ from safetensors.torch import load_file
 from support.servers import serve_policy_in_thread
 from support.train_synthetic import cached_demo
 from support.vla_tiny import pi05_tokenizer, tiny_pi05, tiny_pi05_sizes
+from support.vlm_tiny import eval_lift_once, fit
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.train.data import build_recipe_shards, open_shards
 from wp_data.train.loop import build_policy, policy_config, train
-from wp_data.train.optim import optimizer
 from wp_data.train.recipe import load_recipe
 from wp_data.wire.protocol import Client
 
@@ -57,21 +57,6 @@ def started(demo, *extra: str):
     ds = open_shards(r)
     torch.manual_seed(0)
     return r, ds, build_policy(policy_config(r, ds), ds)
-
-
-def fit(model, r, batch, steps: int) -> list[float]:
-    opt = optimizer(model, r)
-    g = torch.Generator().manual_seed(0)
-    noise = torch.randn(len(batch["actions"]), model.cfg.horizon, model.noise_width, generator=g)
-    u = torch.rand(len(batch["actions"]), generator=g)
-    losses = []
-    for _ in range(steps):
-        loss = model.loss(batch, noise, u)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    return losses
 
 
 def test_the_run_starts_from_the_pretrained_pi05_and_its_loss_falls(demo):
@@ -175,12 +160,7 @@ def test_wp_data_eval_drives_the_pi05_run_on_lift(demo, tmp_path):
     args, _ = demo
     run, out = tmp_path / "run", tmp_path / "eval"
     assert main(["train", "--recipe", str(RECIPE), "--out", str(run), *args, "train.steps=2"]) == 0
-    assert main(["eval", "--policy", str(run), "--no-priors", "--tasks", "lift", "--axes", "none",
-                 "--episodes", "1", "--horizon", "5", "--out", str(out)]) == 0
-    res = json.loads((out / "results.json").read_text())
-    assert res["total"]["trials"] == 1 and res["cells"][0]["task"] == "lift", res["total"]
-    (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
-    assert trial["steps"] == 5 and trial["queries"] >= 2, trial      # chunks of 4: the run was asked again
+    eval_lift_once(run, out)
 
 
 @pytest.mark.slow

@@ -13,11 +13,10 @@ import torch
 from safetensors.torch import load_file
 
 from support.train_synthetic import cached_demo
-from support.vlm_tiny import tiny_vlm
+from support.vlm_tiny import draws, fit, tiny_vlm
 from wp_data.cli import main
 from wp_data.core.errors import UserError
 from wp_data.train.data import build_recipe_shards, open_shards
-from wp_data.train.optim import optimizer
 from wp_data.train.loop import policy_config, train
 from wp_data.train.recipe import load_recipe
 
@@ -66,25 +65,6 @@ def steered(demo, *extra: str):
     ds = open_shards(r)
     torch.manual_seed(0)
     return r, ds, build_policy(policy_config(r, ds), ds)
-
-
-def draws(model, n: int, seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    return (torch.randn(n, model.cfg.horizon, model.cfg.action_dim, generator=g), torch.rand(n, generator=g))
-
-
-def fit(model, r, batch, steps: int) -> list[float]:
-    """Train on one memorised batch, priors kept; the losses."""
-    opt = optimizer(model, r)
-    noise, u = draws(model, len(batch["actions"]))
-    losses = []
-    for _ in range(steps):
-        loss = model.loss(batch, noise, u)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    return losses
 
 
 def test_the_loss_falls_on_a_memorised_batch_and_the_steering_learns(demo):

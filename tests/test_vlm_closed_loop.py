@@ -19,7 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from support.train_synthetic import TASKS, cached_demo
-from support.vlm_tiny import tiny_vlm
+from support.vlm_tiny import eval_lift_once, tiny_vlm
 from wp_data.cli import main
 from wp_data.wire.protocol import Client
 
@@ -86,12 +86,7 @@ def test_serve_policy_answers_a_websocket_client_with_the_run_s_chunks(run, tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.libero
 @pytest.mark.mujoco
 def test_eval_runs_the_vlm_run_on_lift_and_counts_the_episode(run, tmp_path):
-    out = tmp_path / "eval"
-    assert main(["eval", "--policy", str(run), "--no-priors", "--tasks", "lift", "--axes", "none",
-                 "--episodes", "1", "--horizon", "5", "--out", str(out)]) == 0
-    res = json.loads((out / "results.json").read_text())
-    assert res["total"]["trials"] == 1 and res["cells"][0]["task"] == "lift", res["total"]
-    (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
-    assert trial["steps"] == 5 and trial["queries"] >= 2, trial      # chunks of 4: the run was asked again
+    eval_lift_once(run, tmp_path / "eval")

@@ -91,3 +91,40 @@ def tiny_vlm(family: str, folder: Path, seed: int = 0) -> Path:
     model.save_pretrained(folder)
     proc.save_pretrained(folder)
     return folder
+
+
+# ----------------------------------------------------------------------------- a tiny run, trained and run
+
+def draws(model, n: int, seed: int = 0):
+    """Flow-matching noise at the model's noise width, and flow times, for `n` examples, seeded."""
+    from wp_data.train.loop import noise_width
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(n, model.cfg.horizon, noise_width(model), generator=g), torch.rand(n, generator=g)
+
+
+def fit(model, recipe, batch, steps: int) -> list[float]:
+    """Train on one memorised batch, priors kept, the same noise each step; the losses."""
+    from wp_data.train.optim import optimizer
+    opt = optimizer(model, recipe)
+    noise, u = draws(model, len(batch["actions"]))
+    losses = []
+    for _ in range(steps):
+        loss = model.loss(batch, noise, u)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses
+
+
+def eval_lift_once(run: Path, out: Path) -> None:
+    """`wp-data eval --policy RUN` closed loop: one 5-step episode of robosuite's Lift without
+    priors; the run answers and is asked again after its chunk (chunks of 4)."""
+    import json
+    from wp_data.cli import main
+    assert main(["eval", "--policy", str(run), "--no-priors", "--tasks", "lift", "--axes", "none",
+                 "--episodes", "1", "--horizon", "5", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["total"]["trials"] == 1 and res["cells"][0]["task"] == "lift", res["total"]
+    (trial,) = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert trial["steps"] == 5 and trial["queries"] >= 2, trial

@@ -36,8 +36,8 @@ import torch
 
 from wp_data.core.errors import UserError
 from wp_data.train.policy import PolicyConfig
-from wp_data.train.vla_steering import STEERING, SteeredVLA, SteeringHooks, dims_fit, init_folder, no_wam_drop, \
-    pretrained_config
+from wp_data.train.vla_steering import STEERING, SteeredVLA, SteeringHooks, data_features, dims_fit, init_folder, \
+    no_wam_drop, pretrained_config
 
 TOKENIZER = "model.backbone (pi0.5's tokenizer)"
 
@@ -101,7 +101,6 @@ def _policy_class():
 
 def pi05_config(cfg: PolicyConfig, views: list[str]):
     """model.vla_init's PI05Config with our data's features and the recipe's switches; its sizes kept."""
-    from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
     spec = cfg.spec
     if spec.vlm_train == "lora":
         raise UserError("model.vla=pi05: model.vlm_train must be frozen (pi0.5's train_expert_only) or full")
@@ -120,12 +119,7 @@ def pi05_config(cfg: PolicyConfig, views: list[str]):
         base, device="cpu", dtype=spec.vlm_dtype, train_expert_only=spec.vlm_train == "frozen",
         gradient_checkpointing=spec.vlm_gradient_checkpointing, chunk_size=cfg.horizon, n_action_steps=cfg.horizon,
         num_inference_steps=spec.inference_steps,
-        normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
-                               "ACTION": NormalizationMode.MEAN_STD},
-        input_features={**{f"observation.images.{v}": PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
-                           for v in views},
-                        "observation.state": PolicyFeature(FeatureType.STATE, (cfg.state_dim,))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))})
+        **data_features(cfg, views))
 
 
 def built_pi05(config, steering: PolicyConfig):

@@ -54,8 +54,8 @@ import torch
 
 from wp_data.core.errors import UserError
 from wp_data.train.policy import PolicyConfig
-from wp_data.train.vla_steering import (STEERING, SteeredVLA, SteeringHooks, dims_fit, init_folder, load_weights,
-                                        no_wam_drop, pretrained_config, steering_meta)
+from wp_data.train.vla_steering import (STEERING, SteeredVLA, SteeringHooks, data_features, dims_fit, init_folder,
+                                        load_weights, no_wam_drop, pretrained_config, steering_meta)
 
 
 def _flow_matching():
@@ -120,7 +120,6 @@ def _policy_class():
 
 def smolvla_config(cfg: PolicyConfig, views: list[str], vlm_name: str, load_vlm_weights: bool):
     """SmolVLA's config for our data: features from the shard shapes, sizes from the recipe and the VLM."""
-    from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from transformers import AutoConfig
     spec = cfg.spec
@@ -137,12 +136,7 @@ def smolvla_config(cfg: PolicyConfig, views: list[str], vlm_name: str, load_vlm_
     ours = dict(   # what the data and the recipe decide; the rest is SmolVLA's (or the pretrained policy's)
         train_expert_only=spec.vlm_train == "frozen", freeze_vision_encoder=True,
         chunk_size=cfg.horizon, n_action_steps=cfg.horizon, num_steps=spec.inference_steps, device="cpu",
-        normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
-                               "ACTION": NormalizationMode.MEAN_STD},
-        input_features={**{f"observation.images.{v}": PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
-                           for v in views},
-                        "observation.state": PolicyFeature(FeatureType.STATE, (cfg.state_dim,))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))})
+        **data_features(cfg, views))
     if spec.vla_init is None:
         return SmolVLAConfig(
             vlm_model_name=vlm_name, load_vlm_weights=load_vlm_weights, num_vlm_layers=used,

@@ -95,6 +95,19 @@ def no_wam_drop(cfg: PolicyConfig) -> str | None:
     return "skip" if cfg.spec.priors == "none" or cfg.spec.dropout_mode == "batch" else None
 
 
+def data_features(cfg: PolicyConfig, views: list[str]) -> dict:
+    """A LeRobot policy config's features and normalisation from our shards: one image per
+    view at the shards' size, the state and the action, mean/std normalised (images as they are)."""
+    from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
+    return dict(
+        normalization_mapping={"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
+                               "ACTION": NormalizationMode.MEAN_STD},
+        input_features={**{f"observation.images.{v}": PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
+                           for v in views},
+                        "observation.state": PolicyFeature(FeatureType.STATE, (cfg.state_dim,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))})
+
+
 def pretrained_config(cfg: PolicyConfig, kind: str):
     """model.vla_init's config.json (LeRobot's PreTrainedConfig), from its recorded, pinned folder."""
     import lerobot.policies  # noqa: F401  (registers every policy type's config with PreTrainedConfig)
