@@ -124,19 +124,19 @@ def pi05_config(cfg: PolicyConfig, views: list[str]):
 
 def built_pi05(config, steering: PolicyConfig):
     """SteeredPI05Policy made from its config (random weights), as LeRobot's from_pretrained makes it."""
-    from wp_data.train.vlm import _quiet_transformers
-    with _quiet_transformers():
+    from wp_data.train.vlm import quiet_transformers
+    with quiet_transformers():
         return _policy_class()(config, steering)
 
 
 def _from_pretrained(config, steering: PolicyConfig):
     """model.vla_init through LeRobot's PI05Policy.from_pretrained (our class: the steering is new)."""
-    from wp_data.train.vlm import _quiet_transformers
+    from wp_data.train.vlm import quiet_transformers
     folder = init_folder(steering)
     said = io.StringIO()
     logging.disable(logging.WARNING)        # its key-by-key notes on every load
     try:
-        with _quiet_transformers(), contextlib.redirect_stdout(said):
+        with quiet_transformers(), contextlib.redirect_stdout(said):
             policy = _policy_class().from_pretrained(folder, config=config, steering=steering, strict=False)
     finally:
         logging.disable(logging.NOTSET)

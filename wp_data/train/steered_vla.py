@@ -181,8 +181,8 @@ def _from_pretrained(config, steering: PolicyConfig):
     """model.vla_init through LeRobot's SmolVLAPolicy.from_pretrained (our class: the steering is new)."""
     import contextlib
     import io
-    from wp_data.train.vlm import DTYPES, _quiet_transformers
-    with _quiet_transformers(), contextlib.redirect_stdout(io.StringIO()):    # LeRobot prints "Loading weights"
+    from wp_data.train.vlm import DTYPES, quiet_transformers
+    with quiet_transformers(), contextlib.redirect_stdout(io.StringIO()):    # LeRobot prints "Loading weights"
         policy = _policy_class().from_pretrained(init_folder(steering), config=config, steering=steering)
     policy.model.vlm_with_expert.vlm.to(DTYPES[steering.spec.vlm_dtype])
     return policy.train()
@@ -190,8 +190,8 @@ def _from_pretrained(config, steering: PolicyConfig):
 
 def _built(config, steering: PolicyConfig):
     """SteeredSmolVLAPolicy with a float32 VLM made from its config, as LeRobot's from_pretrained makes it."""
-    from wp_data.train.vlm import _quiet_transformers
-    with _quiet_transformers():
+    from wp_data.train.vlm import quiet_transformers
+    with quiet_transformers():
         return _policy_class()(config, steering)
 
 
@@ -200,9 +200,9 @@ def _load_vlm(policy, folder: str) -> None:
     loads in bf16, whose non-persistent buffers (rotary frequencies) then differ from the float32 ones
     LeRobot's from_pretrained builds: loading into the float32 model keeps train and reload the same."""
     from transformers import AutoModelForImageTextToText
-    from wp_data.train.vlm import DTYPES, _quiet_transformers
+    from wp_data.train.vlm import DTYPES, quiet_transformers
     vlm = policy.model.vlm_with_expert.vlm
-    with _quiet_transformers():
+    with quiet_transformers():
         weights = AutoModelForImageTextToText.from_pretrained(folder, dtype=torch.float32).state_dict()
     missing, _ = vlm.load_state_dict(weights, strict=False)     # the unused later layers are left out
     if missing:

@@ -111,7 +111,7 @@ def _snapshot(repo: str, revision: str | None, what: str = "VLM backbone",
 
 
 @contextmanager
-def _quiet_transformers():
+def quiet_transformers():
     """transformers prints a loading report (e.g. the unused lm_head) and progress bars; a run shows neither."""
     from transformers.utils import logging as hf_logging
     level, bars = hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled()
@@ -139,7 +139,7 @@ class VlmBackbone(nn.Module):
         ref = cfg.backbone_weights or resolve_weights(spec.backbone)
         folder = weights_folder(ref)
         self.mode = spec.vlm_train
-        with _quiet_transformers():
+        with quiet_transformers():
             self.processor = AutoProcessor.from_pretrained(folder)
             # the base model, not ...ForConditionalGeneration: no lm_head over the vocabulary
             vlm, info = AutoModel.from_pretrained(folder, dtype=DTYPES[spec.vlm_dtype], output_loading_info=True)
